@@ -1,0 +1,1 @@
+"""Grid math shared by agents and merger: lattice grids, cell model, kernels, I/O, scoring."""

@@ -1,0 +1,113 @@
+"""Map deltas: the changed cells of a grid in a lattice box, extracted and applied by sequence."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from gridmap.grid import Grid, GridSpec
+
+
+@dataclass(frozen=True)
+class CellPatch:
+    """Cells of one grid inside a lattice box.
+
+    index: (N,) int64 sorted flat indices into the box, row-major (row = j - j_min);
+    value: (N,) int8 log-odds units; known: (N,) bool.
+    """
+
+    i_min: int
+    j_min: int
+    width: int
+    height: int
+    index: np.ndarray
+    value: np.ndarray
+    known: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = self.index.shape[0]
+        if self.value.shape != (n,) or self.known.shape != (n,):
+            raise ValueError(f"patch arrays differ in length: {n}, {self.value.shape}, "
+                             f"{self.known.shape}")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"patch box must be non-empty, got {self.width}x{self.height}")
+
+    @property
+    def n_cells(self) -> int:
+        return int(self.index.shape[0])
+
+    def lattice_cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lattice (i, j) of every cell in the patch."""
+        j, i = np.divmod(self.index, self.width)
+        return i + self.i_min, j + self.j_min
+
+
+def extract_dirty(grid: Grid, max_cells: int) -> CellPatch | None:
+    """Take up to max_cells dirty cells (lowest rows first) and clear their dirty flags.
+
+    The values are the cells' current absolute values, so applying any newer patch wins.
+    """
+    dirty = grid["dirty"]
+    rows, cols = np.nonzero(dirty)
+    if rows.size == 0:
+        return None
+    if rows.size > max_cells:
+        rows, cols = rows[:max_cells], cols[:max_cells]
+    dirty[rows, cols] = 0
+    return patch_from_cells(grid, rows, cols)
+
+
+def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray) -> CellPatch:
+    """A patch holding the given array cells of grid (with their current values)."""
+    r0, r1 = int(rows.min()), int(rows.max())
+    c0, c1 = int(cols.min()), int(cols.max())
+    width = c1 - c0 + 1
+    index = (rows - r0).astype(np.int64) * width + (cols - c0)
+    order = np.argsort(index, kind="stable")
+    rows, cols, index = rows[order], cols[order], index[order]
+    return CellPatch(
+        i_min=grid.i0 + c0, j_min=grid.j0 + r0, width=width, height=r1 - r0 + 1, index=index,
+        value=grid["logodds"][rows, cols].astype(np.int8), known=grid["known"][rows, cols] > 0)
+
+
+def mark_dirty(grid: Grid, i: np.ndarray, j: np.ndarray) -> None:
+    """Mark lattice cells dirty again (their delta was not acknowledged)."""
+    r, c = grid.to_index(i, j)
+    h, w = grid.shape
+    inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    grid["dirty"][r[inside], c[inside]] = 1
+
+
+def layer_grid(spec: GridSpec) -> Grid:
+    """A mirror of a robot's grid: values, known flags and the seq that last set each cell."""
+    return Grid(spec, {"logodds": (np.int16, 0), "known": (np.uint8, 0), "seq": (np.int64, -1)})
+
+
+@njit(cache=True)
+def _apply_cells(logodds, known, seq_of, rows, cols, values, knowns, seq):
+    n_applied = 0
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        c = cols[k]
+        if seq > seq_of[r, c]:
+            seq_of[r, c] = seq
+            logodds[r, c] = values[k]
+            known[r, c] = knowns[k]
+            n_applied += 1
+    return n_applied
+
+
+def apply_patch(layer: Grid, patch: CellPatch, seq: int) -> int:
+    """Apply a patch to a layer mirror: a cell takes the value only from a newer seq.
+
+    Duplicates and reordering change nothing. Returns the number of cells applied.
+    """
+    layer.ensure(patch.i_min, patch.j_min, patch.i_min + patch.width - 1,
+                 patch.j_min + patch.height - 1)
+    i, j = patch.lattice_cells()
+    r, c = layer.to_index(i, j)
+    return int(_apply_cells(layer["logodds"], layer["known"], layer["seq"], r.astype(np.int64),
+                            c.astype(np.int64), patch.value.astype(np.int16),
+                            patch.known.astype(np.uint8), np.int64(seq)))

@@ -1,0 +1,78 @@
+"""Frontiers: free cells next to unknown ones, grouped into 8-connected clusters."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy import ndimage
+
+from gridmap.cells import FREE, UNKNOWN
+
+
+@njit(cache=True)
+def _frontier_mask(classes, out):
+    h, w = classes.shape
+    for r in range(h):
+        for c in range(w):
+            if classes[r, c] != FREE:
+                out[r, c] = 0
+                continue
+            f = 0
+            if r > 0 and classes[r - 1, c] == UNKNOWN:
+                f = 1
+            elif r < h - 1 and classes[r + 1, c] == UNKNOWN:
+                f = 1
+            elif c > 0 and classes[r, c - 1] == UNKNOWN:
+                f = 1
+            elif c < w - 1 and classes[r, c + 1] == UNKNOWN:
+                f = 1
+            out[r, c] = f
+
+
+def frontier_mask(classes: np.ndarray) -> np.ndarray:
+    """(H, W) bool: FREE cells with a 4-neighbour classified UNKNOWN.
+
+    classes : (H, W) uint8 from gridmap.cells.classify. Cells beyond the array edge are not
+    counted as unknown, so a frontier never sits on the window border by construction.
+    """
+    classes = np.ascontiguousarray(classes, dtype=np.uint8)
+    out = np.empty(classes.shape, dtype=np.uint8)
+    _frontier_mask(classes, out)
+    return out.astype(bool)
+
+
+@dataclass(frozen=True)
+class Frontier:
+    """One 8-connected cluster of frontier cells (array coordinates of the map it came from)."""
+
+    rows: np.ndarray
+    cols: np.ndarray
+    centroid_rc: tuple[float, float]
+
+    @property
+    def size(self) -> int:
+        return int(self.rows.size)
+
+
+def extract_frontiers(classes: np.ndarray, min_size: int) -> list[Frontier]:
+    """8-connected frontier clusters of at least min_size cells, in label order."""
+    if min_size < 1:
+        raise ValueError(f"min_size must be >= 1, got {min_size}")
+    labels, n = ndimage.label(frontier_mask(classes), structure=np.ones((3, 3), dtype=bool))
+    if n == 0:
+        return []
+    flat = labels.ravel()
+    order = np.argsort(flat, kind="stable")
+    counts = np.bincount(flat, minlength=n + 1)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    w = classes.shape[1]
+    out = []
+    for lab in range(1, n + 1):
+        if counts[lab] < min_size:
+            continue
+        idx = order[starts[lab]:starts[lab + 1]]
+        rows, cols = np.divmod(idx, w)
+        out.append(Frontier(rows, cols, (float(rows.mean()), float(cols.mean()))))
+    return out

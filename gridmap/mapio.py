@@ -1,0 +1,118 @@
+"""Map files: ROS map_server YAML + PGM/PNG (read and write) and fleetmap's .npz."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from PIL import Image
+
+from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+
+PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
+
+
+@dataclass(frozen=True)
+class RosMap:
+    """A map_server map. classes: (H, W) uint8 UNKNOWN/FREE/OCCUPIED, row 0 at the lowest y.
+
+    origin: world pose (x [m], y [m], yaw [rad]) of the lower-left corner of pixel (row 0, col 0).
+    """
+
+    classes: np.ndarray
+    resolution_m: float
+    origin: tuple[float, float, float]
+
+
+def read_ros_map(yaml_path: str | Path) -> RosMap:
+    """Read a map_server YAML and its image; trinary/scale/raw modes, negate, thresholds.
+
+    Raises ValueError naming the file and the field when the map is malformed.
+    """
+    yaml_path = Path(yaml_path)
+    try:
+        meta = yaml.safe_load(yaml_path.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise ValueError(f"{yaml_path}: cannot read map YAML: {e}") from e
+    if not isinstance(meta, dict):
+        raise ValueError(f"{yaml_path}: map YAML must be a mapping, got {type(meta).__name__}")
+    for key in ("image", "resolution", "origin"):
+        if key not in meta:
+            raise ValueError(f"{yaml_path}: missing field '{key}'")
+    res = meta["resolution"]
+    if not isinstance(res, int | float) or not (res > 0 and math.isfinite(res)):
+        raise ValueError(f"{yaml_path}: resolution must be a positive number, got {res!r}")
+    origin = meta["origin"]
+    if (not isinstance(origin, list) or len(origin) != 3
+            or not all(isinstance(v, int | float) and math.isfinite(v) for v in origin)):
+        raise ValueError(f"{yaml_path}: origin must be [x, y, yaw], got {origin!r}")
+    if origin[2] != 0:
+        raise ValueError(f"{yaml_path}: rotated map origins (yaw={origin[2]}) are not supported")
+    image_path = Path(meta["image"])
+    if not image_path.is_absolute():
+        image_path = yaml_path.parent / image_path
+    try:
+        img = Image.open(image_path)
+        img.load()
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{yaml_path}: cannot read image {image_path}: {e}") from e
+    mode = meta.get("mode", "trinary")
+    if mode not in ("trinary", "scale", "raw"):
+        raise ValueError(f"{yaml_path}: unknown mode {mode!r} (trinary, scale or raw)")
+    occ_t = float(meta.get("occupied_thresh", 0.65))
+    free_t = float(meta.get("free_thresh", 0.196))
+    if not 0 <= free_t <= occ_t <= 1:
+        raise ValueError(f"{yaml_path}: need 0 <= free_thresh <= occupied_thresh <= 1, "
+                         f"got {free_t}, {occ_t}")
+    pixels = np.asarray(img.convert("L"), dtype=np.float64)
+    if mode == "raw":
+        p = pixels / 100.0
+    elif meta.get("negate", 0):
+        p = pixels / 255.0
+    else:
+        p = (255.0 - pixels) / 255.0
+    classes = np.full(pixels.shape, UNKNOWN, dtype=np.uint8)
+    classes[p > occ_t] = OCCUPIED
+    classes[p < free_t] = FREE
+    return RosMap(np.flipud(classes).copy(), float(res), (float(origin[0]), float(origin[1]), 0.0))
+
+
+def write_ros_map(yaml_path: str | Path, classes: np.ndarray, resolution_m: float,
+                  origin_xy: tuple[float, float]) -> None:
+    """Write a trinary map_server map (PGM 0 occupied, 254 free, 205 unknown) and its YAML.
+
+    classes : (H, W) uint8, row 0 at the lowest y. free_thresh 0.196 so unknown (205,
+    p = 0.196) does not reload as free.
+    """
+    yaml_path = Path(yaml_path)
+    pgm = np.full(classes.shape, PGM_UNKNOWN, dtype=np.uint8)
+    pgm[classes == FREE] = PGM_FREE
+    pgm[classes == OCCUPIED] = PGM_OCCUPIED
+    pgm_path = yaml_path.with_suffix(".pgm")
+    Image.fromarray(np.flipud(pgm)).save(pgm_path)
+    meta = {"image": pgm_path.name, "mode": "trinary", "resolution": float(resolution_m),
+            "origin": [float(origin_xy[0]), float(origin_xy[1]), 0.0], "negate": 0,
+            "occupied_thresh": 0.65, "free_thresh": 0.196}
+    yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))
+
+
+def save_npz(path: str | Path, logodds: np.ndarray, known: np.ndarray, resolution_m: float,
+             i0: int, j0: int, alignments: dict[str, tuple[float, float, float]]) -> None:
+    """fleetmap's lossless map file: values, known flags, lattice window and T_global_r."""
+    names = sorted(alignments)
+    np.savez_compressed(
+        path, logodds=logodds, known=known.astype(np.uint8), resolution_m=resolution_m,
+        i0=i0, j0=j0, robots=np.array(names), alignments=np.array([alignments[n] for n in names],
+                                                                  dtype=np.float64).reshape(-1, 3))
+
+
+def load_npz(path: str | Path) -> dict:
+    """Read a file written by save_npz into a dict of its fields."""
+    with np.load(path) as z:
+        out = {k: z[k] for k in z.files}
+    out["alignments"] = {str(n): tuple(float(v) for v in row)
+                         for n, row in zip(out.pop("robots"), out["alignments"], strict=True)}
+    return out

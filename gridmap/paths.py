@@ -1,0 +1,187 @@
+"""Path costs on grids: a traversal cost map and an 8-connected Dijkstra / A* kernel."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from scipy import ndimage
+
+from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+
+LETHAL = np.inf
+
+
+def coarsen_classes(classes: np.ndarray, factor: int) -> np.ndarray:
+    """Downsample a class map by an integer factor: occupied if any cell is, else free if any is.
+
+    The array is padded with UNKNOWN to a multiple of factor.
+    """
+    if factor < 1:
+        raise ValueError(f"factor must be >= 1, got {factor}")
+    if factor == 1:
+        return classes.copy()
+    h, w = classes.shape
+    H, W = -(-h // factor), -(-w // factor)
+    padded = np.full((H * factor, W * factor), UNKNOWN, dtype=np.uint8)
+    padded[:h, :w] = classes
+    blocks = padded.reshape(H, factor, W, factor)
+    occ = (blocks == OCCUPIED).any(axis=(1, 3))
+    free = (blocks == FREE).any(axis=(1, 3))
+    out = np.full((H, W), UNKNOWN, dtype=np.uint8)
+    out[free] = FREE
+    out[occ] = OCCUPIED
+    return out
+
+
+def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
+                    unknown_cost: float, near_wall_m: float = 0.5,
+                    near_wall_cost: float = 2.0) -> np.ndarray:
+    """Cost per cell entered: inf within robot_radius_m of an obstacle, else 1, raised near walls
+    and multiplied by unknown_cost in unknown cells.
+
+    Returns (H, W) float64.
+    """
+    occupied = classes == OCCUPIED
+    if occupied.any():
+        dist_m = ndimage.distance_transform_edt(~occupied) * cell_m
+    else:
+        dist_m = np.full(classes.shape, np.inf)
+    cost = np.ones(classes.shape, dtype=np.float64)
+    near = dist_m < near_wall_m
+    cost[near] += near_wall_cost * (near_wall_m - dist_m[near]) / near_wall_m
+    cost[classes == UNKNOWN] *= unknown_cost
+    cost[dist_m <= robot_radius_m] = LETHAL
+    return cost
+
+
+@njit(cache=True)
+def _heap_push(heap_key, heap_val, size, key, val):
+    i = size
+    heap_key[i] = key
+    heap_val[i] = val
+    while i > 0:
+        p = (i - 1) // 2
+        if heap_key[p] <= heap_key[i]:
+            break
+        heap_key[p], heap_key[i] = heap_key[i], heap_key[p]
+        heap_val[p], heap_val[i] = heap_val[i], heap_val[p]
+        i = p
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(heap_key, heap_val, size):
+    key = heap_key[0]
+    val = heap_val[0]
+    size -= 1
+    heap_key[0] = heap_key[size]
+    heap_val[0] = heap_val[size]
+    i = 0
+    while True:
+        left = 2 * i + 1
+        if left >= size:
+            break
+        m = left
+        if left + 1 < size and heap_key[left + 1] < heap_key[left]:
+            m = left + 1
+        if heap_key[i] <= heap_key[m]:
+            break
+        heap_key[m], heap_key[i] = heap_key[i], heap_key[m]
+        heap_val[m], heap_val[i] = heap_val[i], heap_val[m]
+        i = m
+    return key, val, size
+
+
+@njit(cache=True)
+def _dijkstra(cost, start, goal, dist, parent):
+    """8-connected shortest paths; edge cost = step length x mean cost of its two cells.
+
+    Stops early when goal (flat index, or -1 for none) is settled. A* heuristic toward goal.
+    """
+    h, w = cost.shape
+    n = h * w
+    dist[:] = np.inf
+    parent[:] = -1
+    done = np.zeros(n, dtype=np.uint8)
+    cap = 8 * n + 8
+    heap_key = np.empty(cap, dtype=np.float64)
+    heap_val = np.empty(cap, dtype=np.int64)
+    size = 0
+    gr = goal // w
+    gc = goal % w
+    dist[start] = 0.0
+    size = _heap_push(heap_key, heap_val, size, 0.0, start)
+    dr = (-1, -1, -1, 0, 0, 1, 1, 1)
+    dc = (-1, 0, 1, -1, 1, -1, 0, 1)
+    while size > 0:
+        _, u, size = _heap_pop(heap_key, heap_val, size)
+        if done[u]:
+            continue
+        done[u] = 1
+        if u == goal:
+            break
+        ur = u // w
+        uc = u % w
+        cu = cost[ur, uc]
+        for k in range(8):
+            vr = ur + dr[k]
+            vc = uc + dc[k]
+            if vr < 0 or vr >= h or vc < 0 or vc >= w:
+                continue
+            cv = cost[vr, vc]
+            if not (cv < np.inf):
+                continue
+            v = vr * w + vc
+            step = 1.4142135623730951 if (dr[k] != 0 and dc[k] != 0) else 1.0
+            nd = dist[u] + step * 0.5 * (cu + cv)
+            if nd < dist[v]:
+                dist[v] = nd
+                parent[v] = u
+                key = nd
+                if goal >= 0:
+                    key += math.hypot(vr - gr, vc - gc)  # admissible: every cost >= 1
+                if size < cap:
+                    size = _heap_push(heap_key, heap_val, size, key, v)
+    return dist
+
+
+def shortest_costs(cost: np.ndarray, start_rc: tuple[int, int],
+                   goal_rc: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Path cost (in cell units) from start to every cell, or until goal is settled.
+
+    A start cell of infinite cost is allowed (a robot inside the inflation zone can still leave).
+    Returns (dist (H, W) float64, parent (H, W) int64 flat index or -1).
+    """
+    h, w = cost.shape
+    if not (0 <= start_rc[0] < h and 0 <= start_rc[1] < w):
+        raise ValueError(f"start {start_rc} outside the cost map {cost.shape}")
+    goal = -1
+    if goal_rc is not None:
+        if not (0 <= goal_rc[0] < h and 0 <= goal_rc[1] < w):
+            raise ValueError(f"goal {goal_rc} outside the cost map {cost.shape}")
+        goal = goal_rc[0] * w + goal_rc[1]
+    c = np.ascontiguousarray(cost, dtype=np.float64).copy()
+    if not np.isfinite(c[start_rc]):
+        c[start_rc] = 1.0
+    dist = np.empty(h * w, dtype=np.float64)
+    parent = np.empty(h * w, dtype=np.int64)
+    _dijkstra(c, start_rc[0] * w + start_rc[1], goal, dist, parent)
+    return dist.reshape(h, w), parent.reshape(h, w)
+
+
+def trace_path(parent: np.ndarray, goal_rc: tuple[int, int]) -> list[tuple[int, int]]:
+    """Cells from the start to goal_rc following parents; empty when goal was not reached."""
+    h, w = parent.shape
+    flat = parent.ravel()
+    u = goal_rc[0] * w + goal_rc[1]
+    path = [u]
+    while flat[u] >= 0:
+        u = int(flat[u])
+        path.append(u)
+        if len(path) > h * w:
+            raise RuntimeError("parent array holds a cycle")
+    if len(path) == 1:
+        return []
+    return [(p // w, p % w) for p in reversed(path)]

@@ -1,0 +1,144 @@
+"""Integrating a range scan into a log-odds grid (numba kernel and its public wrapper)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from gridmap.cells import LOGODDS, LogOddsModel
+from gridmap.grid import Grid
+
+
+@njit(cache=True, inline="always")
+def _update_cell(logodds, known, dirty, r, c, delta, lo_min, lo_max):
+    old = logodds[r, c]
+    new = old + delta
+    if new < lo_min:
+        new = lo_min
+    elif new > lo_max:
+        new = lo_max
+    if new != old or known[r, c] == 0:
+        logodds[r, c] = new
+        known[r, c] = 1
+        dirty[r, c] = 1
+
+
+@njit(cache=True)
+def _integrate_scan(logodds, known, dirty, stamp, scan_id, fx, fy, yaw, ranges, angles,
+                    max_range_cells, l_occ, l_free, lo_min, lo_max):
+    """Apply one scan; each cell at most once, hits win over passes. Returns cells updated.
+
+    fx, fy: sensor position in array cell units (column, row as floats); ranges in cells.
+    """
+    rows, cols = logodds.shape
+    hit_mark = 2 * scan_id + 1
+    pass_mark = 2 * scan_id
+    n_updates = 0
+    n = ranges.shape[0]
+    # Pass 1: endpoints of real returns.
+    for b in range(n):
+        rng = ranges[b]
+        if not (rng > 0.0) or rng >= max_range_cells:
+            continue
+        a = yaw + angles[b]
+        c = int(math.floor(fx + rng * math.cos(a)))
+        r = int(math.floor(fy + rng * math.sin(a)))
+        if r < 0 or r >= rows or c < 0 or c >= cols:
+            continue
+        if stamp[r, c] != hit_mark:
+            stamp[r, c] = hit_mark
+            _update_cell(logodds, known, dirty, r, c, l_occ, lo_min, lo_max)
+            n_updates += 1
+    # Pass 2: cells the beams pass through (Amanatides-Woo traversal).
+    for b in range(n):
+        rng = ranges[b]
+        if not (rng > 0.0):
+            continue
+        is_hit = rng < max_range_cells
+        if not is_hit:
+            rng = max_range_cells
+        a = yaw + angles[b]
+        dx = rng * math.cos(a)
+        dy = rng * math.sin(a)
+        ex = fx + dx
+        ey = fy + dy
+        c = int(math.floor(fx))
+        r = int(math.floor(fy))
+        c_end = int(math.floor(ex))
+        r_end = int(math.floor(ey))
+        step_c = 1 if dx > 0 else -1
+        step_r = 1 if dy > 0 else -1
+        if dx != 0.0:
+            t_max_c = ((c + 1 - fx) / dx) if dx > 0 else ((fx - c) / -dx)
+            t_delta_c = abs(1.0 / dx)
+        else:
+            t_max_c = np.inf
+            t_delta_c = np.inf
+        if dy != 0.0:
+            t_max_r = ((r + 1 - fy) / dy) if dy > 0 else ((fy - r) / -dy)
+            t_delta_r = abs(1.0 / dy)
+        else:
+            t_max_r = np.inf
+            t_delta_r = np.inf
+        n_steps = abs(c_end - c) + abs(r_end - r)
+        for _ in range(n_steps + 1):
+            at_end = c == c_end and r == r_end
+            if at_end and is_hit:
+                break
+            if r < 0 or r >= rows or c < 0 or c >= cols:
+                break
+            if stamp[r, c] < pass_mark:
+                stamp[r, c] = pass_mark
+                _update_cell(logodds, known, dirty, r, c, l_free, lo_min, lo_max)
+                n_updates += 1
+            if at_end:
+                break
+            if t_max_c < t_max_r:
+                c += step_c
+                t_max_c += t_delta_c
+            else:
+                r += step_r
+                t_max_r += t_delta_r
+    return n_updates
+
+
+class ScanIntegrator:
+    """Integrates scans into a local log-odds grid, growing it to fit each scan."""
+
+    def __init__(self, model: LogOddsModel = LOGODDS):
+        self.model = model
+        self.scan_id = 0
+
+    def integrate(self, grid: Grid, x_m: float, y_m: float, yaw_rad: float, ranges_m: np.ndarray,
+                  angles_rad: np.ndarray, max_range_m: float) -> int:
+        """Integrate one scan taken at sensor pose (x, y, yaw) in the grid's frame.
+
+        Parameters
+        ----------
+        ranges_m : (N,) float, range per beam [m]; >= max_range_m means no return (free only);
+            non-positive or NaN beams are skipped.
+        angles_rad : (N,) float, beam angle relative to the sensor heading [rad].
+        max_range_m : sensor range cap [m].
+
+        Returns
+        -------
+        Number of cells updated (each cell at most once per scan).
+        """
+        ranges_m = np.ascontiguousarray(ranges_m, dtype=np.float64)
+        angles_rad = np.ascontiguousarray(angles_rad, dtype=np.float64)
+        if ranges_m.shape != angles_rad.shape or ranges_m.ndim != 1:
+            raise ValueError(f"ranges {ranges_m.shape} and angles {angles_rad.shape} must be equal 1-D")
+        if not (max_range_m > 0 and math.isfinite(max_range_m)):
+            raise ValueError(f"max_range_m must be positive and finite, got {max_range_m}")
+        if not all(math.isfinite(v) for v in (x_m, y_m, yaw_rad)):
+            raise ValueError(f"sensor pose must be finite, got {(x_m, y_m, yaw_rad)}")
+        grid.ensure_disc(x_m, y_m, max_range_m)
+        inv = 1.0 / grid.spec.resolution_m
+        self.scan_id += 1
+        m = self.model
+        return int(_integrate_scan(
+            grid["logodds"], grid["known"], grid["dirty"], grid["stamp"], self.scan_id,
+            x_m * inv - grid.i0, y_m * inv - grid.j0, yaw_rad, ranges_m * inv, angles_rad,
+            max_range_m * inv, m.l_occ, m.l_free, m.lo_min, m.lo_max))

@@ -1,0 +1,126 @@
+"""Scoring a map against a world's truth raster (DESIGN.md: Scoring)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from gridmap.transform import Pose2, invert
+
+REACH_MARGIN_M = 0.5  # free cells within this distance of where the robot centre can go
+
+
+@dataclass(frozen=True)
+class TruthRaster:
+    """The world at a resolution: occupied (H, W) bool, row 0 at the lowest y.
+
+    Array cell (0, 0) is world lattice cell (i0, j0), covering [i0*res, (i0+1)*res) x ...
+    """
+
+    occupied: np.ndarray
+    resolution_m: float
+    i0: int
+    j0: int
+
+    def cell_of(self, x_m: float, y_m: float) -> tuple[int, int]:
+        """Array (row, col) holding world point (x, y)."""
+        return (math.floor(y_m / self.resolution_m) - self.j0,
+                math.floor(x_m / self.resolution_m) - self.i0)
+
+    def clearance_m(self) -> np.ndarray:
+        """Distance from each cell centre to the nearest obstacle cell's edge [m] (0 inside)."""
+        d = ndimage.distance_transform_edt(~self.occupied) * self.resolution_m
+        return np.maximum(d - 0.5 * self.resolution_m, 0.0)
+
+
+def centre_region(truth: TruthRaster, starts_xy: list[tuple[float, float]],
+                  robot_radius_m: float) -> np.ndarray:
+    """Cells the robot centre can reach: free space eroded by the radius, connected to a start."""
+    ok = truth.clearance_m() >= robot_radius_m
+    labels, _ = ndimage.label(ok, structure=np.ones((3, 3), dtype=bool))
+    keep = set()
+    h, w = ok.shape
+    for x, y in starts_xy:
+        r, c = truth.cell_of(x, y)
+        if not (0 <= r < h and 0 <= c < w):
+            raise ValueError(f"start ({x}, {y}) lies outside the truth raster")
+        if labels[r, c] == 0:
+            raise ValueError(f"start ({x:.2f}, {y:.2f}) is within {robot_radius_m} m of an obstacle")
+        keep.add(labels[r, c])
+    return np.isin(labels, sorted(keep))
+
+
+def reachable_area(truth: TruthRaster, starts_xy: list[tuple[float, float]],
+                   robot_radius_m: float) -> np.ndarray:
+    """Free cells within REACH_MARGIN_M, through free space, of the robot-centre region."""
+    centre = centre_region(truth, starts_xy, robot_radius_m)
+    steps = int(round(REACH_MARGIN_M / truth.resolution_m))
+    free = ~truth.occupied
+    # Geodesic growth: alternate 4- and 8-neighbour steps to approximate Euclidean distance.
+    cross = ndimage.generate_binary_structure(2, 1)
+    square = np.ones((3, 3), dtype=bool)
+    grown = centre.copy()
+    for k in range(steps):
+        grown = ndimage.binary_dilation(grown, structure=cross if k % 2 else square, mask=free)
+    return grown
+
+
+def resample_to_truth(classes: np.ndarray, res_m: float, i0: int, j0: int,
+                      T_world_map: Pose2, truth: TruthRaster) -> np.ndarray:
+    """The map's classes at every truth cell centre (nearest cell), UNKNOWN outside the map."""
+    h, w = truth.occupied.shape
+    tr = truth.resolution_m
+    xs = (np.arange(w) + truth.i0 + 0.5) * tr
+    ys = (np.arange(h) + truth.j0 + 0.5) * tr
+    X, Y = np.meshgrid(xs, ys)
+    tx, ty, t = invert(T_world_map)
+    c, s = math.cos(t), math.sin(t)
+    Xm = c * X - s * Y + tx
+    Ym = s * X + c * Y + ty
+    col = np.floor(Xm / res_m).astype(np.int64) - i0
+    row = np.floor(Ym / res_m).astype(np.int64) - j0
+    mh, mw = classes.shape
+    inside = (row >= 0) & (row < mh) & (col >= 0) & (col < mw)
+    out = np.full((h, w), UNKNOWN, dtype=np.uint8)
+    out[inside] = classes[row[inside], col[inside]]
+    return out
+
+
+def score_classes(on_truth: np.ndarray, truth: TruthRaster, reachable: np.ndarray) -> dict:
+    """Coverage, occupied precision, wall recall and false free of a class map on the truth grid.
+
+    on_truth : (H, W) uint8 classes sampled at the truth cells (resample_to_truth).
+    """
+    if on_truth.shape != truth.occupied.shape or reachable.shape != truth.occupied.shape:
+        raise ValueError(f"shapes differ: map {on_truth.shape}, truth {truth.occupied.shape}, "
+                         f"reachable {reachable.shape}")
+    occ_true = truth.occupied
+    map_free = on_truth == FREE
+    map_occ = on_truth == OCCUPIED
+    dist_to_obstacle = ndimage.distance_transform_edt(~occ_true)  # [cells]
+    depth_in_obstacle = ndimage.distance_transform_edt(occ_true)  # [cells]
+    dist_to_map_occ = (ndimage.distance_transform_edt(~map_occ) if map_occ.any()
+                       else np.full(occ_true.shape, np.inf))
+    dist_to_reachable = ndimage.distance_transform_edt(~reachable)
+    n_reach = int(reachable.sum())
+    n_occ = int(map_occ.sum())
+    n_free = int(map_free.sum())
+    walls = occ_true & (dist_to_reachable <= 2)
+    n_walls = int(walls.sum())
+    return {
+        "coverage": float((reachable & map_free).sum() / n_reach) if n_reach else 0.0,
+        "occ_precision": float((map_occ & (dist_to_obstacle <= 2)).sum() / n_occ) if n_occ else 0.0,
+        "wall_recall": float((walls & (dist_to_map_occ <= 2)).sum() / n_walls) if n_walls else 0.0,
+        "false_free": float((map_free & (depth_in_obstacle > 1)).sum() / n_free) if n_free else 0.0,
+    }
+
+
+def score_map(classes: np.ndarray, res_m: float, i0: int, j0: int, T_world_map: Pose2,
+              truth: TruthRaster, reachable: np.ndarray) -> dict:
+    """Score a class map (its own lattice window and resolution) placed in the world."""
+    return score_classes(resample_to_truth(classes, res_m, i0, j0, T_world_map, truth),
+                         truth, reachable)

@@ -1,0 +1,34 @@
+"""Rigid 2-D transforms as (x [m], y [m], yaw [rad]) triples; T_a_b maps frame b into frame a."""
+
+from __future__ import annotations
+
+import math
+
+Pose2 = tuple[float, float, float]
+
+
+def compose(T_a_b: Pose2, T_b_c: Pose2) -> Pose2:
+    """T_a_c = T_a_b * T_b_c."""
+    x, y, t = T_a_b
+    c, s = math.cos(t), math.sin(t)
+    return (x + c * T_b_c[0] - s * T_b_c[1], y + s * T_b_c[0] + c * T_b_c[1],
+            wrap_angle(t + T_b_c[2]))
+
+
+def invert(T_a_b: Pose2) -> Pose2:
+    """T_b_a."""
+    x, y, t = T_a_b
+    c, s = math.cos(t), math.sin(t)
+    return (-c * x - s * y, s * x - c * y, wrap_angle(-t))
+
+
+def apply(T_a_b: Pose2, x_b: float, y_b: float) -> tuple[float, float]:
+    """Point (x, y) of frame b expressed in frame a."""
+    x, y, t = T_a_b
+    c, s = math.cos(t), math.sin(t)
+    return x + c * x_b - s * y_b, y + s * x_b + c * y_b
+
+
+def wrap_angle(a: float) -> float:
+    """Angle wrapped to [-pi, pi)."""
+    return (a + math.pi) % (2 * math.pi) - math.pi

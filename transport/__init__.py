@@ -1,0 +1,1 @@
+"""Wire messages, key expressions, Zenoh sessions and byte accounting."""

@@ -1,0 +1,68 @@
+"""Byte accounting per robot, channel and direction, and counts of dropped bad messages."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter, defaultdict
+
+from transport.keys import FLEET_DOWN, FLEET_UP
+
+log = logging.getLogger(__name__)
+
+
+class ByteCounter:
+    """Payload bytes and message counts keyed by (robot, channel, direction).
+
+    direction is "up" (agent -> merger) or "down" (merger -> agent) for fleet channels and
+    "other" for everything else (scan, cmd, clock, tick markers, map stream).
+    """
+
+    def __init__(self) -> None:
+        self.bytes: Counter = Counter()
+        self.messages: Counter = Counter()
+
+    def add(self, robot: str, channel: str, n_bytes: int) -> None:
+        key = (robot, channel, direction_of(channel))
+        self.bytes[key] += n_bytes
+        self.messages[key] += 1
+
+    def fleet_bytes(self, direction: str) -> dict[str, int]:
+        out: dict[str, int] = defaultdict(int)
+        for (robot, _, d), n in self.bytes.items():
+            if d == direction:
+                out[robot] += n
+        return dict(out)
+
+    def fleet_messages(self, direction: str) -> dict[str, int]:
+        out: dict[str, int] = defaultdict(int)
+        for (robot, _, d), n in self.messages.items():
+            if d == direction:
+                out[robot] += n
+        return dict(out)
+
+    def by_channel(self) -> dict[str, dict[str, int]]:
+        """{"<robot>/<channel>": {"bytes": B, "messages": M}} for every key counted."""
+        return {f"{r}/{c}": {"bytes": self.bytes[(r, c, d)], "messages": self.messages[(r, c, d)]}
+                for (r, c, d) in sorted(self.bytes)}
+
+
+def direction_of(channel: str) -> str:
+    if channel in FLEET_UP:
+        return "up"
+    if channel in FLEET_DOWN:
+        return "down"
+    return "other"
+
+
+class BadMessages:
+    """Counts dropped messages by reason and logs each once per reason per 100."""
+
+    def __init__(self, node: str) -> None:
+        self.node = node
+        self.by_reason: Counter = Counter()
+
+    def drop(self, key: str, reason: str, detail: str) -> None:
+        self.by_reason[reason] += 1
+        if self.by_reason[reason] % 100 == 1:
+            log.warning("%s dropped a bad message on %s (%s): %s [%d so far]", self.node, key,
+                        reason, detail, self.by_reason[reason])

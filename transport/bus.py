@@ -1,0 +1,120 @@
+"""Zenoh session set-up (embedded peers on 127.0.0.1, no multicast, no shared memory) and a
+small bus that turns subscriptions and liveliness changes into one ordered event queue."""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import socket
+from dataclasses import dataclass
+
+import zenoh
+
+from transport.accounting import ByteCounter
+from transport.keys import Keys
+
+log = logging.getLogger(__name__)
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now (for a run's hub)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def session_config(connect: list[str], listen: list[str], mode: str = "peer") -> zenoh.Config:
+    """A Zenoh config with explicit endpoints, multicast scouting off and shared memory off."""
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    return conf
+
+
+@dataclass(frozen=True)
+class Event:
+    """One thing that happened: a message (kind "msg") or a node joining/leaving."""
+
+    kind: str  # "msg", "joined", "left"
+    key: str
+    payload: bytes = b""
+
+
+class Bus:
+    """A node's Zenoh session: reliable blocking publishers, one inbox for all events.
+
+    Parameters
+    ----------
+    keys : the run's key expressions.
+    node_id : this node's id (liveliness token name).
+    hub : the hub endpoint, e.g. "tcp/127.0.0.1:7447".
+    is_hub : listen on the hub endpoint instead of connecting to it.
+    """
+
+    def __init__(self, keys: Keys, node_id: str, hub: str, is_hub: bool = False):
+        self.keys = keys
+        self.node_id = node_id
+        conf = (session_config([], [hub]) if is_hub
+                else session_config([hub], ["tcp/127.0.0.1:0"]))
+        self.session = zenoh.open(conf)
+        self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
+        self.counter = ByteCounter()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._handles: list = []
+        self._token = None
+
+    def subscribe(self, key_expr: str) -> None:
+        """Deliver every sample on key_expr to the inbox."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            self.inbox.put(Event("msg", str(sample.key_expr), sample.payload.to_bytes()))
+        self._handles.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def watch_nodes(self) -> None:
+        """Deliver liveliness joins and leaves of the run's nodes to the inbox."""
+        def on_token(sample: zenoh.Sample) -> None:
+            kind = "joined" if sample.kind == zenoh.SampleKind.PUT else "left"
+            self.inbox.put(Event(kind, self.keys.node_of_alive(str(sample.key_expr))))
+        self._handles.append(self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, on_token, history=True))
+
+    def announce_alive(self) -> None:
+        """Declare this node's liveliness token (after its subscriptions: it means ready)."""
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.node_id))
+
+    def publish(self, key: str, payload: bytes, robot: str | None = None,
+                channel: str | None = None) -> None:
+        """Put payload on key; when robot and channel are given the bytes are counted."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE)
+            self._publishers[key] = pub
+        pub.put(payload)
+        if robot is not None and channel is not None:
+            self.counter.add(robot, channel, len(payload))
+
+    def next_event(self, poll_s: float = 0.5) -> Event | None:
+        """The next event, or None after poll_s (callers loop; nothing acts on the timeout)."""
+        try:
+            return self.inbox.get(timeout=poll_s)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for h in self._handles:
+            h.undeclare()
+        for p in self._publishers.values():
+            p.undeclare()
+        self._handles.clear()
+        self._publishers.clear()
+        self.session.close()

@@ -1,0 +1,69 @@
+"""Every key expression of a run (DESIGN.md: Wire). No other module builds keys."""
+
+from __future__ import annotations
+
+import re
+
+_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+# Robot keys whose payloads count as fleet bandwidth, by direction (DESIGN.md: Bandwidth).
+FLEET_UP = ("delta", "pose", "status", "snapshot")  # agent -> merger
+FLEET_DOWN = ("goal", "ack")  # merger -> agent
+
+
+def check_id(name: str, what: str = "id") -> str:
+    if not isinstance(name, str) or not _ID.match(name):
+        raise ValueError(f"{what} must be 1-64 of [A-Za-z0-9_-], got {name!r}")
+    return name
+
+
+class Keys:
+    """Key expressions of one run id."""
+
+    def __init__(self, run_id: str):
+        self.run = check_id(run_id, "run id")
+        self.root = f"fleetmap/{self.run}"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.root}/clock"
+
+    @property
+    def world(self) -> str:
+        return f"{self.root}/world"
+
+    @property
+    def done(self) -> str:
+        return f"{self.root}/merger/done"
+
+    @property
+    def map(self) -> str:
+        return f"{self.root}/merger/map"
+
+    def robot(self, robot_id: str, channel: str) -> str:
+        """fleetmap/<run>/robot/<id>/<channel>; channel one of scan, cmd, delta, pose, status,
+        tick, link, goal, ack, snapshot."""
+        return f"{self.root}/robot/{check_id(robot_id, 'robot id')}/{channel}"
+
+    def robots_all(self, channel: str) -> str:
+        return f"{self.root}/robot/*/{channel}"
+
+    def alive(self, node_id: str) -> str:
+        return f"{self.root}/alive/{check_id(node_id, 'node id')}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.root}/alive/*"
+
+    def split_robot_key(self, key: str) -> tuple[str, str]:
+        """(robot id, channel) of a robot key of this run; ValueError otherwise."""
+        parts = key.split("/")
+        if len(parts) != 5 or parts[0] != "fleetmap" or parts[1] != self.run or parts[2] != "robot":
+            raise ValueError(f"not a robot key of run {self.run}: {key!r}")
+        return parts[3], parts[4]
+
+    def node_of_alive(self, key: str) -> str:
+        prefix = f"{self.root}/alive/"
+        if not key.startswith(prefix):
+            raise ValueError(f"not a liveliness key of run {self.run}: {key!r}")
+        return key[len(prefix):]

@@ -1,0 +1,361 @@
+"""Wire messages: msgpack maps with schema version "v", arrays as raw little-endian bytes.
+
+Every decode validates version, field types, array lengths, lattice bounds and finite poses and
+raises DecodeError with a short reason, which receivers count and log (never a crash).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+from transport.codec import DecodeError, decode_cells, encode_cells
+
+VERSION = 1
+LATTICE_LIMIT = 2**20
+MAX_BEAMS = 100_000
+STATES = ("idle", "driving", "blocked", "unreachable", "reached")
+
+Pose = tuple[float, float, float]
+
+
+def _unpack(payload: bytes, kind: str) -> dict:
+    try:
+        d = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
+            TypeError) as e:
+        raise DecodeError("msgpack", f"{kind}: {e}") from e
+    if not isinstance(d, dict):
+        raise DecodeError("not_a_map", f"{kind}: payload is {type(d).__name__}")
+    if d.get("v") != VERSION:
+        raise DecodeError("version", f"{kind}: version {d.get('v')!r}, expected {VERSION}")
+    if d.get("type") != kind:
+        raise DecodeError("type", f"expected a {kind} message, got {d.get('type')!r}")
+    return d
+
+
+def _get(d: dict, key: str, types: type | tuple, kind: str):
+    if key not in d:
+        raise DecodeError("missing_field", f"{kind}.{key}")
+    v = d[key]
+    if isinstance(v, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise DecodeError("field_type", f"{kind}.{key} is bool")
+    if not isinstance(v, types):
+        raise DecodeError("field_type", f"{kind}.{key} is {type(v).__name__}")
+    return v
+
+
+def _int(d: dict, key: str, kind: str, lo: int = 0, hi: int = 2**62) -> int:
+    v = _get(d, key, int, kind)
+    if not lo <= v <= hi:
+        raise DecodeError("out_of_range", f"{kind}.{key} = {v} not in [{lo}, {hi}]")
+    return v
+
+
+def _float(d: dict, key: str, kind: str) -> float:
+    v = float(_get(d, key, (int, float), kind))
+    if not math.isfinite(v):
+        raise DecodeError("non_finite", f"{kind}.{key} = {v}")
+    return v
+
+
+def _pose(d: dict, key: str, kind: str) -> Pose:
+    v = _get(d, key, list, kind)
+    if len(v) != 3 or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+        raise DecodeError("field_type", f"{kind}.{key} must be 3 numbers")
+    if not all(math.isfinite(x) for x in v):
+        raise DecodeError("non_finite", f"{kind}.{key} = {v}")
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _robot(d: dict, kind: str) -> str:
+    r = _get(d, "robot", str, kind)
+    if not 0 < len(r) <= 64:
+        raise DecodeError("field_type", f"{kind}.robot has length {len(r)}")
+    return r
+
+
+def _pack(kind: str, body: dict) -> bytes:
+    return msgpack.packb({"v": VERSION, "type": kind, **body}, use_bin_type=True)
+
+
+@dataclass(frozen=True)
+class Clock:
+    """Sim -> all: tick k starts. merger_sent[r] = merger->r messages sent up to done k-1."""
+
+    tick: int
+    time_s: float
+    merger_sent: dict[str, int] = field(default_factory=dict)
+    end: bool = False
+    end_reason: str = ""
+
+    def encode(self) -> bytes:
+        return _pack("clock", {"k": self.tick, "t": self.time_s, "sent": self.merger_sent,
+                               "end": self.end, "reason": self.end_reason})
+
+    @staticmethod
+    def decode(p: bytes) -> Clock:
+        d = _unpack(p, "clock")
+        sent = _get(d, "sent", dict, "clock")
+        if not all(isinstance(k, str) and isinstance(v, int) and v >= 0 for k, v in sent.items()):
+            raise DecodeError("field_type", "clock.sent must map robot ids to counts")
+        return Clock(_int(d, "k", "clock"), _float(d, "t", "clock"), sent,
+                     _get(d, "end", bool, "clock"), _get(d, "reason", str, "clock"))
+
+
+@dataclass(frozen=True)
+class Scan:
+    """Sim -> agent: one lidar scan and the odometry pose at tick k (robot's odom frame)."""
+
+    robot: str
+    tick: int
+    ranges_m: np.ndarray  # (N,) float32
+    angle_min_rad: float
+    angle_increment_rad: float
+    max_range_m: float
+    odom: Pose
+
+    def encode(self) -> bytes:
+        return _pack("scan", {
+            "robot": self.robot, "k": self.tick, "n": int(self.ranges_m.size),
+            "ranges": np.asarray(self.ranges_m, dtype="<f4").tobytes(),
+            "amin": self.angle_min_rad, "ainc": self.angle_increment_rad,
+            "rmax": self.max_range_m, "odom": list(self.odom)})
+
+    @staticmethod
+    def decode(p: bytes) -> Scan:
+        d = _unpack(p, "scan")
+        n = _int(d, "n", "scan", 1, MAX_BEAMS)
+        raw = _get(d, "ranges", bytes, "scan")
+        if len(raw) != 4 * n:
+            raise DecodeError("array_length", f"scan.ranges has {len(raw)} bytes for {n} beams")
+        rmax = _float(d, "rmax", "scan")
+        if rmax <= 0:
+            raise DecodeError("out_of_range", f"scan.rmax = {rmax}")
+        return Scan(_robot(d, "scan"), _int(d, "k", "scan"),
+                    np.frombuffer(raw, dtype="<f4").astype(np.float32), _float(d, "amin", "scan"),
+                    _float(d, "ainc", "scan"), rmax, _pose(d, "odom", "scan"))
+
+    def angles_rad(self) -> np.ndarray:
+        return self.angle_min_rad + self.angle_increment_rad * np.arange(self.ranges_m.size)
+
+
+@dataclass(frozen=True)
+class Command:
+    """Agent -> sim: velocity command for tick k."""
+
+    robot: str
+    tick: int
+    v_mps: float
+    w_radps: float
+
+    def encode(self) -> bytes:
+        return _pack("cmd", {"robot": self.robot, "k": self.tick, "vx": self.v_mps,
+                             "wz": self.w_radps})
+
+    @staticmethod
+    def decode(p: bytes) -> Command:
+        d = _unpack(p, "cmd")
+        return Command(_robot(d, "cmd"), _int(d, "k", "cmd"), _float(d, "vx", "cmd"),
+                       _float(d, "wz", "cmd"))
+
+
+@dataclass(frozen=True)
+class Delta:
+    """Agent -> merger: changed cells of the robot's grid in a lattice box, with its pose."""
+
+    robot: str
+    seq: int
+    tick: int
+    pose: Pose
+    i_min: int
+    j_min: int
+    width: int
+    height: int
+    index: np.ndarray  # (N,) int64 strictly increasing flat indices in the box
+    value: np.ndarray  # (N,) int8
+    known: np.ndarray  # (N,) bool
+
+    def encode(self) -> bytes:
+        return _pack("delta", {
+            "robot": self.robot, "seq": self.seq, "k": self.tick, "pose": list(self.pose),
+            "box": [self.i_min, self.j_min, self.width, self.height], "n": int(self.index.size),
+            "cells": encode_cells(self.index, self.value, self.known)})
+
+    @staticmethod
+    def decode(p: bytes) -> Delta:
+        d = _unpack(p, "delta")
+        box = _box(d, "delta")
+        n = _int(d, "n", "delta", 0, box[2] * box[3])
+        index, value, known = decode_cells(_get(d, "cells", bytes, "delta"), n, box[2] * box[3])
+        return Delta(_robot(d, "delta"), _int(d, "seq", "delta"), _int(d, "k", "delta"),
+                     _pose(d, "pose", "delta"), *box, index, value, known)
+
+
+def _box(d: dict, kind: str) -> tuple[int, int, int, int]:
+    box = _get(d, "box", list, kind)
+    if len(box) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) for v in box):
+        raise DecodeError("field_type", f"{kind}.box must be 4 integers")
+    i, j, w, h = box
+    if w <= 0 or h <= 0:
+        raise DecodeError("box_bounds", f"{kind}.box has size {w}x{h}")
+    if not (-LATTICE_LIMIT < i and i + w <= LATTICE_LIMIT and -LATTICE_LIMIT < j
+            and j + h <= LATTICE_LIMIT):
+        raise DecodeError("box_bounds", f"{kind}.box {box} exceeds |i|, |j| < 2^20")
+    return i, j, w, h
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """Agent -> merger: the robot's pose estimate in its own frame."""
+
+    robot: str
+    tick: int
+    pose: Pose
+
+    def encode(self) -> bytes:
+        return _pack("pose", {"robot": self.robot, "k": self.tick, "pose": list(self.pose)})
+
+    @staticmethod
+    def decode(p: bytes) -> PoseEstimate:
+        d = _unpack(p, "pose")
+        return PoseEstimate(_robot(d, "pose"), _int(d, "k", "pose"), _pose(d, "pose", "pose"))
+
+
+@dataclass(frozen=True)
+class Status:
+    """Agent -> merger: what the robot is doing about goal goal_id."""
+
+    robot: str
+    tick: int
+    state: str
+    goal_id: int
+
+    def encode(self) -> bytes:
+        return _pack("status", {"robot": self.robot, "k": self.tick, "state": self.state,
+                                "goal": self.goal_id})
+
+    @staticmethod
+    def decode(p: bytes) -> Status:
+        d = _unpack(p, "status")
+        state = _get(d, "state", str, "status")
+        if state not in STATES:
+            raise DecodeError("out_of_range", f"status.state {state!r} not in {STATES}")
+        return Status(_robot(d, "status"), _int(d, "k", "status"), state,
+                      _int(d, "goal", "status", -1))
+
+
+@dataclass(frozen=True)
+class TickMarker:
+    """Agent -> merger: end of tick k; sent = fleet messages sent to the merger so far."""
+
+    robot: str
+    tick: int
+    sent: int
+
+    def encode(self) -> bytes:
+        return _pack("tick", {"robot": self.robot, "k": self.tick, "sent": self.sent})
+
+    @staticmethod
+    def decode(p: bytes) -> TickMarker:
+        d = _unpack(p, "tick")
+        return TickMarker(_robot(d, "tick"), _int(d, "k", "tick"), _int(d, "sent", "tick"))
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Merger -> agent: go to (x, y) in the robot's own frame; goal_id -1 means stop."""
+
+    robot: str
+    tick: int
+    goal_id: int
+    x_m: float
+    y_m: float
+
+    def encode(self) -> bytes:
+        return _pack("goal", {"robot": self.robot, "k": self.tick, "goal": self.goal_id,
+                              "x": self.x_m, "y": self.y_m})
+
+    @staticmethod
+    def decode(p: bytes) -> Goal:
+        d = _unpack(p, "goal")
+        return Goal(_robot(d, "goal"), _int(d, "k", "goal"), _int(d, "goal", "goal", -1),
+                    _float(d, "x", "goal"), _float(d, "y", "goal"))
+
+
+@dataclass(frozen=True)
+class Ack:
+    """Merger -> agent: delta seqs received since the last ack."""
+
+    robot: str
+    tick: int
+    seqs: np.ndarray  # (M,) int64
+
+    def encode(self) -> bytes:
+        return _pack("ack", {"robot": self.robot, "k": self.tick,
+                             "seqs": np.asarray(self.seqs, dtype="<u8").tobytes()})
+
+    @staticmethod
+    def decode(p: bytes) -> Ack:
+        d = _unpack(p, "ack")
+        raw = _get(d, "seqs", bytes, "ack")
+        if len(raw) % 8:
+            raise DecodeError("array_length", f"ack.seqs has {len(raw)} bytes")
+        return Ack(_robot(d, "ack"), _int(d, "k", "ack"),
+                   np.frombuffer(raw, dtype="<u8").astype(np.int64))
+
+
+@dataclass(frozen=True)
+class Done:
+    """Merger -> sim: tick k handled; sent[r] = merger->r messages sent so far."""
+
+    tick: int
+    sent: dict[str, int]
+    explored: bool
+
+    def encode(self) -> bytes:
+        return _pack("done", {"k": self.tick, "sent": self.sent, "explored": self.explored})
+
+    @staticmethod
+    def decode(p: bytes) -> Done:
+        d = _unpack(p, "done")
+        sent = _get(d, "sent", dict, "done")
+        if not all(isinstance(k, str) and isinstance(v, int) and v >= 0 for k, v in sent.items()):
+            raise DecodeError("field_type", "done.sent must map robot ids to counts")
+        return Done(_int(d, "k", "done"), sent, _get(d, "explored", bool, "done"))
+
+
+@dataclass(frozen=True)
+class MapUpdate:
+    """Merger -> monitor: changed cells of the clamped global map (int8 values, known)."""
+
+    tick: int
+    i_min: int
+    j_min: int
+    width: int
+    height: int
+    index: np.ndarray
+    value: np.ndarray
+    known: np.ndarray
+
+    def encode(self) -> bytes:
+        return _pack("map", {"k": self.tick, "box": [self.i_min, self.j_min, self.width,
+                                                       self.height], "n": int(self.index.size),
+                             "cells": encode_cells(self.index, self.value, self.known)})
+
+    @staticmethod
+    def decode(p: bytes) -> MapUpdate:
+        d = _unpack(p, "map")
+        box = _box(d, "map")
+        n = _int(d, "n", "map", 0, box[2] * box[3])
+        index, value, known = decode_cells(_get(d, "cells", bytes, "map"), n, box[2] * box[3])
+        return MapUpdate(_int(d, "k", "map"), *box, index, value, known)
+
+
+DECODERS = {"clock": Clock.decode, "scan": Scan.decode, "cmd": Command.decode,
+            "delta": Delta.decode, "pose": PoseEstimate.decode, "status": Status.decode,
+            "tick": TickMarker.decode, "goal": Goal.decode, "ack": Ack.decode,
+            "done": Done.decode, "map": MapUpdate.decode}
