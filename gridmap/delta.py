@@ -56,11 +56,13 @@ def extract_dirty(grid: Grid, max_cells: int) -> CellPatch | None:
     if rows.size > max_cells:
         rows, cols = rows[:max_cells], cols[:max_cells]
     dirty[rows, cols] = 0
-    return patch_from_cells(grid, rows, cols)
+    return patch_from_cells(grid, rows, cols, grid["logodds"], grid["known"])
 
 
-def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray) -> CellPatch:
-    """A patch holding the given array cells of grid (with their current values)."""
+def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
+                     known: np.ndarray) -> CellPatch:
+    """A patch holding the given array cells of grid, with values and known flags read from
+    the (H, W) arrays values and known of the grid's window."""
     r0, r1 = int(rows.min()), int(rows.max())
     c0, c1 = int(cols.min()), int(cols.max())
     width = c1 - c0 + 1
@@ -69,7 +71,7 @@ def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray) -> CellPatc
     rows, cols, index = rows[order], cols[order], index[order]
     return CellPatch(
         i_min=grid.i0 + c0, j_min=grid.j0 + r0, width=width, height=r1 - r0 + 1, index=index,
-        value=grid["logodds"][rows, cols].astype(np.int8), known=grid["known"][rows, cols] > 0)
+        value=values[rows, cols].astype(np.int8), known=known[rows, cols] > 0)
 
 
 def mark_dirty(grid: Grid, i: np.ndarray, j: np.ndarray) -> None:

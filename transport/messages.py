@@ -330,7 +330,8 @@ class Done:
 
 @dataclass(frozen=True)
 class MapUpdate:
-    """Merger -> monitor: changed cells of the clamped global map (int8 values, known)."""
+    """Merger -> monitor: changed cells of the clamped global map (int8 values, known), and per
+    robot [payload bytes received, payload bytes sent, state] for the timeline."""
 
     tick: int
     i_min: int
@@ -340,11 +341,13 @@ class MapUpdate:
     index: np.ndarray
     value: np.ndarray
     known: np.ndarray
+    stats: dict[str, list] = field(default_factory=dict)
 
     def encode(self) -> bytes:
         return _pack("map", {"k": self.tick, "box": [self.i_min, self.j_min, self.width,
                                                        self.height], "n": int(self.index.size),
-                             "cells": encode_cells(self.index, self.value, self.known)})
+                             "cells": encode_cells(self.index, self.value, self.known),
+                             "stats": self.stats})
 
     @staticmethod
     def decode(p: bytes) -> MapUpdate:
@@ -352,7 +355,10 @@ class MapUpdate:
         box = _box(d, "map")
         n = _int(d, "n", "map", 0, box[2] * box[3])
         index, value, known = decode_cells(_get(d, "cells", bytes, "map"), n, box[2] * box[3])
-        return MapUpdate(_int(d, "k", "map"), *box, index, value, known)
+        stats = _get(d, "stats", dict, "map")
+        if not all(isinstance(v, list) and len(v) == 3 for v in stats.values()):
+            raise DecodeError("field_type", "map.stats must map robots to [up, down, state]")
+        return MapUpdate(_int(d, "k", "map"), *box, index, value, known, stats)
 
 
 DECODERS = {"clock": Clock.decode, "scan": Scan.decode, "cmd": Command.decode,

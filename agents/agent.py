@@ -1,0 +1,194 @@
+"""The robot core: messages in, messages out, no I/O.
+
+Each tick: read odometry and the scan -> integrate into the local grid -> every publish period
+emit the delta of changed cells -> follow the current goal (plan, drive, replan when blocked).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.config import AgentConfig
+from agents.navigation import plan_path, pure_pursuit
+from gridmap.cells import LOGODDS
+from gridmap.delta import extract_dirty, mark_dirty
+from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.raycast import ScanIntegrator
+from gridmap.transform import Pose2, wrap_angle
+from transport.messages import Ack, Command, Delta, Goal, PoseEstimate, Scan, Status
+
+
+@dataclass
+class _InFlight:
+    tick: int
+    i: np.ndarray
+    j: np.ndarray
+
+
+@dataclass
+class _GoalState:
+    goal_id: int = -1
+    xy: tuple[float, float] | None = None
+    path: list[tuple[float, float]] = field(default_factory=list)
+    last_plan_tick: int = -10**9
+    replans_blocked: int = 0
+    progress_pose: Pose2 | None = None
+    progress_tick: int = 0
+
+
+class Agent:
+    """One robot's mapping and navigation.
+
+    Parameters
+    ----------
+    robot_id : the robot's id on the wire.
+    config : agent settings.
+    tick_s : sim tick [s].
+    """
+
+    def __init__(self, robot_id: str, config: AgentConfig, tick_s: float):
+        self.robot_id = robot_id
+        self.config = config
+        self.tick_s = tick_s
+        self.grid = log_odds_grid(GridSpec(config.resolution_m))
+        self.integrator = ScanIntegrator(LOGODDS)
+        self.pose: Pose2 = (0.0, 0.0, 0.0)
+        self.state = "idle"
+        self.goal = _GoalState()
+        self.next_seq = 0
+        self.in_flight: dict[int, _InFlight] = {}
+        self.publish_every = max(1, round(config.publish_period_s / tick_s))
+        self.replan_every = max(1, round(config.replan_period_s / tick_s))
+        self.ack_timeout = max(1, round(config.ack_timeout_s / tick_s))
+        self.cells_updated = 0
+        self.distance_m = 0.0
+        self._last_status: tuple[str, int] | None = None
+
+    # --- messages in ---------------------------------------------------------------------
+    def on_goal(self, goal: Goal) -> None:
+        """A new target in the robot's own frame (goal_id -1: stop)."""
+        if goal.goal_id == self.goal.goal_id:
+            return
+        if goal.goal_id < 0:
+            self.goal = _GoalState()
+            self.state = "idle"
+            return
+        self.goal = _GoalState(goal_id=goal.goal_id, xy=(goal.x_m, goal.y_m))
+        self.state = "driving"
+
+    def on_ack(self, ack: Ack) -> None:
+        for seq in ack.seqs.tolist():
+            self.in_flight.pop(int(seq), None)
+
+    # --- one tick ------------------------------------------------------------------------
+    def step(self, tick: int, scan: Scan | None, odom: Pose2) -> tuple[list, Command]:
+        """Advance one tick; returns ([(channel, message), ...] for the merger, command)."""
+        self.distance_m += math.hypot(odom[0] - self.pose[0], odom[1] - self.pose[1])
+        self.pose = odom  # exact odometry: the pose estimate is the odometry
+        if scan is not None:
+            self.cells_updated += self.integrator.integrate(
+                self.grid, *self.pose, scan.ranges_m, scan.angles_rad(), scan.max_range_m)
+        out: list = []
+        if tick % self.publish_every == 0:
+            self._resend_expired(tick)
+            delta = self._make_delta(tick)
+            if delta is not None:
+                out.append(("delta", delta))
+            out.append(("pose", PoseEstimate(self.robot_id, tick, self.pose)))
+        v, w = self._drive(tick)
+        status = (self.state, self.goal.goal_id)
+        if status != self._last_status:
+            out.append(("status", Status(self.robot_id, tick, *status)))
+            self._last_status = status
+        return out, Command(self.robot_id, tick, v, w)
+
+    # --- deltas --------------------------------------------------------------------------
+    def _make_delta(self, tick: int) -> Delta | None:
+        patch = extract_dirty(self.grid, self.config.max_delta_cells)
+        if patch is None:
+            return None
+        seq = self.next_seq
+        self.next_seq += 1
+        i, j = patch.lattice_cells()
+        self.in_flight[seq] = _InFlight(tick, i, j)
+        return Delta(self.robot_id, seq, tick, self.pose, patch.i_min, patch.j_min, patch.width,
+                     patch.height, patch.index, patch.value, patch.known)
+
+    def _resend_expired(self, tick: int) -> None:
+        """Cells of deltas not acknowledged in time go out again in the next delta."""
+        for seq in [s for s, f in self.in_flight.items() if tick - f.tick >= self.ack_timeout]:
+            f = self.in_flight.pop(seq)
+            mark_dirty(self.grid, f.i, f.j)
+
+    # --- navigation ----------------------------------------------------------------------
+    def _drive(self, tick: int) -> tuple[float, float]:
+        g = self.goal
+        if g.xy is None or self.state in ("idle", "reached", "unreachable"):
+            return 0.0, 0.0
+        c = self.config
+        x, y, _ = self.pose
+        if math.hypot(g.xy[0] - x, g.xy[1] - y) <= c.goal_tolerance_m:
+            self.state = "reached"
+            return 0.0, 0.0
+        since_plan = tick - g.last_plan_tick
+        if not g.path or since_plan >= self.replan_every or (since_plan >= 3
+                                                             and self._path_blocked()):
+            path = plan_path(self.grid, self.pose, g.xy, c.planning_factor, c.inflation_m,
+                             c.unknown_cost)
+            g.last_plan_tick = tick
+            if path is None:
+                self.state = "unreachable"
+                return 0.0, 0.0
+            g.path = path
+        if self._no_progress(tick):
+            g.replans_blocked += 1
+            g.path = []
+            g.progress_pose, g.progress_tick = self.pose, tick
+            if g.replans_blocked > c.max_replans_blocked:
+                self.state = "unreachable"
+                return 0.0, 0.0
+            self.state = "blocked"
+            return -0.1, 0.0  # back off a little before replanning
+        if not g.path:
+            return 0.0, 0.0
+        if math.hypot(g.path[-1][0] - x, g.path[-1][1] - y) <= c.goal_tolerance_m:
+            self.state = "reached"  # the nearest reachable point of the goal
+            return 0.0, 0.0
+        self.state = "driving"
+        v, w, nearest = pure_pursuit(self.pose, g.path, c.lookahead_m, c.v_max_mps, c.w_max_radps)
+        del g.path[:nearest]
+        return v, w
+
+    def _no_progress(self, tick: int) -> bool:
+        """Neither moved 0.15 m nor turned 0.5 rad for blocked_after_s."""
+        g = self.goal
+        x, y, yaw = self.pose
+        p = g.progress_pose
+        if p is None or math.hypot(x - p[0], y - p[1]) > 0.15 or \
+                abs(wrap_angle(yaw - p[2])) > 0.5:
+            g.progress_pose, g.progress_tick = self.pose, tick
+            return False
+        return (tick - g.progress_tick) * self.tick_s > self.config.blocked_after_s
+
+    def _path_blocked(self) -> bool:
+        """An obstacle seen within the inflation radius of the next metre of path."""
+        res = self.grid.spec.resolution_m
+        r_cells = int(math.ceil((self.config.inflation_m - 0.05) / res))
+        lo, known = self.grid["logodds"], self.grid["known"]
+        h, w = lo.shape
+        x, y, _ = self.pose
+        for px, py in self.goal.path:
+            if math.hypot(px - x, py - y) > 1.0:
+                break
+            r = int(math.floor(py / res)) - self.grid.j0
+            c = int(math.floor(px / res)) - self.grid.i0
+            r0, r1, c0, c1 = max(r - r_cells, 0), min(r + r_cells + 1, h), max(c - r_cells, 0), \
+                min(c + r_cells + 1, w)
+            if r0 >= r1 or c0 >= c1:
+                continue
+            if ((lo[r0:r1, c0:c1] >= LOGODDS.occupied_at) & (known[r0:r1, c0:c1] > 0)).any():
+                return True
+        return False

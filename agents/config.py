@@ -1,0 +1,34 @@
+"""Settings of an agent: mapping, publishing and navigation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    resolution_m: float = 0.05
+    publish_period_s: float = 1.0
+    max_delta_cells: int = 40_000  # cap per delta; the rest goes in the next one
+    ack_timeout_s: float = 3.0  # unacknowledged cells are marked dirty again after this
+    robot_radius_m: float = 0.2
+    inflation_m: float = 0.27  # lethal distance from an obstacle for the robot centre
+    planning_factor: int = 2  # plan on cells of planning_factor x resolution
+    unknown_cost: float = 2.0  # cost multiplier of unknown cells (traversable)
+    replan_period_s: float = 1.0
+    lookahead_m: float = 0.5
+    goal_tolerance_m: float = 0.3
+    v_max_mps: float = 0.5
+    w_max_radps: float = 1.5
+    blocked_after_s: float = 3.0  # no progress for this long while driving: blocked
+    max_replans_blocked: int = 3  # then the goal is reported unreachable
+
+    def __post_init__(self) -> None:
+        positive = ("resolution_m", "publish_period_s", "ack_timeout_s", "robot_radius_m",
+                    "inflation_m", "replan_period_s", "lookahead_m", "goal_tolerance_m",
+                    "v_max_mps", "w_max_radps", "blocked_after_s")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"agent.{name} must be positive, got {getattr(self, name)!r}")
+        if self.max_delta_cells < 1 or self.planning_factor < 1 or self.unknown_cost < 1:
+            raise ValueError("agent.max_delta_cells, planning_factor and unknown_cost must be >= 1")

@@ -1,0 +1,75 @@
+"""Planning on the robot's local grid (Dijkstra on an inflated cost map, unknown traversable at a
+cost) and following the path (pure pursuit with turning in place)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gridmap.cells import classify
+from gridmap.grid import Grid
+from gridmap.paths import coarsen_classes, shortest_costs, trace_path, traversal_costs
+from gridmap.transform import Pose2, wrap_angle
+
+
+def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int,
+              inflation_m: float, unknown_cost: float, goal_slack_m: float = 0.6
+              ) -> list[tuple[float, float]] | None:
+    """Waypoints (x, y) [m] in the grid frame from pose to the reachable cell nearest goal_xy
+    (within goal_slack_m), or None when no such cell is reachable."""
+    res = grid.spec.resolution_m
+    grid.ensure_disc(goal_xy[0], goal_xy[1], 1.0)
+    grid.ensure_disc(pose[0], pose[1], 1.0)
+    classes = coarsen_classes(classify(grid["logodds"], grid["known"]), factor)
+    cell = res * factor
+    cost = traversal_costs(classes, cell, inflation_m, unknown_cost)
+
+    def rc(x: float, y: float) -> tuple[int, int]:
+        return (int(math.floor((y / res - grid.j0) / factor)),
+                int(math.floor((x / res - grid.i0) / factor)))
+
+    start = rc(pose[0], pose[1])
+    goal = rc(*goal_xy)
+    dist, parent = shortest_costs(cost, start)
+    # Best reachable cell near the goal: small path cost plus distance to the goal.
+    slack = max(1, int(round(goal_slack_m / cell)))
+    r0, r1 = max(goal[0] - slack, 0), min(goal[0] + slack + 1, cost.shape[0])
+    c0, c1 = max(goal[1] - slack, 0), min(goal[1] + slack + 1, cost.shape[1])
+    window = dist[r0:r1, c0:c1]
+    rr, cc = np.mgrid[r0:r1, c0:c1]
+    off = np.hypot(rr - goal[0], cc - goal[1])
+    score = np.where(np.isfinite(window) & (off <= slack), window + 4.0 * off, np.inf)
+    if not np.isfinite(score).any():
+        return None
+    k = int(np.argmin(score))
+    target = (r0 + k // (c1 - c0), c0 + k % (c1 - c0))
+    if target == start:
+        return [goal_xy]
+    cells = trace_path(parent, target)
+    if not cells:
+        return None
+    return [((grid.i0 + (c + 0.5) * factor) * res, (grid.j0 + (r + 0.5) * factor) * res)
+            for r, c in cells[1:]]
+
+
+def pure_pursuit(pose: Pose2, path: list[tuple[float, float]], lookahead_m: float,
+                 v_max_mps: float, w_max_radps: float) -> tuple[float, float, int]:
+    """Velocity (v, w) toward the path point lookahead_m ahead; returns the index of the
+    nearest waypoint so the caller can drop passed ones."""
+    x, y, yaw = pose
+    d = [math.hypot(px - x, py - y) for px, py in path]
+    nearest = int(np.argmin(d))
+    target = path[-1]
+    for px, py in path[nearest:]:
+        if math.hypot(px - x, py - y) >= lookahead_m:
+            target = (px, py)
+            break
+    heading = math.atan2(target[1] - y, target[0] - x)
+    err = wrap_angle(heading - yaw)
+    w = max(-w_max_radps, min(w_max_radps, 2.5 * err))
+    if abs(err) > 0.6:
+        return 0.0, w, nearest  # turn in place first
+    v = v_max_mps * math.cos(err) * min(1.0, math.hypot(path[-1][0] - x, path[-1][1] - y) / 0.5
+                                        + 0.3)
+    return max(0.0, min(v_max_mps, v)), w, nearest

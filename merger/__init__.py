@@ -1,0 +1,1 @@
+"""Layers, fusion, frontiers and assignment: the merger core and its node."""

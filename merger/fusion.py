@@ -1,0 +1,82 @@
+"""The global map: the sum of every robot's layer warped into the global frame.
+
+Sums are int32 and clamped only when read; known is the OR of the layers. When a layer changes
+(or its alignment does) only that layer's cells in the touched box are re-warped, and the sum is
+corrected by the difference, so nothing is double-counted or lost.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gridmap.cells import LOGODDS
+from gridmap.grid import Grid, GridSpec
+from gridmap.transform import Pose2
+from gridmap.warp import box_in_frame, warp_box
+
+
+class Fusion:
+    """Global sum of warped layers on the global lattice (one growable window for all)."""
+
+    def __init__(self, spec: GridSpec, robots: list[str]):
+        channels = {"sum": (np.int32, 0), "nknown": (np.uint8, 0), "changed": (np.uint8, 0)}
+        for r in robots:
+            channels[f"lo:{r}"] = (np.int16, 0)
+            channels[f"kn:{r}"] = (np.uint8, 0)
+        self.grid = Grid(spec, channels)
+        self.alignments: dict[str, Pose2] = {}
+
+    def set_alignment(self, robot: str, T_global_r: Pose2, layer: Grid) -> None:
+        """Place a layer with T_global_r; a changed alignment re-warps that layer only."""
+        old = self.alignments.get(robot)
+        if old == T_global_r:
+            return
+        if old is not None:
+            self._clear(robot)
+        self.alignments[robot] = T_global_r
+        h, w = layer.shape
+        if h and w:
+            self.update(robot, layer, layer.bounds)
+
+    def update(self, robot: str, layer: Grid, box: tuple[int, int, int, int]) -> None:
+        """Re-warp the cells of layer's lattice box (i_min, j_min, i_end, j_end) into the sum."""
+        T = self.alignments.get(robot)
+        if T is None:
+            return  # not placed yet
+        res = self.grid.spec.resolution_m
+        gi0, gj0, gi1, gj1 = box_in_frame(T, res, *box)
+        self.grid.ensure(gi0, gj0, gi1 - 1, gj1 - 1)
+        g = self.grid
+        rows = (gj0 - g.j0, gj1 - g.j0)
+        cols = (gi0 - g.i0, gi1 - g.i0)
+        sl = np.s_[rows[0]:rows[1], cols[0]:cols[1]]
+        lo, kn = g[f"lo:{robot}"], g[f"kn:{robot}"]
+        old_lo, old_kn = lo[sl].astype(np.int32), kn[sl].copy()
+        warp_box(layer, T, lo, kn, g.i0, g.j0, rows, cols)
+        d_lo = lo[sl].astype(np.int32) - old_lo
+        d_kn = kn[sl].astype(np.int16) - old_kn.astype(np.int16)
+        self._apply_difference(sl, d_lo, d_kn)
+
+    def _clear(self, robot: str) -> None:
+        g = self.grid
+        lo, kn = g[f"lo:{robot}"], g[f"kn:{robot}"]
+        self._apply_difference(np.s_[:, :], -lo.astype(np.int32), -kn.astype(np.int16))
+        lo[:] = 0
+        kn[:] = 0
+
+    def _apply_difference(self, sl, d_lo: np.ndarray, d_kn: np.ndarray) -> None:
+        g = self.grid
+        before_v, before_k = self._read(sl)
+        g["sum"][sl] += d_lo
+        g["nknown"][sl] = (g["nknown"][sl].astype(np.int16) + d_kn).astype(np.uint8)
+        after_v, after_k = self._read(sl)
+        g["changed"][sl] |= ((before_v != after_v) | (before_k != after_k)).astype(np.uint8)
+
+    def _read(self, sl) -> tuple[np.ndarray, np.ndarray]:
+        g = self.grid
+        return (np.clip(g["sum"][sl], LOGODDS.lo_min, LOGODDS.lo_max).astype(np.int16),
+                g["nknown"][sl] > 0)
+
+    def values(self) -> tuple[np.ndarray, np.ndarray]:
+        """Clamped global log-odds (H, W) int16 and known (H, W) bool of the window."""
+        return self._read(np.s_[:, :])

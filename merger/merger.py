@@ -1,0 +1,171 @@
+"""The merger core: messages in, messages out, no I/O.
+
+Per robot a layer mirrors its grid (rebuilt from deltas by sequence number); the global map is
+the clamped sum of the warped layers; every assignment period frontiers are found and assigned;
+goals go back in each robot's own frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gridmap.cells import classify
+from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
+from gridmap.grid import GridSpec
+from gridmap.transform import Pose2, apply, compose, invert
+from merger.assignment import assign_greedy, frontier_candidates
+from merger.config import MergerConfig
+from merger.fusion import Fusion
+from transport.messages import Ack, Delta, Goal, MapUpdate, PoseEstimate, Status
+
+
+class Merger:
+    """Fuses the robots' maps and coordinates their exploration.
+
+    Parameters
+    ----------
+    robots : robot ids.
+    config : merger settings.
+    tick_s : sim tick [s].
+    T_global_r : known start poses (T_global_r per robot) of this run.
+    """
+
+    def __init__(self, robots: list[str], config: MergerConfig, tick_s: float,
+                 T_global_r: dict[str, Pose2]):
+        self.robots = list(robots)
+        self.config = config
+        self.tick_s = tick_s
+        spec = GridSpec(config.resolution_m)
+        self.layers = {r: layer_grid(spec) for r in robots}
+        self.fusion = Fusion(spec, robots)
+        for r in robots:
+            self.fusion.set_alignment(r, T_global_r[r], self.layers[r])
+        self.pending_acks: dict[str, list[int]] = {r: [] for r in robots}
+        self.dirty_box: dict[str, list[int] | None] = {r: None for r in robots}
+        self.poses: dict[str, Pose2 | None] = {r: None for r in robots}
+        self.states: dict[str, str] = {r: "idle" for r in robots}
+        self.goal_ids: dict[str, int] = {r: -1 for r in robots}  # current goal, -1 none
+        self._goals_issued: dict[str, int] = {r: 0 for r in robots}
+        self.targets: dict[str, tuple[float, float] | None] = {r: None for r in robots}
+        self.failed: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
+        self.assign_every = max(1, round(config.assign_period_s / tick_s))
+        self.map_every = max(1, round(config.map_period_s / tick_s))
+        self.rounds_without_frontier = 0
+        self.cells_applied = 0
+        self.n_frontiers = 0
+
+    # --- messages in ---------------------------------------------------------------------
+    def on_delta(self, d: Delta) -> None:
+        patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known)
+        self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
+        self.pending_acks[d.robot].append(d.seq)
+        box = [d.i_min, d.j_min, d.i_min + d.width, d.j_min + d.height]
+        old = self.dirty_box[d.robot]
+        self.dirty_box[d.robot] = box if old is None else [
+            min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]), max(old[3], box[3])]
+        self.poses[d.robot] = d.pose
+
+    def on_pose(self, p: PoseEstimate) -> None:
+        self.poses[p.robot] = p.pose
+
+    def on_status(self, s: Status) -> None:
+        self.states[s.robot] = s.state
+        if s.goal_id != self.goal_ids[s.robot] or s.goal_id < 0:
+            return
+        if s.state == "unreachable" and self.targets[s.robot] is not None:
+            self.failed[s.robot].append(self.targets[s.robot])
+            self.targets[s.robot] = None
+        elif s.state == "reached":
+            self.targets[s.robot] = None
+
+    # --- one tick ------------------------------------------------------------------------
+    def tick(self, k: int) -> tuple[list[tuple[str, str, object]], bool, MapUpdate | None]:
+        """Handle tick k: acks, and on their periods fusion, assignment and the map stream.
+
+        Returns ([(robot, channel, message), ...], exploration over, map update or None).
+        """
+        out: list[tuple[str, str, object]] = []
+        for r in self.robots:
+            if self.pending_acks[r]:
+                out.append((r, "ack", Ack(r, k, np.array(self.pending_acks[r], dtype=np.int64))))
+                self.pending_acks[r] = []
+        explored = False
+        if k % self.assign_every == 0:
+            self._fuse()
+            goals, explored = self._assign(k)
+            out += goals
+        update = None
+        if k % self.map_every == 0:
+            self._fuse()
+            update = self._map_update(k)
+        return out, explored, update
+
+    def _fuse(self) -> None:
+        for r in self.robots:
+            box = self.dirty_box[r]
+            if box is not None:
+                self.fusion.update(r, self.layers[r], tuple(box))
+                self.dirty_box[r] = None
+
+    def global_xy(self, robot: str) -> tuple[float, float] | None:
+        pose = self.poses[robot]
+        T = self.fusion.alignments.get(robot)
+        if pose is None or T is None:
+            return None
+        g = compose(T, pose)
+        return g[0], g[1]
+
+    def _assign(self, k: int) -> tuple[list, bool]:
+        c = self.config
+        values, known = self.fusion.values()
+        g = self.fusion.grid
+        robots_xy = {r: xy for r in self.robots if (xy := self.global_xy(r)) is not None}
+        if not robots_xy or values.size == 0:
+            return [], False
+        classes = classify(values, known)
+        frontiers, cands = frontier_candidates(
+            classes, g.i0, g.j0, c.resolution_m, robots_xy, c.frontier_min_cells,
+            c.planning_factor, c.inflation_m, c.unknown_cost)
+        self.n_frontiers = len(frontiers)
+        for r in cands:
+            cands[r] = [x for x in cands[r] if all(math.dist(x.target_xy, f) > c.failed_radius_m
+                                                   for f in self.failed[r])]
+        res = c.resolution_m
+        frontier_xy = [((g.i0 + f.centroid_rc[1] + 0.5) * res, (g.j0 + f.centroid_rc[0] + 0.5) * res)
+                       for f in frontiers]
+        chosen = assign_greedy(cands, frontier_xy, self.targets, c.utility_weight_m,
+                               c.discount_radius_m, c.hysteresis_m)
+        out = []
+        for r in self.robots:
+            cand = chosen.get(r)
+            if cand is None:
+                if self.goal_ids[r] >= 0:  # nothing left for it: stop
+                    self.targets[r] = None
+                    self.goal_ids[r] = -1
+                    out.append((r, "goal", Goal(r, k, -1, 0.0, 0.0)))
+                continue
+            cur = self.targets[r]
+            if cur is not None and math.dist(cur, cand.target_xy) < 0.3:
+                continue
+            self.targets[r] = cand.target_xy
+            self._goals_issued[r] += 1
+            self.goal_ids[r] = self._goals_issued[r]
+            local = apply(invert(self.fusion.alignments[r]), *cand.target_xy)
+            out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
+        anything = any(cands.values())
+        self.rounds_without_frontier = 0 if anything else self.rounds_without_frontier + 1
+        explored = (k * self.tick_s >= c.min_explore_time_s
+                    and self.rounds_without_frontier >= c.end_after_rounds)
+        return out, explored
+
+    def _map_update(self, k: int) -> MapUpdate | None:
+        g = self.fusion.grid
+        rows, cols = np.nonzero(g["changed"])
+        if rows.size == 0:
+            return None
+        g["changed"][rows, cols] = 0
+        values, known = self.fusion.values()
+        p = patch_from_cells(g, rows, cols, values, known)
+        return MapUpdate(k, p.i_min, p.j_min, p.width, p.height, p.index, p.value, p.known)

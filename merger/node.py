@@ -1,0 +1,149 @@
+"""The merger node: the merger core in a Zenoh session, stepping on the agents' tick markers."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from gridmap.mapio import save_npz
+from gridmap.transform import Pose2
+from merger.config import MergerConfig
+from merger.merger import Merger
+from transport.accounting import BadMessages, ByteCounter
+from transport.bus import Bus
+from transport.codec import DecodeError
+from transport.keys import FLEET_UP, Keys
+from transport.messages import Clock, Delta, Done, PoseEstimate, Status, TickMarker
+from transport.settings import RunSettings
+
+log = logging.getLogger(__name__)
+_DECODE = {"delta": Delta.decode, "pose": PoseEstimate.decode, "status": Status.decode,
+           "tick": TickMarker.decode}
+
+
+def known_alignments(run: RunSettings) -> dict[str, Pose2]:
+    """T_global_r with known starts: the global frame is the world frame."""
+    if not run.known_starts:
+        raise ValueError("unknown starts need map alignment, which this merger does not do yet")
+    if len(run.starts) != len(run.robots):
+        raise ValueError(f"{len(run.robots)} robots but {len(run.starts)} start poses")
+    return {r: tuple(s) for r, s in zip(run.robots, run.starts, strict=True)}
+
+
+def run_merger(run: RunSettings, config: MergerConfig, tick_s: float) -> int:
+    keys = Keys(run.run_id)
+    merger = Merger(list(run.robots), config, tick_s, known_alignments(run))
+    bus = Bus(keys, "merger", run.hub)
+    bad = BadMessages("merger")
+    try:
+        for channel in _DECODE:
+            bus.subscribe(keys.robots_all(channel))
+        bus.subscribe(keys.clock)
+        bus.watch_nodes()
+        bus.announce_alive()
+        inbound = ByteCounter()
+        _loop(bus, keys, merger, run, bad, inbound)
+        _write_outputs(Path(run.out_dir), merger, bus, bad, inbound)
+    finally:
+        bus.close()
+    return 0
+
+
+def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessages,
+          inbound: ByteCounter) -> None:
+    robots = list(run.robots)
+    alive: set[str] = set()
+    received = {r: 0 for r in robots}  # fleet messages received per robot
+    markers: dict[int, dict[str, TickMarker]] = {}
+    sent = {r: 0 for r in robots}
+    k = 0
+    while True:
+        ev = bus.next_event()
+        if ev is not None:
+            if ev.kind == "joined":
+                alive.add(ev.key)
+            elif ev.kind == "left":
+                alive.discard(ev.key)
+                if ev.key == "sim":
+                    return
+            elif ev.key == keys.clock:
+                try:
+                    if Clock.decode(ev.payload).end:
+                        return
+                except DecodeError as e:
+                    bad.drop(ev.key, e.reason, str(e))
+            else:
+                _on_robot_message(ev.key, ev.payload, keys, merger, received, markers, bad,
+                                  inbound)
+        while _tick_ready(k, robots, alive, markers, received):
+            markers.pop(k, None)
+            out, explored, update = merger.tick(k)
+            for robot, channel, msg in out:
+                bus.publish(keys.robot(robot, channel), msg.encode(), robot, channel)
+                sent[robot] += 1
+            if update is not None:
+                up = inbound.fleet_bytes("up")
+                down = bus.counter.fleet_bytes("down")
+                stats = {r: [up.get(r, 0), down.get(r, 0), merger.states[r]] for r in robots}
+                update = type(update)(**{**update.__dict__, "stats": stats})
+                bus.publish(keys.map, update.encode())
+            bus.publish(keys.done, Done(k, dict(sent), explored).encode())
+            k += 1
+
+
+def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
+                      received: dict[str, int], markers: dict, bad: BadMessages,
+                      inbound: ByteCounter) -> None:
+    try:
+        robot, channel = keys.split_robot_key(key)
+    except ValueError as e:
+        bad.drop(key, "bad_key", str(e))
+        return
+    if robot not in received:
+        bad.drop(key, "unknown_robot", robot)
+        return
+    if channel in FLEET_UP:
+        received[robot] += 1  # counted even if malformed, so the tick never waits for it
+        inbound.add(robot, channel, len(payload))
+    try:
+        msg = _DECODE[channel](payload)
+        if msg.robot != robot:
+            raise DecodeError("wrong_robot", f"message of {msg.robot} on {key}")
+    except DecodeError as e:
+        bad.drop(key, e.reason, str(e))
+        return
+    if channel == "tick":
+        markers.setdefault(msg.tick, {})[robot] = msg
+    elif channel == "delta":
+        merger.on_delta(msg)
+    elif channel == "pose":
+        merger.on_pose(msg)
+    elif channel == "status":
+        merger.on_status(msg)
+
+
+def _tick_ready(k: int, robots: list[str], alive: set[str], markers: dict,
+                received: dict[str, int]) -> bool:
+    live = [r for r in robots if r in alive]
+    if not live:
+        return False
+    have = markers.get(k, {})
+    return all(r in have and received[r] >= have[r].sent for r in live)
+
+
+def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
+                   inbound: ByteCounter) -> None:
+    merger._fuse()
+    values, known = merger.fusion.values()
+    g = merger.fusion.grid
+    (out / "nodes").mkdir(parents=True, exist_ok=True)
+    save_npz(out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0,
+             merger.fusion.alignments)
+    facts = {"bytes_received": inbound.fleet_bytes("up"),
+             "messages_received": inbound.fleet_messages("up"),
+             "bytes_sent": bus.counter.fleet_bytes("down"),
+             "messages_sent": bus.counter.fleet_messages("down"),
+             "by_channel": bus.counter.by_channel(), "cells_applied": merger.cells_applied,
+             "bad_messages": dict(bad.by_reason)}
+    (out / "nodes" / "merger.json").write_text(json.dumps(facts, indent=1))

@@ -1,0 +1,1 @@
+"""The robots' bodies and sensors: worlds, PyBullet scene, lidar, motion and the sim node."""

@@ -1,0 +1,50 @@
+"""Settings of the sim: world, robot bodies, lidar, clock."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    world: str = "office"  # built-in name or a map YAML path
+    world_size_m: tuple[float, float] = (30.0, 20.0)  # built-in worlds only
+    resolution_m: float = 0.05  # truth raster
+    tick_s: float = 0.1
+    robot_radius_m: float = 0.2
+    robot_shape: str = "sphere"  # "cylinder" or "sphere": same disc in the scan plane
+    v_max_mps: float = 0.5
+    w_max_radps: float = 1.5
+    lidar_beams: int = 360
+    lidar_fov_rad: float = 2 * math.pi
+    lidar_max_range_m: float = 10.0
+    lidar_noise_m: float = 0.01
+    lidar_rate_hz: float = 10.0
+    see_robots: bool = True
+    max_sim_time_s: float = 1800.0
+
+    def __post_init__(self) -> None:
+        checks = {"tick_s": self.tick_s > 0, "robot_radius_m": self.robot_radius_m > 0,
+                  "lidar_beams": self.lidar_beams >= 1,
+                  "lidar_max_range_m": self.lidar_max_range_m > 0,
+                  "lidar_noise_m": self.lidar_noise_m >= 0,
+                  "lidar_rate_hz": self.lidar_rate_hz > 0, "v_max_mps": self.v_max_mps > 0,
+                  "w_max_radps": self.w_max_radps > 0, "max_sim_time_s": self.max_sim_time_s > 0,
+                  "lidar_fov_rad": 0 < self.lidar_fov_rad <= 2 * math.pi + 1e-9}
+        for name, ok in checks.items():
+            if not ok:
+                raise ValueError(f"sim.{name} is out of range: {getattr(self, name)!r}")
+        if self.robot_shape not in ("cylinder", "sphere"):
+            raise ValueError(f"sim.robot_shape must be cylinder or sphere, got {self.robot_shape!r}")
+
+    @property
+    def scan_every_ticks(self) -> int:
+        return max(1, round(1.0 / (self.lidar_rate_hz * self.tick_s)))
+
+    def beam_angles(self) -> tuple[float, float]:
+        """(angle_min, increment) [rad]; a full circle does not repeat its first beam."""
+        full = abs(self.lidar_fov_rad - 2 * math.pi) < 1e-9
+        n = self.lidar_beams
+        inc = self.lidar_fov_rad / (n if full or n == 1 else n - 1)
+        return -self.lidar_fov_rad / 2, inc

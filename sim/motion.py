@@ -1,0 +1,76 @@
+"""Diff-drive motion with velocity limits, checked as a swept disc against walls and robots."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from gridmap.scoring import TruthRaster
+from gridmap.transform import Pose2, wrap_angle
+
+
+@dataclass(frozen=True)
+class DriveLimits:
+    v_max_mps: float = 0.5
+    w_max_radps: float = 1.5
+
+
+def clamp_command(v_mps: float, w_radps: float, limits: DriveLimits) -> tuple[float, float]:
+    """Velocities clipped to the limits; non-finite commands become a stop."""
+    if not (math.isfinite(v_mps) and math.isfinite(w_radps)):
+        return 0.0, 0.0
+    return (max(-limits.v_max_mps, min(limits.v_max_mps, v_mps)),
+            max(-limits.w_max_radps, min(limits.w_max_radps, w_radps)))
+
+
+def integrate(pose: Pose2, v_mps: float, w_radps: float, dt_s: float) -> Pose2:
+    """Exact unicycle motion over dt_s."""
+    x, y, t = pose
+    if abs(w_radps) < 1e-9:
+        return x + v_mps * dt_s * math.cos(t), y + v_mps * dt_s * math.sin(t), t
+    t1 = t + w_radps * dt_s
+    r = v_mps / w_radps
+    return x + r * (math.sin(t1) - math.sin(t)), y - r * (math.cos(t1) - math.cos(t)), \
+        wrap_angle(t1)
+
+
+class SweptDiscChecker:
+    """Checks discs of radius r along a motion against the truth raster and other robots."""
+
+    def __init__(self, truth: TruthRaster, robot_radius_m: float, step_m: float = 0.02):
+        self.truth = truth
+        self.radius = robot_radius_m
+        self.step = step_m
+        self.clearance = truth.clearance_m()
+
+    def disc_free(self, x: float, y: float, others: list[tuple[float, float]]) -> bool:
+        r, c = self.truth.cell_of(x, y)
+        h, w = self.clearance.shape
+        if not (0 <= r < h and 0 <= c < w):
+            return False
+        # The clearance is measured from the cell centre: allow for the offset inside the cell.
+        if self.clearance[r, c] - 0.71 * self.truth.resolution_m < self.radius:
+            return False
+        return all(math.hypot(x - ox, y - oy) >= 2 * self.radius for ox, oy in others)
+
+    def move(self, pose: Pose2, v_mps: float, w_radps: float, dt_s: float,
+             others: list[tuple[float, float]]) -> tuple[Pose2, bool]:
+        """The pose after the motion, stopped at the last free sample; (pose, collided)."""
+        dist = abs(v_mps) * dt_s
+        n = max(1, math.ceil(dist / self.step), math.ceil(abs(w_radps) * dt_s / 0.1))
+        last = pose
+        for k in range(1, n + 1):
+            p = integrate(pose, v_mps, w_radps, dt_s * k / n)
+            if dist > 0 and not self.disc_free(p[0], p[1], others):
+                return last, True
+            last = p
+        return last, False
+
+
+def path_length(poses: np.ndarray) -> float:
+    """Length [m] of a polyline of (x, y, ...) rows."""
+    if len(poses) < 2:
+        return 0.0
+    return float(np.hypot(*np.diff(poses[:, :2], axis=0).T).sum())

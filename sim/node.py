@@ -1,0 +1,127 @@
+"""The sim node: the clock of the run. It publishes clock and scans, waits for every agent's
+command and the merger's done for the tick, then moves the bodies (DESIGN.md: Time)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from gridmap.cells import FREE, OCCUPIED
+from gridmap.mapio import write_ros_map
+from sim.config import SimConfig
+from sim.simulation import Simulation
+from sim.worlds import load_world
+from transport.accounting import BadMessages
+from transport.bus import Bus
+from transport.codec import DecodeError
+from transport.keys import Keys
+from transport.messages import Clock, Command, Done, Scan
+from transport.settings import RunSettings
+
+log = logging.getLogger(__name__)
+
+
+def run_sim(run: RunSettings, config: SimConfig) -> int:
+    """Run the sim node until exploration ends, max sim time passes or the merger is gone."""
+    world = load_world(config.world, run.seed, config.world_size_m, config.resolution_m)
+    sim = Simulation(world, list(run.starts), config, run.seed)
+    keys = Keys(run.run_id)
+    bus = Bus(keys, "sim", run.hub, is_hub=True)
+    bad = BadMessages("sim")
+    try:
+        bus.subscribe(keys.robots_all("cmd"))
+        bus.subscribe(keys.done)
+        bus.watch_nodes()
+        bus.announce_alive()
+        reason, ticks = _loop(bus, keys, sim, run, config, bad)
+        _write_outputs(Path(run.out_dir), sim, run, reason, ticks, bad)
+    finally:
+        bus.close()
+        sim.close()
+    return 0
+
+
+def _loop(bus: Bus, keys: Keys, sim: Simulation, run: RunSettings, config: SimConfig,
+          bad: BadMessages) -> tuple[str, int]:
+    robots = list(run.robots)
+    alive: set[str] = set()
+    expected = set(robots) | {"merger"}
+    while not expected <= alive:  # tick 0 starts when every node is ready
+        ev = bus.next_event()
+        if ev is not None and ev.kind == "joined":
+            alive.add(ev.key)
+    log.info("sim: all %d nodes ready", len(expected))
+    cmds: dict[int, dict[str, Command]] = {}
+    dones: dict[int, Done] = {}
+    merger_sent = {r: 0 for r in robots}
+    max_ticks = round(config.max_sim_time_s / config.tick_s)
+    k = 0
+    while True:
+        t = k * config.tick_s
+        bus.publish(keys.clock, Clock(k, t, dict(merger_sent)).encode())
+        if k % config.scan_every_ticks == 0:
+            ranges = sim.scans()
+            for idx, r in enumerate(robots):
+                scan = Scan(r, k, ranges[idx], sim.angle_min, sim.angle_inc,
+                            config.lidar_max_range_m, sim.odometry(idx))
+                bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
+        while True:
+            live_robots = [r for r in robots if r in alive]
+            have = cmds.get(k, {})
+            if "merger" not in alive:
+                return "merger_lost", k
+            if not live_robots:
+                return "robots_lost", k
+            if k in dones and all(r in have for r in live_robots):
+                break
+            ev = bus.next_event()
+            if ev is None:
+                continue
+            if ev.kind == "left":
+                alive.discard(ev.key)
+                log.warning("sim: node %s left at tick %d", ev.key, k)
+            elif ev.kind == "joined":
+                alive.add(ev.key)
+            elif ev.key == keys.done:
+                try:
+                    d = Done.decode(ev.payload)
+                    dones[d.tick] = d
+                except DecodeError as e:
+                    bad.drop(ev.key, e.reason, str(e))
+            else:
+                try:
+                    c = Command.decode(ev.payload)
+                    if c.robot not in robots or keys.robot(c.robot, "cmd") != ev.key:
+                        raise DecodeError("wrong_robot", f"command of {c.robot} on {ev.key}")
+                    cmds.setdefault(c.tick, {})[c.robot] = c
+                except DecodeError as e:
+                    bad.drop(ev.key, e.reason, str(e))
+        done = dones.pop(k)
+        merger_sent.update({r: n for r, n in done.sent.items() if r in merger_sent})
+        have = cmds.pop(k)
+        sim.move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
+        k += 1
+        end_reason = "explored" if done.explored else ("max_sim_time" if k >= max_ticks else "")
+        if end_reason:
+            bus.publish(keys.clock, Clock(k, k * config.tick_s, dict(merger_sent), True,
+                                          end_reason).encode())
+            return end_reason, k
+
+
+def _write_outputs(out: Path, sim: Simulation, run: RunSettings, reason: str, ticks: int,
+                   bad: BadMessages) -> None:
+    """Truth map, true trajectories and the sim's own facts for the orchestrator."""
+    (out / "nodes").mkdir(parents=True, exist_ok=True)
+    truth = sim.world.truth
+    classes = np.where(truth.occupied, OCCUPIED, FREE).astype(np.uint8)
+    write_ros_map(out / "truth.yaml", classes, truth.resolution_m,
+                  (truth.i0 * truth.resolution_m, truth.j0 * truth.resolution_m))
+    np.savez_compressed(out / "nodes" / "trajectories.npz",
+                        **{r: np.asarray(sim.trajectory[k]) for k, r in enumerate(run.robots)})
+    facts = {"end_reason": reason, "ticks": ticks, "sim_time_s": ticks * sim.config.tick_s,
+             "collisions": dict(zip(run.robots, sim.collisions, strict=True)),
+             "bad_messages": dict(bad.by_reason), "wall_rectangles": sim.scene.n_rectangles}
+    (out / "nodes" / "sim.json").write_text(json.dumps(facts, indent=1))

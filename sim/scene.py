@@ -1,0 +1,143 @@
+"""The PyBullet scene: walls as static boxes (merged rectangles of the truth raster), robots as
+kinematic cylinders, and the lidar of every robot cast in one rayTestBatch per scan.
+
+One body per merged rectangle casts rays about 5x faster here than one concave triangle mesh
+and 1.6x faster than compounds of 16 boxes (measured on the office world, 1080 rays)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as pb
+
+from gridmap.scoring import TruthRaster
+
+WALL_HEIGHT_M = 1.0
+LIDAR_HEIGHT_M = 0.3
+ROBOT_HEIGHT_M = 0.5
+MAX_RAYS_PER_BATCH = 16000  # pybullet refuses batches of 16384 rays or more
+GROUP_WALLS, GROUP_ROBOTS = 1, 2
+
+
+def merge_rectangles(occupied: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Cover the True cells by disjoint rectangles (row0, col0, row1, col1), end exclusive:
+    runs along each row, extended downwards while the next row has the same run."""
+    open_rects: dict[tuple[int, int], int] = {}  # (col0, col1) -> row0
+    out = []
+    h, _ = occupied.shape
+    for r in range(h + 1):
+        runs = set()
+        if r < h:
+            row = np.concatenate([[False], occupied[r], [False]]).astype(np.int8)
+            d = np.diff(row)
+            runs = set(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(),
+                           strict=True))
+        for key in list(open_rects):
+            if key not in runs:
+                out.append((open_rects.pop(key), key[0], r, key[1]))
+        for key in runs:
+            open_rects.setdefault(key, r)
+    return out
+
+
+class Scene:
+    """A PyBullet DIRECT world holding the walls and the robots' bodies."""
+
+    def __init__(self, truth: TruthRaster, n_robots: int, robot_radius_m: float,
+                 robot_shape: str = "cylinder"):
+        self.client = pb.connect(pb.DIRECT)
+        self.robot_radius_m = robot_radius_m
+        res = truth.resolution_m
+        rects = merge_rectangles(truth.occupied)
+        self.n_rectangles = len(rects)
+        self.walls = []
+        for r0, c0, r1, c1 in rects:
+            half = [(c1 - c0) * res / 2, (r1 - r0) * res / 2, WALL_HEIGHT_M / 2]
+            centre = [(c0 + c1) * res / 2 + truth.i0 * res, (r0 + r1) * res / 2 + truth.j0 * res,
+                      WALL_HEIGHT_M / 2]
+            shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half,
+                                            physicsClientId=self.client)
+            body = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape,
+                                      basePosition=centre, physicsClientId=self.client)
+            pb.setCollisionFilterGroupMask(body, -1, GROUP_WALLS, 0xFF,
+                                           physicsClientId=self.client)
+            self.walls.append(body)
+        # Cylinder by default; Bullet ray-tests cylinders by GJK, 4x slower here than a sphere
+        # whose section in the scan plane is the same disc (robot_shape="sphere").
+        if robot_shape == "cylinder":
+            cyl = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=robot_radius_m,
+                                          height=ROBOT_HEIGHT_M, physicsClientId=self.client)
+        elif robot_shape == "sphere":
+            cyl = pb.createCollisionShape(pb.GEOM_SPHERE, radius=robot_radius_m,
+                                          collisionFramePosition=[0, 0, LIDAR_HEIGHT_M
+                                                                  - ROBOT_HEIGHT_M / 2],
+                                          physicsClientId=self.client)
+        else:
+            raise ValueError(f"robot_shape must be cylinder or sphere, got {robot_shape!r}")
+        self.robots = []
+        for k in range(n_robots):
+            body = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=cyl,
+                                      basePosition=[1000.0 + 10 * k, 1000.0, ROBOT_HEIGHT_M / 2],
+                                      physicsClientId=self.client)
+            pb.setCollisionFilterGroupMask(body, -1, GROUP_ROBOTS, 0xFF,
+                                           physicsClientId=self.client)
+            self.robots.append(body)
+
+    def place(self, poses: list[tuple[float, float, float]]) -> None:
+        """Move every robot body to its true pose (kinematic)."""
+        for body, (x, y, yaw) in zip(self.robots, poses, strict=True):
+            pb.resetBasePositionAndOrientation(
+                body, [x, y, ROBOT_HEIGHT_M / 2], pb.getQuaternionFromEuler([0, 0, yaw]),
+                physicsClientId=self.client)
+
+    def cast(self, poses: list[tuple[float, float, float]], angles_rad: np.ndarray,
+             max_range_m: float, see_robots: bool = True) -> np.ndarray:
+        """True ranges [m] of every robot's beams, (R, N) float64; max_range_m where no hit.
+
+        Rays start just outside the robot's own body, so it never sees itself.
+        """
+        n = angles_rad.size
+        start_r = self.robot_radius_m + 0.005
+        frm, to = [], []
+        for x, y, yaw in poses:
+            a = yaw + angles_rad
+            c, s = np.cos(a), np.sin(a)
+            z = np.full(n, LIDAR_HEIGHT_M)
+            frm.append(np.stack([x + start_r * c, y + start_r * s, z], axis=1))
+            to.append(np.stack([x + max_range_m * c, y + max_range_m * s, z], axis=1))
+        frm_all, to_all = np.concatenate(frm), np.concatenate(to)
+        mask = 0xFF if see_robots else GROUP_WALLS
+        fractions = np.empty(len(frm_all))
+        for k in range(0, len(frm_all), MAX_RAYS_PER_BATCH):
+            hits = pb.rayTestBatch(frm_all[k:k + MAX_RAYS_PER_BATCH],
+                                   to_all[k:k + MAX_RAYS_PER_BATCH], numThreads=1,
+                                   collisionFilterMask=mask, physicsClientId=self.client)
+            fractions[k:k + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
+        ranges = start_r + fractions * (max_range_m - start_r)
+        return ranges.reshape(len(poses), n)
+
+    def close(self) -> None:
+        if pb.isConnected(self.client):
+            pb.disconnect(self.client)
+
+
+def raster_ranges(truth: TruthRaster, pose: tuple[float, float, float], angles_rad: np.ndarray,
+                  max_range_m: float, step_m: float = 0.005) -> np.ndarray:
+    """Ranges to the first occupied truth cell along each beam, by dense marching (a slow,
+    obvious reference for the PyBullet lidar)."""
+    x, y, yaw = pose
+    d = np.arange(0.0, max_range_m, step_m)
+    out = np.full(angles_rad.size, max_range_m)
+    h, w = truth.occupied.shape
+    for k, a in enumerate(yaw + angles_rad):
+        px, py = x + d * math.cos(a), y + d * math.sin(a)
+        r = np.floor(py / truth.resolution_m).astype(int) - truth.j0
+        c = np.floor(px / truth.resolution_m).astype(int) - truth.i0
+        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        hit = ~inside
+        hit[inside] = truth.occupied[r[inside], c[inside]]
+        first = np.flatnonzero(hit)
+        if first.size:
+            out[k] = d[first[0]]
+    return out

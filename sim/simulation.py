@@ -1,0 +1,71 @@
+"""The sim core: true poses of every robot, their lidar scans and odometry, and their motion.
+No I/O: the sim node wraps it in a Zenoh session."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gridmap.transform import Pose2, compose, invert
+from sim.config import SimConfig
+from sim.motion import DriveLimits, SweptDiscChecker, clamp_command
+from sim.scene import Scene
+from sim.worlds import World
+
+
+class Simulation:
+    """Owns the scene, the robots' true poses and the ground truth of the run.
+
+    Parameters
+    ----------
+    world : the world (truth raster in the world frame).
+    starts : true start pose of each robot in the world frame.
+    config : sim settings.
+    seed : run seed; the lidar noise stream derives from it.
+    """
+
+    def __init__(self, world: World, starts: list[Pose2], config: SimConfig, seed: int):
+        self.config = config
+        self.world = world
+        self.starts = [tuple(map(float, s)) for s in starts]
+        self.poses: list[Pose2] = list(self.starts)
+        self.checker = SweptDiscChecker(world.truth, config.robot_radius_m)
+        for k, (x, y, _) in enumerate(self.starts):
+            others = [(p[0], p[1]) for m, p in enumerate(self.starts) if m != k]
+            if not self.checker.disc_free(x, y, others):
+                raise ValueError(f"start {k} at ({x:.2f}, {y:.2f}) overlaps a wall or a robot")
+        self.scene = Scene(world.truth, len(starts), config.robot_radius_m, config.robot_shape)
+        self.scene.place(self.poses)
+        self.rng = np.random.default_rng([seed, 0x5CA7])
+        amin, inc = config.beam_angles()
+        self.angle_min, self.angle_inc = amin, inc
+        self.angles = amin + inc * np.arange(config.lidar_beams)
+        self.collisions = [0] * len(starts)
+        self.trajectory: list[list[Pose2]] = [[p] for p in self.poses]
+
+    def scans(self) -> np.ndarray:
+        """Noisy ranges [m] of every robot, (R, N) float32; max range means no return."""
+        c = self.config
+        true = self.scene.cast(self.poses, self.angles, c.lidar_max_range_m, c.see_robots)
+        hit = true < c.lidar_max_range_m
+        noisy = true + self.rng.normal(0.0, c.lidar_noise_m, true.shape) * hit
+        noisy = np.where(hit, np.clip(noisy, 0.0, np.nextafter(c.lidar_max_range_m, 0)), true)
+        return noisy.astype(np.float32)
+
+    def odometry(self, k: int) -> Pose2:
+        """Robot k's pose in its odometry frame (its start pose); exact in this version."""
+        return compose(invert(self.starts[k]), self.poses[k])
+
+    def move(self, commands: list[tuple[float, float]]) -> None:
+        """Apply one tick of velocity commands in robot order, each a checked swept disc."""
+        limits = DriveLimits(self.config.v_max_mps, self.config.w_max_radps)
+        for k, (v, w) in enumerate(commands):
+            v, w = clamp_command(v, w, limits)
+            others = [(p[0], p[1]) for m, p in enumerate(self.poses) if m != k]
+            pose, collided = self.checker.move(self.poses[k], v, w, self.config.tick_s, others)
+            self.poses[k] = pose
+            self.collisions[k] += int(collided)
+            self.trajectory[k].append(pose)
+        self.scene.place(self.poses)
+
+    def close(self) -> None:
+        self.scene.close()

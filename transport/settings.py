@@ -1,0 +1,120 @@
+"""Run-level settings every node shares (run id, hub, robots, starts) and the strict loader of
+config tables into frozen dataclasses (unknown keys rejected, with the key named)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """Facts of one run that sim, agents and merger all need."""
+
+    run_id: str = "run"
+    hub: str = "tcp/127.0.0.1:7447"
+    robots: tuple[str, ...] = ("r0", "r1", "r2")
+    seed: int = 0
+    starts: tuple[tuple[float, float, float], ...] = ()  # world frame (x [m], y [m], yaw [rad])
+    known_starts: bool = True
+    out_dir: str = "out"
+
+
+def from_table(cls: type[T], table: dict[str, Any], where: str) -> T:
+    """Build dataclass cls from a TOML table, converting lists to tuples and checking types.
+
+    Raises ValueError naming where.key for unknown keys and values of the wrong type.
+    """
+    if not isinstance(table, dict):
+        raise ValueError(f"[{where}] must be a table, got {type(table).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for key, value in table.items():
+        if key not in fields:
+            raise ValueError(f"unknown key '{where}.{key}' (known: {', '.join(sorted(fields))})")
+        kwargs[key] = _convert(value, hints[key], f"{where}.{key}")
+    return cls(**kwargs)
+
+
+def _convert(value: Any, hint: Any, name: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for arg in typing.get_args(hint):
+            if arg is type(None) and value is None:
+                return None
+            try:
+                return _convert(value, arg, name)
+            except ValueError as e:
+                errors.append(str(e))
+        raise ValueError(f"{name}: {value!r} matches none of {hint}")
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{name} must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{name}[{k}]") for k, v in enumerate(value))
+        if len(args) != len(value):
+            raise ValueError(f"{name} must have {len(args)} items, got {len(value)}")
+        return tuple(_convert(v, a, f"{name}[{k}]") for k, (v, a) in
+                     enumerate(zip(value, args, strict=True)))
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{name} must be a string, got {value!r}")
+        return value
+    raise ValueError(f"{name}: unsupported type {hint}")
+
+
+def to_table(obj: Any) -> dict[str, Any]:
+    """A dataclass as a plain dict of TOML-able values (tuples become lists)."""
+    def plain(v):
+        if isinstance(v, tuple | list):
+            return [plain(x) for x in v]
+        return v
+    return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+
+
+def dump_toml(tables: dict[str, dict[str, Any]]) -> str:
+    """Write tables of scalars and (nested) lists as TOML."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if v is None:
+            raise ValueError("TOML has no null")
+        raise ValueError(f"cannot write {type(v).__name__} as TOML")
+    lines = []
+    for name, table in tables.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {value(v)}" for k, v in table.items() if v is not None]
+        lines.append("")
+    return "\n".join(lines)
+
+
+_ = field  # re-exported for config modules that build defaults
