@@ -30,27 +30,35 @@ def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int
                 int(math.floor((x / res - grid.i0) / factor)))
 
     start = rc(pose[0], pose[1])
-    goal = rc(*goal_xy)
-    dist, parent = shortest_costs(cost, start)
-    # Best reachable cell near the goal: small path cost plus distance to the goal.
-    slack = max(1, int(round(goal_slack_m / cell)))
-    r0, r1 = max(goal[0] - slack, 0), min(goal[0] + slack + 1, cost.shape[0])
-    c0, c1 = max(goal[1] - slack, 0), min(goal[1] + slack + 1, cost.shape[1])
-    window = dist[r0:r1, c0:c1]
-    rr, cc = np.mgrid[r0:r1, c0:c1]
-    off = np.hypot(rr - goal[0], cc - goal[1])
-    score = np.where(np.isfinite(window) & (off <= slack), window + 4.0 * off, np.inf)
-    if not np.isfinite(score).any():
+    target = _nearest_free(cost, rc(*goal_xy), max(1, int(round(goal_slack_m / cell))))
+    if target is None:
         return None
-    k = int(np.argmin(score))
-    target = (r0 + k // (c1 - c0), c0 + k % (c1 - c0))
     if target == start:
         return [goal_xy]
+    dist, parent = shortest_costs(cost, start, target)  # A*, stops at the target
+    if not np.isfinite(dist[target]):
+        return None
     cells = trace_path(parent, target)
     if not cells:
         return None
     return [((grid.i0 + (c + 0.5) * factor) * res, (grid.j0 + (r + 0.5) * factor) * res)
             for r, c in cells[1:]]
+
+
+def _nearest_free(cost: np.ndarray, goal: tuple[int, int], slack: int) -> tuple[int, int] | None:
+    """The traversable cell nearest goal within slack cells (the goal itself if it is)."""
+    h, w = cost.shape
+    r0, r1 = max(goal[0] - slack, 0), min(goal[0] + slack + 1, h)
+    c0, c1 = max(goal[1] - slack, 0), min(goal[1] + slack + 1, w)
+    if r0 >= r1 or c0 >= c1:
+        return None
+    rr, cc = np.mgrid[r0:r1, c0:c1]
+    off = np.hypot(rr - goal[0], cc - goal[1])
+    off[~np.isfinite(cost[r0:r1, c0:c1]) | (off > slack)] = np.inf
+    k = int(np.argmin(off))
+    if not np.isfinite(off.flat[k]):
+        return None
+    return r0 + k // (c1 - c0), c0 + k % (c1 - c0)
 
 
 def pure_pursuit(pose: Pose2, path: list[tuple[float, float]], lookahead_m: float,

@@ -23,16 +23,23 @@ def coarsen_classes(classes: np.ndarray, factor: int) -> np.ndarray:
     if factor == 1:
         return classes.copy()
     h, w = classes.shape
-    H, W = -(-h // factor), -(-w // factor)
-    padded = np.full((H * factor, W * factor), UNKNOWN, dtype=np.uint8)
-    padded[:h, :w] = classes
-    blocks = padded.reshape(H, factor, W, factor)
-    occ = (blocks == OCCUPIED).any(axis=(1, 3))
-    free = (blocks == FREE).any(axis=(1, 3))
-    out = np.full((H, W), UNKNOWN, dtype=np.uint8)
-    out[free] = FREE
-    out[occ] = OCCUPIED
+    out = np.full((-(-h // factor), -(-w // factor)), UNKNOWN, dtype=np.uint8)
+    _coarsen(np.ascontiguousarray(classes, dtype=np.uint8), factor, out)
     return out
+
+
+@njit(cache=True)
+def _coarsen(classes, factor, out):
+    h, w = classes.shape
+    for r in range(h):
+        for c in range(w):
+            v = classes[r, c]
+            R = r // factor
+            C = c // factor
+            if v == OCCUPIED:
+                out[R, C] = OCCUPIED
+            elif v == FREE and out[R, C] == UNKNOWN:
+                out[R, C] = FREE
 
 
 def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from gridmap.cells import classify
+from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
 from gridmap.grid import GridSpec
 from gridmap.transform import Pose2, apply, compose, invert
@@ -125,6 +125,7 @@ class Merger:
         if not robots_xy or values.size == 0:
             return [], False
         classes = classify(values, known)
+        self._clear_robot_bodies(classes, robots_xy)
         frontiers, cands = frontier_candidates(
             classes, g.i0, g.j0, c.resolution_m, robots_xy, c.frontier_min_cells,
             c.planning_factor, c.inflation_m, c.unknown_cost)
@@ -160,11 +161,32 @@ class Merger:
                     and self.rounds_without_frontier >= c.end_after_rounds)
         return out, explored
 
-    def _map_update(self, k: int) -> MapUpdate | None:
+    def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict) -> None:
+        """Robots see each other as obstacles; for planning, the discs where robots stand now
+        are not obstacles (they move), so no robot is boxed in by a teammate's view of it."""
         g = self.fusion.grid
-        rows, cols = np.nonzero(g["changed"])
+        res = self.config.resolution_m
+        radius = self.config.inflation_m + 0.05
+        n = int(math.ceil(radius / res))
+        h, w = classes.shape
+        for x, y in robots_xy.values():
+            r, c = int(math.floor(y / res)) - g.j0, int(math.floor(x / res)) - g.i0
+            r0, r1, c0, c1 = max(r - n, 0), min(r + n + 1, h), max(c - n, 0), min(c + n + 1, w)
+            if r0 >= r1 or c0 >= c1:
+                continue
+            rr, cc = np.mgrid[r0:r1, c0:c1]
+            disc = np.hypot(rr - r, cc - c) * res <= radius
+            block = classes[r0:r1, c0:c1]
+            block[disc & (block == OCCUPIED)] = FREE
+
+    def _map_update(self, k: int) -> MapUpdate:
+        """Changed cells of the global map since the last update (possibly none)."""
+        g = self.fusion.grid
+        h, w = g.shape
+        rows, cols = np.nonzero(g["changed"]) if h and w else (np.zeros(0, int),) * 2
         if rows.size == 0:
-            return None
+            empty = np.zeros(0, dtype=np.int64)
+            return MapUpdate(k, 0, 0, 1, 1, empty, empty.astype(np.int8), empty.astype(bool))
         g["changed"][rows, cols] = 0
         values, known = self.fusion.values()
         p = patch_from_cells(g, rows, cols, values, known)

@@ -118,3 +118,16 @@ class Bus:
         self._handles.clear()
         self._publishers.clear()
         self.session.close()
+
+
+def run_router(listen: str) -> None:
+    """Run a Zenoh router on listen until interrupted (nodes on other machines connect to it)."""
+    import time
+
+    with zenoh.open(session_config([], [listen], mode="router")):
+        log.info("router listening on %s", listen)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass

@@ -1,0 +1,1 @@
+"""The fleetmap CLI, run orchestration, outputs, metrics and the Python API."""

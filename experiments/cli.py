@@ -1,0 +1,166 @@
+"""The fleetmap command: run | score | bench | sim | agent | merger | router.
+
+Heavy imports live inside the subcommands so --help is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def parse_poses(text: str) -> list[tuple[float, float, float]]:
+    """"x,y,yaw;x,y,yaw" -> poses (metres, radians)."""
+    poses = []
+    for part in filter(None, (p.strip() for p in text.split(";"))):
+        vals = part.split(",")
+        if len(vals) != 3:
+            raise argparse.ArgumentTypeError(f"pose {part!r} must be x,y,yaw")
+        try:
+            poses.append(tuple(float(v) for v in vals))
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"pose {part!r}: {e}") from e
+    if not poses:
+        raise argparse.ArgumentTypeError("no poses given")
+    return poses
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleetmap", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="robots explore a world; outputs into --out")
+    run.add_argument("--config", type=Path, help="run configuration TOML")
+    run.add_argument("--world", help="office | maze | path to a map YAML")
+    run.add_argument("--robots", type=int, help="number of robots")
+    run.add_argument("--seed", type=int)
+    run.add_argument("--starts", type=parse_poses, help='world-frame poses "x,y,yaw;..."')
+    run.add_argument("--max-sim-time", type=float, help="end the run after this [s]")
+    run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
+    run.add_argument("--quiet", action="store_true", help="no progress line")
+
+    score = sub.add_parser("score", help="score a map YAML against a world's truth")
+    score.add_argument("map", type=Path, help="map YAML (map_server format)")
+    score.add_argument("--run", type=Path, help="a run folder (truth, starts, frame from it)")
+    score.add_argument("--truth", type=Path, help="truth map YAML")
+    score.add_argument("--starts", type=parse_poses, help='true start poses "x,y,yaw;..."')
+    score.add_argument("--frame", type=lambda s: parse_poses(s)[0],
+                       help="the map frame in the world, x,y,yaw")
+    score.add_argument("--robot-radius", type=float, default=0.2, help="[m]")
+
+    bench = sub.add_parser("bench", help="benchmarks; prints one JSON object")
+    bench.add_argument("--run-seconds", type=float, default=120.0,
+                       help="sim time of the 3-robot run measured [s]")
+    bench.add_argument("--out", type=Path, default=Path("out-bench"))
+
+    for role in ("sim", "merger", "agent"):
+        node = sub.add_parser(role, help=f"the {role} node (started by run)")
+        node.add_argument("--config", type=Path, required=True)
+        if role == "agent":
+            node.add_argument("--id", required=True, help="robot id")
+
+    router = sub.add_parser("router", help="a Zenoh router for nodes on several machines")
+    router.add_argument("--listen", default="tcp/0.0.0.0:7447", help="endpoint to listen on")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return _COMMANDS[args.command](args)
+    except ValueError as e:
+        print(f"fleetmap {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except RuntimeError as e:
+        print(f"fleetmap {args.command}: failed: {e}", file=sys.stderr)
+        return 1
+
+
+def _cmd_run(args) -> int:
+    from experiments.api import run
+
+    overrides: dict = {"out_dir": str(args.out)}
+    sim: dict = {}
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.robots is not None:
+        if args.robots < 1:
+            raise ValueError(f"--robots must be >= 1, got {args.robots}")
+        overrides["robots"] = [f"r{k}" for k in range(args.robots)]
+    if args.starts is not None:
+        overrides["starts"] = [list(s) for s in args.starts]
+    if args.world is not None:
+        sim["world"] = args.world
+    if args.max_sim_time is not None:
+        sim["max_sim_time_s"] = args.max_sim_time
+    result = run(args.config, run=overrides, sim=sim, progress=not args.quiet)
+    m = result.metrics
+    q = m["map_quality"]
+    print(f"end: {m['end_reason']} at {m['sim_time_s']:.1f} s sim ({m['realtime_factor']:.1f}x "
+          f"real time); coverage {q['coverage']:.3f}, occupied precision "
+          f"{q['occ_precision']:.3f}, wall recall {q['wall_recall']:.3f}, false free "
+          f"{q['false_free']:.4f}")
+    print(f"map: {result.map_yaml}  metrics: {result.metrics_json}")
+    return 0
+
+
+def _cmd_score(args) -> int:
+    from experiments.scoring_cli import score_files
+
+    print(json.dumps(score_files(args.map, args.run, args.truth, args.starts, args.frame,
+                                 args.robot_radius), indent=2))
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from experiments.bench import run_benchmarks
+
+    print(json.dumps(run_benchmarks(args.out, args.run_seconds), indent=2))
+    return 0
+
+
+def _node_config(args):
+    from experiments.config import load_config
+
+    return load_config(args.config)
+
+
+def _cmd_sim(args) -> int:
+    from sim.node import run_sim
+
+    c = _node_config(args)
+    return run_sim(c.run, c.sim)
+
+
+def _cmd_merger(args) -> int:
+    from merger.node import run_merger
+
+    c = _node_config(args)
+    return run_merger(c.run, c.merger, c.sim.tick_s)
+
+
+def _cmd_agent(args) -> int:
+    from agents.node import run_agent
+
+    c = _node_config(args)
+    return run_agent(c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks)
+
+
+def _cmd_router(args) -> int:
+    from transport.bus import run_router
+
+    run_router(args.listen)
+    return 0
+
+
+_COMMANDS = {"run": _cmd_run, "score": _cmd_score, "bench": _cmd_bench, "sim": _cmd_sim,
+             "merger": _cmd_merger, "agent": _cmd_agent, "router": _cmd_router}
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""A run's whole configuration: [run], [sim], [agent] and [merger] tables, loaded from TOML with
+unknown keys rejected, overridden by CLI flags, and written back resolved."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import tomllib
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from agents.config import AgentConfig
+from merger.config import MergerConfig
+from sim.config import SimConfig
+from transport.settings import RunSettings, dump_toml, from_table, to_table
+
+TABLES = ("run", "sim", "agent", "merger")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    run: RunSettings = field(default_factory=RunSettings)
+    sim: SimConfig = field(default_factory=SimConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    merger: MergerConfig = field(default_factory=MergerConfig)
+
+    def replace(self, **tables: dict[str, Any]) -> RunConfig:
+        """A copy with fields of tables replaced, e.g. replace(sim={"world": "maze"})."""
+        new = {}
+        for name, changes in tables.items():
+            if name not in TABLES:
+                raise ValueError(f"unknown config table [{name}]")
+            current = to_table(getattr(self, name))
+            current.update(changes)
+            new[name] = from_table(type(getattr(self, name)), current, name)
+        return dataclasses.replace(self, **new)
+
+
+def config_from_dict(data: dict[str, Any], where: str = "config") -> RunConfig:
+    """Build a RunConfig from parsed TOML; [meta] is ignored (it records versions)."""
+    for key in data:
+        if key not in TABLES and key != "meta":
+            raise ValueError(f"{where}: unknown table [{key}] (known: {', '.join(TABLES)})")
+    base = RunConfig()
+    return base.replace(**{t: data[t] for t in TABLES if t in data})
+
+
+def load_config(path: str | Path | None) -> RunConfig:
+    """Read a run configuration TOML (None gives the defaults)."""
+    if path is None:
+        return RunConfig()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{path}: cannot read config: {e}") from e
+    return config_from_dict(data, str(path))
+
+
+def write_config(config: RunConfig, path: Path) -> None:
+    """Write the resolved configuration with versions and the git revision in [meta]."""
+    tables = {t: to_table(getattr(config, t)) for t in TABLES}
+    tables["meta"] = {"versions": [f"{p}={_version(p)}" for p in
+                                   ("fleetmap", "numpy", "numba", "eclipse-zenoh", "pybullet")],
+                      "git_revision": git_revision()}
+    path.write_text(dump_toml(tables))
+
+
+def _version(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def git_revision() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"

@@ -1,0 +1,73 @@
+"""The monitor: mirrors the merger's global map stream and measures coverage every sim second.
+
+The merger never sees the truth; the orchestrator does, through this mirror.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from gridmap.cells import FREE, classify
+from gridmap.grid import Grid, GridSpec
+from gridmap.scoring import TruthRaster
+from gridmap.transform import Pose2, invert
+from transport.messages import MapUpdate
+
+
+class Monitor:
+    """Global map mirror plus a fast coverage measure against the truth's reachable area."""
+
+    def __init__(self, resolution_m: float, truth: TruthRaster, reachable: np.ndarray,
+                 T_world_global: Pose2):
+        self.grid = Grid(GridSpec(resolution_m), {"logodds": (np.int16, 0),
+                                                   "known": (np.uint8, 0)})
+        self.res = resolution_m
+        self.rows: list[dict] = []
+        self.last_stats: dict[str, list] = {}
+        # Lattice cell (in the global frame) of every reachable truth cell centre.
+        r, c = np.nonzero(reachable)
+        x = (c + truth.i0 + 0.5) * truth.resolution_m
+        y = (r + truth.j0 + 0.5) * truth.resolution_m
+        tx, ty, t = invert(T_world_global)
+        cs, sn = math.cos(t), math.sin(t)
+        self._gi = np.floor((cs * x - sn * y + tx) / resolution_m).astype(np.int64)
+        self._gj = np.floor((sn * x + cs * y + ty) / resolution_m).astype(np.int64)
+        self.n_reachable = int(r.size)
+
+    def apply(self, update: MapUpdate) -> None:
+        g = self.grid
+        g.ensure(update.i_min, update.j_min, update.i_min + update.width - 1,
+                 update.j_min + update.height - 1)
+        jj, ii = np.divmod(update.index, update.width)
+        rr, cc = g.to_index(ii + update.i_min, jj + update.j_min)
+        g["logodds"][rr, cc] = update.value
+        g["known"][rr, cc] = update.known
+        self.last_stats = update.stats
+
+    def coverage(self) -> float:
+        """Reachable truth cells that the mirrored map classifies free, as a fraction."""
+        g = self.grid
+        h, w = g.shape
+        if not (h and w and self.n_reachable):
+            return 0.0
+        rr, cc = g.to_index(self._gi, self._gj)
+        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+        classes = classify(g["logodds"][rr[inside], cc[inside]], g["known"][rr[inside], cc[inside]])
+        return float((classes == FREE).sum() / self.n_reachable)
+
+    def record(self, time_s: float) -> dict:
+        stats = self.last_stats
+        row = {"t_s": round(time_s, 3), "coverage": round(self.coverage(), 5),
+               "bytes_up": sum(int(v[0]) for v in stats.values()),
+               "bytes_down": sum(int(v[1]) for v in stats.values()),
+               "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items()))}
+        self.rows.append(row)
+        return row
+
+    def time_to(self, level: float) -> float | None:
+        for row in self.rows:
+            if row["coverage"] >= level:
+                return row["t_s"]
+        return None

@@ -1,0 +1,176 @@
+"""Running one experiment: start the sim, the merger and one process per robot over Zenoh on
+loopback, monitor the global map on the sim's clock, then write every output of the run."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from experiments.config import RunConfig, write_config
+from experiments.monitor import Monitor
+from experiments.outputs import write_outputs
+from gridmap.scoring import reachable_area
+from gridmap.warmup import warm_kernels
+from sim.worlds import depot_starts, load_world
+from transport.bus import Bus, free_tcp_port
+from transport.codec import DecodeError
+from transport.keys import Keys
+from transport.messages import MapUpdate
+
+log = logging.getLogger(__name__)
+SHUTDOWN_GRACE_S = 60.0
+STARTUP_LIMIT_S = 60.0
+
+
+@dataclass(frozen=True)
+class RunResult:
+    out_dir: Path
+    metrics: dict
+
+    @property
+    def map_yaml(self) -> Path:
+        return self.out_dir / "map.yaml"
+
+    @property
+    def metrics_json(self) -> Path:
+        return self.out_dir / "metrics.json"
+
+
+def resolve(config: RunConfig) -> RunConfig:
+    """Fill in what the run decides: start poses (seeded depot), hub port, run id."""
+    run = config.run
+    world = load_world(config.sim.world, run.seed, config.sim.world_size_m,
+                       config.sim.resolution_m)
+    starts = run.starts or tuple(depot_starts(world.truth, len(run.robots), run.seed,
+                                              config.sim.robot_radius_m))
+    if len(starts) != len(run.robots):
+        raise ValueError(f"{len(run.robots)} robots but {len(starts)} start poses")
+    port = free_tcp_port()
+    run_id = f"{run.run_id}-{os.getpid()}-{port}"
+    return config.replace(run={"starts": [list(s) for s in starts], "run_id": run_id,
+                               "hub": f"tcp/127.0.0.1:{port}"})
+
+
+def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
+    """Run one experiment to its end and write its outputs into config.run.out_dir."""
+    config = resolve(config)
+    out = Path(config.run.out_dir)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    config_path = out / "config.toml"
+    write_config(config, config_path)
+    warm_kernels()  # fill the numba cache once, before N+2 processes need it
+    world = load_world(config.sim.world, config.run.seed, config.sim.world_size_m,
+                       config.sim.resolution_m)
+    starts_xy = [(s[0], s[1]) for s in config.run.starts]
+    reachable = reachable_area(world.truth, starts_xy, config.sim.robot_radius_m)
+    T_world_global = (0.0, 0.0, 0.0)  # known starts: the global frame is the world frame
+    monitor = Monitor(config.merger.resolution_m, world.truth, reachable, T_world_global)
+    procs: dict[str, subprocess.Popen] = {}
+    t_start = time.monotonic()
+    try:
+        procs["sim"] = _spawn("sim", config_path, out)
+        _wait_for_port(config.run.hub, procs["sim"])
+        procs["merger"] = _spawn("merger", config_path, out)
+        for r in config.run.robots:
+            procs[r] = _spawn("agent", config_path, out, ["--id", r])
+        _monitor_until_sim_exits(config, monitor, procs, progress)
+        _wait_all(procs, SHUTDOWN_GRACE_S)
+    finally:
+        _kill_all(procs)
+    wall_s = time.monotonic() - t_start
+    metrics = write_outputs(out, config, world, reachable, monitor, T_world_global, wall_s)
+    return RunResult(out, metrics)
+
+
+def _spawn(role: str, config_path: Path, out: Path, extra: list[str] | None = None
+           ) -> subprocess.Popen:
+    name = extra[-1] if extra else role
+    env = dict(os.environ, NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    logf = open(out / "logs" / f"{name}.log", "w")  # noqa: SIM115 (closed with the process)
+    cmd = [sys.executable, "-m", "experiments.cli", role, "--config", str(config_path),
+           *(extra or [])]
+    proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env,
+                            start_new_session=True)
+    proc.log_file = logf  # type: ignore[attr-defined]
+    return proc
+
+
+def _wait_for_port(hub: str, proc: subprocess.Popen) -> None:
+    host, port = hub.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + STARTUP_LIMIT_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the sim exited with code {proc.returncode} before listening; "
+                               f"see {proc.log_file.name}")  # type: ignore[attr-defined]
+        with socket.socket() as s:
+            if s.connect_ex((host, int(port))) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError(f"the sim did not listen on {hub} within {STARTUP_LIMIT_S} s")
+
+
+def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor,
+                             procs: dict[str, subprocess.Popen], progress: bool) -> None:
+    keys = Keys(config.run.run_id)
+    bus = Bus(keys, "monitor", config.run.hub)
+    tick_s = config.sim.tick_s
+    try:
+        bus.subscribe(keys.map)
+        last_print = 0.0
+        while procs["sim"].poll() is None:
+            for name, p in procs.items():
+                if p.poll() not in (None, 0):
+                    raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
+                                       f"{p.log_file.name}")  # type: ignore[attr-defined]
+            ev = bus.next_event(0.2)
+            if ev is None or ev.kind != "msg":
+                continue
+            try:
+                update = MapUpdate.decode(ev.payload)
+            except DecodeError as e:
+                log.warning("monitor dropped a bad map update: %s", e)
+                continue
+            monitor.apply(update)
+            row = monitor.record(update.tick * tick_s)
+            if progress and time.monotonic() - last_print > 1.0:
+                last_print = time.monotonic()
+                print(f"\rsim {row['t_s']:7.1f} s  coverage {row['coverage']:6.1%}  "
+                      f"fleet {(row['bytes_up'] + row['bytes_down']) / 1000:9.1f} kB  "
+                      f"{row['states']}", end="", flush=True)
+        if progress:
+            print()
+        if procs["sim"].returncode != 0:
+            raise RuntimeError(f"the sim exited with code {procs['sim'].returncode}; see "
+                               f"{procs['sim'].log_file.name}")  # type: ignore[attr-defined]
+    finally:
+        bus.close()
+
+
+def _wait_all(procs: dict[str, subprocess.Popen], limit_s: float) -> None:
+    deadline = time.monotonic() + limit_s
+    for name, p in procs.items():
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired as e:
+            raise RuntimeError(f"node {name} did not finish within {limit_s} s of the end") from e
+        if p.returncode != 0:
+            raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
+                               f"{p.log_file.name}")  # type: ignore[attr-defined]
+
+
+def _kill_all(procs: dict[str, subprocess.Popen]) -> None:
+    for p in procs.values():
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()
+        p.log_file.close()  # type: ignore[attr-defined]

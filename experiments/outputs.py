@@ -1,0 +1,127 @@
+"""Writing a run's outputs: merged map (ROS + npz + picture), timeline and metrics.json."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments.config import RunConfig  # noqa: E402
+from experiments.monitor import Monitor  # noqa: E402
+from gridmap.cells import FREE, OCCUPIED, classify  # noqa: E402
+from gridmap.mapio import load_npz, write_ros_map  # noqa: E402
+from gridmap.scoring import score_map  # noqa: E402
+from gridmap.transform import Pose2, compose, invert  # noqa: E402
+from sim.motion import path_length  # noqa: E402
+from sim.worlds import World  # noqa: E402
+
+COVERAGE_LEVELS = ("0.90", "0.95", "0.99")
+
+
+def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndarray,
+                  monitor: Monitor, T_world_global: Pose2, wall_s: float) -> dict:
+    """Write map.yaml/.pgm/.png, timeline.csv and metrics.json; return the metrics."""
+    nodes = out / "nodes"
+    sim_facts = json.loads((nodes / "sim.json").read_text())
+    merger_facts = json.loads((nodes / "merger.json").read_text())
+    robots = list(config.run.robots)
+    agent_facts = {r: json.loads((nodes / f"{r}.json").read_text()) for r in robots}
+    with np.load(nodes / "trajectories.npz") as z:
+        trajectories = {r: z[r] for r in robots}
+
+    m = load_npz(out / "map.npz")
+    res = float(m["resolution_m"])
+    i0, j0 = int(m["i0"]), int(m["j0"])
+    classes = classify(m["logodds"], m["known"])
+    write_ros_map(out / "map.yaml", classes, res, (i0 * res, j0 * res))
+    quality = score_map(classes, res, i0, j0, T_world_global, world.truth, reachable)
+    _write_timeline(out / "timeline.csv", monitor.rows)
+    _draw_map(out / "map.png", classes, res, i0, j0, trajectories, T_world_global)
+
+    sim_time = float(sim_facts["sim_time_s"])
+    metrics = {
+        "schema": 1,
+        "world": world.name,
+        "robots": robots,
+        "seed": config.run.seed,
+        "sim_time_s": round(sim_time, 3),
+        "wall_time_s": round(wall_s, 3),
+        "realtime_factor": round(sim_time / wall_s, 3) if wall_s > 0 else None,
+        "end_reason": sim_facts["end_reason"],
+        "coverage": quality["coverage"],
+        "time_to_coverage_s": {lv: monitor.time_to(float(lv)) for lv in COVERAGE_LEVELS},
+        "map_quality": quality,
+        "bytes_sent": {r: agent_facts[r]["bytes_sent"] for r in robots},
+        "bytes_received": {r: merger_facts["bytes_sent"].get(r, 0) for r in robots},
+        "messages_sent": {r: agent_facts[r]["messages_sent"] for r in robots},
+        "messages_received": {r: merger_facts["messages_sent"].get(r, 0) for r in robots},
+        "distance_m": {r: round(path_length(trajectories[r]), 3) for r in robots},
+        "collisions": sim_facts["collisions"],
+        "global_frame_in_world": list(T_world_global),
+        "true_start_poses": {r: list(s) for r, s in zip(robots, config.run.starts, strict=True)},
+        "known_starts": config.run.known_starts,
+        "alignment": _alignment_errors(m["alignments"], config, T_world_global),
+        "bad_messages": {"sim": sim_facts["bad_messages"], "merger": merger_facts["bad_messages"],
+                         **{r: agent_facts[r]["bad_messages"] for r in robots}},
+        "ticks": sim_facts["ticks"],
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics
+
+
+def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2) -> dict:
+    """Error of each T_global_r against ground truth at the robot's start pose."""
+    out = {}
+    for r, start in zip(config.run.robots, config.run.starts, strict=True):
+        if r not in alignments:
+            out[r] = {"merged_at_s": None, "error_m": None, "error_rad": None}
+            continue
+        true_T = compose(invert(T_world_global), tuple(start))
+        est = alignments[r]
+        err = compose(invert(true_T), est)
+        out[r] = {"merged_at_s": 0.0, "error_m": round(math.hypot(err[0], err[1]), 6),
+                  "error_rad": round(abs(err[2]), 6)}
+    return out
+
+
+def _write_timeline(path: Path, rows: list[dict]) -> None:
+    fields = ["t_s", "coverage", "bytes_up", "bytes_down", "states"]
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        last = None
+        for row in rows:  # one row per sim second (the map stream's period)
+            if last is None or math.floor(row["t_s"]) != math.floor(last["t_s"]):
+                w.writerow(row)
+            last = row
+
+
+def _draw_map(path: Path, classes: np.ndarray, res: float, i0: int, j0: int,
+              trajectories: dict[str, np.ndarray], T_world_global: Pose2) -> None:
+    img = np.full(classes.shape, 0.75)
+    img[classes == FREE] = 1.0
+    img[classes == OCCUPIED] = 0.0
+    h, w = classes.shape
+    extent = (i0 * res, (i0 + w) * res, j0 * res, (j0 + h) * res)
+    fig, ax = plt.subplots(figsize=(10, 10 * h / max(w, 1) + 0.5), dpi=110)
+    ax.imshow(img, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent,
+              interpolation="nearest")
+    T = invert(T_world_global)
+    for r, traj in trajectories.items():
+        pts = np.array([compose(T, tuple(p))[:2] for p in traj[::5]])
+        ax.plot(pts[:, 0], pts[:, 1], lw=1.2, label=r)
+        ax.plot(pts[0, 0], pts[0, 1], "o", ms=5, color=ax.lines[-1].get_color())
+    ax.set_xlabel("x [m] (global frame)")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_aspect("equal")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

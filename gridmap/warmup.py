@@ -1,0 +1,31 @@
+"""Compile (or load from cache) every numba kernel on tiny inputs, so no tick stalls."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gridmap.cells import classify
+from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
+from gridmap.frontiers import frontier_mask
+from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.paths import shortest_costs, traversal_costs
+from gridmap.raycast import ScanIntegrator
+from gridmap.warp import warp_box
+
+
+def warm_kernels() -> None:
+    spec = GridSpec(0.05)
+    grid = log_odds_grid(spec)
+    angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
+    ScanIntegrator().integrate(grid, 0.0, 0.0, 0.0, np.full(8, 0.5), angles, 1.0)
+    patch = extract_dirty(grid, 1000)
+    layer = layer_grid(spec)
+    if patch is not None:
+        apply_patch(layer, CellPatch(patch.i_min, patch.j_min, patch.width, patch.height,
+                                     patch.index, patch.value, patch.known), 0)
+    lo = np.zeros((4, 4), np.int16)
+    kn = np.zeros((4, 4), np.uint8)
+    warp_box(layer, (0.1, 0.0, 0.5), lo, kn, 0, 0, (0, 4), (0, 4))
+    classes = classify(grid["logodds"], grid["known"])
+    frontier_mask(classes)
+    shortest_costs(traversal_costs(classes, 0.05, 0.2, 2.0), (32, 32), (33, 33))
