@@ -35,14 +35,18 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
         bus.subscribe(keys.clock)
         bus.watch_nodes()
         bus.announce_alive()
-        _loop(bus, keys, agent, scan_every_ticks, bad)
+        record = Path(run.out_dir) / "deltas" if config.record_deltas else None
+        if record is not None:
+            record.mkdir(parents=True, exist_ok=True)
+        _loop(bus, keys, agent, scan_every_ticks, bad, record)
         _write_outputs(Path(run.out_dir), agent, bus, bad)
     finally:
         bus.close()
     return 0
 
 
-def _loop(bus: Bus, keys: Keys, agent: Agent, scan_every: int, bad: BadMessages) -> None:
+def _loop(bus: Bus, keys: Keys, agent: Agent, scan_every: int, bad: BadMessages,
+          record: Path | None) -> None:
     rid = agent.robot_id
     clocks: dict[int, Clock] = {}
     scans: dict[int, Scan] = {}
@@ -82,8 +86,11 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, scan_every: int, bad: BadMessages)
                 odom = scan.odom
             out, cmd = agent.step(k, scan, odom)
             for channel, msg in out:
-                bus.publish(keys.robot(rid, channel), msg.encode(), rid, channel)
+                payload = msg.encode()
+                bus.publish(keys.robot(rid, channel), payload, rid, channel)
                 sent += 1
+                if record is not None and channel == "delta":
+                    (record / f"{rid}-{msg.seq:06d}.bin").write_bytes(payload)
             bus.publish(keys.robot(rid, "cmd"), cmd.encode(), rid, "cmd")
             bus.publish(keys.robot(rid, "tick"), TickMarker(rid, k, sent).encode(), rid, "tick")
             k += 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -36,8 +37,8 @@ def run_sim(run: RunSettings, config: SimConfig) -> int:
         bus.subscribe(keys.done)
         bus.watch_nodes()
         bus.announce_alive()
-        reason, ticks = _loop(bus, keys, sim, run, config, bad)
-        _write_outputs(Path(run.out_dir), sim, run, reason, ticks, bad)
+        reason, ticks, loop_wall_s = _loop(bus, keys, sim, run, config, bad)
+        _write_outputs(Path(run.out_dir), sim, run, reason, ticks, loop_wall_s, bad)
     finally:
         bus.close()
         sim.close()
@@ -45,7 +46,7 @@ def run_sim(run: RunSettings, config: SimConfig) -> int:
 
 
 def _loop(bus: Bus, keys: Keys, sim: Simulation, run: RunSettings, config: SimConfig,
-          bad: BadMessages) -> tuple[str, int]:
+          bad: BadMessages) -> tuple[str, int, float]:
     robots = list(run.robots)
     alive: set[str] = set()
     expected = set(robots) | {"merger"}
@@ -54,6 +55,7 @@ def _loop(bus: Bus, keys: Keys, sim: Simulation, run: RunSettings, config: SimCo
         if ev is not None and ev.kind == "joined":
             alive.add(ev.key)
     log.info("sim: all %d nodes ready", len(expected))
+    loop_start = time.monotonic()
     cmds: dict[int, dict[str, Command]] = {}
     dones: dict[int, Done] = {}
     merger_sent = {r: 0 for r in robots}
@@ -72,9 +74,9 @@ def _loop(bus: Bus, keys: Keys, sim: Simulation, run: RunSettings, config: SimCo
             live_robots = [r for r in robots if r in alive]
             have = cmds.get(k, {})
             if "merger" not in alive:
-                return "merger_lost", k
+                return "merger_lost", k, time.monotonic() - loop_start
             if not live_robots:
-                return "robots_lost", k
+                return "robots_lost", k, time.monotonic() - loop_start
             if k in dones and all(r in have for r in live_robots):
                 break
             ev = bus.next_event()
@@ -108,11 +110,11 @@ def _loop(bus: Bus, keys: Keys, sim: Simulation, run: RunSettings, config: SimCo
         if end_reason:
             bus.publish(keys.clock, Clock(k, k * config.tick_s, dict(merger_sent), True,
                                           end_reason).encode())
-            return end_reason, k
+            return end_reason, k, time.monotonic() - loop_start
 
 
 def _write_outputs(out: Path, sim: Simulation, run: RunSettings, reason: str, ticks: int,
-                   bad: BadMessages) -> None:
+                   loop_wall_s: float, bad: BadMessages) -> None:
     """Truth map, true trajectories and the sim's own facts for the orchestrator."""
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     truth = sim.world.truth
@@ -122,6 +124,7 @@ def _write_outputs(out: Path, sim: Simulation, run: RunSettings, reason: str, ti
     np.savez_compressed(out / "nodes" / "trajectories.npz",
                         **{r: np.asarray(sim.trajectory[k]) for k, r in enumerate(run.robots)})
     facts = {"end_reason": reason, "ticks": ticks, "sim_time_s": ticks * sim.config.tick_s,
+             "loop_wall_s": loop_wall_s,
              "collisions": dict(zip(run.robots, sim.collisions, strict=True)),
              "bad_messages": dict(bad.by_reason), "wall_rectangles": sim.scene.n_rectangles}
     (out / "nodes" / "sim.json").write_text(json.dumps(facts, indent=1))

@@ -1,0 +1,85 @@
+"""Reading CARMEN laser logs (FLASER with its pose, raw ODOM), gzip or plain.
+
+In the shared logs the FLASER pose fields hold the SLAM-corrected pose, and the ODOM line right
+after each FLASER repeats that corrected pose; it is dropped, so ODOM lines are raw odometry.
+Timestamps are unreliable: order is line order.
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LaserScan:
+    """One FLASER scan: ranges [m] from -90 deg to +90 deg (counter-clockwise) and its pose."""
+
+    ranges_m: np.ndarray
+    pose: tuple[float, float, float]  # corrected pose in these logs [m, m, rad]
+    line: int  # 1-based line number in the file
+
+
+@dataclass
+class CarmenLog:
+    scans: list[LaserScan] = field(default_factory=list)
+    odometry: list[tuple[int, tuple[float, float, float]]] = field(default_factory=list)
+
+
+def read_carmen(path: str | Path) -> CarmenLog:
+    """Parse FLASER and raw ODOM lines; ValueError naming the file and line when malformed."""
+    path = Path(path)
+    opener = gzip.open if path.suffix == ".gz" else open
+    log = CarmenLog()
+    drop_next_odom = False
+    try:
+        with opener(path, "rt") as f:
+            for n, line in enumerate(f, start=1):
+                parts = line.split()
+                if not parts or parts[0].startswith("#"):
+                    continue
+                if parts[0] == "FLASER":
+                    log.scans.append(_flaser(parts, path, n))
+                    drop_next_odom = True
+                elif parts[0] == "ODOM":
+                    if drop_next_odom:
+                        drop_next_odom = False  # the repeated corrected pose
+                        continue
+                    pose = _floats(parts[1:4], path, n, "ODOM pose")
+                    log.odometry.append((n, (pose[0], pose[1], pose[2])))
+    except (OSError, EOFError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: cannot read log: {e}") from e
+    if not log.scans:
+        raise ValueError(f"{path}: no FLASER scans")
+    return log
+
+
+def _flaser(parts: list[str], path: Path, n: int) -> LaserScan:
+    try:
+        count = int(parts[1])
+    except (IndexError, ValueError) as e:
+        raise ValueError(f"{path}:{n}: FLASER without a beam count") from e
+    if count < 1 or len(parts) < 2 + count + 6:
+        raise ValueError(f"{path}:{n}: FLASER with {count} beams has {len(parts)} fields")
+    ranges = np.array(_floats(parts[2:2 + count], path, n, "FLASER ranges"))
+    pose = _floats(parts[2 + count:5 + count], path, n, "FLASER pose")
+    return LaserScan(ranges, (pose[0], pose[1], pose[2]), n)
+
+
+def _floats(fields: list[str], path: Path, n: int, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in fields]
+    except ValueError as e:
+        raise ValueError(f"{path}:{n}: {what}: {e}") from e
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{path}:{n}: {what} is not finite")
+    return vals
+
+
+def flaser_angles(n_beams: int) -> np.ndarray:
+    """Beam angles [rad] of an n-beam FLASER scan: -90 deg + i * 180/n deg."""
+    return np.deg2rad(-90.0 + np.arange(n_beams) * 180.0 / n_beams)
