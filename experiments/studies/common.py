@@ -1,0 +1,31 @@
+"""Helpers shared by the shipped studies: resumable runs and small result tables."""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+from pathlib import Path
+
+from experiments.api import run
+from experiments.config import RunConfig
+
+
+def run_or_load(out: Path, config: RunConfig, **tables: dict) -> dict:
+    """metrics.json of a run folder, running it first when it has none (so studies resume)."""
+    metrics = out / "metrics.json"
+    if metrics.exists():
+        return json.loads(metrics.read_text())
+    return run(config, run={**tables.pop("run", {}), "out_dir": str(out)}, **tables).metrics
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def mean_sd(values: list[float]) -> tuple[float, float]:
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)

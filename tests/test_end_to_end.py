@@ -1,0 +1,68 @@
+"""Whole runs: sim, merger and agents as processes over Zenoh on 127.0.0.1."""
+
+import json
+
+import pytest
+
+from experiments.api import run
+from experiments.scoring_cli import score_files
+
+pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.sim]
+
+WALL_CLOCK = {"wall_time_s", "realtime_factor"}
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("e2e")
+    return run(None, run={"robots": ["r0", "r1"], "seed": 1, "out_dir": str(out)},
+               sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 400.0})
+
+
+def test_two_robots_explore_a_small_office_and_map_it_well(small_run):
+    m = small_run.metrics
+    assert m["end_reason"] == "explored"
+    q = m["map_quality"]
+    assert q["coverage"] >= 0.93
+    assert q["occ_precision"] >= 0.9
+    assert q["wall_recall"] >= 0.9
+    assert q["false_free"] <= 0.01
+    assert m["time_to_coverage_s"]["0.90"] is not None
+    assert m["time_to_coverage_s"]["0.90"] <= m["sim_time_s"]
+    # contacts with a wall stop the robot; they must stay rare (< 2 % of robot-ticks)
+    assert sum(m["collisions"].values()) < 0.02 * m["ticks"] * len(m["robots"])
+
+
+def test_all_outputs_are_written(small_run):
+    out = small_run.out_dir
+    for name in ("config.toml", "map.yaml", "map.pgm", "map.npz", "map.png", "truth.yaml",
+                 "truth.pgm", "metrics.json", "timeline.csv", "robots/r0.yaml",
+                 "robots/r1.yaml"):
+        assert (out / name).exists(), name
+    rows = (out / "timeline.csv").read_text().splitlines()
+    assert rows[0].startswith("t_s,coverage")
+    assert len(rows) - 1 >= int(small_run.metrics["sim_time_s"]) - 1
+
+
+def test_fleetmap_score_on_the_exported_files_agrees_with_metrics(small_run):
+    scored = score_files(small_run.map_yaml, small_run.out_dir, None, None, None, 0.2)
+    for key, value in small_run.metrics["map_quality"].items():
+        assert scored[key] == pytest.approx(value, abs=1e-12), key
+
+
+def test_fleet_bytes_are_counted_the_same_at_both_ends(small_run):
+    out = small_run.out_dir
+    merger = json.loads((out / "nodes" / "merger.json").read_text())
+    m = small_run.metrics
+    assert merger["bytes_received"] == m["bytes_sent"]
+    assert all(v > 0 for v in m["bytes_received"].values())
+    assert sum(merger["bad_messages"].values()) == 0
+
+
+def test_same_config_and_seed_give_identical_metrics(tmp_path):
+    results = [run(None, run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / k)},
+                   sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0}).metrics
+               for k in ("a", "b")]
+    a, b = ({k: v for k, v in r.items() if k not in WALL_CLOCK} for r in results)
+    assert a == b
+    assert a["ticks"] == 150

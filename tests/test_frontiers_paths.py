@@ -1,0 +1,104 @@
+"""Frontier mask and clusters, cost maps and shortest paths against naive twins."""
+
+import numpy as np
+import pytest
+from scipy.sparse import lil_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from gridmap.cells import FREE, OCCUPIED, UNKNOWN, classify
+from gridmap.frontiers import extract_frontiers, frontier_mask
+from gridmap.paths import coarsen_classes, shortest_costs, trace_path, traversal_costs
+
+
+def naive_frontier_mask(classes):
+    unknown = classes == UNKNOWN
+    nb = np.zeros_like(unknown)
+    nb[1:, :] |= unknown[:-1, :]
+    nb[:-1, :] |= unknown[1:, :]
+    nb[:, 1:] |= unknown[:, :-1]
+    nb[:, :-1] |= unknown[:, 1:]
+    return (classes == FREE) & nb
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_frontier_mask_matches_naive_twin(seed):
+    classes = np.random.default_rng(seed).integers(0, 3, (37, 53)).astype(np.uint8)
+    np.testing.assert_array_equal(frontier_mask(classes), naive_frontier_mask(classes))
+
+
+def test_frontier_clusters_on_a_tiny_map():
+    U, F, O = UNKNOWN, FREE, OCCUPIED
+    classes = np.array([
+        [U, U, U, U, U, U],
+        [F, F, F, O, F, F],
+        [F, F, F, O, F, F],
+        [F, F, F, O, O, O],
+    ], dtype=np.uint8)
+    clusters = extract_frontiers(classes, min_size=1)
+    assert sorted(c.size for c in clusters) == [2, 3]
+    assert [c.size for c in extract_frontiers(classes, min_size=3)] == [3]
+
+
+def test_classify_uses_the_design_thresholds():
+    values = np.array([[-13, -12, 19, 20, 500, -500]])
+    known = np.array([[1, 1, 1, 1, 1, 0]])
+    assert classify(values, known).tolist() == [[FREE, UNKNOWN, UNKNOWN, OCCUPIED, OCCUPIED,
+                                                 UNKNOWN]]
+
+
+def naive_coarsen(classes, f):
+    h, w = classes.shape
+    out = np.zeros((-(-h // f), -(-w // f)), np.uint8)
+    for R in range(out.shape[0]):
+        for C in range(out.shape[1]):
+            block = classes[R * f:(R + 1) * f, C * f:(C + 1) * f]
+            out[R, C] = OCCUPIED if (block == OCCUPIED).any() else (
+                FREE if (block == FREE).any() else UNKNOWN)
+    return out
+
+
+def test_coarsen_matches_naive_twin():
+    classes = np.random.default_rng(3).integers(0, 3, (31, 45)).astype(np.uint8)
+    for f in (1, 2, 3):
+        np.testing.assert_array_equal(coarsen_classes(classes, f), naive_coarsen(classes, f))
+
+
+def naive_costs(cost, start):
+    h, w = cost.shape
+    g = lil_matrix((h * w, h * w))
+    for r in range(h):
+        for c in range(w):
+            for dr in (-1, 0, 1):
+                for dc in (-1, 0, 1):
+                    rr, cc = r + dr, c + dc
+                    if (dr or dc) and 0 <= rr < h and 0 <= cc < w and np.isfinite(cost[rr, cc]) \
+                            and (np.isfinite(cost[r, c]) or (r, c) == start):
+                        cu = cost[r, c] if np.isfinite(cost[r, c]) else 1.0
+                        g[r * w + c, rr * w + cc] = np.hypot(dr, dc) * 0.5 * (cu + cost[rr, cc])
+    return dijkstra(g.tocsr(), indices=start[0] * w + start[1]).reshape(h, w)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_shortest_costs_match_scipy_dijkstra(seed):
+    rng = np.random.default_rng(seed)
+    cost = rng.uniform(1.0, 4.0, (14, 17))
+    cost[rng.random(cost.shape) < 0.2] = np.inf
+    start = (7, 8)
+    dist, parent = shortest_costs(cost, start)
+    np.testing.assert_allclose(dist, naive_costs(cost, start), rtol=1e-12)
+    goal = tuple(int(v) for v in np.argwhere(np.isfinite(dist))[-1])
+    path = trace_path(parent, goal)
+    assert path[0] == start and path[-1] == goal
+    astar, _ = shortest_costs(cost, start, goal)  # A* with early exit: same cost at the goal
+    assert astar[goal] == pytest.approx(dist[goal], rel=1e-12)
+
+
+def test_traversal_costs_inflate_obstacles_and_price_unknown():
+    classes = np.full((9, 9), FREE, np.uint8)
+    classes[4, 4] = OCCUPIED
+    classes[0, :] = UNKNOWN
+    cost = traversal_costs(classes, 0.1, robot_radius_m=0.2, unknown_cost=3.0,
+                           near_wall_m=0.0)
+    assert np.isinf(cost[4, 4]) and np.isinf(cost[4, 6]) and np.isinf(cost[6, 4])
+    assert np.isfinite(cost[4, 7]) and cost[4, 7] == 1.0
+    assert cost[0, 0] == 3.0

@@ -1,0 +1,133 @@
+"""Wire messages: every message round-trips; every decoder rejects malformed input by name."""
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from transport.codec import DecodeError, decode_varints, encode_varints
+from transport.messages import (
+    Ack, Clock, Command, Delta, Done, Goal, MapUpdate, PoseEstimate, Scan, Status, TickMarker,
+)
+
+
+def _delta(**kw):
+    base = dict(robot="r1", seq=4, tick=30, pose=(1.0, -2.0, 0.5), i_min=-10, j_min=5, width=6,
+                height=4, index=np.array([0, 3, 7, 23]), value=np.array([-64, 27, 112, -13],
+                                                                        np.int8),
+                known=np.array([True, True, False, True]))
+    base.update(kw)
+    return Delta(**base)
+
+
+MESSAGES = [
+    Clock(3, 0.3, {"r0": 2}, False, ""),
+    Clock(9, 0.9, {}, True, "explored"),
+    Scan("r0", 2, np.linspace(0.2, 9.9, 360).astype(np.float32), -math.pi, 0.01745, 10.0,
+         (1.0, 2.0, -0.3)),
+    Command("r2", 5, 0.4, -1.2),
+    PoseEstimate("r0", 7, (0.1, 0.2, 0.3)),
+    Status("r0", 7, "blocked", 3),
+    TickMarker("r0", 7, 42),
+    Goal("r1", 8, 2, 3.5, -1.25),
+    Ack("r1", 8, np.array([0, 1, 5])),
+    Done(8, {"r0": 3, "r1": 0}, True),
+]
+
+
+def _equal(a, b):
+    assert type(a) is type(b)
+    for k, v in a.__dict__.items():
+        w = b.__dict__[k]
+        if isinstance(v, np.ndarray):
+            np.testing.assert_array_equal(v, w)
+        else:
+            assert v == w, k
+
+
+@pytest.mark.parametrize("msg", MESSAGES + [_delta(), _delta(index=np.zeros(0, np.int64),
+                                                             value=np.zeros(0, np.int8),
+                                                             known=np.zeros(0, bool))],
+                         ids=lambda m: type(m).__name__)
+def test_every_message_round_trips(msg):
+    _equal(msg, type(msg).decode(msg.encode()))
+
+
+def test_map_update_round_trips():
+    d = _delta()
+    m = MapUpdate(5, d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known,
+                  {"r0": [10, 2, "driving"]})
+    _equal(m, MapUpdate.decode(m.encode()))
+
+
+def _raw(msg) -> dict:
+    return msgpack.unpackb(msg.encode(), raw=False)
+
+
+def _pack(d) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+@pytest.mark.parametrize("mutate,reason", [
+    (lambda d: d.update(v=2), "version"),
+    (lambda d: d.update(type="pose"), "type"),
+    (lambda d: d.pop("seq"), "missing_field"),
+    (lambda d: d.update(seq="4"), "field_type"),
+    (lambda d: d.update(seq=True), "field_type"),
+    (lambda d: d.update(seq=-1), "out_of_range"),
+    (lambda d: d.update(pose=[1.0, float("nan"), 0.0]), "non_finite"),
+    (lambda d: d.update(pose=[1.0, 2.0]), "field_type"),
+    (lambda d: d.update(box=[2**20, 0, 5, 5]), "box_bounds"),
+    (lambda d: d.update(box=[0, -2**20, 5, 5]), "box_bounds"),
+    (lambda d: d.update(box=[0, 0, 0, 5]), "box_bounds"),
+    (lambda d: d.update(box=[0, 0, 2, 2]), "out_of_range"),  # 4 cells cannot hold n=4 at 23
+    (lambda d: d.update(n=5), "varint_length"),
+    (lambda d: d.update(cells=d["cells"][:-3]), "zstd"),
+    (lambda d: d.update(cells=b"not zstd at all"), "zstd"),
+], ids=lambda x: x if isinstance(x, str) else "")
+def test_delta_decoder_rejects_malformed_input_by_name(mutate, reason):
+    d = _raw(_delta())
+    mutate(d)
+    with pytest.raises(DecodeError) as e:
+        Delta.decode(_pack(d))
+    if reason == "out_of_range":
+        assert e.value.reason in ("out_of_range", "index_bounds")
+    else:
+        assert e.value.reason == reason
+
+
+def test_delta_indices_outside_their_box_are_rejected():
+    with pytest.raises(DecodeError) as e:
+        Delta.decode(_delta(width=4, height=4, index=np.array([0, 3, 7, 16])).encode())
+    assert e.value.reason == "index_bounds"
+
+
+@pytest.mark.parametrize("decode,payload,reason", [
+    (Scan.decode, lambda: {**_raw(MESSAGES[2]), "ranges": b"\0" * 10}, "array_length"),
+    (Scan.decode, lambda: {**_raw(MESSAGES[2]), "rmax": -1.0}, "out_of_range"),
+    (Scan.decode, lambda: {**_raw(MESSAGES[2]), "odom": [0, 0, float("inf")]}, "non_finite"),
+    (Goal.decode, lambda: {**_raw(MESSAGES[7]), "x": float("nan")}, "non_finite"),
+    (Status.decode, lambda: {**_raw(MESSAGES[5]), "state": "flying"}, "out_of_range"),
+    (Ack.decode, lambda: {**_raw(MESSAGES[8]), "seqs": b"\0" * 7}, "array_length"),
+    (Clock.decode, lambda: {**_raw(MESSAGES[0]), "sent": {"r0": -1}}, "field_type"),
+    (Done.decode, lambda: {**_raw(MESSAGES[9]), "explored": 1}, "field_type"),
+    (Command.decode, lambda: [1, 2, 3], "not_a_map"),
+], ids=lambda x: x if isinstance(x, str) else "")
+def test_other_decoders_reject_malformed_input_by_name(decode, payload, reason):
+    with pytest.raises(DecodeError) as e:
+        decode(_pack(payload()))
+    assert e.value.reason == reason
+
+
+@pytest.mark.parametrize("decode", [m.decode for m in MESSAGES] + [Delta.decode])
+def test_garbage_bytes_are_a_decode_error_not_a_crash(decode):
+    for junk in (b"", b"\xc1", b"\x93\x01\x02", bytes(range(256))):
+        with pytest.raises(DecodeError):
+            decode(junk)
+
+
+def test_varints_round_trip_at_byte_boundaries():
+    values = np.array([0, 1, 127, 128, 16383, 16384, 2**35, 2**42 - 1])
+    np.testing.assert_array_equal(decode_varints(encode_varints(values), values.size), values)
+    assert len(encode_varints(np.array([127]))) == 1 and len(encode_varints(np.array([128]))) == 2

@@ -1,0 +1,116 @@
+"""The ray-integration kernel against a slow, obvious twin (exact segment/cell intersection)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gridmap.cells import LOGODDS
+from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.raycast import ScanIntegrator
+
+
+def _segment_hits_cell(x0, y0, x1, y1, cx, cy):
+    """Does the segment cross the open unit square [cx, cx+1) x [cy, cy+1)? (slab test)"""
+    t0, t1 = 0.0, 1.0
+    for p, d, lo in ((x0, x1 - x0, cx), (y0, y1 - y0, cy)):
+        if d == 0:
+            if not lo <= p < lo + 1:
+                return False
+            continue
+        a, b = (lo - p) / d, (lo + 1 - p) / d
+        a, b = min(a, b), max(a, b)
+        t0, t1 = max(t0, a), min(t1, b)
+    return t0 < t1
+
+
+def naive_integrate(lo, known, fx, fy, yaw, ranges, angles, max_range):
+    """Cells in array units; hits first, then passes; each cell once; clamp as the model."""
+    m = LOGODDS
+    h, w = lo.shape
+    hits, passes = set(), set()
+    for rng, a in zip(ranges, angles, strict=True):
+        if not rng > 0:
+            continue
+        is_hit = rng < max_range
+        r = rng if is_hit else max_range
+        ex, ey = fx + r * math.cos(a + yaw), fy + r * math.sin(a + yaw)
+        end = (math.floor(ey), math.floor(ex))
+        if is_hit:
+            hits.add(end)
+        for cy in range(min(math.floor(fy), end[0]), max(math.floor(fy), end[0]) + 1):
+            for cx in range(min(math.floor(fx), end[1]), max(math.floor(fx), end[1]) + 1):
+                if (is_hit and (cy, cx) == end) or not _segment_hits_cell(fx, fy, ex, ey, cx, cy):
+                    continue
+                passes.add((cy, cx))
+    updated = 0
+    dirty = np.zeros_like(known)
+    for cells, delta in ((hits, m.l_occ), (passes - hits, m.l_free)):
+        for r, c in cells:
+            if not (0 <= r < h and 0 <= c < w):
+                continue
+            new = int(np.clip(lo[r, c] + delta, m.lo_min, m.lo_max))
+            if new != lo[r, c] or not known[r, c]:
+                dirty[r, c] = 1
+            lo[r, c], known[r, c] = new, 1
+            updated += 1
+    return updated, dirty
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_kernel_matches_naive_twin_on_random_scans(seed):
+    rng = np.random.default_rng(seed)
+    res, max_range = 0.1, 2.0
+    grid = log_odds_grid(GridSpec(res))
+    integ = ScanIntegrator()
+    x, y = rng.uniform(-0.3, 0.3, 2)
+    grid.ensure_disc(x, y, max_range)
+    lo_ref, known_ref = grid["logodds"].copy(), grid["known"].copy()
+    for _ in range(3):  # several scans, so clamping and "once per scan" both matter
+        yaw = rng.uniform(-math.pi, math.pi)
+        n = 90
+        angles = np.sort(rng.uniform(-math.pi, math.pi, n))
+        ranges = rng.uniform(0.05, max_range * 1.2, n)
+        ranges[rng.random(n) < 0.1] = np.nan
+        grid["dirty"][:] = 0
+        n_kernel = integ.integrate(grid, x, y, yaw, ranges, angles, max_range)
+        n_naive, dirty_ref = naive_integrate(
+            lo_ref, known_ref, x / res - grid.i0, y / res - grid.j0, yaw, ranges / res,
+            angles, max_range / res)
+        assert n_kernel == n_naive
+        np.testing.assert_array_equal(grid["logodds"], lo_ref)
+        np.testing.assert_array_equal(grid["known"], known_ref)
+        np.testing.assert_array_equal(grid["dirty"], dirty_ref)
+
+
+def test_hit_wins_over_pass_and_max_range_marks_free_only():
+    grid = log_odds_grid(GridSpec(1.0))
+    integ = ScanIntegrator()
+    # Beam 0 ends in cell (3, 0); beam 1 passes through that cell to max range.
+    n = integ.integrate(grid, 0.5, 0.5, 0.0, np.array([3.2, 5.0]), np.array([0.0, 0.0]), 5.0)
+    r, c = grid.to_index(np.arange(7), np.zeros(7, dtype=int))
+    values = grid["logodds"][r, c].tolist()
+    assert values == [-13, -13, -13, 27, -13, -13, 0]  # the max-range end (x = 5.5) is free
+    assert n == 6  # cells 0..5 each updated once, cell 3 as a hit only
+
+
+def test_grid_grows_to_hold_scans_far_from_the_origin():
+    grid = log_odds_grid(GridSpec(0.05))
+    integ = ScanIntegrator()
+    integ.integrate(grid, 40.0, -25.0, 0.0, np.array([1.0]), np.array([0.0]), 2.0)
+    i_min, j_min, i_end, j_end = grid.bounds
+    assert i_min * 0.05 <= 38.0 and i_end * 0.05 >= 42.0
+    assert j_min * 0.05 <= -27.0 and j_end * 0.05 >= -23.0
+    r, c = grid.to_index(np.array([820]), np.array([-500]))  # hit cell at (41.0, -25.0)
+    assert grid["logodds"][r, c][0] == 27
+
+
+def test_bad_scan_input_is_rejected():
+    grid = log_odds_grid(GridSpec(0.05))
+    integ = ScanIntegrator()
+    with pytest.raises(ValueError, match="max_range_m"):
+        integ.integrate(grid, 0, 0, 0, np.ones(3), np.zeros(3), -1.0)
+    with pytest.raises(ValueError, match="pose"):
+        integ.integrate(grid, float("nan"), 0, 0, np.ones(3), np.zeros(3), 5.0)
+    with pytest.raises(ValueError, match="ranges"):
+        integ.integrate(grid, 0, 0, 0, np.ones(3), np.zeros(4), 5.0)

@@ -1,0 +1,101 @@
+"""PyBullet lidar against a raster reference, and motion as a checked swept disc."""
+
+import math
+
+import numpy as np
+import pytest
+
+from gridmap.scoring import TruthRaster
+from gridmap.transform import compose, invert
+from sim.config import SimConfig
+from sim.motion import SweptDiscChecker, integrate
+from sim.scene import Scene, merge_rectangles, raster_ranges
+from sim.simulation import Simulation
+from sim.worlds import World, depot_starts, load_world, make_office
+
+pytestmark = pytest.mark.sim
+
+
+def test_merged_rectangles_cover_exactly_the_occupied_cells():
+    occ = np.random.default_rng(0).random((40, 50)) < 0.3
+    cover = np.zeros(occ.shape, int)
+    for r0, c0, r1, c1 in merge_rectangles(occ):
+        cover[r0:r1, c0:c1] += 1
+    np.testing.assert_array_equal(cover, occ.astype(int))
+
+
+@pytest.mark.parametrize("world", ["office", "maze"])
+def test_pybullet_lidar_agrees_with_the_truth_raster(world):
+    w = load_world(world)
+    starts = depot_starts(w.truth, 1, 3, 0.2)
+    scene = Scene(w.truth, 1, 0.2)
+    scene.place(starts)
+    angles = np.linspace(-math.pi, math.pi, 180, endpoint=False)
+    ranges = scene.cast(starts, angles, 10.0, see_robots=False)[0]
+    ref = raster_ranges(w.truth, starts[0], angles, 10.0)
+    err = np.abs(ranges - ref)
+    # Raster walls are cell-aligned boxes: a hit can differ by the step and grazing angles.
+    assert np.median(err) < 0.01
+    assert np.mean(err < 0.08) > 0.97
+    scene.close()
+
+
+def _empty_room(w_cells=100, h_cells=60):
+    occ = np.zeros((h_cells, w_cells), bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    return World("room", TruthRaster(occ, 0.05, 0, 0))
+
+
+def test_robots_see_each_other_unless_hidden():
+    w = _empty_room()
+    sim = Simulation(w, [(2.0, 2.5, 0.0), (3.0, 2.5, math.pi)], SimConfig(lidar_noise_m=0.0), 0)
+    k = int(np.argmin(np.abs(sim.angles - 0.0)))
+    assert sim.scans()[0, k] == pytest.approx(0.8, abs=0.01)  # 1 m apart, 0.2 m radius
+    hidden = Simulation(w, [(2.0, 2.5, 0.0), (3.0, 2.5, math.pi)],
+                        SimConfig(lidar_noise_m=0.0, see_robots=False), 0)
+    assert hidden.scans()[0, k] > 1.0
+    sim.close()
+    hidden.close()
+
+
+def test_a_fast_robot_never_passes_through_a_thin_wall():
+    occ = np.zeros((60, 100), bool)
+    occ[:, 50] = True  # one 5 cm cell thick wall at x = 2.5 m
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    checker = SweptDiscChecker(TruthRaster(occ, 0.05, 0, 0), 0.2)
+    pose = (2.0, 1.5, 0.0)
+    for _ in range(50):
+        pose, _ = checker.move(pose, 0.5, 0.0, 0.1, [])
+    assert pose[0] < 2.5 - 0.2
+    assert pose[0] > 2.5 - 0.2 - 0.08  # it got to the wall and stopped there
+
+
+def test_robots_block_each_other():
+    occ = np.zeros((60, 100), bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    checker = SweptDiscChecker(TruthRaster(occ, 0.05, 0, 0), 0.2)
+    pose, collided = checker.move((1.0, 1.5, 0.0), 0.5, 0.0, 1.0, [(1.6, 1.5)])
+    assert collided and 1.6 - pose[0] >= 0.4 and 1.6 - pose[0] < 0.45
+
+
+def test_odometry_is_the_pose_in_the_start_frame():
+    w = World("office", make_office((12, 10), 1))
+    starts = depot_starts(w.truth, 1, 0, 0.2)
+    sim = Simulation(w, starts, SimConfig(), 0)
+    for _ in range(10):
+        sim.move([(0.3, 0.4)])
+    expected = compose(invert(starts[0]), sim.poses[0])
+    assert sim.odometry(0) == pytest.approx(expected)
+    assert sim.poses[0] == pytest.approx(integrate(starts[0], 0.3, 0.4, 1.0), abs=1e-9)
+    sim.close()
+
+
+def test_commands_are_clipped_to_the_drive_limits():
+    w = World("office", make_office((12, 10), 1))
+    starts = depot_starts(w.truth, 1, 0, 0.2)
+    sim = Simulation(w, starts, SimConfig(), 0)
+    sim.move([(5.0, 0.0)])
+    assert math.dist(sim.poses[0][:2], starts[0][:2]) == pytest.approx(0.05)
+    sim.move([(0.0, -9.0)])
+    assert abs(sim.poses[0][2] - sim.trajectory[0][-2][2]) == pytest.approx(0.15)
+    sim.close()
