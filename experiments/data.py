@@ -1,17 +1,22 @@
-"""Where the shared real data lives: one setting, FLEETMAP_DATA (default
-../shared/data beside the checkout)."""
+"""Where the shared real data lives: one setting, FLEETMAP_DATA (default ../shared/data, taken
+from the working directory, else from beside the source checkout)."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-_DEFAULT = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+_BESIDE_CHECKOUT = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 
 
 def data_dir() -> Path:
-    """The shared data folder (FLEETMAP_DATA or ../shared/data); ValueError when missing."""
-    path = Path(os.environ.get("FLEETMAP_DATA", _DEFAULT))
-    if not path.is_dir():
-        raise ValueError(f"data folder {path} not found: set FLEETMAP_DATA to the shared data")
-    return path
+    """The shared data folder; ValueError naming where it looked when it is missing."""
+    if "FLEETMAP_DATA" in os.environ:
+        candidates = [Path(os.environ["FLEETMAP_DATA"])]
+    else:
+        candidates = [Path("../shared/data").resolve(), _BESIDE_CHECKOUT]
+    for path in candidates:
+        if path.is_dir():
+            return path
+    raise ValueError(f"data folder not found at {', '.join(map(str, candidates))}: "
+                     "set FLEETMAP_DATA to the shared data")

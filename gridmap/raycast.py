@@ -129,7 +129,8 @@ class ScanIntegrator:
         ranges_m = np.ascontiguousarray(ranges_m, dtype=np.float64)
         angles_rad = np.ascontiguousarray(angles_rad, dtype=np.float64)
         if ranges_m.shape != angles_rad.shape or ranges_m.ndim != 1:
-            raise ValueError(f"ranges {ranges_m.shape} and angles {angles_rad.shape} must be equal 1-D")
+            raise ValueError(f"ranges {ranges_m.shape} and angles {angles_rad.shape} must be "
+                             "equal 1-D shapes")
         if not (max_range_m > 0 and math.isfinite(max_range_m)):
             raise ValueError(f"max_range_m must be positive and finite, got {max_range_m}")
         if not all(math.isfinite(v) for v in (x_m, y_m, yaw_rad)):

@@ -49,7 +49,8 @@ def centre_region(truth: TruthRaster, starts_xy: list[tuple[float, float]],
         if not (0 <= r < h and 0 <= c < w):
             raise ValueError(f"start ({x}, {y}) lies outside the truth raster")
         if labels[r, c] == 0:
-            raise ValueError(f"start ({x:.2f}, {y:.2f}) is within {robot_radius_m} m of an obstacle")
+            raise ValueError(f"start ({x:.2f}, {y:.2f}) is within {robot_radius_m} m of an "
+                             "obstacle")
         keep.add(labels[r, c])
     return np.isin(labels, sorted(keep))
 

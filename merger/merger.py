@@ -134,8 +134,8 @@ class Merger:
             cands[r] = [x for x in cands[r] if all(math.dist(x.target_xy, f) > c.failed_radius_m
                                                    for f in self.failed[r])]
         res = c.resolution_m
-        frontier_xy = [((g.i0 + f.centroid_rc[1] + 0.5) * res, (g.j0 + f.centroid_rc[0] + 0.5) * res)
-                       for f in frontiers]
+        frontier_xy = [((g.i0 + f.centroid_rc[1] + 0.5) * res,
+                        (g.j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]
         chosen = assign_greedy(cands, frontier_xy, self.targets, c.utility_weight_m,
                                c.discount_radius_m, c.hysteresis_m)
         out = []

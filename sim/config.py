@@ -36,7 +36,8 @@ class SimConfig:
             if not ok:
                 raise ValueError(f"sim.{name} is out of range: {getattr(self, name)!r}")
         if self.robot_shape not in ("cylinder", "sphere"):
-            raise ValueError(f"sim.robot_shape must be cylinder or sphere, got {self.robot_shape!r}")
+            raise ValueError("sim.robot_shape must be cylinder or sphere, got "
+                             f"{self.robot_shape!r}")
 
     @property
     def scan_every_ticks(self) -> int:

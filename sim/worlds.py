@@ -158,7 +158,8 @@ def _furnish(cv: _Canvas, rng, room: tuple[float, float, float, float], door_x: 
             continue
         fx = float(rng.uniform(x0 + 0.8, x1 - 0.8 - w))
         fy = float(rng.uniform(y0 + 0.8, y1 - 0.8 - h))
-        if abs(fx + w / 2 - (door_x + 0.5)) < 1.5 + w / 2 and abs(fy + h / 2 - door_y) < 1.5 + h / 2:
+        near_door_x = abs(fx + w / 2 - (door_x + 0.5)) < 1.5 + w / 2
+        if near_door_x and abs(fy + h / 2 - door_y) < 1.5 + h / 2:
             continue
         cv.box(fx, fy, fx + w, fy + h)
 

@@ -27,12 +27,12 @@ def test_frontier_mask_matches_naive_twin(seed):
 
 
 def test_frontier_clusters_on_a_tiny_map():
-    U, F, O = UNKNOWN, FREE, OCCUPIED
+    U, F, W = UNKNOWN, FREE, OCCUPIED
     classes = np.array([
         [U, U, U, U, U, U],
-        [F, F, F, O, F, F],
-        [F, F, F, O, F, F],
-        [F, F, F, O, O, O],
+        [F, F, F, W, F, F],
+        [F, F, F, W, F, F],
+        [F, F, F, W, W, W],
     ], dtype=np.uint8)
     clusters = extract_frontiers(classes, min_size=1)
     assert sorted(c.size for c in clusters) == [2, 3]

@@ -14,7 +14,8 @@ from gridmap.warp import warp_box
 from merger.fusion import Fusion
 
 
-def _random_layer(seed, spec=GridSpec(0.1)):
+def _random_layer(seed, spec=None):
+    spec = spec or GridSpec(0.1)
     rng = np.random.default_rng(seed)
     layer = layer_grid(spec)
     layer.ensure(-20, -15, 25, 30)

@@ -8,7 +8,17 @@ import pytest
 
 from transport.codec import DecodeError, decode_varints, encode_varints
 from transport.messages import (
-    Ack, Clock, Command, Delta, Done, Goal, MapUpdate, PoseEstimate, Scan, Status, TickMarker,
+    Ack,
+    Clock,
+    Command,
+    Delta,
+    Done,
+    Goal,
+    MapUpdate,
+    PoseEstimate,
+    Scan,
+    Status,
+    TickMarker,
 )
 
 

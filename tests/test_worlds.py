@@ -7,8 +7,8 @@ import pytest
 import yaml
 from PIL import Image
 
-from gridmap.mapio import read_ros_map, write_ros_map
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from gridmap.mapio import read_ros_map, write_ros_map
 from sim.worlds import depot_starts, load_world, make_maze, make_office, rasterize
 
 
@@ -28,7 +28,8 @@ def test_every_shipped_ros_map_imports_sealed(data_dir):
 
 
 def test_upstream_yaml_with_absolute_image_path_is_a_clear_error(data_dir):
-    path = data_dir / "floorplans" / "ros_maps" / "turtlebot3_office_real" / "UPSTREAM_map_office.yaml"
+    folder = data_dir / "floorplans" / "ros_maps" / "turtlebot3_office_real"
+    path = folder / "UPSTREAM_map_office.yaml"
     with pytest.raises(ValueError, match="cannot read image"):
         load_world(str(path))
 
