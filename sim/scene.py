@@ -1,8 +1,11 @@
-"""The PyBullet scene: walls as static boxes (merged rectangles of the truth raster), robots as
-kinematic cylinders, and the lidar of every robot cast in one rayTestBatch per scan.
+"""The PyBullet scene: walls from the merged rectangles of the truth raster, robots as kinematic
+bodies, and the lidar of every robot cast in one rayTestBatch per scan.
 
-One body per merged rectangle casts rays about 5x faster here than one concave triangle mesh
-and 1.6x faster than compounds of 16 boxes (measured on the office world, 1080 rays)."""
+Ray cost grows with the number of bodies (about 13 ns per body per ray here) while one concave
+triangle mesh costs about 11 us per ray whatever its size. So a plan with few rectangles (built-in
+worlds: ~50) gets one static box per rectangle (5x faster than the mesh on the office, and 1.6x
+faster than compounds of 16 boxes); a noisy real plan (the Willow crop: 3239 rectangles) gets one
+static mesh of the rectangles' side faces (3x faster than boxes there)."""
 
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ LIDAR_HEIGHT_M = 0.3
 ROBOT_HEIGHT_M = 0.5
 MAX_RAYS_PER_BATCH = 16000  # pybullet refuses batches of 16384 rays or more
 GROUP_WALLS, GROUP_ROBOTS = 1, 2
+MAX_BOX_BODIES = 600  # above this many rectangles the walls become one triangle mesh
 
 
 def merge_rectangles(occupied: np.ndarray) -> list[tuple[int, int, int, int]]:
@@ -48,21 +52,15 @@ class Scene:
                  robot_shape: str = "cylinder"):
         self.client = pb.connect(pb.DIRECT)
         self.robot_radius_m = robot_radius_m
-        res = truth.resolution_m
         rects = merge_rectangles(truth.occupied)
         self.n_rectangles = len(rects)
-        self.walls = []
-        for r0, c0, r1, c1 in rects:
-            half = [(c1 - c0) * res / 2, (r1 - r0) * res / 2, WALL_HEIGHT_M / 2]
-            centre = [(c0 + c1) * res / 2 + truth.i0 * res, (r0 + r1) * res / 2 + truth.j0 * res,
-                      WALL_HEIGHT_M / 2]
-            shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half,
-                                            physicsClientId=self.client)
-            body = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape,
-                                      basePosition=centre, physicsClientId=self.client)
+        if len(rects) <= MAX_BOX_BODIES:
+            self.walls = [self._static_box(truth, r) for r in rects]
+        else:
+            self.walls = [self._static_mesh(truth, rects)]
+        for body in self.walls:
             pb.setCollisionFilterGroupMask(body, -1, GROUP_WALLS, 0xFF,
                                            physicsClientId=self.client)
-            self.walls.append(body)
         # Cylinder by default; Bullet ray-tests cylinders by GJK, 4x slower here than a sphere
         # whose section in the scan plane is the same disc (robot_shape="sphere").
         if robot_shape == "cylinder":
@@ -83,6 +81,39 @@ class Scene:
             pb.setCollisionFilterGroupMask(body, -1, GROUP_ROBOTS, 0xFF,
                                            physicsClientId=self.client)
             self.robots.append(body)
+
+    def _static_box(self, truth: TruthRaster, rect: tuple[int, int, int, int]) -> int:
+        r0, c0, r1, c1 = rect
+        res = truth.resolution_m
+        half = [(c1 - c0) * res / 2, (r1 - r0) * res / 2, WALL_HEIGHT_M / 2]
+        centre = [((c0 + c1) / 2 + truth.i0) * res, ((r0 + r1) / 2 + truth.j0) * res,
+                  WALL_HEIGHT_M / 2]
+        shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half,
+                                        physicsClientId=self.client)
+        return pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape,
+                                  basePosition=centre, physicsClientId=self.client)
+
+    def _static_mesh(self, truth: TruthRaster, rects: list[tuple[int, int, int, int]]) -> int:
+        """One concave mesh of the vertical side faces of every rectangle."""
+        res = truth.resolution_m
+        verts: list[tuple[float, float, float]] = []
+        tris: list[int] = []
+        for r0, c0, r1, c1 in rects:
+            x0, x1 = (c0 + truth.i0) * res, (c1 + truth.i0) * res
+            y0, y1 = (r0 + truth.j0) * res, (r1 + truth.j0) * res
+            base = len(verts)
+            for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1)):
+                verts += [(x, y, 0.0), (x, y, WALL_HEIGHT_M)]
+            for k in range(4):
+                a, b = base + 2 * k, base + 2 * ((k + 1) % 4)
+                tris += [a, b, b + 1, a, b + 1, a + 1]
+        shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=verts, indices=tris,
+                                        flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+                                        physicsClientId=self.client)
+        if shape < 0:
+            raise RuntimeError("pybullet could not build the wall mesh")
+        return pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape,
+                                  physicsClientId=self.client)
 
     def place(self, poses: list[tuple[float, float, float]]) -> None:
         """Move every robot body to its true pose (kinematic)."""

@@ -99,3 +99,20 @@ def test_commands_are_clipped_to_the_drive_limits():
     sim.move([(0.0, -9.0)])
     assert abs(sim.poses[0][2] - sim.trajectory[0][-2][2]) == pytest.approx(0.15)
     sim.close()
+
+
+def test_mesh_walls_and_box_walls_give_the_same_ranges(monkeypatch):
+    import sim.scene as scene_module
+
+    w = load_world("office")
+    starts = depot_starts(w.truth, 1, 5, 0.2)
+    angles = np.linspace(-math.pi, math.pi, 120, endpoint=False)
+    boxes = Scene(w.truth, 1, 0.2)
+    monkeypatch.setattr(scene_module, "MAX_BOX_BODIES", 0)
+    mesh = Scene(w.truth, 1, 0.2)
+    assert len(boxes.walls) == boxes.n_rectangles and len(mesh.walls) == 1
+    for s in (boxes, mesh):
+        s.place(starts)
+    a = boxes.cast(starts, angles, 10.0)[0]
+    b = mesh.cast(starts, angles, 10.0)[0]
+    np.testing.assert_allclose(a, b, atol=1e-4)

@@ -27,23 +27,25 @@ class ByteCounter:
         self.messages[key] += 1
 
     def fleet_bytes(self, direction: str) -> dict[str, int]:
-        out: dict[str, int] = defaultdict(int)
-        for (robot, _, d), n in self.bytes.items():
-            if d == direction:
-                out[robot] += n
-        return dict(out)
+        """Payload bytes per robot in one direction ("up", "down" or "other")."""
+        return _per_robot(self.bytes, direction)
 
     def fleet_messages(self, direction: str) -> dict[str, int]:
-        out: dict[str, int] = defaultdict(int)
-        for (robot, _, d), n in self.messages.items():
-            if d == direction:
-                out[robot] += n
-        return dict(out)
+        """Messages per robot in one direction."""
+        return _per_robot(self.messages, direction)
 
     def by_channel(self) -> dict[str, dict[str, int]]:
         """{"<robot>/<channel>": {"bytes": B, "messages": M}} for every key counted."""
         return {f"{r}/{c}": {"bytes": self.bytes[(r, c, d)], "messages": self.messages[(r, c, d)]}
                 for (r, c, d) in sorted(self.bytes)}
+
+
+def _per_robot(counts: Counter, direction: str) -> dict[str, int]:
+    out: dict[str, int] = defaultdict(int)
+    for (robot, _, d), n in counts.items():
+        if d == direction:
+            out[robot] += n
+    return dict(out)
 
 
 def direction_of(channel: str) -> str:
