@@ -37,6 +37,7 @@ class _GoalState:
     replans_blocked: int = 0
     progress_pose: Pose2 | None = None
     progress_tick: int = 0
+    recover_until_tick: int = -1  # backing off after being blocked
 
 
 class Agent:
@@ -130,14 +131,16 @@ class Agent:
             return 0.0, 0.0
         c = self.config
         x, y, _ = self.pose
+        if tick < g.recover_until_tick:
+            return -0.15, 0.0  # back off from what blocked us, then replan
         if math.hypot(g.xy[0] - x, g.xy[1] - y) <= c.goal_tolerance_m:
             self.state = "reached"
             return 0.0, 0.0
         since_plan = tick - g.last_plan_tick
         if not g.path or since_plan >= self.replan_every or (since_plan >= 3
                                                              and self._path_blocked()):
-            path = plan_path(self.grid, self.pose, g.xy, c.planning_factor, c.inflation_m,
-                             c.unknown_cost)
+            path = plan_path(self.grid, self.pose, g.xy, c.planning_factor, c.robot_radius_m,
+                             c.inflation_m, c.unknown_cost)
             g.last_plan_tick = tick
             if path is None:
                 self.state = "unreachable"
@@ -151,7 +154,8 @@ class Agent:
                 self.state = "unreachable"
                 return 0.0, 0.0
             self.state = "blocked"
-            return -0.1, 0.0  # back off a little before replanning
+            g.recover_until_tick = tick + max(1, round(1.0 / self.tick_s))
+            return -0.15, 0.0
         if not g.path:
             return 0.0, 0.0
         if math.hypot(g.path[-1][0] - x, g.path[-1][1] - y) <= c.goal_tolerance_m:
@@ -176,7 +180,7 @@ class Agent:
     def _path_blocked(self) -> bool:
         """An obstacle seen within the inflation radius of the next metre of path."""
         res = self.grid.spec.resolution_m
-        r_cells = int(math.ceil((self.config.inflation_m - 0.05) / res))
+        r_cells = int(math.ceil((self.config.robot_radius_m + 0.05) / res))
         lo, known = self.grid["logodds"], self.grid["known"]
         h, w = lo.shape
         x, y, _ = self.pose

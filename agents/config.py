@@ -12,11 +12,11 @@ class AgentConfig:
     max_delta_cells: int = 40_000  # cap per delta; the rest goes in the next one
     ack_timeout_s: float = 3.0  # unacknowledged cells are marked dirty again after this
     robot_radius_m: float = 0.2
-    inflation_m: float = 0.27  # lethal distance from an obstacle for the robot centre
+    inflation_m: float = 0.4  # paths keep the robot centre this far from obstacles if they can
     planning_factor: int = 2  # plan on cells of planning_factor x resolution
     unknown_cost: float = 2.0  # cost multiplier of unknown cells (traversable)
     replan_period_s: float = 1.0
-    lookahead_m: float = 0.5
+    lookahead_m: float = 0.35
     goal_tolerance_m: float = 0.3
     v_max_mps: float = 0.5
     w_max_radps: float = 1.5

@@ -14,7 +14,8 @@ from gridmap.transform import Pose2, wrap_angle
 
 
 def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int,
-              inflation_m: float, unknown_cost: float, goal_slack_m: float = 0.6
+              robot_radius_m: float, inflation_m: float, unknown_cost: float,
+              goal_slack_m: float = 0.6
               ) -> list[tuple[float, float]] | None:
     """Waypoints (x, y) [m] in the grid frame from pose to the reachable cell nearest goal_xy
     (within goal_slack_m), or None when no such cell is reachable."""
@@ -23,7 +24,7 @@ def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int
     grid.ensure_disc(pose[0], pose[1], 1.0)
     classes = coarsen_classes(classify(grid["logodds"], grid["known"]), factor)
     cell = res * factor
-    cost = traversal_costs(classes, cell, inflation_m, unknown_cost)
+    cost = traversal_costs(classes, cell, robot_radius_m, inflation_m, unknown_cost)
 
     def rc(x: float, y: float) -> tuple[int, int]:
         return (int(math.floor((y / res - grid.j0) / factor)),

@@ -43,10 +43,14 @@ def _coarsen(classes, factor, out):
 
 
 def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
-                    unknown_cost: float, near_wall_m: float = 0.5,
-                    near_wall_cost: float = 2.0) -> np.ndarray:
-    """Cost per cell entered: inf within robot_radius_m of an obstacle, else 1, raised near walls
-    and multiplied by unknown_cost in unknown cells.
+                    inflation_m: float, unknown_cost: float, inflated_cost: float = 8.0,
+                    near_wall_m: float = 0.6, near_wall_cost: float = 2.0) -> np.ndarray:
+    """Cost per cell entered, from a class map.
+
+    inf where the robot would touch an obstacle (centre within robot_radius_m plus half a cell,
+    the discretisation), + inflated_cost up to inflation_m (passable, so a robot that is already
+    close to a wall can still leave and narrow doors stay usable), a gradient up to near_wall_m,
+    and x unknown_cost in unknown cells. Every finite cost is >= 1 (the A* heuristic needs it).
 
     Returns (H, W) float64.
     """
@@ -58,8 +62,9 @@ def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
     cost = np.ones(classes.shape, dtype=np.float64)
     near = dist_m < near_wall_m
     cost[near] += near_wall_cost * (near_wall_m - dist_m[near]) / near_wall_m
+    cost[dist_m <= inflation_m] += inflated_cost
     cost[classes == UNKNOWN] *= unknown_cost
-    cost[dist_m <= robot_radius_m] = LETHAL
+    cost[dist_m <= robot_radius_m + 0.5 * cell_m] = LETHAL
     return cost
 
 

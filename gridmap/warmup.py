@@ -28,4 +28,4 @@ def warm_kernels() -> None:
     warp_box(layer, (0.1, 0.0, 0.5), lo, kn, 0, 0, (0, 4), (0, 4))
     classes = classify(grid["logodds"], grid["known"])
     frontier_mask(classes)
-    shortest_costs(traversal_costs(classes, 0.05, 0.2, 2.0), (32, 32), (33, 33))
+    shortest_costs(traversal_costs(classes, 0.05, 0.2, 0.3, 2.0), (32, 32), (33, 33))

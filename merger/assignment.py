@@ -23,7 +23,7 @@ class Candidate:
 
 def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
                         robots_xy: dict[str, tuple[float, float]], min_cells: int, factor: int,
-                        inflation_m: float, unknown_cost: float
+                        robot_radius_m: float, inflation_m: float, unknown_cost: float
                         ) -> tuple[list, dict[str, list[Candidate]]]:
     """Frontier clusters of the global class map and, per robot, the reachable ones.
 
@@ -34,7 +34,7 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
     frontiers = extract_frontiers(classes, min_cells)
     coarse = coarsen_classes(classes, factor)
     cell_m = res_m * factor
-    cost = traversal_costs(coarse, cell_m, inflation_m, unknown_cost)
+    cost = traversal_costs(coarse, cell_m, robot_radius_m, inflation_m, unknown_cost)
     h, w = coarse.shape
     out: dict[str, list[Candidate]] = {}
     for robot, (x, y) in robots_xy.items():

@@ -13,7 +13,8 @@ class MergerConfig:
     strategy: str = "greedy"
     frontier_min_cells: int = 8  # 0.4 m of frontier at 5 cm
     planning_factor: int = 2
-    inflation_m: float = 0.27
+    robot_radius_m: float = 0.2
+    inflation_m: float = 0.4
     unknown_cost: float = 2.0
     utility_weight_m: float = 12.0  # a fresh frontier is worth this much path [m]
     discount_radius_m: float = 4.0  # utility discounted near assigned targets (Burgard)

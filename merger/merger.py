@@ -128,7 +128,7 @@ class Merger:
         self._clear_robot_bodies(classes, robots_xy)
         frontiers, cands = frontier_candidates(
             classes, g.i0, g.j0, c.resolution_m, robots_xy, c.frontier_min_cells,
-            c.planning_factor, c.inflation_m, c.unknown_cost)
+            c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
         self.n_frontiers = len(frontiers)
         for r in cands:
             cands[r] = [x for x in cands[r] if all(math.dist(x.target_xy, f) > c.failed_radius_m
@@ -166,7 +166,7 @@ class Merger:
         are not obstacles (they move), so no robot is boxed in by a teammate's view of it."""
         g = self.fusion.grid
         res = self.config.resolution_m
-        radius = self.config.inflation_m + 0.05
+        radius = self.config.robot_radius_m + 0.1
         n = int(math.ceil(radius / res))
         h, w = classes.shape
         for x, y in robots_xy.values():

@@ -97,8 +97,9 @@ def test_traversal_costs_inflate_obstacles_and_price_unknown():
     classes = np.full((9, 9), FREE, np.uint8)
     classes[4, 4] = OCCUPIED
     classes[0, :] = UNKNOWN
-    cost = traversal_costs(classes, 0.1, robot_radius_m=0.2, unknown_cost=3.0,
-                           near_wall_m=0.0)
-    assert np.isinf(cost[4, 4]) and np.isinf(cost[4, 6]) and np.isinf(cost[6, 4])
-    assert np.isfinite(cost[4, 7]) and cost[4, 7] == 1.0
+    cost = traversal_costs(classes, 0.1, robot_radius_m=0.16, inflation_m=0.35,
+                           unknown_cost=3.0, inflated_cost=8.0, near_wall_m=0.0)
+    assert np.isinf(cost[4, 4]) and np.isinf(cost[4, 6]) and np.isinf(cost[6, 4])  # <= 0.21 m
+    assert cost[4, 7] == 9.0 and cost[2, 6] == 9.0  # 0.3 m and 0.28 m: inflated, passable
+    assert cost[4, 8] == 1.0  # 0.4 m: free
     assert cost[0, 0] == 3.0
