@@ -1,4 +1,5 @@
-"""The monitor: mirrors the merger's global map stream and measures coverage every sim second.
+"""The monitor: mirrors the merger's global map stream and scores it against the truth every
+sim second (coverage, occupied precision, wall recall, false free).
 
 The merger never sees the truth; the orchestrator does, through this mirror.
 """
@@ -9,32 +10,32 @@ import math
 
 import numpy as np
 
-from gridmap.cells import FREE, classify
+from gridmap.cells import UNKNOWN, classify
 from gridmap.grid import Grid, GridSpec
-from gridmap.scoring import TruthRaster
+from gridmap.scoring import Scorer, TruthRaster
 from gridmap.transform import Pose2, invert
 from transport.messages import MapUpdate
 
 
 class Monitor:
-    """Global map mirror plus a fast coverage measure against the truth's reachable area."""
+    """Global map mirror plus its score against the truth, one timeline row per update."""
 
     def __init__(self, resolution_m: float, truth: TruthRaster, reachable: np.ndarray,
                  T_world_global: Pose2):
         self.grid = Grid(GridSpec(resolution_m), {"logodds": (np.int16, 0),
                                                    "known": (np.uint8, 0)})
-        self.res = resolution_m
+        self.scorer = Scorer(truth, reachable)
         self.rows: list[dict] = []
         self.last_stats: dict[str, list] = {}
-        # Lattice cell (in the global frame) of every reachable truth cell centre.
-        r, c = np.nonzero(reachable)
+        # Lattice cell (in the global frame) of every truth cell centre.
+        h, w = truth.occupied.shape
+        r, c = np.mgrid[0:h, 0:w]
         x = (c + truth.i0 + 0.5) * truth.resolution_m
         y = (r + truth.j0 + 0.5) * truth.resolution_m
         tx, ty, t = invert(T_world_global)
         cs, sn = math.cos(t), math.sin(t)
         self._gi = np.floor((cs * x - sn * y + tx) / resolution_m).astype(np.int64)
         self._gj = np.floor((sn * x + cs * y + ty) / resolution_m).astype(np.int64)
-        self.n_reachable = int(r.size)
 
     def apply(self, update: MapUpdate) -> None:
         g = self.grid
@@ -46,20 +47,23 @@ class Monitor:
         g["known"][rr, cc] = update.known
         self.last_stats = update.stats
 
-    def coverage(self) -> float:
-        """Reachable truth cells that the mirrored map classifies free, as a fraction."""
+    def on_truth(self) -> np.ndarray:
+        """The mirrored map's classes at every truth cell (UNKNOWN outside the map)."""
         g = self.grid
         h, w = g.shape
-        if not (h and w and self.n_reachable):
-            return 0.0
+        out = np.full(self._gi.shape, UNKNOWN, dtype=np.uint8)
+        if not (h and w):
+            return out
         rr, cc = g.to_index(self._gi, self._gj)
         inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-        classes = classify(g["logodds"][rr[inside], cc[inside]], g["known"][rr[inside], cc[inside]])
-        return float((classes == FREE).sum() / self.n_reachable)
+        out[inside] = classify(g["logodds"][rr[inside], cc[inside]],
+                               g["known"][rr[inside], cc[inside]])
+        return out
 
     def record(self, time_s: float) -> dict:
         stats = self.last_stats
-        row = {"t_s": round(time_s, 3), "coverage": round(self.coverage(), 5),
+        quality = self.scorer.score_on_truth(self.on_truth())
+        row = {"t_s": round(time_s, 3), **{k: round(v, 5) for k, v in quality.items()},
                "bytes_up": sum(int(v[0]) for v in stats.values()),
                "bytes_down": sum(int(v[1]) for v in stats.values()),
                "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items()))}
@@ -67,6 +71,7 @@ class Monitor:
         return row
 
     def time_to(self, level: float) -> float | None:
+        """First sim time whose coverage reached level, or None."""
         for row in self.rows:
             if row["coverage"] >= level:
                 return row["t_s"]

@@ -39,7 +39,7 @@ def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndar
     m = load_npz(out / "map.npz")
     res = float(m["resolution_m"])
     i0, j0 = int(m["i0"]), int(m["j0"])
-    classes = classify(m["logodds"], m["known"])
+    classes, i0, j0 = crop_to_known(classify(m["logodds"], m["known"]), m["known"], i0, j0)
     write_ros_map(out / "map.yaml", classes, res, (i0 * res, j0 * res))
     quality = score_map(classes, res, i0, j0, T_world_global, world.truth, reachable)
     _write_timeline(out / "timeline.csv", monitor.rows)
@@ -76,6 +76,17 @@ def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndar
     return metrics
 
 
+def crop_to_known(classes: np.ndarray, known: np.ndarray, i0: int, j0: int,
+                  margin: int = 10) -> tuple[np.ndarray, int, int]:
+    """The class map cut to its known cells plus a margin; only unknown cells are dropped."""
+    rows, cols = np.nonzero(known)
+    if rows.size == 0:
+        return classes, i0, j0
+    r0, c0 = max(int(rows.min()) - margin, 0), max(int(cols.min()) - margin, 0)
+    r1, c1 = int(rows.max()) + margin + 1, int(cols.max()) + margin + 1
+    return classes[r0:r1, c0:c1], i0 + c0, j0 + r0
+
+
 def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2) -> dict:
     """Error of each T_global_r against ground truth at the robot's start pose."""
     out = {}
@@ -92,7 +103,8 @@ def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2
 
 
 def _write_timeline(path: Path, rows: list[dict]) -> None:
-    fields = ["t_s", "coverage", "bytes_up", "bytes_down", "states"]
+    fields = ["t_s", "coverage", "occ_precision", "wall_recall", "false_free", "bytes_up",
+              "bytes_down", "states"]
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()

@@ -91,33 +91,52 @@ def resample_to_truth(classes: np.ndarray, res_m: float, i0: int, j0: int,
     return out
 
 
+class Scorer:
+    """Scores class maps against one truth raster; the truth's distance fields are computed
+    once, so scoring a map every sim second costs one distance transform."""
+
+    def __init__(self, truth: TruthRaster, reachable: np.ndarray):
+        if reachable.shape != truth.occupied.shape:
+            raise ValueError(f"reachable {reachable.shape} differs from truth "
+                             f"{truth.occupied.shape}")
+        occ = truth.occupied
+        self.truth = truth
+        self.reachable = reachable
+        self.near_obstacle = ndimage.distance_transform_edt(~occ) <= 2  # [cells]
+        self.deep_in_obstacle = ndimage.distance_transform_edt(occ) > 1
+        self.walls = occ & (ndimage.distance_transform_edt(~reachable) <= 2)
+        self.n_reachable = int(reachable.sum())
+        self.n_walls = int(self.walls.sum())
+
+    def score_on_truth(self, on_truth: np.ndarray) -> dict:
+        """Coverage, occupied precision, wall recall and false free of a class map sampled at
+        the truth cells (resample_to_truth)."""
+        if on_truth.shape != self.truth.occupied.shape:
+            raise ValueError(f"map on truth {on_truth.shape} differs from truth "
+                             f"{self.truth.occupied.shape}")
+        map_free = on_truth == FREE
+        map_occ = on_truth == OCCUPIED
+        n_occ, n_free = int(map_occ.sum()), int(map_free.sum())
+        near_map_occ = (ndimage.distance_transform_edt(~map_occ) <= 2 if n_occ
+                        else np.zeros(map_occ.shape, dtype=bool))
+        n_reach, n_walls = self.n_reachable, self.n_walls
+        return {
+            "coverage": float((self.reachable & map_free).sum() / n_reach) if n_reach else 0.0,
+            "occ_precision": float((map_occ & self.near_obstacle).sum() / n_occ) if n_occ
+            else 0.0,
+            "wall_recall": float((self.walls & near_map_occ).sum() / n_walls) if n_walls
+            else 0.0,
+            "false_free": float((map_free & self.deep_in_obstacle).sum() / n_free) if n_free
+            else 0.0,
+        }
+
+
 def score_classes(on_truth: np.ndarray, truth: TruthRaster, reachable: np.ndarray) -> dict:
     """Coverage, occupied precision, wall recall and false free of a class map on the truth grid.
 
     on_truth : (H, W) uint8 classes sampled at the truth cells (resample_to_truth).
     """
-    if on_truth.shape != truth.occupied.shape or reachable.shape != truth.occupied.shape:
-        raise ValueError(f"shapes differ: map {on_truth.shape}, truth {truth.occupied.shape}, "
-                         f"reachable {reachable.shape}")
-    occ_true = truth.occupied
-    map_free = on_truth == FREE
-    map_occ = on_truth == OCCUPIED
-    dist_to_obstacle = ndimage.distance_transform_edt(~occ_true)  # [cells]
-    depth_in_obstacle = ndimage.distance_transform_edt(occ_true)  # [cells]
-    dist_to_map_occ = (ndimage.distance_transform_edt(~map_occ) if map_occ.any()
-                       else np.full(occ_true.shape, np.inf))
-    dist_to_reachable = ndimage.distance_transform_edt(~reachable)
-    n_reach = int(reachable.sum())
-    n_occ = int(map_occ.sum())
-    n_free = int(map_free.sum())
-    walls = occ_true & (dist_to_reachable <= 2)
-    n_walls = int(walls.sum())
-    return {
-        "coverage": float((reachable & map_free).sum() / n_reach) if n_reach else 0.0,
-        "occ_precision": float((map_occ & (dist_to_obstacle <= 2)).sum() / n_occ) if n_occ else 0.0,
-        "wall_recall": float((walls & (dist_to_map_occ <= 2)).sum() / n_walls) if n_walls else 0.0,
-        "false_free": float((map_free & (depth_in_obstacle > 1)).sum() / n_free) if n_free else 0.0,
-    }
+    return Scorer(truth, reachable).score_on_truth(on_truth)
 
 
 def score_map(classes: np.ndarray, res_m: float, i0: int, j0: int, T_world_map: Pose2,
