@@ -16,6 +16,7 @@ from experiments.data import data_dir
 from gridmap.grid import GridSpec, log_odds_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.warmup import warm_kernels
+from transport.overhead import measure_overhead
 
 N_SCANS = 50
 LOG_MAX_RANGE_M = 20.0  # mapping cap for the real log (its no-return codes are 50-82 m)
@@ -109,6 +110,8 @@ def run_benchmarks(out: Path, run_seconds: float) -> dict:
         "ray_integration_synthetic": _integration_rate(synthetic_scans(N_SCANS), 10.0),
         "ray_integration_intel_log": _integration_rate(log_scans(N_SCANS), LOG_MAX_RANGE_M),
         "lidar_rays_per_s": _lidar_rate(),
+        "zenoh_overhead_bytes_per_message": {"spaced_2ms": measure_overhead(gap_s=0.002),
+                                             "burst": measure_overhead(gap_s=0.0)},
     }
     result.update(_run_figures(out, run_seconds))
     return result

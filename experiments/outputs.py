@@ -7,20 +7,18 @@ import json
 import math
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from experiments.config import RunConfig  # noqa: E402
-from experiments.monitor import Monitor  # noqa: E402
-from gridmap.cells import FREE, OCCUPIED, classify  # noqa: E402
-from gridmap.mapio import load_npz, write_ros_map  # noqa: E402
-from gridmap.scoring import score_map  # noqa: E402
-from gridmap.transform import Pose2, compose, invert  # noqa: E402
-from sim.motion import path_length  # noqa: E402
-from sim.worlds import World  # noqa: E402
+from experiments.config import RunConfig
+from experiments.monitor import Monitor
+from gridmap.cells import FREE, OCCUPIED, classify
+from gridmap.mapio import load_npz, write_ros_map
+from gridmap.scoring import score_map
+from gridmap.transform import Pose2, compose, invert
+from sim.motion import path_length
+from sim.worlds import World
+from transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
 
 COVERAGE_LEVELS = ("0.90", "0.95", "0.99")
 
@@ -59,9 +57,17 @@ def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndar
         "time_to_coverage_s": {lv: monitor.time_to(float(lv)) for lv in COVERAGE_LEVELS},
         "map_quality": quality,
         "bytes_sent": {r: agent_facts[r]["bytes_sent"] for r in robots},
+        "bytes_sent_with_overhead": {
+            r: round(agent_facts[r]["bytes_sent"]
+                     + agent_facts[r]["messages_sent"] * ZENOH_TCP_OVERHEAD_BYTES)
+            for r in robots},
         "bytes_received": {r: merger_facts["bytes_sent"].get(r, 0) for r in robots},
         "messages_sent": {r: agent_facts[r]["messages_sent"] for r in robots},
         "messages_received": {r: merger_facts["messages_sent"].get(r, 0) for r in robots},
+        "bytes_received_with_overhead": {
+            r: round(merger_facts["bytes_sent"].get(r, 0)
+                     + merger_facts["messages_sent"].get(r, 0) * ZENOH_TCP_OVERHEAD_BYTES)
+            for r in robots},
         "distance_m": {r: round(path_length(trajectories[r]), 3) for r in robots},
         "collisions": sim_facts["collisions"],
         "global_frame_in_world": list(T_world_global),
@@ -122,7 +128,8 @@ def _draw_map(path: Path, classes: np.ndarray, res: float, i0: int, j0: int,
     img[classes == OCCUPIED] = 0.0
     h, w = classes.shape
     extent = (i0 * res, (i0 + w) * res, j0 * res, (j0 + h) * res)
-    fig, ax = plt.subplots(figsize=(10, 10 * h / max(w, 1) + 0.5), dpi=110)
+    fig = Figure(figsize=(10, 10 * h / max(w, 1) + 0.5), dpi=110)
+    ax = fig.add_subplot()
     ax.imshow(img, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent,
               interpolation="nearest")
     T = invert(T_world_global)
@@ -136,4 +143,3 @@ def _draw_map(path: Path, classes: np.ndarray, res: float, i0: int, j0: int,
     ax.set_aspect("equal")
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)

@@ -9,6 +9,11 @@ from transport.keys import FLEET_DOWN, FLEET_UP
 
 log = logging.getLogger(__name__)
 
+# Zenoh bytes per message on TCP beyond the payload, measured once here with
+# transport.overhead.measure_overhead (messages 2 ms apart: 13.0; a burst batches them: 6.0).
+# `fleetmap bench` measures it again.
+ZENOH_TCP_OVERHEAD_BYTES = 13.0
+
 
 class ByteCounter:
     """Payload bytes and message counts keyed by (robot, channel, direction).

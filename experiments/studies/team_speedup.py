@@ -10,13 +10,10 @@ import argparse
 import json
 from pathlib import Path
 
-import matplotlib
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from experiments.config import RunConfig  # noqa: E402
-from experiments.studies.common import mean_sd, run_or_load, write_csv  # noqa: E402
+from experiments.config import RunConfig
+from experiments.studies.common import mean_sd, run_or_load, write_csv
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "team_speedup"
 TEAMS = (1, 3)
@@ -65,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _plot(rows: list[dict]) -> None:
-    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=110)
+    fig = Figure(figsize=(5, 3.5), dpi=110)
+    ax = fig.add_subplot()
     for n in TEAMS:
         t = [r["t95_s"] for r in rows if r["robots"] == n and r["t95_s"] is not None]
         ax.scatter([n] * len(t), t, label=f"{n} robot{'s' * (n > 1)}")
@@ -75,7 +73,6 @@ def _plot(rows: list[dict]) -> None:
     ax.set_title("default office, 30 x 20 m")
     fig.tight_layout()
     fig.savefig(RESULTS / "t95.png")
-    plt.close(fig)
 
 
 if __name__ == "__main__":
