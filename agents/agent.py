@@ -13,11 +13,12 @@ import numpy as np
 
 from agents.config import AgentConfig
 from agents.navigation import plan_path, pure_pursuit
+from agents.scan_matching import ScanMatcher
 from gridmap.cells import LOGODDS
 from gridmap.delta import extract_dirty, mark_dirty
 from gridmap.grid import GridSpec, log_odds_grid
 from gridmap.raycast import ScanIntegrator
-from gridmap.transform import Pose2, wrap_angle
+from gridmap.transform import Pose2, compose, invert, wrap_angle
 from transport.messages import Ack, Command, Delta, Goal, PoseEstimate, Scan, Status
 
 
@@ -56,7 +57,11 @@ class Agent:
         self.tick_s = tick_s
         self.grid = log_odds_grid(GridSpec(config.resolution_m))
         self.integrator = ScanIntegrator(LOGODDS)
-        self.pose: Pose2 = (0.0, 0.0, 0.0)
+        self.pose: Pose2 = (0.0, 0.0, 0.0)  # estimate in the robot's own (start) frame
+        self._last_odom: Pose2 = (0.0, 0.0, 0.0)
+        self.matcher = ScanMatcher() if config.scan_matching else None
+        self.scans_matched = 0
+        self.trajectory: list[tuple[int, float, float, float]] = []
         self.state = "idle"
         self.goal = _GoalState()
         self.next_seq = 0
@@ -87,8 +92,15 @@ class Agent:
     # --- one tick ------------------------------------------------------------------------
     def step(self, tick: int, scan: Scan | None, odom: Pose2) -> tuple[list, Command]:
         """Advance one tick; returns ([(channel, message), ...] for the merger, command)."""
-        self.distance_m += math.hypot(odom[0] - self.pose[0], odom[1] - self.pose[1])
-        self.pose = odom  # exact odometry: the pose estimate is the odometry
+        step = compose(invert(self._last_odom), odom)
+        self._last_odom = odom
+        self.distance_m += math.hypot(step[0], step[1])
+        self.pose = compose(self.pose, step)  # odometry prediction
+        if scan is not None and self.matcher is not None:
+            self.pose, matched = self.matcher.match(self.grid, self.pose, scan.ranges_m,
+                                                    scan.angles_rad(), scan.max_range_m)
+            self.scans_matched += int(matched)
+        self.trajectory.append((tick, *self.pose))
         if scan is not None:
             self.cells_updated += self.integrator.integrate(
                 self.grid, *self.pose, scan.ranges_m, scan.angles_rad(), scan.max_range_m)

@@ -22,6 +22,7 @@ class AgentConfig:
     w_max_radps: float = 1.5
     blocked_after_s: float = 3.0  # no progress for this long while driving: blocked
     max_replans_blocked: int = 3  # then the goal is reported unreachable
+    scan_matching: bool = False  # correct odometry by matching each scan to the own map
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
 
     def __post_init__(self) -> None:

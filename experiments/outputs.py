@@ -69,6 +69,9 @@ def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndar
                      + merger_facts["messages_sent"].get(r, 0) * ZENOH_TCP_OVERHEAD_BYTES)
             for r in robots},
         "distance_m": {r: round(path_length(trajectories[r]), 3) for r in robots},
+        "trajectory_ate_rmse_m": {r: _ate_rmse(nodes / f"{r}_trajectory.npy", trajectories[r],
+                                               config.run.starts[k])
+                                  for k, r in enumerate(robots)},
         "collisions": sim_facts["collisions"],
         "global_frame_in_world": list(T_world_global),
         "true_start_poses": {r: list(s) for r, s in zip(robots, config.run.starts, strict=True)},
@@ -106,6 +109,25 @@ def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2
         out[r] = {"merged_at_s": 0.0, "error_m": round(math.hypot(err[0], err[1]), 6),
                   "error_rad": round(abs(err[2]), 6)}
     return out
+
+
+def _ate_rmse(estimate_file: Path, true_world: np.ndarray, start: list) -> float | None:
+    """RMSE [m] of the robot's own pose estimates against its true poses in its start frame.
+
+    The estimate of tick k is the pose the robot used for the scan at tick k, i.e. the true
+    pose before the move of tick k: row k of the sim's trajectory.
+    """
+    if not estimate_file.exists():
+        return None
+    est = np.load(estimate_file)
+    if est.size == 0:
+        return None
+    T = invert(tuple(start))
+    ticks = est[:, 0].astype(int)
+    ticks = ticks[ticks < len(true_world)]
+    true_local = np.array([compose(T, tuple(true_world[k])) for k in ticks])
+    d = est[:len(ticks), 1:3] - true_local[:, :2]
+    return round(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), 6)
 
 
 def _write_timeline(path: Path, rows: list[dict]) -> None:

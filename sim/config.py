@@ -22,6 +22,9 @@ class SimConfig:
     lidar_noise_m: float = 0.01
     lidar_rate_hz: float = 10.0
     see_robots: bool = True
+    odometry_alphas: tuple[float, float, float, float] = (0.05, 0.01, 0.05, 0.01)
+    # Exact odometry until unknown starts and map alignment land (DESIGN.md: Time defaults).
+    perfect_odometry: bool = True
     max_sim_time_s: float = 1800.0
 
     def __post_init__(self) -> None:

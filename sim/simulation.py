@@ -8,6 +8,7 @@ import numpy as np
 from gridmap.transform import Pose2, compose, invert
 from sim.config import SimConfig
 from sim.motion import DriveLimits, SweptDiscChecker, clamp_command
+from sim.odometry import Odometry
 from sim.scene import Scene
 from sim.worlds import World
 
@@ -40,6 +41,9 @@ class Simulation:
         self.angle_min, self.angle_inc = amin, inc
         self.angles = amin + inc * np.arange(config.lidar_beams)
         self.collisions = [0] * len(starts)
+        alphas = (0.0, 0.0, 0.0, 0.0) if config.perfect_odometry else config.odometry_alphas
+        self.odometers = [Odometry(alphas, np.random.default_rng([seed, k, 0x0D0]))
+                          for k in range(len(starts))]
         self.trajectory: list[list[Pose2]] = [[p] for p in self.poses]
 
     def scans(self) -> np.ndarray:
@@ -52,7 +56,11 @@ class Simulation:
         return noisy.astype(np.float32)
 
     def odometry(self, k: int) -> Pose2:
-        """Robot k's pose in its odometry frame (its start pose); exact in this version."""
+        """Robot k's odometry pose in its start frame (exact with perfect_odometry)."""
+        return self.odometers[k].pose
+
+    def true_local_pose(self, k: int) -> Pose2:
+        """Robot k's true pose in its start frame (ground truth for trajectory errors)."""
         return compose(invert(self.starts[k]), self.poses[k])
 
     def move(self, commands: list[tuple[float, float]]) -> None:
@@ -62,6 +70,7 @@ class Simulation:
             v, w = clamp_command(v, w, limits)
             others = [(p[0], p[1]) for m, p in enumerate(self.poses) if m != k]
             pose, collided = self.checker.move(self.poses[k], v, w, self.config.tick_s, others)
+            self.odometers[k].update(self.poses[k], pose)
             self.poses[k] = pose
             self.collisions[k] += int(collided)
             self.trajectory[k].append(pose)

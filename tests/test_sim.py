@@ -81,7 +81,7 @@ def test_robots_block_each_other():
 def test_odometry_is_the_pose_in_the_start_frame():
     w = World("office", make_office((12, 10), 1))
     starts = depot_starts(w.truth, 1, 0, 0.2)
-    sim = Simulation(w, starts, SimConfig(), 0)
+    sim = Simulation(w, starts, SimConfig(perfect_odometry=True), 0)
     for _ in range(10):
         sim.move([(0.3, 0.4)])
     expected = compose(invert(starts[0]), sim.poses[0])
@@ -116,3 +116,27 @@ def test_mesh_walls_and_box_walls_give_the_same_ranges(monkeypatch):
     a = boxes.cast(starts, angles, 10.0)[0]
     b = mesh.cast(starts, angles, 10.0)[0]
     np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_noisy_odometry_drifts_by_the_model_and_is_seeded():
+    import numpy as np
+
+    from sim.odometry import Odometry
+
+    def drive(seed, alphas):
+        odo = Odometry(alphas, np.random.default_rng(seed))
+        pose = (0.0, 0.0, 0.0)
+        for _ in range(500):  # 25 m straight at 5 cm per tick
+            nxt = integrate(pose, 0.5, 0.0, 0.1)
+            odo.update(pose, nxt)
+            pose = nxt
+        return odo.pose, pose
+
+    exact, truth = drive(0, (0.0, 0.0, 0.0, 0.0))
+    assert exact == pytest.approx(truth, abs=1e-9)
+    finals = [drive(s, (0.0, 0.0, 0.05, 0.0))[0][0] for s in range(200)]
+    # translation-only noise: each step's length has sd sqrt(a3) * 5 cm, so after 500 steps the
+    # travelled distance has sd sqrt(0.05 * 500) * 0.05 m = 0.25 m around 25 m
+    assert np.mean(finals) == pytest.approx(25.0, abs=0.1)
+    assert np.std(finals) == pytest.approx(0.25, rel=0.15)
+    assert drive(7, (0.05, 0.01, 0.05, 0.01)) == drive(7, (0.05, 0.01, 0.05, 0.01))
