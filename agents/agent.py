@@ -95,7 +95,10 @@ class Agent:
         step = compose(invert(self._last_odom), odom)
         self._last_odom = odom
         self.distance_m += math.hypot(step[0], step[1])
-        self.pose = compose(self.pose, step)  # odometry prediction
+        if self.matcher is None:
+            self.pose = odom  # odometry alone: the estimate is the odometry
+        else:
+            self.pose = compose(self.pose, step)  # odometry prediction
         if scan is not None and self.matcher is not None:
             self.pose, matched = self.matcher.match(self.grid, self.pose, scan.ranges_m,
                                                     scan.angles_rad(), scan.max_range_m)
