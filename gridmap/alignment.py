@@ -1,0 +1,234 @@
+"""Global alignment of two occupancy maps over x, y and rotation: branch and bound over
+precomputed max grids (Cartographer's fast correlative matcher, applied map to map), on a coarse
+pyramid level, with a work budget counted in point lookups so results are deterministic.
+
+Points of the source map's occupied cells are placed into the target's smoothed occupancy field;
+the score of a pose is the mean field value at the points (0..1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from gridmap.matching import gauss_newton, smooth_occupancy
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """T_target_source as (x [m], y [m], yaw [rad]) with its score and the best score of any
+    hypothesis outside the exclusion zone around it (for the margin gate)."""
+
+    T: tuple[float, float, float]
+    score: float
+    second_score: float | None  # None: nothing outside the zone came within min_margin
+    work: int  # point lookups spent
+    exhausted: bool  # the budget ran out before the search was complete
+
+
+def max_pool(occupied: np.ndarray, factor: int) -> np.ndarray:
+    """Coarsen a boolean occupancy raster: a coarse cell is occupied if any fine cell is."""
+    h, w = occupied.shape
+    H, W = -(-h // factor), -(-w // factor)
+    pad = np.zeros((H * factor, W * factor), dtype=bool)
+    pad[:h, :w] = occupied
+    return pad.reshape(H, factor, W, factor).any(axis=(1, 3))
+
+
+def precompute_max_grids(field: np.ndarray, levels: int) -> np.ndarray:
+    """(levels, H + 2^levels, W + 2^levels) stack: level h holds, at (r, c), the max of field over
+    rows r - 2^h + 1 .. r and columns c - 2^h + 1 .. c (offset by the padding), so a node covering
+    translations [x, x + 2^h) x [y, y + 2^h) is bounded by one lookup per point."""
+    h, w = field.shape
+    pad = 1 << levels
+    out = np.zeros((levels + 1, h + pad, w + pad))
+    base = np.zeros((h + pad, w + pad))
+    base[pad:, pad:] = field
+    out[0] = base
+    for lv in range(1, levels + 1):
+        s = 1 << (lv - 1)
+        prev = out[lv - 1]
+        a = prev.copy()
+        a[:, s:] = np.maximum(prev[:, s:], prev[:, :-s])
+        b = a.copy()
+        b[s:, :] = np.maximum(a[s:, :], a[:-s, :])
+        out[lv] = b
+    return out
+
+
+@njit(cache=True)
+def _bound(grids, level, pr, pc, dy, dx, pad):
+    """Mean over points of the level max grid at (point + offset + 2^level - 1)."""
+    g = grids[level]
+    H, W = g.shape
+    span = (1 << level) - 1
+    total = 0.0
+    for k in range(pr.shape[0]):
+        r = pr[k] + dy + span + pad
+        c = pc[k] + dx + span + pad
+        if 0 <= r < H and 0 <= c < W:
+            total += g[r, c]
+    return total / pr.shape[0]
+
+
+@njit(cache=True)
+def _branch_and_bound(grids, levels, pad, rot_r, rot_c, n_pts, dy_lo, dy_hi, dx_lo, dx_hi,
+                      min_score, budget, ex_t, ex_dy, ex_dx, ex_cells, ex_rot):
+    """Best leaf (rotation index, dy, dx, score) over all rotations and offsets.
+
+    Roots (one per rotation and top-level offset block) are taken best bound first, and each is
+    searched depth first with children in bound order, so good leaves come early and prune the
+    rest. Leaves within ex_cells and ex_rot rotation steps of (ex_t, ex_dy, ex_dx) are skipped
+    when ex_t >= 0. Returns (t, dy, dx, score, work, complete).
+    """
+    n_rot = rot_r.shape[0]
+    step = 1 << levels
+    ny = (dy_hi - dy_lo) // step + 1
+    nx = (dx_hi - dx_lo) // step + 1
+    n_roots = n_rot * ny * nx
+    root_b = np.empty(n_roots)
+    work = 0
+    for t in range(n_rot):
+        for a in range(ny):
+            for b in range(nx):
+                root_b[(t * ny + a) * nx + b] = _bound(grids, levels, rot_r[t, :n_pts],
+                                                       rot_c[t, :n_pts], dy_lo + a * step,
+                                                       dx_lo + b * step, pad)
+    work += n_roots * n_pts
+    order = np.argsort(-root_b)
+    best_t, best_dy, best_dx, best = -1, 0, 0, min_score
+    cap = 4 * (levels + 2)
+    st_y = np.empty(cap, np.int64)
+    st_x = np.empty(cap, np.int64)
+    st_l = np.empty(cap, np.int64)
+    st_b = np.empty(cap, np.float64)
+    cb = np.empty(4)
+    cy = np.empty(4, np.int64)
+    cx = np.empty(4, np.int64)
+    for root in order:
+        if root_b[root] <= best:
+            break  # sorted: no later root can beat the best leaf
+        if work > budget:
+            return best_t, best_dy, best_dx, best, work, False
+        t = root // (ny * nx)
+        a = (root // nx) % ny
+        b = root % nx
+        pr = rot_r[t, :n_pts]
+        pc = rot_c[t, :n_pts]
+        sp = 0
+        st_y[0], st_x[0], st_l[0], st_b[0] = dy_lo + a * step, dx_lo + b * step, levels, \
+            root_b[root]
+        sp = 1
+        while sp > 0:
+            sp -= 1
+            y, x, lv, bb = st_y[sp], st_x[sp], st_l[sp], st_b[sp]
+            if bb <= best:
+                continue
+            if lv == 0:
+                if ex_t >= 0:
+                    dt = abs(t - ex_t)
+                    dt = min(dt, n_rot - dt)
+                    if dt <= ex_rot and (y - ex_dy) ** 2 + (x - ex_dx) ** 2 <= ex_cells * ex_cells:
+                        continue
+                best, best_t, best_dy, best_dx = bb, t, y, x
+                continue
+            half = 1 << (lv - 1)
+            for q in range(4):
+                cy[q] = y + (q // 2) * half
+                cx[q] = x + (q % 2) * half
+                cb[q] = _bound(grids, lv - 1, pr, pc, cy[q], cx[q], pad)
+            work += 4 * n_pts
+            idx = np.argsort(cb)  # push the best last so it pops first
+            for q in idx:
+                if cb[q] > best and cy[q] <= dy_hi and cx[q] <= dx_hi:
+                    st_y[sp], st_x[sp], st_l[sp], st_b[sp] = cy[q], cx[q], lv - 1, cb[q]
+                    sp += 1
+    return best_t, best_dy, best_dx, best, work, True
+
+
+def align(source_occ: np.ndarray, source_i0: int, source_j0: int, target_occ: np.ndarray,
+          target_i0: int, target_j0: int, res_m: float, coarse_factor: int = 4,
+          max_points: int = 800, rotation_step_rad: float | None = None,
+          min_score: float = 0.2, min_margin: float = 0.1, budget: int = 4_000_000_000,
+          exclusion_m: float = 1.0,
+          exclusion_rad: float = math.radians(10.0), sigma_cells: float = 1.0) -> Alignment:
+    """Search T_target_source over every rotation and every translation that overlaps.
+
+    source_occ, target_occ : (H, W) bool occupied cells of each map, row 0 at the lowest y;
+    array cell (0, 0) of each is lattice cell (i0, j0) of its own frame, at res_m.
+    Returns the best pose at the coarse level's precision (one coarse cell, one rotation step).
+    """
+    if source_occ.sum() < 10 or target_occ.sum() < 10:
+        raise ValueError("both maps need at least 10 occupied cells to align")
+    cres = res_m * coarse_factor
+    src = max_pool(source_occ, coarse_factor)
+    tgt = max_pool(target_occ, coarse_factor)
+    field = smooth_occupancy(tgt, sigma_cells)
+    # Source points: coarse occupied cell centres in the source frame [m], evenly thinned.
+    rr, cc = np.nonzero(src)
+    keep = np.linspace(0, rr.size - 1, min(max_points, rr.size)).astype(np.int64)
+    sx = (cc[keep] + 0.5) * cres + source_i0 * res_m
+    sy = (rr[keep] + 0.5) * cres + source_j0 * res_m
+    r_max = float(np.max(np.hypot(sx - sx.mean(), sy - sy.mean()))) + cres
+    if rotation_step_rad is None:  # the far points move at most one coarse cell per step
+        rotation_step_rad = math.acos(max(-1.0, 1 - cres * cres / (2 * r_max * r_max)))
+    n_rot = int(math.ceil(2 * math.pi / rotation_step_rad))
+    thetas = np.arange(n_rot) * (2 * math.pi / n_rot)
+    # Rotate about the source centroid; offsets (dx, dy) put the centroid at target coarse cell
+    # (dx, dy), so a point's target cell is floor(rotated relative point / cres) + offset.
+    mx, my = sx.mean(), sy.mean()
+    tx0, ty0 = target_i0 * res_m, target_j0 * res_m
+    rot_r = np.empty((n_rot, keep.size), np.int64)
+    rot_c = np.empty((n_rot, keep.size), np.int64)
+    for t, th in enumerate(thetas):
+        c, s = math.cos(th), math.sin(th)
+        x = c * (sx - mx) - s * (sy - my)
+        y = s * (sx - mx) + c * (sy - my)
+        rot_c[t] = np.floor(x / cres).astype(np.int64)
+        rot_r[t] = np.floor(y / cres).astype(np.int64)
+    h, w = field.shape
+    levels = max(1, int(math.ceil(math.log2(max(h, w)))) - 2)
+    grids = precompute_max_grids(field, levels)
+    pad = 1 << levels
+    # Offsets that put the cloud's centroid anywhere over the target.
+    dy_lo, dy_hi, dx_lo, dx_hi = 0, h, 0, w
+    ex_cells = exclusion_m / cres
+    ex_rot = int(exclusion_rad / (2 * math.pi / n_rot))
+    t, dy, dx, best, work, done = _branch_and_bound(
+        grids, levels, pad, rot_r, rot_c, keep.size, dy_lo, dy_hi, dx_lo, dx_hi, min_score,
+        budget, -1, 0, 0, ex_cells, ex_rot)
+    if t < 0:
+        return Alignment((0.0, 0.0, 0.0), 0.0, 0.0, int(work), not done)
+    # The runner-up only matters if it comes within min_margin of the best: search above that.
+    t2, _, _, second, work2, done2 = _branch_and_bound(
+        grids, levels, pad, rot_r, rot_c, keep.size, dy_lo, dy_hi, dx_lo, dx_hi,
+        best - min_margin, budget, t, dy, dx, ex_cells, ex_rot)
+    th = float(thetas[t])
+    # The centroid lands at (dx, dy) coarse cells (plus the target origin); T maps source to it.
+    c, s = math.cos(th), math.sin(th)
+    tx = dx * cres + tx0 - (c * mx - s * my)
+    ty = dy * cres + ty0 - (s * mx + c * my)
+    th = (th + math.pi) % (2 * math.pi) - math.pi
+    return Alignment((tx, ty, th), float(best), float(second) if t2 >= 0 else None,
+                     int(work + work2), not (done and done2))
+
+
+def refine(T: tuple[float, float, float], source_occ: np.ndarray, source_i0: int,
+           source_j0: int, target_occ: np.ndarray, target_i0: int, target_j0: int, res_m: float,
+           max_points: int = 3000, sigma_cells: float = 1.0, iterations: int = 30
+           ) -> tuple[float, float, float]:
+    """Levenberg-Marquardt refinement of T_target_source at full resolution."""
+    field = smooth_occupancy(target_occ, sigma_cells)
+    rr, cc = np.nonzero(source_occ)
+    keep = np.linspace(0, rr.size - 1, min(max_points, rr.size)).astype(np.int64)
+    px = cc[keep] + 0.5 + source_i0  # source frame, in cells
+    py = rr[keep] + 0.5 + source_j0
+    x = T[0] / res_m - target_i0
+    y = T[1] / res_m - target_j0
+    x, y, th = gauss_newton(field, px.astype(np.float64), py.astype(np.float64), x, y, T[2],
+                            iterations)
+    return (x + target_i0) * res_m, (y + target_j0) * res_m, (th + math.pi) % (2 * math.pi) - \
+        math.pi

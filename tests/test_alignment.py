@@ -1,0 +1,69 @@
+"""Global map alignment on real map pieces cut from the logs (branch and bound + refinement)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from experiments.carmen import flaser_angles, read_carmen
+from gridmap.alignment import align, precompute_max_grids, refine
+from gridmap.cells import OCCUPIED, classify
+from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.raycast import ScanIntegrator
+from gridmap.transform import compose, invert
+
+CAP_M = 20.0
+
+
+def _map(scans, T_frame_world):
+    g = log_odds_grid(GridSpec(0.05))
+    integ = ScanIntegrator()
+    for s in scans:
+        integ.integrate(g, *compose(T_frame_world, s.pose), np.minimum(s.ranges_m, CAP_M),
+                        flaser_angles(s.ranges_m.size), CAP_M)
+    return g, classify(g["logodds"], g["known"]) == OCCUPIED
+
+
+@pytest.fixture(scope="module")
+def intel(data_dir):
+    return read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz").scans
+
+
+@pytest.fixture(scope="module")
+def aces(data_dir):
+    return read_carmen(data_dir / "laser" / "aces" / "aces-corrected.log.gz").scans
+
+
+def test_max_grids_bound_every_window():
+    field = np.random.default_rng(0).random((13, 17))
+    grids = precompute_max_grids(field, 3)
+    pad = 8
+    for lv in range(4):
+        w = 1 << lv
+        for r in range(13):
+            for c in range(17):
+                window = field[max(r - w + 1, 0):r + 1, max(c - w + 1, 0):c + 1]
+                assert grids[lv, r + pad, c + pad] == window.max()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_known_transforms_of_real_map_pieces_are_recovered(intel, seed):
+    rng = np.random.default_rng(seed)
+    n = len(intel)
+    T_true = (rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-math.pi, math.pi))
+    target, occ_t = _map(intel[:n // 2], (0.0, 0.0, 0.0))  # world frame
+    source, occ_s = _map(intel[n // 3:], invert(T_true))  # overlaps a sixth of the log
+    a = align(occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, 0.05)
+    assert a.score >= 0.4 and a.second_score is None and not a.exhausted
+    T = refine(a.T, occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, 0.05)
+    err = compose(invert(T_true), T)
+    assert math.hypot(err[0], err[1]) < 0.05
+    assert abs(err[2]) < math.radians(0.5)
+
+
+def test_maps_of_different_buildings_do_not_pass_the_gate(intel, aces):
+    target, occ_t = _map(intel[:300], (0.0, 0.0, 0.0))
+    source, occ_s = _map(aces[:200], (0.0, 0.0, 0.0))
+    a = align(occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, 0.05)
+    # no clear winner: a runner-up far away scores within the margin, or nothing scores at all
+    assert a.score < 0.4 or a.second_score is not None
