@@ -40,6 +40,10 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int)
     run.add_argument("--starts", type=parse_poses, help='world-frame poses "x,y,yaw;..."')
     run.add_argument("--max-sim-time", type=float, help="end the run after this [s]")
+    run.add_argument("--unknown-starts", action="store_true",
+                     help="the merger aligns the robots' maps (no start poses given)")
+    run.add_argument("--odometry-noise", action="store_true",
+                     help="noisy odometry (alpha1..4 of sim.odometry_alphas) and scan matching")
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress line")
 
@@ -99,7 +103,13 @@ def _cmd_run(args) -> int:
         sim["world"] = args.world
     if args.max_sim_time is not None:
         sim["max_sim_time_s"] = args.max_sim_time
-    result = run(args.config, run=overrides, sim=sim, progress=not args.quiet)
+    agent: dict = {}
+    if args.unknown_starts:
+        overrides["known_starts"] = False
+    if args.odometry_noise:
+        sim["perfect_odometry"] = False
+        agent["scan_matching"] = True
+    result = run(args.config, run=overrides, sim=sim, agent=agent, progress=not args.quiet)
     m = result.metrics
     q = m["map_quality"]
     print(f"end: {m['end_reason']} at {m['sim_time_s']:.1f} s sim ({m['realtime_factor']:.1f}x "

@@ -70,7 +70,9 @@ def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
                        config.sim.resolution_m)
     starts_xy = [(s[0], s[1]) for s in config.run.starts]
     reachable = reachable_area(world.truth, starts_xy, config.sim.robot_radius_m)
-    T_world_global = (0.0, 0.0, 0.0)  # known starts: the global frame is the world frame
+    # Known starts: the global frame is the world frame; else the first robot's start frame.
+    T_world_global = ((0.0, 0.0, 0.0) if config.run.known_starts
+                      else tuple(config.run.starts[0]))
     monitor = Monitor(config.merger.resolution_m, world.truth, reachable, T_world_global)
     procs: dict[str, subprocess.Popen] = {}
     t_start = time.monotonic()

@@ -76,7 +76,10 @@ def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndar
         "global_frame_in_world": list(T_world_global),
         "true_start_poses": {r: list(s) for r, s in zip(robots, config.run.starts, strict=True)},
         "known_starts": config.run.known_starts,
-        "alignment": _alignment_errors(m["alignments"], config, T_world_global),
+        "alignment": _alignment_errors(m["alignments"], config, T_world_global, merger_facts),
+        "merges_accepted": len(merger_facts["merges"]),
+        "merges_rejected": merger_facts["merges_rejected"],
+        "merges_wrong": _wrong_merges(merger_facts["merges"], config),
         "bad_messages": {"sim": sim_facts["bad_messages"], "merger": merger_facts["bad_messages"],
                          **{r: agent_facts[r]["bad_messages"] for r in robots}},
         "ticks": sim_facts["ticks"],
@@ -96,19 +99,32 @@ def crop_to_known(classes: np.ndarray, known: np.ndarray, i0: int, j0: int,
     return classes[r0:r1, c0:c1], i0 + c0, j0 + r0
 
 
-def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2) -> dict:
+def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2,
+                      merger_facts: dict) -> dict:
     """Error of each T_global_r against ground truth at the robot's start pose."""
     out = {}
-    for r, start in zip(config.run.robots, config.run.starts, strict=True):
+    first = merger_facts.get("first_merge_s", {})
+    for k, (r, start) in enumerate(zip(config.run.robots, config.run.starts, strict=True)):
         if r not in alignments:
             out[r] = {"merged_at_s": None, "error_m": None, "error_rad": None}
             continue
         true_T = compose(invert(T_world_global), tuple(start))
-        est = alignments[r]
-        err = compose(invert(true_T), est)
-        out[r] = {"merged_at_s": 0.0, "error_m": round(math.hypot(err[0], err[1]), 6),
+        err = compose(invert(true_T), alignments[r])
+        merged_at = 0.0 if config.run.known_starts or k == 0 else first.get(r)
+        out[r] = {"merged_at_s": merged_at, "error_m": round(math.hypot(err[0], err[1]), 6),
                   "error_rad": round(abs(err[2]), 6)}
     return out
+
+
+def _wrong_merges(merges: list[dict], config: RunConfig) -> int:
+    """Accepted merges more than 0.5 m or 5 deg off the true relative pose of the two anchors."""
+    starts = dict(zip(config.run.robots, config.run.starts, strict=True))
+    wrong = 0
+    for m in merges:
+        truth = compose(invert(tuple(starts[m["target"]])), tuple(starts[m["source"]]))
+        err = compose(invert(truth), tuple(m["T"]))
+        wrong += int(math.hypot(err[0], err[1]) > 0.5 or abs(err[2]) > math.radians(5.0))
+    return wrong
 
 
 def _ate_rmse(estimate_file: Path, true_world: np.ndarray, start: list) -> float | None:

@@ -13,9 +13,10 @@ import numpy as np
 
 from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
-from gridmap.grid import GridSpec
+from gridmap.grid import Grid, GridSpec
 from gridmap.transform import Pose2, apply, compose, invert
 from merger.assignment import assign_greedy, frontier_candidates
+from merger.clusters import Cluster, MergeGraph
 from merger.config import MergerConfig
 from merger.fusion import Fusion
 from transport.messages import Ack, Delta, Goal, MapUpdate, PoseEstimate, Status
@@ -29,19 +30,22 @@ class Merger:
     robots : robot ids.
     config : merger settings.
     tick_s : sim tick [s].
-    T_global_r : known start poses (T_global_r per robot) of this run.
+    T_global_r : known start poses (T_global_r per robot), or None for unknown starts: then
+        the robots' maps are aligned as they grow (merger.clusters) and the global frame is the
+        first robot's start frame.
     """
 
     def __init__(self, robots: list[str], config: MergerConfig, tick_s: float,
-                 T_global_r: dict[str, Pose2]):
+                 T_global_r: dict[str, Pose2] | None):
         self.robots = list(robots)
         self.config = config
         self.tick_s = tick_s
         spec = GridSpec(config.resolution_m)
         self.layers = {r: layer_grid(spec) for r in robots}
-        self.fusion = Fusion(spec, robots)
-        for r in robots:
-            self.fusion.set_alignment(r, T_global_r[r], self.layers[r])
+        self.graph = MergeGraph(self.robots, spec, config, T_global_r)
+        self.known_starts = T_global_r is not None  # known alignments are never re-estimated
+        self.align_every = max(1, round(config.align_period_s / tick_s))
+        self.refine_every = max(1, round(config.refine_period_s / tick_s))
         self.pending_acks: dict[str, list[int]] = {r: [] for r in robots}
         self.dirty_box: dict[str, list[int] | None] = {r: None for r in robots}
         self.poses: dict[str, Pose2 | None] = {r: None for r in robots}
@@ -92,6 +96,18 @@ class Merger:
                 out.append((r, "ack", Ack(r, k, np.array(self.pending_acks[r], dtype=np.int64))))
                 self.pending_acks[r] = []
         explored = False
+        if len(self.graph.clusters) > 1 and k % self.align_every == 0:
+            self._fuse()
+            before = {r: self.graph.cluster_of(r).anchor for r in self.robots}
+            self.graph.try_merges(k * self.tick_s, self.layers)
+            for r in self.robots:  # a robot whose frame changed keeps no target in the old one
+                if self.graph.cluster_of(r).anchor != before[r]:
+                    self.targets[r] = None
+                    self.failed[r] = []
+        if not self.known_starts and k % self.refine_every == 0 and k > 0 and \
+                any(len(c.members) > 1 for c in self.graph.clusters):
+            self._fuse()
+            self.graph.refine_members(self.layers)
         if k % self.assign_every == 0:
             self._fuse()
             goals, explored = self._assign(k)
@@ -102,34 +118,55 @@ class Merger:
             update = self._map_update(k)
         return out, explored, update
 
+    @property
+    def fusion(self) -> Fusion:
+        """The global map: the fused map of the cluster holding the first robot."""
+        return self.graph.main.fusion
+
     def _fuse(self) -> None:
         for r in self.robots:
             box = self.dirty_box[r]
             if box is not None:
-                self.fusion.update(r, self.layers[r], tuple(box))
+                self.graph.update_layer(r, self.layers[r], tuple(box))
                 self.dirty_box[r] = None
 
     def global_xy(self, robot: str) -> tuple[float, float] | None:
+        """The robot's position in its cluster's frame (the global frame for the main one)."""
         pose = self.poses[robot]
-        T = self.fusion.alignments.get(robot)
-        if pose is None or T is None:
+        if pose is None:
             return None
-        g = compose(T, pose)
+        g = compose(self.graph.cluster_of(robot).members[robot], pose)
         return g[0], g[1]
 
     def _assign(self, k: int) -> tuple[list, bool]:
+        """Assign frontiers in every cluster on its own map; explored when none is left."""
+        out: list = []
+        anything = False
+        self.n_frontiers = 0
+        for cluster in list(self.graph.clusters):
+            goals, found = self._assign_cluster(k, cluster)
+            out += goals
+            anything |= found
+        self.rounds_without_frontier = 0 if anything else self.rounds_without_frontier + 1
+        explored = (k * self.tick_s >= self.config.min_explore_time_s
+                    and self.rounds_without_frontier >= self.config.end_after_rounds)
+        return out, explored
+
+    def _assign_cluster(self, k: int, cluster: Cluster) -> tuple[list, bool]:
         c = self.config
-        values, known = self.fusion.values()
-        g = self.fusion.grid
-        robots_xy = {r: xy for r in self.robots if (xy := self.global_xy(r)) is not None}
+        fusion = cluster.fusion
+        values, known = fusion.values()
+        g = fusion.grid
+        robots_xy = {r: xy for r in self.robots if r in cluster.members
+                     and (xy := self.global_xy(r)) is not None}
         if not robots_xy or values.size == 0:
             return [], False
         classes = classify(values, known)
-        self._clear_robot_bodies(classes, robots_xy)
+        self._clear_robot_bodies(classes, robots_xy, g)
         frontiers, cands = frontier_candidates(
             classes, g.i0, g.j0, c.resolution_m, robots_xy, c.frontier_min_cells,
             c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
-        self.n_frontiers = len(frontiers)
+        self.n_frontiers += len(frontiers)
         for r in cands:
             cands[r] = [x for x in cands[r] if all(math.dist(x.target_xy, f) > c.failed_radius_m
                                                    for f in self.failed[r])]
@@ -140,6 +177,8 @@ class Merger:
                                c.discount_radius_m, c.hysteresis_m)
         out = []
         for r in self.robots:
+            if r not in robots_xy:
+                continue
             cand = chosen.get(r)
             if cand is None:
                 if self.goal_ids[r] >= 0:  # nothing left for it: stop
@@ -153,18 +192,13 @@ class Merger:
             self.targets[r] = cand.target_xy
             self._goals_issued[r] += 1
             self.goal_ids[r] = self._goals_issued[r]
-            local = apply(invert(self.fusion.alignments[r]), *cand.target_xy)
+            local = apply(invert(cluster.members[r]), *cand.target_xy)
             out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
-        anything = any(cands.values())
-        self.rounds_without_frontier = 0 if anything else self.rounds_without_frontier + 1
-        explored = (k * self.tick_s >= c.min_explore_time_s
-                    and self.rounds_without_frontier >= c.end_after_rounds)
-        return out, explored
+        return out, any(cands.values())
 
-    def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict) -> None:
+    def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, g: Grid) -> None:
         """Robots see each other as obstacles; for planning, the discs where robots stand now
         are not obstacles (they move), so no robot is boxed in by a teammate's view of it."""
-        g = self.fusion.grid
         res = self.config.resolution_m
         radius = self.config.robot_radius_m + 0.1
         n = int(math.ceil(radius / res))

@@ -22,10 +22,10 @@ _DECODE = {"delta": Delta.decode, "pose": PoseEstimate.decode, "status": Status.
            "tick": TickMarker.decode}
 
 
-def known_alignments(run: RunSettings) -> dict[str, Pose2]:
-    """T_global_r with known starts: the global frame is the world frame."""
+def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
+    """T_global_r with known starts (the global frame is the world frame), else None."""
     if not run.known_starts:
-        raise ValueError("unknown starts need map alignment, which this merger does not do yet")
+        return None
     if len(run.starts) != len(run.robots):
         raise ValueError(f"{len(run.robots)} robots but {len(run.starts)} start poses")
     return {r: tuple(s) for r, s in zip(run.robots, run.starts, strict=True)}
@@ -140,7 +140,13 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     save_npz(out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0,
              merger.fusion.alignments)
-    facts = {"bytes_received": inbound.fleet_bytes("up"),
+    graph = merger.graph
+    facts = {"merges": [{"time_s": m.time_s, "target": m.target, "source": m.source,
+                         "T": list(m.T), "score": m.score} for m in graph.merges],
+             "merges_rejected": graph.rejected, "first_merge_s": graph.first_merge_s,
+             "clusters": [sorted(c.members) for c in graph.clusters],
+             "alignment_work": graph.alignment_work,
+             "bytes_received": inbound.fleet_bytes("up"),
              "messages_received": inbound.fleet_messages("up"),
              "bytes_sent": bus.counter.fleet_bytes("down"),
              "messages_sent": bus.counter.fleet_messages("down"),

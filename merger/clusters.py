@@ -1,0 +1,188 @@
+"""The merge graph: robots whose maps are aligned form a cluster with one frame (its anchor's,
+the lowest robot in it); each cluster fuses its own map. Clusters are aligned pairwise as their
+maps grow, and a match is committed only through a gate and after consistent estimates.
+
+With known starts there is one cluster from the start, in the world frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from gridmap.alignment import align, refine
+from gridmap.cells import FREE, OCCUPIED, classify
+from gridmap.grid import Grid, GridSpec
+from gridmap.transform import Pose2, compose, invert
+from gridmap.warp import warp_box
+from merger.config import MergerConfig
+from merger.fusion import Fusion
+
+
+@dataclass
+class Cluster:
+    anchor: str
+    members: dict[str, Pose2]  # T_anchor_r
+    fusion: Fusion
+
+
+@dataclass
+class MergeRecord:
+    """One accepted merge: cluster `source` joined `target` with T_target_source at time_s."""
+
+    time_s: float
+    target: str
+    source: str
+    T: Pose2
+    score: float
+
+
+@dataclass
+class _PairState:
+    estimates: list[Pose2] = field(default_factory=list)
+
+
+class MergeGraph:
+    """Clusters of aligned robots and their fused maps."""
+
+    def __init__(self, robots: list[str], spec: GridSpec, config: MergerConfig,
+                 known: dict[str, Pose2] | None):
+        self.robots = list(robots)
+        self.spec = spec
+        self.config = config
+        self.clusters: list[Cluster] = []
+        if known is not None:
+            self.clusters.append(Cluster(robots[0], dict(known), Fusion(spec, robots)))
+        else:
+            for r in robots:
+                self.clusters.append(Cluster(r, {r: (0.0, 0.0, 0.0)}, Fusion(spec, robots)))
+        for c in self.clusters:
+            for r, T in c.members.items():
+                c.fusion.alignments[r] = T
+        self.pairs: dict[tuple[str, str], _PairState] = {}
+        self.merges: list[MergeRecord] = []
+        self.rejected = 0
+        self.first_merge_s: dict[str, float] = {}
+        self.alignment_work = 0
+
+    def cluster_of(self, robot: str) -> Cluster:
+        return next(c for c in self.clusters if robot in c.members)
+
+    @property
+    def main(self) -> Cluster:
+        """The cluster holding the first robot: its frame is the global frame."""
+        return self.cluster_of(self.robots[0])
+
+    def update_layer(self, robot: str, layer: Grid, box: tuple[int, int, int, int]) -> None:
+        self.cluster_of(robot).fusion.update(robot, layer, box)
+
+    # --- alignment ---------------------------------------------------------------------
+    def try_merges(self, time_s: float, layers: dict[str, Grid]) -> None:
+        """One alignment attempt for every pair of clusters; commit gated, consistent ones."""
+        order = {r: k for k, r in enumerate(self.robots)}
+        clusters = sorted(self.clusters, key=lambda c: order[c.anchor])
+        for a_idx, a in enumerate(clusters):
+            for b in clusters[a_idx + 1:]:
+                if a in self.clusters and b in self.clusters:
+                    self._attempt(time_s, a, b, layers)
+
+    def _attempt(self, time_s: float, a: Cluster, b: Cluster, layers: dict[str, Grid]) -> None:
+        c = self.config
+        va, ka = a.fusion.values()
+        vb, kb = b.fusion.values()
+        if va.size == 0 or vb.size == 0:
+            return
+        occ_a = classify(va, ka) == OCCUPIED
+        occ_b = classify(vb, kb) == OCCUPIED
+        if occ_a.sum() < c.align_min_occupied or occ_b.sum() < c.align_min_occupied:
+            return
+        ga, gb = a.fusion.grid, b.fusion.grid
+        res = self.spec.resolution_m
+        found = align(occ_b, gb.i0, gb.j0, occ_a, ga.i0, ga.j0, res,
+                      min_score=c.align_min_score, min_margin=c.align_min_margin,
+                      budget=c.align_budget)
+        self.alignment_work += found.work
+        state = self.pairs.setdefault((a.anchor, b.anchor), _PairState())
+        if found.score < c.align_min_score or found.second_score is not None or found.exhausted:
+            self.rejected += 1
+            state.estimates.clear()
+            return
+        T = refine(found.T, occ_b, gb.i0, gb.j0, occ_a, ga.i0, ga.j0, res)
+        if not self._agrees(va, ka, ga, vb, kb, gb, T):
+            self.rejected += 1
+            state.estimates.clear()
+            return
+        if state.estimates and not _close(state.estimates[-1], T, c.align_consistent_m,
+                                          c.align_consistent_rad):
+            state.estimates.clear()
+        state.estimates.append(T)
+        if len(state.estimates) >= c.align_consistent_needed:
+            self._merge(time_s, a, b, T, found.score, layers)
+
+    def _agrees(self, va, ka, ga: Grid, vb, kb, gb: Grid, T_a_b: Pose2) -> bool:
+        """Gate: enough overlap, and occupied and free cells of b agree with a there."""
+        c = self.config
+        src = Grid(self.spec, {"logodds": (np.int16, 0), "known": (np.uint8, 0)})
+        src.arrays["logodds"], src.arrays["known"] = vb, kb.astype(np.uint8)
+        src.i0, src.j0 = gb.i0, gb.j0
+        h, w = va.shape
+        lo = np.zeros((h, w), np.int16)
+        kn = np.zeros((h, w), np.uint8)
+        warp_box(src, T_a_b, lo, kn, ga.i0, ga.j0, (0, h), (0, w))
+        cls_a = classify(va, ka)
+        cls_b = classify(lo, kn)
+        both = (cls_a != 0) & (cls_b != 0)
+        if int(both.sum()) < c.align_min_overlap_cells:
+            return False
+        b_occ = both & (cls_b == OCCUPIED)
+        b_free = both & (cls_b == FREE)
+        occ_conflict = (b_occ & (cls_a == FREE)).sum() / max(1, int(b_occ.sum()))
+        free_conflict = (b_free & (cls_a == OCCUPIED)).sum() / max(1, int(b_free.sum()))
+        return occ_conflict <= c.align_max_occupied_conflict and \
+            free_conflict <= c.align_max_free_conflict
+
+    def _merge(self, time_s: float, a: Cluster, b: Cluster, T_a_b: Pose2, score: float,
+               layers: dict[str, Grid]) -> None:
+        for r, T_b_r in b.members.items():
+            T = compose(T_a_b, T_b_r)
+            a.members[r] = T
+            a.fusion.set_alignment(r, T, layers[r])
+            self.first_merge_s.setdefault(r, time_s)
+        self.first_merge_s.setdefault(a.anchor, time_s)
+        self.clusters.remove(b)
+        self.merges.append(MergeRecord(time_s, a.anchor, b.anchor, T_a_b, score))
+        self.pairs = {k: v for k, v in self.pairs.items() if b.anchor not in k}
+
+    def refine_members(self, layers: dict[str, Grid]) -> None:
+        """Re-estimate every merged robot's alignment against the rest of its cluster's map;
+        a change re-warps that layer only."""
+        c = self.config
+        res = self.spec.resolution_m
+        for cl in self.clusters:
+            for r in sorted(cl.members):
+                if r == cl.anchor or not layers[r].shape[0]:
+                    continue
+                g = cl.fusion.grid
+                rest = g["sum"] - g[f"lo:{r}"]
+                rest_known = (g["nknown"].astype(np.int16) - g[f"kn:{r}"]) > 0
+                occ_rest = classify(rest, rest_known) == OCCUPIED
+                layer = layers[r]
+                occ_r = classify(layer["logodds"], layer["known"]) == OCCUPIED
+                if occ_rest.sum() < c.align_min_occupied or occ_r.sum() < c.align_min_occupied:
+                    continue
+                T_old = cl.members[r]
+                T_new = refine(T_old, occ_r, layer.i0, layer.j0, occ_rest, g.i0, g.j0, res)
+                d = compose(invert(T_old), T_new)
+                if math.hypot(d[0], d[1]) > c.refine_max_change_m or \
+                        abs(d[2]) > c.refine_max_change_rad:
+                    continue  # a jump is not a refinement: keep the committed alignment
+                if math.hypot(d[0], d[1]) > 0.005 or abs(d[2]) > 0.0005:
+                    cl.members[r] = T_new
+                    cl.fusion.set_alignment(r, T_new, layer)
+
+
+def _close(a: Pose2, b: Pose2, tol_m: float, tol_rad: float) -> bool:
+    d = compose(invert(a), b)
+    return math.hypot(d[0], d[1]) <= tol_m and abs(d[2]) <= tol_rad
