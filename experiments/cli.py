@@ -40,6 +40,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int)
     run.add_argument("--starts", type=parse_poses, help='world-frame poses "x,y,yaw;..."')
     run.add_argument("--max-sim-time", type=float, help="end the run after this [s]")
+    run.add_argument("--spread-starts", action="store_true",
+                     help="seeded starts far apart instead of together at a depot")
     run.add_argument("--unknown-starts", action="store_true",
                      help="the merger aligns the robots' maps (no start poses given)")
     run.add_argument("--odometry-noise", action="store_true",
@@ -106,6 +108,8 @@ def _cmd_run(args) -> int:
     agent: dict = {}
     if args.unknown_starts:
         overrides["known_starts"] = False
+    if args.spread_starts:
+        overrides["start_layout"] = "spread"
     if args.odometry_noise:
         sim["perfect_odometry"] = False
         agent["scan_matching"] = True

@@ -18,7 +18,7 @@ from experiments.monitor import Monitor
 from experiments.outputs import write_outputs
 from gridmap.scoring import reachable_area
 from gridmap.warmup import warm_kernels
-from sim.worlds import depot_starts, load_world
+from sim.worlds import depot_starts, load_world, spread_starts
 from transport.bus import Bus, free_tcp_port
 from transport.codec import DecodeError
 from transport.keys import Keys
@@ -48,8 +48,11 @@ def resolve(config: RunConfig) -> RunConfig:
     run = config.run
     world = load_world(config.sim.world, run.seed, config.sim.world_size_m,
                        config.sim.resolution_m)
-    starts = run.starts or tuple(depot_starts(world.truth, len(run.robots), run.seed,
-                                              config.sim.robot_radius_m))
+    layouts = {"depot": depot_starts, "spread": spread_starts}
+    if run.start_layout not in layouts:
+        raise ValueError(f"run.start_layout must be depot or spread, got {run.start_layout!r}")
+    starts = run.starts or tuple(layouts[run.start_layout](
+        world.truth, len(run.robots), run.seed, config.sim.robot_radius_m))
     if len(starts) != len(run.robots):
         raise ValueError(f"{len(run.robots)} robots but {len(starts)} start poses")
     port = free_tcp_port()

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 
 from gridmap.alignment import align, refine
 from gridmap.cells import FREE, OCCUPIED, classify
@@ -64,8 +65,11 @@ class MergeGraph:
         self.pairs: dict[tuple[str, str], _PairState] = {}
         self.merges: list[MergeRecord] = []
         self.rejected = 0
+        self.rejected_by: dict[str, int] = {}
         self.first_merge_s: dict[str, float] = {}
         self.alignment_work = 0
+        self.last_conflicts = (0.0, 0.0)  # (occupied, free) conflict shares of the last gate
+        self.last_attempt = None  # (target, source, Alignment, T, rejection reason or "")
 
     def cluster_of(self, robot: str) -> Cluster:
         return next(c for c in self.clusters if robot in c.members)
@@ -105,13 +109,16 @@ class MergeGraph:
                       budget=c.align_budget)
         self.alignment_work += found.work
         state = self.pairs.setdefault((a.anchor, b.anchor), _PairState())
-        if found.score < c.align_min_score or found.second_score is not None or found.exhausted:
+        reason = ("budget" if found.exhausted else "score" if found.score < c.align_min_score
+                  else "margin" if found.second_score is not None else "")
+        T = found.T
+        if not reason:
+            T = refine(found.T, occ_b, gb.i0, gb.j0, occ_a, ga.i0, ga.j0, res)
+            reason = "" if self._agrees(va, ka, ga, vb, kb, gb, T) else "agreement"
+        self.last_attempt = (a.anchor, b.anchor, found, T, reason)
+        if reason:
             self.rejected += 1
-            state.estimates.clear()
-            return
-        T = refine(found.T, occ_b, gb.i0, gb.j0, occ_a, ga.i0, ga.j0, res)
-        if not self._agrees(va, ka, ga, vb, kb, gb, T):
-            self.rejected += 1
+            self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
             state.estimates.clear()
             return
         if state.estimates and not _close(state.estimates[-1], T, c.align_consistent_m,
@@ -138,10 +145,16 @@ class MergeGraph:
             return False
         b_occ = both & (cls_b == OCCUPIED)
         b_free = both & (cls_b == FREE)
-        occ_conflict = (b_occ & (cls_a == FREE)).sum() / max(1, int(b_occ.sum()))
-        free_conflict = (b_free & (cls_a == OCCUPIED)).sum() / max(1, int(b_free.sum()))
-        return occ_conflict <= c.align_max_occupied_conflict and \
-            free_conflict <= c.align_max_free_conflict
+        # A conflict is a disagreement more than one cell away from agreement, so the cell-level
+        # jitter of two maps of the same wall does not count.
+        near = np.ones((3, 3), dtype=bool)
+        a_free_far = (cls_a == FREE) & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
+        a_occ_far = (cls_a == OCCUPIED) & ~ndimage.binary_dilation(cls_a == FREE, near)
+        self.last_conflicts = (
+            float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
+            float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))))
+        return self.last_conflicts[0] <= c.align_max_occupied_conflict and \
+            self.last_conflicts[1] <= c.align_max_free_conflict
 
     def _merge(self, time_s: float, a: Cluster, b: Cluster, T_a_b: Pose2, score: float,
                layers: dict[str, Grid]) -> None:

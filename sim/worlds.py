@@ -197,6 +197,34 @@ def make_maze(size_m: tuple[float, float], seed: int, res_m: float = 0.05,
     return cv.truth()
 
 
+def spread_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: float,
+                  min_separation_m: float = 6.0) -> list[tuple[float, float, float]]:
+    """Seeded start poses far apart (pairwise >= min_separation_m, so usually in different
+    rooms), all in the free space connected to the first one."""
+    if n_robots < 1:
+        raise ValueError(f"need at least one robot, got {n_robots}")
+    rng = np.random.default_rng([seed, 0x5B4EAD])
+    clear = truth.clearance_m()
+    res = truth.resolution_m
+    ok = np.argwhere(clear >= robot_radius_m + 0.3)
+    if ok.size == 0:
+        raise ValueError("the world has no place with room for a robot")
+    first = ok[int(rng.integers(len(ok)))]
+    first_xy = ((first[1] + truth.i0 + 0.5) * res, (first[0] + truth.j0 + 0.5) * res)
+    region = centre_region(truth, [first_xy], robot_radius_m + 0.1) & \
+        (clear >= robot_radius_m + 0.3)
+    cells = np.argwhere(region)
+    xy = (cells[:, ::-1] + [truth.i0 + 0.5, truth.j0 + 0.5]) * res
+    starts = [(float(first_xy[0]), float(first_xy[1]), float(rng.uniform(-math.pi, math.pi)))]
+    for k in rng.permutation(len(xy)):
+        x, y = xy[k]
+        if all(math.hypot(x - sx, y - sy) >= min_separation_m for sx, sy, _ in starts):
+            starts.append((float(x), float(y), float(rng.uniform(-math.pi, math.pi))))
+            if len(starts) == n_robots:
+                return starts
+    raise ValueError(f"no room for {n_robots} robots {min_separation_m} m apart")
+
+
 def depot_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: float,
                  spacing_m: float = 0.8) -> list[tuple[float, float, float]]:
     """Seeded start poses: a depot point with clearance, the robots placed around it."""

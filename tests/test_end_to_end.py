@@ -66,3 +66,15 @@ def test_same_config_and_seed_give_identical_metrics(tmp_path):
     a, b = ({k: v for k, v in r.items() if k not in WALL_CLOCK} for r in results)
     assert a == b
     assert a["ticks"] == 150
+
+
+def test_robots_started_apart_with_unknown_starts_are_merged_correctly(tmp_path):
+    m = run(None, run={"robots": ["r0", "r1"], "seed": 2, "out_dir": str(tmp_path),
+                       "known_starts": False, "start_layout": "spread"},
+            sim={"world_size_m": [16.0, 10.0], "max_sim_time_s": 500.0}).metrics
+    assert m["merges_wrong"] == 0 and m["merges_accepted"] == 1
+    a = m["alignment"]["r1"]
+    assert a["merged_at_s"] is not None and a["merged_at_s"] < m["sim_time_s"]
+    assert a["error_m"] < 0.10 and a["error_rad"] < 0.0175
+    assert m["end_reason"] == "explored"
+    assert m["map_quality"]["coverage"] >= 0.9 and m["map_quality"]["occ_precision"] >= 0.9

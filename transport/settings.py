@@ -23,6 +23,7 @@ class RunSettings:
     seed: int = 0
     starts: tuple[tuple[float, float, float], ...] = ()  # world frame (x [m], y [m], yaw [rad])
     known_starts: bool = True
+    start_layout: str = "depot"  # without starts: "depot" (together) or "spread" (apart)
     out_dir: str = "out"
 
 

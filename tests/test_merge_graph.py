@@ -1,0 +1,73 @@
+"""The merge graph on real map pieces: robots whose maps overlap merge after consistent,
+gated estimates; maps of different buildings never merge."""
+
+import math
+
+import numpy as np
+import pytest
+
+from experiments.carmen import flaser_angles, read_carmen
+from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
+from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.raycast import ScanIntegrator
+from gridmap.transform import compose, invert
+from merger.clusters import MergeGraph
+from merger.config import MergerConfig
+
+CAP_M = 20.0
+SPEC = GridSpec(0.05)
+
+
+def _layer(scans, T_frame_world):
+    """A robot's grid from log scans, mirrored into a merger layer as deltas would."""
+    g = log_odds_grid(SPEC)
+    integ = ScanIntegrator()
+    for s in scans:
+        integ.integrate(g, *compose(T_frame_world, s.pose), np.minimum(s.ranges_m, CAP_M),
+                        flaser_angles(s.ranges_m.size), CAP_M)
+    p = extract_dirty(g, 10**8)
+    layer = layer_grid(SPEC)
+    apply_patch(layer, CellPatch(p.i_min, p.j_min, p.width, p.height, p.index, p.value,
+                                 p.known), 0)
+    return layer
+
+
+def _graph(layers):
+    graph = MergeGraph(list(layers), SPEC, MergerConfig(), None)
+    for r, layer in layers.items():
+        graph.update_layer(r, layer, layer.bounds)
+    return graph
+
+
+@pytest.fixture(scope="module")
+def intel(data_dir):
+    return read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz").scans
+
+
+def test_overlapping_robots_merge_after_three_consistent_estimates(intel):
+    n = len(intel)
+    T_world_b = (4.0, -3.0, 2.5)  # where robot b's own frame sits in robot a's (world) frame
+    layers = {"a": _layer(intel[:n // 2], (0.0, 0.0, 0.0)),
+              "b": _layer(intel[n // 3:], invert(T_world_b))}
+    graph = _graph(layers)
+    for attempt in range(2):
+        graph.try_merges(5.0 * attempt, layers)
+        assert len(graph.clusters) == 2  # not before the third consistent estimate
+    graph.try_merges(10.0, layers)
+    assert len(graph.clusters) == 1 and graph.rejected == 0
+    T = graph.main.members["b"]
+    err = compose(invert(T_world_b), T)
+    assert math.hypot(err[0], err[1]) < 0.05 and abs(err[2]) < math.radians(0.5)
+    assert graph.first_merge_s == {"a": 10.0, "b": 10.0}
+    # The fused map counts b's layer once: sums equal a's warped layer plus b's.
+    g = graph.main.fusion.grid
+    np.testing.assert_array_equal(g["sum"], g["lo:a"].astype(np.int32) + g["lo:b"])
+
+
+def test_robots_in_different_buildings_never_merge(intel, data_dir):
+    aces = read_carmen(data_dir / "laser" / "aces" / "aces-corrected.log.gz").scans
+    layers = {"a": _layer(intel[:400], (0.0, 0.0, 0.0)), "b": _layer(aces[:250], (0, 0, 0))}
+    graph = _graph(layers)
+    for attempt in range(4):
+        graph.try_merges(5.0 * attempt, layers)
+    assert len(graph.clusters) == 2 and graph.rejected == 4 and not graph.merges
