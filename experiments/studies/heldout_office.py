@@ -25,17 +25,19 @@ RESULTS = Path(__file__).resolve().parent.parent / "results" / "heldout_office"
 CROP_PX = (0, 0, 400, 600)  # rows, cols of the 0.05 m PGM: top-left 20 x 30 m (offices)
 
 
-def write_crop(folder: Path) -> Path:
-    """Write the crop as a map_server YAML + PGM into folder; returns the YAML path."""
+def write_crop(folder: Path, crop_px: tuple[int, int, int, int] = CROP_PX,
+               name: str = "willow_office") -> Path:
+    """Write a crop (row, col, height, width of the 0.05 m PGM) as a map_server YAML + PGM
+    into folder; returns the YAML path."""
     src = data_dir() / "floorplans" / "ros_maps" / "willow_garage" / "willow-full-0.05.yaml"
     meta = yaml.safe_load(src.read_text())
     img = np.array(Image.open(src.parent / meta["image"]))
-    r0, c0, h, w = CROP_PX
+    r0, c0, h, w = crop_px
     folder.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(img[r0:r0 + h, c0:c0 + w]).save(folder / "willow_office.pgm")
-    meta.update({"image": "willow_office.pgm", "origin": [0.0, 0.0, 0.0]})
-    (folder / "willow_office.yaml").write_text(yaml.safe_dump(meta))
-    return folder / "willow_office.yaml"
+    Image.fromarray(img[r0:r0 + h, c0:c0 + w]).save(folder / f"{name}.pgm")
+    meta.update({"image": f"{name}.pgm", "origin": [0.0, 0.0, 0.0]})
+    (folder / f"{name}.yaml").write_text(yaml.safe_dump(meta))
+    return folder / f"{name}.yaml"
 
 
 def main(argv: list[str] | None = None) -> int:
