@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.carmen import flaser_angles, read_carmen
 from experiments.config import RunConfig
 from experiments.data import data_dir
 from gridmap.grid import GridSpec, log_odds_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.warmup import warm_kernels
+from sim.carmen import flaser_angles, read_carmen
 from transport.overhead import measure_overhead
 
 N_SCANS = 50

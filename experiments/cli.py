@@ -58,6 +58,13 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="the map frame in the world, x,y,yaw")
     score.add_argument("--robot-radius", type=float, default=0.2, help="[m]")
 
+    rp = sub.add_parser("replay", help="a real CARMEN log split into N robots")
+    rp.add_argument("log", type=Path, help="CARMEN log (.log or .log.gz)")
+    rp.add_argument("--robots", type=int, default=3)
+    rp.add_argument("--poses", choices=("corrected", "odometry"), default="corrected")
+    rp.add_argument("--config", type=Path, help="run configuration TOML")
+    rp.add_argument("--out", type=Path, default=Path("out-replay"))
+
     bench = sub.add_parser("bench", help="benchmarks; prints one JSON object")
     bench.add_argument("--run-seconds", type=float, default=120.0,
                        help="sim time of the 3-robot run measured [s]")
@@ -124,6 +131,20 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_replay(args) -> int:
+    from experiments.config import load_config
+    from experiments.replay import replay
+
+    config = load_config(args.config).replace(run={"out_dir": str(args.out)})
+    m = replay(config, args.log, args.robots, args.poses).metrics
+    segs = "; ".join(f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in
+                     m["segments"].items())
+    print(f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "
+          f"{m['free_agreement']:.3f}, reference covered {m['reference_covered']:.3f}")
+    print(f"map: {args.out / 'map.yaml'}  metrics: {args.out / 'metrics.json'}")
+    return 0
+
+
 def _cmd_score(args) -> int:
     from experiments.scoring_cli import score_files
 
@@ -173,7 +194,8 @@ def _cmd_router(args) -> int:
     return 0
 
 
-_COMMANDS = {"run": _cmd_run, "score": _cmd_score, "bench": _cmd_bench, "sim": _cmd_sim,
+_COMMANDS = {"run": _cmd_run, "replay": _cmd_replay, "score": _cmd_score, "bench": _cmd_bench,
+             "sim": _cmd_sim,
              "merger": _cmd_merger, "agent": _cmd_agent, "router": _cmd_router}
 
 if __name__ == "__main__":

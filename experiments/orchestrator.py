@@ -77,8 +77,17 @@ def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
     T_world_global = ((0.0, 0.0, 0.0) if config.run.known_starts
                       else tuple(config.run.starts[0]))
     monitor = Monitor(config.merger.resolution_m, world.truth, reachable, T_world_global)
-    procs: dict[str, subprocess.Popen] = {}
     t_start = time.monotonic()
+    run_nodes(config, config_path, out, monitor, progress)
+    wall_s = time.monotonic() - t_start
+    metrics = write_outputs(out, config, world, reachable, monitor, T_world_global, wall_s)
+    return RunResult(out, metrics)
+
+
+def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor | None,
+              progress: bool) -> None:
+    """Start sim, merger and agents, follow the run until the sim ends, then stop them all."""
+    procs: dict[str, subprocess.Popen] = {}
     try:
         procs["sim"] = _spawn("sim", config_path, out)
         _wait_for_port(config.run.hub, procs["sim"])
@@ -89,9 +98,6 @@ def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
         _wait_all(procs, SHUTDOWN_GRACE_S)
     finally:
         _kill_all(procs)
-    wall_s = time.monotonic() - t_start
-    metrics = write_outputs(out, config, world, reachable, monitor, T_world_global, wall_s)
-    return RunResult(out, metrics)
 
 
 def _spawn(role: str, config_path: Path, out: Path, extra: list[str] | None = None
@@ -121,7 +127,7 @@ def _wait_for_port(hub: str, proc: subprocess.Popen) -> None:
     raise RuntimeError(f"the sim did not listen on {hub} within {STARTUP_LIMIT_S} s")
 
 
-def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor,
+def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                              procs: dict[str, subprocess.Popen], progress: bool) -> None:
     keys = Keys(config.run.run_id)
     bus = Bus(keys, "monitor", config.run.hub)
@@ -135,7 +141,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor,
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                        f"{p.log_file.name}")  # type: ignore[attr-defined]
             ev = bus.next_event(0.2)
-            if ev is None or ev.kind != "msg":
+            if ev is None or ev.kind != "msg" or monitor is None:
                 continue
             try:
                 update = MapUpdate.decode(ev.payload)

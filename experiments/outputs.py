@@ -41,7 +41,7 @@ def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndar
     write_ros_map(out / "map.yaml", classes, res, (i0 * res, j0 * res))
     quality = score_map(classes, res, i0, j0, T_world_global, world.truth, reachable)
     _write_timeline(out / "timeline.csv", monitor.rows)
-    _draw_map(out / "map.png", classes, res, i0, j0, trajectories, T_world_global)
+    draw_map(out / "map.png", classes, res, i0, j0, trajectories, T_world_global)
 
     sim_time = float(sim_facts["sim_time_s"])
     metrics = {
@@ -159,7 +159,7 @@ def _write_timeline(path: Path, rows: list[dict]) -> None:
             last = row
 
 
-def _draw_map(path: Path, classes: np.ndarray, res: float, i0: int, j0: int,
+def draw_map(path: Path, classes: np.ndarray, res: float, i0: int, j0: int,
               trajectories: dict[str, np.ndarray], T_world_global: Pose2) -> None:
     img = np.full(classes.shape, 0.75)
     img[classes == FREE] = 1.0

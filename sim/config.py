@@ -26,6 +26,10 @@ class SimConfig:
     # Exact odometry until unknown starts and map alignment land (DESIGN.md: Time defaults).
     perfect_odometry: bool = True
     max_sim_time_s: float = 1800.0
+    log: str = ""  # a CARMEN log to replay instead of simulating (fleetmap replay)
+    log_poses: str = "corrected"  # "corrected" or "odometry" local poses in replay
+    log_max_range_m: float = 30.0  # mapping cap of log beams; longer ones are no-returns
+    log_drain_s: float = 20.0  # after the log: last scans again, so the merger can finish
 
     def __post_init__(self) -> None:
         checks = {"tick_s": self.tick_s > 0, "robot_radius_m": self.robot_radius_m > 0,

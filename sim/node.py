@@ -12,7 +12,9 @@ import numpy as np
 
 from gridmap.cells import FREE, OCCUPIED
 from gridmap.mapio import write_ros_map
+from sim.carmen import read_carmen
 from sim.config import SimConfig
+from sim.log_player import LogPlayer
 from sim.simulation import Simulation
 from sim.worlds import load_world
 from transport.accounting import BadMessages
@@ -27,6 +29,8 @@ log = logging.getLogger(__name__)
 
 def run_sim(run: RunSettings, config: SimConfig) -> int:
     """Run the sim node until exploration ends, max sim time passes or the merger is gone."""
+    if config.log:
+        return run_log_player(run, config)
     world = load_world(config.world, run.seed, config.world_size_m, config.resolution_m)
     sim = Simulation(world, list(run.starts), config, run.seed)
     keys = Keys(run.run_id)
@@ -37,7 +41,11 @@ def run_sim(run: RunSettings, config: SimConfig) -> int:
         bus.subscribe(keys.done)
         bus.watch_nodes()
         bus.announce_alive()
-        reason, ticks, loop_wall_s = _loop(bus, keys, sim, run, config, bad)
+        reason, ticks, loop_wall_s = _loop(
+            bus, keys, run, config, bad,
+            lambda _k: [(r, sim.odometry(i)) for i, r in enumerate(sim.scans())], sim.move,
+            sim.angle_min, sim.angle_inc, config.lidar_max_range_m,
+            round(config.max_sim_time_s / config.tick_s))
         _write_outputs(Path(run.out_dir), sim, run, reason, ticks, loop_wall_s, bad)
     finally:
         bus.close()
@@ -45,8 +53,56 @@ def run_sim(run: RunSettings, config: SimConfig) -> int:
     return 0
 
 
-def _loop(bus: Bus, keys: Keys, sim: Simulation, run: RunSettings, config: SimConfig,
-          bad: BadMessages) -> tuple[str, int, float]:
+def run_log_player(run: RunSettings, config: SimConfig) -> int:
+    """The sim node replaying a log: each robot's scans and odometry come from its segment."""
+    player = LogPlayer(read_carmen(config.log), len(run.robots), config.log_poses,
+                       config.log_max_range_m)
+    keys = Keys(run.run_id)
+    bus = Bus(keys, "sim", run.hub, is_hub=True)
+    bad = BadMessages("sim")
+    drain = round(config.log_drain_s / config.tick_s)
+    n_ticks = player.n_ticks + drain
+    last: dict[int, tuple] = {}
+
+    def scans(k: int) -> list[tuple[np.ndarray, tuple]]:
+        for idx in range(len(run.robots)):
+            now = player.at(idx, k)
+            if now is not None:
+                last[idx] = now
+        return [last[idx] for idx in range(len(run.robots))]
+
+    def move(_commands) -> None:
+        pass  # the log drives the robots
+
+    try:
+        bus.subscribe(keys.robots_all("cmd"))
+        bus.subscribe(keys.done)
+        bus.watch_nodes()
+        bus.announce_alive()
+        angles = player.angles
+        reason, ticks, loop_wall_s = _loop(
+            bus, keys, run, config, bad, scans, move, float(angles[0]),
+            float(angles[1] - angles[0]), config.log_max_range_m, n_ticks, stop_on_explored=False)
+        out = Path(run.out_dir) / "nodes"
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(out / "trajectories.npz", **{
+            r: np.asarray(player.segments[k].corrected) for k, r in enumerate(run.robots)})
+        facts = {"end_reason": "log_end" if reason == "max_sim_time" else reason,
+                 "ticks": ticks, "sim_time_s": ticks * config.tick_s, "loop_wall_s": loop_wall_s,
+                 "log_ticks": player.n_ticks, "bad_messages": dict(bad.by_reason)}
+        (out / "sim.json").write_text(json.dumps(facts, indent=1))
+    finally:
+        bus.close()
+    return 0
+
+
+def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMessages,
+          scans, move, angle_min: float, angle_inc: float, max_range_m: float, max_ticks: int,
+          stop_on_explored: bool = True) -> tuple[str, int, float]:
+    """The tick protocol: clock and scans out, every command and the merger's done in, move.
+
+    scans(k) -> [(ranges, odometry pose)] per robot; move([(v, w)]) applies the commands.
+    """
     robots = list(run.robots)
     alive: set[str] = set()
     expected = set(robots) | {"merger"}
@@ -59,16 +115,14 @@ def _loop(bus: Bus, keys: Keys, sim: Simulation, run: RunSettings, config: SimCo
     cmds: dict[int, dict[str, Command]] = {}
     dones: dict[int, Done] = {}
     merger_sent = {r: 0 for r in robots}
-    max_ticks = round(config.max_sim_time_s / config.tick_s)
     k = 0
     while True:
         t = k * config.tick_s
         bus.publish(keys.clock, Clock(k, t, dict(merger_sent)).encode())
         if k % config.scan_every_ticks == 0:
-            ranges = sim.scans()
-            for idx, r in enumerate(robots):
-                scan = Scan(r, k, ranges[idx], sim.angle_min, sim.angle_inc,
-                            config.lidar_max_range_m, sim.odometry(idx))
+            for idx, (ranges, odom) in enumerate(scans(k)):
+                r = robots[idx]
+                scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom)
                 bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
         while True:
             live_robots = [r for r in robots if r in alive]
@@ -104,9 +158,10 @@ def _loop(bus: Bus, keys: Keys, sim: Simulation, run: RunSettings, config: SimCo
         done = dones.pop(k)
         merger_sent.update({r: n for r, n in done.sent.items() if r in merger_sent})
         have = cmds.pop(k)
-        sim.move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
+        move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
         k += 1
-        end_reason = "explored" if done.explored else ("max_sim_time" if k >= max_ticks else "")
+        explored = done.explored and stop_on_explored
+        end_reason = "explored" if explored else ("max_sim_time" if k >= max_ticks else "")
         if end_reason:
             bus.publish(keys.clock, Clock(k, k * config.tick_s, dict(merger_sent), True,
                                           end_reason).encode())

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from experiments.carmen import flaser_angles, read_carmen
 from gridmap.alignment import align, precompute_max_grids, refine
 from gridmap.cells import OCCUPIED, classify
 from gridmap.grid import GridSpec, log_odds_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
+from sim.carmen import flaser_angles, read_carmen
 
 CAP_M = 20.0
 

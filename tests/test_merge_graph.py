@@ -6,13 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from experiments.carmen import flaser_angles, read_carmen
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
 from gridmap.grid import GridSpec, log_odds_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
 from merger.clusters import MergeGraph
 from merger.config import MergerConfig
+from sim.carmen import flaser_angles, read_carmen
 
 CAP_M = 20.0
 SPEC = GridSpec(0.05)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from agents.scan_matching import ScanMatcher
-from experiments.carmen import flaser_angles, read_carmen
 from gridmap.grid import GridSpec, log_odds_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
+from sim.carmen import flaser_angles, read_carmen
 
 CAP_M = 20.0
 

@@ -81,5 +81,11 @@ def _floats(fields: list[str], path: Path, n: int, what: str) -> list[float]:
 
 
 def flaser_angles(n_beams: int) -> np.ndarray:
-    """Beam angles [rad] of an n-beam FLASER scan: -90 deg + i * 180/n deg."""
+    """Beam angles [rad] of an n-beam FLASER scan, from the robot's right counter-clockwise.
+
+    Odd counts (181, 361) span -90..+90 deg inclusive; even counts (180, 360) lost one end
+    beam: -90 deg + i * 180/n deg, as the data READMEs' check renders use.
+    """
+    if n_beams % 2:
+        return np.deg2rad(np.linspace(-90.0, 90.0, n_beams))
     return np.deg2rad(-90.0 + np.arange(n_beams) * 180.0 / n_beams)

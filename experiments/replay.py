@@ -1,0 +1,130 @@
+"""`fleetmap replay`: a real log split into N robots that map through the same agents,
+transport and merger (unknown starts), compared with the reference map built from the whole log
+with its corrected poses."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments.config import RunConfig, write_config
+from experiments.orchestrator import RunResult, run_nodes
+from experiments.outputs import crop_to_known, draw_map
+from gridmap.cells import FREE, OCCUPIED, classify
+from gridmap.delta import layer_grid
+from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.mapio import load_npz, write_ros_map
+from gridmap.raycast import ScanIntegrator
+from gridmap.transform import compose, invert
+from gridmap.warmup import warm_kernels
+from gridmap.warp import warp_box
+from sim.carmen import CarmenLog, flaser_angles, read_carmen
+from sim.log_player import split_log
+from transport.bus import free_tcp_port
+
+
+def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str) -> RunResult:
+    """Replay log_path as n_robots with poses "corrected" or "odometry"; outputs in out_dir."""
+    log = read_carmen(log_path)
+    segments = split_log(log, n_robots, poses)
+    robots = [f"r{k}" for k in range(n_robots)]
+    port = free_tcp_port()
+    config = config.replace(
+        run={"robots": robots, "known_starts": False, "hub": f"tcp/127.0.0.1:{port}",
+             "run_id": f"replay-{port}", "starts": [list(s.start) for s in segments]},
+        sim={"log": str(log_path), "log_poses": poses},
+        agent={"scan_matching": poses == "odometry"})
+    out = Path(config.run.out_dir)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    write_config(config, out / "config.toml")
+    warm_kernels()
+    t0 = time.monotonic()
+    run_nodes(config, out / "config.toml", out, None, progress=False)
+    wall_s = time.monotonic() - t0
+    metrics = _write_outputs(out, config, log, segments, poses, wall_s, log_path)
+    return RunResult(out, metrics)
+
+
+def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple) -> tuple:
+    """The whole log integrated with its corrected poses, in frame T_frame_log."""
+    grid = log_odds_grid(GridSpec(0.05))
+    integ = ScanIntegrator()
+    for s in log.scans:
+        integ.integrate(grid, *compose(T_frame_log, s.pose), np.minimum(s.ranges_m, cap_m),
+                        flaser_angles(s.ranges_m.size), cap_m)
+    return grid
+
+
+def agreement(merged_cls: np.ndarray, ref_cls: np.ndarray) -> dict:
+    """Occupied agreement (merged occupied with a reference occupied cell within 1 cell), free
+    agreement (merged free where the reference is free, of merged free the reference knows) and
+    the share of the reference's known cells the merged map knows."""
+    from scipy import ndimage
+
+    ref_known = ref_cls != 0
+    ref_occ_near = ndimage.binary_dilation(ref_cls == OCCUPIED, np.ones((3, 3), bool))
+    m_occ = (merged_cls == OCCUPIED) & ref_known
+    m_free = (merged_cls == FREE) & ref_known
+    return {"occupied_agreement": float((m_occ & ref_occ_near).sum() / max(1, m_occ.sum())),
+            "free_agreement": float((m_free & (ref_cls == FREE)).sum() / max(1, m_free.sum())),
+            "reference_covered": float(((merged_cls != 0) & ref_known).sum()
+                                       / max(1, ref_known.sum()))}
+
+
+def _write_outputs(out: Path, config: RunConfig, log: CarmenLog, segments, poses: str,
+                   wall_s: float, log_path: Path) -> dict:
+    nodes = out / "nodes"
+    sim_facts = json.loads((nodes / "sim.json").read_text())
+    merger_facts = json.loads((nodes / "merger.json").read_text())
+    robots = list(config.run.robots)
+    m = load_npz(out / "map.npz")
+    res = float(m["resolution_m"])
+    i0, j0 = int(m["i0"]), int(m["j0"])
+    merged = classify(m["logodds"], m["known"])
+    cropped, ci0, cj0 = crop_to_known(merged, m["known"], i0, j0)
+    write_ros_map(out / "map.yaml", cropped, res, (ci0 * res, cj0 * res))
+    T_global_log = invert(segments[0].start)  # the global frame is robot 0's start frame
+    with np.load(nodes / "trajectories.npz") as z:
+        paths = {r: np.array([compose(T_global_log, tuple(p)) for p in z[r]]) for r in robots}
+    draw_map(out / "map.png", merged, res, i0, j0, paths, (0.0, 0.0, 0.0))
+    # Reference in the global frame, sampled on the merged map's window.
+    ref = reference_map(log, config.sim.log_max_range_m, T_global_log)
+    src = layer_grid(GridSpec(res))
+    src.arrays["logodds"], src.arrays["known"] = ref["logodds"], ref["known"]
+    src.i0, src.j0 = ref.i0, ref.j0
+    h, w = merged.shape
+    lo, kn = np.zeros((h, w), np.int16), np.zeros((h, w), np.uint8)
+    warp_box(src, (0.0, 0.0, 0.0), lo, kn, i0, j0, (0, h), (0, w))
+    ref_cls = classify(lo, kn)
+    # Reference cells outside the merged window are known cells the merged map lacks.
+    ref_known_total = int((classify(ref["logodds"], ref["known"]) != 0).sum())
+    agree = agreement(merged, ref_cls)
+    agree["reference_covered"] = float(((merged != 0) & (ref_cls != 0)).sum()
+                                       / max(1, ref_known_total))
+    segs = {}
+    first = merger_facts.get("first_merge_s", {})
+    for k, r in enumerate(robots):
+        T_est = m["alignments"].get(r)
+        truth = compose(T_global_log, segments[k].start)
+        if T_est is None:
+            segs[r] = {"merged_at_s": None, "error_m": None, "error_deg": None}
+            continue
+        err = compose(invert(truth), T_est)
+        segs[r] = {"merged_at_s": 0.0 if k == 0 else first.get(r),
+                   "error_m": round(math.hypot(err[0], err[1]), 4),
+                   "error_deg": round(math.degrees(abs(err[2])), 4)}
+    metrics = {"schema": 1, "log": str(log_path), "poses": poses, "robots": robots,
+               "scans": len(log.scans), "sim_time_s": sim_facts["sim_time_s"],
+               "wall_time_s": round(wall_s, 3), "end_reason": sim_facts["end_reason"],
+               "segments": segs, **agree,
+               "all_merged": all(s["merged_at_s"] is not None for s in segs.values()),
+               "merges_rejected": merger_facts["merges_rejected"],
+               "merges_rejected_by": merger_facts.get("merges_rejected_by", {}),
+               "bytes_sent": {r: json.loads((nodes / f"{r}.json").read_text())["bytes_sent"]
+                              for r in robots}}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics
