@@ -1,0 +1,66 @@
+"""Replay every shared laser log as 3 robots, with corrected and with odometry poses; one row
+per log and mode into experiments/results/replay/runs.csv (runs resume from --work).
+
+    python -m experiments.studies.replay_logs [--timeout 600] [--work runs/replay]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from experiments.data import data_dir
+from experiments.studies.common import write_csv
+
+RESULTS = Path(__file__).resolve().parent.parent / "results" / "replay"
+FIRST = ("intel", "aces", "freiburg-079")  # the logs the acceptance names, then the rest
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--timeout", type=float, default=600.0, help="wall time per replay [s]")
+    p.add_argument("--work", type=Path, default=Path("runs/replay"))
+    p.add_argument("--robots", type=int, default=3)
+    args = p.parse_args(argv)
+    logs = sorted((data_dir() / "laser").glob("*/*-corrected.log.gz"))
+    logs.sort(key=lambda q: (q.parent.name not in FIRST, FIRST.index(q.parent.name)
+                             if q.parent.name in FIRST else 0, q.parent.name))
+    rows = []
+    for log in logs:
+        for poses in ("corrected", "odometry"):
+            out = args.work / f"{log.parent.name}_{poses}"
+            rows.append(_row(log, poses, out, args))
+            print(json.dumps(rows[-1]), flush=True)
+            write_csv(RESULTS / "runs.csv", rows)
+    return 0
+
+
+def _row(log: Path, poses: str, out: Path, args) -> dict:
+    row = {"log": log.parent.name, "poses": poses}
+    metrics = out / "metrics.json"
+    if not metrics.exists():
+        cmd = [sys.executable, "-m", "experiments.cli", "replay", str(log), "--robots",
+               str(args.robots), "--poses", poses, "--out", str(out)]
+        try:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
+        except subprocess.TimeoutExpired:
+            return {**row, "status": f"timeout after {args.timeout:.0f} s"}
+        if done.returncode != 0:
+            return {**row, "status": "failed: " + done.stderr.strip().splitlines()[-1][:200]}
+    m = json.loads(metrics.read_text())
+    segs = [s for r, s in m["segments"].items() if r != "r0"]
+    merged = all(s["merged_at_s"] is not None for s in segs)
+    return {**row, "status": "ok", "scans": m["scans"], "all_merged": merged,
+            "max_error_m": max(s["error_m"] for s in segs) if merged else None,
+            "max_error_deg": max(s["error_deg"] for s in segs) if merged else None,
+            "occupied_agreement": round(m["occupied_agreement"], 4),
+            "free_agreement": round(m["free_agreement"], 4),
+            "reference_covered": round(m["reference_covered"], 4),
+            "merges_rejected": m["merges_rejected"], "wall_time_s": m["wall_time_s"]}
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
