@@ -1,0 +1,55 @@
+"""Replaying real logs: segments, raw odometry, and a whole replay through the nodes."""
+
+import math
+
+import pytest
+
+from experiments.config import RunConfig
+from experiments.replay import replay
+from sim.carmen import flaser_angles, read_carmen
+from sim.log_player import LogPlayer, split_log
+
+
+@pytest.fixture(scope="module")
+def intel_path(data_dir):
+    return data_dir / "laser" / "intel" / "intel-corrected.log.gz"
+
+
+def test_segments_start_at_their_own_origin_and_cover_the_log(intel_path):
+    log = read_carmen(intel_path)
+    segs = split_log(log, 3, "corrected")
+    assert sum(len(s.ranges) for s in segs) == len(log.scans)
+    for s in segs:
+        assert s.local[0] == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+
+
+def test_odometry_mode_poses_differ_from_the_corrected_poses(intel_path):
+    log = read_carmen(intel_path)
+    corrected = split_log(log, 3, "corrected")
+    odometry = split_log(log, 3, "odometry")
+    gaps = [math.dist(c[:2], o[:2]) for sc, so in zip(corrected, odometry, strict=True)
+            for c, o in zip(sc.local, so.local, strict=True)]
+    assert max(gaps) > 0.5  # raw odometry drifts from the SLAM-corrected trajectory
+    assert gaps[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_no_return_codes_become_max_range_beams(intel_path):
+    player = LogPlayer(read_carmen(intel_path), 3, "corrected", 30.0)
+    ranges, pose = player.at(0, 0)
+    assert ranges.max() <= 30.0 and pose == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    assert player.at(0, player.n_ticks + 5) is None
+    assert flaser_angles(181)[-1] == pytest.approx(math.pi / 2)
+    assert flaser_angles(180)[-1] == pytest.approx(math.radians(89.0))
+
+
+@pytest.mark.slow
+@pytest.mark.network
+def test_intel_replay_with_corrected_poses_merges_every_segment(intel_path, tmp_path):
+    m = replay(RunConfig().replace(run={"out_dir": str(tmp_path)}), intel_path, 3,
+               "corrected").metrics
+    assert m["all_merged"]
+    for r, s in m["segments"].items():
+        assert s["error_m"] < 0.10 and s["error_deg"] < 1.0, r
+    assert m["occupied_agreement"] >= 0.90 and m["free_agreement"] >= 0.95
+    assert m["reference_covered"] >= 0.80
+    assert (tmp_path / "map.yaml").exists() and (tmp_path / "robots" / "r2.yaml").exists()
