@@ -216,13 +216,21 @@ def spread_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: 
     cells = np.argwhere(region)
     xy = (cells[:, ::-1] + [truth.i0 + 0.5, truth.j0 + 0.5]) * res
     starts = [(float(first_xy[0]), float(first_xy[1]), float(rng.uniform(-math.pi, math.pi)))]
-    for k in rng.permutation(len(xy)):
-        x, y = xy[k]
-        if all(math.hypot(x - sx, y - sy) >= min_separation_m for sx, sy, _ in starts):
-            starts.append((float(x), float(y), float(rng.uniform(-math.pi, math.pi))))
-            if len(starts) == n_robots:
-                return starts
+    if _place_apart(xy[rng.permutation(len(xy))], starts, min_separation_m, n_robots, rng):
+        return starts
     raise ValueError(f"no room for {n_robots} robots {min_separation_m} m apart")
+
+
+def _place_apart(candidates_xy: np.ndarray, starts: list, spacing_m: float, n_robots: int,
+                 rng: np.random.Generator) -> bool:
+    """Append candidates (in order) at least spacing_m from every start, with random headings,
+    until there are n_robots; True when there are."""
+    for x, y in candidates_xy:
+        if len(starts) == n_robots:
+            break
+        if all(math.hypot(x - sx, y - sy) >= spacing_m for sx, sy, _ in starts):
+            starts.append((float(x), float(y), float(rng.uniform(-math.pi, math.pi))))
+    return len(starts) == n_robots
 
 
 def depot_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: float,
@@ -245,10 +253,6 @@ def depot_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: f
     xy = (ok[:, ::-1] + [truth.i0 + 0.5, truth.j0 + 0.5]) * res
     order = np.argsort(np.hypot(xy[:, 0] - depot[0], xy[:, 1] - depot[1]), kind="stable")
     starts: list[tuple[float, float, float]] = []
-    for k in order:
-        x, y = xy[k]
-        if all(math.hypot(x - sx, y - sy) >= spacing_m for sx, sy, _ in starts):
-            starts.append((float(x), float(y), float(rng.uniform(-math.pi, math.pi))))
-            if len(starts) == n_robots:
-                return starts
+    if _place_apart(xy[order], starts, spacing_m, n_robots, rng):
+        return starts
     raise ValueError(f"no room for {n_robots} robots around the depot at {depot}")
