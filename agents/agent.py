@@ -13,7 +13,7 @@ import numpy as np
 
 from agents.config import AgentConfig
 from agents.navigation import plan_path, pure_pursuit
-from agents.scan_matching import ScanMatcher
+from agents.scan_matching import MatcherConfig, ScanMatcher
 from gridmap.cells import LOGODDS
 from gridmap.delta import extract_dirty, mark_dirty
 from gridmap.grid import GridSpec, log_odds_grid
@@ -59,7 +59,9 @@ class Agent:
         self.integrator = ScanIntegrator(LOGODDS)
         self.pose: Pose2 = (0.0, 0.0, 0.0)  # estimate in the robot's own (start) frame
         self._last_odom: Pose2 = (0.0, 0.0, 0.0)
-        self.matcher = ScanMatcher() if config.scan_matching else None
+        self.matcher = ScanMatcher(MatcherConfig(
+            window_m=config.match_window_m, window_rad=math.radians(config.match_window_deg))
+        ) if config.scan_matching else None
         self.scans_matched = 0
         self.trajectory: list[tuple[int, float, float, float]] = []
         self.state = "idle"

@@ -23,6 +23,8 @@ class AgentConfig:
     blocked_after_s: float = 3.0  # no progress for this long while driving: blocked
     max_replans_blocked: int = 3  # then the goal is reported unreachable
     scan_matching: bool = False  # correct odometry by matching each scan to the own map
+    match_window_m: float = 0.15  # search half-width around the odometry prediction
+    match_window_deg: float = 4.0
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
 
     def __post_init__(self) -> None:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridmap.grid import Grid
-from gridmap.matching import correlative_search, gauss_newton, occupancy_field
+from gridmap.matching import correlative_search, gauss_newton, occupancy_field, score_points
 from gridmap.transform import Pose2, wrap_angle
 
 
@@ -24,6 +24,7 @@ class MatcherConfig:
     min_points: int = 30
     min_occupied_cells: int = 60  # below this the map is too empty to match against
     gauss_newton_iterations: int = 6
+    min_fit: float = 0.5  # mean field value at the matched points needed to accept
 
 
 class ScanMatcher:
@@ -58,5 +59,8 @@ class ScanMatcher:
         x, y, th = gauss_newton(field, px, py, x, y, th, c.gauss_newton_iterations)
         if abs(x - x0) > 2 * half or abs(y - y0) > 2 * half or \
                 abs(wrap_angle(th - predicted[2])) > 2 * c.window_rad:
+            return predicted, False
+        # A match that leaves most points off the map is no evidence: keep the odometry.
+        if score_points(field, px, py, x, y, th) / px.size < c.min_fit:
             return predicted, False
         return ((x + fi0) * res, (y + fj0) * res, wrap_angle(th)), True

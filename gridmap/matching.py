@@ -35,7 +35,7 @@ def _bilinear(field, fx, fy):
 
 
 @njit(cache=True)
-def _score(field, px, py, x, y, th):
+def score_points(field, px, py, x, y, th):
     """Sum of the field at the scan points placed at pose (x, y, th) (array cell units)."""
     c = math.cos(th)
     s = math.sin(th)
@@ -54,7 +54,7 @@ def correlative_search(field, px, py, x0, y0, th0, half_cells, n_th, step_th):
         th = th0 + a * step_th
         for i in range(-half_cells, half_cells + 1):
             for j in range(-half_cells, half_cells + 1):
-                sc = _score(field, px, py, x0 + i, y0 + j, th)
+                sc = score_points(field, px, py, x0 + i, y0 + j, th)
                 if sc > best:
                     best = sc
                     bx, by, bth = x0 + i, y0 + j, th

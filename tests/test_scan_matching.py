@@ -32,15 +32,20 @@ def test_perturbed_poses_are_recovered_on_the_intel_map(intel):
     matcher = ScanMatcher()
     rng = np.random.default_rng(0)
     errors = []
+    refused = 0
     for s in intel.scans[40:60]:  # scans not yet in the map, near the mapped part
         truth = compose(origin, s.pose)
         guess = (truth[0] + rng.uniform(-0.1, 0.1), truth[1] + rng.uniform(-0.1, 0.1),
                  truth[2] + math.radians(rng.uniform(-3, 3)))
         est, matched = matcher.match(grid, guess, _capped(s), flaser_angles(180), CAP_M)
-        assert matched
+        if not matched:  # too little of the scan falls on the map to trust a match
+            assert est == guess
+            refused += 1
+            continue
         errors.append((math.hypot(est[0] - truth[0], est[1] - truth[1]),
                        abs(est[2] - truth[2])))
         integ.integrate(grid, *truth, _capped(s), flaser_angles(180), CAP_M)
+    assert refused <= 12  # at least 8 of 20 scans overlap the map enough to be matched
     e = np.array(errors)
     start = np.array([0.1 * math.sqrt(2) / 2, math.radians(1.5)])  # typical size of the guess
     assert np.median(e[:, 0]) < 0.05 and np.median(e[:, 1]) < math.radians(1.0)
