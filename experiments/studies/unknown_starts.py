@@ -25,13 +25,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", choices=("perfect", "noisy"), default="perfect")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--work", type=Path, default=Path("runs/unknown_starts"))
+    p.add_argument("--only-existing", action="store_true",
+                   help="collect finished runs only, start none")
     args = p.parse_args(argv)
     noisy = args.mode == "noisy"
     rows = []
     for name, crop in CROPS.items():
         world = write_crop(args.work / "worlds", crop, name)
         for seed in range(args.seeds):
-            m = run_or_load(args.work / args.mode / f"{name}_seed{seed}", RunConfig(),
+            folder = args.work / args.mode / f"{name}_seed{seed}"
+            if args.only_existing and not (folder / "metrics.json").exists():
+                continue
+            m = run_or_load(folder, RunConfig(),
                             run={"seed": seed, "robots": ["r0", "r1", "r2"],
                                  "known_starts": False, "start_layout": "spread"},
                             sim={"world": str(world), "max_sim_time_s": 1200.0,
@@ -53,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
                 "realtime_factor": m["realtime_factor"]})
             print(json.dumps(rows[-1]))
     out = RESULTS / args.mode
+    if not rows:
+        print("no finished runs")
+        return 1
     write_csv(out / "runs.csv", rows)
     ok = [r for r in rows if r["all_merged"] and r["max_error_m"] < 0.10
           and r["max_error_deg"] < 1.0]
