@@ -35,15 +35,23 @@ def _bilinear(field, fx, fy):
 
 
 @njit(cache=True)
-def score_points(field, px, py, x, y, th):
-    """Sum of the field at the scan points placed at pose (x, y, th) (array cell units)."""
+def _field_sums(field, px, py, x, y, th):
+    """(sum of M, sum of (1 - M)^2) over the points placed at pose (x, y, th) (cell units)."""
     c = math.cos(th)
     s = math.sin(th)
     total = 0.0
+    residual = 0.0
     for k in range(px.shape[0]):
         v, _, _ = _bilinear(field, x + c * px[k] - s * py[k], y + s * px[k] + c * py[k])
         total += v
-    return total
+        residual += (1.0 - v) * (1.0 - v)
+    return total, residual
+
+
+@njit(cache=True)
+def score_points(field, px, py, x, y, th):
+    """Sum of the field at the scan points placed at pose (x, y, th) (array cell units)."""
+    return _field_sums(field, px, py, x, y, th)[0]
 
 
 @njit(cache=True)
@@ -63,13 +71,7 @@ def correlative_search(field, px, py, x0, y0, th0, half_cells, n_th, step_th):
 
 @njit(cache=True)
 def _cost(field, px, py, x, y, th):
-    c = math.cos(th)
-    s = math.sin(th)
-    total = 0.0
-    for k in range(px.shape[0]):
-        v, _, _ = _bilinear(field, x + c * px[k] - s * py[k], y + s * px[k] + c * py[k])
-        total += (1.0 - v) * (1.0 - v)
-    return total
+    return _field_sums(field, px, py, x, y, th)[1]
 
 
 @njit(cache=True)
