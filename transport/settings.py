@@ -7,7 +7,7 @@ import dataclasses
 import math
 import types
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -117,5 +117,3 @@ def dump_toml(tables: dict[str, dict[str, Any]]) -> str:
         lines.append("")
     return "\n".join(lines)
 
-
-_ = field  # re-exported for config modules that build defaults
