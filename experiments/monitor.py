@@ -6,14 +6,12 @@ The merger never sees the truth; the orchestrator does, through this mirror.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from gridmap.cells import UNKNOWN, classify
 from gridmap.grid import Grid, GridSpec
-from gridmap.scoring import Scorer, TruthRaster
-from gridmap.transform import Pose2, invert
+from gridmap.scoring import Scorer, TruthRaster, truth_cells_in_map
+from gridmap.transform import Pose2
 from transport.messages import MapUpdate
 
 
@@ -28,14 +26,7 @@ class Monitor:
         self.rows: list[dict] = []
         self.last_stats: dict[str, list] = {}
         # Lattice cell (in the global frame) of every truth cell centre.
-        h, w = truth.occupied.shape
-        r, c = np.mgrid[0:h, 0:w]
-        x = (c + truth.i0 + 0.5) * truth.resolution_m
-        y = (r + truth.j0 + 0.5) * truth.resolution_m
-        tx, ty, t = invert(T_world_global)
-        cs, sn = math.cos(t), math.sin(t)
-        self._gi = np.floor((cs * x - sn * y + tx) / resolution_m).astype(np.int64)
-        self._gj = np.floor((sn * x + cs * y + ty) / resolution_m).astype(np.int64)
+        self._gi, self._gj = truth_cells_in_map(truth, T_world_global, resolution_m)
 
     def apply(self, update: MapUpdate) -> None:
         g = self.grid

@@ -18,7 +18,7 @@ from experiments.monitor import Monitor
 from experiments.outputs import write_outputs
 from gridmap.scoring import reachable_area
 from gridmap.warmup import warm_kernels
-from sim.worlds import depot_starts, load_world, spread_starts
+from sim.worlds import World, depot_starts, load_world, spread_starts
 from transport.bus import Bus, free_tcp_port
 from transport.codec import DecodeError
 from transport.keys import Keys
@@ -43,11 +43,9 @@ class RunResult:
         return self.out_dir / "metrics.json"
 
 
-def resolve(config: RunConfig) -> RunConfig:
-    """Fill in what the run decides: start poses (seeded depot), hub port, run id."""
+def resolve(config: RunConfig, world: World) -> RunConfig:
+    """Fill in what the run decides: start poses (seeded layout in world), hub port, run id."""
     run = config.run
-    world = load_world(config.sim.world, run.seed, config.sim.world_size_m,
-                       config.sim.resolution_m)
     layouts = {"depot": depot_starts, "spread": spread_starts}
     if run.start_layout not in layouts:
         raise ValueError(f"run.start_layout must be depot or spread, got {run.start_layout!r}")
@@ -63,14 +61,14 @@ def resolve(config: RunConfig) -> RunConfig:
 
 def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
     """Run one experiment to its end and write its outputs into config.run.out_dir."""
-    config = resolve(config)
+    world = load_world(config.sim.world, config.run.seed, config.sim.world_size_m,
+                       config.sim.resolution_m)
+    config = resolve(config, world)
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     config_path = out / "config.toml"
     write_config(config, config_path)
     warm_kernels()  # fill the numba cache once, before N+2 processes need it
-    world = load_world(config.sim.world, config.run.seed, config.sim.world_size_m,
-                       config.sim.resolution_m)
     starts_xy = [(s[0], s[1]) for s in config.run.starts]
     reachable = reachable_area(world.truth, starts_xy, config.sim.robot_radius_m)
     # Known starts: the global frame is the world frame; else the first robot's start frame.
@@ -80,7 +78,7 @@ def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
     t_start = time.monotonic()
     run_nodes(config, config_path, out, monitor, progress)
     wall_s = time.monotonic() - t_start
-    metrics = write_outputs(out, config, world, reachable, monitor, T_world_global, wall_s)
+    metrics = write_outputs(out, config, world, monitor, T_world_global, wall_s)
     return RunResult(out, metrics)
 
 

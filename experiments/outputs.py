@@ -14,7 +14,7 @@ from experiments.config import RunConfig
 from experiments.monitor import Monitor
 from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.mapio import load_npz, write_ros_map
-from gridmap.scoring import score_map
+from gridmap.scoring import resample_to_truth
 from gridmap.transform import Pose2, compose, invert
 from sim.motion import path_length
 from sim.worlds import World
@@ -23,8 +23,8 @@ from transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
 COVERAGE_LEVELS = ("0.90", "0.95", "0.99")
 
 
-def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndarray,
-                  monitor: Monitor, T_world_global: Pose2, wall_s: float) -> dict:
+def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
+                  T_world_global: Pose2, wall_s: float) -> dict:
     """Write map.yaml/.pgm/.png, timeline.csv and metrics.json; return the metrics."""
     nodes = out / "nodes"
     sim_facts = json.loads((nodes / "sim.json").read_text())
@@ -34,12 +34,11 @@ def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndar
     with np.load(nodes / "trajectories.npz") as z:
         trajectories = {r: z[r] for r in robots}
 
-    m = load_npz(out / "map.npz")
+    m, _, (classes, i0, j0) = export_merged_map(out)
     res = float(m["resolution_m"])
-    i0, j0 = int(m["i0"]), int(m["j0"])
-    classes, i0, j0 = crop_to_known(classify(m["logodds"], m["known"]), m["known"], i0, j0)
-    write_ros_map(out / "map.yaml", classes, res, (i0 * res, j0 * res))
-    quality = score_map(classes, res, i0, j0, T_world_global, world.truth, reachable)
+    # The monitor's scorer already holds the truth's distance fields.
+    quality = monitor.scorer.score_on_truth(
+        resample_to_truth(classes, res, i0, j0, T_world_global, world.truth))
     _write_timeline(out / "timeline.csv", monitor.rows)
     draw_map(out / "map.png", classes, res, i0, j0, trajectories, T_world_global)
 
@@ -86,6 +85,20 @@ def write_outputs(out: Path, config: RunConfig, world: World, reachable: np.ndar
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def export_merged_map(out: Path) -> tuple[dict, tuple, tuple]:
+    """Read the merger's OUT/map.npz and write it as OUT/map.yaml (cut to its known cells).
+
+    Returns (npz fields, (classes, i0, j0) of the whole window, the same cut to known cells).
+    """
+    m = load_npz(out / "map.npz")
+    res = float(m["resolution_m"])
+    i0, j0 = int(m["i0"]), int(m["j0"])
+    classes = classify(m["logodds"], m["known"])
+    cropped = crop_to_known(classes, m["known"], i0, j0)
+    write_ros_map(out / "map.yaml", cropped[0], res, (cropped[1] * res, cropped[2] * res))
+    return m, (classes, i0, j0), cropped
 
 
 def crop_to_known(classes: np.ndarray, known: np.ndarray, i0: int, j0: int,

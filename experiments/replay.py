@@ -13,11 +13,9 @@ import numpy as np
 
 from experiments.config import RunConfig, write_config
 from experiments.orchestrator import RunResult, run_nodes
-from experiments.outputs import crop_to_known, draw_map
+from experiments.outputs import draw_map, export_merged_map
 from gridmap.cells import FREE, OCCUPIED, classify
-from gridmap.delta import layer_grid
 from gridmap.grid import GridSpec, log_odds_grid
-from gridmap.mapio import load_npz, write_ros_map
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
 from gridmap.warmup import warm_kernels
@@ -81,24 +79,17 @@ def _write_outputs(out: Path, config: RunConfig, log: CarmenLog, segments, poses
     sim_facts = json.loads((nodes / "sim.json").read_text())
     merger_facts = json.loads((nodes / "merger.json").read_text())
     robots = list(config.run.robots)
-    m = load_npz(out / "map.npz")
+    m, (merged, i0, j0), _ = export_merged_map(out)
     res = float(m["resolution_m"])
-    i0, j0 = int(m["i0"]), int(m["j0"])
-    merged = classify(m["logodds"], m["known"])
-    cropped, ci0, cj0 = crop_to_known(merged, m["known"], i0, j0)
-    write_ros_map(out / "map.yaml", cropped, res, (ci0 * res, cj0 * res))
     T_global_log = invert(segments[0].start)  # the global frame is robot 0's start frame
     with np.load(nodes / "trajectories.npz") as z:
         paths = {r: np.array([compose(T_global_log, tuple(p)) for p in z[r]]) for r in robots}
     draw_map(out / "map.png", merged, res, i0, j0, paths, (0.0, 0.0, 0.0))
     # Reference in the global frame, sampled on the merged map's window.
     ref = reference_map(log, config.sim.log_max_range_m, T_global_log)
-    src = layer_grid(GridSpec(res))
-    src.arrays["logodds"], src.arrays["known"] = ref["logodds"], ref["known"]
-    src.i0, src.j0 = ref.i0, ref.j0
     h, w = merged.shape
     lo, kn = np.zeros((h, w), np.int16), np.zeros((h, w), np.uint8)
-    warp_box(src, (0.0, 0.0, 0.0), lo, kn, i0, j0, (0, h), (0, w))
+    warp_box(ref, (0.0, 0.0, 0.0), lo, kn, i0, j0, (0, h), (0, w))
     ref_cls = classify(lo, kn)
     # Reference cells outside the merged window are known cells the merged map lacks.
     ref_known_total = int((classify(ref["logodds"], ref["known"]) != 0).sum())

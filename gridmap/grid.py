@@ -54,6 +54,17 @@ class Grid:
             name: np.full((0, 0), fill, dtype=dtype) for name, (dtype, fill) in channels.items()
         }
 
+    @classmethod
+    def of_arrays(cls, spec: GridSpec, i0: int, j0: int, **arrays: np.ndarray) -> Grid:
+        """A grid over existing arrays of equal shape whose cell (0, 0) is lattice (i0, j0)."""
+        shapes = {a.shape for a in arrays.values()}
+        if len(shapes) != 1:
+            raise ValueError(f"channel shapes differ: {shapes}")
+        grid = cls(spec, {name: (a.dtype.type, 0) for name, a in arrays.items()})
+        grid.arrays = dict(arrays)
+        grid.i0, grid.j0 = i0, j0
+        return grid
+
     def __getitem__(self, name: str) -> np.ndarray:
         return self.arrays[name]
 

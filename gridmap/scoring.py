@@ -70,20 +70,24 @@ def reachable_area(truth: TruthRaster, starts_xy: list[tuple[float, float]],
     return grown
 
 
+def truth_cells_in_map(truth: TruthRaster, T_world_map: Pose2, res_m: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Map-frame lattice cell (i, j) holding each truth cell centre; two (H, W) int64 arrays."""
+    h, w = truth.occupied.shape
+    tr = truth.resolution_m
+    X, Y = np.meshgrid((np.arange(w) + truth.i0 + 0.5) * tr, (np.arange(h) + truth.j0 + 0.5) * tr)
+    tx, ty, t = invert(T_world_map)
+    c, s = math.cos(t), math.sin(t)
+    return (np.floor((c * X - s * Y + tx) / res_m).astype(np.int64),
+            np.floor((s * X + c * Y + ty) / res_m).astype(np.int64))
+
+
 def resample_to_truth(classes: np.ndarray, res_m: float, i0: int, j0: int,
                       T_world_map: Pose2, truth: TruthRaster) -> np.ndarray:
     """The map's classes at every truth cell centre (nearest cell), UNKNOWN outside the map."""
     h, w = truth.occupied.shape
-    tr = truth.resolution_m
-    xs = (np.arange(w) + truth.i0 + 0.5) * tr
-    ys = (np.arange(h) + truth.j0 + 0.5) * tr
-    X, Y = np.meshgrid(xs, ys)
-    tx, ty, t = invert(T_world_map)
-    c, s = math.cos(t), math.sin(t)
-    Xm = c * X - s * Y + tx
-    Ym = s * X + c * Y + ty
-    col = np.floor(Xm / res_m).astype(np.int64) - i0
-    row = np.floor(Ym / res_m).astype(np.int64) - j0
+    gi, gj = truth_cells_in_map(truth, T_world_map, res_m)
+    col, row = gi - i0, gj - j0
     mh, mw = classes.shape
     inside = (row >= 0) & (row < mh) & (col >= 0) & (col < mw)
     out = np.full((h, w), UNKNOWN, dtype=np.uint8)

@@ -131,9 +131,7 @@ class MergeGraph:
     def _agrees(self, va, ka, ga: Grid, vb, kb, gb: Grid, T_a_b: Pose2) -> bool:
         """Gate: enough overlap, and occupied and free cells of b agree with a there."""
         c = self.config
-        src = Grid(self.spec, {"logodds": (np.int16, 0), "known": (np.uint8, 0)})
-        src.arrays["logodds"], src.arrays["known"] = vb, kb.astype(np.uint8)
-        src.i0, src.j0 = gb.i0, gb.j0
+        src = Grid.of_arrays(self.spec, gb.i0, gb.j0, logodds=vb, known=kb.astype(np.uint8))
         h, w = va.shape
         lo = np.zeros((h, w), np.int16)
         kn = np.zeros((h, w), np.uint8)
