@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -109,6 +110,7 @@ def _write_outputs(out: Path, agent: Agent, bus: Bus, bad: BadMessages) -> None:
              "messages_sent": bus.counter.fleet_messages("up").get(agent.robot_id, 0),
              "by_channel": bus.counter.by_channel(), "distance_m": agent.distance_m,
              "cells_updated": agent.cells_updated, "bad_messages": dict(bad.by_reason),
-             "final_state": agent.state, "scans_matched": agent.scans_matched}
+             "final_state": agent.state, "scans_matched": agent.scans_matched,
+             "cpu_s": time.process_time()}
     np.save(out / "nodes" / f"{agent.robot_id}_trajectory.npy", np.asarray(agent.trajectory))
     (out / "nodes" / f"{agent.robot_id}.json").write_text(json.dumps(facts, indent=1))

@@ -170,7 +170,10 @@ def _cmd_sim(args) -> int:
     from sim.node import run_sim
 
     c = _node_config(args)
-    return run_sim(c.run, c.sim)
+    # With a coverage stop the sim waits for the monitor's verdict on each map update.
+    verdict_every = (max(1, round(c.merger.map_period_s / c.sim.tick_s))
+                     if c.run.stop_at_coverage > 0 else 0)
+    return run_sim(c.run, c.sim, verdict_every)
 
 
 def _cmd_merger(args) -> int:

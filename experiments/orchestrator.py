@@ -22,7 +22,7 @@ from sim.worlds import World, depot_starts, load_world, spread_starts
 from transport.bus import Bus, free_tcp_port
 from transport.codec import DecodeError
 from transport.keys import Keys
-from transport.messages import MapUpdate
+from transport.messages import MapUpdate, Verdict
 
 log = logging.getLogger(__name__)
 SHUTDOWN_GRACE_S = 60.0
@@ -130,8 +130,13 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
     keys = Keys(config.run.run_id)
     bus = Bus(keys, "monitor", config.run.hub)
     tick_s = config.sim.tick_s
+    stop_at = config.run.stop_at_coverage
+    if stop_at > 0 and monitor is None:
+        raise ValueError("run.stop_at_coverage needs a monitor (a simulated world's truth)")
     try:
         bus.subscribe(keys.map)
+        if stop_at > 0:  # the sim waits for the monitor's verdicts (and for it to be ready)
+            bus.announce_alive()
         last_print = 0.0
         while procs["sim"].poll() is None:
             for name, p in procs.items():
@@ -148,6 +153,9 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                 continue
             monitor.apply(update)
             row = monitor.record(update.tick * tick_s)
+            if stop_at > 0:
+                bus.publish(keys.verdict, Verdict(update.tick, row["coverage"],
+                                                  row["coverage"] >= stop_at).encode())
             if progress and time.monotonic() - last_print > 1.0:
                 last_print = time.monotonic()
                 print(f"\rsim {row['t_s']:7.1f} s  coverage {row['coverage']:6.1%}  "

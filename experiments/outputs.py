@@ -21,6 +21,8 @@ from sim.worlds import World
 from transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
 
 COVERAGE_LEVELS = ("0.90", "0.95", "0.99")
+# metrics.json fields that depend on the machine; everything else is fixed by config and seed.
+WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor", "compute_s")
 
 
 def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
@@ -68,6 +70,14 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
                      + merger_facts["messages_sent"].get(r, 0) * ZENOH_TCP_OVERHEAD_BYTES)
             for r in robots},
         "distance_m": {r: round(path_length(trajectories[r]), 3) for r in robots},
+        "distance_total_m": round(sum(path_length(trajectories[r]) for r in robots), 3),
+        "idle_time_s": {r: idle_time_s(trajectories[r], config.sim.tick_s) for r in robots},
+        "overlap_ratio": merger_facts["overlap_ratio"],
+        "strategy": config.merger.strategy,
+        "compute_s": {"assignment": round(merger_facts["assign_compute_s"], 3),
+                      "cpu": {"sim": round(sim_facts.get("cpu_s", 0.0), 3),
+                              "merger": round(merger_facts["cpu_s"], 3),
+                              **{r: round(agent_facts[r]["cpu_s"], 3) for r in robots}}},
         "trajectory_ate_rmse_m": {r: _ate_rmse(nodes / f"{r}_trajectory.npy", trajectories[r],
                                                config.run.starts[k])
                                   for k, r in enumerate(robots)},
@@ -85,6 +95,16 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def idle_time_s(trajectory: np.ndarray, tick_s: float) -> float:
+    """Sim time [s] a robot stood still (moved < 1 mm and turned < 1 mrad in a tick)."""
+    if len(trajectory) < 2:
+        return 0.0
+    step = np.diff(trajectory, axis=0)
+    turn = np.abs(np.angle(np.exp(1j * step[:, 2])))
+    still = (np.hypot(step[:, 0], step[:, 1]) < 1e-3) & (turn < 1e-3)
+    return round(float(still.sum()) * tick_s, 3)
 
 
 def export_merged_map(out: Path) -> tuple[dict, tuple, tuple]:

@@ -107,10 +107,11 @@ def _heap_pop(heap_key, heap_val, size):
 
 
 @njit(cache=True)
-def _dijkstra(cost, start, goal, dist, parent):
+def _dijkstra(cost, start, goal, targets, n_targets, dist, parent):
     """8-connected shortest paths; edge cost = step length x mean cost of its two cells.
 
-    Stops early when goal (flat index, or -1 for none) is settled. A* heuristic toward goal.
+    Stops early when goal (flat index, or -1 for none) is settled (A* heuristic toward goal),
+    or when all n_targets cells flagged in targets (flat uint8) are settled (n_targets > 0).
     """
     h, w = cost.shape
     n = h * w
@@ -134,6 +135,10 @@ def _dijkstra(cost, start, goal, dist, parent):
         done[u] = 1
         if u == goal:
             break
+        if n_targets > 0 and targets[u]:
+            n_targets -= 1
+            if n_targets == 0:
+                break
         ur = u // w
         uc = u % w
         cu = cost[ur, uc]
@@ -160,8 +165,11 @@ def _dijkstra(cost, start, goal, dist, parent):
 
 
 def shortest_costs(cost: np.ndarray, start_rc: tuple[int, int],
-                   goal_rc: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Path cost (in cell units) from start to every cell, or until goal is settled.
+                   goal_rc: tuple[int, int] | None = None, targets: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Path cost (in cell units) from start to every cell, or until goal is settled, or until
+    every cell of the (H, W) bool mask targets is settled (then only those costs are final;
+    unsettled cells hold upper bounds or inf).
 
     A start cell of infinite cost is allowed (a robot inside the inflation zone can still leave).
     Returns (dist (H, W) float64, parent (H, W) int64 flat index or -1).
@@ -177,9 +185,14 @@ def shortest_costs(cost: np.ndarray, start_rc: tuple[int, int],
     c = np.ascontiguousarray(cost, dtype=np.float64).copy()
     if not np.isfinite(c[start_rc]):
         c[start_rc] = 1.0
+    if targets is not None and targets.shape != cost.shape:
+        raise ValueError(f"targets {targets.shape} and cost map {cost.shape} differ in shape")
+    flags = (np.zeros(1, dtype=np.uint8) if targets is None
+             else np.ascontiguousarray(targets, dtype=np.uint8).ravel())
+    n_targets = 0 if targets is None else int(flags.sum())
     dist = np.empty(h * w, dtype=np.float64)
     parent = np.empty(h * w, dtype=np.int64)
-    _dijkstra(c, start_rc[0] * w + start_rc[1], goal, dist, parent)
+    _dijkstra(c, start_rc[0] * w + start_rc[1], goal, flags, n_targets, dist, parent)
     return dist.reshape(h, w), parent.reshape(h, w)
 
 

@@ -1,5 +1,5 @@
-"""Frontier targets with path costs on the global map, and coordinated assignment
-(Burgard et al. 2005: utility minus cost, utility discounted around assigned targets)."""
+"""Frontier targets with path costs on the global map: what every assignment strategy chooses
+from (merger.strategies)."""
 
 from __future__ import annotations
 
@@ -21,6 +21,36 @@ class Candidate:
     cost_m: float
 
 
+@dataclass(frozen=True)
+class AssignmentProblem:
+    """One assignment round on one map (a cluster's fused map).
+
+    candidates : per robot, the frontiers it can reach (path costs on the global map); a robot
+        with none is absent or has an empty list.
+    frontier_xy : centroid of each frontier (global frame) [m]; frontier_cells its size.
+    current : each robot's current target (global frame), None when it has none.
+    classes : (H, W) uint8 class map; array cell (0, 0) is lattice (i0, j0); res_m its cell.
+    """
+
+    candidates: dict[str, list[Candidate]]
+    frontier_xy: list[tuple[float, float]]
+    frontier_cells: list[int]
+    current: dict[str, tuple[float, float] | None]
+    classes: np.ndarray
+    i0: int
+    j0: int
+    res_m: float
+
+    def robots(self) -> list[str]:
+        """Robots with at least one candidate, sorted (the tie-break order of every strategy)."""
+        return sorted(r for r, c in self.candidates.items() if c)
+
+    def keeps_target(self, robot: str, cand: Candidate, within_m: float = 1.0) -> bool:
+        """True when cand is (within within_m of) the robot's current target."""
+        cur = self.current.get(robot)
+        return cur is not None and math.dist(cur, cand.target_xy) < within_m
+
+
 def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
                         robots_xy: dict[str, tuple[float, float]], min_cells: int, factor: int,
                         robot_radius_m: float, inflation_m: float, unknown_cost: float
@@ -36,6 +66,9 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
     cell_m = res_m * factor
     cost = traversal_costs(coarse, cell_m, robot_radius_m, inflation_m, unknown_cost)
     h, w = coarse.shape
+    targets = np.zeros((h, w), dtype=bool)  # Dijkstra stops once every frontier cell is settled
+    for f in frontiers:
+        targets[f.rows // factor, f.cols // factor] = True
     out: dict[str, list[Candidate]] = {}
     for robot, (x, y) in robots_xy.items():
         r = int(math.floor((y / res_m - j0) / factor))
@@ -43,7 +76,7 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
         if not (0 <= r < h and 0 <= c < w):
             out[robot] = []
             continue
-        dist, _ = shortest_costs(cost, (r, c))
+        dist, _ = shortest_costs(cost, (r, c), targets=targets)
         cands = []
         for f_id, f in enumerate(frontiers):
             rr, cc = f.rows // factor, f.cols // factor
@@ -56,38 +89,3 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
             cands.append(Candidate(f_id, (float(tx), float(ty)), float(d[k] * cell_m)))
         out[robot] = cands
     return frontiers, out
-
-
-def assign_greedy(candidates: dict[str, list[Candidate]], frontier_xy: list[tuple[float, float]],
-                  current: dict[str, tuple[float, float] | None], utility_weight_m: float,
-                  discount_radius_m: float, hysteresis_m: float) -> dict[str, Candidate]:
-    """Burgard's coordinated assignment.
-
-    Repeatedly give the (robot, frontier) pair of highest utility x weight - cost to its robot,
-    then discount the utility of frontiers within discount_radius_m of the chosen target.
-    A robot's current target (if still a candidate within 1 m) earns hysteresis_m.
-    Robots are taken in sorted order on ties, so the result is deterministic.
-    """
-    utility = [1.0] * len(frontier_xy)
-    left = sorted(r for r, c in candidates.items() if c)
-    chosen: dict[str, Candidate] = {}
-    while left:
-        best = None
-        for robot in left:
-            cur = current.get(robot)
-            for cand in candidates[robot]:
-                score = utility[cand.frontier] * utility_weight_m - cand.cost_m
-                if cur is not None and math.dist(cur, cand.target_xy) < 1.0:
-                    score += hysteresis_m
-                if best is None or score > best[0]:
-                    best = (score, robot, cand)
-        if best is None:
-            break
-        _, robot, cand = best
-        chosen[robot] = cand
-        left.remove(robot)
-        for f, xy in enumerate(frontier_xy):
-            d = math.dist(xy, cand.target_xy)
-            if d < discount_radius_m:
-                utility[f] *= d / discount_radius_m
-    return chosen

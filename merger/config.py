@@ -10,7 +10,7 @@ class MergerConfig:
     resolution_m: float = 0.05
     assign_period_s: float = 1.0
     map_period_s: float = 1.0  # monitor stream
-    strategy: str = "greedy"
+    strategy: str = "greedy"  # a name from merger.strategies.available_strategies()
     frontier_min_cells: int = 8  # 0.4 m of frontier at 5 cm
     planning_factor: int = 2
     robot_radius_m: float = 0.2
@@ -19,6 +19,7 @@ class MergerConfig:
     utility_weight_m: float = 12.0  # a fresh frontier is worth this much path [m]
     discount_radius_m: float = 4.0  # utility discounted near assigned targets (Burgard)
     hysteresis_m: float = 2.0  # bonus of a robot's current target
+    gain_radius_m: float = 4.0  # sensor disc of the "gain" strategy's information gain
     failed_radius_m: float = 0.7  # frontiers this near a failed goal are set aside for it
     min_explore_time_s: float = 3.0
     # Map alignment (unknown starts): attempts, gate and consistency.
@@ -39,10 +40,13 @@ class MergerConfig:
     end_after_rounds: int = 3  # rounds in a row without a reachable frontier
 
     def __post_init__(self) -> None:
-        if self.strategy not in ("greedy",):
-            raise ValueError(f"merger.strategy must be one of ('greedy',), got {self.strategy!r}")
+        from merger.strategies import available_strategies
+
+        if self.strategy not in (known := available_strategies()):
+            raise ValueError(f"merger.strategy must be one of {', '.join(sorted(known))}, "
+                             f"got {self.strategy!r}")
         for name in ("resolution_m", "assign_period_s", "map_period_s", "inflation_m",
-                     "discount_radius_m", "failed_radius_m"):
+                     "discount_radius_m", "failed_radius_m", "gain_radius_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"merger.{name} must be positive, got {getattr(self, name)!r}")
         if self.frontier_min_cells < 1 or self.planning_factor < 1 or self.end_after_rounds < 1:

@@ -8,6 +8,7 @@ goals go back in each robot's own frame.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -15,10 +16,11 @@ from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
 from gridmap.grid import Grid, GridSpec
 from gridmap.transform import Pose2, apply, compose, invert
-from merger.assignment import assign_greedy, frontier_candidates
+from merger.assignment import AssignmentProblem, frontier_candidates
 from merger.clusters import Cluster, MergeGraph
 from merger.config import MergerConfig
 from merger.fusion import Fusion
+from merger.strategies import make_strategy
 from transport.messages import Ack, Delta, Goal, MapUpdate, PoseEstimate, Status
 
 
@@ -56,6 +58,8 @@ class Merger:
         self.failed: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.assign_every = max(1, round(config.assign_period_s / tick_s))
         self.map_every = max(1, round(config.map_period_s / tick_s))
+        self.strategy = make_strategy(config.strategy, config)
+        self.assign_compute_s = 0.0  # wall time in assignment (a compute-time figure)
         self.rounds_without_frontier = 0
         self.cells_applied = 0
         self.n_frontiers = 0
@@ -110,7 +114,9 @@ class Merger:
             self.graph.refine_members(self.layers)
         if k % self.assign_every == 0:
             self._fuse()
+            t0 = time.perf_counter()
             goals, explored = self._assign(k)
+            self.assign_compute_s += time.perf_counter() - t0
             out += goals
         update = None
         if k % self.map_every == 0:
@@ -173,8 +179,9 @@ class Merger:
         res = c.resolution_m
         frontier_xy = [((g.i0 + f.centroid_rc[1] + 0.5) * res,
                         (g.j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]
-        chosen = assign_greedy(cands, frontier_xy, self.targets, c.utility_weight_m,
-                               c.discount_radius_m, c.hysteresis_m)
+        chosen = self.strategy.assign(AssignmentProblem(
+            cands, frontier_xy, [f.size for f in frontiers], self.targets, classes, g.i0, g.j0,
+            res))
         out = []
         for r in self.robots:
             if r not in robots_xy:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 from gridmap.mapio import save_npz
@@ -141,7 +142,10 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
     save_npz(out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0,
              merger.fusion.alignments)
     graph = merger.graph
-    facts = {"merges": [{"time_s": m.time_s, "target": m.target, "source": m.source,
+    nknown = g["nknown"]
+    seen = int((nknown > 0).sum())
+    facts = {"overlap_ratio": round(int((nknown > 1).sum()) / seen, 6) if seen else 0.0,
+             "merges": [{"time_s": m.time_s, "target": m.target, "source": m.source,
                          "T": list(m.T), "score": m.score} for m in graph.merges],
              "merges_rejected": graph.rejected, "merges_rejected_by": graph.rejected_by,
              "first_merge_s": graph.first_merge_s,
@@ -152,5 +156,6 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
              "bytes_sent": bus.counter.fleet_bytes("down"),
              "messages_sent": bus.counter.fleet_messages("down"),
              "by_channel": bus.counter.by_channel(), "cells_applied": merger.cells_applied,
-             "bad_messages": dict(bad.by_reason)}
+             "bad_messages": dict(bad.by_reason), "cpu_s": time.process_time(),
+             "assign_compute_s": merger.assign_compute_s}
     (out / "nodes" / "merger.json").write_text(json.dumps(facts, indent=1))

@@ -21,13 +21,13 @@ from transport.accounting import BadMessages
 from transport.bus import Bus
 from transport.codec import DecodeError
 from transport.keys import Keys
-from transport.messages import Clock, Command, Done, Scan
+from transport.messages import Clock, Command, Done, Scan, Verdict
 from transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
 
 
-def run_sim(run: RunSettings, config: SimConfig) -> int:
+def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0) -> int:
     """Run the sim node until exploration ends, max sim time passes or the merger is gone."""
     if config.log:
         return run_log_player(run, config)
@@ -39,13 +39,14 @@ def run_sim(run: RunSettings, config: SimConfig) -> int:
     try:
         bus.subscribe(keys.robots_all("cmd"))
         bus.subscribe(keys.done)
+        bus.subscribe(keys.verdict)
         bus.watch_nodes()
         bus.announce_alive()
         reason, ticks, loop_wall_s = _loop(
             bus, keys, run, config, bad,
             lambda _k: [(r, sim.odometry(i)) for i, r in enumerate(sim.scans())], sim.move,
             sim.angle_min, sim.angle_inc, config.lidar_max_range_m,
-            round(config.max_sim_time_s / config.tick_s))
+            round(config.max_sim_time_s / config.tick_s), verdict_every=verdict_every)
         _write_outputs(Path(run.out_dir), sim, run, reason, ticks, loop_wall_s, bad)
     finally:
         bus.close()
@@ -98,14 +99,16 @@ def run_log_player(run: RunSettings, config: SimConfig) -> int:
 
 def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMessages,
           scans, move, angle_min: float, angle_inc: float, max_range_m: float, max_ticks: int,
-          stop_on_explored: bool = True) -> tuple[str, int, float]:
+          stop_on_explored: bool = True, verdict_every: int = 0) -> tuple[str, int, float]:
     """The tick protocol: clock and scans out, every command and the merger's done in, move.
 
     scans(k) -> [(ranges, odometry pose)] per robot; move([(v, w)]) applies the commands.
+    verdict_every > 0: every so many ticks also wait for the monitor's verdict on the map
+    update one period back, and end ("coverage") when it says stop.
     """
     robots = list(run.robots)
     alive: set[str] = set()
-    expected = set(robots) | {"merger"}
+    expected = set(robots) | {"merger"} | ({"monitor"} if verdict_every else set())
     while not expected <= alive:  # tick 0 starts when every node is ready
         ev = bus.next_event()
         if ev is not None and ev.kind == "joined":
@@ -114,6 +117,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     loop_start = time.monotonic()
     cmds: dict[int, dict[str, Command]] = {}
     dones: dict[int, Done] = {}
+    verdicts: dict[int, Verdict] = {}
     merger_sent = {r: 0 for r in robots}
     k = 0
     while True:
@@ -124,6 +128,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
                 r = robots[idx]
                 scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom)
                 bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
+        judged = k - verdict_every if verdict_every and k % verdict_every == 0 else -1
         while True:
             live_robots = [r for r in robots if r in alive]
             have = cmds.get(k, {})
@@ -131,7 +136,10 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
                 return "merger_lost", k, time.monotonic() - loop_start
             if not live_robots:
                 return "robots_lost", k, time.monotonic() - loop_start
-            if k in dones and all(r in have for r in live_robots):
+            if verdict_every and "monitor" not in alive:
+                return "monitor_lost", k, time.monotonic() - loop_start
+            if k in dones and all(r in have for r in live_robots) and \
+                    (judged < 0 or judged in verdicts):
                 break
             ev = bus.next_event()
             if ev is None:
@@ -145,6 +153,12 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
                 try:
                     d = Done.decode(ev.payload)
                     dones[d.tick] = d
+                except DecodeError as e:
+                    bad.drop(ev.key, e.reason, str(e))
+            elif ev.key == keys.verdict:
+                try:
+                    v = Verdict.decode(ev.payload)
+                    verdicts[v.tick] = v
                 except DecodeError as e:
                     bad.drop(ev.key, e.reason, str(e))
             else:
@@ -161,7 +175,9 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
         move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
         k += 1
         explored = done.explored and stop_on_explored
-        end_reason = "explored" if explored else ("max_sim_time" if k >= max_ticks else "")
+        covered = judged >= 0 and verdicts.pop(judged).stop
+        end_reason = ("explored" if explored else "coverage" if covered
+                      else "max_sim_time" if k >= max_ticks else "")
         if end_reason:
             bus.publish(keys.clock, Clock(k, k * config.tick_s, dict(merger_sent), True,
                                           end_reason).encode())
@@ -181,5 +197,6 @@ def _write_outputs(out: Path, sim: Simulation, run: RunSettings, reason: str, ti
     facts = {"end_reason": reason, "ticks": ticks, "sim_time_s": ticks * sim.config.tick_s,
              "loop_wall_s": loop_wall_s,
              "collisions": dict(zip(run.robots, sim.collisions, strict=True)),
-             "bad_messages": dict(bad.by_reason), "wall_rectangles": sim.scene.n_rectangles}
+             "bad_messages": dict(bad.by_reason), "wall_rectangles": sim.scene.n_rectangles,
+             "cpu_s": time.process_time()}
     (out / "nodes" / "sim.json").write_text(json.dumps(facts, indent=1))

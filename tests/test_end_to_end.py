@@ -5,11 +5,11 @@ import json
 import pytest
 
 from experiments.api import run
+from experiments.outputs import WALL_CLOCK_KEYS
 from experiments.scoring_cli import score_files
 
 pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.sim]
 
-WALL_CLOCK = {"wall_time_s", "realtime_factor"}
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_same_config_and_seed_give_identical_metrics(tmp_path):
     results = [run(None, run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / k)},
                    sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0}).metrics
                for k in ("a", "b")]
-    a, b = ({k: v for k, v in r.items() if k not in WALL_CLOCK} for r in results)
+    a, b = ({k: v for k, v in r.items() if k not in WALL_CLOCK_KEYS} for r in results)
     assert a == b
     assert a["ticks"] == 150
 

@@ -40,6 +40,10 @@ class Keys:
     def map(self) -> str:
         return f"{self.root}/merger/map"
 
+    @property
+    def verdict(self) -> str:
+        return f"{self.root}/monitor/verdict"
+
     def robot(self, robot_id: str, channel: str) -> str:
         """fleetmap/<run>/robot/<id>/<channel>; channel one of scan, cmd, delta, pose, status,
         tick, link, goal, ack, snapshot."""

@@ -329,6 +329,25 @@ class Done:
 
 
 @dataclass(frozen=True)
+class Verdict:
+    """Monitor -> sim: the map update of tick k scored coverage; stop when it reached the run's
+    stop_at_coverage. The sim waits for it one map period later, so the end tick is exact."""
+
+    tick: int
+    coverage: float
+    stop: bool
+
+    def encode(self) -> bytes:
+        return _pack("verdict", {"k": self.tick, "coverage": self.coverage, "stop": self.stop})
+
+    @staticmethod
+    def decode(p: bytes) -> Verdict:
+        d = _unpack(p, "verdict")
+        return Verdict(_int(d, "k", "verdict"), float(_get(d, "coverage", (int, float), "verdict")),
+                       _get(d, "stop", bool, "verdict"))
+
+
+@dataclass(frozen=True)
 class MapUpdate:
     """Merger -> monitor: changed cells of the clamped global map (int8 values, known), and per
     robot [payload bytes received, payload bytes sent, state] for the timeline."""

@@ -24,7 +24,12 @@ class RunSettings:
     starts: tuple[tuple[float, float, float], ...] = ()  # world frame (x [m], y [m], yaw [rad])
     known_starts: bool = True
     start_layout: str = "depot"  # without starts: "depot" (together) or "spread" (apart)
+    stop_at_coverage: float = 0.0  # end when the monitor scores this coverage (0: off)
     out_dir: str = "out"
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.stop_at_coverage <= 1.0:
+            raise ValueError(f"run.stop_at_coverage must be in 0..1, got {self.stop_at_coverage}")
 
 
 def from_table(cls: type[T], table: dict[str, Any], where: str) -> T:

@@ -1,0 +1,184 @@
+"""Assignment strategies, selected by name (merger.strategy).
+
+Built in:
+- nearest: each robot takes its cheapest frontier, no coordination (Yamauchi 1998).
+- greedy: Burgard et al. 2005, utility minus path cost, utility discounted near assigned targets.
+- hungarian: optimal one-to-one assignment of robots to frontiers on path cost
+  (scipy.optimize.linear_sum_assignment); robots beyond the number of frontiers double up on
+  their cheapest one.
+- gain: greedy on information gain measured on the map: a target is worth the unknown cells a
+  sensor there could see (rays stopped by walls), minus what targets chosen before it already
+  claim, so robots are spread by what they will see rather than by distance alone.
+
+All of them see path costs on the global map, and give a robot's current target the same
+hysteresis bonus, so they differ only in how they coordinate.
+
+Your own strategy: subclass Strategy, give it a name, and register it, either in code with
+register_strategy(MyStrategy) or, so that the merger process finds it, as an entry point of your
+package in the group "fleetmap.strategies" (see README: Your own strategy).
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from importlib import metadata
+from typing import TYPE_CHECKING, ClassVar
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from gridmap.gain import GainMap
+from gridmap.paths import coarsen_classes
+from merger.assignment import AssignmentProblem, Candidate
+
+if TYPE_CHECKING:
+    from merger.config import MergerConfig
+
+ENTRY_POINT_GROUP = "fleetmap.strategies"
+
+
+class Strategy(ABC):
+    """One assignment round: a target per robot (a robot left out gets no goal this round)."""
+
+    name: ClassVar[str]
+
+    def __init__(self, config: MergerConfig):
+        self.config = config
+
+    @abstractmethod
+    def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
+        """Choose among problem.candidates; return {robot: candidate}."""
+
+    def cost(self, problem: AssignmentProblem, robot: str, cand: Candidate) -> float:
+        """Path cost [m] less the hysteresis bonus of the robot's current target."""
+        bonus = self.config.hysteresis_m if problem.keeps_target(robot, cand) else 0.0
+        return cand.cost_m - bonus
+
+
+class Nearest(Strategy):
+    name = "nearest"
+
+    def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
+        return {r: min(problem.candidates[r], key=lambda c, r=r: self.cost(problem, r, c))
+                for r in problem.robots()}
+
+
+class Greedy(Strategy):
+    name = "greedy"
+
+    def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
+        """Repeatedly give the (robot, frontier) pair of highest utility x weight - cost to its
+        robot, then discount the utility of frontiers within discount_radius_m of its target."""
+        c = self.config
+        utility = [1.0] * len(problem.frontier_xy)
+        left = problem.robots()
+        chosen: dict[str, Candidate] = {}
+        while left:
+            score, robot, cand = max(
+                ((utility[x.frontier] * c.utility_weight_m - self.cost(problem, r, x), r, x)
+                 for r in left for x in problem.candidates[r]), key=lambda t: t[0])
+            chosen[robot] = cand
+            left.remove(robot)
+            for f, xy in enumerate(problem.frontier_xy):
+                d = math.dist(xy, cand.target_xy)
+                if d < c.discount_radius_m:
+                    utility[f] *= d / c.discount_radius_m
+        return chosen
+
+
+class Hungarian(Strategy):
+    name = "hungarian"
+
+    def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
+        robots = problem.robots()
+        if not robots:
+            return {}
+        by_frontier = {r: {x.frontier: x for x in problem.candidates[r]} for r in robots}
+        frontiers = sorted({f for r in robots for f in by_frontier[r]})
+        unreachable = 1e9  # larger than any path cost; such pairs are never kept
+        costs = np.full((len(robots), len(frontiers)), unreachable)
+        for a, r in enumerate(robots):
+            for b, f in enumerate(frontiers):
+                if f in by_frontier[r]:
+                    costs[a, b] = self.cost(problem, r, by_frontier[r][f])
+        rows, cols = linear_sum_assignment(costs)
+        chosen = {robots[a]: by_frontier[robots[a]][frontiers[b]]
+                  for a, b in zip(rows, cols, strict=True) if costs[a, b] < unreachable}
+        for r in robots:  # more robots than frontiers they can reach: double up, cheapest first
+            if r not in chosen:
+                chosen[r] = min(problem.candidates[r], key=lambda c, r=r: self.cost(problem, r, c))
+        return chosen
+
+
+class InformationGain(Strategy):
+    name = "gain"
+
+    def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
+        """Burgard's sequential greedy with utility = visible unknown share of the sensor disc
+        (gridmap.gain) around the target; each choice claims what its target will see."""
+        c = self.config
+        factor = c.planning_factor  # gain needs no finer cells than planning
+        cell_m = problem.res_m * factor
+        gains = GainMap(coarsen_classes(problem.classes, factor),
+                        max(1, round(c.gain_radius_m / cell_m)))
+
+        def cell(xy: tuple[float, float]) -> tuple[int, int]:
+            return (math.floor((xy[1] / problem.res_m - problem.j0) / factor),
+                    math.floor((xy[0] / problem.res_m - problem.i0) / factor))
+
+        left = problem.robots()
+        utility = {x.target_xy: gains.gain(cell(x.target_xy))
+                   for r in left for x in problem.candidates[r]}
+        chosen: dict[str, Candidate] = {}
+        while left:
+            score, robot, cand = max(
+                ((utility[x.target_xy] * c.utility_weight_m - self.cost(problem, r, x), r, x)
+                 for r in left for x in problem.candidates[r]), key=lambda t: t[0])
+            chosen[robot] = cand
+            left.remove(robot)
+            gains.claim(cell(cand.target_xy))
+            for xy in utility:  # only views that overlap the claimed one lose gain
+                if math.dist(xy, cand.target_xy) < 2 * c.gain_radius_m + cell_m:
+                    utility[xy] = gains.gain(cell(xy))
+        return chosen
+
+
+_BUILTIN: dict[str, type[Strategy]] = {
+    s.name: s for s in (Nearest, Greedy, Hungarian, InformationGain)}
+_registered: dict[str, type[Strategy]] = {}
+
+
+def register_strategy(cls: type[Strategy]) -> type[Strategy]:
+    """Register a Strategy subclass under cls.name in this process (usable as a decorator)."""
+    if not (isinstance(cls, type) and issubclass(cls, Strategy)):
+        raise TypeError(f"{cls!r} is not a Strategy subclass")
+    if not isinstance(getattr(cls, "name", None), str) or not cls.name:
+        raise TypeError(f"{cls.__name__} needs a class attribute name (a non-empty string)")
+    _registered[cls.name] = cls
+    return cls
+
+
+def available_strategies() -> dict[str, type[Strategy]]:
+    """Every strategy by name: built in, registered in code, and from installed entry points."""
+    found = dict(_BUILTIN)
+    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name not in found:
+            found[ep.name] = ep  # loaded only when asked for
+    found.update(_registered)
+    return found
+
+
+def make_strategy(name: str, config: MergerConfig) -> Strategy:
+    """The strategy called name, set up with the merger's config."""
+    known = available_strategies()
+    if name not in known:
+        raise ValueError(f"unknown assignment strategy {name!r} "
+                         f"(known: {', '.join(sorted(known))})")
+    cls = known[name]
+    if isinstance(cls, metadata.EntryPoint):
+        cls = cls.load()
+        if not (isinstance(cls, type) and issubclass(cls, Strategy)):
+            raise ValueError(f"entry point {name!r} of {ENTRY_POINT_GROUP} is not a Strategy "
+                             f"subclass: {cls!r}")
+    return cls(config)
