@@ -3,6 +3,10 @@
     from experiments.api import run
     result = run(None, run={"robots": ["r0", "r1"], "out_dir": "out"}, sim={"world": "maze"})
     result.metrics["coverage"], result.map_yaml
+
+    from experiments.api import sweep
+    result = sweep("experiments/scenarios/smoke.toml", out="out/smoke", jobs=1)
+    result.rows  # one dict per run: axis values and metrics, as in results.csv
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from pathlib import Path
 
 from experiments.config import RunConfig, load_config
 from experiments.orchestrator import RunResult, run_experiment
+from experiments.sweep import SweepResult, load_scenario, parse_shard, run_sweep
 
 
 def run(config: RunConfig | str | Path | None = None, progress: bool = False,
@@ -19,3 +24,11 @@ def run(config: RunConfig | str | Path | None = None, progress: bool = False,
     overrides per table, e.g. run={"seed": 3}, sim={"world": "maze"}."""
     base = config if isinstance(config, RunConfig) else load_config(config)
     return run_experiment(base.replace(**{k: v for k, v in tables.items() if v}), progress)
+
+
+def sweep(scenario: str | Path, out: str | Path | None = None, jobs: int | None = None,
+          shard: str = "1/1", progress: bool = False, plots: bool = True) -> SweepResult:
+    """Run (or resume) a scenario's sweep, as `fleetmap sweep`; returns its rows and paths."""
+    s = load_scenario(scenario)
+    folder = Path(out) if out is not None else Path("out") / "sweeps" / s.name
+    return run_sweep(s, folder, jobs, parse_shard(shard), progress, plots)

@@ -1,4 +1,4 @@
-"""The fleetmap command: run | score | bench | sim | agent | merger | router.
+"""The fleetmap command: run | sweep | score | bench | replay | sim | agent | merger | router.
 
 Heavy imports live inside the subcommands so --help is instant.
 """
@@ -46,8 +46,20 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="the merger aligns the robots' maps (no start poses given)")
     run.add_argument("--odometry-noise", action="store_true",
                      help="noisy odometry (alpha1..4 of sim.odometry_alphas) and scan matching")
+    run.add_argument("--strategy", help="assignment strategy: nearest | greedy | hungarian | "
+                     "gain | a registered name")
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress line")
+
+    sw = sub.add_parser("sweep", help="every combination of a scenario's axes; resumable")
+    sw.add_argument("scenario", nargs="?", type=Path, help="scenario TOML ([base], [axes])")
+    sw.add_argument("--jobs", type=int, help="runs at a time (default: one per two cores)")
+    sw.add_argument("--out", type=Path, help="sweep folder (default out/sweeps/<scenario>)")
+    sw.add_argument("--shard", default="1/1", help="K/N: run only the K-th of N slices")
+    sw.add_argument("--collect", nargs="+", type=Path, metavar="DIR",
+                    help="merge these sweep folders (shards) into --out instead of running")
+    sw.add_argument("--no-plots", action="store_true", help="tables only")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
 
     score = sub.add_parser("score", help="score a map YAML against a world's truth")
     score.add_argument("map", type=Path, help="map YAML (map_server format)")
@@ -120,7 +132,9 @@ def _cmd_run(args) -> int:
     if args.odometry_noise:
         sim["perfect_odometry"] = False
         agent["scan_matching"] = True
-    result = run(args.config, run=overrides, sim=sim, agent=agent, progress=not args.quiet)
+    merger = {"strategy": args.strategy} if args.strategy else {}
+    result = run(args.config, run=overrides, sim=sim, agent=agent, merger=merger,
+                 progress=not args.quiet)
     m = result.metrics
     q = m["map_quality"]
     print(f"end: {m['end_reason']} at {m['sim_time_s']:.1f} s sim ({m['realtime_factor']:.1f}x "
@@ -128,6 +142,28 @@ def _cmd_run(args) -> int:
           f"{q['occ_precision']:.3f}, wall recall {q['wall_recall']:.3f}, false free "
           f"{q['false_free']:.4f}")
     print(f"map: {result.map_yaml}  metrics: {result.metrics_json}")
+    return 0
+
+
+def _cmd_sweep(args) -> int:
+    from experiments.sweep import collect, load_scenario, parse_shard, run_sweep
+
+    if args.collect:
+        if args.scenario is not None or args.out is None:
+            raise ValueError("--collect DIR... takes no scenario and needs --out")
+        result = collect(args.collect, args.out, plots=not args.no_plots)
+    else:
+        if args.scenario is None:
+            raise ValueError("give a scenario TOML (or --collect DIR...)")
+        scenario = load_scenario(args.scenario)
+        out = args.out or Path("out") / "sweeps" / scenario.name
+        result = run_sweep(scenario, out, args.jobs, parse_shard(args.shard),
+                           progress=not args.quiet, plots=not args.no_plots)
+    print(f"{len(result.rows)} runs in {result.results_csv}; summary {result.summary_csv}")
+    if result.failed:
+        print(f"{len(result.failed)} runs failed (see {result.out_dir / 'failed.json'}); "
+              "rerun the same command to retry them", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -197,9 +233,9 @@ def _cmd_router(args) -> int:
     return 0
 
 
-_COMMANDS = {"run": _cmd_run, "replay": _cmd_replay, "score": _cmd_score, "bench": _cmd_bench,
-             "sim": _cmd_sim,
-             "merger": _cmd_merger, "agent": _cmd_agent, "router": _cmd_router}
+_COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "replay": _cmd_replay, "score": _cmd_score,
+             "bench": _cmd_bench, "sim": _cmd_sim, "merger": _cmd_merger, "agent": _cmd_agent,
+             "router": _cmd_router}
 
 if __name__ == "__main__":
     sys.exit(main())

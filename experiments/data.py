@@ -20,3 +20,14 @@ def data_dir() -> Path:
             return path
     raise ValueError(f"data folder not found at {', '.join(map(str, candidates))}: "
                      "set FLEETMAP_DATA to the shared data")
+
+
+DATA_PREFIX = "data:"
+
+
+def resolve_world(spec: str) -> str:
+    """A world spec with "data:" (a path inside the shared data folder) made absolute, so
+    scenarios name real floor plans the same way on every machine."""
+    if spec.startswith(DATA_PREFIX):
+        return str(data_dir() / spec[len(DATA_PREFIX):])
+    return spec

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiments.config import RunConfig, write_config
+from experiments.data import resolve_world
 from experiments.monitor import Monitor
 from experiments.outputs import write_outputs
 from gridmap.scoring import reachable_area
@@ -61,6 +62,7 @@ def resolve(config: RunConfig, world: World) -> RunConfig:
 
 def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
     """Run one experiment to its end and write its outputs into config.run.out_dir."""
+    config = config.replace(sim={"world": resolve_world(config.sim.world)})
     world = load_world(config.sim.world, config.run.seed, config.sim.world_size_m,
                        config.sim.resolution_m)
     config = resolve(config, world)

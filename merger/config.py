@@ -20,7 +20,7 @@ class MergerConfig:
     discount_radius_m: float = 4.0  # utility discounted near assigned targets (Burgard)
     hysteresis_m: float = 2.0  # bonus of a robot's current target
     gain_radius_m: float = 4.0  # sensor disc of the "gain" strategy's information gain
-    failed_radius_m: float = 0.7  # frontiers this near a failed goal are set aside for it
+    set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
     min_explore_time_s: float = 3.0
     # Map alignment (unknown starts): attempts, gate and consistency.
     align_period_s: float = 5.0
@@ -46,7 +46,7 @@ class MergerConfig:
             raise ValueError(f"merger.strategy must be one of {', '.join(sorted(known))}, "
                              f"got {self.strategy!r}")
         for name in ("resolution_m", "assign_period_s", "map_period_s", "inflation_m",
-                     "discount_radius_m", "failed_radius_m", "gain_radius_m"):
+                     "discount_radius_m", "set_aside_radius_m", "gain_radius_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"merger.{name} must be positive, got {getattr(self, name)!r}")
         if self.frontier_min_cells < 1 or self.planning_factor < 1 or self.end_after_rounds < 1:

@@ -55,7 +55,9 @@ class Merger:
         self.goal_ids: dict[str, int] = {r: -1 for r in robots}  # current goal, -1 none
         self._goals_issued: dict[str, int] = {r: 0 for r in robots}
         self.targets: dict[str, tuple[float, float] | None] = {r: None for r in robots}
-        self.failed: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
+        # Targets a robot failed to reach or reached without resolving their frontier: frontiers
+        # near them are set aside for that robot (others may still take them).
+        self.set_aside: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.assign_every = max(1, round(config.assign_period_s / tick_s))
         self.map_every = max(1, round(config.map_period_s / tick_s))
         self.strategy = make_strategy(config.strategy, config)
@@ -82,10 +84,8 @@ class Merger:
         self.states[s.robot] = s.state
         if s.goal_id != self.goal_ids[s.robot] or s.goal_id < 0:
             return
-        if s.state == "unreachable" and self.targets[s.robot] is not None:
-            self.failed[s.robot].append(self.targets[s.robot])
-            self.targets[s.robot] = None
-        elif s.state == "reached":
+        if s.state in ("unreachable", "reached") and self.targets[s.robot] is not None:
+            self.set_aside[s.robot].append(self.targets[s.robot])
             self.targets[s.robot] = None
 
     # --- one tick ------------------------------------------------------------------------
@@ -107,7 +107,7 @@ class Merger:
             for r in self.robots:  # a robot whose frame changed keeps no target in the old one
                 if self.graph.cluster_of(r).anchor != before[r]:
                     self.targets[r] = None
-                    self.failed[r] = []
+                    self.set_aside[r] = []
         if not self.known_starts and k % self.refine_every == 0 and k > 0 and \
                 any(len(c.members) > 1 for c in self.graph.clusters):
             self._fuse()
@@ -174,8 +174,8 @@ class Merger:
             c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
         self.n_frontiers += len(frontiers)
         for r in cands:
-            cands[r] = [x for x in cands[r] if all(math.dist(x.target_xy, f) > c.failed_radius_m
-                                                   for f in self.failed[r])]
+            cands[r] = [x for x in cands[r] if all(math.dist(x.target_xy, f) > c.set_aside_radius_m
+                                                   for f in self.set_aside[r])]
         res = c.resolution_m
         frontier_xy = [((g.i0 + f.centroid_rc[1] + 0.5) * res,
                         (g.j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]

@@ -1,0 +1,165 @@
+"""The plots of a sweep (PNG, matplotlib): coverage over time, speedup with the ideal line,
+time to 90/99 % coverage, bytes against coverage, overlap and distance balance.
+
+Lines are the combinations of the non-seed axes other than robot count (a strategy, a cell
+model, ...); panels or x positions are robot counts when the sweep has that axis.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments.analysis import ROBOTS_AXIS, speedup, time_to, write_analysis  # noqa: E402
+from experiments.sweep import SEED_AXIS, mean_interval  # noqa: E402
+
+
+def plot_sweep(out: Path, rows: list[dict], axes: list[str]) -> list[Path]:
+    """Write every plot the axes allow into OUT/plots/ and the analysis tables into OUT."""
+    if not rows:
+        return []
+    write_analysis(out, rows, axes)
+    folder = out / "plots"
+    folder.mkdir(exist_ok=True)
+    lines = [a for a in axes if a not in (SEED_AXIS, ROBOTS_AXIS)]
+    written = [_coverage_over_time(folder, out, rows, lines),
+               _bars(folder / "time_to_coverage.png", rows, lines,
+                     [("t90", lambda r: time_to(r, "90")), ("t99", lambda r: time_to(r, "99"))],
+                     "sim time [s] (never reached: max sim time)"),
+               _bars(folder / "overlap.png", rows, lines, [("overlap", lambda r:
+                                                             r["overlap_ratio"])],
+                     "share of known cells seen by > 1 robot"),
+               _bars(folder / "distance_balance.png", rows, lines,
+                     [("balance", lambda r: r["distance_balance"])],
+                     "shortest / longest robot path"),
+               _bytes_against_coverage(folder, out, rows, lines)]
+    if ROBOTS_AXIS in axes:
+        written.append(_speedup(folder, rows, axes, lines))
+    return [p for p in written if p is not None]
+
+
+def _label(row: dict, lines: list[str]) -> str:
+    return " ".join(str(row.get(a)) for a in lines) or "all"
+
+
+def _robots(row: dict) -> int:
+    return int(row.get(ROBOTS_AXIS) or 0)
+
+
+def _timeline(out: Path, row: dict) -> dict[str, np.ndarray] | None:
+    path = out / str(row["run_dir"]) / "timeline.csv"
+    if not path.exists():
+        return None
+    with path.open(newline="") as f:
+        data = list(csv.DictReader(f))
+    if not data:
+        return None
+    return {k: np.array([float(d[k]) for d in data]) for k in ("t_s", "coverage", "bytes_up",
+                                                                "bytes_down")}
+
+
+def _coverage_over_time(folder: Path, out: Path, rows: list[dict], lines: list[str]) -> Path:
+    counts = sorted({_robots(r) for r in rows})
+    fig, axs = plt.subplots(1, len(counts), figsize=(4.5 * len(counts), 3.6), squeeze=False,
+                            sharey=True)
+    for ax, n in zip(axs[0], counts, strict=True):
+        for label in sorted({_label(r, lines) for r in rows}):
+            members = [r for r in rows if _robots(r) == n and _label(r, lines) == label]
+            curves = [c for r in members if (c := _timeline(out, r)) is not None]
+            if not curves:
+                continue
+            t_end = max(c["t_s"][-1] for c in curves)
+            grid = np.arange(0.0, t_end + 1.0, 1.0)
+            # A finished run keeps its last coverage (it ended explored or at the stop).
+            ys = np.array([np.interp(grid, c["t_s"], c["coverage"]) for c in curves])
+            mean = ys.mean(axis=0)
+            ax.plot(grid, mean, label=f"{label} (n={len(curves)})")
+            if len(curves) > 1:
+                ax.fill_between(grid, ys.min(axis=0), ys.max(axis=0), alpha=0.15)
+        ax.set_title(f"{n} robot{'s' if n != 1 else ''}" if n else "")
+        ax.set_xlabel("sim time [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axs[0][0].set_ylabel("coverage (mean, band = min..max over seeds)")
+    return _save(fig, folder / "coverage_over_time.png")
+
+
+def _bars(path: Path, rows: list[dict], lines: list[str], series: list, ylabel: str) -> Path:
+    counts = sorted({_robots(r) for r in rows})
+    labels = sorted({_label(r, lines) for r in rows})
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(counts) * len(labels)), 3.6))
+    width = 0.8 / (len(labels) * len(series))
+    x = np.arange(len(counts))
+    k = 0
+    for name, value in series:
+        for label in labels:
+            stats = [mean_interval([value(r) for r in rows if _robots(r) == n
+                                    and _label(r, lines) == label]) for n in counts]
+            means = [s[0] if s[0] is not None else np.nan for s in stats]
+            err = [(s[0] - s[2]) if s[2] is not None else 0.0 for s in stats]
+            ax.bar(x + (k + 0.5) * width - 0.4, means, width, yerr=err, capsize=2,
+                   label=f"{name} {label}" if len(series) > 1 else label)
+            k += 1
+    ax.set_xticks(x, [f"{n} robots" if n else "" for n in counts])
+    ax.set_ylabel(ylabel)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("mean, error bar = 95 % t-interval over seeds", fontsize=9)
+    return _save(fig, path)
+
+
+def _bytes_against_coverage(folder: Path, out: Path, rows: list[dict], lines: list[str]
+                            ) -> Path:
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for label in sorted({f"{_label(r, lines)} N={_robots(r)}" for r in rows}):
+        members = [r for r in rows if f"{_label(r, lines)} N={_robots(r)}" == label]
+        levels = np.linspace(0.05, 0.99, 48)
+        per_run = []
+        for r in members:
+            c = _timeline(out, r)
+            if c is None:
+                continue
+            total = (c["bytes_up"] + c["bytes_down"]) / 1000.0
+            reached = np.maximum.accumulate(c["coverage"])
+            per_run.append(np.where(levels <= reached[-1],
+                                    np.interp(levels, reached, total), np.nan))
+        if per_run:
+            ax.plot(np.nanmean(np.array(per_run), axis=0), levels, label=label)
+    ax.set_xlabel("fleet payload bytes, both directions [kB]")
+    ax.set_ylabel("coverage")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6)
+    return _save(fig, folder / "bytes_against_coverage.png")
+
+
+def _speedup(folder: Path, rows: list[dict], axes: list[str], lines: list[str]) -> Path:
+    table = speedup(rows, axes)
+    fig, ax = plt.subplots(figsize=(5.0, 3.8))
+    counts = sorted({t["robots"] for t in table})
+    for label in sorted({" ".join(str(t.get(a)) for a in lines) or "all" for t in table}):
+        pts = [t for t in table if (" ".join(str(t.get(a)) for a in lines) or "all") == label]
+        n = [t["robots"] for t in pts]
+        mean = np.array([t["speedup_t95_mean"] for t in pts], dtype=float)
+        lo = np.array([t["ci95_lo"] if t["ci95_lo"] is not None else np.nan for t in pts])
+        hi = np.array([t["ci95_hi"] if t["ci95_hi"] is not None else np.nan for t in pts])
+        ax.errorbar(n, mean, yerr=[mean - lo, hi - mean], marker="o", capsize=3, label=label)
+    ax.plot(counts, counts, "k--", lw=1, label="ideal")
+    ax.set_xlabel("robots")
+    ax.set_ylabel("speedup of time to 95 % coverage")
+    ax.set_xticks(counts)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _save(fig, folder / "speedup.png")
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
