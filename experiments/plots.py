@@ -8,6 +8,7 @@ model, ...); panels or x positions are robot counts when the sweep has that axis
 from __future__ import annotations
 
 import csv
+import warnings
 from pathlib import Path
 
 import matplotlib
@@ -130,7 +131,9 @@ def _bytes_against_coverage(folder: Path, out: Path, rows: list[dict], lines: li
             per_run.append(np.where(levels <= reached[-1],
                                     np.interp(levels, reached, total), np.nan))
         if per_run:
-            ax.plot(np.nanmean(np.array(per_run), axis=0), levels, label=label)
+            with warnings.catch_warnings():  # levels no run reached are NaN: not drawn
+                warnings.simplefilter("ignore", RuntimeWarning)
+                ax.plot(np.nanmean(np.array(per_run), axis=0), levels, label=label)
     ax.set_xlabel("fleet payload bytes, both directions [kB]")
     ax.set_ylabel("coverage")
     ax.grid(alpha=0.3)

@@ -64,15 +64,16 @@ def extract_frontiers(classes: np.ndarray, min_size: int) -> list[Frontier]:
     if n == 0:
         return []
     flat = labels.ravel()
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=n + 1)
-    starts = np.concatenate([[0], np.cumsum(counts)])
+    cells = np.flatnonzero(flat)  # frontier cells only, in flat order
+    order = cells[np.argsort(flat[cells], kind="stable")]
+    counts = np.bincount(flat[cells], minlength=n + 1)
+    starts = np.concatenate([[0], np.cumsum(counts[1:])])
     w = classes.shape[1]
     out = []
     for lab in range(1, n + 1):
         if counts[lab] < min_size:
             continue
-        idx = order[starts[lab]:starts[lab + 1]]
+        idx = order[starts[lab - 1]:starts[lab]]
         rows, cols = np.divmod(idx, w)
         out.append(Frontier(rows, cols, (float(rows.mean()), float(cols.mean()))))
     return out

@@ -77,6 +77,10 @@ class Fusion:
         return (np.clip(g["sum"][sl], LOGODDS.lo_min, LOGODDS.lo_max).astype(np.int16),
                 g["nknown"][sl] > 0)
 
-    def values(self) -> tuple[np.ndarray, np.ndarray]:
-        """Clamped global log-odds (H, W) int16 and known (H, W) bool of the window."""
-        return self._read(np.s_[:, :])
+    def values(self, box: tuple[int, int, int, int] | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Clamped global log-odds (H, W) int16 and known (H, W) bool of the window, or of its
+        array rows r0:r1 and columns c0:c1 when box = (r0, r1, c0, c1) is given."""
+        if box is None:
+            return self._read(np.s_[:, :])
+        return self._read(np.s_[box[0]:box[1], box[2]:box[3]])

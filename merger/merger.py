@@ -14,7 +14,7 @@ import numpy as np
 
 from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
-from gridmap.grid import Grid, GridSpec
+from gridmap.grid import GridSpec
 from gridmap.transform import Pose2, apply, compose, invert
 from merger.assignment import AssignmentProblem, frontier_candidates
 from merger.clusters import Cluster, MergeGraph
@@ -22,6 +22,20 @@ from merger.config import MergerConfig
 from merger.fusion import Fusion
 from merger.strategies import make_strategy
 from transport.messages import Ack, Delta, Goal, MapUpdate, PoseEstimate, Status
+
+
+def known_box(nknown: np.ndarray, margin: int, align: int
+              ) -> tuple[int, int, int, int] | None:
+    """(r0, r1, c0, c1) of the cells known to any robot plus margin cells, with r0 and c0
+    multiples of align (so coarse planning cells stay where they were); None if none known."""
+    rows = np.flatnonzero(nknown.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(nknown.any(axis=0))
+    h, w = nknown.shape
+    r0 = max(0, (int(rows[0]) - margin) // align * align)
+    c0 = max(0, (int(cols[0]) - margin) // align * align)
+    return r0, min(h, int(rows[-1]) + margin + 1), c0, min(w, int(cols[-1]) + margin + 1)
 
 
 class Merger:
@@ -161,27 +175,30 @@ class Merger:
     def _assign_cluster(self, k: int, cluster: Cluster) -> tuple[list, bool]:
         c = self.config
         fusion = cluster.fusion
-        values, known = fusion.values()
-        g = fusion.grid
         robots_xy = {r: xy for r in self.robots if r in cluster.members
                      and (xy := self.global_xy(r)) is not None}
-        if not robots_xy or values.size == 0:
+        box = known_box(fusion.grid["nknown"], margin=2 * c.planning_factor,
+                        align=c.planning_factor)
+        if not robots_xy or box is None:
             return [], False
+        # Plan inside the known cells' box: the grids' windows reach a sensor range beyond
+        # what was ever seen, and no frontier or useful path lies out there.
+        values, known = fusion.values(box)
+        i0, j0 = fusion.grid.i0 + box[2], fusion.grid.j0 + box[0]
         classes = classify(values, known)
-        self._clear_robot_bodies(classes, robots_xy, g)
+        self._clear_robot_bodies(classes, robots_xy, i0, j0)
         frontiers, cands = frontier_candidates(
-            classes, g.i0, g.j0, c.resolution_m, robots_xy, c.frontier_min_cells,
+            classes, i0, j0, c.resolution_m, robots_xy, c.frontier_min_cells,
             c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
         self.n_frontiers += len(frontiers)
         for r in cands:
             cands[r] = [x for x in cands[r] if all(math.dist(x.target_xy, f) > c.set_aside_radius_m
                                                    for f in self.set_aside[r])]
         res = c.resolution_m
-        frontier_xy = [((g.i0 + f.centroid_rc[1] + 0.5) * res,
-                        (g.j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]
+        frontier_xy = [((i0 + f.centroid_rc[1] + 0.5) * res,
+                        (j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]
         chosen = self.strategy.assign(AssignmentProblem(
-            cands, frontier_xy, [f.size for f in frontiers], self.targets, classes, g.i0, g.j0,
-            res))
+            cands, frontier_xy, [f.size for f in frontiers], self.targets, classes, i0, j0, res))
         out = []
         for r in self.robots:
             if r not in robots_xy:
@@ -203,7 +220,8 @@ class Merger:
             out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
         return out, any(cands.values())
 
-    def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, g: Grid) -> None:
+    def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, i0: int, j0: int
+                            ) -> None:
         """Robots see each other as obstacles; for planning, the discs where robots stand now
         are not obstacles (they move), so no robot is boxed in by a teammate's view of it."""
         res = self.config.resolution_m
@@ -211,7 +229,7 @@ class Merger:
         n = int(math.ceil(radius / res))
         h, w = classes.shape
         for x, y in robots_xy.values():
-            r, c = int(math.floor(y / res)) - g.j0, int(math.floor(x / res)) - g.i0
+            r, c = int(math.floor(y / res)) - j0, int(math.floor(x / res)) - i0
             r0, r1, c0, c1 = max(r - n, 0), min(r + n + 1, h), max(c - n, 0), min(c + n + 1, w)
             if r0 >= r1 or c0 >= c1:
                 continue

@@ -1,0 +1,197 @@
+"""Assignment strategies on real frontier problems and on exact small cases."""
+
+import itertools
+import math
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from gridmap.gain import GainMap
+from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
+from merger.config import MergerConfig
+from merger.strategies import (
+    ENTRY_POINT_GROUP,
+    Greedy,
+    Strategy,
+    available_strategies,
+    make_strategy,
+    register_strategy,
+)
+
+CONFIG = MergerConfig()
+
+
+def problem(candidates, frontier_xy, classes=None, current=None, res=0.05):
+    classes = np.zeros((10, 10), np.uint8) if classes is None else classes
+    return AssignmentProblem(candidates, frontier_xy, [10] * len(frontier_xy),
+                             current or {}, classes, 0, 0, res)
+
+
+def test_nearest_takes_the_cheapest_frontier_without_coordination():
+    cands = {"a": [Candidate(0, (1.0, 0.0), 1.0), Candidate(1, (9.0, 0.0), 9.0)],
+             "b": [Candidate(0, (1.0, 0.0), 2.0), Candidate(1, (9.0, 0.0), 7.5)]}
+    chosen = make_strategy("nearest", CONFIG).assign(problem(cands, [(1, 0), (9, 0)]))
+    assert chosen["a"].frontier == 0 and chosen["b"].frontier == 0
+
+
+def test_greedy_discounts_frontiers_near_an_assigned_target():
+    # Both robots are nearest to frontier 0; frontier 1 is 2 m from it, frontier 2 far away.
+    cands = {r: [Candidate(0, (0.0, 0.0), 1.0), Candidate(1, (2.0, 0.0), 2.0),
+                 Candidate(2, (20.0, 0.0), 6.0)] for r in ("a", "b")}
+    chosen = make_strategy("greedy", CONFIG).assign(problem(cands, [(0, 0), (2, 0), (20, 0)]))
+    assert chosen["a"].frontier == 0  # first pick: best score, sorted robot order on ties
+    # frontier 1's utility is discounted to 2/4 = 0.5: 0.5 * 12 - 2 = 4 < 12 - 6 = 6
+    assert chosen["b"].frontier == 2
+
+
+def test_hysteresis_keeps_a_robot_on_its_current_target():
+    cands = {"a": [Candidate(0, (1.0, 0.0), 3.0), Candidate(1, (5.0, 0.0), 2.0)]}
+    p = problem(cands, [(1, 0), (5, 0)], current={"a": (1.2, 0.0)})
+    for name in ("nearest", "greedy", "hungarian", "gain"):
+        assert make_strategy(name, CONFIG).assign(p)["a"].frontier == 0, name
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 4), st.integers(1, 5), st.data())
+def test_hungarian_is_the_optimal_one_to_one_assignment(n_robots, n_frontiers, data):
+    costs = data.draw(st.lists(st.lists(st.floats(0.5, 50.0), min_size=n_frontiers,
+                                        max_size=n_frontiers),
+                               min_size=n_robots, max_size=n_robots))
+    robots = [f"r{k}" for k in range(n_robots)]
+    cands = {r: [Candidate(f, (float(f), 0.0), costs[k][f]) for f in range(n_frontiers)]
+             for k, r in enumerate(robots)}
+    chosen = make_strategy("hungarian", CONFIG).assign(
+        problem(cands, [(float(f), 0.0) for f in range(n_frontiers)]))
+    assert set(chosen) == set(robots)  # everyone gets a target, doubling up if needed
+    m = min(n_robots, n_frontiers)
+    assert len({chosen[r].frontier for r in robots}) == m
+    if n_robots <= n_frontiers:  # one-to-one: exactly the optimum of all assignments
+        best = min(sum(costs[k][f] for k, f in enumerate(fs))
+                   for fs in itertools.permutations(range(n_frontiers), n_robots))
+        assert sum(chosen[r].cost_m for r in robots) == pytest.approx(best)
+
+
+def room_map():
+    """A 6 x 4 m room (5 cm cells), known and free, walls around, with two openings: west into
+    a 1 m deep closet (unknown), east into a large unknown hall (no wall at all)."""
+    classes = np.full((200, 300), UNKNOWN, np.uint8)
+    classes[40:120, 60:180] = FREE  # the room
+    classes[38:40, 58:182] = OCCUPIED
+    classes[120:122, 58:182] = OCCUPIED
+    classes[38:122, 58:60] = OCCUPIED
+    classes[38:122, 180:182] = OCCUPIED
+    classes[70:90, 180:182] = FREE  # east door to the unknown hall
+    classes[70:90, 58:60] = FREE  # west door ...
+    classes[60:100, 30:58] = OCCUPIED  # ... into a closet: walls around 1 m x 1 m unknown
+    classes[62:98, 32:56] = UNKNOWN
+    classes[70:90, 56:58] = FREE
+    return classes
+
+
+def test_gain_counts_only_unknown_cells_a_sensor_could_see():
+    g = GainMap(room_map(), radius_cells=60)
+    west, east = g.gain((80, 57)), g.gain((80, 182))
+    assert east > 0.35  # half the disc opens onto the hall
+    assert west < 0.15  # the closet is small and walled
+    inside = g.gain((80, 120))  # the room's middle sees walls, not beyond them
+    assert inside < 0.02
+
+
+def test_gain_claims_what_a_chosen_view_sees():
+    g = GainMap(room_map(), radius_cells=60)
+    before = g.gain((80, 185))
+    g.claim((80, 182))
+    assert g.gain((80, 185)) < 0.2 * before
+
+
+def test_gain_strategy_prefers_the_view_into_the_large_unknown_and_spreads_robots():
+    classes = room_map()
+    res = 0.05
+    robots_xy = {"a": (6.0, 4.0), "b": (6.2, 4.0)}  # in the room's middle
+    frontiers, cands = frontier_candidates(classes, 0, 0, res, robots_xy, 8, 2, 0.2, 0.4, 2.0)
+    xy = [((f.centroid_rc[1] + 0.5) * res, (f.centroid_rc[0] + 0.5) * res) for f in frontiers]
+    p = AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, 0, 0, res)
+    chosen = make_strategy("gain", CONFIG).assign(p)
+    east = [x for x in ("a", "b") if chosen[x].target_xy[0] > 6.0]
+    assert len(east) == 1  # one robot into the hall; what it will see is claimed
+    # nearest sends both to the west door, which is closer for both (3 m vs 3 m + 0.2)
+    nearest = make_strategy("nearest", CONFIG).assign(p)
+    assert {round(nearest[r].target_xy[0]) for r in ("a", "b")} != {round(chosen[r].target_xy[0])
+                                                                  for r in ("a", "b")}
+
+
+def test_unknown_strategy_is_an_error_naming_the_known_ones():
+    with pytest.raises(ValueError, match="greedy"):
+        MergerConfig(strategy="bogus")
+    with pytest.raises(ValueError, match="nearest"):
+        make_strategy("bogus", CONFIG)
+
+
+def test_a_strategy_registered_in_code_is_usable_by_name():
+    @register_strategy
+    class FirstListed(Strategy):
+        name = "first-listed"
+
+        def assign(self, problem):
+            return {r: problem.candidates[r][0] for r in problem.robots()}
+
+    assert MergerConfig(strategy="first-listed").strategy == "first-listed"
+    cands = {"a": [Candidate(1, (3.0, 0.0), 3.0), Candidate(0, (1.0, 0.0), 1.0)]}
+    assert make_strategy("first-listed", CONFIG).assign(problem(cands, [(1, 0), (3, 0)]))[
+        "a"].frontier == 1
+    with pytest.raises(TypeError):
+        register_strategy(int)
+
+
+def test_entry_point_strategies_are_found_in_installed_packages(tmp_path, monkeypatch):
+    """A package that declares [project.entry-points."fleetmap.strategies"] is found."""
+    (tmp_path / "my_strategies.py").write_text(textwrap.dedent("""
+        from merger.strategies import Greedy
+
+        class Patient(Greedy):
+            name = "patient"
+    """))
+    info = tmp_path / "my_strategies-1.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-strategies\nVersion: 1.0\n")
+    (info / "entry_points.txt").write_text(f"[{ENTRY_POINT_GROUP}]\n"
+                                           "patient = my_strategies:Patient\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert "patient" in available_strategies()
+    s = make_strategy("patient", CONFIG)
+    assert isinstance(s, Greedy) and s.name == "patient"
+    sys.modules.pop("my_strategies", None)
+
+
+def test_every_builtin_strategy_gives_each_robot_a_reachable_frontier_on_a_real_map(willow):
+    """On the real Willow Garage plan, known free where the truth is free within 6 m of three
+    robots: each strategy returns one candidate per robot, from that robot's own list."""
+    truth, starts = willow
+    classes = np.full(truth.occupied.shape, UNKNOWN, np.uint8)
+    rr, cc = np.mgrid[0:classes.shape[0], 0:classes.shape[1]]
+    res = truth.resolution_m
+    seen = np.zeros(classes.shape, bool)
+    for x, y in starts:
+        seen |= np.hypot(cc * res + truth.i0 * res - x, rr * res + truth.j0 * res - y) < 6.0
+    classes[seen] = np.where(truth.occupied[seen], OCCUPIED, FREE)
+    robots_xy = {f"r{k}": s for k, s in enumerate(starts)}
+    frontiers, cands = frontier_candidates(classes, truth.i0, truth.j0, res, robots_xy, 8, 2,
+                                           0.2, 0.4, 2.0)
+    assert len(frontiers) >= 3 and all(cands.values())
+    xy = [((truth.i0 + f.centroid_rc[1] + 0.5) * res, (truth.j0 + f.centroid_rc[0] + 0.5) * res)
+          for f in frontiers]
+    p = AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, truth.i0,
+                          truth.j0, res)
+    for name in ("nearest", "greedy", "hungarian", "gain"):
+        chosen = make_strategy(name, CONFIG).assign(p)
+        assert set(chosen) == set(robots_xy), name
+        for r, c in chosen.items():
+            assert c in cands[r], name
+        if name == "hungarian":
+            assert len({c.frontier for c in chosen.values()}) == 3
+        assert all(math.isfinite(c.cost_m) for c in chosen.values())

@@ -1,0 +1,177 @@
+"""Scenario files, run identity, shards, statistics, and real sweeps (resume, --jobs, collect)."""
+
+import json
+import math
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from experiments.analysis import paired_differences, speedup
+from experiments.outputs import WALL_CLOCK_KEYS
+from experiments.sweep import (
+    collect,
+    load_scenario,
+    mean_interval,
+    parse_scenario,
+    parse_shard,
+    points,
+    read_results,
+    run_sweep,
+    shard_of,
+)
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "experiments" / "scenarios"
+
+
+def scenario(text: str, name: str = "t"):
+    return parse_scenario(tomllib.loads(text), text, name, name)
+
+
+BASE = """
+[base.run]
+robots = 2
+[base.sim]
+world_size_m = [12.0, 8.0]
+max_sim_time_s = 10.0
+"""
+
+
+def test_unknown_keys_tables_and_bad_axes_are_errors_naming_them():
+    with pytest.raises(ValueError, match="sim.wrold"):
+        scenario(BASE + '[axes]\n"sim.wrold" = ["maze"]\n')
+    with pytest.raises(ValueError, match="unknown key 'sim.bogus'"):
+        scenario(BASE.replace("[base.sim]", "[base.sim]\nbogus = 1") + "[axes]\n")
+    with pytest.raises(ValueError, match=r"\[extra\]"):
+        scenario(BASE + "[extra]\nx = 1\n")
+    with pytest.raises(ValueError, match="table.field"):
+        scenario(BASE + '[axes]\n"seed" = [1]\n')
+    with pytest.raises(ValueError, match="non-empty list"):
+        scenario(BASE + '[axes]\n"run.seed" = 3\n')
+    with pytest.raises(ValueError, match="merger.strategy"):
+        scenario(BASE + '[axes]\n"merger.strategy" = ["greedy", "nope"]\n')
+    with pytest.raises(ValueError, match="set by the sweep"):
+        scenario(BASE + '[axes]\n"run.out_dir" = ["a", "b"]\n')
+
+
+def test_points_are_the_cartesian_product_with_stable_identities():
+    s = scenario(BASE + '[axes]\n"run.robots" = [1, 3]\n"merger.strategy" = ["nearest", '
+                 '"greedy", "gain"]\n"run.seed" = [0, 1]\n')
+    pts = points(s)
+    assert len(pts) == 12 and [p.index for p in pts] == list(range(12))
+    assert pts[0].tables["run"]["robots"] == ["r0"]
+    assert pts[-1].tables["run"]["robots"] == ["r0", "r1", "r2"]
+    assert len({p.run_hash for p in pts}) == 12
+    # The same parameters written another way give the same identity (40 vs 40.0, order).
+    other = scenario('[axes]\n"run.seed" = [0, 1]\n"merger.strategy" = ["nearest", "greedy", '
+                     '"gain"]\n"run.robots" = [1, 3]\n[base.sim]\nmax_sim_time_s = 10\n'
+                     'world_size_m = [12, 8]\n[base.run]\nrobots = 2\n')
+    assert {p.run_hash for p in points(other)} == {p.run_hash for p in pts}
+    changed = scenario(BASE.replace("10.0", "11.0") + '[axes]\n"run.robots" = [1, 3]\n'
+                       '"merger.strategy" = ["nearest", "greedy", "gain"]\n"run.seed" = [0, 1]\n')
+    assert not {p.run_hash for p in points(changed)} & {p.run_hash for p in pts}
+
+
+def test_shards_are_disjoint_and_cover_the_sweep():
+    s = scenario(BASE + '[axes]\n"run.seed" = [0, 1, 2, 3, 4, 5, 6]\n')
+    pts = points(s)
+    slices = [shard_of(pts, (k, 3)) for k in (1, 2, 3)]
+    hashes = [p.run_hash for sl in slices for p in sl]
+    assert sorted(hashes) == sorted(p.run_hash for p in pts) and len(set(hashes)) == 7
+    assert [len(sl) for sl in slices] == [3, 2, 2]
+    for bad in ("0/3", "4/3", "2", "a/b"):
+        with pytest.raises(ValueError, match="shard"):
+            parse_shard(bad)
+
+
+def test_mean_interval_is_the_student_t_interval():
+    mean, std, lo, hi = mean_interval([1.0, 2.0, 3.0])
+    half = 4.302652729911275 * 1.0 / math.sqrt(3)  # t(0.975, 2)
+    assert (mean, std) == (2.0, 1.0)
+    assert lo == pytest.approx(2.0 - half, abs=1e-6) and hi == pytest.approx(2.0 + half, abs=1e-6)
+    assert mean_interval([4.0])[0] == 4.0 and mean_interval([4.0])[2] is None
+
+
+def test_speedup_and_paired_differences_per_seed():
+    axes = ["run.robots", "merger.strategy", "run.seed"]
+    t95 = {(1, "greedy", 0): 400, (1, "greedy", 1): 600, (2, "greedy", 0): 200,
+           (2, "greedy", 1): None, (1, "nearest", 0): 420, (1, "nearest", 1): 640,
+           (2, "nearest", 0): 250, (2, "nearest", 1): 500}
+    rows = [{"run.robots": n, "merger.strategy": s, "run.seed": seed, "t95_s": t,
+             "max_sim_time_s": 1000.0} for (n, s, seed), t in t95.items()]
+    table = {(r["merger.strategy"], r["robots"]): r for r in speedup(rows, axes)}
+    # greedy at 2 robots: 400/200 = 2.0 and 600/1000 (never reached: max sim time) = 0.6
+    assert table[("greedy", 2)]["speedup_t95_mean"] == pytest.approx(1.3)
+    assert table[("greedy", 2)]["per_seed"] == "0:2.000 1:0.600"
+    assert table[("greedy", 1)]["speedup_t95_mean"] == 1.0
+    diffs = {(r["run.robots"], r["strategy"]): r for r in paired_differences(rows, axes,
+                                                                            "nearest")}
+    # 2 robots: greedy - nearest = 200 - 250 = -50 and 1000 - 500 = +500
+    assert diffs[(2, "greedy")]["diff_t95_mean_s"] == pytest.approx(225.0)
+    assert diffs[(2, "greedy")]["excludes_0"] is False
+    assert diffs[(1, "greedy")]["diff_t95_mean_s"] == pytest.approx(-30.0)
+
+
+def test_shipped_scenarios_parse():
+    for path in sorted(SCENARIOS.glob("*.toml")):
+        s = load_scenario(path)
+        assert points(s), path.name
+    scaling = load_scenario(SCENARIOS / "scaling.toml")
+    assert len(points(scaling)) == 80
+
+
+TINY = """
+[base.run]
+robots = 2
+stop_at_coverage = 0.6
+[base.sim]
+world_size_m = [10.0, 8.0]
+max_sim_time_s = 25.0
+[axes]
+"merger.strategy" = ["greedy", "hungarian"]
+"run.seed" = [3]
+"""
+
+
+def _metrics(folder: Path, rows: list[dict]) -> list[dict]:
+    out = []
+    for r in rows:
+        m = json.loads((folder / r["run_dir"] / "metrics.json").read_text())
+        out.append({k: v for k, v in m.items() if k not in WALL_CLOCK_KEYS})
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_sweeps_are_bit_identical_across_jobs_resume_and_collect(tmp_path):
+    s = scenario(TINY, "tiny")
+    one = run_sweep(s, tmp_path / "one", jobs=1, progress=False, plots=False)
+    two = run_sweep(s, tmp_path / "two", jobs=2, progress=False)
+    assert not one.failed and len(one.rows) == 2
+    assert _metrics(one.out_dir, one.rows) == _metrics(two.out_dir, two.rows)
+    for r in one.rows:  # the coverage stop ends a run one map period after the crossing
+        folder = one.out_dir / r["run_dir"]
+        m = json.loads((folder / "metrics.json").read_text())
+        assert m["end_reason"] == "coverage"
+        rows = [line.split(",") for line in (folder / "timeline.csv").read_text().splitlines()]
+        crossing = next(float(t) for t, cov, *_ in rows[1:] if float(cov) >= 0.6)
+        assert m["sim_time_s"] == pytest.approx(crossing + 1.1)
+    assert (two.out_dir / "plots" / "coverage_over_time.png").stat().st_size > 10_000
+    # Resume: nothing left to run, the table is unchanged.
+    stamp = (one.out_dir / "runs" / one.rows[0]["run_hash"] / "metrics.json").stat().st_mtime_ns
+    again = run_sweep(s, one.out_dir, jobs=1, progress=False, plots=False)
+    assert again.rows == one.rows
+    assert (one.out_dir / "runs" / one.rows[0]["run_hash"] / "metrics.json"
+            ).stat().st_mtime_ns == stamp
+    # Two shards on "two machines", collected: the same table as the single sweep.
+    a = run_sweep(s, tmp_path / "a", jobs=1, shard=(1, 2), progress=False, plots=False)
+    b = run_sweep(s, tmp_path / "b", jobs=1, shard=(2, 2), progress=False, plots=False)
+    assert len(a.rows) == len(b.rows) == 1
+    merged = collect([a.out_dir, b.out_dir], tmp_path / "all", plots=False)
+    assert [r["run_hash"] for r in merged.rows] == [r["run_hash"] for r in one.rows]
+    assert _metrics(merged.out_dir, merged.rows) == _metrics(one.out_dir, one.rows)
+    assert read_results(merged.results_csv)[0]["run_hash"] == one.rows[0]["run_hash"]
+    with pytest.raises(ValueError, match="different scenario"):
+        run_sweep(scenario(TINY.replace("25.0", "26.0"), "tiny"), one.out_dir, jobs=1,
+                  progress=False)
