@@ -198,7 +198,7 @@ class Agent:
         """An obstacle seen within the inflation radius of the next metre of path."""
         res = self.grid.spec.resolution_m
         r_cells = int(math.ceil((self.config.robot_radius_m + 0.05) / res))
-        lo, known = self.grid["logodds"], self.grid["known"]
+        lo, known = self.grid["value"], self.grid["known"]
         h, w = lo.shape
         x, y, _ = self.pose
         for px, py in self.goal.path:

@@ -22,7 +22,7 @@ def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int
     res = grid.spec.resolution_m
     grid.ensure_disc(goal_xy[0], goal_xy[1], 1.0)
     grid.ensure_disc(pose[0], pose[1], 1.0)
-    classes = coarsen_classes(classify(grid["logodds"], grid["known"]), factor)
+    classes = coarsen_classes(classify(grid["value"], grid["known"]), factor)
     cell = res * factor
     cost = traversal_costs(classes, cell, robot_radius_m, inflation_m, unknown_cost)
 

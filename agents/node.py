@@ -104,7 +104,7 @@ def _write_outputs(out: Path, agent: Agent, bus: Bus, bad: BadMessages) -> None:
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     g = agent.grid
     res = g.spec.resolution_m
-    write_ros_map(out / "robots" / f"{agent.robot_id}.yaml", classify(g["logodds"], g["known"]),
+    write_ros_map(out / "robots" / f"{agent.robot_id}.yaml", classify(g["value"], g["known"]),
                   res, (g.i0 * res, g.j0 * res))
     facts = {"bytes_sent": bus.counter.fleet_bytes("up").get(agent.robot_id, 0),
              "messages_sent": bus.counter.fleet_messages("up").get(agent.robot_id, 0),

@@ -20,7 +20,7 @@ class Monitor:
 
     def __init__(self, resolution_m: float, truth: TruthRaster, reachable: np.ndarray,
                  T_world_global: Pose2):
-        self.grid = Grid(GridSpec(resolution_m), {"logodds": (np.int16, 0),
+        self.grid = Grid(GridSpec(resolution_m), {"value": (np.int16, 0),
                                                    "known": (np.uint8, 0)})
         self.scorer = Scorer(truth, reachable)
         self.rows: list[dict] = []
@@ -34,7 +34,7 @@ class Monitor:
                  update.j_min + update.height - 1)
         jj, ii = np.divmod(update.index, update.width)
         rr, cc = g.to_index(ii + update.i_min, jj + update.j_min)
-        g["logodds"][rr, cc] = update.value
+        g["value"][rr, cc] = update.value
         g["known"][rr, cc] = update.known
         self.last_stats = update.stats
 
@@ -47,7 +47,7 @@ class Monitor:
             return out
         rr, cc = g.to_index(self._gi, self._gj)
         inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-        out[inside] = classify(g["logodds"][rr[inside], cc[inside]],
+        out[inside] = classify(g["value"][rr[inside], cc[inside]],
                                g["known"][rr[inside], cc[inside]])
         return out
 

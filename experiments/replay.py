@@ -92,7 +92,7 @@ def _write_outputs(out: Path, config: RunConfig, log: CarmenLog, segments, poses
     warp_box(ref, (0.0, 0.0, 0.0), lo, kn, i0, j0, (0, h), (0, w))
     ref_cls = classify(lo, kn)
     # Reference cells outside the merged window are known cells the merged map lacks.
-    ref_known_total = int((classify(ref["logodds"], ref["known"]) != 0).sum())
+    ref_known_total = int((classify(ref["value"], ref["known"]) != 0).sum())
     agree = agreement(merged, ref_cls)
     agree["reference_covered"] = float(((merged != 0) & (ref_cls != 0)).sum()
                                        / max(1, ref_known_total))

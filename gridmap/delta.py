@@ -56,7 +56,7 @@ def extract_dirty(grid: Grid, max_cells: int) -> CellPatch | None:
     if rows.size > max_cells:
         rows, cols = rows[:max_cells], cols[:max_cells]
     dirty[rows, cols] = 0
-    return patch_from_cells(grid, rows, cols, grid["logodds"], grid["known"])
+    return patch_from_cells(grid, rows, cols, grid["value"], grid["known"])
 
 
 def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
@@ -84,7 +84,7 @@ def mark_dirty(grid: Grid, i: np.ndarray, j: np.ndarray) -> None:
 
 def layer_grid(spec: GridSpec) -> Grid:
     """A mirror of a robot's grid: values, known flags and the seq that last set each cell."""
-    return Grid(spec, {"logodds": (np.int16, 0), "known": (np.uint8, 0), "seq": (np.int64, -1)})
+    return Grid(spec, {"value": (np.int16, 0), "known": (np.uint8, 0), "seq": (np.int64, -1)})
 
 
 @njit(cache=True)
@@ -110,6 +110,6 @@ def apply_patch(layer: Grid, patch: CellPatch, seq: int) -> int:
                  patch.j_min + patch.height - 1)
     i, j = patch.lattice_cells()
     r, c = layer.to_index(i, j)
-    return int(_apply_cells(layer["logodds"], layer["known"], layer["seq"], r.astype(np.int64),
+    return int(_apply_cells(layer["value"], layer["known"], layer["seq"], r.astype(np.int64),
                             c.astype(np.int64), patch.value.astype(np.int16),
                             patch.known.astype(np.uint8), np.int64(seq)))

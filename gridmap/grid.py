@@ -38,7 +38,7 @@ class Grid:
     Parameters
     ----------
     spec : the lattice.
-    channels : name -> (dtype, fill value); e.g. {"logodds": (np.int16, 0), "known": (np.uint8, 0)}.
+    channels : name -> (dtype, fill value); e.g. {"value": (np.int16, 0), "known": (np.uint8, 0)}.
     tile : growth granularity in cells; the window always spans whole tiles.
     """
 
@@ -115,5 +115,5 @@ class Grid:
 
 def log_odds_grid(spec: GridSpec) -> Grid:
     """A robot's local map: log-odds, known flag, dirty flag and the per-scan stamp."""
-    return Grid(spec, {"logodds": (np.int16, 0), "known": (np.uint8, 0),
+    return Grid(spec, {"value": (np.int16, 0), "known": (np.uint8, 0),
                        "dirty": (np.uint8, 0), "stamp": (np.int32, -1)})

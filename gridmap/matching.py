@@ -129,7 +129,7 @@ def occupancy_field(grid: Grid, x_m: float, y_m: float, reach_m: float, sigma_ce
     r0, r1 = max(cj - reach - grid.j0, 0), min(cj + reach - grid.j0, h)
     if c0 >= c1 or r0 >= r1:
         return None, 0, 0
-    occ = (grid["logodds"][r0:r1, c0:c1] >= LOGODDS.occupied_at) & \
+    occ = (grid["value"][r0:r1, c0:c1] >= LOGODDS.occupied_at) & \
         (grid["known"][r0:r1, c0:c1] > 0)
     if int(occ.sum()) < min_occupied:
         return None, 0, 0

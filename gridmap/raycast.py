@@ -140,6 +140,6 @@ class ScanIntegrator:
         self.scan_id += 1
         m = self.model
         return int(_integrate_scan(
-            grid["logodds"], grid["known"], grid["dirty"], grid["stamp"], self.scan_id,
+            grid["value"], grid["known"], grid["dirty"], grid["stamp"], self.scan_id,
             x_m * inv - grid.i0, y_m * inv - grid.j0, yaw_rad, ranges_m * inv, angles_rad,
             max_range_m * inv, m.l_occ, m.l_free, m.lo_min, m.lo_max))

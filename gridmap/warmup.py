@@ -27,7 +27,7 @@ def warm_kernels() -> None:
     lo = np.zeros((4, 4), np.int16)
     kn = np.zeros((4, 4), np.uint8)
     warp_box(layer, (0.1, 0.0, 0.5), lo, kn, 0, 0, (0, 4), (0, 4))
-    classes = classify(grid["logodds"], grid["known"])
+    classes = classify(grid["value"], grid["known"])
     frontier_mask(classes)
     shortest_costs(traversal_costs(classes, 0.05, 0.2, 0.3, 2.0), (32, 32), (33, 33))
     field = np.zeros((8, 8))

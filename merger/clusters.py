@@ -131,7 +131,7 @@ class MergeGraph:
     def _agrees(self, va, ka, ga: Grid, vb, kb, gb: Grid, T_a_b: Pose2) -> bool:
         """Gate: enough overlap, and occupied and free cells of b agree with a there."""
         c = self.config
-        src = Grid.of_arrays(self.spec, gb.i0, gb.j0, logodds=vb, known=kb.astype(np.uint8))
+        src = Grid.of_arrays(self.spec, gb.i0, gb.j0, value=vb, known=kb.astype(np.uint8))
         h, w = va.shape
         lo = np.zeros((h, w), np.int16)
         kn = np.zeros((h, w), np.uint8)
@@ -180,7 +180,7 @@ class MergeGraph:
                 rest_known = (g["nknown"].astype(np.int16) - g[f"kn:{r}"]) > 0
                 occ_rest = classify(rest, rest_known) == OCCUPIED
                 layer = layers[r]
-                occ_r = classify(layer["logodds"], layer["known"]) == OCCUPIED
+                occ_r = classify(layer["value"], layer["known"]) == OCCUPIED
                 if occ_rest.sum() < c.align_min_occupied or occ_r.sum() < c.align_min_occupied:
                     continue
                 T_old = cl.members[r]

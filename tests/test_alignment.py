@@ -21,7 +21,7 @@ def _map(scans, T_frame_world):
     for s in scans:
         integ.integrate(g, *compose(T_frame_world, s.pose), np.minimum(s.ranges_m, CAP_M),
                         flaser_angles(s.ranges_m.size), CAP_M)
-    return g, classify(g["logodds"], g["known"]) == OCCUPIED
+    return g, classify(g["value"], g["known"]) == OCCUPIED
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ def _mirror_matches(grid, layer):
     layer.ensure(i0, j0, i1 - 1, j1 - 1)
     r, c = j0 - layer.j0, i0 - layer.i0
     h, w = grid.shape
-    np.testing.assert_array_equal(layer["logodds"][r:r + h, c:c + w], grid["logodds"])
+    np.testing.assert_array_equal(layer["value"][r:r + h, c:c + w], grid["value"])
     np.testing.assert_array_equal(layer["known"][r:r + h, c:c + w], grid["known"])
 
 
@@ -55,7 +55,7 @@ def test_older_seq_never_overwrites_newer():
     assert apply_patch(layer, new, 5) == 2
     assert apply_patch(layer, old, 4) == 0
     r, c = layer.to_index(np.array([0, 1]), np.array([0, 0]))
-    assert layer["logodds"][r, c].tolist() == [20, 30]
+    assert layer["value"][r, c].tolist() == [20, 30]
 
 
 def test_extract_respects_the_cap_and_leaves_the_rest_dirty():

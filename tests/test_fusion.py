@@ -20,7 +20,7 @@ def _random_layer(seed, spec=None):
     layer = layer_grid(spec)
     layer.ensure(-20, -15, 25, 30)
     h, w = layer.shape
-    layer["logodds"][:] = rng.integers(-64, 113, (h, w))
+    layer["value"][:] = rng.integers(-64, 113, (h, w))
     layer["known"][:] = rng.random((h, w)) < 0.7
     return layer
 
@@ -37,7 +37,7 @@ def naive_warp(src, T_dst_src, shape, i0, j0):
             ys = T[1] + math.sin(T[2]) * x + math.cos(T[2]) * y
             rs, cs = math.floor(ys / res) - src.j0, math.floor(xs / res) - src.i0
             if 0 <= rs < src.shape[0] and 0 <= cs < src.shape[1] and src["known"][rs, cs]:
-                lo[r, c], kn[r, c] = src["logodds"][rs, cs], 1
+                lo[r, c], kn[r, c] = src["value"][rs, cs], 1
     return lo, kn
 
 

@@ -65,7 +65,7 @@ def test_kernel_matches_naive_twin_on_random_scans(seed):
     integ = ScanIntegrator()
     x, y = rng.uniform(-0.3, 0.3, 2)
     grid.ensure_disc(x, y, max_range)
-    lo_ref, known_ref = grid["logodds"].copy(), grid["known"].copy()
+    lo_ref, known_ref = grid["value"].copy(), grid["known"].copy()
     for _ in range(3):  # several scans, so clamping and "once per scan" both matter
         yaw = rng.uniform(-math.pi, math.pi)
         n = 90
@@ -78,7 +78,7 @@ def test_kernel_matches_naive_twin_on_random_scans(seed):
             lo_ref, known_ref, x / res - grid.i0, y / res - grid.j0, yaw, ranges / res,
             angles, max_range / res)
         assert n_kernel == n_naive
-        np.testing.assert_array_equal(grid["logodds"], lo_ref)
+        np.testing.assert_array_equal(grid["value"], lo_ref)
         np.testing.assert_array_equal(grid["known"], known_ref)
         np.testing.assert_array_equal(grid["dirty"], dirty_ref)
 
@@ -89,7 +89,7 @@ def test_hit_wins_over_pass_and_max_range_marks_free_only():
     # Beam 0 ends in cell (3, 0); beam 1 passes through that cell to max range.
     n = integ.integrate(grid, 0.5, 0.5, 0.0, np.array([3.2, 5.0]), np.array([0.0, 0.0]), 5.0)
     r, c = grid.to_index(np.arange(7), np.zeros(7, dtype=int))
-    values = grid["logodds"][r, c].tolist()
+    values = grid["value"][r, c].tolist()
     assert values == [-13, -13, -13, 27, -13, -13, 0]  # the max-range end (x = 5.5) is free
     assert n == 6  # cells 0..5 each updated once, cell 3 as a hit only
 
@@ -102,7 +102,7 @@ def test_grid_grows_to_hold_scans_far_from_the_origin():
     assert i_min * 0.05 <= 38.0 and i_end * 0.05 >= 42.0
     assert j_min * 0.05 <= -27.0 and j_end * 0.05 >= -23.0
     r, c = grid.to_index(np.array([820]), np.array([-500]))  # hit cell at (41.0, -25.0)
-    assert grid["logodds"][r, c][0] == 27
+    assert grid["value"][r, c][0] == 27
 
 
 def test_bad_scan_input_is_rejected():
