@@ -14,9 +14,9 @@ import numpy as np
 from agents.config import AgentConfig
 from agents.navigation import plan_path, pure_pursuit
 from agents.scan_matching import MatcherConfig, ScanMatcher
-from gridmap.cells import LOGODDS
+from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import extract_dirty, mark_dirty
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
 from transport.messages import Ack, Command, Delta, Goal, PoseEstimate, Scan, Status
@@ -49,14 +49,19 @@ class Agent:
     robot_id : the robot's id on the wire.
     config : agent settings.
     tick_s : sim tick [s].
+    model : the cell model of its grid (log-odds unless a study compares models).
     """
 
-    def __init__(self, robot_id: str, config: AgentConfig, tick_s: float):
+    def __init__(self, robot_id: str, config: AgentConfig, tick_s: float,
+                 model: CellModel = LOGODDS_MODEL):
+        if config.scan_matching and model is not LOGODDS_MODEL:
+            raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
         self.robot_id = robot_id
         self.config = config
         self.tick_s = tick_s
-        self.grid = log_odds_grid(GridSpec(config.resolution_m))
-        self.integrator = ScanIntegrator(LOGODDS)
+        self.model = model
+        self.grid = robot_grid(GridSpec(config.resolution_m), misses=model.has_misses)
+        self.integrator = ScanIntegrator(model)
         self.pose: Pose2 = (0.0, 0.0, 0.0)  # estimate in the robot's own (start) frame
         self._last_odom: Pose2 = (0.0, 0.0, 0.0)
         self.matcher = ScanMatcher(MatcherConfig(
@@ -132,8 +137,10 @@ class Agent:
         self.next_seq += 1
         i, j = patch.lattice_cells()
         self.in_flight[seq] = _InFlight(tick, i, j)
+        value_type = "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
         return Delta(self.robot_id, seq, tick, self.pose, patch.i_min, patch.j_min, patch.width,
-                     patch.height, patch.index, patch.value, patch.known)
+                     patch.height, patch.index, patch.value, patch.known, value_type,
+                     patch.misses)
 
     def _resend_expired(self, tick: int) -> None:
         """Cells of deltas not acknowledged in time go out again in the next delta."""
@@ -157,7 +164,7 @@ class Agent:
         if not g.path or since_plan >= self.replan_every or (since_plan >= 3
                                                              and self._path_blocked()):
             path = plan_path(self.grid, self.pose, g.xy, c.planning_factor, c.robot_radius_m,
-                             c.inflation_m, c.unknown_cost)
+                             c.inflation_m, c.unknown_cost, model=self.model)
             g.last_plan_tick = tick
             if path is None:
                 self.state = "unreachable"
@@ -198,8 +205,7 @@ class Agent:
         """An obstacle seen within the inflation radius of the next metre of path."""
         res = self.grid.spec.resolution_m
         r_cells = int(math.ceil((self.config.robot_radius_m + 0.05) / res))
-        lo, known = self.grid["value"], self.grid["known"]
-        h, w = lo.shape
+        h, w = self.grid.shape
         x, y, _ = self.pose
         for px, py in self.goal.path:
             if math.hypot(px - x, py - y) > 1.0:
@@ -210,6 +216,10 @@ class Agent:
                 min(c + r_cells + 1, w)
             if r0 >= r1 or c0 >= c1:
                 continue
-            if ((lo[r0:r1, c0:c1] >= LOGODDS.occupied_at) & (known[r0:r1, c0:c1] > 0)).any():
+            g = self.grid
+            block = self.model.classify(
+                g["value"][r0:r1, c0:c1], g["known"][r0:r1, c0:c1],
+                g["misses"][r0:r1, c0:c1] if self.model.has_misses else None)
+            if (block == OCCUPIED).any():
                 return True
         return False

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from gridmap.cells import classify
+from gridmap.cells import LOGODDS_MODEL, CellModel
 from gridmap.grid import Grid
 from gridmap.paths import coarsen_classes, shortest_costs, trace_path, traversal_costs
 from gridmap.transform import Pose2, wrap_angle
@@ -15,14 +15,14 @@ from gridmap.transform import Pose2, wrap_angle
 
 def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int,
               robot_radius_m: float, inflation_m: float, unknown_cost: float,
-              goal_slack_m: float = 0.6
+              goal_slack_m: float = 0.6, model: CellModel = LOGODDS_MODEL
               ) -> list[tuple[float, float]] | None:
     """Waypoints (x, y) [m] in the grid frame from pose to the reachable cell nearest goal_xy
     (within goal_slack_m), or None when no such cell is reachable."""
     res = grid.spec.resolution_m
     grid.ensure_disc(goal_xy[0], goal_xy[1], 1.0)
     grid.ensure_disc(pose[0], pose[1], 1.0)
-    classes = coarsen_classes(classify(grid["value"], grid["known"]), factor)
+    classes = coarsen_classes(model.classify_grid(grid), factor)
     cell = res * factor
     cost = traversal_costs(classes, cell, robot_radius_m, inflation_m, unknown_cost)
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from agents.agent import Agent
 from agents.config import AgentConfig
-from gridmap.cells import classify
+from gridmap.cells import cell_model
 from gridmap.mapio import write_ros_map
 from transport.accounting import BadMessages
 from transport.bus import Bus
@@ -29,7 +29,7 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
     if robot_id not in run.robots:
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
     keys = Keys(run.run_id)
-    agent = Agent(robot_id, config, tick_s)
+    agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model))
     bus = Bus(keys, robot_id, run.hub)
     bad = BadMessages(robot_id)
     try:
@@ -104,7 +104,7 @@ def _write_outputs(out: Path, agent: Agent, bus: Bus, bad: BadMessages) -> None:
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     g = agent.grid
     res = g.spec.resolution_m
-    write_ros_map(out / "robots" / f"{agent.robot_id}.yaml", classify(g["value"], g["known"]),
+    write_ros_map(out / "robots" / f"{agent.robot_id}.yaml", agent.model.classify_grid(g),
                   res, (g.i0 * res, g.j0 * res))
     facts = {"bytes_sent": bus.counter.fleet_bytes("up").get(agent.robot_id, 0),
              "messages_sent": bus.counter.fleet_messages("up").get(agent.robot_id, 0),

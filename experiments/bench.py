@@ -12,7 +12,7 @@ import numpy as np
 
 from experiments.config import RunConfig
 from experiments.data import data_dir
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.warmup import warm_kernels
 from sim.carmen import flaser_angles, read_carmen
@@ -26,7 +26,7 @@ def _integration_rate(scans: list[tuple[np.ndarray, np.ndarray]], max_range_m: f
     """Median cell updates per second over scans, each on a cold 5 cm grid (pre-grown)."""
     rates, cells = [], []
     for ranges, angles in scans:
-        grid = log_odds_grid(GridSpec(0.05))
+        grid = robot_grid(GridSpec(0.05))
         grid.ensure_disc(0.0, 0.0, max_range_m)
         integ = ScanIntegrator()
         t = time.perf_counter()

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.config import AgentConfig
+from gridmap.cells import LOGODDS_MODEL, cell_model
 from merger.config import MergerConfig
 from sim.config import SimConfig
 from transport.settings import RunSettings, dump_toml, from_table, to_table
@@ -35,7 +36,20 @@ class RunConfig:
             current = to_table(getattr(self, name))
             current.update(changes)
             new[name] = from_table(type(getattr(self, name)), current, name)
-        return dataclasses.replace(self, **new)
+        config = dataclasses.replace(self, **new)
+        config.check()
+        return config
+
+    def check(self) -> None:
+        """Rules across tables (each table checks its own fields)."""
+        try:
+            model = cell_model(self.run.cell_model)
+        except ValueError as e:
+            raise ValueError(f"run.cell_model: {e}") from e
+        if model is not LOGODDS_MODEL and not self.run.known_starts:
+            raise ValueError("run.cell_model: unknown starts (map alignment) need logodds")
+        if model is not LOGODDS_MODEL and self.agent.scan_matching:
+            raise ValueError("run.cell_model: agent.scan_matching needs logodds")
 
 
 def config_from_dict(data: dict[str, Any], where: str = "config") -> RunConfig:

@@ -15,7 +15,7 @@ from experiments.config import RunConfig, write_config
 from experiments.orchestrator import RunResult, run_nodes
 from experiments.outputs import draw_map, export_merged_map
 from gridmap.cells import FREE, OCCUPIED, classify
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
 from gridmap.warmup import warm_kernels
@@ -49,7 +49,7 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str) -> RunR
 
 def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple) -> tuple:
     """The whole log integrated with its corrected poses, in frame T_frame_log."""
-    grid = log_odds_grid(GridSpec(0.05))
+    grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
     for s in log.scans:
         integ.integrate(grid, *compose(T_frame_log, s.pose), np.minimum(s.ranges_m, cap_m),

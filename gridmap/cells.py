@@ -1,4 +1,5 @@
-"""The log-odds cell model: storage units, update constants, clamps and the one classify rule."""
+"""Cell models: the log-odds model (the default: storage units, update constants, clamps and the
+one classify rule) and the others a study can compare it with (HIMM, hit/miss counting)."""
 
 from __future__ import annotations
 
@@ -51,3 +52,89 @@ def classify(values: np.ndarray, known: np.ndarray, model: LogOddsModel = LOGODD
     out[k & (v <= model.free_at)] = FREE
     out[k & (v >= model.occupied_at)] = OCCUPIED
     return out
+
+
+@dataclass(frozen=True)
+class CellModel:
+    """What a cell holds, how a scan updates it, how robots' cells fuse and how it classifies.
+
+    Every model stores an int16 "value" channel per cell (log-odds units, HIMM certainty, or
+    hits); counting also stores "misses". A scan changes each cell at most once (a hit wins over
+    a pass): value += hit_value, misses += hit_misses on a hit, value += pass_value,
+    misses += pass_misses on a pass, clamped to lo..hi. Fusion adds robots' channels (int32)
+    and clamps to lo..hi when read: log-odds add, HIMM certainties add, counts add.
+    On the wire value is int8 when lo..hi fits it (lossless), else int16.
+    """
+
+    name: str
+    hit_value: int
+    pass_value: int
+    lo: int
+    hi: int
+    hit_misses: int = 0
+    pass_misses: int = 0
+    occupied_at: int = 0  # single-channel models: value >= occupied_at is occupied
+    free_at: int = 0  # ... value <= free_at is free (when known)
+
+    @property
+    def has_misses(self) -> bool:
+        return self.hit_misses != 0 or self.pass_misses != 0
+
+    @property
+    def wire_dtype(self) -> np.dtype:
+        return np.dtype(np.int8) if -128 <= self.lo and self.hi <= 127 else np.dtype(np.int16)
+
+    def clamp(self, values: np.ndarray) -> np.ndarray:
+        return np.clip(values, self.lo, self.hi).astype(np.int16)
+
+    def classify(self, values: np.ndarray, known: np.ndarray,
+                 misses: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) uint8 UNKNOWN / FREE / OCCUPIED from (fused) channels; sums are clamped."""
+        v = np.clip(values, self.lo, self.hi)
+        k = known.astype(bool)
+        out = np.zeros(v.shape, dtype=np.uint8)
+        if self.has_misses:  # counting: occupied at hits / (hits + misses) >= 0.5, n >= 2
+            if misses is None:
+                raise ValueError(f"the {self.name} model needs the misses channel")
+            m = np.clip(misses, self.lo, self.hi)
+            n = v.astype(np.int32) + m
+            occupied = k & (n >= 2) & (2 * v.astype(np.int32) >= n)
+            out[k & (n >= 1) & (2 * v.astype(np.int32) < n)] = FREE
+            out[occupied] = OCCUPIED
+            return out
+        out[k & (v <= self.free_at)] = FREE
+        out[k & (v >= self.occupied_at)] = OCCUPIED
+        return out
+
+    def classify_grid(self, grid) -> np.ndarray:
+        """Classes of a Grid holding this model's channels ("value", "known", ["misses"])."""
+        return self.classify(grid["value"], grid["known"], grid.arrays.get("misses"))
+
+    def display(self, values: np.ndarray, known: np.ndarray,
+                misses: np.ndarray | None = None) -> np.ndarray:
+        """int8 log-odds units that classify (log-odds rule) as this model classifies: what the
+        map stream, map.npz and the exports carry. For log-odds this is the clamped value."""
+        if self is LOGODDS_MODEL:
+            return self.clamp(values).astype(np.int8)
+        classes = self.classify(values, known, misses)
+        out = np.zeros(classes.shape, dtype=np.int8)
+        out[classes == FREE] = LOGODDS.lo_min
+        out[classes == OCCUPIED] = LOGODDS.lo_max
+        return out
+
+
+LOGODDS_MODEL = CellModel("logodds", LOGODDS.l_occ, LOGODDS.l_free, LOGODDS.lo_min,
+                          LOGODDS.lo_max, occupied_at=LOGODDS.occupied_at, free_at=LOGODDS.free_at)
+# Borenstein & Koren's histogramic in-motion mapping: +3 on a hit, -1 on a pass, 0..15.
+# Occupied from one clean hit (3); free when passes outweigh hits (a cell passed stays at 0).
+HIMM = CellModel("himm", 3, -1, 0, 15, occupied_at=3, free_at=1)
+# Reflection maps: hits and misses counted; occupied at hits / (hits + misses) >= 0.5 with at
+# least 2 observations (DESIGN.md: Cells), free below 0.5.
+COUNTING = CellModel("counting", 1, 0, 0, 32767, hit_misses=0, pass_misses=1)
+CELL_MODELS = {m.name: m for m in (LOGODDS_MODEL, HIMM, COUNTING)}
+
+
+def cell_model(name: str) -> CellModel:
+    if name not in CELL_MODELS:
+        raise ValueError(f"unknown cell model {name!r} (known: {', '.join(CELL_MODELS)})")
+    return CELL_MODELS[name]

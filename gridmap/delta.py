@@ -15,7 +15,8 @@ class CellPatch:
     """Cells of one grid inside a lattice box.
 
     index: (N,) int64 sorted flat indices into the box, row-major (row = j - j_min);
-    value: (N,) int8 log-odds units; known: (N,) bool.
+    value: (N,) int16 cell values (log-odds units by default); known: (N,) bool;
+    misses: (N,) int16 for counting cell models, else None.
     """
 
     i_min: int
@@ -25,10 +26,12 @@ class CellPatch:
     index: np.ndarray
     value: np.ndarray
     known: np.ndarray
+    misses: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = self.index.shape[0]
-        if self.value.shape != (n,) or self.known.shape != (n,):
+        if self.value.shape != (n,) or self.known.shape != (n,) or \
+                (self.misses is not None and self.misses.shape != (n,)):
             raise ValueError(f"patch arrays differ in length: {n}, {self.value.shape}, "
                              f"{self.known.shape}")
         if self.width <= 0 or self.height <= 0:
@@ -56,13 +59,14 @@ def extract_dirty(grid: Grid, max_cells: int) -> CellPatch | None:
     if rows.size > max_cells:
         rows, cols = rows[:max_cells], cols[:max_cells]
     dirty[rows, cols] = 0
-    return patch_from_cells(grid, rows, cols, grid["value"], grid["known"])
+    misses = grid["misses"] if "misses" in grid.arrays else None
+    return patch_from_cells(grid, rows, cols, grid["value"], grid["known"], misses)
 
 
 def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
-                     known: np.ndarray) -> CellPatch:
-    """A patch holding the given array cells of grid, with values and known flags read from
-    the (H, W) arrays values and known of the grid's window."""
+                     known: np.ndarray, misses: np.ndarray | None = None) -> CellPatch:
+    """A patch holding the given array cells of grid, with values, known flags (and misses)
+    read from the (H, W) arrays of the grid's window."""
     r0, r1 = int(rows.min()), int(rows.max())
     c0, c1 = int(cols.min()), int(cols.max())
     width = c1 - c0 + 1
@@ -71,7 +75,8 @@ def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray, values: np.
     rows, cols, index = rows[order], cols[order], index[order]
     return CellPatch(
         i_min=grid.i0 + c0, j_min=grid.j0 + r0, width=width, height=r1 - r0 + 1, index=index,
-        value=values[rows, cols].astype(np.int8), known=known[rows, cols] > 0)
+        value=values[rows, cols].astype(np.int16), known=known[rows, cols] > 0,
+        misses=None if misses is None else misses[rows, cols].astype(np.int16))
 
 
 def mark_dirty(grid: Grid, i: np.ndarray, j: np.ndarray) -> None:
@@ -82,21 +87,28 @@ def mark_dirty(grid: Grid, i: np.ndarray, j: np.ndarray) -> None:
     grid["dirty"][r[inside], c[inside]] = 1
 
 
-def layer_grid(spec: GridSpec) -> Grid:
-    """A mirror of a robot's grid: values, known flags and the seq that last set each cell."""
-    return Grid(spec, {"value": (np.int16, 0), "known": (np.uint8, 0), "seq": (np.int64, -1)})
+def layer_grid(spec: GridSpec, misses: bool = False) -> Grid:
+    """A mirror of a robot's grid: values, known flags and the seq that last set each cell
+    (and misses, for counting cell models)."""
+    channels = {"value": (np.int16, 0), "known": (np.uint8, 0), "seq": (np.int64, -1)}
+    if misses:
+        channels["misses"] = (np.int16, 0)
+    return Grid(spec, channels)
 
 
 @njit(cache=True)
-def _apply_cells(logodds, known, seq_of, rows, cols, values, knowns, seq):
+def _apply_cells(value, known, seq_of, misses, rows, cols, values, knowns, missed, seq):
     n_applied = 0
+    with_misses = missed.shape[0] == rows.shape[0]
     for k in range(rows.shape[0]):
         r = rows[k]
         c = cols[k]
         if seq > seq_of[r, c]:
             seq_of[r, c] = seq
-            logodds[r, c] = values[k]
+            value[r, c] = values[k]
             known[r, c] = knowns[k]
+            if with_misses:
+                misses[r, c] = missed[k]
             n_applied += 1
     return n_applied
 
@@ -110,6 +122,11 @@ def apply_patch(layer: Grid, patch: CellPatch, seq: int) -> int:
                  patch.j_min + patch.height - 1)
     i, j = patch.lattice_cells()
     r, c = layer.to_index(i, j)
-    return int(_apply_cells(layer["value"], layer["known"], layer["seq"], r.astype(np.int64),
-                            c.astype(np.int64), patch.value.astype(np.int16),
-                            patch.known.astype(np.uint8), np.int64(seq)))
+    has_misses = "misses" in layer.arrays
+    if has_misses != (patch.misses is not None):
+        raise ValueError("a patch with misses goes to a layer with misses, and only there")
+    misses = layer["misses"] if has_misses else np.zeros((1, 1), np.int16)
+    missed = patch.misses.astype(np.int16) if has_misses else np.zeros(0, np.int16)
+    return int(_apply_cells(layer["value"], layer["known"], layer["seq"], misses,
+                            r.astype(np.int64), c.astype(np.int64), patch.value.astype(np.int16),
+                            patch.known.astype(np.uint8), missed, np.int64(seq)))

@@ -113,7 +113,11 @@ class Grid:
         return np.asarray(j) - self.j0, np.asarray(i) - self.i0
 
 
-def log_odds_grid(spec: GridSpec) -> Grid:
-    """A robot's local map: log-odds, known flag, dirty flag and the per-scan stamp."""
-    return Grid(spec, {"value": (np.int16, 0), "known": (np.uint8, 0),
-                       "dirty": (np.uint8, 0), "stamp": (np.int32, -1)})
+def robot_grid(spec: GridSpec, misses: bool = False) -> Grid:
+    """A robot's local map: value (log-odds units, or the cell model's value), known flag,
+    dirty flag and the per-scan stamp; misses too for counting models."""
+    channels = {"value": (np.int16, 0), "known": (np.uint8, 0), "dirty": (np.uint8, 0),
+                "stamp": (np.int32, -1)}
+    if misses:
+        channels["misses"] = (np.int16, 0)
+    return Grid(spec, channels)

@@ -7,32 +7,39 @@ import math
 import numpy as np
 from numba import njit
 
-from gridmap.cells import LOGODDS, LogOddsModel
+from gridmap.cells import LOGODDS_MODEL, CellModel
 from gridmap.grid import Grid
 
 
 @njit(cache=True, inline="always")
-def _update_cell(logodds, known, dirty, r, c, delta, lo_min, lo_max):
-    old = logodds[r, c]
-    new = old + delta
-    if new < lo_min:
-        new = lo_min
-    elif new > lo_max:
-        new = lo_max
-    if new != old or known[r, c] == 0:
-        logodds[r, c] = new
+def _clamped(v, lo, hi):
+    return lo if v < lo else (hi if v > hi else v)
+
+
+@njit(cache=True, inline="always")
+def _update_cell(value, misses, known, dirty, r, c, d_value, d_misses, lo, hi):
+    old = value[r, c]
+    new = _clamped(old + d_value, lo, hi)
+    changed = new != old or known[r, c] == 0
+    value[r, c] = new
+    if d_misses != 0:  # counting models only; misses is a (1, 1) dummy otherwise
+        old_m = misses[r, c]
+        new_m = _clamped(old_m + d_misses, lo, hi)
+        changed = changed or new_m != old_m
+        misses[r, c] = new_m
+    if changed:
         known[r, c] = 1
         dirty[r, c] = 1
 
 
 @njit(cache=True)
-def _integrate_scan(logodds, known, dirty, stamp, scan_id, fx, fy, yaw, ranges, angles,
-                    max_range_cells, l_occ, l_free, lo_min, lo_max):
+def _integrate_scan(value, misses, known, dirty, stamp, scan_id, fx, fy, yaw, ranges, angles,
+                    max_range_cells, hit_value, pass_value, hit_misses, pass_misses, lo, hi):
     """Apply one scan; each cell at most once, hits win over passes. Returns cells updated.
 
     fx, fy: sensor position in array cell units (column, row as floats); ranges in cells.
     """
-    rows, cols = logodds.shape
+    rows, cols = value.shape
     hit_mark = 2 * scan_id + 1
     pass_mark = 2 * scan_id
     n_updates = 0
@@ -49,7 +56,7 @@ def _integrate_scan(logodds, known, dirty, stamp, scan_id, fx, fy, yaw, ranges, 
             continue
         if stamp[r, c] != hit_mark:
             stamp[r, c] = hit_mark
-            _update_cell(logodds, known, dirty, r, c, l_occ, lo_min, lo_max)
+            _update_cell(value, misses, known, dirty, r, c, hit_value, hit_misses, lo, hi)
             n_updates += 1
     # Pass 2: cells the beams pass through (Amanatides-Woo traversal).
     for b in range(n):
@@ -91,7 +98,7 @@ def _integrate_scan(logodds, known, dirty, stamp, scan_id, fx, fy, yaw, ranges, 
                 break
             if stamp[r, c] < pass_mark:
                 stamp[r, c] = pass_mark
-                _update_cell(logodds, known, dirty, r, c, l_free, lo_min, lo_max)
+                _update_cell(value, misses, known, dirty, r, c, pass_value, pass_misses, lo, hi)
                 n_updates += 1
             if at_end:
                 break
@@ -105,10 +112,11 @@ def _integrate_scan(logodds, known, dirty, stamp, scan_id, fx, fy, yaw, ranges, 
 
 
 class ScanIntegrator:
-    """Integrates scans into a local log-odds grid, growing it to fit each scan."""
+    """Integrates scans into a local grid of a cell model (model_grid), growing it to fit."""
 
-    def __init__(self, model: LogOddsModel = LOGODDS):
+    def __init__(self, model: CellModel = LOGODDS_MODEL):
         self.model = model
+        self._no_misses = np.zeros((1, 1), dtype=np.int16)
         self.scan_id = 0
 
     def integrate(self, grid: Grid, x_m: float, y_m: float, yaw_rad: float, ranges_m: np.ndarray,
@@ -139,7 +147,9 @@ class ScanIntegrator:
         inv = 1.0 / grid.spec.resolution_m
         self.scan_id += 1
         m = self.model
+        misses = grid["misses"] if m.has_misses else self._no_misses
         return int(_integrate_scan(
-            grid["value"], grid["known"], grid["dirty"], grid["stamp"], self.scan_id,
+            grid["value"], misses, grid["known"], grid["dirty"], grid["stamp"], self.scan_id,
             x_m * inv - grid.i0, y_m * inv - grid.j0, yaw_rad, ranges_m * inv, angles_rad,
-            max_range_m * inv, m.l_occ, m.l_free, m.lo_min, m.lo_max))
+            max_range_m * inv, m.hit_value, m.pass_value, m.hit_misses, m.pass_misses, m.lo,
+            m.hi))

@@ -7,7 +7,7 @@ import numpy as np
 from gridmap.cells import classify
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
 from gridmap.frontiers import frontier_mask
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.matching import correlative_search, gauss_newton
 from gridmap.paths import shortest_costs, traversal_costs
 from gridmap.raycast import ScanIntegrator
@@ -16,7 +16,7 @@ from gridmap.warp import warp_box
 
 def warm_kernels() -> None:
     spec = GridSpec(0.05)
-    grid = log_odds_grid(spec)
+    grid = robot_grid(spec)
     angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
     ScanIntegrator().integrate(grid, 0.0, 0.0, 0.0, np.full(8, 0.5), angles, 1.0)
     patch = extract_dirty(grid, 1000)

@@ -34,8 +34,9 @@ def _warp_box(src_lo, src_known, src_i0, src_j0, dst_lo, dst_known, dst_i0, dst_
 
 
 def warp_box(src: Grid, T_dst_src: Pose2, dst_lo: np.ndarray, dst_known: np.ndarray,
-             dst_i0: int, dst_j0: int, rows: tuple[int, int], cols: tuple[int, int]) -> None:
-    """Resample src (values "value", flags "known") into a box of destination arrays.
+             dst_i0: int, dst_j0: int, rows: tuple[int, int], cols: tuple[int, int],
+             channel: str = "value") -> None:
+    """Resample src (values of channel, flags "known") into a box of destination arrays.
 
     dst_lo, dst_known : (H, W) int16 / uint8 arrays of the destination window whose
         array cell (0, 0) is lattice cell (dst_i0, dst_j0) of the destination frame.
@@ -44,7 +45,7 @@ def warp_box(src: Grid, T_dst_src: Pose2, dst_lo: np.ndarray, dst_known: np.ndar
     if src.spec.resolution_m <= 0:
         raise ValueError("source grid has no resolution")
     tx, ty, t = invert(T_dst_src)
-    _warp_box(src["value"], src["known"], src.i0, src.j0, dst_lo, dst_known, dst_i0, dst_j0,
+    _warp_box(src[channel], src["known"], src.i0, src.j0, dst_lo, dst_known, dst_i0, dst_j0,
               rows[0], rows[1], cols[0], cols[1], math.cos(t), math.sin(t), tx, ty,
               src.spec.resolution_m)
 

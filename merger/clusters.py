@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from gridmap.alignment import align, refine
-from gridmap.cells import FREE, OCCUPIED, classify
+from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel, classify
 from gridmap.grid import Grid, GridSpec
 from gridmap.transform import Pose2, compose, invert
 from gridmap.warp import warp_box
@@ -49,16 +49,17 @@ class MergeGraph:
     """Clusters of aligned robots and their fused maps."""
 
     def __init__(self, robots: list[str], spec: GridSpec, config: MergerConfig,
-                 known: dict[str, Pose2] | None):
+                 known: dict[str, Pose2] | None, model: CellModel = LOGODDS_MODEL):
         self.robots = list(robots)
         self.spec = spec
         self.config = config
         self.clusters: list[Cluster] = []
         if known is not None:
-            self.clusters.append(Cluster(robots[0], dict(known), Fusion(spec, robots)))
+            self.clusters.append(Cluster(robots[0], dict(known), Fusion(spec, robots, model)))
         else:
             for r in robots:
-                self.clusters.append(Cluster(r, {r: (0.0, 0.0, 0.0)}, Fusion(spec, robots)))
+                self.clusters.append(Cluster(r, {r: (0.0, 0.0, 0.0)},
+                                             Fusion(spec, robots, model)))
         for c in self.clusters:
             for r, T in c.members.items():
                 c.fusion.alignments[r] = T

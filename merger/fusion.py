@@ -1,6 +1,7 @@
 """The global map: the sum of every robot's layer warped into the global frame.
 
-Sums are int32 and clamped only when read; known is the OR of the layers. When a layer changes
+Sums are int32 and clamped only when read (to the cell model's bounds; counting models also sum
+their misses); known is the OR of the layers. When a layer changes
 (or its alignment does) only that layer's cells in the touched box are re-warped, and the sum is
 corrected by the difference, so nothing is double-counted or lost.
 """
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridmap.cells import LOGODDS
+from gridmap.cells import LOGODDS_MODEL, CellModel
 from gridmap.grid import Grid, GridSpec
 from gridmap.transform import Pose2
 from gridmap.warp import box_in_frame, warp_box
@@ -18,11 +19,16 @@ from gridmap.warp import box_in_frame, warp_box
 class Fusion:
     """Global sum of warped layers on the global lattice (one growable window for all)."""
 
-    def __init__(self, spec: GridSpec, robots: list[str]):
+    def __init__(self, spec: GridSpec, robots: list[str], model: CellModel = LOGODDS_MODEL):
+        self.model = model
         channels = {"sum": (np.int32, 0), "nknown": (np.uint8, 0), "changed": (np.uint8, 0)}
+        if model.has_misses:
+            channels["msum"] = (np.int32, 0)
         for r in robots:
             channels[f"lo:{r}"] = (np.int16, 0)
             channels[f"kn:{r}"] = (np.uint8, 0)
+            if model.has_misses:
+                channels[f"mi:{r}"] = (np.int16, 0)
         self.grid = Grid(spec, channels)
         self.alignments: dict[str, Pose2] = {}
 
@@ -55,32 +61,58 @@ class Fusion:
         warp_box(layer, T, lo, kn, g.i0, g.j0, rows, cols)
         d_lo = lo[sl].astype(np.int32) - old_lo
         d_kn = kn[sl].astype(np.int16) - old_kn.astype(np.int16)
-        self._apply_difference(sl, d_lo, d_kn)
+        d_mi = None
+        if self.model.has_misses:
+            mi = g[f"mi:{robot}"]
+            old_mi = mi[sl].astype(np.int32)
+            warp_box(layer, T, mi, kn, g.i0, g.j0, rows, cols, channel="misses")
+            d_mi = mi[sl].astype(np.int32) - old_mi
+        self._apply_difference(sl, d_lo, d_kn, d_mi)
 
     def _clear(self, robot: str) -> None:
         g = self.grid
         lo, kn = g[f"lo:{robot}"], g[f"kn:{robot}"]
-        self._apply_difference(np.s_[:, :], -lo.astype(np.int32), -kn.astype(np.int16))
-        lo[:] = 0
-        kn[:] = 0
+        d_mi = -g[f"mi:{robot}"].astype(np.int32) if self.model.has_misses else None
+        self._apply_difference(np.s_[:, :], -lo.astype(np.int32), -kn.astype(np.int16), d_mi)
+        for name in ("lo", "kn", "mi") if self.model.has_misses else ("lo", "kn"):
+            g[f"{name}:{robot}"][:] = 0
 
-    def _apply_difference(self, sl, d_lo: np.ndarray, d_kn: np.ndarray) -> None:
+    def _apply_difference(self, sl, d_lo: np.ndarray, d_kn: np.ndarray,
+                          d_mi: np.ndarray | None) -> None:
         g = self.grid
-        before_v, before_k = self._read(sl)
+        before = self._read(sl)
         g["sum"][sl] += d_lo
         g["nknown"][sl] = (g["nknown"][sl].astype(np.int16) + d_kn).astype(np.uint8)
-        after_v, after_k = self._read(sl)
-        g["changed"][sl] |= ((before_v != after_v) | (before_k != after_k)).astype(np.uint8)
+        if d_mi is not None:
+            g["msum"][sl] += d_mi
+        after = self._read(sl)
+        changed = (before[0] != after[0]) | (before[1] != after[1])
+        if d_mi is not None:
+            changed |= before[2] != after[2]
+        g["changed"][sl] |= changed.astype(np.uint8)
 
-    def _read(self, sl) -> tuple[np.ndarray, np.ndarray]:
-        g = self.grid
-        return (np.clip(g["sum"][sl], LOGODDS.lo_min, LOGODDS.lo_max).astype(np.int16),
-                g["nknown"][sl] > 0)
+    def _read(self, sl) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        g, m = self.grid, self.model
+        misses = m.clamp(g["msum"][sl]) if m.has_misses else None
+        return m.clamp(g["sum"][sl]), g["nknown"][sl] > 0, misses
 
     def values(self, box: tuple[int, int, int, int] | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
         """Clamped global log-odds (H, W) int16 and known (H, W) bool of the window, or of its
         array rows r0:r1 and columns c0:c1 when box = (r0, r1, c0, c1) is given."""
-        if box is None:
-            return self._read(np.s_[:, :])
-        return self._read(np.s_[box[0]:box[1], box[2]:box[3]])
+        return self._read(self._slice(box))[:2]
+
+    def classes(self, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """The cell model's classes of the window (or of box, as in values)."""
+        return self.model.classify(*self._read(self._slice(box)))
+
+    def display(self, box: tuple[int, int, int, int] | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """int8 log-odds units that classify as the model does (gridmap.cells), and known: what
+        the map stream and the exported maps carry. For log-odds the clamped sums."""
+        value, known, misses = self._read(self._slice(box))
+        return self.model.display(value, known, misses), known
+
+    @staticmethod
+    def _slice(box: tuple[int, int, int, int] | None):
+        return np.s_[:, :] if box is None else np.s_[box[0]:box[1], box[2]:box[3]]

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from gridmap.cells import FREE, OCCUPIED, classify
+from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
 from gridmap.grid import GridSpec
 from gridmap.transform import Pose2, apply, compose, invert
@@ -49,16 +49,21 @@ class Merger:
     T_global_r : known start poses (T_global_r per robot), or None for unknown starts: then
         the robots' maps are aligned as they grow (merger.clusters) and the global frame is the
         first robot's start frame.
+    model : the robots' cell model (log-odds unless a study compares models).
     """
 
     def __init__(self, robots: list[str], config: MergerConfig, tick_s: float,
-                 T_global_r: dict[str, Pose2] | None):
+                 T_global_r: dict[str, Pose2] | None, model: CellModel = LOGODDS_MODEL):
+        if T_global_r is None and model is not LOGODDS_MODEL:
+            raise ValueError("unknown starts (map alignment) need the logodds cell model, "
+                             f"not {model.name}")
         self.robots = list(robots)
         self.config = config
         self.tick_s = tick_s
+        self.model = model
         spec = GridSpec(config.resolution_m)
-        self.layers = {r: layer_grid(spec) for r in robots}
-        self.graph = MergeGraph(self.robots, spec, config, T_global_r)
+        self.layers = {r: layer_grid(spec, model.has_misses) for r in robots}
+        self.graph = MergeGraph(self.robots, spec, config, T_global_r, model)
         self.known_starts = T_global_r is not None  # known alignments are never re-estimated
         self.align_every = max(1, round(config.align_period_s / tick_s))
         self.refine_every = max(1, round(config.refine_period_s / tick_s))
@@ -82,7 +87,13 @@ class Merger:
 
     # --- messages in ---------------------------------------------------------------------
     def on_delta(self, d: Delta) -> None:
-        patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known)
+        """Apply a delta; ValueError (nothing applied) when it does not fit the cell model."""
+        if (d.misses is not None) != self.model.has_misses:
+            raise ValueError(f"delta of {d.robot} {'has' if d.misses is not None else 'lacks'} "
+                             f"misses; the {self.model.name} cell model "
+                             f"{'needs' if self.model.has_misses else 'has'} none")
+        patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known,
+                          d.misses)
         self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
         self.pending_acks[d.robot].append(d.seq)
         box = [d.i_min, d.j_min, d.i_min + d.width, d.j_min + d.height]
@@ -183,9 +194,8 @@ class Merger:
             return [], False
         # Plan inside the known cells' box: the grids' windows reach a sensor range beyond
         # what was ever seen, and no frontier or useful path lies out there.
-        values, known = fusion.values(box)
         i0, j0 = fusion.grid.i0 + box[2], fusion.grid.j0 + box[0]
-        classes = classify(values, known)
+        classes = fusion.classes(box)
         self._clear_robot_bodies(classes, robots_xy, i0, j0)
         frontiers, cands = frontier_candidates(
             classes, i0, j0, c.resolution_m, robots_xy, c.frontier_min_cells,
@@ -247,6 +257,6 @@ class Merger:
             empty = np.zeros(0, dtype=np.int64)
             return MapUpdate(k, 0, 0, 1, 1, empty, empty.astype(np.int8), empty.astype(bool))
         g["changed"][rows, cols] = 0
-        values, known = self.fusion.values()
+        values, known = self.fusion.display()
         p = patch_from_cells(g, rows, cols, values, known)
         return MapUpdate(k, p.i_min, p.j_min, p.width, p.height, p.index, p.value, p.known)

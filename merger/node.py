@@ -7,6 +7,7 @@ import logging
 import time
 from pathlib import Path
 
+from gridmap.cells import cell_model
 from gridmap.mapio import save_npz
 from gridmap.transform import Pose2
 from merger.config import MergerConfig
@@ -34,7 +35,8 @@ def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
 
 def run_merger(run: RunSettings, config: MergerConfig, tick_s: float) -> int:
     keys = Keys(run.run_id)
-    merger = Merger(list(run.robots), config, tick_s, known_alignments(run))
+    merger = Merger(list(run.robots), config, tick_s, known_alignments(run),
+                    cell_model(run.cell_model))
     bus = Bus(keys, "merger", run.hub)
     bad = BadMessages("merger")
     try:
@@ -117,7 +119,10 @@ def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
     if channel == "tick":
         markers.setdefault(msg.tick, {})[robot] = msg
     elif channel == "delta":
-        merger.on_delta(msg)
+        try:
+            merger.on_delta(msg)
+        except ValueError as e:  # a delta of another cell model: dropped, nothing applied
+            bad.drop(key, "cell_model", str(e))
     elif channel == "pose":
         merger.on_pose(msg)
     elif channel == "status":
@@ -136,7 +141,7 @@ def _tick_ready(k: int, robots: list[str], alive: set[str], markers: dict,
 def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
                    inbound: ByteCounter) -> None:
     merger._fuse()
-    values, known = merger.fusion.values()
+    values, known = merger.fusion.display()
     g = merger.fusion.grid
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     save_npz(out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0,

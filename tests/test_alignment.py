@@ -7,7 +7,7 @@ import pytest
 
 from gridmap.alignment import align, precompute_max_grids, refine
 from gridmap.cells import OCCUPIED, classify
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
 from sim.carmen import flaser_angles, read_carmen
@@ -16,7 +16,7 @@ CAP_M = 20.0
 
 
 def _map(scans, T_frame_world):
-    g = log_odds_grid(GridSpec(0.05))
+    g = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
     for s in scans:
         integ.integrate(g, *compose(T_frame_world, s.pose), np.minimum(s.ranges_m, CAP_M),

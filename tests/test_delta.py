@@ -6,7 +6,7 @@ import numpy as np
 from agents.agent import Agent
 from agents.config import AgentConfig
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from transport.messages import Ack, Delta, Scan
 
@@ -29,7 +29,7 @@ def _mirror_matches(grid, layer):
 
 def test_deltas_with_duplicates_and_reordering_rebuild_the_grid_exactly():
     spec = GridSpec(0.05)
-    grid = log_odds_grid(spec)
+    grid = robot_grid(spec)
     integ = ScanIntegrator()
     patches = []
     for pose, ranges, angles in _scans(1, 12):
@@ -59,7 +59,7 @@ def test_older_seq_never_overwrites_newer():
 
 
 def test_extract_respects_the_cap_and_leaves_the_rest_dirty():
-    grid = log_odds_grid(GridSpec(0.05))
+    grid = robot_grid(GridSpec(0.05))
     ScanIntegrator().integrate(grid, 0, 0, 0, np.full(90, 3.0),
                                np.linspace(-np.pi, np.pi, 90, endpoint=False), 5.0)
     total = int(grid["dirty"].sum())

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
 from merger.clusters import MergeGraph
@@ -20,7 +20,7 @@ SPEC = GridSpec(0.05)
 
 def _layer(scans, T_frame_world):
     """A robot's grid from log scans, mirrored into a merger layer as deltas would."""
-    g = log_odds_grid(SPEC)
+    g = robot_grid(SPEC)
     integ = ScanIntegrator()
     for s in scans:
         integ.integrate(g, *compose(T_frame_world, s.pose), np.minimum(s.ranges_m, CAP_M),

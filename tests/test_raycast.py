@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from gridmap.cells import LOGODDS
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.cells import COUNTING, HIMM, LOGODDS_MODEL
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 
 
@@ -24,9 +24,10 @@ def _segment_hits_cell(x0, y0, x1, y1, cx, cy):
     return t0 < t1
 
 
-def naive_integrate(lo, known, fx, fy, yaw, ranges, angles, max_range):
+def naive_integrate(lo, known, fx, fy, yaw, ranges, angles, max_range, model=LOGODDS_MODEL,
+                    misses=None):
     """Cells in array units; hits first, then passes; each cell once; clamp as the model."""
-    m = LOGODDS
+    m = model
     h, w = lo.shape
     hits, passes = set(), set()
     for rng, a in zip(ranges, angles, strict=True):
@@ -45,27 +46,36 @@ def naive_integrate(lo, known, fx, fy, yaw, ranges, angles, max_range):
                 passes.add((cy, cx))
     updated = 0
     dirty = np.zeros_like(known)
-    for cells, delta in ((hits, m.l_occ), (passes - hits, m.l_free)):
+    for cells, delta, d_miss in ((hits, m.hit_value, m.hit_misses),
+                                 (passes - hits, m.pass_value, m.pass_misses)):
         for r, c in cells:
             if not (0 <= r < h and 0 <= c < w):
                 continue
-            new = int(np.clip(lo[r, c] + delta, m.lo_min, m.lo_max))
-            if new != lo[r, c] or not known[r, c]:
+            new = int(np.clip(lo[r, c] + delta, m.lo, m.hi))
+            changed = new != lo[r, c] or not known[r, c]
+            if misses is not None:
+                new_m = int(np.clip(misses[r, c] + d_miss, m.lo, m.hi))
+                changed |= new_m != misses[r, c]
+                misses[r, c] = new_m
+            if changed:
                 dirty[r, c] = 1
-            lo[r, c], known[r, c] = new, 1
+                known[r, c] = 1
+            lo[r, c] = new
             updated += 1
     return updated, dirty
 
 
+@pytest.mark.parametrize("model", [LOGODDS_MODEL, HIMM, COUNTING], ids=lambda m: m.name)
 @pytest.mark.parametrize("seed", range(6))
-def test_kernel_matches_naive_twin_on_random_scans(seed):
+def test_kernel_matches_naive_twin_on_random_scans(seed, model):
     rng = np.random.default_rng(seed)
     res, max_range = 0.1, 2.0
-    grid = log_odds_grid(GridSpec(res))
-    integ = ScanIntegrator()
+    grid = robot_grid(GridSpec(res), misses=model.has_misses)
+    integ = ScanIntegrator(model)
     x, y = rng.uniform(-0.3, 0.3, 2)
     grid.ensure_disc(x, y, max_range)
     lo_ref, known_ref = grid["value"].copy(), grid["known"].copy()
+    misses_ref = grid["misses"].copy() if model.has_misses else None
     for _ in range(3):  # several scans, so clamping and "once per scan" both matter
         yaw = rng.uniform(-math.pi, math.pi)
         n = 90
@@ -76,15 +86,17 @@ def test_kernel_matches_naive_twin_on_random_scans(seed):
         n_kernel = integ.integrate(grid, x, y, yaw, ranges, angles, max_range)
         n_naive, dirty_ref = naive_integrate(
             lo_ref, known_ref, x / res - grid.i0, y / res - grid.j0, yaw, ranges / res,
-            angles, max_range / res)
+            angles, max_range / res, model, misses_ref)
         assert n_kernel == n_naive
+        if model.has_misses:
+            np.testing.assert_array_equal(grid["misses"], misses_ref)
         np.testing.assert_array_equal(grid["value"], lo_ref)
         np.testing.assert_array_equal(grid["known"], known_ref)
         np.testing.assert_array_equal(grid["dirty"], dirty_ref)
 
 
 def test_hit_wins_over_pass_and_max_range_marks_free_only():
-    grid = log_odds_grid(GridSpec(1.0))
+    grid = robot_grid(GridSpec(1.0))
     integ = ScanIntegrator()
     # Beam 0 ends in cell (3, 0); beam 1 passes through that cell to max range.
     n = integ.integrate(grid, 0.5, 0.5, 0.0, np.array([3.2, 5.0]), np.array([0.0, 0.0]), 5.0)
@@ -95,7 +107,7 @@ def test_hit_wins_over_pass_and_max_range_marks_free_only():
 
 
 def test_grid_grows_to_hold_scans_far_from_the_origin():
-    grid = log_odds_grid(GridSpec(0.05))
+    grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
     integ.integrate(grid, 40.0, -25.0, 0.0, np.array([1.0]), np.array([0.0]), 2.0)
     i_min, j_min, i_end, j_end = grid.bounds
@@ -106,7 +118,7 @@ def test_grid_grows_to_hold_scans_far_from_the_origin():
 
 
 def test_bad_scan_input_is_rejected():
-    grid = log_odds_grid(GridSpec(0.05))
+    grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
     with pytest.raises(ValueError, match="max_range_m"):
         integ.integrate(grid, 0, 0, 0, np.ones(3), np.zeros(3), -1.0)

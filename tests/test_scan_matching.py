@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agents.scan_matching import ScanMatcher
-from gridmap.grid import GridSpec, log_odds_grid
+from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
 from sim.carmen import flaser_angles, read_carmen
@@ -24,7 +24,7 @@ def _capped(scan):
 
 
 def test_perturbed_poses_are_recovered_on_the_intel_map(intel):
-    grid = log_odds_grid(GridSpec(0.05))
+    grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
     origin = invert(intel.scans[0].pose)
     for s in intel.scans[:40]:
@@ -53,7 +53,7 @@ def test_perturbed_poses_are_recovered_on_the_intel_map(intel):
 
 
 def test_an_empty_map_gives_back_the_prediction():
-    grid = log_odds_grid(GridSpec(0.05))
+    grid = robot_grid(GridSpec(0.05))
     pose, matched = ScanMatcher().match(grid, (1.0, 2.0, 0.3), np.full(180, 3.0),
                                         flaser_angles(180), 10.0)
     assert not matched and pose == (1.0, 2.0, 0.3)

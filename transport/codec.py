@@ -59,38 +59,63 @@ def decode_varints(buf: bytes, count: int) -> np.ndarray:
     return np.bincount(value_of_byte, weights=parts, minlength=count).astype(np.int64)
 
 
-def encode_cells(index: np.ndarray, value: np.ndarray, known: np.ndarray) -> bytes:
-    """zstd(varint gaps of sorted indices || int8 values || packed known bits)."""
+VALUE_DTYPES = {"i1": np.dtype("<i1"), "i2": np.dtype("<i2")}  # wire names of value dtypes
+
+
+def encode_cells(index: np.ndarray, value: np.ndarray, known: np.ndarray, value_type: str = "i1",
+                 misses: np.ndarray | None = None) -> bytes:
+    """zstd(varint gaps of sorted indices || values || [int16 misses] || packed known bits).
+
+    value_type: "i1" (int8, lossless for log-odds and HIMM) or "i2" (int16, counting models).
+    """
     if index.size and np.any(np.diff(index) <= 0):
         raise ValueError("cell indices must be strictly increasing")
+    dtype = VALUE_DTYPES[value_type]
+    info = np.iinfo(dtype)
+    v = np.asarray(value)
+    if v.size and (v.min() < info.min or v.max() > info.max):
+        raise ValueError(f"cell values outside {value_type}: {v.min()}..{v.max()}")
     gaps = np.diff(np.asarray(index, dtype=np.int64), prepend=0)
-    raw = (encode_varints(gaps) + np.asarray(value, dtype=np.int8).tobytes()
-           + np.packbits(np.asarray(known, dtype=bool)).tobytes())
+    raw = encode_varints(gaps) + v.astype(dtype).tobytes()
+    if misses is not None:
+        raw += np.asarray(misses).astype("<i2").tobytes()
+    raw += np.packbits(np.asarray(known, dtype=bool)).tobytes()
     return zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw)
 
 
-def decode_cells(blob: bytes, count: int, box_cells: int
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def decode_cells(blob: bytes, count: int, box_cells: int, value_type: str = "i1",
+                 with_misses: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Inverse of encode_cells, validating every length and bound.
 
-    Returns (index int64, value int8, known bool), index strictly increasing in [0, box_cells).
+    Returns (index int64, value, known bool, misses int16 or None), index strictly increasing
+    in [0, box_cells).
     """
+    if value_type not in VALUE_DTYPES:
+        raise DecodeError("value_type", f"unknown value type {value_type!r}")
     if count < 0 or count > box_cells:
         raise DecodeError("cell_count", f"{count} cells in a box of {box_cells}")
-    limit = count * (MAX_VARINT_BYTES + 1) + (count + 7) // 8 + 16
+    width = VALUE_DTYPES[value_type].itemsize + (2 if with_misses else 0)
+    limit = count * (MAX_VARINT_BYTES + width) + (count + 7) // 8 + 16
     try:
         raw = zstandard.ZstdDecompressor().decompress(blob, max_output_size=limit)
     except zstandard.ZstdError as e:
         raise DecodeError("zstd", str(e)) from e
-    tail = count + (count + 7) // 8
+    tail = count * width + (count + 7) // 8
     if len(raw) < tail:
         raise DecodeError("truncated", f"{len(raw)} bytes, need at least {tail}")
     gaps = decode_varints(raw[:len(raw) - tail], count)
     index = np.cumsum(gaps)
     if count and (np.any(gaps[1:] <= 0) or index[-1] >= box_cells):
         raise DecodeError("index_bounds", "indices not increasing or outside the box")
-    vstart = len(raw) - tail
-    value = np.frombuffer(raw, dtype=np.int8, count=count, offset=vstart).copy()
-    bits = np.frombuffer(raw, dtype=np.uint8, offset=vstart + count)
+    at = len(raw) - tail
+    dtype = VALUE_DTYPES[value_type]
+    value = np.frombuffer(raw, dtype=dtype, count=count, offset=at).copy()
+    at += count * dtype.itemsize
+    misses = None
+    if with_misses:
+        misses = np.frombuffer(raw, dtype="<i2", count=count, offset=at).astype(np.int16)
+        at += 2 * count
+    bits = np.frombuffer(raw, dtype=np.uint8, offset=at)
     known = np.unpackbits(bits, count=count).astype(bool)
-    return index, value, known
+    return index, value, known, misses

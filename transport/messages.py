@@ -176,23 +176,30 @@ class Delta:
     width: int
     height: int
     index: np.ndarray  # (N,) int64 strictly increasing flat indices in the box
-    value: np.ndarray  # (N,) int8
+    value: np.ndarray  # (N,) cell values, int8 on the wire ("i1") or int16 ("i2")
     known: np.ndarray  # (N,) bool
+    value_type: str = "i1"
+    misses: np.ndarray | None = None  # (N,) int16, counting cell models only
 
     def encode(self) -> bytes:
         return _pack("delta", {
             "robot": self.robot, "seq": self.seq, "k": self.tick, "pose": list(self.pose),
             "box": [self.i_min, self.j_min, self.width, self.height], "n": int(self.index.size),
-            "cells": encode_cells(self.index, self.value, self.known)})
+            "vt": self.value_type, "mi": self.misses is not None,
+            "cells": encode_cells(self.index, self.value, self.known, self.value_type,
+                                  self.misses)})
 
     @staticmethod
     def decode(p: bytes) -> Delta:
         d = _unpack(p, "delta")
         box = _box(d, "delta")
         n = _int(d, "n", "delta", 0, box[2] * box[3])
-        index, value, known = decode_cells(_get(d, "cells", bytes, "delta"), n, box[2] * box[3])
+        vt = _get(d, "vt", str, "delta")
+        with_misses = _get(d, "mi", bool, "delta")
+        index, value, known, misses = decode_cells(_get(d, "cells", bytes, "delta"), n,
+                                                   box[2] * box[3], vt, with_misses)
         return Delta(_robot(d, "delta"), _int(d, "seq", "delta"), _int(d, "k", "delta"),
-                     _pose(d, "pose", "delta"), *box, index, value, known)
+                     _pose(d, "pose", "delta"), *box, index, value, known, vt, misses)
 
 
 def _box(d: dict, kind: str) -> tuple[int, int, int, int]:
@@ -373,7 +380,8 @@ class MapUpdate:
         d = _unpack(p, "map")
         box = _box(d, "map")
         n = _int(d, "n", "map", 0, box[2] * box[3])
-        index, value, known = decode_cells(_get(d, "cells", bytes, "map"), n, box[2] * box[3])
+        index, value, known, _ = decode_cells(_get(d, "cells", bytes, "map"), n,
+                                              box[2] * box[3])
         stats = _get(d, "stats", dict, "map")
         if not all(isinstance(v, list) and len(v) == 3 for v in stats.values()):
             raise DecodeError("field_type", "map.stats must map robots to [up, down, state]")

@@ -25,6 +25,7 @@ class RunSettings:
     known_starts: bool = True
     start_layout: str = "depot"  # without starts: "depot" (together) or "spread" (apart)
     stop_at_coverage: float = 0.0  # end when the monitor scores this coverage (0: off)
+    cell_model: str = "logodds"  # "logodds", "himm" or "counting" (gridmap.cells)
     out_dir: str = "out"
 
     def __post_init__(self) -> None:
