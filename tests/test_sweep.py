@@ -175,3 +175,20 @@ def test_sweeps_are_bit_identical_across_jobs_resume_and_collect(tmp_path):
     with pytest.raises(ValueError, match="different scenario"):
         run_sweep(scenario(TINY.replace("25.0", "26.0"), "tiny"), one.out_dir, jobs=1,
                   progress=False)
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_the_shipped_smoke_scenario_runs(tmp_path):
+    result = run_sweep(load_scenario(SCENARIOS / "smoke.toml"), tmp_path, jobs=2,
+                       progress=False)
+    assert not result.failed and len(result.rows) == 4
+    for r in result.rows:
+        assert r["end_reason"] in ("explored", "coverage", "max_sim_time")
+        assert r["coverage"] > 0.8 and r["occ_precision"] > 0.95 and r["collisions"] == 0
+    summary = (tmp_path / "summary.csv").read_text().splitlines()
+    assert len(summary) == 3 and summary[0].startswith("merger.strategy,n,explored")
+    for name in ("coverage_over_time", "time_to_coverage", "overlap", "distance_balance",
+                 "bytes_against_coverage"):
+        assert (tmp_path / "plots" / f"{name}.png").stat().st_size > 10_000, name
