@@ -77,12 +77,14 @@ def _lidar_rate() -> float:
     return 3 * config.lidar_beams / statistics.median(times)
 
 
-def _run_figures(out: Path, run_seconds: float) -> dict:
-    """A default 3-robot run: ticks/s and the recorded deltas' bytes per changed cell."""
+def _run_figures(out: Path, run_seconds: float, robots: int) -> dict:
+    """A run of the default world at the default rates with `robots` robots: ticks/s, the
+    real-time factor, and the recorded deltas' bytes per changed cell."""
     from experiments.api import run
     from transport.messages import Delta
 
-    result = run(RunConfig(), run={"out_dir": str(out)},
+    result = run(RunConfig(), run={"out_dir": str(out),
+                                   "robots": [f"r{k}" for k in range(robots)]},
                  sim={"max_sim_time_s": run_seconds}, agent={"record_deltas": True})
     per_cell, decode_us = [], []
     for path in sorted((out / "deltas").glob("*.bin")):
@@ -94,6 +96,7 @@ def _run_figures(out: Path, run_seconds: float) -> dict:
             per_cell.append(len(payload) / d.index.size)
     sim_facts = json.loads((out / "nodes" / "sim.json").read_text())
     return {
+        "run_robots": robots,
         "run_sim_time_s": result.metrics["sim_time_s"],
         "run_ticks_per_s": sim_facts["ticks"] / sim_facts["loop_wall_s"],
         "run_realtime_factor": sim_facts["sim_time_s"] / sim_facts["loop_wall_s"],
@@ -104,7 +107,7 @@ def _run_figures(out: Path, run_seconds: float) -> dict:
     }
 
 
-def run_benchmarks(out: Path, run_seconds: float) -> dict:
+def run_benchmarks(out: Path, run_seconds: float, robots: int = 4) -> dict:
     warm_kernels()
     result = {
         "ray_integration_synthetic": _integration_rate(synthetic_scans(N_SCANS), 10.0),
@@ -113,5 +116,5 @@ def run_benchmarks(out: Path, run_seconds: float) -> dict:
         "zenoh_overhead_bytes_per_message": {"spaced_2ms": measure_overhead(gap_s=0.002),
                                              "burst": measure_overhead(gap_s=0.0)},
     }
-    result.update(_run_figures(out, run_seconds))
+    result.update(_run_figures(out, run_seconds, robots))
     return result

@@ -79,7 +79,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks; prints one JSON object")
     bench.add_argument("--run-seconds", type=float, default=120.0,
-                       help="sim time of the 3-robot run measured [s]")
+                       help="sim time of the run measured [s]")
+    bench.add_argument("--robots", type=int, default=4, help="robots of the run measured")
     bench.add_argument("--out", type=Path, default=Path("out-bench"))
 
     for role in ("sim", "merger", "agent"):
@@ -192,7 +193,7 @@ def _cmd_score(args) -> int:
 def _cmd_bench(args) -> int:
     from experiments.bench import run_benchmarks
 
-    print(json.dumps(run_benchmarks(args.out, args.run_seconds), indent=2))
+    print(json.dumps(run_benchmarks(args.out, args.run_seconds, args.robots), indent=2))
     return 0
 
 
