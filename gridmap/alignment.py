@@ -39,14 +39,18 @@ def max_pool(occupied: np.ndarray, factor: int) -> np.ndarray:
 
 
 def precompute_max_grids(field: np.ndarray, levels: int) -> np.ndarray:
-    """(levels, H + 2^levels, W + 2^levels) stack: level h holds, at (r, c), the max of field over
-    rows r - 2^h + 1 .. r and columns c - 2^h + 1 .. c (offset by the padding), so a node covering
-    translations [x, x + 2^h) x [y, y + 2^h) is bounded by one lookup per point."""
+    """(levels, H + 2^(levels+1), W + 2^(levels+1)) stack: level h holds, at (r, c), the max of
+    field over rows r - 2^h + 1 .. r and columns c - 2^h + 1 .. c (offset by the padding), so a
+    node covering translations [x, x + 2^h) x [y, y + 2^h) is bounded by one lookup per point.
+
+    The field is padded on both sides: a window that reaches past the field's far edge still
+    sees the cells it overlaps (without the far padding such points counted 0 and the bound
+    was no bound: true matches near the far edges were pruned)."""
     h, w = field.shape
     pad = 1 << levels
-    out = np.zeros((levels + 1, h + pad, w + pad))
-    base = np.zeros((h + pad, w + pad))
-    base[pad:, pad:] = field
+    out = np.zeros((levels + 1, h + 2 * pad, w + 2 * pad))
+    base = np.zeros((h + 2 * pad, w + 2 * pad))
+    base[pad:pad + h, pad:pad + w] = field
     out[0] = base
     for lv in range(1, levels + 1):
         s = 1 << (lv - 1)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from gridmap.alignment import align, refine
+from gridmap.alignment import Alignment, align, refine
 from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel, classify
 from gridmap.grid import Grid, GridSpec
 from gridmap.transform import Pose2, compose, invert
@@ -97,63 +97,29 @@ class MergeGraph:
         c = self.config
         va, ka = a.fusion.values()
         vb, kb = b.fusion.values()
-        if va.size == 0 or vb.size == 0:
-            return
-        occ_a = classify(va, ka) == OCCUPIED
-        occ_b = classify(vb, kb) == OCCUPIED
-        if occ_a.sum() < c.align_min_occupied or occ_b.sum() < c.align_min_occupied:
-            return
         ga, gb = a.fusion.grid, b.fusion.grid
-        res = self.spec.resolution_m
-        found = align(occ_b, gb.i0, gb.j0, occ_a, ga.i0, ga.j0, res,
-                      min_score=c.align_min_score, min_margin=c.align_min_margin,
-                      budget=c.align_budget)
-        self.alignment_work += found.work
+        match = gated_match(Grid.of_arrays(self.spec, ga.i0, ga.j0, value=va,
+                                           known=ka.astype(np.uint8)),
+                            Grid.of_arrays(self.spec, gb.i0, gb.j0, value=vb,
+                                           known=kb.astype(np.uint8)), c)
+        if match is None:
+            return  # too little mapped yet: no attempt
+        self.alignment_work += match.work
+        self.last_attempt = (a.anchor, b.anchor, match.found, match.T, match.reason)
+        self.last_conflicts = match.conflicts
         state = self.pairs.setdefault((a.anchor, b.anchor), _PairState())
-        reason = ("budget" if found.exhausted else "score" if found.score < c.align_min_score
-                  else "margin" if found.second_score is not None else "")
-        T = found.T
-        if not reason:
-            T = refine(found.T, occ_b, gb.i0, gb.j0, occ_a, ga.i0, ga.j0, res)
-            reason = "" if self._agrees(va, ka, ga, vb, kb, gb, T) else "agreement"
-        self.last_attempt = (a.anchor, b.anchor, found, T, reason)
-        if reason:
+        if match.reason:
             self.rejected += 1
-            self.rejected_by[reason] = self.rejected_by.get(reason, 0) + 1
+            self.rejected_by[match.reason] = self.rejected_by.get(match.reason, 0) + 1
             state.estimates.clear()
             return
+        T = match.T
         if state.estimates and not _close(state.estimates[-1], T, c.align_consistent_m,
                                           c.align_consistent_rad):
             state.estimates.clear()
         state.estimates.append(T)
         if len(state.estimates) >= c.align_consistent_needed:
-            self._merge(time_s, a, b, T, found.score, layers)
-
-    def _agrees(self, va, ka, ga: Grid, vb, kb, gb: Grid, T_a_b: Pose2) -> bool:
-        """Gate: enough overlap, and occupied and free cells of b agree with a there."""
-        c = self.config
-        src = Grid.of_arrays(self.spec, gb.i0, gb.j0, value=vb, known=kb.astype(np.uint8))
-        h, w = va.shape
-        lo = np.zeros((h, w), np.int16)
-        kn = np.zeros((h, w), np.uint8)
-        warp_box(src, T_a_b, lo, kn, ga.i0, ga.j0, (0, h), (0, w))
-        cls_a = classify(va, ka)
-        cls_b = classify(lo, kn)
-        both = (cls_a != 0) & (cls_b != 0)
-        if int(both.sum()) < c.align_min_overlap_cells:
-            return False
-        b_occ = both & (cls_b == OCCUPIED)
-        b_free = both & (cls_b == FREE)
-        # A conflict is a disagreement more than one cell away from agreement, so the cell-level
-        # jitter of two maps of the same wall does not count.
-        near = np.ones((3, 3), dtype=bool)
-        a_free_far = (cls_a == FREE) & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
-        a_occ_far = (cls_a == OCCUPIED) & ~ndimage.binary_dilation(cls_a == FREE, near)
-        self.last_conflicts = (
-            float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
-            float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))))
-        return self.last_conflicts[0] <= c.align_max_occupied_conflict and \
-            self.last_conflicts[1] <= c.align_max_free_conflict
+            self._merge(time_s, a, b, T, match.found.score, layers)
 
     def _merge(self, time_s: float, a: Cluster, b: Cluster, T_a_b: Pose2, score: float,
                layers: dict[str, Grid]) -> None:
@@ -193,6 +159,72 @@ class MergeGraph:
                 if math.hypot(d[0], d[1]) > 0.005 or abs(d[2]) > 0.0005:
                     cl.members[r] = T_new
                     cl.fusion.set_alignment(r, T_new, layer)
+
+
+@dataclass(frozen=True)
+class Match:
+    """One gated alignment attempt of source onto target: T_target_source and why it was
+    rejected ("" when accepted; "budget", "score", "margin" or "agreement")."""
+
+    T: Pose2
+    reason: str
+    found: Alignment
+    work: int
+    conflicts: tuple[float, float] | None  # occupied / free conflict shares, when measured
+
+
+def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
+    """Global search of T_target_source (branch and bound, then refinement) through the gate:
+    score, margin over the best hypothesis outside 1 m and 10 deg, overlap, agreement of
+    occupied and free cells. None when either map has too few occupied cells to try.
+
+    target, source : grids with "value" (log-odds units) and "known" channels.
+    """
+    occ_t = classify(target["value"], target["known"]) == OCCUPIED
+    occ_s = classify(source["value"], source["known"]) == OCCUPIED
+    if occ_t.sum() < c.align_min_occupied or occ_s.sum() < c.align_min_occupied:
+        return None
+    res = target.spec.resolution_m
+    found = align(occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res,
+                  min_score=c.align_min_score, min_margin=c.align_min_margin,
+                  budget=c.align_budget)
+    reason = ("budget" if found.exhausted else "score" if found.score < c.align_min_score
+              else "margin" if found.second_score is not None else "")
+    T, conflicts = found.T, None
+    if not reason:
+        T = refine(found.T, occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
+        agrees, conflicts = _agreement(target, source, T, c)
+        reason = "" if agrees else "agreement"
+    return Match(T, reason, found, found.work, conflicts)
+
+
+def _agreement(target: Grid, source: Grid, T: Pose2, c: MergerConfig
+               ) -> tuple[bool, tuple[float, float] | None]:
+    """Gate: enough overlap, and occupied and free cells of source agree with target there.
+
+    Returns (agrees, (occupied conflict share, free conflict share) or None without overlap).
+    """
+    h, w = target.shape
+    lo = np.zeros((h, w), np.int16)
+    kn = np.zeros((h, w), np.uint8)
+    warp_box(source, T, lo, kn, target.i0, target.j0, (0, h), (0, w))
+    cls_a = classify(target["value"], target["known"])
+    cls_b = classify(lo, kn)
+    both = (cls_a != 0) & (cls_b != 0)
+    if int(both.sum()) < c.align_min_overlap_cells:
+        return False, None
+    b_occ = both & (cls_b == OCCUPIED)
+    b_free = both & (cls_b == FREE)
+    # A conflict is a disagreement more than one cell away from agreement, so the cell-level
+    # jitter of two maps of the same wall does not count.
+    near = np.ones((3, 3), dtype=bool)
+    a_free_far = (cls_a == FREE) & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
+    a_occ_far = (cls_a == OCCUPIED) & ~ndimage.binary_dilation(cls_a == FREE, near)
+    conflicts = (float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
+                 float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))))
+    agrees = conflicts[0] <= c.align_max_occupied_conflict and \
+        conflicts[1] <= c.align_max_free_conflict
+    return agrees, conflicts
 
 
 def _close(a: Pose2, b: Pose2, tol_m: float, tol_rad: float) -> bool:

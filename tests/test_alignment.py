@@ -34,16 +34,35 @@ def aces(data_dir):
     return read_carmen(data_dir / "laser" / "aces" / "aces-corrected.log.gz").scans
 
 
-def test_max_grids_bound_every_window():
+def test_max_grids_bound_every_window_also_past_the_far_edges():
     field = np.random.default_rng(0).random((13, 17))
     grids = precompute_max_grids(field, 3)
     pad = 8
     for lv in range(4):
         w = 1 << lv
-        for r in range(13):
-            for c in range(17):
+        for r in range(13 + w - 1):  # windows ending past the last row still see its cells
+            for c in range(17 + w - 1):
                 window = field[max(r - w + 1, 0):r + 1, max(c - w + 1, 0):c + 1]
                 assert grids[lv, r + pad, c + pad] == window.max()
+
+
+@pytest.mark.parametrize("overlap", [1.0, 0.3])
+def test_pieces_whose_match_reaches_the_far_edges_are_found(data_dir, overlap):
+    """Two pieces of the Intel map sharing their whole extent (or 30 % of it) in frames 135
+    degrees apart: the true pose puts source points at the target's far edges, where a bound
+    that ignored the far padding pruned the optimum (score 0, nothing found)."""
+    from experiments.replay import reference_map
+    from experiments.studies.align_vs_orb import pieces
+
+    ref = reference_map(read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
+                        30.0, (0.0, 0.0, 0.0))
+    a, b, truth = pieces(ref, overlap, math.radians(135.0))
+    occ_a = classify(a["value"], a["known"]) == OCCUPIED
+    occ_b = classify(b["value"], b["known"]) == OCCUPIED
+    found = align(occ_b, b.i0, b.j0, occ_a, a.i0, a.j0, 0.05, min_score=0.45)
+    err = compose(invert(truth), found.T)
+    assert found.score > 0.5
+    assert math.hypot(err[0], err[1]) < 0.3 and abs(err[2]) < math.radians(3.0)
 
 
 @pytest.mark.parametrize("seed", range(3))
