@@ -2,11 +2,15 @@
 per log and mode into experiments/results/replay/runs.csv (runs resume from --work).
 
     python -m experiments.studies.replay_logs [--timeout 600] [--work runs/replay]
+        [--logs intel aces] [--modes corrected]
+
+With --logs or --modes only those rows are run again; the table keeps the other rows.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import subprocess
 import sys
@@ -24,18 +28,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=600.0, help="wall time per replay [s]")
     p.add_argument("--work", type=Path, default=Path("runs/replay"))
     p.add_argument("--robots", type=int, default=3)
+    p.add_argument("--logs", nargs="+", help="only these logs (folder names)")
+    p.add_argument("--modes", nargs="+", choices=("corrected", "odometry"),
+                   default=["corrected", "odometry"])
     args = p.parse_args(argv)
     logs = sorted((data_dir() / "laser").glob("*/*-corrected.log.gz"))
     logs.sort(key=lambda q: (q.parent.name not in FIRST, FIRST.index(q.parent.name)
                              if q.parent.name in FIRST else 0, q.parent.name))
-    rows = []
+    if args.logs:
+        unknown = set(args.logs) - {q.parent.name for q in logs}
+        if unknown:
+            raise SystemExit(f"no such logs: {', '.join(sorted(unknown))}")
+        logs = [q for q in logs if q.parent.name in args.logs]
+    table = RESULTS / "runs.csv"
+    rows = {(r["log"], r["poses"]): r for r in _read(table)}
     for log in logs:
-        for poses in ("corrected", "odometry"):
+        for poses in args.modes:
             out = args.work / f"{log.parent.name}_{poses}"
-            rows.append(_row(log, poses, out, args))
-            print(json.dumps(rows[-1]), flush=True)
-            write_csv(RESULTS / "runs.csv", rows)
+            rows[(log.parent.name, poses)] = _row(log, poses, out, args)
+            print(json.dumps(rows[(log.parent.name, poses)]), flush=True)
+            write_csv(table, list(rows.values()))
     return 0
+
+
+def _read(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def _row(log: Path, poses: str, out: Path, args) -> dict:
