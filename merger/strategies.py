@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from importlib import metadata
 from typing import TYPE_CHECKING, ClassVar
 
@@ -55,6 +56,22 @@ class Strategy(ABC):
         bonus = self.config.hysteresis_m if problem.keeps_target(robot, cand) else 0.0
         return cand.cost_m - bonus
 
+    def sequential(self, problem: AssignmentProblem, utility: Callable[[Candidate], float],
+                   chosen_one: Callable[[Candidate], None]) -> dict[str, Candidate]:
+        """Burgard's sequential assignment: repeatedly give the (robot, candidate) pair of
+        highest utility x utility_weight_m - cost to its robot, then tell chosen_one (which
+        lowers the utilities the choice covers). Ties go to the first in sorted robot order."""
+        left = problem.robots()
+        chosen: dict[str, Candidate] = {}
+        while left:
+            _, robot, cand = max(
+                ((utility(x) * self.config.utility_weight_m - self.cost(problem, r, x), r, x)
+                 for r in left for x in problem.candidates[r]), key=lambda t: t[0])
+            chosen[robot] = cand
+            left.remove(robot)
+            chosen_one(cand)
+        return chosen
+
 
 class Nearest(Strategy):
     name = "nearest"
@@ -68,23 +85,17 @@ class Greedy(Strategy):
     name = "greedy"
 
     def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
-        """Repeatedly give the (robot, frontier) pair of highest utility x weight - cost to its
-        robot, then discount the utility of frontiers within discount_radius_m of its target."""
-        c = self.config
+        """Utility 1 per frontier, discounted within discount_radius_m of each chosen target."""
+        radius = self.config.discount_radius_m
         utility = [1.0] * len(problem.frontier_xy)
-        left = problem.robots()
-        chosen: dict[str, Candidate] = {}
-        while left:
-            score, robot, cand = max(
-                ((utility[x.frontier] * c.utility_weight_m - self.cost(problem, r, x), r, x)
-                 for r in left for x in problem.candidates[r]), key=lambda t: t[0])
-            chosen[robot] = cand
-            left.remove(robot)
+
+        def discount(cand: Candidate) -> None:
             for f, xy in enumerate(problem.frontier_xy):
                 d = math.dist(xy, cand.target_xy)
-                if d < c.discount_radius_m:
-                    utility[f] *= d / c.discount_radius_m
-        return chosen
+                if d < radius:
+                    utility[f] *= d / radius
+
+        return self.sequential(problem, lambda x: utility[x.frontier], discount)
 
 
 class Hungarian(Strategy):
@@ -127,21 +138,16 @@ class InformationGain(Strategy):
             return (math.floor((xy[1] / problem.res_m - problem.j0) / factor),
                     math.floor((xy[0] / problem.res_m - problem.i0) / factor))
 
-        left = problem.robots()
         utility = {x.target_xy: gains.gain(cell(x.target_xy))
-                   for r in left for x in problem.candidates[r]}
-        chosen: dict[str, Candidate] = {}
-        while left:
-            score, robot, cand = max(
-                ((utility[x.target_xy] * c.utility_weight_m - self.cost(problem, r, x), r, x)
-                 for r in left for x in problem.candidates[r]), key=lambda t: t[0])
-            chosen[robot] = cand
-            left.remove(robot)
+                   for r in problem.robots() for x in problem.candidates[r]}
+
+        def claim(cand: Candidate) -> None:
             gains.claim(cell(cand.target_xy))
             for xy in utility:  # only views that overlap the claimed one lose gain
                 if math.dist(xy, cand.target_xy) < 2 * c.gain_radius_m + cell_m:
                     utility[xy] = gains.gain(cell(xy))
-        return chosen
+
+        return self.sequential(problem, lambda x: utility[x.target_xy], claim)
 
 
 _BUILTIN: dict[str, type[Strategy]] = {

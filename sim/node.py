@@ -118,6 +118,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     cmds: dict[int, dict[str, Command]] = {}
     dones: dict[int, Done] = {}
     verdicts: dict[int, Verdict] = {}
+    by_tick = {keys.done: (Done, dones), keys.verdict: (Verdict, verdicts)}
     merger_sent = {r: 0 for r in robots}
     k = 0
     while True:
@@ -149,16 +150,11 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
                 log.warning("sim: node %s left at tick %d", ev.key, k)
             elif ev.kind == "joined":
                 alive.add(ev.key)
-            elif ev.key == keys.done:
+            elif ev.key in by_tick:  # the merger's done, the monitor's verdict
+                kind, held = by_tick[ev.key]
                 try:
-                    d = Done.decode(ev.payload)
-                    dones[d.tick] = d
-                except DecodeError as e:
-                    bad.drop(ev.key, e.reason, str(e))
-            elif ev.key == keys.verdict:
-                try:
-                    v = Verdict.decode(ev.payload)
-                    verdicts[v.tick] = v
+                    msg = kind.decode(ev.payload)
+                    held[msg.tick] = msg
                 except DecodeError as e:
                     bad.drop(ev.key, e.reason, str(e))
             else:
