@@ -15,10 +15,11 @@ from agents.config import AgentConfig
 from agents.navigation import plan_path, pure_pursuit
 from agents.scan_matching import MatcherConfig, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
-from gridmap.delta import extract_dirty, mark_dirty
+from gridmap.delta import box_patch, extract_dirty, known_bounds, mark_dirty
 from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
+from transport.encodings import ENCODINGS, Encoding
 from transport.messages import Ack, Command, Delta, Goal, PoseEstimate, Scan, Status
 
 
@@ -50,16 +51,18 @@ class Agent:
     config : agent settings.
     tick_s : sim tick [s].
     model : the cell model of its grid (log-odds unless a study compares models).
+    encoding : how its deltas go on the wire (transport.encodings).
     """
 
     def __init__(self, robot_id: str, config: AgentConfig, tick_s: float,
-                 model: CellModel = LOGODDS_MODEL):
+                 model: CellModel = LOGODDS_MODEL, encoding: Encoding = ENCODINGS["sparse-z"]):
         if config.scan_matching and model is not LOGODDS_MODEL:
             raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
         self.robot_id = robot_id
         self.config = config
         self.tick_s = tick_s
         self.model = model
+        self.encoding = encoding
         self.grid = robot_grid(GridSpec(config.resolution_m), misses=model.has_misses)
         self.integrator = ScanIntegrator(model)
         self.pose: Pose2 = (0.0, 0.0, 0.0)  # estimate in the robot's own (start) frame
@@ -130,17 +133,29 @@ class Agent:
 
     # --- deltas --------------------------------------------------------------------------
     def _make_delta(self, tick: int) -> Delta | None:
-        patch = extract_dirty(self.grid, self.config.max_delta_cells)
+        """The changed cells (up to max_delta_cells), as the run's encoding sends them: those
+        cells, the box around them, or every known cell's box (full: every period)."""
+        e = self.encoding
+        cap = self.config.max_delta_cells if e.cells != "known_box" else self.grid["value"].size
+        changed = extract_dirty(self.grid, cap)
+        patch = changed
+        if e.cells == "changed_box" and changed is not None:
+            r0, c0 = changed.j_min - self.grid.j0, changed.i_min - self.grid.i0
+            patch = box_patch(self.grid, r0, r0 + changed.height, c0, c0 + changed.width)
+        elif e.cells == "known_box":
+            bounds = known_bounds(self.grid)
+            patch = box_patch(self.grid, *bounds) if bounds is not None else None
         if patch is None:
             return None
         seq = self.next_seq
         self.next_seq += 1
-        i, j = patch.lattice_cells()
-        self.in_flight[seq] = _InFlight(tick, i, j)
+        if changed is not None:  # resends repair what changed; the rest was never news
+            i, j = changed.lattice_cells()
+            self.in_flight[seq] = _InFlight(tick, i, j)
         value_type = "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
         return Delta(self.robot_id, seq, tick, self.pose, patch.i_min, patch.j_min, patch.width,
                      patch.height, patch.index, patch.value, patch.known, value_type,
-                     patch.misses)
+                     patch.misses, e.name)
 
     def _resend_expired(self, tick: int) -> None:
         """Cells of deltas not acknowledged in time go out again in the next delta."""

@@ -16,6 +16,7 @@ from gridmap.mapio import write_ros_map
 from transport.accounting import BadMessages
 from transport.bus import Bus
 from transport.codec import DecodeError
+from transport.encodings import encoding
 from transport.keys import Keys
 from transport.messages import Ack, Clock, Goal, Scan, TickMarker
 from transport.settings import RunSettings
@@ -29,7 +30,7 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
     if robot_id not in run.robots:
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
     keys = Keys(run.run_id)
-    agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model))
+    agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model), encoding(run.encoding))
     bus = Bus(keys, robot_id, run.hub)
     bad = BadMessages(robot_id)
     try:

@@ -48,6 +48,8 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="noisy odometry (alpha1..4 of sim.odometry_alphas) and scan matching")
     run.add_argument("--strategy", help="assignment strategy: nearest | greedy | hungarian | "
                      "gain | a registered name")
+    run.add_argument("--encoding", help="map deltas on the wire: full | full-z | patch | "
+                     "sparse | sparse-z (default)")
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress line")
 
@@ -130,6 +132,8 @@ def _cmd_run(args) -> int:
         overrides["known_starts"] = False
     if args.spread_starts:
         overrides["start_layout"] = "spread"
+    if args.encoding:
+        overrides["encoding"] = args.encoding
     if args.odometry_noise:
         sim["perfect_odometry"] = False
         agent["scan_matching"] = True

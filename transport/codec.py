@@ -1,5 +1,10 @@
-"""Compact coding of cell patches: delta-coded indices as LEB128 varints, int8 values and
-packed known flags, zstd-compressed together."""
+"""Coding of cell patches on the wire.
+
+sparse (the default, compressed): delta-coded indices as LEB128 varints, values and packed
+known flags, zstd-compressed together; sparse raw: uint32 indices, values, known bits, as they
+are. dense: every cell of a box, values and known bits (optionally zstd), as ROS
+OccupancyGrid / OccupancyGridUpdate messages carry them.
+"""
 
 from __future__ import annotations
 
@@ -62,29 +67,43 @@ def decode_varints(buf: bytes, count: int) -> np.ndarray:
 VALUE_DTYPES = {"i1": np.dtype("<i1"), "i2": np.dtype("<i2")}  # wire names of value dtypes
 
 
+LAYOUTS = ("sparse", "dense")
+
+
 def encode_cells(index: np.ndarray, value: np.ndarray, known: np.ndarray, value_type: str = "i1",
-                 misses: np.ndarray | None = None) -> bytes:
-    """zstd(varint gaps of sorted indices || values || [int16 misses] || packed known bits).
+                 misses: np.ndarray | None = None, layout: str = "sparse",
+                 compress: bool = True) -> bytes:
+    """[zstd](indices || values || [int16 misses] || packed known bits).
 
     value_type: "i1" (int8, lossless for log-odds and HIMM) or "i2" (int16, counting models).
+    layout "sparse": indices as varint gaps (compressed) or uint32 (raw); "dense": no indices,
+    index must be every cell of the box, 0..N-1.
     """
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if index.size and np.any(np.diff(index) <= 0):
         raise ValueError("cell indices must be strictly increasing")
+    if layout == "dense" and index.size and index[-1] != index.size - 1:
+        raise ValueError("a dense patch holds every cell of its box")
     dtype = VALUE_DTYPES[value_type]
     info = np.iinfo(dtype)
     v = np.asarray(value)
     if v.size and (v.min() < info.min or v.max() > info.max):
         raise ValueError(f"cell values outside {value_type}: {v.min()}..{v.max()}")
-    gaps = np.diff(np.asarray(index, dtype=np.int64), prepend=0)
-    raw = encode_varints(gaps) + v.astype(dtype).tobytes()
+    raw = b""
+    if layout == "sparse":
+        idx = np.asarray(index, dtype=np.int64)
+        raw = (encode_varints(np.diff(idx, prepend=0)) if compress
+               else idx.astype("<u4").tobytes())
+    raw += v.astype(dtype).tobytes()
     if misses is not None:
         raw += np.asarray(misses).astype("<i2").tobytes()
     raw += np.packbits(np.asarray(known, dtype=bool)).tobytes()
-    return zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw)
+    return zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw) if compress else raw
 
 
 def decode_cells(blob: bytes, count: int, box_cells: int, value_type: str = "i1",
-                 with_misses: bool = False
+                 with_misses: bool = False, layout: str = "sparse", compressed: bool = True
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Inverse of encode_cells, validating every length and bound.
 
@@ -93,21 +112,38 @@ def decode_cells(blob: bytes, count: int, box_cells: int, value_type: str = "i1"
     """
     if value_type not in VALUE_DTYPES:
         raise DecodeError("value_type", f"unknown value type {value_type!r}")
-    if count < 0 or count > box_cells:
-        raise DecodeError("cell_count", f"{count} cells in a box of {box_cells}")
+    if layout not in LAYOUTS:
+        raise DecodeError("layout", f"unknown layout {layout!r}")
+    if count < 0 or count > box_cells or (layout == "dense" and count != box_cells):
+        raise DecodeError("cell_count", f"{count} cells in a {layout} box of {box_cells}")
     width = VALUE_DTYPES[value_type].itemsize + (2 if with_misses else 0)
-    limit = count * (MAX_VARINT_BYTES + width) + (count + 7) // 8 + 16
-    try:
-        raw = zstandard.ZstdDecompressor().decompress(blob, max_output_size=limit)
-    except zstandard.ZstdError as e:
-        raise DecodeError("zstd", str(e)) from e
     tail = count * width + (count + 7) // 8
+    index_bytes = {"dense": 0, "sparse": count * (MAX_VARINT_BYTES if compressed else 4)}
+    limit = index_bytes[layout] + tail + 16
+    if compressed:
+        try:
+            raw = zstandard.ZstdDecompressor().decompress(blob, max_output_size=limit)
+        except zstandard.ZstdError as e:
+            raise DecodeError("zstd", str(e)) from e
+    else:
+        raw = bytes(blob)
     if len(raw) < tail:
         raise DecodeError("truncated", f"{len(raw)} bytes, need at least {tail}")
-    gaps = decode_varints(raw[:len(raw) - tail], count)
-    index = np.cumsum(gaps)
-    if count and (np.any(gaps[1:] <= 0) or index[-1] >= box_cells):
-        raise DecodeError("index_bounds", "indices not increasing or outside the box")
+    if layout == "dense":
+        if len(raw) != tail:
+            raise DecodeError("length", f"{len(raw)} bytes for a dense box of {count} cells")
+        index = np.arange(count, dtype=np.int64)
+    elif compressed:
+        gaps = decode_varints(raw[:len(raw) - tail], count)
+        index = np.cumsum(gaps)
+        if count and (np.any(gaps[1:] <= 0) or index[-1] >= box_cells):
+            raise DecodeError("index_bounds", "indices not increasing or outside the box")
+    else:
+        if len(raw) != 4 * count + tail:
+            raise DecodeError("length", f"{len(raw)} bytes for {count} raw sparse cells")
+        index = np.frombuffer(raw, dtype="<u4", count=count).astype(np.int64)
+        if count and (np.any(np.diff(index) <= 0) or index[-1] >= box_cells):
+            raise DecodeError("index_bounds", "indices not increasing or outside the box")
     at = len(raw) - tail
     dtype = VALUE_DTYPES[value_type]
     value = np.frombuffer(raw, dtype=dtype, count=count, offset=at).copy()

@@ -13,6 +13,7 @@ import msgpack
 import numpy as np
 
 from transport.codec import DecodeError, decode_cells, encode_cells
+from transport.encodings import DEFAULT_ENCODING, ENCODINGS, encoding
 
 VERSION = 1
 LATTICE_LIMIT = 2**20
@@ -180,14 +181,16 @@ class Delta:
     known: np.ndarray  # (N,) bool
     value_type: str = "i1"
     misses: np.ndarray | None = None  # (N,) int16, counting cell models only
+    encoding: str = DEFAULT_ENCODING  # transport.encodings; dense ones hold the whole box
 
     def encode(self) -> bytes:
+        e = encoding(self.encoding)
         return _pack("delta", {
             "robot": self.robot, "seq": self.seq, "k": self.tick, "pose": list(self.pose),
             "box": [self.i_min, self.j_min, self.width, self.height], "n": int(self.index.size),
-            "vt": self.value_type, "mi": self.misses is not None,
+            "vt": self.value_type, "mi": self.misses is not None, "enc": e.name,
             "cells": encode_cells(self.index, self.value, self.known, self.value_type,
-                                  self.misses)})
+                                  self.misses, e.layout, e.compressed)})
 
     @staticmethod
     def decode(p: bytes) -> Delta:
@@ -196,10 +199,15 @@ class Delta:
         n = _int(d, "n", "delta", 0, box[2] * box[3])
         vt = _get(d, "vt", str, "delta")
         with_misses = _get(d, "mi", bool, "delta")
+        name = _get(d, "enc", str, "delta")
+        if name not in ENCODINGS:
+            raise DecodeError("encoding", f"unknown encoding {name!r}")
+        e = ENCODINGS[name]
         index, value, known, misses = decode_cells(_get(d, "cells", bytes, "delta"), n,
-                                                   box[2] * box[3], vt, with_misses)
+                                                   box[2] * box[3], vt, with_misses, e.layout,
+                                                   e.compressed)
         return Delta(_robot(d, "delta"), _int(d, "seq", "delta"), _int(d, "k", "delta"),
-                     _pose(d, "pose", "delta"), *box, index, value, known, vt, misses)
+                     _pose(d, "pose", "delta"), *box, index, value, known, vt, misses, name)
 
 
 def _box(d: dict, kind: str) -> tuple[int, int, int, int]:

@@ -10,6 +10,8 @@ import typing
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+from transport.encodings import DEFAULT_ENCODING, ENCODINGS
+
 T = TypeVar("T")
 
 
@@ -26,11 +28,15 @@ class RunSettings:
     start_layout: str = "depot"  # without starts: "depot" (together) or "spread" (apart)
     stop_at_coverage: float = 0.0  # end when the monitor scores this coverage (0: off)
     cell_model: str = "logodds"  # "logodds", "himm" or "counting" (gridmap.cells)
+    encoding: str = DEFAULT_ENCODING  # how maps go on the wire (transport.encodings)
     out_dir: str = "out"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.stop_at_coverage <= 1.0:
             raise ValueError(f"run.stop_at_coverage must be in 0..1, got {self.stop_at_coverage}")
+        if self.encoding not in ENCODINGS:
+            raise ValueError(f"run.encoding must be one of {', '.join(ENCODINGS)}, got "
+                             f"{self.encoding!r}")
 
 
 def from_table(cls: type[T], table: dict[str, Any], where: str) -> T:

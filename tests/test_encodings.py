@@ -1,0 +1,97 @@
+"""Every map encoding round-trips exactly and rebuilds the robot's grid in the merger's layer."""
+
+import numpy as np
+import pytest
+
+from agents.agent import Agent
+from agents.config import AgentConfig
+from gridmap.cells import HIMM, LOGODDS_MODEL
+from gridmap.delta import CellPatch, apply_patch, layer_grid
+from merger.config import MergerConfig
+from merger.merger import Merger
+from sim.carmen import read_carmen
+from transport.codec import DecodeError
+from transport.encodings import ENCODINGS, encoding
+from transport.messages import Ack, Delta, Scan
+
+
+def intel_scans(data_dir, n):
+    return read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz").scans[:n]
+
+
+def run_agent(data_dir, name, model=LOGODDS_MODEL, n=150):
+    """An agent fed real Intel-lab scans (8 m cap) with their corrected poses as odometry,
+    publishing every 0.5 s; returns the agent and every delta payload it sent."""
+    agent = Agent("r0", AgentConfig(publish_period_s=0.5), 0.1, model, encoding(name))
+    payloads = []
+    for k, s in enumerate(intel_scans(data_dir, n)):
+        ranges = np.minimum(np.asarray(s.ranges_m, float), 8.0)
+        scan = Scan("r0", k, ranges, -np.pi / 2, np.pi / (ranges.size - 1), 8.0, s.pose)
+        payloads += publish(agent, k, scan, s.pose)
+    for k in range(n, n + 50):  # no more scans: what is still dirty goes out
+        payloads += publish(agent, k, None, s.pose)
+    return agent, payloads
+
+
+def publish(agent, k, scan, pose):
+    """One tick; every delta is acknowledged at once, as the merger does on the next tick."""
+    out, _ = agent.step(k, scan, pose)
+    deltas = [m for ch, m in out if ch == "delta"]
+    for d in deltas:
+        agent.on_ack(Ack("r0", k, np.array([d.seq], dtype=np.int64)))
+    return [d.encode() for d in deltas]
+
+
+@pytest.mark.parametrize("name", list(ENCODINGS))
+def test_each_encoding_rebuilds_the_robots_grid_exactly(data_dir, name):
+    agent, payloads = run_agent(data_dir, name)
+    merger = Merger(["r0"], MergerConfig(), 0.1, {"r0": (0.0, 0.0, 0.0)})
+    for p in payloads:
+        d = Delta.decode(p)
+        assert d.encoding == name
+        merger.on_delta(d)
+    g, layer = agent.grid, merger.layers["r0"]
+    i0, j0, i1, j1 = g.bounds
+    layer.ensure(i0, j0, i1 - 1, j1 - 1)
+    r, c = j0 - layer.j0, i0 - layer.i0
+    h, w = g.shape
+    for ch in ("value", "known"):
+        np.testing.assert_array_equal(layer[ch][r:r + h, c:c + w], g[ch], err_msg=ch)
+
+
+def test_encodings_differ_in_bytes_as_designed(data_dir):
+    sizes = {name: sum(len(p) for p in run_agent(data_dir, name)[1]) for name in ENCODINGS}
+    # full resends every known cell every period, patch the box of what changed, sparse only
+    # the changed cells; compression only shrinks
+    assert sizes["full"] > sizes["patch"] > sizes["sparse"] > sizes["sparse-z"]
+    assert sizes["full-z"] < sizes["full"]
+
+
+def test_dense_patches_carry_counting_misses_and_himm_values(data_dir):
+    for model in (HIMM,):
+        agent, payloads = run_agent(data_dir, "patch", model, n=60)
+        layer = layer_grid(agent.grid.spec, model.has_misses)
+        for k, p in enumerate(payloads):
+            d = Delta.decode(p)
+            apply_patch(layer, CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value,
+                                         d.known, d.misses), k)
+        assert int(layer["value"].max()) == int(agent.grid["value"].max()) <= 15
+
+
+def test_a_bad_encoding_or_a_box_that_does_not_fill_is_named():
+    idx = np.arange(6)
+
+    def delta(width, height, name):
+        return Delta("r0", 0, 0, (0.0, 0.0, 0.0), 0, 0, width, height, idx,
+                     np.zeros(6, np.int16), np.ones(6, bool), encoding=name)
+
+    assert Delta.decode(delta(3, 2, "patch").encode()).index.tolist() == idx.tolist()
+    with pytest.raises(DecodeError) as e:  # 6 cells cannot fill a dense 3 x 3 box
+        Delta.decode(delta(3, 3, "patch").encode())
+    assert e.value.reason == "cell_count"
+    unknown = delta(3, 3, "sparse-z").encode().replace(b"sparse-z", b"sparse-q")
+    with pytest.raises(DecodeError) as e:
+        Delta.decode(unknown)
+    assert e.value.reason == "encoding"
+    with pytest.raises(ValueError, match="unknown encoding"):
+        encoding("png")
