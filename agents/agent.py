@@ -20,7 +20,16 @@ from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
 from transport.encodings import ENCODINGS, Encoding
-from transport.messages import Ack, Command, Delta, Goal, PoseEstimate, Scan, Status
+from transport.messages import (
+    Ack,
+    Command,
+    Delta,
+    ForwardedScan,
+    Goal,
+    PoseEstimate,
+    Scan,
+    Status,
+)
 
 
 @dataclass
@@ -114,15 +123,17 @@ class Agent:
                                                     scan.angles_rad(), scan.max_range_m)
             self.scans_matched += int(matched)
         self.trajectory.append((tick, *self.pose))
-        if scan is not None:
-            self.cells_updated += self.integrator.integrate(
-                self.grid, *self.pose, scan.ranges_m, scan.angles_rad(), scan.max_range_m)
         out: list = []
+        if scan is not None:
+            out += self._integrate(tick, scan)
         if tick % self.publish_every == 0:
-            self._resend_expired(tick)
-            delta = self._make_delta(tick)
-            if delta is not None:
-                out.append(("delta", delta))
+            if self.encoding.cells == "scans":
+                self.grid["dirty"][:] = 0  # the scans went out already
+            else:
+                self._resend_expired(tick)
+                delta = self._make_delta(tick)
+                if delta is not None:
+                    out.append(("delta", delta))
             out.append(("pose", PoseEstimate(self.robot_id, tick, self.pose)))
         v, w = self._drive(tick)
         status = (self.state, self.goal.goal_id)
@@ -130,6 +141,22 @@ class Agent:
             out.append(("status", Status(self.robot_id, tick, *status)))
             self._last_status = status
         return out, Command(self.robot_id, tick, v, w)
+
+    def _integrate(self, tick: int, scan: Scan) -> list:
+        """Integrate the scan; with the "scan" encoding the scan quantised as it goes on the
+        wire (whole mm, float32 pose), so the merger integrating the same numbers holds this
+        grid exactly. Returns what goes to the merger now."""
+        pose, ranges, angles = self.pose, scan.ranges_m, scan.angles_rad()
+        out = []
+        if self.encoding.cells == "scans":
+            mm, pose = ForwardedScan.quantize(scan.ranges_m, self.pose)
+            fs = ForwardedScan(self.robot_id, tick, pose, mm, scan.angle_min_rad,
+                               scan.angle_increment_rad, scan.max_range_m)
+            ranges, angles = fs.ranges_m(), fs.angles_rad()
+            out.append(("fscan", fs))
+        self.cells_updated += self.integrator.integrate(self.grid, *pose, ranges, angles,
+                                                        scan.max_range_m)
+        return out
 
     # --- deltas --------------------------------------------------------------------------
     def _make_delta(self, tick: int) -> Delta | None:

@@ -14,14 +14,15 @@ import numpy as np
 
 from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
-from gridmap.grid import GridSpec
+from gridmap.grid import GridSpec, robot_grid
+from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, apply, compose, invert
 from merger.assignment import AssignmentProblem, frontier_candidates
 from merger.clusters import Cluster, MergeGraph
 from merger.config import MergerConfig
 from merger.fusion import Fusion
 from merger.strategies import make_strategy
-from transport.messages import Ack, Delta, Goal, MapUpdate, PoseEstimate, Status
+from transport.messages import Ack, Delta, ForwardedScan, Goal, MapUpdate, PoseEstimate, Status
 
 
 def known_box(nknown: np.ndarray, margin: int, align: int
@@ -50,10 +51,13 @@ class Merger:
         the robots' maps are aligned as they grow (merger.clusters) and the global frame is the
         first robot's start frame.
     model : the robots' cell model (log-odds unless a study compares models).
+    scans : the robots forward their scans (encoding "scan") instead of map deltas: each layer
+        is then a grid the merger integrates them into.
     """
 
     def __init__(self, robots: list[str], config: MergerConfig, tick_s: float,
-                 T_global_r: dict[str, Pose2] | None, model: CellModel = LOGODDS_MODEL):
+                 T_global_r: dict[str, Pose2] | None, model: CellModel = LOGODDS_MODEL,
+                 scans: bool = False):
         if T_global_r is None and model is not LOGODDS_MODEL:
             raise ValueError("unknown starts (map alignment) need the logodds cell model, "
                              f"not {model.name}")
@@ -62,7 +66,9 @@ class Merger:
         self.tick_s = tick_s
         self.model = model
         spec = GridSpec(config.resolution_m)
-        self.layers = {r: layer_grid(spec, model.has_misses) for r in robots}
+        self.layers = {r: (robot_grid(spec, model.has_misses) if scans
+                           else layer_grid(spec, model.has_misses)) for r in robots}
+        self.integrators = {r: ScanIntegrator(model) for r in robots} if scans else {}
         self.graph = MergeGraph(self.robots, spec, config, T_global_r, model)
         self.known_starts = T_global_r is not None  # known alignments are never re-estimated
         self.align_every = max(1, round(config.align_period_s / tick_s))
@@ -88,6 +94,8 @@ class Merger:
     # --- messages in ---------------------------------------------------------------------
     def on_delta(self, d: Delta) -> None:
         """Apply a delta; ValueError (nothing applied) when it does not fit the cell model."""
+        if self.integrators:
+            raise ValueError(f"a map delta of {d.robot}, but the run forwards scans")
         if (d.misses is not None) != self.model.has_misses:
             raise ValueError(f"delta of {d.robot} {'has' if d.misses is not None else 'lacks'} "
                              f"misses; the {self.model.name} cell model "
@@ -101,6 +109,23 @@ class Merger:
         self.dirty_box[d.robot] = box if old is None else [
             min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]), max(old[3], box[3])]
         self.poses[d.robot] = d.pose
+
+    def on_fscan(self, s: ForwardedScan) -> None:
+        """Integrate a robot's forwarded scan into its layer, as the robot did."""
+        if s.robot not in self.integrators:
+            raise ValueError(f"a forwarded scan of {s.robot}, but the run sends map deltas")
+        layer = self.layers[s.robot]
+        x, y, _ = s.pose
+        self.cells_applied += self.integrators[s.robot].integrate(
+            layer, *s.pose, s.ranges_m(), s.angles_rad(), s.max_range_m)
+        res = layer.spec.resolution_m
+        r = s.max_range_m
+        box = [math.floor((x - r) / res) - 1, math.floor((y - r) / res) - 1,
+               math.floor((x + r) / res) + 2, math.floor((y + r) / res) + 2]
+        old = self.dirty_box[s.robot]
+        self.dirty_box[s.robot] = box if old is None else [
+            min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]), max(old[3], box[3])]
+        self.poses[s.robot] = s.pose
 
     def on_pose(self, p: PoseEstimate) -> None:
         self.poses[p.robot] = p.pose

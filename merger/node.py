@@ -15,13 +15,22 @@ from merger.merger import Merger
 from transport.accounting import BadMessages, ByteCounter
 from transport.bus import Bus
 from transport.codec import DecodeError
+from transport.encodings import encoding
 from transport.keys import FLEET_UP, Keys
-from transport.messages import Clock, Delta, Done, PoseEstimate, Status, TickMarker
+from transport.messages import (
+    Clock,
+    Delta,
+    Done,
+    ForwardedScan,
+    PoseEstimate,
+    Status,
+    TickMarker,
+)
 from transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
-_DECODE = {"delta": Delta.decode, "pose": PoseEstimate.decode, "status": Status.decode,
-           "tick": TickMarker.decode}
+_DECODE = {"delta": Delta.decode, "fscan": ForwardedScan.decode, "pose": PoseEstimate.decode,
+           "status": Status.decode, "tick": TickMarker.decode}
 
 
 def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
@@ -36,7 +45,7 @@ def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
 def run_merger(run: RunSettings, config: MergerConfig, tick_s: float) -> int:
     keys = Keys(run.run_id)
     merger = Merger(list(run.robots), config, tick_s, known_alignments(run),
-                    cell_model(run.cell_model))
+                    cell_model(run.cell_model), scans=encoding(run.encoding).cells == "scans")
     bus = Bus(keys, "merger", run.hub)
     bad = BadMessages("merger")
     try:
@@ -123,6 +132,11 @@ def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
             merger.on_delta(msg)
         except ValueError as e:  # a delta of another cell model: dropped, nothing applied
             bad.drop(key, "cell_model", str(e))
+    elif channel == "fscan":
+        try:
+            merger.on_fscan(msg)
+        except ValueError as e:  # the run does not forward scans
+            bad.drop(key, "encoding", str(e))
     elif channel == "pose":
         merger.on_pose(msg)
     elif channel == "status":

@@ -12,7 +12,7 @@ from merger.merger import Merger
 from sim.carmen import read_carmen
 from transport.codec import DecodeError
 from transport.encodings import ENCODINGS, encoding
-from transport.messages import Ack, Delta, Scan
+from transport.messages import Ack, Delta, ForwardedScan, Scan
 
 
 def intel_scans(data_dir, n):
@@ -34,22 +34,27 @@ def run_agent(data_dir, name, model=LOGODDS_MODEL, n=150):
 
 
 def publish(agent, k, scan, pose):
-    """One tick; every delta is acknowledged at once, as the merger does on the next tick."""
+    """One tick; every delta is acknowledged at once, as the merger does on the next tick.
+    Returns the payloads of deltas or forwarded scans."""
     out, _ = agent.step(k, scan, pose)
-    deltas = [m for ch, m in out if ch == "delta"]
-    for d in deltas:
-        agent.on_ack(Ack("r0", k, np.array([d.seq], dtype=np.int64)))
-    return [d.encode() for d in deltas]
+    for ch, m in out:
+        if ch == "delta":
+            agent.on_ack(Ack("r0", k, np.array([m.seq], dtype=np.int64)))
+    return [m.encode() for ch, m in out if ch in ("delta", "fscan")]
 
 
-@pytest.mark.parametrize("name", list(ENCODINGS))
+@pytest.mark.parametrize("name", list(ENCODINGS))  # scan: the merger integrates the scans
 def test_each_encoding_rebuilds_the_robots_grid_exactly(data_dir, name):
     agent, payloads = run_agent(data_dir, name)
-    merger = Merger(["r0"], MergerConfig(), 0.1, {"r0": (0.0, 0.0, 0.0)})
+    scans = name == "scan"
+    merger = Merger(["r0"], MergerConfig(), 0.1, {"r0": (0.0, 0.0, 0.0)}, scans=scans)
     for p in payloads:
-        d = Delta.decode(p)
-        assert d.encoding == name
-        merger.on_delta(d)
+        if scans:
+            merger.on_fscan(ForwardedScan.decode(p))
+        else:
+            d = Delta.decode(p)
+            assert d.encoding == name
+            merger.on_delta(d)
     g, layer = agent.grid, merger.layers["r0"]
     i0, j0, i1, j1 = g.bounds
     layer.ensure(i0, j0, i1 - 1, j1 - 1)
@@ -60,7 +65,8 @@ def test_each_encoding_rebuilds_the_robots_grid_exactly(data_dir, name):
 
 
 def test_encodings_differ_in_bytes_as_designed(data_dir):
-    sizes = {name: sum(len(p) for p in run_agent(data_dir, name)[1]) for name in ENCODINGS}
+    sizes = {name: sum(len(p) for p in run_agent(data_dir, name)[1]) for name in ENCODINGS
+             if name != "scan"}
     # full resends every known cell every period, patch the box of what changed, sparse only
     # the changed cells; compression only shrinks
     assert sizes["full"] > sizes["patch"] > sizes["sparse"] > sizes["sparse-z"]
@@ -95,3 +101,18 @@ def test_a_bad_encoding_or_a_box_that_does_not_fill_is_named():
     assert e.value.reason == "encoding"
     with pytest.raises(ValueError, match="unknown encoding"):
         encoding("png")
+
+
+def test_forwarded_scans_round_trip_and_bad_ones_are_named():
+    mm, pose = ForwardedScan.quantize(np.array([0.5, np.nan, -1.0, 12.3456, 70.0]),
+                                      (1.23456789, -2.0, 0.1))
+    assert mm.tolist() == [500, 0, 0, 12346, 65534]
+    assert pose[0] == float(np.float32(1.23456789))
+    fs = ForwardedScan("r1", 7, pose, mm, -1.0, 0.5, 10.0)
+    back = ForwardedScan.decode(fs.encode())
+    assert back.pose == pose and back.ranges_mm.tolist() == mm.tolist() and back.tick == 7
+    assert np.isnan(back.ranges_m()[1]) and back.ranges_m()[3] == pytest.approx(12.346)
+    broken = fs.encode().replace(b"rmax", b"rmaz")
+    with pytest.raises(DecodeError) as e:
+        ForwardedScan.decode(broken)
+    assert e.value.reason == "missing_field"

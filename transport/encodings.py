@@ -10,6 +10,9 @@ are coded. All are counted the same way (DESIGN.md: Bandwidth) and all are lossl
 |          | (map_msgs/OccupancyGridUpdate)              |                                 |
 | sparse   | the changed cells                           | uint32 index + value + bits     |
 | sparse-z | the changed cells (default)                 | varint gaps + value + bits, zstd|
+| scan     | no cells: every scan, as slam_toolbox's     | uint16 mm ranges, zstd, float32 |
+|          | decentralised mode; the merger integrates   | pose (ForwardedScan); the robot |
+|          |                                             | integrates the same numbers     |
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class Encoding:
     name: str
-    cells: str  # "changed", "changed_box" or "known_box"
+    cells: str  # "changed", "changed_box", "known_box" or "scans" (no cells: the scans)
     layout: str  # "sparse" or "dense" (transport.codec)
     compressed: bool
 
@@ -31,6 +34,7 @@ ENCODINGS = {e.name: e for e in (
     Encoding("patch", "changed_box", "dense", False),
     Encoding("sparse", "changed", "sparse", False),
     Encoding("sparse-z", "changed", "sparse", True),
+    Encoding("scan", "scans", "sparse", True),
 )}
 DEFAULT_ENCODING = "sparse-z"
 

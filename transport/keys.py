@@ -7,7 +7,7 @@ import re
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 # Robot keys whose payloads count as fleet bandwidth, by direction (DESIGN.md: Bandwidth).
-FLEET_UP = ("delta", "pose", "status", "snapshot")  # agent -> merger
+FLEET_UP = ("delta", "fscan", "pose", "status", "snapshot")  # agent -> merger
 FLEET_DOWN = ("goal", "ack")  # merger -> agent
 
 
@@ -45,8 +45,8 @@ class Keys:
         return f"{self.root}/monitor/verdict"
 
     def robot(self, robot_id: str, channel: str) -> str:
-        """fleetmap/<run>/robot/<id>/<channel>; channel one of scan, cmd, delta, pose, status,
-        tick, link, goal, ack, snapshot."""
+        """fleetmap/<run>/robot/<id>/<channel>; channel one of scan, cmd, delta, fscan, pose,
+        status, tick, link, goal, ack, snapshot."""
         return f"{self.root}/robot/{check_id(robot_id, 'robot id')}/{channel}"
 
     def robots_all(self, channel: str) -> str:

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
+import zstandard
 
 from transport.codec import DecodeError, decode_cells, encode_cells
 from transport.encodings import DEFAULT_ENCODING, ENCODINGS, encoding
@@ -142,6 +143,74 @@ class Scan:
 
     def angles_rad(self) -> np.ndarray:
         return self.angle_min_rad + self.angle_increment_rad * np.arange(self.ranges_m.size)
+
+
+@dataclass(frozen=True)
+class ForwardedScan:
+    """Agent -> merger (encoding "scan"): a scan as the robot integrated it, ranges in whole
+    millimetres (0: no beam) and its pose estimate in float32, so the merger, integrating the
+    same numbers, holds the robot's grid exactly. Payload: zstd(uint16 ranges)."""
+
+    robot: str
+    tick: int
+    pose: Pose  # float32-exact values
+    ranges_mm: np.ndarray  # (N,) uint16
+    angle_min_rad: float
+    angle_increment_rad: float
+    max_range_m: float
+
+    def encode(self) -> bytes:
+        raw = np.asarray(self.ranges_mm, dtype="<u2").tobytes()
+        return _pack("fscan", {
+            "robot": self.robot, "k": self.tick, "n": int(self.ranges_mm.size),
+            "pose": np.asarray(self.pose, dtype="<f4").tobytes(),
+            "ranges": zstandard.ZstdCompressor(level=3).compress(raw),
+            "amin": self.angle_min_rad, "ainc": self.angle_increment_rad,
+            "rmax": self.max_range_m})
+
+    @staticmethod
+    def decode(p: bytes) -> ForwardedScan:
+        d = _unpack(p, "fscan")
+        n = _int(d, "n", "fscan", 1, MAX_BEAMS)
+        try:
+            raw = zstandard.ZstdDecompressor().decompress(_get(d, "ranges", bytes, "fscan"),
+                                                          max_output_size=2 * n + 16)
+        except zstandard.ZstdError as e:
+            raise DecodeError("zstd", str(e)) from e
+        if len(raw) != 2 * n:
+            raise DecodeError("array_length", f"fscan.ranges has {len(raw)} bytes for {n}")
+        pose = _get(d, "pose", bytes, "fscan")
+        if len(pose) != 12:
+            raise DecodeError("array_length", f"fscan.pose has {len(pose)} bytes, need 12")
+        xyz = np.frombuffer(pose, dtype="<f4")
+        if not np.all(np.isfinite(xyz)):
+            raise DecodeError("not_finite", "fscan.pose")
+        rmax = _float(d, "rmax", "fscan")
+        if rmax <= 0:
+            raise DecodeError("out_of_range", f"fscan.rmax = {rmax}")
+        return ForwardedScan(_robot(d, "fscan"), _int(d, "k", "fscan"),
+                             tuple(float(v) for v in xyz),
+                             np.frombuffer(raw, dtype="<u2").astype(np.uint16),
+                             _float(d, "amin", "fscan"), _float(d, "ainc", "fscan"), rmax)
+
+    @staticmethod
+    def quantize(ranges_m: np.ndarray, pose: Pose) -> tuple[np.ndarray, Pose]:
+        """(uint16 mm ranges, float32-exact pose) of a scan; beams that are not positive and
+        finite become 0 (skipped), longer ones than 65.534 m are clipped."""
+        r = np.asarray(ranges_m, dtype=np.float64)
+        ok = np.isfinite(r) & (r > 0)
+        mm = np.zeros(r.shape, dtype=np.uint16)
+        mm[ok] = np.clip(np.rint(r[ok] * 1000.0), 1, 65534).astype(np.uint16)
+        return mm, tuple(float(v) for v in np.asarray(pose, dtype=np.float32))
+
+    def ranges_m(self) -> np.ndarray:
+        """Ranges [m]; 0 mm beams as NaN (the integrator skips them)."""
+        r = self.ranges_mm.astype(np.float64) / 1000.0
+        r[self.ranges_mm == 0] = np.nan
+        return r
+
+    def angles_rad(self) -> np.ndarray:
+        return self.angle_min_rad + self.angle_increment_rad * np.arange(self.ranges_mm.size)
 
 
 @dataclass(frozen=True)
