@@ -51,13 +51,18 @@ class Monitor:
                                g["known"][rr[inside], cc[inside]])
         return out
 
-    def record(self, time_s: float) -> dict:
+    def record(self, time_s: float, tick_s: float) -> dict:
+        """One timeline row: map quality, fleet bytes, and per robot its bytes up and the age
+        [s] of the newest map data the merger holds of it (empty before any)."""
         stats = self.last_stats
         quality = self.scorer.score_on_truth(self.on_truth())
         row = {"t_s": round(time_s, 3), **{k: round(v, 5) for k, v in quality.items()},
                "bytes_up": sum(int(v[0]) for v in stats.values()),
                "bytes_down": sum(int(v[1]) for v in stats.values()),
                "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items()))}
+        for r, v in sorted(stats.items()):
+            row[f"up:{r}"] = int(v[0])
+            row[f"age:{r}"] = round(time_s - v[3] * tick_s, 3) if v[3] >= 0 else None
         self.rows.append(row)
         return row
 

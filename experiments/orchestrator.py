@@ -154,7 +154,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                 log.warning("monitor dropped a bad map update: %s", e)
                 continue
             monitor.apply(update)
-            row = monitor.record(update.tick * tick_s)
+            row = monitor.record(update.tick * tick_s, tick_s)
             if stop_at > 0:
                 bus.publish(keys.verdict, Verdict(update.tick, row["coverage"],
                                                   row["coverage"] >= stop_at).encode())

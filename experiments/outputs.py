@@ -64,6 +64,11 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
                      + agent_facts[r]["messages_sent"] * ZENOH_TCP_OVERHEAD_BYTES)
             for r in robots},
         "bytes_received": {r: merger_facts["bytes_sent"].get(r, 0) for r in robots},
+        # fleet payload bytes (both directions) per m^2 the merged map knows
+        "bytes_per_m2_mapped": round(
+            (sum(agent_facts[r]["bytes_sent"] for r in robots)
+             + sum(merger_facts["bytes_sent"].values()))
+            / max(float(np.count_nonzero(m["known"])) * res * res, 1e-9), 3),
         "messages_sent": {r: agent_facts[r]["messages_sent"] for r in robots},
         "messages_received": {r: merger_facts["messages_sent"].get(r, 0) for r in robots},
         "bytes_received_with_overhead": {
@@ -185,6 +190,8 @@ def _ate_rmse(estimate_file: Path, true_world: np.ndarray, start: list) -> float
 def _write_timeline(path: Path, rows: list[dict]) -> None:
     fields = ["t_s", "coverage", "occ_precision", "wall_recall", "false_free", "bytes_up",
               "bytes_down", "states"]
+    fields += sorted({k for r in rows for k in r if k.startswith(("up:", "age:"))},
+                     key=lambda k: (k.split(":")[1], k))
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()

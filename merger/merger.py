@@ -76,6 +76,7 @@ class Merger:
         self.pending_acks: dict[str, list[int]] = {r: [] for r in robots}
         self.dirty_box: dict[str, list[int] | None] = {r: None for r in robots}
         self.poses: dict[str, Pose2 | None] = {r: None for r in robots}
+        self.newest_data_tick: dict[str, int] = {r: -1 for r in robots}  # staleness of layers
         self.states: dict[str, str] = {r: "idle" for r in robots}
         self.goal_ids: dict[str, int] = {r: -1 for r in robots}  # current goal, -1 none
         self._goals_issued: dict[str, int] = {r: 0 for r in robots}
@@ -104,6 +105,7 @@ class Merger:
                           d.misses)
         self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
         self.pending_acks[d.robot].append(d.seq)
+        self.newest_data_tick[d.robot] = max(self.newest_data_tick[d.robot], d.tick)
         box = [d.i_min, d.j_min, d.i_min + d.width, d.j_min + d.height]
         old = self.dirty_box[d.robot]
         self.dirty_box[d.robot] = box if old is None else [
@@ -126,6 +128,7 @@ class Merger:
         self.dirty_box[s.robot] = box if old is None else [
             min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]), max(old[3], box[3])]
         self.poses[s.robot] = s.pose
+        self.newest_data_tick[s.robot] = max(self.newest_data_tick[s.robot], s.tick)
 
     def on_pose(self, p: PoseEstimate) -> None:
         self.poses[p.robot] = p.pose

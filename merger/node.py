@@ -97,7 +97,8 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
             if update is not None:
                 up = inbound.fleet_bytes("up")
                 down = bus.counter.fleet_bytes("down")
-                stats = {r: [up.get(r, 0), down.get(r, 0), merger.states[r]] for r in robots}
+                stats = {r: [up.get(r, 0), down.get(r, 0), merger.states[r],
+                             merger.newest_data_tick[r]] for r in robots}
                 update = type(update)(**{**update.__dict__, "stats": stats})
                 bus.publish(keys.map, update.encode())
             bus.publish(keys.done, Done(k, dict(sent), explored).encode())

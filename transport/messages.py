@@ -460,8 +460,9 @@ class MapUpdate:
         index, value, known, _ = decode_cells(_get(d, "cells", bytes, "map"), n,
                                               box[2] * box[3])
         stats = _get(d, "stats", dict, "map")
-        if not all(isinstance(v, list) and len(v) == 3 for v in stats.values()):
-            raise DecodeError("field_type", "map.stats must map robots to [up, down, state]")
+        if not all(isinstance(v, list) and len(v) == 4 for v in stats.values()):
+            raise DecodeError("field_type", "map.stats must map robots to [up, down, state, "
+                                            "tick of the newest map data]")
         return MapUpdate(_int(d, "k", "map"), *box, index, value, known, stats)
 
 
