@@ -67,7 +67,7 @@ def test_every_message_round_trips(msg):
 def test_map_update_round_trips():
     d = _delta()
     m = MapUpdate(5, d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known,
-                  {"r0": [10, 2, "driving"]})
+                  {"r0": [10, 2, "driving", 4]})
     _equal(m, MapUpdate.decode(m.encode()))
 
 
