@@ -105,12 +105,8 @@ class Merger:
                           d.misses)
         self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
         self.pending_acks[d.robot].append(d.seq)
-        self.newest_data_tick[d.robot] = max(self.newest_data_tick[d.robot], d.tick)
-        box = [d.i_min, d.j_min, d.i_min + d.width, d.j_min + d.height]
-        old = self.dirty_box[d.robot]
-        self.dirty_box[d.robot] = box if old is None else [
-            min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]), max(old[3], box[3])]
-        self.poses[d.robot] = d.pose
+        self._touched(d.robot, [d.i_min, d.j_min, d.i_min + d.width, d.j_min + d.height],
+                      d.tick, d.pose)
 
     def on_fscan(self, s: ForwardedScan) -> None:
         """Integrate a robot's forwarded scan into its layer, as the robot did."""
@@ -122,13 +118,17 @@ class Merger:
             layer, *s.pose, s.ranges_m(), s.angles_rad(), s.max_range_m)
         res = layer.spec.resolution_m
         r = s.max_range_m
-        box = [math.floor((x - r) / res) - 1, math.floor((y - r) / res) - 1,
-               math.floor((x + r) / res) + 2, math.floor((y + r) / res) + 2]
-        old = self.dirty_box[s.robot]
-        self.dirty_box[s.robot] = box if old is None else [
+        self._touched(s.robot, [math.floor((x - r) / res) - 1, math.floor((y - r) / res) - 1,
+                                math.floor((x + r) / res) + 2, math.floor((y + r) / res) + 2],
+                      s.tick, s.pose)
+
+    def _touched(self, robot: str, box: list[int], tick: int, pose: Pose2) -> None:
+        """A layer changed in lattice box (i_min, j_min, i_end, j_end) with data of tick."""
+        old = self.dirty_box[robot]
+        self.dirty_box[robot] = box if old is None else [
             min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]), max(old[3], box[3])]
-        self.poses[s.robot] = s.pose
-        self.newest_data_tick[s.robot] = max(self.newest_data_tick[s.robot], s.tick)
+        self.poses[robot] = pose
+        self.newest_data_tick[robot] = max(self.newest_data_tick[robot], tick)
 
     def on_pose(self, p: PoseEstimate) -> None:
         self.poses[p.robot] = p.pose
