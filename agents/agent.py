@@ -245,23 +245,28 @@ class Agent:
 
     def _path_blocked(self) -> bool:
         """An obstacle seen within the inflation radius of the next metre of path."""
-        res = self.grid.spec.resolution_m
+        g = self.grid
+        res = g.spec.resolution_m
         r_cells = int(math.ceil((self.config.robot_radius_m + 0.05) / res))
-        h, w = self.grid.shape
+        h, w = g.shape
         x, y, _ = self.pose
+        squares = []  # (r0, r1, c0, c1) around each waypoint of the next metre
         for px, py in self.goal.path:
             if math.hypot(px - x, py - y) > 1.0:
                 break
-            r = int(math.floor(py / res)) - self.grid.j0
-            c = int(math.floor(px / res)) - self.grid.i0
-            r0, r1, c0, c1 = max(r - r_cells, 0), min(r + r_cells + 1, h), max(c - r_cells, 0), \
-                min(c + r_cells + 1, w)
-            if r0 >= r1 or c0 >= c1:
-                continue
-            g = self.grid
-            block = self.model.classify(
-                g["value"][r0:r1, c0:c1], g["known"][r0:r1, c0:c1],
-                g["misses"][r0:r1, c0:c1] if self.model.has_misses else None)
-            if (block == OCCUPIED).any():
-                return True
-        return False
+            r = int(math.floor(py / res)) - g.j0
+            c = int(math.floor(px / res)) - g.i0
+            sq = (max(r - r_cells, 0), min(r + r_cells + 1, h), max(c - r_cells, 0),
+                  min(c + r_cells + 1, w))
+            if sq[0] < sq[1] and sq[2] < sq[3]:
+                squares.append(sq)
+        if not squares:
+            return False
+        # One classification of the box around them all, then a look into each square.
+        R0, R1 = min(q[0] for q in squares), max(q[1] for q in squares)
+        C0, C1 = min(q[2] for q in squares), max(q[3] for q in squares)
+        sl = np.s_[R0:R1, C0:C1]
+        occupied = self.model.classify(g["value"][sl], g["known"][sl],
+                                       g["misses"][sl] if self.model.has_misses else None
+                                       ) == OCCUPIED
+        return any(occupied[r0 - R0:r1 - R0, c0 - C0:c1 - C0].any() for r0, r1, c0, c1 in squares)

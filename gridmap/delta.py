@@ -53,9 +53,12 @@ def extract_dirty(grid: Grid, max_cells: int) -> CellPatch | None:
     The values are the cells' current absolute values, so applying any newer patch wins.
     """
     dirty = grid["dirty"]
-    rows, cols = np.nonzero(dirty)
-    if rows.size == 0:
+    any_rows = np.flatnonzero(dirty.any(axis=1))  # cheap: only rows holding dirty cells
+    if any_rows.size == 0:
         return None
+    r_lo = int(any_rows[0])
+    rows, cols = np.nonzero(dirty[r_lo:int(any_rows[-1]) + 1])
+    rows = rows + r_lo
     if rows.size > max_cells:
         rows, cols = rows[:max_cells], cols[:max_cells]
     dirty[rows, cols] = 0
