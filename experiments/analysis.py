@@ -33,6 +33,8 @@ def speedup(rows: list[dict], axes: list[str], level: str = "95") -> list[dict[s
     out = []
     for key in sorted({k[0] for k in by}, key=str):
         counts = sorted({k[1] for k in by if k[0] == key})
+        if 1 not in counts:
+            continue  # no single-robot runs to compare with
         for n in counts:
             ratios = {s: time_to(by[(key, 1, s)], level) / time_to(by[(key, n, s)], level)
                       for (g, m, s) in by if g == key and m == n and (key, 1, s) in by}
