@@ -15,8 +15,8 @@ from agents.config import AgentConfig
 from agents.navigation import plan_path, pure_pursuit
 from agents.scan_matching import MatcherConfig, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
-from gridmap.delta import box_patch, extract_dirty, known_bounds, mark_dirty
-from gridmap.grid import GridSpec, robot_grid
+from gridmap.delta import box_patch, extract_dirty, mark_dirty
+from gridmap.grid import GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
 from transport.encodings import ENCODINGS, Encoding
@@ -170,7 +170,7 @@ class Agent:
             r0, c0 = changed.j_min - self.grid.j0, changed.i_min - self.grid.i0
             patch = box_patch(self.grid, r0, r0 + changed.height, c0, c0 + changed.width)
         elif e.cells == "known_box":
-            bounds = known_bounds(self.grid)
+            bounds = nonzero_box(self.grid["known"])
             patch = box_patch(self.grid, *bounds) if bounds is not None else None
         if patch is None:
             return None
@@ -265,8 +265,5 @@ class Agent:
         # One classification of the box around them all, then a look into each square.
         R0, R1 = min(q[0] for q in squares), max(q[1] for q in squares)
         C0, C1 = min(q[2] for q in squares), max(q[3] for q in squares)
-        sl = np.s_[R0:R1, C0:C1]
-        occupied = self.model.classify(g["value"][sl], g["known"][sl],
-                                       g["misses"][sl] if self.model.has_misses else None
-                                       ) == OCCUPIED
+        occupied = self.model.classify_grid(g, np.s_[R0:R1, C0:C1]) == OCCUPIED
         return any(occupied[r0 - R0:r1 - R0, c0 - C0:c1 - C0].any() for r0, r1, c0, c1 in squares)

@@ -13,6 +13,7 @@ from matplotlib.figure import Figure
 from experiments.config import RunConfig
 from experiments.monitor import Monitor
 from gridmap.cells import FREE, OCCUPIED, classify
+from gridmap.grid import nonzero_box
 from gridmap.mapio import load_npz, write_ros_map
 from gridmap.scoring import resample_to_truth
 from gridmap.transform import Pose2, compose, invert
@@ -45,6 +46,7 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
     draw_map(out / "map.png", classes, res, i0, j0, trajectories, T_world_global)
 
     sim_time = float(sim_facts["sim_time_s"])
+    distances = {r: path_length(trajectories[r]) for r in robots}
     metrics = {
         "schema": 1,
         "world": world.name,
@@ -75,8 +77,8 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
             r: round(merger_facts["bytes_sent"].get(r, 0)
                      + merger_facts["messages_sent"].get(r, 0) * ZENOH_TCP_OVERHEAD_BYTES)
             for r in robots},
-        "distance_m": {r: round(path_length(trajectories[r]), 3) for r in robots},
-        "distance_total_m": round(sum(path_length(trajectories[r]) for r in robots), 3),
+        "distance_m": {r: round(d, 3) for r, d in distances.items()},
+        "distance_total_m": round(sum(distances.values()), 3),
         "idle_time_s": {r: idle_time_s(trajectories[r], config.sim.tick_s) for r in robots},
         "overlap_ratio": merger_facts["overlap_ratio"],
         "strategy": config.merger.strategy,
@@ -132,12 +134,11 @@ def export_merged_map(out: Path) -> tuple[dict, tuple, tuple]:
 def crop_to_known(classes: np.ndarray, known: np.ndarray, i0: int, j0: int,
                   margin: int = 10) -> tuple[np.ndarray, int, int]:
     """The class map cut to its known cells plus a margin; only unknown cells are dropped."""
-    rows, cols = np.nonzero(known)
-    if rows.size == 0:
+    box = nonzero_box(known)
+    if box is None:
         return classes, i0, j0
-    r0, c0 = max(int(rows.min()) - margin, 0), max(int(cols.min()) - margin, 0)
-    r1, c1 = int(rows.max()) + margin + 1, int(cols.max()) + margin + 1
-    return classes[r0:r1, c0:c1], i0 + c0, j0 + r0
+    r0, c0 = max(box[0] - margin, 0), max(box[2] - margin, 0)
+    return classes[r0:box[1] + margin, c0:box[3] + margin], i0 + c0, j0 + r0
 
 
 def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2,

@@ -145,8 +145,8 @@ def _speedup(folder: Path, rows: list[dict], axes: list[str], lines: list[str]) 
     table = speedup(rows, axes)
     fig, ax = plt.subplots(figsize=(5.0, 3.8))
     counts = sorted({t["robots"] for t in table})
-    for label in sorted({" ".join(str(t.get(a)) for a in lines) or "all" for t in table}):
-        pts = [t for t in table if (" ".join(str(t.get(a)) for a in lines) or "all") == label]
+    for label in sorted({_label(t, lines) for t in table}):
+        pts = [t for t in table if _label(t, lines) == label]
         n = [t["robots"] for t in pts]
         mean = np.array([t["speedup_t95_mean"] for t in pts], dtype=float)
         lo = np.array([t["ci95_lo"] if t["ci95_lo"] is not None else np.nan for t in pts])

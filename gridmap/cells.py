@@ -34,8 +34,8 @@ class LogOddsModel:
 LOGODDS = LogOddsModel()
 
 
-def classify(values: np.ndarray, known: np.ndarray, model: LogOddsModel = LOGODDS) -> np.ndarray:
-    """Classify cells into UNKNOWN / FREE / OCCUPIED.
+def classify(values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Classify cells into UNKNOWN / FREE / OCCUPIED by the log-odds rule (LOGODDS_MODEL).
 
     Parameters
     ----------
@@ -46,12 +46,7 @@ def classify(values: np.ndarray, known: np.ndarray, model: LogOddsModel = LOGODD
     -------
     (H, W) uint8 of UNKNOWN (0), FREE (1), OCCUPIED (2).
     """
-    v = np.clip(values, model.lo_min, model.lo_max)
-    k = known.astype(bool)
-    out = np.zeros(v.shape, dtype=np.uint8)
-    out[k & (v <= model.free_at)] = FREE
-    out[k & (v >= model.occupied_at)] = OCCUPIED
-    return out
+    return LOGODDS_MODEL.classify(values, known)
 
 
 @dataclass(frozen=True)
@@ -96,19 +91,21 @@ class CellModel:
         if self.has_misses:  # counting: occupied at hits / (hits + misses) >= 0.5, n >= 2
             if misses is None:
                 raise ValueError(f"the {self.name} model needs the misses channel")
-            m = np.clip(misses, self.lo, self.hi)
-            n = v.astype(np.int32) + m
-            occupied = k & (n >= 2) & (2 * v.astype(np.int32) >= n)
-            out[k & (n >= 1) & (2 * v.astype(np.int32) < n)] = FREE
-            out[occupied] = OCCUPIED
+            hits = v.astype(np.int32)
+            n = hits + np.clip(misses, self.lo, self.hi)
+            out[k & (n >= 1) & (2 * hits < n)] = FREE
+            out[k & (n >= 2) & (2 * hits >= n)] = OCCUPIED
             return out
         out[k & (v <= self.free_at)] = FREE
         out[k & (v >= self.occupied_at)] = OCCUPIED
         return out
 
-    def classify_grid(self, grid) -> np.ndarray:
-        """Classes of a Grid holding this model's channels ("value", "known", ["misses"])."""
-        return self.classify(grid["value"], grid["known"], grid.arrays.get("misses"))
+    def classify_grid(self, grid, box: tuple[slice, slice] = np.s_[:, :]) -> np.ndarray:
+        """Classes of a Grid holding this model's channels ("value", "known", ["misses"]), or
+        of the array box (a pair of slices) of it."""
+        misses = grid.arrays.get("misses")
+        return self.classify(grid["value"][box], grid["known"][box],
+                             None if misses is None else misses[box])
 
     def display(self, values: np.ndarray, known: np.ndarray,
                 misses: np.ndarray | None = None) -> np.ndarray:

@@ -62,8 +62,8 @@ def extract_dirty(grid: Grid, max_cells: int) -> CellPatch | None:
     if rows.size > max_cells:
         rows, cols = rows[:max_cells], cols[:max_cells]
     dirty[rows, cols] = 0
-    misses = grid["misses"] if "misses" in grid.arrays else None
-    return patch_from_cells(grid, rows, cols, grid["value"], grid["known"], misses)
+    return patch_from_cells(grid, rows, cols, grid["value"], grid["known"],
+                            grid.arrays.get("misses"))
 
 
 def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
@@ -88,20 +88,10 @@ def box_patch(grid: Grid, r0: int, r1: int, c0: int, c1: int) -> CellPatch:
     if h <= 0 or w <= 0:
         raise ValueError(f"empty box rows {r0}:{r1} columns {c0}:{c1}")
     sl = np.s_[r0:r1, c0:c1]
-    misses = grid["misses"][sl].ravel().astype(np.int16) if "misses" in grid.arrays else None
+    misses = grid.arrays.get("misses")
     return CellPatch(grid.i0 + c0, grid.j0 + r0, w, h, np.arange(h * w, dtype=np.int64),
                      grid["value"][sl].ravel().astype(np.int16), grid["known"][sl].ravel() > 0,
-                     misses)
-
-
-def known_bounds(grid: Grid) -> tuple[int, int, int, int] | None:
-    """Array (r0, r1, c0, c1) of the box of the grid's known cells, None when none is."""
-    known = grid["known"]
-    rows = np.flatnonzero(known.any(axis=1))
-    if rows.size == 0:
-        return None
-    cols = np.flatnonzero(known.any(axis=0))
-    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+                     None if misses is None else misses[sl].ravel().astype(np.int16))
 
 
 def mark_dirty(grid: Grid, i: np.ndarray, j: np.ndarray) -> None:

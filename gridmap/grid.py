@@ -113,6 +113,15 @@ class Grid:
         return np.asarray(j) - self.j0, np.asarray(i) - self.i0
 
 
+def nonzero_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Array (r0, r1, c0, c1), end exclusive, of the box of mask's nonzero cells; None if none."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
 def robot_grid(spec: GridSpec, misses: bool = False) -> Grid:
     """A robot's local map: value (log-odds units, or the cell model's value), known flag,
     dirty flag and the per-scan stamp; misses too for counting models."""

@@ -14,7 +14,7 @@ import numpy as np
 
 from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
-from gridmap.grid import GridSpec, robot_grid
+from gridmap.grid import GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, apply, compose, invert
 from merger.assignment import AssignmentProblem, frontier_candidates
@@ -29,14 +29,13 @@ def known_box(nknown: np.ndarray, margin: int, align: int
               ) -> tuple[int, int, int, int] | None:
     """(r0, r1, c0, c1) of the cells known to any robot plus margin cells, with r0 and c0
     multiples of align (so coarse planning cells stay where they were); None if none known."""
-    rows = np.flatnonzero(nknown.any(axis=1))
-    if rows.size == 0:
+    box = nonzero_box(nknown)
+    if box is None:
         return None
-    cols = np.flatnonzero(nknown.any(axis=0))
     h, w = nknown.shape
-    r0 = max(0, (int(rows[0]) - margin) // align * align)
-    c0 = max(0, (int(cols[0]) - margin) // align * align)
-    return r0, min(h, int(rows[-1]) + margin + 1), c0, min(w, int(cols[-1]) + margin + 1)
+    r0 = max(0, (box[0] - margin) // align * align)
+    c0 = max(0, (box[2] - margin) // align * align)
+    return r0, min(h, box[1] + margin), c0, min(w, box[3] + margin)
 
 
 class Merger:

@@ -184,7 +184,7 @@ class ForwardedScan:
             raise DecodeError("array_length", f"fscan.pose has {len(pose)} bytes, need 12")
         xyz = np.frombuffer(pose, dtype="<f4")
         if not np.all(np.isfinite(xyz)):
-            raise DecodeError("not_finite", "fscan.pose")
+            raise DecodeError("non_finite", "fscan.pose")
         rmax = _float(d, "rmax", "fscan")
         if rmax <= 0:
             raise DecodeError("out_of_range", f"fscan.rmax = {rmax}")
@@ -427,7 +427,7 @@ class Verdict:
     @staticmethod
     def decode(p: bytes) -> Verdict:
         d = _unpack(p, "verdict")
-        return Verdict(_int(d, "k", "verdict"), float(_get(d, "coverage", (int, float), "verdict")),
+        return Verdict(_int(d, "k", "verdict"), _float(d, "coverage", "verdict"),
                        _get(d, "stop", bool, "verdict"))
 
 
