@@ -15,17 +15,19 @@ from agents.config import AgentConfig
 from agents.navigation import plan_path, pure_pursuit
 from agents.scan_matching import MatcherConfig, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
-from gridmap.delta import box_patch, extract_dirty, mark_dirty
+from gridmap.delta import box_patch, count_dirty, extract_dirty, mark_dirty
 from gridmap.grid import GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
 from transport.encodings import ENCODINGS, Encoding
+from transport.link import PERFECT_LINK, Budget, LinkConfig
 from transport.messages import (
     Ack,
     Command,
     Delta,
     ForwardedScan,
     Goal,
+    LinkState,
     PoseEstimate,
     Scan,
     Status,
@@ -61,10 +63,12 @@ class Agent:
     tick_s : sim tick [s].
     model : the cell model of its grid (log-odds unless a study compares models).
     encoding : how its deltas go on the wire (transport.encodings).
+    link : its link to the merger (when to drive back into reach).
     """
 
     def __init__(self, robot_id: str, config: AgentConfig, tick_s: float,
-                 model: CellModel = LOGODDS_MODEL, encoding: Encoding = ENCODINGS["sparse-z"]):
+                 model: CellModel = LOGODDS_MODEL, encoding: Encoding = ENCODINGS["sparse-z"],
+                 link: LinkConfig = PERFECT_LINK):
         if config.scan_matching and model is not LOGODDS_MODEL:
             raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
         self.robot_id = robot_id
@@ -91,11 +95,19 @@ class Agent:
         self.cells_updated = 0
         self.distance_m = 0.0
         self._last_status: tuple[str, int] | None = None
+        self._bytes_per_cell = 2.0  # of the last delta, to size the next one to its budget
+        # Link awareness: where the link last held, and since when it is down.
+        self.return_after = round(link.return_after_s / tick_s) if link.return_after_s else 0
+        self.link_up = True
+        self._down_since = 0
+        self._last_link_pose: Pose2 = (0.0, 0.0, 0.0)
+        self.returning = False  # driving back to where the link last held
+        self.draining = False  # exploration is over: deliver what is pending, then stop
 
     # --- messages in ---------------------------------------------------------------------
     def on_goal(self, goal: Goal) -> None:
         """A new target in the robot's own frame (goal_id -1: stop)."""
-        if goal.goal_id == self.goal.goal_id:
+        if goal.goal_id == self.goal.goal_id or self.returning or self.draining:
             return
         if goal.goal_id < 0:
             self.goal = _GoalState()
@@ -108,9 +120,37 @@ class Agent:
         for seq in ack.seqs.tolist():
             self.in_flight.pop(int(seq), None)
 
+    def on_link(self, state: LinkState) -> None:
+        """The sim's word on whether this robot reaches the base station now."""
+        if state.reachable:
+            self._last_link_pose = self.pose
+            if self.returning:  # back in reach: report idle, the merger assigns anew
+                self.returning = False
+                self.goal = _GoalState()
+                self.state = "idle"
+        elif self.link_up:
+            self._down_since = state.tick
+        self.link_up = state.reachable
+
+    def start_drain(self) -> None:
+        """Exploration is over: stop, unless driving back into reach of the link."""
+        self.draining = True
+        if not self.returning:
+            self.goal = _GoalState()
+            self.state = "idle"
+
+    @property
+    def pending_cells(self) -> int:
+        """Cells the merger may not hold yet: changed and unsent, or sent and unacknowledged."""
+        return count_dirty(self.grid) + sum(f.i.size for f in self.in_flight.values())
+
     # --- one tick ------------------------------------------------------------------------
-    def step(self, tick: int, scan: Scan | None, odom: Pose2) -> tuple[list, Command]:
-        """Advance one tick; returns ([(channel, message), ...] for the merger, command)."""
+    def step(self, tick: int, scan: Scan | None, odom: Pose2, budget: Budget | None = None
+             ) -> tuple[list, Command]:
+        """Advance one tick; returns ([(channel, message), ...] for the merger, command).
+
+        budget: what the link can carry this tick (None: unlimited); what does not fit waits
+        (cells stay dirty, the status is retried, the pose waits for the next period)."""
         step = compose(invert(self._last_odom), odom)
         self._last_odom = odom
         self.distance_m += math.hypot(step[0], step[1])
@@ -126,21 +166,35 @@ class Agent:
         out: list = []
         if scan is not None:
             out += self._integrate(tick, scan)
+        self._maybe_return(tick)
+        v, w = self._drive(tick)
+        status = (self.state, self.goal.goal_id)
+        if status != self._last_status and _fits(budget, Status(self.robot_id, tick, *status)):
+            out.append(("status", Status(self.robot_id, tick, *status)))
+            self._last_status = status
         if tick % self.publish_every == 0:
+            pose = PoseEstimate(self.robot_id, tick, self.pose)
+            if _fits(budget, pose):
+                out.append(("pose", pose))
             if self.encoding.cells == "scans":
                 self.grid["dirty"][:] = 0  # the scans went out already
             else:
                 self._resend_expired(tick)
-                delta = self._make_delta(tick)
+                delta = self._make_delta(tick, budget)
                 if delta is not None:
                     out.append(("delta", delta))
-            out.append(("pose", PoseEstimate(self.robot_id, tick, self.pose)))
-        v, w = self._drive(tick)
-        status = (self.state, self.goal.goal_id)
-        if status != self._last_status:
-            out.append(("status", Status(self.robot_id, tick, *status)))
-            self._last_status = status
         return out, Command(self.robot_id, tick, v, w)
+
+    def _maybe_return(self, tick: int) -> None:
+        """Out of reach for return_after ticks (at once when draining) with cells to deliver:
+        drive back to where the link last held."""
+        if self.link_up or self.returning or not self.return_after:
+            return
+        if (self.draining or tick - self._down_since >= self.return_after) and \
+                self.pending_cells > 0:
+            self.returning = True
+            self.goal = _GoalState(goal_id=-2, xy=self._last_link_pose[:2])
+            self.state = "driving"
 
     def _integrate(self, tick: int, scan: Scan) -> list:
         """Integrate the scan; with the "scan" encoding the scan quantised as it goes on the
@@ -159,12 +213,34 @@ class Agent:
         return out
 
     # --- deltas --------------------------------------------------------------------------
-    def _make_delta(self, tick: int) -> Delta | None:
+    def _make_delta(self, tick: int, budget: Budget | None = None) -> Delta | None:
         """The changed cells (up to max_delta_cells), as the run's encoding sends them: those
-        cells, the box around them, or every known cell's box (full: every period)."""
+        cells, the box around them, or every known cell's box (full: every period).
+
+        With a budget the newest changed cells that fit it (the rest stay dirty)."""
         e = self.encoding
         cap = self.config.max_delta_cells if e.cells != "known_box" else self.grid["value"].size
-        changed = extract_dirty(self.grid, cap)
+        if budget is None:
+            return self._build_delta(tick, cap, newest_first=False)
+        room = budget.payload_room()
+        while room > 0:
+            cap = min(cap, max(1, int(room / self._bytes_per_cell)))
+            delta = self._build_delta(tick, cap, newest_first=True)
+            if delta is None:
+                return None
+            size = len(delta.encode())
+            self._bytes_per_cell = max(0.05, size / max(1, delta.index.size))
+            if budget.take(size):
+                return delta
+            self._take_back(delta)  # too big: its cells stay dirty, try fewer
+            if cap == 1:
+                return None
+            cap = max(1, int(cap * room / size * 0.9))
+        return None
+
+    def _build_delta(self, tick: int, cap: int, newest_first: bool) -> Delta | None:
+        e = self.encoding
+        changed = extract_dirty(self.grid, cap, newest_first)
         patch = changed
         if e.cells == "changed_box" and changed is not None:
             r0, c0 = changed.j_min - self.grid.j0, changed.i_min - self.grid.i0
@@ -184,6 +260,13 @@ class Agent:
                      patch.height, patch.index, patch.value, patch.known, value_type,
                      patch.misses, e.name)
 
+    def _take_back(self, delta: Delta) -> None:
+        """Undo a delta that was built but not sent: its cells dirty again, its seq unused."""
+        f = self.in_flight.pop(delta.seq, None)
+        if f is not None:
+            mark_dirty(self.grid, f.i, f.j)
+        self.next_seq = delta.seq
+
     def _resend_expired(self, tick: int) -> None:
         """Cells of deltas not acknowledged in time go out again in the next delta."""
         for seq in [s for s, f in self.in_flight.items() if tick - f.tick >= self.ack_timeout]:
@@ -192,6 +275,8 @@ class Agent:
 
     # --- navigation ----------------------------------------------------------------------
     def _drive(self, tick: int) -> tuple[float, float]:
+        if self.draining and not self.returning:
+            return 0.0, 0.0
         g = self.goal
         if g.xy is None or self.state in ("idle", "reached", "unreachable"):
             return 0.0, 0.0
@@ -267,3 +352,8 @@ class Agent:
         C0, C1 = min(q[2] for q in squares), max(q[3] for q in squares)
         occupied = self.model.classify_grid(g, np.s_[R0:R1, C0:C1]) == OCCUPIED
         return any(occupied[r0 - R0:r1 - R0, c0 - C0:c1 - C0].any() for r0, r1, c0, c1 in squares)
+
+
+def _fits(budget: Budget | None, msg) -> bool:
+    """Whether msg fits the budget (reserving its room if so); always with no budget."""
+    return budget is None or budget.take(len(msg.encode()))

@@ -12,29 +12,32 @@ import numpy as np
 from agents.agent import Agent
 from agents.config import AgentConfig
 from gridmap.cells import cell_model
-from gridmap.mapio import write_ros_map
+from gridmap.mapio import save_cells, write_ros_map
 from transport.accounting import BadMessages
 from transport.bus import Bus
 from transport.codec import DecodeError
 from transport.encodings import encoding
 from transport.keys import Keys
-from transport.messages import Ack, Clock, Goal, Scan, TickMarker
+from transport.link import PERFECT_LINK, UP, Budget, LinkConfig, LinkSender
+from transport.messages import Ack, Clock, Goal, LinkState, Scan, TickMarker
 from transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
 
 
 def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: float,
-              scan_every_ticks: int) -> int:
+              scan_every_ticks: int, link: LinkConfig = PERFECT_LINK) -> int:
     """Run one robot until the sim ends the run (or disappears)."""
     if robot_id not in run.robots:
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
     keys = Keys(run.run_id)
-    agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model), encoding(run.encoding))
+    agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model), encoding(run.encoding),
+                  link)
+    uplink = LinkSender.for_robot(link, tick_s, run.seed, run.robots.index(robot_id), UP)
     bus = Bus(keys, robot_id, run.hub)
     bad = BadMessages(robot_id)
     try:
-        for channel in ("scan", "goal", "ack"):
+        for channel in ("scan", "goal", "ack", "link"):
             bus.subscribe(keys.robot(robot_id, channel))
         bus.subscribe(keys.clock)
         bus.watch_nodes()
@@ -42,18 +45,20 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
         record = Path(run.out_dir) / "deltas" if config.record_deltas else None
         if record is not None:
             record.mkdir(parents=True, exist_ok=True)
-        _loop(bus, keys, agent, scan_every_ticks, bad, record)
-        _write_outputs(Path(run.out_dir), agent, bus, bad)
+        _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record)
+        _write_outputs(Path(run.out_dir), agent, uplink, bus, bad)
     finally:
         bus.close()
     return 0
 
 
-def _loop(bus: Bus, keys: Keys, agent: Agent, scan_every: int, bad: BadMessages,
-          record: Path | None) -> None:
+def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: int,
+          bad: BadMessages, record: Path | None) -> None:
     rid = agent.robot_id
     clocks: dict[int, Clock] = {}
     scans: dict[int, Scan] = {}
+    links: dict[int, LinkState] | None = {} if uplink.config.has_reachability else None
+    capped = uplink.config.constrained
     received = 0  # merger -> this robot messages
     sent = 0  # this robot -> merger fleet messages
     odom = (0.0, 0.0, 0.0)
@@ -74,6 +79,10 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, scan_every: int, bad: BadMessages,
                 elif ev.key.endswith("/scan"):
                     scan = Scan.decode(ev.payload)
                     scans[scan.tick] = scan
+                elif ev.key.endswith("/link"):
+                    state = LinkState.decode(ev.payload)
+                    if links is not None:
+                        links[state.tick] = state
                 else:
                     received += 1  # counted even if malformed, so the tick never waits for it
                     if ev.key.endswith("/goal"):
@@ -82,25 +91,47 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, scan_every: int, bad: BadMessages,
                         agent.on_ack(Ack.decode(ev.payload))
             except DecodeError as e:
                 bad.drop(ev.key, e.reason, str(e))
-        while k in clocks and (k % scan_every or k in scans) and \
-                received >= clocks[k].merger_sent.get(rid, 0):
-            clocks.pop(k)
+        while _tick_ready(k, clocks, scans, links, scan_every, received, rid):
+            clock = clocks.pop(k)
+            if clock.drain and not agent.draining:
+                agent.start_drain()
+            if links is not None:
+                state = links.pop(k)
+                uplink.set_reachable(k, state.reachable)
+                agent.on_link(state)
             scan = scans.pop(k, None)
             if scan is not None:
                 odom = scan.odom
-            out, cmd = agent.step(k, scan, odom)
+            budget = Budget.of(uplink, k) if capped else None
+            out, cmd = agent.step(k, scan, odom, budget)
             for channel, msg in out:
                 payload = msg.encode()
-                bus.publish(keys.robot(rid, channel), payload, rid, channel)
-                sent += 1
+                uplink.send(k, channel, payload)
                 if record is not None and channel == "delta":
                     (record / f"{rid}-{msg.seq:06d}.bin").write_bytes(payload)
+            for channel, payload in uplink.due(k):
+                bus.publish(keys.robot(rid, channel), payload, rid, channel)
+                sent += 1
             bus.publish(keys.robot(rid, "cmd"), cmd.encode(), rid, "cmd")
-            bus.publish(keys.robot(rid, "tick"), TickMarker(rid, k, sent).encode(), rid, "tick")
+            bus.publish(keys.robot(rid, "tick"),
+                        TickMarker(rid, k, sent, agent.pending_cells).encode(), rid, "tick")
             k += 1
 
 
-def _write_outputs(out: Path, agent: Agent, bus: Bus, bad: BadMessages) -> None:
+def _tick_ready(k: int, clocks: dict, scans: dict, links: dict | None, scan_every: int,
+                received: int, rid: str) -> bool:
+    """Tick k can run: its clock, its scan (unless draining), its link state (with a range
+    limit) and every message the merger announced are in hand."""
+    clock = clocks.get(k)
+    if clock is None or received < clock.merger_sent.get(rid, 0):
+        return False
+    if not clock.drain and k % scan_every == 0 and k not in scans:
+        return False
+    return links is None or k in links
+
+
+def _write_outputs(out: Path, agent: Agent, uplink: LinkSender, bus: Bus,
+                   bad: BadMessages) -> None:
     (out / "robots").mkdir(parents=True, exist_ok=True)
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     g = agent.grid
@@ -112,6 +143,8 @@ def _write_outputs(out: Path, agent: Agent, bus: Bus, bad: BadMessages) -> None:
              "by_channel": bus.counter.by_channel(), "distance_m": agent.distance_m,
              "cells_updated": agent.cells_updated, "bad_messages": dict(bad.by_reason),
              "final_state": agent.state, "scans_matched": agent.scans_matched,
+             "pending_cells": agent.pending_cells, "uplink": uplink.facts(),
              "cpu_s": time.process_time()}
+    save_cells(out / "robots" / f"{agent.robot_id}_cells.npz", {agent.robot_id: g})
     np.save(out / "nodes" / f"{agent.robot_id}_trajectory.npy", np.asarray(agent.trajectory))
     (out / "nodes" / f"{agent.robot_id}.json").write_text(json.dumps(facts, indent=1))

@@ -50,6 +50,14 @@ def _build_parser() -> argparse.ArgumentParser:
                      "gain | a registered name")
     run.add_argument("--encoding", help="map deltas on the wire: full | full-z | patch | "
                      "sparse | sparse-z (default)")
+    run.add_argument("--link-cap", type=float, metavar="KBPS",
+                     help="link cap per robot and direction, kB/s of payload + overhead")
+    run.add_argument("--link-loss", type=float, metavar="P", help="message loss probability")
+    run.add_argument("--link-latency", type=float, metavar="S", help="link latency [s]")
+    run.add_argument("--link-range", type=float, metavar="M",
+                     help="robots reach the base station within this distance [m]")
+    run.add_argument("--line-of-sight", action="store_true",
+                     help="with --link-range: walls between robot and base cut the link")
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
     run.add_argument("--quiet", action="store_true", help="no progress line")
 
@@ -138,7 +146,12 @@ def _cmd_run(args) -> int:
         sim["perfect_odometry"] = False
         agent["scan_matching"] = True
     merger = {"strategy": args.strategy} if args.strategy else {}
-    result = run(args.config, run=overrides, sim=sim, agent=agent, merger=merger,
+    cap = None if args.link_cap is None else args.link_cap * 1000.0  # kB/s -> B/s
+    link = {key: value for key, value in (
+        ("cap_bytes_per_s", cap), ("loss", args.link_loss), ("latency_s", args.link_latency),
+        ("range_m", args.link_range), ("line_of_sight", args.line_of_sight or None))
+        if value is not None}
+    result = run(args.config, run=overrides, sim=sim, agent=agent, merger=merger, link=link,
                  progress=not args.quiet)
     m = result.metrics
     q = m["map_quality"]
@@ -214,21 +227,21 @@ def _cmd_sim(args) -> int:
     # With a coverage stop the sim waits for the monitor's verdict on each map update.
     verdict_every = (max(1, round(c.merger.map_period_s / c.sim.tick_s))
                      if c.run.stop_at_coverage > 0 else 0)
-    return run_sim(c.run, c.sim, verdict_every)
+    return run_sim(c.run, c.sim, verdict_every, c.link)
 
 
 def _cmd_merger(args) -> int:
     from merger.node import run_merger
 
     c = _node_config(args)
-    return run_merger(c.run, c.merger, c.sim.tick_s)
+    return run_merger(c.run, c.merger, c.sim.tick_s, c.link)
 
 
 def _cmd_agent(args) -> int:
     from agents.node import run_agent
 
     c = _node_config(args)
-    return run_agent(c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks)
+    return run_agent(c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks, c.link)
 
 
 def _cmd_router(args) -> int:

@@ -15,9 +15,11 @@ from agents.config import AgentConfig
 from gridmap.cells import LOGODDS_MODEL, cell_model
 from merger.config import MergerConfig
 from sim.config import SimConfig
+from transport.encodings import encoding
+from transport.link import LinkConfig
 from transport.settings import RunSettings, dump_toml, from_table, to_table
 
-TABLES = ("run", "sim", "agent", "merger")
+TABLES = ("run", "sim", "agent", "merger", "link")
 
 
 @dataclass(frozen=True)
@@ -26,6 +28,7 @@ class RunConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     merger: MergerConfig = field(default_factory=MergerConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
 
     def replace(self, **tables: dict[str, Any]) -> RunConfig:
         """A copy with fields of tables replaced, e.g. replace(sim={"world": "maze"})."""
@@ -50,6 +53,24 @@ class RunConfig:
             raise ValueError("run.cell_model: unknown starts (map alignment) need logodds")
         if model is not LOGODDS_MODEL and self.agent.scan_matching:
             raise ValueError("run.cell_model: agent.scan_matching needs logodds")
+        self._check_link()
+
+    def _check_link(self) -> None:
+        link, cells = self.link, encoding(self.run.encoding).cells
+        if cells == "scans" and link.constrained:
+            raise ValueError("run.encoding scan forwards every scan once and cannot repair "
+                             "losses or wait for a link: use an unlimited link")
+        if cells == "known_box" and link.cap_bytes_per_s > 0:
+            raise ValueError(f"run.encoding {self.run.encoding} sends the whole map box every "
+                             "period and cannot be split to fit link.cap_bytes_per_s: use "
+                             "sparse-z, sparse or patch")
+        round_trip = 2 * link.latency_s + self.agent.publish_period_s
+        if link.constrained and self.agent.ack_timeout_s <= round_trip:
+            raise ValueError(f"agent.ack_timeout_s ({self.agent.ack_timeout_s}) must exceed "
+                             f"2 x link.latency_s + agent.publish_period_s ({round_trip})")
+        if 0 < link.cap_bytes_per_s < 4 * link.overhead_bytes + 200:
+            raise ValueError(f"link.cap_bytes_per_s {link.cap_bytes_per_s} leaves no room for "
+                             f"a message of a few cells ({link.overhead_bytes} B overhead each)")
 
 
 def config_from_dict(data: dict[str, Any], where: str = "config") -> RunConfig:

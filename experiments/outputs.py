@@ -14,7 +14,7 @@ from experiments.config import RunConfig
 from experiments.monitor import Monitor
 from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.grid import nonzero_box
-from gridmap.mapio import load_npz, write_ros_map
+from gridmap.mapio import load_npz, same_cells, write_ros_map
 from gridmap.scoring import resample_to_truth
 from gridmap.transform import Pose2, compose, invert
 from sim.motion import path_length
@@ -102,9 +102,82 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "bad_messages": {"sim": sim_facts["bad_messages"], "merger": merger_facts["bad_messages"],
                          **{r: agent_facts[r]["bad_messages"] for r in robots}},
         "ticks": sim_facts["ticks"],
+        "link": link_metrics(config, sim_facts, merger_facts, agent_facts),
+        "layers_exact": layers_exact(out, robots),
+        "staleness_s": staleness(monitor.rows, robots),
     }
+    write_link_timeline(out / "link_timeline.csv", merger_facts, agent_facts, robots)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def link_metrics(config: RunConfig, sim_facts: dict, merger_facts: dict,
+                 agent_facts: dict) -> dict:
+    """Per robot and direction what went on the link (payload + overhead, messages, losses,
+    the busiest second), seconds over the cap, time out of reach and the end-of-run drain."""
+    link = config.link
+    cap = link.cap()
+    robots = list(config.run.robots)
+    ticks = max(1, sim_facts["ticks"] + round(sim_facts.get("drain_time_s", 0.0)
+                                             / config.sim.tick_s))
+
+    def side(facts: dict) -> dict:
+        per_second = facts["bytes_by_second"].values()
+        return {"bytes_with_overhead": round(sum(per_second)),
+                "messages": facts["sent_messages"],
+                "lost": facts["lost_messages"] + facts["lost_in_air"],
+                "max_second_bytes": facts["max_second_bytes"],
+                "seconds_over_cap": sum(b > cap + 1e-6 for b in per_second) if cap else 0}
+
+    up = {r: side(agent_facts[r]["uplink"]) for r in robots}
+    down = {r: side(merger_facts["downlink"][r]) for r in robots}
+    unreachable = sim_facts.get("unreachable_ticks", {})
+    return {"cap_bytes_per_s": link.cap_bytes_per_s, "loss": link.loss,
+            "latency_s": link.latency_s, "range_m": link.range_m,
+            "line_of_sight": link.line_of_sight, "up": up, "down": down,
+            "seconds_over_cap": sum(v["seconds_over_cap"] for v in [*up.values(),
+                                                                     *down.values()]),
+            "unreachable_fraction": {r: round(unreachable.get(r, 0) / ticks, 6)
+                                     for r in robots},
+            "drain_time_s": sim_facts.get("drain_time_s", 0.0),
+            "drained": sim_facts.get("drained", False),
+            "pending_cells_at_end": {r: agent_facts[r]["pending_cells"] for r in robots}}
+
+
+def layers_exact(out: Path, robots: list[str]) -> dict:
+    """Per robot whether the merger's layer equals the robot's final grid bit for bit (known
+    flags and values), and how many cells differ."""
+    layers = out / "nodes" / "layers.npz"
+    result = {}
+    for r in robots:
+        same = same_cells(out / "robots" / f"{r}_cells.npz", r, layers, r)
+        result[r] = {"equal": same["equal"], "cells_differing": same["cells_differing"]}
+    return result
+
+
+def staleness(rows: list[dict], robots: list[str]) -> dict:
+    """Age [s] of the newest data the merger held of each robot, median and max over the
+    timeline (per second in timeline.csv)."""
+    out = {}
+    for r in robots:
+        ages = [row[f"age:{r}"] for row in rows if row.get(f"age:{r}") is not None]
+        out[r] = ({"median": round(float(np.median(ages)), 3), "max": round(max(ages), 3)}
+                  if ages else {"median": None, "max": None})
+    return out
+
+
+def write_link_timeline(path: Path, merger_facts: dict, agent_facts: dict,
+                        robots: list[str]) -> None:
+    """Bytes (payload + overhead) per sim second per robot and direction."""
+    up = {r: agent_facts[r]["uplink"]["bytes_by_second"] for r in robots}
+    down = {r: merger_facts["downlink"][r]["bytes_by_second"] for r in robots}
+    seconds = sorted({int(s) for d in [*up.values(), *down.values()] for s in d})
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", *[f"up:{r}" for r in robots], *[f"down:{r}" for r in robots]])
+        for s in seconds:
+            w.writerow([s, *[up[r].get(str(s), 0) for r in robots],
+                        *[down[r].get(str(s), 0) for r in robots]])
 
 
 def idle_time_s(trajectory: np.ndarray, tick_s: float) -> float:

@@ -47,8 +47,9 @@ class CellPatch:
         return i + self.i_min, j + self.j_min
 
 
-def extract_dirty(grid: Grid, max_cells: int) -> CellPatch | None:
-    """Take up to max_cells dirty cells (lowest rows first) and clear their dirty flags.
+def extract_dirty(grid: Grid, max_cells: int, newest_first: bool = False) -> CellPatch | None:
+    """Take up to max_cells dirty cells and clear their dirty flags: the lowest rows first, or
+    with newest_first those the latest scans touched (by the grid's per-scan stamp).
 
     The values are the cells' current absolute values, so applying any newer patch wins.
     """
@@ -60,10 +61,20 @@ def extract_dirty(grid: Grid, max_cells: int) -> CellPatch | None:
     rows, cols = np.nonzero(dirty[r_lo:int(any_rows[-1]) + 1])
     rows = rows + r_lo
     if rows.size > max_cells:
-        rows, cols = rows[:max_cells], cols[:max_cells]
+        if newest_first:
+            stamps = grid["stamp"][rows, cols]
+            keep = np.argsort(-stamps.astype(np.int64), kind="stable")[:max_cells]
+        else:
+            keep = slice(0, max_cells)
+        rows, cols = rows[keep], cols[keep]
     dirty[rows, cols] = 0
     return patch_from_cells(grid, rows, cols, grid["value"], grid["known"],
                             grid.arrays.get("misses"))
+
+
+def count_dirty(grid: Grid) -> int:
+    """Cells changed since they were last sent (or whose delta went unacknowledged)."""
+    return int(np.count_nonzero(grid["dirty"])) if grid.shape[0] else 0
 
 
 def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,

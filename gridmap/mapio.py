@@ -116,3 +116,49 @@ def load_npz(path: str | Path) -> dict:
     out["alignments"] = {str(n): tuple(float(v) for v in row)
                          for n, row in zip(out.pop("robots"), out["alignments"], strict=True)}
     return out
+
+
+def save_cells(path: str | Path, grids: dict) -> None:
+    """The exact cells (value, known, and misses if any) of named grids, cropped to their known
+    cells, for bit-for-bit comparison of a robot's grid with the merger's mirror of it."""
+    from gridmap.grid import nonzero_box
+
+    arrays = {}
+    for name, g in grids.items():
+        box = nonzero_box(g["known"]) if g.shape[0] else None
+        r0, r1, c0, c1 = box if box is not None else (0, 0, 0, 0)
+        arrays[f"{name}/origin"] = np.array([g.i0 + c0, g.j0 + r0], dtype=np.int64)
+        for channel in ("value", "known", "misses"):
+            if channel in g.arrays:
+                arrays[f"{name}/{channel}"] = g[channel][r0:r1, c0:c1]
+    np.savez_compressed(path, **arrays)
+
+
+def same_cells(a_path: str | Path, a_name: str, b_path: str | Path, b_name: str) -> dict:
+    """Compare two grids saved by save_cells: {"equal": bool, "cells_differing": n}.
+
+    Equal means the same known cells with the same values (and misses): bit for bit."""
+    with np.load(a_path) as a, np.load(b_path) as b:
+        if f"{a_name}/origin" not in a or f"{b_name}/origin" not in b:
+            raise ValueError(f"{a_path} has no grid {a_name!r} or {b_path} none {b_name!r}")
+        ga = {k.split("/", 1)[1]: a[k] for k in a.files if k.startswith(a_name + "/")}
+        gb = {k.split("/", 1)[1]: b[k] for k in b.files if k.startswith(b_name + "/")}
+    i0 = min(ga["origin"][0], gb["origin"][0])
+    j0 = min(ga["origin"][1], gb["origin"][1])
+    i1 = max(ga["origin"][0] + ga["known"].shape[1], gb["origin"][0] + gb["known"].shape[1])
+    j1 = max(ga["origin"][1] + ga["known"].shape[0], gb["origin"][1] + gb["known"].shape[0])
+
+    def placed(g: dict, channel: str) -> np.ndarray:
+        out = np.zeros((j1 - j0, i1 - i0), dtype=np.int32)
+        if channel in g:
+            r, c = g["origin"][1] - j0, g["origin"][0] - i0
+            h, w = g[channel].shape
+            out[r:r + h, c:c + w] = g[channel]
+        return out
+
+    ka, kb = placed(ga, "known") > 0, placed(gb, "known") > 0
+    differ = ka != kb
+    for channel in ("value", "misses"):
+        differ |= (ka & kb) & (placed(ga, channel) != placed(gb, channel))
+    n = int(differ.sum())
+    return {"equal": n == 0, "cells_differing": n}

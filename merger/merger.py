@@ -78,6 +78,8 @@ class Merger:
         self.newest_data_tick: dict[str, int] = {r: -1 for r in robots}  # staleness of layers
         self.states: dict[str, str] = {r: "idle" for r in robots}
         self.goal_ids: dict[str, int] = {r: -1 for r in robots}  # current goal, -1 none
+        self.status_goal: dict[str, int] = {r: -1 for r in robots}  # goal its status names
+        self.finished = False  # exploration declared over: no more assignment
         self._goals_issued: dict[str, int] = {r: 0 for r in robots}
         self.targets: dict[str, tuple[float, float] | None] = {r: None for r in robots}
         # Targets a robot failed to reach or reached without resolving their frontier: frontiers
@@ -134,6 +136,7 @@ class Merger:
 
     def on_status(self, s: Status) -> None:
         self.states[s.robot] = s.state
+        self.status_goal[s.robot] = s.goal_id
         if s.goal_id != self.goal_ids[s.robot] or s.goal_id < 0:
             return
         if s.state in ("unreachable", "reached") and self.targets[s.robot] is not None:
@@ -164,12 +167,15 @@ class Merger:
                 any(len(c.members) > 1 for c in self.graph.clusters):
             self._fuse()
             self.graph.refine_members(self.layers)
-        if k % self.assign_every == 0:
+        if self.finished:
+            explored = True
+        elif k % self.assign_every == 0:
             self._fuse()
             t0 = time.perf_counter()
             goals, explored = self._assign(k)
             self.assign_compute_s += time.perf_counter() - t0
             out += goals
+            self.finished = explored
         update = None
         if k % self.map_every == 0:
             self._fuse()
@@ -249,6 +255,9 @@ class Merger:
                 continue
             cur = self.targets[r]
             if cur is not None and math.dist(cur, cand.target_xy) < 0.3:
+                if self.status_goal[r] != self.goal_ids[r]:  # lost on the link: send it again
+                    local = apply(invert(cluster.members[r]), *cur)
+                    out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
                 continue
             self.targets[r] = cand.target_xy
             self._goals_issued[r] += 1

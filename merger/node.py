@@ -7,8 +7,10 @@ import logging
 import time
 from pathlib import Path
 
+import numpy as np
+
 from gridmap.cells import cell_model
-from gridmap.mapio import save_npz
+from gridmap.mapio import save_cells, save_npz
 from gridmap.transform import Pose2
 from merger.config import MergerConfig
 from merger.merger import Merger
@@ -17,11 +19,15 @@ from transport.bus import Bus
 from transport.codec import DecodeError
 from transport.encodings import encoding
 from transport.keys import FLEET_UP, Keys
+from transport.link import DOWN, PERFECT_LINK, Budget, LinkConfig, LinkSender
 from transport.messages import (
+    Ack,
     Clock,
     Delta,
     Done,
     ForwardedScan,
+    Goal,
+    LinkState,
     PoseEstimate,
     Status,
     TickMarker,
@@ -30,7 +36,38 @@ from transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
 _DECODE = {"delta": Delta.decode, "fscan": ForwardedScan.decode, "pose": PoseEstimate.decode,
-           "status": Status.decode, "tick": TickMarker.decode}
+           "status": Status.decode, "tick": TickMarker.decode, "link": LinkState.decode}
+
+
+class _Outbox:
+    """What the merger still has to tell one robot: the seqs to acknowledge and its newest
+    goal. Both wait here while the downlink has no room, so nothing queues without bound."""
+
+    def __init__(self, robot: str):
+        self.robot = robot
+        self.acks: list[int] = []
+        self.goal: Goal | None = None
+
+    def put(self, channel: str, msg) -> None:
+        if channel == "ack":
+            self.acks += msg.seqs.tolist()
+        else:
+            self.goal = msg  # a newer goal replaces one never sent
+
+    def take(self, tick: int, budget: Budget) -> list[tuple[str, bytes]]:
+        """Encoded messages that fit the budget, acks first; the rest stays."""
+        out = []
+        if self.acks:
+            payload = Ack(self.robot, tick, np.array(self.acks, dtype=np.int64)).encode()
+            if budget.take(len(payload)):
+                out.append(("ack", payload))
+                self.acks = []
+        if self.goal is not None:
+            payload = self.goal.encode()
+            if budget.take(len(payload)):
+                out.append(("goal", payload))
+                self.goal = None
+        return out
 
 
 def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
@@ -42,7 +79,8 @@ def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
     return {r: tuple(s) for r, s in zip(run.robots, run.starts, strict=True)}
 
 
-def run_merger(run: RunSettings, config: MergerConfig, tick_s: float) -> int:
+def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
+               link: LinkConfig = PERFECT_LINK) -> int:
     keys = Keys(run.run_id)
     merger = Merger(list(run.robots), config, tick_s, known_alignments(run),
                     cell_model(run.cell_model), scans=encoding(run.encoding).cells == "scans")
@@ -55,19 +93,24 @@ def run_merger(run: RunSettings, config: MergerConfig, tick_s: float) -> int:
         bus.watch_nodes()
         bus.announce_alive()
         inbound = ByteCounter()
-        _loop(bus, keys, merger, run, bad, inbound)
-        _write_outputs(Path(run.out_dir), merger, bus, bad, inbound)
+        links = {r: LinkSender.for_robot(link, tick_s, run.seed, idx, DOWN)
+                 for idx, r in enumerate(run.robots)}
+        _loop(bus, keys, merger, run, bad, inbound, links)
+        _write_outputs(Path(run.out_dir), merger, bus, bad, inbound, links)
     finally:
         bus.close()
     return 0
 
 
 def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessages,
-          inbound: ByteCounter) -> None:
+          inbound: ByteCounter, links: dict[str, LinkSender]) -> None:
     robots = list(run.robots)
     alive: set[str] = set()
     received = {r: 0 for r in robots}  # fleet messages received per robot
     markers: dict[int, dict[str, TickMarker]] = {}
+    link_states: dict[int, dict[str, LinkState]] | None = (
+        {} if next(iter(links.values())).config.has_reachability else None)
+    outboxes = {r: _Outbox(r) for r in robots}
     sent = {r: 0 for r in robots}
     k = 0
     while True:
@@ -87,13 +130,22 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
                     bad.drop(ev.key, e.reason, str(e))
             else:
                 _on_robot_message(ev.key, ev.payload, keys, merger, received, markers, bad,
-                                  inbound)
-        while _tick_ready(k, robots, alive, markers, received):
-            markers.pop(k, None)
+                                  inbound, link_states)
+        while _tick_ready(k, robots, alive, markers, received, link_states):
+            have = markers.pop(k, {})
+            states = link_states.pop(k, {}) if link_states is not None else {}
             out, explored, update = merger.tick(k)
             for robot, channel, msg in out:
-                bus.publish(keys.robot(robot, channel), msg.encode(), robot, channel)
-                sent[robot] += 1
+                outboxes[robot].put(channel, msg)
+            for r in robots:
+                link = links[r]
+                if r in states:
+                    link.set_reachable(k, states[r].reachable)
+                for channel, payload in outboxes[r].take(k, Budget.of(link, k)):
+                    link.send(k, channel, payload)
+                for channel, payload in link.due(k):
+                    bus.publish(keys.robot(r, channel), payload, r, channel)
+                    sent[r] += 1
             if update is not None:
                 up = inbound.fleet_bytes("up")
                 down = bus.counter.fleet_bytes("down")
@@ -101,13 +153,14 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
                              merger.newest_data_tick[r]] for r in robots}
                 update = type(update)(**{**update.__dict__, "stats": stats})
                 bus.publish(keys.map, update.encode())
-            bus.publish(keys.done, Done(k, dict(sent), explored).encode())
+            drained = all(m.pending == 0 for m in have.values())
+            bus.publish(keys.done, Done(k, dict(sent), explored, drained).encode())
             k += 1
 
 
 def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
                       received: dict[str, int], markers: dict, bad: BadMessages,
-                      inbound: ByteCounter) -> None:
+                      inbound: ByteCounter, link_states: dict | None) -> None:
     try:
         robot, channel = keys.split_robot_key(key)
     except ValueError as e:
@@ -128,6 +181,9 @@ def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
         return
     if channel == "tick":
         markers.setdefault(msg.tick, {})[robot] = msg
+    elif channel == "link":
+        if link_states is not None:
+            link_states.setdefault(msg.tick, {})[robot] = msg
     elif channel == "delta":
         try:
             merger.on_delta(msg)
@@ -145,22 +201,25 @@ def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
 
 
 def _tick_ready(k: int, robots: list[str], alive: set[str], markers: dict,
-                received: dict[str, int]) -> bool:
+                received: dict[str, int], link_states: dict | None) -> bool:
     live = [r for r in robots if r in alive]
     if not live:
         return False
     have = markers.get(k, {})
+    if link_states is not None and not all(r in link_states.get(k, {}) for r in robots):
+        return False  # the sim's link states of tick k decide what may go down
     return all(r in have and received[r] >= have[r].sent for r in live)
 
 
 def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
-                   inbound: ByteCounter) -> None:
+                   inbound: ByteCounter, links: dict[str, LinkSender]) -> None:
     merger._fuse()
     values, known = merger.fusion.display()
     g = merger.fusion.grid
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     save_npz(out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0,
              merger.fusion.alignments)
+    save_cells(out / "nodes" / "layers.npz", merger.layers)
     graph = merger.graph
     nknown = g["nknown"]
     seen = int((nknown > 0).sum())
@@ -177,5 +236,6 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
              "messages_sent": bus.counter.fleet_messages("down"),
              "by_channel": bus.counter.by_channel(), "cells_applied": merger.cells_applied,
              "bad_messages": dict(bad.by_reason), "cpu_s": time.process_time(),
-             "assign_compute_s": merger.assign_compute_s}
+             "assign_compute_s": merger.assign_compute_s,
+             "downlink": {r: link.facts() for r, link in links.items()}}
     (out / "nodes" / "merger.json").write_text(json.dumps(facts, indent=1))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from gridmap.cells import FREE, OCCUPIED
 from gridmap.mapio import write_ros_map
 from sim.carmen import read_carmen
 from sim.config import SimConfig
+from sim.link_state import reachable
 from sim.log_player import LogPlayer
 from sim.simulation import Simulation
 from sim.worlds import load_world
@@ -21,18 +23,27 @@ from transport.accounting import BadMessages
 from transport.bus import Bus
 from transport.codec import DecodeError
 from transport.keys import Keys
-from transport.messages import Clock, Command, Done, Scan, Verdict
+from transport.link import PERFECT_LINK, LinkConfig
+from transport.messages import Clock, Command, Done, LinkState, Scan, Verdict
 from transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
 
 
-def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0) -> int:
-    """Run the sim node until exploration ends, max sim time passes or the merger is gone."""
+def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
+            link: LinkConfig = PERFECT_LINK) -> int:
+    """Run the sim node until exploration ends, max sim time passes or the merger is gone
+    (then, on constrained links, until the links have drained or link.drain_s passed)."""
     if config.log:
         return run_log_player(run, config)
     world = load_world(config.world, run.seed, config.world_size_m, config.resolution_m)
     sim = Simulation(world, list(run.starts), config, run.seed)
+    base = tuple(link.base) if link.base else tuple(run.starts[0][:2])
+
+    def link_states(_k: int) -> list[tuple[bool, float]]:
+        return [reachable(world.truth, base, p[:2], link.range_m, link.line_of_sight)
+                for p in sim.poses]
+
     keys = Keys(run.run_id)
     bus = Bus(keys, "sim", run.hub, is_hub=True)
     bad = BadMessages("sim")
@@ -42,12 +53,14 @@ def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0) -> int:
         bus.subscribe(keys.verdict)
         bus.watch_nodes()
         bus.announce_alive()
-        reason, ticks, loop_wall_s = _loop(
+        end = _loop(
             bus, keys, run, config, bad,
             lambda _k: [(r, sim.odometry(i)) for i, r in enumerate(sim.scans())], sim.move,
             sim.angle_min, sim.angle_inc, config.lidar_max_range_m,
-            round(config.max_sim_time_s / config.tick_s), verdict_every=verdict_every)
-        _write_outputs(Path(run.out_dir), sim, run, reason, ticks, loop_wall_s, bad)
+            round(config.max_sim_time_s / config.tick_s), verdict_every=verdict_every,
+            link_states=link_states if link.has_reachability else None,
+            drain_ticks=round(link.drain_s / config.tick_s) if link.constrained else 0)
+        _write_outputs(Path(run.out_dir), sim, run, end, bad)
     finally:
         bus.close()
         sim.close()
@@ -81,9 +94,10 @@ def run_log_player(run: RunSettings, config: SimConfig) -> int:
         bus.watch_nodes()
         bus.announce_alive()
         angles = player.angles
-        reason, ticks, loop_wall_s = _loop(
+        end = _loop(
             bus, keys, run, config, bad, scans, move, float(angles[0]),
             float(angles[1] - angles[0]), config.log_max_range_m, n_ticks, stop_on_explored=False)
+        reason, ticks, loop_wall_s = end.reason, end.ticks, end.loop_wall_s
         out = Path(run.out_dir) / "nodes"
         out.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(out / "trajectories.npz", **{
@@ -97,14 +111,30 @@ def run_log_player(run: RunSettings, config: SimConfig) -> int:
     return 0
 
 
+@dataclass
+class _End:
+    """How the sim loop ended: reason, exploration ticks, then the drain of the links."""
+
+    reason: str
+    ticks: int
+    loop_wall_s: float
+    drain_ticks: int = 0
+    drained: bool = False
+    unreachable_ticks: list[int] = field(default_factory=list)
+
+
 def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMessages,
           scans, move, angle_min: float, angle_inc: float, max_range_m: float, max_ticks: int,
-          stop_on_explored: bool = True, verdict_every: int = 0) -> tuple[str, int, float]:
+          stop_on_explored: bool = True, verdict_every: int = 0, link_states=None,
+          drain_ticks: int = 0) -> _End:
     """The tick protocol: clock and scans out, every command and the merger's done in, move.
 
     scans(k) -> [(ranges, odometry pose)] per robot; move([(v, w)]) applies the commands.
     verdict_every > 0: every so many ticks also wait for the monitor's verdict on the map
     update one period back, and end ("coverage") when it says stop.
+    link_states(k) -> [(reachable, distance)] per robot, published on each robot's link key.
+    drain_ticks > 0: when exploration ends, go on ticking without scans (robots stop, or drive
+    back into reach) until every robot reports nothing pending or drain_ticks passed.
     """
     robots = list(run.robots)
     alive: set[str] = set()
@@ -120,68 +150,99 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     verdicts: dict[int, Verdict] = {}
     by_tick = {keys.done: (Done, dones), keys.verdict: (Verdict, verdicts)}
     merger_sent = {r: 0 for r in robots}
+    unreachable = [0] * len(robots)
+    end: _End | None = None  # set when exploration ended and the links drain
     k = 0
     while True:
         t = k * config.tick_s
-        bus.publish(keys.clock, Clock(k, t, dict(merger_sent)).encode())
-        if k % config.scan_every_ticks == 0:
+        draining = end is not None
+        bus.publish(keys.clock, Clock(k, t, dict(merger_sent), drain=draining).encode())
+        if link_states is not None:
+            for idx, (up, distance) in enumerate(link_states(k)):
+                unreachable[idx] += int(not up)
+                bus.publish(keys.robot(robots[idx], "link"),
+                            LinkState(robots[idx], k, up, distance).encode())
+        if not draining and k % config.scan_every_ticks == 0:
             for idx, (ranges, odom) in enumerate(scans(k)):
                 r = robots[idx]
                 scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom)
                 bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
-        judged = k - verdict_every if verdict_every and k % verdict_every == 0 else -1
-        while True:
-            live_robots = [r for r in robots if r in alive]
-            have = cmds.get(k, {})
-            if "merger" not in alive:
-                return "merger_lost", k, time.monotonic() - loop_start
-            if not live_robots:
-                return "robots_lost", k, time.monotonic() - loop_start
-            if verdict_every and "monitor" not in alive:
-                return "monitor_lost", k, time.monotonic() - loop_start
-            if k in dones and all(r in have for r in live_robots) and \
-                    (judged < 0 or judged in verdicts):
-                break
-            ev = bus.next_event()
-            if ev is None:
-                continue
-            if ev.kind == "left":
-                alive.discard(ev.key)
-                log.warning("sim: node %s left at tick %d", ev.key, k)
-            elif ev.kind == "joined":
-                alive.add(ev.key)
-            elif ev.key in by_tick:  # the merger's done, the monitor's verdict
-                kind, held = by_tick[ev.key]
-                try:
-                    msg = kind.decode(ev.payload)
-                    held[msg.tick] = msg
-                except DecodeError as e:
-                    bad.drop(ev.key, e.reason, str(e))
-            else:
-                try:
-                    c = Command.decode(ev.payload)
-                    if c.robot not in robots or keys.robot(c.robot, "cmd") != ev.key:
-                        raise DecodeError("wrong_robot", f"command of {c.robot} on {ev.key}")
-                    cmds.setdefault(c.tick, {})[c.robot] = c
-                except DecodeError as e:
-                    bad.drop(ev.key, e.reason, str(e))
+        judged = (k - verdict_every if verdict_every and not draining and k % verdict_every == 0
+                  else -1)
+        lost = _wait_tick(bus, k, robots, alive, cmds, dones, verdicts, by_tick, judged,
+                          verdict_every, bad, keys)
+        if lost:
+            return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
         done = dones.pop(k)
         merger_sent.update({r: n for r, n in done.sent.items() if r in merger_sent})
         have = cmds.pop(k)
         move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
         k += 1
+        if draining:
+            end.drain_ticks += 1
+            end.drained = done.drained
+            if end.drained or end.drain_ticks >= drain_ticks:
+                break
+            continue
         explored = done.explored and stop_on_explored
         covered = judged >= 0 and verdicts.pop(judged).stop
         end_reason = ("explored" if explored else "coverage" if covered
                       else "max_sim_time" if k >= max_ticks else "")
         if end_reason:
-            bus.publish(keys.clock, Clock(k, k * config.tick_s, dict(merger_sent), True,
-                                          end_reason).encode())
-            return end_reason, k, time.monotonic() - loop_start
+            end = _End(end_reason, k, 0.0)
+            if not drain_ticks:
+                break
+    bus.publish(keys.clock, Clock(k, k * config.tick_s, dict(merger_sent), True,
+                                  end.reason).encode())
+    end.loop_wall_s = time.monotonic() - loop_start
+    end.unreachable_ticks = unreachable
+    return end
 
 
-def _write_outputs(out: Path, sim: Simulation, run: RunSettings, reason: str, ticks: int,
-                   loop_wall_s: float, bad: BadMessages) -> None:
+def _wait_tick(bus: Bus, k: int, robots: list[str], alive: set[str], cmds: dict, dones: dict,
+               verdicts: dict, by_tick: dict, judged: int, verdict_every: int,
+               bad: BadMessages, keys: Keys) -> str:
+    """Take events until tick k's commands, done (and verdict) are in; returns "" or why the
+    run cannot go on (a node it needs is gone)."""
+    while True:
+        live_robots = [r for r in robots if r in alive]
+        have = cmds.get(k, {})
+        if "merger" not in alive:
+            return "merger_lost"
+        if not live_robots:
+            return "robots_lost"
+        if verdict_every and "monitor" not in alive:
+            return "monitor_lost"
+        if k in dones and all(r in have for r in live_robots) and \
+                (judged < 0 or judged in verdicts):
+            return ""
+        ev = bus.next_event()
+        if ev is None:
+            continue
+        if ev.kind == "left":
+            alive.discard(ev.key)
+            log.warning("sim: node %s left at tick %d", ev.key, k)
+        elif ev.kind == "joined":
+            alive.add(ev.key)
+        elif ev.key in by_tick:  # the merger's done, the monitor's verdict
+            kind, held = by_tick[ev.key]
+            try:
+                msg = kind.decode(ev.payload)
+                held[msg.tick] = msg
+            except DecodeError as e:
+                bad.drop(ev.key, e.reason, str(e))
+        else:
+            try:
+                c = Command.decode(ev.payload)
+                if c.robot not in robots or keys.robot(c.robot, "cmd") != ev.key:
+                    raise DecodeError("wrong_robot", f"command of {c.robot} on {ev.key}")
+                cmds.setdefault(c.tick, {})[c.robot] = c
+            except DecodeError as e:
+                bad.drop(ev.key, e.reason, str(e))
+
+
+def _write_outputs(out: Path, sim: Simulation, run: RunSettings, end: _End,
+                   bad: BadMessages) -> None:
     """Truth map, true trajectories and the sim's own facts for the orchestrator."""
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     truth = sim.world.truth
@@ -190,8 +251,11 @@ def _write_outputs(out: Path, sim: Simulation, run: RunSettings, reason: str, ti
                   (truth.i0 * truth.resolution_m, truth.j0 * truth.resolution_m))
     np.savez_compressed(out / "nodes" / "trajectories.npz",
                         **{r: np.asarray(sim.trajectory[k]) for k, r in enumerate(run.robots)})
-    facts = {"end_reason": reason, "ticks": ticks, "sim_time_s": ticks * sim.config.tick_s,
-             "loop_wall_s": loop_wall_s,
+    tick_s = sim.config.tick_s
+    facts = {"end_reason": end.reason, "ticks": end.ticks, "sim_time_s": end.ticks * tick_s,
+             "loop_wall_s": end.loop_wall_s,
+             "drain_time_s": round(end.drain_ticks * tick_s, 6), "drained": end.drained,
+             "unreachable_ticks": dict(zip(run.robots, end.unreachable_ticks, strict=True)),
              "collisions": dict(zip(run.robots, sim.collisions, strict=True)),
              "bad_messages": dict(bad.by_reason), "wall_rectangles": sim.scene.n_rectangles,
              "cpu_s": time.process_time()}

@@ -93,10 +93,12 @@ class Clock:
     merger_sent: dict[str, int] = field(default_factory=dict)
     end: bool = False
     end_reason: str = ""
+    drain: bool = False  # exploration is over: no scans, the links flush what robots hold
 
     def encode(self) -> bytes:
         return _pack("clock", {"k": self.tick, "t": self.time_s, "sent": self.merger_sent,
-                               "end": self.end, "reason": self.end_reason})
+                               "end": self.end, "reason": self.end_reason,
+                               "drain": self.drain})
 
     @staticmethod
     def decode(p: bytes) -> Clock:
@@ -105,7 +107,8 @@ class Clock:
         if not all(isinstance(k, str) and isinstance(v, int) and v >= 0 for k, v in sent.items()):
             raise DecodeError("field_type", "clock.sent must map robot ids to counts")
         return Clock(_int(d, "k", "clock"), _float(d, "t", "clock"), sent,
-                     _get(d, "end", bool, "clock"), _get(d, "reason", str, "clock"))
+                     _get(d, "end", bool, "clock"), _get(d, "reason", str, "clock"),
+                     _get(d, "drain", bool, "clock"))
 
 
 @dataclass(frozen=True)
@@ -334,19 +337,44 @@ class Status:
 
 @dataclass(frozen=True)
 class TickMarker:
-    """Agent -> merger: end of tick k; sent = fleet messages sent to the merger so far."""
+    """Agent -> merger: end of tick k; sent = fleet messages sent to the merger so far;
+    pending = cells not yet delivered and acknowledged (0: the merger holds the whole map)."""
 
     robot: str
     tick: int
     sent: int
+    pending: int = 0
 
     def encode(self) -> bytes:
-        return _pack("tick", {"robot": self.robot, "k": self.tick, "sent": self.sent})
+        return _pack("tick", {"robot": self.robot, "k": self.tick, "sent": self.sent,
+                              "pending": self.pending})
 
     @staticmethod
     def decode(p: bytes) -> TickMarker:
         d = _unpack(p, "tick")
-        return TickMarker(_robot(d, "tick"), _int(d, "k", "tick"), _int(d, "sent", "tick"))
+        return TickMarker(_robot(d, "tick"), _int(d, "k", "tick"), _int(d, "sent", "tick"),
+                          _int(d, "pending", "tick"))
+
+
+@dataclass(frozen=True)
+class LinkState:
+    """Sim -> agent and merger: whether the robot can reach the base station at tick k (from
+    true positions: distance and, if configured, line of sight)."""
+
+    robot: str
+    tick: int
+    reachable: bool
+    distance_m: float
+
+    def encode(self) -> bytes:
+        return _pack("link", {"robot": self.robot, "k": self.tick, "up": self.reachable,
+                              "d": self.distance_m})
+
+    @staticmethod
+    def decode(p: bytes) -> LinkState:
+        d = _unpack(p, "link")
+        return LinkState(_robot(d, "link"), _int(d, "k", "link"), _get(d, "up", bool, "link"),
+                         _float(d, "d", "link"))
 
 
 @dataclass(frozen=True)
@@ -394,14 +422,17 @@ class Ack:
 
 @dataclass(frozen=True)
 class Done:
-    """Merger -> sim: tick k handled; sent[r] = merger->r messages sent so far."""
+    """Merger -> sim: tick k handled; sent[r] = merger->r messages sent so far; drained: every
+    live robot reported nothing pending at tick k."""
 
     tick: int
     sent: dict[str, int]
     explored: bool
+    drained: bool = False
 
     def encode(self) -> bytes:
-        return _pack("done", {"k": self.tick, "sent": self.sent, "explored": self.explored})
+        return _pack("done", {"k": self.tick, "sent": self.sent, "explored": self.explored,
+                              "drained": self.drained})
 
     @staticmethod
     def decode(p: bytes) -> Done:
@@ -409,7 +440,8 @@ class Done:
         sent = _get(d, "sent", dict, "done")
         if not all(isinstance(k, str) and isinstance(v, int) and v >= 0 for k, v in sent.items()):
             raise DecodeError("field_type", "done.sent must map robot ids to counts")
-        return Done(_int(d, "k", "done"), sent, _get(d, "explored", bool, "done"))
+        return Done(_int(d, "k", "done"), sent, _get(d, "explored", bool, "done"),
+                    _get(d, "drained", bool, "done"))
 
 
 @dataclass(frozen=True)
@@ -469,4 +501,4 @@ class MapUpdate:
 DECODERS = {"clock": Clock.decode, "scan": Scan.decode, "cmd": Command.decode,
             "delta": Delta.decode, "pose": PoseEstimate.decode, "status": Status.decode,
             "tick": TickMarker.decode, "goal": Goal.decode, "ack": Ack.decode,
-            "done": Done.decode, "map": MapUpdate.decode}
+            "done": Done.decode, "map": MapUpdate.decode, "link": LinkState.decode}
