@@ -7,6 +7,7 @@ emit the delta of changed cells -> follow the current goal (plan, drive, replan 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,7 +17,7 @@ from agents.navigation import plan_path, pure_pursuit
 from agents.scan_matching import MatcherConfig, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import box_patch, count_dirty, extract_dirty, mark_dirty
-from gridmap.grid import GridSpec, nonzero_box, robot_grid
+from gridmap.grid import Grid, GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
 from transport.encodings import ENCODINGS, Encoding
@@ -100,9 +101,12 @@ class Agent:
         self.return_after = round(link.return_after_s / tick_s) if link.return_after_s else 0
         self.link_up = True
         self._down_since = 0
-        self._last_link_pose: Pose2 = (0.0, 0.0, 0.0)
+        # (tick, pose) every second while the link held, newest last: the way back into reach.
+        self._link_trail: deque[tuple[int, Pose2]] = deque([(0, self.pose)], maxlen=600)
+        self._return_from_tick = 0  # the trail point being driven to is older than this
         self.returning = False  # driving back to where the link last held
         self.draining = False  # exploration is over: deliver what is pending, then stop
+        self._nav_view: Grid | None = None  # draining: the map plus the latest scan, not kept
 
     # --- messages in ---------------------------------------------------------------------
     def on_goal(self, goal: Goal) -> None:
@@ -123,7 +127,8 @@ class Agent:
     def on_link(self, state: LinkState) -> None:
         """The sim's word on whether this robot reaches the base station now."""
         if state.reachable:
-            self._last_link_pose = self.pose
+            if state.tick - self._link_trail[-1][0] >= self.publish_every:
+                self._link_trail.append((state.tick, self.pose))
             if self.returning:  # back in reach: report idle, the merger assigns anew
                 self.returning = False
                 self.goal = _GoalState()
@@ -133,11 +138,12 @@ class Agent:
         self.link_up = state.reachable
 
     def start_drain(self) -> None:
-        """Exploration is over: stop, unless driving back into reach of the link."""
+        """Exploration is over: stop mapping and drive home (the start, where the link held at
+        the outset), which also clears corridors for teammates still driving back into reach."""
         self.draining = True
-        if not self.returning:
-            self.goal = _GoalState()
-            self.state = "idle"
+        self.returning = False
+        self.goal = _GoalState(goal_id=-1, xy=self._link_trail[0][1][:2])
+        self.state = "driving"
 
     @property
     def pending_cells(self) -> int:
@@ -164,7 +170,9 @@ class Agent:
             self.scans_matched += int(matched)
         self.trajectory.append((tick, *self.pose))
         out: list = []
-        if scan is not None:
+        if scan is not None and self.draining:
+            self._nav_view = self._scan_view(scan)
+        elif scan is not None:
             out += self._integrate(tick, scan)
         self._maybe_return(tick)
         v, w = self._drive(tick)
@@ -186,15 +194,28 @@ class Agent:
         return out, Command(self.robot_id, tick, v, w)
 
     def _maybe_return(self, tick: int) -> None:
-        """Out of reach for return_after ticks (at once when draining) with cells to deliver:
-        drive back to where the link last held."""
-        if self.link_up or self.returning or not self.return_after:
+        """Out of reach with cells to deliver and its goal done (reached, unreachable or none)
+        or out of reach for return_after ticks: drive back along the trail of where the link
+        held, to a point 5 s before it broke (and further back each time a point is reached
+        and the link is still down)."""
+        if self.link_up or not self.return_after or self.draining:
             return
-        if (self.draining or tick - self._down_since >= self.return_after) and \
-                self.pending_cells > 0:
-            self.returning = True
-            self.goal = _GoalState(goal_id=-2, xy=self._last_link_pose[:2])
-            self.state = "driving"
+        if self.returning:
+            if self.state not in ("reached", "unreachable"):
+                return
+            before = self._return_from_tick  # that point did not bring the link back
+        elif self.pending_cells > 0 and (
+                self.state in ("idle", "reached", "unreachable")
+                or tick - self._down_since >= self.return_after):
+            before = self._down_since - round(5.0 / self.tick_s)
+        else:
+            return
+        older = [(k, p) for k, p in self._link_trail if k <= before]
+        k, pose = older[-1] if older else self._link_trail[0]
+        self._return_from_tick = k - 1
+        self.returning = True
+        self.goal = _GoalState(goal_id=-1, xy=pose[:2])
+        self.state = "driving"
 
     def _integrate(self, tick: int, scan: Scan) -> list:
         """Integrate the scan; with the "scan" encoding the scan quantised as it goes on the
@@ -212,6 +233,15 @@ class Agent:
                                                         scan.max_range_m)
         return out
 
+    def _scan_view(self, scan: Scan) -> Grid:
+        """A throwaway copy of the map with the scan in it: while draining the map must stop
+        changing (so it can be delivered whole), yet the robot must still see its teammates."""
+        g = self.grid
+        view = Grid.of_arrays(g.spec, g.i0, g.j0, **{k: a.copy() for k, a in g.arrays.items()})
+        self.integrator.integrate(view, *self.pose, scan.ranges_m, scan.angles_rad(),
+                                  scan.max_range_m)
+        return view
+
     # --- deltas --------------------------------------------------------------------------
     def _make_delta(self, tick: int, budget: Budget | None = None) -> Delta | None:
         """The changed cells (up to max_delta_cells), as the run's encoding sends them: those
@@ -220,7 +250,7 @@ class Agent:
         With a budget the newest changed cells that fit it (the rest stay dirty)."""
         e = self.encoding
         cap = self.config.max_delta_cells if e.cells != "known_box" else self.grid["value"].size
-        if budget is None:
+        if budget is None or math.isinf(budget.bytes):  # no cap (a link that is down has 0)
             return self._build_delta(tick, cap, newest_first=False)
         room = budget.payload_room()
         while room > 0:
@@ -275,8 +305,6 @@ class Agent:
 
     # --- navigation ----------------------------------------------------------------------
     def _drive(self, tick: int) -> tuple[float, float]:
-        if self.draining and not self.returning:
-            return 0.0, 0.0
         g = self.goal
         if g.xy is None or self.state in ("idle", "reached", "unreachable"):
             return 0.0, 0.0
@@ -290,7 +318,7 @@ class Agent:
         since_plan = tick - g.last_plan_tick
         if not g.path or since_plan >= self.replan_every or (since_plan >= 3
                                                              and self._path_blocked()):
-            path = plan_path(self.grid, self.pose, g.xy, c.planning_factor, c.robot_radius_m,
+            path = plan_path(self._nav_grid, self.pose, g.xy, c.planning_factor, c.robot_radius_m,
                              c.inflation_m, c.unknown_cost, model=self.model)
             g.last_plan_tick = tick
             if path is None:
@@ -317,6 +345,10 @@ class Agent:
         del g.path[:nearest]
         return v, w
 
+    @property
+    def _nav_grid(self) -> Grid:
+        return self._nav_view if self._nav_view is not None else self.grid
+
     def _no_progress(self, tick: int) -> bool:
         """Neither moved 0.15 m nor turned 0.5 rad for blocked_after_s."""
         g = self.goal
@@ -330,7 +362,7 @@ class Agent:
 
     def _path_blocked(self) -> bool:
         """An obstacle seen within the inflation radius of the next metre of path."""
-        g = self.grid
+        g = self._nav_grid
         res = g.spec.resolution_m
         r_cells = int(math.ceil((self.config.robot_radius_m + 0.05) / res))
         h, w = g.shape

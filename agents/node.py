@@ -120,12 +120,12 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
 
 def _tick_ready(k: int, clocks: dict, scans: dict, links: dict | None, scan_every: int,
                 received: int, rid: str) -> bool:
-    """Tick k can run: its clock, its scan (unless draining), its link state (with a range
-    limit) and every message the merger announced are in hand."""
+    """Tick k can run: its clock, its scan, its link state (with a range limit) and every
+    message the merger announced are in hand."""
     clock = clocks.get(k)
     if clock is None or received < clock.merger_sent.get(rid, 0):
         return False
-    if not clock.drain and k % scan_every == 0 and k not in scans:
+    if k % scan_every == 0 and k not in scans:
         return False
     return links is None or k in links
 

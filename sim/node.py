@@ -133,8 +133,8 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     verdict_every > 0: every so many ticks also wait for the monitor's verdict on the map
     update one period back, and end ("coverage") when it says stop.
     link_states(k) -> [(reachable, distance)] per robot, published on each robot's link key.
-    drain_ticks > 0: when exploration ends, go on ticking without scans (robots stop, or drive
-    back into reach) until every robot reports nothing pending or drain_ticks passed.
+    drain_ticks > 0: when exploration ends, go on ticking (robots stop mapping: they stand, or
+    drive back into reach) until every robot reports nothing pending or drain_ticks passed.
     """
     robots = list(run.robots)
     alive: set[str] = set()
@@ -162,7 +162,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
                 unreachable[idx] += int(not up)
                 bus.publish(keys.robot(robots[idx], "link"),
                             LinkState(robots[idx], k, up, distance).encode())
-        if not draining and k % config.scan_every_ticks == 0:
+        if k % config.scan_every_ticks == 0:
             for idx, (ranges, odom) in enumerate(scans(k)):
                 r = robots[idx]
                 scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom)

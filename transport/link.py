@@ -32,8 +32,8 @@ class LinkConfig:
     base: base station (x [m], y [m]) in the world frame; empty: the first robot's start.
     overhead_bytes: bytes per message counted against the cap beyond the payload.
     drain_s: at the end of a constrained run, the sim time allowed for the links to flush.
-    return_after_s: a robot out of reach this long with unsent cells drives back to where it
-        last had the link (0: never).
+    return_after_s: a robot out of reach with unsent cells drives back to where it last had
+        the link when its goal is done, or after this long out of reach (0: never returns).
     """
 
     cap_bytes_per_s: float = 0.0
@@ -44,7 +44,7 @@ class LinkConfig:
     base: tuple[float, ...] = ()
     overhead_bytes: float = ZENOH_TCP_OVERHEAD_BYTES
     drain_s: float = 120.0
-    return_after_s: float = 20.0
+    return_after_s: float = 120.0
 
     def __post_init__(self) -> None:
         for name in ("cap_bytes_per_s", "latency_s", "range_m", "overhead_bytes", "drain_s",

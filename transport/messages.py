@@ -93,7 +93,7 @@ class Clock:
     merger_sent: dict[str, int] = field(default_factory=dict)
     end: bool = False
     end_reason: str = ""
-    drain: bool = False  # exploration is over: no scans, the links flush what robots hold
+    drain: bool = False  # exploration is over: robots stop mapping, links flush what they hold
 
     def encode(self) -> bytes:
         return _pack("clock", {"k": self.tick, "t": self.time_s, "sent": self.merger_sent,
