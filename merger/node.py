@@ -7,8 +7,6 @@ import logging
 import time
 from pathlib import Path
 
-import numpy as np
-
 from gridmap.cells import cell_model
 from gridmap.mapio import save_cells, save_npz
 from gridmap.transform import Pose2
@@ -19,14 +17,12 @@ from transport.bus import Bus
 from transport.codec import DecodeError
 from transport.encodings import encoding
 from transport.keys import FLEET_UP, Keys
-from transport.link import DOWN, PERFECT_LINK, Budget, LinkConfig, LinkSender
+from transport.link import DOWN, PERFECT_LINK, Budget, LinkConfig, LinkSender, Outbox
 from transport.messages import (
-    Ack,
     Clock,
     Delta,
     Done,
     ForwardedScan,
-    Goal,
     LinkState,
     PoseEstimate,
     Status,
@@ -37,37 +33,6 @@ from transport.settings import RunSettings
 log = logging.getLogger(__name__)
 _DECODE = {"delta": Delta.decode, "fscan": ForwardedScan.decode, "pose": PoseEstimate.decode,
            "status": Status.decode, "tick": TickMarker.decode, "link": LinkState.decode}
-
-
-class _Outbox:
-    """What the merger still has to tell one robot: the seqs to acknowledge and its newest
-    goal. Both wait here while the downlink has no room, so nothing queues without bound."""
-
-    def __init__(self, robot: str):
-        self.robot = robot
-        self.acks: list[int] = []
-        self.goal: Goal | None = None
-
-    def put(self, channel: str, msg) -> None:
-        if channel == "ack":
-            self.acks += msg.seqs.tolist()
-        else:
-            self.goal = msg  # a newer goal replaces one never sent
-
-    def take(self, tick: int, budget: Budget) -> list[tuple[str, bytes]]:
-        """Encoded messages that fit the budget, acks first; the rest stays."""
-        out = []
-        if self.acks:
-            payload = Ack(self.robot, tick, np.array(self.acks, dtype=np.int64)).encode()
-            if budget.take(len(payload)):
-                out.append(("ack", payload))
-                self.acks = []
-        if self.goal is not None:
-            payload = self.goal.encode()
-            if budget.take(len(payload)):
-                out.append(("goal", payload))
-                self.goal = None
-        return out
 
 
 def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
@@ -110,7 +75,7 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
     markers: dict[int, dict[str, TickMarker]] = {}
     link_states: dict[int, dict[str, LinkState]] | None = (
         {} if next(iter(links.values())).config.has_reachability else None)
-    outboxes = {r: _Outbox(r) for r in robots}
+    outboxes = {r: Outbox(r) for r in robots}
     sent = {r: 0 for r in robots}
     k = 0
     while True:

@@ -78,3 +78,28 @@ def test_robots_started_apart_with_unknown_starts_are_merged_correctly(tmp_path)
     assert a["error_m"] < 0.10 and a["error_rad"] < 0.0175
     assert m["end_reason"] == "explored"
     assert m["map_quality"]["coverage"] >= 0.9 and m["map_quality"]["occ_precision"] >= 0.9
+
+
+@pytest.fixture(scope="module")
+def link_run(tmp_path_factory):
+    """A capped, lossy, delayed, range-limited link on a small office."""
+    out = tmp_path_factory.mktemp("e2e-link")
+    return run(None, run={"robots": ["r0", "r1"], "seed": 1, "out_dir": str(out)},
+               sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 150.0},
+               link={"cap_bytes_per_s": 1500.0, "loss": 0.2, "latency_s": 0.2,
+                     "range_m": 6.0})
+
+
+def test_a_constrained_link_drains_to_layers_equal_to_the_robots_grids(link_run):
+    m = link_run.metrics
+    link = m["link"]
+    assert link["drained"] and link["drain_time_s"] > 0
+    assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
+    assert link["seconds_over_cap"] == 0
+    assert all(v["max_second_bytes"] <= 1500.0 for v in [*link["up"].values(),
+                                                          *link["down"].values()])
+    assert sum(v["lost"] for v in link["up"].values()) > 0  # losses were repaired
+    assert max(link["unreachable_fraction"].values()) > 0  # robots left the range
+    rows = (link_run.out_dir / "link_timeline.csv").read_text().splitlines()
+    assert rows[0] == "t_s,up:r0,up:r1,down:r0,down:r1"
+    assert max(float(v) for row in rows[1:] for v in row.split(",")[1:]) <= 1500.0

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
+from transport.messages import Ack, Goal
 
 UP, DOWN = 0, 1  # directions: agent -> merger, merger -> agent (seed streams)
 
@@ -208,3 +209,37 @@ class Budget:
     @classmethod
     def of(cls, sender: LinkSender, tick: int) -> Budget:
         return cls(sender.room(tick), sender.config.overhead_bytes)
+
+
+class Outbox:
+    """What the merger still has to tell one robot: the seqs to acknowledge and its newest
+    goal. Both wait here while the downlink has no room, so nothing queues without bound."""
+
+    def __init__(self, robot: str):
+        self.robot = robot
+        self.acks: list[int] = []
+        self.goal: Goal | None = None
+
+    def put(self, channel: str, msg) -> None:
+        if channel == "ack":
+            self.acks += msg.seqs.tolist()
+        else:
+            self.goal = msg  # a newer goal replaces one never sent
+
+    def take(self, tick: int, budget: Budget) -> list[tuple[str, bytes]]:
+        """Encoded messages that fit the budget, acks first; the rest stays."""
+        out = []
+        n = len(self.acks)
+        while n > 0:  # as many of the oldest seqs as fit
+            payload = Ack(self.robot, tick, np.array(self.acks[:n], dtype=np.int64)).encode()
+            if budget.take(len(payload)):
+                out.append(("ack", payload))
+                self.acks = self.acks[n:]
+                break
+            n //= 2
+        if self.goal is not None:
+            payload = self.goal.encode()
+            if budget.take(len(payload)):
+                out.append(("goal", payload))
+                self.goal = None
+        return out
