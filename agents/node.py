@@ -45,15 +45,18 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
         record = Path(run.out_dir) / "deltas" if config.record_deltas else None
         if record is not None:
             record.mkdir(parents=True, exist_ok=True)
-        _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record)
-        _write_outputs(Path(run.out_dir), agent, uplink, bus, bad)
+        pending = [0]
+        _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record, pending)
+        _write_outputs(Path(run.out_dir), agent, uplink, bus, bad, pending[0])
     finally:
         bus.close()
     return 0
 
 
 def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: int,
-          bad: BadMessages, record: Path | None) -> None:
+          bad: BadMessages, record: Path | None, pending: list[int]) -> None:
+    """Step on the sim's clock until the run ends; pending[0] is what the last tick marker
+    reported (acks arriving after it, in any order, do not change the outputs)."""
     rid = agent.robot_id
     clocks: dict[int, Clock] = {}
     scans: dict[int, Scan] = {}
@@ -113,8 +116,9 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
                 bus.publish(keys.robot(rid, channel), payload, rid, channel)
                 sent += 1
             bus.publish(keys.robot(rid, "cmd"), cmd.encode(), rid, "cmd")
-            bus.publish(keys.robot(rid, "tick"),
-                        TickMarker(rid, k, sent, agent.pending_cells).encode(), rid, "tick")
+            pending[0] = agent.pending_cells
+            bus.publish(keys.robot(rid, "tick"), TickMarker(rid, k, sent, pending[0]).encode(),
+                        rid, "tick")
             k += 1
 
 
@@ -131,7 +135,7 @@ def _tick_ready(k: int, clocks: dict, scans: dict, links: dict | None, scan_ever
 
 
 def _write_outputs(out: Path, agent: Agent, uplink: LinkSender, bus: Bus,
-                   bad: BadMessages) -> None:
+                   bad: BadMessages, pending_cells: int) -> None:
     (out / "robots").mkdir(parents=True, exist_ok=True)
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     g = agent.grid
@@ -143,7 +147,7 @@ def _write_outputs(out: Path, agent: Agent, uplink: LinkSender, bus: Bus,
              "by_channel": bus.counter.by_channel(), "distance_m": agent.distance_m,
              "cells_updated": agent.cells_updated, "bad_messages": dict(bad.by_reason),
              "final_state": agent.state, "scans_matched": agent.scans_matched,
-             "pending_cells": agent.pending_cells, "uplink": uplink.facts(),
+             "pending_cells": pending_cells, "uplink": uplink.facts(),
              "cpu_s": time.process_time()}
     save_cells(out / "robots" / f"{agent.robot_id}_cells.npz", {agent.robot_id: g})
     np.save(out / "nodes" / f"{agent.robot_id}_trajectory.npy", np.asarray(agent.trajectory))

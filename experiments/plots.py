@@ -8,6 +8,7 @@ model, ...); panels or x positions are robot counts when the sweep has that axis
 from __future__ import annotations
 
 import csv
+import math
 import warnings
 from pathlib import Path
 
@@ -42,7 +43,62 @@ def plot_sweep(out: Path, rows: list[dict], axes: list[str]) -> list[Path]:
                _bytes_against_coverage(folder, out, rows, lines)]
     if ROBOTS_AXIS in axes:
         written.append(_speedup(folder, rows, axes, lines))
+    if CAP_AXIS in axes:
+        written.append(_against_axis(folder / "t95_against_cap.png", rows, axes, CAP_AXIS,
+                                     [("time to 95 % coverage [s]", lambda r: time_to(r))]))
+    if LOSS_AXIS in axes:
+        written.append(_against_axis(
+            folder / "quality_against_loss.png", rows, axes, LOSS_AXIS,
+            [("coverage", lambda r: r["coverage"]),
+             ("occupied precision", lambda r: r["occ_precision"]),
+             ("wall recall", lambda r: r["wall_recall"])]))
     return [p for p in written if p is not None]
+
+
+CAP_AXIS = "link.cap_bytes_per_s"
+LOSS_AXIS = "link.loss"
+
+
+def _named_label(row: dict, axes: list[str]) -> str:
+    """"robots=3 range_m=10.0": the row's values of axes, named by their last key part."""
+    return " ".join(f"{a.split('.')[-1]}={row.get(a)}" for a in axes) or "all"
+
+
+def _axis_label(axis: str, value) -> str:
+    if axis == CAP_AXIS:
+        return "unlimited" if not value else f"{value / 1000:g} kB/s"
+    if axis == LOSS_AXIS:
+        return f"{100 * value:g} %"
+    return str(value)
+
+
+def _against_axis(path: Path, rows: list[dict], axes: list[str], x_axis: str,
+                  panels: list) -> Path:
+    """One panel per metric: its mean and 95 % t-interval over seeds at each value of x_axis
+    (in the sweep's order), one line per combination of the other non-seed axes."""
+    xs = list(dict.fromkeys(r[x_axis] for r in rows))
+    if x_axis == CAP_AXIS:  # unlimited first, then tighter caps
+        xs.sort(key=lambda v: -math.inf if not v else -v)
+    others = [a for a in axes if a not in (SEED_AXIS, x_axis)]
+    fig, axs = plt.subplots(1, len(panels), figsize=(4.8 * len(panels), 3.6), squeeze=False)
+    for ax, (ylabel, value) in zip(axs[0], panels, strict=True):
+        for label in sorted({_named_label(r, others) for r in rows}):
+            stats = [mean_interval([value(r) for r in rows if r[x_axis] == x
+                                    and _named_label(r, others) == label]) for x in xs]
+            mean = np.array([s[0] if s[0] is not None else np.nan for s in stats])
+            lo = np.array([s[2] if s[2] is not None else m for s, m in zip(stats, mean,
+                                                                          strict=True)])
+            hi = np.array([s[3] if s[3] is not None else m for s, m in zip(stats, mean,
+                                                                          strict=True)])
+            ax.errorbar(range(len(xs)), mean, yerr=[mean - lo, hi - mean], marker="o",
+                        capsize=3, label=label)
+        ax.set_xticks(range(len(xs)), [_axis_label(x_axis, x) for x in xs])
+        ax.set_xlabel(x_axis)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    fig.suptitle("mean, error bar = 95 % t-interval over seeds", fontsize=9)
+    return _save(fig, path)
 
 
 def _label(row: dict, lines: list[str]) -> str:

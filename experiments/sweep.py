@@ -34,6 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from experiments.config import TABLES, RunConfig, config_from_dict
 from transport.settings import to_table
 
@@ -276,7 +278,8 @@ METRIC_COLUMNS = (
     "end_reason", "sim_time_s", "max_sim_time_s", "coverage", "t90_s", "t95_s", "t99_s",
     "occ_precision", "wall_recall", "false_free", "bytes_up", "bytes_down", "messages_up",
     "distance_total_m", "distance_balance", "idle_total_s", "overlap_ratio", "merges_wrong",
-    "collisions",
+    "collisions", "layers_exact", "seconds_over_cap", "lost_messages", "unreachable_fraction",
+    "staleness_median_s", "drain_time_s",
     "assignment_compute_s", "wall_time_s", "realtime_factor")
 
 
@@ -308,9 +311,25 @@ def metric_columns(m: dict) -> dict[str, Any]:
         "idle_total_s": round(sum(m["idle_time_s"].values()), 3),
         "overlap_ratio": m["overlap_ratio"], "merges_wrong": m["merges_wrong"],
         "collisions": sum(m["collisions"].values()),
+        **link_columns(m),
         "assignment_compute_s": m["compute_s"]["assignment"],
         "wall_time_s": m["wall_time_s"], "realtime_factor": m["realtime_factor"],
     }
+
+
+def link_columns(m: dict) -> dict[str, Any]:
+    """The link columns of a run (empty for runs from before the link model)."""
+    link = m.get("link")
+    if link is None:
+        return {}
+    stale = [v["median"] for v in m["staleness_s"].values() if v["median"] is not None]
+    return {"layers_exact": int(all(v["equal"] for v in m["layers_exact"].values())),
+            "seconds_over_cap": link["seconds_over_cap"],
+            "lost_messages": sum(v["lost"] for d in ("up", "down") for v in link[d].values()),
+            "unreachable_fraction": round(float(np.mean(list(
+                link["unreachable_fraction"].values()))), 6),
+            "staleness_median_s": round(float(np.mean(stale)), 3) if stale else None,
+            "drain_time_s": link["drain_time_s"]}
 
 
 def write_results(path: Path, axes: list[str], rows: list[dict]) -> None:
