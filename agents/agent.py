@@ -16,8 +16,8 @@ from agents.config import AgentConfig
 from agents.navigation import plan_path, pure_pursuit
 from agents.scan_matching import MatcherConfig, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
-from gridmap.delta import box_patch, count_dirty, extract_dirty, mark_dirty
-from gridmap.grid import Grid, GridSpec, nonzero_box, robot_grid
+from gridmap.delta import CellPatch, box_patch, count_dirty, extract_dirty, mark_dirty
+from gridmap.grid import NEVER_SENT, Grid, GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
 from transport.encodings import ENCODINGS, Encoding
@@ -72,12 +72,16 @@ class Agent:
                  link: LinkConfig = PERFECT_LINK):
         if config.scan_matching and model is not LOGODDS_MODEL:
             raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
+        if config.value_step > 1 and (model is not LOGODDS_MODEL or encoding.cells != "changed"):
+            raise ValueError("agent.value_step > 1 quantizes log-odds cells of the sparse "
+                             f"encodings, not {model.name} cells sent as {encoding.name}")
         self.robot_id = robot_id
         self.config = config
         self.tick_s = tick_s
         self.model = model
         self.encoding = encoding
-        self.grid = robot_grid(GridSpec(config.resolution_m), misses=model.has_misses)
+        self.grid = robot_grid(GridSpec(config.resolution_m), misses=model.has_misses,
+                               sent=config.value_step > 1)
         self.integrator = ScanIntegrator(model)
         self.pose: Pose2 = (0.0, 0.0, 0.0)  # estimate in the robot's own (start) frame
         self._last_odom: Pose2 = (0.0, 0.0, 0.0)
@@ -278,6 +282,9 @@ class Agent:
         elif e.cells == "known_box":
             bounds = nonzero_box(self.grid["known"])
             patch = box_patch(self.grid, *bounds) if bounds is not None else None
+        step = self.config.value_step
+        if step > 1 and patch is not None:
+            patch = changed = self._quantized(patch)
         if patch is None:
             return None
         seq = self.next_seq
@@ -288,20 +295,40 @@ class Agent:
         value_type = "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
         return Delta(self.robot_id, seq, tick, self.pose, patch.i_min, patch.j_min, patch.width,
                      patch.height, patch.index, patch.value, patch.known, value_type,
-                     patch.misses, e.name)
+                     patch.misses, e.name, step)
+
+    def _quantized(self, patch: CellPatch) -> CellPatch | None:
+        """The patch's values in steps of value_step, without cells whose quantized value
+        already went out (their change was below what the wire resolves)."""
+        q = np.round(patch.value / self.config.value_step).astype(np.int16)
+        r, c = self.grid.to_index(*patch.lattice_cells())
+        sent = self.grid["sent"]
+        news = q != sent[r, c]
+        if not news.any():
+            return None
+        sent[r[news], c[news]] = q[news]
+        return CellPatch(patch.i_min, patch.j_min, patch.width, patch.height,
+                         patch.index[news], q[news], patch.known[news])
+
+    def _redirty(self, i: np.ndarray, j: np.ndarray) -> None:
+        """Cells to send again (unacknowledged, or built into a delta that was not sent)."""
+        mark_dirty(self.grid, i, j)
+        if "sent" in self.grid.arrays:  # whatever went out may not have arrived
+            r, c = self.grid.to_index(i, j)
+            self.grid["sent"][r, c] = NEVER_SENT
 
     def _take_back(self, delta: Delta) -> None:
         """Undo a delta that was built but not sent: its cells dirty again, its seq unused."""
         f = self.in_flight.pop(delta.seq, None)
         if f is not None:
-            mark_dirty(self.grid, f.i, f.j)
+            self._redirty(f.i, f.j)
         self.next_seq = delta.seq
 
     def _resend_expired(self, tick: int) -> None:
         """Cells of deltas not acknowledged in time go out again in the next delta."""
         for seq in [s for s, f in self.in_flight.items() if tick - f.tick >= self.ack_timeout]:
             f = self.in_flight.pop(seq)
-            mark_dirty(self.grid, f.i, f.j)
+            self._redirty(f.i, f.j)
 
     # --- navigation ----------------------------------------------------------------------
     def _drive(self, tick: int) -> tuple[float, float]:

@@ -26,6 +26,10 @@ class AgentConfig:
     match_window_m: float = 0.15  # search half-width around the odometry prediction
     match_window_deg: float = 4.0
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
+    # Quantization of transmitted values, in cell-value units (1/32 log-odds): 1 is exact (int8
+    # holds the clamps); k > 1 sends round(value / k), the merger holds that times k (within
+    # k/2 of the robot's value), and a cell whose sent value would not change is not resent.
+    value_step: int = 1
 
     def __post_init__(self) -> None:
         positive = ("resolution_m", "publish_period_s", "ack_timeout_s", "robot_radius_m",
@@ -34,5 +38,7 @@ class AgentConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"agent.{name} must be positive, got {getattr(self, name)!r}")
+        if not 1 <= self.value_step <= 64:
+            raise ValueError(f"agent.value_step must be in 1..64, got {self.value_step}")
         if self.max_delta_cells < 1 or self.planning_factor < 1 or self.unknown_cost < 1:
             raise ValueError("agent.max_delta_cells, planning_factor and unknown_cost must be >= 1")

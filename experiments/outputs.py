@@ -103,7 +103,7 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
                          **{r: agent_facts[r]["bad_messages"] for r in robots}},
         "ticks": sim_facts["ticks"],
         "link": link_metrics(config, sim_facts, merger_facts, agent_facts),
-        "layers_exact": layers_exact(out, robots),
+        "layers_exact": layers_exact(out, robots, config.agent.value_step),
         "staleness_s": staleness(monitor.rows, robots),
     }
     write_link_timeline(out / "link_timeline.csv", merger_facts, agent_facts, robots)
@@ -144,14 +144,19 @@ def link_metrics(config: RunConfig, sim_facts: dict, merger_facts: dict,
             "pending_cells_at_end": {r: agent_facts[r]["pending_cells"] for r in robots}}
 
 
-def layers_exact(out: Path, robots: list[str]) -> dict:
+def layers_exact(out: Path, robots: list[str], value_step: int = 1) -> dict:
     """Per robot whether the merger's layer equals the robot's final grid bit for bit (known
-    flags and values), and how many cells differ."""
+    flags and values), how many cells differ and by how much at most; with quantized deltas
+    also whether it equals the grid as quantized (what a lossy wire can promise)."""
     layers = out / "nodes" / "layers.npz"
     result = {}
     for r in robots:
-        same = same_cells(out / "robots" / f"{r}_cells.npz", r, layers, r)
-        result[r] = {"equal": same["equal"], "cells_differing": same["cells_differing"]}
+        grid = out / "robots" / f"{r}_cells.npz"
+        same = same_cells(grid, r, layers, r)
+        result[r] = {"equal": same["equal"], "cells_differing": same["cells_differing"],
+                     "max_abs_error": same["max_abs_error"]}
+        if value_step > 1:
+            result[r]["equal_quantized"] = same_cells(grid, r, layers, r, value_step)["equal"]
     return result
 
 

@@ -122,11 +122,17 @@ def nonzero_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
 
 
-def robot_grid(spec: GridSpec, misses: bool = False) -> Grid:
+NEVER_SENT = -32768  # the "sent" channel of a cell whose value never went out
+
+
+def robot_grid(spec: GridSpec, misses: bool = False, sent: bool = False) -> Grid:
     """A robot's local map: value (log-odds units, or the cell model's value), known flag,
-    dirty flag and the per-scan stamp; misses too for counting models."""
+    dirty flag and the per-scan stamp; misses too for counting models; with sent, the
+    quantized value last transmitted (quantized deltas)."""
     channels = {"value": (np.int16, 0), "known": (np.uint8, 0), "dirty": (np.uint8, 0),
                 "stamp": (np.int32, -1)}
     if misses:
         channels["misses"] = (np.int16, 0)
+    if sent:
+        channels["sent"] = (np.int16, NEVER_SENT)
     return Grid(spec, channels)

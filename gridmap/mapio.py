@@ -134,10 +134,14 @@ def save_cells(path: str | Path, grids: dict) -> None:
     np.savez_compressed(path, **arrays)
 
 
-def same_cells(a_path: str | Path, a_name: str, b_path: str | Path, b_name: str) -> dict:
-    """Compare two grids saved by save_cells: {"equal": bool, "cells_differing": n}.
+def same_cells(a_path: str | Path, a_name: str, b_path: str | Path, b_name: str,
+               a_value_step: int = 1) -> dict:
+    """Compare two grids saved by save_cells: {"equal": bool, "cells_differing": n,
+    "max_abs_error": e}.
 
-    Equal means the same known cells with the same values (and misses): bit for bit."""
+    Equal means the same known cells with the same values (and misses): bit for bit. With
+    a_value_step k > 1, a's values are first quantized as the wire sends them (round(v/k)*k),
+    so a quantized mirror b of grid a compares equal."""
     with np.load(a_path) as a, np.load(b_path) as b:
         if f"{a_name}/origin" not in a or f"{b_name}/origin" not in b:
             raise ValueError(f"{a_path} has no grid {a_name!r} or {b_path} none {b_name!r}")
@@ -158,7 +162,12 @@ def same_cells(a_path: str | Path, a_name: str, b_path: str | Path, b_name: str)
 
     ka, kb = placed(ga, "known") > 0, placed(gb, "known") > 0
     differ = ka != kb
-    for channel in ("value", "misses"):
-        differ |= (ka & kb) & (placed(ga, channel) != placed(gb, channel))
+    va = placed(ga, "value")
+    if a_value_step > 1:
+        va = np.round(va / a_value_step).astype(np.int32) * a_value_step
+    error = np.abs(va - placed(gb, "value"))[ka & kb]
+    differ |= (ka & kb) & (va != placed(gb, "value"))
+    differ |= (ka & kb) & (placed(ga, "misses") != placed(gb, "misses"))
     n = int(differ.sum())
-    return {"equal": n == 0, "cells_differing": n}
+    return {"equal": n == 0, "cells_differing": n,
+            "max_abs_error": int(error.max()) if error.size else 0}

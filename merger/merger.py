@@ -102,7 +102,8 @@ class Merger:
             raise ValueError(f"delta of {d.robot} {'has' if d.misses is not None else 'lacks'} "
                              f"misses; the {self.model.name} cell model "
                              f"{'needs' if self.model.has_misses else 'has'} none")
-        patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known,
+        value = d.value if d.value_step == 1 else d.value.astype(np.int16) * d.value_step
+        patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, value, d.known,
                           d.misses)
         self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
         self.pending_acks[d.robot].append(d.seq)

@@ -221,3 +221,32 @@ def test_link_settings_are_checked_with_the_key_named():
         RunConfig().replace(link={"latency_s": 1.5})
     with pytest.raises(ValueError, match="unknown key 'link.bandwidth'"):
         RunConfig().replace(link={"bandwidth": 3})
+
+
+def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(data_dir):
+    def run(step):
+        agent = Agent("r0", AgentConfig(value_step=step), TICK_S)
+        merger = Merger(["r0"], MergerConfig(), TICK_S, {"r0": (0.0, 0.0, 0.0)})
+        cells = n_bytes = 0
+        scans = list(intel_scans(data_dir, 200))
+        for k in range(230):
+            scan, pose = scans[k] if k < 200 else (None, scans[-1][1])
+            for channel, msg in agent.step(k, scan, pose)[0]:
+                if channel == "delta":
+                    payload = msg.encode()
+                    n_bytes, cells = n_bytes + len(payload), cells + msg.index.size
+                    merger.on_delta(Delta.decode(payload))
+                    agent.on_ack(Ack("r0", k, np.array([msg.seq])))
+        return agent, merger, cells, n_bytes
+    exact_agent, exact_merger, exact_cells, exact_bytes = run(1)
+    agent, merger, cells, n_bytes = run(8)
+    assert layer_equals_grid(exact_agent, exact_merger)
+    g, layer = agent.grid, merger.layers["r0"]
+    i0, j0, i1, j1 = g.bounds
+    layer.ensure(i0, j0, i1 - 1, j1 - 1)
+    r, c = j0 - layer.j0, i0 - layer.i0
+    known = g["known"] > 0
+    mirrored = layer["value"][r:r + g.shape[0], c:c + g.shape[1]][known]
+    np.testing.assert_array_equal(mirrored, np.round(g["value"][known] / 8) * 8)
+    assert np.abs(mirrored - g["value"][known]).max() <= 4
+    assert cells < exact_cells and n_bytes < exact_bytes  # steps that did not change: not sent

@@ -19,6 +19,7 @@ from transport.encodings import DEFAULT_ENCODING, ENCODINGS, encoding
 VERSION = 1
 LATTICE_LIMIT = 2**20
 MAX_BEAMS = 100_000
+MAX_VALUE_STEP = 64  # coarsest quantization of transmitted cell values
 STATES = ("idle", "driving", "blocked", "unreachable", "reached")
 
 Pose = tuple[float, float, float]
@@ -254,10 +255,11 @@ class Delta:
     value_type: str = "i1"
     misses: np.ndarray | None = None  # (N,) int16, counting cell models only
     encoding: str = DEFAULT_ENCODING  # transport.encodings; dense ones hold the whole box
+    value_step: int = 1  # quantization: a cell's value is value * value_step (1: exact)
 
     def encode(self) -> bytes:
         e = encoding(self.encoding)
-        return _pack("delta", {
+        return _pack("delta", {"qs": self.value_step,
             "robot": self.robot, "seq": self.seq, "k": self.tick, "pose": list(self.pose),
             "box": [self.i_min, self.j_min, self.width, self.height], "n": int(self.index.size),
             "vt": self.value_type, "mi": self.misses is not None, "enc": e.name,
@@ -275,11 +277,13 @@ class Delta:
         if name not in ENCODINGS:
             raise DecodeError("encoding", f"unknown encoding {name!r}")
         e = ENCODINGS[name]
+        step = _int(d, "qs", "delta", 1, MAX_VALUE_STEP)
         index, value, known, misses = decode_cells(_get(d, "cells", bytes, "delta"), n,
                                                    box[2] * box[3], vt, with_misses, e.layout,
                                                    e.compressed)
         return Delta(_robot(d, "delta"), _int(d, "seq", "delta"), _int(d, "k", "delta"),
-                     _pose(d, "pose", "delta"), *box, index, value, known, vt, misses, name)
+                     _pose(d, "pose", "delta"), *box, index, value, known, vt, misses, name,
+                     step)
 
 
 def _box(d: dict, kind: str) -> tuple[int, int, int, int]:
