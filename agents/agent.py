@@ -103,6 +103,7 @@ class Agent:
         self._bytes_per_cell = 2.0  # of the last delta, to size the next one to its budget
         # Link awareness: where the link last held, and since when it is down.
         self.return_after = round(link.return_after_s / tick_s) if link.return_after_s else 0
+        self.repeat_status = link.loss > 0  # a lost status is repaired by sending it again
         self.link_up = True
         self._down_since = 0
         # (tick, pose) every second while the link held, newest last: the way back into reach.
@@ -181,7 +182,9 @@ class Agent:
         self._maybe_return(tick)
         v, w = self._drive(tick)
         status = (self.state, self.goal.goal_id)
-        if status != self._last_status and _fits(budget, Status(self.robot_id, tick, *status)):
+        again = self.repeat_status and tick % self.publish_every == 0
+        if (status != self._last_status or again) and \
+                _fits(budget, Status(self.robot_id, tick, *status)):
             out.append(("status", Status(self.robot_id, tick, *status)))
             self._last_status = status
         if tick % self.publish_every == 0:

@@ -250,3 +250,12 @@ def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(
     np.testing.assert_array_equal(mirrored, np.round(g["value"][known] / 8) * 8)
     assert np.abs(mirrored - g["value"][known]).max() <= 4
     assert cells < exact_cells and n_bytes < exact_bytes  # steps that did not change: not sent
+
+
+def test_a_lossy_link_repeats_the_status_every_period_so_a_lost_one_is_repaired():
+    def statuses(link):
+        agent = Agent("r0", AgentConfig(), TICK_S, link=link)
+        return sum(ch == "status" for k in range(50)
+                   for ch, _ in agent.step(k, None, (0.0, 0.0, 0.0))[0])
+    assert statuses(LinkConfig()) == 1  # only when it changes
+    assert statuses(LinkConfig(loss=0.1)) == 5  # and once per publish period
