@@ -198,7 +198,8 @@ def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
     failed: dict[str, str] = {}
     bar = _progress_bar(len(mine), len(mine) - len(todo)) if progress else None
     ctx = multiprocessing.get_context("spawn")  # never fork a process that may hold sessions
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
+                             initializer=_end_with_parent) as pool:
         futures = {pool.submit(_run_point, p.tables, str(out / "runs" / p.run_hash)): p
                    for p in todo}
         for fut in as_completed(futures):
@@ -226,6 +227,23 @@ def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
     return SweepResult(out, ordered, failed)
 
 
+def _end_with_parent() -> None:
+    """In each worker: when the sweep process dies (killed, or its terminal closed), the worker
+    gets SIGTERM and exits through its run's cleanup, which kills that run's nodes; without
+    this, workers would go on starting runs of a sweep nobody collects."""
+    import ctypes
+    import signal
+    import sys
+
+    def stop(_signum, _frame) -> None:
+        raise SystemExit(1)
+
+    signal.signal(signal.SIGTERM, stop)
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+
+
 def _run_point(tables: dict[str, dict[str, Any]], run_dir: str) -> dict:
     """One run in a worker process: the point's configuration with its own folder."""
     from experiments.orchestrator import run_experiment
@@ -237,7 +255,10 @@ def _run_point(tables: dict[str, dict[str, Any]], run_dir: str) -> dict:
     tables.setdefault("run", {})["out_dir"] = run_dir
     tables["run"]["run_id"] = "sweep"
     config: RunConfig = config_from_dict(tables, run_dir)
-    return run_experiment(config).metrics
+    try:
+        return run_experiment(config).metrics
+    except SystemExit:  # the sweep is gone (_end_with_parent): the run's nodes are killed
+        os._exit(1)
 
 
 def _claim_folder(out: Path, scenario: Scenario) -> None:
