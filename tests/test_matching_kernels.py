@@ -49,3 +49,14 @@ def test_gauss_newton_refines_a_sub_cell_offset():
     py = cells[:, 0] + 0.5 - 30.0
     x, y, th = gauss_newton(field, px, py, 30.4, 29.7, 0.015, 20)
     assert abs(x - 30.0) < 0.1 and abs(y - 30.0) < 0.1 and abs(th) < 0.004
+
+
+def test_the_likelihood_field_peaks_on_every_occupied_cell_however_thick_the_wall():
+    from gridmap.matching import likelihood_field
+
+    occ = np.zeros((40, 40), dtype=bool)
+    occ[:, 10:14] = True  # a wall four cells thick
+    field = likelihood_field(occ, 1.0)
+    assert np.all(field[occ] == 1.0)
+    np.testing.assert_allclose(field[5, 14:18], np.exp(-0.5 * np.arange(1, 5) ** 2))
+    np.testing.assert_allclose(field[5, 6:10], np.exp(-0.5 * np.arange(4, 0, -1) ** 2))
