@@ -110,6 +110,7 @@ class Agent:
         self._link_trail: deque[tuple[int, Pose2]] = deque([(0, self.pose)], maxlen=600)
         self._return_from_tick = 0  # the trail point being driven to is older than this
         self.returning = False  # driving back to where the link last held
+        self.holding = False  # returned into reach: waiting there until the cells are out
         self.draining = False  # exploration is over: deliver what is pending, then stop
         self._nav_view: Grid | None = None  # draining: the map plus the latest scan, not kept
 
@@ -134,10 +135,10 @@ class Agent:
         if state.reachable:
             if state.tick - self._link_trail[-1][0] >= self.publish_every:
                 self._link_trail.append((state.tick, self.pose))
-            if self.returning:  # back in reach: report idle, the merger assigns anew
-                self.returning = False
+            if self.returning and not self.holding:  # back in reach: stay till delivered
+                self.holding = True
                 self.goal = _GoalState()
-                self.state = "idle"
+                self.state = "reached"
         elif self.link_up:
             self._down_since = state.tick
         self.link_up = state.reachable
@@ -146,7 +147,7 @@ class Agent:
         """Exploration is over: stop mapping and drive home (the start, where the link held at
         the outset), which also clears corridors for teammates still driving back into reach."""
         self.draining = True
-        self.returning = False
+        self.returning = self.holding = False
         self.goal = _GoalState(goal_id=-1, xy=self._link_trail[0][1][:2])
         self.state = "driving"
 
@@ -204,7 +205,10 @@ class Agent:
         """Out of reach with cells to deliver and its goal done (reached, unreachable or none)
         or out of reach for return_after ticks: drive back along the trail of where the link
         held, to a point 5 s before it broke (and further back each time a point is reached
-        and the link is still down)."""
+        and the link is still down). Back in reach it holds there until nothing is pending."""
+        if self.holding and self.pending_cells == 0:  # delivered: the merger assigns anew
+            self.holding = self.returning = False
+            self.state = "idle"
         if self.link_up or not self.return_after or self.draining:
             return
         if self.returning:

@@ -44,6 +44,7 @@ def plot_sweep(out: Path, rows: list[dict], axes: list[str]) -> list[Path]:
     if ROBOTS_AXIS in axes:
         written.append(_speedup(folder, rows, axes, lines))
     if CAP_AXIS in axes:
+        written.append(_rate_over_time(folder / "link_rate_over_time.png", out, rows))
         written.append(_against_axis(folder / "t95_against_cap.png", rows, axes, CAP_AXIS,
                                      [("time to 95 % coverage [s]", lambda r: time_to(r))]))
     if LOSS_AXIS in axes:
@@ -57,6 +58,36 @@ def plot_sweep(out: Path, rows: list[dict], axes: list[str]) -> list[Path]:
 
 CAP_AXIS = "link.cap_bytes_per_s"
 LOSS_AXIS = "link.loss"
+
+
+def _rate_over_time(path: Path, out: Path, rows: list[dict]) -> Path | None:
+    """Uplink bytes (payload + overhead) per sim second of each robot, one panel per cap: the
+    first run (in table order) at each cap, with the cap drawn."""
+    caps = sorted({r[CAP_AXIS] for r in rows}, key=lambda v: -math.inf if not v else -v)
+    picked = [next(r for r in rows if r[CAP_AXIS] == cap) for cap in caps]
+    tables = []
+    for r in picked:
+        f = out / str(r["run_dir"]) / "link_timeline.csv"
+        if f.exists():
+            with f.open(newline="") as fh:
+                tables.append((r, list(csv.DictReader(fh))))
+    if not tables:
+        return None
+    fig, axs = plt.subplots(1, len(tables), figsize=(4.2 * len(tables), 3.2), squeeze=False,
+                            sharey=True)
+    for ax, (r, data) in zip(axs[0], tables, strict=True):
+        t = np.array([float(d["t_s"]) for d in data])
+        for key in [k for k in data[0] if k.startswith("up:")]:
+            ax.plot(t, [float(d[key]) / 1000 for d in data], lw=0.8, label=key[3:])
+        if r[CAP_AXIS]:
+            ax.axhline(r[CAP_AXIS] / 1000, color="k", ls="--", lw=1, label="cap")
+        ax.set_title(", ".join(f"{a.split('.')[-1]}={r[a]}" for a in (CAP_AXIS, LOSS_AXIS)
+                               if a in r), fontsize=8)
+        ax.set_xlabel("sim time [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    axs[0][0].set_ylabel("uplink kB per sim second (with overhead)")
+    return _save(fig, path)
 
 
 def _named_label(row: dict, axes: list[str]) -> str:

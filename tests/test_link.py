@@ -259,3 +259,27 @@ def test_a_lossy_link_repeats_the_status_every_period_so_a_lost_one_is_repaired(
                    for ch, _ in agent.step(k, None, (0.0, 0.0, 0.0))[0])
     assert statuses(LinkConfig()) == 1  # only when it changes
     assert statuses(LinkConfig(loss=0.1)) == 5  # and once per publish period
+
+
+def test_a_robot_out_of_reach_returns_and_holds_in_reach_until_its_cells_are_delivered(
+        data_dir):
+    agent = Agent("r0", AgentConfig(), TICK_S, link=LinkConfig(range_m=10.0))
+    scans = list(intel_scans(data_dir, 30))
+    for k, (scan, pose) in enumerate(scans):  # in reach at first, then out of it
+        agent.on_link(LinkState("r0", k, k < 12, 0.0))
+        agent.step(k, scan, pose, Budget(1e9) if k < 12 else Budget(0.0))
+    assert agent.returning and agent.state == "driving" and agent.pending_cells > 0
+    back = agent.goal.xy
+    assert back is not None
+    agent.on_link(LinkState("r0", 30, True, 0.0))  # in reach again
+    agent.on_goal(Goal("r0", 30, 7, 50.0, 50.0))  # the merger's next goal must wait
+    assert agent.state == "reached" and agent.goal.goal_id != 7
+    for k in range(30, 41):  # the next publish period (tick 40) sends the backlog
+        out, cmd = agent.step(k, None, scans[-1][1], Budget(1e9))
+        assert (cmd.v_mps, cmd.w_radps) == (0.0, 0.0)  # holds while its cells go out
+        assert agent.returning
+        for ch, m in out:
+            if ch == "delta":
+                agent.on_ack(Ack("r0", k, np.array([m.seq])))
+    agent.step(41, None, scans[-1][1], Budget(1e9))
+    assert agent.pending_cells == 0 and agent.state == "idle" and not agent.returning
