@@ -104,6 +104,9 @@ class Agent:
         # Link awareness: where the link last held, and since when it is down.
         self.return_after = round(link.return_after_s / tick_s) if link.return_after_s else 0
         self.repeat_status = link.loss > 0  # a lost status is repaired by sending it again
+        self.hold_pending_cells = link.hold_pending_cells
+        self.hold_ticks = round(link.hold_max_s / tick_s)
+        self._hold_since = 0
         self.link_up = True
         self._down_since = 0
         # (tick, pose) every second while the link held, newest last: the way back into reach.
@@ -137,6 +140,7 @@ class Agent:
                 self._link_trail.append((state.tick, self.pose))
             if self.returning and not self.holding:  # back in reach: stay till delivered
                 self.holding = True
+                self._hold_since = state.tick
                 self.goal = _GoalState()
                 self.state = "reached"
         elif self.link_up:
@@ -205,9 +209,11 @@ class Agent:
         """Out of reach with cells to deliver and its goal done (reached, unreachable or none)
         or out of reach for return_after ticks: drive back along the trail of where the link
         held, to a point 5 s before it broke (and further back each time a point is reached
-        and the link is still down). Back in reach it holds there until nothing is pending."""
-        if self.holding and self.pending_cells == 0:  # delivered: the merger assigns anew
-            self.holding = self.returning = False
+        and the link is still down). Back in reach it holds there until its backlog is out
+        (link.hold_pending_cells, at most link.hold_max_s)."""
+        if self.holding and (self.pending_cells <= self.hold_pending_cells
+                             or tick - self._hold_since >= self.hold_ticks):
+            self.holding = self.returning = False  # delivered: the merger assigns anew
             self.state = "idle"
         if self.link_up or not self.return_after or self.draining:
             return

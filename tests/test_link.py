@@ -263,7 +263,8 @@ def test_a_lossy_link_repeats_the_status_every_period_so_a_lost_one_is_repaired(
 
 def test_a_robot_out_of_reach_returns_and_holds_in_reach_until_its_cells_are_delivered(
         data_dir):
-    agent = Agent("r0", AgentConfig(), TICK_S, link=LinkConfig(range_m=10.0))
+    agent = Agent("r0", AgentConfig(), TICK_S, link=LinkConfig(range_m=10.0,
+                                                               hold_pending_cells=0))
     scans = list(intel_scans(data_dir, 30))
     for k, (scan, pose) in enumerate(scans):  # in reach at first, then out of it
         agent.on_link(LinkState("r0", k, k < 12, 0.0))

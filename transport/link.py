@@ -35,6 +35,8 @@ class LinkConfig:
     drain_s: at the end of a constrained run, the sim time allowed for the links to flush.
     return_after_s: a robot out of reach with unsent cells drives back to where it last had
         the link when its goal is done, or after this long out of reach (0: never returns).
+    hold_pending_cells, hold_max_s: back in reach it waits until at most this many cells are
+        pending (a standing robot's sensor noise keeps changing a few) or this long.
     """
 
     cap_bytes_per_s: float = 0.0
@@ -46,13 +48,17 @@ class LinkConfig:
     overhead_bytes: float = ZENOH_TCP_OVERHEAD_BYTES
     drain_s: float = 120.0
     return_after_s: float = 120.0
+    hold_pending_cells: int = 5000
+    hold_max_s: float = 30.0
 
     def __post_init__(self) -> None:
         for name in ("cap_bytes_per_s", "latency_s", "range_m", "overhead_bytes", "drain_s",
-                     "return_after_s"):
+                     "return_after_s", "hold_max_s"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"link.{name} must be >= 0 and finite, got {v!r}")
+        if self.hold_pending_cells < 0:
+            raise ValueError(f"link.hold_pending_cells must be >= 0, got {self.hold_pending_cells}")
         if not 0.0 <= self.loss < 1.0:
             raise ValueError(f"link.loss must be in [0, 1), got {self.loss!r}")
         if self.base and len(self.base) != 2:
