@@ -111,6 +111,7 @@ class Agent:
         self._down_since = 0
         # (tick, pose) every second while the link held, newest last: the way back into reach.
         self._link_trail: deque[tuple[int, Pose2]] = deque([(0, self.pose)], maxlen=600)
+        self._home: Pose2 = self.pose  # the start: where the link held at the outset
         self._return_from_tick = 0  # the trail point being driven to is older than this
         self.returning = False  # driving back to where the link last held
         self.holding = False  # returned into reach: waiting there until the cells are out
@@ -152,7 +153,7 @@ class Agent:
         the outset), which also clears corridors for teammates still driving back into reach."""
         self.draining = True
         self.returning = self.holding = False
-        self.goal = _GoalState(goal_id=-1, xy=self._link_trail[0][1][:2])
+        self.goal = _GoalState(goal_id=-1, xy=self._home[:2])
         self.state = "driving"
 
     @property
