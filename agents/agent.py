@@ -189,9 +189,9 @@ class Agent:
         v, w = self._drive(tick)
         status = (self.state, self.goal.goal_id)
         again = self.repeat_status and tick % self.publish_every == 0
-        if (status != self._last_status or again) and \
-                _fits(budget, Status(self.robot_id, tick, *status)):
-            out.append(("status", Status(self.robot_id, tick, *status)))
+        message = Status(self.robot_id, tick, *status)
+        if (status != self._last_status or again) and _fits(budget, message):
+            out.append(("status", message))
             self._last_status = status
         if tick % self.publish_every == 0:
             pose = PoseEstimate(self.robot_id, tick, self.pose)
@@ -271,7 +271,9 @@ class Agent:
         if budget is None or math.isinf(budget.bytes):  # no cap (a link that is down has 0)
             return self._build_delta(tick, cap, newest_first=False)
         room = budget.payload_room()
-        while room > 0:
+        if room <= 0:
+            return None
+        while True:
             cap = min(cap, max(1, int(room / self._bytes_per_cell)))
             delta = self._build_delta(tick, cap, newest_first=True)
             if delta is None:
@@ -284,7 +286,6 @@ class Agent:
             if cap == 1:
                 return None
             cap = max(1, int(cap * room / size * 0.9))
-        return None
 
     def _build_delta(self, tick: int, cap: int, newest_first: bool) -> Delta | None:
         e = self.encoding

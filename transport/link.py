@@ -177,10 +177,6 @@ class LinkSender:
             out.append((m.channel, m.payload))
         return out
 
-    @property
-    def in_air(self) -> int:
-        return len(self._in_air)
-
     def max_second_bytes(self) -> float:
         return max(self.bytes_by_second.values(), default=0.0)
 
