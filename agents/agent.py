@@ -244,11 +244,11 @@ class Agent:
         if self.encoding.cells == "scans":
             mm, pose = ForwardedScan.quantize(scan.ranges_m, self.pose)
             fs = ForwardedScan(self.robot_id, tick, pose, mm, scan.angle_min_rad,
-                               scan.angle_increment_rad, scan.max_range_m)
+                               scan.angle_increment_rad, scan.max_range_m, scan.no_return_m)
             ranges, angles = fs.ranges_m(), fs.angles_rad()
             out.append(("fscan", fs))
         self.cells_updated += self.integrator.integrate(self.grid, *pose, ranges, angles,
-                                                        scan.max_range_m)
+                                                        scan.max_range_m, scan.no_return_m)
         return out
 
     def _scan_view(self, scan: Scan) -> Grid:
@@ -257,7 +257,7 @@ class Agent:
         g = self.grid
         view = Grid.of_arrays(g.spec, g.i0, g.j0, **{k: a.copy() for k, a in g.arrays.items()})
         self.integrator.integrate(view, *self.pose, scan.ranges_m, scan.angles_rad(),
-                                  scan.max_range_m)
+                                  scan.max_range_m, scan.no_return_m)
         return view
 
     # --- deltas --------------------------------------------------------------------------

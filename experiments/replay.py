@@ -20,7 +20,7 @@ from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
 from gridmap.warmup import warm_kernels
 from gridmap.warp import warp_box
-from sim.carmen import CarmenLog, flaser_angles, read_carmen
+from sim.carmen import CarmenLog, flaser_angles, mapping_ranges, no_return_code, read_carmen
 from sim.log_player import split_log
 from transport.bus import free_tcp_port
 
@@ -47,13 +47,17 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str) -> RunR
     return RunResult(out, metrics)
 
 
-def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple) -> tuple:
-    """The whole log integrated with its corrected poses, in frame T_frame_log."""
+def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple,
+                  no_return_m: float = 0.0) -> tuple:
+    """The whole log integrated with its corrected poses, in frame T_frame_log; beams treated
+    as the robots' (mapping_ranges)."""
     grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
+    code = no_return_code(log)
     for s in log.scans:
-        integ.integrate(grid, *compose(T_frame_log, s.pose), np.minimum(s.ranges_m, cap_m),
-                        flaser_angles(s.ranges_m.size), cap_m)
+        integ.integrate(grid, *compose(T_frame_log, s.pose),
+                        mapping_ranges(s.ranges_m, cap_m, code),
+                        flaser_angles(s.ranges_m.size), cap_m, no_return_m)
     return grid
 
 
@@ -86,7 +90,8 @@ def _write_outputs(out: Path, config: RunConfig, log: CarmenLog, segments, poses
         paths = {r: np.array([compose(T_global_log, tuple(p)) for p in z[r]]) for r in robots}
     draw_map(out / "map.png", merged, res, i0, j0, paths, (0.0, 0.0, 0.0))
     # Reference in the global frame, sampled on the merged map's window.
-    ref = reference_map(log, config.sim.log_max_range_m, T_global_log)
+    ref = reference_map(log, config.sim.log_max_range_m, T_global_log,
+                        config.sim.log_no_return_m)
     h, w = merged.shape
     lo, kn = np.zeros((h, w), np.int16), np.zeros((h, w), np.uint8)
     warp_box(ref, (0.0, 0.0, 0.0), lo, kn, i0, j0, (0, h), (0, w))

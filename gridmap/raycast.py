@@ -34,7 +34,8 @@ def _update_cell(value, misses, known, dirty, r, c, d_value, d_misses, lo, hi):
 
 @njit(cache=True)
 def _integrate_scan(value, misses, known, dirty, stamp, scan_id, fx, fy, yaw, ranges, angles,
-                    max_range_cells, hit_value, pass_value, hit_misses, pass_misses, lo, hi):
+                    max_range_cells, no_return_cells, hit_value, pass_value, hit_misses,
+                    pass_misses, lo, hi):
     """Apply one scan; each cell at most once, hits win over passes. Returns cells updated.
 
     fx, fy: sensor position in array cell units (column, row as floats); ranges in cells.
@@ -64,7 +65,11 @@ def _integrate_scan(value, misses, known, dirty, stamp, scan_id, fx, fy, yaw, ra
         if not (rng > 0.0):
             continue
         is_hit = rng < max_range_cells
-        if not is_hit:
+        if rng == np.inf:
+            rng = no_return_cells
+            if rng <= 0.0:
+                continue  # no-returns dropped
+        elif not is_hit:
             rng = max_range_cells
         a = yaw + angles[b]
         dx = rng * math.cos(a)
@@ -120,15 +125,19 @@ class ScanIntegrator:
         self.scan_id = 0
 
     def integrate(self, grid: Grid, x_m: float, y_m: float, yaw_rad: float, ranges_m: np.ndarray,
-                  angles_rad: np.ndarray, max_range_m: float) -> int:
+                  angles_rad: np.ndarray, max_range_m: float,
+                  no_return_m: float | None = None) -> int:
         """Integrate one scan taken at sensor pose (x, y, yaw) in the grid's frame.
 
         Parameters
         ----------
-        ranges_m : (N,) float, range per beam [m]; >= max_range_m means no return (free only);
-            non-positive or NaN beams are skipped.
+        ranges_m : (N,) float, range per beam [m]; >= max_range_m means nothing within range
+            (free only, up to max_range_m); +inf is a sensor "no return" (free only, up to
+            no_return_m); non-positive or NaN beams are skipped.
         angles_rad : (N,) float, beam angle relative to the sensor heading [rad].
         max_range_m : sensor range cap [m].
+        no_return_m : how far a no-return beam clears [m] (None: max_range_m), as
+            Cartographer's missing_data_ray_length.
 
         Returns
         -------
@@ -141,6 +150,9 @@ class ScanIntegrator:
                              "equal 1-D shapes")
         if not (max_range_m > 0 and math.isfinite(max_range_m)):
             raise ValueError(f"max_range_m must be positive and finite, got {max_range_m}")
+        no_return_m = max_range_m if no_return_m is None else min(no_return_m, max_range_m)
+        if not no_return_m >= 0:
+            raise ValueError(f"no_return_m must be >= 0, got {no_return_m}")
         if not all(math.isfinite(v) for v in (x_m, y_m, yaw_rad)):
             raise ValueError(f"sensor pose must be finite, got {(x_m, y_m, yaw_rad)}")
         grid.ensure_disc(x_m, y_m, max_range_m)
@@ -151,5 +163,5 @@ class ScanIntegrator:
         return int(_integrate_scan(
             grid["value"], misses, grid["known"], grid["dirty"], grid["stamp"], self.scan_id,
             x_m * inv - grid.i0, y_m * inv - grid.j0, yaw_rad, ranges_m * inv, angles_rad,
-            max_range_m * inv, m.hit_value, m.pass_value, m.hit_misses, m.pass_misses, m.lo,
-            m.hi))
+            max_range_m * inv, no_return_m * inv, m.hit_value, m.pass_value, m.hit_misses,
+            m.pass_misses, m.lo, m.hi))

@@ -217,8 +217,11 @@ def _agreement(target: Grid, source: Grid, T: Pose2, c: MergerConfig
     b_free = both & (cls_b == FREE)
     # A conflict is a disagreement more than one cell away from agreement, so the cell-level
     # jitter of two maps of the same wall does not count.
+    # Target free space counts only where it was seen free often enough: one long ray through a
+    # window or an open door marks a cell free that the other robot saw as a wall.
     near = np.ones((3, 3), dtype=bool)
-    a_free_far = (cls_a == FREE) & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
+    firmly_free = (cls_a == FREE) & (target["value"] <= c.align_conflict_free_at)
+    a_free_far = firmly_free & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
     a_occ_far = (cls_a == OCCUPIED) & ~ndimage.binary_dilation(cls_a == FREE, near)
     conflicts = (float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
                  float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))))

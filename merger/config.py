@@ -25,11 +25,12 @@ class MergerConfig:
     # Map alignment (unknown starts): attempts, gate and consistency.
     align_period_s: float = 5.0
     align_min_occupied: int = 1000  # occupied cells each map needs before an attempt
-    align_min_score: float = 0.45  # mean field value of the source's points (0..1)
+    align_min_score: float = 0.35  # mean field value of the source's points (0..1)
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
     align_min_overlap_cells: int = 4000  # 10 m^2 at 5 cm
     align_max_occupied_conflict: float = 0.3  # source occupied far inside target free space
     align_max_free_conflict: float = 0.05  # source free far inside target obstacles
+    align_conflict_free_at: int = -26  # log-odds units: target free seen free twice
     align_consistent_needed: int = 3
     align_consistent_m: float = 0.2
     align_consistent_rad: float = 0.035  # 2 deg

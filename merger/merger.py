@@ -117,7 +117,7 @@ class Merger:
         layer = self.layers[s.robot]
         x, y, _ = s.pose
         self.cells_applied += self.integrators[s.robot].integrate(
-            layer, *s.pose, s.ranges_m(), s.angles_rad(), s.max_range_m)
+            layer, *s.pose, s.ranges_m(), s.angles_rad(), s.max_range_m, s.no_return_m)
         res = layer.spec.resolution_m
         r = s.max_range_m
         self._touched(s.robot, [math.floor((x - r) / res) - 1, math.floor((y - r) / res) - 1,

@@ -58,6 +58,29 @@ def read_carmen(path: str | Path) -> CarmenLog:
     return log
 
 
+def no_return_code(log: CarmenLog, min_share: float = 0.001) -> float | None:
+    """The log's "no return" value [m]: its largest range when at least min_share of all beams
+    sit at it (within 1 cm), as the 81.91 / 81.83 / 50.00 / 32.77 codes do; None otherwise
+    (a largest range held by few beams is a real return)."""
+    ranges = np.concatenate([s.ranges_m for s in log.scans])
+    top = float(ranges.max())
+    return top if float(np.mean(ranges >= top - 0.01)) >= min_share else None
+
+
+def mapping_ranges(ranges_m: np.ndarray, cap_m: float, no_return_m: float | None) -> np.ndarray:
+    """Beams as the integrator takes them: returns past cap_m clipped to it (nothing within
+    range: free up to the cap) and the log's no-return code as +inf (free only up to the
+    integrator's no_return_m).
+
+    Indoors a no-return is a dark or specular surface as often as open space: clearing 30 m
+    along it carves free space through walls (freiburg-079: a 30 m disc of free space around
+    the building, which the other robots' walls then contradict)."""
+    out = np.minimum(ranges_m, cap_m).astype(np.float64)
+    if no_return_m is not None:
+        out[ranges_m >= no_return_m - 0.01] = np.inf
+    return out
+
+
 def _flaser(parts: list[str], path: Path, n: int) -> LaserScan:
     try:
         count = int(parts[1])

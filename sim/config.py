@@ -28,8 +28,10 @@ class SimConfig:
     max_sim_time_s: float = 1800.0
     log: str = ""  # a CARMEN log to replay instead of simulating (fleetmap replay)
     log_poses: str = "corrected"  # "corrected" or "odometry" local poses in replay
-    log_max_range_m: float = 30.0  # mapping cap of log beams; longer ones are no-returns
-    log_drain_s: float = 20.0  # after the log: last scans again, so the merger can finish
+    log_max_range_m: float = 30.0  # mapping cap of log beams; longer returns: free only
+    log_no_return_m: float = 0.0  # how far a no-return beam clears [m]; 0: dropped
+    log_drain_s: float = 60.0  # after the log: last scans again, so the merger can finish
+    # (a merge needs 3 consistent attempts 5 s apart, and clusters join one pair at a time)
 
     def __post_init__(self) -> None:
         checks = {"tick_s": self.tick_s > 0, "robot_radius_m": self.robot_radius_m > 0,
@@ -38,7 +40,8 @@ class SimConfig:
                   "lidar_noise_m": self.lidar_noise_m >= 0,
                   "lidar_rate_hz": self.lidar_rate_hz > 0, "v_max_mps": self.v_max_mps > 0,
                   "w_max_radps": self.w_max_radps > 0, "max_sim_time_s": self.max_sim_time_s > 0,
-                  "lidar_fov_rad": 0 < self.lidar_fov_rad <= 2 * math.pi + 1e-9}
+                  "lidar_fov_rad": 0 < self.lidar_fov_rad <= 2 * math.pi + 1e-9,
+                  "log_no_return_m": 0 <= self.log_no_return_m <= self.log_max_range_m}
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"sim.{name} is out of range: {getattr(self, name)!r}")

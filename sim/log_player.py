@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridmap.transform import Pose2, compose, invert, wrap_angle
-from sim.carmen import CarmenLog, flaser_angles
+from sim.carmen import CarmenLog, flaser_angles, mapping_ranges, no_return_code
 
 
 @dataclass(frozen=True)
@@ -74,6 +74,7 @@ class LogPlayer:
             raise ValueError(f"max_range_m must be positive, got {max_range_m}")
         self.segments = split_log(log, n_robots, poses)
         self.max_range_m = max_range_m
+        self.no_return_code_m = no_return_code(log)
         n_beams = log.scans[0].ranges_m.size
         if any(s.ranges_m.size != n_beams for s in log.scans):
             raise ValueError("the log mixes scans of different beam counts")
@@ -84,6 +85,5 @@ class LogPlayer:
         seg = self.segments[robot]
         if k >= len(seg.ranges):
             return None
-        # No-return codes (50-82 m) and anything past the cap are max-range beams: free only.
-        r = np.minimum(seg.ranges[k], self.max_range_m).astype(np.float32)
-        return r, seg.local[k]
+        r = mapping_ranges(seg.ranges[k], self.max_range_m, self.no_return_code_m)
+        return r.astype(np.float32), seg.local[k]

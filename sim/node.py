@@ -96,7 +96,8 @@ def run_log_player(run: RunSettings, config: SimConfig) -> int:
         angles = player.angles
         end = _loop(
             bus, keys, run, config, bad, scans, move, float(angles[0]),
-            float(angles[1] - angles[0]), config.log_max_range_m, n_ticks, stop_on_explored=False)
+            float(angles[1] - angles[0]), config.log_max_range_m, n_ticks, stop_on_explored=False,
+            no_return_m=config.log_no_return_m)
         reason, ticks, loop_wall_s = end.reason, end.ticks, end.loop_wall_s
         out = Path(run.out_dir) / "nodes"
         out.mkdir(parents=True, exist_ok=True)
@@ -126,7 +127,7 @@ class _End:
 def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMessages,
           scans, move, angle_min: float, angle_inc: float, max_range_m: float, max_ticks: int,
           stop_on_explored: bool = True, verdict_every: int = 0, link_states=None,
-          drain_ticks: int = 0) -> _End:
+          drain_ticks: int = 0, no_return_m: float | None = None) -> _End:
     """The tick protocol: clock and scans out, every command and the merger's done in, move.
 
     scans(k) -> [(ranges, odometry pose)] per robot; move([(v, w)]) applies the commands.
@@ -135,6 +136,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     link_states(k) -> [(reachable, distance)] per robot, published on each robot's link key.
     drain_ticks > 0: when exploration ends, go on ticking (robots stop mapping: they stand, or
     drive back into reach) until every robot reports nothing pending or drain_ticks passed.
+    no_return_m: how far the +inf (no-return) beams of the scans clear (Scan.no_return_m).
     """
     robots = list(run.robots)
     alive: set[str] = set()
@@ -165,7 +167,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
         if k % config.scan_every_ticks == 0:
             for idx, (ranges, odom) in enumerate(scans(k)):
                 r = robots[idx]
-                scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom)
+                scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
                 bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
         judged = (k - verdict_every if verdict_every and not draining and k % verdict_every == 0
                   else -1)

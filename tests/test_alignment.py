@@ -55,7 +55,7 @@ def test_pieces_whose_match_reaches_the_far_edges_are_found(data_dir, overlap):
     from experiments.studies.align_vs_orb import pieces
 
     ref = reference_map(read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
-                        30.0, (0.0, 0.0, 0.0))
+                        30.0, (0.0, 0.0, 0.0), 30.0)
     a, b, truth = pieces(ref, overlap, math.radians(135.0))
     occ_a = classify(a["value"], a["known"]) == OCCUPIED
     occ_b = classify(b["value"], b["known"]) == OCCUPIED

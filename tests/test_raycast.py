@@ -106,6 +106,17 @@ def test_hit_wins_over_pass_and_max_range_marks_free_only():
     assert n == 6  # cells 0..5 each updated once, cell 3 as a hit only
 
 
+@pytest.mark.parametrize(("no_return_m", "free_cells"), [(None, 6), (2.0, 3), (0.0, 0)])
+def test_a_no_return_beam_clears_only_as_far_as_no_return_m(no_return_m, free_cells):
+    grid = robot_grid(GridSpec(1.0))
+    n = ScanIntegrator().integrate(grid, 0.5, 0.5, 0.0, np.array([np.inf]), np.zeros(1), 5.0,
+                                   no_return_m)
+    r, c = grid.to_index(np.arange(7), np.zeros(7, dtype=int))
+    values = grid["value"][r, c].tolist()
+    assert values == [-13] * free_cells + [0] * (7 - free_cells)  # free only, never a hit
+    assert n == free_cells
+
+
 def test_grid_grows_to_hold_scans_far_from_the_origin():
     grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
@@ -126,3 +137,5 @@ def test_bad_scan_input_is_rejected():
         integ.integrate(grid, float("nan"), 0, 0, np.ones(3), np.zeros(3), 5.0)
     with pytest.raises(ValueError, match="ranges"):
         integ.integrate(grid, 0, 0, 0, np.ones(3), np.zeros(4), 5.0)
+    with pytest.raises(ValueError, match="no_return_m"):
+        integ.integrate(grid, 0, 0, 0, np.ones(3), np.zeros(3), 5.0, -1.0)

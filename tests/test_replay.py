@@ -2,11 +2,12 @@
 
 import math
 
+import numpy as np
 import pytest
 
 from experiments.config import RunConfig
 from experiments.replay import replay
-from sim.carmen import flaser_angles, read_carmen
+from sim.carmen import flaser_angles, no_return_code, read_carmen
 from sim.log_player import LogPlayer, split_log
 
 
@@ -33,13 +34,25 @@ def test_odometry_mode_poses_differ_from_the_corrected_poses(intel_path):
     assert gaps[0] == pytest.approx(0.0, abs=1e-9)
 
 
-def test_no_return_codes_become_max_range_beams(intel_path):
-    player = LogPlayer(read_carmen(intel_path), 3, "corrected", 30.0)
+def test_no_return_codes_become_no_return_beams(intel_path):
+    log = read_carmen(intel_path)
+    assert no_return_code(log) == pytest.approx(81.83)  # the Intel log's SICK code
+    player = LogPlayer(log, 3, "corrected", 30.0)
     ranges, pose = player.at(0, 0)
-    assert ranges.max() <= 30.0 and pose == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    raw = player.segments[0].ranges[0]
+    assert np.array_equal(np.isinf(ranges), raw >= 81.82)
+    assert np.isinf(ranges).sum() > 0  # the first Intel scan holds no-returns
+    finite = ranges[np.isfinite(ranges)]
+    assert finite.max() <= 30.0 and pose == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
     assert player.at(0, player.n_ticks + 5) is None
     assert flaser_angles(181)[-1] == pytest.approx(math.pi / 2)
     assert flaser_angles(180)[-1] == pytest.approx(math.radians(89.0))
+
+
+def test_a_largest_range_held_by_few_beams_is_a_return_not_a_code(intel_path):
+    log = read_carmen(intel_path)
+    log.scans[0].ranges_m[0] = 95.0  # one beam above the code
+    assert no_return_code(log) is None
 
 
 @pytest.mark.slow

@@ -65,6 +65,16 @@ def _float(d: dict, key: str, kind: str) -> float:
     return v
 
 
+def _no_return(d: dict, kind: str) -> float | None:
+    """The optional "nr" field: how far a no-return beam (+inf) clears [m]."""
+    if "nr" not in d:
+        return None
+    v = _float(d, "nr", kind)
+    if v < 0:
+        raise DecodeError("out_of_range", f"{kind}.nr = {v}")
+    return v
+
+
 def _pose(d: dict, key: str, kind: str) -> Pose:
     v = _get(d, key, list, kind)
     if len(v) != 3 or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
@@ -123,13 +133,15 @@ class Scan:
     angle_increment_rad: float
     max_range_m: float
     odom: Pose
+    no_return_m: float | None = None  # how far +inf (no-return) beams clear; None: rmax
 
     def encode(self) -> bytes:
         return _pack("scan", {
             "robot": self.robot, "k": self.tick, "n": int(self.ranges_m.size),
             "ranges": np.asarray(self.ranges_m, dtype="<f4").tobytes(),
             "amin": self.angle_min_rad, "ainc": self.angle_increment_rad,
-            "rmax": self.max_range_m, "odom": list(self.odom)})
+            "rmax": self.max_range_m, "odom": list(self.odom),
+            **({} if self.no_return_m is None else {"nr": self.no_return_m})})
 
     @staticmethod
     def decode(p: bytes) -> Scan:
@@ -143,17 +155,22 @@ class Scan:
             raise DecodeError("out_of_range", f"scan.rmax = {rmax}")
         return Scan(_robot(d, "scan"), _int(d, "k", "scan"),
                     np.frombuffer(raw, dtype="<f4").astype(np.float32), _float(d, "amin", "scan"),
-                    _float(d, "ainc", "scan"), rmax, _pose(d, "odom", "scan"))
+                    _float(d, "ainc", "scan"), rmax, _pose(d, "odom", "scan"),
+                    _no_return(d, "scan"))
 
     def angles_rad(self) -> np.ndarray:
         return self.angle_min_rad + self.angle_increment_rad * np.arange(self.ranges_m.size)
 
 
+NO_RETURN_MM = 65535  # ForwardedScan's code of a no-return beam
+
+
 @dataclass(frozen=True)
 class ForwardedScan:
     """Agent -> merger (encoding "scan"): a scan as the robot integrated it, ranges in whole
-    millimetres (0: no beam) and its pose estimate in float32, so the merger, integrating the
-    same numbers, holds the robot's grid exactly. Payload: zstd(uint16 ranges)."""
+    millimetres (0: no beam, 65535: no return) and its pose estimate in float32, so the merger,
+    integrating the same numbers, holds the robot's grid exactly. Payload: zstd(uint16 ranges).
+    """
 
     robot: str
     tick: int
@@ -162,6 +179,7 @@ class ForwardedScan:
     angle_min_rad: float
     angle_increment_rad: float
     max_range_m: float
+    no_return_m: float | None = None  # as Scan.no_return_m
 
     def encode(self) -> bytes:
         raw = np.asarray(self.ranges_mm, dtype="<u2").tobytes()
@@ -170,7 +188,8 @@ class ForwardedScan:
             "pose": np.asarray(self.pose, dtype="<f4").tobytes(),
             "ranges": zstandard.ZstdCompressor(level=3).compress(raw),
             "amin": self.angle_min_rad, "ainc": self.angle_increment_rad,
-            "rmax": self.max_range_m})
+            "rmax": self.max_range_m,
+            **({} if self.no_return_m is None else {"nr": self.no_return_m})})
 
     @staticmethod
     def decode(p: bytes) -> ForwardedScan:
@@ -195,22 +214,26 @@ class ForwardedScan:
         return ForwardedScan(_robot(d, "fscan"), _int(d, "k", "fscan"),
                              tuple(float(v) for v in xyz),
                              np.frombuffer(raw, dtype="<u2").astype(np.uint16),
-                             _float(d, "amin", "fscan"), _float(d, "ainc", "fscan"), rmax)
+                             _float(d, "amin", "fscan"), _float(d, "ainc", "fscan"), rmax,
+                             _no_return(d, "fscan"))
 
     @staticmethod
     def quantize(ranges_m: np.ndarray, pose: Pose) -> tuple[np.ndarray, Pose]:
         """(uint16 mm ranges, float32-exact pose) of a scan; beams that are not positive and
-        finite become 0 (skipped), longer ones than 65.534 m are clipped."""
+        finite become 0 (skipped) but +inf (no return) 65535, longer ones than 65.534 m are
+        clipped."""
         r = np.asarray(ranges_m, dtype=np.float64)
         ok = np.isfinite(r) & (r > 0)
         mm = np.zeros(r.shape, dtype=np.uint16)
         mm[ok] = np.clip(np.rint(r[ok] * 1000.0), 1, 65534).astype(np.uint16)
+        mm[r == np.inf] = NO_RETURN_MM
         return mm, tuple(float(v) for v in np.asarray(pose, dtype=np.float32))
 
     def ranges_m(self) -> np.ndarray:
-        """Ranges [m]; 0 mm beams as NaN (the integrator skips them)."""
+        """Ranges [m]; 0 mm beams as NaN (the integrator skips them), no returns as +inf."""
         r = self.ranges_mm.astype(np.float64) / 1000.0
         r[self.ranges_mm == 0] = np.nan
+        r[self.ranges_mm == NO_RETURN_MM] = np.inf
         return r
 
     def angles_rad(self) -> np.ndarray:

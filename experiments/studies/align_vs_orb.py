@@ -185,8 +185,10 @@ def main(argv: list[str] | None = None) -> int:
     config = MergerConfig()
     rows = []
     for log in args.logs:
+        # No-returns clear to the cap, as when the committed table was made (overlaps are
+        # shares of the known extent, which that free space widens).
         ref = reference_map(read_carmen(data_dir() / "laser" / LOGS[log]), LOG_CAP_M,
-                            (0.0, 0.0, 0.0))
+                            (0.0, 0.0, 0.0), LOG_CAP_M)
         for overlap in OVERLAPS:
             for rot in ROTATIONS_DEG:
                 rows += run_pair(log, ref, overlap, rot, config)

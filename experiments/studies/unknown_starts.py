@@ -25,12 +25,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", choices=("perfect", "noisy"), default="perfect")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--work", type=Path, default=Path("runs/unknown_starts"))
+    p.add_argument("--worlds", nargs="+", choices=list(CROPS), default=list(CROPS),
+                   help="only these crops (run one process per crop to use both cores)")
     p.add_argument("--only-existing", action="store_true",
                    help="collect finished runs only, start none")
     args = p.parse_args(argv)
     noisy = args.mode == "noisy"
     rows = []
-    for name, crop in CROPS.items():
+    for name in args.worlds:
+        crop = CROPS[name]
         world = write_crop(args.work / "worlds", crop, name)
         for seed in range(args.seeds):
             folder = args.work / args.mode / f"{name}_seed{seed}"
