@@ -9,7 +9,7 @@ from gridmap.cells import HIMM, LOGODDS_MODEL
 from gridmap.delta import CellPatch, apply_patch, layer_grid
 from merger.config import MergerConfig
 from merger.merger import Merger
-from sim.carmen import read_carmen
+from sim.carmen import mapping_ranges, read_carmen
 from transport.codec import DecodeError
 from transport.encodings import ENCODINGS, encoding
 from transport.messages import Ack, Delta, ForwardedScan, Scan
@@ -20,13 +20,15 @@ def intel_scans(data_dir, n):
 
 
 def run_agent(data_dir, name, model=LOGODDS_MODEL, n=150):
-    """An agent fed real Intel-lab scans (8 m cap) with their corrected poses as odometry,
-    publishing every 0.5 s; returns the agent and every delta payload it sent."""
+    """An agent fed real Intel-lab scans (8 m cap, no-returns clearing 2 m) with their
+    corrected poses as odometry, publishing every 0.5 s; returns the agent and every delta
+    payload it sent."""
     agent = Agent("r0", AgentConfig(publish_period_s=0.5), 0.1, model, encoding(name))
     payloads = []
     for k, s in enumerate(intel_scans(data_dir, n)):
-        ranges = np.minimum(np.asarray(s.ranges_m, float), 8.0)
-        scan = Scan("r0", k, ranges, -np.pi / 2, np.pi / (ranges.size - 1), 8.0, s.pose)
+        ranges = mapping_ranges(s.ranges_m, 8.0, 81.83)
+        scan = Scan("r0", k, ranges, -np.pi / 2, np.pi / (ranges.size - 1), 8.0, s.pose,
+                    no_return_m=2.0)
         payloads += publish(agent, k, scan, s.pose)
     for k in range(n, n + 50):  # no more scans: what is still dirty goes out
         payloads += publish(agent, k, None, s.pose)
@@ -104,14 +106,18 @@ def test_a_bad_encoding_or_a_box_that_does_not_fill_is_named():
 
 
 def test_forwarded_scans_round_trip_and_bad_ones_are_named():
-    mm, pose = ForwardedScan.quantize(np.array([0.5, np.nan, -1.0, 12.3456, 70.0]),
+    mm, pose = ForwardedScan.quantize(np.array([0.5, np.nan, -1.0, 12.3456, 70.0, np.inf]),
                                       (1.23456789, -2.0, 0.1))
-    assert mm.tolist() == [500, 0, 0, 12346, 65534]
+    assert mm.tolist() == [500, 0, 0, 12346, 65534, 65535]
     assert pose[0] == float(np.float32(1.23456789))
-    fs = ForwardedScan("r1", 7, pose, mm, -1.0, 0.5, 10.0)
+    fs = ForwardedScan("r1", 7, pose, mm, -1.0, 0.5, 10.0, no_return_m=3.0)
     back = ForwardedScan.decode(fs.encode())
     assert back.pose == pose and back.ranges_mm.tolist() == mm.tolist() and back.tick == 7
     assert np.isnan(back.ranges_m()[1]) and back.ranges_m()[3] == pytest.approx(12.346)
+    assert np.isinf(back.ranges_m()[5]) and back.no_return_m == 3.0
+    with pytest.raises(DecodeError) as e:
+        ForwardedScan.decode(fs.encode().replace(b"\xa2nr\xcb@\x08", b"\xa2nr\xcb\xc0\x08"))
+    assert e.value.reason == "out_of_range"  # a negative no-return length
     broken = fs.encode().replace(b"rmax", b"rmaz")
     with pytest.raises(DecodeError) as e:
         ForwardedScan.decode(broken)
