@@ -7,9 +7,11 @@ import pytest
 
 from gridmap.alignment import align, precompute_max_grids, refine
 from gridmap.cells import OCCUPIED, classify
-from gridmap.grid import GridSpec, robot_grid
+from gridmap.grid import Grid, GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
+from merger.clusters import gated_match
+from merger.config import MergerConfig
 from sim.carmen import flaser_angles, read_carmen
 
 CAP_M = 20.0
@@ -86,3 +88,34 @@ def test_maps_of_different_buildings_do_not_pass_the_gate(intel, aces):
     a = align(occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, 0.05)
     # no clear winner: a runner-up far away scores within the margin, or nothing scores at all
     assert a.score < 0.4 or a.second_score is not None
+
+
+def _as_layer(g):
+    return Grid.of_arrays(g.spec, g.i0, g.j0, value=g["value"], known=g["known"])
+
+
+@pytest.mark.parametrize(("intel_part", "aces_part"), [(0, 0), (1, 0), (0, 1)])
+def test_the_merge_gate_rejects_maps_of_different_buildings(intel, aces, intel_part,
+                                                            aces_part):
+    """Thirds of the Intel and ACES logs (about as much as a robot maps before its first
+    attempts) through the merger's own gate with its default settings."""
+    ni, na = len(intel) // 3, len(aces) // 3
+    target, _ = _map(intel[intel_part * ni:(intel_part + 1) * ni], (0.0, 0.0, 0.0))
+    source, _ = _map(aces[aces_part * na:(aces_part + 1) * na], (0.0, 0.0, 0.0))
+    match = gated_match(_as_layer(target), _as_layer(source), MergerConfig())
+    assert match is not None and match.reason != ""
+
+
+@pytest.mark.parametrize("rotation_deg", [0.0, 90.0, 180.0])
+def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_dir,
+                                                                           rotation_deg):
+    """Two disjoint pieces of the Intel map (the same walls, doors and rooms, but not one cell
+    in common): similar structure is no match."""
+    from experiments.replay import reference_map
+    from experiments.studies.align_vs_orb import pieces
+
+    ref = reference_map(read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
+                        30.0, (0.0, 0.0, 0.0))
+    a, b, _ = pieces(ref, 0.0, math.radians(rotation_deg))
+    match = gated_match(a, b, MergerConfig())
+    assert match is not None and match.reason != ""
