@@ -33,7 +33,7 @@ class MergerConfig:
     align_conflict_free_at: int = -26  # log-odds units: target free seen free twice
     align_consistent_needed: int = 3
     align_consistent_m: float = 0.2
-    align_consistent_rad: float = 0.035  # 2 deg
+    align_consistent_rad: float = 0.035  # 2 deg; also how far refinements may move a merge
     align_budget: int = 3_000_000_000  # point lookups per attempt (deterministic)
     refine_period_s: float = 10.0
     refine_max_change_m: float = 0.3

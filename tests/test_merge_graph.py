@@ -71,3 +71,37 @@ def test_robots_in_different_buildings_never_merge(intel, data_dir):
     for attempt in range(4):
         graph.try_merges(5.0 * attempt, layers)
     assert len(graph.clusters) == 2 and graph.rejected == 4 and not graph.merges
+
+
+def test_refinement_fits_the_cells_the_merge_was_made_on_not_later_drift(intel):
+    """After b merges, its pose estimate slips (a bad scan match) and it maps the rest of the
+    log 0.25 m and 1.5 deg off. Refining b's alignment against a map that grew meanwhile
+    keeps it on the merged estimate: fitting all of b's cells moved it 0.25 m and 1.5 deg."""
+    n = len(intel)
+    T_world_b = (4.0, -3.0, 2.5)
+    early, late = intel[n // 3:n // 2], intel[n // 2:]
+    layers = {"a": _layer(intel[:n // 2], (0.0, 0.0, 0.0)),
+              "b": _layer(early, invert(T_world_b))}
+    graph = _graph(layers)
+    for attempt in range(3):
+        graph.try_merges(5.0 * attempt, layers)
+    assert len(graph.clusters) == 1
+    merged = graph.main.members["b"]
+    slip = (0.25, 0.0, math.radians(1.5))
+    g = robot_grid(SPEC)
+    integ = ScanIntegrator()
+    for s in late:
+        integ.integrate(g, *compose(slip, compose(invert(T_world_b), s.pose)),
+                        np.minimum(s.ranges_m, CAP_M), flaser_angles(s.ranges_m.size), CAP_M)
+    p = extract_dirty(g, 10**8)
+    apply_patch(layers["b"], CellPatch(p.i_min, p.j_min, p.width, p.height, p.index, p.value,
+                                       p.known), 1)
+    layers["a"] = _layer(intel, (0.0, 0.0, 0.0))  # a maps the whole building meanwhile
+    for r, layer in layers.items():
+        graph.update_layer(r, layer, layer.bounds)
+    graph.refine_members(layers)
+    refined = graph.main.members["b"]
+    err = compose(invert(T_world_b), refined)
+    assert math.hypot(err[0], err[1]) < 0.05 and abs(err[2]) < math.radians(0.5)
+    moved = compose(invert(merged), refined)
+    assert math.hypot(moved[0], moved[1]) < 0.05
