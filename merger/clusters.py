@@ -72,9 +72,6 @@ class MergeGraph:
         self.alignment_work = 0
         self.last_conflicts = (0.0, 0.0)  # (occupied, free) conflict shares of the last gate
         self.last_attempt = None  # (target, source, Alignment, T, rejection reason or "")
-        # Per merged robot, its layer's known cells when the gate accepted it (i0, j0, mask):
-        # refinements fit those cells only, the part of its map the accepted match was made on.
-        self.matched_cells: dict[str, tuple[int, int, np.ndarray]] = {}
 
     def cluster_of(self, robot: str) -> Cluster:
         return next(c for c in self.clusters if robot in c.members)
@@ -133,9 +130,6 @@ class MergeGraph:
             a.committed[r] = compose(T_a_b, b.committed.get(r, T_b_r))
             a.fusion.set_alignment(r, T, layers[r])
             self.first_merge_s.setdefault(r, time_s)
-            if r not in self.matched_cells:
-                layer = layers[r]
-                self.matched_cells[r] = (layer.i0, layer.j0, layer["known"] > 0)
         self.first_merge_s.setdefault(a.anchor, time_s)
         self.clusters.remove(b)
         self.merges.append(MergeRecord(time_s, a.anchor, b.anchor, T_a_b, score))
@@ -145,9 +139,10 @@ class MergeGraph:
         """Re-estimate every merged robot's alignment against the rest of its cluster's map
         as that grows; a change re-warps that layer only.
 
-        Only the robot's cells known when it merged are fitted: what it mapped later is
-        farther along its trajectory and carries more of its own drift, and fitting it moved
-        alignments away from the gated estimate (0.03 m at the merge, 0.31 m at the end)."""
+        A refinement stays within the consistency tolerances of the merged (gated) estimate:
+        estimates within them were one alignment, and a fit further away follows drift in the
+        maps grown since (in a noisy held-out run 0.10 m at the merge became 0.44 m at the
+        end)."""
         c = self.config
         res = self.spec.resolution_m
         for cl in self.clusters:
@@ -159,8 +154,7 @@ class MergeGraph:
                 rest_known = (g["nknown"].astype(np.int16) - g[f"kn:{r}"]) > 0
                 occ_rest = classify(rest, rest_known) == OCCUPIED
                 layer = layers[r]
-                occ_r = (classify(layer["value"], layer["known"]) == OCCUPIED) & \
-                    self._matched_mask(r, layer)
+                occ_r = classify(layer["value"], layer["known"]) == OCCUPIED
                 if occ_rest.sum() < c.align_min_occupied or occ_r.sum() < c.align_min_occupied:
                     continue
                 T_old = cl.members[r]
@@ -169,27 +163,12 @@ class MergeGraph:
                 if math.hypot(d[0], d[1]) > c.refine_max_change_m or \
                         abs(d[2]) > c.refine_max_change_rad:
                     continue  # a jump is not a refinement: keep the committed alignment
-                # Nor may refinements wander off the gated estimate: estimates within the
-                # consistency tolerances were one alignment.
                 if not _close(cl.committed.get(r, T_new), T_new, c.align_consistent_m,
                               c.align_consistent_rad):
                     continue
                 if math.hypot(d[0], d[1]) > 0.005 or abs(d[2]) > 0.0005:
                     cl.members[r] = T_new
                     cl.fusion.set_alignment(r, T_new, layer)
-
-
-    def _matched_mask(self, robot: str, layer: Grid) -> np.ndarray:
-        """The robot's cells known at its merge, in its layer's current array frame (the layer
-        only grows, so the snapshot lies inside it)."""
-        mask = np.zeros(layer.shape, dtype=bool)
-        if robot not in self.matched_cells:
-            return ~mask
-        i0, j0, known = self.matched_cells[robot]
-        r0, c0 = j0 - layer.j0, i0 - layer.i0
-        h, w = known.shape
-        mask[r0:r0 + h, c0:c0 + w] = known
-        return mask
 
 
 @dataclass(frozen=True)

@@ -73,10 +73,11 @@ def test_robots_in_different_buildings_never_merge(intel, data_dir):
     assert len(graph.clusters) == 2 and graph.rejected == 4 and not graph.merges
 
 
-def test_refinement_fits_the_cells_the_merge_was_made_on_not_later_drift(intel):
+def test_refinement_does_not_follow_a_slip_away_from_the_merged_estimate(intel):
     """After b merges, its pose estimate slips (a bad scan match) and it maps the rest of the
     log 0.25 m and 1.5 deg off. Refining b's alignment against a map that grew meanwhile
-    keeps it on the merged estimate: fitting all of b's cells moved it 0.25 m and 1.5 deg."""
+    keeps it on the merged estimate: the fit of all of b's cells lies 0.25 m and 1.5 deg away,
+    beyond the consistency tolerances (0.2 m, 2 deg) of the estimate the gate accepted."""
     n = len(intel)
     T_world_b = (4.0, -3.0, 2.5)
     early, late = intel[n // 3:n // 2], intel[n // 2:]
