@@ -226,9 +226,9 @@ def _agreement(target: Grid, source: Grid, T: Pose2, c: MergerConfig
     b_occ = both & (cls_b == OCCUPIED)
     b_free = both & (cls_b == FREE)
     # A conflict is a disagreement more than one cell away from agreement, so the cell-level
-    # jitter of two maps of the same wall does not count.
-    # Target free space counts only where it was seen free often enough: one long ray through a
-    # window or an open door marks a cell free that the other robot saw as a wall.
+    # jitter of two maps of the same wall does not count; target free space counts only where
+    # it was seen free twice (one long ray through a window or an open door marks free a cell
+    # the other robot saw as a wall).
     near = np.ones((3, 3), dtype=bool)
     firmly_free = (cls_a == FREE) & (target["value"] <= c.align_conflict_free_at)
     a_free_far = firmly_free & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
