@@ -109,7 +109,7 @@ def test_the_merge_gate_rejects_maps_of_different_buildings(intel, aces, intel_p
 @pytest.mark.parametrize("rotation_deg", [0.0, 90.0, 180.0])
 def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_dir,
                                                                            rotation_deg):
-    """Two disjoint pieces of the Intel map (the same walls, doors and rooms, but not one cell
+    """Two disjoint pieces of the Intel map (the same kind of walls, doors and rooms, but no cell
     in common): similar structure is no match."""
     from experiments.replay import reference_map
     from experiments.studies.align_vs_orb import pieces
