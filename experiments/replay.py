@@ -48,9 +48,10 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str) -> RunR
 
 
 def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple,
-                  no_return_m: float = 0.0) -> tuple:
+                  no_return_m: float) -> tuple:
     """The whole log integrated with its corrected poses, in frame T_frame_log; beams treated
-    as the robots' (mapping_ranges)."""
+    as the robots' (mapping_ranges; no-returns clear no_return_m, sim.log_no_return_m in a
+    replay)."""
     grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
     code = no_return_code(log)

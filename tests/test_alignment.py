@@ -13,6 +13,7 @@ from gridmap.transform import compose, invert
 from merger.clusters import gated_match
 from merger.config import MergerConfig
 from sim.carmen import flaser_angles, read_carmen
+from sim.config import SimConfig
 
 CAP_M = 20.0
 
@@ -115,7 +116,7 @@ def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_
     from experiments.studies.align_vs_orb import pieces
 
     ref = reference_map(read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
-                        30.0, (0.0, 0.0, 0.0))
+                        30.0, (0.0, 0.0, 0.0), SimConfig().log_no_return_m)
     a, b, _ = pieces(ref, 0.0, math.radians(rotation_deg))
     match = gated_match(a, b, MergerConfig())
     assert match is not None and match.reason != ""
