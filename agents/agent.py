@@ -18,6 +18,7 @@ from agents.scan_matching import MatcherConfig, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, box_patch, count_dirty, extract_dirty, mark_dirty
 from gridmap.grid import NEVER_SENT, Grid, GridSpec, nonzero_box, robot_grid
+from gridmap.paths import obstacle_distance_m
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
 from transport.encodings import ENCODINGS, Encoding
@@ -33,6 +34,8 @@ from transport.messages import (
     Scan,
     Status,
 )
+
+ESCAPE_HEADINGS = 16  # directions a robot without a path considers for backing away
 
 
 @dataclass
@@ -52,6 +55,9 @@ class _GoalState:
     progress_pose: Pose2 | None = None
     progress_tick: int = 0
     recover_until_tick: int = -1  # backing off after being blocked
+    yields: int = 0  # times it retreated for want of a path
+    retreating: bool = False  # driving back along its track (path holds the way back)
+    resume_tick: int = -1  # after a retreat: waits until this tick, then plans again
 
 
 class Agent:
@@ -65,11 +71,12 @@ class Agent:
     model : the cell model of its grid (log-odds unless a study compares models).
     encoding : how its deltas go on the wire (transport.encodings).
     link : its link to the merger (when to drive back into reach).
+    rank : its index among the run's robots (how long it waits after retreating).
     """
 
     def __init__(self, robot_id: str, config: AgentConfig, tick_s: float,
                  model: CellModel = LOGODDS_MODEL, encoding: Encoding = ENCODINGS["sparse-z"],
-                 link: LinkConfig = PERFECT_LINK):
+                 link: LinkConfig = PERFECT_LINK, rank: int = 0):
         if config.scan_matching and model is not LOGODDS_MODEL:
             raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
         if config.value_step > 1 and (model is not LOGODDS_MODEL or encoding.cells != "changed"):
@@ -90,6 +97,7 @@ class Agent:
         ) if config.scan_matching else None
         self.scans_matched = 0
         self.trajectory: list[tuple[int, float, float, float]] = []
+        self.rank = rank
         self.state = "idle"
         self.goal = _GoalState()
         self.next_seq = 0
@@ -354,6 +362,10 @@ class Agent:
         x, y, _ = self.pose
         if tick < g.recover_until_tick:
             return -0.15, 0.0  # back off from what blocked us, then replan
+        if g.retreating:
+            return self._retreat(tick)
+        if tick < g.resume_tick:
+            return 0.0, 0.0  # retreated: waiting for the way to clear
         if math.hypot(g.xy[0] - x, g.xy[1] - y) <= c.goal_tolerance_m:
             self.state = "reached"
             return 0.0, 0.0
@@ -364,8 +376,7 @@ class Agent:
                              c.inflation_m, c.unknown_cost, model=self.model)
             g.last_plan_tick = tick
             if path is None:
-                self.state = "unreachable"
-                return 0.0, 0.0
+                return self._retreat_or_give_up(tick)
             g.path = path
         if self._no_progress(tick):
             g.replans_blocked += 1
@@ -383,6 +394,65 @@ class Agent:
             self.state = "reached"  # the nearest reachable point of the goal
             return 0.0, 0.0
         self.state = "driving"
+        v, w, nearest = pure_pursuit(self.pose, g.path, c.lookahead_m, c.v_max_mps, c.w_max_radps)
+        del g.path[:nearest]
+        return v, w
+
+    def _retreat_or_give_up(self, tick: int) -> tuple[float, float]:
+        """No path to the goal. The way may be held by a teammate that has no path either (two
+        robots abreast in a door, each mapped as an obstacle by the other): back away yield_m in
+        the direction that keeps most clear of what the own map shows, and try again later,
+        max_yields times per goal; then report the goal unreachable."""
+        g, c = self.goal, self.config
+        away = self._escape_point(c.yield_m) if g.yields < c.max_yields else None
+        if away is None:
+            self.state = "unreachable"
+            return 0.0, 0.0
+        g.yields += 1
+        g.retreating = True
+        g.path = [away]
+        g.progress_pose, g.progress_tick = self.pose, tick
+        self.state = "blocked"
+        return self._retreat(tick)
+
+    def _escape_point(self, distance_m: float) -> tuple[float, float] | None:
+        """The end of the straight line of distance_m from the robot, among ESCAPE_HEADINGS,
+        whose least clearance from occupied cells of the own map is largest (None when every
+        line comes within the robot's radius of one)."""
+        g, res = self.grid, self.grid.spec.resolution_m
+        x, y, _ = self.pose
+        g.ensure_disc(x, y, distance_m + 1.0)
+        r0, c0 = math.floor(y / res) - g.j0, math.floor(x / res) - g.i0
+        n = int(math.ceil((distance_m + 1.0) / res))
+        box = np.s_[max(r0 - n, 0):r0 + n + 1, max(c0 - n, 0):c0 + n + 1]
+        clearance_m = obstacle_distance_m(self.model.classify_grid(g, box) == OCCUPIED, res)
+        top, left = box[0].start, box[1].start
+        radius = self.config.robot_radius_m
+        # From one radius out: nearer points are where the robot already stands.
+        steps = np.arange(math.ceil(radius / res), int(distance_m / res) + 1) * res
+        best, best_clear = None, radius
+        for k in range(ESCAPE_HEADINGS):
+            a = 2 * math.pi * k / ESCAPE_HEADINGS
+            rows = np.floor((y + steps * math.sin(a)) / res).astype(int) - g.j0 - top
+            cols = np.floor((x + steps * math.cos(a)) / res).astype(int) - g.i0 - left
+            least = float(clearance_m[rows, cols].min())
+            if least > best_clear:
+                best_clear = least
+                best = (x + distance_m * math.cos(a), y + distance_m * math.sin(a))
+        return best
+
+    def _retreat(self, tick: int) -> tuple[float, float]:
+        """Follow the way back; at its end (or stuck) wait by rank, then plan again."""
+        g, c = self.goal, self.config
+        x, y, _ = self.pose
+        if math.hypot(g.path[-1][0] - x, g.path[-1][1] - y) <= c.goal_tolerance_m or \
+                self._no_progress(tick):
+            g.retreating = False
+            g.path = []
+            g.resume_tick = tick + round(c.yield_wait_s * (1 + self.rank) / self.tick_s)
+            g.last_plan_tick = -10**9  # plan as soon as the wait is over
+            g.progress_pose, g.progress_tick = None, tick
+            return 0.0, 0.0
         v, w, nearest = pure_pursuit(self.pose, g.path, c.lookahead_m, c.v_max_mps, c.w_max_radps)
         del g.path[:nearest]
         return v, w

@@ -22,6 +22,13 @@ class AgentConfig:
     w_max_radps: float = 1.5
     blocked_after_s: float = 3.0  # no progress for this long while driving: blocked
     max_replans_blocked: int = 3  # then the goal is reported unreachable
+    # No path to the goal: the way may be held by a teammate that waits for this robot in turn
+    # (robots map each other as obstacles). Back away this far from what the own map shows, wait
+    # yield_wait_s x (1 + the robot's rank in the run), so two such robots do not come back
+    # together, and plan again, up to max_yields times per goal; then the goal is unreachable.
+    yield_m: float = 1.0
+    yield_wait_s: float = 2.0
+    max_yields: int = 1
     scan_matching: bool = False  # correct odometry by matching each scan to the own map
     match_window_m: float = 0.15  # search half-width around the odometry prediction
     match_window_deg: float = 4.0
@@ -34,11 +41,13 @@ class AgentConfig:
     def __post_init__(self) -> None:
         positive = ("resolution_m", "publish_period_s", "ack_timeout_s", "robot_radius_m",
                     "inflation_m", "replan_period_s", "lookahead_m", "goal_tolerance_m",
-                    "v_max_mps", "w_max_radps", "blocked_after_s")
+                    "v_max_mps", "w_max_radps", "blocked_after_s", "yield_m", "yield_wait_s")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"agent.{name} must be positive, got {getattr(self, name)!r}")
         if not 1 <= self.value_step <= 64:
             raise ValueError(f"agent.value_step must be in 1..64, got {self.value_step}")
+        if self.max_yields < 0:
+            raise ValueError(f"agent.max_yields must be >= 0, got {self.max_yields}")
         if self.max_delta_cells < 1 or self.planning_factor < 1 or self.unknown_cost < 1:
             raise ValueError("agent.max_delta_cells, planning_factor and unknown_cost must be >= 1")

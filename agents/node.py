@@ -32,7 +32,7 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
     keys = Keys(run.run_id)
     agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model), encoding(run.encoding),
-                  link)
+                  link, rank=run.robots.index(robot_id))
     uplink = LinkSender.for_robot(link, tick_s, run.seed, run.robots.index(robot_id), UP)
     bus = Bus(keys, robot_id, run.hub)
     bad = BadMessages(robot_id)

@@ -27,6 +27,10 @@ class Monitor:
         self.last_stats: dict[str, list] = {}
         # Lattice cell (in the global frame) of every truth cell centre.
         self._gi, self._gj = truth_cells_in_map(truth, T_world_global, resolution_m)
+        # Which truth cells lie in the mirror and the mirror cell of each, for its window.
+        self._window: tuple[int, int, int, int] | None = None
+        self._truth_inside = np.zeros(0, dtype=np.int64)
+        self._grid_cell = np.zeros(0, dtype=np.int64)
 
     def apply(self, update: MapUpdate) -> None:
         g = self.grid
@@ -45,10 +49,14 @@ class Monitor:
         out = np.full(self._gi.shape, UNKNOWN, dtype=np.uint8)
         if not (h and w):
             return out
-        rr, cc = g.to_index(self._gi, self._gj)
-        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-        out[inside] = classify(g["value"][rr[inside], cc[inside]],
-                               g["known"][rr[inside], cc[inside]])
+        if self._window != (g.i0, g.j0, h, w):  # the mirror grew: new gather indices
+            rr, cc = g.to_index(self._gi, self._gj)
+            inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+            self._truth_inside = np.flatnonzero(inside)
+            self._grid_cell = (rr * w + cc).ravel()[self._truth_inside]
+            self._window = (g.i0, g.j0, h, w)
+        out.ravel()[self._truth_inside] = classify(g["value"].ravel()[self._grid_cell],
+                                                   g["known"].ravel()[self._grid_cell])
         return out
 
     def record(self, time_s: float, tick_s: float) -> dict:

@@ -42,6 +42,13 @@ def _coarsen(classes, factor, out):
                 out[R, C] = FREE
 
 
+def obstacle_distance_m(occupied: np.ndarray, cell_m: float) -> np.ndarray:
+    """Distance [m] from each cell centre to the nearest occupied cell's centre (inf if none)."""
+    if not occupied.any():
+        return np.full(occupied.shape, np.inf)
+    return ndimage.distance_transform_edt(~occupied) * cell_m
+
+
 def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
                     inflation_m: float, unknown_cost: float, inflated_cost: float = 8.0,
                     near_wall_m: float = 0.6, near_wall_cost: float = 2.0) -> np.ndarray:
@@ -55,10 +62,7 @@ def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
     Returns (H, W) float64.
     """
     occupied = classes == OCCUPIED
-    if occupied.any():
-        dist_m = ndimage.distance_transform_edt(~occupied) * cell_m
-    else:
-        dist_m = np.full(classes.shape, np.inf)
+    dist_m = obstacle_distance_m(occupied, cell_m)
     cost = np.ones(classes.shape, dtype=np.float64)
     near = dist_m < near_wall_m
     cost[near] += near_wall_cost * (near_wall_m - dist_m[near]) / near_wall_m

@@ -12,6 +12,7 @@ from gridmap.cells import FREE, OCCUPIED, UNKNOWN
 from gridmap.transform import Pose2, invert
 
 REACH_MARGIN_M = 0.5  # free cells within this distance of where the robot centre can go
+WALL_TOLERANCE_CELLS = 2  # map and truth obstacles match within this distance [cells]
 
 
 @dataclass(frozen=True)
@@ -96,8 +97,9 @@ def resample_to_truth(classes: np.ndarray, res_m: float, i0: int, j0: int,
 
 
 class Scorer:
-    """Scores class maps against one truth raster; the truth's distance fields are computed
-    once, so scoring a map every sim second costs one distance transform."""
+    """Scores class maps against one truth raster. Everything about the truth is computed once,
+    so scoring a map every sim second costs a few passes over the raster and no distance
+    transform (the monitor does it on the sim's critical path)."""
 
     def __init__(self, truth: TruthRaster, reachable: np.ndarray):
         if reachable.shape != truth.occupied.shape:
@@ -106,11 +108,20 @@ class Scorer:
         occ = truth.occupied
         self.truth = truth
         self.reachable = reachable
-        self.near_obstacle = ndimage.distance_transform_edt(~occ) <= 2  # [cells]
+        self.near_obstacle = ndimage.distance_transform_edt(~occ) <= WALL_TOLERANCE_CELLS
         self.deep_in_obstacle = ndimage.distance_transform_edt(occ) > 1
-        self.walls = occ & (ndimage.distance_transform_edt(~reachable) <= 2)
+        self.walls = occ & (ndimage.distance_transform_edt(~reachable) <= 2)  # faces reached
         self.n_reachable = int(reachable.sum())
         self.n_walls = int(self.walls.sum())
+        # A wall is recalled when a map obstacle lies within WALL_TOLERANCE_CELLS (Euclidean):
+        # the flat indices, in the raster padded by the tolerance, of each wall's disc.
+        t = WALL_TOLERANCE_CELLS
+        dr, dc = np.mgrid[-t:t + 1, -t:t + 1]
+        disc = dr ** 2 + dc ** 2 <= t * t
+        self._padded_shape = (occ.shape[0] + 2 * t, occ.shape[1] + 2 * t)
+        wr, wc = np.nonzero(self.walls)
+        self._wall_discs = ((wr[:, None] + t + dr[disc]) * self._padded_shape[1]
+                            + wc[:, None] + t + dc[disc])
 
     def score_on_truth(self, on_truth: np.ndarray) -> dict:
         """Coverage, occupied precision, wall recall and false free of a class map sampled at
@@ -121,15 +132,16 @@ class Scorer:
         map_free = on_truth == FREE
         map_occ = on_truth == OCCUPIED
         n_occ, n_free = int(map_occ.sum()), int(map_free.sum())
-        near_map_occ = (ndimage.distance_transform_edt(~map_occ) <= 2 if n_occ
-                        else np.zeros(map_occ.shape, dtype=bool))
+        t = WALL_TOLERANCE_CELLS
+        padded = np.zeros(self._padded_shape, dtype=bool)
+        padded[t:t + map_occ.shape[0], t:t + map_occ.shape[1]] = map_occ
+        walls_seen = int(padded.ravel()[self._wall_discs].any(axis=1).sum())
         n_reach, n_walls = self.n_reachable, self.n_walls
         return {
             "coverage": float((self.reachable & map_free).sum() / n_reach) if n_reach else 0.0,
             "occ_precision": float((map_occ & self.near_obstacle).sum() / n_occ) if n_occ
             else 0.0,
-            "wall_recall": float((self.walls & near_map_occ).sum() / n_walls) if n_walls
-            else 0.0,
+            "wall_recall": float(walls_seen / n_walls) if n_walls else 0.0,
             "false_free": float((map_free & self.deep_in_obstacle).sum() / n_free) if n_free
             else 0.0,
         }

@@ -43,6 +43,23 @@ def test_scores_count_what_the_design_defines():
     assert score_classes(m, truth, reach)["false_free"] == 0.0
 
 
+def test_wall_recall_counts_walls_within_two_cells_of_a_map_obstacle(willow):
+    """The precomputed wall discs give what a distance transform of the map gives, walls at
+    the raster's edge included, on a real floor plan with scattered map obstacles."""
+    from scipy import ndimage
+
+    from gridmap.scoring import Scorer
+
+    truth, starts = willow
+    scorer = Scorer(truth, reachable_area(truth, starts, 0.2))
+    rng = np.random.default_rng(3)
+    for share in (0.002, 0.02, 0.2):
+        m = np.where(rng.random(truth.occupied.shape) < share, OCCUPIED, FREE).astype(np.uint8)
+        by_edt = (scorer.walls & (ndimage.distance_transform_edt(m != OCCUPIED) <= 2)).sum()
+        assert scorer.score_on_truth(m)["wall_recall"] == pytest.approx(by_edt / scorer.n_walls)
+    assert 0 < scorer.n_walls
+
+
 def test_unknown_config_keys_are_named(tmp_path):
     with pytest.raises(ValueError, match="unknown key 'sim.lidar_beam'"):
         config_from_dict({"sim": {"lidar_beam": 10}})
