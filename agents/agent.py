@@ -55,9 +55,9 @@ class _GoalState:
     progress_pose: Pose2 | None = None
     progress_tick: int = 0
     recover_until_tick: int = -1  # backing off after being blocked
-    yields: int = 0  # times it retreated for want of a path
-    retreating: bool = False  # driving back along its track (path holds the way back)
-    resume_tick: int = -1  # after a retreat: waits until this tick, then plans again
+    yields: int = 0  # times it backed away for want of a path
+    retreating: bool = False  # backing away (path holds the escape point)
+    resume_tick: int = -1  # after backing away: waits until this tick, then plans again
 
 
 class Agent:
@@ -71,7 +71,7 @@ class Agent:
     model : the cell model of its grid (log-odds unless a study compares models).
     encoding : how its deltas go on the wire (transport.encodings).
     link : its link to the merger (when to drive back into reach).
-    rank : its index among the run's robots (how long it waits after retreating).
+    rank : its index among the run's robots (how long it waits after backing away).
     """
 
     def __init__(self, robot_id: str, config: AgentConfig, tick_s: float,
@@ -442,7 +442,7 @@ class Agent:
         return best
 
     def _retreat(self, tick: int) -> tuple[float, float]:
-        """Follow the way back; at its end (or stuck) wait by rank, then plan again."""
+        """Drive to the escape point; there (or stuck) wait by rank, then plan again."""
         g, c = self.goal, self.config
         x, y, _ = self.pose
         if math.hypot(g.path[-1][0] - x, g.path[-1][1] - y) <= c.goal_tolerance_m or \

@@ -42,11 +42,36 @@ def _coarsen(classes, factor, out):
                 out[R, C] = FREE
 
 
-def obstacle_distance_m(occupied: np.ndarray, cell_m: float) -> np.ndarray:
-    """Distance [m] from each cell centre to the nearest occupied cell's centre (inf if none)."""
+def obstacle_distance_m(occupied: np.ndarray, cell_m: float, max_m: float | None = None
+                        ) -> np.ndarray:
+    """Distance [m] from each cell centre to the nearest occupied cell's centre (inf if none).
+
+    With max_m, distances beyond max_m are inf: each occupied cell stamps the disc of cells
+    within max_m, which beats a whole distance transform when walls are thin and max_m a few
+    cells (the same float values where finite)."""
     if not occupied.any():
         return np.full(occupied.shape, np.inf)
-    return ndimage.distance_transform_edt(~occupied) * cell_m
+    if max_m is None:
+        return ndimage.distance_transform_edt(~occupied) * cell_m
+    reach = int(math.floor(max_m / cell_m))
+    dr, dc = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+    dist = np.sqrt((dr ** 2 + dc ** 2).astype(np.float64)) * cell_m  # as the transform has it
+    disc = dist <= max_m
+    out = np.full(occupied.shape, np.inf)
+    rows, cols = np.nonzero(occupied)
+    _stamp_distances(rows, cols, dr[disc], dc[disc], dist[disc], out)
+    return out
+
+
+@njit(cache=True)
+def _stamp_distances(rows, cols, dr, dc, dist, out):
+    h, w = out.shape
+    for k in range(rows.size):
+        r, c = rows[k], cols[k]
+        for m in range(dr.size):
+            rr, cc = r + dr[m], c + dc[m]
+            if 0 <= rr < h and 0 <= cc < w and dist[m] < out[rr, cc]:
+                out[rr, cc] = dist[m]
 
 
 def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
@@ -62,7 +87,9 @@ def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
     Returns (H, W) float64.
     """
     occupied = classes == OCCUPIED
-    dist_m = obstacle_distance_m(occupied, cell_m)
+    # Only distances up to the widest band below matter; farther cells cost 1 either way.
+    dist_m = obstacle_distance_m(occupied, cell_m,
+                                 max(near_wall_m, inflation_m, robot_radius_m + 0.5 * cell_m))
     cost = np.ones(classes.shape, dtype=np.float64)
     near = dist_m < near_wall_m
     cost[near] += near_wall_cost * (near_wall_m - dist_m[near]) / near_wall_m
