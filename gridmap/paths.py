@@ -100,7 +100,8 @@ def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
 
 
 # A 4-ary min-heap of (key, cell) in two arrays: half the depth of a binary heap, and a node's
-# four children share a cache line or two (the Dijkstra below runs 1.9x faster with it).
+# four children share a cache line or two (with the skip of settled cells below, the Dijkstra
+# ran 1.5-1.9x faster on the 40 x 30 m office).
 @njit(cache=True)
 def _heap_push(heap_key, heap_val, size, key, val):
     i = size

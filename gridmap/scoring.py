@@ -99,7 +99,7 @@ def resample_to_truth(classes: np.ndarray, res_m: float, i0: int, j0: int,
 class Scorer:
     """Scores class maps against one truth raster. Everything about the truth is computed once,
     so scoring a map every sim second costs a few passes over the raster and no distance
-    transform (the monitor does it on the sim's critical path)."""
+    transform (the monitor scores every sim second, and the sim waits for its verdict)."""
 
     def __init__(self, truth: TruthRaster, reachable: np.ndarray):
         if reachable.shape != truth.occupied.shape:
