@@ -71,7 +71,7 @@ def test_robots_that_block_each_other_in_a_door_yield_by_rank_and_both_get_throu
         assert [s[-1] for s in states] == ["unreachable", "unreachable"]
         assert reached == [False, False]
     else:
-        # Rank 0 waits 1 s after retreating, rank 1 waits 2 s: rank 0 goes through first and
+        # Rank 0 waits 2 s after backing away, rank 1 waits 4 s: rank 0 goes through first and
         # rank 1 finds it in the door, so it gives up until the merger's next goal.
         assert "blocked" in states[0] and "blocked" in states[1]
         assert reached[0] and states[0][-1] == "reached"
