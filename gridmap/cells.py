@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 UNKNOWN = 0
 FREE = 1
@@ -85,19 +86,19 @@ class CellModel:
     def classify(self, values: np.ndarray, known: np.ndarray,
                  misses: np.ndarray | None = None) -> np.ndarray:
         """(H, W) uint8 UNKNOWN / FREE / OCCUPIED from (fused) channels; sums are clamped."""
-        v = np.clip(values, self.lo, self.hi)
-        k = known.astype(bool)
-        out = np.zeros(v.shape, dtype=np.uint8)
+        out = np.zeros(np.shape(values), dtype=np.uint8)
         if self.has_misses:  # counting: occupied at hits / (hits + misses) >= 0.5, n >= 2
             if misses is None:
                 raise ValueError(f"the {self.name} model needs the misses channel")
+            v = np.clip(values, self.lo, self.hi)
+            k = known.astype(bool)
             hits = v.astype(np.int32)
             n = hits + np.clip(misses, self.lo, self.hi)
             out[k & (n >= 1) & (2 * hits < n)] = FREE
             out[k & (n >= 2) & (2 * hits >= n)] = OCCUPIED
             return out
-        out[k & (v <= self.free_at)] = FREE
-        out[k & (v >= self.occupied_at)] = OCCUPIED
+        _classify_single(np.ravel(values), np.ravel(known), self.lo, self.hi, self.free_at,
+                         self.occupied_at, out.ravel())
         return out
 
     def classify_grid(self, grid, box: tuple[slice, slice] = np.s_[:, :]) -> np.ndarray:
@@ -118,6 +119,20 @@ class CellModel:
         out[classes == FREE] = LOGODDS.lo_min
         out[classes == OCCUPIED] = LOGODDS.lo_max
         return out
+
+
+@njit(cache=True)
+def _classify_single(values, known, lo, hi, free_at, occupied_at, out):
+    """One pass of the single-channel rule (the value clamped to lo..hi, then compared): the
+    planners classify whole maps every second, and numpy's masks took 4 passes."""
+    for k in range(values.size):
+        if not known[k]:
+            continue
+        v = min(max(values[k], lo), hi)
+        if v >= occupied_at:
+            out[k] = OCCUPIED
+        elif v <= free_at:
+            out[k] = FREE
 
 
 LOGODDS_MODEL = CellModel("logodds", LOGODDS.l_occ, LOGODDS.l_free, LOGODDS.lo_min,

@@ -90,13 +90,31 @@ def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
     # Only distances up to the widest band below matter; farther cells cost 1 either way.
     dist_m = obstacle_distance_m(occupied, cell_m,
                                  max(near_wall_m, inflation_m, robot_radius_m + 0.5 * cell_m))
-    cost = np.ones(classes.shape, dtype=np.float64)
-    near = dist_m < near_wall_m
-    cost[near] += near_wall_cost * (near_wall_m - dist_m[near]) / near_wall_m
-    cost[dist_m <= inflation_m] += inflated_cost
-    cost[classes == UNKNOWN] *= unknown_cost
-    cost[dist_m <= robot_radius_m + 0.5 * cell_m] = LETHAL
+    cost = np.empty(classes.shape, dtype=np.float64)
+    _costs(np.ascontiguousarray(classes, dtype=np.uint8), dist_m, near_wall_m, near_wall_cost,
+           inflation_m, inflated_cost, unknown_cost, robot_radius_m + 0.5 * cell_m, cost)
     return cost
+
+
+@njit(cache=True)
+def _costs(classes, dist_m, near_wall_m, near_wall_cost, inflation_m, inflated_cost,
+           unknown_cost, lethal_m, cost):
+    """traversal_costs' rule cell by cell (one pass; the same float operations in the same
+    order as the array version it replaced, so the same costs)."""
+    h, w = classes.shape
+    for r in range(h):
+        for c in range(w):
+            d = dist_m[r, c]
+            v = 1.0
+            if d < near_wall_m:
+                v += near_wall_cost * (near_wall_m - d) / near_wall_m
+            if d <= inflation_m:
+                v += inflated_cost
+            if classes[r, c] == UNKNOWN:
+                v *= unknown_cost
+            if d <= lethal_m:
+                v = LETHAL
+            cost[r, c] = v
 
 
 # A 4-ary min-heap of (key, cell) in two arrays: half the depth of a binary heap, and a node's

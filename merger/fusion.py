@@ -104,7 +104,9 @@ class Fusion:
 
     def classes(self, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """The cell model's classes of the window (or of box, as in values)."""
-        return self.model.classify(*self._read(self._slice(box)))
+        g, sl = self.grid, self._slice(box)  # classify clamps the sums itself
+        return self.model.classify(g["sum"][sl], g["nknown"][sl],
+                                   g["msum"][sl] if self.model.has_misses else None)
 
     def display(self, box: tuple[int, int, int, int] | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:

@@ -47,6 +47,12 @@ def test_logodds_model_is_the_design_rule_and_display_keeps_every_models_classes
     v = rng.integers(-100, 150, (40, 40))
     known = rng.random((40, 40)) < 0.8
     np.testing.assert_array_equal(LOGODDS_MODEL.classify(v, known), classify(v, known))
+    for model in (LOGODDS_MODEL, HIMM):  # the single-channel rule, on strided int8 too
+        for values, kn in ((v, known), (v.astype(np.int8)[::2, 1::3], known[::2, 1::3])):
+            c = np.clip(values, model.lo, model.hi)
+            rule = np.where(~kn, UNKNOWN, np.where(c >= model.occupied_at, OCCUPIED,
+                                                   np.where(c <= model.free_at, FREE, UNKNOWN)))
+            np.testing.assert_array_equal(model.classify(values, kn.astype(np.uint8)), rule)
     np.testing.assert_array_equal(LOGODDS_MODEL.display(v, known),
                                   np.clip(v, LOGODDS.lo_min, LOGODDS.lo_max))
     misses = rng.integers(0, 5, (40, 40))

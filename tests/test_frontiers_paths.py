@@ -39,6 +39,24 @@ def test_frontier_clusters_on_a_tiny_map():
     assert [c.size for c in extract_frontiers(classes, min_size=3)] == [3]
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_frontier_clusters_are_scipys_8_connected_components_in_label_order(seed):
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    classes = rng.choice([UNKNOWN, FREE, OCCUPIED], p=[0.5, 0.3, 0.2],
+                         size=(61, 83)).astype(np.uint8)
+    labels, n = ndimage.label(naive_frontier_mask(classes), structure=np.ones((3, 3), bool))
+    clusters = extract_frontiers(classes, min_size=1)
+    assert n > 200 and len(clusters) == n  # hundreds of clusters, some of dozens of cells
+    for lab, cluster in enumerate(clusters, start=1):
+        rows, cols = np.nonzero(labels == lab)  # row-major order, as the clusters keep it
+        np.testing.assert_array_equal(cluster.rows, rows)
+        np.testing.assert_array_equal(cluster.cols, cols)
+    assert [c.size for c in extract_frontiers(classes, min_size=3)] == \
+        [c.size for c in clusters if c.size >= 3]
+
+
 def test_classify_uses_the_design_thresholds():
     values = np.array([[-13, -12, 19, 20, 500, -500]])
     known = np.array([[1, 1, 1, 1, 1, 0]])
