@@ -21,6 +21,9 @@ class SimConfig:
     lidar_max_range_m: float = 10.0
     lidar_noise_m: float = 0.01
     lidar_rate_hz: float = 10.0
+    # rayTestBatch threads (0: all cores). Any value gives the same ranges; 2 casts a 4-robot
+    # scan 1.5x faster while the rest of the lock step waits for it, at ~10 % more CPU.
+    ray_threads: int = 2
     see_robots: bool = True
     odometry_alphas: tuple[float, float, float, float] = (0.05, 0.01, 0.05, 0.01)
     # Exact odometry until unknown starts and map alignment land (DESIGN.md: Time defaults).
@@ -38,7 +41,8 @@ class SimConfig:
                   "lidar_beams": self.lidar_beams >= 1,
                   "lidar_max_range_m": self.lidar_max_range_m > 0,
                   "lidar_noise_m": self.lidar_noise_m >= 0,
-                  "lidar_rate_hz": self.lidar_rate_hz > 0, "v_max_mps": self.v_max_mps > 0,
+                  "lidar_rate_hz": self.lidar_rate_hz > 0, "ray_threads": self.ray_threads >= 0,
+                  "v_max_mps": self.v_max_mps > 0,
                   "w_max_radps": self.w_max_radps > 0, "max_sim_time_s": self.max_sim_time_s > 0,
                   "lidar_fov_rad": 0 < self.lidar_fov_rad <= 2 * math.pi + 1e-9,
                   "log_no_return_m": 0 <= self.log_no_return_m <= self.log_max_range_m}

@@ -49,8 +49,9 @@ class Scene:
     """A PyBullet DIRECT world holding the walls and the robots' bodies."""
 
     def __init__(self, truth: TruthRaster, n_robots: int, robot_radius_m: float,
-                 robot_shape: str = "cylinder"):
+                 robot_shape: str = "cylinder", ray_threads: int = 1):
         self.client = pb.connect(pb.DIRECT)
+        self.ray_threads = ray_threads  # rayTestBatch threads (0: all cores); same ranges
         self.robot_radius_m = robot_radius_m
         rects = merge_rectangles(truth.occupied)
         self.n_rectangles = len(rects)
@@ -142,7 +143,7 @@ class Scene:
         fractions = np.empty(len(frm_all))
         for k in range(0, len(frm_all), MAX_RAYS_PER_BATCH):
             hits = pb.rayTestBatch(frm_all[k:k + MAX_RAYS_PER_BATCH],
-                                   to_all[k:k + MAX_RAYS_PER_BATCH], numThreads=1,
+                                   to_all[k:k + MAX_RAYS_PER_BATCH], numThreads=self.ray_threads,
                                    collisionFilterMask=mask, physicsClientId=self.client)
             fractions[k:k + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
         ranges = start_r + fractions * (max_range_m - start_r)

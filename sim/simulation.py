@@ -34,7 +34,8 @@ class Simulation:
             others = [(p[0], p[1]) for m, p in enumerate(self.starts) if m != k]
             if not self.checker.disc_free(x, y, others):
                 raise ValueError(f"start {k} at ({x:.2f}, {y:.2f}) overlaps a wall or a robot")
-        self.scene = Scene(world.truth, len(starts), config.robot_radius_m, config.robot_shape)
+        self.scene = Scene(world.truth, len(starts), config.robot_radius_m, config.robot_shape,
+                           config.ray_threads)
         self.scene.place(self.poses)
         self.rng = np.random.default_rng([seed, 0x5CA7])
         amin, inc = config.beam_angles()
