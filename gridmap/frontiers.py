@@ -36,10 +36,15 @@ def frontier_mask(classes: np.ndarray) -> np.ndarray:
     classes : (H, W) uint8 from gridmap.cells.classify. Cells beyond the array edge are not
     counted as unknown, so a frontier never sits on the window border by construction.
     """
+    return _frontier_cells(classes).astype(bool)
+
+
+def _frontier_cells(classes: np.ndarray) -> np.ndarray:
+    """frontier_mask as (H, W) uint8, what the labelling kernel takes."""
     classes = np.ascontiguousarray(classes, dtype=np.uint8)
     out = np.empty(classes.shape, dtype=np.uint8)
     _frontier_mask(classes, out)
-    return out.astype(bool)
+    return out
 
 
 @dataclass(frozen=True)
@@ -95,10 +100,7 @@ def extract_frontiers(classes: np.ndarray, min_size: int) -> list[Frontier]:
     """8-connected frontier clusters of at least min_size cells, in label order."""
     if min_size < 1:
         raise ValueError(f"min_size must be >= 1, got {min_size}")
-    classes = np.ascontiguousarray(classes, dtype=np.uint8)
-    mask = np.empty(classes.shape, dtype=np.uint8)
-    _frontier_mask(classes, mask)
-    flat, n = _label_8connected(mask)
+    flat, n = _label_8connected(_frontier_cells(classes))
     if n == 0:
         return []
     cells = np.flatnonzero(flat)  # frontier cells only, in flat order
