@@ -93,8 +93,10 @@ class Agent:
         self.pose: Pose2 = (0.0, 0.0, 0.0)  # estimate in the robot's own (start) frame
         self._last_odom: Pose2 = (0.0, 0.0, 0.0)
         self.matcher = ScanMatcher(MatcherConfig(
-            window_m=config.match_window_m, window_rad=math.radians(config.match_window_deg))
-        ) if config.scan_matching else None
+            window_m=config.match_window_m, window_rad=math.radians(config.match_window_deg),
+            translation_weight=config.match_translation_weight,
+            rotation_weight=config.match_rotation_weight),
+            config.resolution_m) if config.scan_matching else None
         self.scans_matched = 0
         self.trajectory: list[tuple[int, float, float, float]] = []
         self.rank = rank
@@ -184,8 +186,8 @@ class Agent:
         else:
             self.pose = compose(self.pose, step)  # odometry prediction
         if scan is not None and self.matcher is not None:
-            self.pose, matched = self.matcher.match(self.grid, self.pose, scan.ranges_m,
-                                                    scan.angles_rad(), scan.max_range_m)
+            self.pose, matched = self.matcher.match(self.pose, scan.ranges_m, scan.angles_rad(),
+                                                    scan.max_range_m, scan.no_return_m)
             self.scans_matched += int(matched)
         self.trajectory.append((tick, *self.pose))
         out: list = []

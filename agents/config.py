@@ -32,6 +32,8 @@ class AgentConfig:
     scan_matching: bool = False  # correct odometry by matching each scan to the own map
     match_window_m: float = 0.15  # search half-width around the odometry prediction
     match_window_deg: float = 4.0
+    match_translation_weight: float = 20.0  # pull towards the odometry prediction [1/m]
+    match_rotation_weight: float = 0.0  # [1/rad]
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
     # Quantization of transmitted values, in cell-value units (1/32 log-odds): 1 is exact (int8
     # holds the clamps); k > 1 sends round(value / k), the merger holds that times k (within

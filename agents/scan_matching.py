@@ -1,6 +1,22 @@
-"""Scan-to-map matching: a correlative search in a small window around the odometry prediction,
-then Gauss-Newton refinement on a smoothed occupancy field (as Hector SLAM), so each robot's own
-map stays crisp despite odometry drift."""
+"""Scan-to-map matching: a correlative search on a likelihood field in a small window around the
+odometry prediction, then Gauss-Newton refinement of the scan's points against the walls'
+lines (point to line, on where in its cell each wall hit fell), held towards the prediction as
+Cartographer's scan matcher is, so each robot's own map stays crisp despite odometry drift.
+
+Scans are matched against a reference map of their own, into which a scan goes only once the
+robot has moved insert_distance_m or turned insert_angle_rad since the last one went in (a
+motion filter, as Hector's map update thresholds and Cartographer's). Otherwise a robot standing
+still re-inserts the same view at its latest estimate, the next match follows what that shifted,
+and the estimate walks off: 7 cm in 70 s standing still beside a teammate, with exact odometry.
+
+The likelihood field of the coarse search is rebuilt every refresh_scans scans, or sooner once
+the robot is refresh_m from where it was built (it covers the sensor's reach plus refresh_m);
+the walls' lines of the refinement are rebuilt for every scan (new walls count at once).
+
+Measured on the true trajectories of two default-world runs with exact odometry (one robot
+alone, and three robots of a depot start), scans cast again along them, over 150 s: position
+RMSE 1.2 / 7.2 / 2.0 / 13.4 cm, against 6.4 / 15.5 / 7.8 / 14.8 cm with a likelihood-field
+refinement matching every scan against the map it had just been added to."""
 
 from __future__ import annotations
 
@@ -9,8 +25,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridmap.grid import Grid
-from gridmap.matching import correlative_search, gauss_newton, occupancy_field, score_points
+from gridmap.grid import GridSpec, robot_grid
+from gridmap.matching import (
+    correlative_search,
+    likelihood_field,
+    occupied_window,
+    point_to_line,
+    pose_prior,
+    wall_lines,
+)
+from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, wrap_angle
 
 
@@ -19,48 +43,143 @@ class MatcherConfig:
     window_m: float = 0.15  # translation search half-width [m]
     window_rad: float = math.radians(4.0)  # rotation search half-width
     step_rad: float = math.radians(0.5)
-    smoothing_cells: float = 1.0  # Gaussian sigma of the occupancy field [cells]
+    smoothing_cells: float = 1.0  # Gaussian sigma of the likelihood field [cells]
     beam_stride: int = 2  # use every n-th beam
     min_points: int = 30
     min_occupied_cells: int = 60  # below this the map is too empty to match against
-    gauss_newton_iterations: int = 6
-    min_fit: float = 0.5  # mean field value at the matched points needed to accept
+    min_fit: float = 0.5  # share of the points that must lie on mapped walls to accept
+    # The refinement minimises sum over the points of (distance to the wall [m] / point_sigma_m)^2
+    # + (translation_weight x offset from the prediction [m])^2 + (rotation_weight x [rad])^2.
+    refine_iterations: int = 10
+    max_gap_cells: float = 2.0  # a scan point further than this from every wall point: unpaired
+    point_sigma_m: float = 0.03
+    translation_weight: float = 20.0  # 1 / (0.05 m), the odometry's error per scan, roughly
+    rotation_weight: float = 0.0  # odometry headings are poor while turning: not held
+    insert_distance_m: float = 0.1  # motion filter of the reference map
+    insert_angle_rad: float = math.radians(2.0)
+    refresh_scans: int = 10
+    refresh_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class _Surface:
+    """What scans are matched against, over a window of the reference map."""
+
+    field: np.ndarray  # likelihood field of the occupied cells
+    i0: int  # lattice cell of the window's cell (0, 0)
+    j0: int
+    centre: tuple[float, float]  # where it was built [m]
+    built_at: int  # scans_seen then
 
 
 class ScanMatcher:
-    """Estimates the scan pose in the robot's own map from a predicted pose."""
+    """Estimates scan poses in the robot's own frame from predicted ones, keeping the reference
+    map it matches against."""
 
-    def __init__(self, config: MatcherConfig = MatcherConfig()):
+    def __init__(self, config: MatcherConfig = MatcherConfig(), resolution_m: float = 0.05):
         self.config = config
+        self.reference = robot_grid(GridSpec(resolution_m))
+        for name in ("sum_x", "sum_y"):  # where in its cell each hit fell, summed
+            self.reference.add_channel(name, np.float32, 0)
+        self.reference.add_channel("hits", np.int32, 0)
+        self._integrator = ScanIntegrator()
+        self._last_inserted: Pose2 | None = None
+        self._surface: _Surface | None = None
+        self.scans_seen = 0
 
-    def match(self, grid: Grid, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
-              max_range_m: float) -> tuple[Pose2, bool]:
-        """(pose, matched): the matched pose, or the prediction when the map or scan is too
-        sparse to match against."""
+    def match(self, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
+              max_range_m: float, no_return_m: float | None = None) -> tuple[Pose2, bool]:
+        """Estimate the scan's pose, then insert the scan into the reference map at it if the
+        robot moved enough since the last insertion. Returns (pose, matched), pose being the
+        prediction when the map or the scan is too sparse to match against."""
+        pose, matched = self.estimate(predicted, ranges_m, angles_rad, max_range_m)
+        last = self._last_inserted
+        if last is None or math.hypot(pose[0] - last[0], pose[1] - last[1]) >= \
+                self.config.insert_distance_m or \
+                abs(wrap_angle(pose[2] - last[2])) >= self.config.insert_angle_rad:
+            self.insert(pose, ranges_m, angles_rad, max_range_m, no_return_m)
+        return pose, matched
+
+    def insert(self, pose: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
+               max_range_m: float, no_return_m: float | None = None) -> None:
+        """Integrate a scan taken at pose into the reference map, keeping where its hits fell."""
+        g = self.reference
+        self._integrator.integrate(g, *pose, ranges_m, angles_rad, max_range_m, no_return_m)
+        self._last_inserted = pose
+        hit = np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
+        a = pose[2] + angles_rad[hit]
+        fx = (pose[0] + ranges_m[hit] * np.cos(a)) / g.spec.resolution_m
+        fy = (pose[1] + ranges_m[hit] * np.sin(a)) / g.spec.resolution_m
+        i, j = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+        rows, cols = j - g.j0, i - g.i0
+        inside = (rows >= 0) & (rows < g.shape[0]) & (cols >= 0) & (cols < g.shape[1])
+        at = (rows[inside], cols[inside])
+        np.add.at(g["sum_x"], at, (fx - i)[inside].astype(np.float32))
+        np.add.at(g["sum_y"], at, (fy - j)[inside].astype(np.float32))
+        np.add.at(g["hits"], at, 1)
+
+    def estimate(self, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
+                 max_range_m: float) -> tuple[Pose2, bool]:
+        """(pose, matched): the scan's pose matched against the reference map, or the
+        prediction when the map or the scan is too sparse to match against."""
         c = self.config
+        self.scans_seen += 1
         hit = np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
         idx = np.flatnonzero(hit)[::c.beam_stride]
         if idx.size < c.min_points:
             return predicted, False
-        res = grid.spec.resolution_m
-        field, fi0, fj0 = occupancy_field(grid, predicted[0], predicted[1],
-                                          max_range_m + c.window_m, c.smoothing_cells,
-                                          c.min_occupied_cells)
-        if field is None:
+        surface = self._surface_at(predicted, max_range_m)
+        if surface is None:
             return predicted, False
+        res = self.reference.spec.resolution_m
         px = (ranges_m[idx] * np.cos(angles_rad[idx])) / res
         py = (ranges_m[idx] * np.sin(angles_rad[idx])) / res
-        x0 = predicted[0] / res - fi0
-        y0 = predicted[1] / res - fj0
+        x0 = predicted[0] / res - surface.i0
+        y0 = predicted[1] / res - surface.j0
         half = max(1, int(round(c.window_m / res)))
         n_th = max(0, int(round(c.window_rad / c.step_rad)))
-        x, y, th, _ = correlative_search(field, px, py, x0, y0, predicted[2], half, n_th,
-                                          c.step_rad)
-        x, y, th = gauss_newton(field, px, py, x, y, th, c.gauss_newton_iterations)
+        x, y, th, _ = correlative_search(surface.field, px, py, x0, y0, predicted[2], half,
+                                          n_th, c.step_rad)
+        # Refine in the window of the walls' lines, then come back to the field's.
+        lines, li0, lj0 = self._lines_at(predicted, max_range_m + c.window_m)
+        sx, sy = surface.i0 - li0, surface.j0 - lj0
+        prior = pose_prior(x0 + sx, y0 + sy, predicted[2], (c.translation_weight * res) ** 2,
+                           c.rotation_weight ** 2)
+        x, y, th, paired = point_to_line(*lines, px, py, x + sx, y + sy, th,
+                                         c.refine_iterations, c.max_gap_cells,
+                                         (res / c.point_sigma_m) ** 2, prior)
+        x, y = x - sx, y - sy
         if abs(x - x0) > 2 * half or abs(y - y0) > 2 * half or \
                 abs(wrap_angle(th - predicted[2])) > 2 * c.window_rad:
             return predicted, False
-        # A match that leaves most points off the map is no evidence: keep the odometry.
-        if score_points(field, px, py, x, y, th) / px.size < c.min_fit:
+        # A match that leaves most points off the walls is no evidence: keep the odometry.
+        if paired < c.min_fit * px.size:
             return predicted, False
-        return ((x + fi0) * res, (y + fj0) * res, wrap_angle(th)), True
+        return ((x + surface.i0) * res, (y + surface.j0) * res, wrap_angle(th)), True
+
+    def _surface_at(self, pose: Pose2, max_range_m: float) -> _Surface | None:
+        """The cached surface if it is fresh and covers the scan at pose, else a new one
+        (None while the map is too empty to match against)."""
+        c = self.config
+        s = self._surface
+        if s is not None and self.scans_seen - s.built_at < c.refresh_scans and \
+                math.hypot(pose[0] - s.centre[0], pose[1] - s.centre[1]) < c.refresh_m:
+            return s
+        g = self.reference
+        found = occupied_window(g, pose[0], pose[1], max_range_m + c.window_m + c.refresh_m)
+        if found is None:
+            return None
+        occupied, i0, j0, _ = found
+        if int(occupied.sum()) < c.min_occupied_cells:
+            return None
+        self._surface = _Surface(likelihood_field(occupied, c.smoothing_cells), i0, j0,
+                                 (pose[0], pose[1]), self.scans_seen)
+        return self._surface
+
+    def _lines_at(self, pose: Pose2, reach_m: float) -> tuple[tuple[np.ndarray, ...], int, int]:
+        """The walls' lines (gridmap.matching.wall_lines) within reach_m of pose, with the
+        lattice cell of their window's cell (0, 0)."""
+        g = self.reference
+        occupied, i0, j0, window = occupied_window(g, pose[0], pose[1], reach_m)
+        return wall_lines(occupied, g["sum_x"][window], g["sum_y"][window],
+                          g["hits"][window]), i0, j0

@@ -65,6 +65,13 @@ class Grid:
         grid.i0, grid.j0 = i0, j0
         return grid
 
+    def add_channel(self, name: str, dtype: type, fill: int | float) -> None:
+        """A new channel, every cell at fill."""
+        if name in self.arrays:
+            raise ValueError(f"channel {name!r} exists")
+        self._fills[name] = (dtype, fill)
+        self.arrays[name] = np.full(self.shape, fill, dtype=dtype)
+
     def __getitem__(self, name: str) -> np.ndarray:
         return self.arrays[name]
 

@@ -13,6 +13,15 @@ from scipy import ndimage
 from gridmap.cells import LOGODDS
 from gridmap.grid import Grid
 
+NO_PRIOR = np.zeros(5)  # gauss_newton without a pose prior
+
+
+def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: float
+               ) -> np.ndarray:
+    """gauss_newton's prior: hold (x, y, th) (cell units) with these weights per squared cell
+    and per squared radian of offset."""
+    return np.array((x, y, th, cells_weight, rad_weight))
+
 
 @njit(cache=True, inline="always")
 def _bilinear(field, fx, fy):
@@ -70,16 +79,23 @@ def correlative_search(field, px, py, x0, y0, th0, half_cells, n_th, step_th):
 
 
 @njit(cache=True)
-def _cost(field, px, py, x, y, th):
-    return _field_sums(field, px, py, x, y, th)[1]
+def _cost(field, px, py, x, y, th, prior):
+    """Sum of (1 - M)^2 over the points, plus the prior's pull towards its pose: prior is
+    (x0, y0, th0, weight of a squared cell offset, weight of a squared angle offset)."""
+    dx, dy, dth = x - prior[0], y - prior[1], th - prior[2]
+    return _field_sums(field, px, py, x, y, th)[1] + prior[3] * (dx * dx + dy * dy) + \
+        prior[4] * dth * dth
 
 
 @njit(cache=True)
-def gauss_newton(field, px, py, x, y, th, iterations):
-    """Minimise sum (1 - M(T p))^2 over (x, y, th) by Levenberg-Marquardt steps that are kept
-    only when they lower the cost; returns the refined pose."""
+def gauss_newton(field, px, py, x, y, th, iterations, prior):
+    """Minimise sum (1 - M(T p))^2 + the prior's cost (_cost) over (x, y, th) by
+    Levenberg-Marquardt steps that are kept only when they lower the cost; returns the refined
+    pose. A prior pose (x0, y0, th0) with weights (wt per squared cell, wr per squared radian)
+    holds the pose where the points leave it free, as Cartographer's translation and rotation
+    weights do (along a corridor, or when a teammate drives past)."""
     lam = 1e-2
-    cost = _cost(field, px, py, x, y, th)
+    cost = _cost(field, px, py, x, y, th, prior)
     for _ in range(iterations):
         H = np.zeros((3, 3))
         b = np.zeros(3)
@@ -93,6 +109,12 @@ def gauss_newton(field, px, py, x, y, th, iterations):
                 b[i] += J[i] * e
                 for j in range(3):
                     H[i, j] += J[i] * J[j]
+        H[0, 0] += prior[3]
+        H[1, 1] += prior[3]
+        H[2, 2] += prior[4]
+        b[0] -= prior[3] * (x - prior[0])
+        b[1] -= prior[3] * (y - prior[1])
+        b[2] -= prior[4] * (th - prior[2])
         improved = False
         for _try in range(8):
             A = H.copy()
@@ -100,7 +122,7 @@ def gauss_newton(field, px, py, x, y, th, iterations):
                 A[d, d] += lam * (H[d, d] + 1e-9)
             step = np.linalg.solve(A, b)
             nx, ny, nth = x + step[0], y + step[1], th + step[2]
-            new_cost = _cost(field, px, py, nx, ny, nth)
+            new_cost = _cost(field, px, py, nx, ny, nth, prior)
             if new_cost < cost:
                 x, y, th, cost = nx, ny, nth, new_cost
                 lam = max(lam / 3.0, 1e-6)
@@ -112,28 +134,26 @@ def gauss_newton(field, px, py, x, y, th, iterations):
     return x, y, th
 
 
-def occupancy_field(grid: Grid, x_m: float, y_m: float, reach_m: float, sigma_cells: float,
-                    min_occupied: int) -> tuple[np.ndarray | None, int, int]:
-    """Likelihood field (likelihood_field) of the occupied grid cells within reach_m of (x, y).
+def occupied_window(grid: Grid, x_m: float, y_m: float, reach_m: float
+                    ) -> tuple[np.ndarray, int, int, tuple[slice, slice]] | None:
+    """The occupied cells of the grid within reach_m of (x, y), as a window.
 
-    Returns (field (H, W) float64, i0, j0 of its cell (0, 0)), or (None, 0, 0) when fewer than
-    min_occupied cells are occupied there.
+    Returns (occupied (H, W) bool, lattice i0, j0 of its cell (0, 0), the window's (rows, cols)
+    slices of the grid's arrays), or None when the window is empty.
     """
     res = grid.spec.resolution_m
     h, w = grid.shape
     if not (h and w):
-        return None, 0, 0
+        return None
     reach = int(math.ceil(reach_m / res)) + 4
     ci, cj = int(math.floor(x_m / res)), int(math.floor(y_m / res))
     c0, c1 = max(ci - reach - grid.i0, 0), min(ci + reach - grid.i0, w)
     r0, r1 = max(cj - reach - grid.j0, 0), min(cj + reach - grid.j0, h)
     if c0 >= c1 or r0 >= r1:
-        return None, 0, 0
-    occ = (grid["value"][r0:r1, c0:c1] >= LOGODDS.occupied_at) & \
-        (grid["known"][r0:r1, c0:c1] > 0)
-    if int(occ.sum()) < min_occupied:
-        return None, 0, 0
-    return likelihood_field(occ, sigma_cells), grid.i0 + c0, grid.j0 + r0
+        return None
+    window = (slice(r0, r1), slice(c0, c1))
+    occ = (grid["value"][window] >= LOGODDS.occupied_at) & (grid["known"][window] > 0)
+    return occ, grid.i0 + c0, grid.j0 + r0, window
 
 
 def likelihood_field(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
@@ -150,3 +170,134 @@ def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     is 1 (clipped at 1): points on walls score about 1 and Gauss-Newton residuals vanish."""
     field = ndimage.gaussian_filter(occupied.astype(np.float64), sigma_cells)
     return np.minimum(field * math.sqrt(2 * math.pi) * sigma_cells, 1.0)
+
+
+# --- point-to-line refinement on sub-cell wall points ---------------------------------------
+# A likelihood field peaks on cell centres, so a wall seen 2 cm inside its cells pulls every
+# scan 2 cm off it (a scan matched against a one-scan map of a room: 1.0-1.4 cm and 0.2-0.4 deg
+# from the true pose). Keeping where in each cell its hits fell, and the line the neighbouring
+# cells' hits make, lets the refinement fit the scan to the walls themselves.
+
+
+@njit(cache=True)
+def wall_lines(occupied, sum_x, sum_y, hits):
+    """What point_to_line fits to, over a window of cells (array cell units).
+
+    occupied : (H, W) bool, the cells to fit to; sum_x, sum_y, hits : per cell the sums of the
+    hits' positions within the cell (0..1 from its corner) and their count.
+    Returns (occupied as given, point_x, point_y: the mean hit of each occupied cell,
+    normal_x, normal_y: the unit normal of the line through the occupied cells' points around
+    it, 0 where they make none).
+    """
+    h, w = occupied.shape
+    point_x = np.zeros((h, w))
+    point_y = np.zeros((h, w))
+    normal_x = np.zeros((h, w))
+    normal_y = np.zeros((h, w))
+    for r in range(h):
+        for c in range(w):
+            if occupied[r, c]:
+                n = hits[r, c]
+                point_x[r, c] = c + (sum_x[r, c] / n if n > 0 else 0.5)
+                point_y[r, c] = r + (sum_y[r, c] / n if n > 0 else 0.5)
+    for r in range(h):
+        for c in range(w):
+            if not occupied[r, c]:
+                continue
+            k = 0
+            mx = my = 0.0
+            for rr in range(max(r - 1, 0), min(r + 2, h)):
+                for cc in range(max(c - 1, 0), min(c + 2, w)):
+                    if occupied[rr, cc]:
+                        k += 1
+                        mx += point_x[rr, cc]
+                        my += point_y[rr, cc]
+            if k < 3:
+                continue
+            mx /= k
+            my /= k
+            cxx = cxy = cyy = 0.0
+            for rr in range(max(r - 1, 0), min(r + 2, h)):
+                for cc in range(max(c - 1, 0), min(c + 2, w)):
+                    if occupied[rr, cc]:
+                        dx = point_x[rr, cc] - mx
+                        dy = point_y[rr, cc] - my
+                        cxx += dx * dx
+                        cxy += dx * dy
+                        cyy += dy * dy
+            # A line: one eigenvalue of the points' scatter well below the other.
+            spread = math.sqrt((cxx - cyy) ** 2 + 4 * cxy * cxy)
+            if 0.5 * (cxx + cyy - spread) < 0.1 * 0.5 * (cxx + cyy + spread):
+                phi = 0.5 * math.atan2(2 * cxy, cxx - cyy)  # the line's direction
+                normal_x[r, c] = -math.sin(phi)
+                normal_y[r, c] = math.cos(phi)
+    return occupied, point_x, point_y, normal_x, normal_y
+
+
+@njit(cache=True)
+def point_to_line(occupied, point_x, point_y, normal_x, normal_y, px, py, x, y, th, iterations,
+                  max_gap, point_weight, prior):
+    """Gauss-Newton on sum point_weight * (n . (T p - q))^2 + prior (see _cost): each scan
+    point p, placed at pose (x, y, th), is paired with the nearest mean hit q of an occupied
+    cell (wall_lines) within max_gap cells and measured along that cell's normal n; points
+    with no such cell, or whose cell lies on no line (corners, clutter), are left out. Pairs
+    are found again every iteration. Returns the pose and the number of points within max_gap
+    of an occupied cell at the last iteration."""
+    h, w = point_x.shape
+    reach = int(math.ceil(max_gap))
+    near = 0
+    for _ in range(iterations):
+        H = np.zeros((3, 3))
+        b = np.zeros(3)
+        c = math.cos(th)
+        s = math.sin(th)
+        used = 0
+        near = 0
+        for k in range(px.shape[0]):
+            wx = x + c * px[k] - s * py[k]
+            wy = y + s * px[k] + c * py[k]
+            cc0 = int(math.floor(wx))
+            rr0 = int(math.floor(wy))
+            best = max_gap * max_gap
+            qr = -1
+            qc = -1
+            for rr in range(max(rr0 - reach, 0), min(rr0 + reach + 1, h)):
+                for cc in range(max(cc0 - reach, 0), min(cc0 + reach + 1, w)):
+                    if not occupied[rr, cc]:
+                        continue
+                    d2 = (wx - point_x[rr, cc]) ** 2 + (wy - point_y[rr, cc]) ** 2
+                    if d2 < best:
+                        best = d2
+                        qr = rr
+                        qc = cc
+            if qr < 0:
+                continue
+            near += 1
+            nx = normal_x[qr, qc]
+            ny = normal_y[qr, qc]
+            if nx == 0.0 and ny == 0.0:
+                continue
+            e = nx * (wx - point_x[qr, qc]) + ny * (wy - point_y[qr, qc])
+            J = np.array((nx, ny, nx * (-s * px[k] - c * py[k]) + ny * (c * px[k] - s * py[k])))
+            for i in range(3):
+                b[i] -= point_weight * J[i] * e
+                for j in range(3):
+                    H[i, j] += point_weight * J[i] * J[j]
+            used += 1
+        H[0, 0] += prior[3]
+        H[1, 1] += prior[3]
+        H[2, 2] += prior[4]
+        b[0] -= prior[3] * (x - prior[0])
+        b[1] -= prior[3] * (y - prior[1])
+        b[2] -= prior[4] * (th - prior[2])
+        if used < 3:
+            break
+        for d in range(3):
+            H[d, d] += 1e-9
+        step = np.linalg.solve(H, b)
+        x += step[0]
+        y += step[1]
+        th += step[2]
+        if abs(step[0]) + abs(step[1]) < 1e-4 and abs(step[2]) < 1e-6:
+            break
+    return x, y, th, near

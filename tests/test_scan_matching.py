@@ -6,8 +6,6 @@ import numpy as np
 import pytest
 
 from agents.scan_matching import ScanMatcher
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert
 from sim.carmen import flaser_angles, read_carmen
 
@@ -24,12 +22,10 @@ def _capped(scan):
 
 
 def test_perturbed_poses_are_recovered_on_the_intel_map(intel):
-    grid = robot_grid(GridSpec(0.05))
-    integ = ScanIntegrator()
+    matcher = ScanMatcher()
     origin = invert(intel.scans[0].pose)
     for s in intel.scans[:40]:
-        integ.integrate(grid, *compose(origin, s.pose), _capped(s), flaser_angles(180), CAP_M)
-    matcher = ScanMatcher()
+        matcher.insert(compose(origin, s.pose), _capped(s), flaser_angles(180), CAP_M)
     rng = np.random.default_rng(0)
     errors = []
     refused = 0
@@ -37,14 +33,14 @@ def test_perturbed_poses_are_recovered_on_the_intel_map(intel):
         truth = compose(origin, s.pose)
         guess = (truth[0] + rng.uniform(-0.1, 0.1), truth[1] + rng.uniform(-0.1, 0.1),
                  truth[2] + math.radians(rng.uniform(-3, 3)))
-        est, matched = matcher.match(grid, guess, _capped(s), flaser_angles(180), CAP_M)
+        est, matched = matcher.estimate(guess, _capped(s), flaser_angles(180), CAP_M)
         if not matched:  # too little of the scan falls on the map to trust a match
             assert est == guess
             refused += 1
             continue
         errors.append((math.hypot(est[0] - truth[0], est[1] - truth[1]),
                        abs(est[2] - truth[2])))
-        integ.integrate(grid, *truth, _capped(s), flaser_angles(180), CAP_M)
+        matcher.insert(truth, _capped(s), flaser_angles(180), CAP_M)
     assert refused <= 12  # at least 8 of 20 scans overlap the map enough to be matched
     e = np.array(errors)
     start = np.array([0.1 * math.sqrt(2) / 2, math.radians(1.5)])  # typical size of the guess
@@ -53,7 +49,39 @@ def test_perturbed_poses_are_recovered_on_the_intel_map(intel):
 
 
 def test_an_empty_map_gives_back_the_prediction():
-    grid = robot_grid(GridSpec(0.05))
-    pose, matched = ScanMatcher().match(grid, (1.0, 2.0, 0.3), np.full(180, 3.0),
-                                        flaser_angles(180), 10.0)
+    pose, matched = ScanMatcher().estimate((1.0, 2.0, 0.3), np.full(180, 3.0),
+                                           flaser_angles(180), 10.0)
     assert not matched and pose == (1.0, 2.0, 0.3)
+
+
+def _room_scan(pose, angles, rng, noise_m=0.01):
+    """Ranges [m] from pose to the walls of a 6 x 4 m room whose walls lie inside their cells
+    (x = 0.013 and 6.013 m, y = 0.037 and 4.037 m), with Gaussian noise."""
+    x, y, th = pose
+    c, s = np.cos(th + angles), np.sin(th + angles)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.where(c > 0, (6.013 - x) / c, (0.013 - x) / c)
+        ty = np.where(s > 0, (4.037 - y) / s, (0.037 - y) / s)
+    return np.minimum(np.where(tx > 0, tx, np.inf), np.where(ty > 0, ty, np.inf)) + \
+        rng.normal(0.0, noise_m, angles.size)
+
+
+def test_matching_is_sub_cell_accurate_against_walls_inside_their_cells():
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    rng = np.random.default_rng(1)
+    matcher = ScanMatcher()
+    first = (3.0, 2.0, 0.0)
+    matcher.insert(first, _room_scan(first, angles, rng), angles, 10.0)
+    errors = []
+    for k in range(20):
+        truth = (3.0 + 0.02 * k, 2.0 - 0.01 * k, 0.01 * k)
+        guess = (truth[0] + rng.uniform(-0.08, 0.08), truth[1] + rng.uniform(-0.08, 0.08),
+                 truth[2] + math.radians(rng.uniform(-2, 2)))
+        est, matched = matcher.estimate(guess, _room_scan(truth, angles, rng), angles, 10.0)
+        assert matched
+        errors.append((math.hypot(est[0] - truth[0], est[1] - truth[1]), abs(est[2] - truth[2])))
+    e = np.array(errors)
+    # Walls 1.3 and 3.7 cm into their 5 cm cells: a fit to cell centres would be off by ~1 cm.
+    assert np.median(e[:, 0]) < 0.004 and np.max(e[:, 0]) < 0.01
+    assert np.max(e[:, 1]) < math.radians(0.2)
+
