@@ -13,10 +13,10 @@ The likelihood field of the coarse search is rebuilt every refresh_scans scans, 
 the robot is refresh_m from where it was built (it covers the sensor's reach plus refresh_m);
 the walls' lines of the refinement are rebuilt for every scan (new walls count at once).
 
-Measured on the true trajectories of two default-world runs with exact odometry (one robot
-alone, and three robots of a depot start), scans cast again along them, over 150 s: position
-RMSE 1.2 / 7.2 / 2.0 / 13.4 cm, against 6.4 / 15.5 / 7.8 / 14.8 cm with a likelihood-field
-refinement matching every scan against the map it had just been added to."""
+Measured on scans cast again along the true trajectories of two default-world runs, exact
+odometry, 150 s: position RMSE 0.8 cm for a robot alone and 5.8 / 2.4 / 11.1 cm for three of a
+depot start, against 6.4 and 15.5 / 7.8 / 14.8 cm with a likelihood-field refinement matching
+every scan against the map it had just been added to."""
 
 from __future__ import annotations
 

@@ -44,8 +44,10 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="seeded starts far apart instead of together at a depot")
     run.add_argument("--unknown-starts", action="store_true",
                      help="the merger aligns the robots' maps (no start poses given)")
-    run.add_argument("--odometry-noise", action="store_true",
-                     help="noisy odometry (alpha1..4 of sim.odometry_alphas) and scan matching")
+    run.add_argument("--perfect-odometry", action="store_true",
+                     help="exact odometry and no scan matching (default: noisy odometry, "
+                          "alpha1..4 of sim.odometry_alphas, and scan matching, unless the "
+                          "--config file sets sim.perfect_odometry)")
     run.add_argument("--strategy", help="assignment strategy: nearest | greedy | hungarian | "
                      "gain | a registered name")
     run.add_argument("--encoding", help="map deltas on the wire: full | full-z | patch | "
@@ -118,6 +120,16 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def _config_table(path: str | None, name: str) -> dict:
+    """The [name] table of a run configuration TOML (empty without one)."""
+    import tomllib
+
+    if path is None or not Path(path).is_file():
+        return {}  # run() names a missing file
+    with open(path, "rb") as f:
+        return tomllib.load(f).get(name, {})
+
+
 def _cmd_run(args) -> int:
     from experiments.api import run
 
@@ -142,7 +154,10 @@ def _cmd_run(args) -> int:
         overrides["start_layout"] = "spread"
     if args.encoding:
         overrides["encoding"] = args.encoding
-    if args.odometry_noise:
+    if args.perfect_odometry:
+        sim["perfect_odometry"] = True
+        agent["scan_matching"] = False
+    elif "perfect_odometry" not in _config_table(args.config, "sim"):
         sim["perfect_odometry"] = False
         agent["scan_matching"] = True
     merger = {"strategy": args.strategy} if args.strategy else {}
