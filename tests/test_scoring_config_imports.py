@@ -110,8 +110,8 @@ def test_packages_import_only_what_the_design_table_allows(package):
 
 def test_only_sim_imports_pybullet_and_only_transport_imports_zenoh():
     for f in ROOT.glob("*/**/*.py"):
-        if "tests" in f.parts or ".venv" in f.parts:
-            continue
+        if {"tests", ".venv", "venv", "build"} & set(f.relative_to(ROOT).parts):
+            continue  # pip install . leaves copies of the packages in build/
         names = _imports(f)
         if "pybullet" in names:
             assert f.relative_to(ROOT).parts[0] == "sim", f
