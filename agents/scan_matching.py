@@ -7,7 +7,9 @@ Scans are matched against a reference map of their own, into which a scan goes o
 robot has moved insert_distance_m or turned insert_angle_rad since the last one went in (a
 motion filter, as Hector's map update thresholds and Cartographer's). Otherwise a robot standing
 still re-inserts the same view at its latest estimate, the next match follows what that shifted,
-and the estimate walks off: 7 cm in 70 s standing still beside a teammate, with exact odometry.
+and the estimate can walk off: with the earlier likelihood-field refinement, 3 -> 10 cm in 70 s
+standing still beside a teammate, with exact odometry (in an empty room the point-to-line fit
+barely walks either way: 6.1 against 5.5 mm after 600 scans).
 
 The likelihood field of the coarse search is rebuilt every refresh_scans scans, or sooner once
 the robot is refresh_m from where it was built (it covers the sensor's reach plus refresh_m);
@@ -53,7 +55,7 @@ class MatcherConfig:
     refine_iterations: int = 10
     max_gap_cells: float = 2.0  # a scan point further than this from every wall point: unpaired
     point_sigma_m: float = 0.03
-    translation_weight: float = 20.0  # 1 / (0.05 m), the odometry's error per scan, roughly
+    translation_weight: float = 20.0  # 1 / (0.05 m): a loose hold (odometry: ~1 cm per scan)
     rotation_weight: float = 0.0  # odometry headings are poor while turning: not held
     insert_distance_m: float = 0.1  # motion filter of the reference map
     insert_angle_rad: float = math.radians(2.0)
