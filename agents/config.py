@@ -49,6 +49,10 @@ class AgentConfig:
                 raise ValueError(f"agent.{name} must be positive, got {getattr(self, name)!r}")
         if not 1 <= self.value_step <= 64:
             raise ValueError(f"agent.value_step must be in 1..64, got {self.value_step}")
+        if not (self.match_translation_weight >= 0 and self.match_rotation_weight >= 0):
+            raise ValueError("agent.match_translation_weight and match_rotation_weight must be "
+                             f">= 0, got {self.match_translation_weight!r}, "
+                             f"{self.match_rotation_weight!r}")
         if self.max_yields < 0:
             raise ValueError(f"agent.max_yields must be >= 0, got {self.max_yields}")
         if self.max_delta_cells < 1 or self.planning_factor < 1 or self.unknown_cost < 1:
