@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from gridmap.matching import NO_PRIOR, gauss_newton, smooth_occupancy
+from gridmap.matching import gauss_newton, smooth_occupancy
 
 
 @dataclass(frozen=True)
@@ -233,6 +233,6 @@ def refine(T: tuple[float, float, float], source_occ: np.ndarray, source_i0: int
     x = T[0] / res_m - target_i0
     y = T[1] / res_m - target_j0
     x, y, th = gauss_newton(field, px.astype(np.float64), py.astype(np.float64), x, y, T[2],
-                            iterations, NO_PRIOR)
+                            iterations)
     return (x + target_i0) * res_m, (y + target_j0) * res_m, (th + math.pi) % (2 * math.pi) - \
         math.pi

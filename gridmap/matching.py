@@ -13,15 +13,6 @@ from scipy import ndimage
 from gridmap.cells import LOGODDS
 from gridmap.grid import Grid
 
-NO_PRIOR = np.zeros(5)  # gauss_newton without a pose prior
-
-
-def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: float
-               ) -> np.ndarray:
-    """gauss_newton's prior: hold (x, y, th) (cell units) with these weights per squared cell
-    and per squared radian of offset."""
-    return np.array((x, y, th, cells_weight, rad_weight))
-
 
 @njit(cache=True, inline="always")
 def _bilinear(field, fx, fy):
@@ -79,23 +70,16 @@ def correlative_search(field, px, py, x0, y0, th0, half_cells, n_th, step_th):
 
 
 @njit(cache=True)
-def _cost(field, px, py, x, y, th, prior):
-    """Sum of (1 - M)^2 over the points, plus the prior's pull towards its pose: prior is
-    (x0, y0, th0, weight of a squared cell offset, weight of a squared angle offset)."""
-    dx, dy, dth = x - prior[0], y - prior[1], th - prior[2]
-    return _field_sums(field, px, py, x, y, th)[1] + prior[3] * (dx * dx + dy * dy) + \
-        prior[4] * dth * dth
+def _cost(field, px, py, x, y, th):
+    return _field_sums(field, px, py, x, y, th)[1]
 
 
 @njit(cache=True)
-def gauss_newton(field, px, py, x, y, th, iterations, prior):
-    """Minimise sum (1 - M(T p))^2 + the prior's cost (_cost) over (x, y, th) by
-    Levenberg-Marquardt steps that are kept only when they lower the cost; returns the refined
-    pose. A prior pose (x0, y0, th0) with weights (wt per squared cell, wr per squared radian)
-    holds the pose where the points leave it free, as Cartographer's translation and rotation
-    weights do (along a corridor, or when a teammate drives past)."""
+def gauss_newton(field, px, py, x, y, th, iterations):
+    """Minimise sum (1 - M(T p))^2 over (x, y, th) by Levenberg-Marquardt steps that are kept
+    only when they lower the cost; returns the refined pose."""
     lam = 1e-2
-    cost = _cost(field, px, py, x, y, th, prior)
+    cost = _cost(field, px, py, x, y, th)
     for _ in range(iterations):
         H = np.zeros((3, 3))
         b = np.zeros(3)
@@ -109,12 +93,6 @@ def gauss_newton(field, px, py, x, y, th, iterations, prior):
                 b[i] += J[i] * e
                 for j in range(3):
                     H[i, j] += J[i] * J[j]
-        H[0, 0] += prior[3]
-        H[1, 1] += prior[3]
-        H[2, 2] += prior[4]
-        b[0] -= prior[3] * (x - prior[0])
-        b[1] -= prior[3] * (y - prior[1])
-        b[2] -= prior[4] * (th - prior[2])
         improved = False
         for _try in range(8):
             A = H.copy()
@@ -122,7 +100,7 @@ def gauss_newton(field, px, py, x, y, th, iterations, prior):
                 A[d, d] += lam * (H[d, d] + 1e-9)
             step = np.linalg.solve(A, b)
             nx, ny, nth = x + step[0], y + step[1], th + step[2]
-            new_cost = _cost(field, px, py, nx, ny, nth, prior)
+            new_cost = _cost(field, px, py, nx, ny, nth)
             if new_cost < cost:
                 x, y, th, cost = nx, ny, nth, new_cost
                 lam = max(lam / 3.0, 1e-6)
@@ -234,10 +212,18 @@ def wall_lines(occupied, sum_x, sum_y, hits):
     return occupied, point_x, point_y, normal_x, normal_y
 
 
+def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: float
+               ) -> np.ndarray:
+    """point_to_line's prior: hold (x, y, th) (cell units) with these weights per squared cell
+    and per squared radian of offset."""
+    return np.array((x, y, th, cells_weight, rad_weight))
+
+
 @njit(cache=True)
 def point_to_line(occupied, point_x, point_y, normal_x, normal_y, px, py, x, y, th, iterations,
                   max_gap, point_weight, prior):
-    """Gauss-Newton on sum point_weight * (n . (T p - q))^2 + prior (see _cost): each scan
+    """Gauss-Newton on sum point_weight * (n . (T p - q))^2 + the prior's pull (pose_prior:
+    prior[3] x squared cell offset + prior[4] x squared angle offset from its pose): each scan
     point p, placed at pose (x, y, th), is paired with the nearest mean hit q of an occupied
     cell (wall_lines) within max_gap cells and measured along that cell's normal n; points
     with no such cell, or whose cell lies on no line (corners, clutter), are left out. Pairs

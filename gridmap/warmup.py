@@ -8,7 +8,7 @@ from gridmap.cells import classify
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
 from gridmap.frontiers import frontier_mask
 from gridmap.grid import GridSpec, robot_grid
-from gridmap.matching import NO_PRIOR, correlative_search, gauss_newton
+from gridmap.matching import correlative_search, gauss_newton
 from gridmap.paths import shortest_costs, traversal_costs
 from gridmap.raycast import ScanIntegrator
 from gridmap.warp import warp_box
@@ -33,4 +33,4 @@ def warm_kernels() -> None:
     field = np.zeros((8, 8))
     pts = np.array([1.0, 2.0])
     correlative_search(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01)
-    gauss_newton(field, pts, pts, 4.0, 4.0, 0.0, 1, NO_PRIOR)
+    gauss_newton(field, pts, pts, 4.0, 4.0, 0.0, 1)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from gridmap.matching import NO_PRIOR, correlative_search, gauss_newton, smooth_occupancy
+from gridmap.matching import correlative_search, gauss_newton, smooth_occupancy
 
 
 def naive_score(field, px, py, x, y, th):
@@ -47,7 +47,7 @@ def test_gauss_newton_refines_a_sub_cell_offset():
     field, cells = _pattern(5)
     px = cells[:, 1] + 0.5 - 30.0
     py = cells[:, 0] + 0.5 - 30.0
-    x, y, th = gauss_newton(field, px, py, 30.4, 29.7, 0.015, 20, NO_PRIOR)
+    x, y, th = gauss_newton(field, px, py, 30.4, 29.7, 0.015, 20)
     assert abs(x - 30.0) < 0.1 and abs(y - 30.0) < 0.1 and abs(th) < 0.004
 
 
