@@ -21,6 +21,7 @@ class MergerConfig:
     hysteresis_m: float = 2.0  # bonus of a robot's current target
     gain_radius_m: float = 4.0  # sensor disc of the "gain" strategy's information gain
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
+    goal_flip_limit: int = 3  # a robot moved off a target this often is not sent back to it
     min_explore_time_s: float = 3.0
     # Map alignment (unknown starts): attempts, gate and consistency.
     align_period_s: float = 5.0
@@ -50,5 +51,7 @@ class MergerConfig:
                      "discount_radius_m", "set_aside_radius_m", "gain_radius_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"merger.{name} must be positive, got {getattr(self, name)!r}")
-        if self.frontier_min_cells < 1 or self.planning_factor < 1 or self.end_after_rounds < 1:
-            raise ValueError("merger.frontier_min_cells, planning_factor, end_after_rounds >= 1")
+        if min(self.frontier_min_cells, self.planning_factor, self.end_after_rounds,
+               self.goal_flip_limit) < 1:
+            raise ValueError("merger.frontier_min_cells, planning_factor, end_after_rounds, "
+                             "goal_flip_limit must be >= 1")

@@ -85,6 +85,9 @@ class Merger:
         # Targets a robot failed to reach or reached without resolving their frontier: frontiers
         # near them are set aside for that robot (others may still take them).
         self.set_aside: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
+        # Targets a robot was moved off for one elsewhere, with how often (see _flip_flop).
+        self.taken_off: dict[str, list[list]] = {r: [] for r in robots}
+        self.flips_set_aside = 0
         self.assign_every = max(1, round(config.assign_period_s / tick_s))
         self.map_every = max(1, round(config.map_period_s / tick_s))
         self.strategy = make_strategy(config.strategy, config)
@@ -164,6 +167,7 @@ class Merger:
                 if self.graph.cluster_of(r).anchor != before[r]:
                     self.targets[r] = None
                     self.set_aside[r] = []
+                    self.taken_off[r] = []
         if not self.known_starts and k % self.refine_every == 0 and k > 0 and \
                 any(len(c.members) > 1 for c in self.graph.clusters):
             self._fuse()
@@ -260,12 +264,35 @@ class Merger:
                     local = apply(invert(cluster.members[r]), *cur)
                     out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
                 continue
+            if self._flip_flop(r, cur, cand.target_xy):
+                continue  # it keeps its current goal
             self.targets[r] = cand.target_xy
             self._goals_issued[r] += 1
             self.goal_ids[r] = self._goals_issued[r]
             local = apply(invert(cluster.members[r]), *cand.target_xy)
             out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
         return out, any(cands.values())
+
+    def _flip_flop(self, robot: str, current: tuple[float, float] | None,
+                   new: tuple[float, float]) -> bool:
+        """Record that robot is moved off its current target for new; True, with new set aside
+        for the robot, when it was moved off new goal_flip_limit times already. A frontier that
+        comes and goes as the robot nears it (a wall its rays graze from afar, seen closed from
+        near) would otherwise send it back and forth between two targets for good."""
+        radius = self.config.set_aside_radius_m
+        history = self.taken_off[robot]
+        back = next((h for h in history if math.dist(h[0], new) < radius), None)
+        if back is not None and back[1] >= self.config.goal_flip_limit:
+            self.set_aside[robot].append(new)
+            self.flips_set_aside += 1
+            return True
+        if current is not None and math.dist(current, new) >= radius:  # not one that moved
+            left = next((h for h in history if math.dist(h[0], current) < radius), None)
+            if left is None:
+                history.append([current, 1])
+            else:
+                left[1] += 1
+        return False
 
     def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, i0: int, j0: int
                             ) -> None:
