@@ -21,7 +21,7 @@ class MergerConfig:
     hysteresis_m: float = 2.0  # bonus of a robot's current target
     gain_radius_m: float = 4.0  # sensor disc of the "gain" strategy's information gain
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
-    goal_flip_limit: int = 3  # a robot moved off a target this often is not sent back to it
+    goal_flip_limit: int = 3  # moved off a target this often: not sent back till its goal ends
     min_explore_time_s: float = 3.0
     # Map alignment (unknown starts): attempts, gate and consistency.
     align_period_s: float = 5.0

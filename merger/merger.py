@@ -17,7 +17,7 @@ from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
 from gridmap.grid import GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, apply, compose, invert
-from merger.assignment import AssignmentProblem, frontier_candidates
+from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
 from merger.clusters import Cluster, MergeGraph
 from merger.config import MergerConfig
 from merger.fusion import Fusion
@@ -85,9 +85,11 @@ class Merger:
         # Targets a robot failed to reach or reached without resolving their frontier: frontiers
         # near them are set aside for that robot (others may still take them).
         self.set_aside: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
-        # Targets a robot was moved off for one elsewhere, with how often (see _flip_flop).
+        # Targets a robot was moved off for one elsewhere, with how often, and those deferred
+        # for it until its current goal ends (see _flip_flop).
         self.taken_off: dict[str, list[list]] = {r: [] for r in robots}
-        self.flips_set_aside = 0
+        self.deferred: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
+        self.flips_deferred = 0
         self.assign_every = max(1, round(config.assign_period_s / tick_s))
         self.map_every = max(1, round(config.map_period_s / tick_s))
         self.strategy = make_strategy(config.strategy, config)
@@ -146,6 +148,7 @@ class Merger:
         if s.state in ("unreachable", "reached") and self.targets[s.robot] is not None:
             self.set_aside[s.robot].append(self.targets[s.robot])
             self.targets[s.robot] = None
+            self.deferred[s.robot] = []
 
     # --- one tick ------------------------------------------------------------------------
     def tick(self, k: int) -> tuple[list[tuple[str, str, object]], bool, MapUpdate | None]:
@@ -168,6 +171,7 @@ class Merger:
                     self.targets[r] = None
                     self.set_aside[r] = []
                     self.taken_off[r] = []
+                    self.deferred[r] = []
         if not self.known_starts and k % self.refine_every == 0 and k > 0 and \
                 any(len(c.members) > 1 for c in self.graph.clusters):
             self._fuse()
@@ -240,8 +244,9 @@ class Merger:
             c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
         self.n_frontiers += len(frontiers)
         for r in cands:
-            cands[r] = [x for x in cands[r] if all(math.dist(x.target_xy, f) > c.set_aside_radius_m
-                                                   for f in self.set_aside[r])]
+            kept = [x for x in cands[r] if self._clear_of(x, self.set_aside[r])]
+            undeferred = [x for x in kept if self._clear_of(x, self.deferred[r])]
+            cands[r] = undeferred or kept  # a deferral only defers: alone, they count again
         res = c.resolution_m
         frontier_xy = [((i0 + f.centroid_rc[1] + 0.5) * res,
                         (j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]
@@ -265,7 +270,7 @@ class Merger:
                     out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
                 continue
             if self._flip_flop(r, cur, cand.target_xy):
-                continue  # it keeps its current goal
+                continue  # it keeps its current goal, the other one deferred
             self.targets[r] = cand.target_xy
             self._goals_issued[r] += 1
             self.goal_ids[r] = self._goals_issued[r]
@@ -275,16 +280,19 @@ class Merger:
 
     def _flip_flop(self, robot: str, current: tuple[float, float] | None,
                    new: tuple[float, float]) -> bool:
-        """Record that robot is moved off its current target for new; True, with new set aside
-        for the robot, when it was moved off new goal_flip_limit times already. A frontier that
-        comes and goes as the robot nears it (a wall its rays graze from afar, seen closed from
-        near) would otherwise send it back and forth between two targets for good."""
+        """Record that robot is moved off its current target for new; True, with new deferred
+        for the robot until its current goal ends (reached or unreachable), when it has one and
+        was moved off new goal_flip_limit times already. A frontier that comes and goes as the
+        robot nears it (a wall its rays graze from afar, seen closed from near) would otherwise
+        send it back and forth between two targets for good."""
         radius = self.config.set_aside_radius_m
+        if any(math.dist(new, d) < radius for d in self.deferred[robot]):
+            return False  # offered while deferred: nothing else is left for the robot
         history = self.taken_off[robot]
         back = next((h for h in history if math.dist(h[0], new) < radius), None)
-        if back is not None and back[1] >= self.config.goal_flip_limit:
-            self.set_aside[robot].append(new)
-            self.flips_set_aside += 1
+        if current is not None and back is not None and back[1] >= self.config.goal_flip_limit:
+            self.deferred[robot].append(new)
+            self.flips_deferred += 1
             return True
         if current is not None and math.dist(current, new) >= radius:  # not one that moved
             left = next((h for h in history if math.dist(h[0], current) < radius), None)
@@ -293,6 +301,9 @@ class Merger:
             else:
                 left[1] += 1
         return False
+
+    def _clear_of(self, cand: Candidate, points: list[tuple[float, float]]) -> bool:
+        return all(math.dist(cand.target_xy, p) > self.config.set_aside_radius_m for p in points)
 
     def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, i0: int, j0: int
                             ) -> None:

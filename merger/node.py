@@ -202,6 +202,6 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
              "by_channel": bus.counter.by_channel(), "cells_applied": merger.cells_applied,
              "bad_messages": dict(bad.by_reason), "cpu_s": time.process_time(),
              "assign_compute_s": merger.assign_compute_s,
-             "flips_set_aside": merger.flips_set_aside,
+             "flips_deferred": merger.flips_deferred,
              "downlink": {r: link.facts() for r, link in links.items()}}
     (out / "nodes" / "merger.json").write_text(json.dumps(facts, indent=1))

@@ -6,73 +6,101 @@ import numpy as np
 
 from merger.config import MergerConfig
 from merger.merger import Merger
-from transport.messages import Delta, PoseEstimate
+from transport.messages import Delta, Goal, PoseEstimate, Status
 
 TICK_S = 0.1
-RES_M = 0.05
 FREE_LO, WALL_LO = -40, 40  # log-odds units
-# A corridor 15 m x 1 m along x, cells i in [-100, 200), j in [-10, 10), walls along both
-# sides: open at x = +10 m (frontier A, far) and at x = -5 m (frontier B, near) unless B's end
-# column is occupied; with top_open, the top wall over x in [0, 10) m is not mapped.
+# A corridor 15 m x 1 m along x at 5 cm, cells i in [-100, 200), j in [-10, 10), walls along
+# both sides: open at x = +10 m (frontier A, far) and at x = -5 m (frontier B, near) unless
+# their end columns are walls; with top_open_from_m the top wall from there to x = 10 m is not
+# mapped.
 I0, I1, J0, J1 = -100, 200, -10, 10
 
 
-def corridor_delta(seq: int, x_m: float, b_open: bool = True, top_open: bool = False) -> Delta:
+def corridor_delta(seq: int, x_m: float, b_open: bool = True, a_open: bool = True,
+                   top_open_from_m: float | None = None) -> Delta:
     i, j = np.meshgrid(np.arange(I0, I1), np.arange(J0 - 1, J1 + 1))
     value = np.where((j < J0) | (j >= J1), WALL_LO, FREE_LO)
     value[:, 0] = FREE_LO if b_open else WALL_LO
-    known = ~(top_open & (j >= J1) & (i >= 0))
+    value[:, -1] = FREE_LO if a_open else WALL_LO
+    top_i = I1 if top_open_from_m is None else round(top_open_from_m / 0.05)
+    known = ~((j >= J1) & (i >= top_i))
     width, height = I1 - I0, J1 - J0 + 2
     index = ((j - (J0 - 1)) * width + (i - I0)).ravel().astype(np.int64)
     return Delta("r0", seq, seq, (x_m, 0.0, 0.0), I0, J0 - 1, width, height, index,
                  value.ravel().astype(np.int16), known.ravel(), value_type="i2")
 
 
-def goal_sequence(config: MergerConfig, rounds: int = 30) -> list[str]:
-    """Which frontier the robot is sent to, round by round, when it walks towards each goal
-    and frontier B closes once it is within 2 m of it and opens again once it is 4 m away."""
-    merger = Merger(["r0"], config, TICK_S, {"r0": (0.0, 0.0, 0.0)})
-    every = round(config.assign_period_s / TICK_S)
-    x_m, sent, target, last_id = -1.0, [], None, -1
-    for n in range(rounds):
-        b_open = x_m > -3.0
-        merger.on_delta(corridor_delta(n + 1, x_m, b_open))
-        merger.on_pose(PoseEstimate("r0", n * every, (x_m, 0.0, 0.0)))
-        for _, channel, goal in merger.tick(n * every)[0]:
-            if channel == "goal" and goal.goal_id != last_id:  # not a repeat of the last
-                target, last_id = ("B" if goal.x_m < 0 else "A"), goal.goal_id
-                sent.append(target)
-        x_m = -3.5 if target == "B" else -1.0  # walked towards it within the round
-    return sent
+class Corridor:
+    """One robot in the corridor and the merger core, one assignment round at a time."""
+
+    def __init__(self, config: MergerConfig):
+        self.merger = Merger(["r0"], config, TICK_S, {"r0": (0.0, 0.0, 0.0)})
+        self.every = round(config.assign_period_s / TICK_S)
+        self.n = 0
+        self.goal: Goal | None = None
+
+    def round(self, x_m: float, **ends) -> list[Goal]:
+        """The map as seen from x_m, then one round: the new goals (not repeats of the last)."""
+        self.n += 1
+        k = self.n * self.every
+        self.merger.on_delta(corridor_delta(self.n, x_m, **ends))
+        self.merger.on_pose(PoseEstimate("r0", k, (x_m, 0.0, 0.0)))
+        new = [g for _, ch, g in self.merger.tick(k)[0] if ch == "goal"
+               and (self.goal is None or g.goal_id != self.goal.goal_id)]
+        self.goal = new[-1] if new else self.goal
+        return new
+
+    def flip_flop(self, rounds: int) -> list[str]:
+        """Frontier B closes once the robot is within 2 m of it and opens again once it is 4 m
+        away; the robot walks towards its goal within each round. Which one it is sent to."""
+        sent = []
+        for _ in range(rounds):
+            x_m = -3.5 if self.goal is not None and self.goal.x_m < 0 else -1.0
+            sent += ["B" if g.x_m < 0 else "A" for g in self.round(x_m, b_open=x_m > -3.0)]
+        return sent
 
 
 def test_without_the_guard_the_robot_is_sent_back_and_forth_for_good():
-    sent = goal_sequence(MergerConfig(strategy="nearest", goal_flip_limit=1000))
+    sent = Corridor(MergerConfig(strategy="nearest", goal_flip_limit=1000)).flip_flop(30)
     assert len(sent) >= 28  # a new goal nearly every round
     assert sent[:2] == ["B", "A"] and sent[-2:] in (["A", "B"], ["B", "A"])
 
 
-def test_a_target_the_robot_keeps_being_moved_off_is_set_aside_and_the_other_kept():
+def test_a_target_the_robot_keeps_being_moved_off_is_deferred_and_the_other_kept():
     for limit in (1, 3):
-        sent = goal_sequence(MergerConfig(strategy="nearest", goal_flip_limit=limit))
+        corridor = Corridor(MergerConfig(strategy="nearest", goal_flip_limit=limit))
+        sent = corridor.flip_flop(30)
         # sent to B once, then back to it `limit` times after being moved off it; then A for good
         assert sent.count("B") == limit
         assert sent[-1] == "A" and len(sent) == 2 * limit
+        assert corridor.merger.flips_deferred >= 1
+
+
+def test_the_deferral_ends_with_the_goal_kept_or_when_nothing_else_is_left():
+    corridor = Corridor(MergerConfig(strategy="nearest", goal_flip_limit=1))
+    assert corridor.flip_flop(6) == ["B", "A"]
+    k = corridor.n * corridor.every
+    corridor.merger.on_status(Status("r0", k, "reached", corridor.goal.goal_id))
+    # A done: B is offered again, before an opening in the top wall 9 m away
+    assert [g.x_m < 0 for g in corridor.round(-1.0, top_open_from_m=8.0)] == [True]
+
+    corridor = Corridor(MergerConfig(strategy="nearest", goal_flip_limit=1))
+    assert corridor.flip_flop(6) == ["B", "A"]
+    new = corridor.round(-1.0, a_open=False)  # A is gone: the deferred B is all there is
+    assert [g.x_m < 0 for g in new] == [True]
+    assert not corridor.merger.finished
 
 
 def test_a_target_that_moves_a_little_is_not_a_flip():
     """The nearest cell of a long frontier (the unmapped top wall) moves with the robot: as the
     robot sways 0.4 m to and fro its target does too, a new goal each round, but one within
     set_aside_radius_m of the last is not being moved off it."""
-    config = MergerConfig(strategy="nearest", goal_flip_limit=1)
-    merger = Merger(["r0"], config, TICK_S, {"r0": (0.0, 0.0, 0.0)})
-    every = round(config.assign_period_s / TICK_S)
+    corridor = Corridor(MergerConfig(strategy="nearest", goal_flip_limit=1))
     goals = []
     for n in range(12):
         x_m = 2.0 + 0.4 * (n % 2)
-        merger.on_delta(corridor_delta(n + 1, x_m, top_open=True))
-        merger.on_pose(PoseEstimate("r0", n * every, (x_m, 0.0, 0.0)))
-        goals += [(x_m, m) for _, ch, m in merger.tick(n * every)[0] if ch == "goal"]
-    assert len({g.goal_id for _, g in goals}) >= 10  # a new goal nearly every round
+        goals += [(x_m, g) for g in corridor.round(x_m, top_open_from_m=0.0)]
+    assert len(goals) >= 10  # a new goal nearly every round
     assert max(abs(g.x_m - x) for x, g in goals) < 0.5  # above the robot: the same frontier
-    assert merger.flips_set_aside == 0
+    assert corridor.merger.flips_deferred == 0
