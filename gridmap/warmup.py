@@ -8,7 +8,13 @@ from gridmap.cells import classify
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
 from gridmap.frontiers import frontier_mask
 from gridmap.grid import GridSpec, robot_grid
-from gridmap.matching import correlative_search, gauss_newton
+from gridmap.matching import (
+    correlative_search,
+    gauss_newton,
+    point_to_line,
+    pose_prior,
+    wall_lines,
+)
 from gridmap.paths import shortest_costs, traversal_costs
 from gridmap.raycast import ScanIntegrator
 from gridmap.warp import warp_box
@@ -34,3 +40,7 @@ def warm_kernels() -> None:
     pts = np.array([1.0, 2.0])
     correlative_search(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01)
     gauss_newton(field, pts, pts, 4.0, 4.0, 0.0, 1)
+    occupied = np.zeros((8, 8), bool)
+    sums = np.zeros((8, 8), np.float32)
+    lines = wall_lines(occupied, sums, sums, np.zeros((8, 8), np.int32))
+    point_to_line(*lines, pts, pts, 4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
