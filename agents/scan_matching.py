@@ -108,7 +108,7 @@ class ScanMatcher:
         g = self.reference
         self._integrator.integrate(g, *pose, ranges_m, angles_rad, max_range_m, no_return_m)
         self._last_inserted = pose
-        hit = np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
+        hit = _wall_returns(ranges_m, max_range_m)
         a = pose[2] + angles_rad[hit]
         fx = (pose[0] + ranges_m[hit] * np.cos(a)) / g.spec.resolution_m
         fy = (pose[1] + ranges_m[hit] * np.sin(a)) / g.spec.resolution_m
@@ -126,8 +126,7 @@ class ScanMatcher:
         prediction when the map or the scan is too sparse to match against."""
         c = self.config
         self.scans_seen += 1
-        hit = np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
-        idx = np.flatnonzero(hit)[::c.beam_stride]
+        idx = np.flatnonzero(_wall_returns(ranges_m, max_range_m))[::c.beam_stride]
         if idx.size < c.min_points:
             return predicted, False
         surface = self._surface_at(predicted, max_range_m)
@@ -185,3 +184,8 @@ class ScanMatcher:
         occupied, i0, j0, window = occupied_window(g, pose[0], pose[1], reach_m)
         return wall_lines(occupied, g["sum_x"][window], g["sum_y"][window],
                           g["hits"][window]), i0, j0
+
+
+def _wall_returns(ranges_m: np.ndarray, max_range_m: float) -> np.ndarray:
+    """The beams that hit something: finite, positive and short of max_range_m."""
+    return np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
