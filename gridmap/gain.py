@@ -1,8 +1,12 @@
-"""Information gain of a view point on a class map: the unknown cells a sensor there could see.
+"""What a sensor at a view point of a class map could see.
 
-Rays leave the point in every direction and stop at the first occupied cell or at the radius;
-unknown cells they cross count (walls hide what is behind them, so the unknown outside a
-building does not count). Cells already claimed by another robot's target do not count twice.
+Information gain: rays leave the point in every direction and stop at the first occupied cell
+or at the radius; unknown cells they cross count (walls hide what is behind them, so the unknown
+outside a building does not count). Cells already claimed by another robot's target do not count
+twice.
+
+View coverage: how much of a set of cells (a frontier) a sensor at the point would cover, each
+cell weighted by the chance it is seen, 1 - distance / radius, and 0 behind a wall.
 """
 
 from __future__ import annotations
@@ -69,3 +73,40 @@ class GainMap:
     def claim(self, rc: tuple[int, int]) -> None:
         """Mark what rc sees as claimed: later queries do not count it."""
         self._query(rc, True)
+
+
+@njit(cache=True)
+def _view_coverage(classes, r0, c0, rows, cols, radius_cells):
+    h, w = classes.shape
+    total = 0.0
+    for k in range(rows.size):
+        dr = rows[k] - r0
+        dc = cols[k] - c0
+        d = math.sqrt(dr * dr + dc * dc)
+        if d >= radius_cells:
+            continue
+        n = int(math.ceil(d))
+        seen = True
+        for s in range(1, n):  # the cells strictly between view and target
+            r = int(math.floor(r0 + 0.5 + dr * s / n))
+            c = int(math.floor(c0 + 0.5 + dc * s / n))
+            if 0 <= r < h and 0 <= c < w and classes[r, c] == OCCUPIED:
+                seen = False
+                break
+        if seen:
+            total += 1.0 - d / radius_cells
+    return total / max(rows.size, 1)
+
+
+def view_coverage(classes: np.ndarray, view_rc: tuple[int, int], rows: np.ndarray,
+                  cols: np.ndarray, radius_cells: float) -> float:
+    """Mean over the cells (rows, cols) of the chance a sensor at view_rc sees them: 0 when an
+    occupied cell lies on the straight line between (walls hide), else 1 - distance / radius
+    (0 beyond it). Unknown cells do not hide: what is unknown near a frontier is what a robot
+    there is about to see."""
+    if radius_cells <= 0:
+        raise ValueError(f"radius_cells must be positive, got {radius_cells}")
+    return float(_view_coverage(np.ascontiguousarray(classes, dtype=np.uint8),
+                                int(view_rc[0]), int(view_rc[1]),
+                                np.ascontiguousarray(rows, dtype=np.int64),
+                                np.ascontiguousarray(cols, dtype=np.int64), float(radius_cells)))

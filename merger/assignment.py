@@ -27,7 +27,8 @@ class AssignmentProblem:
 
     candidates : per robot, the frontiers it can reach (path costs on the global map); a robot
         with none is absent or has an empty list.
-    frontier_xy : centroid of each frontier (global frame) [m]; frontier_cells its size.
+    frontier_xy : centroid of each frontier (global frame) [m]; frontier_cells its size;
+        frontier_rc its cells (rows, cols arrays in classes).
     current : each robot's current target (global frame), None when it has none.
     classes : (H, W) uint8 class map; array cell (0, 0) is lattice (i0, j0); res_m its cell.
     """
@@ -40,6 +41,12 @@ class AssignmentProblem:
     i0: int
     j0: int
     res_m: float
+    frontier_rc: list[tuple[np.ndarray, np.ndarray]]
+
+    def cell_of(self, xy: tuple[float, float]) -> tuple[int, int]:
+        """The (row, col) of classes holding point xy (global frame) [m]."""
+        return (math.floor(xy[1] / self.res_m - self.j0),
+                math.floor(xy[0] / self.res_m - self.i0))
 
     def robots(self) -> list[str]:
         """Robots with at least one candidate, sorted (the tie-break order of every strategy)."""

@@ -251,7 +251,8 @@ class Merger:
         frontier_xy = [((i0 + f.centroid_rc[1] + 0.5) * res,
                         (j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]
         chosen = self.strategy.assign(AssignmentProblem(
-            cands, frontier_xy, [f.size for f in frontiers], self.targets, classes, i0, j0, res))
+            cands, frontier_xy, [f.size for f in frontiers], self.targets, classes, i0, j0, res,
+            [(f.rows, f.cols) for f in frontiers]))
         out = []
         for r in self.robots:
             if r not in robots_xy:

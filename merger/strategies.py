@@ -2,7 +2,8 @@
 
 Built in:
 - nearest: each robot takes its cheapest frontier, no coordination (Yamauchi 1998).
-- greedy: Burgard et al. 2005, utility minus path cost, utility discounted near assigned targets.
+- greedy: Burgard et al. 2005, utility minus path cost, utility discounted by the share of a
+  frontier a robot at an assigned target would see (walls hide).
 - hungarian: optimal one-to-one assignment of robots to frontiers on path cost
   (scipy.optimize.linear_sum_assignment); robots beyond the number of frontiers double up on
   their cheapest one.
@@ -29,7 +30,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from gridmap.gain import GainMap
+from gridmap.gain import GainMap, view_coverage
 from gridmap.paths import coarsen_classes
 from merger.assignment import AssignmentProblem, Candidate
 
@@ -85,15 +86,19 @@ class Greedy(Strategy):
     name = "greedy"
 
     def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
-        """Utility 1 per frontier, discounted within discount_radius_m of each chosen target."""
-        radius = self.config.discount_radius_m
+        """Utility 1 per frontier; each chosen target lowers every frontier's utility by the
+        share of it a robot there would see (Burgard's visibility discount within
+        discount_radius_m, with walls hiding what is behind them: a room another robot is
+        sent into is worth little, the room behind its wall keeps its worth)."""
+        radius_cells = self.config.discount_radius_m / problem.res_m
         utility = [1.0] * len(problem.frontier_xy)
 
         def discount(cand: Candidate) -> None:
-            for f, xy in enumerate(problem.frontier_xy):
-                d = math.dist(xy, cand.target_xy)
-                if d < radius:
-                    utility[f] *= d / radius
+            view = problem.cell_of(cand.target_xy)
+            for f, (rows, cols) in enumerate(problem.frontier_rc):
+                if utility[f] > 0.0:
+                    utility[f] *= 1.0 - view_coverage(problem.classes, view, rows, cols,
+                                                      radius_cells)
 
         return self.sequential(problem, lambda x: utility[x.frontier], discount)
 

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.gain import GainMap
+from gridmap.gain import GainMap, view_coverage
 from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
 from merger.config import MergerConfig
 from merger.strategies import (
@@ -27,9 +27,12 @@ CONFIG = MergerConfig()
 
 
 def problem(candidates, frontier_xy, classes=None, current=None, res=0.05):
+    """Frontiers of one cell each, at frontier_xy; an open plane unless classes are given."""
     classes = np.zeros((10, 10), np.uint8) if classes is None else classes
-    return AssignmentProblem(candidates, frontier_xy, [10] * len(frontier_xy),
-                             current or {}, classes, 0, 0, res)
+    cells = [(np.array([math.floor(y / res)]), np.array([math.floor(x / res)]))
+             for x, y in frontier_xy]
+    return AssignmentProblem(candidates, frontier_xy, [1] * len(frontier_xy),
+                             current or {}, classes, 0, 0, res, cells)
 
 
 def test_nearest_takes_the_cheapest_frontier_without_coordination():
@@ -47,6 +50,44 @@ def test_greedy_discounts_frontiers_near_an_assigned_target():
     assert chosen["a"].frontier == 0  # first pick: best score, sorted robot order on ties
     # frontier 1's utility is discounted to 2/4 = 0.5: 0.5 * 12 - 2 = 4 < 12 - 6 = 6
     assert chosen["b"].frontier == 2
+
+
+def test_greedy_does_not_discount_a_frontier_behind_a_wall():
+    """Frontiers 1 and 2 are both 2 m from frontier 0, robot a's pick; frontier 1 in its room,
+    frontier 2 behind a wall. With the wall b goes to frontier 2 although frontier 1 is cheaper
+    for it; on an open plane both are discounted alike and b takes the cheaper one."""
+    res = 0.1
+    open_plane = np.full((60, 60), FREE, np.uint8)
+    walled = open_plane.copy()
+    walled[30, :] = OCCUPIED  # y = 3 m
+    xy = [(1.0, 2.0), (3.0, 2.0), (1.0, 4.0)]
+    cands = {"a": [Candidate(0, xy[0], 1.0), Candidate(1, xy[1], 3.0), Candidate(2, xy[2], 5.0)],
+             "b": [Candidate(0, xy[0], 1.5), Candidate(1, xy[1], 2.0), Candidate(2, xy[2], 2.5)]}
+    greedy = make_strategy("greedy", CONFIG)
+    walls = greedy.assign(problem(cands, xy, classes=walled, res=res))
+    assert walls["a"].frontier == 0
+    # frontier 1 keeps 1 - 2/4 of its worth: 0.5 * 12 - 2.0 = 4 < 12 - 2.5 = 9.5
+    assert walls["b"].frontier == 2
+    plane = greedy.assign(problem(cands, xy, classes=open_plane, res=res))
+    assert plane["a"].frontier == 0 and plane["b"].frontier == 1  # 4 > 0.5 * 12 - 2.5
+
+
+def test_view_coverage_weighs_cells_by_distance_and_hides_them_behind_walls():
+    classes = room_map()  # 5 cm cells; the closet lies behind the room's west wall
+    view = (45, 70)  # in the room, south of the west door: the closet is out of its sight
+    closet_rows, closet_cols = np.mgrid[64:68, 34:38]
+    assert view_coverage(classes, view, closet_rows.ravel(), closet_cols.ravel(), 60) == 0.0
+    # Cells in the open room 1 m (20 cells) east of the view: seen with chance 1 - 20 / 60.
+    assert view_coverage(classes, view, np.array([45]), np.array([90]), 60) == \
+        pytest.approx(1 - 20 / 60)
+    # Through the door the closet is in sight.
+    assert view_coverage(classes, (80, 70), np.array([80]), np.array([50]), 60) == \
+        pytest.approx(1 - 20 / 60)
+    # Beyond the radius nothing is counted; a set's coverage is the mean over its cells.
+    assert view_coverage(classes, view, np.array([45, 45]), np.array([90, 140]), 60) == \
+        pytest.approx((1 - 20 / 60) / 2)
+    with pytest.raises(ValueError, match="radius"):
+        view_coverage(classes, view, np.array([45]), np.array([90]), 0)
 
 
 def test_hysteresis_keeps_a_robot_on_its_current_target():
@@ -115,7 +156,8 @@ def test_gain_strategy_prefers_the_view_into_the_large_unknown_and_spreads_robot
     robots_xy = {"a": (6.0, 4.0), "b": (6.2, 4.0)}  # in the room's middle
     frontiers, cands = frontier_candidates(classes, 0, 0, res, robots_xy, 8, 2, 0.2, 0.4, 2.0)
     xy = [((f.centroid_rc[1] + 0.5) * res, (f.centroid_rc[0] + 0.5) * res) for f in frontiers]
-    p = AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, 0, 0, res)
+    p = AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, 0, 0, res,
+                          [(f.rows, f.cols) for f in frontiers])
     chosen = make_strategy("gain", CONFIG).assign(p)
     east = [x for x in ("a", "b") if chosen[x].target_xy[0] > 6.0]
     assert len(east) == 1  # one robot into the hall; what it will see is claimed
@@ -186,7 +228,7 @@ def test_every_builtin_strategy_gives_each_robot_a_reachable_frontier_on_a_real_
     xy = [((truth.i0 + f.centroid_rc[1] + 0.5) * res, (truth.j0 + f.centroid_rc[0] + 0.5) * res)
           for f in frontiers]
     p = AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, truth.i0,
-                          truth.j0, res)
+                          truth.j0, res, [(f.rows, f.cols) for f in frontiers])
     for name in ("nearest", "greedy", "hungarian", "gain"):
         chosen = make_strategy(name, CONFIG).assign(p)
         assert set(chosen) == set(robots_xy), name
