@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.config import AgentConfig
+from agents.loop_closure import LoopCloser
 from agents.navigation import plan_path, pure_pursuit
-from agents.scan_matching import MatcherConfig, ScanMatcher
+from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, box_patch, count_dirty, extract_dirty, mark_dirty
 from gridmap.grid import NEVER_SENT, Grid, GridSpec, nonzero_box, robot_grid
@@ -79,6 +80,9 @@ class Agent:
                  link: LinkConfig = PERFECT_LINK, rank: int = 0):
         if config.scan_matching and model is not LOGODDS_MODEL:
             raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
+        if config.loop_closure and encoding.cells == "scans":
+            raise ValueError("agent.loop_closure rebuilds the map at corrected poses; the "
+                             "scan encoding has sent the scans at their old ones")
         if config.value_step > 1 and (model is not LOGODDS_MODEL or encoding.cells != "changed"):
             raise ValueError("agent.value_step > 1 quantizes log-odds cells of the sparse "
                              f"encodings, not {model.name} cells sent as {encoding.name}")
@@ -92,12 +96,17 @@ class Agent:
         self.integrator = ScanIntegrator(model)
         self.pose: Pose2 = (0.0, 0.0, 0.0)  # estimate in the robot's own (start) frame
         self._last_odom: Pose2 = (0.0, 0.0, 0.0)
-        self.matcher = ScanMatcher(MatcherConfig(
-            window_m=config.match_window_m, window_rad=math.radians(config.match_window_deg),
-            translation_weight=config.match_translation_weight,
-            rotation_weight=config.match_rotation_weight),
-            config.resolution_m) if config.scan_matching else None
+        self.matcher: ScanMatcher | RecentScansMatcher | None = None
+        if config.scan_matching and config.matcher == "recent_scans":
+            self.matcher = RecentScansMatcher(resolution_m=config.resolution_m)
+        elif config.scan_matching:
+            self.matcher = ScanMatcher(MatcherConfig(
+                window_m=config.match_window_m, window_rad=math.radians(config.match_window_deg),
+                translation_weight=config.match_translation_weight,
+                rotation_weight=config.match_rotation_weight), config.resolution_m)
         self.scans_matched = 0
+        self.loop_closer: LoopCloser | None = None  # made at the first scan (its beam angles)
+        self.loops_closed = 0
         self.trajectory: list[tuple[int, float, float, float]] = []
         self.rank = rank
         self.state = "idle"
@@ -189,6 +198,8 @@ class Agent:
             self.pose, matched = self.matcher.match(self.pose, scan.ranges_m, scan.angles_rad(),
                                                     scan.max_range_m, scan.no_return_m)
             self.scans_matched += int(matched)
+        if scan is not None and not self.draining and self.config.loop_closure:
+            self._add_to_pose_graph(scan)
         self.trajectory.append((tick, *self.pose))
         out: list = []
         if scan is not None and self.draining:
@@ -260,6 +271,28 @@ class Agent:
         self.cells_updated += self.integrator.integrate(self.grid, *pose, ranges, angles,
                                                         scan.max_range_m, scan.no_return_m)
         return out
+
+    def _add_to_pose_graph(self, scan: Scan) -> None:
+        """Add the scan to the pose graph; when that closes a loop, take the corrected pose and
+        rebuild the scan matcher's map and the own map from every earlier scan at its corrected
+        pose (this scan goes in next, as any other). Cells that changed are sent again."""
+        angles = scan.angles_rad()
+        if self.loop_closer is None:
+            self.loop_closer = LoopCloser(angles, self.config.resolution_m)
+        if not self.loop_closer.add(self.pose, scan.ranges_m):
+            return
+        self.loops_closed += 1
+        poses, ranges = self.loop_closer.poses, self.loop_closer.ranges
+        self.pose = poses[-1]
+        self.matcher.rebuild(poses, ranges, angles, scan.max_range_m, scan.no_return_m)
+        fresh = robot_grid(self.grid.spec, misses=self.model.has_misses,
+                           sent=self.config.value_step > 1)
+        self.integrator = ScanIntegrator(self.model)
+        for pose, r in zip(poses[:-1], ranges[:-1], strict=True):
+            self.integrator.integrate(fresh, *pose, r, angles, scan.max_range_m,
+                                      scan.no_return_m)
+        self.grid = adopt_rebuilt(self.grid, fresh)
+        self.goal.path = []  # planned on the old map
 
     def _scan_view(self, scan: Scan) -> Grid:
         """A throwaway copy of the map with the scan in it: while draining the map must stop
@@ -498,6 +531,25 @@ class Agent:
         C0, C1 = min(q[2] for q in squares), max(q[3] for q in squares)
         occupied = self.model.classify_grid(g, np.s_[R0:R1, C0:C1]) == OCCUPIED
         return any(occupied[r0 - R0:r1 - R0, c0 - C0:c1 - C0].any() for r0, r1, c0, c1 in squares)
+
+
+def adopt_rebuilt(old: Grid, fresh: Grid) -> Grid:
+    """fresh, a map rebuilt from scratch, over the union of both windows, with every cell
+    whose value or known flag differs from old marked dirty (and old's dirty cells kept so),
+    and old's record of what was last sent, so deltas bring the merger's mirror to it."""
+    for a, b in ((old, fresh), (fresh, old)):
+        i0, j0, i1, j1 = b.bounds
+        if i1 > i0 and j1 > j0:
+            a.ensure(i0, j0, i1 - 1, j1 - 1)
+    if fresh.bounds != old.bounds:
+        raise AssertionError(f"windows differ after growing: {fresh.bounds} {old.bounds}")
+    changed = (fresh["value"] != old["value"]) | (fresh["known"] != old["known"])
+    if "misses" in old.arrays:
+        changed |= fresh["misses"] != old["misses"]
+    fresh["dirty"][:] = old["dirty"] | changed
+    if "sent" in old.arrays:
+        fresh["sent"][:] = old["sent"]
+    return fresh
 
 
 def _fits(budget: Budget | None, msg) -> bool:

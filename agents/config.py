@@ -30,10 +30,18 @@ class AgentConfig:
     yield_wait_s: float = 2.0
     max_yields: int = 1
     scan_matching: bool = False  # correct odometry by matching each scan to the own map
+    # What a scan is matched against: "map", the own map in a small window (0.15 m, 4 deg;
+    # for a sensor at 10 Hz), or "recent_scans", the last 10 scans in a wide one (0.4 m,
+    # 12 deg; for the thinned scans of real logs, 0.5-0.9 m apart).
+    matcher: str = "map"
     match_window_m: float = 0.15  # search half-width around the odometry prediction
     match_window_deg: float = 4.0
     match_translation_weight: float = 20.0  # pull towards the odometry prediction [1/m]
     match_rotation_weight: float = 0.0  # [1/rad]
+    # Close loops in the own map (agents.loop_closure): a pose graph over every scan, optimised
+    # when a scan matches an old submap; the map is then rebuilt at the corrected poses. For
+    # long trajectories (real logs); needs scan_matching.
+    loop_closure: bool = False
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
     # Quantization of transmitted values, in cell-value units (1/32 log-odds): 1 is exact (int8
     # holds the clamps); k > 1 sends round(value / k), the merger holds that times k (within
@@ -53,6 +61,10 @@ class AgentConfig:
             raise ValueError("agent.match_translation_weight and match_rotation_weight must be "
                              f">= 0, got {self.match_translation_weight!r}, "
                              f"{self.match_rotation_weight!r}")
+        if self.matcher not in ("map", "recent_scans"):
+            raise ValueError(f"agent.matcher must be map or recent_scans, got {self.matcher!r}")
+        if self.loop_closure and not self.scan_matching:
+            raise ValueError("agent.loop_closure needs agent.scan_matching")
         if self.max_yields < 0:
             raise ValueError(f"agent.max_yields must be >= 0, got {self.max_yields}")
         if self.max_delta_cells < 1 or self.planning_factor < 1 or self.unknown_cost < 1:

@@ -70,6 +70,21 @@ def correlative_search(field, px, py, x0, y0, th0, half_cells, n_th, step_th):
 
 
 @njit(cache=True)
+def score_volume(field, px, py, x0, y0, th0, half_cells, n_th, step_th):
+    """correlative_search's scores of every pose of the window: (2 n_th + 1, 2 half + 1,
+    2 half + 1) over (angle, y offset, x offset)."""
+    n = 2 * half_cells + 1
+    out = np.empty((2 * n_th + 1, n, n))
+    for a in range(-n_th, n_th + 1):
+        th = th0 + a * step_th
+        for j in range(-half_cells, half_cells + 1):
+            for i in range(-half_cells, half_cells + 1):
+                out[a + n_th, j + half_cells, i + half_cells] = score_points(
+                    field, px, py, x0 + i, y0 + j, th)
+    return out
+
+
+@njit(cache=True)
 def _cost(field, px, py, x, y, th):
     return _field_sums(field, px, py, x, y, th)[1]
 
@@ -141,6 +156,56 @@ def likelihood_field(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     middle of thick walls (on a true-pose map: 5 mm median error against 8 mm)."""
     d = ndimage.distance_transform_edt(~occupied)
     return np.exp(-0.5 * (d / sigma_cells) ** 2)
+
+
+class PointsField:
+    """A likelihood field of scan hits (x, y [m], one frame), to match scans against over a
+    wide window: a submap of a few scans rather than a whole map.
+
+    margin_m : room around the hits, so a match may move a scan this far out of them.
+    """
+
+    def __init__(self, xs_m: np.ndarray, ys_m: np.ndarray, resolution_m: float,
+                 sigma_cells: float, margin_m: float):
+        if xs_m.size == 0:
+            raise ValueError("a points field needs at least one point")
+        self.res = resolution_m
+        ci = np.floor(xs_m / resolution_m).astype(np.int64)
+        cj = np.floor(ys_m / resolution_m).astype(np.int64)
+        margin = int(math.ceil(margin_m / resolution_m)) + 2
+        self.i0, self.j0 = int(ci.min()) - margin, int(cj.min()) - margin
+        occupied = np.zeros((int(cj.max()) - self.j0 + margin + 1,
+                             int(ci.max()) - self.i0 + margin + 1), bool)
+        occupied[cj - self.j0, ci - self.i0] = True
+        self.field = likelihood_field(occupied, sigma_cells)
+        self.centre = (float(xs_m.mean()), float(ys_m.mean()))
+
+    def match(self, px_m: np.ndarray, py_m: np.ndarray, guess: tuple[float, float, float],
+              window_m: float, window_rad: float, step_rad: float,
+              apart_m: float | None = None, apart_rad: float = 0.0
+              ) -> tuple[tuple[float, float, float], float, float]:
+        """Best pose of the points (x, y [m] in their own frame) within window_m and window_rad
+        of guess (a brute-force search, then Gauss-Newton), its score: the mean field value at
+        the points (0..1; 1 when every point lies on a hit), and, with apart_m, the best score
+        of the window's poses more than apart_m or apart_rad from the best one (0 without): a
+        corridor, whose scans fit anywhere along it, scores nearly as well there."""
+        px, py = px_m / self.res, py_m / self.res
+        x0, y0 = guess[0] / self.res - self.i0, guess[1] / self.res - self.j0
+        half = max(1, int(round(window_m / self.res)))
+        n_th = int(round(window_rad / step_rad))
+        scores = score_volume(self.field, px, py, x0, y0, guess[2], half, n_th, step_rad)
+        a, j, i = np.unravel_index(int(np.argmax(scores)), scores.shape)
+        rival = 0.0
+        if apart_m is not None:
+            aa, jj, ii = np.ogrid[:scores.shape[0], :scores.shape[1], :scores.shape[2]]
+            far = (np.hypot(ii - i, jj - j) * self.res > apart_m) | \
+                (np.abs(aa - a) * step_rad > apart_rad)
+            rival = float(scores[far].max(initial=0.0)) / max(px.size, 1)
+        x, y, th = gauss_newton(self.field, px, py, x0 + i - half, y0 + j - half,
+                                guess[2] + (a - n_th) * step_rad, 10)
+        score = float(score_points(self.field, px, py, x, y, th)) / max(px.size, 1)
+        return ((x + self.i0) * self.res, (y + self.j0) * self.res,
+                math.atan2(math.sin(th), math.cos(th))), score, rival
 
 
 def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:

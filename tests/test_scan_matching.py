@@ -5,9 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from agents.scan_matching import ScanMatcher
-from gridmap.transform import compose, invert
+from agents.scan_matching import RecentScansMatcher, ScanMatcher
+from gridmap.transform import compose, invert, wrap_angle
 from sim.carmen import flaser_angles, read_carmen
+from sim.log_player import LogPlayer
 
 CAP_M = 20.0
 
@@ -85,3 +86,33 @@ def test_matching_is_sub_cell_accurate_against_walls_inside_their_cells():
     assert np.median(e[:, 0]) < 0.004 and np.max(e[:, 0]) < 0.01
     assert np.max(e[:, 1]) < math.radians(0.2)
 
+
+
+def test_recent_scans_matching_corrects_the_headings_of_the_sparse_aces_log(data_dir):
+    """ACES (scans 0.73 m apart on average), its first third with raw odometry, whose heading
+    is off by up to 8 deg there: matched against the last scans in a wide window the estimate
+    stays within 2.5 deg of the corrected poses and nearer them than raw odometry (measured:
+    RMSE 0.30 m against 0.98 m; on the other two thirds it is the other way round, 1.40 and
+    1.12 m against 0.68 and 0.11 m: see the README's Real logs)."""
+    log = read_carmen(data_dir / "laser" / "aces" / "aces-corrected.log.gz")
+    player = LogPlayer(log, 3, "odometry", 30.0)
+    seg = player.segments[0]
+    origin = invert(seg.corrected[0])
+    matcher = RecentScansMatcher()
+    pose, last = (0.0, 0.0, 0.0), seg.local[0]
+    matched, odometry, n_matched = [], [], 0
+    for k in range(len(seg.ranges)):
+        ranges, odo = player.at(0, k)
+        pose = compose(pose, compose(invert(last), odo))
+        last = odo
+        pose, ok = matcher.match(pose, ranges.astype(np.float64), player.angles, 30.0, 0.0)
+        n_matched += ok
+        truth = compose(origin, seg.corrected[k])
+        matched.append((math.dist(pose[:2], truth[:2]), abs(wrap_angle(pose[2] - truth[2]))))
+        odometry.append((math.dist(odo[:2], truth[:2]), abs(wrap_angle(odo[2] - truth[2]))))
+    matched, odometry = np.array(matched), np.array(odometry)
+    assert n_matched >= 0.9 * len(seg.ranges)
+    assert odometry[:, 1].max() > math.radians(6.0)
+    assert matched[:, 1].max() < math.radians(2.5)
+    rmse = np.sqrt(np.mean(matched[:, 0] ** 2))
+    assert rmse < 0.5 and rmse < 0.5 * np.sqrt(np.mean(odometry[:, 0] ** 2))

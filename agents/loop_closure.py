@@ -1,0 +1,256 @@
+"""Loop closure for a robot's own map: a pose graph over its scans, optimised by sparse least
+squares when a scan matches an old part of the map, as Karto and Cartographer close loops.
+
+The scan matcher (agents.scan_matching) corrects odometry scan by scan, but its errors add up:
+on the thinned real logs (scans 0.5-0.9 m apart, raw odometry off by 13 cm / 5.8 deg at the 95th
+percentile per step) a robot's map has drifted metres apart by the time it comes back to where
+it started. Here every scan is a node; consecutive nodes are tied by the step the matcher
+estimated; every submap_scans scans form a submap (their hits in the frame of the first one,
+frozen). Every try_every_scans scans the newest scan is matched against the old submaps near
+its estimate, in a window that grows with the path travelled since the submap (drift grows with
+it); the best match scoring at least min_score adds a loop edge and the graph is optimised
+(scipy least_squares, Huber loss so a wrong edge pulls less). Node 0 stays fixed: the robot's
+own frame does not move.
+
+Measured offline on the Intel log's first third (303 scans, raw odometry, the default matcher):
+position error against the corrected poses RMSE 2.79 m without loop closure, 0.24 m with it
+(41 loop edges, 1 of them more than 0.3 m / 3 deg off).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix
+
+from gridmap.matching import PointsField
+from gridmap.transform import Pose2, compose, invert, wrap_angle
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    submap_scans: int = 10  # scans per frozen submap
+    try_every_scans: int = 3  # look for a loop every n scans
+    min_gap_scans: int = 30  # younger submaps are the scan matcher's business
+    window_m: float = 0.3  # search half-width right after the submap ...
+    window_growth: float = 0.02  # ... plus this share of the path travelled since [m/m]
+    window_max_m: float = 2.0
+    window_rad: float = math.radians(15.0)
+    step_rad: float = math.radians(0.5)
+    reach_m: float = 3.0  # submaps whose centre is further than window + reach: not tried
+    max_candidates: int = 3  # nearest submaps tried per attempt
+    min_score: float = 0.6  # mean likelihood field (0..1) at the scan's points
+    # ... and by this much more than anywhere apart_m or apart_rad from the match (a corridor
+    # fits its scans anywhere along it: wrong loops are worse than missed ones)
+    min_margin: float = 0.05
+    apart_m: float = 0.3
+    apart_rad: float = math.radians(3.0)
+    sigma_cells: float = 1.5  # likelihood field of a submap
+    range_cap_m: float = 12.0  # longer returns are too sparse to match on
+    beam_stride: int = 2
+    min_points: int = 30
+    step_sigma_m: float = 0.05  # uncertainty of a matched step
+    step_sigma_rad: float = math.radians(1.0)
+    loop_sigma_m: float = 0.05
+    loop_sigma_rad: float = math.radians(1.0)
+    huber_sigmas: float = 10.0  # residuals beyond this many sigmas count linearly
+    max_evaluations: int = 200
+    # A scan becomes a node only once the robot moved or turned this much since the last one (a
+    # robot at rest, as a replayed one after its segment, adds nothing but work).
+    node_distance_m: float = 0.2
+    node_angle_rad: float = math.radians(2.0)
+
+    def __post_init__(self) -> None:
+        for name in ("window_m", "window_max_m", "window_rad", "step_rad", "sigma_cells",
+                     "range_cap_m", "step_sigma_m", "step_sigma_rad", "loop_sigma_m",
+                     "loop_sigma_rad", "huber_sigmas"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"loop closure {name} must be positive, got "
+                                 f"{getattr(self, name)!r}")
+        if min(self.submap_scans, self.try_every_scans, self.max_candidates, self.beam_stride,
+               self.min_points, self.max_evaluations) < 1 or self.min_gap_scans < 0:
+            raise ValueError("loop closure counts must be >= 1 (min_gap_scans >= 0)")
+
+
+@dataclass(frozen=True)
+class _Submap:
+    anchor: int  # node whose frame the submap is in
+    last: int  # its newest node
+    hits: PointsField  # its scans' hits in the anchor's frame
+
+
+@dataclass(frozen=True)
+class LoopEdge:
+    anchor: int
+    node: int
+    score: float
+    rival: float  # best score apart from the match
+
+
+class LoopCloser:
+    """The pose graph of one robot's scans; add() each scan with its matched pose."""
+
+    def __init__(self, angles_rad: np.ndarray, resolution_m: float,
+                 config: LoopConfig = LoopConfig()):
+        self.config = config
+        self.angles = np.asarray(angles_rad, dtype=np.float64)
+        self.res = resolution_m
+        self.poses: list[Pose2] = []  # of each node
+        self.node_scans: list[int] = []  # which scan (counting every add) each node is
+        self.scans_added = 0
+        self.ranges: list[np.ndarray] = []
+        self.travelled_m: list[float] = []  # path length at each node
+        self._steps: list[Pose2] = []  # matched step from node k to k + 1
+        self.loops: list[tuple[LoopEdge, Pose2]] = []
+        self.submaps: list[_Submap] = []
+
+    def add(self, pose: Pose2, ranges_m: np.ndarray) -> bool:
+        """Add the scan taken at pose (the matcher's estimate) unless the robot barely moved
+        since the last node; True when a loop closed and the graph was optimised (self.poses
+        then holds the corrected poses of every node)."""
+        c = self.config
+        self.scans_added += 1
+        if self.poses:
+            prev = self.poses[-1]
+            if math.dist(prev[:2], pose[:2]) < c.node_distance_m and \
+                    abs(wrap_angle(pose[2] - prev[2])) < c.node_angle_rad:
+                return False
+            self._steps.append(compose(invert(prev), pose))
+            self.travelled_m.append(self.travelled_m[-1] + math.dist(prev[:2], pose[:2]))
+        else:
+            self.travelled_m.append(0.0)
+        self.poses.append(pose)
+        self.node_scans.append(self.scans_added - 1)
+        self.ranges.append(np.asarray(ranges_m, dtype=np.float64))
+        k = len(self.poses) - 1
+        if (k + 1) % c.submap_scans == 0:
+            self._freeze_submap(k + 1 - c.submap_scans, k)
+        if k % c.try_every_scans or not self.submaps:
+            return False
+        found = self._find_loop(k)
+        if found is None:
+            return False
+        self.loops.append(found)
+        self._optimise()
+        return True
+
+    # --- submaps and loop search ---------------------------------------------------------
+    def _points(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Scan k's returns within range_cap_m, in its own frame [m]."""
+        r = self.ranges[k]
+        ok = np.isfinite(r) & (r > 0) & (r < self.config.range_cap_m)
+        return r[ok] * np.cos(self.angles[ok]), r[ok] * np.sin(self.angles[ok])
+
+    def _freeze_submap(self, first: int, last: int) -> None:
+        anchor = self.poses[first]
+        xs, ys = [], []
+        for k in range(first, last + 1):
+            px, py = self._points(k)
+            t = compose(invert(anchor), self.poses[k])
+            c, s = math.cos(t[2]), math.sin(t[2])
+            xs.append(t[0] + c * px - s * py)
+            ys.append(t[1] + s * px + c * py)
+        x, y = np.concatenate(xs), np.concatenate(ys)
+        if x.size >= self.config.min_points:
+            self.submaps.append(_Submap(first, last, PointsField(
+                x, y, self.res, self.config.sigma_cells, self.config.window_max_m)))
+
+    def _find_loop(self, k: int) -> tuple[LoopEdge, Pose2] | None:
+        """The best match of scan k against old submaps near it: (edge, pose of k in the
+        anchor's frame), or None when none scores min_score."""
+        c = self.config
+        px, py = self._points(k)
+        px, py = px[::c.beam_stride], py[::c.beam_stride]
+        if px.size < c.min_points:
+            return None
+        tried = []
+        for s in self.submaps:
+            if s.last > k - c.min_gap_scans:
+                continue
+            since_m = self.travelled_m[k] - self.travelled_m[s.anchor]
+            window = min(c.window_max_m, c.window_m + c.window_growth * since_m)
+            guess = compose(invert(self.poses[s.anchor]), self.poses[k])
+            off = math.dist(guess[:2], s.hits.centre)
+            if off <= window + c.reach_m:
+                tried.append((off, s, guess, window))
+        best = None
+        for _, s, guess, window in sorted(tried, key=lambda t: t[0])[:c.max_candidates]:
+            pose, score, rival = s.hits.match(px, py, guess, window, c.window_rad, c.step_rad,
+                                              c.apart_m, c.apart_rad)
+            if score >= c.min_score and score - rival >= c.min_margin and \
+                    (best is None or score > best[0].score):
+                best = (LoopEdge(s.anchor, k, score, rival), pose)
+        return best
+
+    # --- optimisation --------------------------------------------------------------------
+    def _optimise(self) -> None:
+        c = self.config
+        n = len(self.poses)
+        edges_i = list(range(n - 1)) + [e.anchor for e, _ in self.loops]
+        edges_j = list(range(1, n)) + [e.node for e, _ in self.loops]
+        z = np.array(self._steps + [p for _, p in self.loops], dtype=np.float64)
+        w_xy = np.array([1 / c.step_sigma_m] * (n - 1) + [1 / c.loop_sigma_m] * len(self.loops))
+        w_th = np.array([1 / c.step_sigma_rad] * (n - 1)
+                        + [1 / c.loop_sigma_rad] * len(self.loops))
+        ei, ej = np.array(edges_i), np.array(edges_j)
+        first = np.array(self.poses[0], dtype=np.float64)
+
+        def residuals(x: np.ndarray) -> np.ndarray:
+            P = np.vstack([first, x.reshape(-1, 3)])
+            return _edge_residuals(P[ei], P[ej], z, w_xy, w_th)
+
+        def jacobian(x: np.ndarray) -> csr_matrix:
+            P = np.vstack([first, x.reshape(-1, 3)])
+            return _edge_jacobian(P[ei], P[ej], ei, ej, z, w_xy, w_th, n)
+
+        x0 = np.array(self.poses[1:], dtype=np.float64).ravel()
+        fit = least_squares(residuals, x0, jac=jacobian, loss="huber", f_scale=c.huber_sigmas,
+                            max_nfev=c.max_evaluations, x_scale="jac", tr_solver="lsmr")
+        P = fit.x.reshape(-1, 3)
+        self.poses = [self.poses[0]] + [(float(p[0]), float(p[1]), wrap_angle(float(p[2])))
+                                        for p in P]
+
+
+def _edge_residuals(pi: np.ndarray, pj: np.ndarray, z: np.ndarray, w_xy: np.ndarray,
+                    w_th: np.ndarray) -> np.ndarray:
+    """Weighted error of each edge's measured relative pose z against inv(pi) * pj, all x
+    first, then all y, then all angles."""
+    ci, si = np.cos(pi[:, 2]), np.sin(pi[:, 2])
+    dx, dy = pj[:, 0] - pi[:, 0], pj[:, 1] - pi[:, 1]
+    ex, ey = ci * dx + si * dy - z[:, 0], -si * dx + ci * dy - z[:, 1]
+    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
+    eth = np.angle(np.exp(1j * (pj[:, 2] - pi[:, 2] - z[:, 2])))
+    return np.concatenate([w_xy * (cz * ex + sz * ey), w_xy * (-sz * ex + cz * ey), w_th * eth])
+
+
+def _edge_jacobian(pi: np.ndarray, pj: np.ndarray, ei: np.ndarray, ej: np.ndarray,
+                   z: np.ndarray, w_xy: np.ndarray, w_th: np.ndarray, n_nodes: int
+                   ) -> csr_matrix:
+    """d _edge_residuals / d (poses of nodes 1..n-1), sparse: an edge's rows touch its two
+    nodes. With a = th_i + z_th, the x, y error is rot(-a) (p_j - p_i)."""
+    m = len(ei)
+    a = pi[:, 2] + z[:, 2]
+    ca, sa = np.cos(a), np.sin(a)
+    dx, dy = pj[:, 0] - pi[:, 0], pj[:, 1] - pi[:, 1]
+    e = np.arange(m)
+    rows, cols, vals = [], [], []
+
+    def put(row, node, k, v):
+        keep = node > 0  # node 0 is fixed: no column
+        rows.append(row[keep])
+        cols.append(3 * (node[keep] - 1) + k)
+        vals.append(v[keep])
+
+    for sign, node in ((-1.0, ei), (1.0, ej)):
+        put(e, node, 0, sign * w_xy * ca)
+        put(e, node, 1, sign * w_xy * sa)
+        put(e + m, node, 0, -sign * w_xy * sa)
+        put(e + m, node, 1, sign * w_xy * ca)
+        put(e + 2 * m, node, 2, sign * w_th)
+    put(e, ei, 2, w_xy * (-sa * dx + ca * dy))
+    put(e + m, ei, 2, w_xy * (-ca * dx - sa * dy))
+    return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(3 * m, 3 * (n_nodes - 1)))

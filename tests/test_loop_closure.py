@@ -1,0 +1,158 @@
+"""Loop closure: the pose graph, the map rebuilt at corrected poses, and a real log's loops."""
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.agent import Agent, adopt_rebuilt
+from agents.config import AgentConfig
+from agents.loop_closure import LoopCloser, LoopConfig, LoopEdge
+from agents.scan_matching import RecentScansMatcher
+from gridmap.grid import GridSpec, robot_grid
+from gridmap.raycast import ScanIntegrator
+from gridmap.transform import compose, invert, wrap_angle
+from sim.carmen import read_carmen
+from sim.log_player import LogPlayer
+from transport.messages import Scan
+
+
+def circle_poses(n: int, radius_m: float) -> list:
+    """n poses around a circle, heading along it, the first at the origin facing +x."""
+    out = []
+    for k in range(n):
+        a = 2 * math.pi * k / n
+        out.append((radius_m * math.sin(a), radius_m * (1 - math.cos(a)), wrap_angle(a)))
+    return out
+
+
+def test_a_loop_edge_pulls_a_drifted_circle_back_onto_its_start():
+    truth = circle_poses(40, 5.0) + [(0.0, 0.0, 0.0)]
+    steps = [compose(invert(a), b) for a, b in zip(truth, truth[1:], strict=False)]
+    lc = LoopCloser(np.zeros(1), 0.05)
+    pose = truth[0]
+    drifted = [pose]
+    for s in steps:  # each step turns 1 deg too far: the estimate spirals off
+        pose = compose(pose, (s[0], s[1], s[2] + math.radians(1.0)))
+        drifted.append(pose)
+    lc.poses = list(drifted)
+    lc._steps = [compose(invert(a), b) for a, b in zip(drifted, drifted[1:], strict=False)]
+    before = math.dist(lc.poses[-1][:2], truth[-1][:2])
+    lc.loops = [(LoopEdge(0, len(truth) - 1, 1.0, 0.0), (0.0, 0.0, 0.0))]  # back at the start
+    lc._optimise()
+    after = math.dist(lc.poses[-1][:2], truth[-1][:2])
+    assert before > 3.0
+    assert after < 0.05
+    assert lc.poses[0] == truth[0]  # node 0 holds the robot's frame
+    # the error is spread along the loop, not dumped on the last step
+    assert max(math.dist(p[:2], t[:2]) for p, t in zip(lc.poses, truth, strict=True)) < 0.5 * before
+
+
+def test_adopting_a_rebuilt_map_marks_exactly_the_changed_cells_dirty():
+    spec = GridSpec(0.05)
+    angles = np.linspace(-math.pi, math.pi, 90, endpoint=False)
+    old, fresh = robot_grid(spec), robot_grid(spec)
+    ScanIntegrator().integrate(old, 0.0, 0.0, 0.0, np.full(90, 2.0), angles, 5.0)
+    old["dirty"][:] = 0  # all delivered
+    ScanIntegrator().integrate(fresh, 0.0, 0.0, 0.0, np.full(90, 2.0), angles, 5.0)
+    ScanIntegrator().integrate(fresh, 4.0, 0.0, 0.0, np.full(90, 2.0), angles, 5.0)
+    old_cells = {(r + old.j0, c + old.i0): (old["value"][r, c], old["known"][r, c])
+                 for r, c in zip(*np.nonzero(old["known"]), strict=True)}
+    grid = adopt_rebuilt(old, fresh)
+    assert grid is fresh and grid.bounds == old.bounds
+    rows, cols = np.nonzero(grid["known"])
+    changed = [(r, c) for r, c in zip(rows, cols, strict=True)
+               if old_cells.get((r + grid.j0, c + grid.i0)) != (grid["value"][r, c],
+                                                                 grid["known"][r, c])]
+    assert len(changed) > 1000  # the second scan's cells
+    assert all(grid["dirty"][r, c] for r, c in changed)
+    assert int(grid["dirty"].sum()) == len(changed)  # the first scan's cells stay delivered
+
+
+def test_loop_closure_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="window_m"):
+        LoopConfig(window_m=0.0)
+    with pytest.raises(ValueError, match="counts"):
+        LoopConfig(submap_scans=0)
+
+
+def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(data_dir):
+    """The first third of the Intel lab log, raw odometry, matched scan by scan against the
+    recent scans (as replay does): without loop closure the estimate drifts about a metre off
+    the corrected poses, with it it stays within decimetres, and few loop edges are wrong."""
+    log = read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
+    player = LogPlayer(log, 3, "odometry", 30.0)
+    seg = player.segments[0]
+    origin = invert(seg.corrected[0])
+    truth = np.array([compose(origin, p) for p in seg.corrected])
+
+    def run(close_loops: bool) -> LoopCloser:
+        matcher, lc = RecentScansMatcher(), LoopCloser(player.angles, 0.05)
+        pose, last = (0.0, 0.0, 0.0), seg.local[0]
+        for k in range(len(seg.ranges)):
+            ranges, odo = player.at(0, k)
+            ranges = ranges.astype(np.float64)
+            pose = compose(pose, compose(invert(last), odo))
+            last = odo
+            pose, _ = matcher.match(pose, ranges, player.angles, 30.0, 0.0)
+            if close_loops and lc.add(pose, ranges):
+                pose = lc.poses[-1]
+                matcher.rebuild(lc.poses, lc.ranges, player.angles, 30.0, 0.0)
+            elif not close_loops:
+                lc.poses.append(pose)
+                lc.node_scans.append(k)
+        return lc
+
+    def errors(lc: LoopCloser) -> np.ndarray:
+        est, at = np.array(lc.poses), truth[lc.node_scans]
+        return np.hypot(est[:, 0] - at[:, 0], est[:, 1] - at[:, 1])
+
+    open_loop, closed = run(False), run(True)
+    wrong = 0
+    for edge, z in closed.loops:
+        anchor, node = closed.node_scans[edge.anchor], closed.node_scans[edge.node]
+        true_z = compose(invert(tuple(truth[anchor])), tuple(truth[node]))
+        wrong += math.dist(true_z[:2], z[:2]) > 0.3 or \
+            abs(wrap_angle(true_z[2] - z[2])) > math.radians(3.0)
+    assert np.sqrt(np.mean(errors(open_loop) ** 2)) > 0.7
+    assert len(closed.loops) >= 10 and wrong <= 0.1 * len(closed.loops)
+    assert np.sqrt(np.mean(errors(closed) ** 2)) < 0.35
+
+
+def test_an_agent_closing_loops_rebuilds_its_map_at_the_corrected_poses(data_dir):
+    """An agent fed the Intel log's first third (raw odometry, as replay feeds it): it closes
+    loops, and its map then is exactly the scans integrated at the pose graph's poses as the
+    last loop left them, and the later scans at the poses it estimated for them."""
+    log = read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
+    player = LogPlayer(log, 3, "odometry", 30.0)
+    config = AgentConfig(scan_matching=True, matcher="recent_scans", loop_closure=True)
+    agent = Agent("r0", config, 0.1)
+    angles = player.angles
+    closed_at = []
+    for k in range(len(player.segments[0].ranges)):
+        ranges, odo = player.at(0, k)
+        scan = Scan("r0", k, ranges, float(angles[0]), float(angles[1] - angles[0]), 30.0, odo,
+                    0.0)
+        before = agent.loops_closed
+        agent.step(k, scan, odo)
+        if agent.loops_closed > before:
+            closed_at.append(k)
+    assert len(closed_at) >= 10
+    # the map as the last loop left it plus the scans after: rebuild it independently
+    lc = agent.loop_closer
+    last = lc.node_scans.index(closed_at[-1])
+    expected = robot_grid(GridSpec(0.05))
+    integrator = ScanIntegrator()
+    poses = lc.poses[:last] + [agent.trajectory[closed_at[-1]][1:]]
+    for pose, r in zip(poses, lc.ranges[:last + 1], strict=True):
+        integrator.integrate(expected, *pose, r, angles, 30.0, 0.0)
+    for k in range(closed_at[-1] + 1, len(player.segments[0].ranges)):
+        integrator.integrate(expected, *agent.trajectory[k][1:], player.at(0, k)[0], angles,
+                             30.0, 0.0)
+    got = agent.grid
+    i0, j0, i1, j1 = expected.bounds
+    got.ensure(i0, j0, i1 - 1, j1 - 1)
+    r0, c0 = expected.j0 - got.j0, expected.i0 - got.i0
+    h, w = expected.shape
+    assert np.array_equal(got["value"][r0:r0 + h, c0:c0 + w], expected["value"])
+    assert np.array_equal(got["known"][r0:r0 + h, c0:c0 + w], expected["known"])
