@@ -38,9 +38,9 @@ class AgentConfig:
     match_window_deg: float = 4.0
     match_translation_weight: float = 20.0  # pull towards the odometry prediction [1/m]
     match_rotation_weight: float = 0.0  # [1/rad]
-    # Close loops in the own map (agents.loop_closure): a pose graph over every scan, optimised
-    # when a scan matches an old submap; the map is then rebuilt at the corrected poses. For
-    # long trajectories (real logs); needs scan_matching.
+    # Close loops in the own map (agents.loop_closure): a pose graph over the scans (each 0.2 m
+    # or 2 deg from the last), optimised when a scan matches an old submap; the map is then
+    # rebuilt at the corrected poses. For long trajectories (real logs); needs scan_matching.
     loop_closure: bool = False
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
     # Quantization of transmitted values, in cell-value units (1/32 log-odds): 1 is exact (int8

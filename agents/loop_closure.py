@@ -4,17 +4,19 @@ squares when a scan matches an old part of the map, as Karto and Cartographer cl
 The scan matcher (agents.scan_matching) corrects odometry scan by scan, but its errors add up:
 on the thinned real logs (scans 0.5-0.9 m apart, raw odometry off by 13 cm / 5.8 deg at the 95th
 percentile per step) a robot's map has drifted metres apart by the time it comes back to where
-it started. Here every scan is a node; consecutive nodes are tied by the step the matcher
-estimated; every submap_scans scans form a submap (their hits in the frame of the first one,
-frozen). Every try_every_scans scans the newest scan is matched against the old submaps near
-its estimate, in a window that grows with the path travelled since the submap (drift grows with
-it); the best match scoring at least min_score adds a loop edge and the graph is optimised
-(scipy least_squares, Huber loss so a wrong edge pulls less). Node 0 stays fixed: the robot's
-own frame does not move.
+it started. Here every scan taken node_distance_m or node_angle_rad from the last node is a
+node; consecutive nodes are tied by the step the matcher estimated; every submap_scans nodes
+form a submap (their hits in the frame of the first one, frozen). Every try_every_scans nodes
+the newest scan is matched against the old submaps near its estimate, in a window that grows
+with the path travelled since the submap (drift grows with it); the best match scoring at least
+min_score, and min_margin more than anywhere apart from it, adds a loop edge and the graph is
+optimised (scipy least_squares, Huber loss so a wrong edge pulls less). Node 0 stays fixed: the
+robot's own frame does not move.
 
-Measured offline on the Intel log's first third (303 scans, raw odometry, the default matcher):
-position error against the corrected poses RMSE 2.79 m without loop closure, 0.24 m with it
-(41 loop edges, 1 of them more than 0.3 m / 3 deg off).
+Measured offline on the thirds of the Intel log (raw odometry, the recent-scans matcher):
+position RMSE against the corrected poses 1.30 / 1.07 / 0.95 m without loop closure, 0.16 /
+1.05 / 0.40 m with it, from 45 / 5 / 23 loop edges of which 0 / 2 / 3 were more than 0.3 m or
+3 deg off (see the README's Real logs).
 """
 
 from __future__ import annotations

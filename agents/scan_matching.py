@@ -237,7 +237,9 @@ class RecentScansMatcher:
     odometry prediction, then Gauss-Newton, as Cartographer's online correlative matcher for poor
     odometry. Real logs hold only the scans their filter kept (0.5-0.9 m apart, raw odometry off
     by up to 13 deg per step), past the reach of ScanMatcher's small window: on the ACES log's
-    first third it ends 12.7 m off the corrected poses (RMSE 7.2 m), this one 0.34 m (0.30 m)."""
+    first third it ends 12.7 m off the corrected poses (RMSE 7.2 m), this one 0.34 m (0.30 m).
+    It is no cure: on the other thirds of ACES and Intel it drifts further than raw odometry
+    (README, Real logs)."""
 
     def __init__(self, config: RecentScansConfig = RecentScansConfig(),
                  resolution_m: float = 0.05):

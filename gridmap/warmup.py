@@ -7,12 +7,14 @@ import numpy as np
 from gridmap.cells import classify
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
 from gridmap.frontiers import frontier_mask
+from gridmap.gain import GainMap, view_coverage
 from gridmap.grid import GridSpec, robot_grid
 from gridmap.matching import (
     correlative_search,
     gauss_newton,
     point_to_line,
     pose_prior,
+    score_volume,
     wall_lines,
 )
 from gridmap.paths import shortest_costs, traversal_costs
@@ -44,3 +46,6 @@ def warm_kernels() -> None:
     sums = np.zeros((8, 8), np.float32)
     lines = wall_lines(occupied, sums, sums, np.zeros((8, 8), np.int32))
     point_to_line(*lines, pts, pts, 4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
+    score_volume(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01)
+    view_coverage(classes, (32, 32), np.array([33]), np.array([33]), 4.0)
+    GainMap(classes, 2).gain((32, 32))
