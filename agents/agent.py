@@ -292,7 +292,8 @@ class Agent:
             self.integrator.integrate(fresh, *pose, r, angles, scan.max_range_m,
                                       scan.no_return_m)
         self.grid = adopt_rebuilt(self.grid, fresh)
-        self.goal.path = []  # planned on the old map
+        # The goal's path stays: the robot's frame did not move, and it is replanned on the
+        # rebuilt map within replan_period_s (a retreat's path is its escape point).
 
     def _scan_view(self, scan: Scan) -> Grid:
         """A throwaway copy of the map with the scan in it: while draining the map must stop
