@@ -35,8 +35,7 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str) -> RunR
         run={"robots": robots, "known_starts": False, "hub": f"tcp/127.0.0.1:{port}",
              "run_id": f"replay-{port}", "starts": [list(s.start) for s in segments]},
         sim={"log": str(log_path), "log_poses": poses},
-        agent={"scan_matching": poses == "odometry", "matcher": "recent_scans",
-               "loop_closure": poses == "odometry"})
+        agent={"scan_matching": poses == "odometry"})
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     write_config(config, out / "config.toml")

@@ -69,11 +69,15 @@ def test_adopting_a_rebuilt_map_marks_exactly_the_changed_cells_dirty():
     assert int(grid["dirty"].sum()) == len(changed)  # the first scan's cells stay delivered
 
 
-def test_loop_closure_config_rejects_bad_values():
+def test_loop_closure_and_matcher_settings_reject_bad_values():
     with pytest.raises(ValueError, match="window_m"):
         LoopConfig(window_m=0.0)
     with pytest.raises(ValueError, match="counts"):
         LoopConfig(submap_scans=0)
+    with pytest.raises(ValueError, match="agent.matcher"):
+        AgentConfig(scan_matching=True, matcher="icp")
+    with pytest.raises(ValueError, match="needs agent.scan_matching"):
+        AgentConfig(loop_closure=True)
 
 
 def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(data_dir):

@@ -2,9 +2,12 @@
 per log and mode into experiments/results/replay/runs.csv (runs resume from --work).
 
     python -m experiments.studies.replay_logs [--timeout 600] [--work runs/replay]
-        [--logs intel aces] [--modes corrected]
+        [--logs intel aces] [--modes corrected] [--config C.toml --table runs_C.csv]
 
-With --logs or --modes only those rows are run again; the table keeps the other rows.
+With --logs or --modes only those rows are run again; the table keeps the other rows. With
+--config every replay takes that run configuration (for instance
+experiments/results/replay/recent_loops.toml: the recent-scans matcher and loop closure), and
+--table names the table its rows go to.
 """
 
 from __future__ import annotations
@@ -31,6 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--logs", nargs="+", help="only these logs (folder names)")
     p.add_argument("--modes", nargs="+", choices=("corrected", "odometry"),
                    default=["corrected", "odometry"])
+    p.add_argument("--config", type=Path, help="run configuration TOML for every replay")
+    p.add_argument("--table", default="runs.csv",
+                   help="rows go to experiments/results/replay/TABLE")
     args = p.parse_args(argv)
     logs = sorted((data_dir() / "laser").glob("*/*-corrected.log.gz"))
     logs.sort(key=lambda q: (q.parent.name not in FIRST, FIRST.index(q.parent.name)
@@ -40,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             raise SystemExit(f"no such logs: {', '.join(sorted(unknown))}")
         logs = [q for q in logs if q.parent.name in args.logs]
-    table = RESULTS / "runs.csv"
+    table = RESULTS / args.table
     rows = {(r["log"], r["poses"]): r for r in _read(table)}
     for log in logs:
         for poses in args.modes:
@@ -63,7 +69,8 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
     metrics = out / "metrics.json"
     if not metrics.exists():
         cmd = [sys.executable, "-m", "experiments.cli", "replay", str(log), "--robots",
-               str(args.robots), "--poses", poses, "--out", str(out)]
+               str(args.robots), "--poses", poses, "--out", str(out),
+               *(["--config", str(args.config)] if args.config else [])]
         try:
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
         except subprocess.TimeoutExpired:
