@@ -27,6 +27,8 @@ from transport.bus import free_tcp_port
 
 def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str) -> RunResult:
     """Replay log_path as n_robots with poses "corrected" or "odometry"; outputs in out_dir."""
+    if poses == "corrected" and config.agent.loop_closure:
+        raise ValueError("agent.loop_closure corrects odometry: it is for --poses odometry")
     log = read_carmen(log_path)
     segments = split_log(log, n_robots, poses)
     robots = [f"r{k}" for k in range(n_robots)]
