@@ -10,6 +10,7 @@ from agents.config import AgentConfig
 from agents.loop_closure import LoopCloser, LoopConfig, LoopEdge
 from agents.scan_matching import RecentScansMatcher
 from gridmap.grid import GridSpec, robot_grid
+from gridmap.pose_graph import _edge_jacobian, _edge_residuals
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import compose, invert, wrap_angle
 from sim.carmen import read_carmen
@@ -160,3 +161,19 @@ def test_an_agent_closing_loops_rebuilds_its_map_at_the_corrected_poses(data_dir
     h, w = expected.shape
     assert np.array_equal(got["value"][r0:r0 + h, c0:c0 + w], expected["value"])
     assert np.array_equal(got["known"][r0:r0 + h, c0:c0 + w], expected["known"])
+
+
+def test_the_pose_graph_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(0)
+    poses = rng.normal(size=(6, 3))
+    ei, ej = np.array([0, 1, 2, 3, 4, 0, 2]), np.array([1, 2, 3, 4, 5, 5, 5])
+    z, w_xy, w_th = rng.normal(size=(7, 3)), rng.uniform(1, 3, 7), rng.uniform(1, 3, 7)
+
+    def f(x):
+        P = np.vstack([poses[0], x.reshape(-1, 3)])
+        return _edge_residuals(P[ei], P[ej], z, w_xy, w_th)
+
+    x = poses[1:].ravel()
+    numeric = np.column_stack([(f(x + d) - f(x - d)) / 2e-6 for d in np.eye(x.size) * 1e-6])
+    analytic = _edge_jacobian(poses[ei], poses[ej], ei, ej, z, w_xy, w_th, 6).toarray()
+    assert np.abs(analytic - numeric).max() < 1e-6
