@@ -33,9 +33,9 @@ from gridmap.transform import Pose2, compose, invert, wrap_angle
 
 @dataclass(frozen=True)
 class LoopConfig:
-    submap_scans: int = 10  # scans per frozen submap
-    try_every_scans: int = 3  # look for a loop every n scans
-    min_gap_scans: int = 30  # younger submaps are the scan matcher's business
+    submap_scans: int = 10  # nodes (scans kept, see node_distance_m) per frozen submap
+    try_every_scans: int = 3  # look for a loop every n nodes
+    min_gap_scans: int = 30  # submaps younger than this many nodes: the scan matcher's business
     window_m: float = 0.3  # search half-width right after the submap ...
     window_growth: float = 0.02  # ... plus this share of the path travelled since [m/m]
     window_max_m: float = 2.0
