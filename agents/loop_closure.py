@@ -26,9 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.scan_matching import wall_hits
 from gridmap.matching import PointsField
 from gridmap.pose_graph import optimise_pose_graph
-from gridmap.transform import Pose2, compose, invert, wrap_angle
+from gridmap.transform import Pose2, apply, compose, invert, moved_apart
 
 
 @dataclass(frozen=True)
@@ -116,8 +117,7 @@ class LoopCloser:
         self.scans_added += 1
         if self.poses:
             prev = self.poses[-1]
-            if math.dist(prev[:2], pose[:2]) < c.node_distance_m and \
-                    abs(wrap_angle(pose[2] - prev[2])) < c.node_angle_rad:
+            if not moved_apart(prev, pose, c.node_distance_m, c.node_angle_rad):
                 return False
             self._steps.append(compose(invert(prev), pose))
             self.travelled_m.append(self.travelled_m[-1] + math.dist(prev[:2], pose[:2]))
@@ -141,20 +141,14 @@ class LoopCloser:
     # --- submaps and loop search ---------------------------------------------------------
     def _points(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Scan k's returns within range_cap_m, in its own frame [m]."""
-        r = self.ranges[k]
-        ok = np.isfinite(r) & (r > 0) & (r < self.config.range_cap_m)
-        return r[ok] * np.cos(self.angles[ok]), r[ok] * np.sin(self.angles[ok])
+        return wall_hits(self.ranges[k], self.angles, self.config.range_cap_m)
 
     def _freeze_submap(self, first: int, last: int) -> None:
-        anchor = self.poses[first]
-        xs, ys = [], []
-        for k in range(first, last + 1):
-            px, py = self._points(k)
-            t = compose(invert(anchor), self.poses[k])
-            c, s = math.cos(t[2]), math.sin(t[2])
-            xs.append(t[0] + c * px - s * py)
-            ys.append(t[1] + s * px + c * py)
-        x, y = np.concatenate(xs), np.concatenate(ys)
+        anchor = invert(self.poses[first])
+        parts = [apply(compose(anchor, self.poses[k]), *self._points(k))
+                 for k in range(first, last + 1)]
+        x = np.concatenate([px for px, _ in parts])
+        y = np.concatenate([py for _, py in parts])
         if x.size >= self.config.min_points:
             self.submaps.append(_Submap(first, last, PointsField(
                 x, y, self.res, self.config.sigma_cells, self.config.window_max_m)))

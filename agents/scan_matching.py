@@ -38,7 +38,7 @@ from gridmap.matching import (
     wall_lines,
 )
 from gridmap.raycast import ScanIntegrator
-from gridmap.transform import Pose2, wrap_angle
+from gridmap.transform import Pose2, apply, moved_apart, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -117,9 +117,8 @@ class ScanMatcher:
         """The motion filter: moved insert_distance_m or turned insert_angle_rad since the
         last scan went into the reference map (or none went in yet)."""
         last = self._last_inserted
-        return last is None or math.hypot(pose[0] - last[0], pose[1] - last[1]) >= \
-            self.config.insert_distance_m or \
-            abs(wrap_angle(pose[2] - last[2])) >= self.config.insert_angle_rad
+        return last is None or moved_apart(last, pose, self.config.insert_distance_m,
+                                           self.config.insert_angle_rad)
 
     def insert(self, pose: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
                max_range_m: float, no_return_m: float | None = None) -> None:
@@ -210,6 +209,14 @@ def _wall_returns(ranges_m: np.ndarray, max_range_m: float) -> np.ndarray:
     return np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
 
 
+def wall_hits(ranges_m: np.ndarray, angles_rad: np.ndarray, max_range_m: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Where the beams that hit something (short of max_range_m) hit, in the scan's frame
+    (x, y [m])."""
+    ok = _wall_returns(ranges_m, max_range_m)
+    return ranges_m[ok] * np.cos(angles_rad[ok]), ranges_m[ok] * np.sin(angles_rad[ok])
+
+
 @dataclass(frozen=True)
 class RecentScansConfig:
     recent_scans: int = 10  # the submap: this many latest scans at their estimated poses
@@ -221,6 +228,10 @@ class RecentScansConfig:
     range_cap_m: float = 12.0  # longer returns are too sparse to match on
     beam_stride: int = 2
     min_points: int = 30
+    # A scan taken this near the newest recent one is not kept (a robot at rest would fill
+    # the submap with one view).
+    keep_distance_m: float = 0.05
+    keep_angle_rad: float = math.radians(2.0)
 
     def __post_init__(self) -> None:
         for name in ("window_m", "window_rad", "step_rad", "sigma_cells", "range_cap_m"):
@@ -246,6 +257,7 @@ class RecentScansMatcher:
         self.config = config
         self.resolution_m = resolution_m
         self._recent: list[tuple[Pose2, np.ndarray, np.ndarray]] = []  # pose, hits x, y [m]
+        self._field: PointsField | None = None  # of the recent scans, until they change
 
     def match(self, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
               max_range_m: float, no_return_m: float | None = None) -> tuple[Pose2, bool]:
@@ -253,11 +265,10 @@ class RecentScansMatcher:
         there are none yet, the scan is too sparse or the best match scores below min_score.
         The scan then joins the recent ones at that pose."""
         c = self.config
-        px, py = self._hits(ranges_m, angles_rad, max_range_m)
+        px, py = wall_hits(ranges_m, angles_rad, min(max_range_m, c.range_cap_m))
         pose, matched = predicted, False
-        submap = self._submap_hits()
-        if submap[0].size >= c.min_points and px.size >= c.min_points:
-            field = PointsField(*submap, self.resolution_m, c.sigma_cells, c.window_m)
+        field = self._submap_field()
+        if field is not None and px.size >= c.min_points:
             found, score, _ = field.match(px[::c.beam_stride], py[::c.beam_stride], predicted,
                                           c.window_m, c.window_rad, c.step_rad)
             if score >= c.min_score:
@@ -268,32 +279,30 @@ class RecentScansMatcher:
     def rebuild(self, poses: list[Pose2], ranges: list[np.ndarray], angles_rad: np.ndarray,
                 max_range_m: float, no_return_m: float | None = None) -> None:
         """Take the latest scans at corrected poses (a loop closed)."""
-        self._recent = []
-        n = self.config.recent_scans
-        for pose, r in zip(poses[-n:], ranges[-n:], strict=True):
-            self._remember(pose, *self._hits(r, angles_rad, max_range_m))
-
-    def _hits(self, ranges_m: np.ndarray, angles_rad: np.ndarray, max_range_m: float
-              ) -> tuple[np.ndarray, np.ndarray]:
-        ok = _wall_returns(ranges_m, min(max_range_m, self.config.range_cap_m))
-        return ranges_m[ok] * np.cos(angles_rad[ok]), ranges_m[ok] * np.sin(angles_rad[ok])
+        c = self.config
+        self._recent, self._field = [], None
+        for pose, r in zip(poses[-c.recent_scans:], ranges[-c.recent_scans:], strict=True):
+            self._remember(pose, *wall_hits(r, angles_rad, min(max_range_m, c.range_cap_m)))
 
     def _remember(self, pose: Pose2, px: np.ndarray, py: np.ndarray) -> None:
-        """Keep the scan among the recent ones, unless the robot is where the newest one was
-        taken (0.05 m, 2 deg): a robot at rest would fill the submap with one view."""
-        if self._recent:
-            last = self._recent[-1][0]
-            if math.dist(last[:2], pose[:2]) < 0.05 and abs(wrap_angle(pose[2] - last[2])) < \
-                    math.radians(2.0):
-                return
+        """Keep the scan among the recent ones, unless it was taken within keep_distance_m
+        and keep_angle_rad of the newest one."""
+        c = self.config
+        if self._recent and not moved_apart(self._recent[-1][0], pose, c.keep_distance_m,
+                                            c.keep_angle_rad):
+            return
         self._recent.append((pose, px, py))
-        del self._recent[:-self.config.recent_scans]
+        del self._recent[:-c.recent_scans]
+        self._field = None
 
-    def _submap_hits(self) -> tuple[np.ndarray, np.ndarray]:
-        """The recent scans' hits in the robot's frame [m]."""
-        xs, ys = [np.zeros(0)], [np.zeros(0)]
-        for (x, y, th), px, py in self._recent:
-            c, s = math.cos(th), math.sin(th)
-            xs.append(x + c * px - s * py)
-            ys.append(y + s * px + c * py)
-        return np.concatenate(xs), np.concatenate(ys)
+    def _submap_field(self) -> PointsField | None:
+        """The likelihood field of the recent scans' hits (robot frame), built once per change
+        of them; None while they hold fewer than min_points hits."""
+        if self._field is None:
+            parts = [apply(pose, px, py) for pose, px, py in self._recent]
+            xs = np.concatenate([np.zeros(0)] + [x for x, _ in parts])
+            ys = np.concatenate([np.zeros(0)] + [y for _, y in parts])
+            if xs.size >= self.config.min_points:
+                self._field = PointsField(xs, ys, self.resolution_m, self.config.sigma_cells,
+                                          self.config.window_m)
+        return self._field

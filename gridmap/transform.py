@@ -32,3 +32,9 @@ def apply(T_a_b: Pose2, x_b: float, y_b: float) -> tuple[float, float]:
 def wrap_angle(a: float) -> float:
     """Angle wrapped to [-pi, pi)."""
     return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def moved_apart(a: Pose2, b: Pose2, distance_m: float, angle_rad: float) -> bool:
+    """Whether pose b lies distance_m or more from pose a, or is turned angle_rad or more."""
+    return math.hypot(b[0] - a[0], b[1] - a[1]) >= distance_m or \
+        abs(wrap_angle(b[2] - a[2])) >= angle_rad
