@@ -58,34 +58,6 @@ class AssignmentProblem:
         return cur is not None and math.dist(cur, cand.target_xy) < within_m
 
 
-def planning_costs(classes: np.ndarray, factor: int, res_m: float, robot_radius_m: float,
-                   inflation_m: float, unknown_cost: float) -> np.ndarray:
-    """Traversal cost per cell of the class map coarsened by factor (cells of res_m x factor)."""
-    return traversal_costs(coarsen_classes(classes, factor), res_m * factor, robot_radius_m,
-                           inflation_m, unknown_cost)
-
-
-def frontier_costs(cost: np.ndarray, factor: int, cell_m: float, start_rc: tuple[int, int],
-                   frontier_rc: list[tuple[np.ndarray, np.ndarray]]
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Path cost [m] from start_rc (a cell of the coarse cost map) to each frontier's cheapest
-    cell, inf when unreachable, and that cell's index in the frontier's cells.
-
-    frontier_rc : each frontier's cells (rows, cols) on the fine class map (factor finer).
-    """
-    targets = np.zeros(cost.shape, dtype=bool)  # Dijkstra stops once these are settled
-    for rows, cols in frontier_rc:
-        targets[rows // factor, cols // factor] = True
-    dist, _ = shortest_costs(cost, start_rc, targets=targets)
-    best = np.full(len(frontier_rc), np.inf)
-    at = np.zeros(len(frontier_rc), dtype=np.int64)
-    for f, (rows, cols) in enumerate(frontier_rc):
-        d = dist[rows // factor, cols // factor]
-        at[f] = int(np.argmin(d))
-        best[f] = d[at[f]] * cell_m
-    return best, at
-
-
 def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
                         robots_xy: dict[str, tuple[float, float]], min_cells: int, factor: int,
                         robot_radius_m: float, inflation_m: float, unknown_cost: float
@@ -97,10 +69,13 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
     Returns (frontiers, {robot: [Candidate, ...]}).
     """
     frontiers = extract_frontiers(classes, min_cells)
-    frontier_rc = [(f.rows, f.cols) for f in frontiers]
-    cost = planning_costs(classes, factor, res_m, robot_radius_m, inflation_m, unknown_cost)
+    coarse = coarsen_classes(classes, factor)
     cell_m = res_m * factor
-    h, w = cost.shape
+    cost = traversal_costs(coarse, cell_m, robot_radius_m, inflation_m, unknown_cost)
+    h, w = coarse.shape
+    targets = np.zeros((h, w), dtype=bool)  # Dijkstra stops once every frontier cell is settled
+    for f in frontiers:
+        targets[f.rows // factor, f.cols // factor] = True
     out: dict[str, list[Candidate]] = {}
     for robot, (x, y) in robots_xy.items():
         r = int(math.floor((y / res_m - j0) / factor))
@@ -108,13 +83,16 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
         if not (0 <= r < h and 0 <= c < w):
             out[robot] = []
             continue
-        costs_m, at = frontier_costs(cost, factor, cell_m, (r, c), frontier_rc)
+        dist, _ = shortest_costs(cost, (r, c), targets=targets)
         cands = []
-        for f_id, (rows, cols) in enumerate(frontier_rc):
-            if not np.isfinite(costs_m[f_id]):
+        for f_id, f in enumerate(frontiers):
+            rr, cc = f.rows // factor, f.cols // factor
+            d = dist[rr, cc]
+            k = int(np.argmin(d))
+            if not np.isfinite(d[k]):
                 continue
-            tx = (i0 + (cols[at[f_id]] // factor + 0.5) * factor) * res_m
-            ty = (j0 + (rows[at[f_id]] // factor + 0.5) * factor) * res_m
-            cands.append(Candidate(f_id, (float(tx), float(ty)), float(costs_m[f_id])))
+            tx = (i0 + (cc[k] + 0.5) * factor) * res_m
+            ty = (j0 + (rr[k] + 0.5) * factor) * res_m
+            cands.append(Candidate(f_id, (float(tx), float(ty)), float(d[k] * cell_m)))
         out[robot] = cands
     return frontiers, out

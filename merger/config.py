@@ -18,11 +18,6 @@ class MergerConfig:
     unknown_cost: float = 2.0
     utility_weight_m: float = 12.0  # a fresh frontier is worth this much path [m]
     discount_radius_m: float = 4.0  # utility discounted near assigned targets (Burgard)
-    # greedy: frontiers beyond an assigned target (its robot's way there by the target at most
-    # follow_detour x their path cost from it longer) within this path cost of it are
-    # discounted too; 0: off
-    follow_radius_m: float = 0.0
-    follow_detour: float = 0.5
     hysteresis_m: float = 2.0  # bonus of a robot's current target
     gain_radius_m: float = 4.0  # sensor disc of the "gain" strategy's information gain
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
@@ -56,9 +51,6 @@ class MergerConfig:
                      "discount_radius_m", "set_aside_radius_m", "gain_radius_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"merger.{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("follow_radius_m", "follow_detour"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"merger.{name} must be >= 0, got {getattr(self, name)!r}")
         if min(self.frontier_min_cells, self.planning_factor, self.end_after_rounds,
                self.goal_flip_limit) < 1:
             raise ValueError("merger.frontier_min_cells, planning_factor, end_after_rounds, "

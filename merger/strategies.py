@@ -32,7 +32,7 @@ from scipy.optimize import linear_sum_assignment
 
 from gridmap.gain import GainMap, view_coverage
 from gridmap.paths import coarsen_classes
-from merger.assignment import AssignmentProblem, Candidate, frontier_costs, planning_costs
+from merger.assignment import AssignmentProblem, Candidate
 
 if TYPE_CHECKING:
     from merger.config import MergerConfig
@@ -58,7 +58,7 @@ class Strategy(ABC):
         return cand.cost_m - bonus
 
     def sequential(self, problem: AssignmentProblem, utility: Callable[[Candidate], float],
-                   chosen_one: Callable[[str, Candidate], None]) -> dict[str, Candidate]:
+                   chosen_one: Callable[[Candidate], None]) -> dict[str, Candidate]:
         """Burgard's sequential assignment: repeatedly give the (robot, candidate) pair of
         highest utility x utility_weight_m - cost to its robot, then tell chosen_one (which
         lowers the utilities the choice covers). Ties go to the first in sorted robot order."""
@@ -70,7 +70,7 @@ class Strategy(ABC):
                  for r in left for x in problem.candidates[r]), key=lambda t: t[0])
             chosen[robot] = cand
             left.remove(robot)
-            chosen_one(robot, cand)
+            chosen_one(cand)
         return chosen
 
 
@@ -89,49 +89,18 @@ class Greedy(Strategy):
         """Utility 1 per frontier; each chosen target lowers every frontier's utility by the
         share of it a robot there would see (Burgard's visibility discount within
         discount_radius_m, with walls hiding what is behind them: a room another robot is
-        sent into is worth little, the room behind its wall keeps its worth) and, with
-        follow_radius_m, by how surely that robot will go on to it (follow_shares)."""
-        c = self.config
-        radius_cells = c.discount_radius_m / problem.res_m
+        sent into is worth little, the room behind its wall keeps its worth)."""
+        radius_cells = self.config.discount_radius_m / problem.res_m
         utility = [1.0] * len(problem.frontier_xy)
-        costs = None
-        if c.follow_radius_m > 0:
-            costs = planning_costs(problem.classes, c.planning_factor, problem.res_m,
-                                   c.robot_radius_m, c.inflation_m, c.unknown_cost)
 
-        def discount(robot: str, cand: Candidate) -> None:
+        def discount(cand: Candidate) -> None:
             view = problem.cell_of(cand.target_xy)
-            follow = (follow_shares(problem, costs, c.planning_factor, robot, cand,
-                                    c.follow_radius_m, c.follow_detour)
-                      if costs is not None else np.zeros(len(utility)))
             for f, (rows, cols) in enumerate(problem.frontier_rc):
                 if utility[f] > 0.0:
-                    seen = view_coverage(problem.classes, view, rows, cols, radius_cells)
-                    utility[f] *= 1.0 - max(seen, follow[f])
+                    utility[f] *= 1.0 - view_coverage(problem.classes, view, rows, cols,
+                                                      radius_cells)
 
         return self.sequential(problem, lambda x: utility[x.frontier], discount)
-
-
-def follow_shares(problem: AssignmentProblem, costs: np.ndarray, factor: int, robot: str,
-                  cand: Candidate, radius_m: float, detour: float) -> np.ndarray:
-    """Per frontier, how surely robot, sent to cand, goes on to it: 1 - d / radius_m for a
-    frontier at path cost d [m] from the target and lying beyond it (the robot's way there by
-    the target is at most detour x d longer than its direct way: 0.5 is a cone of about 60
-    degrees on open ground), else 0. A robot sent into
-    a room or down a corridor explores on from its target, so the frontiers further in are
-    its to take, however far its sensor sees."""
-    shares = np.zeros(len(problem.frontier_rc))
-    r, col = problem.cell_of(cand.target_xy)
-    start = (r // factor, col // factor)
-    if not (0 <= start[0] < costs.shape[0] and 0 <= start[1] < costs.shape[1]):
-        return shares
-    beyond_m, _ = frontier_costs(costs, factor, problem.res_m * factor, start,
-                                 problem.frontier_rc)
-    direct_m = {x.frontier: x.cost_m for x in problem.candidates[robot]}
-    for f, d in enumerate(beyond_m):
-        if d < radius_m and f in direct_m and cand.cost_m + d - direct_m[f] <= detour * d:
-            shares[f] = 1.0 - d / radius_m
-    return shares
 
 
 class Hungarian(Strategy):
@@ -177,7 +146,7 @@ class InformationGain(Strategy):
         utility = {x.target_xy: gains.gain(cell(x.target_xy))
                    for r in problem.robots() for x in problem.candidates[r]}
 
-        def claim(robot: str, cand: Candidate) -> None:
+        def claim(cand: Candidate) -> None:
             gains.claim(cell(cand.target_xy))
             for xy in utility:  # only views that overlap the claimed one lose gain
                 if math.dist(xy, cand.target_xy) < 2 * c.gain_radius_m + cell_m:

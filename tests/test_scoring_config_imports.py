@@ -71,8 +71,6 @@ def test_unknown_config_keys_are_named(tmp_path):
         config_from_dict({"agent": {"v_max_mps": -1.0}})
     with pytest.raises(ValueError, match="agent.match_translation_weight"):
         config_from_dict({"agent": {"match_translation_weight": -5.0}})
-    with pytest.raises(ValueError, match="merger.follow_radius_m must be >= 0"):
-        config_from_dict({"merger": {"follow_radius_m": -1.0}})
     path = tmp_path / "c.toml"
     path.write_text("[run]\nseed = 5\nrobots = ['a', 'b']\n[sim]\nworld = 'maze'\n")
     c = load_config(path)

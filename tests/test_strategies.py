@@ -12,14 +12,13 @@ from hypothesis import strategies as st
 
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
 from gridmap.gain import GainMap, view_coverage
-from merger.assignment import AssignmentProblem, Candidate, frontier_candidates, planning_costs
+from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
 from merger.config import MergerConfig
 from merger.strategies import (
     ENTRY_POINT_GROUP,
     Greedy,
     Strategy,
     available_strategies,
-    follow_shares,
     make_strategy,
     register_strategy,
 )
@@ -89,59 +88,6 @@ def test_view_coverage_weighs_cells_by_distance_and_hides_them_behind_walls():
         pytest.approx((1 - 20 / 60) / 2)
     with pytest.raises(ValueError, match="radius"):
         view_coverage(classes, view, np.array([45]), np.array([90]), 0)
-
-
-def dead_end_problem():
-    """A corridor (y 4.6-6.8 m) with an unseen end at x 11.2 m, a dead-end room below it whose
-    far end (y 0.2 m) is unseen, and a closet door beside the room's top; both robots at the
-    corridor's start. 10 cm cells. Frontiers: 0 the room's far end, 1 the closet, 2 the
-    corridor's end."""
-    res = 0.1
-    classes = np.full((70, 120), OCCUPIED, np.uint8)
-    classes[46:68, 2:118] = FREE
-    classes[46:68, 112:118] = UNKNOWN
-    classes[2:46, 20:40] = FREE
-    classes[2:6, 20:40] = UNKNOWN
-    classes[36:46, 40:44] = UNKNOWN
-    robots = {"a": (1.0, 5.7), "b": (1.0, 5.7)}
-    c = CONFIG
-    frontiers, cands = frontier_candidates(classes, 0, 0, res, robots, c.frontier_min_cells,
-                                           c.planning_factor, c.robot_radius_m, c.inflation_m,
-                                           c.unknown_cost)
-    xy = [((f.centroid_rc[1] + 0.5) * res, (f.centroid_rc[0] + 0.5) * res) for f in frontiers]
-    assert [round(y) for _, y in xy] == [1, 4, 6]  # room's end, closet, corridor's end
-    return AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, 0, 0, res,
-                             [(f.rows, f.cols) for f in frontiers])
-
-
-def test_follow_shares_count_the_frontiers_beyond_a_target():
-    p = dead_end_problem()
-    costs = planning_costs(p.classes, CONFIG.planning_factor, p.res_m, CONFIG.robot_radius_m,
-                           CONFIG.inflation_m, CONFIG.unknown_cost)
-    by_frontier = {x.frontier: x for x in p.candidates["a"]}
-    closet = follow_shares(p, costs, CONFIG.planning_factor, "a", by_frontier[1], 8.0, 0.5)
-    # Sent to the closet, a goes on into the room (about 4 m of path further: share about
-    # 1/2), and barely down the corridor (7.6 m further); the closet is its own.
-    assert closet[1] == 1.0
-    assert 0.35 < closet[0] < 0.65
-    assert 0.0 < closet[2] < 0.1
-    # Sent down the corridor, nothing lies beyond its end; the room and closet are behind it.
-    end = follow_shares(p, costs, CONFIG.planning_factor, "a", by_frontier[2], 8.0, 0.5)
-    assert end.tolist() == [0.0, 0.0, 1.0]
-    # A radius shorter than the way into the room leaves it its worth.
-    assert follow_shares(p, costs, CONFIG.planning_factor, "a", by_frontier[1], 3.0, 0.5)[0] == 0
-
-
-def test_greedy_with_follow_sends_the_second_robot_elsewhere():
-    """a takes the closet. Without follow b goes on into the room beyond it (its far end is
-    more than 4 m from the closet, out of the view discount); with follow_radius_m = 8 that
-    room is a's to explore and b goes down the corridor."""
-    p = dead_end_problem()
-    plain = make_strategy("greedy", CONFIG).assign(p)
-    follow = make_strategy("greedy", MergerConfig(follow_radius_m=8.0)).assign(p)
-    assert plain["a"].frontier == follow["a"].frontier == 1
-    assert plain["b"].frontier == 0
-    assert follow["b"].frontier == 2
 
 
 def test_hysteresis_keeps_a_robot_on_its_current_target():
