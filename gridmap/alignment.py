@@ -206,18 +206,24 @@ def align(source_occ: np.ndarray, source_i0: int, source_j0: int, target_occ: np
         budget, -1, 0, 0, ex_cells, ex_rot)
     if t < 0:
         return Alignment((0.0, 0.0, 0.0), 0.0, 0.0, int(work), not done)
+    T = _source_pose(thetas[t], dy, dx, cres, tx0, ty0, mx, my)
+    if not done:  # out of budget: the attempt fails whatever the runner-up; spare its search
+        return Alignment(T, float(best), 0.0, int(work), True)
     # The runner-up only matters if it comes within min_margin of the best: search above that.
     t2, _, _, second, work2, done2 = _branch_and_bound(
         grids, levels, pad, rot_r, rot_c, keep.size, dy_lo, dy_hi, dx_lo, dx_hi,
         best - min_margin, budget, t, dy, dx, ex_cells, ex_rot)
-    th = float(thetas[t])
-    # The centroid lands at (dx, dy) coarse cells (plus the target origin); T maps source to it.
-    c, s = math.cos(th), math.sin(th)
-    tx = dx * cres + tx0 - (c * mx - s * my)
-    ty = dy * cres + ty0 - (s * mx + c * my)
-    th = (th + math.pi) % (2 * math.pi) - math.pi
-    return Alignment((tx, ty, th), float(best), float(second) if t2 >= 0 else None,
-                     int(work + work2), not (done and done2))
+    return Alignment(T, float(best), float(second) if t2 >= 0 else None, int(work + work2),
+                     not done2)
+
+
+def _source_pose(theta: float, dy: int, dx: int, cres: float, tx0: float, ty0: float,
+                 mx: float, my: float) -> tuple[float, float, float]:
+    """T_target_source of a leaf: the source centroid (mx, my), rotated by theta, lands at
+    coarse cell (dx, dy) of the target (whose cell 0 is at (tx0, ty0)) [m]."""
+    c, s = math.cos(theta), math.sin(theta)
+    return (dx * cres + tx0 - (c * mx - s * my), dy * cres + ty0 - (s * mx + c * my),
+            (theta + math.pi) % (2 * math.pi) - math.pi)
 
 
 def refine(T: tuple[float, float, float], source_occ: np.ndarray, source_i0: int,
