@@ -16,6 +16,13 @@ from numba import njit
 
 from gridmap.matching import gauss_newton, smooth_occupancy
 
+# From this many rotation steps on (a source reaching about 65 m from its centroid at 0.2 m),
+# rotations share the upper nodes of the search. Measured on segment maps of the shared logs
+# (the first third against the second, corrected poses): a 240 x 272 m campus pair ran out of the
+# 3e9-lookup budget in 32 s with a tree per rotation and finished in 18 s grouped; indoor pairs
+# (intel, aces, freiburg-079) did 0.3-2.2x the lookups grouped, so they keep a tree each.
+GROUPED_ROTATIONS = 2048
+
 
 @dataclass(frozen=True)
 class Alignment:
@@ -78,38 +85,96 @@ def _bound(grids, level, pr, pc, dy, dx, pad):
     return total / pr.shape[0]
 
 
+def rotation_groups(rot_r: np.ndarray, rot_c: np.ndarray, max_spread: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rotations in groups of 2^g consecutive steps, g = 0, 1, ... while no point's cell offsets
+    spread over more than max_spread cells within a group: per group and point the smallest row
+    and column offset over its rotations, and per group the largest spread (a point's cells over
+    the group lie within spread + 1 cells of its smallest offsets). Level g's groups are rows
+    first[g] .. first[g + 1] of the stacked arrays.
+
+    rot_r, rot_c : (rotations, points) cell offsets of each point at each rotation.
+    Returns (first (levels + 1,), min_r, min_c (groups, points), spread (groups,))."""
+    min_r, min_c, spread = [rot_r], [rot_c], [np.zeros(rot_r.shape[0], np.int64)]
+    max_r, max_c = rot_r, rot_c
+    while min_r[-1].shape[0] > 1:
+        n = min_r[-1].shape[0]
+        pair = np.minimum(np.arange(1, n + 1, 2), n - 1)  # group k: groups 2k and 2k + 1 below
+        lo_r = np.minimum(min_r[-1][::2], min_r[-1][pair])
+        lo_c = np.minimum(min_c[-1][::2], min_c[-1][pair])
+        hi_r = np.maximum(max_r[::2], max_r[pair])
+        hi_c = np.maximum(max_c[::2], max_c[pair])
+        wide = np.maximum(hi_r - lo_r, hi_c - lo_c).max(axis=1)
+        if wide.max() > max_spread:
+            break
+        min_r.append(lo_r)
+        min_c.append(lo_c)
+        spread.append(wide)
+        max_r, max_c = hi_r, hi_c
+    first = np.concatenate([[0], np.cumsum([a.shape[0] for a in min_r])]).astype(np.int64)
+    return first, np.concatenate(min_r), np.concatenate(min_c), np.concatenate(spread)
+
+
 @njit(cache=True)
-def _branch_and_bound(grids, levels, pad, rot_r, rot_c, n_pts, dy_lo, dy_hi, dx_lo, dx_hi,
-                      min_score, budget, ex_t, ex_dy, ex_dx, ex_cells, ex_rot):
+def _grid_level(size: int) -> int:
+    """The smallest level whose max windows (2^level cells) span size cells."""
+    lv = 0
+    while (1 << lv) < size:
+        lv += 1
+    return lv
+
+
+@njit(cache=True)
+def _node_bound(grids, first, min_r, min_c, spread, g, k, lv, dy, dx, pad):
+    """Upper bound of the score over rotation group k of level g and offsets [dy, dy + 2^lv) x
+    [dx, dx + 2^lv): each point's cells lie in a window of 2^lv + spread cells."""
+    row = first[g] + k
+    return _bound(grids, _grid_level((1 << lv) + spread[row]), min_r[row], min_c[row], dy, dx,
+                  pad)
+
+
+@njit(cache=True)
+def _branch_and_bound(grids, levels, pad, first, min_r, min_c, spread, group_levels, n_rot,
+                      dy_lo, dy_hi, dx_lo, dx_hi, min_score, budget, ex_t, ex_dy, ex_dx,
+                      ex_cells, ex_rot):
     """Best leaf (rotation index, dy, dx, score) over all rotations and offsets.
 
-    Roots (one per rotation and top-level offset block) are taken best bound first, and each is
-    searched depth first with children in bound order, so good leaves come early and prune the
-    rest. Leaves within ex_cells and ex_rot rotation steps of (ex_t, ex_dy, ex_dx) are skipped
-    when ex_t >= 0. Returns (t, dy, dx, score, work, complete).
+    A node is a group of 2^g consecutive rotations and a block of 2^lv x 2^lv offsets; it is
+    split in rotation while its points spread over more than half as many cells across the
+    group as the block is wide, else in translation, down to one rotation and one offset (the
+    exact score). Roots (groups of 2^group_levels rotations, top-level blocks) are taken best
+    bound first, each searched depth first with children in bound order, so good leaves come
+    early and prune the rest; rotations share the nodes where their differences are below the
+    block size. Leaves within ex_cells and ex_rot rotation steps of (ex_t, ex_dy, ex_dx) are
+    skipped when
+    ex_t >= 0. Returns (t, dy, dx, score, work, complete).
     """
-    n_rot = rot_r.shape[0]
+    n_pts = min_r.shape[1]
+    n_groups = first[group_levels + 1] - first[group_levels]
     step = 1 << levels
     ny = (dy_hi - dy_lo) // step + 1
     nx = (dx_hi - dx_lo) // step + 1
-    n_roots = n_rot * ny * nx
+    n_roots = n_groups * ny * nx
     root_b = np.empty(n_roots)
-    work = 0
-    for t in range(n_rot):
+    for k in range(n_groups):
         for a in range(ny):
             for b in range(nx):
-                root_b[(t * ny + a) * nx + b] = _bound(grids, levels, rot_r[t, :n_pts],
-                                                       rot_c[t, :n_pts], dy_lo + a * step,
-                                                       dx_lo + b * step, pad)
-    work += n_roots * n_pts
+                root_b[(k * ny + a) * nx + b] = _node_bound(
+                    grids, first, min_r, min_c, spread, group_levels, k, levels,
+                    dy_lo + a * step, dx_lo + b * step, pad)
+    work = n_roots * n_pts
     order = np.argsort(-root_b)
     best_t, best_dy, best_dx, best = -1, 0, 0, min_score
-    cap = 4 * (levels + 2)
+    cap = 4 * (levels + group_levels + 2)
+    st_g = np.empty(cap, np.int64)
+    st_k = np.empty(cap, np.int64)
     st_y = np.empty(cap, np.int64)
     st_x = np.empty(cap, np.int64)
     st_l = np.empty(cap, np.int64)
     st_b = np.empty(cap, np.float64)
     cb = np.empty(4)
+    cg = np.empty(4, np.int64)
+    ck = np.empty(4, np.int64)
     cy = np.empty(4, np.int64)
     cx = np.empty(4, np.int64)
     for root in order:
@@ -117,38 +182,47 @@ def _branch_and_bound(grids, levels, pad, rot_r, rot_c, n_pts, dy_lo, dy_hi, dx_
             break  # sorted: no later root can beat the best leaf
         if work > budget:
             return best_t, best_dy, best_dx, best, work, False
-        t = root // (ny * nx)
-        a = (root // nx) % ny
-        b = root % nx
-        pr = rot_r[t, :n_pts]
-        pc = rot_c[t, :n_pts]
-        sp = 0
-        st_y[0], st_x[0], st_l[0], st_b[0] = dy_lo + a * step, dx_lo + b * step, levels, \
-            root_b[root]
+        st_g[0], st_k[0] = group_levels, root // (ny * nx)
+        st_y[0], st_x[0] = dy_lo + ((root // nx) % ny) * step, dx_lo + (root % nx) * step
+        st_l[0], st_b[0] = levels, root_b[root]
         sp = 1
         while sp > 0:
             sp -= 1
-            y, x, lv, bb = st_y[sp], st_x[sp], st_l[sp], st_b[sp]
+            g, k, y, x, lv, bb = st_g[sp], st_k[sp], st_y[sp], st_x[sp], st_l[sp], st_b[sp]
             if bb <= best:
                 continue
-            if lv == 0:
+            if g == 0 and lv == 0:
                 if ex_t >= 0:
-                    dt = abs(t - ex_t)
+                    dt = abs(k - ex_t)
                     dt = min(dt, n_rot - dt)
                     if dt <= ex_rot and (y - ex_dy) ** 2 + (x - ex_dx) ** 2 <= ex_cells * ex_cells:
                         continue
-                best, best_t, best_dy, best_dx = bb, t, y, x
+                best, best_t, best_dy, best_dx = bb, k, y, x
                 continue
-            half = 1 << (lv - 1)
-            for q in range(4):
-                cy[q] = y + (q // 2) * half
-                cx[q] = x + (q % 2) * half
-                cb[q] = _bound(grids, lv - 1, pr, pc, cy[q], cx[q], pad)
-            work += 4 * n_pts
-            idx = np.argsort(cb)  # push the best last so it pops first
+            n = 0
+            if g > 0 and (lv == 0 or 2 * spread[first[g] + k] > (1 << lv)):
+                for half in range(2):  # split the rotations
+                    kk = 2 * k + half
+                    if kk < first[g] - first[g - 1]:
+                        cg[n], ck[n], cy[n], cx[n] = g - 1, kk, y, x
+                        cb[n] = _node_bound(grids, first, min_r, min_c, spread, g - 1, kk, lv,
+                                            y, x, pad)
+                        n += 1
+                nl = lv
+            else:
+                half = 1 << (lv - 1)
+                for q in range(4):  # split the offsets
+                    cg[n], ck[n], cy[n], cx[n] = g, k, y + (q // 2) * half, x + (q % 2) * half
+                    cb[n] = _node_bound(grids, first, min_r, min_c, spread, g, k, lv - 1,
+                                        cy[n], cx[n], pad)
+                    n += 1
+                nl = lv - 1
+            work += n * n_pts
+            idx = np.argsort(cb[:n])  # push the best last so it pops first
             for q in idx:
                 if cb[q] > best and cy[q] <= dy_hi and cx[q] <= dx_hi:
-                    st_y[sp], st_x[sp], st_l[sp], st_b[sp] = cy[q], cx[q], lv - 1, cb[q]
+                    st_g[sp], st_k[sp], st_y[sp], st_x[sp] = cg[q], ck[q], cy[q], cx[q]
+                    st_l[sp], st_b[sp] = nl, cb[q]
                     sp += 1
     return best_t, best_dy, best_dx, best, work, True
 
@@ -195,24 +269,33 @@ def align(source_occ: np.ndarray, source_i0: int, source_j0: int, target_occ: np
         rot_r[t] = np.floor(y / cres).astype(np.int64)
     h, w = field.shape
     levels = max(1, int(math.ceil(math.log2(max(h, w)))) - 2)
+    if n_rot >= GROUPED_ROTATIONS:
+        # Roots are blocks of 2^(levels - 1) offsets over groups of rotations whose points
+        # spread over at most as many cells: 2^levels-cell windows, the top grid, bound them.
+        root_level = levels - 1
+        first, min_r, min_c, spread = rotation_groups(rot_r, rot_c, 1 << root_level)
+    else:  # each rotation a tree of its own, blocks of 2^levels at the roots
+        root_level = levels
+        first, min_r, min_c, spread = rotation_groups(rot_r, rot_c, 0)
+    group_levels = first.size - 2
     grids = precompute_max_grids(field, levels)
     pad = 1 << levels
     # Offsets that put the cloud's centroid anywhere over the target.
     dy_lo, dy_hi, dx_lo, dx_hi = 0, h, 0, w
     ex_cells = exclusion_m / cres
     ex_rot = int(exclusion_rad / (2 * math.pi / n_rot))
-    t, dy, dx, best, work, done = _branch_and_bound(
-        grids, levels, pad, rot_r, rot_c, keep.size, dy_lo, dy_hi, dx_lo, dx_hi, min_score,
-        budget, -1, 0, 0, ex_cells, ex_rot)
+    search = (grids, root_level, pad, first, min_r, min_c, spread, group_levels, n_rot,
+              dy_lo, dy_hi, dx_lo, dx_hi)
+    t, dy, dx, best, work, done = _branch_and_bound(*search, min_score, budget, -1, 0, 0,
+                                                    ex_cells, ex_rot)
     if t < 0:
         return Alignment((0.0, 0.0, 0.0), 0.0, 0.0, int(work), not done)
     T = _source_pose(thetas[t], dy, dx, cres, tx0, ty0, mx, my)
     if not done:  # out of budget: the attempt fails whatever the runner-up; spare its search
         return Alignment(T, float(best), 0.0, int(work), True)
     # The runner-up only matters if it comes within min_margin of the best: search above that.
-    t2, _, _, second, work2, done2 = _branch_and_bound(
-        grids, levels, pad, rot_r, rot_c, keep.size, dy_lo, dy_hi, dx_lo, dx_hi,
-        best - min_margin, budget, t, dy, dx, ex_cells, ex_rot)
+    t2, _, _, second, work2, done2 = _branch_and_bound(*search, best - min_margin, budget, t,
+                                                       dy, dx, ex_cells, ex_rot)
     return Alignment(T, float(best), float(second) if t2 >= 0 else None, int(work + work2),
                      not done2)
 

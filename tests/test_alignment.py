@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from gridmap.alignment import align, precompute_max_grids, refine
+from gridmap import alignment
+from gridmap.alignment import align, precompute_max_grids, refine, rotation_groups
 from gridmap.cells import OCCUPIED, classify
 from gridmap.grid import Grid, GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
@@ -120,3 +121,39 @@ def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_
     a, b, _ = pieces(ref, 0.0, math.radians(rotation_deg))
     match = gated_match(a, b, MergerConfig())
     assert match is not None and match.reason != ""
+
+
+def test_rotation_groups_hold_every_member_rotation_within_their_spread():
+    rng = np.random.default_rng(4)
+    n_rot, n_pts = 37, 50
+    rot_r = np.cumsum(rng.integers(-1, 2, (n_rot, n_pts)), axis=0)
+    rot_c = np.cumsum(rng.integers(-1, 2, (n_rot, n_pts)), axis=0)
+    first, min_r, min_c, spread = rotation_groups(rot_r, rot_c, 8)
+    assert first[1] == n_rot and spread.max() <= 8 and first.size > 3  # a few levels
+    for g in range(first.size - 1):
+        size = 1 << g
+        for k in range(first[g + 1] - first[g]):
+            members = slice(k * size, min((k + 1) * size, n_rot))
+            row = first[g] + k
+            assert (min_r[row] == rot_r[members].min(axis=0)).all()
+            assert (min_c[row] == rot_c[members].min(axis=0)).all()
+            assert spread[row] == max((rot_r[members] - min_r[row]).max(),
+                                      (rot_c[members] - min_c[row]).max())
+
+
+def test_grouped_rotations_find_what_a_tree_per_rotation_finds(intel, monkeypatch):
+    """The search sharing nodes among rotations (used for sources reaching far, on campus
+    scales) is exact: on an Intel pair the same pose, score and runner-up, for a different
+    number of lookups."""
+    n = len(intel)
+    T_true = (3.0, -2.0, 2.0)
+    target, occ_t = _map(intel[:n // 2], (0.0, 0.0, 0.0))
+    source, occ_s = _map(intel[n // 3:], invert(T_true))
+    args = (occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, 0.05)
+    per_rotation = align(*args, min_score=0.3, min_margin=0.4)
+    monkeypatch.setattr(alignment, "GROUPED_ROTATIONS", 0)
+    grouped = align(*args, min_score=0.3, min_margin=0.4)
+    assert grouped.T == per_rotation.T and grouped.score == per_rotation.score
+    assert per_rotation.second_score is not None  # the margin search found a runner-up
+    assert grouped.second_score == per_rotation.second_score
+    assert grouped.work != per_rotation.work
