@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.config import AgentConfig
-from agents.loop_closure import LoopCloser
+from agents.loop_closure import LoopCloser, LoopConfig
 from agents.navigation import plan_path, pure_pursuit
 from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
@@ -278,8 +278,10 @@ class Agent:
         pose (this scan goes in next, as any other). Cells that changed are sent again."""
         angles = scan.angles_rad()
         if self.loop_closer is None:
-            self.loop_closer = LoopCloser(angles, self.config.resolution_m)
-        if not self.loop_closer.add(self.pose, scan.ranges_m):
+            loop = (LoopConfig(odometry_edges=True, step_sigma_m=0.2)
+                    if self.config.loop_odometry_edges else LoopConfig())
+            self.loop_closer = LoopCloser(angles, self.config.resolution_m, loop)
+        if not self.loop_closer.add(self.pose, scan.ranges_m, self._last_odom):
             return
         self.loops_closed += 1
         poses, ranges = self.loop_closer.poses, self.loop_closer.ranges

@@ -42,6 +42,10 @@ class AgentConfig:
     # or 2 deg from the last), optimised when a scan matches an old submap; the map is then
     # rebuilt at the corrected poses. For long trajectories (real logs); needs scan_matching.
     loop_closure: bool = False
+    # With loop closure: raw odometry between nodes as edges beside the matched steps, whose
+    # translation is then trusted to 0.2 m instead of 0.05 m (a matcher slides along corridors,
+    # odometry drifts in heading).
+    loop_odometry_edges: bool = False
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
     # Quantization of transmitted values, in cell-value units (1/32 log-odds): 1 is exact (int8
     # holds the clamps); k > 1 sends round(value / k), the merger holds that times k (within
@@ -63,6 +67,8 @@ class AgentConfig:
                              f"{self.match_rotation_weight!r}")
         if self.matcher not in ("map", "recent_scans"):
             raise ValueError(f"agent.matcher must be map or recent_scans, got {self.matcher!r}")
+        if self.loop_odometry_edges and not self.loop_closure:
+            raise ValueError("agent.loop_odometry_edges needs agent.loop_closure")
         if self.loop_closure and not self.scan_matching:
             raise ValueError("agent.loop_closure needs agent.scan_matching")
         if self.max_yields < 0:

@@ -64,11 +64,16 @@ class LoopConfig:
     # robot at rest, as a replayed one after its segment, adds nothing but work).
     node_distance_m: float = 0.2
     node_angle_rad: float = math.radians(2.0)
+    # Raw odometry between nodes as edges of their own beside the matched steps (odometry
+    # drifts in heading, a matcher slides along corridors: each holds what the other loses).
+    odometry_edges: bool = False
+    odometry_sigma_m: float = 0.05
+    odometry_sigma_rad: float = math.radians(5.0)
 
     def __post_init__(self) -> None:
         for name in ("window_m", "window_max_m", "window_rad", "step_rad", "sigma_cells",
                      "range_cap_m", "step_sigma_m", "step_sigma_rad", "loop_sigma_m",
-                     "loop_sigma_rad", "huber_sigmas"):
+                     "loop_sigma_rad", "huber_sigmas", "odometry_sigma_m", "odometry_sigma_rad"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"loop closure {name} must be positive, got "
                                  f"{getattr(self, name)!r}")
@@ -106,13 +111,15 @@ class LoopCloser:
         self.ranges: list[np.ndarray] = []
         self.travelled_m: list[float] = []  # path length at each node
         self._steps: list[Pose2] = []  # matched step from node k to k + 1
+        self.odometry: list[Pose2 | None] = []  # raw odometry at each node, when given
         self.loops: list[tuple[LoopEdge, Pose2]] = []
         self.submaps: list[_Submap] = []
 
-    def add(self, pose: Pose2, ranges_m: np.ndarray) -> bool:
-        """Add the scan taken at pose (the matcher's estimate) unless the robot barely moved
-        since the last node; True when a loop closed and the graph was optimised (self.poses
-        then holds the corrected poses of every node)."""
+    def add(self, pose: Pose2, ranges_m: np.ndarray, odometry: Pose2 | None = None) -> bool:
+        """Add the scan taken at pose (the matcher's estimate; odometry: the raw odometry
+        pose then, for odometry_edges) unless the robot barely moved since the last node; True
+        when a loop closed and the graph was optimised (self.poses then holds the corrected
+        poses of every node)."""
         c = self.config
         self.scans_added += 1
         if self.poses:
@@ -124,6 +131,7 @@ class LoopCloser:
         else:
             self.travelled_m.append(0.0)
         self.poses.append(pose)
+        self.odometry.append(odometry)
         self.node_scans.append(self.scans_added - 1)
         self.ranges.append(np.asarray(ranges_m, dtype=np.float64))
         k = len(self.poses) - 1
@@ -184,11 +192,19 @@ class LoopCloser:
     def _optimise(self) -> None:
         c = self.config
         n = len(self.poses)
-        self.poses = optimise_pose_graph(
-            self.poses,
-            np.array(list(range(n - 1)) + [e.anchor for e, _ in self.loops]),
-            np.array(list(range(1, n)) + [e.node for e, _ in self.loops]),
-            np.array(self._steps + [p for _, p in self.loops], dtype=np.float64),
-            np.array([1 / c.step_sigma_m] * (n - 1) + [1 / c.loop_sigma_m] * len(self.loops)),
-            np.array([1 / c.step_sigma_rad] * (n - 1) + [1 / c.loop_sigma_rad] * len(self.loops)),
-            c.huber_sigmas, c.max_evaluations)
+        ei = list(range(n - 1)) + [e.anchor for e, _ in self.loops]
+        ej = list(range(1, n)) + [e.node for e, _ in self.loops]
+        z = self._steps + [p for _, p in self.loops]
+        w_xy = [1 / c.step_sigma_m] * (n - 1) + [1 / c.loop_sigma_m] * len(self.loops)
+        w_th = [1 / c.step_sigma_rad] * (n - 1) + [1 / c.loop_sigma_rad] * len(self.loops)
+        odo = self.odometry
+        for k in range(n - 1) if c.odometry_edges else ():
+            if odo[k] is not None and odo[k + 1] is not None:
+                ei.append(k)
+                ej.append(k + 1)
+                z.append(compose(invert(odo[k]), odo[k + 1]))
+                w_xy.append(1 / c.odometry_sigma_m)
+                w_th.append(1 / c.odometry_sigma_rad)
+        self.poses = optimise_pose_graph(self.poses, np.array(ei), np.array(ej),
+                                         np.array(z, dtype=np.float64), np.array(w_xy),
+                                         np.array(w_th), c.huber_sigmas, c.max_evaluations)

@@ -49,6 +49,36 @@ def test_a_loop_edge_pulls_a_drifted_circle_back_onto_its_start():
     assert max(math.dist(p[:2], t[:2]) for p, t in zip(lc.poses, truth, strict=True)) < 0.5 * before
 
 
+def test_odometry_edges_hold_the_translation_a_matcher_slides_along_a_corridor():
+    """40 steps of 0.5 m down a corridor. The matcher slides 5 cm too far each step but keeps
+    the heading; odometry has the length right and turns 1 deg too far each step. Matched
+    steps alone end 2 m off; with the odometry edges (0.05 m / 5 deg against the matched 0.2 m
+    / 1 deg) each holds what the other loses."""
+    n = 41
+    truth = [(0.5 * k, 0.0, 0.0) for k in range(n)]
+    matched = [(0.55 * k, 0.0, 0.0) for k in range(n)]
+    odometry = [truth[0]]
+    for _ in range(n - 1):
+        odometry.append(compose(odometry[-1], (0.5, 0.0, math.radians(1.0))))
+
+    def solved(config: LoopConfig) -> list:
+        lc = LoopCloser(np.zeros(1), 0.05, config)
+        lc.poses, lc.odometry = list(matched), list(odometry)
+        lc._steps = [compose(invert(a), b) for a, b in zip(matched, matched[1:], strict=False)]
+        lc._optimise()
+        return lc.poses
+
+    alone = solved(LoopConfig(step_sigma_m=0.2))
+    both = solved(LoopConfig(step_sigma_m=0.2, odometry_edges=True))
+    assert math.dist(alone[-1][:2], truth[-1][:2]) == pytest.approx(2.0, abs=0.01)
+    # Along the corridor the odometry's length holds (0.05 m against 0.2 m per step: the
+    # slide shrinks to 1/17); across it, the odometry's turn leaks in with weight 1/26 per
+    # step, 0.04 deg, and bends the end 0.27 m sideways.
+    assert abs(both[-1][0] - truth[-1][0]) < 0.15
+    assert math.dist(both[-1][:2], truth[-1][:2]) < 0.35
+    assert max(abs(p[2]) for p in both) < math.radians(2.0)
+
+
 def test_adopting_a_rebuilt_map_marks_exactly_the_changed_cells_dirty():
     spec = GridSpec(0.05)
     angles = np.linspace(-math.pi, math.pi, 90, endpoint=False)
@@ -79,6 +109,10 @@ def test_loop_closure_and_matcher_settings_reject_bad_values():
         AgentConfig(scan_matching=True, matcher="icp")
     with pytest.raises(ValueError, match="needs agent.scan_matching"):
         AgentConfig(loop_closure=True)
+    with pytest.raises(ValueError, match="needs agent.loop_closure"):
+        AgentConfig(scan_matching=True, loop_odometry_edges=True)
+    with pytest.raises(ValueError, match="odometry_sigma_m"):
+        LoopConfig(odometry_sigma_m=-0.1)
 
 
 def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(data_dir):
