@@ -88,6 +88,7 @@ def _build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--poses", choices=("corrected", "odometry"), default="corrected")
     rp.add_argument("--config", type=Path, help="run configuration TOML")
     rp.add_argument("--out", type=Path, default=Path("out-replay"))
+    rp.add_argument("--quiet", action="store_true", help="no progress line")
 
     bench = sub.add_parser("bench", help="benchmarks; prints one JSON object")
     bench.add_argument("--run-seconds", type=float, default=120.0,
@@ -205,7 +206,7 @@ def _cmd_replay(args) -> int:
     from experiments.replay import replay
 
     config = load_config(args.config).replace(run={"out_dir": str(args.out)})
-    m = replay(config, args.log, args.robots, args.poses).metrics
+    m = replay(config, args.log, args.robots, args.poses, progress=not args.quiet).metrics
     segs = "; ".join(f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in
                      m["segments"].items())
     print(f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "

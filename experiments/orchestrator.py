@@ -85,8 +85,10 @@ def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
 
 
 def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor | None,
-              progress: bool) -> None:
-    """Start sim, merger and agents, follow the run until the sim ends, then stop them all."""
+              progress: bool, end_s: float | None = None) -> None:
+    """Start sim, merger and agents, follow the run until the sim ends, then stop them all.
+    Without a monitor (no truth: a replayed log) the progress line shows the sim time of the
+    merger's map stream against end_s."""
     procs: dict[str, subprocess.Popen] = {}
     try:
         procs["sim"] = _spawn("sim", config_path, out)
@@ -94,7 +96,7 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         procs["merger"] = _spawn("merger", config_path, out)
         for r in config.run.robots:
             procs[r] = _spawn("agent", config_path, out, ["--id", r])
-        _monitor_until_sim_exits(config, monitor, procs, progress)
+        _monitor_until_sim_exits(config, monitor, procs, progress, end_s)
         _wait_all(procs, SHUTDOWN_GRACE_S)
     finally:
         _kill_all(procs)
@@ -128,7 +130,8 @@ def _wait_for_port(hub: str, proc: subprocess.Popen) -> None:
 
 
 def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
-                             procs: dict[str, subprocess.Popen], progress: bool) -> None:
+                             procs: dict[str, subprocess.Popen], progress: bool,
+                             end_s: float | None = None) -> None:
     keys = Keys(config.run.run_id)
     bus = Bus(keys, "monitor", config.run.hub)
     tick_s = config.sim.tick_s
@@ -146,12 +149,16 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                        f"{p.log_file.name}")  # type: ignore[attr-defined]
             ev = bus.next_event(0.2)
-            if ev is None or ev.kind != "msg" or monitor is None:
+            if ev is None or ev.kind != "msg" or (monitor is None and not progress):
                 continue
             try:
                 update = MapUpdate.decode(ev.payload)
             except DecodeError as e:
                 log.warning("monitor dropped a bad map update: %s", e)
+                continue
+            if monitor is None:  # progress of a replay: its sim time only
+                print(f"\rsim {update.tick * tick_s:7.1f} s of {end_s or 0:.1f} s", end="",
+                      flush=True)
                 continue
             monitor.apply(update)
             row = monitor.record(update.tick * tick_s, tick_s)

@@ -25,8 +25,10 @@ from sim.log_player import split_log
 from transport.bus import free_tcp_port
 
 
-def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str) -> RunResult:
-    """Replay log_path as n_robots with poses "corrected" or "odometry"; outputs in out_dir."""
+def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
+           progress: bool = False) -> RunResult:
+    """Replay log_path as n_robots with poses "corrected" or "odometry"; outputs in out_dir.
+    progress: a line with the sim time, against the end (the longest segment and the drain)."""
     if poses == "corrected" and config.agent.loop_closure:
         raise ValueError("agent.loop_closure corrects odometry: it is for --poses odometry")
     log = read_carmen(log_path)
@@ -43,7 +45,9 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str) -> RunR
     write_config(config, out / "config.toml")
     warm_kernels()
     t0 = time.monotonic()
-    run_nodes(config, out / "config.toml", out, None, progress=False)
+    end_s = (max(len(s.ranges) for s in segments) * config.sim.tick_s
+             + config.sim.log_drain_s)
+    run_nodes(config, out / "config.toml", out, None, progress, end_s)
     wall_s = time.monotonic() - t0
     metrics = _write_outputs(out, config, log, segments, poses, wall_s, log_path)
     return RunResult(out, metrics)

@@ -1,6 +1,7 @@
 """Replaying real logs: segments, raw odometry, and a whole replay through the nodes."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -57,9 +58,14 @@ def test_a_largest_range_held_by_few_beams_is_a_return_not_a_code(intel_path):
 
 @pytest.mark.slow
 @pytest.mark.network
-def test_intel_replay_with_corrected_poses_merges_every_segment(intel_path, tmp_path):
+def test_intel_replay_with_corrected_poses_merges_every_segment(intel_path, tmp_path, capsys):
     m = replay(RunConfig().replace(run={"out_dir": str(tmp_path)}), intel_path, 3,
-               "corrected").metrics
+               "corrected", progress=True).metrics
+    # The progress line counts sim time up to the end: the longest segment (910 scans in 3,
+    # one per 0.1 s tick) and the 60 s drain.
+    shown = re.findall(r"sim +([0-9.]+) s of ([0-9.]+) s", capsys.readouterr().out)
+    assert shown and {end for _, end in shown} == {"90.4"}
+    assert 0 <= float(shown[0][0]) < float(shown[-1][0]) <= 90.4
     assert m["all_merged"]
     for r, s in m["segments"].items():
         assert s["error_m"] < 0.10 and s["error_deg"] < 1.0, r

@@ -69,7 +69,7 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
     metrics = out / "metrics.json"
     if not metrics.exists():
         cmd = [sys.executable, "-m", "experiments.cli", "replay", str(log), "--robots",
-               str(args.robots), "--poses", poses, "--out", str(out),
+               str(args.robots), "--poses", poses, "--out", str(out), "--quiet",
                *(["--config", str(args.config)] if args.config else [])]
         try:
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
