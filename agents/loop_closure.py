@@ -197,14 +197,15 @@ class LoopCloser:
         z = self._steps + [p for _, p in self.loops]
         w_xy = [1 / c.step_sigma_m] * (n - 1) + [1 / c.loop_sigma_m] * len(self.loops)
         w_th = [1 / c.step_sigma_rad] * (n - 1) + [1 / c.loop_sigma_rad] * len(self.loops)
-        odo = self.odometry
-        for k in range(n - 1) if c.odometry_edges else ():
-            if odo[k] is not None and odo[k + 1] is not None:
-                ei.append(k)
-                ej.append(k + 1)
-                z.append(compose(invert(odo[k]), odo[k + 1]))
-                w_xy.append(1 / c.odometry_sigma_m)
-                w_th.append(1 / c.odometry_sigma_rad)
+        if c.odometry_edges:
+            odo = self.odometry
+            for k in range(n - 1):
+                if odo[k] is not None and odo[k + 1] is not None:
+                    ei.append(k)
+                    ej.append(k + 1)
+                    z.append(compose(invert(odo[k]), odo[k + 1]))
+                    w_xy.append(1 / c.odometry_sigma_m)
+                    w_th.append(1 / c.odometry_sigma_rad)
         self.poses = optimise_pose_graph(self.poses, np.array(ei), np.array(ej),
                                          np.array(z, dtype=np.float64), np.array(w_xy),
                                          np.array(w_th), c.huber_sigmas, c.max_evaluations)
