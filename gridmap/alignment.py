@@ -134,7 +134,7 @@ def _node_bound(grids, first, min_r, min_c, spread, g, k, lv, dy, dx, pad):
 
 
 @njit(cache=True)
-def _branch_and_bound(grids, levels, pad, first, min_r, min_c, spread, group_levels, n_rot,
+def _branch_and_bound(grids, root_level, pad, first, min_r, min_c, spread, group_levels, n_rot,
                       dy_lo, dy_hi, dx_lo, dx_hi, min_score, budget, ex_t, ex_dy, ex_dx,
                       ex_cells, ex_rot):
     """Best leaf (rotation index, dy, dx, score) over all rotations and offsets.
@@ -142,16 +142,15 @@ def _branch_and_bound(grids, levels, pad, first, min_r, min_c, spread, group_lev
     A node is a group of 2^g consecutive rotations and a block of 2^lv x 2^lv offsets; it is
     split in rotation while its points spread over more than half as many cells across the
     group as the block is wide, else in translation, down to one rotation and one offset (the
-    exact score). Roots (groups of 2^group_levels rotations, top-level blocks) are taken best
+    exact score). Roots (groups of 2^group_levels rotations, blocks of 2^root_level) are taken best
     bound first, each searched depth first with children in bound order, so good leaves come
     early and prune the rest; rotations share the nodes where their differences are below the
     block size. Leaves within ex_cells and ex_rot rotation steps of (ex_t, ex_dy, ex_dx) are
-    skipped when
-    ex_t >= 0. Returns (t, dy, dx, score, work, complete).
+    skipped when ex_t >= 0. Returns (t, dy, dx, score, work, complete).
     """
     n_pts = min_r.shape[1]
     n_groups = first[group_levels + 1] - first[group_levels]
-    step = 1 << levels
+    step = 1 << root_level
     ny = (dy_hi - dy_lo) // step + 1
     nx = (dx_hi - dx_lo) // step + 1
     n_roots = n_groups * ny * nx
@@ -160,12 +159,12 @@ def _branch_and_bound(grids, levels, pad, first, min_r, min_c, spread, group_lev
         for a in range(ny):
             for b in range(nx):
                 root_b[(k * ny + a) * nx + b] = _node_bound(
-                    grids, first, min_r, min_c, spread, group_levels, k, levels,
+                    grids, first, min_r, min_c, spread, group_levels, k, root_level,
                     dy_lo + a * step, dx_lo + b * step, pad)
     work = n_roots * n_pts
     order = np.argsort(-root_b)
     best_t, best_dy, best_dx, best = -1, 0, 0, min_score
-    cap = 4 * (levels + group_levels + 2)
+    cap = 4 * (root_level + group_levels + 2)
     st_g = np.empty(cap, np.int64)
     st_k = np.empty(cap, np.int64)
     st_y = np.empty(cap, np.int64)
@@ -184,7 +183,7 @@ def _branch_and_bound(grids, levels, pad, first, min_r, min_c, spread, group_lev
             return best_t, best_dy, best_dx, best, work, False
         st_g[0], st_k[0] = group_levels, root // (ny * nx)
         st_y[0], st_x[0] = dy_lo + ((root // nx) % ny) * step, dx_lo + (root % nx) * step
-        st_l[0], st_b[0] = levels, root_b[root]
+        st_l[0], st_b[0] = root_level, root_b[root]
         sp = 1
         while sp > 0:
             sp -= 1
