@@ -157,8 +157,8 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                 log.warning("monitor dropped a bad map update: %s", e)
                 continue
             if monitor is None:  # progress of a replay: its sim time only
-                print(f"\rsim {update.tick * tick_s:7.1f} s of {end_s or 0:.1f} s", end="",
-                      flush=True)
+                of = f" of {end_s:.1f} s" if end_s else ""
+                print(f"\rsim {update.tick * tick_s:7.1f} s{of}", end="", flush=True)
                 continue
             monitor.apply(update)
             row = monitor.record(update.tick * tick_s, tick_s)
