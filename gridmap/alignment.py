@@ -20,7 +20,7 @@ from gridmap.matching import gauss_newton, smooth_occupancy
 # rotations share the upper nodes of the search. Measured on segment maps of the shared logs
 # (the first third against the second, corrected poses): a 240 x 272 m campus pair ran out of the
 # 3e9-lookup budget in 32 s with a tree per rotation and finished in 18 s grouped; indoor pairs
-# (intel, aces, freiburg-079) did 0.3-2.2x the lookups grouped, so they keep a tree each.
+# (intel, aces, freiburg-079) did 0.3-1.9x the lookups grouped, so they keep a tree each.
 GROUPED_ROTATIONS = 2048
 
 
