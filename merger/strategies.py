@@ -140,8 +140,8 @@ class InformationGain(Strategy):
                         max(1, round(c.gain_radius_m / cell_m)))
 
         def cell(xy: tuple[float, float]) -> tuple[int, int]:
-            return (math.floor((xy[1] / problem.res_m - problem.j0) / factor),
-                    math.floor((xy[0] / problem.res_m - problem.i0) / factor))
+            r, col = problem.cell_of(xy)
+            return r // factor, col // factor
 
         utility = {x.target_xy: gains.gain(cell(x.target_xy))
                    for r in problem.robots() for x in problem.candidates[r]}
