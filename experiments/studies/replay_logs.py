@@ -6,8 +6,8 @@ per log and mode into experiments/results/replay/runs.csv (runs resume from --wo
 
 With --logs or --modes only those rows are run again; the table keeps the other rows. With
 --config every replay takes that run configuration (for instance
-experiments/results/replay/recent_loops.toml: the recent-scans matcher and loop closure), and
---table names the table its rows go to.
+experiments/results/replay/recent_loops.toml: the recent-scans matcher and loop closure), its
+replays resume from WORK/<config name>/, and --table names the table its rows go to.
 """
 
 from __future__ import annotations
@@ -48,9 +48,11 @@ def main(argv: list[str] | None = None) -> int:
         logs = [q for q in logs if q.parent.name in args.logs]
     table = RESULTS / args.table
     rows = {(r["log"], r["poses"]): r for r in _read(table)}
+    # A configuration's replays resume from folders of their own, not from the default's.
+    work = args.work / args.config.stem if args.config else args.work
     for log in logs:
         for poses in args.modes:
-            out = args.work / f"{log.parent.name}_{poses}"
+            out = work / f"{log.parent.name}_{poses}"
             rows[(log.parent.name, poses)] = _row(log, poses, out, args)
             print(json.dumps(rows[(log.parent.name, poses)]), flush=True)
             write_csv(table, list(rows.values()))
