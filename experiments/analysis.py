@@ -4,6 +4,7 @@ comparisons of strategies, both per seed (same building) with Student t-interval
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,10 +47,25 @@ def speedup(rows: list[dict], axes: list[str], level: str = "95") -> list[dict[s
     return out
 
 
+# What a paired comparison can be made on: name -> (value of a run's row, unit). Times to a
+# coverage level count the max sim time when never reached; "end" is the sim time the run ended
+# (explored, at its coverage stop, or at max sim time); "distance" the team's path length.
+PAIRED_METRICS: dict[str, tuple[Callable[[dict], float], str]] = {
+    **{f"t{level}": (lambda row, level=level: time_to(row, level), "s")
+       for level in ("90", "95", "99")},
+    "end": (lambda row: float(row["sim_time_s"]), "s"),
+    "distance": (lambda row: float(row["distance_total_m"]), "m"),
+}
+
+
 def paired_differences(rows: list[dict], axes: list[str], baseline: str,
-                       level: str = "95") -> list[dict[str, Any]]:
-    """Per robot count and strategy: mean of t(strategy) - t(baseline) over seeds with its
-    95 % t-interval; 'excludes_0' says whether the interval leaves out zero."""
+                       metric: str = "t95") -> list[dict[str, Any]]:
+    """Per robot count and strategy: mean of metric(strategy) - metric(baseline) over the
+    seeds both ran, with its 95 % t-interval; 'excludes_0' says whether the interval leaves out
+    zero. metric: a name of PAIRED_METRICS."""
+    if metric not in PAIRED_METRICS:
+        raise ValueError(f"unknown paired metric {metric!r} (known: {', '.join(PAIRED_METRICS)})")
+    value, unit = PAIRED_METRICS[metric]
     if STRATEGY_AXIS not in axes or SEED_AXIS not in axes:
         return []
     others = _other_axes(axes, STRATEGY_AXIS)
@@ -59,14 +75,28 @@ def paired_differences(rows: list[dict], axes: list[str], baseline: str,
     for key in sorted({k[0] for k in by}, key=str):
         seeds = sorted({k[2] for k in by if k[0] == key and k[1] == baseline})
         for strategy in strategies:
-            diffs = [time_to(by[(key, strategy, s)], level) - time_to(by[(key, baseline, s)],
-                                                                      level)
+            diffs = [value(by[(key, strategy, s)]) - value(by[(key, baseline, s)])
                      for s in seeds if (key, strategy, s) in by]
             mean, std, lo, hi = mean_interval(diffs)
             out.append({**dict(zip(others, key, strict=True)), "strategy": strategy,
                         "baseline": baseline, "seeds": len(diffs),
-                        f"diff_t{level}_mean_s": mean, "std": std, "ci95_lo": lo, "ci95_hi": hi,
-                        "excludes_0": lo is not None and (hi < 0 or lo > 0)})
+                        f"diff_{metric}_mean_{unit}": mean, "std": std, "ci95_lo": lo,
+                        "ci95_hi": hi, "excludes_0": lo is not None and (hi < 0 or lo > 0)})
+    return out
+
+
+def paired_table(rows: list[dict], axes: list[str], baseline: str) -> list[dict[str, Any]]:
+    """paired_differences on every PAIRED_METRICS entry, in one long table (a metric column,
+    mean in the metric's unit)."""
+    out = []
+    for metric, (_, unit) in PAIRED_METRICS.items():
+        for row in paired_differences(rows, axes, baseline, metric):
+            mean = row.pop(f"diff_{metric}_mean_{unit}")
+            head = {k: v for k, v in row.items() if k not in ("std", "ci95_lo", "ci95_hi",
+                                                               "excludes_0")}
+            out.append({**head, "metric": metric, "unit": unit, "diff_mean": mean,
+                        "std": row["std"], "ci95_lo": row["ci95_lo"],
+                        "ci95_hi": row["ci95_hi"], "excludes_0": row["excludes_0"]})
     return out
 
 
@@ -82,10 +112,13 @@ def write_table(path: Path, rows: list[dict]) -> None:
 
 
 def write_analysis(out: Path, rows: list[dict], axes: list[str]) -> None:
-    """speedup.csv and paired comparisons against nearest (and greedy) where the axes allow."""
+    """speedup.csv and paired comparisons against nearest (and greedy) where the axes allow:
+    paired_vs_B.csv on time to 95 %, paired_vs_B_metrics.csv on every PAIRED_METRICS entry."""
     write_table(out / "speedup.csv", speedup(rows, axes))
     strategies = {r.get(STRATEGY_AXIS) for r in rows}
     for baseline in ("nearest", "greedy"):
         if baseline in strategies and len(strategies) > 1:
             write_table(out / f"paired_vs_{baseline}.csv",
                         paired_differences(rows, axes, baseline))
+            write_table(out / f"paired_vs_{baseline}_metrics.csv",
+                        paired_table(rows, axes, baseline))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.analysis import paired_differences, speedup
+from experiments.analysis import paired_differences, paired_table, speedup
 from experiments.outputs import WALL_CLOCK_KEYS
 from experiments.sweep import (
     collect,
@@ -110,6 +110,29 @@ def test_speedup_and_paired_differences_per_seed():
     assert diffs[(2, "greedy")]["diff_t95_mean_s"] == pytest.approx(225.0)
     assert diffs[(2, "greedy")]["excludes_0"] is False
     assert diffs[(1, "greedy")]["diff_t95_mean_s"] == pytest.approx(-30.0)
+
+
+def test_paired_differences_on_other_metrics_and_in_one_long_table():
+    axes = ["run.robots", "merger.strategy", "run.seed"]
+    runs = {("greedy", 0): (300.0, 410.0, 120.0), ("greedy", 1): (1000.0, 1000.0, 900.0),
+            ("nearest", 0): (350.0, 500.0, 150.0), ("nearest", 1): (800.0, 1000.0, 700.0)}
+    rows = [{"run.robots": 4, "merger.strategy": s, "run.seed": seed, "t90_s": t90,
+             "t95_s": None if end == 1000.0 else end - 10.0, "t99_s": None, "sim_time_s": end,
+             "distance_total_m": dist, "max_sim_time_s": 1000.0}
+            for (s, seed), (t90, end, dist) in runs.items()]
+    end = paired_differences(rows, axes, "nearest", "end")[0]
+    # greedy - nearest: 410 - 500 = -90 and 1000 - 1000 = 0
+    assert end["diff_end_mean_s"] == pytest.approx(-45.0) and end["seeds"] == 2
+    distance = paired_differences(rows, axes, "nearest", "distance")[0]
+    assert distance["diff_distance_mean_m"] == pytest.approx((-30.0 + 200.0) / 2)
+    table = {r["metric"]: r for r in paired_table(rows, axes, "nearest")}
+    assert set(table) == {"t90", "t95", "t99", "end", "distance"}
+    assert table["t90"]["diff_mean"] == pytest.approx((-50.0 + 200.0) / 2)
+    assert table["t95"]["diff_mean"] == pytest.approx((400.0 - 490.0 + 0.0) / 2)
+    assert table["t99"]["diff_mean"] == 0.0  # neither ever reached 99 %: both count 1000 s
+    assert table["distance"]["unit"] == "m" and table["end"]["unit"] == "s"
+    with pytest.raises(ValueError, match="unknown paired metric 'speed'"):
+        paired_differences(rows, axes, "nearest", "speed")
 
 
 def test_shipped_scenarios_parse():
