@@ -50,19 +50,25 @@ def speedup(rows: list[dict], axes: list[str], level: str = "95") -> list[dict[s
 # What a paired comparison can be made on: name -> (value of a run's row, unit). Times to a
 # coverage level count the max sim time when never reached; "end" is the sim time the run ended
 # (explored, at its coverage stop, or at max sim time); "distance" the team's path length.
-PAIRED_METRICS: dict[str, tuple[Callable[[dict], float], str]] = {
+PAIRED_METRICS: dict[str, tuple[Callable[[dict], float | None], str]] = {
     **{f"t{level}": (lambda row, level=level: time_to(row, level), "s")
        for level in ("90", "95", "99")},
-    "end": (lambda row: float(row["sim_time_s"]), "s"),
-    "distance": (lambda row: float(row["distance_total_m"]), "m"),
+    "end": (lambda row: _number(row.get("sim_time_s")), "s"),
+    "distance": (lambda row: _number(row.get("distance_total_m")), "m"),
 }
+
+
+def _number(value: Any) -> float | None:
+    """A row's value as a float, None when the run has none (it failed)."""
+    return float(value) if isinstance(value, int | float) else None
 
 
 def paired_differences(rows: list[dict], axes: list[str], baseline: str,
                        metric: str = "t95") -> list[dict[str, Any]]:
     """Per robot count and strategy: mean of metric(strategy) - metric(baseline) over the
     seeds both ran, with its 95 % t-interval; 'excludes_0' says whether the interval leaves out
-    zero. metric: a name of PAIRED_METRICS."""
+    zero. metric: a name of PAIRED_METRICS; a seed where either run lacks the value is left
+    out."""
     if metric not in PAIRED_METRICS:
         raise ValueError(f"unknown paired metric {metric!r} (known: {', '.join(PAIRED_METRICS)})")
     value, unit = PAIRED_METRICS[metric]
@@ -75,8 +81,9 @@ def paired_differences(rows: list[dict], axes: list[str], baseline: str,
     for key in sorted({k[0] for k in by}, key=str):
         seeds = sorted({k[2] for k in by if k[0] == key and k[1] == baseline})
         for strategy in strategies:
-            diffs = [value(by[(key, strategy, s)]) - value(by[(key, baseline, s)])
+            pairs = [(value(by[(key, strategy, s)]), value(by[(key, baseline, s)]))
                      for s in seeds if (key, strategy, s) in by]
+            diffs = [a - b for a, b in pairs if a is not None and b is not None]
             mean, std, lo, hi = mean_interval(diffs)
             out.append({**dict(zip(others, key, strict=True)), "strategy": strategy,
                         "baseline": baseline, "seeds": len(diffs),
@@ -91,12 +98,9 @@ def paired_table(rows: list[dict], axes: list[str], baseline: str) -> list[dict[
     out = []
     for metric, (_, unit) in PAIRED_METRICS.items():
         for row in paired_differences(rows, axes, baseline, metric):
-            mean = row.pop(f"diff_{metric}_mean_{unit}")
-            head = {k: v for k, v in row.items() if k not in ("std", "ci95_lo", "ci95_hi",
-                                                               "excludes_0")}
-            out.append({**head, "metric": metric, "unit": unit, "diff_mean": mean,
-                        "std": row["std"], "ci95_lo": row["ci95_lo"],
-                        "ci95_hi": row["ci95_hi"], "excludes_0": row["excludes_0"]})
+            mean_key = f"diff_{metric}_mean_{unit}"
+            out.append({("diff_mean" if k == mean_key else k): v for k, v in row.items()}
+                       | {"metric": metric, "unit": unit})
     return out
 
 

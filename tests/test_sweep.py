@@ -131,6 +131,9 @@ def test_paired_differences_on_other_metrics_and_in_one_long_table():
     assert table["t95"]["diff_mean"] == pytest.approx((400.0 - 490.0 + 0.0) / 2)
     assert table["t99"]["diff_mean"] == 0.0  # neither ever reached 99 %: both count 1000 s
     assert table["distance"]["unit"] == "m" and table["end"]["unit"] == "s"
+    rows[1]["distance_total_m"] = None  # greedy seed 1 failed: that seed is left out
+    distance = paired_differences(rows, axes, "nearest", "distance")[0]
+    assert distance["seeds"] == 1 and distance["diff_distance_mean_m"] == pytest.approx(-30.0)
     with pytest.raises(ValueError, match="unknown paired metric 'speed'"):
         paired_differences(rows, axes, "nearest", "speed")
 
