@@ -202,11 +202,15 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_replay(args) -> int:
-    from experiments.config import load_config
+    from experiments.config import config_sets, load_config
     from experiments.replay import replay
 
     config = load_config(args.config).replace(run={"out_dir": str(args.out)})
-    m = replay(config, args.log, args.robots, args.poses, progress=not args.quiet).metrics
+    # A config file that sets agent.scan_matching decides it; else only odometry poses match.
+    matching = config.agent.scan_matching if config_sets(args.config, "agent",
+                                                         "scan_matching") else None
+    m = replay(config, args.log, args.robots, args.poses, progress=not args.quiet,
+               scan_matching=matching).metrics
     segs = "; ".join(f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in
                      m["segments"].items())
     print(f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "

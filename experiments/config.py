@@ -94,6 +94,14 @@ def load_config(path: str | Path | None) -> RunConfig:
     return config_from_dict(data, str(path))
 
 
+def config_sets(path: str | Path | None, table: str, key: str) -> bool:
+    """Whether the run configuration TOML at path (None: no file) sets [table] key."""
+    if path is None:
+        return False
+    data = tomllib.loads(Path(path).read_text())  # load_config has read it: no new errors
+    return isinstance(data.get(table), dict) and key in data[table]
+
+
 def write_config(config: RunConfig, path: Path) -> None:
     """Write the resolved configuration with versions and the git revision in [meta]."""
     tables = {t: to_table(getattr(config, t)) for t in TABLES}

@@ -26,9 +26,10 @@ from transport.bus import free_tcp_port
 
 
 def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
-           progress: bool = False) -> RunResult:
+           progress: bool = False, scan_matching: bool | None = None) -> RunResult:
     """Replay log_path as n_robots with poses "corrected" or "odometry"; outputs in out_dir.
-    progress: a line with the sim time, against the end (the longest segment and the drain)."""
+    progress: a line with the sim time, against the end (the longest segment and the drain).
+    scan_matching: whether the agents match their scans; None: with odometry poses only."""
     if poses == "corrected" and config.agent.loop_closure:
         raise ValueError("agent.loop_closure corrects odometry: it is for --poses odometry")
     log = read_carmen(log_path)
@@ -39,7 +40,8 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
         run={"robots": robots, "known_starts": False, "hub": f"tcp/127.0.0.1:{port}",
              "run_id": f"replay-{port}", "starts": [list(s.start) for s in segments]},
         sim={"log": str(log_path), "log_poses": poses},
-        agent={"scan_matching": poses == "odometry"})
+        agent={"scan_matching": poses == "odometry" if scan_matching is None
+               else scan_matching})
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     write_config(config, out / "config.toml")

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.config import config_from_dict, load_config
+from experiments.config import config_from_dict, config_sets, load_config
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
 from gridmap.scoring import TruthRaster, reachable_area, score_classes
 
@@ -119,3 +119,12 @@ def test_only_sim_imports_pybullet_and_only_transport_imports_zenoh():
             assert f.relative_to(ROOT).parts[0] == "sim", f
         if "zenoh" in names:
             assert f.relative_to(ROOT).parts[0] == "transport", f
+
+
+def test_config_sets_tells_a_key_the_file_sets_from_a_default(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text("[agent]\nscan_matching = false\n")
+    assert config_sets(path, "agent", "scan_matching")  # set, though to the default
+    assert not config_sets(path, "agent", "loop_closure")
+    assert not config_sets(path, "sim", "scan_matching")
+    assert not config_sets(None, "agent", "scan_matching")
