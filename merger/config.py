@@ -20,6 +20,7 @@ class MergerConfig:
     discount_radius_m: float = 4.0  # utility discounted near assigned targets (Burgard)
     hysteresis_m: float = 2.0  # bonus of a robot's current target
     gain_radius_m: float = 4.0  # sensor disc of the "gain" strategy's information gain
+    passage_width_m: float = 1.2  # "rooms": openings up to this wide (doors) separate rooms
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
     goal_flip_limit: int = 3  # moved off a target this often: not sent back till its goal ends
     min_explore_time_s: float = 3.0
@@ -48,7 +49,8 @@ class MergerConfig:
             raise ValueError(f"merger.strategy must be one of {', '.join(sorted(known))}, "
                              f"got {self.strategy!r}")
         for name in ("resolution_m", "assign_period_s", "map_period_s", "inflation_m",
-                     "discount_radius_m", "set_aside_radius_m", "gain_radius_m"):
+                     "discount_radius_m", "set_aside_radius_m", "gain_radius_m",
+                     "passage_width_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"merger.{name} must be positive, got {getattr(self, name)!r}")
         if min(self.frontier_min_cells, self.planning_factor, self.end_after_rounds,

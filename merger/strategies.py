@@ -10,6 +10,10 @@ Built in:
 - gain: greedy on information gain measured on the map: a target is worth the unknown cells a
   sensor there could see (rays stopped by walls), minus what targets chosen before it already
   claim, so robots are spread by what they will see rather than by distance alone.
+- rooms: optimal one-to-one assignment of robots to rooms rather than to frontiers (in the
+  manner of Wurm, Stachniss and Burgard 2008): the known free space is cut at doors
+  (gridmap.rooms), each robot goes to its cheapest frontier in the room it is given, and a room
+  gets a second robot only when there are more robots than rooms.
 
 All of them see path costs on the global map, and give a robot's current target the same
 hysteresis bonus, so they differ only in how they coordinate.
@@ -32,6 +36,7 @@ from scipy.optimize import linear_sum_assignment
 
 from gridmap.gain import GainMap, view_coverage
 from gridmap.paths import coarsen_classes
+from gridmap.rooms import RoomMap, frontier_rooms
 from merger.assignment import AssignmentProblem, Candidate
 
 if TYPE_CHECKING:
@@ -155,8 +160,43 @@ class InformationGain(Strategy):
         return self.sequential(problem, lambda x: utility[x.target_xy], claim)
 
 
+class Rooms(Strategy):
+    name = "rooms"
+
+    def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
+        """Hungarian on robots x rooms, the cost of a room being the robot's cheapest frontier
+        in it; robots left over when rooms run out are matched again, rooms reused."""
+        factor = self.config.planning_factor  # rooms need no finer cells than planning
+        rooms = RoomMap(coarsen_classes(problem.classes, factor), problem.res_m * factor,
+                        self.config.passage_width_m)
+        room_of = frontier_rooms(rooms, [(rows // factor, cols // factor)
+                                         for rows, cols in problem.frontier_rc])
+        best: dict[str, dict[int, tuple[float, Candidate]]] = {}
+        for r in problem.robots():
+            best[r] = {}
+            for cand in problem.candidates[r]:
+                room, cost = room_of[cand.frontier], self.cost(problem, r, cand)
+                if room not in best[r] or cost < best[r][room][0]:
+                    best[r][room] = (cost, cand)
+        chosen: dict[str, Candidate] = {}
+        left = sorted(best)
+        while left:
+            rooms = sorted({room for r in left for room in best[r]})
+            unreachable = 1e9  # larger than any path cost; such pairs are never kept
+            costs = np.full((len(left), len(rooms)), unreachable)
+            for a, r in enumerate(left):
+                for b, room in enumerate(rooms):
+                    if room in best[r]:
+                        costs[a, b] = best[r][room][0]
+            for a, b in zip(*linear_sum_assignment(costs), strict=True):
+                if costs[a, b] < unreachable:
+                    chosen[left[a]] = best[left[a]][rooms[b]][1]
+            left = [r for r in left if r not in chosen]
+        return chosen
+
+
 _BUILTIN: dict[str, type[Strategy]] = {
-    s.name: s for s in (Nearest, Greedy, Hungarian, InformationGain)}
+    s.name: s for s in (Nearest, Greedy, Hungarian, InformationGain, Rooms)}
 _registered: dict[str, type[Strategy]] = {}
 
 

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
 from gridmap.gain import GainMap, view_coverage
+from gridmap.rooms import RoomMap, frontier_rooms
 from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
 from merger.config import MergerConfig
 from merger.strategies import (
@@ -93,7 +94,7 @@ def test_view_coverage_weighs_cells_by_distance_and_hides_them_behind_walls():
 def test_hysteresis_keeps_a_robot_on_its_current_target():
     cands = {"a": [Candidate(0, (1.0, 0.0), 3.0), Candidate(1, (5.0, 0.0), 2.0)]}
     p = problem(cands, [(1, 0), (5, 0)], current={"a": (1.2, 0.0)})
-    for name in ("nearest", "greedy", "hungarian", "gain"):
+    for name in ("nearest", "greedy", "hungarian", "gain", "rooms"):
         assert make_strategy(name, CONFIG).assign(p)["a"].frontier == 0, name
 
 
@@ -167,6 +168,53 @@ def test_gain_strategy_prefers_the_view_into_the_large_unknown_and_spreads_robot
                                                                   for r in ("a", "b")}
 
 
+def two_rooms(door_m=1.0, east_seen=False):
+    """Two 4 x 5 m rooms (5 cm cells) side by side, walls around, a door of door_m in the wall
+    between them at y = 2.5 m; the west room known and free with an unknown patch in its
+    middle, the east one unknown unless east_seen."""
+    classes = np.full((100, 182), UNKNOWN, np.uint8)
+    classes[:, :80] = FREE
+    classes[:, 82:] = FREE if east_seen else UNKNOWN
+    classes[[0, 1, 98, 99], :] = OCCUPIED
+    classes[:, [0, 1, 80, 81, 180, 181]] = OCCUPIED
+    half = round(door_m / 0.05 / 2)
+    classes[50 - half:50 + half, 80:82] = FREE
+    classes[70:80, 40:50] = UNKNOWN  # not seen yet: what the west room's frontier borders
+    return classes
+
+
+def test_rooms_are_cut_at_doors_and_a_door_to_an_unseen_room_is_a_room_of_its_own():
+    assert RoomMap(two_rooms(1.0, east_seen=True), 0.05, 1.2).n_rooms == 2
+    assert RoomMap(two_rooms(2.0, east_seen=True), 0.05, 1.2).n_rooms == 1  # no door: open
+    rooms = RoomMap(two_rooms(1.0), 0.05, 1.2)
+    assert rooms.n_rooms == 1
+    patch = (np.array([69, 69, 69]), np.array([44, 45, 46]))  # free cells south of the patch
+    door = (np.array([45, 50, 54]), np.array([81, 81, 81]))  # the doorway, unknown beyond
+    assert frontier_rooms(rooms, [patch, door, patch]) == [1, 2, 1]
+    assert rooms.in_passage(50, 81) and not rooms.in_passage(69, 45)
+    with pytest.raises(ValueError, match="passage_width_m"):
+        RoomMap(two_rooms(), 0.05, 0.0)
+
+
+def test_rooms_sends_a_second_robot_to_another_room_where_hungarian_keeps_both_in_one():
+    """Frontiers 0 and 1 lie in the west room, frontier 2 in the door to the unseen east room.
+    The cheapest one-to-one assignment on frontiers puts both robots in the west room (1 + 1.5);
+    by room, b takes the door (1 + 4 < 5 + 1.2)."""
+    xy = [(2.2, 3.45), (2.0, 1.0), (4.05, 2.5)]
+    cands = {"a": [Candidate(0, xy[0], 1.0), Candidate(1, xy[1], 2.0), Candidate(2, xy[2], 5.0)],
+             "b": [Candidate(0, xy[0], 1.2), Candidate(1, xy[1], 1.5), Candidate(2, xy[2], 4.0)]}
+    p = problem(cands, xy, classes=two_rooms())
+    hungarian = make_strategy("hungarian", CONFIG).assign(p)
+    assert (hungarian["a"].frontier, hungarian["b"].frontier) == (0, 1)
+    rooms = make_strategy("rooms", CONFIG).assign(p)
+    assert (rooms["a"].frontier, rooms["b"].frontier) == (0, 2)
+    # A third robot, c, is cheapest into the west room (0.5): b and c take the two rooms
+    # (0.5 + 4), and a, matched again with the rooms reused, gets its cheapest, frontier 0.
+    cands["c"] = [Candidate(0, xy[0], 3.0), Candidate(1, xy[1], 0.5), Candidate(2, xy[2], 6.0)]
+    three = make_strategy("rooms", CONFIG).assign(problem(cands, xy, classes=two_rooms()))
+    assert [three[r].frontier for r in "abc"] == [0, 2, 1]
+
+
 def test_unknown_strategy_is_an_error_naming_the_known_ones():
     with pytest.raises(ValueError, match="greedy"):
         MergerConfig(strategy="bogus")
@@ -229,7 +277,7 @@ def test_every_builtin_strategy_gives_each_robot_a_reachable_frontier_on_a_real_
           for f in frontiers]
     p = AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, truth.i0,
                           truth.j0, res, [(f.rows, f.cols) for f in frontiers])
-    for name in ("nearest", "greedy", "hungarian", "gain"):
+    for name in ("nearest", "greedy", "hungarian", "gain", "rooms"):
         chosen = make_strategy(name, CONFIG).assign(p)
         assert set(chosen) == set(robots_xy), name
         for r, c in chosen.items():
