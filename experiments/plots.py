@@ -228,8 +228,11 @@ def _bytes_against_coverage(folder: Path, out: Path, rows: list[dict], lines: li
     return _save(fig, folder / "bytes_against_coverage.png")
 
 
-def _speedup(folder: Path, rows: list[dict], axes: list[str], lines: list[str]) -> Path:
+def _speedup(folder: Path, rows: list[dict], axes: list[str], lines: list[str]
+             ) -> Path | None:
     table = speedup(rows, axes)
+    if not table:  # no 1-robot runs to divide by: an empty plot would say nothing
+        return None
     fig, ax = plt.subplots(figsize=(5.0, 3.8))
     counts = sorted({t["robots"] for t in table})
     for label in sorted({_label(t, lines) for t in table}):

@@ -9,6 +9,7 @@ import pytest
 
 from experiments.analysis import paired_differences, paired_table, speedup
 from experiments.outputs import WALL_CLOCK_KEYS
+from experiments.plots import _speedup
 from experiments.sweep import (
     collect,
     load_scenario,
@@ -110,6 +111,10 @@ def test_speedup_and_paired_differences_per_seed():
     assert diffs[(2, "greedy")]["diff_t95_mean_s"] == pytest.approx(225.0)
     assert diffs[(2, "greedy")]["excludes_0"] is False
     assert diffs[(1, "greedy")]["diff_t95_mean_s"] == pytest.approx(-30.0)
+    # Without 1-robot runs there is no speedup, and no empty speedup plot.
+    no_single = [r for r in rows if r["run.robots"] != 1]
+    assert speedup(no_single, axes) == []
+    assert _speedup(Path("unused"), no_single, axes, ["merger.strategy"]) is None
 
 
 def test_paired_differences_on_other_metrics_and_in_one_long_table():
