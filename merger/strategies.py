@@ -79,6 +79,22 @@ class Strategy(ABC):
         return chosen
 
 
+def one_to_one(costs: dict[str, dict[int, float]]) -> dict[str, int]:
+    """The optimal one-to-one matching of robots to options (scipy's linear_sum_assignment)
+    given each robot's cost [m] per option it can reach: {robot: option}. A robot is left out
+    when the options run out or none of those left to it is reachable."""
+    robots = sorted(costs)
+    options = sorted({o for r in robots for o in costs[r]})
+    unreachable = 1e9  # larger than any path cost; such pairs are never kept
+    matrix = np.full((len(robots), len(options)), unreachable)
+    for a, r in enumerate(robots):
+        for b, o in enumerate(options):
+            if o in costs[r]:
+                matrix[a, b] = costs[r][o]
+    return {robots[a]: options[b] for a, b in zip(*linear_sum_assignment(matrix), strict=True)
+            if matrix[a, b] < unreachable}
+
+
 class Nearest(Strategy):
     name = "nearest"
 
@@ -116,16 +132,9 @@ class Hungarian(Strategy):
         if not robots:
             return {}
         by_frontier = {r: {x.frontier: x for x in problem.candidates[r]} for r in robots}
-        frontiers = sorted({f for r in robots for f in by_frontier[r]})
-        unreachable = 1e9  # larger than any path cost; such pairs are never kept
-        costs = np.full((len(robots), len(frontiers)), unreachable)
-        for a, r in enumerate(robots):
-            for b, f in enumerate(frontiers):
-                if f in by_frontier[r]:
-                    costs[a, b] = self.cost(problem, r, by_frontier[r][f])
-        rows, cols = linear_sum_assignment(costs)
-        chosen = {robots[a]: by_frontier[robots[a]][frontiers[b]]
-                  for a, b in zip(rows, cols, strict=True) if costs[a, b] < unreachable}
+        matched = one_to_one({r: {f: self.cost(problem, r, x) for f, x in by_frontier[r].items()}
+                              for r in robots})
+        chosen = {r: by_frontier[r][f] for r, f in matched.items()}
         for r in robots:  # more robots than frontiers they can reach: double up, cheapest first
             if r not in chosen:
                 chosen[r] = min(problem.candidates[r], key=lambda c, r=r: self.cost(problem, r, c))
@@ -181,16 +190,8 @@ class Rooms(Strategy):
         chosen: dict[str, Candidate] = {}
         left = sorted(best)
         while left:
-            rooms = sorted({room for r in left for room in best[r]})
-            unreachable = 1e9  # larger than any path cost; such pairs are never kept
-            costs = np.full((len(left), len(rooms)), unreachable)
-            for a, r in enumerate(left):
-                for b, room in enumerate(rooms):
-                    if room in best[r]:
-                        costs[a, b] = best[r][room][0]
-            for a, b in zip(*linear_sum_assignment(costs), strict=True):
-                if costs[a, b] < unreachable:
-                    chosen[left[a]] = best[left[a]][rooms[b]][1]
+            matched = one_to_one({r: {room: best[r][room][0] for room in best[r]} for r in left})
+            chosen.update({r: best[r][room][1] for r, room in matched.items()})
             left = [r for r in left if r not in chosen]
         return chosen
 
