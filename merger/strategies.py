@@ -191,6 +191,8 @@ class Rooms(Strategy):
         left = sorted(best)
         while left:
             matched = one_to_one({r: {room: best[r][room][0] for room in best[r]} for r in left})
+            if not matched:  # every robot here has a room, so a round always matches one
+                break
             chosen.update({r: best[r][room][1] for r, room in matched.items()})
             left = [r for r in left if r not in chosen]
         return chosen
