@@ -38,13 +38,22 @@ class TruthRaster:
         return np.maximum(d - 0.5 * self.resolution_m, 0.0)
 
 
+def drivable_regions(truth: TruthRaster, robot_radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The connected regions the robot centre can drive (free space eroded by the radius):
+    (H, W) labels, 0 where the centre cannot be, and each label's size in cells (index 0 is 0)."""
+    ok = truth.clearance_m() >= robot_radius_m
+    labels, _ = ndimage.label(ok, structure=np.ones((3, 3), dtype=bool))
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    return labels, sizes
+
+
 def centre_region(truth: TruthRaster, starts_xy: list[tuple[float, float]],
                   robot_radius_m: float) -> np.ndarray:
     """Cells the robot centre can reach: free space eroded by the radius, connected to a start."""
-    ok = truth.clearance_m() >= robot_radius_m
-    labels, _ = ndimage.label(ok, structure=np.ones((3, 3), dtype=bool))
+    labels, _ = drivable_regions(truth, robot_radius_m)
     keep = set()
-    h, w = ok.shape
+    h, w = labels.shape
     for x, y in starts_xy:
         r, c = truth.cell_of(x, y)
         if not (0 <= r < h and 0 <= c < w):

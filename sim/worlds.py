@@ -15,7 +15,7 @@ import numpy as np
 
 from gridmap.cells import FREE
 from gridmap.mapio import read_ros_map
-from gridmap.scoring import TruthRaster, centre_region
+from gridmap.scoring import TruthRaster, centre_region, drivable_regions
 
 BUILTIN = ("office", "maze")
 
@@ -200,7 +200,8 @@ def make_maze(size_m: tuple[float, float], seed: int, res_m: float = 0.05,
 def spread_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: float,
                   min_separation_m: float = 6.0) -> list[tuple[float, float, float]]:
     """Seeded start poses far apart (pairwise >= min_separation_m, so usually in different
-    rooms), all in the free space connected to the first one."""
+    rooms), all in the free space connected to the first one, which lies in the world's
+    largest drivable region."""
     if n_robots < 1:
         raise ValueError(f"need at least one robot, got {n_robots}")
     rng = np.random.default_rng([seed, 0x5B4EAD])
@@ -209,7 +210,7 @@ def spread_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: 
     ok = np.argwhere(clear >= robot_radius_m + 0.3)
     if ok.size == 0:
         raise ValueError("the world has no place with room for a robot")
-    first = ok[int(rng.integers(len(ok)))]
+    first = _pick_in_main_region(truth, ok, robot_radius_m + 0.1, rng)
     first_xy = ((first[1] + truth.i0 + 0.5) * res, (first[0] + truth.j0 + 0.5) * res)
     region = centre_region(truth, [first_xy], robot_radius_m + 0.1) & \
         (clear >= robot_radius_m + 0.3)
@@ -233,9 +234,29 @@ def _place_apart(candidates_xy: np.ndarray, starts: list, spacing_m: float, n_ro
     return len(starts) == n_robots
 
 
+def _pick_in_main_region(truth: TruthRaster, candidates: np.ndarray, margin_m: float,
+                         rng: np.random.Generator) -> np.ndarray:
+    """A seeded pick among candidate cells (rows of (row, col)) in the largest region the robot
+    centre can drive (radius margin_m) that holds any of them: on a real plan the building, not
+    a room whose door the plan draws shut. A first draw among all candidates is kept when it
+    lies there, so worlds of one region (the generators) keep the starts they always had."""
+    pick = candidates[int(rng.integers(len(candidates)))]
+    labels, sizes = drivable_regions(truth, margin_m)
+    label_of = labels[candidates[:, 0], candidates[:, 1]]
+    held = np.unique(label_of[label_of > 0])
+    if held.size == 0:
+        raise ValueError(f"no candidate start has {margin_m} m of clearance")
+    main = held[np.argmax(sizes[held])]
+    if labels[pick[0], pick[1]] == main:
+        return pick
+    inside = candidates[label_of == main]
+    return inside[int(rng.integers(len(inside)))]
+
+
 def depot_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: float,
                  spacing_m: float = 0.8) -> list[tuple[float, float, float]]:
-    """Seeded start poses: a depot point with clearance, the robots placed around it."""
+    """Seeded start poses: a depot point with clearance in the world's largest drivable
+    region, the robots placed around it."""
     if n_robots < 1:
         raise ValueError(f"need at least one robot, got {n_robots}")
     rng = np.random.default_rng([seed, 0xDE907])
@@ -246,7 +267,7 @@ def depot_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: f
         candidates = np.argwhere(clear >= robot_radius_m + 0.15)
     if candidates.size == 0:
         raise ValueError("the world has no place with room for a robot")
-    r, c = candidates[int(rng.integers(len(candidates)))]
+    r, c = _pick_in_main_region(truth, candidates, robot_radius_m + 0.1, rng)
     depot = ((c + truth.i0 + 0.5) * res, (r + truth.j0 + 0.5) * res)
     region = centre_region(truth, [depot], robot_radius_m + 0.1)
     ok = np.argwhere(region & (clear >= robot_radius_m + 0.15))

@@ -9,7 +9,8 @@ from PIL import Image
 
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
 from gridmap.mapio import read_ros_map, write_ros_map
-from sim.worlds import depot_starts, load_world, make_maze, make_office, rasterize
+from gridmap.scoring import TruthRaster, drivable_regions
+from sim.worlds import depot_starts, load_world, make_maze, make_office, rasterize, spread_starts
 
 
 def _ros_maps(data_dir):
@@ -93,6 +94,36 @@ def test_depot_starts_have_room_and_spacing():
         assert clear[r, c] >= 0.35
     d = [np.hypot(a[0] - b[0], a[1] - b[1]) for i, a in enumerate(starts) for b in starts[i + 1:]]
     assert min(d) >= 0.8
+
+
+def _two_sealed_rooms(res_m: float = 0.05) -> TruthRaster:
+    """A 6 x 6 m room and a 12 x 8 m room side by side, no door between them (0.1 m walls)."""
+    occupied = np.ones((round(8.2 / res_m), round(18.3 / res_m)), dtype=bool)
+    wall = round(0.1 / res_m)
+    occupied[wall:round(6.1 / res_m), wall:round(6.1 / res_m)] = False
+    occupied[wall:round(8.1 / res_m), round(6.2 / res_m):round(18.2 / res_m)] = False
+    return TruthRaster(occupied, res_m, 0, 0)
+
+
+def _in_largest_region(truth: TruthRaster, starts, margin_m: float = 0.3) -> bool:
+    labels, sizes = drivable_regions(truth, margin_m)
+    return all(labels[truth.cell_of(x, y)] == np.argmax(sizes) for x, y, _ in starts)
+
+
+def test_starts_lie_in_the_largest_drivable_region():
+    # The small room holds about a fifth of the places a depot may go: drawn among all of them,
+    # some of these 20 seeds would start the robots in a room they cannot leave.
+    truth = _two_sealed_rooms()
+    for seed in range(20):
+        assert _in_largest_region(truth, depot_starts(truth, 3, seed, 0.2)), seed
+        assert _in_largest_region(truth, spread_starts(truth, 2, seed, 0.2, 3.0)), seed
+
+
+def test_starts_on_a_real_plan_with_closed_rooms_lie_in_the_building(data_dir):
+    # Stage's autolab plan draws several rooms shut: 4 drivable regions of 155, 41, 32, 22 m2.
+    world = load_world(str(data_dir / "floorplans" / "stage_bitmaps" / "autolab.yaml"))
+    for seed in range(5):
+        assert _in_largest_region(world.truth, depot_starts(world.truth, 4, seed, 0.2)), seed
 
 
 def test_bad_world_inputs_are_named(tmp_path):
