@@ -15,7 +15,7 @@ import numpy as np
 
 from gridmap.cells import FREE
 from gridmap.mapio import read_ros_map
-from gridmap.scoring import TruthRaster, centre_region, drivable_regions
+from gridmap.scoring import TruthRaster, drivable_regions
 
 BUILTIN = ("office", "maze")
 
@@ -210,10 +210,10 @@ def spread_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: 
     ok = np.argwhere(clear >= robot_radius_m + 0.3)
     if ok.size == 0:
         raise ValueError("the world has no place with room for a robot")
-    first = _pick_in_main_region(truth, ok, robot_radius_m + 0.1, rng)
+    labels, sizes = drivable_regions(truth, robot_radius_m + 0.1)
+    first = _pick_in_main_region(labels, sizes, ok, rng)
     first_xy = ((first[1] + truth.i0 + 0.5) * res, (first[0] + truth.j0 + 0.5) * res)
-    region = centre_region(truth, [first_xy], robot_radius_m + 0.1) & \
-        (clear >= robot_radius_m + 0.3)
+    region = (labels == labels[first[0], first[1]]) & (clear >= robot_radius_m + 0.3)
     cells = np.argwhere(region)
     xy = (cells[:, ::-1] + [truth.i0 + 0.5, truth.j0 + 0.5]) * res
     starts = [(float(first_xy[0]), float(first_xy[1]), float(rng.uniform(-math.pi, math.pi)))]
@@ -234,18 +234,18 @@ def _place_apart(candidates_xy: np.ndarray, starts: list, spacing_m: float, n_ro
     return len(starts) == n_robots
 
 
-def _pick_in_main_region(truth: TruthRaster, candidates: np.ndarray, margin_m: float,
+def _pick_in_main_region(labels: np.ndarray, sizes: np.ndarray, candidates: np.ndarray,
                          rng: np.random.Generator) -> np.ndarray:
-    """A seeded pick among candidate cells (rows of (row, col)) in the largest region the robot
-    centre can drive (radius margin_m) that holds any of them: on a real plan the building, not
-    a room whose door the plan draws shut. A first draw among all candidates is kept when it
-    lies there, so worlds of one region (the generators) keep the starts they always had."""
+    """A seeded pick among candidate cells (rows of (row, col)) in the largest drivable region
+    (labels and sizes of gridmap.scoring.drivable_regions) that holds any of them: on a real
+    plan the building, not a room whose door the plan draws shut. A first draw among all
+    candidates is kept when it lies there, so worlds of one region (the generators) keep the
+    starts they always had."""
     pick = candidates[int(rng.integers(len(candidates)))]
-    labels, sizes = drivable_regions(truth, margin_m)
     label_of = labels[candidates[:, 0], candidates[:, 1]]
     held = np.unique(label_of[label_of > 0])
     if held.size == 0:
-        raise ValueError(f"no candidate start has {margin_m} m of clearance")
+        raise ValueError("no candidate start lies where the robot centre can drive")
     main = held[np.argmax(sizes[held])]
     if labels[pick[0], pick[1]] == main:
         return pick
@@ -267,9 +267,10 @@ def depot_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: f
         candidates = np.argwhere(clear >= robot_radius_m + 0.15)
     if candidates.size == 0:
         raise ValueError("the world has no place with room for a robot")
-    r, c = _pick_in_main_region(truth, candidates, robot_radius_m + 0.1, rng)
+    labels, sizes = drivable_regions(truth, robot_radius_m + 0.1)
+    r, c = _pick_in_main_region(labels, sizes, candidates, rng)
     depot = ((c + truth.i0 + 0.5) * res, (r + truth.j0 + 0.5) * res)
-    region = centre_region(truth, [depot], robot_radius_m + 0.1)
+    region = labels == labels[r, c]
     ok = np.argwhere(region & (clear >= robot_radius_m + 0.15))
     xy = (ok[:, ::-1] + [truth.i0 + 0.5, truth.j0 + 0.5]) * res
     order = np.argsort(np.hypot(xy[:, 0] - depot[0], xy[:, 1] - depot[1]), kind="stable")
