@@ -14,7 +14,7 @@ import numpy as np
 
 from agents.config import AgentConfig
 from agents.loop_closure import LoopCloser, LoopConfig
-from agents.navigation import plan_path, pure_pursuit
+from agents.navigation import GoalApproach, path_length_m, plan_path, pure_pursuit
 from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, box_patch, count_dirty, extract_dirty, mark_dirty
@@ -59,6 +59,7 @@ class _GoalState:
     yields: int = 0  # times it backed away for want of a path
     retreating: bool = False  # backing away (path holds the escape point)
     resume_tick: int = -1  # after backing away: waits until this tick, then plans again
+    approach: GoalApproach = field(default_factory=GoalApproach)
 
 
 class Agent:
@@ -115,6 +116,7 @@ class Agent:
         self.in_flight: dict[int, _InFlight] = {}
         self.publish_every = max(1, round(config.publish_period_s / tick_s))
         self.replan_every = max(1, round(config.replan_period_s / tick_s))
+        self.stall_after = max(1, round(config.stall_after_s / tick_s))
         self.ack_timeout = max(1, round(config.ack_timeout_s / tick_s))
         self.cells_updated = 0
         self.distance_m = 0.0
@@ -416,6 +418,10 @@ class Agent:
             if path is None:
                 return self._retreat_or_give_up(tick)
             g.path = path
+            g.approach.planned(tick, path_length_m(self.pose, path))
+        if g.approach.stalled(tick, self.stall_after):
+            self.state = "unreachable"  # driving, but no nearer: back and forth between routes
+            return 0.0, 0.0
         if self._no_progress(tick):
             g.replans_blocked += 1
             g.path = []

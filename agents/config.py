@@ -22,6 +22,9 @@ class AgentConfig:
     w_max_radps: float = 1.5
     blocked_after_s: float = 3.0  # no progress for this long while driving: blocked
     max_replans_blocked: int = 3  # then the goal is reported unreachable
+    # Driving, but the planned path to the goal not 0.5 m shorter than its shortest yet for this
+    # long: unreachable (a robot going back and forth between two routes on its own map).
+    stall_after_s: float = 40.0
     # No path to the goal: the way may be held by a teammate that waits for this robot in turn
     # (robots map each other as obstacles). Back away this far from what the own map shows, wait
     # yield_wait_s x (1 + the robot's rank in the run), so two such robots do not come back
@@ -55,7 +58,8 @@ class AgentConfig:
     def __post_init__(self) -> None:
         positive = ("resolution_m", "publish_period_s", "ack_timeout_s", "robot_radius_m",
                     "inflation_m", "replan_period_s", "lookahead_m", "goal_tolerance_m",
-                    "v_max_mps", "w_max_radps", "blocked_after_s", "yield_m", "yield_wait_s")
+                    "v_max_mps", "w_max_radps", "blocked_after_s", "yield_m", "yield_wait_s",
+                    "stall_after_s")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"agent.{name} must be positive, got {getattr(self, name)!r}")

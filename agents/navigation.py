@@ -4,6 +4,7 @@ cost) and following the path (pure pursuit with turning in place)."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -11,6 +12,31 @@ from gridmap.cells import LOGODDS_MODEL, CellModel
 from gridmap.grid import Grid
 from gridmap.paths import coarsen_classes, shortest_costs, trace_path, traversal_costs
 from gridmap.transform import Pose2, wrap_angle
+
+
+@dataclass
+class GoalApproach:
+    """How near a goal a robot has come: the shortest path planned to it so far, and the tick
+    it was last shortened by progress_m. A robot that drives but comes no nearer (back and forth
+    between two routes of its own map) shows as no shorter plan for a long time."""
+
+    best_m: float = math.inf
+    best_tick: int = -1
+    progress_m: float = 0.5
+
+    def planned(self, tick: int, length_m: float) -> None:
+        if length_m < self.best_m - self.progress_m:
+            self.best_m, self.best_tick = length_m, tick
+
+    def stalled(self, tick: int, after_ticks: int) -> bool:
+        """A plan was made, but none progress_m shorter than the best in after_ticks ticks."""
+        return self.best_tick >= 0 and tick - self.best_tick >= after_ticks
+
+
+def path_length_m(pose: Pose2, path: list[tuple[float, float]]) -> float:
+    """Length of the polyline from the pose through the waypoints [m]."""
+    points = [(pose[0], pose[1]), *path]
+    return sum(math.dist(a, b) for a, b in zip(points[:-1], points[1:], strict=True))
 
 
 def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int,

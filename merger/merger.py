@@ -24,6 +24,10 @@ from merger.fusion import Fusion
 from merger.strategies import make_strategy
 from transport.messages import Ack, Delta, ForwardedScan, Goal, MapUpdate, PoseEstimate, Status
 
+# Robots that failed to reach a target before it is set aside for all: one robot's failure may
+# be its own (a teammate in the way, its own map), a second one's says the target is the trouble.
+UNREACHABLE_FOR_ALL = 2
+
 
 def known_box(nknown: np.ndarray, margin: int, align: int
               ) -> tuple[int, int, int, int] | None:
@@ -82,14 +86,19 @@ class Merger:
         self.finished = False  # exploration declared over: no more assignment
         self._goals_issued: dict[str, int] = {r: 0 for r in robots}
         self.targets: dict[str, tuple[float, float] | None] = {r: None for r in robots}
-        # Targets a robot failed to reach or reached without resolving their frontier: frontiers
-        # near them are set aside for that robot (others may still take them).
+        # Frontiers near these targets are not offered to the robot. A target is set aside for
+        # the robot that failed to reach it, and for every robot of its cluster once it was
+        # reached (a sensor stood there and what is left is what no sensor resolves from there)
+        # or once UNREACHABLE_FOR_ALL robots failed to reach it.
         self.set_aside: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         # Targets a robot was moved off for one elsewhere, with how often, and those deferred
         # for it until its current goal ends (see _flip_flop).
         self.taken_off: dict[str, list[list]] = {r: [] for r in robots}
         self.deferred: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.flips_deferred = 0
+        # Every goal sent and every goal's end: (t_s, robot, goal_id, event, x_m, y_m), the
+        # target in the robot's cluster frame; event "sent", "stop", "reached" or "unreachable".
+        self.goal_log: list[tuple[float, str, int, str, float, float]] = []
         self.assign_every = max(1, round(config.assign_period_s / tick_s))
         self.map_every = max(1, round(config.map_period_s / tick_s))
         self.strategy = make_strategy(config.strategy, config)
@@ -145,8 +154,16 @@ class Merger:
         self.status_goal[s.robot] = s.goal_id
         if s.goal_id != self.goal_ids[s.robot] or s.goal_id < 0:
             return
-        if s.state in ("unreachable", "reached") and self.targets[s.robot] is not None:
-            self.set_aside[s.robot].append(self.targets[s.robot])
+        target = self.targets[s.robot]
+        if s.state in ("unreachable", "reached") and target is not None:
+            self._log_goal(s.tick, s.robot, s.goal_id, s.state, target)
+            self.set_aside[s.robot].append(target)
+            team = self.graph.cluster_of(s.robot).members  # the robots of the target's frame
+            failed = [r for r in team if not self._clear_of_xy(target, self.set_aside[r])]
+            if s.state == "reached" or len(failed) >= UNREACHABLE_FOR_ALL:
+                for r in team:
+                    if r != s.robot:
+                        self.set_aside[r].append(target)
             self.targets[s.robot] = None
             self.deferred[s.robot] = []
 
@@ -260,6 +277,7 @@ class Merger:
             cand = chosen.get(r)
             if cand is None:
                 if self.goal_ids[r] >= 0:  # nothing left for it: stop
+                    self._log_goal(k, r, self.goal_ids[r], "stop", self.targets[r])
                     self.targets[r] = None
                     self.goal_ids[r] = -1
                     out.append((r, "goal", Goal(r, k, -1, 0.0, 0.0)))
@@ -275,9 +293,15 @@ class Merger:
             self.targets[r] = cand.target_xy
             self._goals_issued[r] += 1
             self.goal_ids[r] = self._goals_issued[r]
+            self._log_goal(k, r, self.goal_ids[r], "sent", cand.target_xy)
             local = apply(invert(cluster.members[r]), *cand.target_xy)
             out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
         return out, any(cands.values())
+
+    def _log_goal(self, k: int, robot: str, goal_id: int, event: str,
+                  xy: tuple[float, float] | None) -> None:
+        x, y = xy if xy is not None else (math.nan, math.nan)
+        self.goal_log.append((round(k * self.tick_s, 3), robot, goal_id, event, x, y))
 
     def _flip_flop(self, robot: str, current: tuple[float, float] | None,
                    new: tuple[float, float]) -> bool:
@@ -304,7 +328,10 @@ class Merger:
         return False
 
     def _clear_of(self, cand: Candidate, points: list[tuple[float, float]]) -> bool:
-        return all(math.dist(cand.target_xy, p) > self.config.set_aside_radius_m for p in points)
+        return self._clear_of_xy(cand.target_xy, points)
+
+    def _clear_of_xy(self, xy: tuple[float, float], points: list[tuple[float, float]]) -> bool:
+        return all(math.dist(xy, p) > self.config.set_aside_radius_m for p in points)
 
     def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, i0: int, j0: int
                             ) -> None:

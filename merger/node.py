@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import logging
 import time
@@ -205,3 +206,13 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
              "flips_deferred": merger.flips_deferred,
              "downlink": {r: link.facts() for r, link in links.items()}}
     (out / "nodes" / "merger.json").write_text(json.dumps(facts, indent=1))
+    _write_goal_log(out / "nodes" / "goals.csv", merger.goal_log)
+
+
+def _write_goal_log(path: Path, rows: list[tuple]) -> None:
+    """The merger's goal history: one row per goal sent, stopped, reached or unreachable."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", "robot", "goal_id", "event", "x_m", "y_m"])
+        for t, robot, goal_id, event, x, y in rows:
+            w.writerow([t, robot, goal_id, event, round(x, 3), round(y, 3)])

@@ -9,6 +9,7 @@ import pytest
 
 from agents.agent import Agent
 from agents.config import AgentConfig
+from agents.navigation import GoalApproach
 from gridmap.scoring import TruthRaster
 from gridmap.transform import apply, invert
 from sim.config import SimConfig
@@ -80,3 +81,53 @@ def test_robots_that_block_each_other_in_a_door_yield_by_rank_and_both_get_throu
         _run(agents, sim, 400, start_tick=610)
         assert math.dist(sim.poses[1][:2], goals[1]) < 0.5
     sim.close()
+
+
+def test_goal_approach_counts_a_plan_shorter_than_the_best_by_half_a_metre_as_progress():
+    # Driving straight at 0.5 m/s, replanning each second (10 ticks): never stalled.
+    steady = GoalApproach()
+    for s in range(60):
+        steady.planned(10 * s, 30.0 - 0.5 * s)
+        assert not steady.stalled(10 * s, 400)
+    # Back and forth between two routes, 12 m and 14 m long: stalled 400 ticks after the
+    # first plan, and not a tick earlier.
+    swaying = GoalApproach()
+    for s in range(60):
+        swaying.planned(10 * s, 12.0 if s % 2 else 14.0)
+        assert swaying.stalled(10 * s, 400) == (10 * s >= 10 + 400)
+    # Plans 1 m shorter each second till a wall found at 10 s makes the next 10 m longer
+    # (21 m -> 31 m): no progress till a plan is below 20.5 m, at 21 s.
+    detour = GoalApproach()
+    lengths = [30.0 - s for s in range(10)] + [41.0 - s for s in range(10, 30)]
+    progress_ticks = []
+    for s, length in enumerate(lengths):
+        detour.planned(10 * s, length)
+        if detour.best_tick == 10 * s:
+            progress_ticks.append(10 * s)
+        if s == 20:  # 11 s since the last progress
+            assert detour.stalled(200, 110) and not detour.stalled(200, 111)
+    assert progress_ticks == [10 * s for s in range(10)] + [10 * s for s in range(21, 30)]
+    assert not GoalApproach().stalled(10**6, 1)  # nothing planned yet
+
+
+@pytest.mark.parametrize("stall_after_s", [2.0, 40.0])
+def test_a_robot_that_comes_no_nearer_its_goal_gives_it_up(stall_after_s):
+    """The robot is held still (its commands turn it, never move it) with blocked_after_s long:
+    the goal ends as unreachable stall_after_s after its first plan."""
+    sim = Simulation(_two_rooms(), [(1.0, 2.0, 0.0)], SimConfig(lidar_noise_m=0.0), 0)
+    config = AgentConfig(stall_after_s=stall_after_s, blocked_after_s=1000.0)
+    agent = Agent("r0", config, TICK_S)
+    agent.on_goal(_goal_in_own_frame(sim, 0, 1, (3.0, 2.0)))
+    states = []
+    for k in range(round(45.0 / TICK_S)):
+        ranges = sim.scans()
+        odom = sim.odometry(0)
+        scan = Scan("r0", k, ranges[0], sim.angle_min, sim.angle_inc, 10.0, odom)
+        _, cmd = agent.step(k, scan, odom)
+        sim.move([(0.0, cmd.w_radps)])
+        states.append(agent.state)
+    sim.close()
+    first_plan = states.index("driving")
+    gave_up = states.index("unreachable")
+    assert gave_up - first_plan == round(stall_after_s / TICK_S)
+    assert set(states[first_plan:gave_up]) == {"driving"}

@@ -1,0 +1,75 @@
+"""The merger core sets targets aside: for the robot that failed to reach one, for every robot
+once one was reached (its frontier left is what no sensor resolves from there) or once two robots
+failed to reach it. Before, each robot in turn chased a frontier behind a 0.8 m gap in a thin
+wall on Stage's hospital_section plan (4 robots, hungarian, seeds 0 and 3), each giving it up
+only after 40 s or more."""
+
+from test_goal_flips import corridor_delta
+
+from merger.config import MergerConfig
+from merger.merger import Merger
+from transport.messages import PoseEstimate, Status
+
+TICK_S = 0.1
+EVERY = 10  # ticks per assignment round at assign_period_s = 1 s
+NEAR, FAR = "B", "A"  # the corridor's frontiers at x = -5 m and x = +10 m
+
+
+class Team:
+    """Robots standing in test_goal_flips' corridor (r0's map is the global one)."""
+
+    def __init__(self, xs_m: list[float]):
+        self.robots = [f"r{n}" for n in range(len(xs_m))]
+        self.xs_m = xs_m
+        self.merger = Merger(self.robots, MergerConfig(strategy="nearest"), TICK_S,
+                             {r: (0.0, 0.0, 0.0) for r in self.robots})
+        self.n = 0
+        self.goal_ids = {r: -1 for r in self.robots}
+        self.targets: dict[str, str] = {}
+
+    def round(self) -> dict[str, str]:
+        """One assignment round; each robot's current target, B or A."""
+        self.n += 1
+        k = self.n * EVERY
+        self.merger.on_delta(corridor_delta(self.n, self.xs_m[0]))
+        for r, x in zip(self.robots, self.xs_m, strict=True):
+            self.merger.on_pose(PoseEstimate(r, k, (x, 0.0, 0.0)))
+        for robot, channel, goal in self.merger.tick(k)[0]:
+            if channel == "goal" and goal.goal_id >= 0:
+                self.goal_ids[robot] = goal.goal_id
+                self.targets[robot] = NEAR if goal.x_m < 0 else FAR
+                self.merger.on_status(Status(robot, k, "driving", goal.goal_id))
+        return dict(self.targets)
+
+    def ends(self, robot: str, state: str) -> None:
+        self.merger.on_status(Status(robot, self.n * EVERY + 1, state, self.goal_ids[robot]))
+
+
+def test_every_robot_takes_the_nearest_frontier_at_first():
+    assert Team([-1.0, 1.0, 2.0]).round() == {"r0": NEAR, "r1": NEAR, "r2": NEAR}
+
+
+def test_a_target_reached_is_set_aside_for_every_robot():
+    team = Team([-1.0, 1.0])
+    team.round()
+    team.ends("r0", "reached")
+    assert team.round() == {"r0": FAR, "r1": FAR}
+
+
+def test_one_robot_that_cannot_reach_a_target_leaves_it_to_the_others():
+    team = Team([-1.0, 1.0, 2.0])
+    team.round()
+    team.ends("r0", "unreachable")
+    assert team.round() == {"r0": FAR, "r1": NEAR, "r2": NEAR}
+
+
+def test_a_target_two_robots_cannot_reach_is_set_aside_for_all():
+    team = Team([-1.0, 1.0, 2.0])
+    team.round()
+    team.ends("r0", "unreachable")
+    team.round()
+    team.ends("r1", "unreachable")
+    assert team.round() == {"r0": FAR, "r1": FAR, "r2": FAR}
+    events = [(r, event) for _, r, _, event, _, _ in team.merger.goal_log]
+    assert events == [("r0", "sent"), ("r1", "sent"), ("r2", "sent"), ("r0", "unreachable"),
+                      ("r0", "sent"), ("r1", "unreachable"), ("r1", "sent"), ("r2", "sent")]
