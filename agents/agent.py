@@ -14,7 +14,13 @@ import numpy as np
 
 from agents.config import AgentConfig
 from agents.loop_closure import LoopCloser, LoopConfig
-from agents.navigation import GoalApproach, path_length_m, plan_path, pure_pursuit
+from agents.navigation import (
+    TURN_IN_PLACE_RAD,
+    GoalApproach,
+    path_length_m,
+    plan_path,
+    pure_pursuit,
+)
 from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, box_patch, count_dirty, extract_dirty, mark_dirty
@@ -37,6 +43,11 @@ from transport.messages import (
 )
 
 ESCAPE_HEADINGS = 16  # directions a robot without a path considers for backing away
+# Blocked: back off BACK_OFF_M, then, within CLEAR_OF_BLOCK_M of where it was blocked, turn in
+# place for heading errors above ALIGNED_RAD and look half as far ahead on the path.
+BACK_OFF_M, BACK_OFF_MPS = 0.4, 0.15
+ALIGNED_RAD = 0.15
+CLEAR_OF_BLOCK_M = 0.6
 
 
 @dataclass
@@ -56,6 +67,7 @@ class _GoalState:
     progress_pose: Pose2 | None = None
     progress_tick: int = 0
     recover_until_tick: int = -1  # backing off after being blocked
+    blocked_at: Pose2 | None = None  # where it was last blocked: it aligns closely till clear
     yields: int = 0  # times it backed away for want of a path
     retreating: bool = False  # backing away (path holds the escape point)
     resume_tick: int = -1  # after backing away: waits until this tick, then plans again
@@ -401,7 +413,7 @@ class Agent:
         c = self.config
         x, y, _ = self.pose
         if tick < g.recover_until_tick:
-            return -0.15, 0.0  # back off from what blocked us, then replan
+            return -BACK_OFF_MPS, 0.0  # back off from what blocked us, then replan
         if g.retreating:
             return self._retreat(tick)
         if tick < g.resume_tick:
@@ -430,15 +442,20 @@ class Agent:
                 self.state = "unreachable"
                 return 0.0, 0.0
             self.state = "blocked"
-            g.recover_until_tick = tick + max(1, round(1.0 / self.tick_s))
-            return -0.15, 0.0
+            g.blocked_at = self.pose
+            g.recover_until_tick = tick + max(1, round(BACK_OFF_M / BACK_OFF_MPS / self.tick_s))
+            return -BACK_OFF_MPS, 0.0
         if not g.path:
             return 0.0, 0.0
         if math.hypot(g.path[-1][0] - x, g.path[-1][1] - y) <= c.goal_tolerance_m:
             self.state = "reached"  # the nearest reachable point of the goal
             return 0.0, 0.0
         self.state = "driving"
-        v, w, nearest = pure_pursuit(self.pose, g.path, c.lookahead_m, c.v_max_mps, c.w_max_radps)
+        near_block = g.blocked_at is not None and \
+            math.dist(self.pose[:2], g.blocked_at[:2]) < CLEAR_OF_BLOCK_M
+        v, w, nearest = pure_pursuit(
+            self.pose, g.path, c.lookahead_m / 2 if near_block else c.lookahead_m, c.v_max_mps,
+            c.w_max_radps, ALIGNED_RAD if near_block else TURN_IN_PLACE_RAD)
         del g.path[:nearest]
         return v, w
 

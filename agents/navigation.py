@@ -13,6 +13,8 @@ from gridmap.grid import Grid
 from gridmap.paths import coarsen_classes, shortest_costs, trace_path, traversal_costs
 from gridmap.transform import Pose2, wrap_angle
 
+TURN_IN_PLACE_RAD = 0.6  # heading error [rad] above which pure pursuit turns in place
+
 
 @dataclass
 class GoalApproach:
@@ -89,7 +91,8 @@ def _nearest_free(cost: np.ndarray, goal: tuple[int, int], slack: int) -> tuple[
 
 
 def pure_pursuit(pose: Pose2, path: list[tuple[float, float]], lookahead_m: float,
-                 v_max_mps: float, w_max_radps: float) -> tuple[float, float, int]:
+                 v_max_mps: float, w_max_radps: float,
+                 turn_in_place_rad: float = TURN_IN_PLACE_RAD) -> tuple[float, float, int]:
     """Velocity (v, w) toward the path point lookahead_m ahead; returns the index of the
     nearest waypoint so the caller can drop passed ones."""
     x, y, yaw = pose
@@ -103,7 +106,7 @@ def pure_pursuit(pose: Pose2, path: list[tuple[float, float]], lookahead_m: floa
     heading = math.atan2(target[1] - y, target[0] - x)
     err = wrap_angle(heading - yaw)
     w = max(-w_max_radps, min(w_max_radps, 2.5 * err))
-    if abs(err) > 0.6:
+    if abs(err) > turn_in_place_rad:
         return 0.0, w, nearest  # turn in place first
     v = v_max_mps * math.cos(err) * min(1.0, math.hypot(path[-1][0] - x, path[-1][1] - y) / 0.5
                                         + 0.3)

@@ -131,3 +131,30 @@ def test_a_robot_that_comes_no_nearer_its_goal_gives_it_up(stall_after_s):
     gave_up = states.index("unreachable")
     assert gave_up - first_plan == round(stall_after_s / TICK_S)
     assert set(states[first_plan:gave_up]) == {"driving"}
+
+
+def _door_world(width_m: float) -> World:
+    """8 x 4 m, a 0.2 m wall at x = 4 m with a door of width_m centred on y = 2 m."""
+    occ = np.zeros((80, 160), bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    occ[:, 80:84] = True
+    half = round(width_m / 0.05 / 2)
+    occ[40 - half:40 + half, 80:84] = False
+    return World("door", TruthRaster(occ, 0.05, 0, 0))
+
+
+@pytest.mark.parametrize("offset_m", [0.13, 0.2])
+def test_a_robot_that_hits_a_tight_door_frame_backs_off_aligns_and_gets_through(offset_m):
+    """0.3 m before a 0.7 m door (0.3 m wider than the robot), offset_m off its axis: the robot
+    turns into the door and hits its frame. It used to back off 0.15 m and hit it again, till it
+    gave up (the Stage hospital_section plan's 0.65 m doors held a 1-robot run for 200 s); it
+    now backs off 0.4 m and turns in place until it faces the path, and gets through."""
+    sim = Simulation(_door_world(0.7), [(3.7, 2.0 + offset_m, 0.0)], SimConfig(lidar_noise_m=0.0),
+                     0)
+    agent = Agent("r0", AgentConfig(), TICK_S)
+    _run([agent], sim, 10)
+    agent.on_goal(_goal_in_own_frame(sim, 0, 1, (6.0, 2.0)))
+    states = _run([agent], sim, 300, start_tick=10)[0]
+    assert sim.collisions[0] > 0  # it did hit the frame
+    assert states[-1] == "reached" and math.dist(sim.poses[0][:2], (6.0, 2.0)) < 0.5
+    sim.close()
