@@ -69,7 +69,8 @@ def _build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", type=Path, help="sweep folder (default out/sweeps/<scenario>)")
     sw.add_argument("--shard", default="1/1", help="K/N: run only the K-th of N slices")
     sw.add_argument("--collect", nargs="+", type=Path, metavar="DIR",
-                    help="merge these sweep folders (shards) into --out instead of running")
+                    help="merge these sweep folders (shards) into --out instead of running; "
+                    "with SCENARIO, folders of parts of it (sub-scenarios)")
     sw.add_argument("--no-plots", action="store_true", help="tables only")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -183,9 +184,10 @@ def _cmd_sweep(args) -> int:
     from experiments.sweep import collect, load_scenario, parse_shard, run_sweep
 
     if args.collect:
-        if args.scenario is not None or args.out is None:
-            raise ValueError("--collect DIR... takes no scenario and needs --out")
-        result = collect(args.collect, args.out, plots=not args.no_plots)
+        if args.out is None:
+            raise ValueError("--collect DIR... needs --out")
+        whole = load_scenario(args.scenario) if args.scenario is not None else None
+        result = collect(args.collect, args.out, plots=not args.no_plots, scenario=whole)
     else:
         if args.scenario is None:
             raise ValueError("give a scenario TOML (or --collect DIR...)")

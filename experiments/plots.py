@@ -18,15 +18,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments.analysis import ROBOTS_AXIS, speedup, time_to, write_analysis  # noqa: E402
+from experiments.analysis import ROBOTS_AXIS, speedup, time_to  # noqa: E402
 from experiments.sweep import SEED_AXIS, mean_interval  # noqa: E402
 
 
 def plot_sweep(out: Path, rows: list[dict], axes: list[str]) -> list[Path]:
-    """Write every plot the axes allow into OUT/plots/ and the analysis tables into OUT."""
+    """Write every plot the axes allow into OUT/plots/."""
     if not rows:
         return []
-    write_analysis(out, rows, axes)
     folder = out / "plots"
     folder.mkdir(exist_ok=True)
     lines = [a for a in axes if a not in (SEED_AXIS, ROBOTS_AXIS)]

@@ -218,13 +218,22 @@ def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
     if bar is not None:
         bar.close()
     ordered = _ordered(rows, all_points)
-    write_results(out / "results.csv", list(scenario.axes), ordered)
-    write_summary(out / "summary.csv", list(scenario.axes), ordered)
+    write_tables(out, list(scenario.axes), ordered, plots)
     _write_failed(out / "failed.json", failed)
+    return SweepResult(out, ordered, failed)
+
+
+def write_tables(out: Path, axes: list[str], rows: list[dict], plots: bool = True) -> None:
+    """results.csv, summary.csv, the analysis tables and (with plots) OUT/plots/."""
+    from experiments.analysis import write_analysis
+
+    write_results(out / "results.csv", axes, rows)
+    write_summary(out / "summary.csv", axes, rows)
+    if rows:
+        write_analysis(out, rows, axes)
     if plots:
         from experiments.plots import plot_sweep
-        plot_sweep(out, ordered, list(scenario.axes))
-    return SweepResult(out, ordered, failed)
+        plot_sweep(out, rows, axes)
 
 
 def _end_with_parent() -> None:
@@ -436,8 +445,13 @@ def mean_interval(values: list[float], level: float = 0.95
 
 
 # --- several machines ----------------------------------------------------------------------
-def collect(dirs: list[Path], out: Path, plots: bool = True) -> SweepResult:
-    """Merge the results of shard folders of one scenario into OUT (tables and plots)."""
+def collect(dirs: list[Path], out: Path, plots: bool = True,
+            scenario: Scenario | None = None) -> SweepResult:
+    """Merge the results of sweep folders into OUT (tables and plots).
+
+    Without a scenario the folders must hold one and the same scenario (shards). With one, they
+    may hold parts of it (sub-scenarios: the same base, fewer axis values): every row must be
+    one of its runs (by identity), and the merged table is that scenario's."""
     if not dirs:
         raise ValueError("--collect needs at least one sweep folder")
     sources = []
@@ -446,25 +460,30 @@ def collect(dirs: list[Path], out: Path, plots: bool = True) -> SweepResult:
         if not path.exists():
             raise ValueError(f"{d} is not a sweep folder (no scenario.toml)")
         sources.append(tomllib.loads(path.read_text()))
-    if any(s != sources[0] for s in sources[1:]):
-        raise ValueError("the folders hold different scenarios; collect one scenario at a time")
-    first = Path(dirs[0]) / "scenario.toml"
-    scenario = parse_scenario(sources[0], first.read_text(), first.parent.name, str(first))
+    if scenario is None:
+        if any(s != sources[0] for s in sources[1:]):
+            raise ValueError("the folders hold different scenarios; collect one scenario at a "
+                             "time, or name the scenario they are parts of")
+        first = Path(dirs[0]) / "scenario.toml"
+        scenario = parse_scenario(sources[0], first.read_text(), first.parent.name, str(first))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _claim_folder(out, scenario)
     rows: dict[str, dict] = {}
+    all_points = points(scenario)
+    wanted = {p.run_hash for p in all_points}
     for d in dirs:
-        for r in read_results(Path(d) / "results.csv"):
+        found = read_results(Path(d) / "results.csv")
+        if foreign := [r for r in found if r["run_hash"] not in wanted]:
+            raise ValueError(f"{d} holds {len(foreign)} runs that are not runs of scenario "
+                             f"{scenario.name} (first: {foreign[0]['run_hash']}); collect only "
+                             "parts of it")
+        for r in found:
             if r["run_hash"] in rows:
                 continue  # the same run in two folders: the first one counts
             run_dir = Path(d) / str(r["run_dir"])
             r["run_dir"] = os.path.relpath(run_dir.resolve(), out.resolve())
             rows[r["run_hash"]] = r
-    ordered = _ordered(rows, points(scenario))
-    write_results(out / "results.csv", list(scenario.axes), ordered)
-    write_summary(out / "summary.csv", list(scenario.axes), ordered)
-    if plots:
-        from experiments.plots import plot_sweep
-        plot_sweep(out, ordered, list(scenario.axes))
+    ordered = _ordered(rows, all_points)
+    write_tables(out, list(scenario.axes), ordered, plots)
     return SweepResult(out, ordered, {})

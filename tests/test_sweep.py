@@ -206,6 +206,24 @@ def test_sweeps_are_bit_identical_across_jobs_resume_and_collect(tmp_path):
     with pytest.raises(ValueError, match="different scenario"):
         run_sweep(scenario(TINY.replace("25.0", "26.0"), "tiny"), one.out_dir, jobs=1,
                   progress=False)
+    # Parts of the scenario (one strategy each) collected under it. A part's run has the
+    # identity of the same run in the whole, so the shard folders serve as the parts' folders.
+    parts = []
+    for shard in (a, b):
+        strategy = shard.rows[0]["merger.strategy"]
+        part = TINY.replace('["greedy", "hungarian"]', f'["{strategy}"]')
+        assert [p.run_hash for p in points(scenario(part))] == [shard.rows[0]["run_hash"]]
+        (shard.out_dir / "scenario.toml").write_text(part)
+        parts.append(shard.out_dir)
+    with pytest.raises(ValueError, match="different scenarios"):
+        collect(parts, tmp_path / "parts", plots=False)
+    whole = collect(parts, tmp_path / "parts", plots=False, scenario=s)
+    assert [r["run_hash"] for r in whole.rows] == [r["run_hash"] for r in one.rows]
+    assert _metrics(whole.out_dir, whole.rows) == _metrics(one.out_dir, one.rows)
+    assert (whole.out_dir / "paired_vs_greedy.csv").exists()  # the tables without plots
+    with pytest.raises(ValueError, match="not runs of scenario"):
+        collect(parts, tmp_path / "other", plots=False,
+                scenario=scenario(TINY.replace("[3]", "[4]"), "tiny"))
 
 
 @pytest.mark.slow
