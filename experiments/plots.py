@@ -41,7 +41,7 @@ def plot_sweep(out: Path, rows: list[dict], axes: list[str]) -> list[Path]:
                      "shortest / longest robot path"),
                _bytes_against_coverage(folder, out, rows, lines)]
     if ROBOTS_AXIS in axes:
-        written.append(_speedup(folder, rows, axes, lines))
+        written.append(speedup_plot(folder, rows, axes, lines))
     if CAP_AXIS in axes:
         written.append(_rate_over_time(folder / "link_rate_over_time.png", out, rows))
         written.append(_against_axis(folder / "t95_against_cap.png", rows, axes, CAP_AXIS,
@@ -227,8 +227,10 @@ def _bytes_against_coverage(folder: Path, out: Path, rows: list[dict], lines: li
     return _save(fig, folder / "bytes_against_coverage.png")
 
 
-def _speedup(folder: Path, rows: list[dict], axes: list[str], lines: list[str]
-             ) -> Path | None:
+def speedup_plot(folder: Path, rows: list[dict], axes: list[str], lines: list[str]
+                 ) -> Path | None:
+    """FOLDER/speedup.png (speedup against robots, one line per combination of the lines
+    axes, with the ideal line), or None without 1-robot runs."""
     table = speedup(rows, axes)
     if not table:  # no 1-robot runs to divide by: an empty plot would say nothing
         return None

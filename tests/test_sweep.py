@@ -9,7 +9,7 @@ import pytest
 
 from experiments.analysis import paired_differences, paired_table, speedup
 from experiments.outputs import WALL_CLOCK_KEYS
-from experiments.plots import _speedup
+from experiments.plots import speedup_plot
 from experiments.sweep import (
     collect,
     load_scenario,
@@ -114,7 +114,7 @@ def test_speedup_and_paired_differences_per_seed():
     # Without 1-robot runs there is no speedup, and no empty speedup plot.
     no_single = [r for r in rows if r["run.robots"] != 1]
     assert speedup(no_single, axes) == []
-    assert _speedup(Path("unused"), no_single, axes, ["merger.strategy"]) is None
+    assert speedup_plot(Path("unused"), no_single, axes, ["merger.strategy"]) is None
 
 
 def test_paired_differences_on_other_metrics_and_in_one_long_table():
