@@ -17,7 +17,7 @@ from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
 from gridmap.grid import GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, apply, compose, invert
-from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
+from merger.assignment import AssignmentProblem, frontier_candidates
 from merger.clusters import Cluster, MergeGraph
 from merger.config import MergerConfig
 from merger.fusion import Fusion
@@ -159,7 +159,7 @@ class Merger:
             self._log_goal(s.tick, s.robot, s.goal_id, s.state, target)
             self.set_aside[s.robot].append(target)
             team = self.graph.cluster_of(s.robot).members  # the robots of the target's frame
-            failed = [r for r in team if not self._clear_of_xy(target, self.set_aside[r])]
+            failed = [r for r in team if not self._clear_of(target, self.set_aside[r])]
             if s.state == "reached" or len(failed) >= UNREACHABLE_FOR_ALL:
                 for r in team:
                     if r != s.robot:
@@ -261,8 +261,8 @@ class Merger:
             c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
         self.n_frontiers += len(frontiers)
         for r in cands:
-            kept = [x for x in cands[r] if self._clear_of(x, self.set_aside[r])]
-            undeferred = [x for x in kept if self._clear_of(x, self.deferred[r])]
+            kept = [x for x in cands[r] if self._clear_of(x.target_xy, self.set_aside[r])]
+            undeferred = [x for x in kept if self._clear_of(x.target_xy, self.deferred[r])]
             cands[r] = undeferred or kept  # a deferral only defers: alone, they count again
         res = c.resolution_m
         frontier_xy = [((i0 + f.centroid_rc[1] + 0.5) * res,
@@ -327,10 +327,7 @@ class Merger:
                 left[1] += 1
         return False
 
-    def _clear_of(self, cand: Candidate, points: list[tuple[float, float]]) -> bool:
-        return self._clear_of_xy(cand.target_xy, points)
-
-    def _clear_of_xy(self, xy: tuple[float, float], points: list[tuple[float, float]]) -> bool:
+    def _clear_of(self, xy: tuple[float, float], points: list[tuple[float, float]]) -> bool:
         return all(math.dist(xy, p) > self.config.set_aside_radius_m for p in points)
 
     def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, i0: int, j0: int
