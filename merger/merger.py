@@ -17,7 +17,7 @@ from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
 from gridmap.grid import GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, apply, compose, invert
-from merger.assignment import AssignmentProblem, frontier_candidates
+from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
 from merger.clusters import Cluster, MergeGraph
 from merger.config import MergerConfig
 from merger.fusion import Fusion
@@ -27,6 +27,7 @@ from transport.messages import Ack, Delta, ForwardedScan, Goal, MapUpdate, PoseE
 # Robots that failed to reach a target before it is set aside for all: one robot's failure may
 # be its own (a teammate in the way, its own map), a second one's says the target is the trouble.
 UNREACHABLE_FOR_ALL = 2
+LIFT_AFTER_GROWTH = 1.1  # set-asides lifted again once the map has 10 % more known cells
 
 
 def known_box(nknown: np.ndarray, margin: int, align: int
@@ -87,10 +88,20 @@ class Merger:
         self._goals_issued: dict[str, int] = {r: 0 for r in robots}
         self.targets: dict[str, tuple[float, float] | None] = {r: None for r in robots}
         # Frontiers near these targets are not offered to the robot. A target is set aside for
-        # the robot that failed to reach it, and for every robot of its cluster once it was
-        # reached (a sensor stood there and what is left is what no sensor resolves from there)
-        # or once UNREACHABLE_FOR_ALL robots failed to reach it.
+        # the robot that reached it or gave it up (gave_up), and for every robot of its cluster
+        # once UNREACHABLE_FOR_ALL of them gave it up, or once one reached it after driving
+        # there from farther than set_aside_radius_m (sent_from_m): a sensor came and stood
+        # there, and what is left is what no sensor resolves from there. A target sent within
+        # that radius of the robot is a frontier at its feet (cells of its own disc that its
+        # teammates saw hit and it saw passed, or their shadows at the start); banning those for
+        # all set aside every frontier around the start of a 4-robot run (see _lift_set_asides).
         self.set_aside: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
+        self.gave_up: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
+        self.sent_from_m: dict[str, float] = {r: math.inf for r in robots}
+        # Known cells of a cluster's map (by anchor) when its set-asides were last lifted; see
+        # _lift_set_asides.
+        self.lifted_at_known: dict[str, int] = {}
+        self.set_aside_lifts = 0
         # Targets a robot was moved off for one elsewhere, with how often, and those deferred
         # for it until its current goal ends (see _flip_flop).
         self.taken_off: dict[str, list[list]] = {r: [] for r in robots}
@@ -158,9 +169,12 @@ class Merger:
         if s.state in ("unreachable", "reached") and target is not None:
             self._log_goal(s.tick, s.robot, s.goal_id, s.state, target)
             self.set_aside[s.robot].append(target)
+            if s.state == "unreachable":
+                self.gave_up[s.robot].append(target)
             team = self.graph.cluster_of(s.robot).members  # the robots of the target's frame
-            failed = [r for r in team if not self._clear_of(target, self.set_aside[r])]
-            if s.state == "reached" or len(failed) >= UNREACHABLE_FOR_ALL:
+            failed = [r for r in team if not self._clear_of(target, self.gave_up[r])]
+            came = self.sent_from_m[s.robot] > self.config.set_aside_radius_m
+            if (s.state == "reached" and came) or len(failed) >= UNREACHABLE_FOR_ALL:
                 for r in team:
                     if r != s.robot:
                         self.set_aside[r].append(target)
@@ -187,6 +201,7 @@ class Merger:
                 if self.graph.cluster_of(r).anchor != before[r]:
                     self.targets[r] = None
                     self.set_aside[r] = []
+                    self.gave_up[r] = []
                     self.taken_off[r] = []
                     self.deferred[r] = []
         if not self.known_starts and k % self.refine_every == 0 and k > 0 and \
@@ -260,10 +275,12 @@ class Merger:
             classes, i0, j0, c.resolution_m, robots_xy, c.frontier_min_cells,
             c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
         self.n_frontiers += len(frontiers)
-        for r in cands:
-            kept = [x for x in cands[r] if self._clear_of(x.target_xy, self.set_aside[r])]
-            undeferred = [x for x in kept if self._clear_of(x.target_xy, self.deferred[r])]
-            cands[r] = undeferred or kept  # a deferral only defers: alone, they count again
+        reachable = {r: list(x) for r, x in cands.items()}
+        self._drop_set_aside(cands)
+        if any(reachable.values()) and not any(cands.values()) and \
+                self._lift_set_asides(cluster):
+            cands = reachable
+            self._drop_set_aside(cands)
         res = c.resolution_m
         frontier_xy = [((i0 + f.centroid_rc[1] + 0.5) * res,
                         (j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]
@@ -291,12 +308,34 @@ class Merger:
             if self._flip_flop(r, cur, cand.target_xy):
                 continue  # it keeps its current goal, the other one deferred
             self.targets[r] = cand.target_xy
+            self.sent_from_m[r] = math.dist(robots_xy[r], cand.target_xy)
             self._goals_issued[r] += 1
             self.goal_ids[r] = self._goals_issued[r]
             self._log_goal(k, r, self.goal_ids[r], "sent", cand.target_xy)
             local = apply(invert(cluster.members[r]), *cand.target_xy)
             out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
         return out, any(cands.values())
+
+    def _drop_set_aside(self, cands: dict[str, list[Candidate]]) -> None:
+        for r in cands:
+            kept = [x for x in cands[r] if self._clear_of(x.target_xy, self.set_aside[r])]
+            undeferred = [x for x in kept if self._clear_of(x.target_xy, self.deferred[r])]
+            cands[r] = undeferred or kept  # a deferral only defers: alone, they count again
+
+    def _lift_set_asides(self, cluster: Cluster) -> bool:
+        """Every reachable frontier of the cluster is set aside: lift its robots' set-asides
+        (True) if its map has grown by LIFT_AFTER_GROWTH since they were last lifted, else
+        False and exploration may end. Set-asides were decided on a smaller map: robots that
+        started together set aside every frontier around the start in seconds, and Stage's
+        hospital_section (seed 4, 4 robots) ended "explored" at 0.07 coverage."""
+        known = int(np.count_nonzero(cluster.fusion.grid["nknown"]))
+        if known < LIFT_AFTER_GROWTH * self.lifted_at_known.get(cluster.anchor, 0):
+            return False
+        self.lifted_at_known[cluster.anchor] = known
+        self.set_aside_lifts += 1
+        for r in cluster.members:
+            self.set_aside[r], self.gave_up[r], self.deferred[r] = [], [], []
+        return True
 
     def _log_goal(self, k: int, robot: str, goal_id: int, event: str,
                   xy: tuple[float, float] | None) -> None:

@@ -204,6 +204,7 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
              "bad_messages": dict(bad.by_reason), "cpu_s": time.process_time(),
              "assign_compute_s": merger.assign_compute_s,
              "flips_deferred": merger.flips_deferred,
+             "set_aside_lifts": merger.set_aside_lifts,
              "downlink": {r: link.facts() for r, link in links.items()}}
     (out / "nodes" / "merger.json").write_text(json.dumps(facts, indent=1))
     _write_goal_log(out / "nodes" / "goals.csv", merger.goal_log)

@@ -1,8 +1,10 @@
-"""The merger core sets targets aside: for the robot that failed to reach one, for every robot
-once one was reached (its frontier left is what no sensor resolves from there) or once two robots
-failed to reach it. Before, each robot in turn chased a frontier behind a 0.8 m gap in a thin
-wall on Stage's hospital_section plan (4 robots, hungarian, seeds 0 and 3), each giving it up
-only after 40 s or more."""
+"""The merger core sets targets aside: for the robot that reached or failed to reach one, for
+every robot once one drove to it and reached it (its frontier left is what no sensor resolves
+from there) or once two robots failed to reach it. Before, each robot in turn chased a frontier
+behind a 0.8 m gap in a thin wall on Stage's hospital_section plan (4 robots, hungarian, seeds 0
+and 3), each giving it up only after 40 s or more. A target sent to a robot standing at it is
+set aside for that robot only: robots started together on that plan (seed 4) reached such
+targets among each other's shadows, banned them for all and ended "explored" at 0.07 coverage."""
 
 from test_goal_flips import corridor_delta
 
@@ -26,6 +28,7 @@ class Team:
         self.n = 0
         self.goal_ids = {r: -1 for r in self.robots}
         self.targets: dict[str, str] = {}
+        self.explored = False
 
     def round(self) -> dict[str, str]:
         """One assignment round; each robot's current target, B or A."""
@@ -34,7 +37,8 @@ class Team:
         self.merger.on_delta(corridor_delta(self.n, self.xs_m[0]))
         for r, x in zip(self.robots, self.xs_m, strict=True):
             self.merger.on_pose(PoseEstimate(r, k, (x, 0.0, 0.0)))
-        for robot, channel, goal in self.merger.tick(k)[0]:
+        out, self.explored, _ = self.merger.tick(k)
+        for robot, channel, goal in out:
             if channel == "goal" and goal.goal_id >= 0:
                 self.goal_ids[robot] = goal.goal_id
                 self.targets[robot] = NEAR if goal.x_m < 0 else FAR
@@ -56,6 +60,22 @@ def test_a_target_reached_is_set_aside_for_every_robot():
     assert team.round() == {"r0": FAR, "r1": FAR}
 
 
+def test_a_target_reached_where_the_robot_stood_is_set_aside_for_that_robot_only():
+    team = Team([-4.5, 1.0])  # r0 is 0.45 m from B's target, within set_aside_radius_m
+    team.round()
+    team.ends("r0", "reached")
+    assert team.round() == {"r0": FAR, "r1": NEAR}
+
+
+def test_a_reach_does_not_count_as_a_robot_that_gave_up():
+    team = Team([-4.5, 1.0, 2.0])
+    team.round()
+    team.ends("r0", "reached")
+    team.round()
+    team.ends("r1", "unreachable")
+    assert team.round() == {"r0": FAR, "r1": FAR, "r2": NEAR}
+
+
 def test_one_robot_that_cannot_reach_a_target_leaves_it_to_the_others():
     team = Team([-1.0, 1.0, 2.0])
     team.round()
@@ -73,3 +93,29 @@ def test_a_target_two_robots_cannot_reach_is_set_aside_for_all():
     events = [(r, event) for _, r, _, event, _, _ in team.merger.goal_log]
     assert events == [("r0", "sent"), ("r1", "sent"), ("r2", "sent"), ("r0", "unreachable"),
                       ("r0", "sent"), ("r1", "unreachable"), ("r1", "sent"), ("r2", "sent")]
+
+
+def give_up_both(team: Team) -> None:
+    """r0, then r1, give up B; then both give up A: every frontier is set aside for both."""
+    for target in (NEAR, FAR):
+        for robot in team.robots:
+            if team.round()[robot] == target:
+                team.ends(robot, "unreachable")
+
+
+def test_set_asides_are_lifted_once_every_frontier_is_set_aside():
+    team = Team([-1.0, 1.0])
+    team.round()
+    give_up_both(team)
+    assert team.round() == {"r0": NEAR, "r1": NEAR}
+    assert team.merger.set_aside_lifts == 1 and not team.explored
+
+
+def test_exploration_ends_when_every_frontier_is_set_aside_again_on_a_map_that_did_not_grow():
+    team = Team([-1.0, 1.0])
+    team.round()
+    give_up_both(team)
+    give_up_both(team)
+    rounds = [team.round() and team.explored for _ in range(3)]
+    assert team.merger.set_aside_lifts == 1
+    assert rounds == [False, False, True]  # end_after_rounds (3) rounds without a candidate
