@@ -92,9 +92,9 @@ class Merger:
         # once UNREACHABLE_FOR_ALL of them gave it up, or once one reached it after driving
         # there from farther than set_aside_radius_m (sent_from_m): a sensor came and stood
         # there, and what is left is what no sensor resolves from there. A target sent within
-        # that radius of the robot is a frontier at its feet (cells of its own disc that its
-        # teammates saw hit and it saw passed, or their shadows at the start); banning those for
-        # all set aside every frontier around the start of a 4-robot run (see _lift_set_asides).
+        # that radius of the robot is a frontier at its feet, which standing there had not
+        # resolved; banning those for all set aside every frontier around the start of a
+        # 4-robot run (see _lift_set_asides).
         self.set_aside: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.gave_up: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.sent_from_m: dict[str, float] = {r: math.inf for r in robots}
