@@ -132,7 +132,14 @@ def _against_axis(path: Path, rows: list[dict], axes: list[str], x_axis: str,
 
 
 def _label(row: dict, lines: list[str]) -> str:
-    return " ".join(str(row.get(a)) for a in lines) or "all"
+    return " ".join(_short(row.get(a)) for a in lines) or "all"
+
+
+def _short(value) -> str:
+    """A value for a legend: a world file without its "data:" prefix and ".yaml" suffix
+    ("floorplans/stage_bitmaps/autolab"), so the lines keep apart and the legend stays small."""
+    text = str(value)
+    return text.removeprefix("data:").removesuffix(".yaml") if text.endswith(".yaml") else text
 
 
 def _robots(row: dict) -> int:
@@ -172,7 +179,7 @@ def _coverage_over_time(folder: Path, out: Path, rows: list[dict], lines: list[s
         ax.set_title(f"{n} robot{'s' if n != 1 else ''}" if n else "")
         ax.set_xlabel("sim time [s]")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6, loc="lower right")  # coverage is low only early: that corner is free
     axs[0][0].set_ylabel("coverage (mean, band = min..max over seeds)")
     return _save(fig, folder / "coverage_over_time.png")
 
