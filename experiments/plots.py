@@ -135,7 +135,7 @@ def _label(row: dict, lines: list[str]) -> str:
     return " ".join(_short(row.get(a)) for a in lines) or "all"
 
 
-def _short(value) -> str:
+def _short(value: object) -> str:
     """A value for a legend: a world file without its "data:" prefix and ".yaml" suffix
     ("floorplans/stage_bitmaps/autolab"), so the lines keep apart and the legend stays small."""
     text = str(value)
