@@ -19,6 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments.analysis import ROBOTS_AXIS, speedup, time_to  # noqa: E402
+from experiments.data import DATA_PREFIX  # noqa: E402
 from experiments.sweep import SEED_AXIS, mean_interval  # noqa: E402
 
 
@@ -139,7 +140,7 @@ def _short(value: object) -> str:
     """A value for a legend: a world file without its "data:" prefix and ".yaml" suffix
     ("floorplans/stage_bitmaps/autolab"), so the lines keep apart and the legend stays small."""
     text = str(value)
-    return text.removeprefix("data:").removesuffix(".yaml") if text.endswith(".yaml") else text
+    return text.removeprefix(DATA_PREFIX).removesuffix(".yaml") if text.endswith(".yaml") else text
 
 
 def _robots(row: dict) -> int:
