@@ -13,6 +13,7 @@ from agents.agent import Agent
 from agents.config import AgentConfig
 from gridmap.cells import cell_model
 from gridmap.mapio import save_cells, write_ros_map
+from gridmap.warmup import warm_kernels
 from transport.accounting import BadMessages
 from transport.bus import Bus
 from transport.codec import DecodeError
@@ -30,6 +31,7 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
     """Run one robot until the sim ends the run (or disappears)."""
     if robot_id not in run.robots:
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
+    warm_kernels()  # before it reports ready, not in its first ticks
     keys = Keys(run.run_id)
     agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model), encoding(run.encoding),
                   link, rank=run.robots.index(robot_id))

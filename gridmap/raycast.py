@@ -165,3 +165,48 @@ class ScanIntegrator:
             x_m * inv - grid.i0, y_m * inv - grid.j0, yaw_rad, ranges_m * inv, angles_rad,
             max_range_m * inv, no_return_m * inv, m.hit_value, m.pass_value, m.hit_misses,
             m.pass_misses, m.lo, m.hi))
+
+
+@njit(cache=True)
+def first_occupied_m(occupied, i0, j0, resolution_m, x_m, y_m, headings_rad, max_m):
+    """Distance [m] from (x, y) along each world heading to where the ray enters its first
+    occupied cell of a raster (array cell (0, 0) = lattice cell (i0, j0)), by exact cell
+    traversal; max_m when there is none within max_m or the ray leaves the raster first."""
+    h, w = occupied.shape
+    n = headings_rad.shape[0]
+    out = np.full(n, max_m)
+    fx = x_m / resolution_m - i0
+    fy = y_m / resolution_m - j0
+    limit = max_m / resolution_m
+    for b in range(n):
+        dx = math.cos(headings_rad[b])
+        dy = math.sin(headings_rad[b])
+        c = int(math.floor(fx))
+        r = int(math.floor(fy))
+        if r < 0 or r >= h or c < 0 or c >= w:
+            continue
+        if occupied[r, c]:
+            out[b] = 0.0
+            continue
+        step_c = 1 if dx > 0 else -1
+        step_r = 1 if dy > 0 else -1
+        inf = 1e300
+        next_c = ((c + 1 - fx) / dx if dx > 0 else (fx - c) / -dx) if dx != 0.0 else inf
+        next_r = ((r + 1 - fy) / dy if dy > 0 else (fy - r) / -dy) if dy != 0.0 else inf
+        delta_c = 1.0 / abs(dx) if dx != 0.0 else inf
+        delta_r = 1.0 / abs(dy) if dy != 0.0 else inf
+        while True:
+            if next_c < next_r:
+                c += step_c
+                t = next_c
+                next_c += delta_c
+            else:
+                r += step_r
+                t = next_r
+                next_r += delta_r
+            if t > limit or r < 0 or r >= h or c < 0 or c >= w:
+                break
+            if occupied[r, c]:
+                out[b] = t * resolution_m
+                break
+    return out

@@ -1,12 +1,15 @@
-"""Compile (or load from cache) every numba kernel on tiny inputs, so no tick stalls."""
+"""Compile (or load from cache) the numba kernels of a run on tiny inputs, so no tick stalls:
+the orchestrator calls it once to fill the cache, and every node before it reports ready
+(loading them costs a node about a second of CPU, which would otherwise fall in its first
+ticks, with every other node waiting; map alignment's kernels load at its first attempt)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from gridmap.cells import classify
+from gridmap.cells import OCCUPIED, classify
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
-from gridmap.frontiers import frontier_mask
+from gridmap.frontiers import extract_frontiers, frontier_mask
 from gridmap.gain import GainMap, view_coverage
 from gridmap.grid import GridSpec, robot_grid
 from gridmap.matching import (
@@ -17,8 +20,8 @@ from gridmap.matching import (
     score_volume,
     wall_lines,
 )
-from gridmap.paths import shortest_costs, traversal_costs
-from gridmap.raycast import ScanIntegrator
+from gridmap.paths import coarsen_classes, obstacle_distance_m, shortest_costs, traversal_costs
+from gridmap.raycast import ScanIntegrator, first_occupied_m
 from gridmap.warp import warp_box
 
 
@@ -27,6 +30,7 @@ def warm_kernels() -> None:
     grid = robot_grid(spec)
     angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
     ScanIntegrator().integrate(grid, 0.0, 0.0, 0.0, np.full(8, 0.5), angles, 1.0)
+    first_occupied_m(np.zeros((4, 4), bool), 0, 0, 0.05, 0.1, 0.1, angles, 1.0)
     patch = extract_dirty(grid, 1000)
     layer = layer_grid(spec)
     if patch is not None:
@@ -37,6 +41,9 @@ def warm_kernels() -> None:
     warp_box(layer, (0.1, 0.0, 0.5), lo, kn, 0, 0, (0, 4), (0, 4))
     classes = classify(grid["value"], grid["known"])
     frontier_mask(classes)
+    extract_frontiers(classes, 1)
+    coarsen_classes(classes, 2)
+    obstacle_distance_m(classes == OCCUPIED, 0.05)
     shortest_costs(traversal_costs(classes, 0.05, 0.2, 0.3, 2.0), (32, 32), (33, 33))
     field = np.zeros((8, 8))
     pts = np.array([1.0, 2.0])

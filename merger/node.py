@@ -11,6 +11,7 @@ from pathlib import Path
 from gridmap.cells import cell_model
 from gridmap.mapio import save_cells, save_npz
 from gridmap.transform import Pose2
+from gridmap.warmup import warm_kernels
 from merger.config import MergerConfig
 from merger.merger import Merger
 from transport.accounting import BadMessages, ByteCounter
@@ -47,6 +48,7 @@ def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
 
 def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
                link: LinkConfig = PERFECT_LINK) -> int:
+    warm_kernels()  # before it reports ready, not in its first ticks
     keys = Keys(run.run_id)
     merger = Merger(list(run.robots), config, tick_s, known_alignments(run),
                     cell_model(run.cell_model), scans=encoding(run.encoding).cells == "scans")

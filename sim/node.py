@@ -13,6 +13,7 @@ import numpy as np
 
 from gridmap.cells import FREE, OCCUPIED
 from gridmap.mapio import write_ros_map
+from gridmap.warmup import warm_kernels
 from sim.carmen import read_carmen
 from sim.config import SimConfig
 from sim.link_state import reachable
@@ -36,6 +37,7 @@ def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
     (then, on constrained links, until the links have drained or link.drain_s passed)."""
     if config.log:
         return run_log_player(run, config)
+    warm_kernels()  # before it reports ready, not in its first ticks
     world = load_world(config.world, run.seed, config.world_size_m, config.resolution_m)
     sim = Simulation(world, list(run.starts), config, run.seed)
     base = tuple(link.base) if link.base else tuple(run.starts[0][:2])
@@ -155,6 +157,9 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     unreachable = [0] * len(robots)
     end: _End | None = None  # set when exploration ended and the links drain
     k = 0
+    # The scans of the next tick are cast as soon as the bodies have moved, while the merger may
+    # still be handling the tick (its work and the ray casting overlap; neither needs the other).
+    next_scans = scans(0) if 0 % config.scan_every_ticks == 0 else None
     while True:
         t = k * config.tick_s
         draining = end is not None
@@ -164,21 +169,24 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
                 unreachable[idx] += int(not up)
                 bus.publish(keys.robot(robots[idx], "link"),
                             LinkState(robots[idx], k, up, distance).encode())
-        if k % config.scan_every_ticks == 0:
-            for idx, (ranges, odom) in enumerate(scans(k)):
-                r = robots[idx]
-                scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
-                bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
+        for idx, (ranges, odom) in enumerate(next_scans or []):
+            r = robots[idx]
+            scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
+            bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
         judged = (k - verdict_every if verdict_every and not draining and k % verdict_every == 0
                   else -1)
-        lost = _wait_tick(bus, k, robots, alive, cmds, dones, verdicts, by_tick, judged,
-                          verdict_every, bad, keys)
+        tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged)
+        lost = _wait(bus, tick, tick.commands_in, by_tick, verdict_every, bad, keys)
+        if lost:
+            return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
+        have = cmds.pop(k)
+        move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
+        next_scans = scans(k + 1) if (k + 1) % config.scan_every_ticks == 0 else None
+        lost = _wait(bus, tick, tick.done_in, by_tick, verdict_every, bad, keys)
         if lost:
             return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
         done = dones.pop(k)
         merger_sent.update({r: n for r, n in done.sent.items() if r in merger_sent})
-        have = cmds.pop(k)
-        move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
         k += 1
         if draining:
             end.drain_ticks += 1
@@ -201,29 +209,49 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     return end
 
 
-def _wait_tick(bus: Bus, k: int, robots: list[str], alive: set[str], cmds: dict, dones: dict,
-               verdicts: dict, by_tick: dict, judged: int, verdict_every: int,
-               bad: BadMessages, keys: Keys) -> str:
-    """Take events until tick k's commands, done (and verdict) are in; returns "" or why the
-    run cannot go on (a node it needs is gone)."""
+@dataclass
+class _TickInbox:
+    """What the sim holds of tick k: the commands by tick and robot, the merger's dones and
+    the monitor's verdicts by tick; judged is the tick whose verdict it waits for (-1: none)."""
+
+    k: int
+    robots: list[str]
+    alive: set[str]
+    cmds: dict
+    dones: dict
+    verdicts: dict
+    judged: int
+
+    def commands_in(self) -> bool:
+        """Every live robot's command of tick k."""
+        have = self.cmds.get(self.k, {})
+        return all(r in have for r in self.robots if r in self.alive)
+
+    def done_in(self) -> bool:
+        """The merger's done of tick k, and the verdict waited for."""
+        return self.k in self.dones and (self.judged < 0 or self.judged in self.verdicts)
+
+
+def _wait(bus: Bus, tick: _TickInbox, ready, by_tick: dict, verdict_every: int,
+          bad: BadMessages, keys: Keys) -> str:
+    """Take events until ready() holds; returns "" or why the run cannot go on (a node it
+    needs is gone)."""
+    alive, robots = tick.alive, tick.robots
     while True:
-        live_robots = [r for r in robots if r in alive]
-        have = cmds.get(k, {})
         if "merger" not in alive:
             return "merger_lost"
-        if not live_robots:
+        if not any(r in alive for r in robots):
             return "robots_lost"
         if verdict_every and "monitor" not in alive:
             return "monitor_lost"
-        if k in dones and all(r in have for r in live_robots) and \
-                (judged < 0 or judged in verdicts):
+        if ready():
             return ""
         ev = bus.next_event()
         if ev is None:
             continue
         if ev.kind == "left":
             alive.discard(ev.key)
-            log.warning("sim: node %s left at tick %d", ev.key, k)
+            log.warning("sim: node %s left at tick %d", ev.key, tick.k)
         elif ev.kind == "joined":
             alive.add(ev.key)
         elif ev.key in by_tick:  # the merger's done, the monitor's verdict
@@ -238,7 +266,7 @@ def _wait_tick(bus: Bus, k: int, robots: list[str], alive: set[str], cmds: dict,
                 c = Command.decode(ev.payload)
                 if c.robot not in robots or keys.robot(c.robot, "cmd") != ev.key:
                     raise DecodeError("wrong_robot", f"command of {c.robot} on {ev.key}")
-                cmds.setdefault(c.tick, {})[c.robot] = c
+                tick.cmds.setdefault(c.tick, {})[c.robot] = c
             except DecodeError as e:
                 bad.drop(ev.key, e.reason, str(e))
 

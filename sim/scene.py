@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pybullet as pb
 
+from gridmap.raycast import first_occupied_m
 from gridmap.scoring import TruthRaster
 
 WALL_HEIGHT_M = 1.0
@@ -22,6 +23,8 @@ ROBOT_HEIGHT_M = 0.5
 MAX_RAYS_PER_BATCH = 16000  # pybullet refuses batches of 16384 rays or more
 GROUP_WALLS, GROUP_ROBOTS = 1, 2
 MAX_BOX_BODIES = 600  # above this many rectangles the walls become one triangle mesh
+# A ray is cast this far past where it enters a wall cell of the truth raster.
+RAY_MARGIN_M = 0.05
 
 
 def merge_rectangles(occupied: np.ndarray) -> list[tuple[int, int, int, int]]:
@@ -53,6 +56,7 @@ class Scene:
         self.client = pb.connect(pb.DIRECT)
         self.ray_threads = ray_threads  # rayTestBatch threads (0: all cores); same ranges
         self.robot_radius_m = robot_radius_m
+        self.truth = truth
         rects = merge_rectangles(truth.occupied)
         self.n_rectangles = len(rects)
         if len(rects) <= MAX_BOX_BODIES:
@@ -127,27 +131,57 @@ class Scene:
              max_range_m: float, see_robots: bool = True) -> np.ndarray:
         """True ranges [m] of every robot's beams, (R, N) float64; max_range_m where no hit.
 
-        Rays start just outside the robot's own body, so it never sees itself.
+        Rays start just outside the robot's own body, so it never sees itself. Each ray is cast
+        only a little past where the truth raster says it enters a wall (the walls are that
+        raster's rectangles): a ray's cost grows with its length, and most beams end at a wall
+        well short of max range. Walls give the same ranges either way (to 1e-10 m); Bullet's
+        ray test of a robot's sphere is exact only to about 1 mm, depending on the ray's
+        length, so rays that hit a robot are cast again at full length, as are rays that hit
+        nothing that far: every range is the one of the full-length ray.
         """
-        n = angles_rad.size
         start_r = self.robot_radius_m + 0.005
+        headings = [yaw + angles_rad for _, _, yaw in poses]
+        t = self.truth
+        reach = [np.minimum(first_occupied_m(t.occupied, t.i0, t.j0, t.resolution_m, x, y, a,
+                                             max_range_m) + RAY_MARGIN_M, max_range_m)
+                 for (x, y, _), a in zip(poses, headings, strict=True)]
+        reach_all = np.concatenate(reach)
+        fractions, bodies = self._fractions(poses, headings, start_r, reach_all, see_robots)
+        again = ((fractions >= 1.0) & (reach_all < max_range_m)) | np.isin(bodies, self.robots)
+        if again.any():
+            reach_all[again] = max_range_m
+            fractions[again] = self._fractions(poses, headings, start_r, reach_all, see_robots,
+                                               only=again)[0]
+        ranges = start_r + fractions * (reach_all - start_r)
+        return ranges.reshape(len(poses), angles_rad.size)
+
+    def _fractions(self, poses: list[tuple[float, float, float]], headings: list[np.ndarray],
+                   start_r: float, reach_m: np.ndarray, see_robots: bool,
+                   only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """rayTestBatch hit fractions (1.0: no hit) and the bodies hit (-1: none) of the rays
+        from start_r to reach_m along each robot's headings (all rays, or those selected by
+        only)."""
         frm, to = [], []
-        for x, y, yaw in poses:
-            a = yaw + angles_rad
+        n = headings[0].size if headings else 0
+        for k, ((x, y, _), a) in enumerate(zip(poses, headings, strict=True)):
             c, s = np.cos(a), np.sin(a)
             z = np.full(n, LIDAR_HEIGHT_M)
+            reach = reach_m[k * n:(k + 1) * n]
             frm.append(np.stack([x + start_r * c, y + start_r * s, z], axis=1))
-            to.append(np.stack([x + max_range_m * c, y + max_range_m * s, z], axis=1))
+            to.append(np.stack([x + reach * c, y + reach * s, z], axis=1))
         frm_all, to_all = np.concatenate(frm), np.concatenate(to)
+        if only is not None:
+            frm_all, to_all = frm_all[only], to_all[only]
         mask = 0xFF if see_robots else GROUP_WALLS
         fractions = np.empty(len(frm_all))
+        bodies = np.empty(len(frm_all), dtype=np.int64)
         for k in range(0, len(frm_all), MAX_RAYS_PER_BATCH):
             hits = pb.rayTestBatch(frm_all[k:k + MAX_RAYS_PER_BATCH],
                                    to_all[k:k + MAX_RAYS_PER_BATCH], numThreads=self.ray_threads,
                                    collisionFilterMask=mask, physicsClientId=self.client)
             fractions[k:k + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
-        ranges = start_r + fractions * (max_range_m - start_r)
-        return ranges.reshape(len(poses), n)
+            bodies[k:k + len(hits)] = [h[0] for h in hits]
+        return fractions, bodies
 
     def close(self) -> None:
         if pb.isConnected(self.client):

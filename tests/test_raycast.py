@@ -139,3 +139,19 @@ def test_bad_scan_input_is_rejected():
         integ.integrate(grid, 0, 0, 0, np.ones(3), np.zeros(4), 5.0)
     with pytest.raises(ValueError, match="no_return_m"):
         integ.integrate(grid, 0, 0, 0, np.ones(3), np.zeros(3), 5.0, -1.0)
+
+
+def test_first_occupied_m_finds_where_each_ray_enters_a_wall():
+    from gridmap.raycast import first_occupied_m
+
+    occ = np.zeros((20, 30), bool)  # 0.1 m cells; lattice cell (0, 0) is array cell (5, 2)
+    occ[:, 25] = True  # a wall whose near face is at x = (25 - 5) * 0.1 = 2.0 m
+    occ[15, :] = True  # one whose near face is at y = (15 - 2) * 0.1 = 1.3 m
+    headings = np.array([0.0, math.pi / 2, math.pi, math.atan2(0.8, 1.5)])
+    d = first_occupied_m(occ, -5, -2, 0.1, 0.5, 0.5, headings, 10.0)
+    assert d[0] == pytest.approx(1.5)  # east: x from 0.5 to 2.0
+    assert d[1] == pytest.approx(0.8)  # north: y from 0.5 to 1.3
+    assert d[2] == 10.0  # west: leaves the raster without a wall
+    assert d[3] == pytest.approx(math.hypot(1.5, 0.8))  # into the corner cell (2.0, 1.3)
+    short = first_occupied_m(occ, -5, -2, 0.1, 0.5, 0.5, headings, 1.0)
+    np.testing.assert_allclose(short, [1.0, 0.8, 1.0, 1.0])  # beyond max_m: max_m

@@ -140,3 +140,28 @@ def test_noisy_odometry_drifts_by_the_model_and_is_seeded():
     assert np.mean(finals) == pytest.approx(25.0, abs=0.1)
     assert np.std(finals) == pytest.approx(0.25, rel=0.15)
     assert drive(7, (0.05, 0.01, 0.05, 0.01)) == drive(7, (0.05, 0.01, 0.05, 0.01))
+
+
+@pytest.mark.parametrize("plan", ["office", "willow"])
+def test_rays_cast_to_the_raster_wall_give_the_full_length_ranges(plan, request):
+    """Cast only a little past the truth raster's wall (Scene.cast), every range is the one of
+    the ray cast at full length, to float32 (the scan's type), robots in view included."""
+    if plan == "willow":
+        truth, starts = request.getfixturevalue("willow")  # one wall mesh (> 600 rectangles)
+        poses = [(x, y, 0.7 * k) for k, (x, y) in enumerate(starts)]
+    else:
+        truth = load_world("office").truth
+        poses = depot_starts(truth, 4, 0, 0.2)
+    scene = Scene(truth, len(poses), 0.2)
+    scene.place(poses)
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    ranges = scene.cast(poses, angles, 10.0)
+    start_r = 0.205
+    headings = [p[2] + angles for p in poses]
+    full = start_r + scene._fractions(poses, headings, start_r, np.full(ranges.size, 10.0),
+                                      True)[0] * (10.0 - start_r)
+    hits = ranges < 10.0
+    assert 0.5 < hits.mean() and ranges[hits].mean() < 6.0  # mostly walls well short of 10 m
+    np.testing.assert_array_equal(ranges.astype(np.float32),
+                                  full.reshape(ranges.shape).astype(np.float32))
+    scene.close()
