@@ -1,11 +1,13 @@
 """The sim node: the clock of the run. It publishes clock and scans, waits for every agent's
-command and the merger's done for the tick, then moves the bodies (DESIGN.md: Time)."""
+command for the tick, moves the bodies and casts the next tick's scans, then waits for the
+merger's done for the tick before the next clock (DESIGN.md: Time)."""
 
 from __future__ import annotations
 
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -232,8 +234,8 @@ class _TickInbox:
         return self.k in self.dones and (self.judged < 0 or self.judged in self.verdicts)
 
 
-def _wait(bus: Bus, tick: _TickInbox, ready, by_tick: dict, verdict_every: int,
-          bad: BadMessages, keys: Keys) -> str:
+def _wait(bus: Bus, tick: _TickInbox, ready: Callable[[], bool], by_tick: dict,
+          verdict_every: int, bad: BadMessages, keys: Keys) -> str:
     """Take events until ready() holds; returns "" or why the run cannot go on (a node it
     needs is gone)."""
     alive, robots = tick.alive, tick.robots
