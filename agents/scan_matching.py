@@ -35,7 +35,6 @@ from gridmap.matching import (
     occupied_window,
     point_to_line,
     pose_prior,
-    wall_lines,
 )
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, apply, moved_apart, wrap_angle
@@ -160,11 +159,11 @@ class ScanMatcher:
         x, y, th, _ = correlative_search(surface.field, px, py, x0, y0, predicted[2], half,
                                           n_th, c.step_rad)
         # Refine in the window of the walls' lines, then come back to the field's.
-        lines, li0, lj0 = self._lines_at(predicted, max_range_m + c.window_m)
+        cells, li0, lj0 = self._wall_cells_at(predicted, max_range_m + c.window_m)
         sx, sy = surface.i0 - li0, surface.j0 - lj0
         prior = pose_prior(x0 + sx, y0 + sy, predicted[2], (c.translation_weight * res) ** 2,
                            c.rotation_weight ** 2)
-        x, y, th, paired = point_to_line(*lines, px, py, x + sx, y + sy, th,
+        x, y, th, paired = point_to_line(*cells, px, py, x + sx, y + sy, th,
                                          c.refine_iterations, c.max_gap_cells,
                                          (res / c.point_sigma_m) ** 2, prior)
         x, y = x - sx, y - sy
@@ -195,13 +194,13 @@ class ScanMatcher:
                                  (pose[0], pose[1]), self.scans_seen)
         return self._surface
 
-    def _lines_at(self, pose: Pose2, reach_m: float) -> tuple[tuple[np.ndarray, ...], int, int]:
-        """The walls' lines (gridmap.matching.wall_lines) within reach_m of pose, with the
-        lattice cell of their window's cell (0, 0)."""
+    def _wall_cells_at(self, pose: Pose2, reach_m: float
+                       ) -> tuple[tuple[np.ndarray, ...], int, int]:
+        """What point_to_line fits to within reach_m of pose: the window's occupied cells and
+        its sums of hit positions and counts, with the lattice cell of its cell (0, 0)."""
         g = self.reference
         occupied, i0, j0, window = occupied_window(g, pose[0], pose[1], reach_m)
-        return wall_lines(occupied, g["sum_x"][window], g["sum_y"][window],
-                          g["hits"][window]), i0, j0
+        return (occupied, g["sum_x"][window], g["sum_y"][window], g["hits"][window]), i0, j0
 
 
 def _wall_returns(ranges_m: np.ndarray, max_range_m: float) -> np.ndarray:

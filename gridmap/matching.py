@@ -222,15 +222,59 @@ def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
 # cells' hits make, lets the refinement fit the scan to the walls themselves.
 
 
+@njit(cache=True, inline="always")
+def _mean_hit(sum_x, sum_y, hits, r, c):
+    """The mean hit of cell (r, c), in array cell units (its centre when it has no hit)."""
+    n = hits[r, c]
+    return c + (sum_x[r, c] / n if n > 0 else 0.5), r + (sum_y[r, c] / n if n > 0 else 0.5)
+
+
+@njit(cache=True)
+def _cell_normal(occupied, sum_x, sum_y, hits, r, c):
+    """The unit normal of the line through the mean hits of the occupied cells in the 3 x 3
+    around cell (r, c) (clipped to the window), or (0, 0) where they make none."""
+    h, w = occupied.shape
+    k = 0
+    mx = my = 0.0
+    for rr in range(max(r - 1, 0), min(r + 2, h)):
+        for cc in range(max(c - 1, 0), min(c + 2, w)):
+            if occupied[rr, cc]:
+                px, py = _mean_hit(sum_x, sum_y, hits, rr, cc)
+                k += 1
+                mx += px
+                my += py
+    if k < 3:
+        return 0.0, 0.0
+    mx /= k
+    my /= k
+    cxx = cxy = cyy = 0.0
+    for rr in range(max(r - 1, 0), min(r + 2, h)):
+        for cc in range(max(c - 1, 0), min(c + 2, w)):
+            if occupied[rr, cc]:
+                px, py = _mean_hit(sum_x, sum_y, hits, rr, cc)
+                dx = px - mx
+                dy = py - my
+                cxx += dx * dx
+                cxy += dx * dy
+                cyy += dy * dy
+    # A line: one eigenvalue of the points' scatter well below the other.
+    spread = math.sqrt((cxx - cyy) ** 2 + 4 * cxy * cxy)
+    if 0.5 * (cxx + cyy - spread) < 0.1 * 0.5 * (cxx + cyy + spread):
+        phi = 0.5 * math.atan2(2 * cxy, cxx - cyy)  # the line's direction
+        return -math.sin(phi), math.cos(phi)
+    return 0.0, 0.0
+
+
 @njit(cache=True)
 def wall_lines(occupied, sum_x, sum_y, hits):
-    """What point_to_line fits to, over a window of cells (array cell units).
+    """What point_to_line fits to, over a whole window of cells (array cell units); it works
+    each cell out only where a scan point comes near it, from the same rule.
 
     occupied : (H, W) bool, the cells to fit to; sum_x, sum_y, hits : per cell the sums of the
     hits' positions within the cell (0..1 from its corner) and their count.
-    Returns (occupied as given, point_x, point_y: the mean hit of each occupied cell,
-    normal_x, normal_y: the unit normal of the line through the occupied cells' points around
-    it, 0 where they make none).
+    Returns (point_x, point_y: the mean hit of each occupied cell, normal_x, normal_y: the
+    unit normal of the line through the occupied cells' points around it, 0 where they make
+    none), 0 on free cells.
     """
     h, w = occupied.shape
     point_x = np.zeros((h, w))
@@ -240,41 +284,9 @@ def wall_lines(occupied, sum_x, sum_y, hits):
     for r in range(h):
         for c in range(w):
             if occupied[r, c]:
-                n = hits[r, c]
-                point_x[r, c] = c + (sum_x[r, c] / n if n > 0 else 0.5)
-                point_y[r, c] = r + (sum_y[r, c] / n if n > 0 else 0.5)
-    for r in range(h):
-        for c in range(w):
-            if not occupied[r, c]:
-                continue
-            k = 0
-            mx = my = 0.0
-            for rr in range(max(r - 1, 0), min(r + 2, h)):
-                for cc in range(max(c - 1, 0), min(c + 2, w)):
-                    if occupied[rr, cc]:
-                        k += 1
-                        mx += point_x[rr, cc]
-                        my += point_y[rr, cc]
-            if k < 3:
-                continue
-            mx /= k
-            my /= k
-            cxx = cxy = cyy = 0.0
-            for rr in range(max(r - 1, 0), min(r + 2, h)):
-                for cc in range(max(c - 1, 0), min(c + 2, w)):
-                    if occupied[rr, cc]:
-                        dx = point_x[rr, cc] - mx
-                        dy = point_y[rr, cc] - my
-                        cxx += dx * dx
-                        cxy += dx * dy
-                        cyy += dy * dy
-            # A line: one eigenvalue of the points' scatter well below the other.
-            spread = math.sqrt((cxx - cyy) ** 2 + 4 * cxy * cxy)
-            if 0.5 * (cxx + cyy - spread) < 0.1 * 0.5 * (cxx + cyy + spread):
-                phi = 0.5 * math.atan2(2 * cxy, cxx - cyy)  # the line's direction
-                normal_x[r, c] = -math.sin(phi)
-                normal_y[r, c] = math.cos(phi)
-    return occupied, point_x, point_y, normal_x, normal_y
+                point_x[r, c], point_y[r, c] = _mean_hit(sum_x, sum_y, hits, r, c)
+                normal_x[r, c], normal_y[r, c] = _cell_normal(occupied, sum_x, sum_y, hits, r, c)
+    return point_x, point_y, normal_x, normal_y
 
 
 def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: float
@@ -285,16 +297,23 @@ def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: f
 
 
 @njit(cache=True)
-def point_to_line(occupied, point_x, point_y, normal_x, normal_y, px, py, x, y, th, iterations,
-                  max_gap, point_weight, prior):
+def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, max_gap,
+                  point_weight, prior):
     """Gauss-Newton on sum point_weight * (n . (T p - q))^2 + the prior's pull (pose_prior:
     prior[3] x squared cell offset + prior[4] x squared angle offset from its pose): each scan
     point p, placed at pose (x, y, th), is paired with the nearest mean hit q of an occupied
     cell (wall_lines) within max_gap cells and measured along that cell's normal n; points
     with no such cell, or whose cell lies on no line (corners, clutter), are left out. Pairs
-    are found again every iteration. Returns the pose and the number of points within max_gap
-    of an occupied cell at the last iteration."""
-    h, w = point_x.shape
+    are found again every iteration. A cell's normal is worked out when a point is first
+    paired with it (most of the window is never near a point). Returns the pose and the
+    number of points within max_gap of an occupied cell at the last iteration.
+
+    occupied, sum_x, sum_y, hits : the window of cells, as wall_lines takes them.
+    """
+    h, w = occupied.shape
+    normal_x = np.empty((h, w))
+    normal_y = np.empty((h, w))
+    have_normal = np.zeros((h, w), dtype=np.uint8)
     reach = int(math.ceil(max_gap))
     near = 0
     for _ in range(iterations):
@@ -312,23 +331,31 @@ def point_to_line(occupied, point_x, point_y, normal_x, normal_y, px, py, x, y, 
             best = max_gap * max_gap
             qr = -1
             qc = -1
+            qx = qy = 0.0
             for rr in range(max(rr0 - reach, 0), min(rr0 + reach + 1, h)):
                 for cc in range(max(cc0 - reach, 0), min(cc0 + reach + 1, w)):
                     if not occupied[rr, cc]:
                         continue
-                    d2 = (wx - point_x[rr, cc]) ** 2 + (wy - point_y[rr, cc]) ** 2
+                    mx, my = _mean_hit(sum_x, sum_y, hits, rr, cc)
+                    d2 = (wx - mx) ** 2 + (wy - my) ** 2
                     if d2 < best:
                         best = d2
                         qr = rr
                         qc = cc
+                        qx = mx
+                        qy = my
             if qr < 0:
                 continue
             near += 1
+            if not have_normal[qr, qc]:
+                normal_x[qr, qc], normal_y[qr, qc] = _cell_normal(occupied, sum_x, sum_y, hits,
+                                                                  qr, qc)
+                have_normal[qr, qc] = 1
             nx = normal_x[qr, qc]
             ny = normal_y[qr, qc]
             if nx == 0.0 and ny == 0.0:
                 continue
-            e = nx * (wx - point_x[qr, qc]) + ny * (wy - point_y[qr, qc])
+            e = nx * (wx - qx) + ny * (wy - qy)
             J = np.array((nx, ny, nx * (-s * px[k] - c * py[k]) + ny * (c * px[k] - s * py[k])))
             for i in range(3):
                 b[i] -= point_weight * J[i] * e

@@ -51,8 +51,12 @@ def warm_kernels() -> None:
     gauss_newton(field, pts, pts, 4.0, 4.0, 0.0, 1)
     occupied = np.zeros((8, 8), bool)
     sums = np.zeros((8, 8), np.float32)
-    lines = wall_lines(occupied, sums, sums, np.zeros((8, 8), np.int32))
-    point_to_line(*lines, pts, pts, 4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
+    # Windows of the scan matcher's reference map: views, so numba's non-contiguous versions.
+    window = np.s_[1:7, 1:7]
+    hits = np.zeros((8, 8), np.int32)
+    wall_lines(occupied[window].copy(), sums[window], sums[window], hits[window])
+    point_to_line(occupied[window].copy(), sums[window], sums[window], hits[window], pts, pts,
+                  4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
     score_volume(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01)
     view_coverage(classes, (32, 32), np.array([33]), np.array([33]), 4.0)
     GainMap(classes, 2).gain((32, 32))

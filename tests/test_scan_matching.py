@@ -116,3 +116,80 @@ def test_recent_scans_matching_corrects_the_headings_of_the_sparse_aces_log(data
     assert matched[:, 1].max() < math.radians(2.5)
     rmse = np.sqrt(np.mean(matched[:, 0] ** 2))
     assert rmse < 0.5 and rmse < 0.5 * np.sqrt(np.mean(odometry[:, 0] ** 2))
+
+
+def _point_to_line_twin(lines, occupied, px, py, x, y, th, iterations, max_gap, weight, prior):
+    """point_to_line on the whole window's lines (wall_lines), in plain Python."""
+    point_x, point_y, normal_x, normal_y = lines
+    h, w = occupied.shape
+    reach = math.ceil(max_gap)
+    near = 0
+    for _ in range(iterations):
+        H, b = np.zeros((3, 3)), np.zeros(3)
+        c, s = math.cos(th), math.sin(th)
+        used = near = 0
+        for k in range(px.size):
+            wx, wy = x + c * px[k] - s * py[k], y + s * px[k] + c * py[k]
+            r0, c0 = math.floor(wy), math.floor(wx)
+            best, q = max_gap * max_gap, None
+            for rr in range(max(r0 - reach, 0), min(r0 + reach + 1, h)):
+                for cc in range(max(c0 - reach, 0), min(c0 + reach + 1, w)):
+                    d2 = (wx - point_x[rr, cc]) ** 2 + (wy - point_y[rr, cc]) ** 2
+                    if occupied[rr, cc] and d2 < best:
+                        best, q = d2, (rr, cc)
+            if q is None:
+                continue
+            near += 1
+            nx, ny = normal_x[q], normal_y[q]
+            if nx == 0.0 and ny == 0.0:
+                continue
+            e = nx * (wx - point_x[q]) + ny * (wy - point_y[q])
+            J = np.array((nx, ny, nx * (-s * px[k] - c * py[k]) + ny * (c * px[k] - s * py[k])))
+            for i in range(3):
+                b[i] -= weight * J[i] * e
+                for j in range(3):
+                    H[i, j] += weight * J[i] * J[j]
+            used += 1
+        H[0, 0] += prior[3]
+        H[1, 1] += prior[3]
+        H[2, 2] += prior[4]
+        b -= np.array([prior[3] * (x - prior[0]), prior[3] * (y - prior[1]),
+                       prior[4] * (th - prior[2])])
+        if used < 3:
+            break
+        H += np.eye(3) * 1e-9
+        step = np.linalg.solve(H, b)
+        x, y, th = x + step[0], y + step[1], th + step[2]
+        if abs(step[0]) + abs(step[1]) < 1e-4 and abs(step[2]) < 1e-6:
+            break
+    return x, y, th, near
+
+
+def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(intel):
+    """The refinement computes a cell's line only when a scan point comes near it; on the Intel
+    map it gives the pose, to the bit, of the same fit to every line of the window."""
+    from gridmap.matching import point_to_line, pose_prior, wall_lines
+
+    matcher = ScanMatcher()
+    origin = invert(intel.scans[0].pose)
+    for s in intel.scans[:40]:
+        matcher.insert(compose(origin, s.pose), _capped(s), flaser_angles(180), CAP_M)
+    rng = np.random.default_rng(1)
+    res = matcher.resolution_m
+    checked = 0
+    for s in intel.scans[40:50]:
+        truth = compose(origin, s.pose)
+        cells, i0, j0 = matcher._wall_cells_at(truth, CAP_M + 0.2)
+        ok = np.isfinite(_capped(s)) & (_capped(s) < CAP_M)
+        a = flaser_angles(180)[ok]
+        px, py = _capped(s)[ok] * np.cos(a) / res, _capped(s)[ok] * np.sin(a) / res
+        x = truth[0] / res - i0 + rng.uniform(-2, 2)
+        y = truth[1] / res - j0 + rng.uniform(-2, 2)
+        th = truth[2] + rng.uniform(-0.03, 0.03)
+        prior = pose_prior(x, y, th, 0.25, 0.0)
+        lazy = point_to_line(*cells, px, py, x, y, th, 10, 2.0, 4.0, prior)
+        twin = _point_to_line_twin(wall_lines(*cells), cells[0], px, py, x, y, th, 10, 2.0, 4.0,
+                                   prior)
+        assert lazy == twin
+        checked += int(lazy[3] > 0.5 * px.size)  # most points paired: a real fit
+    assert checked >= 5
