@@ -25,6 +25,10 @@ from transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
 
+# What an agent sends (the merger's channels, and its command to the sim): their subscribers
+# must be known to its session before it reports ready.
+MERGER_CHANNELS = ("delta", "pose", "status", "tick", "cmd")
+
 
 def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: float,
               scan_every_ticks: int, link: LinkConfig = PERFECT_LINK) -> int:
@@ -43,6 +47,7 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
             bus.subscribe(keys.robot(robot_id, channel))
         bus.subscribe(keys.clock)
         bus.watch_nodes()
+        bus.wait_for_subscribers([keys.robot(robot_id, c) for c in MERGER_CHANNELS])
         bus.announce_alive()
         record = Path(run.out_dir) / "deltas" if config.record_deltas else None
         if record is not None:

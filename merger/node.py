@@ -59,6 +59,8 @@ def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
             bus.subscribe(keys.robots_all(channel))
         bus.subscribe(keys.clock)
         bus.watch_nodes()
+        bus.wait_for_subscribers([keys.robot(r, c) for r in run.robots for c in ("goal", "ack")]
+                                 + [keys.done])
         bus.announce_alive()
         inbound = ByteCounter()
         links = {r: LinkSender.for_robot(link, tick_s, run.seed, idx, DOWN)

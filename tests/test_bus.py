@@ -65,3 +65,23 @@ def test_two_publisher_processes_deliver_every_message_exactly_once():
         bus.close()
     assert got == {r: list(range(k)) for r, k in n.items()}  # all, once each, in order
     assert all(p.returncode == 0 for p in procs)
+
+
+def test_a_node_waits_until_its_keys_have_subscribers():
+    """wait_for_subscribers returns once a peer's subscription on the key has reached this
+    session, and fails naming the keys that have none."""
+    hub = f"tcp/127.0.0.1:{free_tcp_port()}"
+    keys = Keys("waittest")
+    host = Bus(keys, "hub", hub, is_hub=True)
+    peer = Bus(keys, "r0", hub)
+    try:
+        with pytest.raises(RuntimeError, match="waittest/robot/r0/tick"):
+            peer.wait_for_subscribers([keys.robot("r0", "tick")], timeout_s=0.5)
+        host.subscribe(keys.robots_all("tick"))
+        peer.wait_for_subscribers([keys.robot("r0", "tick")], timeout_s=20.0)
+        peer.publish(keys.robot("r0", "tick"), b"x")
+        ev = host.next_event(5.0)
+        assert ev is not None and ev.key == keys.robot("r0", "tick") and ev.payload == b"x"
+    finally:
+        peer.close()
+        host.close()

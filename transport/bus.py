@@ -7,6 +7,7 @@ import json
 import logging
 import queue
 import socket
+import time
 from dataclasses import dataclass
 
 import zenoh
@@ -87,16 +88,34 @@ class Bus:
         """Declare this node's liveliness token (after its subscriptions: it means ready)."""
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.node_id))
 
-    def publish(self, key: str, payload: bytes, robot: str | None = None,
-                channel: str | None = None) -> None:
-        """Put payload on key; when robot and channel are given the bytes are counted."""
+    def _publisher(self, key: str) -> zenoh.Publisher:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE)
             self._publishers[key] = pub
-        pub.put(payload)
+        return pub
+
+    def wait_for_subscribers(self, keys: list[str], timeout_s: float = 600.0) -> None:
+        """Block until every key has a subscriber this session knows of. A node calls it before
+        it reports ready: a message put on a key whose subscriber's declaration has not reached
+        this session yet is lost, and a run at tick 0 would wait for it for ever (a node's
+        token can reach the sim before another node's subscriptions reach it)."""
+        deadline = time.monotonic() + timeout_s
+        waiting = list(keys)
+        while waiting:
+            waiting = [k for k in waiting if not self._publisher(k).matching_status.matching]
+            if waiting and time.monotonic() > deadline:
+                raise RuntimeError(f"{self.node_id}: no subscriber after {timeout_s:.0f} s on "
+                                   f"{', '.join(waiting)}")
+            if waiting:
+                time.sleep(0.005)
+
+    def publish(self, key: str, payload: bytes, robot: str | None = None,
+                channel: str | None = None) -> None:
+        """Put payload on key; when robot and channel are given the bytes are counted."""
+        self._publisher(key).put(payload)
         if robot is not None and channel is not None:
             self.counter.add(robot, channel, len(payload))
 
@@ -122,8 +141,6 @@ class Bus:
 
 def run_router(listen: str) -> None:
     """Run a Zenoh router on listen until interrupted (nodes on other machines connect to it)."""
-    import time
-
     with zenoh.open(session_config([], [listen], mode="router")):
         log.info("router listening on %s", listen)
         try:
