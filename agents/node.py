@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 
 # What an agent sends (the merger's channels, and its command to the sim): their subscribers
 # must be known to its session before it reports ready.
-MERGER_CHANNELS = ("delta", "pose", "status", "tick", "cmd")
+SENT_CHANNELS = ("delta", "pose", "status", "tick", "cmd")
 
 
 def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: float,
@@ -47,7 +47,7 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
             bus.subscribe(keys.robot(robot_id, channel))
         bus.subscribe(keys.clock)
         bus.watch_nodes()
-        bus.wait_for_subscribers([keys.robot(robot_id, c) for c in MERGER_CHANNELS])
+        bus.wait_for_subscribers([keys.robot(robot_id, c) for c in SENT_CHANNELS])
         bus.announce_alive()
         record = Path(run.out_dir) / "deltas" if config.record_deltas else None
         if record is not None:

@@ -18,7 +18,6 @@ from gridmap.matching import (
     point_to_line,
     pose_prior,
     score_volume,
-    wall_lines,
 )
 from gridmap.paths import coarsen_classes, obstacle_distance_m, shortest_costs, traversal_costs
 from gridmap.raycast import ScanIntegrator, first_occupied_m
@@ -54,7 +53,6 @@ def warm_kernels() -> None:
     # Windows of the scan matcher's reference map: views, so numba's non-contiguous versions.
     window = np.s_[1:7, 1:7]
     hits = np.zeros((8, 8), np.int32)
-    wall_lines(occupied[window].copy(), sums[window], sums[window], hits[window])
     point_to_line(occupied[window].copy(), sums[window], sums[window], hits[window], pts, pts,
                   4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
     score_volume(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01)

@@ -140,45 +140,45 @@ class Scene:
         nothing that far: every range is the one of the full-length ray.
         """
         start_r = self.robot_radius_m + 0.005
-        headings = [yaw + angles_rad for _, _, yaw in poses]
+        centre, direction = self._rays(poses, angles_rad)
         t = self.truth
-        reach = [np.minimum(first_occupied_m(t.occupied, t.i0, t.j0, t.resolution_m, x, y, a,
-                                             max_range_m) + RAY_MARGIN_M, max_range_m)
-                 for (x, y, _), a in zip(poses, headings, strict=True)]
-        reach_all = np.concatenate(reach)
-        fractions, bodies = self._fractions(poses, headings, start_r, reach_all, see_robots)
-        again = ((fractions >= 1.0) & (reach_all < max_range_m)) | np.isin(bodies, self.robots)
+        reach = np.concatenate([
+            np.minimum(first_occupied_m(t.occupied, t.i0, t.j0, t.resolution_m, x, y,
+                                        yaw + angles_rad, max_range_m) + RAY_MARGIN_M,
+                       max_range_m) for x, y, yaw in poses])
+        fractions, bodies = self._fractions(centre, direction, start_r, reach, see_robots)
+        again = ((fractions >= 1.0) & (reach < max_range_m)) | np.isin(bodies, self.robots)
         if again.any():
-            reach_all[again] = max_range_m
-            fractions[again] = self._fractions(poses, headings, start_r, reach_all, see_robots,
-                                               only=again)[0]
-        ranges = start_r + fractions * (reach_all - start_r)
+            reach[again] = max_range_m
+            fractions[again] = self._fractions(centre[again], direction[again], start_r,
+                                               reach[again], see_robots)[0]
+        ranges = start_r + fractions * (reach - start_r)
         return ranges.reshape(len(poses), angles_rad.size)
 
-    def _fractions(self, poses: list[tuple[float, float, float]], headings: list[np.ndarray],
-                   start_r: float, reach_m: np.ndarray, see_robots: bool,
-                   only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def _rays(poses: list[tuple[float, float, float]], angles_rad: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Every robot's beams, robot by robot: (R*N, 2) centres [m] and unit directions."""
+        n = angles_rad.size
+        centre = np.concatenate([np.tile((x, y), (n, 1)) for x, y, _ in poses])
+        direction = np.concatenate([np.stack([np.cos(yaw + angles_rad), np.sin(yaw + angles_rad)],
+                                             axis=1) for _, _, yaw in poses])
+        return centre, direction
+
+    def _fractions(self, centre: np.ndarray, direction: np.ndarray, start_r: float,
+                   reach_m: np.ndarray, see_robots: bool) -> tuple[np.ndarray, np.ndarray]:
         """rayTestBatch hit fractions (1.0: no hit) and the bodies hit (-1: none) of the rays
-        from start_r to reach_m along each robot's headings (all rays, or those selected by
-        only)."""
-        frm, to = [], []
-        n = headings[0].size if headings else 0
-        for k, ((x, y, _), a) in enumerate(zip(poses, headings, strict=True)):
-            c, s = np.cos(a), np.sin(a)
-            z = np.full(n, LIDAR_HEIGHT_M)
-            reach = reach_m[k * n:(k + 1) * n]
-            frm.append(np.stack([x + start_r * c, y + start_r * s, z], axis=1))
-            to.append(np.stack([x + reach * c, y + reach * s, z], axis=1))
-        frm_all, to_all = np.concatenate(frm), np.concatenate(to)
-        if only is not None:
-            frm_all, to_all = frm_all[only], to_all[only]
+        from start_r to reach_m along each direction from its centre."""
+        z = np.full((len(centre), 1), LIDAR_HEIGHT_M)
+        frm = np.hstack([centre + start_r * direction, z])
+        to = np.hstack([centre + reach_m[:, None] * direction, z])
         mask = 0xFF if see_robots else GROUP_WALLS
-        fractions = np.empty(len(frm_all))
-        bodies = np.empty(len(frm_all), dtype=np.int64)
-        for k in range(0, len(frm_all), MAX_RAYS_PER_BATCH):
-            hits = pb.rayTestBatch(frm_all[k:k + MAX_RAYS_PER_BATCH],
-                                   to_all[k:k + MAX_RAYS_PER_BATCH], numThreads=self.ray_threads,
-                                   collisionFilterMask=mask, physicsClientId=self.client)
+        fractions = np.empty(len(frm))
+        bodies = np.empty(len(frm), dtype=np.int64)
+        for k in range(0, len(frm), MAX_RAYS_PER_BATCH):
+            hits = pb.rayTestBatch(frm[k:k + MAX_RAYS_PER_BATCH], to[k:k + MAX_RAYS_PER_BATCH],
+                                   numThreads=self.ray_threads, collisionFilterMask=mask,
+                                   physicsClientId=self.client)
             fractions[k:k + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
             bodies[k:k + len(hits)] = [h[0] for h in hits]
         return fractions, bodies

@@ -157,8 +157,8 @@ def test_rays_cast_to_the_raster_wall_give_the_full_length_ranges(plan, request)
     angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
     ranges = scene.cast(poses, angles, 10.0)
     start_r = 0.205
-    headings = [p[2] + angles for p in poses]
-    full = start_r + scene._fractions(poses, headings, start_r, np.full(ranges.size, 10.0),
+    centre, direction = scene._rays(poses, angles)
+    full = start_r + scene._fractions(centre, direction, start_r, np.full(ranges.size, 10.0),
                                       True)[0] * (10.0 - start_r)
     hits = ranges < 10.0
     assert 0.5 < hits.mean() and ranges[hits].mean() < 6.0  # mostly walls well short of 10 m
