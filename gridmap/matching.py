@@ -11,7 +11,10 @@ from numba import njit
 from scipy import ndimage
 
 from gridmap.cells import LOGODDS
+from gridmap.distance import squared_distance_cells
 from gridmap.grid import Grid
+
+EXP_ZERO_AT = 760.0  # exp(-x) is 0.0 in float64 for every x above this (745.2 and up)
 
 
 @njit(cache=True, inline="always")
@@ -154,8 +157,12 @@ def likelihood_field(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     1 on every occupied cell. Unlike a blurred indicator its peak stays on the cells a wall's
     returns fall in however thick the wall is mapped, so matches are not pulled into the
     middle of thick walls (on a true-pose map: 5 mm median error against 8 mm)."""
-    d = ndimage.distance_transform_edt(~occupied)
-    return np.exp(-0.5 * (d / sigma_cells) ** 2)
+    squared = squared_distance_cells(occupied)
+    # The exp of each squared distance once, from a table; past EXP_ZERO_AT the value is 0.0.
+    size = min(int(squared.max()) + 1, int(math.ceil(2.0 * sigma_cells ** 2 * EXP_ZERO_AT)) + 1)
+    d = np.sqrt(np.arange(size, dtype=np.float64))
+    table = np.append(np.exp(-0.5 * (d / sigma_cells) ** 2), 0.0)
+    return table[np.where((squared < 0) | (squared >= size), size, squared)]
 
 
 class PointsField:

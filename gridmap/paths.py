@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy import ndimage
 
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from gridmap.distance import distance_cells
 
 LETHAL = np.inf
 
@@ -52,7 +52,7 @@ def obstacle_distance_m(occupied: np.ndarray, cell_m: float, max_m: float | None
     if not occupied.any():
         return np.full(occupied.shape, np.inf)
     if max_m is None:
-        return ndimage.distance_transform_edt(~occupied) * cell_m
+        return distance_cells(occupied) * cell_m
     reach = int(math.floor(max_m / cell_m))
     dr, dc = np.mgrid[-reach:reach + 1, -reach:reach + 1]
     dist = np.sqrt((dr ** 2 + dc ** 2).astype(np.float64)) * cell_m  # as the transform has it
