@@ -3,6 +3,7 @@
     from experiments.api import run
     result = run(None, run={"robots": ["r0", "r1"], "out_dir": "out"}, sim={"world": "maze"})
     result.metrics["coverage"], result.map_yaml
+    run(None, rerun="save", run={"out_dir": "out"})  # also out/recording.rrd (fleetmap[rerun])
 
     from experiments.api import sweep
     result = sweep("experiments/scenarios/smoke.toml", out="out/smoke", jobs=1)
@@ -19,11 +20,13 @@ from experiments.sweep import SweepResult, load_scenario, parse_shard, run_sweep
 
 
 def run(config: RunConfig | str | Path | None = None, progress: bool = False,
-        **tables: dict) -> RunResult:
+        rerun: str = "off", **tables: dict) -> RunResult:
     """Run one experiment. config: a RunConfig, a TOML path or None for the defaults; tables:
-    overrides per table, e.g. run={"seed": 3}, sim={"world": "maze"}."""
+    overrides per table, e.g. run={"seed": 3}, sim={"world": "maze"}; rerun: "save" records
+    the run to OUT/recording.rrd, "spawn" to a rerun viewer (needs fleetmap[rerun])."""
     base = config if isinstance(config, RunConfig) else load_config(config)
-    return run_experiment(base.replace(**{k: v for k, v in tables.items() if v}), progress)
+    return run_experiment(base.replace(**{k: v for k, v in tables.items() if v}), progress,
+                          rerun)
 
 
 def sweep(scenario: str | Path, out: str | Path | None = None, jobs: int | None = None,

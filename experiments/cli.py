@@ -61,6 +61,9 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--line-of-sight", action="store_true",
                      help="with --link-range: walls between robot and base cut the link")
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
+    run.add_argument("--rerun", choices=("off", "save", "spawn"), default="off",
+                     help="record the run for the rerun viewer: save to OUT/recording.rrd, or "
+                          "spawn a viewer (needs pip install 'fleetmap[rerun]')")
     run.add_argument("--quiet", action="store_true", help="no progress line")
 
     sw = sub.add_parser("sweep", help="every combination of a scenario's axes; resumable")
@@ -169,14 +172,16 @@ def _cmd_run(args) -> int:
         ("range_m", args.link_range), ("line_of_sight", args.line_of_sight or None))
         if value is not None}
     result = run(args.config, run=overrides, sim=sim, agent=agent, merger=merger, link=link,
-                 progress=not args.quiet)
+                 progress=not args.quiet, rerun=args.rerun)
     m = result.metrics
     q = m["map_quality"]
     print(f"end: {m['end_reason']} at {m['sim_time_s']:.1f} s sim ({m['realtime_factor']:.1f}x "
           f"real time); coverage {q['coverage']:.3f}, occupied precision "
           f"{q['occ_precision']:.3f}, wall recall {q['wall_recall']:.3f}, false free "
           f"{q['false_free']:.4f}")
-    print(f"map: {result.map_yaml}  metrics: {result.metrics_json}")
+    recording = result.out_dir / "recording.rrd"
+    also = f"  recording: {recording}" if args.rerun == "save" else ""
+    print(f"map: {result.map_yaml}  metrics: {result.metrics_json}{also}")
     return 0
 
 

@@ -25,6 +25,7 @@ class Monitor:
         self.scorer = Scorer(truth, reachable)
         self.rows: list[dict] = []
         self.last_stats: dict[str, list] = {}
+        self.last_classes = np.zeros(0, dtype=np.uint8)  # on_truth() of the last record()
         # Lattice cell (in the global frame) of every truth cell centre.
         self._gi, self._gj = truth_cells_in_map(truth, T_world_global, resolution_m)
         # Which truth cells lie in the mirror and the mirror cell of each, for its window.
@@ -63,7 +64,8 @@ class Monitor:
         """One timeline row: map quality, fleet bytes, and per robot its bytes up and the age
         [s] of the newest map data the merger holds of it (empty before any)."""
         stats = self.last_stats
-        quality = self.scorer.score_on_truth(self.on_truth())
+        self.last_classes = self.on_truth()
+        quality = self.scorer.score_on_truth(self.last_classes)
         row = {"t_s": round(time_s, 3), **{k: round(v, 5) for k, v in quality.items()},
                "bytes_up": sum(int(v[0]) for v in stats.values()),
                "bytes_down": sum(int(v[1]) for v in stats.values()),

@@ -17,6 +17,7 @@ from experiments.config import RunConfig, write_config
 from experiments.data import resolve_world
 from experiments.monitor import Monitor
 from experiments.outputs import write_outputs
+from experiments.recorder import Recorder, check_mode
 from gridmap.scoring import reachable_area
 from gridmap.warmup import warm_kernels
 from sim.worlds import World, depot_starts, load_world, spread_starts
@@ -60,8 +61,11 @@ def resolve(config: RunConfig, world: World) -> RunConfig:
                                "hub": f"tcp/127.0.0.1:{port}"})
 
 
-def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
-    """Run one experiment to its end and write its outputs into config.run.out_dir."""
+def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off"
+                   ) -> RunResult:
+    """Run one experiment to its end and write its outputs into config.run.out_dir; rerun
+    "save" also records it to OUT/recording.rrd, "spawn" streams that to a rerun viewer."""
+    check_mode(rerun)
     config = config.replace(sim={"world": resolve_world(config.sim.world)})
     world = load_world(config.sim.world, config.run.seed, config.sim.world_size_m,
                        config.sim.resolution_m)
@@ -77,15 +81,25 @@ def run_experiment(config: RunConfig, progress: bool = False) -> RunResult:
     T_world_global = ((0.0, 0.0, 0.0) if config.run.known_starts
                       else tuple(config.run.starts[0]))
     monitor = Monitor(config.merger.resolution_m, world.truth, reachable, T_world_global)
-    t_start = time.monotonic()
-    run_nodes(config, config_path, out, monitor, progress)
-    wall_s = time.monotonic() - t_start
-    metrics = write_outputs(out, config, world, monitor, T_world_global, wall_s)
+    recorder = None if rerun == "off" else Recorder(
+        rerun, out, world.truth, config.run.run_id, config.sim.robot_radius_m)
+    try:
+        t_start = time.monotonic()
+        run_nodes(config, config_path, out, monitor, progress, recorder=recorder)
+        wall_s = time.monotonic() - t_start
+        metrics = write_outputs(out, config, world, monitor, T_world_global, wall_s)
+        if recorder is not None:
+            recorder.finish(out, T_world_global, config.sim.tick_s, config.run.known_starts)
+            recorder = None
+    finally:
+        if recorder is not None:  # the run failed: keep what was recorded
+            recorder.close()
     return RunResult(out, metrics)
 
 
 def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor | None,
-              progress: bool, end_s: float | None = None) -> None:
+              progress: bool, end_s: float | None = None, recorder: Recorder | None = None
+              ) -> None:
     """Start sim, merger and agents, follow the run until the sim ends, then stop them all.
     Without a monitor (no truth: a replayed log) the progress line shows the sim time of the
     merger's map stream against end_s."""
@@ -96,7 +110,7 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         procs["merger"] = _spawn("merger", config_path, out)
         for r in config.run.robots:
             procs[r] = _spawn("agent", config_path, out, ["--id", r])
-        _monitor_until_sim_exits(config, monitor, procs, progress, end_s)
+        _monitor_until_sim_exits(config, monitor, procs, progress, end_s, recorder)
         _wait_all(procs, SHUTDOWN_GRACE_S)
     finally:
         _kill_all(procs)
@@ -131,7 +145,8 @@ def _wait_for_port(hub: str, proc: subprocess.Popen) -> None:
 
 def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                              procs: dict[str, subprocess.Popen], progress: bool,
-                             end_s: float | None = None) -> None:
+                             end_s: float | None = None, recorder: Recorder | None = None
+                             ) -> None:
     keys = Keys(config.run.run_id)
     bus = Bus(keys, "monitor", config.run.hub)
     tick_s = config.sim.tick_s
@@ -162,6 +177,8 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                 continue
             monitor.apply(update)
             row = monitor.record(update.tick * tick_s, tick_s)
+            if recorder is not None:
+                recorder.on_second(row["t_s"], monitor.last_classes, row)
             if stop_at > 0:
                 bus.publish(keys.verdict, Verdict(update.tick, row["coverage"],
                                                   row["coverage"] >= stop_at).encode())

@@ -1,0 +1,158 @@
+"""A rerun recording of a run (`fleetmap run --rerun save|spawn`): the merged map, coverage and
+bytes every sim second as the monitor scores them, then each robot's true pose every tick, its
+whole path and (with known starts) its goals, read from the run's outputs once it ends.
+
+Everything lies on one timeline, `sim_time`, in one 2-D space, `world`, whose units are the truth
+raster's pixels (sim.resolution_m, 5 cm by default) with +y up on the screen, so the map images
+and the robots line up in the viewer:
+
+    world              class colours (unknown, free, occupied)
+    world/truth        the world's truth raster (static)
+    world/map          the merged map resampled onto the truth raster, every sim second
+    world/robots/<id>  true position every tick; /path the whole path; /goal the current goal
+    metrics/coverage, metrics/bytes_up, metrics/bytes_down, robots/states (text)
+
+rerun-sdk is an optional dependency (`pip install 'fleetmap[rerun]'`); only this module imports
+it, and only when a recording is asked for.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from gridmap.scoring import TruthRaster
+from gridmap.transform import Pose2
+
+log = logging.getLogger(__name__)
+RERUN_MODES = ("off", "save", "spawn")
+VIEWER_FLUSH_LIMIT_S = 30.0
+RECORDING_FILE = "recording.rrd"
+CLASS_COLOURS = ((UNKNOWN, "unknown", (150, 150, 150)), (FREE, "free", (255, 255, 255)),
+                 (OCCUPIED, "occupied", (20, 20, 20)))
+
+
+def check_mode(mode: str) -> str:
+    if mode not in RERUN_MODES:
+        raise ValueError(f"--rerun must be one of {', '.join(RERUN_MODES)}, got {mode!r}")
+    return mode
+
+
+def world_to_pixels(truth: TruthRaster, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+    """World points [m] as (N, 2) positions in the truth raster's image, row 0 at the top (the
+    raster's row 0 is its lowest y, so rows are flipped)."""
+    res = truth.resolution_m
+    u = np.asarray(x_m, dtype=np.float64) / res - truth.i0
+    v = truth.occupied.shape[0] - (np.asarray(y_m, dtype=np.float64) / res - truth.j0)
+    return np.stack([u, v], axis=-1)
+
+
+class Recorder:
+    """One run's rerun recording, saved to OUT/recording.rrd or streamed to a spawned viewer."""
+
+    def __init__(self, mode: str, out: Path, truth: TruthRaster, run_id: str,
+                 robot_radius_m: float):
+        check_mode(mode)
+        if mode == "off":
+            raise ValueError("a Recorder records: mode 'off' needs none")
+        try:
+            import rerun as rr
+        except ImportError as e:
+            raise ValueError("--rerun needs rerun-sdk: pip install 'fleetmap[rerun]'") from e
+        self.rr = rr
+        self.truth = truth
+        self.path = out / RECORDING_FILE if mode == "save" else None
+        self.robot_radius_px = robot_radius_m / truth.resolution_m
+        self.rec = rr.RecordingStream("fleetmap", recording_id=run_id)
+        if mode == "save":
+            self.rec.save(self.path)
+        else:
+            self._spawn_viewer()
+        self.rec.log("world", rr.AnnotationContext(CLASS_COLOURS), static=True)
+        classes = np.where(truth.occupied, OCCUPIED, FREE).astype(np.uint8)
+        self.rec.log("world/truth", rr.SegmentationImage(np.flipud(classes), draw_order=0.0),
+                     static=True)
+        self._states = ""
+
+    def on_second(self, time_s: float, classes_on_truth: np.ndarray, row: dict) -> None:
+        """The merged map at every truth cell (Monitor.last_classes) and the timeline row the
+        monitor just scored, at sim time time_s."""
+        rr, rec = self.rr, self.rec
+        rec.set_time("sim_time", duration=time_s)
+        rec.log("world/map", rr.SegmentationImage(np.flipud(classes_on_truth), draw_order=1.0))
+        rec.log("metrics/coverage", rr.Scalars(row["coverage"]))
+        rec.log("metrics/bytes_up", rr.Scalars(row["bytes_up"]))
+        rec.log("metrics/bytes_down", rr.Scalars(row["bytes_down"]))
+        if row["states"] != self._states:
+            self._states = row["states"]
+            rec.log("robots/states", rr.TextLog(row["states"]))
+
+    def finish(self, out: Path, T_world_global: Pose2, tick_s: float, known_starts: bool
+               ) -> None:
+        """The robots' true poses (every tick), paths and goals from the run's outputs; then
+        the recording is flushed and closed. Goals only with known starts: the merger logs
+        each in its robot's cluster frame, which is the global frame only then."""
+        with np.load(out / "nodes" / "trajectories.npz") as z:
+            for robot in z.files:
+                self._log_trajectory(robot, z[robot], tick_s)
+        if known_starts:
+            self._log_goals(out / "nodes" / "goals.csv", T_world_global)
+        self.close()
+
+    def close(self) -> None:
+        if self.path is not None:
+            self.rec.flush()
+        else:  # a viewer may have been closed, or never opened a window: lose nothing else
+            try:
+                self.rec.flush(timeout_sec=VIEWER_FLUSH_LIMIT_S)
+            except RuntimeError as e:
+                log.warning("the rerun viewer did not take the whole recording: %s", e)
+        self.rec.disconnect()
+
+    def _spawn_viewer(self) -> None:
+        """Start a rerun viewer; the one rerun-sdk installed beside this Python is found even
+        when its folder is not on PATH (a venv used without activating it)."""
+        here = str(Path(sys.executable).parent)
+        if (Path(here) / "rerun").exists() and here not in os.environ["PATH"].split(os.pathsep):
+            os.environ["PATH"] = here + os.pathsep + os.environ["PATH"]
+        try:
+            self.rec.spawn()
+        except RuntimeError as e:
+            raise RuntimeError(f"cannot start the rerun viewer ({e}); --rerun save writes "
+                               f"OUT/{RECORDING_FILE} for `rerun` to open later") from e
+
+    def _log_trajectory(self, robot: str, poses: np.ndarray, tick_s: float) -> None:
+        rr, rec = self.rr, self.rec
+        xy = world_to_pixels(self.truth, poses[:, 0], poses[:, 1])
+        heading = np.stack([np.cos(poses[:, 2]), -np.sin(poses[:, 2])], axis=-1)  # rows flipped
+        entity = f"world/robots/{robot}"
+        rec.log(f"{entity}/path", rr.LineStrips2D([xy], draw_order=2.0), static=True)
+        for k in range(len(poses)):
+            rec.set_time("sim_time", duration=k * tick_s)
+            rec.log(entity, rr.Points2D(xy[k:k + 1], radii=self.robot_radius_px,
+                                        labels=[robot], draw_order=3.0),
+                    rr.Arrows2D(origins=xy[k:k + 1],
+                                vectors=heading[k:k + 1] * 2 * self.robot_radius_px))
+
+    def _log_goals(self, goals_csv: Path, T_world_global: Pose2) -> None:
+        """Each goal from when it was sent until it was reached, given up or replaced."""
+        rr, rec = self.rr, self.rec
+        x0, y0, th = T_world_global
+        c, s = np.cos(th), np.sin(th)
+        with open(goals_csv, newline="") as f:
+            for event in csv.DictReader(f):
+                rec.set_time("sim_time", duration=float(event["t_s"]))
+                entity = f"world/robots/{event['robot']}/goal"
+                if event["event"] != "sent":
+                    rec.log(entity, rr.Clear(recursive=False))
+                    continue
+                gx, gy = float(event["x_m"]), float(event["y_m"])
+                xy = world_to_pixels(self.truth, x0 + c * gx - s * gy, y0 + s * gx + c * gy)
+                rec.log(entity, rr.Points2D(xy[None], radii=0.5 * self.robot_radius_px,
+                                            draw_order=3.0))
