@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -21,7 +23,7 @@ from transport.encodings import encoding
 from transport.keys import Keys
 from transport.link import PERFECT_LINK, UP, Budget, LinkConfig, LinkSender
 from transport.messages import Ack, Clock, Goal, LinkState, Scan, TickMarker
-from transport.settings import RunSettings
+from transport.settings import RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
 
@@ -53,17 +55,35 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
         if record is not None:
             record.mkdir(parents=True, exist_ok=True)
         pending = [0]
-        _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record, pending)
+        crash_at = run.crash_times().get(robot_id)
+        crash_k = None if crash_at is None else crash_tick(crash_at, tick_s)
+        crashed = _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record, pending,
+                        crash_k)
         _write_outputs(Path(run.out_dir), agent, uplink, bus, bad, pending[0])
+        if crashed:
+            _crash(robot_id, crash_k)
     finally:
         bus.close()
     return 0
 
 
+def _crash(robot_id: str, k: int | None) -> None:
+    """Die as a crashed process does: no goodbye on the wire, the session torn down by the OS,
+    so the others see the liveliness token go. The counts and maps were written just before,
+    so the run's outputs stay whole."""
+    log.warning("agent %s: crashing at tick %s, as run.faults asks", robot_id, k)
+    logging.shutdown()
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
 def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: int,
-          bad: BadMessages, record: Path | None, pending: list[int]) -> None:
-    """Step on the sim's clock until the run ends; pending[0] is what the last tick marker
-    reported (acks arriving after it, in any order, do not change the outputs)."""
+          bad: BadMessages, record: Path | None, pending: list[int], crash_k: int | None
+          ) -> bool:
+    """Step on the sim's clock until the run ends, or until tick crash_k is in hand (then
+    True, before the tick is done: the sim and the merger wait for it until the robot's
+    liveliness token goes, so every run drops the robot at that same tick); pending[0] is what
+    the last tick marker reported (acks arriving after it, in any order, do not change the
+    outputs)."""
     rid = agent.robot_id
     clocks: dict[int, Clock] = {}
     scans: dict[int, Scan] = {}
@@ -77,14 +97,14 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
         ev = bus.next_event()
         if ev is not None:
             if ev.kind == "left" and ev.key == "sim":
-                return
+                return False
             if ev.kind != "msg":
                 continue
             try:
                 if ev.key == keys.clock:
                     clock = Clock.decode(ev.payload)
                     if clock.end:
-                        return
+                        return False
                     clocks[clock.tick] = clock
                 elif ev.key.endswith("/scan"):
                     scan = Scan.decode(ev.payload)
@@ -102,6 +122,8 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
             except DecodeError as e:
                 bad.drop(ev.key, e.reason, str(e))
         while _tick_ready(k, clocks, scans, links, scan_every, received, rid):
+            if k == crash_k:
+                return True
             clock = clocks.pop(k)
             if clock.drain and not agent.draining:
                 agent.start_drain()

@@ -61,6 +61,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--line-of-sight", action="store_true",
                      help="with --link-range: walls between robot and base cut the link")
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
+    run.add_argument("--faults", metavar="SPEC",
+                     help='agents that crash: "r1@60" (r1 at 60 s of sim time), "r1@60,r2@90"')
     run.add_argument("--rerun", choices=("off", "save", "spawn"), default="off",
                      help="record the run for the rerun viewer: save to OUT/recording.rrd, or "
                           "spawn a viewer (needs pip install 'fleetmap[rerun]')")
@@ -159,6 +161,8 @@ def _cmd_run(args) -> int:
         overrides["start_layout"] = "spread"
     if args.encoding:
         overrides["encoding"] = args.encoding
+    if args.faults:
+        overrides["faults"] = [f.strip() for f in args.faults.split(",") if f.strip()]
     if args.perfect_odometry:
         sim["perfect_odometry"] = True
         agent["scan_matching"] = False

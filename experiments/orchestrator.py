@@ -111,7 +111,7 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         for r in config.run.robots:
             procs[r] = _spawn("agent", config_path, out, ["--id", r])
         _monitor_until_sim_exits(config, monitor, procs, progress, end_s, recorder)
-        _wait_all(procs, SHUTDOWN_GRACE_S)
+        _wait_all(procs, SHUTDOWN_GRACE_S, set(config.run.crash_times()))
     finally:
         _kill_all(procs)
 
@@ -158,9 +158,10 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
         if stop_at > 0:  # the sim waits for the monitor's verdicts (and for it to be ready)
             bus.announce_alive()
         last_print = 0.0
+        crashing = set(config.run.crash_times())
         while procs["sim"].poll() is None:
             for name, p in procs.items():
-                if p.poll() not in (None, 0):
+                if p.poll() is not None and not _exited_well(name, p.returncode, crashing):
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                        f"{p.log_file.name}")  # type: ignore[attr-defined]
             ev = bus.next_event(0.2)
@@ -196,14 +197,19 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
         bus.close()
 
 
-def _wait_all(procs: dict[str, subprocess.Popen], limit_s: float) -> None:
+def _exited_well(name: str, returncode: int, crashing: set[str]) -> bool:
+    """Exit code 0, or the SIGKILL of an agent that run.faults crashes."""
+    return returncode == 0 or (name in crashing and returncode == -signal.SIGKILL)
+
+
+def _wait_all(procs: dict[str, subprocess.Popen], limit_s: float, crashing: set[str]) -> None:
     deadline = time.monotonic() + limit_s
     for name, p in procs.items():
         try:
             p.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired as e:
             raise RuntimeError(f"node {name} did not finish within {limit_s} s of the end") from e
-        if p.returncode != 0:
+        if not _exited_well(name, p.returncode, crashing):
             raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                f"{p.log_file.name}")  # type: ignore[attr-defined]
 

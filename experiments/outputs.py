@@ -83,6 +83,9 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "overlap_ratio": merger_facts["overlap_ratio"],
         "goal_flips_deferred": merger_facts["flips_deferred"],
         "set_aside_lifts": merger_facts["set_aside_lifts"],
+        # Robots whose agent went (run.faults), with the sim time the merger dropped them at.
+        "robots_lost": {r: round(k * config.sim.tick_s, 3)
+                        for r, k in merger_facts["robots_lost"].items()},
         "strategy": config.merger.strategy,
         "cell_model": config.run.cell_model,
         "encoding": config.run.encoding,

@@ -314,11 +314,16 @@ METRIC_COLUMNS = (
 
 
 def result_row(point: RunPoint, metrics: dict, run_dir: str) -> dict[str, Any]:
-    """One results.csv row: identity, axis values (robot counts as counts), metrics."""
-    values = {k: (len(v) if k == "run.robots" and isinstance(v, list) else v)
-              for k, v in point.values.items()}
-    return {"run_hash": point.run_hash, **values, **metric_columns(metrics),
+    """One results.csv row: identity, axis values, metrics."""
+    return {"run_hash": point.run_hash, **axis_cells(point), **metric_columns(metrics),
             "run_dir": run_dir}
+
+
+def axis_cells(point: RunPoint) -> dict[str, Any]:
+    """A run's axis values as results.csv holds them: robot counts as counts, other lists as
+    JSON text (as they read back from the table, so fresh and resumed rows group together)."""
+    return {k: (len(v) if k == "run.robots" else json.dumps(v, separators=(",", ":")))
+            if isinstance(v, list) else v for k, v in point.values.items()}
 
 
 def metric_columns(m: dict) -> dict[str, Any]:

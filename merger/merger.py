@@ -108,13 +108,15 @@ class Merger:
         self.deferred: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.flips_deferred = 0
         # Every goal sent and every goal's end: (t_s, robot, goal_id, event, x_m, y_m), the
-        # target in the robot's cluster frame; event "sent", "stop", "reached" or "unreachable".
+        # target in the robot's cluster frame; event "sent", "stop", "reached", "unreachable"
+        # or "lost" (the robot went with it).
         self.goal_log: list[tuple[float, str, int, str, float, float]] = []
         self.assign_every = max(1, round(config.assign_period_s / tick_s))
         self.map_every = max(1, round(config.map_period_s / tick_s))
         self.strategy = make_strategy(config.strategy, config)
         self.assign_compute_s = 0.0  # wall time in assignment (a compute-time figure)
         self.rounds_without_frontier = 0
+        self.lost: dict[str, int] = {}  # robots gone, with the tick they went at
         self.cells_applied = 0
         self.n_frontiers = 0
 
@@ -180,6 +182,20 @@ class Merger:
                         self.set_aside[r].append(target)
             self.targets[s.robot] = None
             self.deferred[s.robot] = []
+
+    def drop_robot(self, robot: str, k: int) -> None:
+        """The robot is gone (its liveliness token went at tick k): it gets no more goals or
+        acks and its goal is free for the others; its layer stays in the map, so nothing it
+        mapped is lost, and its body stays where it stopped, an obstacle in everyone's map."""
+        if robot in self.lost:
+            return
+        self.lost[robot] = k
+        self.states[robot] = "lost"
+        if self.goal_ids[robot] >= 0 and self.targets[robot] is not None:
+            self._log_goal(k, robot, self.goal_ids[robot], "lost", self.targets[robot])
+        self.targets[robot] = None
+        self.goal_ids[robot] = -1
+        self.pending_acks[robot] = []
 
     # --- one tick ------------------------------------------------------------------------
     def tick(self, k: int) -> tuple[list[tuple[str, str, object]], bool, MapUpdate | None]:
@@ -260,7 +276,7 @@ class Merger:
     def _assign_cluster(self, k: int, cluster: Cluster) -> tuple[list, bool]:
         c = self.config
         fusion = cluster.fusion
-        robots_xy = {r: xy for r in self.robots if r in cluster.members
+        robots_xy = {r: xy for r in self.robots if r in cluster.members and r not in self.lost
                      and (xy := self.global_xy(r)) is not None}
         box = known_box(fusion.grid["nknown"], margin=2 * c.planning_factor,
                         align=c.planning_factor)

@@ -92,6 +92,9 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
                 alive.discard(ev.key)
                 if ev.key == "sim":
                     return
+                if ev.key in robots:
+                    log.warning("merger: robot %s left at tick %d", ev.key, k)
+                    merger.drop_robot(ev.key, k)
             elif ev.key == keys.clock:
                 try:
                     if Clock.decode(ev.payload).end:
@@ -209,6 +212,7 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
              "assign_compute_s": merger.assign_compute_s,
              "flips_deferred": merger.flips_deferred,
              "set_aside_lifts": merger.set_aside_lifts,
+             "robots_lost": dict(merger.lost),
              "downlink": {r: link.facts() for r, link in links.items()}}
     (out / "nodes" / "merger.json").write_text(json.dumps(facts, indent=1))
     _write_goal_log(out / "nodes" / "goals.csv", merger.goal_log)

@@ -11,7 +11,9 @@ from experiments.analysis import paired_differences, paired_table, speedup
 from experiments.outputs import WALL_CLOCK_KEYS
 from experiments.plots import speedup_plot
 from experiments.sweep import (
+    axis_cells,
     collect,
+    group_key,
     load_scenario,
     mean_interval,
     parse_scenario,
@@ -20,6 +22,7 @@ from experiments.sweep import (
     read_results,
     run_sweep,
     shard_of,
+    write_results,
 )
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "experiments" / "scenarios"
@@ -71,6 +74,19 @@ def test_points_are_the_cartesian_product_with_stable_identities():
     changed = scenario(BASE.replace("10.0", "11.0") + '[axes]\n"run.robots" = [1, 3]\n'
                        '"merger.strategy" = ["nearest", "greedy", "gain"]\n"run.seed" = [0, 1]\n')
     assert not {p.run_hash for p in points(changed)} & {p.run_hash for p in pts}
+
+
+def test_list_valued_axes_group_the_same_fresh_and_read_back(tmp_path):
+    s = scenario(BASE + '[axes]\n"run.faults" = [[], ["r1@5"]]\n"run.robots" = [2, 3]\n'
+                 '"run.seed" = [0, 1]\n')
+    rows = [{"run_hash": p.run_hash, **axis_cells(p)} for p in points(s)]
+    assert {r["run.faults"] for r in rows} == {"[]", '["r1@5"]'}
+    assert {r["run.robots"] for r in rows} == {2, 3}
+    write_results(tmp_path / "results.csv", list(s.axes), rows)
+    back = read_results(tmp_path / "results.csv")
+    assert [group_key(r, list(s.axes)) for r in back] == \
+        [group_key(r, list(s.axes)) for r in rows]
+    assert len({group_key(r, list(s.axes)) for r in back}) == 4  # seeds pooled
 
 
 def test_shards_are_disjoint_and_cover_the_sweep():

@@ -29,14 +29,42 @@ class RunSettings:
     stop_at_coverage: float = 0.0  # end when the monitor scores this coverage (0: off)
     cell_model: str = "logodds"  # "logodds", "himm" or "counting" (gridmap.cells)
     encoding: str = DEFAULT_ENCODING  # how maps go on the wire (transport.encodings)
+    # Injected faults, "ROBOT@SECONDS": that robot's agent crashes at that sim time.
+    faults: tuple[str, ...] = ()
     out_dir: str = "out"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.stop_at_coverage <= 1.0:
             raise ValueError(f"run.stop_at_coverage must be in 0..1, got {self.stop_at_coverage}")
+        self.crash_times()  # names a malformed fault
         if self.encoding not in ENCODINGS:
             raise ValueError(f"run.encoding must be one of {', '.join(ENCODINGS)}, got "
                              f"{self.encoding!r}")
+
+
+    def crash_times(self) -> dict[str, float]:
+        """{robot: sim time [s] its agent crashes at} from run.faults."""
+        out: dict[str, float] = {}
+        for fault in self.faults:
+            robot, at, seconds = fault.partition("@")
+            try:
+                t = float(seconds) if at else math.nan
+            except ValueError:
+                t = math.nan
+            if not (math.isfinite(t) and t >= 0):
+                raise ValueError(f"run.faults: {fault!r} must be ROBOT@SECONDS, e.g. r1@60")
+            if robot not in self.robots:
+                raise ValueError(f"run.faults: {fault!r} names no robot of the run "
+                                 f"({', '.join(self.robots)})")
+            if robot in out:
+                raise ValueError(f"run.faults: robot {robot} crashes twice")
+            out[robot] = t
+        return out
+
+
+def crash_tick(seconds: float, tick_s: float) -> int:
+    """The first tick at or after sim time seconds (a crash happens as that tick begins)."""
+    return math.ceil(round(seconds / tick_s, 9))
 
 
 def from_table(cls: type[T], table: dict[str, Any], where: str) -> T:

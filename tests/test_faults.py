@@ -1,0 +1,66 @@
+"""Injected faults (run.faults, fleetmap run --faults): an agent that crashes mid-run is dropped
+by the sim and the merger at the tick it went, its goal goes to no one, nothing it mapped is
+lost, the others carry on, and the run is as reproducible as any other."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from experiments.api import run
+from experiments.outputs import WALL_CLOCK_KEYS
+from transport.settings import RunSettings, crash_tick
+
+
+@pytest.mark.parametrize("fault, message", [
+    ("r1", "must be ROBOT@SECONDS"), ("r1@-2", "must be ROBOT@SECONDS"),
+    ("r1@soon", "must be ROBOT@SECONDS"), ("r7@10", "names no robot of the run"),
+])
+def test_malformed_faults_are_refused_naming_the_fault(fault, message):
+    with pytest.raises(ValueError, match=f"run.faults: .*{message}"):
+        RunSettings(robots=("r0", "r1"), faults=(fault,))
+    with pytest.raises(ValueError, match="crashes twice"):
+        RunSettings(robots=("r0", "r1"), faults=("r1@5", "r1@6"))
+    assert RunSettings(robots=("r0", "r1"), faults=("r1@2.5",)).crash_times() == {"r1": 2.5}
+
+
+def test_a_crash_happens_as_the_first_tick_at_or_after_its_time_begins():
+    assert [crash_tick(t, 0.1) for t in (0.0, 0.3, 0.31, 15.0, 60.0)] == [0, 3, 4, 150, 600]
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_a_crashed_agent_is_dropped_at_its_tick_and_the_others_carry_on(tmp_path):
+    runs = [run(None, run={"robots": ["r0", "r1", "r2"], "seed": 1, "faults": ["r1@15"],
+                           "out_dir": str(tmp_path / k)},
+                sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0}) for k in "ab"]
+    a, b = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS} for r in runs)
+    assert a == b  # the robot goes at the same tick in every run
+    out, m = runs[0].out_dir, runs[0].metrics
+    assert m["robots_lost"] == {"r1": 15.0}
+    with np.load(out / "nodes" / "trajectories.npz") as z:
+        gone, others = z["r1"], [z["r0"], z["r2"]]
+    assert np.abs(np.diff(gone[150:], axis=0)).max() == 0.0  # r1 stands from tick 150 on
+    assert np.abs(np.diff(gone[:150], axis=0)).max() > 0.0
+    for poses in others:  # the others drive on
+        assert np.hypot(*np.diff(poses[150:, :2], axis=0).T).sum() > 3.0
+    goals = list(csv.DictReader(open(out / "nodes" / "goals.csv")))
+    assert not [g for g in goals if g["robot"] == "r1" and float(g["t_s"]) >= 15.0
+                and g["event"] != "lost"]
+    assert [g for g in goals if g["robot"] != "r1" and float(g["t_s"]) > 15.0
+            and g["event"] == "sent"]
+    timeline = list(csv.DictReader(open(out / "timeline.csv")))
+    after = [r for r in timeline if float(r["t_s"]) >= 16.0]
+    assert after and all("r1:lost" in r["states"] for r in after)
+    # Nothing r1 mapped is lost: the map covers no less after it went than before.
+    before = float(timeline[14]["coverage"])  # 14 s
+    assert min(float(r["coverage"]) for r in after) >= before
+    assert float(timeline[-1]["coverage"]) > before + 0.05
+
+
+def test_a_fault_naming_no_robot_of_the_run_fails_before_it_starts(tmp_path):
+    with pytest.raises(ValueError, match="names no robot"):
+        run(None, run={"robots": ["r0", "r1"], "faults": ["r2@5"],
+                       "out_dir": str(tmp_path / "x")})
+    assert not (tmp_path / "x").exists()
