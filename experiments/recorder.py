@@ -60,7 +60,7 @@ class Recorder:
                  robot_radius_m: float):
         check_mode(mode)
         if mode == "off":
-            raise ValueError("a Recorder records: mode 'off' needs none")
+            raise ValueError("a Recorder's mode is save or spawn ('off' records nothing)")
         try:
             import rerun as rr
         except ImportError as e:
