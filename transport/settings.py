@@ -41,7 +41,6 @@ class RunSettings:
             raise ValueError(f"run.encoding must be one of {', '.join(ENCODINGS)}, got "
                              f"{self.encoding!r}")
 
-
     def crash_times(self) -> dict[str, float]:
         """{robot: sim time [s] its agent crashes at} from run.faults."""
         out: dict[str, float] = {}
