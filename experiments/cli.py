@@ -63,6 +63,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
     run.add_argument("--faults", metavar="SPEC",
                      help='agents that crash: "r1@60" (r1 at 60 s of sim time), "r1@60,r2@90"')
+    run.add_argument("--realtime", action="store_true",
+                     help="pace the ticks to the wall clock (a demo; the same results)")
     run.add_argument("--rerun", choices=("off", "save", "spawn"), default="off",
                      help="record the run for the rerun viewer: save to OUT/recording.rrd, or "
                           "spawn a viewer (needs pip install 'fleetmap[rerun]')")
@@ -154,6 +156,8 @@ def _cmd_run(args) -> int:
         sim["world"] = args.world
     if args.max_sim_time is not None:
         sim["max_sim_time_s"] = args.max_sim_time
+    if args.realtime:
+        sim["realtime"] = True
     agent: dict = {}
     if args.unknown_starts:
         overrides["known_starts"] = False

@@ -25,6 +25,9 @@ class SimConfig:
     # scan 1.5x faster while the rest of the lock step waits for it, at ~10 % more CPU.
     ray_threads: int = 2
     see_robots: bool = True
+    # Pace the ticks to the wall clock (a demo, e.g. with --rerun spawn): the same results,
+    # never faster than real time.
+    realtime: bool = False
     odometry_alphas: tuple[float, float, float, float] = (0.05, 0.01, 0.05, 0.01)
     # Exact odometry until unknown starts and map alignment land (DESIGN.md: Time defaults).
     perfect_odometry: bool = True

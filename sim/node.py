@@ -165,6 +165,8 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     while True:
         t = k * config.tick_s
         draining = end is not None
+        if config.realtime:  # sim time k * tick_s starts no sooner than that much wall time
+            time.sleep(max(0.0, loop_start + t - time.monotonic()))
         bus.publish(keys.clock, Clock(k, t, dict(merger_sent), drain=draining).encode())
         if link_states is not None:
             for idx, (up, distance) in enumerate(link_states(k)):

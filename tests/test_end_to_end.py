@@ -68,6 +68,17 @@ def test_same_config_and_seed_give_identical_metrics(tmp_path):
     assert a["ticks"] == 150
 
 
+def test_realtime_paces_the_ticks_and_changes_nothing_else(tmp_path):
+    runs = [run(None, run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / k)},
+                sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 6.0, "realtime": paced})
+            for k, paced in (("plain", False), ("paced", True))]
+    plain, paced = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS}
+                    for r in runs)
+    assert plain == paced and plain["ticks"] == 60
+    sim = json.loads((runs[1].out_dir / "nodes" / "sim.json").read_text())
+    assert sim["loop_wall_s"] >= 5.9  # the clock of tick 59 waited for 5.9 s of wall time
+
+
 def test_robots_started_apart_with_unknown_starts_are_merged_correctly(tmp_path):
     m = run(None, run={"robots": ["r0", "r1"], "seed": 2, "out_dir": str(tmp_path),
                        "known_starts": False, "start_layout": "spread"},
