@@ -1,6 +1,6 @@
 """A rerun recording of a run (`fleetmap run --rerun save|spawn`): the merged map, coverage and
-bytes every sim second as the monitor scores them, then each robot's true pose every tick, its
-whole path and (with known starts) its goals, read from the run's outputs once it ends.
+bytes every sim second as the monitor scores them, then each robot's true and estimated pose every
+tick, its whole path and (with known starts) its goals, read from the run's outputs once it ends.
 
 Everything lies on one timeline, `sim_time`, in one 2-D space, `world`, whose units are the truth
 raster's pixels (sim.resolution_m, 5 cm by default) with +y up on the screen, so the map images
@@ -9,7 +9,9 @@ and the robots line up in the viewer:
     world              class colours (unknown, free, occupied)
     world/truth        the world's truth raster (static)
     world/map          the merged map resampled onto the truth raster, every sim second
-    world/robots/<id>  true position every tick; /path the whole path; /goal the current goal
+    world/robots/<id>  true position every tick; /path the whole path; /goal the current goal;
+                       /estimate the robot's own pose estimate, placed by the merger's final
+                       alignment of its map, every tick; /estimate_path all of them
     metrics/coverage, metrics/bytes_up, metrics/bytes_down, robots/states (text)
 
 rerun-sdk is an optional dependency (`pip install 'fleetmap[rerun]'`); only this module imports
@@ -27,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from gridmap.mapio import load_npz
 from gridmap.scoring import TruthRaster
-from gridmap.transform import Pose2
+from gridmap.transform import Pose2, apply, compose
 
 log = logging.getLogger(__name__)
 RERUN_MODES = ("off", "save", "spawn")
@@ -101,6 +104,11 @@ class Recorder:
         with np.load(out / "nodes" / "trajectories.npz") as z:
             for robot in z.files:
                 self._log_trajectory(robot, z[robot], tick_s)
+        for robot, T_global_robot in load_npz(out / "map.npz")["alignments"].items():
+            estimate = out / "nodes" / f"{robot}_trajectory.npy"
+            if np.isfinite(T_global_robot).all() and estimate.exists():
+                self._log_estimate(robot, np.load(estimate),
+                                   compose(T_world_global, T_global_robot), tick_s)
         if known_starts:
             self._log_goals(out / "nodes" / "goals.csv", T_world_global)
         self.close()
@@ -139,6 +147,22 @@ class Recorder:
                                         labels=[robot], draw_order=3.0),
                     rr.Arrows2D(origins=xy[k:k + 1],
                                 vectors=heading[k:k + 1] * 2 * self.robot_radius_px))
+
+    def _log_estimate(self, robot: str, estimate: np.ndarray, T_world_robot: Pose2,
+                      tick_s: float) -> None:
+        """The robot's own pose estimates (tick, x, y, yaw in its start frame), placed in the
+        world by the merger's final alignment of its map: drift and misalignment both show."""
+        if estimate.size == 0:
+            return
+        rr, rec = self.rr, self.rec
+        wx, wy = apply(T_world_robot, estimate[:, 1], estimate[:, 2])
+        xy = world_to_pixels(self.truth, wx, wy)
+        entity = f"world/robots/{robot}/estimate"
+        rec.log(f"{entity}_path", rr.LineStrips2D([xy], draw_order=2.0), static=True)
+        for k, tick in enumerate(estimate[:, 0].astype(int)):
+            rec.set_time("sim_time", duration=tick * tick_s)
+            rec.log(entity, rr.Points2D(xy[k:k + 1], radii=0.5 * self.robot_radius_px,
+                                        draw_order=3.0))
 
     def _log_goals(self, goals_csv: Path, T_world_global: Pose2) -> None:
         """Each goal from when it was sent until it was reached, given up or replaced."""

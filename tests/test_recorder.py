@@ -1,6 +1,6 @@
 """The rerun recording of a run: read back from OUT/recording.rrd, it holds the monitor's map and
-scores every sim second and every robot's true pose every tick, and recording changes nothing
-of the run."""
+scores every sim second and every robot's true and estimated pose every tick, and recording
+changes nothing of the run."""
 
 import csv
 
@@ -91,6 +91,12 @@ def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path):
             # ... which is free in the truth image: robots and images line up.
             u, v = np.floor(np.array([p[0] for p in positions])).astype(int).T
             assert (truth[v, u] == FREE).all()
+            # With exact odometry the robot's own estimate, placed by the merger's alignment,
+            # lies on its true pose (estimate k is the pose before the move of tick k).
+            estimate = np.array([p[0] for p in rec[f"/world/robots/{robot}/estimate"]
+                                 ["Points2D:positions"]])
+            assert len(estimate) == metrics["ticks"]
+            assert np.abs(estimate - np.array([p[0] for p in positions[:-1]])).max() < 1e-3
     goals = list(csv.DictReader(open(recorded.out_dir / "nodes" / "goals.csv")))
     sent = [g for g in goals if g["robot"] == "r0" and g["event"] == "sent"]
     assert sent and len(rec["/world/robots/r0/goal"]["Points2D:positions"]) == len(sent)
