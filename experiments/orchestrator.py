@@ -116,14 +116,32 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         _kill_all(procs)
 
 
+# Where this process imported fleetmap from (site-packages, or the checkout of an editable
+# install or of PYTHONPATH).
+FLEETMAP_ROOT = str(Path(__file__).resolve().parent.parent)
+
+
+def fleetmap_command(*args: str) -> list[str]:
+    """`python -m experiments.cli ARGS` for a child process. -P keeps the working directory off
+    its path: a node started from a checkout's root would otherwise import that source tree
+    (a numba cache not the one warmed here, and maybe not the installed code)."""
+    return [sys.executable, "-P", "-m", "experiments.cli", *args]
+
+
+def fleetmap_env(**extra: str) -> dict[str, str]:
+    """The environment of a child process: this one's, with fleetmap found where this process
+    found it, plus extra."""
+    path = os.pathsep.join(filter(None, [FLEETMAP_ROOT, os.environ.get("PYTHONPATH")]))
+    return dict(os.environ, PYTHONPATH=path, **extra)
+
+
 def _spawn(role: str, config_path: Path, out: Path, extra: list[str] | None = None
            ) -> subprocess.Popen:
     name = extra[-1] if extra else role
-    env = dict(os.environ, NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     logf = open(out / "logs" / f"{name}.log", "w")  # noqa: SIM115 (closed with the process)
-    cmd = [sys.executable, "-m", "experiments.cli", role, "--config", str(config_path),
-           *(extra or [])]
-    proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env,
+    proc = subprocess.Popen(fleetmap_command(role, "--config", str(config_path), *(extra or [])),
+                            stdout=logf, stderr=subprocess.STDOUT,
+                            env=fleetmap_env(NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
                             start_new_session=True)
     proc.log_file = logf  # type: ignore[attr-defined]
     return proc

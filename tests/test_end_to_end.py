@@ -68,6 +68,18 @@ def test_same_config_and_seed_give_identical_metrics(tmp_path):
     assert a["ticks"] == 150
 
 
+def test_nodes_import_fleetmap_from_where_the_run_did_not_the_working_directory(
+        tmp_path, monkeypatch):
+    shadow = tmp_path / "checkout"  # a source tree that is not the code running this test
+    (shadow / "experiments").mkdir(parents=True)
+    (shadow / "experiments" / "__init__.py").write_text(
+        "raise ImportError('a node imported the working directory')\n")
+    monkeypatch.chdir(shadow)
+    m = run(None, run={"robots": ["r0"], "out_dir": str(tmp_path / "out")},
+            sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 3.0}).metrics
+    assert m["ticks"] == 30
+
+
 def test_realtime_paces_the_ticks_and_changes_nothing_else(tmp_path):
     runs = [run(None, run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / k)},
                 sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 6.0, "realtime": paced})

@@ -16,10 +16,10 @@ import argparse
 import csv
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 from experiments.data import data_dir
+from experiments.orchestrator import fleetmap_command, fleetmap_env
 from experiments.studies.common import write_csv
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "replay"
@@ -70,11 +70,12 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
     row = {"log": log.parent.name, "poses": poses}
     metrics = out / "metrics.json"
     if not metrics.exists():
-        cmd = [sys.executable, "-m", "experiments.cli", "replay", str(log), "--robots",
-               str(args.robots), "--poses", poses, "--out", str(out), "--quiet",
-               *(["--config", str(args.config)] if args.config else [])]
+        cmd = fleetmap_command("replay", str(log), "--robots", str(args.robots), "--poses",
+                               poses, "--out", str(out), "--quiet",
+                               *(["--config", str(args.config)] if args.config else []))
         try:
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout,
+                                  env=fleetmap_env())
         except subprocess.TimeoutExpired:
             return {**row, "status": f"timeout after {args.timeout:.0f} s"}
         if done.returncode != 0:
