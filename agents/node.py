@@ -60,18 +60,18 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
         crashed = _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record, pending,
                         crash_k)
         _write_outputs(Path(run.out_dir), agent, uplink, bus, bad, pending[0])
-        if crashed:
+        if crashed and crash_k is not None:
             _crash(robot_id, crash_k)
     finally:
         bus.close()
     return 0
 
 
-def _crash(robot_id: str, k: int | None) -> None:
+def _crash(robot_id: str, k: int) -> None:
     """Die as a crashed process does: no goodbye on the wire, the session torn down by the OS,
     so the others see the liveliness token go. The counts and maps were written just before,
     so the run's outputs stay whole."""
-    log.warning("agent %s: crashing at tick %s, as run.faults asks", robot_id, k)
+    log.warning("agent %s: crashing at tick %d, as run.faults asks", robot_id, k)
     logging.shutdown()
     os.kill(os.getpid(), signal.SIGKILL)
 

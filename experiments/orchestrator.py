@@ -110,8 +110,9 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         procs["merger"] = _spawn("merger", config_path, out)
         for r in config.run.robots:
             procs[r] = _spawn("agent", config_path, out, ["--id", r])
-        _monitor_until_sim_exits(config, monitor, procs, progress, end_s, recorder)
-        _wait_all(procs, SHUTDOWN_GRACE_S, set(config.run.crash_times()))
+        crashing = set(config.run.crash_times())  # agents whose SIGKILL is no failure
+        _monitor_until_sim_exits(config, monitor, procs, progress, crashing, end_s, recorder)
+        _wait_all(procs, SHUTDOWN_GRACE_S, crashing)
     finally:
         _kill_all(procs)
 
@@ -163,8 +164,8 @@ def _wait_for_port(hub: str, proc: subprocess.Popen) -> None:
 
 def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                              procs: dict[str, subprocess.Popen], progress: bool,
-                             end_s: float | None = None, recorder: Recorder | None = None
-                             ) -> None:
+                             crashing: set[str], end_s: float | None = None,
+                             recorder: Recorder | None = None) -> None:
     keys = Keys(config.run.run_id)
     bus = Bus(keys, "monitor", config.run.hub)
     tick_s = config.sim.tick_s
@@ -176,7 +177,6 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
         if stop_at > 0:  # the sim waits for the monitor's verdicts (and for it to be ready)
             bus.announce_alive()
         last_print = 0.0
-        crashing = set(config.run.crash_times())
         while procs["sim"].poll() is None:
             for name, p in procs.items():
                 if p.poll() is not None and not _exited_well(name, p.returncode, crashing):

@@ -167,8 +167,6 @@ class Recorder:
     def _log_goals(self, goals_csv: Path, T_world_global: Pose2) -> None:
         """Each goal from when it was sent until it was reached, given up or replaced."""
         rr, rec = self.rr, self.rec
-        x0, y0, th = T_world_global
-        c, s = np.cos(th), np.sin(th)
         with open(goals_csv, newline="") as f:
             for event in csv.DictReader(f):
                 rec.set_time("sim_time", duration=float(event["t_s"]))
@@ -176,7 +174,7 @@ class Recorder:
                 if event["event"] != "sent":
                     rec.log(entity, rr.Clear(recursive=False))
                     continue
-                gx, gy = float(event["x_m"]), float(event["y_m"])
-                xy = world_to_pixels(self.truth, x0 + c * gx - s * gy, y0 + s * gx + c * gy)
+                xy = world_to_pixels(self.truth, *apply(T_world_global, float(event["x_m"]),
+                                                          float(event["y_m"])))
                 rec.log(entity, rr.Points2D(xy[None], radii=0.5 * self.robot_radius_px,
                                             draw_order=3.0))
