@@ -4,15 +4,12 @@ from (merger.strategies)."""
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from gridmap.frontiers import extract_frontiers
 from gridmap.paths import coarsen_classes, shortest_costs, traversal_costs
-
-_PATH_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="paths")
 
 
 @dataclass(frozen=True)
@@ -79,21 +76,14 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
     targets = np.zeros((h, w), dtype=bool)  # Dijkstra stops once every frontier cell is settled
     for f in frontiers:
         targets[f.rows // factor, f.cols // factor] = True
-    starts = {robot: (int(math.floor((y / res_m - j0) / factor)),
-                      int(math.floor((x / res_m - i0) / factor)))
-              for robot, (x, y) in robots_xy.items()}
-    inside = [robot for robot, (r, c) in starts.items() if 0 <= r < h and 0 <= c < w]
-    # One Dijkstra per robot, two at a time: the kernel releases the GIL, and the others wait
-    # on the merger's round (the same costs whatever the order).
-    costs = dict(zip(inside, _PATH_POOL.map(
-        lambda robot: shortest_costs(cost, starts[robot], targets=targets)[0], inside),
-        strict=True))
     out: dict[str, list[Candidate]] = {}
-    for robot in robots_xy:
-        if robot not in costs:
+    for robot, (x, y) in robots_xy.items():
+        r = int(math.floor((y / res_m - j0) / factor))
+        c = int(math.floor((x / res_m - i0) / factor))
+        if not (0 <= r < h and 0 <= c < w):
             out[robot] = []
             continue
-        dist = costs[robot]
+        dist, _ = shortest_costs(cost, (r, c), targets=targets)
         cands = []
         for f_id, f in enumerate(frontiers):
             rr, cc = f.rows // factor, f.cols // factor

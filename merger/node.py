@@ -82,6 +82,9 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
         {} if next(iter(links.values())).config.has_reachability else None)
     outboxes = {r: Outbox(r) for r in robots}
     sent = {r: 0 for r in robots}
+    # Robots whose liveliness token went, dropped when the next tick runs without them: agents
+    # also leave once the run has ended, and those are not lost (nor, in any run, counted).
+    gone: set[str] = set()
     k = 0
     while True:
         ev = bus.next_event()
@@ -94,10 +97,13 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
                     return
                 if ev.key in robots:
                     log.warning("merger: robot %s left at tick %d", ev.key, k)
-                    merger.drop_robot(ev.key, k)
+                    gone.add(ev.key)
             elif ev.key == keys.clock:
                 try:
-                    if Clock.decode(ev.payload).end:
+                    clock = Clock.decode(ev.payload)
+                    if clock.end:
+                        if clock.end_reason == "robots_lost":  # the last ones went mid-run
+                            _drop(merger, gone, k)
                         return
                 except DecodeError as e:
                     bad.drop(ev.key, e.reason, str(e))
@@ -105,6 +111,7 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
                 _on_robot_message(ev.key, ev.payload, keys, merger, received, markers, bad,
                                   inbound, link_states)
         while _tick_ready(k, robots, alive, markers, received, link_states):
+            _drop(merger, gone, k)
             have = markers.pop(k, {})
             states = link_states.pop(k, {}) if link_states is not None else {}
             out, explored, update = merger.tick(k)
@@ -129,6 +136,12 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
             drained = all(m.pending == 0 for m in have.values())
             bus.publish(keys.done, Done(k, dict(sent), explored, drained).encode())
             k += 1
+
+
+def _drop(merger: Merger, gone: set[str], k: int) -> None:
+    for robot in sorted(gone):
+        merger.drop_robot(robot, k)
+    gone.clear()
 
 
 def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
