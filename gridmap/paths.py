@@ -163,7 +163,7 @@ def _heap_pop(heap_key, heap_val, size):
     return key, val, size
 
 
-@njit(cache=True, nogil=True)  # the merger runs one per robot in threads
+@njit(cache=True)
 def _dijkstra(cost, start, goal, targets, n_targets, dist, parent):
     """8-connected shortest paths; edge cost = step length x mean cost of its two cells.
 
