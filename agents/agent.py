@@ -118,6 +118,7 @@ class Agent:
                 translation_weight=config.match_translation_weight,
                 rotation_weight=config.match_rotation_weight), config.resolution_m)
         self.scans_matched = 0
+        self._ahead: tuple[int, Pose2, bool] | None = None  # (tick, pose, matched) of match_ahead
         self.loop_closer: LoopCloser | None = None  # made at the first scan (its beam angles)
         self.loops_closed = 0
         self.trajectory: list[tuple[int, float, float, float]] = []
@@ -195,23 +196,41 @@ class Agent:
         return count_dirty(self.grid) + sum(f.i.size for f in self.in_flight.values())
 
     # --- one tick ------------------------------------------------------------------------
+    def match_ahead(self, scan: Scan) -> None:
+        """Match the scan of the next tick now, before its clock: the sim sends the scans
+        while the merger handles the last tick, and the match needs only the pose after the last
+        tick and the scan's odometry (the merger's goals and acks do not change it), so doing it
+        here gives step the same pose and frees the tick's own time."""
+        self._match(scan, scan.odom)
+
+    def _match(self, scan: Scan, odom: Pose2) -> None:
+        """The scan's pose matched from the odometry prediction, into _ahead (once a tick)."""
+        if self.matcher is None or (self._ahead is not None and self._ahead[0] == scan.tick):
+            return
+        predicted = compose(self.pose, compose(invert(self._last_odom), odom))
+        pose, matched = self.matcher.match(predicted, scan.ranges_m, scan.angles_rad(),
+                                           scan.max_range_m, scan.no_return_m)
+        self._ahead = (scan.tick, pose, matched)
+
     def step(self, tick: int, scan: Scan | None, odom: Pose2, budget: Budget | None = None
              ) -> tuple[list, Command]:
         """Advance one tick; returns ([(channel, message), ...] for the merger, command).
 
         budget: what the link can carry this tick (None: unlimited); what does not fit waits
         (cells stay dirty, the status is retried, the pose waits for the next period)."""
+        if scan is not None and self.matcher is not None:
+            self._match(scan, odom)  # unless matched ahead
         step = compose(invert(self._last_odom), odom)
         self._last_odom = odom
         self.distance_m += math.hypot(step[0], step[1])
-        if self.matcher is None:
-            self.pose = odom  # odometry alone: the estimate is the odometry
-        else:
-            self.pose = compose(self.pose, step)  # odometry prediction
         if scan is not None and self.matcher is not None:
-            self.pose, matched = self.matcher.match(self.pose, scan.ranges_m, scan.angles_rad(),
-                                                    scan.max_range_m, scan.no_return_m)
+            _, self.pose, matched = self._ahead
+            self._ahead = None
             self.scans_matched += int(matched)
+        elif self.matcher is not None:
+            self.pose = compose(self.pose, step)  # odometry prediction
+        else:
+            self.pose = odom  # odometry alone: the estimate is the odometry
         if scan is not None and not self.draining and self.config.loop_closure:
             self._add_to_pose_graph(scan)
         self.trajectory.append((tick, *self.pose))

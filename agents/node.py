@@ -109,6 +109,8 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
                 elif ev.key.endswith("/scan"):
                     scan = Scan.decode(ev.payload)
                     scans[scan.tick] = scan
+                    if scan.tick == k and k != crash_k:
+                        agent.match_ahead(scan)  # while the merger handles the last tick
                 elif ev.key.endswith("/link"):
                     state = LinkState.decode(ev.payload)
                     if links is not None:

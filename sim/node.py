@@ -1,5 +1,5 @@
-"""The sim node: the clock of the run. It publishes clock and scans, waits for every agent's
-command for the tick, moves the bodies and casts the next tick's scans, then waits for the
+"""The sim node: the clock of the run. It publishes the clock, waits for every agent's command
+for the tick, moves the bodies, casts and sends the next tick's scans, then waits for the
 merger's done for the tick before the next clock (DESIGN.md: Time)."""
 
 from __future__ import annotations
@@ -159,9 +159,12 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     unreachable = [0] * len(robots)
     end: _End | None = None  # set when exploration ended and the links drain
     k = 0
-    # The scans of the next tick are cast as soon as the bodies have moved, while the merger may
-    # still be handling the tick (its work and the ray casting overlap; neither needs the other).
-    next_scans = scans(0) if 0 % config.scan_every_ticks == 0 else None
+    # The scans of the next tick are cast and sent as soon as the bodies have moved, while the
+    # merger may still be handling the tick: its work overlaps the ray casting and the agents'
+    # scan matching, and none of them needs the others (the agents step on the clock, which
+    # waits for the merger).
+    _publish_scans(bus, keys, robots, 0, scans(0) if 0 % config.scan_every_ticks == 0 else None,
+                   angle_min, angle_inc, max_range_m, no_return_m)
     while True:
         t = k * config.tick_s
         draining = end is not None
@@ -173,10 +176,6 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
                 unreachable[idx] += int(not up)
                 bus.publish(keys.robot(robots[idx], "link"),
                             LinkState(robots[idx], k, up, distance).encode())
-        for idx, (ranges, odom) in enumerate(next_scans or []):
-            r = robots[idx]
-            scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
-            bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
         judged = (k - verdict_every if verdict_every and not draining and k % verdict_every == 0
                   else -1)
         tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged)
@@ -185,7 +184,9 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
             return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
         have = cmds.pop(k)
         move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
-        next_scans = scans(k + 1) if (k + 1) % config.scan_every_ticks == 0 else None
+        _publish_scans(bus, keys, robots, k + 1,
+                       scans(k + 1) if (k + 1) % config.scan_every_ticks == 0 else None,
+                       angle_min, angle_inc, max_range_m, no_return_m)
         lost = _wait(bus, tick, tick.done_in, by_tick, verdict_every, bad, keys)
         if lost:
             return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
@@ -211,6 +212,16 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     end.loop_wall_s = time.monotonic() - loop_start
     end.unreachable_ticks = unreachable
     return end
+
+
+def _publish_scans(bus: Bus, keys: Keys, robots: list[str], k: int, tick_scans, angle_min: float,
+                   angle_inc: float, max_range_m: float, no_return_m: float | None) -> None:
+    """Tick k's scans, [(ranges, odometry pose)] per robot (None: not a scan tick)."""
+    if tick_scans is None:
+        return
+    for r, (ranges, odom) in zip(robots, tick_scans, strict=True):
+        scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
+        bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
 
 
 @dataclass

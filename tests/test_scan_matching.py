@@ -193,3 +193,29 @@ def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(in
         assert lazy == twin
         checked += int(lazy[3] > 0.5 * px.size)  # most points paired: a real fit
     assert checked >= 5
+
+
+@pytest.mark.parametrize("matcher", ["map", "recent_scans"])
+def test_matching_ahead_of_the_tick_changes_nothing(intel, matcher):
+    """The agent node matches a scan when it arrives, before its clock; the agent must end
+    where one matching inside step ends, bit for bit (poses, trajectory, map)."""
+    from agents.agent import Agent
+    from agents.config import AgentConfig
+    from transport.messages import Scan
+
+    player = LogPlayer(intel, 2, "odometry", CAP_M)
+    config = AgentConfig(scan_matching=True, matcher=matcher)
+    ahead, inside = Agent("r0", config, 0.1), Agent("r0", config, 0.1)
+    angles = player.angles
+    for k in range(150):
+        ranges, odo = player.at(0, k)
+        scan = Scan("r0", k, ranges, float(angles[0]), float(angles[1] - angles[0]), CAP_M,
+                    odo, 0.0)
+        ahead.match_ahead(scan)
+        ahead.match_ahead(scan)  # a second call for the same tick does nothing
+        ahead.step(k, scan, odo)
+        inside.step(k, scan, odo)
+    assert inside.scans_matched > 50  # most scans were matched, not passed through
+    assert ahead.scans_matched == inside.scans_matched
+    assert ahead.trajectory == inside.trajectory
+    assert np.array_equal(ahead.grid["value"], inside.grid["value"])
