@@ -72,6 +72,7 @@ class _Surface:
     j0: int
     centre: tuple[float, float]  # where it was built [m]
     built_at: int  # scans_seen then
+    field_max: float  # its largest value (bounds correlative_search's scores)
 
 
 class ScanMatcher:
@@ -157,7 +158,7 @@ class ScanMatcher:
         half = max(1, int(round(c.window_m / res)))
         n_th = max(0, int(round(c.window_rad / c.step_rad)))
         x, y, th, _ = correlative_search(surface.field, px, py, x0, y0, predicted[2], half,
-                                          n_th, c.step_rad)
+                                          n_th, c.step_rad, surface.field_max)
         # Refine in the window of the walls' lines, then come back to the field's.
         cells, li0, lj0 = self._wall_cells_at(predicted, max_range_m + c.window_m)
         sx, sy = surface.i0 - li0, surface.j0 - lj0
@@ -190,8 +191,9 @@ class ScanMatcher:
         occupied, i0, j0, _ = found
         if int(occupied.sum()) < c.min_occupied_cells:
             return None
-        self._surface = _Surface(likelihood_field(occupied, c.smoothing_cells), i0, j0,
-                                 (pose[0], pose[1]), self.scans_seen)
+        field = likelihood_field(occupied, c.smoothing_cells)
+        self._surface = _Surface(field, i0, j0, (pose[0], pose[1]), self.scans_seen,
+                                 float(field.max()))
         return self._surface
 
     def _wall_cells_at(self, pose: Pose2, reach_m: float

@@ -57,15 +57,49 @@ def score_points(field, px, py, x, y, th):
     return _field_sums(field, px, py, x, y, th)[0]
 
 
+# Points scored between two looks at correlative_search's bound: a look costs a few flops.
+BOUND_EVERY = 16
+
+
 @njit(cache=True)
-def correlative_search(field, px, py, x0, y0, th0, half_cells, n_th, step_th):
+def _bounded_score(field, cpx, spx, cpy, spy, x, y, v_max, floor):
+    """score_points at (x, y) of the points rotated (cos th px, sin th px, cos th py, sin th py:
+    the same products, so the same sum), or -inf as soon as the points left, each worth at
+    most v_max, cannot lift the sum to floor."""
+    n = cpx.shape[0]
+    total = 0.0
+    slack = 1e-9 * n  # above any rounding of the rest of the sum
+    for k in range(n):
+        if k % BOUND_EVERY == 0 and total + (n - k) * v_max + slack < floor:
+            return -math.inf
+        v, _, _ = _bilinear(field, x + cpx[k] - spy[k], y + spx[k] + cpy[k])
+        total += v
+    return total
+
+
+@njit(cache=True)
+def correlative_search(field, px, py, x0, y0, th0, half_cells, n_th, step_th, field_max):
+    """The pose of the window (x0 + i, y0 + j, th0 + a step_th), |i|, |j| <= half_cells and
+    |a| <= n_th, of the highest score_points (the first in this loop order on ties), and that
+    score; field_max: no field value is larger.
+
+    Branch and bound, with the answer of the exhaustive search: the window's centre scores S
+    first, a lower bound of the best; a pose whose partial sum plus field_max for each point
+    left stays below S, or cannot exceed the best so far, cannot be the answer and is left."""
+    v_max = field_max * (1.0 + 1e-12) + 1e-12  # bilinear weights may sum to 1 + ulp
+    c, s = math.cos(th0), math.sin(th0)
+    seed = _bounded_score(field, c * px, s * px, c * py, s * py, x0, y0, v_max, -math.inf)
     best = -1.0
     bx, by, bth = x0, y0, th0
     for a in range(-n_th, n_th + 1):
         th = th0 + a * step_th
+        c, s = math.cos(th), math.sin(th)
+        cpx, spx, cpy, spy = c * px, s * px, c * py, s * py
         for i in range(-half_cells, half_cells + 1):
             for j in range(-half_cells, half_cells + 1):
-                sc = score_points(field, px, py, x0 + i, y0 + j, th)
+                # Not below the seed, and > best: equal to best would not replace it.
+                floor = max(seed, math.nextafter(best, math.inf))
+                sc = _bounded_score(field, cpx, spx, cpy, spy, x0 + i, y0 + j, v_max, floor)
                 if sc > best:
                     best = sc
                     bx, by, bth = x0 + i, y0 + j, th

@@ -46,7 +46,7 @@ def warm_kernels() -> None:
     shortest_costs(traversal_costs(classes, 0.05, 0.2, 0.3, 2.0), (32, 32), (33, 33))
     field = np.zeros((8, 8))
     pts = np.array([1.0, 2.0])
-    correlative_search(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01)
+    correlative_search(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01, 1.0)
     gauss_newton(field, pts, pts, 4.0, 4.0, 0.0, 1)
     occupied = np.zeros((8, 8), bool)
     sums = np.zeros((8, 8), np.float32)

@@ -34,7 +34,8 @@ def test_correlative_search_finds_the_naive_best_pose(seed):
     px = cells[:, 1] + 0.5 - 30.0
     py = cells[:, 0] + 0.5 - 30.0
     x0, y0, th0 = 31.0, 28.0, 0.02
-    bx, by, bth, best = correlative_search(field, px, py, x0, y0, th0, 3, 4, 0.01)
+    bx, by, bth, best = correlative_search(field, px, py, x0, y0, th0, 3, 4, 0.01,
+                                           field.max())
     grid = [(naive_score(field, px, py, x0 + i, y0 + j, th0 + a * 0.01), i, j, a)
             for a in range(-4, 5) for i in range(-3, 4) for j in range(-3, 4)]
     ref = max(grid)
@@ -60,3 +61,62 @@ def test_the_likelihood_field_peaks_on_every_occupied_cell_however_thick_the_wal
     assert np.all(field[occ] == 1.0)
     np.testing.assert_allclose(field[5, 14:18], np.exp(-0.5 * np.arange(1, 5) ** 2))
     np.testing.assert_allclose(field[5, 6:10], np.exp(-0.5 * np.arange(4, 0, -1) ** 2))
+
+
+def _exhaustive(field, px, py, x0, y0, th0, half, n_th, step):
+    """correlative_search's loop without its bound: every pose scored, the first best kept."""
+    from gridmap.matching import score_points
+
+    best, pose = -1.0, (x0, y0, th0)
+    for a in range(-n_th, n_th + 1):
+        th = th0 + a * step
+        for i in range(-half, half + 1):
+            for j in range(-half, half + 1):
+                sc = score_points(field, px, py, x0 + i, y0 + j, th)
+                if sc > best:
+                    best, pose = sc, (x0 + i, y0 + j, th)
+    return (*pose, best)
+
+
+def test_the_bounded_search_gives_the_exhaustive_answer_on_real_scans(data_dir):
+    """Bit for bit, on the Intel log's scans matched against its first 40 (a likelihood field
+    of the scan matcher), from predictions off by up to 0.15 m and 4 degrees."""
+    from agents.scan_matching import ScanMatcher
+    from gridmap.matching import likelihood_field, occupied_window
+    from gridmap.transform import compose, invert
+    from sim.carmen import flaser_angles, read_carmen
+
+    log = read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
+    angles = flaser_angles(180)
+    matcher = ScanMatcher()
+    origin = invert(log.scans[0].pose)
+    capped = [np.where(s.ranges_m >= 20.0, 20.0, s.ranges_m) for s in log.scans[:80]]
+    for s, r in zip(log.scans[:40], capped, strict=False):
+        matcher.insert(compose(origin, s.pose), r, angles, 20.0)
+    occupied, i0, j0, _ = occupied_window(matcher.reference, 0.0, 0.0, 25.0)
+    field = likelihood_field(occupied, 1.0)
+    res = matcher.reference.spec.resolution_m
+    rng = np.random.default_rng(0)
+    for s, r in zip(log.scans[40:80], capped[40:], strict=True):
+        x, y, th = compose(origin, s.pose)
+        hit = r < 20.0
+        px = r[hit][::2] * np.cos(angles[hit][::2]) / res
+        py = r[hit][::2] * np.sin(angles[hit][::2]) / res
+        x0 = (x + rng.uniform(-0.15, 0.15)) / res - i0
+        y0 = (y + rng.uniform(-0.15, 0.15)) / res - j0
+        th0 = th + rng.uniform(-0.07, 0.07)
+        got = correlative_search(field, px, py, x0, y0, th0, 3, 8, math.radians(0.5),
+                                 float(field.max()))
+        assert got == _exhaustive(field, px, py, x0, y0, th0, 3, 8, math.radians(0.5))
+
+
+def test_the_bounded_search_keeps_the_first_of_tied_poses():
+    field = np.full((40, 40), 0.5)  # every pose inside scores the same
+    px = np.array([0.0, 1.0, -1.0])
+    py = np.array([0.0, 1.0, 2.0])
+    got = correlative_search(field, px, py, 20.0, 20.0, 0.0, 2, 2, 0.01, 0.5)
+    assert got == _exhaustive(field, px, py, 20.0, 20.0, 0.0, 2, 2, 0.01)
+    assert got[:3] == (18.0, 18.0, -0.02)
+    # A bound below the field's values would leave the answer: field_max is a promise.
+    wrong = correlative_search(field, px, py, 20.0, 20.0, 0.0, 2, 2, 0.01, 0.1)
+    assert wrong[:3] == (20.0, 20.0, 0.0)
