@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from gridmap.matching import correlative_search, gauss_newton, smooth_occupancy
+from agents.scan_matching import ScanMatcher
+from gridmap.matching import (
+    correlative_search,
+    gauss_newton,
+    likelihood_field,
+    occupied_window,
+    score_points,
+    smooth_occupancy,
+)
+from gridmap.transform import compose, invert
+from sim.carmen import flaser_angles, read_carmen
 
 
 def naive_score(field, px, py, x, y, th):
@@ -53,7 +63,6 @@ def test_gauss_newton_refines_a_sub_cell_offset():
 
 
 def test_the_likelihood_field_peaks_on_every_occupied_cell_however_thick_the_wall():
-    from gridmap.matching import likelihood_field
 
     occ = np.zeros((40, 40), dtype=bool)
     occ[:, 10:14] = True  # a wall four cells thick
@@ -65,8 +74,6 @@ def test_the_likelihood_field_peaks_on_every_occupied_cell_however_thick_the_wal
 
 def _exhaustive(field, px, py, x0, y0, th0, half, n_th, step):
     """correlative_search's loop without its bound: every pose scored, the first best kept."""
-    from gridmap.matching import score_points
-
     best, pose = -1.0, (x0, y0, th0)
     for a in range(-n_th, n_th + 1):
         th = th0 + a * step
@@ -81,11 +88,6 @@ def _exhaustive(field, px, py, x0, y0, th0, half, n_th, step):
 def test_the_bounded_search_gives_the_exhaustive_answer_on_real_scans(data_dir):
     """Bit for bit, on the Intel log's scans matched against its first 40 (a likelihood field
     of the scan matcher), from predictions off by up to 0.15 m and 4 degrees."""
-    from agents.scan_matching import ScanMatcher
-    from gridmap.matching import likelihood_field, occupied_window
-    from gridmap.transform import compose, invert
-    from sim.carmen import flaser_angles, read_carmen
-
     log = read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
     angles = flaser_angles(180)
     matcher = ScanMatcher()

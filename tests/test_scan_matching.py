@@ -5,10 +5,13 @@ import math
 import numpy as np
 import pytest
 
+from agents.agent import Agent
+from agents.config import AgentConfig
 from agents.scan_matching import RecentScansMatcher, ScanMatcher
 from gridmap.transform import compose, invert, wrap_angle
 from sim.carmen import flaser_angles, read_carmen
 from sim.log_player import LogPlayer
+from transport.messages import Scan
 
 CAP_M = 20.0
 
@@ -199,10 +202,6 @@ def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(in
 def test_matching_ahead_of_the_tick_changes_nothing(intel, matcher):
     """The agent node matches a scan when it arrives, before its clock; the agent must end
     where one matching inside step ends, bit for bit (poses, trajectory, map)."""
-    from agents.agent import Agent
-    from agents.config import AgentConfig
-    from transport.messages import Scan
-
     player = LogPlayer(intel, 2, "odometry", CAP_M)
     config = AgentConfig(scan_matching=True, matcher=matcher)
     ahead, inside = Agent("r0", config, 0.1), Agent("r0", config, 0.1)
@@ -215,7 +214,7 @@ def test_matching_ahead_of_the_tick_changes_nothing(intel, matcher):
         ahead.match_ahead(scan)  # a second call for the same tick does nothing
         ahead.step(k, scan, odo)
         inside.step(k, scan, odo)
-    assert inside.scans_matched > 50  # most scans were matched, not passed through
+    assert inside.scans_matched > 50  # the matcher did correct poses, not only pass odometry
     assert ahead.scans_matched == inside.scans_matched
     assert ahead.trajectory == inside.trajectory
     assert np.array_equal(ahead.grid["value"], inside.grid["value"])
