@@ -63,7 +63,6 @@ def test_gauss_newton_refines_a_sub_cell_offset():
 
 
 def test_the_likelihood_field_peaks_on_every_occupied_cell_however_thick_the_wall():
-
     occ = np.zeros((40, 40), dtype=bool)
     occ[:, 10:14] = True  # a wall four cells thick
     field = likelihood_field(occ, 1.0)
