@@ -218,15 +218,17 @@ class Agent:
 
         budget: what the link can carry this tick (None: unlimited); what does not fit waits
         (cells stay dirty, the status is retried, the pose waits for the next period)."""
+        matched_pose = None
         if scan is not None and self.matcher is not None:
-            self._match(scan, odom)  # unless matched ahead
+            self._match(scan, odom)  # unless matched ahead; before _last_odom moves on
+            _, matched_pose, matched = self._ahead
+            self._ahead = None
+            self.scans_matched += int(matched)
         step = compose(invert(self._last_odom), odom)
         self._last_odom = odom
         self.distance_m += math.hypot(step[0], step[1])
-        if scan is not None and self.matcher is not None:
-            _, self.pose, matched = self._ahead
-            self._ahead = None
-            self.scans_matched += int(matched)
+        if matched_pose is not None:
+            self.pose = matched_pose
         elif self.matcher is not None:
             self.pose = compose(self.pose, step)  # odometry prediction
         else:

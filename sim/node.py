@@ -158,13 +158,21 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     merger_sent = {r: 0 for r in robots}
     unreachable = [0] * len(robots)
     end: _End | None = None  # set when exploration ended and the links drain
+
+    def send_scans(at: int) -> None:
+        """Cast and send tick at's scans, if it is a scan tick."""
+        if at % config.scan_every_ticks:
+            return
+        for r, (ranges, odom) in zip(robots, scans(at), strict=True):
+            scan = Scan(r, at, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
+            bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
+
     k = 0
     # The scans of the next tick are cast and sent as soon as the bodies have moved, while the
     # merger may still be handling the tick: its work overlaps the ray casting and the agents'
     # scan matching, and none of them needs the others (the agents step on the clock, which
     # waits for the merger).
-    _publish_scans(bus, keys, robots, 0, scans(0) if 0 % config.scan_every_ticks == 0 else None,
-                   angle_min, angle_inc, max_range_m, no_return_m)
+    send_scans(0)
     while True:
         t = k * config.tick_s
         draining = end is not None
@@ -184,9 +192,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
             return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
         have = cmds.pop(k)
         move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
-        _publish_scans(bus, keys, robots, k + 1,
-                       scans(k + 1) if (k + 1) % config.scan_every_ticks == 0 else None,
-                       angle_min, angle_inc, max_range_m, no_return_m)
+        send_scans(k + 1)
         lost = _wait(bus, tick, tick.done_in, by_tick, verdict_every, bad, keys)
         if lost:
             return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
@@ -212,16 +218,6 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     end.loop_wall_s = time.monotonic() - loop_start
     end.unreachable_ticks = unreachable
     return end
-
-
-def _publish_scans(bus: Bus, keys: Keys, robots: list[str], k: int, tick_scans, angle_min: float,
-                   angle_inc: float, max_range_m: float, no_return_m: float | None) -> None:
-    """Tick k's scans, [(ranges, odometry pose)] per robot (None: not a scan tick)."""
-    if tick_scans is None:
-        return
-    for r, (ranges, odom) in zip(robots, tick_scans, strict=True):
-        scan = Scan(r, k, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
-        bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
 
 
 @dataclass

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from agents.scan_matching import ScanMatcher
+from agents.scan_matching import ScanMatcher, wall_hits
 from gridmap.matching import (
     correlative_search,
     gauss_newton,
@@ -100,9 +100,8 @@ def test_the_bounded_search_gives_the_exhaustive_answer_on_real_scans(data_dir):
     rng = np.random.default_rng(0)
     for s, r in zip(log.scans[40:80], capped[40:], strict=True):
         x, y, th = compose(origin, s.pose)
-        hit = r < 20.0
-        px = r[hit][::2] * np.cos(angles[hit][::2]) / res
-        py = r[hit][::2] * np.sin(angles[hit][::2]) / res
+        hx, hy = wall_hits(r, angles, 20.0)
+        px, py = hx[::2] / res, hy[::2] / res
         x0 = (x + rng.uniform(-0.15, 0.15)) / res - i0
         y0 = (y + rng.uniform(-0.15, 0.15)) / res - j0
         th0 = th + rng.uniform(-0.07, 0.07)
