@@ -23,7 +23,14 @@ from agents.navigation import (
 )
 from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
-from gridmap.delta import CellPatch, box_patch, count_dirty, extract_dirty, mark_dirty
+from gridmap.delta import (
+    CellPatch,
+    box_patch,
+    count_dirty,
+    extract_dirty,
+    mark_dirty,
+    patch_from_cells,
+)
 from gridmap.grid import NEVER_SENT, Grid, GridSpec, nonzero_box, robot_grid
 from gridmap.paths import obstacle_distance_m
 from gridmap.raycast import ScanIntegrator
@@ -48,6 +55,7 @@ ESCAPE_HEADINGS = 16  # directions a robot without a path considers for backing 
 BACK_OFF_M, BACK_OFF_MPS = 0.4, 0.15
 ALIGNED_RAD = 0.15
 CLEAR_OF_BLOCK_M = 0.6
+SNAPSHOT_CHUNK_CELLS = 100_000  # cells per snapshot reply (a few hundred kB at most)
 
 
 @dataclass
@@ -392,6 +400,38 @@ class Agent:
         return Delta(self.robot_id, seq, tick, self.pose, patch.i_min, patch.j_min, patch.width,
                      patch.height, patch.index, patch.value, patch.known, value_type,
                      patch.misses, e.name, step)
+
+    def snapshot(self, tick: int, chunk_cells: int = SNAPSHOT_CHUNK_CELLS) -> list[Delta]:
+        """The whole grid for a restarted merger: every cell ever set, exact (no value_step),
+        in chunks of at least one and up to chunk_cells cells (whole rows of the grid's
+        window), all with one new seq, so every later delta overrides them. What is dirty or
+        in flight stays so: the next deltas and resends carry it as before."""
+        g = self.grid
+        misses = g.arrays.get("misses")
+        rows, cols = np.nonzero((g["known"] > 0) | (g["value"] != 0))
+        seq = self.next_seq
+        self.next_seq += 1
+        value_type = "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
+
+        def delta(p: CellPatch) -> Delta:
+            return Delta(self.robot_id, seq, tick, self.pose, p.i_min, p.j_min, p.width,
+                         p.height, p.index, p.value, p.known, value_type, p.misses)
+
+        if rows.size == 0:
+            empty = np.zeros(0, np.int64)
+            return [delta(CellPatch(g.i0, g.j0, 1, 1, empty, empty.astype(np.int16),
+                                    empty.astype(bool), None if misses is None
+                                    else empty.astype(np.int16)))]
+        # Chunk boundaries at row starts, so no row is split (rows come sorted).
+        starts = np.searchsorted(rows, np.arange(int(rows[-1]) + 2), side="left")
+        out, a = [], 0
+        while a < rows.size:
+            last_row = int(np.searchsorted(starts, a + chunk_cells, side="right")) - 1
+            b = max(int(starts[last_row]), int(starts[rows[a] + 1]))  # at least one row
+            out.append(delta(patch_from_cells(g, rows[a:b], cols[a:b], g["value"], g["known"],
+                                              misses)))
+            a = b
+        return out
 
     def _quantized(self, patch: CellPatch) -> CellPatch | None:
         """The patch's values in steps of value_step, without cells whose quantized value

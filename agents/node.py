@@ -22,7 +22,16 @@ from transport.codec import DecodeError
 from transport.encodings import encoding
 from transport.keys import Keys
 from transport.link import PERFECT_LINK, UP, Budget, LinkConfig, LinkSender
-from transport.messages import Ack, Clock, Goal, LinkState, Scan, TickMarker
+from transport.messages import (
+    Ack,
+    Clock,
+    Goal,
+    LinkState,
+    Scan,
+    SnapshotChunk,
+    Status,
+    TickMarker,
+)
 from transport.settings import RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
@@ -48,6 +57,7 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
         for channel in ("scan", "goal", "ack", "link"):
             bus.subscribe(keys.robot(robot_id, channel))
         bus.subscribe(keys.clock)
+        bus.serve(keys.robot(robot_id, "snapshot"))  # a restarted merger asks for the map
         bus.watch_nodes()
         bus.wait_for_subscribers([keys.robot(robot_id, c) for c in SENT_CHANNELS])
         bus.announce_alive()
@@ -98,6 +108,11 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
         if ev is not None:
             if ev.kind == "left" and ev.key == "sim":
                 return False
+            if ev.kind == "query":
+                # Between ticks, so the grid, the counts and the marker agree: tick k - 1 done.
+                marker = TickMarker(rid, k - 1, sent, pending[0])
+                _answer_snapshot(bus, ev.query, agent, marker, received)
+                continue
             if ev.kind != "msg":
                 continue
             try:
@@ -151,6 +166,21 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
             bus.publish(keys.robot(rid, "tick"), TickMarker(rid, k, sent, pending[0]).encode(),
                         rid, "tick")
             k += 1
+
+
+def _answer_snapshot(bus: Bus, query, agent: Agent, marker: TickMarker, received: int
+                     ) -> None:
+    """Reply to a snapshot query with the whole grid in chunks; the replies are fleet bytes
+    on the snapshot channel (they bypass the link model: a restart is a recovery path)."""
+    rid = agent.robot_id
+    chunks = agent.snapshot(marker.tick)
+    status = Status(rid, marker.tick, agent.state, agent.goal.goal_id)
+    payloads = [SnapshotChunk(marker, received, status, n, len(chunks), d).encode()
+                for n, d in enumerate(chunks)]
+    bus.reply(query, payloads, rid, "snapshot")
+    log.info("agent %s: sent a snapshot after tick %d (%d cells in %d chunks, %d bytes)", rid,
+             marker.tick, sum(d.index.size for d in chunks), len(chunks),
+             sum(map(len, payloads)))
 
 
 def _tick_ready(k: int, clocks: dict, scans: dict, links: dict | None, scan_every: int,

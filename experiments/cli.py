@@ -62,7 +62,9 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="with --link-range: walls between robot and base cut the link")
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
     run.add_argument("--faults", metavar="SPEC",
-                     help='agents that crash: "r1@60" (r1 at 60 s of sim time), "r1@60,r2@90"')
+                     help='nodes that crash: "r1@60" (r1\'s agent at 60 s of sim time), '
+                          '"r1@60,r2@90"; "merger@60": the merger, started again, rebuilds '
+                          'the map from the agents\' snapshots')
     run.add_argument("--realtime", action="store_true",
                      help="pace the ticks to the wall clock (a demo; the same results)")
     run.add_argument("--rerun", choices=("off", "save", "spawn"), default="off",
@@ -109,6 +111,10 @@ def _build_parser() -> argparse.ArgumentParser:
         node.add_argument("--config", type=Path, required=True)
         if role == "agent":
             node.add_argument("--id", required=True, help="robot id")
+        if role == "merger":
+            node.add_argument("--restart", action="store_true",
+                              help="started again after the crash run.faults asks for: "
+                                   "rebuild the layers from the agents' snapshots")
 
     router = sub.add_parser("router", help="a Zenoh router for nodes on several machines")
     router.add_argument("--listen", default="tcp/0.0.0.0:7447", help="endpoint to listen on")
@@ -269,7 +275,7 @@ def _cmd_merger(args) -> int:
     from merger.node import run_merger
 
     c = _node_config(args)
-    return run_merger(c.run, c.merger, c.sim.tick_s, c.link)
+    return run_merger(c.run, c.merger, c.sim.tick_s, c.link, restart=args.restart)
 
 
 def _cmd_agent(args) -> int:

@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from transport.messages import MapUpdate, Verdict
 
 log = logging.getLogger(__name__)
 SHUTDOWN_GRACE_S = 60.0
+CRASHED_MERGER = "merger-crashed"  # the merger's first process, once run.faults crashed it
 STARTUP_LIMIT_S = 60.0
 
 
@@ -110,8 +112,13 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         procs["merger"] = _spawn("merger", config_path, out)
         for r in config.run.robots:
             procs[r] = _spawn("agent", config_path, out, ["--id", r])
-        crashing = set(config.run.crash_times())  # agents whose SIGKILL is no failure
-        _monitor_until_sim_exits(config, monitor, procs, progress, crashing, end_s, recorder)
+        # Agents whose SIGKILL is no failure, and the merger's first process if it crashes.
+        crashing = set(config.run.crash_times()) | {CRASHED_MERGER}
+        restart = (lambda: _spawn("merger", config_path, out, ["--restart"],
+                                  name="merger-restarted")
+                   ) if config.run.merger_crash_time() is not None else None
+        _monitor_until_sim_exits(config, monitor, procs, progress, crashing, end_s, recorder,
+                                 restart)
         _wait_all(procs, SHUTDOWN_GRACE_S, crashing)
     finally:
         _kill_all(procs)
@@ -136,9 +143,10 @@ def fleetmap_env(**extra: str) -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=path, **extra)
 
 
-def _spawn(role: str, config_path: Path, out: Path, extra: list[str] | None = None
-           ) -> subprocess.Popen:
-    name = extra[-1] if extra else role
+def _spawn(role: str, config_path: Path, out: Path, extra: list[str] | None = None,
+           name: str | None = None) -> subprocess.Popen:
+    """Start a node; its output goes to OUT/logs/<name>.log (name: its robot id, or role)."""
+    name = name or (extra[-1] if extra else role)
     logf = open(out / "logs" / f"{name}.log", "w")  # noqa: SIM115 (closed with the process)
     proc = subprocess.Popen(fleetmap_command(role, "--config", str(config_path), *(extra or [])),
                             stdout=logf, stderr=subprocess.STDOUT,
@@ -165,7 +173,9 @@ def _wait_for_port(hub: str, proc: subprocess.Popen) -> None:
 def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                              procs: dict[str, subprocess.Popen], progress: bool,
                              crashing: set[str], end_s: float | None = None,
-                             recorder: Recorder | None = None) -> None:
+                             recorder: Recorder | None = None,
+                             restart_merger: Callable[[], subprocess.Popen] | None = None
+                             ) -> None:
     keys = Keys(config.run.run_id)
     bus = Bus(keys, "monitor", config.run.hub)
     tick_s = config.sim.tick_s
@@ -178,6 +188,12 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
             bus.announce_alive()
         last_print = 0.0
         while procs["sim"].poll() is None:
+            merger = procs["merger"]
+            if (restart_merger is not None and CRASHED_MERGER not in procs
+                    and merger.poll() == -signal.SIGKILL):  # the crash run.faults asked for
+                procs[CRASHED_MERGER] = merger
+                procs["merger"] = restart_merger()
+                log.info("the merger crashed as asked; started it again")
             for name, p in procs.items():
                 if p.poll() is not None and not _exited_well(name, p.returncode, crashing):
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
@@ -216,7 +232,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
 
 
 def _exited_well(name: str, returncode: int, crashing: set[str]) -> bool:
-    """Exit code 0, or the SIGKILL of an agent that run.faults crashes."""
+    """Exit code 0, or the SIGKILL of a node that run.faults crashes."""
     return returncode == 0 or (name in crashing and returncode == -signal.SIGKILL)
 
 

@@ -86,6 +86,9 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         # Robots whose agent went (run.faults), with the sim time the merger dropped them at.
         "robots_lost": {r: round(k * config.sim.tick_s, 3)
                         for r, k in merger_facts["robots_lost"].items()},
+        # A merger that run.faults crashed, started again: when, and what it rebuilt its
+        # layers from (cells and snapshot bytes per robot).
+        "merger_restarts": merger_facts.get("restarts", []),
         "strategy": config.merger.strategy,
         "cell_model": config.run.cell_model,
         "encoding": config.run.encoding,

@@ -121,8 +121,9 @@ class Merger:
         self.n_frontiers = 0
 
     # --- messages in ---------------------------------------------------------------------
-    def on_delta(self, d: Delta) -> None:
-        """Apply a delta; ValueError (nothing applied) when it does not fit the cell model."""
+    def on_delta(self, d: Delta, ack: bool = True) -> None:
+        """Apply a delta; ValueError (nothing applied) when it does not fit the cell model.
+        ack False: a snapshot's chunk, which no robot waits to have acknowledged."""
         if self.integrators:
             raise ValueError(f"a map delta of {d.robot}, but the run forwards scans")
         if (d.misses is not None) != self.model.has_misses:
@@ -133,7 +134,8 @@ class Merger:
         patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, value, d.known,
                           d.misses)
         self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
-        self.pending_acks[d.robot].append(d.seq)
+        if ack:
+            self.pending_acks[d.robot].append(d.seq)
         self._touched(d.robot, [d.i_min, d.j_min, d.i_min + d.width, d.j_min + d.height],
                       d.tick, d.pose)
 
@@ -182,6 +184,14 @@ class Merger:
                         self.set_aside[r].append(target)
             self.targets[s.robot] = None
             self.deferred[s.robot] = []
+
+    def resume_robot(self, status: Status) -> None:
+        """After a restart: the robot's state and goal as its snapshot gave them. Its goal's
+        target is not known here, so it counts as none; new goal ids go on from its own, so
+        the robot takes the next goal as new."""
+        self.states[status.robot] = status.state
+        self.status_goal[status.robot] = status.goal_id
+        self._goals_issued[status.robot] = max(self._goals_issued[status.robot], status.goal_id)
 
     def drop_robot(self, robot: str, k: int) -> None:
         """The robot is gone (its liveliness token went at tick k): it gets no more goals or

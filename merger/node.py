@@ -5,7 +5,10 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import os
+import signal
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from gridmap.cells import cell_model
@@ -27,12 +30,15 @@ from transport.messages import (
     ForwardedScan,
     LinkState,
     PoseEstimate,
+    SnapshotChunk,
     Status,
     TickMarker,
 )
-from transport.settings import RunSettings
+from transport.settings import MERGER, RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
+SNAPSHOT_TIMEOUT_S = 30.0  # per query (a snapshot of a large map is a few MB)
+SNAPSHOT_TRIES = 3
 _DECODE = {"delta": Delta.decode, "fscan": ForwardedScan.decode, "pose": PoseEstimate.decode,
            "status": Status.decode, "tick": TickMarker.decode, "link": LinkState.decode}
 
@@ -47,33 +53,143 @@ def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
 
 
 def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
-               link: LinkConfig = PERFECT_LINK) -> int:
+               link: LinkConfig = PERFECT_LINK, restart: bool = False) -> int:
+    """Run the merger until the sim ends the run. run.faults may crash it at a tick ("merger@T");
+    restart: it is the merger started again after that crash, and rebuilds every layer from the
+    agents' snapshots before it handles that tick."""
+    crash_at = run.merger_crash_time()
+    if restart and crash_at is None:
+        raise ValueError("a merger restart needs run.faults to say when the merger crashed")
+    crash_k = None if crash_at is None else crash_tick(crash_at, tick_s)
     warm_kernels()  # before it reports ready, not in its first ticks
     keys = Keys(run.run_id)
     merger = Merger(list(run.robots), config, tick_s, known_alignments(run),
                     cell_model(run.cell_model), scans=encoding(run.encoding).cells == "scans")
-    bus = Bus(keys, "merger", run.hub)
-    bad = BadMessages("merger")
+    bus = Bus(keys, MERGER, run.hub)
+    bad = BadMessages(MERGER)
+    out = Path(run.out_dir)
     try:
         for channel in _DECODE:
             bus.subscribe(keys.robots_all(channel))
         bus.subscribe(keys.clock)
         bus.watch_nodes()
-        bus.wait_for_subscribers([keys.robot(r, c) for r in run.robots for c in ("goal", "ack")]
-                                 + [keys.done])
-        bus.announce_alive()
+        gone = _gone_before(run, crash_k, tick_s) if restart else set()
+        bus.wait_for_subscribers([keys.robot(r, c) for r in run.robots if r not in gone
+                                  for c in ("goal", "ack")] + [keys.done])
         inbound = ByteCounter()
+        resume = (_rebuild(bus, keys, merger, run, crash_k, gone, bad, inbound) if restart
+                  else None)
+        bus.announce_alive()
         links = {r: LinkSender.for_robot(link, tick_s, run.seed, idx, DOWN)
                  for idx, r in enumerate(run.robots)}
-        _loop(bus, keys, merger, run, bad, inbound, links)
-        _write_outputs(Path(run.out_dir), merger, bus, bad, inbound, links)
+        crashed = _loop(bus, keys, merger, run, bad, inbound, links,
+                        None if restart else crash_k, resume)
+        if crashed:
+            _write_outputs(out, merger, bus, bad, inbound, links, crash_k)
+            _crash(crash_k)
+        _write_outputs(out, merger, bus, bad, inbound, links, resume=resume)
     finally:
         bus.close()
     return 0
 
 
+def _crash(k: int) -> None:
+    """Die as a crashed process does (no goodbye; the OS tears the session down). What it
+    counted went to nodes/merger_crashed.json first, so the run's totals stay whole; its maps
+    are not used: the merger started again rebuilds them from the agents."""
+    log.warning("merger: crashing at tick %d, as run.faults asks", k)
+    logging.shutdown()
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+@dataclass
+class _Resume:
+    """Where a restarted merger takes the tick protocol up: tick k, with every live robot's
+    marker of k, the fleet messages each has sent and the messages each has received."""
+
+    k: int
+    markers: dict[str, TickMarker]
+    received: dict[str, int]
+    sent: dict[str, int]
+    cells: dict[str, int]
+    snapshot_bytes: dict[str, int]
+
+
+def _gone_before(run: RunSettings, k: int, tick_s: float) -> set[str]:
+    """Robots whose agent run.faults crashed by tick k (as that tick began, or before)."""
+    return {r for r, t in run.crash_times().items() if crash_tick(t, tick_s) <= k}
+
+
+def _rebuild(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, k: int, gone: set[str],
+             bad: BadMessages, inbound: ByteCounter) -> _Resume:
+    """Every robot's layer from its snapshot (a fresh layer per robot); robots gone have none
+    and are dropped (what they mapped went with the old merger). The agents are idle
+    meanwhile: they wait for the clock, which waits for this merger's done of tick k."""
+    resume = _Resume(k, {}, {}, {}, {}, {})
+    for r in run.robots:
+        if r in gone:
+            merger.drop_robot(r, k)
+            continue
+        chunks = _snapshot_of(bus, keys, r, k, bad, inbound)
+        for c in chunks:
+            merger.on_delta(c.delta, ack=False)
+        head = chunks[0]
+        merger.resume_robot(head.status)
+        resume.markers[r] = head.marker
+        resume.received[r] = head.marker.sent
+        resume.sent[r] = head.received
+        resume.cells[r] = sum(c.delta.index.size for c in chunks)
+        resume.snapshot_bytes[r] = inbound.fleet_bytes("up").get(r, 0)
+    log.info("merger: restarted at tick %d; layers rebuilt from snapshots: %s", k,
+             ", ".join(f"{r} {n} cells" for r, n in resume.cells.items()))
+    return resume
+
+
+def _snapshot_of(bus: Bus, keys: Keys, robot: str, k: int, bad: BadMessages,
+                 inbound: ByteCounter) -> list[SnapshotChunk]:
+    """The robot's snapshot after tick k, whole (every chunk, one seq), asked up to
+    SNAPSHOT_TRIES times; RuntimeError naming the robot if it never comes whole."""
+    key = keys.robot(robot, "snapshot")
+    why = "no reply"
+    for _ in range(SNAPSHOT_TRIES):
+        bus.counter.add(robot, "snapshot_query", 0)  # a query has no payload
+        chunks = []
+        for payload in bus.query(key, SNAPSHOT_TIMEOUT_S):
+            inbound.add(robot, "snapshot", len(payload))
+            try:
+                chunks.append(SnapshotChunk.decode(payload))
+            except DecodeError as e:
+                bad.drop(key, e.reason, str(e))
+        why = _incomplete(chunks, robot, k)
+        if not why:
+            return sorted(chunks, key=lambda c: c.chunk)
+        log.warning("merger: snapshot of %s: %s; asking again", robot, why)
+    raise RuntimeError(f"merger restart: robot {robot} gave no whole snapshot after tick {k} "
+                       f"({why}, {SNAPSHOT_TRIES} tries of {SNAPSHOT_TIMEOUT_S:.0f} s)")
+
+
+def _incomplete(chunks: list[SnapshotChunk], robot: str, k: int) -> str:
+    """Why chunks are not one whole snapshot of robot after tick k ("" if they are)."""
+    if not chunks:
+        return "no reply"
+    head = chunks[0]
+    if any(c.robot != robot for c in chunks):
+        return "a chunk of another robot"
+    if sorted(c.chunk for c in chunks) != list(range(head.chunks)):
+        return f"{len(chunks)} chunks of {head.chunks}"
+    if any((c.marker, c.delta.seq, c.chunks) != (head.marker, head.delta.seq, head.chunks)
+           for c in chunks):
+        return "chunks of different snapshots"
+    if head.marker.tick != k:
+        return f"taken after tick {head.marker.tick}, not {k}"
+    return ""
+
+
 def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessages,
-          inbound: ByteCounter, links: dict[str, LinkSender]) -> None:
+          inbound: ByteCounter, links: dict[str, LinkSender], crash_k: int | None = None,
+          resume: _Resume | None = None) -> bool:
+    """Handle ticks until the run ends (False), or until tick crash_k is ready (True: crash
+    then, before handling it). resume: a restarted merger's start, at its rebuilt tick."""
     robots = list(run.robots)
     alive: set[str] = set()
     received = {r: 0 for r in robots}  # fleet messages received per robot
@@ -86,6 +202,11 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
     # also leave once the run has ended, and those are not lost (nor, in any run, counted).
     gone: set[str] = set()
     k = 0
+    if resume is not None:
+        k = resume.k
+        markers[k] = dict(resume.markers)
+        received.update(resume.received)
+        sent.update(resume.sent)
     while True:
         ev = bus.next_event()
         if ev is not None:
@@ -94,7 +215,7 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
             elif ev.kind == "left":
                 alive.discard(ev.key)
                 if ev.key == "sim":
-                    return
+                    return False
                 if ev.key in robots:
                     log.warning("merger: robot %s left at tick %d", ev.key, k)
                     gone.add(ev.key)
@@ -104,13 +225,15 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
                     if clock.end:
                         if clock.end_reason == "robots_lost":  # the last ones went mid-run
                             _drop(merger, gone, k)
-                        return
+                        return False
                 except DecodeError as e:
                     bad.drop(ev.key, e.reason, str(e))
             else:
                 _on_robot_message(ev.key, ev.payload, keys, merger, received, markers, bad,
                                   inbound, link_states)
         while _tick_ready(k, robots, alive, markers, received, link_states):
+            if k == crash_k:
+                return True
             _drop(merger, gone, k)
             have = markers.pop(k, {})
             states = link_states.pop(k, {}) if link_states is not None else {}
@@ -198,37 +321,85 @@ def _tick_ready(k: int, robots: list[str], alive: set[str], markers: dict,
 
 
 def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
-                   inbound: ByteCounter, links: dict[str, LinkSender]) -> None:
+                   inbound: ByteCounter, links: dict[str, LinkSender],
+                   crashed_at: int | None = None, resume: _Resume | None = None) -> dict:
+    """Map, layers, facts and goal log into out. A merger about to crash (at tick crashed_at)
+    writes only its facts, with its goal log, to nodes/merger_crashed.json; its restarted self
+    (resume) adds them to its own."""
+    nodes = out / "nodes"
+    nodes.mkdir(parents=True, exist_ok=True)
     merger._fuse()
+    facts = _facts(merger, bus, bad, inbound, links)
+    if crashed_at is not None:
+        facts.update(crashed_at_tick=crashed_at, goal_log=merger.goal_log)
+        (nodes / "merger_crashed.json").write_text(json.dumps(facts))
+        return facts
+    goal_log = merger.goal_log
+    if resume is not None:
+        before = json.loads((nodes / "merger_crashed.json").read_text())
+        goal_log = [tuple(row) for row in before.pop("goal_log")] + goal_log
+        del before["crashed_at_tick"]
+        facts = add_facts(before, facts)
+        facts["restarts"] = [{"time_s": round(resume.k * merger.tick_s, 6),
+                              "cells": resume.cells, "snapshot_bytes": resume.snapshot_bytes}]
     values, known = merger.fusion.display()
     g = merger.fusion.grid
-    (out / "nodes").mkdir(parents=True, exist_ok=True)
     save_npz(out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0,
              merger.fusion.alignments)
-    save_cells(out / "nodes" / "layers.npz", merger.layers)
+    save_cells(nodes / "layers.npz", merger.layers)
+    (nodes / "merger.json").write_text(json.dumps(facts, indent=1))
+    _write_goal_log(nodes / "goals.csv", goal_log)
+    return facts
+
+
+def _facts(merger: Merger, bus: Bus, bad: BadMessages, inbound: ByteCounter,
+           links: dict[str, LinkSender]) -> dict:
+    """What the merger counted, for nodes/merger.json (the orchestrator's metrics read it)."""
     graph = merger.graph
-    nknown = g["nknown"]
+    nknown = merger.fusion.grid["nknown"]
     seen = int((nknown > 0).sum())
-    facts = {"overlap_ratio": round(int((nknown > 1).sum()) / seen, 6) if seen else 0.0,
-             "merges": [{"time_s": m.time_s, "target": m.target, "source": m.source,
-                         "T": list(m.T), "score": m.score} for m in graph.merges],
-             "merges_rejected": graph.rejected, "merges_rejected_by": graph.rejected_by,
-             "first_merge_s": graph.first_merge_s,
-             "clusters": [sorted(c.members) for c in graph.clusters],
-             "alignment_work": graph.alignment_work,
-             "bytes_received": inbound.fleet_bytes("up"),
-             "messages_received": inbound.fleet_messages("up"),
-             "bytes_sent": bus.counter.fleet_bytes("down"),
-             "messages_sent": bus.counter.fleet_messages("down"),
-             "by_channel": bus.counter.by_channel(), "cells_applied": merger.cells_applied,
-             "bad_messages": dict(bad.by_reason), "cpu_s": time.process_time(),
-             "assign_compute_s": merger.assign_compute_s,
-             "flips_deferred": merger.flips_deferred,
-             "set_aside_lifts": merger.set_aside_lifts,
-             "robots_lost": dict(merger.lost),
-             "downlink": {r: link.facts() for r, link in links.items()}}
-    (out / "nodes" / "merger.json").write_text(json.dumps(facts, indent=1))
-    _write_goal_log(out / "nodes" / "goals.csv", merger.goal_log)
+    return {"overlap_ratio": round(int((nknown > 1).sum()) / seen, 6) if seen else 0.0,
+            "merges": [{"time_s": m.time_s, "target": m.target, "source": m.source,
+                        "T": list(m.T), "score": m.score} for m in graph.merges],
+            "merges_rejected": graph.rejected, "merges_rejected_by": graph.rejected_by,
+            "first_merge_s": graph.first_merge_s,
+            "clusters": [sorted(c.members) for c in graph.clusters],
+            "alignment_work": graph.alignment_work,
+            "bytes_received": inbound.fleet_bytes("up"),
+            "messages_received": inbound.fleet_messages("up"),
+            "bytes_sent": bus.counter.fleet_bytes("down"),
+            "messages_sent": bus.counter.fleet_messages("down"),
+            "by_channel": bus.counter.by_channel(), "cells_applied": merger.cells_applied,
+            "bad_messages": dict(bad.by_reason), "cpu_s": time.process_time(),
+            "assign_compute_s": merger.assign_compute_s,
+            "flips_deferred": merger.flips_deferred,
+            "set_aside_lifts": merger.set_aside_lifts,
+            "robots_lost": dict(merger.lost),
+            "downlink": {r: link.facts() for r, link in links.items()}}
+
+
+# Facts of the merger's final state, not counts: after a restart the restarted merger's hold.
+_STATE_FACTS = ("overlap_ratio", "clusters")
+
+
+def add_facts(before: dict, after: dict) -> dict:
+    """The facts of a merger that crashed and of its restarted self as one merger's: counts
+    add (per robot, channel and second too), lists follow one another, a robot's loss and
+    first merge keep the earlier time, a state is the latest."""
+    out = dict(before)
+    for key, b in after.items():
+        a = before.get(key)
+        if a is None or key in _STATE_FACTS:
+            out[key] = b
+        elif key in ("robots_lost", "first_merge_s"):  # per robot, the earlier time
+            out[key] = {**b, **a}
+        elif key == "max_second_bytes":
+            out[key] = max(a, b)
+        elif isinstance(a, dict):
+            out[key] = add_facts(a, b)
+        else:  # a count, or a list
+            out[key] = a + b
+    return out
 
 
 def _write_goal_log(path: Path, rows: list[tuple]) -> None:

@@ -31,6 +31,7 @@ from transport.messages import Clock, Command, Done, LinkState, Scan, Verdict
 from transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
+MERGER_RESTART_LIMIT_S = 120.0  # wall time a crashed merger has to come back in
 
 
 def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
@@ -144,6 +145,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     """
     robots = list(run.robots)
     alive: set[str] = set()
+    restart = _MergerRestart(run.merger_crash_time() is not None)
     expected = set(robots) | {"merger"} | ({"monitor"} if verdict_every else set())
     while not expected <= alive:  # tick 0 starts when every node is ready
         ev = bus.next_event()
@@ -186,7 +188,7 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
                             LinkState(robots[idx], k, up, distance).encode())
         judged = (k - verdict_every if verdict_every and not draining and k % verdict_every == 0
                   else -1)
-        tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged)
+        tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged, restart)
         lost = _wait(bus, tick, tick.commands_in, by_tick, verdict_every, bad, keys)
         if lost:
             return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
@@ -221,6 +223,25 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
 
 
 @dataclass
+class _MergerRestart:
+    """A merger that run.faults crashes is started again: the sim waits for it to come back
+    (once, for up to MERGER_RESTART_LIMIT_S), then takes the tick up where it was."""
+
+    planned: bool
+    deadline: float | None = None  # monotonic time it must be back by, once it went
+
+    def went(self) -> None:
+        if self.planned and self.deadline is None:
+            self.deadline = time.monotonic() + MERGER_RESTART_LIMIT_S
+
+    def back(self) -> None:
+        self.planned, self.deadline = False, None  # a second crash ends the run
+
+    def waited_for(self) -> bool:
+        return self.deadline is not None and time.monotonic() < self.deadline
+
+
+@dataclass
 class _TickInbox:
     """What the sim holds of tick k: the commands by tick and robot, the merger's dones and
     the monitor's verdicts by tick; judged is the tick whose verdict it waits for (-1: none)."""
@@ -232,6 +253,7 @@ class _TickInbox:
     dones: dict
     verdicts: dict
     judged: int
+    restart: _MergerRestart
 
     def commands_in(self) -> bool:
         """Every live robot's command of tick k."""
@@ -249,7 +271,7 @@ def _wait(bus: Bus, tick: _TickInbox, ready: Callable[[], bool], by_tick: dict,
     needs is gone)."""
     alive, robots = tick.alive, tick.robots
     while True:
-        if "merger" not in alive:
+        if "merger" not in alive and not tick.restart.waited_for():
             return "merger_lost"
         if not any(r in alive for r in robots):
             return "robots_lost"
@@ -263,8 +285,13 @@ def _wait(bus: Bus, tick: _TickInbox, ready: Callable[[], bool], by_tick: dict,
         if ev.kind == "left":
             alive.discard(ev.key)
             log.warning("sim: node %s left at tick %d", ev.key, tick.k)
+            if ev.key == "merger":
+                tick.restart.went()
         elif ev.kind == "joined":
             alive.add(ev.key)
+            if ev.key == "merger" and tick.restart.deadline is not None:
+                tick.restart.back()
+                log.warning("sim: the merger is back at tick %d", tick.k)
         elif ev.key in by_tick:  # the merger's done, the monitor's verdict
             kind, held = by_tick[ev.key]
             try:

@@ -13,8 +13,8 @@ from transport.settings import RunSettings, crash_tick
 
 
 @pytest.mark.parametrize("fault, message", [
-    ("r1", "must be ROBOT@SECONDS"), ("r1@-2", "must be ROBOT@SECONDS"),
-    ("r1@soon", "must be ROBOT@SECONDS"), ("r7@10", "names no robot of the run"),
+    ("r1", "must be NODE@SECONDS"), ("r1@-2", "must be NODE@SECONDS"),
+    ("r1@soon", "must be NODE@SECONDS"), ("r7@10", "names neither the merger nor a robot"),
 ])
 def test_malformed_faults_are_refused_naming_the_fault(fault, message):
     with pytest.raises(ValueError, match=f"run.faults: .*{message}"):
@@ -60,7 +60,7 @@ def test_a_crashed_agent_is_dropped_at_its_tick_and_the_others_carry_on(tmp_path
 
 
 def test_a_fault_naming_no_robot_of_the_run_fails_before_it_starts(tmp_path):
-    with pytest.raises(ValueError, match="names no robot"):
+    with pytest.raises(ValueError, match="names neither the merger nor a robot"):
         run(None, run={"robots": ["r0", "r1"], "faults": ["r2@5"],
                        "out_dir": str(tmp_path / "x")})
     assert not (tmp_path / "x").exists()

@@ -40,11 +40,13 @@ def session_config(connect: list[str], listen: list[str], mode: str = "peer") ->
 
 @dataclass(frozen=True)
 class Event:
-    """One thing that happened: a message (kind "msg") or a node joining/leaving."""
+    """One thing that happened: a message (kind "msg"), a node joining/leaving, or a query
+    to answer (kind "query": reply with Bus.reply, from the node's own loop)."""
 
-    kind: str  # "msg", "joined", "left"
+    kind: str  # "msg", "joined", "left", "query"
     key: str
     payload: bytes = b""
+    query: zenoh.Query | None = None
 
 
 class Bus:
@@ -83,6 +85,28 @@ class Bus:
             self.inbox.put(Event(kind, self.keys.node_of_alive(str(sample.key_expr))))
         self._handles.append(self.session.liveliness().declare_subscriber(
             self.keys.alive_all, on_token, history=True))
+
+    def serve(self, key: str) -> None:
+        """Deliver queries on key to the inbox (answered in the node's loop, where its state
+        is consistent, not in Zenoh's thread)."""
+        def on_query(query: zenoh.Query) -> None:
+            self.inbox.put(Event("query", str(query.key_expr), query=query))
+        self._handles.append(self.session.declare_queryable(key, on_query))
+
+    def reply(self, query: zenoh.Query, payloads: list[bytes], robot: str, channel: str
+              ) -> None:
+        """Answer a query with payloads (counted as robot's channel), then finish it."""
+        key = str(query.key_expr)
+        for payload in payloads:
+            query.reply(key, payload)
+            self.counter.add(robot, channel, len(payload))
+        query.drop()
+
+    def query(self, key: str, timeout_s: float) -> list[bytes]:
+        """Every reply to a query on key within timeout_s (none if nobody serves it)."""
+        replies = self.session.get(key, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE)
+        return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
 
     def announce_alive(self) -> None:
         """Declare this node's liveliness token (after its subscriptions: it means ready)."""

@@ -8,7 +8,7 @@ _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 # Robot keys whose payloads count as fleet bandwidth, by direction (DESIGN.md: Bandwidth).
 FLEET_UP = ("delta", "fscan", "pose", "status", "snapshot")  # agent -> merger
-FLEET_DOWN = ("goal", "ack")  # merger -> agent
+FLEET_DOWN = ("goal", "ack", "snapshot_query")  # merger -> agent (a query has no payload)
 
 
 def check_id(name: str, what: str = "id") -> str:

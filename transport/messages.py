@@ -384,6 +384,50 @@ class TickMarker:
 
 
 @dataclass(frozen=True)
+class SnapshotChunk:
+    """Agent -> merger, one reply to a snapshot query (a restarted merger rebuilds the robot's
+    layer from them): chunk `chunk` of `chunks` of the robot's whole grid, as a delta that
+    carries the snapshot's seq, and where the robot stands: its last tick marker, the
+    merger -> robot messages it received so far, and its status."""
+
+    marker: TickMarker
+    received: int
+    status: Status
+    chunk: int
+    chunks: int
+    delta: Delta
+
+    @property
+    def robot(self) -> str:
+        return self.marker.robot
+
+    def encode(self) -> bytes:
+        m, s = self.marker, self.status
+        return _pack("snapshot", {"robot": m.robot, "k": m.tick, "sent": m.sent,
+                                  "pending": m.pending, "received": self.received,
+                                  "state": s.state, "goal": s.goal_id, "chunk": self.chunk,
+                                  "chunks": self.chunks, "delta": self.delta.encode()})
+
+    @staticmethod
+    def decode(p: bytes) -> SnapshotChunk:
+        d = _unpack(p, "snapshot")
+        robot, k = _robot(d, "snapshot"), _int(d, "k", "snapshot")
+        chunks = _int(d, "chunks", "snapshot", 1)
+        chunk = _int(d, "chunk", "snapshot", 0, chunks - 1)
+        state = _get(d, "state", str, "snapshot")
+        if state not in STATES:
+            raise DecodeError("out_of_range", f"snapshot.state {state!r} not in {STATES}")
+        delta = Delta.decode(_get(d, "delta", bytes, "snapshot"))
+        if delta.robot != robot:
+            raise DecodeError("wrong_robot", f"snapshot of {robot} holds a delta of "
+                                             f"{delta.robot}")
+        return SnapshotChunk(
+            TickMarker(robot, k, _int(d, "sent", "snapshot"), _int(d, "pending", "snapshot")),
+            _int(d, "received", "snapshot"),
+            Status(robot, k, state, _int(d, "goal", "snapshot", -1)), chunk, chunks, delta)
+
+
+@dataclass(frozen=True)
 class LinkState:
     """Sim -> agent and merger: whether the robot can reach the base station at tick k (from
     true positions: distance and, if configured, line of sight)."""

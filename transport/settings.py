@@ -13,6 +13,7 @@ from typing import Any, TypeVar
 from transport.encodings import DEFAULT_ENCODING, ENCODINGS
 
 T = TypeVar("T")
+MERGER = "merger"  # the merger's node id (faults, liveliness)
 
 
 @dataclass(frozen=True)
@@ -29,35 +30,48 @@ class RunSettings:
     stop_at_coverage: float = 0.0  # end when the monitor scores this coverage (0: off)
     cell_model: str = "logodds"  # "logodds", "himm" or "counting" (gridmap.cells)
     encoding: str = DEFAULT_ENCODING  # how maps go on the wire (transport.encodings)
-    # Injected faults, "ROBOT@SECONDS": that robot's agent crashes at that sim time.
+    # Injected faults, "NODE@SECONDS": that robot's agent, or the merger ("merger@60"), crashes
+    # at that sim time. A crashed merger is started again and rebuilds every layer from the
+    # agents' snapshots.
     faults: tuple[str, ...] = ()
     out_dir: str = "out"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.stop_at_coverage <= 1.0:
             raise ValueError(f"run.stop_at_coverage must be in 0..1, got {self.stop_at_coverage}")
-        self.crash_times()  # names a malformed fault
         if self.encoding not in ENCODINGS:
             raise ValueError(f"run.encoding must be one of {', '.join(ENCODINGS)}, got "
                              f"{self.encoding!r}")
+        self._fault_times()  # names a malformed fault
+        if MERGER in self._fault_times() and ENCODINGS[self.encoding].cells == "scans":
+            raise ValueError("run.faults: a merger restart rebuilds layers from map "
+                             f"snapshots, and the {self.encoding!r} encoding sends no maps")
 
     def crash_times(self) -> dict[str, float]:
         """{robot: sim time [s] its agent crashes at} from run.faults."""
+        return {n: t for n, t in self._fault_times().items() if n != MERGER}
+
+    def merger_crash_time(self) -> float | None:
+        """Sim time [s] the merger crashes at (then restarts), or None."""
+        return self._fault_times().get(MERGER)
+
+    def _fault_times(self) -> dict[str, float]:
         out: dict[str, float] = {}
         for fault in self.faults:
-            robot, at, seconds = fault.partition("@")
+            node, at, seconds = fault.partition("@")
             try:
                 t = float(seconds) if at else math.nan
             except ValueError:
                 t = math.nan
             if not (math.isfinite(t) and t >= 0):
-                raise ValueError(f"run.faults: {fault!r} must be ROBOT@SECONDS, e.g. r1@60")
-            if robot not in self.robots:
-                raise ValueError(f"run.faults: {fault!r} names no robot of the run "
-                                 f"({', '.join(self.robots)})")
-            if robot in out:
-                raise ValueError(f"run.faults: robot {robot} crashes twice")
-            out[robot] = t
+                raise ValueError(f"run.faults: {fault!r} must be NODE@SECONDS, e.g. r1@60 or "
+                                 "merger@60")
+            if node not in self.robots and node != MERGER:
+                raise ValueError(f"run.faults: {fault!r} names neither the merger nor a robot "
+                                 f"of the run ({', '.join(self.robots)})")
+            if node in out:
+                raise ValueError(f"run.faults: {node} crashes twice")
+            out[node] = t
         return out
 
 
