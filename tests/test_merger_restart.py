@@ -1,0 +1,186 @@
+"""A merger restart (run.faults "merger@T"): layers rebuilt from the agents' snapshots equal
+the robots' grids bit for bit, later deltas go on from them, bad snapshot replies are refused
+by reason, and a run whose merger crashes is as reproducible as any other and loses nothing."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from agents.agent import Agent
+from agents.config import AgentConfig
+from experiments.api import run
+from experiments.outputs import WALL_CLOCK_KEYS
+from merger.config import MergerConfig
+from merger.merger import Merger
+from merger.node import add_facts
+from sim.carmen import read_carmen
+from sim.log_player import LogPlayer
+from transport.codec import DecodeError
+from transport.messages import Ack, Delta, Scan, SnapshotChunk, Status, TickMarker
+from transport.settings import RunSettings
+
+CAP_M = 20.0
+ROBOTS = ["r0", "r1"]
+
+
+@pytest.fixture(scope="module")
+def intel(data_dir):
+    return read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
+
+
+def _merger() -> Merger:
+    return Merger(ROBOTS, MergerConfig(), 0.1, {r: (0.0, 0.0, 0.0) for r in ROBOTS})
+
+
+def _step(agents: dict, player: LogPlayer, k: int, mergers: list[Merger]) -> None:
+    """Tick k of every agent on the Intel log; its deltas go to every merger, which ack them."""
+    angles = player.angles
+    for idx, (r, agent) in enumerate(agents.items()):
+        ranges, odo = player.at(idx, k)
+        scan = Scan(r, k, ranges, float(angles[0]), float(angles[1] - angles[0]), CAP_M, odo,
+                    0.0)
+        out, _ = agent.step(k, scan, odo)
+        for channel, msg in out:
+            if channel == "delta":
+                for m in mergers:
+                    m.on_delta(Delta.decode(msg.encode()))
+        acked = mergers[0].pending_acks[r]
+        agent.on_ack(Ack(r, k, np.array(acked, dtype=np.int64)))
+        for m in mergers:
+            m.pending_acks[r] = []
+
+
+def _snapshot_through_the_wire(agent: Agent, k: int, chunk_cells: int) -> list[SnapshotChunk]:
+    marker = TickMarker(agent.robot_id, k, 40, 0)
+    status = Status(agent.robot_id, k, agent.state, agent.goal.goal_id)
+    chunks = agent.snapshot(k, chunk_cells)
+    return [SnapshotChunk.decode(SnapshotChunk(marker, 7, status, n, len(chunks), d).encode())
+            for n, d in enumerate(chunks)]
+
+
+def _differing(agent: Agent, layer) -> np.ndarray:
+    """(H, W) mask of the agent's window where the layer's value or known flag differs."""
+    g = agent.grid
+    i0, j0, i1, j1 = g.bounds
+    layer.ensure(i0, j0, i1 - 1, j1 - 1)
+    r, c = j0 - layer.j0, i0 - layer.i0
+    h, w = g.shape
+    return ((layer["value"][r:r + h, c:c + w] != g["value"])
+            | ((layer["known"][r:r + h, c:c + w] > 0) != (g["known"] > 0)))
+
+
+def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(intel):
+    player = LogPlayer(intel, 2, "corrected", CAP_M)
+    agents = {r: Agent(r, AgentConfig(), 0.1) for r in ROBOTS}
+    first = _merger()  # the merger that crashes: it had every delta
+    for k in range(120):
+        _step(agents, player, k, [first])
+    rebuilt = _merger()
+    for r, agent in agents.items():
+        seq_before = agent.next_seq
+        chunks = _snapshot_through_the_wire(agent, 119, chunk_cells=5000)
+        assert len(chunks) >= 3  # chunked, whole rows each, one new seq for all
+        assert {c.delta.seq for c in chunks} == {seq_before} and agent.next_seq == seq_before + 1
+        rows = [set(np.divmod(c.delta.index, c.delta.width)[0] + c.delta.j_min) for c in chunks]
+        assert all(not (a & b) for n, a in enumerate(rows) for b in rows[n + 1:])
+        assert all(c.delta.index.size <= 5000 for c in chunks)
+        for c in chunks:
+            rebuilt.on_delta(c.delta, ack=False)
+        rebuilt.resume_robot(chunks[0].status)
+        assert not rebuilt.pending_acks[r]  # no robot waits for a snapshot's ack
+        assert int(np.count_nonzero(rebuilt.layers[r]["known"])) == \
+            int(np.count_nonzero(agent.grid["known"])) > 20000
+        assert not _differing(agent, rebuilt.layers[r]).any()  # bit for bit
+    for k in range(120, 181):  # the crashed one's deltas no longer arrive; both get the new
+        _step(agents, player, k, [rebuilt, first])
+    for agent in agents.values():  # 180 is a publish tick: everything went out
+        assert not agent.grid["dirty"].any()
+        assert not _differing(agent, rebuilt.layers[agent.robot_id]).any()
+        assert not _differing(agent, first.layers[agent.robot_id]).any()
+
+
+def test_an_empty_grid_gives_one_empty_chunk():
+    agent = Agent("r0", AgentConfig(), 0.1)
+    (chunk,) = _snapshot_through_the_wire(agent, 0, 100)
+    assert chunk.delta.index.size == 0 and chunk.chunks == 1
+    m = _merger()
+    m.on_delta(chunk.delta, ack=False)
+    assert not m.layers["r0"]["known"].any()
+
+
+def test_bad_snapshot_replies_are_refused_by_reason():
+    agent = Agent("r0", AgentConfig(), 0.1)
+    (d,) = agent.snapshot(3)
+    marker, status = TickMarker("r0", 3, 5, 0), Status("r0", 3, "idle", -1)
+    good = SnapshotChunk(marker, 2, status, 0, 1, d)
+    back = SnapshotChunk.decode(good.encode())
+    assert (back.marker, back.received, back.status, back.chunk, back.chunks) == \
+        (marker, 2, status, 0, 1)
+    assert back.delta.seq == d.seq and back.delta.index.size == 0
+    bad = {"out_of_range": SnapshotChunk(marker, 2, status, 1, 1, d),  # chunk 1 of 1
+           "wrong_robot": SnapshotChunk(TickMarker("r1", 3, 5, 0), 2,
+                                        Status("r1", 3, "idle", -1), 0, 1, d)}
+    for reason, chunk in bad.items():
+        with pytest.raises(DecodeError) as e:
+            SnapshotChunk.decode(chunk.encode())
+        assert e.value.reason == reason
+    with pytest.raises(DecodeError):
+        SnapshotChunk.decode(good.encode()[:-3])  # cut short
+
+
+def test_the_facts_of_a_crashed_merger_add_to_its_restarted_self():
+    before = {"bytes_sent": {"r0": 10, "r1": 5}, "cells_applied": 100, "merges": [1],
+              "robots_lost": {"r1": 50}, "first_merge_s": {"r0": 3.0}, "overlap_ratio": 0.1,
+              "downlink": {"r0": {"max_second_bytes": 9.0, "bytes_by_second": {"1": 4.0}}}}
+    after = {"bytes_sent": {"r0": 1}, "cells_applied": 7, "merges": [2],
+             "robots_lost": {"r1": 90}, "first_merge_s": {"r0": 8.0, "r1": 9.0},
+             "overlap_ratio": 0.3,
+             "downlink": {"r0": {"max_second_bytes": 2.0, "bytes_by_second": {"1": 1.0,
+                                                                               "2": 2.0}}}}
+    assert add_facts(before, after) == {
+        "bytes_sent": {"r0": 11, "r1": 5}, "cells_applied": 107, "merges": [1, 2],
+        "robots_lost": {"r1": 50}, "first_merge_s": {"r0": 3.0, "r1": 9.0}, "overlap_ratio": 0.3,
+        "downlink": {"r0": {"max_second_bytes": 9.0, "bytes_by_second": {"1": 5.0, "2": 2.0}}}}
+
+
+def test_merger_faults_are_checked():
+    assert RunSettings(robots=("r0",), faults=("merger@4",)).merger_crash_time() == 4.0
+    assert RunSettings(robots=("r0",), faults=("merger@4",)).crash_times() == {}
+    with pytest.raises(ValueError, match="crashes twice"):
+        RunSettings(robots=("r0",), faults=("merger@4", "merger@9"))
+    with pytest.raises(ValueError, match="'scan' encoding sends no maps"):
+        RunSettings(robots=("r0",), faults=("merger@4",), encoding="scan")
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_a_crashed_merger_restarts_from_snapshots_and_loses_nothing(tmp_path):
+    # A capped link (generous) drains at the end, so the final layers must equal the grids.
+    runs = [run(None, run={"robots": ["r0", "r1", "r2"], "seed": 1, "faults": ["merger@15"],
+                           "out_dir": str(tmp_path / k)},
+                sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0},
+                link={"cap_bytes_per_s": 50000.0}) for k in "ab"]
+    a, b = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS} for r in runs)
+    assert a == b  # the crash, the rebuild and what follows are the same in every run
+    out, m = runs[0].out_dir, runs[0].metrics
+    (restart,) = m["merger_restarts"]
+    assert restart["time_s"] == 15.0 and min(restart["cells"].values()) > 5000
+    assert all(restart["snapshot_bytes"][r] > 0 for r in m["robots"])
+    assert m["robots_lost"] == {}
+    assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
+    timeline = list(csv.DictReader(open(out / "timeline.csv")))
+    before = float(timeline[14]["coverage"])  # 14 s, the last second before the crash
+    assert min(float(r["coverage"]) for r in timeline[15:]) >= before
+    assert float(timeline[-1]["coverage"]) > before + 0.05  # exploration went on
+    goals = list(csv.DictReader(open(out / "nodes" / "goals.csv")))
+    sent_after = [g for g in goals if g["event"] == "sent" and float(g["t_s"]) >= 15.0]
+    assert sent_after  # the restarted merger assigns, with goal ids going on from the old
+    for r in m["robots"]:
+        ids = [int(g["goal_id"]) for g in goals if g["robot"] == r and g["event"] == "sent"]
+        assert ids == sorted(set(ids))
+    crashed = json.loads((out / "nodes" / "merger_crashed.json").read_text())
+    merger = json.loads((out / "nodes" / "merger.json").read_text())
+    assert all(merger["bytes_sent"][r] > crashed["bytes_sent"][r] for r in m["robots"])
