@@ -1,4 +1,5 @@
-"""The fleetmap command: run | sweep | score | bench | replay | sim | agent | merger | router.
+"""The fleetmap command: run | sweep | score | export | bench | replay | sim | agent | merger |
+router.
 
 Heavy imports live inside the subcommands so --help is instant.
 """
@@ -99,6 +100,17 @@ def _build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--config", type=Path, help="run configuration TOML")
     rp.add_argument("--out", type=Path, default=Path("out-replay"))
     rp.add_argument("--quiet", action="store_true", help="no progress line")
+
+    ex = sub.add_parser("export", help="a run's map as a map_server map, in its frame or the "
+                                       "world's, trinary or with probabilities")
+    ex.add_argument("run_dir", type=Path, help="a finished run folder")
+    ex.add_argument("--out", type=Path, required=True, help="map YAML to write (and its .pgm)")
+    ex.add_argument("--robot", help="that robot's own map instead of the merged one")
+    ex.add_argument("--frame", choices=("own", "world"), default="own",
+                    help="own: the map's frame (merged: global; robot: its start); world: "
+                         "resampled into the world frame")
+    ex.add_argument("--mode", choices=("trinary", "scale"), default="trinary",
+                    help="trinary classes, or occupancy probabilities (map_server scale)")
 
     bench = sub.add_parser("bench", help="benchmarks; prints one JSON object")
     bench.add_argument("--run-seconds", type=float, default=120.0,
@@ -248,6 +260,14 @@ def _cmd_score(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    from experiments.export import export_map
+
+    print(json.dumps(export_map(args.run_dir, args.out, args.robot, args.frame, args.mode),
+                     indent=2))
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from experiments.bench import run_benchmarks
 
@@ -293,8 +313,8 @@ def _cmd_router(args) -> int:
 
 
 _COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "replay": _cmd_replay, "score": _cmd_score,
-             "bench": _cmd_bench, "sim": _cmd_sim, "merger": _cmd_merger, "agent": _cmd_agent,
-             "router": _cmd_router}
+             "export": _cmd_export, "bench": _cmd_bench, "sim": _cmd_sim,
+             "merger": _cmd_merger, "agent": _cmd_agent, "router": _cmd_router}
 
 if __name__ == "__main__":
     sys.exit(main())

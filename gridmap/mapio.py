@@ -134,6 +134,17 @@ def save_cells(path: str | Path, grids: dict) -> None:
     np.savez_compressed(path, **arrays)
 
 
+def load_cells(path: str | Path, name: str) -> dict:
+    """One grid of a file written by save_cells: {"origin": (i0, j0), "value", "known",
+    and "misses" if it has them}; ValueError naming the file when the grid is not in it."""
+    with np.load(path) as z:
+        if f"{name}/origin" not in z.files:
+            raise ValueError(f"{path} holds no grid {name!r}")
+        g = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(name + "/")}
+    g["origin"] = (int(g["origin"][0]), int(g["origin"][1]))
+    return g
+
+
 def same_cells(a_path: str | Path, a_name: str, b_path: str | Path, b_name: str,
                a_value_step: int = 1) -> dict:
     """Compare two grids saved by save_cells: {"equal": bool, "cells_differing": n,

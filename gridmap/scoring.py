@@ -84,8 +84,15 @@ def truth_cells_in_map(truth: TruthRaster, T_world_map: Pose2, res_m: float
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Map-frame lattice cell (i, j) holding each truth cell centre; two (H, W) int64 arrays."""
     h, w = truth.occupied.shape
-    tr = truth.resolution_m
-    X, Y = np.meshgrid((np.arange(w) + truth.i0 + 0.5) * tr, (np.arange(h) + truth.j0 + 0.5) * tr)
+    return world_cells_in_map(h, w, truth.resolution_m, truth.i0, truth.j0, T_world_map, res_m)
+
+
+def world_cells_in_map(h: int, w: int, world_res_m: float, i0: int, j0: int,
+                       T_world_map: Pose2, res_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Map-frame lattice cell (i, j) holding the centre of each cell of an (h, w) world-frame
+    window at world_res_m whose first cell is world lattice cell (i0, j0)."""
+    tr = world_res_m
+    X, Y = np.meshgrid((np.arange(w) + i0 + 0.5) * tr, (np.arange(h) + j0 + 0.5) * tr)
     tx, ty, t = invert(T_world_map)
     c, s = math.cos(t), math.sin(t)
     return (np.floor((c * X - s * Y + tx) / res_m).astype(np.int64),

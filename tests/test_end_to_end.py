@@ -2,11 +2,15 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from experiments.api import run
+from experiments.cli import main
+from experiments.export import export_map
 from experiments.outputs import WALL_CLOCK_KEYS
 from experiments.scoring_cli import score_files
+from gridmap.mapio import read_ros_map
 
 pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.sim]
 
@@ -101,6 +105,26 @@ def test_robots_started_apart_with_unknown_starts_are_merged_correctly(tmp_path)
     assert a["error_m"] < 0.10 and a["error_rad"] < 0.0175
     assert m["end_reason"] == "explored"
     assert m["map_quality"]["coverage"] >= 0.9 and m["map_quality"]["occ_precision"] >= 0.9
+    # Exported into the world frame, the map scores as the run scored it in r0's frame.
+    assert m["global_frame_in_world"][2] != 0.0  # a rotated frame: r0 did not face +x
+    world = tmp_path / "export" / "world.yaml"
+    assert main(["export", str(tmp_path), "--out", str(world), "--frame", "world"]) == 0
+    starts = list(m["true_start_poses"].values())
+    assert score_files(world, None, tmp_path / "truth.yaml", starts, (0.0, 0.0, 0.0),
+                       0.2) == m["map_quality"]
+    # A robot's own map exported in its frame is the map its agent wrote.
+    own = tmp_path / "export" / "r1.yaml"
+    export_map(tmp_path, own, robot="r1", mode="scale")
+    written = _classified_cells(read_ros_map(tmp_path / "robots" / "r1.yaml"))
+    assert _classified_cells(read_ros_map(own)) == written and len(written) > 10000
+
+
+def _classified_cells(m) -> set:
+    """(i, j, class) of every free or occupied cell of a map, on its lattice."""
+    rows, cols = np.nonzero(m.classes)
+    i0, j0 = (round(v / m.resolution_m) for v in m.origin[:2])
+    return set(zip((cols + i0).tolist(), (rows + j0).tolist(), m.classes[rows, cols].tolist(),
+                   strict=True))
 
 
 @pytest.fixture(scope="module")
