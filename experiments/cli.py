@@ -99,6 +99,9 @@ def _build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--poses", choices=("corrected", "odometry"), default="corrected")
     rp.add_argument("--config", type=Path, help="run configuration TOML")
     rp.add_argument("--out", type=Path, default=Path("out-replay"))
+    rp.add_argument("--rerun", choices=("off", "save", "spawn"), default="off",
+                    help="record the replay for the rerun viewer: save to OUT/recording.rrd, "
+                         "or spawn a viewer (needs pip install 'fleetmap[rerun]')")
     rp.add_argument("--quiet", action="store_true", help="no progress line")
 
     ex = sub.add_parser("export", help="a run's map as a map_server map, in its frame or the "
@@ -243,7 +246,7 @@ def _cmd_replay(args) -> int:
     matching = config.agent.scan_matching if config_sets(args.config, "agent",
                                                          "scan_matching") else None
     m = replay(config, args.log, args.robots, args.poses, progress=not args.quiet,
-               scan_matching=matching).metrics
+               scan_matching=matching, rerun=args.rerun).metrics
     segs = "; ".join(f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in
                      m["segments"].items())
     print(f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "

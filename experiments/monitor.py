@@ -15,22 +15,19 @@ from gridmap.transform import Pose2
 from transport.messages import MapUpdate
 
 
-class Monitor:
-    """Global map mirror plus its score against the truth, one timeline row per update."""
+class MapMirror:
+    """The merger's global map, mirrored from its map stream, and its classes on a raster in
+    another frame (the truth's; a replay's reference map)."""
 
-    def __init__(self, resolution_m: float, truth: TruthRaster, reachable: np.ndarray,
-                 T_world_global: Pose2):
+    def __init__(self, resolution_m: float, raster: TruthRaster, T_raster_global: Pose2):
         self.grid = Grid(GridSpec(resolution_m), {"value": (np.int16, 0),
                                                    "known": (np.uint8, 0)})
-        self.scorer = Scorer(truth, reachable)
-        self.rows: list[dict] = []
         self.last_stats: dict[str, list] = {}
-        self.last_classes = np.zeros(0, dtype=np.uint8)  # on_truth() of the last record()
-        # Lattice cell (in the global frame) of every truth cell centre.
-        self._gi, self._gj = truth_cells_in_map(truth, T_world_global, resolution_m)
-        # Which truth cells lie in the mirror and the mirror cell of each, for its window.
+        # Lattice cell (in the global frame) of every raster cell centre.
+        self._gi, self._gj = truth_cells_in_map(raster, T_raster_global, resolution_m)
+        # Which raster cells lie in the mirror and the mirror cell of each, for its window.
         self._window: tuple[int, int, int, int] | None = None
-        self._truth_inside = np.zeros(0, dtype=np.int64)
+        self._raster_inside = np.zeros(0, dtype=np.int64)
         self._grid_cell = np.zeros(0, dtype=np.int64)
 
     def apply(self, update: MapUpdate) -> None:
@@ -43,8 +40,8 @@ class Monitor:
         g["known"][rr, cc] = update.known
         self.last_stats = update.stats
 
-    def on_truth(self) -> np.ndarray:
-        """The mirrored map's classes at every truth cell (UNKNOWN outside the map)."""
+    def on_raster(self) -> np.ndarray:
+        """The mirrored map's classes at every raster cell (UNKNOWN outside the map)."""
         g = self.grid
         h, w = g.shape
         out = np.full(self._gi.shape, UNKNOWN, dtype=np.uint8)
@@ -53,18 +50,29 @@ class Monitor:
         if self._window != (g.i0, g.j0, h, w):  # the mirror grew: new gather indices
             rr, cc = g.to_index(self._gi, self._gj)
             inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-            self._truth_inside = np.flatnonzero(inside)
-            self._grid_cell = (rr * w + cc).ravel()[self._truth_inside]
+            self._raster_inside = np.flatnonzero(inside)
+            self._grid_cell = (rr * w + cc).ravel()[self._raster_inside]
             self._window = (g.i0, g.j0, h, w)
-        out.ravel()[self._truth_inside] = classify(g["value"].ravel()[self._grid_cell],
-                                                   g["known"].ravel()[self._grid_cell])
+        out.ravel()[self._raster_inside] = classify(g["value"].ravel()[self._grid_cell],
+                                                    g["known"].ravel()[self._grid_cell])
         return out
+
+
+class Monitor(MapMirror):
+    """Global map mirror plus its score against the truth, one timeline row per update."""
+
+    def __init__(self, resolution_m: float, truth: TruthRaster, reachable: np.ndarray,
+                 T_world_global: Pose2):
+        super().__init__(resolution_m, truth, T_world_global)
+        self.scorer = Scorer(truth, reachable)
+        self.rows: list[dict] = []
+        self.last_classes = np.zeros(0, dtype=np.uint8)  # on_raster() of the last record()
 
     def record(self, time_s: float, tick_s: float) -> dict:
         """One timeline row: map quality, fleet bytes, and per robot its bytes up and the age
         [s] of the newest map data the merger holds of it (empty before any)."""
         stats = self.last_stats
-        self.last_classes = self.on_truth()
+        self.last_classes = self.on_raster()
         quality = self.scorer.score_on_truth(self.last_classes)
         row = {"t_s": round(time_s, 3), **{k: round(v, 5) for k, v in quality.items()},
                "bytes_up": sum(int(v[0]) for v in stats.values()),

@@ -199,16 +199,20 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                        f"{p.log_file.name}")  # type: ignore[attr-defined]
             ev = bus.next_event(0.2)
-            if ev is None or ev.kind != "msg" or (monitor is None and not progress):
+            if ev is None or ev.kind != "msg" or (monitor is None and not progress
+                                                  and recorder is None):
                 continue
             try:
                 update = MapUpdate.decode(ev.payload)
             except DecodeError as e:
                 log.warning("monitor dropped a bad map update: %s", e)
                 continue
-            if monitor is None:  # progress of a replay: its sim time only
-                of = f" of {end_s:.1f} s" if end_s else ""
-                print(f"\rsim {update.tick * tick_s:7.1f} s{of}", end="", flush=True)
+            if monitor is None:  # a replay: its recording, and its sim time as progress
+                if recorder is not None:
+                    recorder.on_map_update(update, tick_s)
+                if progress:
+                    of = f" of {end_s:.1f} s" if end_s else ""
+                    print(f"\rsim {update.tick * tick_s:7.1f} s{of}", end="", flush=True)
                 continue
             monitor.apply(update)
             row = monitor.record(update.tick * tick_s, tick_s)

@@ -1,13 +1,15 @@
 """A rerun recording of a run (`fleetmap run --rerun save|spawn`): the merged map, coverage and
 bytes every sim second as the monitor scores them, then each robot's true and estimated pose every
 tick, its whole path and (with known starts) its goals, read from the run's outputs once it ends.
+A replayed log (`fleetmap replay --rerun save|spawn`) is recorded the same way in the log's frame,
+over its reference map instead of a truth, with no coverage (nothing to score against).
 
 Everything lies on one timeline, `sim_time`, in one 2-D space, `world`, whose units are the truth
 raster's pixels (sim.resolution_m, 5 cm by default) with +y up on the screen, so the map images
 and the robots line up in the viewer:
 
     world              class colours (unknown, free, occupied)
-    world/truth        the world's truth raster (static)
+    world/truth        the world's truth raster, or a replay's reference map (static)
     world/map          the merged map resampled onto the truth raster, every sim second
     world/robots/<id>  true position every tick; /path the whole path; /goal the current goal;
                        /estimate the robot's own pose estimate, placed by the merger's final
@@ -28,10 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.monitor import MapMirror
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
 from gridmap.mapio import load_npz
 from gridmap.scoring import TruthRaster
 from gridmap.transform import Pose2, apply, compose
+from transport.messages import MapUpdate
 
 log = logging.getLogger(__name__)
 RERUN_MODES = ("off", "save", "spawn")
@@ -60,7 +64,11 @@ class Recorder:
     """One run's rerun recording, saved to OUT/recording.rrd or streamed to a spawned viewer."""
 
     def __init__(self, mode: str, out: Path, truth: TruthRaster, run_id: str,
-                 robot_radius_m: float):
+                 robot_radius_m: float, background: np.ndarray | None = None,
+                 mirror: MapMirror | None = None):
+        """truth: the raster every image lies on. background: its classes, when it is not a
+        truth (a replay's reference map, with unknown cells). mirror: for a replay, the map
+        mirror that on_map_update feeds (a run's monitor calls on_second itself)."""
         check_mode(mode)
         if mode == "off":
             raise ValueError("a Recorder's mode is save or spawn ('off' records nothing)")
@@ -78,10 +86,12 @@ class Recorder:
         else:
             self._spawn_viewer()
         self.rec.log("world", rr.AnnotationContext(CLASS_COLOURS), static=True)
-        classes = np.where(truth.occupied, OCCUPIED, FREE).astype(np.uint8)
+        classes = (np.where(truth.occupied, OCCUPIED, FREE).astype(np.uint8)
+                   if background is None else background)
         self.rec.log("world/truth", rr.SegmentationImage(np.flipud(classes), draw_order=0.0),
                      static=True)
         self._states = ""
+        self.mirror = mirror
 
     def on_second(self, time_s: float, classes_on_truth: np.ndarray, row: dict) -> None:
         """The merged map at every truth cell (Monitor.last_classes) and the timeline row the
@@ -89,12 +99,24 @@ class Recorder:
         rr, rec = self.rr, self.rec
         rec.set_time("sim_time", duration=time_s)
         rec.log("world/map", rr.SegmentationImage(np.flipud(classes_on_truth), draw_order=1.0))
-        rec.log("metrics/coverage", rr.Scalars(row["coverage"]))
+        if "coverage" in row:
+            rec.log("metrics/coverage", rr.Scalars(row["coverage"]))
         rec.log("metrics/bytes_up", rr.Scalars(row["bytes_up"]))
         rec.log("metrics/bytes_down", rr.Scalars(row["bytes_down"]))
         if row["states"] != self._states:
             self._states = row["states"]
             rec.log("robots/states", rr.TextLog(row["states"]))
+
+    def on_map_update(self, update: MapUpdate, tick_s: float) -> None:
+        """A replay's map update: into the mirror, then the map and the fleet's bytes."""
+        if self.mirror is None:
+            raise ValueError("on_map_update needs the Recorder made with a mirror")
+        self.mirror.apply(update)
+        stats = update.stats
+        self.on_second(update.tick * tick_s, self.mirror.on_raster(), {
+            "bytes_up": sum(int(v[0]) for v in stats.values()),
+            "bytes_down": sum(int(v[1]) for v in stats.values()),
+            "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items()))})
 
     def finish(self, out: Path, T_world_global: Pose2, tick_s: float, known_starts: bool
                ) -> None:

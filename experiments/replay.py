@@ -12,11 +12,14 @@ from pathlib import Path
 import numpy as np
 
 from experiments.config import RunConfig, write_config
+from experiments.monitor import MapMirror
 from experiments.orchestrator import RunResult, run_nodes
 from experiments.outputs import draw_map, export_merged_map
+from experiments.recorder import Recorder, check_mode
 from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
+from gridmap.scoring import TruthRaster
 from gridmap.transform import compose, invert
 from gridmap.warmup import warm_kernels
 from gridmap.warp import warp_box
@@ -26,10 +29,13 @@ from transport.bus import free_tcp_port
 
 
 def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
-           progress: bool = False, scan_matching: bool | None = None) -> RunResult:
+           progress: bool = False, scan_matching: bool | None = None, rerun: str = "off"
+           ) -> RunResult:
     """Replay log_path as n_robots with poses "corrected" or "odometry"; outputs in out_dir.
     progress: a line with the sim time, against the end (the longest segment and the drain).
-    scan_matching: whether the agents match their scans; None: with odometry poses only."""
+    scan_matching: whether the agents match their scans; None: with odometry poses only.
+    rerun: "save" records the replay to OUT/recording.rrd, "spawn" streams it to a viewer."""
+    check_mode(rerun)
     if poses == "corrected" and config.agent.loop_closure:
         raise ValueError("agent.loop_closure corrects odometry: it is for --poses odometry")
     log = read_carmen(log_path)
@@ -46,13 +52,35 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
     (out / "logs").mkdir(parents=True, exist_ok=True)
     write_config(config, out / "config.toml")
     warm_kernels()
-    t0 = time.monotonic()
-    end_s = (max(len(s.ranges) for s in segments) * config.sim.tick_s
-             + config.sim.log_drain_s)
-    run_nodes(config, out / "config.toml", out, None, progress, end_s)
-    wall_s = time.monotonic() - t0
-    metrics = _write_outputs(out, config, log, segments, poses, wall_s, log_path)
+    T_log_global = segments[0].start  # the global frame is robot 0's start frame
+    recorder = None if rerun == "off" else _recorder(rerun, out, config, log, T_log_global)
+    try:
+        t0 = time.monotonic()
+        end_s = (max(len(s.ranges) for s in segments) * config.sim.tick_s
+                 + config.sim.log_drain_s)
+        run_nodes(config, out / "config.toml", out, None, progress, end_s, recorder)
+        wall_s = time.monotonic() - t0
+        metrics = _write_outputs(out, config, log, segments, poses, wall_s, log_path)
+        if recorder is not None:
+            recorder.finish(out, T_log_global, config.sim.tick_s, known_starts=False)
+            recorder = None
+    finally:
+        if recorder is not None:  # the replay failed: keep what was recorded
+            recorder.close()
     return RunResult(out, metrics)
+
+
+def _recorder(mode: str, out: Path, config: RunConfig, log: CarmenLog, T_log_global: tuple
+              ) -> Recorder:
+    """A recording in the log's frame over the reference map (the whole log at its corrected
+    poses), with the merged map mirrored onto it every sim second."""
+    ref = reference_map(log, config.sim.log_max_range_m, (0.0, 0.0, 0.0),
+                        config.sim.log_no_return_m)
+    classes = classify(ref["value"], ref["known"])
+    raster = TruthRaster(classes == OCCUPIED, ref.spec.resolution_m, ref.i0, ref.j0)
+    mirror = MapMirror(config.merger.resolution_m, raster, T_log_global)
+    return Recorder(mode, out, raster, config.run.run_id, config.sim.robot_radius_m,
+                    background=classes, mirror=mirror)
 
 
 def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple,

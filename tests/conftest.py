@@ -1,10 +1,12 @@
-"""Shared fixtures: the real data folder (fails under CI when missing, skips elsewhere)."""
+"""Shared fixtures: the real data folder (fails under CI when missing, skips elsewhere), and a
+reader of rerun recordings."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 
@@ -30,3 +32,30 @@ def willow(data_dir, tmp_path_factory):
     world = load_world(str(write_crop(tmp_path_factory.mktemp("willow"))))
     starts = spread_starts(world.truth, 3, 0, 0.2)
     return world.truth, [(s[0], s[1]) for s in starts]
+
+
+@pytest.fixture(scope="session")
+def rrd_columns():
+    """Reads a rerun recording back: {entity path: {column name: values, in time order}}."""
+    return _entity_columns
+
+
+def _entity_columns(path) -> dict:
+    """{entity path: {column name: values, in time order}} of a recording."""
+    import rerun.chunk
+
+    out: dict[str, dict[str, list]] = {}
+    for chunk in rerun.chunk.RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        columns = out.setdefault(chunk.entity_path, {})
+        order = (np.argsort(batch.column("sim_time").cast("int64").to_numpy(), kind="stable")
+                 if "sim_time" in batch.schema.names else np.arange(batch.num_rows))
+        for name in batch.schema.names:
+            if name == "sim_time":
+                values = (batch.column(name).cast("int64").to_numpy() / 1e9).tolist()
+            elif ":" in name:
+                values = batch.column(name).to_pylist()
+            else:
+                continue
+            columns.setdefault(name, []).extend(values[k] for k in order)
+    return out

@@ -28,31 +28,10 @@ def test_a_bad_mode_is_refused_before_anything_runs(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
-def _entity_columns(path):
-    """{entity path: {column name: values, in time order}} of a recording."""
-    import rerun.chunk
-
-    out: dict[str, dict[str, list]] = {}
-    for chunk in rerun.chunk.RrdReader(path).store().stream():
-        batch = chunk.to_record_batch()
-        columns = out.setdefault(chunk.entity_path, {})
-        order = (np.argsort(batch.column("sim_time").cast("int64").to_numpy(), kind="stable")
-                 if "sim_time" in batch.schema.names else np.arange(batch.num_rows))
-        for name in batch.schema.names:
-            if name == "sim_time":
-                values = (batch.column(name).cast("int64").to_numpy() / 1e9).tolist()
-            elif ":" in name:
-                values = batch.column(name).to_pylist()
-            else:
-                continue
-            columns.setdefault(name, []).extend(values[k] for k in order)
-    return out
-
-
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.sim
-def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path):
+def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path, rrd_columns):
     settings = {"sim": {"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0}}
     plain, recorded = (run(None, rerun=mode, run={"robots": ["r0", "r1"], "seed": 4,
                                                   "out_dir": str(tmp_path / mode)}, **settings)
@@ -62,7 +41,7 @@ def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path):
     assert next(strip) == next(strip)
     assert not (plain.out_dir / "recording.rrd").exists()
 
-    rec = _entity_columns(recorded.out_dir / "recording.rrd")
+    rec = rrd_columns(recorded.out_dir / "recording.rrd")
     timeline = list(csv.DictReader(open(recorded.out_dir / "timeline.csv")))
     assert len(timeline) >= 14
     # The monitor's scores, second by second.

@@ -8,6 +8,7 @@ import pytest
 
 from experiments.config import RunConfig
 from experiments.replay import replay
+from gridmap.cells import FREE, UNKNOWN
 from sim.carmen import flaser_angles, no_return_code, read_carmen
 from sim.log_player import LogPlayer, split_log
 
@@ -58,9 +59,10 @@ def test_a_largest_range_held_by_few_beams_is_a_return_not_a_code(intel_path):
 
 @pytest.mark.slow
 @pytest.mark.network
-def test_intel_replay_with_corrected_poses_merges_every_segment(intel_path, tmp_path, capsys):
+def test_intel_replay_with_corrected_poses_merges_every_segment(intel_path, tmp_path, capsys,
+                                                                rrd_columns):
     m = replay(RunConfig().replace(run={"out_dir": str(tmp_path)}), intel_path, 3,
-               "corrected", progress=True).metrics
+               "corrected", progress=True, rerun="save").metrics
     # The progress line counts sim time up to the end: the longest segment (910 scans in 3,
     # one per 0.1 s tick) and the 60 s drain.
     shown = re.findall(r"sim +([0-9.]+) s of ([0-9.]+) s", capsys.readouterr().out)
@@ -72,3 +74,27 @@ def test_intel_replay_with_corrected_poses_merges_every_segment(intel_path, tmp_
     assert m["occupied_agreement"] >= 0.90 and m["free_agreement"] >= 0.95
     assert m["reference_covered"] >= 0.80
     assert (tmp_path / "map.yaml").exists() and (tmp_path / "robots" / "r2.yaml").exists()
+    _check_recording(rrd_columns(tmp_path / "recording.rrd"), tmp_path, m)
+
+
+def _check_recording(rec, out, m):
+    """The replay's recording: the merged map every sim second over the reference map, in the
+    log's frame, and every robot's log pose and own estimate every tick."""
+    assert rec["/world/map"]["sim_time"] == [float(t) for t in range(int(m["sim_time_s"]) + 1)]
+    fmt = rec["/world/map"]["SegmentationImage:format"][-1][0]
+    ref = np.array(rec["/world/truth"]["SegmentationImage:buffer"][0][0], np.uint8)
+    ref = ref.reshape(fmt["height"], fmt["width"])
+    first, last = (np.array(rec["/world/map"]["SegmentationImage:buffer"][k][0], np.uint8)
+                   .reshape(ref.shape) for k in (0, -1))
+    assert (last != UNKNOWN).sum() > 10 * (first != UNKNOWN).sum()
+    assert (ref[last == FREE] == FREE).mean() >= 0.95  # the images line up
+    with np.load(out / "nodes" / "trajectories.npz") as z:
+        for robot in m["robots"]:
+            true_px = np.array([p[0] for p in rec[f"/world/robots/{robot}"]["Points2D:positions"]])
+            assert len(true_px) == len(z[robot])
+            assert (ref[true_px[:, 1].astype(int), true_px[:, 0].astype(int)] == FREE).mean() > 0.9
+            # Corrected poses: the robot's estimate, placed by the merger's alignment of its
+            # map, lies on its log pose within the alignment's error (0.10 m: 2 pixels).
+            est_px = np.array([p[0] for p in
+                               rec[f"/world/robots/{robot}/estimate"]["Points2D:positions"]])
+            assert np.abs(est_px[:len(true_px)] - true_px).max() < 2.0
