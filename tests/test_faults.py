@@ -1,8 +1,10 @@
 """Injected faults (run.faults, fleetmap run --faults): an agent that crashes mid-run is dropped
 by the sim and the merger at the tick it went, its goal goes to no one, nothing it mapped is
-lost, the others carry on, and the run is as reproducible as any other."""
+lost, the others carry on; a merger that crashes is started again and rebuilds the map from the
+agents' snapshots. Either run is as reproducible as any other."""
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -31,12 +33,20 @@ def test_a_crash_happens_as_the_first_tick_at_or_after_its_time_begins():
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.sim
-def test_a_crashed_agent_is_dropped_at_its_tick_and_the_others_carry_on(tmp_path):
-    runs = [run(None, run={"robots": ["r0", "r1", "r2"], "seed": 1, "faults": ["r1@15"],
+def _twin_runs(tmp_path, faults: list[str], **tables) -> list:
+    """The same 3-robot run with faults twice (40 s on a 14 x 10 m office); the second's
+    metrics must equal the first's apart from the wall-clock fields."""
+    runs = [run(None, run={"robots": ["r0", "r1", "r2"], "seed": 1, "faults": faults,
                            "out_dir": str(tmp_path / k)},
-                sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0}) for k in "ab"]
+                sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0}, **tables)
+            for k in "ab"]
     a, b = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS} for r in runs)
-    assert a == b  # the robot goes at the same tick in every run
+    assert a == b  # the crash happens at the same tick in every run, and so does what follows
+    return runs
+
+
+def test_a_crashed_agent_is_dropped_at_its_tick_and_the_others_carry_on(tmp_path):
+    runs = _twin_runs(tmp_path, ["r1@15"])
     out, m = runs[0].out_dir, runs[0].metrics
     assert m["robots_lost"] == {"r1": 15.0}
     with np.load(out / "nodes" / "trajectories.npz") as z:
@@ -64,3 +74,39 @@ def test_a_fault_naming_no_robot_of_the_run_fails_before_it_starts(tmp_path):
         run(None, run={"robots": ["r0", "r1"], "faults": ["r2@5"],
                        "out_dir": str(tmp_path / "x")})
     assert not (tmp_path / "x").exists()
+
+
+def test_merger_faults_are_checked():
+    assert RunSettings(robots=("r0",), faults=("merger@4",)).merger_crash_time() == 4.0
+    assert RunSettings(robots=("r0",), faults=("merger@4",)).crash_times() == {}
+    with pytest.raises(ValueError, match="crashes twice"):
+        RunSettings(robots=("r0",), faults=("merger@4", "merger@9"))
+    with pytest.raises(ValueError, match="'scan' encoding sends no maps"):
+        RunSettings(robots=("r0",), faults=("merger@4",), encoding="scan")
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_a_crashed_merger_restarts_from_snapshots_and_loses_nothing(tmp_path):
+    # A capped link (generous) drains at the end, so the final layers must equal the grids.
+    runs = _twin_runs(tmp_path, ["merger@15"], link={"cap_bytes_per_s": 50000.0})
+    out, m = runs[0].out_dir, runs[0].metrics
+    (restart,) = m["merger_restarts"]
+    assert restart["time_s"] == 15.0 and min(restart["cells"].values()) > 5000
+    assert all(restart["snapshot_bytes"][r] > 0 for r in m["robots"])
+    assert m["robots_lost"] == {}
+    assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
+    timeline = list(csv.DictReader(open(out / "timeline.csv")))
+    before = float(timeline[14]["coverage"])  # 14 s, the last second before the crash
+    assert min(float(r["coverage"]) for r in timeline[15:]) >= before
+    assert float(timeline[-1]["coverage"]) > before + 0.05  # exploration went on
+    goals = list(csv.DictReader(open(out / "nodes" / "goals.csv")))
+    sent_after = [g for g in goals if g["event"] == "sent" and float(g["t_s"]) >= 15.0]
+    assert sent_after  # the restarted merger assigns, with goal ids going on from the old
+    for r in m["robots"]:
+        ids = [int(g["goal_id"]) for g in goals if g["robot"] == r and g["event"] == "sent"]
+        assert ids == sorted(set(ids))
+    crashed = json.loads((out / "nodes" / "merger_crashed.json").read_text())
+    merger = json.loads((out / "nodes" / "merger.json").read_text())
+    assert all(merger["bytes_sent"][r] > crashed["bytes_sent"][r] for r in m["robots"])

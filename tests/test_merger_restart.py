@@ -1,17 +1,13 @@
-"""A merger restart (run.faults "merger@T"): layers rebuilt from the agents' snapshots equal
-the robots' grids bit for bit, later deltas go on from them, bad snapshot replies are refused
-by reason, and a run whose merger crashes is as reproducible as any other and loses nothing."""
+"""A merger restart (run.faults "merger@T", the whole runs in test_faults.py): layers rebuilt
+from the agents' snapshots equal the robots' grids bit for bit, later deltas go on from them,
+bad snapshot replies are refused by reason, and the two processes' counts add up."""
 
-import csv
-import json
 
 import numpy as np
 import pytest
 
 from agents.agent import Agent
 from agents.config import AgentConfig
-from experiments.api import run
-from experiments.outputs import WALL_CLOCK_KEYS
 from merger.config import MergerConfig
 from merger.merger import Merger
 from merger.node import add_facts
@@ -19,7 +15,6 @@ from sim.carmen import read_carmen
 from sim.log_player import LogPlayer
 from transport.codec import DecodeError
 from transport.messages import Ack, Delta, Scan, SnapshotChunk, Status, TickMarker
-from transport.settings import RunSettings
 
 CAP_M = 20.0
 ROBOTS = ["r0", "r1"]
@@ -143,44 +138,3 @@ def test_the_facts_of_a_crashed_merger_add_to_its_restarted_self():
         "bytes_sent": {"r0": 11, "r1": 5}, "cells_applied": 107, "merges": [1, 2],
         "robots_lost": {"r1": 50}, "first_merge_s": {"r0": 3.0, "r1": 9.0}, "overlap_ratio": 0.3,
         "downlink": {"r0": {"max_second_bytes": 9.0, "bytes_by_second": {"1": 5.0, "2": 2.0}}}}
-
-
-def test_merger_faults_are_checked():
-    assert RunSettings(robots=("r0",), faults=("merger@4",)).merger_crash_time() == 4.0
-    assert RunSettings(robots=("r0",), faults=("merger@4",)).crash_times() == {}
-    with pytest.raises(ValueError, match="crashes twice"):
-        RunSettings(robots=("r0",), faults=("merger@4", "merger@9"))
-    with pytest.raises(ValueError, match="'scan' encoding sends no maps"):
-        RunSettings(robots=("r0",), faults=("merger@4",), encoding="scan")
-
-
-@pytest.mark.slow
-@pytest.mark.network
-@pytest.mark.sim
-def test_a_crashed_merger_restarts_from_snapshots_and_loses_nothing(tmp_path):
-    # A capped link (generous) drains at the end, so the final layers must equal the grids.
-    runs = [run(None, run={"robots": ["r0", "r1", "r2"], "seed": 1, "faults": ["merger@15"],
-                           "out_dir": str(tmp_path / k)},
-                sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0},
-                link={"cap_bytes_per_s": 50000.0}) for k in "ab"]
-    a, b = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS} for r in runs)
-    assert a == b  # the crash, the rebuild and what follows are the same in every run
-    out, m = runs[0].out_dir, runs[0].metrics
-    (restart,) = m["merger_restarts"]
-    assert restart["time_s"] == 15.0 and min(restart["cells"].values()) > 5000
-    assert all(restart["snapshot_bytes"][r] > 0 for r in m["robots"])
-    assert m["robots_lost"] == {}
-    assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
-    timeline = list(csv.DictReader(open(out / "timeline.csv")))
-    before = float(timeline[14]["coverage"])  # 14 s, the last second before the crash
-    assert min(float(r["coverage"]) for r in timeline[15:]) >= before
-    assert float(timeline[-1]["coverage"]) > before + 0.05  # exploration went on
-    goals = list(csv.DictReader(open(out / "nodes" / "goals.csv")))
-    sent_after = [g for g in goals if g["event"] == "sent" and float(g["t_s"]) >= 15.0]
-    assert sent_after  # the restarted merger assigns, with goal ids going on from the old
-    for r in m["robots"]:
-        ids = [int(g["goal_id"]) for g in goals if g["robot"] == r and g["event"] == "sent"]
-        assert ids == sorted(set(ids))
-    crashed = json.loads((out / "nodes" / "merger_crashed.json").read_text())
-    merger = json.loads((out / "nodes" / "merger.json").read_text())
-    assert all(merger["bytes_sent"][r] > crashed["bytes_sent"][r] for r in m["robots"])
