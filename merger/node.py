@@ -105,7 +105,8 @@ def _crash(k: int) -> None:
 @dataclass
 class _Resume:
     """Where a restarted merger takes the tick protocol up: tick k, with every live robot's
-    marker of k, the fleet messages each has sent and the messages each has received."""
+    marker of k, the fleet messages each has sent (received here) and the merger's messages
+    each has received (sent here); and what each snapshot held (cells, bytes)."""
 
     k: int
     markers: dict[str, TickMarker]
@@ -322,7 +323,7 @@ def _tick_ready(k: int, robots: list[str], alive: set[str], markers: dict,
 
 def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
                    inbound: ByteCounter, links: dict[str, LinkSender],
-                   crashed_at: int | None = None, resume: _Resume | None = None) -> dict:
+                   crashed_at: int | None = None, resume: _Resume | None = None) -> None:
     """Map, layers, facts and goal log into out. A merger about to crash (at tick crashed_at)
     writes only its facts, with its goal log, to nodes/merger_crashed.json; its restarted self
     (resume) adds them to its own."""
@@ -333,7 +334,7 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
     if crashed_at is not None:
         facts.update(crashed_at_tick=crashed_at, goal_log=merger.goal_log)
         (nodes / "merger_crashed.json").write_text(json.dumps(facts))
-        return facts
+        return
     goal_log = merger.goal_log
     if resume is not None:
         before = json.loads((nodes / "merger_crashed.json").read_text())
@@ -349,7 +350,6 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
     save_cells(nodes / "layers.npz", merger.layers)
     (nodes / "merger.json").write_text(json.dumps(facts, indent=1))
     _write_goal_log(nodes / "goals.csv", goal_log)
-    return facts
 
 
 def _facts(merger: Merger, bus: Bus, bad: BadMessages, inbound: ByteCounter,
