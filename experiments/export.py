@@ -16,8 +16,8 @@ FRAMES = ("own", "world")
 MODES = ("trinary", "scale")
 
 
-def export_map(run_dir: Path, out_yaml: Path, robot: str | None = None, frame: str = "own",
-               mode: str = "trinary") -> dict:
+def export_map(run_dir: str | Path, out_yaml: str | Path, robot: str | None = None,
+               frame: str = "own", mode: str = "trinary") -> dict:
     """Write run_dir's merged map (or robot's) to out_yaml and its PGM; returns what it wrote.
 
     frame "own": the map's frame (the merged map's global frame, a robot's start frame);
@@ -25,6 +25,7 @@ def export_map(run_dir: Path, out_yaml: Path, robot: str | None = None, frame: s
     floor plan even when the robots' starts were unknown. mode "trinary" (DESIGN.md: Cells) or
     "scale" (occupancy probabilities that reload as the same classes).
     """
+    run_dir, out_yaml = Path(run_dir), Path(out_yaml)
     if frame not in FRAMES:
         raise ValueError(f"export frame must be one of {', '.join(FRAMES)}, got {frame!r}")
     if mode not in MODES:
