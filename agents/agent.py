@@ -403,9 +403,10 @@ class Agent:
 
     def snapshot(self, tick: int, chunk_cells: int = SNAPSHOT_CHUNK_CELLS) -> list[Delta]:
         """The whole grid for a restarted merger: every cell ever set, exact (no value_step),
-        in chunks of at least one and up to chunk_cells cells (whole rows of the grid's
-        window), all with one new seq, so every later delta overrides them. What is dirty or
-        in flight stays so: the next deltas and resends carry it as before."""
+        in chunks of whole rows of the grid's window, each at most chunk_cells cells (or one
+        row, if a row holds more), all with one new seq, so every later delta overrides them.
+        An empty grid gives one empty chunk. What is dirty or in flight stays so: the next
+        deltas and resends carry it as before."""
         g = self.grid
         misses = g.arrays.get("misses")
         rows, cols = np.nonzero((g["known"] > 0) | (g["value"] != 0))
