@@ -18,7 +18,8 @@ MODES = ("trinary", "scale")
 
 def export_map(run_dir: str | Path, out_yaml: str | Path, robot: str | None = None,
                frame: str = "own", mode: str = "trinary") -> dict:
-    """Write run_dir's merged map (or robot's) to out_yaml and its PGM; returns what it wrote.
+    """Write run_dir's merged map (or robot's) to out_yaml and its image (trinary: PGM;
+    scale: grey + alpha PNG); returns what it wrote.
 
     frame "own": the map's frame (the merged map's global frame, a robot's start frame);
     "world": resampled into the world frame (nearest cell), so it overlays the truth and the
@@ -31,7 +32,7 @@ def export_map(run_dir: str | Path, out_yaml: str | Path, robot: str | None = No
     if mode not in MODES:
         raise ValueError(f"export mode must be one of {', '.join(MODES)}, got {mode!r}")
     if out_yaml.suffix != ".yaml":
-        raise ValueError(f"export writes a map YAML (and its .pgm): {out_yaml} is no .yaml")
+        raise ValueError(f"export writes a map YAML (and its image): {out_yaml} is no .yaml")
     metrics_path = run_dir / "metrics.json"
     if not metrics_path.is_file():
         raise ValueError(f"{run_dir} is no finished run folder: no metrics.json")

@@ -1,5 +1,10 @@
 """Map exports beyond the run's own files: a map resampled into the world frame, and the
-probability (map_server "scale") image beside the trinary one."""
+probability (map_server "scale") image beside the trinary one.
+
+In scale mode map_server (nav2) reads a pixel as occupied above occupied_thresh, free below
+free_thresh, as a graded occupancy in between, and as unknown only where the image is
+transparent; so the scale image is a grey + alpha PNG whose never-seen cells are transparent.
+"""
 
 from __future__ import annotations
 
@@ -15,12 +20,12 @@ from gridmap.scoring import world_cells_in_map
 from gridmap.transform import Pose2, apply
 
 # Scale-mode grey levels (map_server: p = (255 - grey) / 255; occupied when p > 0.65, free
-# when p < 0.40, else unknown). Each class keeps its cells' probabilities inside these bounds,
-# so the image reloads as exactly the classes of DESIGN.md's rule.
+# when p < 0.40). Each class keeps its cells' probabilities inside these bounds, so the image
+# reloads as exactly the classes of DESIGN.md's rule when read by the thresholds.
 SCALE_OCCUPIED_THRESH, SCALE_FREE_THRESH = 0.65, 0.40
 GREY_OCCUPIED_MAX = 89  # p = 0.651
 GREY_FREE_MIN = 154  # p = 0.396
-GREY_NEVER_SEEN = 128  # p = 0.498: unknown
+GREY_NEVER_SEEN = 128  # p = 0.498, between the thresholds; and transparent
 
 
 def world_window(shape: tuple[int, int], res_m: float, i0: int, j0: int, T_world_map: Pose2
@@ -55,7 +60,7 @@ def to_world(values: np.ndarray, known: np.ndarray, res_m: float, i0: int, j0: i
 
 def scale_grey(values: np.ndarray, classes: np.ndarray) -> np.ndarray:
     """Grey levels of log-odds units (p = 1 / (1 + e^-l)), each class held inside its
-    map_server threshold band; cells never seen are GREY_NEVER_SEEN."""
+    map_server threshold band."""
     p = 1.0 / (1.0 + np.exp(-values.astype(np.float64) / LOGODDS.units_per_logodds))
     grey = np.rint(255.0 * (1.0 - p)).astype(np.int64)
     out = np.clip(grey, GREY_OCCUPIED_MAX + 1, GREY_FREE_MIN - 1)
@@ -68,13 +73,16 @@ def write_scale_map(yaml_path: str | Path, values: np.ndarray, known: np.ndarray
                     classes: np.ndarray, resolution_m: float, origin_xy: tuple[float, float]
                     ) -> None:
     """A map_server "scale" map: the cells' occupancy probabilities as grey levels (row 0 at
-    the lowest y), with thresholds under which it reloads as classes."""
+    the lowest y) in a PNG whose never-seen cells are transparent, with thresholds under
+    which it reloads as classes."""
     yaml_path = Path(yaml_path)
     grey = scale_grey(values, classes)
-    grey[(classes == UNKNOWN) & ~(known > 0)] = GREY_NEVER_SEEN
-    pgm_path = yaml_path.with_suffix(".pgm")
-    Image.fromarray(np.flipud(grey)).save(pgm_path)
-    meta = {"image": pgm_path.name, "mode": "scale", "resolution": float(resolution_m),
+    never_seen = (classes == UNKNOWN) & ~(known > 0)
+    grey[never_seen] = GREY_NEVER_SEEN
+    alpha = np.where(never_seen, 0, 255).astype(np.uint8)
+    png_path = yaml_path.with_suffix(".png")
+    Image.fromarray(np.flipud(np.stack([grey, alpha], axis=-1))).save(png_path)  # "LA"
+    meta = {"image": png_path.name, "mode": "scale", "resolution": float(resolution_m),
             "origin": [float(origin_xy[0]), float(origin_xy[1]), 0.0], "negate": 0,
             "occupied_thresh": SCALE_OCCUPIED_THRESH, "free_thresh": SCALE_FREE_THRESH}
     yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))

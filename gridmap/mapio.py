@@ -68,6 +68,9 @@ def read_ros_map(yaml_path: str | Path) -> RosMap:
         raise ValueError(f"{yaml_path}: need 0 <= free_thresh <= occupied_thresh <= 1, "
                          f"got {free_t}, {occ_t}")
     pixels = np.asarray(img.convert("L"), dtype=np.float64)
+    # Scale mode: a transparent pixel is unknown, whatever its grey (map_server's rule).
+    transparent = (np.asarray(img.getchannel("A")) < 255 if mode == "scale"
+                   and "A" in img.getbands() else np.zeros(pixels.shape, dtype=bool))
     if mode == "raw":
         p = pixels / 100.0
     elif meta.get("negate", 0):
@@ -77,6 +80,7 @@ def read_ros_map(yaml_path: str | Path) -> RosMap:
     classes = np.full(pixels.shape, UNKNOWN, dtype=np.uint8)
     classes[p > occ_t] = OCCUPIED
     classes[p < free_t] = FREE
+    classes[transparent] = UNKNOWN
     return RosMap(np.flipud(classes).copy(), float(res), (float(origin[0]), float(origin[1]), 0.0))
 
 

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from experiments.export import export_map
 from gridmap.cells import classify
@@ -37,6 +38,9 @@ def test_a_scale_map_reloads_as_the_classes_of_its_cells(intel_map, tmp_path):
     write_scale_map(tmp_path / "p.yaml", values, known, classes, RES_M, (i0 * RES_M, j0 * RES_M))
     back = read_ros_map(tmp_path / "p.yaml")
     assert np.array_equal(back.classes, classes)
+    # map_server reads only transparent pixels as unknown in scale mode: the never-seen ones.
+    alpha = np.flipud(np.asarray(Image.open(tmp_path / "p.png").getchannel("A")))
+    assert np.array_equal(alpha == 0, ~known)
     assert back.origin[:2] == pytest.approx((i0 * RES_M, j0 * RES_M))
     # The grey levels carry the probabilities: more occupied, darker.
     grey = scale_grey(values, classes)[known]
