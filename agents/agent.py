@@ -396,9 +396,8 @@ class Agent:
         if changed is not None:  # resends repair what changed; the rest was never news
             i, j = changed.lattice_cells()
             self.in_flight[seq] = _InFlight(tick, i, j)
-        value_type = "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
         return Delta(self.robot_id, seq, tick, self.pose, patch.i_min, patch.j_min, patch.width,
-                     patch.height, patch.index, patch.value, patch.known, value_type,
+                     patch.height, patch.index, patch.value, patch.known, self._wire_value_type,
                      patch.misses, e.name, step)
 
     def snapshot(self, tick: int, chunk_cells: int = SNAPSHOT_CHUNK_CELLS) -> list[Delta]:
@@ -412,11 +411,10 @@ class Agent:
         rows, cols = np.nonzero((g["known"] > 0) | (g["value"] != 0))
         seq = self.next_seq
         self.next_seq += 1
-        value_type = "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
 
         def delta(p: CellPatch) -> Delta:
             return Delta(self.robot_id, seq, tick, self.pose, p.i_min, p.j_min, p.width,
-                         p.height, p.index, p.value, p.known, value_type, p.misses)
+                         p.height, p.index, p.value, p.known, self._wire_value_type, p.misses)
 
         if rows.size == 0:
             empty = np.zeros(0, np.int64)
@@ -433,6 +431,11 @@ class Agent:
                                               misses)))
             a = b
         return out
+
+    @property
+    def _wire_value_type(self) -> str:
+        """How a delta carries cell values: int8 when the cell model's wire dtype fits."""
+        return "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
 
     def _quantized(self, patch: CellPatch) -> CellPatch | None:
         """The patch's values in steps of value_step, without cells whose quantized value

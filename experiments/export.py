@@ -8,7 +8,7 @@ from pathlib import Path
 
 from experiments.config import load_config
 from experiments.outputs import crop_to_known
-from gridmap.cells import cell_model
+from gridmap.cells import cell_model, classify
 from gridmap.export import to_world, write_scale_map
 from gridmap.mapio import load_cells, load_npz, write_ros_map
 
@@ -40,8 +40,7 @@ def export_map(run_dir: str | Path, out_yaml: str | Path, robot: str | None = No
     values, known, res, i0, j0, T_world_map = _source(run_dir, metrics, robot)
     if frame == "world":
         values, known, i0, j0 = to_world(values, known, res, i0, j0, T_world_map)
-    model = cell_model("logodds")  # the exported values are log-odds display units
-    classes = model.classify(values, known)
+    classes = classify(values, known)  # the values are log-odds display units
     classes, ci0, cj0 = crop_to_known(classes, known, i0, j0)
     r0, c0 = cj0 - j0, ci0 - i0
     h, w = classes.shape

@@ -40,6 +40,13 @@ class MapMirror:
         g["known"][rr, cc] = update.known
         self.last_stats = update.stats
 
+    def fleet(self) -> dict:
+        """Fleet bytes up and down so far and the robots' states, from the last update."""
+        stats = self.last_stats
+        return {"bytes_up": sum(int(v[0]) for v in stats.values()),
+                "bytes_down": sum(int(v[1]) for v in stats.values()),
+                "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items()))}
+
     def on_raster(self) -> np.ndarray:
         """The mirrored map's classes at every raster cell (UNKNOWN outside the map)."""
         g = self.grid
@@ -75,9 +82,7 @@ class Monitor(MapMirror):
         self.last_classes = self.on_raster()
         quality = self.scorer.score_on_truth(self.last_classes)
         row = {"t_s": round(time_s, 3), **{k: round(v, 5) for k, v in quality.items()},
-               "bytes_up": sum(int(v[0]) for v in stats.values()),
-               "bytes_down": sum(int(v[1]) for v in stats.values()),
-               "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items()))}
+               **self.fleet()}
         for r, v in sorted(stats.items()):
             row[f"up:{r}"] = int(v[0])
             row[f"age:{r}"] = round(time_s - v[3] * tick_s, 3) if v[3] >= 0 else None

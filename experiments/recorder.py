@@ -112,11 +112,7 @@ class Recorder:
         if self.mirror is None:
             raise ValueError("on_map_update needs the Recorder made with a mirror")
         self.mirror.apply(update)
-        stats = update.stats
-        self.on_second(update.tick * tick_s, self.mirror.on_raster(), {
-            "bytes_up": sum(int(v[0]) for v in stats.values()),
-            "bytes_down": sum(int(v[1]) for v in stats.values()),
-            "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items()))})
+        self.on_second(update.tick * tick_s, self.mirror.on_raster(), self.mirror.fleet())
 
     def finish(self, out: Path, T_world_global: Pose2, tick_s: float, known_starts: bool
                ) -> None:
