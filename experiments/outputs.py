@@ -16,7 +16,7 @@ from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.grid import nonzero_box
 from gridmap.mapio import load_npz, same_cells, write_ros_map
 from gridmap.scoring import resample_to_truth
-from gridmap.transform import Pose2, compose, invert
+from gridmap.transform import Pose2, compose, invert, wrap_angles
 from sim.motion import path_length
 from sim.worlds import World
 from transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
@@ -198,7 +198,7 @@ def idle_time_s(trajectory: np.ndarray, tick_s: float) -> float:
     if len(trajectory) < 2:
         return 0.0
     step = np.diff(trajectory, axis=0)
-    turn = np.abs(np.angle(np.exp(1j * step[:, 2])))
+    turn = np.abs(wrap_angles(step[:, 2]))
     still = (np.hypot(step[:, 0], step[:, 1]) < 1e-3) & (turn < 1e-3)
     return round(float(still.sum()) * tick_s, 3)
 

@@ -17,6 +17,42 @@ from gridmap.grid import Grid
 EXP_ZERO_AT = 760.0  # exp(-x) is 0.0 in float64 for every x above this (745.2 and up)
 
 
+@njit(cache=True)
+def solve3(A, b):
+    """x with A x = b for a 3 x 3 A, by Gaussian elimination with partial pivoting.
+
+    Not np.linalg.solve: that goes through LAPACK in OpenBLAS, which picks its kernels by the
+    CPU (SkylakeX, Haswell, Zen, ...), and their last bits differ, so a scan matcher using it
+    would give different poses on different machines. Plain float64 operations give the same
+    bits on every IEEE machine. Raises ValueError when A is singular.
+    """
+    M = A.copy()
+    v = b.copy()
+    for col in range(3):
+        p = col
+        for r in range(col + 1, 3):
+            if abs(M[r, col]) > abs(M[p, col]):
+                p = r
+        if M[p, col] == 0.0:
+            raise ValueError("singular 3 x 3 system")
+        if p != col:
+            for c in range(3):
+                M[col, c], M[p, c] = M[p, c], M[col, c]
+            v[col], v[p] = v[p], v[col]
+        for r in range(col + 1, 3):
+            f = M[r, col] / M[col, col]
+            for c in range(col, 3):
+                M[r, c] -= f * M[col, c]
+            v[r] -= f * v[col]
+    x = np.empty(3)
+    for r in range(2, -1, -1):
+        s = v[r]
+        for c in range(r + 1, 3):
+            s -= M[r, c] * x[c]
+        x[r] = s / M[r, r]
+    return x
+
+
 @njit(cache=True, inline="always")
 def _bilinear(field, fx, fy):
     """Value and gradient (d/dx, d/dy in cell units) of field at array position (fx, fy)."""
@@ -150,7 +186,7 @@ def gauss_newton(field, px, py, x, y, th, iterations):
             A = H.copy()
             for d in range(3):
                 A[d, d] += lam * (H[d, d] + 1e-9)
-            step = np.linalg.solve(A, b)
+            step = solve3(A, b)
             nx, ny, nth = x + step[0], y + step[1], th + step[2]
             new_cost = _cost(field, px, py, nx, ny, nth)
             if new_cost < cost:
@@ -194,9 +230,20 @@ def likelihood_field(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     squared = squared_distance_cells(occupied)
     # The exp of each squared distance once, from a table; past EXP_ZERO_AT the value is 0.0.
     size = min(int(squared.max()) + 1, int(math.ceil(2.0 * sigma_cells ** 2 * EXP_ZERO_AT)) + 1)
-    d = np.sqrt(np.arange(size, dtype=np.float64))
-    table = np.append(np.exp(-0.5 * (d / sigma_cells) ** 2), 0.0)
+    table = _gaussian_table(size, sigma_cells)
     return table[np.where((squared < 0) | (squared >= size), size, squared)]
+
+
+@njit(cache=True)
+def _gaussian_table(size, sigma_cells):
+    """exp(-d^2 / 2 sigma^2) for d = sqrt(0), ..., sqrt(size - 1), then a 0.0. In numba, whose
+    exp is the C library's: NumPy's own exp takes an AVX-512 code path where the CPU has one,
+    and its last bits differ from those of other machines."""
+    table = np.zeros(size + 1)
+    for k in range(size):
+        q = math.sqrt(k) / sigma_cells
+        table[k] = math.exp(-0.5 * (q * q))
+    return table
 
 
 class PointsField:
@@ -413,7 +460,7 @@ def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, ma
             break
         for d in range(3):
             H[d, d] += 1e-9
-        step = np.linalg.solve(H, b)
+        step = solve3(H, b)
         x += step[0]
         y += step[1]
         th += step[2]

@@ -7,7 +7,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
-from gridmap.transform import Pose2, wrap_angle
+from gridmap.transform import Pose2, wrap_angle, wrap_angles
 
 
 def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: np.ndarray,
@@ -47,7 +47,7 @@ def _edge_residuals(pi: np.ndarray, pj: np.ndarray, z: np.ndarray, w_xy: np.ndar
     dx, dy = pj[:, 0] - pi[:, 0], pj[:, 1] - pi[:, 1]
     ex, ey = ci * dx + si * dy - z[:, 0], -si * dx + ci * dy - z[:, 1]
     cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
-    eth = np.angle(np.exp(1j * (pj[:, 2] - pi[:, 2] - z[:, 2])))
+    eth = wrap_angles(pj[:, 2] - pi[:, 2] - z[:, 2])
     return np.concatenate([w_xy * (cz * ex + sz * ey), w_xy * (-sz * ex + cz * ey), w_th * eth])
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 Pose2 = tuple[float, float, float]
 
 
@@ -32,6 +34,12 @@ def apply(T_a_b: Pose2, x_b: float, y_b: float) -> tuple[float, float]:
 def wrap_angle(a: float) -> float:
     """Angle wrapped to [-pi, pi)."""
     return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def wrap_angles(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi), element-wise as wrap_angle. Not np.angle(np.exp(1j * a)):
+    NumPy's arctan2 takes an AVX-512 code path where the CPU has one, with other last bits."""
+    return np.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
 def moved_apart(a: Pose2, b: Pose2, distance_m: float, angle_rad: float) -> bool:

@@ -14,6 +14,7 @@ from gridmap.matching import (
     occupied_window,
     score_points,
     smooth_occupancy,
+    solve3,
 )
 from gridmap.transform import compose, invert
 from sim.carmen import flaser_angles, read_carmen
@@ -27,6 +28,30 @@ def naive_score(field, px, py, x, y, th):
     inside = (wx - 0.5 >= 0) & (wy - 0.5 >= 0) & (wx - 0.5 < w - 1) & (wy - 0.5 < h - 1)
     vals = ndimage.map_coordinates(field, [wy - 0.5, wx - 0.5], order=1, mode="constant")
     return float(vals[inside].sum())
+
+
+def test_solve3_solves_with_pivoting_and_refuses_singular_systems():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        A = rng.normal(size=(3, 3))
+        A = A @ A.T + 0.1 * np.eye(3)  # the normal equations' shape: symmetric, positive
+        x = rng.normal(size=3)
+        b = A @ x
+        np.testing.assert_allclose(solve3(A, b), np.linalg.solve(A, b), rtol=1e-9, atol=1e-12)
+    # A zero first pivot needs the row swap.
+    A = np.array([[0.0, 2.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 3.0]])
+    np.testing.assert_allclose(A @ solve3(A, np.array([3.0, 1.0, 4.0])), [3.0, 1.0, 4.0])
+    with pytest.raises(ValueError, match="singular"):
+        solve3(np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]]), np.ones(3))
+
+
+def test_the_likelihood_table_is_the_gaussian_of_the_distance():
+    occ = np.zeros((40, 40), dtype=bool)
+    occ[20, 20] = True
+    field = likelihood_field(occ, 2.0)
+    r, c = np.mgrid[:40, :40]
+    expected = np.exp(-0.5 * ((r - 20) ** 2 + (c - 20) ** 2) / 4.0)
+    np.testing.assert_allclose(field, expected, rtol=1e-12, atol=0)
 
 
 def _pattern(seed):

@@ -8,6 +8,7 @@ import pytest
 from agents.agent import Agent
 from agents.config import AgentConfig
 from agents.scan_matching import RecentScansMatcher, ScanMatcher
+from gridmap.matching import solve3
 from gridmap.transform import compose, invert, wrap_angle
 from sim.carmen import flaser_angles, read_carmen
 from sim.log_player import LogPlayer
@@ -161,7 +162,7 @@ def _point_to_line_twin(lines, occupied, px, py, x, y, th, iterations, max_gap, 
         if used < 3:
             break
         H += np.eye(3) * 1e-9
-        step = np.linalg.solve(H, b)
+        step = solve3(H, b)
         x, y, th = x + step[0], y + step[1], th + step[2]
         if abs(step[0]) + abs(step[1]) < 1e-4 and abs(step[2]) < 1e-6:
             break

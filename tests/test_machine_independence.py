@@ -1,0 +1,72 @@
+"""The numbers of a run do not depend on the CPU it runs on.
+
+NumPy picks code paths for exp, log, arctan2 and more by the CPU's instruction sets (AVX-512
+paths give other last bits), and OpenBLAS picks its LAPACK kernels by the CPU model. The code
+avoids both where a run's numbers come from. Here the other machines are made on this one: a
+child process with NumPy's dispatched paths switched off (NPY_DISABLE_CPU_FEATURES) and
+OpenBLAS forced to an older core (OPENBLAS_CORETYPE) must give the same bits as one without.
+"""
+
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+# Scan matching on the Intel log (correlative search on the likelihood field, point-to-line
+# refinement): the matched poses' bytes, hashed. Not the loop closure's pose graph: scipy's
+# least_squares works through BLAS, so its last bits do depend on the CPU (README: Sweeps).
+TRACK_INTEL = """
+import hashlib, math
+import numpy as np
+from agents.scan_matching import ScanMatcher
+from experiments.data import data_dir
+from gridmap.transform import compose, invert
+from sim.carmen import flaser_angles, read_carmen
+
+log = read_carmen(data_dir() / "laser" / "intel" / "intel-corrected.log.gz")
+origin = invert(log.scans[0].pose)
+matcher, rng, poses = ScanMatcher(), np.random.default_rng(0), []
+for s in log.scans[:150]:
+    truth = compose(origin, s.pose)
+    guess = (truth[0] + rng.uniform(-0.05, 0.05), truth[1] + rng.uniform(-0.05, 0.05),
+             truth[2] + math.radians(rng.uniform(-2, 2)))
+    r = np.where(s.ranges_m >= 20.0, 20.0, s.ranges_m)
+    poses.append(matcher.match(guess, r, flaser_angles(r.size), 20.0)[0])
+print(hashlib.sha256(np.array(poses).tobytes()).hexdigest())
+"""
+
+
+def _other_cpus() -> list[dict[str, str]]:
+    """Environments that make this machine compute as older ones do."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    dispatched = " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f))
+    arch = platform.machine()
+    if arch in ("x86_64", "AMD64"):
+        cores = ["Sandybridge", "Prescott"]  # AVX, SSE3: both run on any x86-64 that runs NumPy
+    elif arch in ("aarch64", "arm64"):
+        cores = ["ARMV8"]
+    else:
+        pytest.skip(f"no OpenBLAS core names known here for {arch}")
+    return [{"NPY_DISABLE_CPU_FEATURES": dispatched, "OPENBLAS_CORETYPE": core}
+            for core in cores]
+
+
+def _run(code: str, extra_env: dict[str, str]) -> str:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE")}
+    env.update(extra_env)
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout.strip()
+
+
+@pytest.mark.slow
+def test_scan_matching_gives_the_same_bits_on_older_cpus(data_dir):
+    here = _run(TRACK_INTEL, {})
+    assert len(here) == 64
+    for env in _other_cpus():
+        assert _run(TRACK_INTEL, env) == here, env
