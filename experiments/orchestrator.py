@@ -3,6 +3,7 @@ loopback, monitor the global map on the sim's clock, then write every output of 
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -16,6 +17,7 @@ from pathlib import Path
 
 from experiments.config import RunConfig, write_config
 from experiments.data import resolve_world
+from experiments.environment import environment_record
 from experiments.monitor import Monitor
 from experiments.outputs import write_outputs
 from experiments.recorder import Recorder, check_mode
@@ -76,6 +78,7 @@ def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off"
     (out / "logs").mkdir(parents=True, exist_ok=True)
     config_path = out / "config.toml"
     write_config(config, config_path)
+    (out / "environment.json").write_text(json.dumps(environment_record(), indent=1) + "\n")
     warm_kernels()  # fill the numba cache once, before N+2 processes need it
     starts_xy = [(s[0], s[1]) for s in config.run.starts]
     reachable = reachable_area(world.truth, starts_xy, config.sim.robot_radius_m)

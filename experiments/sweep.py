@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from experiments.config import TABLES, RunConfig, config_from_dict
+from experiments.environment import differences, environment_id, numeric_environment
 from transport.settings import to_table
 
 log = logging.getLogger(__name__)
@@ -195,6 +196,9 @@ def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
     todo = [p for p in mine if p.run_hash not in rows]
     log.info("sweep %s: %d runs in this shard, %d already done, %d to run, %d at a time",
              scenario.name, len(mine), len(mine) - len(todo), len(todo), jobs)
+    here = record_environment(out)
+    if todo:
+        warn_mixed_environments(out, list(rows.values()), here)
     failed: dict[str, str] = {}
     bar = _progress_bar(len(mine), len(mine) - len(todo)) if progress else None
     ctx = multiprocessing.get_context("spawn")  # never fork a process that may hold sessions
@@ -210,7 +214,7 @@ def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
                 failed[p.run_hash] = f"{type(e).__name__}: {e}"
                 log.error("run %s %s failed: %s", p.run_hash, p.values, e)
             else:
-                rows[p.run_hash] = result_row(p, metrics, f"runs/{p.run_hash}")
+                rows[p.run_hash] = result_row(p, metrics, f"runs/{p.run_hash}", here)
                 write_results(out / "results.csv", list(scenario.axes), _ordered(rows,
                                                                                  all_points))
             if bar is not None:
@@ -313,10 +317,61 @@ METRIC_COLUMNS = (
     "assignment_compute_s", "wall_time_s", "realtime_factor")
 
 
-def result_row(point: RunPoint, metrics: dict, run_dir: str) -> dict[str, Any]:
-    """One results.csv row: identity, axis values, metrics."""
+def result_row(point: RunPoint, metrics: dict, run_dir: str, environment: str
+               ) -> dict[str, Any]:
+    """One results.csv row: identity, axis values, metrics, the id of the environment that
+    made it (experiments.environment)."""
     return {"run_hash": point.run_hash, **axis_cells(point), **metric_columns(metrics),
-            "run_dir": run_dir}
+            "environment": environment, "run_dir": run_dir}
+
+
+# --- environments --------------------------------------------------------------------------
+ENVIRONMENTS = "environments.json"  # in a sweep folder: environment id -> its numeric facts
+
+
+def _read_environments(folder: Path) -> dict[str, dict]:
+    path = Path(folder) / ENVIRONMENTS
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def _write_environments(folder: Path, known: dict[str, dict]) -> None:
+    (Path(folder) / ENVIRONMENTS).write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
+
+
+def record_environment(out: Path) -> str:
+    """Add this process's environment to OUT/environments.json; return its id."""
+    env = numeric_environment()
+    here = environment_id(env)
+    known = _read_environments(out)
+    if here not in known:
+        known[here] = env
+        _write_environments(out, known)
+    return here
+
+
+def warn_mixed_environments(out: Path, rows: list[dict], here: str | None) -> None:
+    """Warn when rows come from environments other than here (with here None: other than the
+    one most rows come from). Runs in two environments may differ in their last bits, so
+    such a table mixes machines' or versions' numbers. Rows from before environments were
+    recorded (no id) count as another environment."""
+    counts: dict[str | None, int] = {}
+    for r in rows:
+        counts[r.get("environment")] = counts.get(r.get("environment"), 0) + 1
+    if here is None and counts:
+        here = max(counts, key=lambda k: (counts[k], k is not None, str(k)))
+    known = _read_environments(out)
+    for env_id, n in sorted(counts.items(), key=lambda kv: str(kv[0])):
+        if env_id == here:
+            continue
+        if env_id is None:
+            log.warning("%s: %d rows were made before environments were recorded; a rerun may "
+                        "differ from them in its last bits", out, n)
+            continue
+        what = ("; ".join(differences(known[here], known[env_id])) or "the same facts"
+                if env_id in known and here in known else "facts not recorded here")
+        log.warning("%s: %d rows come from environment %s, not %s (%s); runs in the two may "
+                    "differ in their last bits: sweep into a new folder for one environment",
+                    out, n, env_id, here, what)
 
 
 def axis_cells(point: RunPoint) -> dict[str, Any]:
@@ -368,7 +423,7 @@ def link_columns(m: dict) -> dict[str, Any]:
 
 
 def write_results(path: Path, axes: list[str], rows: list[dict]) -> None:
-    columns = ["run_hash", *axes, *METRIC_COLUMNS, "run_dir"]
+    columns = ["run_hash", *axes, *METRIC_COLUMNS, "environment", "run_dir"]
     tmp = path.with_suffix(".csv.tmp")
     with tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, columns, extrasaction="ignore")
@@ -386,7 +441,11 @@ def read_results(path: Path) -> list[dict[str, Any]]:
         rows = list(csv.DictReader(f))
     if rows and "run_hash" not in rows[0]:
         raise ValueError(f"{path} is not a sweep results table (no run_hash column)")
-    return [{k: _parse(v) for k, v in r.items()} for r in rows]
+    return [{k: (v or None) if k in TEXT_COLUMNS else _parse(v) for k, v in r.items()}
+            for r in rows]
+
+
+TEXT_COLUMNS = ("run_hash", "environment", "run_dir")  # hex ids may look like numbers
 
 
 def _parse(text: str) -> Any:
@@ -477,7 +536,9 @@ def collect(dirs: list[Path], out: Path, plots: bool = True,
     rows: dict[str, dict] = {}
     all_points = points(scenario)
     wanted = {p.run_hash for p in all_points}
+    known = _read_environments(out)
     for d in dirs:
+        known.update(_read_environments(d))
         found = read_results(Path(d) / "results.csv")
         if foreign := [r for r in found if r["run_hash"] not in wanted]:
             raise ValueError(f"{d} holds {len(foreign)} runs that are not runs of scenario "
@@ -490,5 +551,8 @@ def collect(dirs: list[Path], out: Path, plots: bool = True,
             r["run_dir"] = os.path.relpath(run_dir.resolve(), out.resolve())
             rows[r["run_hash"]] = r
     ordered = _ordered(rows, all_points)
+    if known:
+        _write_environments(out, known)
+    warn_mixed_environments(out, ordered, None)
     write_tables(out, list(scenario.axes), ordered, plots)
     return SweepResult(out, ordered, {})

@@ -4,6 +4,7 @@ reader of rerun recordings."""
 from __future__ import annotations
 
 import os
+import platform
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,24 @@ def willow(data_dir, tmp_path_factory):
     world = load_world(str(write_crop(tmp_path_factory.mktemp("willow"))))
     starts = spread_starts(world.truth, 3, 0, 0.2)
     return world.truth, [(s[0], s[1]) for s in starts]
+
+
+@pytest.fixture(scope="session")
+def older_cpus() -> list[dict[str, str]]:
+    """Settings that make this machine compute as older CPUs do: NumPy's CPU-dispatched paths
+    off (NPY_DISABLE_CPU_FEATURES) and OpenBLAS held to an older core (OPENBLAS_CORETYPE)."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    dispatched = " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f))
+    arch = platform.machine()
+    if arch in ("x86_64", "AMD64"):
+        cores = ["Sandybridge", "Prescott"]  # AVX, SSE3: both run on any x86-64 that runs NumPy
+    elif arch in ("aarch64", "arm64"):
+        cores = ["ARMV8"]
+    else:
+        pytest.skip(f"no OpenBLAS core names known here for {arch}")
+    return [{"NPY_DISABLE_CPU_FEATURES": dispatched, "OPENBLAS_CORETYPE": core}
+            for core in cores]
 
 
 @pytest.fixture(scope="session")

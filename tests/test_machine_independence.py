@@ -8,7 +8,6 @@ OpenBLAS forced to an older core (OPENBLAS_CORETYPE) must give the same bits as 
 """
 
 import os
-import platform
 import subprocess
 import sys
 
@@ -38,22 +37,6 @@ print(hashlib.sha256(np.array(poses).tobytes()).hexdigest())
 """
 
 
-def _other_cpus() -> list[dict[str, str]]:
-    """Environments that make this machine compute as older ones do."""
-    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
-
-    dispatched = " ".join(f for f in __cpu_dispatch__ if __cpu_features__.get(f))
-    arch = platform.machine()
-    if arch in ("x86_64", "AMD64"):
-        cores = ["Sandybridge", "Prescott"]  # AVX, SSE3: both run on any x86-64 that runs NumPy
-    elif arch in ("aarch64", "arm64"):
-        cores = ["ARMV8"]
-    else:
-        pytest.skip(f"no OpenBLAS core names known here for {arch}")
-    return [{"NPY_DISABLE_CPU_FEATURES": dispatched, "OPENBLAS_CORETYPE": core}
-            for core in cores]
-
-
 def _run(code: str, extra_env: dict[str, str]) -> str:
     env = {k: v for k, v in os.environ.items()
            if k not in ("NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE")}
@@ -65,8 +48,8 @@ def _run(code: str, extra_env: dict[str, str]) -> str:
 
 
 @pytest.mark.slow
-def test_scan_matching_gives_the_same_bits_on_older_cpus(data_dir):
+def test_scan_matching_gives_the_same_bits_on_older_cpus(data_dir, older_cpus):
     here = _run(TRACK_INTEL, {})
     assert len(here) == 64
-    for env in _other_cpus():
+    for env in older_cpus:
         assert _run(TRACK_INTEL, env) == here, env

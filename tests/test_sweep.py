@@ -191,7 +191,8 @@ def _metrics(folder: Path, rows: list[dict]) -> list[dict]:
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.sim
-def test_sweeps_are_bit_identical_across_jobs_resume_and_collect(tmp_path):
+def test_sweeps_are_bit_identical_across_jobs_resume_and_collect(tmp_path, monkeypatch,
+                                                                 caplog, older_cpus):
     s = scenario(TINY, "tiny")
     one = run_sweep(s, tmp_path / "one", jobs=1, progress=False, plots=False)
     two = run_sweep(s, tmp_path / "two", jobs=2, progress=False)
@@ -211,11 +212,21 @@ def test_sweeps_are_bit_identical_across_jobs_resume_and_collect(tmp_path):
     assert again.rows == one.rows
     assert (one.out_dir / "runs" / one.rows[0]["run_hash"] / "metrics.json"
             ).stat().st_mtime_ns == stamp
-    # Two shards on "two machines", collected: the same table as the single sweep.
+    # Two shards on two machines, collected: the same table as the single sweep. The second
+    # "machine" is this one computing as an older CPU (tests/test_machine_independence.py).
     a = run_sweep(s, tmp_path / "a", jobs=1, shard=(1, 2), progress=False, plots=False)
-    b = run_sweep(s, tmp_path / "b", jobs=1, shard=(2, 2), progress=False, plots=False)
+    with monkeypatch.context() as m:
+        for k, v in older_cpus[0].items():
+            m.setenv(k, v)
+        b = run_sweep(s, tmp_path / "b", jobs=1, shard=(2, 2), progress=False, plots=False)
     assert len(a.rows) == len(b.rows) == 1
+    assert a.rows[0]["environment"] == one.rows[0]["environment"] != b.rows[0]["environment"]
+    caplog.clear()
     merged = collect([a.out_dir, b.out_dir], tmp_path / "all", plots=False)
+    mixed = [r.getMessage() for r in caplog.records if "environment" in r.getMessage()]
+    assert len(mixed) == 1 and "cpu_settings.OPENBLAS_CORETYPE: None -> " in mixed[0]
+    assert {r["environment"] for r in read_results(merged.results_csv)} == \
+        {a.rows[0]["environment"], b.rows[0]["environment"]}
     assert [r["run_hash"] for r in merged.rows] == [r["run_hash"] for r in one.rows]
     assert _metrics(merged.out_dir, merged.rows) == _metrics(one.out_dir, one.rows)
     assert read_results(merged.results_csv)[0]["run_hash"] == one.rows[0]["run_hash"]
@@ -257,3 +268,27 @@ def test_the_shipped_smoke_scenario_runs(tmp_path):
     for name in ("coverage_over_time", "time_to_coverage", "overlap", "distance_balance",
                  "bytes_against_coverage"):
         assert (tmp_path / "plots" / f"{name}.png").stat().st_size > 10_000, name
+
+
+def test_mixed_environments_are_named_with_what_differs(tmp_path, caplog):
+    from experiments.environment import environment_id, numeric_environment
+    from experiments.sweep import record_environment, warn_mixed_environments
+
+    here = record_environment(tmp_path)
+    assert here == environment_id(numeric_environment()) and len(here) == 12
+    other = json.loads((tmp_path / "environments.json").read_text())[here]
+    other["packages"]["numpy"] = "1.0.0"
+    other_id = environment_id(other)
+    known = json.loads((tmp_path / "environments.json").read_text())
+    (tmp_path / "environments.json").write_text(json.dumps({**known, other_id: other}))
+    rows = [{"environment": here}] * 3 + [{"environment": other_id}] * 2 + [{}]
+    caplog.clear()
+    warn_mixed_environments(tmp_path, rows, here)
+    texts = [r.getMessage() for r in caplog.records]
+    assert len(texts) == 2
+    assert "1 rows were made before environments were recorded" in texts[0]
+    assert f"2 rows come from environment {other_id}" in texts[1]
+    assert f"packages.numpy: {numeric_environment()['packages']['numpy']} -> 1.0.0" in texts[1]
+    caplog.clear()
+    warn_mixed_environments(tmp_path, rows[:3], None)  # one environment: nothing to say
+    assert not caplog.records
