@@ -16,30 +16,27 @@ LETHAL = np.inf
 def coarsen_classes(classes: np.ndarray, factor: int) -> np.ndarray:
     """Downsample a class map by an integer factor: occupied if any cell is, else free if any is.
 
-    The array is padded with UNKNOWN to a multiple of factor.
+    The array is padded with UNKNOWN to a multiple of factor. With UNKNOWN < FREE < OCCUPIED
+    that rule is the maximum of each block: factor^2 element-wise maxima of strided views,
+    several times faster than a loop that divides every index by the factor.
     """
     if factor < 1:
         raise ValueError(f"factor must be >= 1, got {factor}")
     if factor == 1:
         return classes.copy()
     h, w = classes.shape
-    out = np.full((-(-h // factor), -(-w // factor)), UNKNOWN, dtype=np.uint8)
-    _coarsen(np.ascontiguousarray(classes, dtype=np.uint8), factor, out)
+    H, W = -(-h // factor), -(-w // factor)
+    padded = np.full((H * factor, W * factor), UNKNOWN, dtype=np.uint8)
+    padded[:h, :w] = classes
+    out = padded[::factor, ::factor].copy()
+    for a in range(factor):
+        for b in range(factor):
+            if a or b:
+                np.maximum(out, padded[a::factor, b::factor], out=out)
     return out
 
 
-@njit(cache=True)
-def _coarsen(classes, factor, out):
-    h, w = classes.shape
-    for r in range(h):
-        for c in range(w):
-            v = classes[r, c]
-            R = r // factor
-            C = c // factor
-            if v == OCCUPIED:
-                out[R, C] = OCCUPIED
-            elif v == FREE and out[R, C] == UNKNOWN:
-                out[R, C] = FREE
+assert UNKNOWN < FREE < OCCUPIED  # coarsen_classes takes the maximum
 
 
 def obstacle_distance_m(occupied: np.ndarray, cell_m: float, max_m: float | None = None
@@ -163,7 +160,7 @@ def _heap_pop(heap_key, heap_val, size):
     return key, val, size
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # nogil: the merger runs one search per robot side by side
 def _dijkstra(cost, start, goal, targets, n_targets, dist, parent):
     """8-connected shortest paths; edge cost = step length x mean cost of its two cells.
 

@@ -4,12 +4,20 @@ from (merger.strategies)."""
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from gridmap.frontiers import extract_frontiers
 from gridmap.paths import coarsen_classes, shortest_costs, traversal_costs
+
+# The robots' Dijkstras run side by side (the kernel releases the GIL): while the merger
+# assigns, every other node of the run waits for it (lock step), so other cores would idle.
+# Each robot's search is its own, so the costs are the same whatever the number of threads.
+PATH_THREADS = min(4, os.cpu_count() or 1)
+_path_pool = ThreadPoolExecutor(max_workers=PATH_THREADS, thread_name_prefix="paths")
 
 
 @dataclass(frozen=True)
@@ -76,14 +84,20 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
     targets = np.zeros((h, w), dtype=bool)  # Dijkstra stops once every frontier cell is settled
     for f in frontiers:
         targets[f.rows // factor, f.cols // factor] = True
-    out: dict[str, list[Candidate]] = {}
+    starts = {}
     for robot, (x, y) in robots_xy.items():
         r = int(math.floor((y / res_m - j0) / factor))
         c = int(math.floor((x / res_m - i0) / factor))
-        if not (0 <= r < h and 0 <= c < w):
+        if 0 <= r < h and 0 <= c < w:
+            starts[robot] = (r, c)
+    searches = {robot: _path_pool.submit(shortest_costs, cost, rc, None, targets)
+                for robot, rc in starts.items()}
+    out: dict[str, list[Candidate]] = {}
+    for robot in robots_xy:
+        if robot not in searches:
             out[robot] = []
             continue
-        dist, _ = shortest_costs(cost, (r, c), targets=targets)
+        dist, _ = searches[robot].result()
         cands = []
         for f_id, f in enumerate(frontiers):
             rr, cc = f.rows // factor, f.cols // factor
