@@ -160,12 +160,11 @@ def _heap_pop(heap_key, heap_val, size):
     return key, val, size
 
 
-@njit(cache=True, nogil=True)  # nogil: the merger runs one search per robot side by side
-def _dijkstra(cost, start, goal, targets, n_targets, dist, parent):
+@njit(cache=True)
+def _dijkstra(cost, start, goal, dist, parent):
     """8-connected shortest paths; edge cost = step length x mean cost of its two cells.
 
-    Stops early when goal (flat index, or -1 for none) is settled (A* heuristic toward goal),
-    or when all n_targets cells flagged in targets (flat uint8) are settled (n_targets > 0).
+    Stops early when goal (flat index, or -1 for none) is settled (A* heuristic toward goal).
     """
     h, w = cost.shape
     n = h * w
@@ -189,10 +188,6 @@ def _dijkstra(cost, start, goal, targets, n_targets, dist, parent):
         done[u] = 1
         if u == goal:
             break
-        if n_targets > 0 and targets[u]:
-            n_targets -= 1
-            if n_targets == 0:
-                break
         ur = u // w
         uc = u % w
         cu = cost[ur, uc]
@@ -221,11 +216,9 @@ def _dijkstra(cost, start, goal, targets, n_targets, dist, parent):
 
 
 def shortest_costs(cost: np.ndarray, start_rc: tuple[int, int],
-                   goal_rc: tuple[int, int] | None = None, targets: np.ndarray | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Path cost (in cell units) from start to every cell, or until goal is settled, or until
-    every cell of the (H, W) bool mask targets is settled (then only those costs are final;
-    unsettled cells hold upper bounds or inf).
+                   goal_rc: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Path cost (in cell units) from start to every cell, or until goal is settled (then
+    unsettled cells hold upper bounds or inf). Costs to many cells: costs_to_targets.
 
     A start cell of infinite cost is allowed (a robot inside the inflation zone can still leave).
     Returns (dist (H, W) float64, parent (H, W) int64 flat index or -1).
@@ -241,15 +234,100 @@ def shortest_costs(cost: np.ndarray, start_rc: tuple[int, int],
     c = np.ascontiguousarray(cost, dtype=np.float64).copy()
     if not np.isfinite(c[start_rc]):
         c[start_rc] = 1.0
-    if targets is not None and targets.shape != cost.shape:
-        raise ValueError(f"targets {targets.shape} and cost map {cost.shape} differ in shape")
-    flags = (np.zeros(1, dtype=np.uint8) if targets is None
-             else np.ascontiguousarray(targets, dtype=np.uint8).ravel())
-    n_targets = 0 if targets is None else int(flags.sum())
     dist = np.empty(h * w, dtype=np.float64)
     parent = np.empty(h * w, dtype=np.int64)
-    _dijkstra(c, start_rc[0] * w + start_rc[1], goal, flags, n_targets, dist, parent)
+    _dijkstra(c, start_rc[0] * w + start_rc[1], goal, dist, parent)
     return dist.reshape(h, w), parent.reshape(h, w)
+
+
+def costs_to_targets(cost: np.ndarray, start_rc: tuple[int, int], targets: np.ndarray
+                     ) -> np.ndarray:
+    """Path cost (in cell units) from start to every cell of the (H, W) bool mask targets:
+    the same values as shortest_costs gives there, bit for bit, faster.
+
+    Dial's buckets instead of a heap: every edge costs >= 1 (every finite cost is), so a cell
+    whose cost lies in [b, b + 1) is final once every cell below b has been expanded, and the
+    cells of one bucket need no order among them. Each cell's cost is the least over its
+    neighbours of the same float expression as in _dijkstra, so any exact search order gives
+    the same bits. Cells that are not targets hold upper bounds or inf; unreachable targets
+    hold inf. A start cell of infinite cost is allowed.
+    """
+    h, w = cost.shape
+    if not (0 <= start_rc[0] < h and 0 <= start_rc[1] < w):
+        raise ValueError(f"start {start_rc} outside the cost map {cost.shape}")
+    if targets.shape != cost.shape:
+        raise ValueError(f"targets {targets.shape} and cost map {cost.shape} differ in shape")
+    # A border of lethal cells: no neighbour needs a bounds check.
+    padded = np.full((h + 2, w + 2), np.inf)
+    padded[1:-1, 1:-1] = cost
+    if not np.isfinite(padded[start_rc[0] + 1, start_rc[1] + 1]):
+        padded[start_rc[0] + 1, start_rc[1] + 1] = 1.0
+    finite = padded[np.isfinite(padded)]
+    if finite.min() < 1.0:
+        raise ValueError(f"costs_to_targets needs every finite cost >= 1, got {finite.min()}")
+    flags = np.zeros((h + 2, w + 2), dtype=np.uint8)
+    flags[1:-1, 1:-1] = targets
+    # An edge costs at most sqrt(2) x the largest cost: that many buckets ahead, and one more,
+    # rounded up to a power of two so a bucket's slot is a bit mask, not a division.
+    n_buckets = 1 << (int(math.ceil(1.5 * finite.max())) + 2).bit_length()
+    dist = _dial(padded.ravel(), w + 2, (start_rc[0] + 1) * (w + 2) + start_rc[1] + 1,
+                 flags.ravel(), int(flags.sum()), n_buckets)
+    return dist.reshape(h + 2, w + 2)[1:-1, 1:-1].copy()
+
+
+@njit(cache=True, nogil=True)  # nogil: the merger runs one search per robot side by side
+def _dial(cost, w, start, targets, n_targets, n_buckets):
+    """cost: flat, with a border of inf; w: its row length; n_buckets a power of two.
+    Returns the flat costs."""
+    n = cost.size
+    dist = np.full(n, np.inf)
+    head = np.full(n_buckets, -1, dtype=np.int64)  # bucket b & mask: its first entry
+    mask = n_buckets - 1
+    cap = 8 * n + 8
+    entry_cell = np.empty(cap, dtype=np.int64)
+    entry_key = np.empty(cap, dtype=np.float64)
+    entry_next = np.empty(cap, dtype=np.int64)
+    offsets = np.array((-w - 1, -w, -w + 1, -1, 1, w - 1, w, w + 1))
+    # step * 0.5 of _dijkstra's expression, for the diagonal and the straight neighbours
+    half_step = np.array((1.4142135623730951, 1.0, 1.4142135623730951, 1.0, 1.0,
+                          1.4142135623730951, 1.0, 1.4142135623730951)) * 0.5
+    dist[start] = 0.0
+    entry_cell[0], entry_key[0], entry_next[0] = start, 0.0, -1
+    head[0] = 0
+    entries = 1
+    pending = 1
+    b = 0
+    while pending > 0:
+        slot = b & mask
+        while head[slot] >= 0:
+            e = head[slot]
+            head[slot] = entry_next[e]
+            pending -= 1
+            u = entry_cell[e]
+            du = dist[u]
+            if entry_key[e] != du:
+                continue  # a stale entry of a cell whose cost fell since
+            if targets[u]:
+                n_targets -= 1
+                if n_targets == 0:
+                    return dist
+            cu = cost[u]
+            for k in range(8):
+                v = u + offsets[k]
+                cv = cost[v]
+                if not (cv < np.inf):
+                    continue
+                nd = du + half_step[k] * (cu + cv)
+                if nd < dist[v] and entries < cap:  # never true of an expanded cell
+                    dist[v] = nd
+                    s = int(nd) & mask  # int(nd) >= b + 1: never this bucket
+                    entry_cell[entries], entry_key[entries] = v, nd
+                    entry_next[entries] = head[s]
+                    head[s] = entries
+                    entries += 1
+                    pending += 1
+        b += 1
+    return dist
 
 
 def trace_path(parent: np.ndarray, goal_rc: tuple[int, int]) -> list[tuple[int, int]]:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridmap.cells import OCCUPIED, classify
+from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
 from gridmap.frontiers import extract_frontiers, frontier_mask
 from gridmap.gain import GainMap, view_coverage
@@ -19,7 +19,13 @@ from gridmap.matching import (
     pose_prior,
     score_volume,
 )
-from gridmap.paths import coarsen_classes, obstacle_distance_m, shortest_costs, traversal_costs
+from gridmap.paths import (
+    coarsen_classes,
+    costs_to_targets,
+    obstacle_distance_m,
+    shortest_costs,
+    traversal_costs,
+)
 from gridmap.raycast import ScanIntegrator, first_occupied_m
 from gridmap.warp import warp_box
 
@@ -43,7 +49,9 @@ def warm_kernels() -> None:
     extract_frontiers(classes, 1)
     coarsen_classes(classes, 2)
     obstacle_distance_m(classes == OCCUPIED, 0.05)
-    shortest_costs(traversal_costs(classes, 0.05, 0.2, 0.3, 2.0), (32, 32), (33, 33))
+    cost = traversal_costs(classes, 0.05, 0.2, 0.3, 2.0)
+    shortest_costs(cost, (32, 32), (33, 33))
+    costs_to_targets(cost, (32, 32), classes == FREE)
     field = np.zeros((8, 8))
     pts = np.array([1.0, 2.0])
     correlative_search(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01, 1.0)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridmap.frontiers import extract_frontiers
-from gridmap.paths import coarsen_classes, shortest_costs, traversal_costs
+from gridmap.paths import coarsen_classes, costs_to_targets, traversal_costs
 
 # The robots' Dijkstras run side by side (the kernel releases the GIL): while the merger
 # assigns, every other node of the run waits for it (lock step), so other cores would idle.
@@ -90,14 +90,14 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
         c = int(math.floor((x / res_m - i0) / factor))
         if 0 <= r < h and 0 <= c < w:
             starts[robot] = (r, c)
-    searches = {robot: _path_pool.submit(shortest_costs, cost, rc, None, targets)
+    searches = {robot: _path_pool.submit(costs_to_targets, cost, rc, targets)
                 for robot, rc in starts.items()}
     out: dict[str, list[Candidate]] = {}
     for robot in robots_xy:
         if robot not in searches:
             out[robot] = []
             continue
-        dist, _ = searches[robot].result()
+        dist = searches[robot].result()
         cands = []
         for f_id, f in enumerate(frontiers):
             rr, cc = f.rows // factor, f.cols // factor

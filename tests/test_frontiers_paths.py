@@ -7,7 +7,13 @@ from scipy.sparse.csgraph import dijkstra
 
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN, classify
 from gridmap.frontiers import extract_frontiers, frontier_mask
-from gridmap.paths import coarsen_classes, shortest_costs, trace_path, traversal_costs
+from gridmap.paths import (
+    coarsen_classes,
+    costs_to_targets,
+    shortest_costs,
+    trace_path,
+    traversal_costs,
+)
 
 
 def naive_frontier_mask(classes):
@@ -109,6 +115,37 @@ def test_shortest_costs_match_scipy_dijkstra(seed):
     assert path[0] == start and path[-1] == goal
     astar, _ = shortest_costs(cost, start, goal)  # A* with early exit: same cost at the goal
     assert astar[goal] == pytest.approx(dist[goal], rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_costs_to_targets_equal_the_full_dijkstra_bit_for_bit(seed):
+    """Dial's buckets settle cells in another order than the heap; each cell's cost is still
+    the least of the same float sums, so the bits agree (on a map with wide cost ranges and
+    many near-ties: costs drawn from few values)."""
+    rng = np.random.default_rng(seed)
+    cost = rng.choice([1.0, 1.1, 2.0, 3.3, 10.0, 22.0], size=(60, 80))
+    cost[rng.random(cost.shape) < 0.25] = np.inf
+    targets = rng.random(cost.shape) < 0.01
+    start = (int(rng.integers(60)), int(rng.integers(80)))
+    full, _ = shortest_costs(cost, start)
+    near = costs_to_targets(cost, start, targets)
+    assert np.array_equal(near[targets], full[targets])
+    assert np.isfinite(full[targets]).sum() > 5  # some targets reached, some perhaps not
+    everything = costs_to_targets(cost, start, np.ones_like(targets))
+    assert np.array_equal(everything, full)
+
+
+def test_costs_to_targets_refuse_what_buckets_cannot_order():
+    cost = np.full((5, 5), 2.0)
+    with pytest.raises(ValueError, match="finite cost >= 1"):
+        costs_to_targets(np.full((5, 5), 0.5), (2, 2), cost > 0)
+    with pytest.raises(ValueError, match="outside"):
+        costs_to_targets(cost, (5, 0), cost > 0)
+    with pytest.raises(ValueError, match="differ in shape"):
+        costs_to_targets(cost, (2, 2), np.ones((4, 5), bool))
+    lethal_start = cost.copy()
+    lethal_start[2, 2] = np.inf  # a robot inside the inflation zone can still leave
+    assert costs_to_targets(lethal_start, (2, 2), cost > 0)[2, 3] == 0.5 * (1.0 + 2.0)
 
 
 def test_traversal_costs_inflate_obstacles_and_price_unknown():
