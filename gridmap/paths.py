@@ -240,6 +240,9 @@ def shortest_costs(cost: np.ndarray, start_rc: tuple[int, int],
     return dist.reshape(h, w), parent.reshape(h, w)
 
 
+MAX_BUCKETS = 1 << 20  # costs_to_targets' bucket ring; traversal costs need a few dozen
+
+
 def costs_to_targets(cost: np.ndarray, start_rc: tuple[int, int], targets: np.ndarray
                      ) -> np.ndarray:
     """Path cost (in cell units) from start to every cell of the (H, W) bool mask targets:
@@ -270,6 +273,8 @@ def costs_to_targets(cost: np.ndarray, start_rc: tuple[int, int], targets: np.nd
     # An edge costs at most sqrt(2) x the largest cost: that many buckets ahead, and one more,
     # rounded up to a power of two so a bucket's slot is a bit mask, not a division.
     n_buckets = 1 << (int(math.ceil(1.5 * finite.max())) + 2).bit_length()
+    if n_buckets > MAX_BUCKETS:  # costs in the millions: the heap, with the same bits
+        return shortest_costs(cost, start_rc)[0]
     dist = _dial(padded.ravel(), w + 2, (start_rc[0] + 1) * (w + 2) + start_rc[1] + 1,
                  flags.ravel(), int(flags.sum()), n_buckets)
     return dist.reshape(h + 2, w + 2)[1:-1, 1:-1].copy()

@@ -13,9 +13,9 @@ import numpy as np
 from gridmap.frontiers import extract_frontiers
 from gridmap.paths import coarsen_classes, costs_to_targets, traversal_costs
 
-# The robots' Dijkstras run side by side (the kernel releases the GIL): while the merger
-# assigns, every other node of the run waits for it (lock step), so other cores would idle.
-# Each robot's search is its own, so the costs are the same whatever the number of threads.
+# The robots' path-cost searches run side by side (the kernel releases the GIL): while the
+# merger assigns, every other node of the run waits for it (lock step), so other cores would
+# idle. Each robot's search is its own, so the costs are the same whatever the thread count.
 PATH_THREADS = min(4, os.cpu_count() or 1)
 _path_pool = ThreadPoolExecutor(max_workers=PATH_THREADS, thread_name_prefix="paths")
 
@@ -81,7 +81,7 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
     cell_m = res_m * factor
     cost = traversal_costs(coarse, cell_m, robot_radius_m, inflation_m, unknown_cost)
     h, w = coarse.shape
-    targets = np.zeros((h, w), dtype=bool)  # Dijkstra stops once every frontier cell is settled
+    targets = np.zeros((h, w), dtype=bool)  # a search stops once every frontier cell is final
     for f in frontiers:
         targets[f.rows // factor, f.cols // factor] = True
     starts = {}

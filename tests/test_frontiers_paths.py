@@ -133,6 +133,9 @@ def test_costs_to_targets_equal_the_full_dijkstra_bit_for_bit(seed):
     assert np.isfinite(full[targets]).sum() > 5  # some targets reached, some perhaps not
     everything = costs_to_targets(cost, start, np.ones_like(targets))
     assert np.array_equal(everything, full)
+    huge = np.where(np.isfinite(cost), cost * 1e6, np.inf)  # too many buckets: the heap
+    assert np.array_equal(costs_to_targets(huge, start, targets)[targets],
+                          shortest_costs(huge, start)[0][targets])
 
 
 def test_costs_to_targets_refuse_what_buckets_cannot_order():
