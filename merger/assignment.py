@@ -13,10 +13,21 @@ import numpy as np
 from gridmap.frontiers import extract_frontiers
 from gridmap.paths import coarsen_classes, costs_to_targets, traversal_costs
 
-# The robots' path-cost searches run side by side (the kernel releases the GIL): while the
-# merger assigns, every other node of the run waits for it (lock step), so other cores would
-# idle. Each robot's search is its own, so the costs are the same whatever the thread count.
-PATH_THREADS = min(4, os.cpu_count() or 1)
+
+def _path_threads() -> int:
+    """How many robots' path-cost searches run side by side (the kernel releases the GIL):
+    while the merger assigns, every other node of the run waits for it (lock step), so other
+    cores would idle. Each robot's search is its own, so the costs are the same whatever the
+    count; FLEETMAP_PATH_THREADS=1 runs them one at a time (README: Benchmarks)."""
+    text = os.environ.get("FLEETMAP_PATH_THREADS")
+    if text is None:
+        return min(4, os.cpu_count() or 1)
+    if not text.isdigit() or int(text) < 1:
+        raise ValueError(f"FLEETMAP_PATH_THREADS must be a whole number >= 1, got {text!r}")
+    return int(text)
+
+
+PATH_THREADS = _path_threads()
 _path_pool = ThreadPoolExecutor(max_workers=PATH_THREADS, thread_name_prefix="paths")
 
 
