@@ -1,5 +1,7 @@
 """The distance transform kernel against scipy's, to the bit: on random masks and on real plans."""
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -32,8 +34,11 @@ def test_distances_equal_scipy_on_real_plans(data_dir):
         assert np.array_equal(distance_cells(walls), expected), plan.name
         assert expected.max() > 10  # the plans have open space, not only walls
         for sigma_cells in (1.0, 2.5):  # ScanMatcher's and RecentScansMatcher's
-            assert np.array_equal(likelihood_field(walls, sigma_cells),
-                                  np.exp(-0.5 * (expected / sigma_cells) ** 2)), plan.name
+            # The C library's exp, as the field's table has it: NumPy's own exp gives other
+            # last bits on CPUs with AVX-512 (tests/test_machine_independence.py).
+            gaussian = np.vectorize(lambda d, s=sigma_cells: math.exp(-0.5 * ((d / s) * (d / s))))
+            assert np.array_equal(likelihood_field(walls, sigma_cells), gaussian(expected)), \
+                plan.name
 
 
 def test_no_true_cell_is_infinitely_far_and_bad_shapes_are_refused():
