@@ -26,14 +26,16 @@ from sim.carmen import flaser_angles, read_carmen
 
 log = read_carmen(data_dir() / "laser" / "intel" / "intel-corrected.log.gz")
 origin = invert(log.scans[0].pose)
-matcher, rng, poses = ScanMatcher(), np.random.default_rng(0), []
+matcher, rng, poses, matched = ScanMatcher(), np.random.default_rng(0), [], 0
 for s in log.scans[:150]:
     truth = compose(origin, s.pose)
     guess = (truth[0] + rng.uniform(-0.05, 0.05), truth[1] + rng.uniform(-0.05, 0.05),
              truth[2] + math.radians(rng.uniform(-2, 2)))
     r = np.where(s.ranges_m >= 20.0, 20.0, s.ranges_m)
-    poses.append(matcher.match(guess, r, flaser_angles(r.size), 20.0)[0])
-print(hashlib.sha256(np.array(poses).tobytes()).hexdigest())
+    pose, ok = matcher.match(guess, r, flaser_angles(r.size), 20.0)
+    poses.append(pose)
+    matched += ok
+print(hashlib.sha256(np.array(poses).tobytes()).hexdigest(), matched)
 """
 
 
@@ -50,6 +52,7 @@ def _run(code: str, extra_env: dict[str, str]) -> str:
 @pytest.mark.slow
 def test_scan_matching_gives_the_same_bits_on_older_cpus(data_dir, older_cpus):
     here = _run(TRACK_INTEL, {})
-    assert len(here) == 64
+    digest, matched = here.split()
+    assert len(digest) == 64 and int(matched) >= 100  # most poses come from a match
     for env in older_cpus:
         assert _run(TRACK_INTEL, env) == here, env
