@@ -142,19 +142,111 @@ def correlative_search(field, px, py, x0, y0, th0, half_cells, n_th, step_th, fi
     return bx, by, bth, best
 
 
+# volume_best's translation blocks: BLOCK_CELLS x BLOCK_CELLS offsets share one bound, and
+# so do SUBBLOCK_CELLS x SUBBLOCK_CELLS ones within a block.
+BLOCK_CELLS = 8
+SUBBLOCK_CELLS = 4
+# Cells a block's placements of one point may touch, along x or y: its offsets, the bilinear
+# neighbour, and one each side for the rounding of the placement.
+BLOCK_REACH = BLOCK_CELLS + 3
+SUBBLOCK_REACH = SUBBLOCK_CELLS + 3
+
+
+def window_maxima(field: np.ndarray, size: int) -> np.ndarray:
+    """M[R, C] = the largest field value in rows R - size .. R - 1 and columns C - size .. C - 1,
+    0.0 where those lie outside the field (whose values are >= 0); shape (H + size, W + size)."""
+    padded = np.pad(field, size)  # zeros on every side
+    # maximum_filter1d's window at x with origin -(size // 2) is x .. x + size - 1; padded index
+    # x = R is field row R - size.
+    out = ndimage.maximum_filter1d(padded, size, axis=0, origin=-(size // 2), mode="constant")
+    out = ndimage.maximum_filter1d(out, size, axis=1, origin=-(size // 2), mode="constant")
+    return np.ascontiguousarray(out[:field.shape[0] + size, :field.shape[1] + size])
+
+
 @njit(cache=True)
-def score_volume(field, px, py, x0, y0, th0, half_cells, n_th, step_th):
-    """correlative_search's scores of every pose of the window: (2 n_th + 1, 2 half + 1,
-    2 half + 1) over (angle, y offset, x offset)."""
-    n = 2 * half_cells + 1
-    out = np.empty((2 * n_th + 1, n, n))
-    for a in range(-n_th, n_th + 1):
-        th = th0 + a * step_th
-        for j in range(-half_cells, half_cells + 1):
-            for i in range(-half_cells, half_cells + 1):
-                out[a + n_th, j + half_cells, i + half_cells] = score_points(
-                    field, px, py, x0 + i, y0 + j, th)
-    return out
+def _block_bound(maxima, reach, cpx, spx, cpy, spy, x, y):
+    """At least the score_points of every pose (x + i, y + j, th), 0 <= i, j < cells, of the
+    points rotated by th (as in _bounded_score); maxima: window_maxima(field, reach), reach:
+    cells + 3 (BLOCK_REACH)."""
+    h, w = maxima.shape
+    n = cpx.shape[0]
+    total = 0.0
+    for k in range(n):
+        c = int(math.floor(x + cpx[k] - spy[k] - 0.5)) - 1  # first column the placements touch
+        r = int(math.floor(y + spx[k] + cpy[k] - 0.5)) - 1
+        total += maxima[min(max(r + reach, 0), h - 1), min(max(c + reach, 0), w - 1)]
+    # bilinear weights may sum to 1 + ulp; the float sums may round either way
+    return total * (1.0 + 1e-12) + 1e-9 * n + 1e-12 * n
+
+
+@njit(cache=True)
+def volume_best(field, maxima, fine_maxima, px, py, x0, y0, th0, half_cells, n_th, step_th,
+                field_max, among):
+    """The largest score_points among the poses (x0 + i, y0 + j, th0 + a step_th), |i|, |j| <=
+    half_cells and |a| <= n_th, where among[a + n_th, j + half_cells, i + half_cells] holds,
+    and that index (a, j, i) into the volume of all their scores: the first in that volume's
+    order with the largest score, as np.argmax of it gives; (-1, -1, -1, -1.0) when among holds
+    nowhere.
+
+    Branch and bound: each block of BLOCK_CELLS x BLOCK_CELLS offsets of an angle gets an upper
+    bound of its scores from the field's maxima over the cells it may touch (maxima:
+    window_maxima(field, BLOCK_REACH); fine_maxima the same for SUBBLOCK_REACH).
+    Blocks are searched best bound first: once a bound falls below the best score, no later
+    block can hold it. A block's sub-blocks are bounded alike, and in a sub-block a pose whose
+    partial sum cannot reach the best is left as in correlative_search; one that ties the best
+    is scored in full, for its index."""
+    v_max = field_max * (1.0 + 1e-12) + 1e-12
+    n_off = 2 * half_cells + 1
+    n_ang = 2 * n_th + 1
+    nb = (n_off + BLOCK_CELLS - 1) // BLOCK_CELLS
+    per = BLOCK_CELLS // SUBBLOCK_CELLS  # sub-blocks along a block's side
+    n = px.shape[0]
+    rotated = np.empty((n_ang, 4, n))  # cos px, sin px, cos py, sin py: _bounded_score's
+    bounds = np.empty(n_ang * nb * nb)
+    for a in range(n_ang):
+        th = th0 + (a - n_th) * step_th
+        c, s = math.cos(th), math.sin(th)
+        for k in range(n):
+            rotated[a, 0, k] = c * px[k]
+            rotated[a, 1, k] = s * px[k]
+            rotated[a, 2, k] = c * py[k]
+            rotated[a, 3, k] = s * py[k]
+        for jb in range(nb):
+            for ib in range(nb):
+                bounds[(a * nb + jb) * nb + ib] = _block_bound(
+                    maxima, BLOCK_REACH, rotated[a, 0], rotated[a, 1], rotated[a, 2], rotated[a, 3],
+                    x0 + (ib * BLOCK_CELLS - half_cells), y0 + (jb * BLOCK_CELLS - half_cells))
+    best = -1.0
+    best_index = n_ang * n_off * n_off
+    fine = np.empty(per * per)
+    for q in np.argsort(-bounds):
+        if bounds[q] < best:
+            break
+        a, jb, ib = q // (nb * nb), (q // nb) % nb, q % nb
+        cpx, spx, cpy, spy = rotated[a, 0], rotated[a, 1], rotated[a, 2], rotated[a, 3]
+        for u in range(per):
+            for v in range(per):
+                fine[u * per + v] = _block_bound(
+                    fine_maxima, SUBBLOCK_REACH, cpx, spx, cpy, spy,
+                    x0 + (ib * BLOCK_CELLS + v * SUBBLOCK_CELLS - half_cells),
+                    y0 + (jb * BLOCK_CELLS + u * SUBBLOCK_CELLS - half_cells))
+        for f in np.argsort(-fine):
+            if fine[f] < best:
+                break
+            j_lo = jb * BLOCK_CELLS + (f // per) * SUBBLOCK_CELLS
+            i_lo = ib * BLOCK_CELLS + (f % per) * SUBBLOCK_CELLS
+            for j in range(j_lo, min(j_lo + SUBBLOCK_CELLS, n_off)):
+                for i in range(i_lo, min(i_lo + SUBBLOCK_CELLS, n_off)):
+                    if not among[a, j, i]:
+                        continue
+                    sc = _bounded_score(field, cpx, spx, cpy, spy, x0 + (i - half_cells),
+                                        y0 + (j - half_cells), v_max, best)
+                    index = (a * n_off + j) * n_off + i
+                    if sc > best or (sc == best and index < best_index):
+                        best, best_index = sc, index
+    if best_index == n_ang * n_off * n_off:
+        return -1, -1, -1, -1.0
+    return best_index // (n_off * n_off), (best_index // n_off) % n_off, best_index % n_off, best
 
 
 @njit(cache=True)
@@ -266,6 +358,9 @@ class PointsField:
                              int(ci.max()) - self.i0 + margin + 1), bool)
         occupied[cj - self.j0, ci - self.i0] = True
         self.field = likelihood_field(occupied, sigma_cells)
+        self.field_max = float(self.field.max())
+        self.maxima = window_maxima(self.field, BLOCK_REACH)
+        self.fine_maxima = window_maxima(self.field, SUBBLOCK_REACH)
         self.centre = (float(xs_m.mean()), float(ys_m.mean()))
 
     def match(self, px_m: np.ndarray, py_m: np.ndarray, guess: tuple[float, float, float],
@@ -281,14 +376,17 @@ class PointsField:
         x0, y0 = guess[0] / self.res - self.i0, guess[1] / self.res - self.j0
         half = max(1, int(round(window_m / self.res)))
         n_th = int(round(window_rad / step_rad))
-        scores = score_volume(self.field, px, py, x0, y0, guess[2], half, n_th, step_rad)
-        a, j, i = np.unravel_index(int(np.argmax(scores)), scores.shape)
+        # The window's best pose, then the best score far from it.
+        shape = (2 * n_th + 1, 2 * half + 1, 2 * half + 1)
+        search = (self.field, self.maxima, self.fine_maxima, px, py, x0, y0, guess[2], half,
+                  n_th, step_rad, self.field_max)
+        a, j, i, _ = volume_best(*search, np.ones(shape, bool))
         rival = 0.0
         if apart_m is not None:
-            aa, jj, ii = np.ogrid[:scores.shape[0], :scores.shape[1], :scores.shape[2]]
+            aa, jj, ii = np.ogrid[:shape[0], :shape[1], :shape[2]]
             far = (np.hypot(ii - i, jj - j) * self.res > apart_m) | \
                 (np.abs(aa - a) * step_rad > apart_rad)
-            rival = float(scores[far].max(initial=0.0)) / max(px.size, 1)
+            rival = max(volume_best(*search, far)[3], 0.0) / max(px.size, 1)
         x, y, th = gauss_newton(self.field, px, py, x0 + i - half, y0 + j - half,
                                 guess[2] + (a - n_th) * step_rad, 10)
         score = float(score_points(self.field, px, py, x, y, th)) / max(px.size, 1)

@@ -17,7 +17,8 @@ from gridmap.matching import (
     gauss_newton,
     point_to_line,
     pose_prior,
-    score_volume,
+    volume_best,
+    window_maxima,
 )
 from gridmap.paths import (
     coarsen_classes,
@@ -63,6 +64,7 @@ def warm_kernels() -> None:
     hits = np.zeros((8, 8), np.int32)
     point_to_line(occupied[window].copy(), sums[window], sums[window], hits[window], pts, pts,
                   4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
-    score_volume(field, pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01)
+    volume_best(field, window_maxima(field, 11), window_maxima(field, 5), pts, pts, 4.0, 4.0,
+                0.0, 1, 1, 0.01, 1.0, np.ones((3, 3, 3), bool))
     view_coverage(classes, (32, 32), np.array([33]), np.array([33]), 4.0)
     GainMap(classes, 2).gain((32, 32))

@@ -4,10 +4,14 @@ import math
 
 import numpy as np
 import pytest
+from numba import njit
 from scipy import ndimage
 
 from agents.scan_matching import ScanMatcher, wall_hits
 from gridmap.matching import (
+    BLOCK_REACH,
+    SUBBLOCK_REACH,
+    PointsField,
     correlative_search,
     gauss_newton,
     likelihood_field,
@@ -15,8 +19,10 @@ from gridmap.matching import (
     score_points,
     smooth_occupancy,
     solve3,
+    volume_best,
+    window_maxima,
 )
-from gridmap.transform import compose, invert
+from gridmap.transform import apply, compose, invert
 from sim.carmen import flaser_angles, read_carmen
 
 
@@ -145,3 +151,92 @@ def test_the_bounded_search_keeps_the_first_of_tied_poses():
     # A bound below the field's values would leave the answer: field_max is a promise.
     wrong = correlative_search(field, px, py, 20.0, 20.0, 0.0, 2, 2, 0.01, 0.1)
     assert wrong[:3] == (20.0, 20.0, 0.0)
+
+
+@njit(cache=True)
+def _score_volume(field, px, py, x0, y0, th0, half, n_th, step):
+    """volume_best without its bounds: the score of every pose, (angle, y offset, x offset)."""
+    n = 2 * half + 1
+    out = np.empty((2 * n_th + 1, n, n))
+    for a in range(-n_th, n_th + 1):
+        for j in range(-half, half + 1):
+            for i in range(-half, half + 1):
+                out[a + n_th, j + half, i + half] = score_points(field, px, py, x0 + i, y0 + j,
+                                                                 th0 + a * step)
+    return out
+
+
+def test_window_maxima_are_the_largest_value_of_each_window():
+    rng = np.random.default_rng(0)
+    for h, w, size in [(5, 7, 3), (12, 9, 11), (1, 1, 11), (30, 20, 4)]:
+        field = rng.random((h, w))
+        got = window_maxima(field, size)
+        assert got.shape == (h + size, w + size)
+        for r in range(h + size):
+            for c in range(w + size):
+                window = field[max(r - size, 0):r, max(c - size, 0):c]
+                assert got[r, c] == (window.max() if window.size else 0.0)
+
+
+def test_the_block_search_gives_the_exhaustive_answer_on_real_submaps(data_dir):
+    """Bit for bit against every pose's score: the index np.argmax gives, its score, and the
+    best score among the poses 0.3 m or 3 degrees from it (the loop closure's rival). Intel log
+    scans against a submap of the 10 scans before the one before them (hits at corrected poses,
+    likelihood field as the loop closure's), guessed up to 0.5 m and 8 degrees off, in a 1 m x
+    15 degree window."""
+    log = read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
+    angles = flaser_angles(180)
+    rng = np.random.default_rng(1)
+    half, n_th, step = 20, 30, math.radians(0.5)
+    contrast = []
+    for t in range(12, 400, 40):
+        origin = invert(log.scans[t - 12].pose)
+        parts = [apply(compose(origin, s.pose), *wall_hits(s.ranges_m, angles, 12.0))
+                 for s in log.scans[t - 12:t - 2]]
+        f = PointsField(np.concatenate([x for x, _ in parts]),
+                        np.concatenate([y for _, y in parts]), 0.05, 1.5, 2.0)
+        x, y, th = compose(origin, log.scans[t].pose)
+        hx, hy = wall_hits(log.scans[t].ranges_m, angles, 12.0)
+        px, py = hx[::2] / f.res, hy[::2] / f.res
+        x0 = (x + rng.uniform(-0.5, 0.5)) / f.res - f.i0
+        y0 = (y + rng.uniform(-0.5, 0.5)) / f.res - f.j0
+        th0 = th + math.radians(rng.uniform(-8, 8))
+        volume = _score_volume(f.field, px, py, x0, y0, th0, half, n_th, step)
+        search = (f.field, f.maxima, f.fine_maxima, px, py, x0, y0, th0, half, n_th, step,
+                  f.field_max)
+        a, j, i, best = volume_best(*search, np.ones(volume.shape, bool))
+        assert (a, j, i) == np.unravel_index(np.argmax(volume), volume.shape)
+        assert best == volume.max()
+        aa, jj, ii = np.ogrid[:volume.shape[0], :volume.shape[1], :volume.shape[2]]
+        far = (np.hypot(ii - i, jj - j) * f.res > 0.3) | (np.abs(aa - a) * step > math.radians(3))
+        assert volume_best(*search, far)[3] == volume[far].max()
+        contrast.append(best / px.size - np.median(volume) / px.size)
+    # Real matches: the best poses fit the submap, most of each window's poses do not.
+    assert len(contrast) == 10 and min(contrast) > 0.2
+
+
+def test_the_block_search_keeps_the_first_of_tied_poses_and_needs_true_maxima():
+    field = np.full((60, 60), 0.5)  # every pose inside scores the same, up to rounding
+    px, py = np.array([0.0, 1.0, -1.0]), np.array([0.0, 1.0, 2.0])
+    window = (px, py, 30.0, 30.0, 0.0, 10, 2, 0.01)
+    maxima = (window_maxima(field, BLOCK_REACH), window_maxima(field, SUBBLOCK_REACH))
+    volume = _score_volume(field, *window)
+    assert (volume == volume.max()).sum() > 100  # many ties
+    everywhere = np.ones(volume.shape, bool)
+    assert volume_best(field, *maxima, *window, 0.5, everywhere) == \
+        (*np.unravel_index(np.argmax(volume), volume.shape), volume.max())
+    among = everywhere.copy()
+    among[:2] = False
+    among[2, :3] = False
+    among[2, 3, :5] = False
+    got = volume_best(field, *maxima, *window, 0.5, among)
+    assert got[:3] == np.unravel_index(np.argmax(np.where(among, volume, -1.0)), volume.shape)
+    assert got[:3] >= (2, 3, 5)
+    assert volume_best(field, *maxima, *window, 0.5, ~everywhere) == (-1, -1, -1, -1.0)
+    # Maxima below the field's values would leave the answer: they are a promise.
+    field[40, 40] = 1.0  # the best poses put point (0, 0) next to it
+    volume = _score_volume(field, *window)
+    true_maxima = (window_maxima(field, BLOCK_REACH), window_maxima(field, SUBBLOCK_REACH))
+    assert volume_best(field, *true_maxima, *window, 1.0, everywhere)[3] == volume.max()
+    zeros = (np.zeros_like(true_maxima[0]), np.zeros_like(true_maxima[1]))
+    assert volume_best(field, *zeros, *window, 1.0, everywhere)[3] < volume.max()
