@@ -1,6 +1,8 @@
 """Matching points against occupancy fields: a likelihood field and a smoothed occupied-cell
-field, bilinear lookup, a brute-force correlative search over a small pose window and
-Gauss-Newton refinement (as Hector SLAM). Points and poses are in array cell units of the field."""
+field, bilinear lookup, correlative searches over pose windows (exact: each gives the answer of
+scoring every pose, branch and bound over a small window, and over a wide one by blocks of
+offsets as Cartographer's) and Gauss-Newton refinement (as Hector SLAM). Points and poses are in
+array cell units of the field."""
 
 from __future__ import annotations
 
@@ -368,10 +370,10 @@ class PointsField:
               apart_m: float | None = None, apart_rad: float = 0.0
               ) -> tuple[tuple[float, float, float], float, float]:
         """Best pose of the points (x, y [m] in their own frame) within window_m and window_rad
-        of guess (a brute-force search, then Gauss-Newton), its score: the mean field value at
-        the points (0..1; 1 when every point lies on a hit), and, with apart_m, the best score
-        of the window's poses more than apart_m or apart_rad from the best one (0 without): a
-        corridor, whose scans fit anywhere along it, scores nearly as well there."""
+        of guess (the best of every pose's score, then Gauss-Newton), its score: the mean field
+        value at the points (0..1; 1 when every point lies on a hit), and, with apart_m, the best
+        score of the window's poses more than apart_m or apart_rad from the best one (0 without):
+        a corridor, whose scans fit anywhere along it, scores nearly as well there."""
         px, py = px_m / self.res, py_m / self.res
         x0, y0 = guess[0] / self.res - self.i0, guess[1] / self.res - self.j0
         half = max(1, int(round(window_m / self.res)))
