@@ -11,6 +11,21 @@ import numpy as np
 import pytest
 
 
+@pytest.fixture(autouse=True)
+def _zenoh_sessions_only_in_network_tests(request, monkeypatch):
+    """A test that opens a Zenoh session (a run, a bus) must carry the network mark: the test
+    command runs the other tests two at a time (pytest -n 2) and these one at a time, as runs
+    side by side have not been shown to give the bits of runs alone (README: Tests)."""
+    if request.node.get_closest_marker("network"):
+        return
+    from transport.bus import Bus
+
+    def refuse(*args, **kwargs):
+        raise AssertionError(f"{request.node.nodeid} opens a Zenoh session: mark it network")
+
+    monkeypatch.setattr(Bus, "__init__", refuse)
+
+
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     from experiments.data import data_dir as find

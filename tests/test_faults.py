@@ -30,9 +30,6 @@ def test_a_crash_happens_as_the_first_tick_at_or_after_its_time_begins():
     assert [crash_tick(t, 0.1) for t in (0.0, 0.3, 0.31, 15.0, 60.0)] == [0, 3, 4, 150, 600]
 
 
-@pytest.mark.slow
-@pytest.mark.network
-@pytest.mark.sim
 def _twin_runs(tmp_path, faults: list[str], **tables) -> list:
     """The same 3-robot run with faults twice (40 s on a 14 x 10 m office); the second's
     metrics must equal the first's apart from the wall-clock fields."""
@@ -45,6 +42,9 @@ def _twin_runs(tmp_path, faults: list[str], **tables) -> list:
     return runs
 
 
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
 def test_a_crashed_agent_is_dropped_at_its_tick_and_the_others_carry_on(tmp_path):
     runs = _twin_runs(tmp_path, ["r1@15"])
     out, m = runs[0].out_dir, runs[0].metrics
