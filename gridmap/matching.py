@@ -167,9 +167,9 @@ def window_maxima(field: np.ndarray, size: int) -> np.ndarray:
 
 @njit(cache=True)
 def _block_bound(maxima, reach, cpx, spx, cpy, spy, x, y):
-    """At least the score_points of every pose (x + i, y + j, th), 0 <= i, j < cells, of the
-    points rotated by th (as in _bounded_score); maxima: window_maxima(field, reach), reach:
-    cells + 3 (BLOCK_REACH)."""
+    """At least the score_points of every pose (x + i, y + j, th), 0 <= i, j < reach - 3 (a
+    block's side in offsets), of the points rotated by th (as in _bounded_score); maxima:
+    window_maxima(field, reach), reach: BLOCK_REACH or SUBBLOCK_REACH."""
     h, w = maxima.shape
     n = cpx.shape[0]
     total = 0.0

@@ -13,6 +13,8 @@ from gridmap.frontiers import extract_frontiers, frontier_mask
 from gridmap.gain import GainMap, view_coverage
 from gridmap.grid import GridSpec, robot_grid
 from gridmap.matching import (
+    BLOCK_REACH,
+    SUBBLOCK_REACH,
     correlative_search,
     gauss_newton,
     point_to_line,
@@ -64,7 +66,7 @@ def warm_kernels() -> None:
     hits = np.zeros((8, 8), np.int32)
     point_to_line(occupied[window].copy(), sums[window], sums[window], hits[window], pts, pts,
                   4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
-    volume_best(field, window_maxima(field, 11), window_maxima(field, 5), pts, pts, 4.0, 4.0,
-                0.0, 1, 1, 0.01, 1.0, np.ones((3, 3, 3), bool))
+    volume_best(field, window_maxima(field, BLOCK_REACH), window_maxima(field, SUBBLOCK_REACH),
+                pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01, 1.0, np.ones((3, 3, 3), bool))
     view_coverage(classes, (32, 32), np.array([33]), np.array([33]), 4.0)
     GainMap(classes, 2).gain((32, 32))

@@ -14,8 +14,9 @@ import pytest
 @pytest.fixture(autouse=True)
 def _zenoh_sessions_only_in_network_tests(request, monkeypatch):
     """A test that opens a Zenoh session (a run, a bus) must carry the network mark: the test
-    command runs the other tests two at a time (pytest -n 2) and these one at a time, as runs
-    side by side have not been shown to give the bits of runs alone (README: Tests)."""
+    command runs the other tests two at a time (pytest -n 2) and these one at a time: once, a
+    run of a test beside the other tests gave other bits, for a reason not found (README:
+    Tests)."""
     if request.node.get_closest_marker("network"):
         return
     from transport.bus import Bus
