@@ -59,10 +59,22 @@ def to_world(values: np.ndarray, known: np.ndarray, res_m: float, i0: int, j0: i
 
 
 def scale_grey(values: np.ndarray, classes: np.ndarray) -> np.ndarray:
-    """Grey levels of log-odds units (p = 1 / (1 + e^-l)), each class held inside its
-    map_server threshold band."""
-    p = 1.0 / (1.0 + np.exp(-values.astype(np.float64) / LOGODDS.units_per_logodds))
-    grey = np.rint(255.0 * (1.0 - p)).astype(np.int64)
+    """Grey levels of log-odds units (integers; p = 1 / (1 + e^-l)), each class held inside its
+    map_server threshold band.
+
+    The grey of each value from its lowest to its highest comes from a table made with the C
+    library's exp (math.exp): NumPy's own exp takes an AVX-512 path where the CPU has one, and
+    a grey could then differ by one between machines where 255 (1 - p) falls at a rounding
+    edge."""
+    values = np.asarray(values)
+    if not np.issubdtype(values.dtype, np.integer):
+        raise TypeError(f"scale_grey needs integer log-odds units, got {values.dtype}")
+    lo = int(values.min(initial=0))
+    hi = int(values.max(initial=0))
+    # exp(700) is about 1e304, so p is below 1e-304 there: grey 255, as with inf.
+    table = np.array([round(255.0 * (1.0 - 1.0 / (1.0 + math.exp(
+        min(-v / LOGODDS.units_per_logodds, 700.0))))) for v in range(lo, hi + 1)], dtype=np.int64)
+    grey = table[values.astype(np.int64) - lo]
     out = np.clip(grey, GREY_OCCUPIED_MAX + 1, GREY_FREE_MIN - 1)
     out[classes == OCCUPIED] = np.minimum(grey, GREY_OCCUPIED_MAX)[classes == OCCUPIED]
     out[classes == FREE] = np.maximum(grey, GREY_FREE_MIN)[classes == FREE]

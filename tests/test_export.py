@@ -8,8 +8,14 @@ import pytest
 from PIL import Image
 
 from experiments.export import export_map
-from gridmap.cells import classify
-from gridmap.export import scale_grey, to_world, write_scale_map
+from gridmap.cells import FREE, LOGODDS, OCCUPIED, classify
+from gridmap.export import (
+    GREY_FREE_MIN,
+    GREY_OCCUPIED_MAX,
+    scale_grey,
+    to_world,
+    write_scale_map,
+)
 from gridmap.grid import GridSpec, robot_grid
 from gridmap.mapio import read_ros_map
 from gridmap.raycast import ScanIntegrator
@@ -47,6 +53,26 @@ def test_a_scale_map_reloads_as_the_classes_of_its_cells(intel_map, tmp_path):
     order = np.argsort(values[known], kind="stable")
     assert np.all(np.diff(grey[order].astype(int)) <= 0)
     assert len(np.unique(grey)) > 20
+
+
+@pytest.mark.parametrize("dtype", [np.int8, np.int16])
+def test_scale_greys_are_the_c_library_probabilities_of_every_value(dtype):
+    """Every value of the type's range (int16: a stride of it), against math.exp, so the
+    greys do not depend on NumPy's CPU-dispatched exp; each class held in its band."""
+    info = np.iinfo(dtype)
+    values = np.arange(info.min, info.max + 1, 1 if dtype == np.int8 else 7).astype(dtype)
+    classes = classify(values, np.ones(values.shape, bool))
+    u = LOGODDS.units_per_logodds
+    raw = np.array([255 if -int(v) / u > 700 else round(255 * (1 - 1 / (1 + math.exp(-int(v) / u))))
+                    for v in values])
+    band = np.where(classes == OCCUPIED, np.minimum(raw, GREY_OCCUPIED_MAX),
+                    np.where(classes == FREE, np.maximum(raw, GREY_FREE_MIN),
+                             np.clip(raw, GREY_OCCUPIED_MAX + 1, GREY_FREE_MIN - 1)))
+    got = scale_grey(values, classes)
+    assert got.dtype == np.uint8 and np.array_equal(got, band)
+    assert set(np.unique(classes)) >= {OCCUPIED, FREE}
+    with pytest.raises(TypeError, match="integer log-odds units"):
+        scale_grey(values.astype(np.float64), classes)
 
 
 def test_world_resampling_moves_every_cell_where_its_frame_says(intel_map):
