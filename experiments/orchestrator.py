@@ -110,11 +110,13 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
     merger's map stream against end_s."""
     procs: dict[str, subprocess.Popen] = {}
     try:
+        # All at once: each spends seconds importing and loading its kernels, and the others
+        # connect to the sim's hub when it listens (transport.bus.CONNECT_RETRY).
         procs["sim"] = _spawn("sim", config_path, out)
-        _wait_for_port(config.run.hub, procs["sim"])
         procs["merger"] = _spawn("merger", config_path, out)
         for r in config.run.robots:
             procs[r] = _spawn("agent", config_path, out, ["--id", r])
+        _wait_for_port(config.run.hub, procs["sim"])
         # Agents whose SIGKILL is no failure, and the merger's first process if it crashes.
         crashing = set(config.run.crash_times()) | {CRASHED_MERGER}
         restart = (lambda: _spawn("merger", config_path, out, ["--restart"],

@@ -10,7 +10,6 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy import ndimage
 
 from gridmap.cells import LOGODDS
 from gridmap.distance import squared_distance_cells
@@ -157,6 +156,8 @@ SUBBLOCK_REACH = SUBBLOCK_CELLS + 3
 def window_maxima(field: np.ndarray, size: int) -> np.ndarray:
     """M[R, C] = the largest field value in rows R - size .. R - 1 and columns C - size .. C - 1,
     0.0 where those lie outside the field (whose values are >= 0); shape (H + size, W + size)."""
+    from scipy import ndimage  # here, as in smooth_occupancy: a node that never matches skips
+    # scipy.ndimage's 0.5 s of import
     padded = np.pad(field, size)  # zeros on every side
     # maximum_filter1d's window at x with origin -(size // 2) is x .. x + size - 1; padded index
     # x = R is field row R - size.
@@ -399,6 +400,7 @@ class PointsField:
 def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     """Gaussian-blurred occupied indicator scaled so the centre line of a straight one-cell wall
     is 1 (clipped at 1): points on walls score about 1 and Gauss-Newton residuals vanish."""
+    from scipy import ndimage
     field = ndimage.gaussian_filter(occupied.astype(np.float64), sigma_cells)
     return np.minimum(field * math.sqrt(2 * math.pi) * sigma_cells, 1.0)
 

@@ -3,11 +3,14 @@ least squares with an analytic Jacobian and a Huber loss (a wrong edge pulls les
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import csr_matrix
 
 from gridmap.transform import Pose2, wrap_angle, wrap_angles
+
+if TYPE_CHECKING:
+    from scipy.sparse import csr_matrix
 
 
 def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: np.ndarray,
@@ -19,6 +22,8 @@ def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: n
     weights w_xy [1/m] and w_th [1/rad] (one over the standard deviations); residuals beyond
     huber_sigmas count linearly.
     """
+    from scipy.optimize import least_squares  # here: 0.4 s of import a node without loops skips
+
     n = len(poses)
     if n < 2:
         return list(poses)
@@ -56,6 +61,8 @@ def _edge_jacobian(pi: np.ndarray, pj: np.ndarray, ei: np.ndarray, ej: np.ndarra
                    ) -> csr_matrix:
     """d _edge_residuals / d (poses of nodes 1..n-1), sparse: an edge's rows touch its two
     nodes. With a = th_i + z_th, the x, y error is rot(-a) (p_j - p_i)."""
+    from scipy.sparse import csr_matrix
+
     m = len(ei)
     a = pi[:, 2] + z[:, 2]
     ca, sa = np.cos(a), np.sin(a)

@@ -20,7 +20,6 @@ from gridmap.matching import (
     point_to_line,
     pose_prior,
     volume_best,
-    window_maxima,
 )
 from gridmap.paths import (
     coarsen_classes,
@@ -66,7 +65,10 @@ def warm_kernels() -> None:
     hits = np.zeros((8, 8), np.int32)
     point_to_line(occupied[window].copy(), sums[window], sums[window], hits[window], pts, pts,
                   4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
-    volume_best(field, window_maxima(field, BLOCK_REACH), window_maxima(field, SUBBLOCK_REACH),
+    # Maxima of window_maxima's shape and type, not from it: it imports scipy.ndimage, which
+    # costs a node that never matches wide windows 0.5 s of start-up.
+    volume_best(field, np.zeros((8 + BLOCK_REACH, 8 + BLOCK_REACH)),
+                np.zeros((8 + SUBBLOCK_REACH, 8 + SUBBLOCK_REACH)),
                 pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01, 1.0, np.ones((3, 3, 3), bool))
     view_coverage(classes, (32, 32), np.array([33]), np.array([33]), 4.0)
     GainMap(classes, 2).gain((32, 32))

@@ -25,6 +25,12 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
+# A node may start before its hub listens (a run starts all its processes at once): it tries
+# to connect again after 50 ms, then at most every 400 ms, where Zenoh's default waits 1 s,
+# then up to 4 s, after a failed try.
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 400, "period_increase_factor": 2.0}
+
+
 def session_config(connect: list[str], listen: list[str], mode: str = "peer") -> zenoh.Config:
     """A Zenoh config with explicit endpoints, multicast scouting off and shared memory off."""
     if mode not in ("peer", "client", "router"):
@@ -32,6 +38,7 @@ def session_config(connect: list[str], listen: list[str], mode: str = "peer") ->
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
