@@ -89,8 +89,21 @@ def _entity_columns(path) -> dict:
             if name == "sim_time":
                 values = (batch.column(name).cast("int64").to_numpy() / 1e9).tolist()
             elif ":" in name:
-                values = batch.column(name).to_pylist()
+                values = _rows(batch.column(name))
             else:
                 continue
             columns.setdefault(name, []).extend(values[k] for k in order)
     return out
+
+
+def _rows(column) -> list:
+    """Each row's component instances. Image buffers (lists of integers) come as NumPy arrays:
+    to_pylist would make a Python int of every pixel (20 s for the Intel replay's maps)."""
+    import pyarrow as pa
+
+    t = column.type
+    if not (pa.types.is_list(t) and pa.types.is_list(t.value_type)
+            and pa.types.is_integer(t.value_type.value_type)):
+        return column.to_pylist()
+    return [[instance.values.to_numpy() for instance in row.values] if row.is_valid else None
+            for row in column]
