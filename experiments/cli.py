@@ -289,8 +289,8 @@ def _cmd_sim(args) -> int:
 
     c = _node_config(args)
     # With a coverage stop the sim waits for the monitor's verdict on each map update.
-    verdict_every = (max(1, round(c.merger.map_period_s / c.sim.tick_s))
-                     if c.run.stop_at_coverage > 0 else 0)
+    verdict_every = (c.merger.map_every_ticks(c.sim.tick_s) if c.run.stop_at_coverage > 0
+                     else 0)
     return run_sim(c.run, c.sim, verdict_every, c.link)
 
 

@@ -27,12 +27,13 @@ from sim.worlds import World, depot_starts, load_world, spread_starts
 from transport.bus import Bus, free_tcp_port
 from transport.codec import DecodeError
 from transport.keys import Keys
-from transport.messages import MapUpdate, Verdict
+from transport.messages import Clock, MapUpdate, Verdict
 
 log = logging.getLogger(__name__)
 SHUTDOWN_GRACE_S = 60.0
 CRASHED_MERGER = "merger-crashed"  # the merger's first process, once run.faults crashed it
 STARTUP_LIMIT_S = 60.0
+MAP_TAIL_LIMIT_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -187,12 +188,16 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
     stop_at = config.run.stop_at_coverage
     if stop_at > 0 and monitor is None:
         raise ValueError("run.stop_at_coverage needs a monitor (a simulated world's truth)")
+    uses_maps = monitor is not None or progress or recorder is not None
+    stream = _MapStream(config.merger.map_every_ticks(tick_s))
     try:
         bus.subscribe(keys.map)
+        if uses_maps:
+            bus.subscribe(keys.clock)  # its end says which map update is the last
         if stop_at > 0:  # the sim waits for the monitor's verdicts (and for it to be ready)
             bus.announce_alive()
         last_print = 0.0
-        while procs["sim"].poll() is None:
+        while procs["sim"].poll() is None or not stream.read_out(procs["merger"]):
             merger = procs["merger"]
             if (restart_merger is not None and CRASHED_MERGER not in procs
                     and merger.poll() == -signal.SIGKILL):  # the crash run.faults asked for
@@ -204,14 +209,19 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                        f"{p.log_file.name}")  # type: ignore[attr-defined]
             ev = bus.next_event(0.2)
-            if ev is None or ev.kind != "msg" or (monitor is None and not progress
-                                                  and recorder is None):
+            if ev is None or ev.kind != "msg" or not uses_maps:
                 continue
             try:
+                if ev.key == keys.clock:
+                    clock = Clock.decode(ev.payload)
+                    if clock.end:
+                        stream.ends_after(clock.tick)
+                    continue
                 update = MapUpdate.decode(ev.payload)
             except DecodeError as e:
-                log.warning("monitor dropped a bad map update: %s", e)
+                log.warning("monitor dropped a bad message on %s: %s", ev.key, e)
                 continue
+            stream.handled = max(stream.handled, update.tick)
             if monitor is None:  # a replay: its recording, and its sim time as progress
                 if recorder is not None:
                     recorder.on_map_update(update, tick_s)
@@ -238,6 +248,41 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                                f"{procs['sim'].log_file.name}")  # type: ignore[attr-defined]
     finally:
         bus.close()
+
+
+@dataclass
+class _MapStream:
+    """How far the monitor has read the merger's map stream (one update every map_every
+    ticks). The sim exits soon after its last tick, when the merger's last map updates may
+    still be in flight or in the monitor's inbox: the monitor reads on until it has handled
+    the last one (else a loaded machine drops the last timeline rows, and with them, say, the
+    time to 90 % coverage)."""
+
+    map_every: int
+    handled: int = -1  # tick of the newest update handled
+    last: int | None = None  # tick of the last update the merger published, once known
+    tail_deadline: float | None = None
+
+    def ends_after(self, ticks: int) -> None:
+        """The sim's end clock: ticks 0 .. ticks - 1 were done, the merger's map update of
+        each multiple of map_every among them published before the tick's done."""
+        self.last = (ticks - 1) // self.map_every * self.map_every
+
+    def read_out(self, merger: subprocess.Popen) -> bool:
+        """Nothing more to wait for: no end clock came (the run broke off), the last update
+        is handled, or the merger exited MAP_TAIL_LIMIT_S ago without it (one lost in a merger
+        crash late in the run)."""
+        if self.last is None or self.handled >= self.last:
+            return True
+        if merger.poll() is None:
+            return False
+        if self.tail_deadline is None:
+            self.tail_deadline = time.monotonic() + MAP_TAIL_LIMIT_S
+        if time.monotonic() < self.tail_deadline:
+            return False
+        log.warning("monitor: the map update of tick %d never came (last handled: %d)",
+                    self.last, self.handled)
+        return True
 
 
 def _exited_well(name: str, returncode: int, crashing: set[str]) -> bool:

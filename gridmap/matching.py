@@ -197,14 +197,22 @@ def volume_best(field, maxima, fine_maxima, px, py, x0, y0, th0, half_cells, n_t
     Blocks are searched best bound first: once a bound falls below the best score, no later
     block can hold it. A block's sub-blocks are bounded alike, and in a sub-block a pose whose
     partial sum cannot reach the best is left as in correlative_search; one that ties the best
-    is scored in full, for its index."""
-    v_max = field_max * (1.0 + 1e-12) + 1e-12
+    is scored in full, for its index. Two searches of one window (the best, then the best far
+    from it) share volume_bounds' work: call it once and volume_search for each."""
+    rotated, bounds = volume_bounds(maxima, px, py, x0, y0, th0, half_cells, n_th, step_th)
+    return volume_search(field, fine_maxima, rotated, bounds, x0, y0, half_cells, n_th,
+                         field_max, among)
+
+
+@njit(cache=True)
+def volume_bounds(maxima, px, py, x0, y0, th0, half_cells, n_th, step_th):
+    """volume_best's first step: the rotated points of every angle, (angles, 4, points): cos
+    px, sin px, cos py, sin py, and the upper bound of every block, by angle, row, column."""
     n_off = 2 * half_cells + 1
     n_ang = 2 * n_th + 1
     nb = (n_off + BLOCK_CELLS - 1) // BLOCK_CELLS
-    per = BLOCK_CELLS // SUBBLOCK_CELLS  # sub-blocks along a block's side
     n = px.shape[0]
-    rotated = np.empty((n_ang, 4, n))  # cos px, sin px, cos py, sin py: _bounded_score's
+    rotated = np.empty((n_ang, 4, n))
     bounds = np.empty(n_ang * nb * nb)
     for a in range(n_ang):
         th = th0 + (a - n_th) * step_th
@@ -219,6 +227,19 @@ def volume_best(field, maxima, fine_maxima, px, py, x0, y0, th0, half_cells, n_t
                 bounds[(a * nb + jb) * nb + ib] = _block_bound(
                     maxima, BLOCK_REACH, rotated[a, 0], rotated[a, 1], rotated[a, 2], rotated[a, 3],
                     x0 + (ib * BLOCK_CELLS - half_cells), y0 + (jb * BLOCK_CELLS - half_cells))
+    return rotated, bounds
+
+
+@njit(cache=True)
+def volume_search(field, fine_maxima, rotated, bounds, x0, y0, half_cells, n_th, field_max,
+                  among):
+    """volume_best's search, on volume_bounds' rotated points and block bounds of the same
+    window (x0, y0, half_cells, n_th)."""
+    v_max = field_max * (1.0 + 1e-12) + 1e-12
+    n_off = 2 * half_cells + 1
+    n_ang = 2 * n_th + 1
+    nb = (n_off + BLOCK_CELLS - 1) // BLOCK_CELLS
+    per = BLOCK_CELLS // SUBBLOCK_CELLS  # sub-blocks along a block's side
     best = -1.0
     best_index = n_ang * n_off * n_off
     fine = np.empty(per * per)
@@ -381,15 +402,17 @@ class PointsField:
         n_th = int(round(window_rad / step_rad))
         # The window's best pose, then the best score far from it.
         shape = (2 * n_th + 1, 2 * half + 1, 2 * half + 1)
-        search = (self.field, self.maxima, self.fine_maxima, px, py, x0, y0, guess[2], half,
-                  n_th, step_rad, self.field_max)
-        a, j, i, _ = volume_best(*search, np.ones(shape, bool))
+        rotated, bounds = volume_bounds(self.maxima, px, py, x0, y0, guess[2], half, n_th,
+                                        step_rad)
+        search = (self.field, self.fine_maxima, rotated, bounds, x0, y0, half, n_th,
+                  self.field_max)
+        a, j, i, _ = volume_search(*search, np.ones(shape, bool))
         rival = 0.0
         if apart_m is not None:
             aa, jj, ii = np.ogrid[:shape[0], :shape[1], :shape[2]]
             far = (np.hypot(ii - i, jj - j) * self.res > apart_m) | \
                 (np.abs(aa - a) * step_rad > apart_rad)
-            rival = max(volume_best(*search, far)[3], 0.0) / max(px.size, 1)
+            rival = max(volume_search(*search, far)[3], 0.0) / max(px.size, 1)
         x, y, th = gauss_newton(self.field, px, py, x0 + i - half, y0 + j - half,
                                 guess[2] + (a - n_th) * step_rad, 10)
         score = float(score_points(self.field, px, py, x, y, th)) / max(px.size, 1)

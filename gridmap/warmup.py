@@ -19,7 +19,8 @@ from gridmap.matching import (
     gauss_newton,
     point_to_line,
     pose_prior,
-    volume_best,
+    volume_bounds,
+    volume_search,
 )
 from gridmap.paths import (
     coarsen_classes,
@@ -67,8 +68,9 @@ def warm_kernels() -> None:
                   4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
     # Maxima of window_maxima's shape and type, not from it: it imports scipy.ndimage, which
     # costs a node that never matches wide windows 0.5 s of start-up.
-    volume_best(field, np.zeros((8 + BLOCK_REACH, 8 + BLOCK_REACH)),
-                np.zeros((8 + SUBBLOCK_REACH, 8 + SUBBLOCK_REACH)),
-                pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01, 1.0, np.ones((3, 3, 3), bool))
+    rotated, bounds = volume_bounds(np.zeros((8 + BLOCK_REACH, 8 + BLOCK_REACH)), pts, pts,
+                                    4.0, 4.0, 0.0, 1, 1, 0.01)
+    volume_search(field, np.zeros((8 + SUBBLOCK_REACH, 8 + SUBBLOCK_REACH)), rotated, bounds,
+                  4.0, 4.0, 1, 1, 1.0, np.ones((3, 3, 3), bool))
     view_coverage(classes, (32, 32), np.array([33]), np.array([33]), 4.0)
     GainMap(classes, 2).gain((32, 32))

@@ -57,3 +57,7 @@ class MergerConfig:
                self.goal_flip_limit) < 1:
             raise ValueError("merger.frontier_min_cells, planning_factor, end_after_rounds, "
                              "goal_flip_limit must be >= 1")
+
+    def map_every_ticks(self, tick_s: float) -> int:
+        """The merger publishes its map update on the ticks that are multiples of this."""
+        return max(1, round(self.map_period_s / tick_s))

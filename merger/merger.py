@@ -112,7 +112,7 @@ class Merger:
         # or "lost" (the robot went with it).
         self.goal_log: list[tuple[float, str, int, str, float, float]] = []
         self.assign_every = max(1, round(config.assign_period_s / tick_s))
-        self.map_every = max(1, round(config.map_period_s / tick_s))
+        self.map_every = config.map_every_ticks(tick_s)
         self.strategy = make_strategy(config.strategy, config)
         self.assign_compute_s = 0.0  # wall time in assignment (a compute-time figure)
         self.rounds_without_frontier = 0

@@ -39,6 +39,11 @@ def _twin_runs(tmp_path, faults: list[str], **tables) -> list:
             for k in "ab"]
     a, b = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS} for r in runs)
     assert a == b  # the crash happens at the same tick in every run, and so does what follows
+    for r in runs:  # the monitor read the merger's last map update (one every 10 ticks)
+        sim = json.loads((r.out_dir / "nodes" / "sim.json").read_text())
+        done = sim["ticks"] + round(sim["drain_time_s"] / 0.1)  # ticks 0 .. done - 1
+        last_row = (r.out_dir / "timeline.csv").read_text().splitlines()[-1]
+        assert float(last_row.split(",")[0]) == round((done - 1) // 10 * 1.0, 6)
     return runs
 
 

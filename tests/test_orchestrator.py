@@ -1,0 +1,45 @@
+"""The orchestrator's pure parts: how far the monitor reads the merger's map stream."""
+
+import subprocess
+import sys
+import time
+
+from experiments import orchestrator
+from experiments.orchestrator import _MapStream
+
+
+def _process(seconds: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", f"import time; time.sleep({seconds})"])
+
+
+def test_the_monitor_reads_to_the_last_map_update_the_end_clock_implies(monkeypatch):
+    merger = _process(30.0)
+    try:
+        stream = _MapStream(map_every=10)
+        assert stream.read_out(merger)  # no end clock: a run that broke off, nothing to wait for
+        stream.ends_after(400)  # ticks 0 .. 399 done: updates of 0, 10, .., 390
+        assert stream.last == 390
+        stream.handled = 380
+        assert not stream.read_out(merger)
+        stream.handled = 390
+        assert stream.read_out(merger)
+        for ticks, last in ((395, 390), (391, 390), (1, 0), (10, 0), (11, 10)):
+            stream.ends_after(ticks)
+            assert stream.last == last, ticks
+    finally:
+        merger.kill()
+        merger.wait()
+
+
+def test_an_update_lost_with_the_merger_is_waited_for_only_so_long(monkeypatch):
+    monkeypatch.setattr(orchestrator, "MAP_TAIL_LIMIT_S", 0.3)
+    merger = _process(0.0)
+    merger.wait()
+    stream = _MapStream(map_every=10, handled=370)
+    stream.ends_after(400)
+    start = time.monotonic()
+    assert not stream.read_out(merger)
+    while not stream.read_out(merger):
+        assert time.monotonic() - start < 5.0
+        time.sleep(0.05)
+    assert time.monotonic() - start >= 0.3
