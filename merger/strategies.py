@@ -25,6 +25,7 @@ package in the group "fleetmap.strategies" (see README: Your own strategy).
 
 from __future__ import annotations
 
+import importlib
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -32,11 +33,9 @@ from importlib import metadata
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from gridmap.gain import GainMap, view_coverage
 from gridmap.paths import coarsen_classes
-from gridmap.rooms import RoomMap, frontier_rooms
 from merger.assignment import AssignmentProblem, Candidate
 
 if TYPE_CHECKING:
@@ -83,6 +82,8 @@ def one_to_one(costs: dict[str, dict[int, float]]) -> dict[str, int]:
     """The optimal one-to-one matching of robots to options (scipy's linear_sum_assignment)
     given each robot's cost [m] per option it can reach: {robot: option}. A robot is left out
     when the options run out or none of those left to it is reachable."""
+    from scipy.optimize import linear_sum_assignment  # see _load_at_start
+
     robots = sorted(costs)
     options = sorted({o for r in robots for o in costs[r]})
     unreachable = 1e9  # larger than any path cost; such pairs are never kept
@@ -124,8 +125,21 @@ class Greedy(Strategy):
         return self.sequential(problem, lambda x: utility[x.frontier], discount)
 
 
+def _load_at_start(*modules: str) -> None:
+    """Import what a strategy needs when the merger makes it, before it reports ready, not in
+    its first assignment tick. Not at this module's top: agents and the sim load it with the
+    run's configuration (MergerConfig checks the strategy's name) and would pay for scipy's
+    optimize and ndimage (about 1 s of start-up each) without assigning anything."""
+    for name in modules:
+        importlib.import_module(name)
+
+
 class Hungarian(Strategy):
     name = "hungarian"
+
+    def __init__(self, config: MergerConfig):
+        super().__init__(config)
+        _load_at_start("scipy.optimize")
 
     def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
         robots = problem.robots()
@@ -172,9 +186,15 @@ class InformationGain(Strategy):
 class Rooms(Strategy):
     name = "rooms"
 
+    def __init__(self, config: MergerConfig):
+        super().__init__(config)
+        _load_at_start("scipy.optimize", "gridmap.rooms")
+
     def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
         """Hungarian on robots x rooms, the cost of a room being the robot's cheapest frontier
         in it; robots left over when rooms run out are matched again, rooms reused."""
+        from gridmap.rooms import RoomMap, frontier_rooms  # see _load_at_start
+
         factor = self.config.planning_factor  # rooms need no finer cells than planning
         rooms = RoomMap(coarsen_classes(problem.classes, factor), problem.res_m * factor,
                         self.config.passage_width_m)
