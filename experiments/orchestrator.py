@@ -255,8 +255,8 @@ class _MapStream:
     """How far the monitor has read the merger's map stream (one update every map_every
     ticks). The sim exits soon after its last tick, when the merger's last map updates may
     still be in flight or in the monitor's inbox: the monitor reads on until it has handled
-    the last one (else a loaded machine drops the last timeline rows, and with them, say, the
-    time to 90 % coverage)."""
+    the last one (else the last timeline row can be lost, and with it, say, the time to 90 %
+    coverage: seen once in CI, in one of two twin runs)."""
 
     map_every: int
     handled: int = -1  # tick of the newest update handled

@@ -423,7 +423,7 @@ class PointsField:
 def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     """Gaussian-blurred occupied indicator scaled so the centre line of a straight one-cell wall
     is 1 (clipped at 1): points on walls score about 1 and Gauss-Newton residuals vanish."""
-    from scipy import ndimage
+    from scipy import ndimage  # here: see window_maxima
     field = ndimage.gaussian_filter(occupied.astype(np.float64), sigma_cells)
     return np.minimum(field * math.sqrt(2 * math.pi) * sigma_cells, 1.0)
 

@@ -129,7 +129,7 @@ def _load_at_start(*modules: str) -> None:
     """Import what a strategy needs when the merger makes it, before it reports ready, not in
     its first assignment tick. Not at this module's top: agents and the sim load it with the
     run's configuration (MergerConfig checks the strategy's name) and would pay for scipy's
-    optimize and ndimage (about 1 s of start-up each) without assigning anything."""
+    optimize and ndimage (about 1 s of start-up, together) without assigning anything."""
     for name in modules:
         importlib.import_module(name)
 

@@ -12,7 +12,7 @@ def _process(seconds: float) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", f"import time; time.sleep({seconds})"])
 
 
-def test_the_monitor_reads_to_the_last_map_update_the_end_clock_implies(monkeypatch):
+def test_the_monitor_reads_to_the_last_map_update_the_end_clock_implies():
     merger = _process(30.0)
     try:
         stream = _MapStream(map_every=10)
