@@ -1,11 +1,15 @@
-"""The orchestrator's pure parts: how far the monitor reads the merger's map stream."""
+"""The orchestrator's parts that need no Zenoh session: how far the monitor reads the merger's
+map stream, and where a run's hub port comes from."""
 
+import socket
 import subprocess
 import sys
 import time
 
 from experiments import orchestrator
 from experiments.orchestrator import _MapStream
+from transport import bus
+from transport.bus import HUB_PORTS_FROM, ephemeral_ports_from, free_tcp_port
 
 
 def _process(seconds: float) -> subprocess.Popen:
@@ -43,3 +47,18 @@ def test_an_update_lost_with_the_merger_is_waited_for_only_so_long(monkeypatch):
         assert time.monotonic() - start < 5.0
         time.sleep(0.05)
     assert time.monotonic() - start >= 0.3
+
+
+def test_hub_ports_lie_below_the_ephemeral_range_and_are_free(monkeypatch):
+    top = ephemeral_ports_from()
+    assert HUB_PORTS_FROM < top <= 65535
+    for _ in range(50):  # no node's own listener (port 0) can be given a hub's port
+        port = free_tcp_port()
+        assert HUB_PORTS_FROM <= port < top
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        busy = taken.getsockname()[1]
+        taken.listen()
+        draws = iter([busy, HUB_PORTS_FROM + 7])
+        monkeypatch.setattr(bus.random, "randrange", lambda lo, hi: next(draws))
+        assert free_tcp_port() == HUB_PORTS_FROM + 7  # the port in use was passed over

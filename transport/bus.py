@@ -6,9 +6,11 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import random
 import socket
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -18,11 +20,36 @@ from transport.keys import Keys
 log = logging.getLogger(__name__)
 
 
+HUB_PORTS_FROM = 10000  # hub ports are drawn from here up to the kernel's ephemeral range
+
+
+def ephemeral_ports_from() -> int:
+    """The lowest port the kernel hands out for port 0 (Linux's ip_local_port_range; 32768,
+    Linux's default, where that cannot be read)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now (for a run's hub)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that is free right now (for a run's hub), below the ephemeral
+    range. A run starts all its nodes at once and each listens on port 0 as well: an ephemeral
+    port could be the very one chosen for the hub, taken before the sim binds it."""
+    top = ephemeral_ports_from()
+    if top <= HUB_PORTS_FROM:
+        raise RuntimeError(f"the ephemeral port range starts at {top}: no room below it for "
+                           f"hub ports (from {HUB_PORTS_FROM})")
+    for _ in range(200):
+        port = random.randrange(HUB_PORTS_FROM, top)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue  # in use
+            return port
+    raise RuntimeError(f"no free TCP port on 127.0.0.1 in {HUB_PORTS_FROM}..{top - 1} "
+                       "after 200 tries")
 
 
 # A node may start before its hub listens (a run starts all its processes at once): it tries
