@@ -156,8 +156,7 @@ SUBBLOCK_REACH = SUBBLOCK_CELLS + 3
 def window_maxima(field: np.ndarray, size: int) -> np.ndarray:
     """M[R, C] = the largest field value in rows R - size .. R - 1 and columns C - size .. C - 1,
     0.0 where those lie outside the field (whose values are >= 0); shape (H + size, W + size)."""
-    from scipy import ndimage  # here, as in smooth_occupancy: a node that never matches skips
-    # scipy.ndimage's 0.5 s of import
+    from scipy import ndimage  # here, not at the top: 0.5 s of start-up a node that never matches
     padded = np.pad(field, size)  # zeros on every side
     # maximum_filter1d's window at x with origin -(size // 2) is x .. x + size - 1; padded index
     # x = R is field row R - size.
