@@ -130,6 +130,9 @@ def _build_parser() -> argparse.ArgumentParser:
             node.add_argument("--restart", action="store_true",
                               help="started again after the crash run.faults asks for: "
                                    "rebuild the layers from the agents' snapshots")
+            node.add_argument("--monitored", action="store_true",
+                              help="a monitor follows the map stream (started by run): wait "
+                                   "for its subscription before reporting ready")
 
     router = sub.add_parser("router", help="a Zenoh router for nodes on several machines")
     router.add_argument("--listen", default="tcp/0.0.0.0:7447", help="endpoint to listen on")
@@ -298,7 +301,8 @@ def _cmd_merger(args) -> int:
     from merger.node import run_merger
 
     c = _node_config(args)
-    return run_merger(c.run, c.merger, c.sim.tick_s, c.link, restart=args.restart)
+    return run_merger(c.run, c.merger, c.sim.tick_s, c.link, restart=args.restart,
+                      monitored=args.monitored)
 
 
 def _cmd_agent(args) -> int:

@@ -18,6 +18,7 @@ from pathlib import Path
 from experiments.config import RunConfig, write_config
 from experiments.data import resolve_world
 from experiments.environment import environment_record
+from experiments.launcher import Launcher, Node, kill_node, make_launcher
 from experiments.monitor import Monitor
 from experiments.outputs import write_outputs
 from experiments.recorder import Recorder, check_mode
@@ -109,25 +110,31 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
     """Start sim, merger and agents, follow the run until the sim ends, then stop them all.
     Without a monitor (no truth: a replayed log) the progress line shows the sim time of the
     merger's map stream against end_s."""
-    procs: dict[str, subprocess.Popen] = {}
+    launcher = make_launcher([sys.executable, "-P"],
+                             fleetmap_env(NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
+                             out / "logs")
+    procs: dict[str, Node] = {}
+    # The map updates are changes since the last: a monitor that follows them needs them all.
+    watched = ["--monitored"] if _follows_maps(monitor, progress, recorder) else []
     try:
-        # All at once: each spends seconds importing and loading its kernels, and the others
-        # connect to the sim's hub when it listens (transport.bus.CONNECT_RETRY).
-        procs["sim"] = _spawn("sim", config_path, out)
-        procs["merger"] = _spawn("merger", config_path, out)
+        # All at once: the others connect to the sim's hub when it listens
+        # (transport.bus.CONNECT_RETRY).
+        procs["sim"] = _spawn(launcher, "sim", config_path, out)
+        procs["merger"] = _spawn(launcher, "merger", config_path, out, watched, name="merger")
         for r in config.run.robots:
-            procs[r] = _spawn("agent", config_path, out, ["--id", r])
+            procs[r] = _spawn(launcher, "agent", config_path, out, ["--id", r])
         _wait_for_port(config.run.hub, procs["sim"])
         # Agents whose SIGKILL is no failure, and the merger's first process if it crashes.
         crashing = set(config.run.crash_times()) | {CRASHED_MERGER}
-        restart = (lambda: _spawn("merger", config_path, out, ["--restart"],
-                                  name="merger-restarted")
+        restart = (lambda: _spawn(launcher, "merger", config_path, out,
+                                  ["--restart", *watched], name="merger-restarted")
                    ) if config.run.merger_crash_time() is not None else None
         _monitor_until_sim_exits(config, monitor, procs, progress, crashing, end_s, recorder,
                                  restart)
         _wait_all(procs, SHUTDOWN_GRACE_S, crashing)
     finally:
         _kill_all(procs)
+        launcher.close()
 
 
 # Where this process imported fleetmap from (site-packages, or the checkout of an editable
@@ -149,26 +156,27 @@ def fleetmap_env(**extra: str) -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=path, **extra)
 
 
-def _spawn(role: str, config_path: Path, out: Path, extra: list[str] | None = None,
-           name: str | None = None) -> subprocess.Popen:
+def _spawn(launcher: Launcher, role: str, config_path: Path, out: Path,
+           extra: list[str] | None = None, name: str | None = None) -> Node:
     """Start a node; its output goes to OUT/logs/<name>.log (name: its robot id, or role)."""
     name = name or (extra[-1] if extra else role)
-    logf = open(out / "logs" / f"{name}.log", "w")  # noqa: SIM115 (closed with the process)
-    proc = subprocess.Popen(fleetmap_command(role, "--config", str(config_path), *(extra or [])),
-                            stdout=logf, stderr=subprocess.STDOUT,
-                            env=fleetmap_env(NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
-                            start_new_session=True)
-    proc.log_file = logf  # type: ignore[attr-defined]
-    return proc
+    return launcher.start([role, "--config", str(config_path), *(extra or [])],
+                          out / "logs" / f"{name}.log")
 
 
-def _wait_for_port(hub: str, proc: subprocess.Popen) -> None:
+def _follows_maps(monitor: Monitor | None, progress: bool, recorder: Recorder | None) -> bool:
+    """Whether the orchestrator reads the merger's map stream: to score it against the truth,
+    to show progress, or to record it."""
+    return monitor is not None or progress or recorder is not None
+
+
+def _wait_for_port(hub: str, proc: Node) -> None:
     host, port = hub.removeprefix("tcp/").rsplit(":", 1)
     deadline = time.monotonic() + STARTUP_LIMIT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"the sim exited with code {proc.returncode} before listening; "
-                               f"see {proc.log_file.name}")  # type: ignore[attr-defined]
+                               f"see {proc.log_path}")
         with socket.socket() as s:
             if s.connect_ex((host, int(port))) == 0:
                 return
@@ -177,10 +185,10 @@ def _wait_for_port(hub: str, proc: subprocess.Popen) -> None:
 
 
 def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
-                             procs: dict[str, subprocess.Popen], progress: bool,
+                             procs: dict[str, Node], progress: bool,
                              crashing: set[str], end_s: float | None = None,
                              recorder: Recorder | None = None,
-                             restart_merger: Callable[[], subprocess.Popen] | None = None
+                             restart_merger: Callable[[], Node] | None = None
                              ) -> None:
     keys = Keys(config.run.run_id)
     bus = Bus(keys, "monitor", config.run.hub)
@@ -188,7 +196,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
     stop_at = config.run.stop_at_coverage
     if stop_at > 0 and monitor is None:
         raise ValueError("run.stop_at_coverage needs a monitor (a simulated world's truth)")
-    uses_maps = monitor is not None or progress or recorder is not None
+    uses_maps = _follows_maps(monitor, progress, recorder)
     stream = _MapStream(config.merger.map_every_ticks(tick_s))
     try:
         bus.subscribe(keys.map)
@@ -207,7 +215,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
             for name, p in procs.items():
                 if p.poll() is not None and not _exited_well(name, p.returncode, crashing):
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
-                                       f"{p.log_file.name}")  # type: ignore[attr-defined]
+                                       f"{p.log_path}")
             ev = bus.next_event(0.2)
             if ev is None or ev.kind != "msg" or not uses_maps:
                 continue
@@ -245,7 +253,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
             print()
         if procs["sim"].returncode != 0:
             raise RuntimeError(f"the sim exited with code {procs['sim'].returncode}; see "
-                               f"{procs['sim'].log_file.name}")  # type: ignore[attr-defined]
+                               f"{procs['sim'].log_path}")
     finally:
         bus.close()
 
@@ -268,7 +276,7 @@ class _MapStream:
         each multiple of map_every among them published before the tick's done."""
         self.last = (ticks - 1) // self.map_every * self.map_every
 
-    def read_out(self, merger: subprocess.Popen) -> bool:
+    def read_out(self, merger: Node) -> bool:
         """Nothing more to wait for: no end clock came (the run broke off), the last update
         is handled, or the merger exited MAP_TAIL_LIMIT_S ago without it (one lost in a merger
         crash late in the run)."""
@@ -290,7 +298,7 @@ def _exited_well(name: str, returncode: int, crashing: set[str]) -> bool:
     return returncode == 0 or (name in crashing and returncode == -signal.SIGKILL)
 
 
-def _wait_all(procs: dict[str, subprocess.Popen], limit_s: float, crashing: set[str]) -> None:
+def _wait_all(procs: dict[str, Node], limit_s: float, crashing: set[str]) -> None:
     deadline = time.monotonic() + limit_s
     for name, p in procs.items():
         try:
@@ -299,15 +307,11 @@ def _wait_all(procs: dict[str, subprocess.Popen], limit_s: float, crashing: set[
             raise RuntimeError(f"node {name} did not finish within {limit_s} s of the end") from e
         if not _exited_well(name, p.returncode, crashing):
             raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
-                               f"{p.log_file.name}")  # type: ignore[attr-defined]
+                               f"{p.log_path}")
 
 
-def _kill_all(procs: dict[str, subprocess.Popen]) -> None:
+def _kill_all(procs: dict[str, Node]) -> None:
     for p in procs.values():
         if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+            kill_node(p.pid)
             p.wait()
-        p.log_file.close()  # type: ignore[attr-defined]

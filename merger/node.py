@@ -53,10 +53,13 @@ def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
 
 
 def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
-               link: LinkConfig = PERFECT_LINK, restart: bool = False) -> int:
+               link: LinkConfig = PERFECT_LINK, restart: bool = False,
+               monitored: bool = False) -> int:
     """Run the merger until the sim ends the run. run.faults may crash it at a tick ("merger@T");
     restart: it is the merger started again after that crash, and rebuilds every layer from the
-    agents' snapshots before it handles that tick."""
+    agents' snapshots before it handles that tick. monitored: a monitor follows the map stream
+    (fleetmap run); the merger waits for its subscription before it reports ready, as the
+    updates are changes since the last one and the monitor needs every one."""
     crash_at = run.merger_crash_time()
     if restart and crash_at is None:
         raise ValueError("a merger restart needs run.faults to say when the merger crashed")
@@ -75,7 +78,8 @@ def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
         bus.watch_nodes()
         gone = _gone_before(run, crash_k, tick_s) if restart else set()
         bus.wait_for_subscribers([keys.robot(r, c) for r in run.robots if r not in gone
-                                  for c in ("goal", "ack")] + [keys.done])
+                                  for c in ("goal", "ack")] + [keys.done]
+                                 + ([keys.map] if monitored else []))
         inbound = ByteCounter()
         resume = (_rebuild(bus, keys, merger, run, crash_k, gone, bad, inbound) if restart
                   else None)

@@ -45,6 +45,7 @@ def test_all_outputs_are_written(small_run):
         assert (out / name).exists(), name
     rows = (out / "timeline.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,coverage")
+    assert rows[1].startswith("0.0,")  # the merger waited for the monitor: it has tick 0
     assert len(rows) - 1 >= int(small_run.metrics["sim_time_s"]) - 1
 
 

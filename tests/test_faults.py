@@ -42,8 +42,9 @@ def _twin_runs(tmp_path, faults: list[str], **tables) -> list:
     for r in runs:  # the monitor read the merger's last map update (one every 10 ticks)
         sim = json.loads((r.out_dir / "nodes" / "sim.json").read_text())
         done = sim["ticks"] + round(sim["drain_time_s"] / 0.1)  # ticks 0 .. done - 1
-        last_row = (r.out_dir / "timeline.csv").read_text().splitlines()[-1]
-        assert float(last_row.split(",")[0]) == round((done - 1) // 10 * 1.0, 6)
+        rows = (r.out_dir / "timeline.csv").read_text().splitlines()
+        assert float(rows[-1].split(",")[0]) == round((done - 1) // 10 * 1.0, 6)
+        assert rows[1].startswith("0.0,")  # and the first: updates are changes since the last
     return runs
 
 

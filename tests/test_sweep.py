@@ -191,11 +191,13 @@ def _metrics(folder: Path, rows: list[dict]) -> list[dict]:
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.sim
-def test_sweeps_are_bit_identical_across_jobs_resume_and_collect(tmp_path, monkeypatch,
-                                                                 caplog, older_cpus):
+def test_sweeps_are_bit_identical_across_jobs_node_starts_resume_and_collect(
+        tmp_path, monkeypatch, caplog, older_cpus):
     s = scenario(TINY, "tiny")
     one = run_sweep(s, tmp_path / "one", jobs=1, progress=False, plots=False)
-    two = run_sweep(s, tmp_path / "two", jobs=2, progress=False)
+    with monkeypatch.context() as m:  # nodes as their own interpreters, not forked
+        m.setenv("FLEETMAP_NODE_START", "exec")
+        two = run_sweep(s, tmp_path / "two", jobs=2, progress=False)
     assert not one.failed and len(one.rows) == 2
     assert _metrics(one.out_dir, one.rows) == _metrics(two.out_dir, two.rows)
     for r in one.rows:  # the coverage stop ends a run one map period after the crossing
