@@ -207,6 +207,7 @@ def _run_child(argv: list[str], log_path: str) -> None:
         os.dup2(null_fd, 0)  # not the zygote's request pipe
         os.close(null_fd)
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        _name_process(argv)
         import logging
 
         from experiments.cli import main
@@ -227,11 +228,24 @@ def _run_child(argv: list[str], log_path: str) -> None:
         os._exit(code)
 
 
+def _name_process(argv: list[str]) -> None:
+    """Name the node for ps and top (Linux: its comm, 15 bytes), which would otherwise show
+    every node as the zygote: fleetmap-sim, fleetmap-merger, fleetmap-<robot id>."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    name = argv[argv.index("--id") + 1] if "--id" in argv else argv[0]
+    pr_set_name = 15
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(pr_set_name, f"fleetmap-{name}".encode()[:15], 0, 0, 0)
+
+
 def serve() -> None:
     """The zygote: preload, then fork a node per request line until stdin ends; report each
     node's pid and, when it ends, its exit code. At the end of stdin, kill the nodes left."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the orchestrator ends it, not a Ctrl-C
-    replies = os.fdopen(os.dup(1), "w", buffering=1)
+    replies = _Replies(os.dup(1))
     os.dup2(2, 1)  # anything else printed goes to the zygote's log, not into the replies
     _preload()
     running: set[int] = set()
@@ -249,10 +263,10 @@ def serve() -> None:
                     request = json.loads(line)
                     pid = os.fork()
                     if pid == 0:
-                        replies.close()
+                        replies.file.close()
                         _run_child(request["argv"], request["log"])
                     running.add(pid)
-                    replies.write(json.dumps({"pid": pid}) + "\n")
+                    replies.send({"pid": pid})
                 if not open_input:
                     for pid in running:
                         kill_node(pid)
@@ -261,14 +275,29 @@ def serve() -> None:
         _reap(running, replies)
 
 
-def _reap(running: set[int], replies) -> None:
+def _reap(running: set[int], replies: _Replies) -> None:
     while running:
         pid, status = os.waitpid(-1, os.WNOHANG)
         if pid == 0:
             return
         running.discard(pid)
-        replies.write(json.dumps({"exited": pid, "code": os.waitstatus_to_exitcode(status)})
-                      + "\n")
+        replies.send({"exited": pid, "code": os.waitstatus_to_exitcode(status)})
+
+
+class _Replies:
+    """The zygote's answers to the orchestrator, which may be gone (killed): then its stdin has
+    ended too, and the zygote only ends the nodes it forked."""
+
+    def __init__(self, fd: int):
+        self.file = os.fdopen(fd, "w", buffering=1)
+        self.open = True
+
+    def send(self, msg: dict) -> None:
+        if self.open:
+            try:
+                self.file.write(json.dumps(msg) + "\n")
+            except BrokenPipeError:
+                self.open = False
 
 
 if __name__ == "__main__":
