@@ -111,8 +111,12 @@ class ForkLauncher:
         """Fork `experiments.cli ARGV` with its output into log_path; waits for its pid (the
         first call waits for the zygote's imports and kernel loading)."""
         assert self.proc.stdin is not None
-        self.proc.stdin.write((json.dumps({"argv": argv, "log": str(log_path)}) + "\n").encode())
-        self.proc.stdin.flush()
+        try:
+            self.proc.stdin.write((json.dumps({"argv": argv, "log": str(log_path)}) + "\n"
+                                   ).encode())
+            self.proc.stdin.flush()
+        except BrokenPipeError:
+            pass  # the zygote is gone: its exit code is reported below
         with self.changed:
             if not self.changed.wait_for(lambda: self._pids or self._error, STARTUP_LIMIT_S):
                 raise RuntimeError(f"the node launcher did not start {argv[0]} within "

@@ -6,14 +6,30 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
-from experiments.launcher import ExecLauncher, ForkLauncher, node_start_mode
+from experiments.launcher import LOST, ExecLauncher, ForkLauncher, node_start_mode
 from experiments.orchestrator import fleetmap_env
 from transport.bus import free_tcp_port
 
 PYTHON = [sys.executable, "-P"]
+
+
+def _ended(pid: int, within_s: float = 5.0) -> bool:
+    """The process is gone, or a zombie (an orphan whose new parent has not reaped it yet:
+    in a container that may be never)."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except FileNotFoundError:
+            return True
+        if state == "Z":
+            return True
+        time.sleep(0.05)
+    return False
 
 
 @pytest.fixture
@@ -67,8 +83,18 @@ def test_the_zygote_s_end_ends_the_nodes_it_forked(zygote, tmp_path):
     time.sleep(0.5)
     zygote.close()
     assert router.returncode == -signal.SIGKILL
-    with pytest.raises(ProcessLookupError):
-        os.kill(router.pid, 0)
+    assert _ended(router.pid)
+
+
+@pytest.mark.network
+def test_nodes_of_a_zygote_that_died_are_ended_and_reported_lost(zygote, tmp_path):
+    router = zygote.start(["router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
+                          tmp_path / "router.log")
+    zygote.proc.kill()
+    assert router.wait(timeout=30) == LOST
+    assert _ended(router.pid)
+    with pytest.raises(RuntimeError, match="the node launcher exited with code -9"):
+        zygote.start(["--help"], tmp_path / "help.log")
 
 
 def test_each_request_is_a_fork_of_the_one_zygote(zygote, tmp_path):
