@@ -110,7 +110,7 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
     """Start sim, merger and agents, follow the run until the sim ends, then stop them all.
     Without a monitor (no truth: a replayed log) the progress line shows the sim time of the
     merger's map stream against end_s."""
-    launcher = make_launcher([sys.executable, "-P"],
+    launcher = make_launcher(PYTHON_ARGV,
                              fleetmap_env(NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
                              out / "logs")
     procs: dict[str, Node] = {}
@@ -142,11 +142,15 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
 FLEETMAP_ROOT = str(Path(__file__).resolve().parent.parent)
 
 
+# The interpreter of child processes. -P keeps the working directory off their path: a node
+# started from a checkout's root would otherwise import that source tree (a numba cache not the
+# one warmed here, and maybe not the installed code).
+PYTHON_ARGV = [sys.executable, "-P"]
+
+
 def fleetmap_command(*args: str) -> list[str]:
-    """`python -m experiments.cli ARGS` for a child process. -P keeps the working directory off
-    its path: a node started from a checkout's root would otherwise import that source tree
-    (a numba cache not the one warmed here, and maybe not the installed code)."""
-    return [sys.executable, "-P", "-m", "experiments.cli", *args]
+    """`python -m experiments.cli ARGS` for a child process."""
+    return [*PYTHON_ARGV, "-m", "experiments.cli", *args]
 
 
 def fleetmap_env(**extra: str) -> dict[str, str]:

@@ -4,17 +4,14 @@ signals, logs, process groups, and the end of the zygote ending them."""
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from experiments.launcher import LOST, ExecLauncher, ForkLauncher, node_start_mode
-from experiments.orchestrator import fleetmap_env
+from experiments.orchestrator import PYTHON_ARGV, fleetmap_env
 from transport.bus import free_tcp_port
-
-PYTHON = [sys.executable, "-P"]
 
 
 def _ended(pid: int, within_s: float = 5.0) -> bool:
@@ -34,7 +31,8 @@ def _ended(pid: int, within_s: float = 5.0) -> bool:
 
 @pytest.fixture
 def zygote(tmp_path):
-    launcher = ForkLauncher(PYTHON, fleetmap_env(PYTHONUNBUFFERED="1"), tmp_path / "zygote.log")
+    launcher = ForkLauncher(PYTHON_ARGV, fleetmap_env(PYTHONUNBUFFERED="1"),
+                            tmp_path / "zygote.log")
     yield launcher
     launcher.close()
 
@@ -42,8 +40,8 @@ def zygote(tmp_path):
 @pytest.fixture(params=["fork", "exec"])
 def launcher(request, tmp_path):
     env = fleetmap_env(PYTHONUNBUFFERED="1")
-    made = (ForkLauncher(PYTHON, env, tmp_path / "zygote.log") if request.param == "fork"
-            else ExecLauncher(PYTHON, env))
+    made = (ForkLauncher(PYTHON_ARGV, env, tmp_path / "zygote.log") if request.param == "fork"
+            else ExecLauncher(PYTHON_ARGV, env))
     yield made
     made.close()
 
