@@ -87,7 +87,7 @@ def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
         links = {r: LinkSender.for_robot(link, tick_s, run.seed, idx, DOWN)
                  for idx, r in enumerate(run.robots)}
         crashed = _loop(bus, keys, merger, run, bad, inbound, links,
-                        None if restart else crash_k, resume)
+                        None if restart else crash_k, resume, gone)
         if crashed:
             _write_outputs(out, merger, bus, bad, inbound, links, crash_k)
             _crash(crash_k)
@@ -192,11 +192,17 @@ def _incomplete(chunks: list[SnapshotChunk], robot: str, k: int) -> str:
 
 def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessages,
           inbound: ByteCounter, links: dict[str, LinkSender], crash_k: int | None = None,
-          resume: _Resume | None = None) -> bool:
+          resume: _Resume | None = None, gone_before: frozenset[str] | set[str] = frozenset()
+          ) -> bool:
     """Handle ticks until the run ends (False), or until tick crash_k is ready (True: crash
-    then, before handling it). resume: a restarted merger's start, at its rebuilt tick."""
+    then, before handling it). resume: a restarted merger's start, at its rebuilt tick;
+    gone_before: robots whose agents went before it."""
     robots = list(run.robots)
     alive: set[str] = set()
+    # Robots not seen yet are waited for: the sim starts tick 0 once every token has reached
+    # it, and this session may learn of one later (seen under load: tick 0 merged without a
+    # robot's first delta, and the run went another way).
+    unseen = set(robots) - set(gone_before)
     received = {r: 0 for r in robots}  # fleet messages received per robot
     markers: dict[int, dict[str, TickMarker]] = {}
     link_states: dict[int, dict[str, LinkState]] | None = (
@@ -217,8 +223,10 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
         if ev is not None:
             if ev.kind == "joined":
                 alive.add(ev.key)
+                unseen.discard(ev.key)
             elif ev.kind == "left":
                 alive.discard(ev.key)
+                unseen.discard(ev.key)
                 if ev.key == "sim":
                     return False
                 if ev.key in robots:
@@ -236,7 +244,7 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
             else:
                 _on_robot_message(ev.key, ev.payload, keys, merger, received, markers, bad,
                                   inbound, link_states)
-        while _tick_ready(k, robots, alive, markers, received, link_states):
+        while _tick_ready(k, robots, alive | unseen, markers, received, link_states):
             if k == crash_k:
                 return True
             _drop(merger, gone, k)
