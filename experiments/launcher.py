@@ -178,8 +178,11 @@ def make_launcher(python_argv: list[str], env: dict[str, str], log_dir: Path
                   ) -> Launcher:
     """The launcher FLEETMAP_NODE_START asks for (README: Benchmarks, start-up)."""
     if node_start_mode() == "exec":
+        from gridmap.warmup import warm_kernels
+
+        warm_kernels()  # fill the numba cache here once, not in N + 2 interpreters at once
         return ExecLauncher(python_argv, env)
-    return ForkLauncher(python_argv, env, log_dir / "launcher.log")
+    return ForkLauncher(python_argv, env, log_dir / "launcher.log")  # the zygote loads them
 
 
 # The zygote's side.

@@ -23,7 +23,6 @@ from experiments.monitor import Monitor
 from experiments.outputs import write_outputs
 from experiments.recorder import Recorder, check_mode
 from gridmap.scoring import reachable_area
-from gridmap.warmup import warm_kernels
 from sim.worlds import World, depot_starts, load_world, spread_starts
 from transport.bus import Bus, free_tcp_port
 from transport.codec import DecodeError
@@ -81,7 +80,6 @@ def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off"
     config_path = out / "config.toml"
     write_config(config, config_path)
     (out / "environment.json").write_text(json.dumps(environment_record(), indent=1) + "\n")
-    warm_kernels()  # fill the numba cache once, before N+2 processes need it
     starts_xy = [(s[0], s[1]) for s in config.run.starts]
     reachable = reachable_area(world.truth, starts_xy, config.sim.robot_radius_m)
     # Known starts: the global frame is the world frame; else the first robot's start frame.

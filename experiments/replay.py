@@ -21,7 +21,6 @@ from gridmap.grid import GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.scoring import TruthRaster
 from gridmap.transform import compose, invert
-from gridmap.warmup import warm_kernels
 from gridmap.warp import warp_box
 from sim.carmen import CarmenLog, flaser_angles, mapping_ranges, no_return_code, read_carmen
 from sim.log_player import split_log
@@ -51,7 +50,6 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     write_config(config, out / "config.toml")
-    warm_kernels()
     T_log_global = segments[0].start  # the global frame is robot 0's start frame
     recorder = None if rerun == "off" else _recorder(rerun, out, config, log, T_log_global)
     try:
