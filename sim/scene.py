@@ -134,8 +134,8 @@ class Scene:
         Rays start just outside the robot's own body, so it never sees itself. Each ray is cast
         only a little past where the truth raster says it enters a wall (the walls are that
         raster's rectangles): a ray's cost grows with its length, and most beams end at a wall
-        well short of max range. Walls give nearly the same ranges either way (to about
-        2e-6 m: about 1 range in 290,000 differs in float32, the scan's type); Bullet's ray
+        well short of max range. Walls give nearly the same ranges either way (to 0.3 mm at
+        most, and about 1 range in 120,000 differs in float32, the scan's type); Bullet's ray
         test of a robot's sphere is exact only to about 1 mm, depending on the ray's length,
         so rays that hit a robot are cast again at full length, as are rays that hit nothing
         that far. The ranges depend only on the poses, so runs repeat to the bit.
