@@ -145,9 +145,9 @@ def test_noisy_odometry_drifts_by_the_model_and_is_seeded():
 @pytest.mark.parametrize("plan", ["office", "willow"])
 def test_rays_cast_to_the_raster_wall_give_the_full_length_ranges(plan, request):
     """Cast only a little past the truth raster's wall (Scene.cast), every range is the one of
-    the ray cast at full length to within 1 mm (a 50th of a cell), robots in view included
-    (Bullet's results differ by up to about 0.3 mm; about 1 float32 range in 120,000 is not
-    the same)."""
+    the ray cast at full length to within 1 mm (a 50th of a cell), and nearly all to float32
+    (the scan's type), robots in view included (Bullet's results differ by up to about 0.3 mm;
+    about 1 float32 range in 120,000 is not the same)."""
     if plan == "willow":
         truth, starts = request.getfixturevalue("willow")  # one wall mesh (> 600 rectangles)
         poses = [(x, y, 0.7 * k) for k, (x, y) in enumerate(starts)]
@@ -164,5 +164,8 @@ def test_rays_cast_to_the_raster_wall_give_the_full_length_ranges(plan, request)
                                       True)[0] * (10.0 - start_r)
     hits = ranges < 10.0
     assert 0.5 < hits.mean() and ranges[hits].mean() < 6.0  # mostly walls well short of 10 m
-    np.testing.assert_allclose(ranges, full.reshape(ranges.shape), rtol=0.0, atol=1e-3)
+    full = full.reshape(ranges.shape)
+    np.testing.assert_allclose(ranges, full, rtol=0.0, atol=1e-3)
+    # About 8 in a million differ in float32: among these 1440 rays, at most one may.
+    assert (ranges.astype(np.float32) != full.astype(np.float32)).sum() <= 1
     scene.close()
