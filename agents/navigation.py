@@ -10,7 +10,7 @@ import numpy as np
 
 from gridmap.cells import LOGODDS_MODEL, CellModel
 from gridmap.grid import Grid
-from gridmap.paths import coarsen_classes, shortest_costs, trace_path, traversal_costs
+from gridmap.paths import shortest_costs, trace_path, traversal_costs
 from gridmap.transform import Pose2, wrap_angle
 
 TURN_IN_PLACE_RAD = 0.6  # heading error [rad] above which pure pursuit turns in place
@@ -50,9 +50,9 @@ def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int
     res = grid.spec.resolution_m
     grid.ensure_disc(goal_xy[0], goal_xy[1], 1.0)
     grid.ensure_disc(pose[0], pose[1], 1.0)
-    classes = coarsen_classes(model.classify_grid(grid), factor)
     cell = res * factor
-    cost = traversal_costs(classes, cell, robot_radius_m, inflation_m, unknown_cost)
+    cost = traversal_costs(model.classify_grid(grid), res, factor, robot_radius_m, inflation_m,
+                           unknown_cost)
 
     def rc(x: float, y: float) -> tuple[int, int]:
         return (int(math.floor((y / res - grid.j0) / factor)),

@@ -39,57 +39,71 @@ def coarsen_classes(classes: np.ndarray, factor: int) -> np.ndarray:
 assert UNKNOWN < FREE < OCCUPIED  # coarsen_classes takes the maximum
 
 
-def obstacle_distance_m(occupied: np.ndarray, cell_m: float, max_m: float | None = None
-                        ) -> np.ndarray:
-    """Distance [m] from each cell centre to the nearest occupied cell's centre (inf if none).
-
-    With max_m, distances beyond max_m are inf: each occupied cell stamps the disc of cells
-    within max_m, which beats a whole distance transform when walls are thin and max_m a few
-    cells (the same float values where finite)."""
+def obstacle_distance_m(occupied: np.ndarray, cell_m: float) -> np.ndarray:
+    """Distance [m] from each cell centre to the nearest occupied cell's centre (inf if none)."""
     if not occupied.any():
         return np.full(occupied.shape, np.inf)
-    if max_m is None:
-        return distance_cells(occupied) * cell_m
-    reach = int(math.floor(max_m / cell_m))
-    dr, dc = np.mgrid[-reach:reach + 1, -reach:reach + 1]
-    dist = np.sqrt((dr ** 2 + dc ** 2).astype(np.float64)) * cell_m  # as the transform has it
-    disc = dist <= max_m
-    out = np.full(occupied.shape, np.inf)
+    return distance_cells(occupied) * cell_m
+
+
+def coarse_obstacle_distance_m(occupied: np.ndarray, res_m: float, factor: int, max_m: float
+                               ) -> np.ndarray:
+    """Distance [m] from each coarse cell's centre (blocks of factor x factor cells, the array
+    padded as coarsen_classes pads it) to the nearest occupied fine cell's centre, inf beyond
+    max_m. Measured on the fine cells, so coarsening does not widen obstacles: a coarse cell
+    holding one occupied corner is a whole cell wide, and a 0.6 m door between two walls
+    closed to a 0.4 m robot at 10 cm cells where it is open at 5 cm."""
+    H, W = -(-occupied.shape[0] // factor), -(-occupied.shape[1] // factor)
+    out = np.full((H, W), np.inf)
     rows, cols = np.nonzero(occupied)
-    _stamp_distances(rows, cols, dr[disc], dc[disc], dist[disc], out)
+    if rows.size:
+        _stamp_coarse_distances(rows, cols, factor, res_m, max_m, out)
     return out
 
 
 @njit(cache=True)
-def _stamp_distances(rows, cols, dr, dc, dist, out):
-    h, w = out.shape
+def _stamp_coarse_distances(rows, cols, factor, res_m, max_m, out):
+    H, W = out.shape
+    reach = max_m / res_m  # in fine cells
+    half = 0.5 * (factor - 1)  # a coarse centre's offset from its block's first fine centre
     for k in range(rows.size):
         r, c = rows[k], cols[k]
-        for m in range(dr.size):
-            rr, cc = r + dr[m], c + dc[m]
-            if 0 <= rr < h and 0 <= cc < w and dist[m] < out[rr, cc]:
-                out[rr, cc] = dist[m]
+        R0 = max(int(math.floor((r - reach - half) / factor)), 0)
+        R1 = min(int(math.floor((r + reach - half) / factor)) + 1, H - 1)
+        C0 = max(int(math.floor((c - reach - half) / factor)), 0)
+        C1 = min(int(math.floor((c + reach - half) / factor)) + 1, W - 1)
+        for R in range(R0, R1 + 1):
+            dr = R * factor + half - r
+            for C in range(C0, C1 + 1):
+                dc = C * factor + half - c
+                d = math.sqrt(dr * dr + dc * dc) * res_m
+                if d <= max_m and d < out[R, C]:
+                    out[R, C] = d
 
 
-def traversal_costs(classes: np.ndarray, cell_m: float, robot_radius_m: float,
+def traversal_costs(classes: np.ndarray, res_m: float, factor: int, robot_radius_m: float,
                     inflation_m: float, unknown_cost: float, inflated_cost: float = 8.0,
                     near_wall_m: float = 0.6, near_wall_cost: float = 2.0) -> np.ndarray:
-    """Cost per cell entered, from a class map.
+    """Cost per coarse cell entered (blocks of factor x factor cells of res_m), from a class map.
 
-    inf where the robot would touch an obstacle (centre within robot_radius_m plus half a cell,
-    the discretisation), + inflated_cost up to inflation_m (passable, so a robot that is already
-    close to a wall can still leave and narrow doors stay usable), a gradient up to near_wall_m,
-    and x unknown_cost in unknown cells. Every finite cost is >= 1 (the A* heuristic needs it).
+    inf where the robot would touch an obstacle (its centre within robot_radius_m plus half a
+    fine cell of an occupied cell's centre, the discretisation), + inflated_cost up to
+    inflation_m (passable, so a robot that is already close to a wall can still leave and
+    narrow doors stay usable), a gradient up to near_wall_m, and x unknown_cost in cells that
+    are unknown on the coarse map (coarsen_classes). Obstacle distances are measured from the
+    coarse cells' centres to the fine occupied cells (coarse_obstacle_distance_m). Every finite
+    cost is >= 1 (the A* heuristic needs it).
 
-    Returns (H, W) float64.
+    Returns (ceil(H / factor), ceil(W / factor)) float64.
     """
-    occupied = classes == OCCUPIED
+    lethal_m = robot_radius_m + 0.5 * res_m
     # Only distances up to the widest band below matter; farther cells cost 1 either way.
-    dist_m = obstacle_distance_m(occupied, cell_m,
-                                 max(near_wall_m, inflation_m, robot_radius_m + 0.5 * cell_m))
-    cost = np.empty(classes.shape, dtype=np.float64)
-    _costs(np.ascontiguousarray(classes, dtype=np.uint8), dist_m, near_wall_m, near_wall_cost,
-           inflation_m, inflated_cost, unknown_cost, robot_radius_m + 0.5 * cell_m, cost)
+    dist_m = coarse_obstacle_distance_m(classes == OCCUPIED, res_m, factor,
+                                        max(near_wall_m, inflation_m, lethal_m))
+    coarse = coarsen_classes(classes, factor)
+    cost = np.empty(coarse.shape, dtype=np.float64)
+    _costs(coarse, dist_m, near_wall_m, near_wall_cost, inflation_m, inflated_cost,
+           unknown_cost, lethal_m, cost)
     return cost
 
 

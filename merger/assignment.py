@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gridmap.frontiers import extract_frontiers
-from gridmap.paths import coarsen_classes, costs_to_targets, traversal_costs
+from gridmap.paths import costs_to_targets, traversal_costs
 
 
 def _path_threads() -> int:
@@ -88,10 +88,9 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
     Returns (frontiers, {robot: [Candidate, ...]}).
     """
     frontiers = extract_frontiers(classes, min_cells)
-    coarse = coarsen_classes(classes, factor)
     cell_m = res_m * factor
-    cost = traversal_costs(coarse, cell_m, robot_radius_m, inflation_m, unknown_cost)
-    h, w = coarse.shape
+    cost = traversal_costs(classes, res_m, factor, robot_radius_m, inflation_m, unknown_cost)
+    h, w = cost.shape
     targets = np.zeros((h, w), dtype=bool)  # a search stops once every frontier cell is final
     for f in frontiers:
         targets[f.rows // factor, f.cols // factor] = True

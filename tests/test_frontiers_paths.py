@@ -8,6 +8,7 @@ from scipy.sparse.csgraph import dijkstra
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN, classify
 from gridmap.frontiers import extract_frontiers, frontier_mask
 from gridmap.paths import (
+    coarse_obstacle_distance_m,
     coarsen_classes,
     costs_to_targets,
     shortest_costs,
@@ -155,9 +156,69 @@ def test_traversal_costs_inflate_obstacles_and_price_unknown():
     classes = np.full((9, 9), FREE, np.uint8)
     classes[4, 4] = OCCUPIED
     classes[0, :] = UNKNOWN
-    cost = traversal_costs(classes, 0.1, robot_radius_m=0.16, inflation_m=0.35,
+    cost = traversal_costs(classes, 0.1, 1, robot_radius_m=0.16, inflation_m=0.35,
                            unknown_cost=3.0, inflated_cost=8.0, near_wall_m=0.0)
     assert np.isinf(cost[4, 4]) and np.isinf(cost[4, 6]) and np.isinf(cost[6, 4])  # <= 0.21 m
     assert cost[4, 7] == 9.0 and cost[2, 6] == 9.0  # 0.3 m and 0.28 m: inflated, passable
     assert cost[4, 8] == 1.0  # 0.4 m: free
     assert cost[0, 0] == 3.0
+
+
+def naive_coarse_distance(occupied, res_m, f):
+    """Every coarse centre against every occupied fine centre."""
+    H, W = -(-occupied.shape[0] // f), -(-occupied.shape[1] // f)
+    rr, cc = np.nonzero(occupied)
+    out = np.full((H, W), np.inf)
+    for R in range(H):
+        for C in range(W):
+            if rr.size:  # centres in metres: fine (r + 0.5) res, coarse (R + 0.5) f res
+                out[R, C] = np.hypot((R + 0.5) * f - (rr + 0.5), (C + 0.5) * f - (cc + 0.5)
+                                     ).min() * res_m
+    return out
+
+
+def test_coarse_obstacle_distance_matches_naive_twin():
+    occupied = np.random.default_rng(5).random((23, 30)) < 0.03
+    for f in (1, 2, 3):
+        got = coarse_obstacle_distance_m(occupied, 0.05, f, max_m=0.4)
+        want = naive_coarse_distance(occupied, 0.05, f)
+        want[want > 0.4] = np.inf
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        assert np.isinf(got).sum() == np.isinf(want).sum()
+
+
+def slanted_corridor(theta_rad, width_m, res_m=0.05, n=80):
+    """Two one-cell walls through the middle of an n x n free map, parallel at theta_rad,
+    width_m apart between their centre lines; (classes, the middle's (row, col))."""
+    classes = np.full((n, n), FREE, np.uint8)
+    rr, cc = np.mgrid[0:n, 0:n]
+    x, y = (cc + 0.5) * res_m - n * res_m / 2, (rr + 0.5) * res_m - n * res_m / 2
+    across = -x * np.sin(theta_rad) + y * np.cos(theta_rad)
+    half_cell = 0.5 * res_m * (abs(np.cos(theta_rad)) + abs(np.sin(theta_rad)))
+    for side in (-0.5, 0.5):
+        classes[np.abs(across - side * width_m) <= half_cell] = OCCUPIED
+    return classes
+
+
+CORRIDOR_RAD = np.radians(20)
+
+
+def corridor_passes(cost, factor, n=80, theta_rad=CORRIDOR_RAD):
+    """A search from the corridor's middle reaches a point 1.5 m along it."""
+    mid = n // 2 // factor
+    along = 1.5 / (0.05 * factor)
+    end = (int(mid + along * np.sin(theta_rad)), int(mid + along * np.cos(theta_rad)))
+    return np.isfinite(costs_to_targets(cost, (mid, mid), np.ones(cost.shape, bool))[end])
+
+
+def test_a_slanted_door_a_robot_fits_through_stays_open_on_coarse_cells():
+    # A corridor 0.65 m between wall centres at 20 degrees, a 0.4 m robot: its centre has
+    # 0.1 m to spare. Coarsened to 10 cm, every block touching the walls' staircase is a
+    # whole wall cell and the corridor closes; distances from the fine cells keep it open.
+    classes = slanted_corridor(CORRIDOR_RAD, 0.65)
+    kw = dict(robot_radius_m=0.2, inflation_m=0.3, unknown_cost=2.0)
+    assert corridor_passes(traversal_costs(classes, 0.05, 2, **kw), 2)
+    assert not corridor_passes(traversal_costs(coarsen_classes(classes, 2), 0.1, 1, **kw), 2)
+    # Too narrow for the robot stays closed.
+    narrow = slanted_corridor(CORRIDOR_RAD, 0.4)
+    assert not corridor_passes(traversal_costs(narrow, 0.05, 2, **kw), 2)
