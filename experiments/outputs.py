@@ -83,6 +83,12 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "overlap_ratio": merger_facts["overlap_ratio"],
         "goal_flips_deferred": merger_facts["flips_deferred"],
         "set_aside_lifts": merger_facts["set_aside_lifts"],
+        # Invariants of exploration: seconds each robot held no goal while a frontier was
+        # reachable for it, and frontier cells left on the merged map at the end (0 when a
+        # run that ends "explored" truly explored its world).
+        "idle_with_frontier_s": {r: round(merger_facts["idle_with_frontier_s"].get(r, 0.0), 3)
+                                 for r in robots},
+        "frontier_cells_at_end": merger_facts["frontier_cells_at_end"],
         # Robots whose agent went (run.faults), with the sim time the merger dropped them at.
         "robots_lost": {r: round(k * config.sim.tick_s, 3)
                         for r, k in merger_facts["robots_lost"].items()},
@@ -106,7 +112,12 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "alignment": _alignment_errors(m["alignments"], config, T_world_global, merger_facts),
         "merges_accepted": len(merger_facts["merges"]),
         "merges_rejected": merger_facts["merges_rejected"],
+        # Every accepted merge counts, an undone one too; merges_wrong_kept: those in force at
+        # the end.
         "merges_wrong": _wrong_merges(merger_facts["merges"], config),
+        "merges_undone": sum("undone_at_s" in m for m in merger_facts["merges"]),
+        "merges_wrong_kept": _wrong_merges(
+            [m for m in merger_facts["merges"] if "undone_at_s" not in m], config),
         "bad_messages": {"sim": sim_facts["bad_messages"], "merger": merger_facts["bad_messages"],
                          **{r: agent_facts[r]["bad_messages"] for r in robots}},
         "ticks": sim_facts["ticks"],

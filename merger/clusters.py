@@ -1,6 +1,9 @@
 """The merge graph: robots whose maps are aligned form a cluster with one frame (its anchor's,
 the lowest robot in it); each cluster fuses its own map. Clusters are aligned pairwise as their
-maps grow, and a match is committed only through a gate and after consistent estimates.
+maps grow, and a match is committed only through a gate and after consistent estimates. A
+merge whose maps come to disagree as they grow (repeated rooms fit one room off while the
+maps are small) is undone: its robots leave as the cluster they joined as, and that relative
+pose is never accepted again for them.
 
 With known starts there is one cluster from the start, in the world frame.
 """
@@ -39,6 +42,17 @@ class MergeRecord:
     source: str
     T: Pose2
     score: float
+    members: tuple[str, ...] = ()  # the source cluster's robots as it joined
+    target_members: tuple[str, ...] = ()  # and the target's
+
+
+@dataclass(frozen=True)
+class UndoRecord:
+    """A merge undone at time_s, with the conflict shares that undid it."""
+
+    time_s: float
+    merge: MergeRecord
+    conflicts: tuple[float, float]
 
 
 @dataclass
@@ -65,7 +79,10 @@ class MergeGraph:
             for r, T in c.members.items():
                 c.fusion.alignments[r] = T
         self.pairs: dict[tuple[str, str], _PairState] = {}
-        self.merges: list[MergeRecord] = []
+        self.merges: list[MergeRecord] = []  # every merge accepted, undone ones too
+        self.undone: list[UndoRecord] = []
+        # Relative poses T_x_y of robot frames that a merge held and was undone at.
+        self.vetoed: dict[tuple[str, str], list[Pose2]] = {}
         self.rejected = 0
         self.rejected_by: dict[str, int] = {}
         self.first_merge_s: dict[str, float] = {}
@@ -115,6 +132,11 @@ class MergeGraph:
             state.estimates.clear()
             return
         T = match.T
+        if self._vetoed(a, b, T):
+            self.rejected += 1
+            self.rejected_by["vetoed"] = self.rejected_by.get("vetoed", 0) + 1
+            state.estimates.clear()
+            return
         if state.estimates and not _close(state.estimates[-1], T, c.align_consistent_m,
                                           c.align_consistent_rad):
             state.estimates.clear()
@@ -132,8 +154,80 @@ class MergeGraph:
             self.first_merge_s.setdefault(r, time_s)
         self.first_merge_s.setdefault(a.anchor, time_s)
         self.clusters.remove(b)
-        self.merges.append(MergeRecord(time_s, a.anchor, b.anchor, T_a_b, score))
+        self.merges.append(MergeRecord(time_s, a.anchor, b.anchor, T_a_b, score,
+                                       tuple(sorted(b.members)),
+                                       tuple(sorted(r for r in a.members if r not in b.members))))
         self.pairs = {k: v for k, v in self.pairs.items() if b.anchor not in k}
+
+    # --- undoing merges ----------------------------------------------------------------
+    def live_merges(self) -> list[MergeRecord]:
+        """Accepted merges not undone, oldest first."""
+        gone = {id(u.merge) for u in self.undone}
+        return [m for m in self.merges if id(m) not in gone]
+
+    def check_merges(self, time_s: float, layers: dict[str, Grid]) -> list[UndoRecord]:
+        """Undo every live merge whose two sides' maps now conflict (the gate's agreement test
+        on today's maps: the robots that joined against those they joined, as far as both
+        are still together); returns them. Newest first, and again after each undo: a
+        later merge may have matched on a part that an earlier, wrong one placed."""
+        undone: list[UndoRecord] = []
+        while (undo := self._first_disagreeing(time_s)) is not None:
+            cl = self.cluster_of(undo.merge.source)
+            self._split(cl, [r for r in undo.merge.members if r in cl.members],
+                        undo.merge.source,
+                        [r for r in undo.merge.target_members if r in cl.members], layers)
+            self.undone.append(undo)
+            undone.append(undo)
+        return undone
+
+    def _first_disagreeing(self, time_s: float) -> UndoRecord | None:
+        for rec in reversed(self.live_merges()):
+            cl = self.cluster_of(rec.source)
+            group = [r for r in rec.members if r in cl.members]
+            side = [r for r in rec.target_members if r in cl.members]
+            if not group or not side:
+                continue
+            conflicts = group_conflicts(cl.fusion, group, side, self.config)
+            if conflicts is not None and not _agrees(conflicts, self.config):
+                return UndoRecord(time_s, rec, conflicts)
+        return None
+
+    def _split(self, cl: Cluster, group: list[str], anchor: str, against: list[str],
+               layers: dict[str, Grid]) -> None:
+        """Take group out of cl as a cluster of its own, in anchor's frame; its poses against
+        the robots of against are vetoed."""
+        T_anchor_cl = invert(cl.members[anchor])
+        for x in group:
+            for y in against:
+                T_x_y = compose(invert(cl.members[x]), cl.members[y])
+                self.vetoed.setdefault((x, y), []).append(T_x_y)
+                self.vetoed.setdefault((y, x), []).append(invert(T_x_y))
+        new = Cluster(anchor, {}, Fusion(self.spec, self.robots, cl.fusion.model))
+        for r in group:
+            T_cl_r = cl.members.pop(r)
+            T = (0.0, 0.0, 0.0) if r == anchor else compose(T_anchor_cl, T_cl_r)
+            committed = cl.committed.pop(r, None)
+            new.members[r] = T
+            if committed is not None:
+                new.committed[r] = compose(T_anchor_cl, committed)
+            cl.fusion.remove(r)
+            new.fusion.set_alignment(r, T, layers[r])
+            self.first_merge_s.pop(r, None)
+        if len(cl.members) == 1:
+            self.first_merge_s.pop(cl.anchor, None)
+        self.clusters.append(new)
+        self.pairs = {k: v for k, v in self.pairs.items()
+                      if cl.anchor not in k and anchor not in k}
+
+    def _vetoed(self, a: Cluster, b: Cluster, T_a_b: Pose2) -> bool:
+        """True when T_a_b places a robot of b where an undone merge had it against one of a
+        (within 1 m and 10 deg, the margin test's notion of another hypothesis)."""
+        for (x, y), poses in self.vetoed.items():
+            if x in a.members and y in b.members:
+                T_x_y = compose(compose(invert(a.members[x]), T_a_b), b.members[y])
+                if any(_close(T_x_y, v, 1.0, math.radians(10.0)) for v in poses):
+                    return True
+        return False
 
     def refine_members(self, layers: dict[str, Grid]) -> None:
         """Re-estimate every merged robot's alignment against the rest of its cluster's map
@@ -218,26 +312,55 @@ def _agreement(target: Grid, source: Grid, T: Pose2, c: MergerConfig
     lo = np.zeros((h, w), np.int16)
     kn = np.zeros((h, w), np.uint8)
     warp_box(source, T, lo, kn, target.i0, target.j0, (0, h), (0, w))
-    cls_a = classify(target["value"], target["known"])
-    cls_b = classify(lo, kn)
+    conflicts = map_conflicts(target["value"], target["known"], lo, kn, c)
+    return conflicts is not None and _agrees(conflicts, c), conflicts
+
+
+def group_conflicts(fusion: Fusion, group: list[str], against: list[str], c: MergerConfig
+                    ) -> tuple[float, float] | None:
+    """map_conflicts of the group's robots' layers (as source) against the layers of the
+    robots against (as target), both as placed in the fusion's frame."""
+    g = fusion.grid
+
+    def summed(robots: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        value = np.zeros(g.shape, np.int32)
+        known = np.zeros(g.shape, bool)
+        for r in robots:
+            value += g[f"lo:{r}"]
+            known |= g[f"kn:{r}"] > 0
+        return value, known
+
+    return map_conflicts(*summed(against), *summed(group), c)
+
+
+def map_conflicts(target_value: np.ndarray, target_known: np.ndarray,
+                  source_value: np.ndarray, source_known: np.ndarray, c: MergerConfig
+                  ) -> tuple[float, float] | None:
+    """(occupied conflict share, free conflict share) of source against target on one lattice,
+    None when they overlap in fewer than align_min_overlap_cells.
+
+    A conflict is a disagreement more than one cell away from agreement, so the cell-level
+    jitter of two maps of the same wall does not count; target free space counts only where it
+    was seen free twice (one long ray through a window or an open door marks free a cell the
+    other robot saw as a wall)."""
+    cls_a = classify(target_value, target_known)
+    cls_b = classify(source_value, source_known)
     both = (cls_a != 0) & (cls_b != 0)
     if int(both.sum()) < c.align_min_overlap_cells:
-        return False, None
+        return None
     b_occ = both & (cls_b == OCCUPIED)
     b_free = both & (cls_b == FREE)
-    # A conflict is a disagreement more than one cell away from agreement, so the cell-level
-    # jitter of two maps of the same wall does not count; target free space counts only where
-    # it was seen free twice (one long ray through a window or an open door marks free a cell
-    # the other robot saw as a wall).
     near = np.ones((3, 3), dtype=bool)
-    firmly_free = (cls_a == FREE) & (target["value"] <= c.align_conflict_free_at)
+    firmly_free = (cls_a == FREE) & (target_value <= c.align_conflict_free_at)
     a_free_far = firmly_free & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
     a_occ_far = (cls_a == OCCUPIED) & ~ndimage.binary_dilation(cls_a == FREE, near)
-    conflicts = (float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
-                 float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))))
-    agrees = conflicts[0] <= c.align_max_occupied_conflict and \
+    return (float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
+            float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))))
+
+
+def _agrees(conflicts: tuple[float, float], c: MergerConfig) -> bool:
+    return conflicts[0] <= c.align_max_occupied_conflict and \
         conflicts[1] <= c.align_max_free_conflict
-    return agrees, conflicts
 
 
 def _close(a: Pose2, b: Pose2, tol_m: float, tol_rad: float) -> bool:

@@ -69,6 +69,11 @@ class Fusion:
             d_mi = mi[sl].astype(np.int32) - old_mi
         self._apply_difference(sl, d_lo, d_kn, d_mi)
 
+    def remove(self, robot: str) -> None:
+        """Take the robot's layer out of the sum (its robot left this map)."""
+        if self.alignments.pop(robot, None) is not None:
+            self._clear(robot)
+
     def _clear(self, robot: str) -> None:
         g = self.grid
         lo, kn = g[f"lo:{robot}"], g[f"kn:{robot}"]

@@ -14,6 +14,7 @@ import numpy as np
 
 from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
+from gridmap.frontiers import extract_frontiers
 from gridmap.grid import GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, apply, compose, invert
@@ -119,6 +120,9 @@ class Merger:
         self.lost: dict[str, int] = {}  # robots gone, with the tick they went at
         self.cells_applied = 0
         self.n_frontiers = 0
+        # An invariant of exploration, checked every round: seconds each robot held no goal
+        # while a frontier was reachable for it on its cluster's map (set-asides aside).
+        self.idle_with_frontier_s: dict[str, float] = {r: 0.0 for r in robots}
 
     # --- messages in ---------------------------------------------------------------------
     def on_delta(self, d: Delta, ack: bool = True) -> None:
@@ -221,18 +225,15 @@ class Merger:
         explored = False
         if len(self.graph.clusters) > 1 and k % self.align_every == 0:
             self._fuse()
-            before = {r: self.graph.cluster_of(r).anchor for r in self.robots}
+            before = self._anchors()
             self.graph.try_merges(k * self.tick_s, self.layers)
-            for r in self.robots:  # a robot whose frame changed keeps no target in the old one
-                if self.graph.cluster_of(r).anchor != before[r]:
-                    self.targets[r] = None
-                    self.set_aside[r] = []
-                    self.gave_up[r] = []
-                    self.taken_off[r] = []
-                    self.deferred[r] = []
+            self._forget_old_frames(before)
         if not self.known_starts and k % self.refine_every == 0 and k > 0 and \
                 any(len(c.members) > 1 for c in self.graph.clusters):
             self._fuse()
+            before = self._anchors()
+            self.graph.check_merges(k * self.tick_s, self.layers)
+            self._forget_old_frames(before)
             self.graph.refine_members(self.layers)
         if self.finished:
             explored = True
@@ -248,6 +249,19 @@ class Merger:
             self._fuse()
             update = self._map_update(k)
         return out, explored, update
+
+    def _anchors(self) -> dict[str, str]:
+        return {r: self.graph.cluster_of(r).anchor for r in self.robots}
+
+    def _forget_old_frames(self, anchors_before: dict[str, str]) -> None:
+        """A robot whose frame changed (a merge, or one undone) keeps no target in the old."""
+        for r in self.robots:
+            if self.graph.cluster_of(r).anchor != anchors_before[r]:
+                self.targets[r] = None
+                self.set_aside[r] = []
+                self.gave_up[r] = []
+                self.taken_off[r] = []
+                self.deferred[r] = []
 
     @property
     def fusion(self) -> Fusion:
@@ -340,6 +354,9 @@ class Merger:
             self._log_goal(k, r, self.goal_ids[r], "sent", cand.target_xy)
             local = apply(invert(cluster.members[r]), *cand.target_xy)
             out.append((r, "goal", Goal(r, k, self.goal_ids[r], local[0], local[1])))
+        for r in robots_xy:
+            if reachable[r] and self.goal_ids[r] < 0:
+                self.idle_with_frontier_s[r] += self.assign_every * self.tick_s
         return out, any(cands.values())
 
     def _drop_set_aside(self, cands: dict[str, list[Candidate]]) -> None:
@@ -412,6 +429,17 @@ class Merger:
             disc = np.hypot(rr - r, cc - c) * res <= radius
             block = classes[r0:r1, c0:c1]
             block[disc & (block == OCCUPIED)] = FREE
+
+    def frontier_cells(self) -> int:
+        """Cells of the frontiers (clusters of at least frontier_min_cells) on the global map:
+        0 when it is truly explored."""
+        self._fuse()
+        fusion = self.fusion
+        box = known_box(fusion.grid["nknown"], margin=1, align=1)
+        if box is None:
+            return 0
+        found = extract_frontiers(fusion.classes(box), self.config.frontier_min_cells)
+        return sum(f.size for f in found)
 
     def _map_update(self, k: int) -> MapUpdate:
         """Changed cells of the global map since the last update (possibly none)."""

@@ -368,11 +368,14 @@ def _facts(merger: Merger, bus: Bus, bad: BadMessages, inbound: ByteCounter,
            links: dict[str, LinkSender]) -> dict:
     """What the merger counted, for nodes/merger.json (the orchestrator's metrics read it)."""
     graph = merger.graph
+    undone = {id(u.merge): {"undone_at_s": u.time_s, "undone_conflicts": list(u.conflicts)}
+              for u in graph.undone}
     nknown = merger.fusion.grid["nknown"]
     seen = int((nknown > 0).sum())
     return {"overlap_ratio": round(int((nknown > 1).sum()) / seen, 6) if seen else 0.0,
             "merges": [{"time_s": m.time_s, "target": m.target, "source": m.source,
-                        "T": list(m.T), "score": m.score} for m in graph.merges],
+                        "T": list(m.T), "score": m.score, **undone.get(id(m), {})}
+                       for m in graph.merges],
             "merges_rejected": graph.rejected, "merges_rejected_by": graph.rejected_by,
             "first_merge_s": graph.first_merge_s,
             "clusters": [sorted(c.members) for c in graph.clusters],
@@ -386,12 +389,14 @@ def _facts(merger: Merger, bus: Bus, bad: BadMessages, inbound: ByteCounter,
             "assign_compute_s": merger.assign_compute_s,
             "flips_deferred": merger.flips_deferred,
             "set_aside_lifts": merger.set_aside_lifts,
+            "idle_with_frontier_s": merger.idle_with_frontier_s,
+            "frontier_cells_at_end": merger.frontier_cells(),
             "robots_lost": dict(merger.lost),
             "downlink": {r: link.facts() for r, link in links.items()}}
 
 
 # Facts of the merger's final state, not counts: after a restart the restarted merger's hold.
-_STATE_FACTS = ("overlap_ratio", "clusters")
+_STATE_FACTS = ("overlap_ratio", "clusters", "frontier_cells_at_end")
 
 
 def add_facts(before: dict, after: dict) -> dict:

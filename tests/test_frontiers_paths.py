@@ -222,3 +222,18 @@ def test_a_slanted_door_a_robot_fits_through_stays_open_on_coarse_cells():
     # Too narrow for the robot stays closed.
     narrow = slanted_corridor(CORRIDOR_RAD, 0.4)
     assert not corridor_passes(traversal_costs(narrow, 0.05, 2, **kw), 2)
+
+
+def test_a_robot_in_a_slanted_door_gets_frontier_candidates():
+    """The idle-robot cause on a tiny map: a robot standing in a 0.65 m door (walls at 20
+    degrees) with unknown space beyond both ends. Planned on coarsened walls the door was
+    closed around it, so the merger offered it nothing and the agent could not leave."""
+    from merger.assignment import frontier_candidates
+
+    classes = slanted_corridor(CORRIDOR_RAD, 0.65)
+    rr, cc = np.mgrid[0:80, 0:80]
+    classes[np.hypot(rr - 39.5, cc - 39.5) > 30] = UNKNOWN
+    frontiers, cands = frontier_candidates(classes, 0, 0, 0.05, {"r0": (2.0, 2.0)}, 8, 2,
+                                           robot_radius_m=0.2, inflation_m=0.4,
+                                           unknown_cost=2.0)
+    assert len(frontiers) >= 2 and len(cands["r0"]) >= 2  # both ends of the door

@@ -106,3 +106,32 @@ def test_refinement_does_not_follow_a_slip_away_from_the_merged_estimate(intel):
     assert math.hypot(err[0], err[1]) < 0.05 and abs(err[2]) < math.radians(0.5)
     moved = compose(invert(merged), refined)
     assert math.hypot(moved[0], moved[1]) < 0.05
+
+
+def test_a_merge_whose_maps_disagree_is_undone_and_its_pose_never_taken_again(intel):
+    """A merge committed 3 m off (as a repeated room would fit) is undone on the next check:
+    the clusters are as before it, each fused map holds its own robots' layers only, and the
+    same relative pose is refused from then on, while the true one still merges."""
+    n = len(intel)
+    T_world_b = (4.0, -3.0, 2.5)
+    layers = {"a": _layer(intel[:n // 2], (0.0, 0.0, 0.0)),
+              "b": _layer(intel[n // 3:], invert(T_world_b))}
+    graph = _graph(layers)
+    a, b = graph.clusters
+    wrong = compose((3.0, 0.0, 0.0), T_world_b)
+    graph._merge(5.0, a, b, wrong, 0.5, layers)
+    assert len(graph.clusters) == 1
+    assert graph.check_merges(6.0, layers)  # undone
+    assert [sorted(c.members) for c in graph.clusters] == [["a"], ["b"]]
+    a, b = graph.clusters
+    assert b.members == {"b": (0.0, 0.0, 0.0)} and "b" not in graph.first_merge_s
+    np.testing.assert_array_equal(a.fusion.grid["sum"], a.fusion.grid["lo:a"])
+    assert not a.fusion.grid["lo:b"].any() and not a.fusion.grid["kn:b"].any()
+    assert graph._vetoed(a, b, wrong) and not graph._vetoed(a, b, T_world_b)
+    for attempt in range(3):
+        graph.try_merges(10.0 + 5.0 * attempt, layers)
+    assert len(graph.clusters) == 1
+    err = compose(invert(T_world_b), graph.main.members["b"])
+    assert math.hypot(err[0], err[1]) < 0.05 and abs(err[2]) < math.radians(0.5)
+    assert graph.check_merges(30.0, layers) == []  # a true merge stays
+    assert len(graph.live_merges()) == 1 and len(graph.merges) == 2
