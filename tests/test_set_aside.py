@@ -6,7 +6,7 @@ and 3), each giving it up only after 40 s or more. A target sent to a robot stan
 set aside for that robot only: robots started together on that plan (seed 4) reached such
 targets among each other's shadows, banned them for all and ended "explored" at 0.07 coverage."""
 
-from test_goal_flips import corridor_delta
+from test_goal_flips import J0, J1, corridor_delta
 
 from merger.config import MergerConfig
 from merger.merger import Merger
@@ -119,3 +119,20 @@ def test_exploration_ends_when_every_frontier_is_set_aside_again_on_a_map_that_d
     rounds = [team.round() and team.explored for _ in range(3)]
     assert team.merger.set_aside_lifts == 1
     assert rounds == [False, False, True]  # end_after_rounds (3) rounds without a candidate
+
+
+def test_a_robot_left_without_a_goal_beside_a_reachable_frontier_counts_as_idle():
+    """idle_with_frontier_s: r1 gave up the far frontier and the near one is set aside for
+    all, so while r0 still drives to the far one r1 gets none, frontiers reachable for it:
+    each such round is one assignment period idle. frontier_cells: the corridor's two open
+    ends, each a column of free cells across the corridor and its two walls (corridor_delta
+    frees the whole end column)."""
+    team = Team([-1.0, 1.0])
+    team.round()
+    team.ends("r0", "reached")  # near: reached from afar, set aside for both
+    assert team.round() == {"r0": FAR, "r1": FAR}
+    team.ends("r1", "unreachable")  # far: set aside for r1 only
+    for _ in range(3):
+        team.round()
+    assert team.merger.idle_with_frontier_s == {"r0": 0.0, "r1": 3.0}
+    assert team.merger.frontier_cells() == 2 * (J1 - J0 + 2)
