@@ -53,7 +53,6 @@ def warm_kernels() -> None:
     coarsen_classes(classes, 2)
     obstacle_distance_m(classes == OCCUPIED, 0.05)
     cost = traversal_costs(classes, 0.05, 1, 0.2, 0.3, 2.0)
-    traversal_costs(classes, 0.05, 2, 0.2, 0.3, 2.0)
     shortest_costs(cost, (32, 32), (33, 33))
     costs_to_targets(cost, (32, 32), classes == FREE)
     field = np.zeros((8, 8))
