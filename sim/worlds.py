@@ -1,4 +1,5 @@
-"""Worlds as truth rasters: built-in generators (office, maze) and imported floor plans
+"""Worlds as truth rasters: built-in generators (office, repeated_office, maze) and imported
+floor plans
 (ROS map_server YAML + PGM, HouseExpo and Stage PNGs with their YAML sidecars).
 
 Import rules (DESIGN.md: Worlds): pixels neither free nor occupied are obstacles, the boundary is
@@ -17,7 +18,7 @@ from gridmap.cells import FREE
 from gridmap.mapio import read_ros_map
 from gridmap.scoring import TruthRaster, drivable_regions
 
-BUILTIN = ("office", "maze")
+BUILTIN = ("office", "repeated_office", "maze")
 
 
 @dataclass(frozen=True)
@@ -35,12 +36,13 @@ class World:
 
 def load_world(spec: str, seed: int = 0, size_m: tuple[float, float] = (30.0, 20.0),
                resolution_m: float = 0.05) -> World:
-    """A built-in world by name ("office", "maze") or a floor-plan YAML (or image with a YAML
-    beside it). Raises ValueError naming the problem."""
+    """A built-in world by name (BUILTIN) or a floor-plan YAML (or image with a YAML beside
+    it). Raises ValueError naming the problem."""
     if spec in BUILTIN:
         if not (size_m[0] >= 6 and size_m[1] >= 6):
             raise ValueError(f"world size must be at least 6 x 6 m, got {size_m}")
-        make = make_office if spec == "office" else make_maze
+        make = {"office": make_office, "repeated_office": make_repeated_office,
+                "maze": make_maze}[spec]
         return World(spec, make(size_m, seed, resolution_m))
     path = Path(spec)
     if path.suffix.lower() in (".png", ".pgm") and path.with_suffix(".yaml").exists():
@@ -144,6 +146,62 @@ def make_office(size_m: tuple[float, float], seed: int, res_m: float = 0.05) -> 
             prev_room = (x, x1)
             x = x1 + t
     return cv.truth()
+
+
+def make_repeated_office(size_m: tuple[float, float], seed: int, res_m: float = 0.05
+                         ) -> TruthRaster:
+    """An office of identical rooms: a corridor along x, rooms of one width on both sides,
+    each with its door at the same place and the same furniture, the last room on each side
+    taking what is left. A map that has seen a room or two fits one room along almost as well
+    as where it is: the hard case for aligning robots' maps."""
+    rng = np.random.default_rng([seed, 0x5EED])
+    W, H = size_m
+    t = 0.1
+    cv = _Canvas(size_m, res_m)
+    corridor_w = float(rng.uniform(1.8, 2.4))
+    y_c0 = float(rng.uniform(0.4, 0.6)) * (H - corridor_w)
+    y_c1 = y_c0 + corridor_w
+    # Room width plus wall, and the door's offset in its room [m], in whole cells, so that
+    # every room is the same raster.
+    pitch = round(float(rng.uniform(3.5, 5.0)) / res_m) * res_m
+    door_at = round(float(rng.uniform(0.6, pitch - t - 1.6)) / res_m) * res_m
+    for y_wall, (ry0, ry1) in ((y_c0, (t, y_c0)), (y_c1, (y_c1 + t, H - t))):
+        cv.box(0, y_wall, W, y_wall + t)
+        # One furniture layout per side, in room coordinates, copied into every full room.
+        layout = _furniture_layout(rng, pitch - t, ry1 - ry0, door_at, y_wall - ry0)
+        x = t
+        while x < W - t - 1.0:
+            x1 = min(x + pitch - t, W - t)
+            if W - t - x1 < pitch - t:  # the last room takes what is left
+                x1 = W - t
+            cv.box(x + door_at, y_wall, x + door_at + 1.0, y_wall + t, value=False)
+            if x1 < W - t - 0.5:
+                cv.box(x1, ry0, x1 + t, ry1)
+            if x1 - x >= pitch - t - 1e-9:
+                for fx, fy, fw, fh in layout:
+                    if x + fx + fw < x1 - 0.8:
+                        cv.box(x + fx, ry0 + fy, x + fx + fw, ry0 + fy + fh)
+            x = x1 + t
+    return cv.truth()
+
+
+def _furniture_layout(rng, room_w: float, room_h: float, door_x: float, door_y: float
+                      ) -> list[tuple[float, float, float, float]]:
+    """_furnish's rule, drawn once in room coordinates: [(x, y, w, h), ...] [m]."""
+    out = []
+    for _ in range(int(rng.integers(1, 4))):
+        w, h = float(rng.uniform(0.6, 1.6)), float(rng.uniform(0.4, 0.9))
+        if rng.random() < 0.5:
+            w, h = h, w
+        if room_w - 1.6 < w or room_h - 1.6 < h:
+            continue
+        fx = float(rng.uniform(0.8, room_w - 0.8 - w))
+        fy = float(rng.uniform(0.8, room_h - 0.8 - h))
+        near_door_x = abs(fx + w / 2 - (door_x + 0.5)) < 1.5 + w / 2
+        if near_door_x and abs(fy + h / 2 - door_y) < 1.5 + h / 2:
+            continue
+        out.append((fx, fy, w, h))
+    return out
 
 
 def _furnish(cv: _Canvas, rng, room: tuple[float, float, float, float], door_x: float,

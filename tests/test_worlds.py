@@ -10,7 +10,15 @@ from PIL import Image
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
 from gridmap.mapio import read_ros_map, write_ros_map
 from gridmap.scoring import TruthRaster, drivable_regions
-from sim.worlds import depot_starts, load_world, make_maze, make_office, rasterize, spread_starts
+from sim.worlds import (
+    depot_starts,
+    load_world,
+    make_maze,
+    make_office,
+    make_repeated_office,
+    rasterize,
+    spread_starts,
+)
 
 
 def _ros_maps(data_dir):
@@ -147,3 +155,26 @@ def test_ros_map_round_trip_keeps_unknown_unknown(tmp_path):
     assert meta["free_thresh"] == 0.196 and (classes == UNKNOWN).any() and \
         (classes == OCCUPIED).any()
     assert Path(tmp_path / meta["image"]).exists()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_repeated_office_rooms_are_copies_of_each_other_and_all_drivable(seed):
+    truth = make_repeated_office((30, 20), seed)
+    occ = truth.occupied
+    h, w = occ.shape
+    # The room walls of the upper side: columns walled over most of that side's height.
+    upper = occ[int(0.75 * h):h - 2]
+    walls = np.flatnonzero(upper[:, 2:w - 2].mean(axis=0) > 0.9) + 2
+    starts = walls[np.r_[True, np.diff(walls) > 1]]
+    pitches = np.diff(starts)
+    assert len(pitches) >= 3 and (pitches == pitches[0]).all()  # one width throughout
+    p = int(pitches[0])
+    first, second = starts[0], starts[1]
+    np.testing.assert_array_equal(occ[:, first:first + p], occ[:, second:second + p])
+    labels, sizes = drivable_regions(truth, 0.2)
+    free = ~occ
+    main = labels == np.argmax(sizes)
+    # Every room's middle lies in the one region a robot can drive.
+    for c in starts[:-1] + p // 2:
+        rows = np.flatnonzero(free[:, c] & main[:, c])
+        assert rows.size > 0.5 * h
