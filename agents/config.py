@@ -32,7 +32,7 @@ class AgentConfig:
     yield_m: float = 1.0
     yield_wait_s: float = 2.0
     max_yields: int = 1
-    scan_matching: bool = False  # correct odometry by matching each scan to the own map
+    scan_matching: bool = True  # correct odometry by matching each scan to the own map
     # What a scan is matched against: "map", the own map in a small window (0.15 m, 4 deg;
     # for a sensor at 10 Hz), or "recent_scans", the last 10 scans in a wide one (0.4 m,
     # 12 deg; for the thinned scans of real logs, 0.5-0.9 m apart).

@@ -107,16 +107,16 @@ def _run_figures(out: Path, run_seconds: float, robots: int) -> dict:
     }
 
 
-def _scan_matching_run_figure(out: Path, run_seconds: float, robots: int) -> dict:
-    """The same run as fleetmap run starts it by default: noisy odometry, every agent matching
-    its scans (the runs above and the sweeps use exact odometry)."""
+def _exact_odometry_run_figure(out: Path, run_seconds: float, robots: int) -> dict:
+    """The same run with exact odometry and no scan matching (sim.perfect_odometry = true),
+    as the committed sweeps that ask for it run."""
     from experiments.api import run
 
     run(RunConfig(), run={"out_dir": str(out), "robots": [f"r{k}" for k in range(robots)]},
-        sim={"max_sim_time_s": run_seconds, "perfect_odometry": False},
-        agent={"scan_matching": True})
+        sim={"max_sim_time_s": run_seconds, "perfect_odometry": True},
+        agent={"scan_matching": False})
     sim_facts = json.loads((out / "nodes" / "sim.json").read_text())
-    return {"run_scan_matching_realtime_factor":
+    return {"run_exact_odometry_realtime_factor":
             sim_facts["sim_time_s"] / sim_facts["loop_wall_s"]}
 
 
@@ -130,5 +130,5 @@ def run_benchmarks(out: Path, run_seconds: float, robots: int = 4) -> dict:
                                              "burst": measure_overhead(gap_s=0.0)},
     }
     result.update(_run_figures(out, run_seconds, robots))
-    result.update(_scan_matching_run_figure(out / "scan_matching", run_seconds, robots))
+    result.update(_exact_odometry_run_figure(out / "exact_odometry", run_seconds, robots))
     return result

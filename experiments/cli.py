@@ -46,9 +46,9 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--unknown-starts", action="store_true",
                      help="the merger aligns the robots' maps (no start poses given)")
     run.add_argument("--perfect-odometry", action="store_true",
-                     help="exact odometry and no scan matching (default: noisy odometry, "
-                          "alpha1..4 of sim.odometry_alphas, and scan matching, unless the "
-                          "--config file sets sim.perfect_odometry)")
+                     help="exact odometry and no scan matching (default, as in the Python "
+                          "API and sweeps: noisy odometry, alpha1..4 of "
+                          "sim.odometry_alphas, corrected by scan matching)")
     run.add_argument("--strategy", help="assignment strategy: nearest | greedy | hungarian | "
                      "gain | a registered name")
     run.add_argument("--encoding", help="map deltas on the wire: full | full-z | patch | "
@@ -153,16 +153,6 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
-def _config_table(path: str | None, name: str) -> dict:
-    """The [name] table of a run configuration TOML (empty without one)."""
-    import tomllib
-
-    if path is None or not Path(path).is_file():
-        return {}  # run() names a missing file
-    with open(path, "rb") as f:
-        return tomllib.load(f).get(name, {})
-
-
 def _cmd_run(args) -> int:
     from experiments.api import run
 
@@ -194,9 +184,6 @@ def _cmd_run(args) -> int:
     if args.perfect_odometry:
         sim["perfect_odometry"] = True
         agent["scan_matching"] = False
-    elif "perfect_odometry" not in _config_table(args.config, "sim"):
-        sim["perfect_odometry"] = False
-        agent["scan_matching"] = True
     merger = {"strategy": args.strategy} if args.strategy else {}
     cap = None if args.link_cap is None else args.link_cap * 1000.0  # kB/s -> B/s
     link = {key: value for key, value in (

@@ -29,8 +29,9 @@ class SimConfig:
     # never faster than real time.
     realtime: bool = False
     odometry_alphas: tuple[float, float, float, float] = (0.05, 0.01, 0.05, 0.01)
-    # Exact odometry until unknown starts and map alignment land (DESIGN.md: Time defaults).
-    perfect_odometry: bool = True
+    # Odometry drifts by the motion model above (agent.scan_matching corrects it); true:
+    # exact odometry (then set agent.scan_matching = false: nothing to correct).
+    perfect_odometry: bool = False
     max_sim_time_s: float = 1800.0
     log: str = ""  # a CARMEN log to replay instead of simulating (fleetmap replay)
     log_poses: str = "corrected"  # "corrected" or "odometry" local poses in replay

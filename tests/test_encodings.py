@@ -23,7 +23,8 @@ def run_agent(data_dir, name, model=LOGODDS_MODEL, n=150):
     """An agent fed real Intel-lab scans (8 m cap, no-returns clearing 2 m) with their
     corrected poses as odometry, publishing every 0.5 s; returns the agent and every delta
     payload it sent."""
-    agent = Agent("r0", AgentConfig(publish_period_s=0.5), 0.1, model, encoding(name))
+    agent = Agent("r0", AgentConfig(publish_period_s=0.5, scan_matching=False), 0.1, model,
+                  encoding(name))
     payloads = []
     for k, s in enumerate(intel_scans(data_dir, n)):
         ranges = mapping_ranges(s.ranges_m, 8.0, 81.83)

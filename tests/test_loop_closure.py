@@ -108,7 +108,7 @@ def test_loop_closure_and_matcher_settings_reject_bad_values():
     with pytest.raises(ValueError, match="agent.matcher"):
         AgentConfig(scan_matching=True, matcher="icp")
     with pytest.raises(ValueError, match="needs agent.scan_matching"):
-        AgentConfig(loop_closure=True)
+        AgentConfig(scan_matching=False, loop_closure=True)
     with pytest.raises(ValueError, match="needs agent.loop_closure"):
         AgentConfig(scan_matching=True, loop_odometry_edges=True)
     with pytest.raises(ValueError, match="odometry_sigma_m"):

@@ -20,6 +20,8 @@ from transport.messages import Goal, Scan
 pytestmark = pytest.mark.sim
 
 TICK_S = 0.1
+# Navigation on its own: exact odometry and noiseless rays, no scan matching.
+EXACT_SIM = SimConfig(lidar_noise_m=0.0, perfect_odometry=True)
 
 
 def _two_rooms() -> World:
@@ -59,8 +61,8 @@ def test_robots_that_block_each_other_in_a_door_yield_by_rank_and_both_get_throu
     # Facing each other across the door, 3 m apart; each wants the other's room.
     starts = [(2.5, 2.0, 0.0), (5.5, 2.0, math.pi)]
     goals = [(7.0, 2.0), (1.0, 2.0)]
-    sim = Simulation(_two_rooms(), starts, SimConfig(lidar_noise_m=0.0), 0)
-    config = AgentConfig(max_yields=max_yields)
+    sim = Simulation(_two_rooms(), starts, EXACT_SIM, 0)
+    config = AgentConfig(max_yields=max_yields, scan_matching=False)
     agents = [Agent(f"r{n}", config, TICK_S, rank=n) for n in range(2)]
     for _ in range(10):  # a first look around before the goals arrive
         _run(agents, sim, 1)
@@ -114,8 +116,9 @@ def test_goal_approach_counts_a_plan_shorter_than_the_best_by_half_a_metre_as_pr
 def test_a_robot_that_comes_no_nearer_its_goal_gives_it_up(stall_after_s):
     """The robot is held still (its commands turn it, never move it) with blocked_after_s long:
     the goal ends as unreachable stall_after_s after its first plan."""
-    sim = Simulation(_two_rooms(), [(1.0, 2.0, 0.0)], SimConfig(lidar_noise_m=0.0), 0)
-    config = AgentConfig(stall_after_s=stall_after_s, blocked_after_s=1000.0)
+    sim = Simulation(_two_rooms(), [(1.0, 2.0, 0.0)], EXACT_SIM, 0)
+    config = AgentConfig(stall_after_s=stall_after_s, blocked_after_s=1000.0,
+                         scan_matching=False)
     agent = Agent("r0", config, TICK_S)
     agent.on_goal(_goal_in_own_frame(sim, 0, 1, (3.0, 2.0)))
     states = []
@@ -149,9 +152,8 @@ def test_a_robot_that_hits_a_tight_door_frame_backs_off_aligns_and_gets_through(
     turns into the door and hits its frame. It used to back off 0.15 m and hit it again, till it
     gave up (the Stage hospital_section plan's 0.65 m doors held a 1-robot run for 200 s); it
     now backs off 0.4 m and turns in place until it faces the path, and gets through."""
-    sim = Simulation(_door_world(0.7), [(3.7, 2.0 + offset_m, 0.0)], SimConfig(lidar_noise_m=0.0),
-                     0)
-    agent = Agent("r0", AgentConfig(), TICK_S)
+    sim = Simulation(_door_world(0.7), [(3.7, 2.0 + offset_m, 0.0)], EXACT_SIM, 0)
+    agent = Agent("r0", AgentConfig(scan_matching=False), TICK_S)
     _run([agent], sim, 10)
     agent.on_goal(_goal_in_own_frame(sim, 0, 1, (6.0, 2.0)))
     states = _run([agent], sim, 300, start_tick=10)[0]

@@ -32,7 +32,9 @@ def test_a_bad_mode_is_refused_before_anything_runs(tmp_path):
 @pytest.mark.network
 @pytest.mark.sim
 def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path, rrd_columns):
-    settings = {"sim": {"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0}}
+    # Exact odometry: the estimates must then lie on the true poses (checked below).
+    settings = {"sim": {"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0,
+                        "perfect_odometry": True}, "agent": {"scan_matching": False}}
     plain, recorded = (run(None, rerun=mode, run={"robots": ["r0", "r1"], "seed": 4,
                                                   "out_dir": str(tmp_path / mode)}, **settings)
                        for mode in ("off", "save"))

@@ -52,7 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     config = RunConfig()
     metrics = run_or_load(out, config, run={"seed": args.seed, "robots": ["r0", "r1", "r2"],
                                             "starts": [list(s) for s in starts]},
-                          sim={"world": str(world_yaml), "max_sim_time_s": 1200.0})
+                          # Exact odometry, as the committed results were made.
+                          sim={"world": str(world_yaml), "max_sim_time_s": 1200.0,
+                               "perfect_odometry": True}, agent={"scan_matching": False})
     rescored = score_files(out / "map.yaml", out, None, None, None, 0.2)
     RESULTS.mkdir(parents=True, exist_ok=True)
     summary = {"world": "willow-full-0.05 crop rows 0-400, cols 0-600 (30 x 20 m)",

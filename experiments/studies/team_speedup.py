@@ -30,7 +30,9 @@ def main(argv: list[str] | None = None) -> int:
         for n in TEAMS:
             m = run_or_load(args.work / f"n{n}_seed{seed}", RunConfig(),
                             run={"seed": seed, "robots": [f"r{k}" for k in range(n)]},
-                            sim={"max_sim_time_s": args.max_sim_time})
+                            # Exact odometry, as the committed results were made.
+                            sim={"max_sim_time_s": args.max_sim_time,
+                                 "perfect_odometry": True}, agent={"scan_matching": False})
             rows.append({"robots": n, "seed": seed, "end_reason": m["end_reason"],
                          "sim_time_s": m["sim_time_s"],
                          "t90_s": m["time_to_coverage_s"]["0.90"],
