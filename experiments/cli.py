@@ -36,7 +36,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="robots explore a world; outputs into --out")
     run.add_argument("--config", type=Path, help="run configuration TOML")
-    run.add_argument("--world", help="office | maze | path to a map YAML")
+    run.add_argument("--world", help="office | repeated_office | maze | path to a map YAML")
     run.add_argument("--robots", type=int, help="number of robots")
     run.add_argument("--seed", type=int)
     run.add_argument("--starts", type=parse_poses, help='world-frame poses "x,y,yaw;..."')
