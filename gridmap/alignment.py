@@ -324,3 +324,108 @@ def refine(T: tuple[float, float, float], source_occ: np.ndarray, source_i0: int
                             iterations)
     return (x + target_i0) * res_m, (y + target_j0) * res_m, (th + math.pi) % (2 * math.pi) - \
         math.pi
+
+
+@dataclass(frozen=True)
+class Ambiguity:
+    """How well T and its best rival fit when each is scored only where it overlaps.
+
+    score : mean target field at the source points that land on known target cells, at T.
+    overlap : how many source points land there, at T.
+    rival_score, rival_overlap, rival_pose : the same for the best pose outside the exclusion
+        zone around T with at least min_overlap_share x overlap points on known cells (None
+        when there is none).
+    """
+
+    score: float
+    overlap: int
+    rival_score: float | None
+    rival_overlap: int
+    rival_pose: tuple[float, float, float] | None
+
+
+def overlap_ambiguity(T: tuple[float, float, float], source_occ: np.ndarray, source_i0: int,
+                      source_j0: int, target_occ: np.ndarray, target_known: np.ndarray,
+                      target_i0: int, target_j0: int, res_m: float, coarse_factor: int = 4,
+                      max_points: int = 800, rotation_steps: int = 2,
+                      exclusion_m: float = 1.0, exclusion_rad: float = math.radians(10.0),
+                      min_overlap_share: float = 0.5, sigma_cells: float = 1.0) -> Ambiguity:
+    """Score T and its rivals by the mean field over the source points that land on known
+    target cells, not over all of them. The search's score (align) counts a point that falls
+    outside the target's map as a miss, so of two poses that both fit, the one overlapping
+    more wins: in a row of identical rooms a map placed one room along overlaps more and beats
+    the true pose by a margin. Normalised by the overlap, both fit equally well, and the match
+    is seen to be ambiguous.
+
+    Rivals: every translation (by FFT correlation, on the coarse level) at rotations of T's
+    and of its three quarter turns (buildings repeat along their axes), each within
+    rotation_steps steps of the search's rotation step.
+    """
+    from scipy.signal import correlate  # here: only the merger's gate needs it
+
+    cres = res_m * coarse_factor
+    known = max_pool(target_known.astype(bool), coarse_factor).astype(np.float64)
+    # The blurred field reaches past the known cells; a point there is counted in neither sum.
+    field = smooth_occupancy(max_pool(target_occ, coarse_factor), sigma_cells) * known
+    rr, cc = np.nonzero(max_pool(source_occ, coarse_factor))
+    keep = np.linspace(0, rr.size - 1, min(max_points, rr.size)).astype(np.int64)
+    sx = (cc[keep] + 0.5) * cres + source_i0 * res_m
+    sy = (rr[keep] + 0.5) * cres + source_j0 * res_m
+    tx0, ty0 = target_i0 * res_m, target_j0 * res_m
+
+    def at_pose(x: float, y: float, th: float) -> tuple[float, int]:
+        c, s = math.cos(th), math.sin(th)
+        col = np.floor((c * sx - s * sy + x - tx0) / cres).astype(np.int64)
+        row = np.floor((s * sx + c * sy + y - ty0) / cres).astype(np.int64)
+        h, w = field.shape
+        inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+        on = np.zeros(sx.size, bool)
+        on[inside] = known[row[inside], col[inside]] > 0
+        n = int(on.sum())
+        return (float(field[row[on], col[on]].sum()) / n if n else 0.0), n
+
+    score, overlap = at_pose(*T)
+    mx, my = sx.mean(), sy.mean()
+    r_max = float(np.max(np.hypot(sx - mx, sy - my))) + cres
+    step = math.acos(max(-1.0, 1 - cres * cres / (2 * r_max * r_max)))
+    best = (None, 0, None)
+    for quarter in range(4):
+        for k in range(-rotation_steps, rotation_steps + 1):
+            th = T[2] + quarter * math.pi / 2 + k * step
+            rival = _best_translation(th, sx - mx, sy - my, field, known, cres, tx0, ty0, mx, my,
+                                      T, exclusion_m, exclusion_rad,
+                                      max(1, math.ceil(min_overlap_share * overlap)), correlate)
+            if rival is not None and (best[0] is None or rival[0] > best[0]):
+                best = rival
+    return Ambiguity(score, overlap, best[0], best[1], best[2])
+
+
+def _best_translation(th, rel_x, rel_y, field, known, cres, tx0, ty0, mx, my, T, exclusion_m,
+                      exclusion_rad, min_overlap, correlate):
+    """(score, overlap, pose) of the best overlap-normalised translation at rotation th, outside
+    the exclusion zone around T; None when no translation overlaps min_overlap points."""
+    c, s = math.cos(th), math.sin(th)
+    pc = np.floor((c * rel_x - s * rel_y) / cres).astype(np.int64)
+    pr = np.floor((s * rel_x + c * rel_y) / cres).astype(np.int64)
+    r0, c0 = int(pr.min()), int(pc.min())
+    image = np.zeros((int(pr.max()) - r0 + 1, int(pc.max()) - c0 + 1))
+    np.add.at(image, (pr - r0, pc - c0), 1.0)
+    num = correlate(field, image, mode="full", method="fft")
+    den = np.rint(correlate(known, image, mode="full", method="fft"))
+    # Entry (a, b) puts image cell (0, 0) on target cell (a - H + 1, b - W + 1), a point of
+    # image cell (pr - r0, pc - c0) on that plus it: the centroid's coarse offset (align's dy,
+    # dx, a point landing on floor(rotated / cres) + offset) is that less (r0, c0).
+    dy = np.arange(num.shape[0])[:, None] - (image.shape[0] - 1) - r0
+    dx = np.arange(num.shape[1])[None, :] - (image.shape[1] - 1) - c0
+    x = dx * cres + tx0 - (c * mx - s * my)
+    y = dy * cres + ty0 - (s * mx + c * my)
+    ok = den >= min_overlap
+    dth = abs((th - T[2] + math.pi) % (2 * math.pi) - math.pi)
+    if dth <= exclusion_rad:
+        ok &= np.hypot(x - T[0], y - T[1]) > exclusion_m
+    if not ok.any():
+        return None
+    norm = np.where(ok, num / np.maximum(den, 1.0), -1.0)
+    a, b = np.unravel_index(int(np.argmax(norm)), norm.shape)
+    pose = (float(x[0, b]), float(y[a, 0]), (th + math.pi) % (2 * math.pi) - math.pi)
+    return float(norm[a, b]), int(den[a, b]), pose

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from gridmap.alignment import Alignment, align, refine
+from gridmap.alignment import Alignment, align, overlap_ambiguity, refine
 from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel, classify
 from gridmap.grid import Grid, GridSpec
 from gridmap.transform import Pose2, compose, invert
@@ -268,7 +268,7 @@ class MergeGraph:
 @dataclass(frozen=True)
 class Match:
     """One gated alignment attempt of source onto target: T_target_source and why it was
-    rejected ("" when accepted; "budget", "score", "margin" or "agreement")."""
+    rejected ("" when accepted; "budget", "score", "margin", "agreement" or "ambiguous")."""
 
     T: Pose2
     reason: str
@@ -280,7 +280,9 @@ class Match:
 def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
     """Global search of T_target_source (branch and bound, then refinement) through the gate:
     score, margin over the best hypothesis outside 1 m and 10 deg, overlap, agreement of
-    occupied and free cells. None when either map has too few occupied cells to try.
+    occupied and free cells, and the margin again with every pose scored over its overlap
+    only (gridmap.alignment.overlap_ambiguity: a map one room along in a row of identical
+    rooms). None when either map has too few occupied cells to try.
 
     target, source : grids with "value" (log-odds units) and "known" channels.
     """
@@ -299,6 +301,11 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
         T = refine(found.T, occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
         agrees, conflicts = _agreement(target, source, T, c)
         reason = "" if agrees else "agreement"
+    if not reason:
+        amb = overlap_ambiguity(T, occ_s, source.i0, source.j0, occ_t, target["known"],
+                                target.i0, target.j0, res)
+        if amb.rival_score is not None and amb.rival_score >= amb.score - c.align_min_margin:
+            reason = "ambiguous"
     return Match(T, reason, found, found.work, conflicts)
 
 

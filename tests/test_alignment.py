@@ -157,3 +157,37 @@ def test_grouped_rotations_find_what_a_tree_per_rotation_finds(intel, monkeypatc
     assert per_rotation.second_score is not None  # the margin search found a runner-up
     assert grouped.second_score == per_rotation.second_score
     assert grouped.work != per_rotation.work
+
+
+def _crop_known(truth, x0_m, x1_m):
+    """Occupied cells of a truth raster, known only between x0_m and x1_m (a robot's map)."""
+    res = truth.resolution_m
+    occ = truth.occupied.copy()
+    known = np.zeros(occ.shape, bool)
+    known[:, round(x0_m / res):round(x1_m / res)] = True
+    return occ & known, known
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_one_room_along_in_identical_rooms_is_ambiguous_not_on_varied_rooms(seed):
+    """Source: a map of the rooms between x = 8 and 16 m; target: a map of x 0-14 m, both
+    in the world frame (true T = identity). In a row of identical rooms a pose some rooms
+    along fits as well over its overlap as the truth over its own; in an office of varied
+    rooms the truth stands out."""
+    from gridmap.alignment import overlap_ambiguity
+    from sim.worlds import make_office, make_repeated_office
+
+    for make, ambiguous in ((make_repeated_office, True), (make_office, False)):
+        truth = make((30.0, 20.0), seed)
+        src, src_known = _crop_known(truth, 8.0, 16.0)
+        tgt, tgt_known = _crop_known(truth, 0.0, 14.0)
+        amb = overlap_ambiguity((0.0, 0.0, 0.0), src, 0, 0, tgt, tgt_known, 0, 0,
+                                truth.resolution_m)
+        assert amb.score > 0.8 and amb.rival_score is not None
+        if ambiguous:
+            assert amb.rival_score >= amb.score - 0.03
+            # Along the corridor, by a whole number of rooms (3.5-5 m each).
+            assert abs(amb.rival_pose[1]) < 0.3 and abs(amb.rival_pose[2]) < 0.05
+            assert abs(amb.rival_pose[0]) > 3.0
+        else:
+            assert amb.rival_score < amb.score - 0.03
