@@ -105,6 +105,10 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "trajectory_ate_rmse_m": {r: _ate_rmse(nodes / f"{r}_trajectory.npy", trajectories[r],
                                                config.run.starts[k])
                                   for k, r in enumerate(robots)},
+        # ATE and relative pose errors over RPE_PATH_M of path, per robot.
+        "trajectory_errors": {r: trajectory_errors(nodes / f"{r}_trajectory.npy",
+                                                   trajectories[r], config.run.starts[k])
+                              for k, r in enumerate(robots)},
         "collisions": sim_facts["collisions"],
         "global_frame_in_world": list(T_world_global),
         "true_start_poses": {r: list(s) for r, s in zip(robots, config.run.starts, strict=True)},
@@ -266,8 +270,12 @@ def _wrong_merges(merges: list[dict], config: RunConfig) -> int:
     return wrong
 
 
-def _ate_rmse(estimate_file: Path, true_world: np.ndarray, start: list) -> float | None:
-    """RMSE [m] of the robot's own pose estimates against its true poses in its start frame.
+RPE_PATH_M = (1.0, 10.0)  # path lengths of the relative pose errors
+
+
+def _estimate_and_truth(estimate_file: Path, true_world: np.ndarray, start: list
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The robot's own pose estimates (N, 3) and its true poses in its start frame (N, 3).
 
     The estimate of tick k is the pose the robot used for the scan at tick k, i.e. the true
     pose before the move of tick k: row k of the sim's trajectory.
@@ -281,8 +289,54 @@ def _ate_rmse(estimate_file: Path, true_world: np.ndarray, start: list) -> float
     ticks = est[:, 0].astype(int)
     ticks = ticks[ticks < len(true_world)]
     true_local = np.array([compose(T, tuple(true_world[k])) for k in ticks])
-    d = est[:len(ticks), 1:3] - true_local[:, :2]
+    return est[:len(ticks), 1:4], true_local
+
+
+def _ate_rmse(estimate_file: Path, true_world: np.ndarray, start: list) -> float | None:
+    """RMSE [m] of the robot's own pose estimates against its true poses in its start frame."""
+    pair = _estimate_and_truth(estimate_file, true_world, start)
+    if pair is None:
+        return None
+    d = pair[0][:, :2] - pair[1][:, :2]
     return round(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), 6)
+
+
+def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) -> dict | None:
+    """ATE (RMSE [m]) and relative pose errors of a robot's estimates against the truth.
+
+    RPE over d metres of path: for every pose i and the first pose j at least d further along
+    the true path, the error of the estimated motion i -> j against the true one; the mean of
+    its translation [m] and of its rotation [deg] over all i (the segment-based relative error
+    of odometry benchmarks, which Kummerle et al. 2009 average over pose pairs too)."""
+    pair = _estimate_and_truth(estimate_file, true_world, start)
+    if pair is None:
+        return None
+    est, true = pair
+    d = est[:, :2] - true[:, :2]
+    out: dict = {"ate_rmse_m": round(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), 6)}
+    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(true[:, :2], axis=0).T))])
+    for length in RPE_PATH_M:
+        j = np.searchsorted(travelled, travelled + length - 1e-9)  # sums of steps round
+        i = np.flatnonzero(j < len(true))
+        key = f"rpe_{length:g}m"
+        if i.size == 0:
+            out[key] = None
+            continue
+        true_rel, est_rel = _relative(true, i, j[i]), _relative(est, i, j[i])
+        # inv(true_rel) o est_rel: its translation is est_rel's less true_rel's, rotated.
+        trans = np.hypot(est_rel[:, 0] - true_rel[:, 0], est_rel[:, 1] - true_rel[:, 1])
+        rot = np.abs((est_rel[:, 2] - true_rel[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+        out[key] = {"translation_m": round(float(trans.mean()), 6),
+                    "rotation_deg": round(math.degrees(float(rot.mean())), 6),
+                    "pairs": int(i.size)}
+    return out
+
+
+def _relative(poses: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """inv(poses[a]) o poses[b], row by row: (n, 3) x, y [m], yaw [rad]."""
+    c, s = np.cos(poses[a, 2]), np.sin(poses[a, 2])
+    dx, dy = poses[b, 0] - poses[a, 0], poses[b, 1] - poses[a, 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, poses[b, 2] - poses[a, 2]], axis=1)
 
 
 def _write_timeline(path: Path, rows: list[dict]) -> None:

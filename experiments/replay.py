@@ -14,7 +14,7 @@ import numpy as np
 from experiments.config import RunConfig, write_config
 from experiments.monitor import MapMirror
 from experiments.orchestrator import RunResult, run_nodes
-from experiments.outputs import draw_map, export_merged_map
+from experiments.outputs import draw_map, export_merged_map, trajectory_errors
 from experiments.recorder import Recorder, check_mode
 from gridmap.cells import FREE, OCCUPIED, classify
 from gridmap.grid import GridSpec, robot_grid
@@ -138,16 +138,22 @@ def _write_outputs(out: Path, config: RunConfig, log: CarmenLog, segments, poses
                                        / max(1, ref_known_total))
     segs = {}
     first = merger_facts.get("first_merge_s", {})
+    with np.load(nodes / "trajectories.npz") as z:  # the corrected poses, in the log frame
+        trajectory = {r: trajectory_errors(nodes / f"{r}_trajectory.npy", z[r],
+                                           list(segments[k].start))
+                      for k, r in enumerate(robots)}
     for k, r in enumerate(robots):
         T_est = m["alignments"].get(r)
         truth = compose(T_global_log, segments[k].start)
         if T_est is None:
-            segs[r] = {"merged_at_s": None, "error_m": None, "error_deg": None}
+            segs[r] = {"merged_at_s": None, "error_m": None, "error_deg": None,
+                       "trajectory": trajectory[r]}
             continue
         err = compose(invert(truth), T_est)
         segs[r] = {"merged_at_s": 0.0 if k == 0 else first.get(r),
                    "error_m": round(math.hypot(err[0], err[1]), 4),
-                   "error_deg": round(math.degrees(abs(err[2])), 4)}
+                   "error_deg": round(math.degrees(abs(err[2])), 4),
+                   "trajectory": trajectory[r]}
     metrics = {"schema": 1, "log": str(log_path), "poses": poses, "robots": robots,
                "scans": len(log.scans), "sim_time_s": sim_facts["sim_time_s"],
                "wall_time_s": round(wall_s, 3), "end_reason": sim_facts["end_reason"],

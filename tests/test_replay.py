@@ -71,6 +71,10 @@ def test_intel_replay_with_corrected_poses_merges_every_segment(intel_path, tmp_
     assert m["all_merged"]
     for r, s in m["segments"].items():
         assert s["error_m"] < 0.10 and s["error_deg"] < 1.0, r
+        # The agents take the corrected poses as they are: their trajectories are the truth.
+        t = s["trajectory"]
+        assert t["ate_rmse_m"] < 1e-6 and t["rpe_1m"]["translation_m"] < 1e-6, r
+        assert t["rpe_10m"]["pairs"] > 100, r
     assert m["occupied_agreement"] >= 0.90 and m["free_agreement"] >= 0.95
     assert m["reference_covered"] >= 0.80
     assert (tmp_path / "map.yaml").exists() and (tmp_path / "robots" / "r2.yaml").exists()

@@ -128,3 +128,32 @@ def test_config_sets_tells_a_key_the_file_sets_from_a_default(tmp_path):
     assert not config_sets(path, "agent", "loop_closure")
     assert not config_sets(path, "sim", "scan_matching")
     assert not config_sets(None, "agent", "scan_matching")
+
+
+def _trajectory_files(tmp_path, est_xyyaw, true_xyyaw):
+    """The agent's estimate file (tick, x, y, yaw) and the sim's true poses, start at 0."""
+    est = np.column_stack([np.arange(len(est_xyyaw)), est_xyyaw])
+    np.save(tmp_path / "est.npy", est)
+    return tmp_path / "est.npy", np.asarray(true_xyyaw, float)
+
+
+def test_trajectory_errors_separate_absolute_from_relative_error(tmp_path):
+    from experiments.outputs import trajectory_errors
+
+    n = 301  # a straight 30 m path along x, 0.1 m a pose
+    true = np.column_stack([np.arange(n) * 0.1, np.zeros(n), np.zeros(n)])
+    # Shifted and turned as a whole: every motion right, the absolute error the shift's.
+    yaw = 0.01
+    c, s = np.cos(yaw), np.sin(yaw)
+    rigid = np.column_stack([c * true[:, 0] + 0.2, s * true[:, 0], np.full(n, yaw)])
+    path, truth = _trajectory_files(tmp_path, rigid, true)
+    e = trajectory_errors(path, truth, [0.0, 0.0, 0.0])
+    assert e["rpe_1m"]["translation_m"] < 1e-9 and e["rpe_10m"]["rotation_deg"] < 1e-9
+    assert e["ate_rmse_m"] > 0.2
+    # 10 % too long: 0.1 m wrong per metre, 1 m per 10 m.
+    scaled = true * np.array([1.1, 1.0, 1.0])
+    path, truth = _trajectory_files(tmp_path, scaled, true)
+    e = trajectory_errors(path, truth, [0.0, 0.0, 0.0])
+    assert e["rpe_1m"]["translation_m"] == pytest.approx(0.1, rel=1e-6)
+    assert e["rpe_10m"]["translation_m"] == pytest.approx(1.0, rel=1e-6)
+    assert e["rpe_10m"]["pairs"] == n - 100

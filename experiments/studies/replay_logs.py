@@ -89,7 +89,23 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
             "occupied_agreement": round(m["occupied_agreement"], 4),
             "free_agreement": round(m["free_agreement"], 4),
             "reference_covered": round(m["reference_covered"], 4),
-            "merges_rejected": m["merges_rejected"], "wall_time_s": m["wall_time_s"]}
+            "merges_rejected": m["merges_rejected"], "wall_time_s": m["wall_time_s"],
+            **_trajectory_columns(m["segments"].values())}
+
+
+def _trajectory_columns(segments) -> dict:
+    """The largest ATE and relative errors over the segments (None where a replay predates
+    them or a segment has no estimates)."""
+    errors = [s.get("trajectory") for s in segments]
+    if not errors or any(e is None for e in errors):
+        return {"max_ate_m": None, "max_rpe_1m_m": None, "max_rpe_10m_m": None}
+
+    def worst(key: str) -> float | None:
+        values = [e[key]["translation_m"] for e in errors if e[key] is not None]
+        return max(values) if values else None
+
+    return {"max_ate_m": max(e["ate_rmse_m"] for e in errors),
+            "max_rpe_1m_m": worst("rpe_1m"), "max_rpe_10m_m": worst("rpe_10m")}
 
 
 if __name__ == "__main__":
