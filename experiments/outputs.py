@@ -47,6 +47,8 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
 
     sim_time = float(sim_facts["sim_time_s"])
     distances = {r: path_length(trajectories[r]) for r in robots}
+    errors = {r: trajectory_errors(nodes / f"{r}_trajectory.npy", trajectories[r],
+                                   config.run.starts[k]) for k, r in enumerate(robots)}
     metrics = {
         "schema": 1,
         "world": world.name,
@@ -102,13 +104,9 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
                       "cpu": {"sim": round(sim_facts.get("cpu_s", 0.0), 3),
                               "merger": round(merger_facts["cpu_s"], 3),
                               **{r: round(agent_facts[r]["cpu_s"], 3) for r in robots}}},
-        "trajectory_ate_rmse_m": {r: _ate_rmse(nodes / f"{r}_trajectory.npy", trajectories[r],
-                                               config.run.starts[k])
-                                  for k, r in enumerate(robots)},
+        "trajectory_ate_rmse_m": {r: e and e["ate_rmse_m"] for r, e in errors.items()},
         # ATE and relative pose errors over RPE_PATH_M of path, per robot.
-        "trajectory_errors": {r: trajectory_errors(nodes / f"{r}_trajectory.npy",
-                                                   trajectories[r], config.run.starts[k])
-                              for k, r in enumerate(robots)},
+        "trajectory_errors": errors,
         "collisions": sim_facts["collisions"],
         "global_frame_in_world": list(T_world_global),
         "true_start_poses": {r: list(s) for r, s in zip(robots, config.run.starts, strict=True)},
@@ -290,15 +288,6 @@ def _estimate_and_truth(estimate_file: Path, true_world: np.ndarray, start: list
     ticks = ticks[ticks < len(true_world)]
     true_local = np.array([compose(T, tuple(true_world[k])) for k in ticks])
     return est[:len(ticks), 1:4], true_local
-
-
-def _ate_rmse(estimate_file: Path, true_world: np.ndarray, start: list) -> float | None:
-    """RMSE [m] of the robot's own pose estimates against its true poses in its start frame."""
-    pair = _estimate_and_truth(estimate_file, true_world, start)
-    if pair is None:
-        return None
-    d = pair[0][:, :2] - pair[1][:, :2]
-    return round(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), 6)
 
 
 def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) -> dict | None:
