@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import statistics
+import tomllib
 from pathlib import Path
 
 from experiments.api import run
@@ -29,3 +30,14 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 def mean_sd(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
+
+
+def sweep_metrics(sweep: Path) -> list[tuple[int, dict]]:
+    """(seed, metrics.json) of every finished run of a sweep folder, by seed."""
+    out = []
+    for metrics in sorted(sweep.glob("runs/*/metrics.json")):
+        with (metrics.parent / "config.toml").open("rb") as f:
+            seed = tomllib.load(f)["run"]["seed"]
+        out.append((seed, json.loads(metrics.read_text())))
+    return sorted(out, key=lambda pair: pair[0])
+

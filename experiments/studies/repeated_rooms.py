@@ -11,10 +11,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import tomllib
 from pathlib import Path
 
-from experiments.studies.common import write_csv
+from experiments.studies.common import sweep_metrics, write_csv
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "repeated_rooms"
 # Issue 33's pass marks for every run of the study.
@@ -56,16 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("sweep", type=Path, help="the sweep's --out folder")
     p.add_argument("--name", required=True, help="results file stem, e.g. before or after")
     args = p.parse_args(argv)
-    rows = []
-    for metrics in sorted(args.sweep.glob("runs/*/metrics.json")):
-        m = json.loads(metrics.read_text())
-        with (metrics.parent / "config.toml").open("rb") as f:
-            seed = tomllib.load(f)["run"]["seed"]
-        rows.append(run_row({**m, "run_seed": seed}))
+    rows = [run_row({**m, "run_seed": seed}) for seed, m in sweep_metrics(args.sweep)]
     if not rows:
         print(f"no finished runs in {args.sweep}")
         return 1
-    rows.sort(key=lambda r: r["seed"])
     write_csv(RESULTS / f"{args.name}.csv", rows)
     summary = {
         "runs": len(rows), "passing_every_mark": sum(r["passes"] for r in rows),
