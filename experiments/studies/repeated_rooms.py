@@ -21,13 +21,13 @@ PASS = {"merged_m": 0.10, "merged_deg": 1.0, "coverage": 0.95, "occ_precision": 
         "wall_recall": 0.95, "false_free": 0.005}
 
 
-def run_row(m: dict) -> dict:
+def run_row(seed: int, m: dict) -> dict:
     """One run's merging outcome and map quality from its metrics.json."""
     others = [a for r, a in m["alignment"].items() if r != m["robots"][0]]
     merged = all(a["merged_at_s"] is not None for a in others)
     q = m["map_quality"]
     row = {
-        "seed": m["run_seed"] if "run_seed" in m else None, "end_reason": m["end_reason"],
+        "seed": seed, "end_reason": m["end_reason"],
         "sim_time_s": m["sim_time_s"], "all_merged": merged,
         "last_merge_s": max(a["merged_at_s"] for a in others) if merged else None,
         "max_error_m": max(a["error_m"] for a in others) if merged else None,
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("sweep", type=Path, help="the sweep's --out folder")
     p.add_argument("--name", required=True, help="results file stem, e.g. before or after")
     args = p.parse_args(argv)
-    rows = [run_row({**m, "run_seed": seed}) for seed, m in sweep_metrics(args.sweep)]
+    rows = [run_row(seed, m) for seed, m in sweep_metrics(args.sweep)]
     if not rows:
         print(f"no finished runs in {args.sweep}")
         return 1
