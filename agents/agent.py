@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.config import AgentConfig
-from agents.loop_closure import LoopCloser, LoopConfig
+from agents.local_slam import LocalSlam
 from agents.navigation import (
     TURN_IN_PLACE_RAD,
     GoalApproach,
@@ -21,7 +21,6 @@ from agents.navigation import (
     plan_path,
     pure_pursuit,
 )
-from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import (
     CellPatch,
@@ -115,20 +114,7 @@ class Agent:
         self.grid = robot_grid(GridSpec(config.resolution_m), misses=model.has_misses,
                                sent=config.value_step > 1)
         self.integrator = ScanIntegrator(model)
-        self.pose: Pose2 = (0.0, 0.0, 0.0)  # estimate in the robot's own (start) frame
-        self._last_odom: Pose2 = (0.0, 0.0, 0.0)
-        self.matcher: ScanMatcher | RecentScansMatcher | None = None
-        if config.scan_matching and config.matcher == "recent_scans":
-            self.matcher = RecentScansMatcher(resolution_m=config.resolution_m)
-        elif config.scan_matching:
-            self.matcher = ScanMatcher(MatcherConfig(
-                window_m=config.match_window_m, window_rad=math.radians(config.match_window_deg),
-                translation_weight=config.match_translation_weight,
-                rotation_weight=config.match_rotation_weight), config.resolution_m)
-        self.scans_matched = 0
-        self._ahead: tuple[int, Pose2, bool] | None = None  # (tick, pose, matched) of match_ahead
-        self.loop_closer: LoopCloser | None = None  # made at the first scan (its beam angles)
-        self.loops_closed = 0
+        self.slam = LocalSlam(config, model, sent=config.value_step > 1)
         self.trajectory: list[tuple[int, float, float, float]] = []
         self.rank = rank
         self.state = "idle"
@@ -204,21 +190,25 @@ class Agent:
         return count_dirty(self.grid) + sum(f.i.size for f in self.in_flight.values())
 
     # --- one tick ------------------------------------------------------------------------
+    @property
+    def pose(self) -> Pose2:
+        """The pose estimate in the robot's own (start) frame."""
+        return self.slam.pose
+
+    @property
+    def scans_matched(self) -> int:
+        return self.slam.scans_matched
+
+    @property
+    def loops_closed(self) -> int:
+        return self.slam.loops_closed
+
     def match_ahead(self, scan: Scan) -> None:
         """Match the scan of the next tick now, before its clock: the sim sends the scans
         while the merger handles the last tick, and the match needs only the pose after the last
         tick and the scan's odometry (the merger's goals and acks do not change it), so doing it
         here gives step the same pose and frees the tick's own time."""
-        self._match(scan, scan.odom)
-
-    def _match(self, scan: Scan, odom: Pose2) -> None:
-        """The scan's pose matched from the odometry prediction, into _ahead (once a tick)."""
-        if self.matcher is None or (self._ahead is not None and self._ahead[0] == scan.tick):
-            return
-        predicted = compose(self.pose, compose(invert(self._last_odom), odom))
-        pose, matched = self.matcher.match(predicted, scan.ranges_m, scan.angles_rad(),
-                                           scan.max_range_m, scan.no_return_m)
-        self._ahead = (scan.tick, pose, matched)
+        self.slam.match_ahead(scan)
 
     def step(self, tick: int, scan: Scan | None, odom: Pose2, budget: Budget | None = None
              ) -> tuple[list, Command]:
@@ -226,23 +216,13 @@ class Agent:
 
         budget: what the link can carry this tick (None: unlimited); what does not fit waits
         (cells stay dirty, the status is retried, the pose waits for the next period)."""
-        matched_pose = None
-        if scan is not None and self.matcher is not None:
-            self._match(scan, odom)  # unless matched ahead; before _last_odom moves on
-            _, matched_pose, matched = self._ahead
-            self._ahead = None
-            self.scans_matched += int(matched)
-        step = compose(invert(self._last_odom), odom)
-        self._last_odom = odom
+        step = compose(invert(self.slam.last_odometry), odom)
         self.distance_m += math.hypot(step[0], step[1])
-        if matched_pose is not None:
-            self.pose = matched_pose
-        elif self.matcher is not None:
-            self.pose = compose(self.pose, step)  # odometry prediction
-        else:
-            self.pose = odom  # odometry alone: the estimate is the odometry
-        if scan is not None and not self.draining and self.config.loop_closure:
-            self._add_to_pose_graph(scan)
+        rebuilt = self.slam.update(scan, odom, add_to_graph=not self.draining)
+        if rebuilt is not None:  # a loop closure moved the submaps: cells that changed go again
+            self.grid = adopt_rebuilt(self.grid, rebuilt)
+            # The goal's path stays: the robot's frame did not move, and it is replanned on the
+            # rebuilt map within replan_period_s (a retreat's path is its escape point).
         self.trajectory.append((tick, *self.pose))
         out: list = []
         if scan is not None and self.draining:
@@ -314,31 +294,6 @@ class Agent:
         self.cells_updated += self.integrator.integrate(self.grid, *pose, ranges, angles,
                                                         scan.max_range_m, scan.no_return_m)
         return out
-
-    def _add_to_pose_graph(self, scan: Scan) -> None:
-        """Add the scan to the pose graph; when that closes a loop, take the corrected pose and
-        rebuild the scan matcher's map and the own map from every earlier scan at its corrected
-        pose (this scan goes in next, as any other). Cells that changed are sent again."""
-        angles = scan.angles_rad()
-        if self.loop_closer is None:
-            loop = (LoopConfig(odometry_edges=True, step_sigma_m=0.2)
-                    if self.config.loop_odometry_edges else LoopConfig())
-            self.loop_closer = LoopCloser(angles, self.config.resolution_m, loop)
-        if not self.loop_closer.add(self.pose, scan.ranges_m, self._last_odom):
-            return
-        self.loops_closed += 1
-        poses, ranges = self.loop_closer.poses, self.loop_closer.ranges
-        self.pose = poses[-1]
-        self.matcher.rebuild(poses, ranges, angles, scan.max_range_m, scan.no_return_m)
-        fresh = robot_grid(self.grid.spec, misses=self.model.has_misses,
-                           sent=self.config.value_step > 1)
-        self.integrator = ScanIntegrator(self.model)
-        for pose, r in zip(poses[:-1], ranges[:-1], strict=True):
-            self.integrator.integrate(fresh, *pose, r, angles, scan.max_range_m,
-                                      scan.no_return_m)
-        self.grid = adopt_rebuilt(self.grid, fresh)
-        # The goal's path stays: the robot's frame did not move, and it is replanned on the
-        # rebuilt map within replan_period_s (a retreat's path is its escape point).
 
     def _scan_view(self, scan: Scan) -> Grid:
         """A throwaway copy of the map with the scan in it: while draining the map must stop

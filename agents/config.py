@@ -45,6 +45,7 @@ class AgentConfig:
     # or 2 deg from the last), optimised when a scan matches an old submap; the map is then
     # rebuilt at the corrected poses. For long trajectories (real logs); needs scan_matching.
     loop_closure: bool = False
+    submap_nodes: int = 50  # pose graph nodes (0.2 m or 2 deg apart) per submap of the map
     # With loop closure: raw odometry between nodes as edges beside the matched steps, whose
     # translation is then trusted to 0.2 m instead of 0.05 m (a matcher slides along corridors,
     # odometry drifts in heading).
@@ -79,3 +80,5 @@ class AgentConfig:
             raise ValueError(f"agent.max_yields must be >= 0, got {self.max_yields}")
         if self.max_delta_cells < 1 or self.planning_factor < 1 or self.unknown_cost < 1:
             raise ValueError("agent.max_delta_cells, planning_factor and unknown_cost must be >= 1")
+        if self.submap_nodes < 1:
+            raise ValueError(f"agent.submap_nodes must be >= 1, got {self.submap_nodes}")

@@ -9,9 +9,15 @@ node; consecutive nodes are tied by the step the matcher estimated; every submap
 form a submap (their hits in the frame of the first one, frozen). Every try_every_scans nodes
 the newest scan is matched against the old submaps near its estimate, in a window that grows
 with the path travelled since the submap (drift grows with it); the best match scoring at least
-min_score, and min_margin more than anywhere apart from it, adds a loop edge and the graph is
-optimised (scipy least_squares, Huber loss so a wrong edge pulls less). Node 0 stays fixed: the
-robot's own frame does not move.
+min_score, and min_margin more than anywhere apart from it, is a loop candidate.
+
+A candidate is trusted only when others agree with it: every pair of candidates is tested for
+pairwise consistency (gridmap.consistency: the cycle of the two loops and the chains of matched
+steps between their ends must close within the chains' drift), and the loop edges of the graph
+are the largest set of candidates that all agree with each other, once it holds min_agreeing of
+them. A wrong loop (a corridor's twin, a repeated room) agrees with few and is dropped, however
+well it scored; a set that a new candidate outgrows is dropped too. The graph is then optimised
+(scipy least_squares, Huber loss). Node 0 stays fixed: the robot's own frame does not move.
 
 Measured offline on the thirds of the Intel log (raw odometry, the recent-scans matcher):
 position RMSE against the corrected poses 1.30 / 1.07 / 0.95 m without loop closure, 0.16 /
@@ -27,9 +33,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.scan_matching import wall_hits
+from gridmap.consistency import CycleNoise, cycle_agrees, cycle_misclosure, maximum_clique
 from gridmap.matching import PointsField
 from gridmap.pose_graph import optimise_pose_graph
-from gridmap.transform import Pose2, apply, compose, invert, moved_apart
+from gridmap.transform import Pose2, apply, compose, invert, moved_apart, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -69,6 +76,9 @@ class LoopConfig:
     odometry_edges: bool = False
     odometry_sigma_m: float = 0.05
     odometry_sigma_rad: float = math.radians(5.0)
+    # Loop candidates become edges once this many agree pairwise (one alone may be a twin).
+    min_agreeing: int = 2
+    cycle_noise: CycleNoise = CycleNoise()
 
     def __post_init__(self) -> None:
         for name in ("window_m", "window_max_m", "window_rad", "step_rad", "sigma_cells",
@@ -78,7 +88,8 @@ class LoopConfig:
                 raise ValueError(f"loop closure {name} must be positive, got "
                                  f"{getattr(self, name)!r}")
         if min(self.submap_scans, self.try_every_scans, self.max_candidates, self.beam_stride,
-               self.min_points, self.max_evaluations) < 1 or self.min_gap_scans < 0:
+               self.min_points, self.max_evaluations, self.min_agreeing) < 1 \
+                or self.min_gap_scans < 0:
             raise ValueError("loop closure counts must be >= 1 (min_gap_scans >= 0)")
 
 
@@ -112,14 +123,18 @@ class LoopCloser:
         self.travelled_m: list[float] = []  # path length at each node
         self._steps: list[Pose2] = []  # matched step from node k to k + 1
         self.odometry: list[Pose2 | None] = []  # raw odometry at each node, when given
-        self.loops: list[tuple[LoopEdge, Pose2]] = []
+        self.candidates: list[tuple[LoopEdge, Pose2]] = []  # every loop found
+        self._agree = np.zeros((0, 0), dtype=bool)  # which candidates agree pairwise
+        self._clique: list[int] = []  # the largest set of them agreeing pairwise
+        self.loops: list[tuple[LoopEdge, Pose2]] = []  # the agreeing candidates: graph edges
+        self._chain: list[Pose2] = []  # node poses by matched steps alone, never optimised
         self.submaps: list[_Submap] = []
 
     def add(self, pose: Pose2, ranges_m: np.ndarray, odometry: Pose2 | None = None) -> bool:
         """Add the scan taken at pose (the matcher's estimate; odometry: the raw odometry
         pose then, for odometry_edges) unless the robot barely moved since the last node; True
-        when a loop closed and the graph was optimised (self.poses then holds the corrected
-        poses of every node)."""
+        when the trusted loops changed and the graph was optimised (self.poses then holds the
+        corrected poses of every node)."""
         c = self.config
         self.scans_added += 1
         if self.poses:
@@ -127,9 +142,11 @@ class LoopCloser:
             if not moved_apart(prev, pose, c.node_distance_m, c.node_angle_rad):
                 return False
             self._steps.append(compose(invert(prev), pose))
+            self._chain.append(compose(self._chain[-1], self._steps[-1]))
             self.travelled_m.append(self.travelled_m[-1] + math.dist(prev[:2], pose[:2]))
         else:
             self.travelled_m.append(0.0)
+            self._chain.append(pose)
         self.poses.append(pose)
         self.odometry.append(odometry)
         self.node_scans.append(self.scans_added - 1)
@@ -140,11 +157,54 @@ class LoopCloser:
         if k % c.try_every_scans or not self.submaps:
             return False
         found = self._find_loop(k)
-        if found is None:
+        if found is None or not self._trust(found):
             return False
-        self.loops.append(found)
         self._optimise()
         return True
+
+    # --- pairwise consistency ------------------------------------------------------------
+    def _trust(self, found: tuple[LoopEdge, Pose2]) -> bool:
+        """Add a candidate; True when the trusted loops (the largest pairwise agreeing set of
+        candidates, at least min_agreeing) changed so that the graph must be optimised again:
+        one was dropped, or a new one is more than its sigmas off the current poses (one the
+        poses already fit moves nothing: the scan matcher had found the place again)."""
+        n = len(self.candidates)
+        agree = np.zeros((n + 1, n + 1), dtype=bool)
+        agree[:n, :n] = self._agree
+        for m, other in enumerate(self.candidates):
+            agree[m, n] = agree[n, m] = self._agreeing(found, other)
+        self.candidates.append(found)
+        self._agree = agree
+        if self._clique and agree[n, self._clique].all():
+            # Agrees with the whole largest set: the set plus it is the largest now.
+            self._clique = self._clique + [n]
+        else:
+            self._clique = maximum_clique(agree)
+        clique = self._clique
+        loops = [self.candidates[m] for m in clique] \
+            if len(clique) >= self.config.min_agreeing else []
+        before = {(e.anchor, e.node) for e, _ in self.loops}
+        added = [loop for loop in loops if (loop[0].anchor, loop[0].node) not in before]
+        dropped = len(before) + len(added) > len(loops)
+        self.loops = loops
+        return dropped or not all(self._fits(loop) for loop in added)
+
+    def _fits(self, loop: tuple[LoopEdge, Pose2]) -> bool:
+        """Whether the current poses already hold the loop within its sigmas."""
+        edge, z = loop
+        now = compose(invert(self.poses[edge.anchor]), self.poses[edge.node])
+        return math.dist(now[:2], z[:2]) <= self.config.loop_sigma_m and \
+            abs(wrap_angle(now[2] - z[2])) <= self.config.loop_sigma_rad
+
+    def _agreeing(self, one: tuple[LoopEdge, Pose2], other: tuple[LoopEdge, Pose2]) -> bool:
+        """Whether two loop candidates' cycle closes through the chains of matched steps."""
+        (e1, z1), (e2, z2) = one, other
+        chain, walked = self._chain, self.travelled_m
+        miss = cycle_misclosure(z1, z2, compose(invert(chain[e1.node]), chain[e2.node]),
+                                compose(invert(chain[e2.anchor]), chain[e1.anchor]))
+        length = abs(walked[e2.node] - walked[e1.node]) + abs(walked[e1.anchor]
+                                                             - walked[e2.anchor])
+        return cycle_agrees(miss, length, self.config.cycle_noise)
 
     # --- submaps and loop search ---------------------------------------------------------
     def _points(self, k: int) -> tuple[np.ndarray, np.ndarray]:

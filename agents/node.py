@@ -208,7 +208,7 @@ def _write_outputs(out: Path, agent: Agent, uplink: LinkSender, bus: Bus,
              "by_channel": bus.counter.by_channel(), "distance_m": agent.distance_m,
              "cells_updated": agent.cells_updated, "bad_messages": dict(bad.by_reason),
              "final_state": agent.state, "scans_matched": agent.scans_matched,
-             "loops_closed": agent.loops_closed,
+             "loops_closed": agent.loops_closed, "map_rebuilds": agent.slam.map_rebuilds,
              "pending_cells": pending_cells, "uplink": uplink.facts(),
              "cpu_s": time.process_time()}
     save_cells(out / "robots" / f"{agent.robot_id}_cells.npz", {agent.robot_id: g})

@@ -9,9 +9,11 @@ from agents.agent import Agent, adopt_rebuilt
 from agents.config import AgentConfig
 from agents.loop_closure import LoopCloser, LoopConfig, LoopEdge
 from agents.scan_matching import RecentScansMatcher
-from gridmap.grid import GridSpec, robot_grid
+from gridmap.cells import LOGODDS_MODEL
+from gridmap.grid import Grid, GridSpec, robot_grid
 from gridmap.pose_graph import _edge_jacobian, _edge_residuals
 from gridmap.raycast import ScanIntegrator
+from gridmap.submaps import render
 from gridmap.transform import compose, invert, wrap_angle
 from sim.carmen import read_carmen
 from sim.log_player import LogPlayer
@@ -158,43 +160,48 @@ def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(da
     assert np.sqrt(np.mean(errors(closed) ** 2)) < 0.35
 
 
-def test_an_agent_closing_loops_rebuilds_its_map_at_the_corrected_poses(data_dir):
-    """An agent fed the Intel log's first third (raw odometry, as replay feeds it): it closes
-    loops, and its map then is exactly the scans integrated at the pose graph's poses as the
-    last loop left them, and the later scans at the poses it estimated for them."""
+def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_dir):
+    """An agent fed the Intel log's first third (raw odometry, as replay feeds it): loop
+    closures move its submaps; its map right after each rebuild is exactly the submaps placed
+    at the graph's poses plus that tick's scan (no scan integrated twice), and its trajectory
+    stays near the corrected poses."""
     log = read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
     player = LogPlayer(log, 3, "odometry", 30.0)
+    seg = player.segments[0]
     config = AgentConfig(scan_matching=True, matcher="recent_scans", loop_closure=True)
     agent = Agent("r0", config, 0.1)
     angles = player.angles
-    closed_at = []
-    for k in range(len(player.segments[0].ranges)):
+    checked = 0
+    for k in range(len(seg.ranges)):
         ranges, odo = player.at(0, k)
         scan = Scan("r0", k, ranges, float(angles[0]), float(angles[1] - angles[0]), 30.0, odo,
                     0.0)
-        before = agent.loops_closed
+        before = agent.slam.map_rebuilds
+        if checked < 3:
+            kept = [(g["value"].copy(), g["known"].copy(), g.i0, g.j0)
+                    for g in agent.slam.submaps]
         agent.step(k, scan, odo)
-        if agent.loops_closed > before:
-            closed_at.append(k)
-    assert len(closed_at) >= 10
-    # the map as the last loop left it plus the scans after: rebuild it independently
-    lc = agent.loop_closer
-    last = lc.node_scans.index(closed_at[-1])
-    expected = robot_grid(GridSpec(0.05))
-    integrator = ScanIntegrator()
-    poses = lc.poses[:last] + [agent.trajectory[closed_at[-1]][1:]]
-    for pose, r in zip(poses, lc.ranges[:last + 1], strict=True):
-        integrator.integrate(expected, *pose, r, angles, 30.0, 0.0)
-    for k in range(closed_at[-1] + 1, len(player.segments[0].ranges)):
-        integrator.integrate(expected, *agent.trajectory[k][1:], player.at(0, k)[0], angles,
-                             30.0, 0.0)
-    got = agent.grid
-    i0, j0, i1, j1 = expected.bounds
-    got.ensure(i0, j0, i1 - 1, j1 - 1)
-    r0, c0 = expected.j0 - got.j0, expected.i0 - got.i0
-    h, w = expected.shape
-    assert np.array_equal(got["value"][r0:r0 + h, c0:c0 + w], expected["value"])
-    assert np.array_equal(got["known"][r0:r0 + h, c0:c0 + w], expected["known"])
+        if agent.slam.map_rebuilds > before and checked < 3:
+            checked += 1
+            submaps = [Grid.of_arrays(GridSpec(0.05), i0, j0, value=v, known=kn)
+                       for v, kn, i0, j0 in kept]
+            poses = agent.slam.submap_poses()[:len(submaps)]
+            expected = render(submaps, poses, GridSpec(0.05), LOGODDS_MODEL)
+            ScanIntegrator().integrate(expected, *agent.pose, ranges, angles, 30.0, 0.0)
+            got = agent.grid
+            i0, j0, i1, j1 = expected.bounds
+            got.ensure(i0, j0, i1 - 1, j1 - 1)
+            r0, c0 = expected.j0 - got.j0, expected.i0 - got.i0
+            h, w = expected.shape
+            assert np.array_equal(got["value"][r0:r0 + h, c0:c0 + w], expected["value"])
+            assert np.array_equal(got["known"][r0:r0 + h, c0:c0 + w], expected["known"])
+    assert checked == 3 and agent.loops_closed >= agent.slam.map_rebuilds >= 3
+    assert len(agent.slam.submaps) == len(agent.slam.anchors) >= 2
+    origin = invert(seg.corrected[0])
+    truth = np.array([compose(origin, p) for p in seg.corrected])
+    est = np.array([p[1:] for p in agent.trajectory])
+    rmse = float(np.sqrt(np.mean(np.sum((est[:, :2] - truth[:len(est), :2]) ** 2, axis=1))))
+    assert rmse < 0.35
 
 
 def test_the_pose_graph_jacobian_matches_finite_differences():

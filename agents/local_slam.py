@@ -1,0 +1,166 @@
+"""Local SLAM: a robot's pose estimate in its own (start) frame, from odometry, scan matching and
+loop closure over submaps, and its map as those submaps placed by the pose graph.
+
+Two frames, as in Cartographer. In the local frame each scan's pose is the odometry prediction
+corrected by matching the scan against the own map (agents.scan_matching); a loop closure never
+moves it, so the matcher's reference is never rebuilt. With loop closure the scans also go into
+a pose graph (agents.loop_closure) and into submaps, each a small grid in the frame of the node
+it started at (submap_nodes nodes each). When the graph's trusted loops change it is optimised;
+the own frame's pose is then the newest node's corrected pose carried forward by the local
+motion since, and the map is the submaps placed at their corrected anchor poses
+(gridmap.submaps.render), so no scan is integrated twice.
+
+The map is placed again only when a node moved more than half a cell or REBUILD_SHIFT_RAD from
+where its scan went into the map: a smaller correction is below what a cell resolves.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agents.config import AgentConfig
+from agents.loop_closure import LoopCloser, LoopConfig
+from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
+from gridmap.cells import LOGODDS_MODEL, CellModel
+from gridmap.grid import Grid, GridSpec, robot_grid
+from gridmap.raycast import ScanIntegrator
+from gridmap.submaps import finished, render
+from gridmap.transform import Pose2, compose, invert
+from transport.messages import Scan
+
+REBUILD_SHIFT_RAD = math.radians(0.5)  # with half a cell [m]: a correction worth a rebuild
+IDENTITY: Pose2 = (0.0, 0.0, 0.0)
+
+
+class LocalSlam:
+    """One robot's pose estimate and submaps; update() it with each tick's odometry and scan.
+
+    Parameters
+    ----------
+    config : the agent's settings (scan_matching, matcher, loop_closure, submap_nodes, ...).
+    model : the cell model of the map it rebuilds.
+    sent : whether that map keeps the quantized values last sent (agent.value_step > 1).
+    """
+
+    def __init__(self, config: AgentConfig, model: CellModel = LOGODDS_MODEL, sent: bool = False):
+        self.config = config
+        self.model = model
+        self.sent = sent
+        self.local_pose: Pose2 = IDENTITY  # in the local frame: odometry and matching
+        self.correction: Pose2 = IDENTITY  # the own frame's pose of the local frame
+        self.last_odometry: Pose2 = IDENTITY
+        self.matcher: ScanMatcher | RecentScansMatcher | None = None
+        if config.scan_matching and config.matcher == "recent_scans":
+            self.matcher = RecentScansMatcher(resolution_m=config.resolution_m)
+        elif config.scan_matching:
+            self.matcher = ScanMatcher(MatcherConfig(
+                window_m=config.match_window_m, window_rad=math.radians(config.match_window_deg),
+                translation_weight=config.match_translation_weight,
+                rotation_weight=config.match_rotation_weight), config.resolution_m)
+        self.loop_closer: LoopCloser | None = None  # made at the first scan (its beam angles)
+        self.submaps: list[Grid] = []  # finished ones cropped; the last one grows
+        self.anchors: list[int] = []  # the node each submap's frame is at
+        self._anchor_local: Pose2 = IDENTITY  # local pose of the growing submap's anchor
+        self._integrator = ScanIntegrator()
+        self._node_local: list[Pose2] = []  # local pose of each node
+        self._mapped_at: list[Pose2] = []  # own-frame pose each node's scan went into the map at
+        self.scans_matched = 0
+        self.loops_closed = 0  # optimisations after the trusted loops changed
+        self.map_rebuilds = 0  # ... that moved the poses enough to place the submaps again
+        self._ahead: tuple[int, Pose2, bool] | None = None  # (tick, local pose, matched)
+
+    @property
+    def pose(self) -> Pose2:
+        """The estimate in the robot's own (start) frame."""
+        return compose(self.correction, self.local_pose)
+
+    def match_ahead(self, scan: Scan) -> None:
+        """Match the next tick's scan now (see Agent.match_ahead)."""
+        self._match(scan, scan.odom)
+
+    def _match(self, scan: Scan, odom: Pose2) -> None:
+        if self.matcher is None or (self._ahead is not None and self._ahead[0] == scan.tick):
+            return
+        predicted = compose(self.local_pose, compose(invert(self.last_odometry), odom))
+        pose, matched = self.matcher.match(predicted, scan.ranges_m, scan.angles_rad(),
+                                           scan.max_range_m, scan.no_return_m)
+        self._ahead = (scan.tick, pose, matched)
+
+    def update(self, scan: Scan | None, odom: Pose2, add_to_graph: bool = True) -> Grid | None:
+        """Take the tick's odometry and scan; when a loop closure moved the poses enough that
+        the map must be placed again, the new map (without this tick's scan: it goes in next,
+        at the corrected pose, as any scan)."""
+        if scan is not None and self.matcher is not None:
+            self._match(scan, odom)  # unless matched ahead; before last_odometry moves on
+            _, self.local_pose, matched = self._ahead
+            self._ahead = None
+            self.scans_matched += int(matched)
+        elif self.matcher is not None:
+            self.local_pose = compose(self.local_pose, compose(invert(self.last_odometry), odom))
+        else:
+            self.local_pose = odom  # odometry alone: the estimate is the odometry
+        self.last_odometry = odom
+        if scan is None or not add_to_graph or not self.config.loop_closure:
+            return None
+        rebuilt = self._rebuild_map() if self._add_to_graph(scan) else None
+        self._add_to_submap(scan)
+        return rebuilt
+
+    def _add_to_graph(self, scan: Scan) -> bool:
+        if self.loop_closer is None:
+            loop = (LoopConfig(odometry_edges=True, step_sigma_m=0.2)
+                    if self.config.loop_odometry_edges else LoopConfig())
+            self.loop_closer = LoopCloser(scan.angles_rad(), self.config.resolution_m, loop)
+        lc = self.loop_closer
+        nodes = len(lc.poses)
+        closed = lc.add(self.pose, scan.ranges_m, self.last_odometry)
+        if len(lc.poses) == nodes:
+            return False
+        self._node_local.append(self.local_pose)
+        self._mapped_at.append(self.pose)
+        if not self.anchors or nodes - self.anchors[-1] >= self.config.submap_nodes:
+            self._start_submap(nodes)
+        if not closed:
+            return False
+        self.loops_closed += 1
+        self.correction = compose(lc.poses[-1], invert(self.local_pose))
+        self._mapped_at[-1] = self.pose  # this scan goes in at the corrected pose
+        if not _moved(self._mapped_at, lc.poses, self.config.resolution_m / 2,
+                      REBUILD_SHIFT_RAD):
+            return False
+        self.map_rebuilds += 1
+        self._mapped_at = list(lc.poses)
+        return True
+
+    def _start_submap(self, node: int) -> None:
+        if self.submaps:
+            self.submaps[-1] = finished(self.submaps[-1])
+        self.submaps.append(robot_grid(GridSpec(self.config.resolution_m)))
+        self.anchors.append(node)
+        self._anchor_local = self.local_pose
+
+    def _add_to_submap(self, scan: Scan) -> None:
+        """Integrate the scan into the growing submap, in its anchor's frame."""
+        x, y, yaw = compose(invert(self._anchor_local), self.local_pose)
+        self._integrator.integrate(self.submaps[-1], x, y, yaw, scan.ranges_m,
+                                   scan.angles_rad(), scan.max_range_m, scan.no_return_m)
+
+    def submap_poses(self) -> list[Pose2]:
+        """Each submap's frame in the own frame: its anchor node's corrected pose."""
+        return [self.loop_closer.poses[a] for a in self.anchors]
+
+    def _rebuild_map(self) -> Grid:
+        """The map of every submap at its corrected pose."""
+        return render(self.submaps, self.submap_poses(), GridSpec(self.config.resolution_m),
+                      self.model, self.sent)
+
+
+def _moved(before: list[Pose2], after: list[Pose2], shift_m: float, shift_rad: float) -> bool:
+    """Whether any pose moved more than shift_m or turned more than shift_rad."""
+    if not before:
+        return False
+    a, b = np.asarray(before), np.asarray(after)
+    turned = np.abs(np.angle(np.exp(1j * (b[:, 2] - a[:, 2]))))
+    return bool(np.hypot(*(b[:, :2] - a[:, :2]).T).max() > shift_m or turned.max() > shift_rad)
