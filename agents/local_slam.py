@@ -17,6 +17,7 @@ where its scan went into the map: a smaller correction is below what a cell reso
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -24,6 +25,7 @@ from agents.config import AgentConfig
 from agents.loop_closure import LoopCloser, LoopConfig
 from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
 from gridmap.cells import LOGODDS_MODEL, CellModel
+from gridmap.consistency import CycleNoise
 from gridmap.grid import Grid, GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.submaps import finished, render
@@ -110,9 +112,8 @@ class LocalSlam:
 
     def _add_to_graph(self, scan: Scan) -> bool:
         if self.loop_closer is None:
-            loop = (LoopConfig(odometry_edges=True, step_sigma_m=0.2)
-                    if self.config.loop_odometry_edges else LoopConfig())
-            self.loop_closer = LoopCloser(scan.angles_rad(), self.config.resolution_m, loop)
+            self.loop_closer = LoopCloser(scan.angles_rad(), self.config.resolution_m,
+                                          self._loop_config())
         lc = self.loop_closer
         nodes = len(lc.poses)
         closed = lc.add(self.pose, scan.ranges_m, self.last_odometry)
@@ -133,6 +134,25 @@ class LocalSlam:
         self.map_rebuilds += 1
         self._mapped_at = list(lc.poses)
         return True
+
+    def _loop_config(self) -> LoopConfig:
+        """The pose graph's settings for the matcher in use. The map matcher (a sensor at 10 Hz)
+        gets its steps right to a few mm and 0.1 deg per 0.2 m node, so a chain of its steps
+        is held stiffly and drifts little; the recent-scans matcher of the thinned real logs
+        needs the loose defaults."""
+        c = self.config
+        if c.matcher == "map":
+            loop = LoopConfig(step_sigma_m=0.01, step_sigma_rad=math.radians(0.25),
+                              loop_sigma_m=0.03, loop_sigma_rad=math.radians(0.5),
+                              window_growth=0.01, window_max_m=1.0, try_every_scans=5,
+                              cycle_noise=CycleNoise(match_m=0.03, match_rad=math.radians(0.5),
+                                                     drift_m_per_m=0.02,
+                                                     drift_rad_per_m=math.radians(0.2)))
+        else:
+            loop = LoopConfig()
+        if c.loop_odometry_edges:
+            loop = replace(loop, odometry_edges=True, step_sigma_m=0.2)
+        return loop
 
     def _start_submap(self, node: int) -> None:
         if self.submaps:

@@ -66,7 +66,7 @@ class LoopConfig:
     loop_sigma_m: float = 0.05
     loop_sigma_rad: float = math.radians(1.0)
     huber_sigmas: float = 10.0  # residuals beyond this many sigmas count linearly
-    max_evaluations: int = 200
+    max_iterations: int = 100  # of Levenberg-Marquardt
     # A scan becomes a node only once the robot moved or turned this much since the last one (a
     # robot at rest, as a replayed one after its segment, adds nothing but work).
     node_distance_m: float = 0.2
@@ -78,6 +78,7 @@ class LoopConfig:
     odometry_sigma_rad: float = math.radians(5.0)
     # Loop candidates become edges once this many agree pairwise (one alone may be a twin).
     min_agreeing: int = 2
+    pcm_window: int = 200  # latest candidates tested against each other (older ones settled)
     cycle_noise: CycleNoise = CycleNoise()
 
     def __post_init__(self) -> None:
@@ -88,7 +89,7 @@ class LoopConfig:
                 raise ValueError(f"loop closure {name} must be positive, got "
                                  f"{getattr(self, name)!r}")
         if min(self.submap_scans, self.try_every_scans, self.max_candidates, self.beam_stride,
-               self.min_points, self.max_evaluations, self.min_agreeing) < 1 \
+               self.min_points, self.max_iterations, self.min_agreeing, self.pcm_window) < 1 \
                 or self.min_gap_scans < 0:
             raise ValueError("loop closure counts must be >= 1 (min_gap_scans >= 0)")
 
@@ -123,7 +124,9 @@ class LoopCloser:
         self.travelled_m: list[float] = []  # path length at each node
         self._steps: list[Pose2] = []  # matched step from node k to k + 1
         self.odometry: list[Pose2 | None] = []  # raw odometry at each node, when given
-        self.candidates: list[tuple[LoopEdge, Pose2]] = []  # every loop found
+        self.candidates: list[tuple[LoopEdge, Pose2]] = []  # the latest loops found
+        self.settled: list[tuple[LoopEdge, Pose2]] = []  # trusted ones older than those
+        self.candidates_found = 0
         self._agree = np.zeros((0, 0), dtype=bool)  # which candidates agree pairwise
         self._clique: list[int] = []  # the largest set of them agreeing pairwise
         self.loops: list[tuple[LoopEdge, Pose2]] = []  # the agreeing candidates: graph edges
@@ -164,10 +167,22 @@ class LoopCloser:
 
     # --- pairwise consistency ------------------------------------------------------------
     def _trust(self, found: tuple[LoopEdge, Pose2]) -> bool:
-        """Add a candidate; True when the trusted loops (the largest pairwise agreeing set of
-        candidates, at least min_agreeing) changed so that the graph must be optimised again:
-        one was dropped, or a new one is more than its sigmas off the current poses (one the
-        poses already fit moves nothing: the scan matcher had found the place again)."""
+        """Add a candidate; True when the trusted loops changed so that the graph must be
+        optimised again: one was dropped, or a new one is more than its sigmas off the current
+        poses (one the poses already fit moves nothing: the scan matcher had found the place
+        again).
+
+        The trusted loops are those settled for good plus the largest pairwise agreeing set
+        of the latest pcm_window candidates (once it holds min_agreeing). A candidate leaving
+        the window settles if it is in that set and is dropped if not, which bounds the work
+        per candidate however long the robot drives."""
+        if len(self.candidates) == self.config.pcm_window:
+            oldest = self.candidates.pop(0)
+            if 0 in self._clique and len(self._clique) >= self.config.min_agreeing:
+                self.settled.append(oldest)
+            self._agree = self._agree[1:, 1:]
+            self._clique = [m - 1 for m in self._clique if m > 0]
+        self.candidates_found += 1
         n = len(self.candidates)
         agree = np.zeros((n + 1, n + 1), dtype=bool)
         agree[:n, :n] = self._agree
@@ -180,9 +195,9 @@ class LoopCloser:
             self._clique = self._clique + [n]
         else:
             self._clique = maximum_clique(agree)
-        clique = self._clique
-        loops = [self.candidates[m] for m in clique] \
-            if len(clique) >= self.config.min_agreeing else []
+        window = [self.candidates[m] for m in self._clique] \
+            if len(self._clique) >= self.config.min_agreeing else []
+        loops = self.settled + window
         before = {(e.anchor, e.node) for e, _ in self.loops}
         added = [loop for loop in loops if (loop[0].anchor, loop[0].node) not in before]
         dropped = len(before) + len(added) > len(loops)
@@ -268,4 +283,4 @@ class LoopCloser:
                     w_th.append(1 / c.odometry_sigma_rad)
         self.poses = optimise_pose_graph(self.poses, np.array(ei), np.array(ej),
                                          np.array(z, dtype=np.float64), np.array(w_xy),
-                                         np.array(w_th), c.huber_sigmas, c.max_evaluations)
+                                         np.array(w_th), c.huber_sigmas, c.max_iterations)

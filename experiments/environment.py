@@ -17,7 +17,8 @@ from importlib import metadata
 from typing import Any
 
 # Packages whose versions can change a run's numbers or bytes (zstandard: the compressed sizes).
-NUMERIC_PACKAGES = ("numpy", "numba", "llvmlite", "scipy", "pybullet", "msgpack", "zstandard")
+NUMERIC_PACKAGES = ("numpy", "numba", "llvmlite", "scipy", "gtsam", "pybullet", "msgpack",
+                    "zstandard")
 # Settings that switch the CPU paths of NumPy, OpenBLAS, glibc or numba: recorded when set.
 CPU_SETTINGS = ("NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE", "GLIBC_TUNABLES",
                 "NUMBA_CPU_NAME", "NUMBA_CPU_FEATURES")

@@ -145,7 +145,7 @@ def test_the_pose_graph_matches_a_dense_gauss_newton_twin():
     z = np.array([e[2] for e in edges])
     got = optimise_pose_graph(start, ei, ej, z, np.array([e[3] for e in edges]),
                               np.array([e[4] for e in edges]), huber_sigmas=1e6,
-                              max_evaluations=200)
+                              max_iterations=100)
     twin = dense_gauss_newton(start, edges)
     assert np.abs(np.array(got) - np.array(twin)).max() < 1e-6
     # the loops moved the chain: the twins agree on a solution, not on the start

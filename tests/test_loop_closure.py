@@ -11,7 +11,6 @@ from agents.loop_closure import LoopCloser, LoopConfig, LoopEdge
 from agents.scan_matching import RecentScansMatcher
 from gridmap.cells import LOGODDS_MODEL
 from gridmap.grid import Grid, GridSpec, robot_grid
-from gridmap.pose_graph import _edge_jacobian, _edge_residuals
 from gridmap.raycast import ScanIntegrator
 from gridmap.submaps import render
 from gridmap.transform import compose, invert, wrap_angle
@@ -202,19 +201,3 @@ def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_d
     est = np.array([p[1:] for p in agent.trajectory])
     rmse = float(np.sqrt(np.mean(np.sum((est[:, :2] - truth[:len(est), :2]) ** 2, axis=1))))
     assert rmse < 0.35
-
-
-def test_the_pose_graph_jacobian_matches_finite_differences():
-    rng = np.random.default_rng(0)
-    poses = rng.normal(size=(6, 3))
-    ei, ej = np.array([0, 1, 2, 3, 4, 0, 2]), np.array([1, 2, 3, 4, 5, 5, 5])
-    z, w_xy, w_th = rng.normal(size=(7, 3)), rng.uniform(1, 3, 7), rng.uniform(1, 3, 7)
-
-    def f(x):
-        P = np.vstack([poses[0], x.reshape(-1, 3)])
-        return _edge_residuals(P[ei], P[ej], z, w_xy, w_th)
-
-    x = poses[1:].ravel()
-    numeric = np.column_stack([(f(x + d) - f(x - d)) / 2e-6 for d in np.eye(x.size) * 1e-6])
-    analytic = _edge_jacobian(poses[ei], poses[ej], ei, ej, z, w_xy, w_th, 6).toarray()
-    assert np.abs(analytic - numeric).max() < 1e-6
