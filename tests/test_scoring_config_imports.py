@@ -78,7 +78,7 @@ def test_unknown_config_keys_are_named(tmp_path):
 
 
 ALLOWED = {
-    "gridmap": {"gridmap", "numpy", "numba", "scipy", "yaml", "PIL"},
+    "gridmap": {"gridmap", "numpy", "numba", "scipy", "gtsam", "yaml", "PIL"},
     "transport": {"transport", "zenoh", "msgpack", "zstandard", "numpy"},
     "sim": {"sim", "gridmap", "transport", "pybullet", "numpy", "scipy"},
     "agents": {"agents", "gridmap", "transport", "numpy"},

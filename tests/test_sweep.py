@@ -287,10 +287,12 @@ def test_mixed_environments_are_named_with_what_differs(tmp_path, caplog):
     caplog.clear()
     warn_mixed_environments(tmp_path, rows, here)
     texts = [r.getMessage() for r in caplog.records]
-    assert len(texts) == 2
-    assert "1 rows were made before environments were recorded" in texts[0]
-    assert f"2 rows come from environment {other_id}" in texts[1]
-    assert f"packages.numpy: {numeric_environment()['packages']['numpy']} -> 1.0.0" in texts[1]
+    assert len(texts) == 2  # in the order of the ids' text: find each by what it says
+    before = [t for t in texts if "1 rows were made before environments were recorded" in t]
+    other_rows = [t for t in texts if f"2 rows come from environment {other_id}" in t]
+    assert len(before) == len(other_rows) == 1
+    numpy_now = numeric_environment()["packages"]["numpy"]
+    assert f"packages.numpy: {numpy_now} -> 1.0.0" in other_rows[0]
     caplog.clear()
     warn_mixed_environments(tmp_path, rows[:3], None)  # one environment: nothing to say
     assert not caplog.records
