@@ -20,9 +20,10 @@ well it scored; a set that a new candidate outgrows is dropped too. The graph is
 (scipy least_squares, Huber loss). Node 0 stays fixed: the robot's own frame does not move.
 
 Measured offline on the thirds of the Intel log (raw odometry, the recent-scans matcher):
-position RMSE against the corrected poses 1.30 / 1.07 / 0.95 m without loop closure, 0.16 /
-1.05 / 0.40 m with it, from 45 / 5 / 23 loop edges of which 0 / 2 / 3 were more than 0.3 m or
-3 deg off (see the README's Real logs).
+position RMSE against the corrected poses 1.30 / 1.07 / 0.95 m without loop closure, 0.20 /
+1.06 / 0.37 m with it, from 45 / 5 / 23 loop edges of which 0 / 2 / 3 are more than 0.3 m or
+3 deg off: those agree with the others within what the chain may drift (see the README's Real
+logs).
 """
 
 from __future__ import annotations
