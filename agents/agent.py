@@ -21,16 +21,9 @@ from agents.navigation import (
     plan_path,
     pure_pursuit,
 )
+from agents.publishing import SNAPSHOT_CHUNK_CELLS, DeltaPublisher
 from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
-from gridmap.delta import (
-    CellPatch,
-    box_patch,
-    count_dirty,
-    extract_dirty,
-    mark_dirty,
-    patch_from_cells,
-)
-from gridmap.grid import NEVER_SENT, Grid, GridSpec, nonzero_box, robot_grid
+from gridmap.grid import Grid, GridSpec, robot_grid
 from gridmap.paths import obstacle_distance_m
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, compose, invert, wrap_angle
@@ -54,14 +47,6 @@ ESCAPE_HEADINGS = 16  # directions a robot without a path considers for backing 
 BACK_OFF_M, BACK_OFF_MPS = 0.4, 0.15
 ALIGNED_RAD = 0.15
 CLEAR_OF_BLOCK_M = 0.6
-SNAPSHOT_CHUNK_CELLS = 100_000  # cells per snapshot reply (a few hundred kB at most)
-
-
-@dataclass
-class _InFlight:
-    tick: int
-    i: np.ndarray
-    j: np.ndarray
 
 
 @dataclass
@@ -115,20 +100,19 @@ class Agent:
                                sent=config.value_step > 1)
         self.integrator = ScanIntegrator(model)
         self.slam = LocalSlam(config, model, sent=config.value_step > 1)
+        self.publisher = DeltaPublisher(robot_id, model, encoding, config.max_delta_cells,
+                                        config.value_step,
+                                        max(1, round(config.ack_timeout_s / tick_s)))
         self.trajectory: list[tuple[int, float, float, float]] = []
         self.rank = rank
         self.state = "idle"
         self.goal = _GoalState()
-        self.next_seq = 0
-        self.in_flight: dict[int, _InFlight] = {}
         self.publish_every = max(1, round(config.publish_period_s / tick_s))
         self.replan_every = max(1, round(config.replan_period_s / tick_s))
         self.stall_after = max(1, round(config.stall_after_s / tick_s))
-        self.ack_timeout = max(1, round(config.ack_timeout_s / tick_s))
         self.cells_updated = 0
         self.distance_m = 0.0
         self._last_status: tuple[str, int] | None = None
-        self._bytes_per_cell = 2.0  # of the last delta, to size the next one to its budget
         # Link awareness: where the link last held, and since when it is down.
         self.return_after = round(link.return_after_s / tick_s) if link.return_after_s else 0
         self.repeat_status = link.loss > 0  # a lost status is repaired by sending it again
@@ -159,8 +143,7 @@ class Agent:
         self.state = "driving"
 
     def on_ack(self, ack: Ack) -> None:
-        for seq in ack.seqs.tolist():
-            self.in_flight.pop(int(seq), None)
+        self.publisher.on_ack(ack)
 
     def on_link(self, state: LinkState) -> None:
         """The sim's word on whether this robot reaches the base station now."""
@@ -187,7 +170,15 @@ class Agent:
     @property
     def pending_cells(self) -> int:
         """Cells the merger may not hold yet: changed and unsent, or sent and unacknowledged."""
-        return count_dirty(self.grid) + sum(f.i.size for f in self.in_flight.values())
+        return self.publisher.pending_cells(self.grid)
+
+    @property
+    def next_seq(self) -> int:
+        return self.publisher.next_seq
+
+    def snapshot(self, tick: int, chunk_cells: int = SNAPSHOT_CHUNK_CELLS) -> list[Delta]:
+        """The whole grid for a restarted merger (DeltaPublisher.snapshot)."""
+        return self.publisher.snapshot(self.grid, tick, self.pose, chunk_cells)
 
     # --- one tick ------------------------------------------------------------------------
     @property
@@ -244,8 +235,8 @@ class Agent:
             if self.encoding.cells == "scans":
                 self.grid["dirty"][:] = 0  # the scans went out already
             else:
-                self._resend_expired(tick)
-                delta = self._make_delta(tick, budget)
+                self.publisher.resend_expired(self.grid, tick)
+                delta = self.publisher.make_delta(self.grid, tick, self.pose, budget)
                 if delta is not None:
                     out.append(("delta", delta))
         return out, Command(self.robot_id, tick, v, w)
@@ -303,127 +294,6 @@ class Agent:
         self.integrator.integrate(view, *self.pose, scan.ranges_m, scan.angles_rad(),
                                   scan.max_range_m, scan.no_return_m)
         return view
-
-    # --- deltas --------------------------------------------------------------------------
-    def _make_delta(self, tick: int, budget: Budget | None = None) -> Delta | None:
-        """The changed cells (up to max_delta_cells), as the run's encoding sends them: those
-        cells, the box around them, or every known cell's box (full: every period).
-
-        With a budget the newest changed cells that fit it (the rest stay dirty)."""
-        e = self.encoding
-        cap = self.config.max_delta_cells if e.cells != "known_box" else self.grid["value"].size
-        if budget is None or math.isinf(budget.bytes):  # no cap (a link that is down has 0)
-            return self._build_delta(tick, cap, newest_first=False)
-        room = budget.payload_room()
-        if room <= 0:
-            return None
-        while True:
-            cap = min(cap, max(1, int(room / self._bytes_per_cell)))
-            delta = self._build_delta(tick, cap, newest_first=True)
-            if delta is None:
-                return None
-            size = len(delta.encode())
-            self._bytes_per_cell = max(0.05, size / max(1, delta.index.size))
-            if budget.take(size):
-                return delta
-            self._take_back(delta)  # too big: its cells stay dirty, try fewer
-            if cap == 1:
-                return None
-            cap = max(1, int(cap * room / size * 0.9))
-
-    def _build_delta(self, tick: int, cap: int, newest_first: bool) -> Delta | None:
-        e = self.encoding
-        changed = extract_dirty(self.grid, cap, newest_first)
-        patch = changed
-        if e.cells == "changed_box" and changed is not None:
-            r0, c0 = changed.j_min - self.grid.j0, changed.i_min - self.grid.i0
-            patch = box_patch(self.grid, r0, r0 + changed.height, c0, c0 + changed.width)
-        elif e.cells == "known_box":
-            bounds = nonzero_box(self.grid["known"])
-            patch = box_patch(self.grid, *bounds) if bounds is not None else None
-        step = self.config.value_step
-        if step > 1 and patch is not None:
-            patch = changed = self._quantized(patch)
-        if patch is None:
-            return None
-        seq = self.next_seq
-        self.next_seq += 1
-        if changed is not None:  # resends repair what changed; the rest was never news
-            i, j = changed.lattice_cells()
-            self.in_flight[seq] = _InFlight(tick, i, j)
-        return Delta(self.robot_id, seq, tick, self.pose, patch.i_min, patch.j_min, patch.width,
-                     patch.height, patch.index, patch.value, patch.known, self._wire_value_type,
-                     patch.misses, e.name, step)
-
-    def snapshot(self, tick: int, chunk_cells: int = SNAPSHOT_CHUNK_CELLS) -> list[Delta]:
-        """The whole grid for a restarted merger: every cell ever set, exact (no value_step),
-        in chunks of whole rows of the grid's window, each at most chunk_cells cells (or one
-        row, if a row holds more), all with one new seq, so every later delta overrides them.
-        An empty grid gives one empty chunk. What is dirty or in flight stays so: the next
-        deltas and resends carry it as before."""
-        g = self.grid
-        misses = g.arrays.get("misses")
-        rows, cols = np.nonzero((g["known"] > 0) | (g["value"] != 0))
-        seq = self.next_seq
-        self.next_seq += 1
-
-        def delta(p: CellPatch) -> Delta:
-            return Delta(self.robot_id, seq, tick, self.pose, p.i_min, p.j_min, p.width,
-                         p.height, p.index, p.value, p.known, self._wire_value_type, p.misses)
-
-        if rows.size == 0:
-            empty = np.zeros(0, np.int64)
-            return [delta(CellPatch(g.i0, g.j0, 1, 1, empty, empty.astype(np.int16),
-                                    empty.astype(bool), None if misses is None
-                                    else empty.astype(np.int16)))]
-        # Chunk boundaries at row starts, so no row is split (rows come sorted).
-        starts = np.searchsorted(rows, np.arange(int(rows[-1]) + 2), side="left")
-        out, a = [], 0
-        while a < rows.size:
-            last_row = int(np.searchsorted(starts, a + chunk_cells, side="right")) - 1
-            b = max(int(starts[last_row]), int(starts[rows[a] + 1]))  # at least one row
-            out.append(delta(patch_from_cells(g, rows[a:b], cols[a:b], g["value"], g["known"],
-                                              misses)))
-            a = b
-        return out
-
-    @property
-    def _wire_value_type(self) -> str:
-        """How a delta carries cell values: int8 when the cell model's wire dtype fits."""
-        return "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
-
-    def _quantized(self, patch: CellPatch) -> CellPatch | None:
-        """The patch's values in steps of value_step, without cells whose quantized value
-        already went out (their change was below what the wire resolves)."""
-        q = np.round(patch.value / self.config.value_step).astype(np.int16)
-        r, c = self.grid.to_index(*patch.lattice_cells())
-        sent = self.grid["sent"]
-        news = q != sent[r, c]
-        if not news.any():
-            return None
-        sent[r[news], c[news]] = q[news]
-        return CellPatch(patch.i_min, patch.j_min, patch.width, patch.height,
-                         patch.index[news], q[news], patch.known[news])
-
-    def _redirty(self, i: np.ndarray, j: np.ndarray) -> None:
-        """Cells to send again (unacknowledged, or built into a delta that was not sent)."""
-        mark_dirty(self.grid, i, j)
-        if "sent" in self.grid.arrays:  # whatever went out may not have arrived
-            r, c = self.grid.to_index(i, j)
-            self.grid["sent"][r, c] = NEVER_SENT
-
-    def _take_back(self, delta: Delta) -> None:
-        """Undo a delta that was built but not sent: its cells dirty again, its seq unused."""
-        f = self.in_flight.pop(delta.seq, None)
-        if f is not None:
-            self._redirty(f.i, f.j)
-        self.next_seq = delta.seq
-
-    def _resend_expired(self, tick: int) -> None:
-        """Cells of deltas not acknowledged in time go out again in the next delta."""
-        for seq in [s for s, f in self.in_flight.items() if tick - f.tick >= self.ack_timeout]:
-            f = self.in_flight.pop(seq)
-            self._redirty(f.i, f.j)
 
     # --- navigation ----------------------------------------------------------------------
     def _drive(self, tick: int) -> tuple[float, float]:
