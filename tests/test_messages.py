@@ -141,3 +141,82 @@ def test_varints_round_trip_at_byte_boundaries():
     values = np.array([0, 1, 127, 128, 16383, 16384, 2**35, 2**42 - 1])
     np.testing.assert_array_equal(decode_varints(encode_varints(values), values.size), values)
     assert len(encode_varints(np.array([127]))) == 1 and len(encode_varints(np.array([128]))) == 2
+
+
+# --- hostile inputs: bounded before anything is allocated, never a crash -----------------
+def test_varint_gaps_that_wrap_int64_are_rejected_though_the_last_index_fits():
+    """2^15 gaps of 2^49 - 1 sum past 2^64: in int64 the indices between go negative while
+    the last one lands at 1, inside a 256 x 256 box (a check of the last index alone passes
+    it, and the merger then writes outside its layer)."""
+    from transport.codec import decode_cells
+
+    big = (1 << 49) - 1
+    gaps = np.array([(1 << 15) + 1] + [big] * (1 << 15), dtype=np.uint64)
+    assert int(np.cumsum(gaps.astype(np.int64))[-1]) == 1  # the wrap the decoder must catch
+    n = gaps.size
+    raw = encode_varints(gaps) + np.zeros(n, np.int8).tobytes() + np.packbits(np.ones(n, bool)
+                                                                            ).tobytes()
+    import zstandard
+
+    blob = zstandard.ZstdCompressor().compress(raw)
+    with pytest.raises(DecodeError) as e:
+        decode_cells(blob, n, 256 * 256)
+    assert e.value.reason == "index_bounds"
+
+
+@pytest.mark.parametrize("declared", [True, False], ids=["size_declared", "size_undeclared"])
+def test_a_zstd_bomb_is_refused_before_it_is_inflated(declared):
+    """A frame of 64 MB of zeros (kilobytes on the wire) for a 10-cell delta: refused as too
+    large whether or not the frame declares its size, without inflating it."""
+    import zstandard
+
+    from transport.codec import decode_cells
+
+    zeros = b"\0" * (64 << 20)
+    if declared:
+        blob = zstandard.ZstdCompressor(write_content_size=True).compress(zeros)
+    else:
+        c = zstandard.ZstdCompressor(write_content_size=False).compressobj()
+        blob = c.compress(zeros) + c.flush()
+    assert len(blob) < 100_000
+    assert (zstandard.frame_content_size(blob) > 0) == declared
+    with pytest.raises(DecodeError) as e:
+        decode_cells(blob, 10, 100)
+    assert e.value.reason == "zstd_size"
+
+
+def _nested(depth: int):
+    v = 1
+    for _ in range(depth):
+        v = [v]
+    return v
+
+
+@pytest.mark.parametrize("field", ["v", "type"])
+def test_a_field_nested_a_thousand_deep_is_a_decode_error(field):
+    body = {"v": 1, "type": "delta", field: _nested(1000)}
+    with pytest.raises(DecodeError) as e:
+        Delta.decode(msgpack.packb(body, use_bin_type=True))
+    assert e.value.reason in ("version", "type") and len(str(e.value)) < 300
+
+
+def test_a_box_larger_than_any_map_is_refused_before_a_layer_is_sized():
+    d = _delta(i_min=-(1 << 20) + 1, j_min=-(1 << 20) + 1, width=(1 << 21) - 2,
+               height=(1 << 21) - 2, index=np.array([0]), value=np.array([5], np.int8),
+               known=np.array([True]))
+    with pytest.raises(DecodeError) as e:
+        Delta.decode(d.encode())
+    assert e.value.reason == "box_bounds"
+    Delta.decode(_delta(width=8192, height=8192).encode())  # the largest box still passes
+
+
+def test_a_snapshot_claiming_2_62_chunks_is_refused():
+    from transport.messages import SnapshotChunk
+
+    ok = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4, _delta())
+    assert SnapshotChunk.decode(ok.encode()).chunks == 4
+    bad = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 1 << 62,
+                        _delta())
+    with pytest.raises(DecodeError) as e:
+        SnapshotChunk.decode(bad.encode())
+    assert e.value.reason == "out_of_range"

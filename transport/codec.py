@@ -64,6 +64,29 @@ def decode_varints(buf: bytes, count: int) -> np.ndarray:
     return np.bincount(value_of_byte, weights=parts, minlength=count).astype(np.int64)
 
 
+def decompress_bounded(blob: bytes, limit: int) -> bytes:
+    """A zstd frame's content, refused (DecodeError) when it is or declares more than limit
+    bytes. python-zstandard's max_output_size bounds only frames that do not declare their
+    size, so a declared size is checked first and an undeclared one is read as a stream of at
+    most limit + 1 bytes."""
+    try:
+        declared = zstandard.frame_content_size(blob)
+    except zstandard.ZstdError as e:
+        raise DecodeError("zstd", str(e)) from e
+    if declared > limit:
+        raise DecodeError("zstd_size", f"frame declares {declared} bytes, at most {limit}")
+    try:
+        if declared >= 0:
+            return zstandard.ZstdDecompressor().decompress(blob, max_output_size=limit)
+        with zstandard.ZstdDecompressor().stream_reader(blob) as reader:
+            raw = reader.read(limit + 1)
+    except zstandard.ZstdError as e:
+        raise DecodeError("zstd", str(e)) from e
+    if len(raw) > limit:
+        raise DecodeError("zstd_size", f"frame holds more than {limit} bytes")
+    return raw
+
+
 VALUE_DTYPES = {"i1": np.dtype("<i1"), "i2": np.dtype("<i2")}  # wire names of value dtypes
 
 
@@ -121,10 +144,7 @@ def decode_cells(blob: bytes, count: int, box_cells: int, value_type: str = "i1"
     index_bytes = {"dense": 0, "sparse": count * (MAX_VARINT_BYTES if compressed else 4)}
     limit = index_bytes[layout] + tail + 16
     if compressed:
-        try:
-            raw = zstandard.ZstdDecompressor().decompress(blob, max_output_size=limit)
-        except zstandard.ZstdError as e:
-            raise DecodeError("zstd", str(e)) from e
+        raw = decompress_bounded(blob, limit)
     else:
         raw = bytes(blob)
     if len(raw) < tail:
@@ -135,8 +155,12 @@ def decode_cells(blob: bytes, count: int, box_cells: int, value_type: str = "i1"
         index = np.arange(count, dtype=np.int64)
     elif compressed:
         gaps = decode_varints(raw[:len(raw) - tail], count)
+        # Every gap inside the box before they are summed: gaps that wrap int64 would sum to
+        # indices that pass a check of the last one alone.
+        if count and (int(gaps.max()) >= box_cells or np.any(gaps[1:] <= 0)):
+            raise DecodeError("index_bounds", "indices not increasing or outside the box")
         index = np.cumsum(gaps)
-        if count and (np.any(gaps[1:] <= 0) or index[-1] >= box_cells):
+        if count and index[-1] >= box_cells:
             raise DecodeError("index_bounds", "indices not increasing or outside the box")
     else:
         if len(raw) != 4 * count + tail:

@@ -7,22 +7,37 @@ raises DecodeError with a short reason, which receivers count and log (never a c
 from __future__ import annotations
 
 import math
+import reprlib
 from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
 import zstandard
 
-from transport.codec import DecodeError, decode_cells, encode_cells
+from transport.codec import DecodeError, decode_cells, decompress_bounded, encode_cells
 from transport.encodings import DEFAULT_ENCODING, ENCODINGS, encoding
 
 VERSION = 1
 LATTICE_LIMIT = 2**20
+# Cells a delta's or map update's box may span (8192 x 8192: 410 m square at 5 cm), so a
+# receiver never sizes its layer to a box a message merely claims.
+MAX_BOX_CELLS = 2**26
 MAX_BEAMS = 100_000
+MAX_SNAPSHOT_CHUNKS = 2**16  # of at most 100,000 cells each
+# Values shown in errors are cut short: a field nested 1,000 deep would make repr() recurse
+# past Python's limit, and one of megabytes would fill the log.
+_SHOWN = reprlib.Repr()
+_SHOWN.maxlevel, _SHOWN.maxstring, _SHOWN.maxother, _SHOWN.maxlist, _SHOWN.maxdict = \
+    2, 40, 40, 4, 4
 MAX_VALUE_STEP = 64  # coarsest quantization of transmitted cell values
 STATES = ("idle", "driving", "blocked", "unreachable", "reached")
 
 Pose = tuple[float, float, float]
+
+
+def _shown(v: object) -> str:
+    """repr(v), bounded in depth and length."""
+    return _SHOWN.repr(v)
 
 
 def _unpack(payload: bytes, kind: str) -> dict:
@@ -34,9 +49,9 @@ def _unpack(payload: bytes, kind: str) -> dict:
     if not isinstance(d, dict):
         raise DecodeError("not_a_map", f"{kind}: payload is {type(d).__name__}")
     if d.get("v") != VERSION:
-        raise DecodeError("version", f"{kind}: version {d.get('v')!r}, expected {VERSION}")
+        raise DecodeError("version", f"{kind}: version {_shown(d.get('v'))}, expected {VERSION}")
     if d.get("type") != kind:
-        raise DecodeError("type", f"expected a {kind} message, got {d.get('type')!r}")
+        raise DecodeError("type", f"expected a {kind} message, got {_shown(d.get('type'))}")
     return d
 
 
@@ -195,11 +210,7 @@ class ForwardedScan:
     def decode(p: bytes) -> ForwardedScan:
         d = _unpack(p, "fscan")
         n = _int(d, "n", "fscan", 1, MAX_BEAMS)
-        try:
-            raw = zstandard.ZstdDecompressor().decompress(_get(d, "ranges", bytes, "fscan"),
-                                                          max_output_size=2 * n + 16)
-        except zstandard.ZstdError as e:
-            raise DecodeError("zstd", str(e)) from e
+        raw = decompress_bounded(_get(d, "ranges", bytes, "fscan"), 2 * n + 16)
         if len(raw) != 2 * n:
             raise DecodeError("array_length", f"fscan.ranges has {len(raw)} bytes for {n}")
         pose = _get(d, "pose", bytes, "fscan")
@@ -298,7 +309,7 @@ class Delta:
         with_misses = _get(d, "mi", bool, "delta")
         name = _get(d, "enc", str, "delta")
         if name not in ENCODINGS:
-            raise DecodeError("encoding", f"unknown encoding {name!r}")
+            raise DecodeError("encoding", f"unknown encoding {_shown(name)}")
         e = ENCODINGS[name]
         step = _int(d, "qs", "delta", 1, MAX_VALUE_STEP)
         index, value, known, misses = decode_cells(_get(d, "cells", bytes, "delta"), n,
@@ -314,8 +325,9 @@ def _box(d: dict, kind: str) -> tuple[int, int, int, int]:
     if len(box) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) for v in box):
         raise DecodeError("field_type", f"{kind}.box must be 4 integers")
     i, j, w, h = box
-    if w <= 0 or h <= 0:
-        raise DecodeError("box_bounds", f"{kind}.box has size {w}x{h}")
+    if w <= 0 or h <= 0 or w * h > MAX_BOX_CELLS:
+        raise DecodeError("box_bounds", f"{kind}.box has size {w}x{h} (at most "
+                                        f"{MAX_BOX_CELLS} cells)")
     if not (-LATTICE_LIMIT < i and i + w <= LATTICE_LIMIT and -LATTICE_LIMIT < j
             and j + h <= LATTICE_LIMIT):
         raise DecodeError("box_bounds", f"{kind}.box {box} exceeds |i|, |j| < 2^20")
@@ -357,7 +369,7 @@ class Status:
         d = _unpack(p, "status")
         state = _get(d, "state", str, "status")
         if state not in STATES:
-            raise DecodeError("out_of_range", f"status.state {state!r} not in {STATES}")
+            raise DecodeError("out_of_range", f"status.state {_shown(state)} not in {STATES}")
         return Status(_robot(d, "status"), _int(d, "k", "status"), state,
                       _int(d, "goal", "status", -1))
 
@@ -412,11 +424,11 @@ class SnapshotChunk:
     def decode(p: bytes) -> SnapshotChunk:
         d = _unpack(p, "snapshot")
         robot, k = _robot(d, "snapshot"), _int(d, "k", "snapshot")
-        chunks = _int(d, "chunks", "snapshot", 1)
+        chunks = _int(d, "chunks", "snapshot", 1, MAX_SNAPSHOT_CHUNKS)
         chunk = _int(d, "chunk", "snapshot", 0, chunks - 1)
         state = _get(d, "state", str, "snapshot")
         if state not in STATES:
-            raise DecodeError("out_of_range", f"snapshot.state {state!r} not in {STATES}")
+            raise DecodeError("out_of_range", f"snapshot.state {_shown(state)} not in {STATES}")
         delta = Delta.decode(_get(d, "delta", bytes, "snapshot"))
         if delta.robot != robot:
             raise DecodeError("wrong_robot", f"snapshot of {robot} holds a delta of "
