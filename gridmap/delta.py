@@ -142,11 +142,14 @@ def _apply_cells(value, known, seq_of, misses, rows, cols, values, knowns, misse
 def apply_patch(layer: Grid, patch: CellPatch, seq: int) -> int:
     """Apply a patch to a layer mirror: a cell takes the value only from a newer seq.
 
-    Duplicates and reordering change nothing. Returns the number of cells applied.
+    Duplicates and reordering change nothing. Returns the number of cells applied. The layer
+    grows to the cells the patch holds, not to the box it claims: a one-cell delta in a box of
+    millions must not size the layer to the box.
     """
-    layer.ensure(patch.i_min, patch.j_min, patch.i_min + patch.width - 1,
-                 patch.j_min + patch.height - 1)
     i, j = patch.lattice_cells()
+    if i.size == 0:
+        return 0
+    layer.ensure(int(i.min()), int(j.min()), int(i.max()), int(j.max()))
     r, c = layer.to_index(i, j)
     has_misses = "misses" in layer.arrays
     if has_misses != (patch.misses is not None):

@@ -140,8 +140,11 @@ class Merger:
         self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
         if ack:
             self.pending_acks[d.robot].append(d.seq)
-        self._touched(d.robot, [d.i_min, d.j_min, d.i_min + d.width, d.j_min + d.height],
-                      d.tick, d.pose)
+        box = None  # the box of the cells it holds, not the one it claims
+        if d.index.size:
+            i, j = patch.lattice_cells()
+            box = [int(i.min()), int(j.min()), int(i.max()) + 1, int(j.max()) + 1]
+        self._touched(d.robot, box, d.tick, d.pose)
 
     def on_fscan(self, s: ForwardedScan) -> None:
         """Integrate a robot's forwarded scan into its layer, as the robot did."""
@@ -157,11 +160,14 @@ class Merger:
                                 math.floor((x + r) / res) + 2, math.floor((y + r) / res) + 2],
                       s.tick, s.pose)
 
-    def _touched(self, robot: str, box: list[int], tick: int, pose: Pose2) -> None:
-        """A layer changed in lattice box (i_min, j_min, i_end, j_end) with data of tick."""
+    def _touched(self, robot: str, box: list[int] | None, tick: int, pose: Pose2) -> None:
+        """A layer changed in lattice box (i_min, j_min, i_end, j_end; None: no cell) with
+        data of tick."""
         old = self.dirty_box[robot]
-        self.dirty_box[robot] = box if old is None else [
-            min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]), max(old[3], box[3])]
+        if box is not None:
+            self.dirty_box[robot] = box if old is None else [
+                min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]),
+                max(old[3], box[3])]
         self.poses[robot] = pose
         self.newest_data_tick[robot] = max(self.newest_data_tick[robot], tick)
 

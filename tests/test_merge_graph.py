@@ -135,3 +135,21 @@ def test_a_merge_whose_maps_disagree_is_undone_and_its_pose_never_taken_again(in
     assert math.hypot(err[0], err[1]) < 0.05 and abs(err[2]) < math.radians(0.5)
     assert graph.check_merges(30.0, layers) == []  # a true merge stays
     assert len(graph.live_merges()) == 1 and len(graph.merges) == 2
+
+
+def test_a_one_cell_delta_in_a_huge_box_grows_the_layer_to_the_cell_only():
+    """The box a delta claims (8192 x 8192 cells here) sizes nothing: the layer grows to the
+    one cell it holds, and the merger's changed box is that cell."""
+    from merger.config import MergerConfig
+    from merger.merger import Merger
+    from transport.messages import Delta
+
+    m = Merger(["r0"], MergerConfig(), 0.1, {"r0": (0.0, 0.0, 0.0)})
+    d = Delta("r0", 0, 1, (0.0, 0.0, 0.0), -4096, -4096, 8192, 8192,
+              np.array([8192 * 4096 + 4096]), np.array([40], np.int8), np.array([True]))
+    m.on_delta(Delta.decode(d.encode()))
+    layer = m.layers["r0"]
+    assert layer.shape[0] * layer.shape[1] <= 128 * 128  # a tile or so, not 67 M cells
+    r, c = layer.to_index(np.array([0]), np.array([0]))
+    assert layer["value"][r[0], c[0]] == 40
+    assert m.dirty_box["r0"] == [0, 0, 1, 1]

@@ -87,7 +87,7 @@ ALLOWED = {
 STDLIB = {"__future__", "math", "dataclasses", "pathlib", "json", "logging", "queue", "socket",
           "time", "typing", "types", "re", "collections", "gzip", "os", "sys", "subprocess",
           "argparse", "csv", "statistics", "tomllib", "importlib", "signal", "shutil", "abc",
-          "hashlib", "itertools", "concurrent", "random", "functools"}
+          "hashlib", "itertools", "concurrent", "random", "functools", "reprlib"}
 
 
 def _imports(path: Path) -> set[str]:
