@@ -46,6 +46,14 @@ class CellPatch:
         j, i = np.divmod(self.index, self.width)
         return i + self.i_min, j + self.j_min
 
+    def cells_box(self) -> tuple[int, int, int, int] | None:
+        """Lattice (i_min, j_min, i_end, j_end), end exclusive, of the cells the patch holds
+        (None when it holds none): a patch may claim a far larger box than its cells."""
+        if self.index.size == 0:
+            return None
+        i, j = self.lattice_cells()
+        return int(i.min()), int(j.min()), int(i.max()) + 1, int(j.max()) + 1
+
 
 def extract_dirty(grid: Grid, max_cells: int, newest_first: bool = False) -> CellPatch | None:
     """Take up to max_cells dirty cells and clear their dirty flags: the lowest rows first, or
@@ -146,10 +154,11 @@ def apply_patch(layer: Grid, patch: CellPatch, seq: int) -> int:
     grows to the cells the patch holds, not to the box it claims: a one-cell delta in a box of
     millions must not size the layer to the box.
     """
-    i, j = patch.lattice_cells()
-    if i.size == 0:
+    box = patch.cells_box()
+    if box is None:
         return 0
-    layer.ensure(int(i.min()), int(j.min()), int(i.max()), int(j.max()))
+    layer.ensure(box[0], box[1], box[2] - 1, box[3] - 1)
+    i, j = patch.lattice_cells()
     r, c = layer.to_index(i, j)
     has_misses = "misses" in layer.arrays
     if has_misses != (patch.misses is not None):

@@ -16,7 +16,7 @@ from numba import njit
 from gridmap.cells import CellModel
 from gridmap.grid import Grid, GridSpec, nonzero_box, robot_grid
 from gridmap.transform import Pose2, invert
-from gridmap.warp import box_in_frame
+from gridmap.warp import box_in_frame, source_cell
 
 
 @njit(cache=True)
@@ -26,11 +26,9 @@ def _add_warped(src_value, src_known, src_i0, src_j0, acc, known, dst_i0, dst_j0
     h, w = src_value.shape
     inv = 1.0 / res
     for r in range(r0, r1):
-        y = (dst_j0 + r + 0.5) * res
         for c in range(c0, c1):
-            x = (dst_i0 + c + 0.5) * res
-            cs = int(math.floor((cos_t * x - sin_t * y + tx) * inv)) - src_i0
-            rs = int(math.floor((sin_t * x + cos_t * y + ty) * inv)) - src_j0
+            i, j = source_cell(r, c, dst_i0, dst_j0, cos_t, sin_t, tx, ty, res, inv)
+            cs, rs = i - src_i0, j - src_j0
             if 0 <= rs < h and 0 <= cs < w and src_known[rs, cs] != 0:
                 acc[r, c] += src_value[rs, cs]
                 known[r, c] = 1

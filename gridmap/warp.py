@@ -11,6 +11,16 @@ from gridmap.grid import Grid
 from gridmap.transform import Pose2, invert
 
 
+@njit(cache=True, inline="always")
+def source_cell(r, c, dst_i0, dst_j0, cos_t, sin_t, tx, ty, res, inv):
+    """Lattice (i, j) of the source cell under destination array cell (r, c)'s centre, with
+    (cos_t, sin_t, tx, ty) the transform T_src_dst and inv = 1 / res: nearest cell centre."""
+    x = (dst_i0 + c + 0.5) * res
+    y = (dst_j0 + r + 0.5) * res
+    return (int(math.floor((cos_t * x - sin_t * y + tx) * inv)),
+            int(math.floor((sin_t * x + cos_t * y + ty) * inv)))
+
+
 @njit(cache=True)
 def _warp_box(src_lo, src_known, src_i0, src_j0, dst_lo, dst_known, dst_i0, dst_j0,
               r0, r1, c0, c1, cos_t, sin_t, tx, ty, res):
@@ -18,13 +28,9 @@ def _warp_box(src_lo, src_known, src_i0, src_j0, dst_lo, dst_known, dst_i0, dst_
     h, w = src_lo.shape
     inv = 1.0 / res
     for r in range(r0, r1):
-        y = (dst_j0 + r + 0.5) * res
         for c in range(c0, c1):
-            x = (dst_i0 + c + 0.5) * res
-            xs = cos_t * x - sin_t * y + tx
-            ys = sin_t * x + cos_t * y + ty
-            cs = int(math.floor(xs * inv)) - src_i0
-            rs = int(math.floor(ys * inv)) - src_j0
+            i, j = source_cell(r, c, dst_i0, dst_j0, cos_t, sin_t, tx, ty, res, inv)
+            cs, rs = i - src_i0, j - src_j0
             if 0 <= rs < h and 0 <= cs < w and src_known[rs, cs] != 0:
                 dst_lo[r, c] = src_lo[rs, cs]
                 dst_known[r, c] = 1

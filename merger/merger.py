@@ -140,11 +140,8 @@ class Merger:
         self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
         if ack:
             self.pending_acks[d.robot].append(d.seq)
-        box = None  # the box of the cells it holds, not the one it claims
-        if d.index.size:
-            i, j = patch.lattice_cells()
-            box = [int(i.min()), int(j.min()), int(i.max()) + 1, int(j.max()) + 1]
-        self._touched(d.robot, box, d.tick, d.pose)
+        box = patch.cells_box()  # of the cells it holds, not the box it claims
+        self._touched(d.robot, None if box is None else list(box), d.tick, d.pose)
 
     def on_fscan(self, s: ForwardedScan) -> None:
         """Integrate a robot's forwarded scan into its layer, as the robot did."""
