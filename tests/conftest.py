@@ -52,6 +52,19 @@ def willow(data_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def window_in():
+    """window_in(grid, other): the array slice of grid over other's window, grid grown to hold
+    it, so two grids compare cell for cell: grid["value"][window_in(grid, other)]."""
+    def window(grid, other) -> tuple[slice, slice]:
+        i0, j0, i1, j1 = other.bounds
+        grid.ensure(i0, j0, i1 - 1, j1 - 1)
+        r0, c0 = other.j0 - grid.j0, other.i0 - grid.i0
+        h, w = other.shape
+        return np.s_[r0:r0 + h, c0:c0 + w]
+    return window
+
+
+@pytest.fixture(scope="session")
 def older_cpus() -> list[dict[str, str]]:
     """Settings that make this machine compute as older CPUs do: NumPy's CPU-dispatched paths
     off (NPY_DISABLE_CPU_FEATURES) and OpenBLAS held to an older core (OPENBLAS_CORETYPE)."""

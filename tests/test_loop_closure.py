@@ -8,7 +8,7 @@ import pytest
 from agents.agent import Agent, adopt_rebuilt
 from agents.config import AgentConfig
 from agents.loop_closure import LoopCloser, LoopConfig, LoopEdge
-from agents.scan_matching import RecentScansMatcher
+from experiments.studies.pose_graph_solvers import replay_segment
 from gridmap.cells import LOGODDS_MODEL
 from gridmap.grid import Grid, GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
@@ -126,28 +126,11 @@ def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(da
     origin = invert(seg.corrected[0])
     truth = np.array([compose(origin, p) for p in seg.corrected])
 
-    def run(close_loops: bool) -> LoopCloser:
-        matcher, lc = RecentScansMatcher(), LoopCloser(player.angles, 0.05)
-        pose, last = (0.0, 0.0, 0.0), seg.local[0]
-        for k in range(len(seg.ranges)):
-            ranges, odo = player.at(0, k)
-            ranges = ranges.astype(np.float64)
-            pose = compose(pose, compose(invert(last), odo))
-            last = odo
-            pose, _ = matcher.match(pose, ranges, player.angles, 30.0, 0.0)
-            if close_loops and lc.add(pose, ranges):
-                pose = lc.poses[-1]
-                matcher.rebuild(lc.poses, lc.ranges, player.angles, 30.0, 0.0)
-            elif not close_loops:
-                lc.poses.append(pose)
-                lc.node_scans.append(k)
-        return lc
-
     def errors(lc: LoopCloser) -> np.ndarray:
         est, at = np.array(lc.poses), truth[lc.node_scans]
         return np.hypot(est[:, 0] - at[:, 0], est[:, 1] - at[:, 1])
 
-    open_loop, closed = run(False), run(True)
+    open_loop, closed = replay_segment(player, 0, False), replay_segment(player, 0)
     wrong = 0
     for edge, z in closed.loops:
         anchor, node = closed.node_scans[edge.anchor], closed.node_scans[edge.node]
@@ -159,7 +142,8 @@ def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(da
     assert np.sqrt(np.mean(errors(closed) ** 2)) < 0.35
 
 
-def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_dir):
+def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_dir,
+                                                                        window_in):
     """An agent fed the Intel log's first third (raw odometry, as replay feeds it): loop
     closures move its submaps; its map right after each rebuild is exactly the submaps placed
     at the graph's poses plus that tick's scan (no scan integrated twice), and its trajectory
@@ -188,12 +172,9 @@ def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_d
             expected = render(submaps, poses, GridSpec(0.05), LOGODDS_MODEL)
             ScanIntegrator().integrate(expected, *agent.pose, ranges, angles, 30.0, 0.0)
             got = agent.grid
-            i0, j0, i1, j1 = expected.bounds
-            got.ensure(i0, j0, i1 - 1, j1 - 1)
-            r0, c0 = expected.j0 - got.j0, expected.i0 - got.i0
-            h, w = expected.shape
-            assert np.array_equal(got["value"][r0:r0 + h, c0:c0 + w], expected["value"])
-            assert np.array_equal(got["known"][r0:r0 + h, c0:c0 + w], expected["known"])
+            window = window_in(got, expected)
+            assert np.array_equal(got["value"][window], expected["value"])
+            assert np.array_equal(got["known"][window], expected["known"])
     assert checked == 3 and agent.loops_closed >= agent.slam.map_rebuilds >= 3
     assert len(agent.slam.submaps) == len(agent.slam.anchors) >= 2
     origin = invert(seg.corrected[0])

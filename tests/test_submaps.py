@@ -31,7 +31,7 @@ def submap_of(pose_in_anchor, ranges, angles):
 
 
 @pytest.mark.parametrize("shift", [(0.5, -0.25), (1.0, 0.35)])
-def test_submaps_moved_by_whole_cells_render_exactly_their_scans_there(shift):
+def test_submaps_moved_by_whole_cells_render_exactly_their_scans_there(shift, window_in):
     ranges, angles = room_scan()
     a = submap_of((0.0, 0.0, 0.0), ranges, angles)
     b = submap_of((0.4, 0.1, 0.2), ranges, angles)
@@ -41,16 +41,13 @@ def test_submaps_moved_by_whole_cells_render_exactly_their_scans_there(shift):
     integrator = ScanIntegrator()
     integrator.integrate(expected, 0.0, 0.0, 0.0, ranges, angles, 8.0)
     integrator.integrate(expected, *compose(poses[1], (0.4, 0.1, 0.2)), ranges, angles, 8.0)
-    i0, j0, i1, j1 = expected.bounds
-    got.ensure(i0, j0, i1 - 1, j1 - 1)
-    r0, c0 = expected.j0 - got.j0, expected.i0 - got.i0
-    h, w = expected.shape
-    assert np.array_equal(got["value"][r0:r0 + h, c0:c0 + w], expected["value"])
-    assert np.array_equal(got["known"][r0:r0 + h, c0:c0 + w], expected["known"])
+    window = window_in(got, expected)
+    assert np.array_equal(got["value"][window], expected["value"])
+    assert np.array_equal(got["known"][window], expected["known"])
     assert got["known"].sum() == expected["known"].sum()
 
 
-def test_a_rotated_submap_keeps_its_walls_where_the_scan_put_them():
+def test_a_rotated_submap_keeps_its_walls_where_the_scan_put_them(window_in):
     """Rotated by 7 deg the nearest-cell resampling moves no wall cell by more than a cell:
     at least 95 % of the occupied cells of the scans integrated at the poses are occupied in
     the render, and its occupied cells are that many again."""
@@ -60,11 +57,7 @@ def test_a_rotated_submap_keeps_its_walls_where_the_scan_put_them():
     got = render([finished(a)], [pose], SPEC, LOGODDS_MODEL)
     expected = robot_grid(SPEC)
     ScanIntegrator().integrate(expected, *pose, ranges, angles, 8.0)
-    i0, j0, i1, j1 = expected.bounds
-    got.ensure(i0, j0, i1 - 1, j1 - 1)
-    r0, c0 = expected.j0 - got.j0, expected.i0 - got.i0
-    h, w = expected.shape
-    occ_got = LOGODDS_MODEL.classify_grid(got, np.s_[r0:r0 + h, c0:c0 + w]) == OCCUPIED
+    occ_got = LOGODDS_MODEL.classify_grid(got, window_in(got, expected)) == OCCUPIED
     occ_exp = LOGODDS_MODEL.classify_grid(expected, np.s_[:, :]) == OCCUPIED
     near = np.zeros_like(occ_got)  # occupied within one cell of the render's
     for dr in (-1, 0, 1):

@@ -43,18 +43,31 @@ def build_graph(log_name: str) -> tuple[LoopCloser, np.ndarray]:
     seg = player.segments[0]
     origin = invert(seg.corrected[0])
     truth = np.array([compose(origin, p) for p in seg.corrected])
+    lc = replay_segment(player, 0)
+    return lc, truth[lc.node_scans]
+
+
+def replay_segment(player: LogPlayer, segment: int, close_loops: bool = True) -> LoopCloser:
+    """One segment's scans from raw odometry, matched scan by scan against the recent scans
+    (as replay does), into a loop closer; after each loop closure the matcher takes the
+    corrected poses. Without close_loops every matched pose is kept as a node and no loop is
+    searched (the open-loop baseline)."""
+    seg = player.segments[segment]
     matcher, lc = RecentScansMatcher(), LoopCloser(player.angles, 0.05)
     pose, last = (0.0, 0.0, 0.0), seg.local[0]
     for k in range(len(seg.ranges)):
-        ranges, odo = player.at(0, k)
+        ranges, odo = player.at(segment, k)
         ranges = ranges.astype(np.float64)
         pose = compose(pose, compose(invert(last), odo))
         last = odo
         pose, _ = matcher.match(pose, ranges, player.angles, 30.0, 0.0)
-        if lc.add(pose, ranges):
+        if not close_loops:
+            lc.poses.append(pose)
+            lc.node_scans.append(k)
+        elif lc.add(pose, ranges):
             pose = lc.poses[-1]
             matcher.rebuild(lc.poses, lc.ranges, player.angles, 30.0, 0.0)
-    return lc, truth[lc.node_scans]
+    return lc
 
 
 def edges_of(lc: LoopCloser) -> tuple[np.ndarray, ...]:
