@@ -29,7 +29,7 @@ from gridmap.consistency import CycleNoise
 from gridmap.grid import Grid, GridSpec, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.submaps import finished, render
-from gridmap.transform import Pose2, compose, invert
+from gridmap.transform import Pose2, compose, invert, wrap_angles
 from transport.messages import Scan
 
 REBUILD_SHIFT_RAD = math.radians(0.5)  # with half a cell [m]: a correction worth a rebuild
@@ -182,5 +182,5 @@ def _moved(before: list[Pose2], after: list[Pose2], shift_m: float, shift_rad: f
     if not before:
         return False
     a, b = np.asarray(before), np.asarray(after)
-    turned = np.abs(np.angle(np.exp(1j * (b[:, 2] - a[:, 2]))))
+    turned = np.abs(wrap_angles(b[:, 2] - a[:, 2]))
     return bool(np.hypot(*(b[:, :2] - a[:, :2]).T).max() > shift_m or turned.max() > shift_rad)
