@@ -20,7 +20,7 @@ from transport.accounting import BadMessages
 from transport.bus import Bus
 from transport.codec import DecodeError
 from transport.encodings import encoding
-from transport.keys import Keys
+from transport.keys import ROBOT_HEARS, ROBOT_SENDS, Keys
 from transport.link import PERFECT_LINK, UP, Budget, LinkConfig, LinkSender
 from transport.messages import (
     Ack,
@@ -32,6 +32,7 @@ from transport.messages import (
     Status,
     TickMarker,
 )
+from transport.network import OPEN, NetworkSettings
 from transport.settings import RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
@@ -39,10 +40,12 @@ log = logging.getLogger(__name__)
 # What an agent sends (the merger's channels, and its command to the sim): their subscribers
 # must be known to its session before it reports ready.
 SENT_CHANNELS = ("delta", "pose", "status", "tick", "cmd")
+assert set(SENT_CHANNELS) <= set(ROBOT_SENDS)  # what the router lets it put
 
 
 def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: float,
-              scan_every_ticks: int, link: LinkConfig = PERFECT_LINK) -> int:
+              scan_every_ticks: int, link: LinkConfig = PERFECT_LINK,
+              network: NetworkSettings = OPEN) -> int:
     """Run one robot until the sim ends the run (or disappears)."""
     if robot_id not in run.robots:
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
@@ -51,10 +54,10 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
     agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model), encoding(run.encoding),
                   link, rank=run.robots.index(robot_id))
     uplink = LinkSender.for_robot(link, tick_s, run.seed, run.robots.index(robot_id), UP)
-    bus = Bus(keys, robot_id, run.hub)
+    bus = Bus(keys, robot_id, run.hub, network=network)
     bad = BadMessages(robot_id)
     try:
-        for channel in ("scan", "goal", "ack", "link"):
+        for channel in ROBOT_HEARS:
             bus.subscribe(keys.robot(robot_id, channel))
         bus.subscribe(keys.clock)
         bus.serve(keys.robot(robot_id, "snapshot"))  # a restarted merger asks for the map
@@ -138,6 +141,8 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
                         agent.on_ack(Ack.decode(ev.payload))
             except DecodeError as e:
                 bad.drop(ev.key, e.reason, str(e))
+            except Exception as e:  # one message must not end the robot
+                bad.failed(ev.key, e)
         while _tick_ready(k, clocks, scans, links, scan_every, received, rid):
             if k == crash_k:
                 return True

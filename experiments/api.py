@@ -20,13 +20,15 @@ from experiments.sweep import SweepResult, load_scenario, parse_shard, run_sweep
 
 
 def run(config: RunConfig | str | Path | None = None, progress: bool = False,
-        rerun: str = "off", **tables: dict) -> RunResult:
+        rerun: str = "off", only: tuple[str, ...] | None = None, **tables: dict) -> RunResult:
     """Run one experiment. config: a RunConfig, a TOML path or None for the defaults; tables:
     overrides per table, e.g. run={"seed": 3}, sim={"world": "maze"}; rerun: "save" records
-    the run to OUT/recording.rrd, "spawn" to a rerun viewer (needs fleetmap[rerun])."""
+    the run to OUT/recording.rrd, "spawn" to a rerun viewer (needs fleetmap[rerun]); only:
+    the nodes started here (sim, merger and some robots; the rest join through
+    network.router), None for all."""
     base = config if isinstance(config, RunConfig) else load_config(config)
     return run_experiment(base.replace(**{k: v for k, v in tables.items() if v}), progress,
-                          rerun)
+                          rerun, only)
 
 
 def sweep(scenario: str | Path, out: str | Path | None = None, jobs: int | None = None,

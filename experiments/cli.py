@@ -72,6 +72,11 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="record the run for the rerun viewer: save to OUT/recording.rrd, or "
                           "spawn a viewer (needs pip install 'fleetmap[rerun]')")
     run.add_argument("--quiet", action="store_true", help="no progress line")
+    _network_arguments(run)
+    run.add_argument("--run-id", help="the run's id (robots on other hosts join by it)")
+    run.add_argument("--only", metavar="NODES",
+                     help="start only these here: sim,merger and any robot ids; the other "
+                          "robots join through --router from their hosts")
 
     sw = sub.add_parser("sweep", help="every combination of a scenario's axes; resumable")
     sw.add_argument("scenario", nargs="?", type=Path, help="scenario TOML ([base], [axes])")
@@ -122,8 +127,16 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", type=Path, default=Path("out-bench"))
 
     for role in ("sim", "merger", "agent"):
-        node = sub.add_parser(role, help=f"the {role} node (started by run)")
-        node.add_argument("--config", type=Path, required=True)
+        node = sub.add_parser(role, help=f"the {role} node (started by run, or by hand on "
+                                         "another host with --router and --run-id)")
+        node.add_argument("--config", type=Path,
+                          help="the run's configuration (else fetched from the run's sim "
+                               "through --router)")
+        if role != "sim":
+            _network_arguments(node)
+            node.add_argument("--run-id", help="with --router: the run to join")
+            node.add_argument("--out", type=Path, default=Path("out"),
+                              help="with --router: where this node writes its outputs")
         if role == "agent":
             node.add_argument("--id", required=True, help="robot id")
         if role == "merger":
@@ -136,7 +149,57 @@ def _build_parser() -> argparse.ArgumentParser:
 
     router = sub.add_parser("router", help="a Zenoh router for nodes on several machines")
     router.add_argument("--listen", default="tcp/0.0.0.0:7447", help="endpoint to listen on")
+    router.add_argument("--config", type=Path,
+                        help="a run configuration: admit only its nodes ([network] "
+                             "credentials and/or tls_dir) and enforce its access rules")
+    router.add_argument("--write", type=Path, metavar="JSON5",
+                        help="write the router's Zenoh configuration there (for a stock "
+                             "zenohd -c JSON5) instead of running it")
+
+    creds = sub.add_parser("credentials", help="a password file for a run's nodes (mode 0600)")
+    creds.add_argument("--out", type=Path, required=True, help="file to write")
+    creds.add_argument("--robots", default="r0,r1,r2", help="robot ids, comma separated")
+
+    certs = sub.add_parser("certs", help="a certificate authority and a TLS certificate per "
+                                         "node of a run")
+    certs.add_argument("--out", type=Path, required=True, help="folder to write")
+    certs.add_argument("--robots", default="r0,r1,r2", help="robot ids, comma separated")
+    certs.add_argument("--hosts", default="localhost,127.0.0.1",
+                       help="names and addresses the router is reached at, comma separated")
     return p
+
+
+def _network_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--router", metavar="ENDPOINT",
+                        help="join the run through this Zenoh router, e.g. tcp/10.0.0.1:7447")
+    parser.add_argument("--credentials", type=Path,
+                        help="the run's password file (fleetmap credentials)")
+    parser.add_argument("--tls-dir", type=Path, help="the run's certificates (fleetmap certs)")
+
+
+def _network_overrides(args) -> dict:
+    """[network] fields given by --router, --credentials and --tls-dir."""
+    network: dict = {}
+    if args.router:
+        network["router"] = args.router
+    if args.credentials:
+        network["credentials"] = str(args.credentials.resolve())
+    if args.tls_dir:
+        network["tls_dir"] = str(args.tls_dir.resolve())
+    return network
+
+
+def _joining_network(args) -> dict:
+    """[network] of a node joining a run from another host: --router, and its credentials
+    and certificates if given (else an open router)."""
+    network = {"credentials": "", "access_control": False, **_network_overrides(args)}
+    if network["credentials"] or network.get("tls_dir"):
+        network["access_control"] = True
+    return network
+
+
+def _ids(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -190,8 +253,12 @@ def _cmd_run(args) -> int:
         ("cap_bytes_per_s", cap), ("loss", args.link_loss), ("latency_s", args.link_latency),
         ("range_m", args.link_range), ("line_of_sight", args.line_of_sight or None))
         if value is not None}
+    if args.run_id:
+        overrides["run_id"] = args.run_id
+    only = tuple(_ids(args.only)) if args.only else None
     result = run(args.config, run=overrides, sim=sim, agent=agent, merger=merger, link=link,
-                 progress=not args.quiet, rerun=args.rerun)
+                 network=_network_overrides(args), progress=not args.quiet, rerun=args.rerun,
+                 only=only)
     m = result.metrics
     q = m["map_quality"]
     print(f"end: {m['end_reason']} at {m['sim_time_s']:.1f} s sim ({m['realtime_factor']:.1f}x "
@@ -269,9 +336,31 @@ def _cmd_bench(args) -> int:
 
 
 def _node_config(args):
+    """A node's configuration: its --config file, or the run's as its sim serves it, joined
+    through --router (this host's [network] and output folder replace the sim's)."""
     from experiments.config import load_config
 
-    return load_config(args.config)
+    if args.config is not None:
+        return load_config(args.config)
+    if not getattr(args, "router", None) or not getattr(args, "run_id", None):
+        raise ValueError("a node needs --config, or --router and --run-id to fetch the run's")
+    from experiments.config import config_from_toml, write_config
+    from transport.network import fetch_config
+
+    network = _joining_network(args)
+    node_id = getattr(args, "id", None) or args.command
+    text = fetch_config(args.run_id, node_id, _network_settings(network))
+    config = config_from_toml(text, f"the configuration of run {args.run_id}")
+    config = config.replace(network=network, run={"out_dir": str(args.out)})
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_config(config, args.out / f"config-{node_id}.toml")
+    return config
+
+
+def _network_settings(fields: dict):
+    from transport.network import NetworkSettings
+
+    return NetworkSettings(**fields)
 
 
 def _cmd_sim(args) -> int:
@@ -281,7 +370,7 @@ def _cmd_sim(args) -> int:
     # With a coverage stop the sim waits for the monitor's verdict on each map update.
     verdict_every = (c.merger.map_every_ticks(c.sim.tick_s) if c.run.stop_at_coverage > 0
                      else 0)
-    return run_sim(c.run, c.sim, verdict_every, c.link)
+    return run_sim(c.run, c.sim, verdict_every, c.link, c.network, args.config.read_text())
 
 
 def _cmd_merger(args) -> int:
@@ -289,26 +378,64 @@ def _cmd_merger(args) -> int:
 
     c = _node_config(args)
     return run_merger(c.run, c.merger, c.sim.tick_s, c.link, restart=args.restart,
-                      monitored=args.monitored)
+                      monitored=args.monitored, network=c.network)
 
 
 def _cmd_agent(args) -> int:
     from agents.node import run_agent
 
     c = _node_config(args)
-    return run_agent(c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks, c.link)
+    return run_agent(c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks, c.link,
+                     c.network)
 
 
 def _cmd_router(args) -> int:
+    from experiments.config import load_config
     from transport.bus import run_router
+    from transport.keys import Keys
+    from transport.network import OPEN, router_config
 
-    run_router(args.listen)
+    if args.config is None:
+        conf = router_config(OPEN, [args.listen], None, ())
+    else:
+        c = load_config(args.config)
+        if c.network.credentials == "auto":
+            raise ValueError(f"{args.config}: network.credentials must name the run's "
+                             "password file (fleetmap credentials makes one)")
+        conf = router_config(c.network, [args.listen], Keys(c.run.run_id), c.run.robots)
+    if args.write:
+        args.write.write_text(str(conf) + "\n")
+        print(f"router configuration: {args.write} (zenohd -c {args.write})")
+        return 0
+    run_router(conf, [args.listen])
+    return 0
+
+
+def _cmd_credentials(args) -> int:
+    from transport.network import MONITOR, SIM, write_credentials
+    from transport.settings import MERGER
+
+    path = write_credentials(args.out, [SIM, MERGER, MONITOR, *_ids(args.robots)])
+    print(f"credentials: {path} (give each host the file, or only its own line)")
+    return 0
+
+
+def _cmd_certs(args) -> int:
+    from transport.certs import make_certificates
+    from transport.network import MONITOR, ROUTER, SIM
+    from transport.settings import MERGER
+
+    nodes = [ROUTER, SIM, MERGER, MONITOR, *_ids(args.robots)]
+    folder = make_certificates(args.out, nodes, tuple(_ids(args.hosts)))
+    print(f"certificates: {folder} (ca.pem for every host; NODE.pem and NODE.key for each "
+          "node's own; keep ca.key off the robots)")
     return 0
 
 
 _COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "replay": _cmd_replay, "score": _cmd_score,
              "export": _cmd_export, "bench": _cmd_bench, "sim": _cmd_sim,
-             "merger": _cmd_merger, "agent": _cmd_agent, "router": _cmd_router}
+             "merger": _cmd_merger, "agent": _cmd_agent, "router": _cmd_router,
+             "credentials": _cmd_credentials, "certs": _cmd_certs}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,5 +1,6 @@
-"""A run's whole configuration: [run], [sim], [agent] and [merger] tables, loaded from TOML with
-unknown keys rejected, overridden by CLI flags, and written back resolved."""
+"""A run's whole configuration: [run], [sim], [agent], [merger], [link] and [network] tables,
+loaded from TOML with unknown keys rejected, overridden by CLI flags, and written back
+resolved."""
 
 from __future__ import annotations
 
@@ -17,9 +18,10 @@ from merger.config import MergerConfig
 from sim.config import SimConfig
 from transport.encodings import encoding
 from transport.link import LinkConfig
+from transport.network import NetworkSettings
 from transport.settings import RunSettings, dump_toml, from_table, to_table
 
-TABLES = ("run", "sim", "agent", "merger", "link")
+TABLES = ("run", "sim", "agent", "merger", "link", "network")
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,7 @@ class RunConfig:
     agent: AgentConfig = field(default_factory=AgentConfig)
     merger: MergerConfig = field(default_factory=MergerConfig)
     link: LinkConfig = field(default_factory=LinkConfig)
+    network: NetworkSettings = field(default_factory=NetworkSettings)
 
     def replace(self, **tables: dict[str, Any]) -> RunConfig:
         """A copy with fields of tables replaced, e.g. replace(sim={"world": "maze"})."""
@@ -78,8 +81,19 @@ def config_from_dict(data: dict[str, Any], where: str = "config") -> RunConfig:
     for key in data:
         if key not in TABLES and key != "meta":
             raise ValueError(f"{where}: unknown table [{key}] (known: {', '.join(TABLES)})")
-    base = RunConfig()
-    return base.replace(**{t: data[t] for t in TABLES if t in data})
+    try:
+        return RunConfig().replace(**{t: data[t] for t in TABLES if t in data})
+    except ValueError as e:  # the field is named; name the file too
+        raise ValueError(f"{where}: {e}") from e
+
+
+def config_from_toml(text: str, where: str) -> RunConfig:
+    """A RunConfig from TOML text (where names its source in errors)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{where}: cannot read config: {e}") from e
+    return config_from_dict(data, where)
 
 
 def load_config(path: str | Path | None) -> RunConfig:

@@ -28,6 +28,8 @@ from transport.bus import Bus, free_tcp_port
 from transport.codec import DecodeError
 from transport.keys import Keys
 from transport.messages import Clock, MapUpdate, Verdict
+from transport.network import MONITOR, SIM, write_credentials
+from transport.settings import MERGER
 
 log = logging.getLogger(__name__)
 SHUTDOWN_GRACE_S = 60.0
@@ -60,23 +62,56 @@ def resolve(config: RunConfig, world: World) -> RunConfig:
         world.truth, len(run.robots), run.seed, config.sim.robot_radius_m))
     if len(starts) != len(run.robots):
         raise ValueError(f"{len(run.robots)} robots but {len(starts)} start poses")
+    if config.network.router:  # nodes elsewhere join by this run id; no hub of its own
+        return config.replace(run={"starts": [list(s) for s in starts]})
     port = free_tcp_port()
     run_id = f"{run.run_id}-{os.getpid()}-{port}"
     return config.replace(run={"starts": [list(s) for s in starts], "run_id": run_id,
                                "hub": f"tcp/127.0.0.1:{port}"})
 
 
-def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off"
-                   ) -> RunResult:
+def with_run_secret(config: RunConfig, out: Path) -> RunConfig:
+    """Where network.credentials is "auto", make the run's own: a password for every node in
+    OUT/secrets/credentials (mode 0600), so nothing else on the host can join the run."""
+    if config.network.credentials != "auto":
+        return config
+    nodes = [SIM, MERGER, MONITOR, *config.run.robots]
+    path = write_credentials(out.resolve() / "secrets" / "credentials", nodes)
+    return config.replace(network={"credentials": str(path)})
+
+
+def local_robots(config: RunConfig, only: tuple[str, ...] | None) -> tuple[str, ...]:
+    """The robots whose agents this host starts: all, or those only names (with the sim and
+    the merger, which stay with the orchestrator; the other agents join through
+    network.router from their own hosts)."""
+    if only is None:
+        return config.run.robots
+    unknown = set(only) - {SIM, MERGER, *config.run.robots}
+    if unknown:
+        raise ValueError(f"--only: {', '.join(sorted(unknown))} is neither sim, merger nor a "
+                         f"robot of the run ({', '.join(config.run.robots)})")
+    if not {SIM, MERGER} <= set(only):
+        raise ValueError("--only must name sim and merger: they run beside the orchestrator")
+    if not config.network.router and set(config.run.robots) - set(only):
+        raise ValueError("--only leaves robots to other hosts, which need network.router "
+                         "(--router ENDPOINT) to reach this run")
+    return tuple(r for r in config.run.robots if r in only)
+
+
+def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off",
+                   only: tuple[str, ...] | None = None) -> RunResult:
     """Run one experiment to its end and write its outputs into config.run.out_dir; rerun
-    "save" also records it to OUT/recording.rrd, "spawn" streams that to a rerun viewer."""
+    "save" also records it to OUT/recording.rrd, "spawn" streams that to a rerun viewer;
+    only: the nodes this host starts (local_robots), None for all."""
     check_mode(rerun)
+    robots_here = local_robots(config, only)
     config = config.replace(sim={"world": resolve_world(config.sim.world)})
     world = load_world(config.sim.world, config.run.seed, config.sim.world_size_m,
                        config.sim.resolution_m)
     config = resolve(config, world)
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
+    config = with_run_secret(config, out)
     config_path = out / "config.toml"
     write_config(config, config_path)
     (out / "environment.json").write_text(json.dumps(environment_record(), indent=1) + "\n")
@@ -90,7 +125,8 @@ def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off"
         rerun, out, world.truth, config.run.run_id, config.sim.robot_radius_m)
     try:
         t_start = time.monotonic()
-        run_nodes(config, config_path, out, monitor, progress, recorder=recorder)
+        run_nodes(config, config_path, out, monitor, progress, recorder=recorder,
+                  robots_here=robots_here)
         wall_s = time.monotonic() - t_start
         metrics = write_outputs(out, config, world, monitor, T_world_global, wall_s)
         if recorder is not None:
@@ -103,11 +139,11 @@ def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off"
 
 
 def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor | None,
-              progress: bool, end_s: float | None = None, recorder: Recorder | None = None
-              ) -> None:
-    """Start sim, merger and agents, follow the run until the sim ends, then stop them all.
-    Without a monitor (no truth: a replayed log) the progress line shows the sim time of the
-    merger's map stream against end_s."""
+              progress: bool, end_s: float | None = None, recorder: Recorder | None = None,
+              robots_here: tuple[str, ...] | None = None) -> None:
+    """Start sim, merger and agents (those of robots_here; None: all), follow the run until
+    the sim ends, then stop them all. Without a monitor (no truth: a replayed log) the
+    progress line shows the sim time of the merger's map stream against end_s."""
     launcher = make_launcher(PYTHON_ARGV,
                              fleetmap_env(NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
                              out / "logs")
@@ -119,11 +155,13 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         # (transport.bus.CONNECT_RETRY).
         procs["sim"] = _spawn(launcher, "sim", config_path, out)
         procs["merger"] = _spawn(launcher, "merger", config_path, out, watched, name="merger")
-        for r in config.run.robots:
+        for r in config.run.robots if robots_here is None else robots_here:
             procs[r] = _spawn(launcher, "agent", config_path, out, ["--id", r])
-        _wait_for_port(config.run.hub, procs["sim"])
-        # Agents whose SIGKILL is no failure, and the merger's first process if it crashes.
-        crashing = set(config.run.crash_times()) | {CRASHED_MERGER}
+        if not config.network.router:
+            _wait_for_port(config.run.hub, procs["sim"])
+        # Nodes whose SIGKILL is no failure: the merger's first process if run.faults crashes
+        # it, and every agent (a robot lost, planned or not: the run goes on without it).
+        crashing = set(config.run.robots) | {CRASHED_MERGER}
         restart = (lambda: _spawn(launcher, "merger", config_path, out,
                                   ["--restart", *watched], name="merger-restarted")
                    ) if config.run.merger_crash_time() is not None else None
@@ -193,7 +231,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                              restart_merger: Callable[[], Node] | None = None
                              ) -> None:
     keys = Keys(config.run.run_id)
-    bus = Bus(keys, "monitor", config.run.hub)
+    bus = Bus(keys, MONITOR, config.run.hub, network=config.network)
     tick_s = config.sim.tick_s
     stop_at = config.run.stop_at_coverage
     if stop_at > 0 and monitor is None:
@@ -207,6 +245,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
         if stop_at > 0:  # the sim waits for the monitor's verdicts (and for it to be ready)
             bus.announce_alive()
         last_print = 0.0
+        lost: set[str] = set()
         while procs["sim"].poll() is None or not stream.read_out(procs["merger"]):
             merger = procs["merger"]
             if (restart_merger is not None and CRASHED_MERGER not in procs
@@ -215,9 +254,15 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                 procs["merger"] = restart_merger()
                 log.info("the merger crashed as asked; started it again")
             for name, p in procs.items():
-                if p.poll() is not None and not _exited_well(name, p.returncode, crashing):
+                if p.poll() is None:
+                    continue
+                if not _exited_well(name, p.returncode, crashing):
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                        f"{p.log_path}")
+                if p.returncode != 0 and name in config.run.robots and name not in lost:
+                    lost.add(name)
+                    log.warning("node %s ended with code %d: a lost robot, the run goes on "
+                                "(see %s)", name, p.returncode, p.log_path)
             ev = bus.next_event(0.2)
             if ev is None or ev.kind != "msg" or not uses_maps:
                 continue
@@ -253,6 +298,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                       f"{row['states']}", end="", flush=True)
         if progress:
             print()
+        _wait_for_remote_robots(bus, set(config.run.robots) - set(procs))
         if procs["sim"].returncode != 0:
             raise RuntimeError(f"the sim exited with code {procs['sim'].returncode}; see "
                                f"{procs['sim'].log_path}")
@@ -296,8 +342,28 @@ class _MapStream:
 
 
 def _exited_well(name: str, returncode: int, crashing: set[str]) -> bool:
-    """Exit code 0, or the SIGKILL of a node that run.faults crashes."""
-    return returncode == 0 or (name in crashing and returncode == -signal.SIGKILL)
+    """Exit code 0; the SIGKILL of a merger that run.faults crashes; or any end of an agent
+    (a robot lost, planned or not: the run goes on without it)."""
+    if returncode == 0:
+        return True
+    if name == CRASHED_MERGER:
+        return returncode == -signal.SIGKILL
+    return name in crashing
+
+
+def _wait_for_remote_robots(bus: Bus, remote: set[str]) -> None:
+    """Wait until the agents on other hosts have written their outputs and left (their
+    liveliness tokens go after their outputs are written), at most SHUTDOWN_GRACE_S."""
+    deadline = time.monotonic() + SHUTDOWN_GRACE_S
+    while remote:
+        still = remote & bus.alive_nodes()
+        if not still:
+            return
+        if time.monotonic() > deadline:
+            log.warning("robots %s on other hosts did not leave within %.0f s of the end",
+                        ", ".join(sorted(still)), SHUTDOWN_GRACE_S)
+            return
+        time.sleep(0.2)
 
 
 def _wait_all(procs: dict[str, Node], limit_s: float, crashing: set[str]) -> None:

@@ -33,7 +33,9 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
     sim_facts = json.loads((nodes / "sim.json").read_text())
     merger_facts = json.loads((nodes / "merger.json").read_text())
     robots = list(config.run.robots)
-    agent_facts = {r: json.loads((nodes / f"{r}.json").read_text()) for r in robots}
+    # An agent that died unplanned (killed, crashed) wrote no facts: its figures are None.
+    agent_facts = {r: _agent_facts(nodes, r) for r in robots}
+    reported = [r for r in robots if agent_facts[r] is not None]
     with np.load(nodes / "trajectories.npz") as z:
         trajectories = {r: z[r] for r in robots}
 
@@ -62,18 +64,19 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "coverage": quality["coverage"],
         "time_to_coverage_s": {lv: monitor.time_to(float(lv)) for lv in COVERAGE_LEVELS},
         "map_quality": quality,
-        "bytes_sent": {r: agent_facts[r]["bytes_sent"] for r in robots},
+        "bytes_sent": {r: _fact(agent_facts[r], "bytes_sent") for r in robots},
         "bytes_sent_with_overhead": {
-            r: round(agent_facts[r]["bytes_sent"]
-                     + agent_facts[r]["messages_sent"] * ZENOH_TCP_OVERHEAD_BYTES)
+            r: agent_facts[r] and round(agent_facts[r]["bytes_sent"]
+                                        + agent_facts[r]["messages_sent"]
+                                        * ZENOH_TCP_OVERHEAD_BYTES)
             for r in robots},
         "bytes_received": {r: merger_facts["bytes_sent"].get(r, 0) for r in robots},
         # fleet payload bytes (both directions) per m^2 the merged map knows
         "bytes_per_m2_mapped": round(
-            (sum(agent_facts[r]["bytes_sent"] for r in robots)
+            (sum(agent_facts[r]["bytes_sent"] for r in reported)
              + sum(merger_facts["bytes_sent"].values()))
             / max(float(np.count_nonzero(m["known"])) * res * res, 1e-9), 3),
-        "messages_sent": {r: agent_facts[r]["messages_sent"] for r in robots},
+        "messages_sent": {r: _fact(agent_facts[r], "messages_sent") for r in robots},
         "messages_received": {r: merger_facts["messages_sent"].get(r, 0) for r in robots},
         "bytes_received_with_overhead": {
             r: round(merger_facts["bytes_sent"].get(r, 0)
@@ -94,6 +97,8 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         # Robots whose agent went (run.faults), with the sim time the merger dropped them at.
         "robots_lost": {r: round(k * config.sim.tick_s, 3)
                         for r, k in merger_facts["robots_lost"].items()},
+        # Robots whose agent ended without writing its facts (an unplanned crash).
+        "robots_without_outputs": [r for r in robots if agent_facts[r] is None],
         # A merger that run.faults crashed, started again: when, and what it rebuilt its
         # layers from (cells and snapshot bytes per robot).
         "merger_restarts": merger_facts.get("restarts", []),
@@ -103,7 +108,8 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "compute_s": {"assignment": round(merger_facts["assign_compute_s"], 3),
                       "cpu": {"sim": round(sim_facts.get("cpu_s", 0.0), 3),
                               "merger": round(merger_facts["cpu_s"], 3),
-                              **{r: round(agent_facts[r]["cpu_s"], 3) for r in robots}}},
+                              **{r: agent_facts[r] and round(agent_facts[r]["cpu_s"], 3)
+                                 for r in robots}}},
         "trajectory_ate_rmse_m": {r: e and e["ate_rmse_m"] for r, e in errors.items()},
         # ATE and relative pose errors over RPE_PATH_M of path, per robot.
         "trajectory_errors": errors,
@@ -121,7 +127,7 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "merges_wrong_kept": _wrong_merges(
             [m for m in merger_facts["merges"] if "undone_at_s" not in m], config),
         "bad_messages": {"sim": sim_facts["bad_messages"], "merger": merger_facts["bad_messages"],
-                         **{r: agent_facts[r]["bad_messages"] for r in robots}},
+                         **{r: _fact(agent_facts[r], "bad_messages") for r in robots}},
         "ticks": sim_facts["ticks"],
         "link": link_metrics(config, sim_facts, merger_facts, agent_facts),
         "layers_exact": layers_exact(out, robots, config.agent.value_step),
@@ -130,6 +136,15 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
     write_link_timeline(out / "link_timeline.csv", merger_facts, agent_facts, robots)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def _agent_facts(nodes: Path, robot: str) -> dict | None:
+    path = nodes / f"{robot}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _fact(facts: dict | None, key: str):
+    return None if facts is None else facts[key]
 
 
 def link_metrics(config: RunConfig, sim_facts: dict, merger_facts: dict,
@@ -150,19 +165,20 @@ def link_metrics(config: RunConfig, sim_facts: dict, merger_facts: dict,
                 "max_second_bytes": facts["max_second_bytes"],
                 "seconds_over_cap": sum(b > cap + 1e-6 for b in per_second) if cap else 0}
 
-    up = {r: side(agent_facts[r]["uplink"]) for r in robots}
+    up = {r: agent_facts[r] and side(agent_facts[r]["uplink"]) for r in robots}
     down = {r: side(merger_facts["downlink"][r]) for r in robots}
     unreachable = sim_facts.get("unreachable_ticks", {})
     return {"cap_bytes_per_s": link.cap_bytes_per_s, "loss": link.loss,
             "latency_s": link.latency_s, "range_m": link.range_m,
             "line_of_sight": link.line_of_sight, "up": up, "down": down,
             "seconds_over_cap": sum(v["seconds_over_cap"] for v in [*up.values(),
-                                                                     *down.values()]),
+                                                                     *down.values()] if v),
             "unreachable_fraction": {r: round(unreachable.get(r, 0) / ticks, 6)
                                      for r in robots},
             "drain_time_s": sim_facts.get("drain_time_s", 0.0),
             "drained": sim_facts.get("drained", False),
-            "pending_cells_at_end": {r: agent_facts[r]["pending_cells"] for r in robots}}
+            "pending_cells_at_end": {r: _fact(agent_facts[r], "pending_cells")
+                                     for r in robots}}
 
 
 def layers_exact(out: Path, robots: list[str], value_step: int = 1) -> dict:
@@ -173,6 +189,9 @@ def layers_exact(out: Path, robots: list[str], value_step: int = 1) -> dict:
     result = {}
     for r in robots:
         grid = out / "robots" / f"{r}_cells.npz"
+        if not grid.exists():  # an agent that died unplanned saved no grid
+            result[r] = {"equal": None, "cells_differing": None, "max_abs_error": None}
+            continue
         same = same_cells(grid, r, layers, r)
         result[r] = {"equal": same["equal"], "cells_differing": same["cells_differing"],
                      "max_abs_error": same["max_abs_error"]}
@@ -195,7 +214,8 @@ def staleness(rows: list[dict], robots: list[str]) -> dict:
 def write_link_timeline(path: Path, merger_facts: dict, agent_facts: dict,
                         robots: list[str]) -> None:
     """Bytes (payload + overhead) per sim second per robot and direction."""
-    up = {r: agent_facts[r]["uplink"]["bytes_by_second"] for r in robots}
+    up = {r: agent_facts[r]["uplink"]["bytes_by_second"] if agent_facts[r] else {}
+          for r in robots}
     down = {r: merger_facts["downlink"][r]["bytes_by_second"] for r in robots}
     seconds = sorted({int(s) for d in [*up.values(), *down.values()] for s in d})
     with path.open("w", newline="") as f:

@@ -13,7 +13,7 @@ import numpy as np
 
 from experiments.config import RunConfig, write_config
 from experiments.monitor import MapMirror
-from experiments.orchestrator import RunResult, run_nodes
+from experiments.orchestrator import RunResult, run_nodes, with_run_secret
 from experiments.outputs import draw_map, export_merged_map, trajectory_errors
 from experiments.recorder import Recorder, check_mode
 from gridmap.cells import FREE, OCCUPIED, classify
@@ -49,6 +49,7 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
                else scan_matching})
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
+    config = with_run_secret(config, out)
     write_config(config, out / "config.toml")
     T_log_global = segments[0].start  # the global frame is robot 0's start frame
     recorder = None if rerun == "off" else _recorder(rerun, out, config, log, T_log_global)

@@ -43,7 +43,7 @@ from transport.settings import to_table
 log = logging.getLogger(__name__)
 SEED_AXIS = "run.seed"
 # Fields a sweep sets per run; they are not experiment parameters.
-_NOT_PARAMETERS = {"run.out_dir", "run.run_id", "run.hub"}
+_NOT_PARAMETERS = {"run.out_dir", "run.run_id", "run.hub", "network.credentials"}
 
 
 @dataclass(frozen=True)

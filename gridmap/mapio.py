@@ -13,6 +13,9 @@ from PIL import Image
 from gridmap.cells import FREE, OCCUPIED, UNKNOWN
 
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
+# The largest map image read: 1 km^2 at 5 cm (20,000 x 20,000 pixels). Pillow's own guard
+# stops at a fifth of that, which refused real campus-sized plans.
+MAX_MAP_PIXELS = 20_000 * 20_000
 
 
 @dataclass(frozen=True)
@@ -43,45 +46,81 @@ def read_ros_map(yaml_path: str | Path) -> RosMap:
         if key not in meta:
             raise ValueError(f"{yaml_path}: missing field '{key}'")
     res = meta["resolution"]
-    if not isinstance(res, int | float) or not (res > 0 and math.isfinite(res)):
+    if (isinstance(res, bool) or not isinstance(res, int | float)
+            or not (res > 0 and math.isfinite(res))):
         raise ValueError(f"{yaml_path}: resolution must be a positive number, got {res!r}")
     origin = meta["origin"]
     if (not isinstance(origin, list) or len(origin) != 3
-            or not all(isinstance(v, int | float) and math.isfinite(v) for v in origin)):
+            or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                       and math.isfinite(v) for v in origin)):
         raise ValueError(f"{yaml_path}: origin must be [x, y, yaw], got {origin!r}")
     if origin[2] != 0:
         raise ValueError(f"{yaml_path}: rotated map origins (yaw={origin[2]}) are not supported")
     image_path = Path(meta["image"])
     if not image_path.is_absolute():
         image_path = yaml_path.parent / image_path
-    try:
-        img = Image.open(image_path)
-        img.load()
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{yaml_path}: cannot read image {image_path}: {e}") from e
+    img = _open_image(yaml_path, image_path)
     mode = meta.get("mode", "trinary")
     if mode not in ("trinary", "scale", "raw"):
         raise ValueError(f"{yaml_path}: unknown mode {mode!r} (trinary, scale or raw)")
-    occ_t = float(meta.get("occupied_thresh", 0.65))
-    free_t = float(meta.get("free_thresh", 0.196))
+    occ_t = _number(meta, "occupied_thresh", 0.65, yaml_path)
+    free_t = _number(meta, "free_thresh", 0.196, yaml_path)
+    negate = meta.get("negate", 0)
+    if negate not in (0, 1):  # True and False are 1 and 0
+        raise ValueError(f"{yaml_path}: negate must be 0 or 1, got {negate!r}")
     if not 0 <= free_t <= occ_t <= 1:
         raise ValueError(f"{yaml_path}: need 0 <= free_thresh <= occupied_thresh <= 1, "
                          f"got {free_t}, {occ_t}")
-    pixels = np.asarray(img.convert("L"), dtype=np.float64)
+    pixels = _grey_levels(img)
     # Scale mode: a transparent pixel is unknown, whatever its grey (map_server's rule).
     transparent = (np.asarray(img.getchannel("A")) < 255 if mode == "scale"
                    and "A" in img.getbands() else np.zeros(pixels.shape, dtype=bool))
+    # The class of each of the 256 grey levels, then looked up per pixel: no float image is
+    # made (a 20,000 x 20,000 map would take 3.2 GB as float64).
+    levels = np.arange(256, dtype=np.float64)
     if mode == "raw":
-        p = pixels / 100.0
-    elif meta.get("negate", 0):
-        p = pixels / 255.0
+        p = levels / 100.0
+    elif negate:
+        p = levels / 255.0
     else:
-        p = (255.0 - pixels) / 255.0
-    classes = np.full(pixels.shape, UNKNOWN, dtype=np.uint8)
-    classes[p > occ_t] = OCCUPIED
-    classes[p < free_t] = FREE
+        p = (255.0 - levels) / 255.0
+    level_class = np.full(256, UNKNOWN, dtype=np.uint8)
+    level_class[p > occ_t] = OCCUPIED
+    level_class[p < free_t] = FREE
+    classes = level_class[pixels]
     classes[transparent] = UNKNOWN
     return RosMap(np.flipud(classes).copy(), float(res), (float(origin[0]), float(origin[1]), 0.0))
+
+
+def _open_image(yaml_path: Path, image_path: Path) -> Image.Image:
+    try:
+        with Image.open(image_path) as probe:
+            width, height = probe.size
+        if width * height > MAX_MAP_PIXELS:
+            raise ValueError(f"{yaml_path}: image {image_path} has {width} x {height} pixels, "
+                             f"more than {MAX_MAP_PIXELS:,} (1 km^2 at 5 cm)")
+        Image.MAX_IMAGE_PIXELS = None  # bounded above, by this reader's own limit
+        img = Image.open(image_path)
+        img.load()
+    except (OSError, Image.DecompressionBombError) as e:
+        raise ValueError(f"{yaml_path}: cannot read image {image_path}: {e}") from e
+    return img
+
+
+def _grey_levels(img: Image.Image) -> np.ndarray:
+    """The image as 8-bit grey levels. 16-bit images (Pillow's mode I, 0..65535 whatever the
+    PGM's maxval) are scaled, not clipped: clipping read every wall of a 16-bit PGM as free."""
+    if img.mode in ("I", "I;16", "I;16B", "I;16L"):
+        wide = np.asarray(img, dtype=np.uint32)
+        return ((np.clip(wide, 0, 65535) * 255 + 32767) // 65535).astype(np.uint8)
+    return np.asarray(img.convert("L"), dtype=np.uint8)
+
+
+def _number(meta: dict, key: str, default: float, yaml_path: Path) -> float:
+    value = meta.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{yaml_path}: {key} must be a number, got {value!r}")
+    return float(value)
 
 
 def write_ros_map(yaml_path: str | Path, classes: np.ndarray, resolution_m: float,

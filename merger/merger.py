@@ -44,6 +44,16 @@ def known_box(nknown: np.ndarray, margin: int, align: int
     return r0, min(h, box[1] + margin), c0, min(w, box[3] + margin)
 
 
+# A delta's seq wins over every older one cell by cell, so one far ahead would hold its cells
+# against everything the robot sends after it. A robot sends one delta (or a few, split to fit
+# its link) per publish period; even a robot out of reach for hours stays far below this.
+MAX_SEQ_AHEAD = 10_000
+
+
+class SeqAheadError(ValueError):
+    """A delta whose seq jumps implausibly far ahead of its robot's newest: refused."""
+
+
 class Merger:
     """Fuses the robots' maps and coordinates their exploration.
 
@@ -79,6 +89,7 @@ class Merger:
         self.align_every = max(1, round(config.align_period_s / tick_s))
         self.refine_every = max(1, round(config.refine_period_s / tick_s))
         self.pending_acks: dict[str, list[int]] = {r: [] for r in robots}
+        self.newest_seq: dict[str, int] = {r: -1 for r in robots}
         self.dirty_box: dict[str, list[int] | None] = {r: None for r in robots}
         self.poses: dict[str, Pose2 | None] = {r: None for r in robots}
         self.newest_data_tick: dict[str, int] = {r: -1 for r in robots}  # staleness of layers
@@ -134,6 +145,10 @@ class Merger:
             raise ValueError(f"delta of {d.robot} {'has' if d.misses is not None else 'lacks'} "
                              f"misses; the {self.model.name} cell model "
                              f"{'needs' if self.model.has_misses else 'has'} none")
+        if ack and d.seq > self.newest_seq[d.robot] + MAX_SEQ_AHEAD:
+            raise SeqAheadError(f"delta seq {d.seq} of {d.robot} is more than {MAX_SEQ_AHEAD} "
+                           f"ahead of its newest, {self.newest_seq[d.robot]}")
+        self.newest_seq[d.robot] = max(self.newest_seq[d.robot], d.seq)
         value = d.value if d.value_step == 1 else d.value.astype(np.int16) * d.value_step
         patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, value, d.known,
                           d.misses)

@@ -16,12 +16,12 @@ from gridmap.mapio import save_cells, save_npz
 from gridmap.transform import Pose2
 from gridmap.warmup import warm_kernels
 from merger.config import MergerConfig
-from merger.merger import Merger
+from merger.merger import Merger, SeqAheadError
 from transport.accounting import BadMessages, ByteCounter
 from transport.bus import Bus
 from transport.codec import DecodeError
 from transport.encodings import encoding
-from transport.keys import FLEET_UP, Keys
+from transport.keys import FLEET_UP, MERGER_HEARS, Keys
 from transport.link import DOWN, PERFECT_LINK, Budget, LinkConfig, LinkSender, Outbox
 from transport.messages import (
     Clock,
@@ -34,6 +34,7 @@ from transport.messages import (
     Status,
     TickMarker,
 )
+from transport.network import OPEN, NetworkSettings
 from transport.settings import MERGER, RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
@@ -41,6 +42,7 @@ SNAPSHOT_TIMEOUT_S = 30.0  # per query (a snapshot of a large map is a few MB)
 SNAPSHOT_TRIES = 3
 _DECODE = {"delta": Delta.decode, "fscan": ForwardedScan.decode, "pose": PoseEstimate.decode,
            "status": Status.decode, "tick": TickMarker.decode, "link": LinkState.decode}
+assert set(_DECODE) == set(MERGER_HEARS)
 
 
 def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
@@ -54,7 +56,7 @@ def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
 
 def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
                link: LinkConfig = PERFECT_LINK, restart: bool = False,
-               monitored: bool = False) -> int:
+               monitored: bool = False, network: NetworkSettings = OPEN) -> int:
     """Run the merger until the sim ends the run. run.faults may crash it at a tick ("merger@T");
     restart: it is the merger started again after that crash, and rebuilds every layer from the
     agents' snapshots before it handles that tick. monitored: a monitor follows the map stream
@@ -68,11 +70,11 @@ def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
     keys = Keys(run.run_id)
     merger = Merger(list(run.robots), config, tick_s, known_alignments(run),
                     cell_model(run.cell_model), scans=encoding(run.encoding).cells == "scans")
-    bus = Bus(keys, MERGER, run.hub)
+    bus = Bus(keys, MERGER, run.hub, network=network)
     bad = BadMessages(MERGER)
     out = Path(run.out_dir)
     try:
-        for channel in _DECODE:
+        for channel in MERGER_HEARS:
             bus.subscribe(keys.robots_all(channel))
         bus.subscribe(keys.clock)
         bus.watch_nodes()
@@ -242,8 +244,11 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
                 except DecodeError as e:
                     bad.drop(ev.key, e.reason, str(e))
             else:
-                _on_robot_message(ev.key, ev.payload, keys, merger, received, markers, bad,
-                                  inbound, link_states)
+                try:
+                    _on_robot_message(ev.key, ev.payload, keys, merger, received, markers, bad,
+                                      inbound, link_states)
+                except Exception as e:  # one message must not end the map
+                    bad.failed(ev.key, e)
         while _tick_ready(k, robots, alive | unseen, markers, received, link_states):
             if k == crash_k:
                 return True
@@ -309,6 +314,8 @@ def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
     elif channel == "delta":
         try:
             merger.on_delta(msg)
+        except SeqAheadError as e:
+            bad.drop(key, "seq_ahead", str(e))
         except ValueError as e:  # a delta of another cell model: dropped, nothing applied
             bad.drop(key, "cell_model", str(e))
     elif channel == "fscan":

@@ -49,6 +49,9 @@ def read_carmen(path: str | Path) -> CarmenLog:
                     if drop_next_odom:
                         drop_next_odom = False  # the repeated corrected pose
                         continue
+                    if len(parts) < 4:
+                        raise ValueError(f"{path}:{n}: ODOM needs x y theta, got "
+                                         f"{len(parts) - 1} fields")
                     pose = _floats(parts[1:4], path, n, "ODOM pose")
                     log.odometry.append((n, (pose[0], pose[1], pose[2])))
     except (OSError, EOFError, UnicodeDecodeError) as e:

@@ -5,6 +5,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+MIN_TICK_S = 1e-3
+MAX_TICKS = 10_000_000  # a run of 11.6 days at the default 0.1 s tick
+MAX_WORLD_SIDE_M = 1000.0  # built-in worlds; map files are bounded by gridmap.mapio
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -41,7 +45,10 @@ class SimConfig:
     # (a merge needs 3 consistent attempts 5 s apart, and clusters join one pair at a time)
 
     def __post_init__(self) -> None:
-        checks = {"tick_s": self.tick_s > 0, "robot_radius_m": self.robot_radius_m > 0,
+        checks = {"tick_s": MIN_TICK_S <= self.tick_s <= 10.0,
+                  "resolution_m": 0.005 <= self.resolution_m <= 1.0,
+                  "world_size_m": all(0 < v <= MAX_WORLD_SIDE_M for v in self.world_size_m),
+                  "robot_radius_m": self.robot_radius_m > 0,
                   "lidar_beams": self.lidar_beams >= 1,
                   "lidar_max_range_m": self.lidar_max_range_m > 0,
                   "lidar_noise_m": self.lidar_noise_m >= 0,
@@ -53,6 +60,10 @@ class SimConfig:
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"sim.{name} is out of range: {getattr(self, name)!r}")
+        ticks = self.max_sim_time_s / self.tick_s
+        if ticks > MAX_TICKS:
+            raise ValueError(f"sim.max_sim_time_s / sim.tick_s is {ticks:.3g} ticks, more than "
+                             f"{MAX_TICKS:,}")
         if self.robot_shape not in ("cylinder", "sphere"):
             raise ValueError("sim.robot_shape must be cylinder or sphere, got "
                              f"{self.robot_shape!r}")

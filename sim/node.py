@@ -28,6 +28,7 @@ from transport.codec import DecodeError
 from transport.keys import Keys
 from transport.link import PERFECT_LINK, LinkConfig
 from transport.messages import Clock, Command, Done, LinkState, Scan, Verdict
+from transport.network import OPEN, NetworkSettings
 from transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
@@ -35,11 +36,12 @@ MERGER_RESTART_LIMIT_S = 120.0  # wall time a crashed merger has to come back in
 
 
 def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
-            link: LinkConfig = PERFECT_LINK) -> int:
+            link: LinkConfig = PERFECT_LINK, network: NetworkSettings = OPEN,
+            config_text: str = "") -> int:
     """Run the sim node until exploration ends, max sim time passes or the merger is gone
     (then, on constrained links, until the links have drained or link.drain_s passed)."""
     if config.log:
-        return run_log_player(run, config)
+        return run_log_player(run, config, network, config_text)
     warm_kernels()  # before it reports ready, not in its first ticks
     world = load_world(config.world, run.seed, config.world_size_m, config.resolution_m)
     sim = Simulation(world, list(run.starts), config, run.seed)
@@ -50,7 +52,7 @@ def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
                 for p in sim.poses]
 
     keys = Keys(run.run_id)
-    bus = Bus(keys, "sim", run.hub, is_hub=True)
+    bus = _open_bus(keys, run, network, config_text)
     bad = BadMessages("sim")
     try:
         bus.subscribe(keys.robots_all("cmd"))
@@ -72,12 +74,25 @@ def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
     return 0
 
 
-def run_log_player(run: RunSettings, config: SimConfig) -> int:
+def _open_bus(keys: Keys, run: RunSettings, network: NetworkSettings, config_text: str
+              ) -> Bus:
+    """The sim's session: the run's router on one host (no network.router), and the server of
+    the run's configuration, so a node on another host needs only the router, the run id and
+    its own id."""
+    bus = Bus(keys, "sim", run.hub, is_hub=not network.router, network=network,
+              robots=run.robots)
+    if config_text:
+        bus.serve_constant(keys.config, config_text.encode())
+    return bus
+
+
+def run_log_player(run: RunSettings, config: SimConfig, network: NetworkSettings = OPEN,
+                   config_text: str = "") -> int:
     """The sim node replaying a log: each robot's scans and odometry come from its segment."""
     player = LogPlayer(read_carmen(config.log), len(run.robots), config.log_poses,
                        config.log_max_range_m)
     keys = Keys(run.run_id)
-    bus = Bus(keys, "sim", run.hub, is_hub=True)
+    bus = _open_bus(keys, run, network, config_text)
     bad = BadMessages("sim")
     drain = round(config.log_drain_s / config.tick_s)
     n_ticks = player.n_ticks + drain
@@ -307,6 +322,8 @@ def _wait(bus: Bus, tick: _TickInbox, ready: Callable[[], bool], by_tick: dict,
                 tick.cmds.setdefault(c.tick, {})[c.robot] = c
             except DecodeError as e:
                 bad.drop(ev.key, e.reason, str(e))
+            except Exception as e:  # one message must not end the run
+                bad.failed(ev.key, e)
 
 
 def _write_outputs(out: Path, sim: Simulation, run: RunSettings, end: _End,

@@ -123,3 +123,19 @@ def test_forwarded_scans_round_trip_and_bad_ones_are_named():
     with pytest.raises(DecodeError) as e:
         ForwardedScan.decode(broken)
     assert e.value.reason == "missing_field"
+
+
+def test_a_delta_far_ahead_of_its_robots_newest_seq_is_refused():
+    """One forged delta with seq 2^40 would outrank every later delta cell by cell."""
+    from merger.merger import MAX_SEQ_AHEAD, SeqAheadError
+    from transport.fuzzing import sample_delta
+
+    merger = Merger(["r1"], MergerConfig(), 0.1, {"r1": (0.0, 0.0, 0.0)})
+    merger.on_delta(sample_delta(seq=0))
+    with pytest.raises(SeqAheadError):
+        merger.on_delta(sample_delta(seq=2**40, value=np.full(4, 100, np.int8)))
+    assert merger.newest_seq["r1"] == 0
+    merger.on_delta(sample_delta(seq=MAX_SEQ_AHEAD))  # far, but within the bound
+    layer = merger.layers["r1"]
+    assert int(layer["seq"].max()) == MAX_SEQ_AHEAD
+    assert int(layer["value"].max()) == 112  # the sample's own values, not the forged 100s

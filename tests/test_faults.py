@@ -116,3 +116,52 @@ def test_a_crashed_merger_restarts_from_snapshots_and_loses_nothing(tmp_path):
     crashed = json.loads((out / "nodes" / "merger_crashed.json").read_text())
     merger = json.loads((out / "nodes" / "merger.json").read_text())
     assert all(merger["bytes_sent"][r] > crashed["bytes_sent"][r] for r in m["robots"])
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path):
+    """SIGKILL of one agent that no fault planned: the run goes on, ends as it would, and
+    writes every output; robots_lost names the robot, and its figures are None."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from experiments.orchestrator import PYTHON_ARGV, fleetmap_env
+
+    out = tmp_path / "run"
+    config = tmp_path / "small.toml"
+    config.write_text("[sim]\nworld_size_m = [14.0, 10.0]\n")
+    env = fleetmap_env(FLEETMAP_NODE_START="exec")  # each node its own process, found by name
+    proc = subprocess.Popen([*PYTHON_ARGV, "-m", "experiments.cli", "run", "--config",
+                             str(config), "--robots", "2", "--max-sim-time", "40", "--out",
+                             str(out), "--quiet"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+    try:
+        sim_log = out / "logs" / "sim.log"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (
+                sim_log.exists() and "nodes ready" in sim_log.read_text()):
+            time.sleep(0.2)
+        time.sleep(3.0)  # some seconds into the run
+        pids = subprocess.run(["pgrep", "-f", f"agent --config {out}/config.toml --id r1"],
+                              capture_output=True, text=True).stdout.split()
+        assert len(pids) == 1
+        os.kill(int(pids[0]), signal.SIGKILL)
+        text, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, text.decode()[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["end_reason"] == "max_sim_time" and m["sim_time_s"] == pytest.approx(40.0)
+    assert list(m["robots_lost"]) == ["r1"] and 0.0 < m["robots_lost"]["r1"] < 40.0
+    assert m["robots_without_outputs"] == ["r1"]
+    assert m["bytes_sent"]["r1"] is None and m["bytes_sent"]["r0"] > 0
+    assert m["layers_exact"]["r0"]["equal"] is not None  # r0 saved its grid, r1 none
+    assert m["layers_exact"]["r1"]["equal"] is None
+    for name in ("map.yaml", "map.png", "timeline.csv", "link_timeline.csv"):
+        assert (out / name).exists()

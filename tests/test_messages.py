@@ -223,48 +223,27 @@ def test_a_snapshot_claiming_2_62_chunks_is_refused():
 
 
 def test_mutated_payloads_raise_nothing_but_decode_errors():
-    """4,000 mutations of valid messages (bit flips, truncations, msgpack type bytes, fields
-    swapped for other types, nesting 1,000 deep, random zstd frames) through every decoder:
-    each input is decoded or refused with a DecodeError, never anything else."""
-    import random
+    """3,000 mutations of valid messages of every kind (bit flips, truncations, msgpack type
+    bytes, fields swapped for other types, nesting 1,000 deep, zstd frames, huge boxes)
+    through every decoder: each input is refused with a DecodeError or decoded into a message
+    that keeps its decoder's contract (indices inside the box, declared lengths)."""
+    from transport.fuzzing import ALL_DECODERS, campaign
 
-    import zstandard
+    figures = campaign(3000, seed=7)
+    assert set(figures) == set(ALL_DECODERS)
+    for name, f in figures.items():
+        assert f.other_exceptions == 0, (name, f.examples)
+        assert f.contract_broken == 0, (name, f.examples)
+        assert f.refused + f.decoded == 3000
+    assert sum(f.refused for f in figures.values()) > 0.9 * 3000 * len(figures)
+    assert sum(f.decoded for f in figures.values()) > 100  # mutations that stay valid
 
-    from transport.messages import DECODERS, ForwardedScan, SnapshotChunk
 
-    rng = random.Random(7)
-    snapshot = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4,
-                             _delta())
-    samples = [m.encode() for m in MESSAGES + [_delta(), snapshot]]
-    decoders = [*DECODERS.values(), SnapshotChunk.decode, ForwardedScan.decode]
-    odd_values = [None, True, -1, 2**63 - 1, -2**63, 1.5e308, float("nan"), "x" * 5, [1, 2],
-                  {"a": 1}, b"\0" * 3, _nested(1000), "y" * 100_000,
-                  zstandard.ZstdCompressor(write_content_size=True).compress(b"\0" * 100_000)]
+def test_the_contract_check_sees_an_index_outside_its_box():
+    from transport.fuzzing import contract_broken, sample_delta
 
-    def mutate(payload: bytes) -> bytes:
-        b = bytearray(payload)
-        kind = rng.randrange(4)
-        if kind == 0:
-            for _ in range(rng.randint(1, 4)):
-                b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
-        elif kind == 1:
-            b = b[:rng.randrange(len(b))]
-        elif kind == 2:
-            b[rng.randrange(len(b))] = rng.choice([0xc0, 0xc1, 0xcf, 0xd3, 0xdc, 0xdd, 0xdf,
-                                                   0xff])
-        else:
-            d = msgpack.unpackb(bytes(b), raw=False)
-            d[rng.choice(list(d))] = rng.choice(odd_values)
-            b = bytearray(msgpack.packb(d, use_bin_type=True))
-        return bytes(b)
-
-    outcomes = {"decoded": 0, "refused": 0}
-    for _ in range(4000):
-        p = mutate(rng.choice(samples))
-        for decode in decoders:
-            try:
-                decode(p)
-                outcomes["decoded"] += 1
-            except DecodeError:
-                outcomes["refused"] += 1
-    assert outcomes["refused"] > 0.9 * 4000 * len(decoders) and outcomes["decoded"] > 100
+    assert contract_broken(sample_delta()) == ""
+    outside = sample_delta(index=np.array([0, 3, 7, 24]))  # the box holds 6 x 4 cells
+    assert contract_broken(outside) == "index outside its box"
+    unsorted = sample_delta(index=np.array([0, 7, 3, 23]))
+    assert contract_broken(unsorted) == "indices not strictly increasing"

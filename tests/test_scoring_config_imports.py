@@ -79,7 +79,7 @@ def test_unknown_config_keys_are_named(tmp_path):
 
 ALLOWED = {
     "gridmap": {"gridmap", "numpy", "numba", "scipy", "gtsam", "yaml", "PIL"},
-    "transport": {"transport", "zenoh", "msgpack", "zstandard", "numpy"},
+    "transport": {"transport", "zenoh", "msgpack", "zstandard", "numpy", "cryptography"},
     "sim": {"sim", "gridmap", "transport", "pybullet", "numpy", "scipy"},
     "agents": {"agents", "gridmap", "transport", "numpy"},
     "merger": {"merger", "gridmap", "transport", "numpy", "scipy"},
@@ -87,7 +87,8 @@ ALLOWED = {
 STDLIB = {"__future__", "math", "dataclasses", "pathlib", "json", "logging", "queue", "socket",
           "time", "typing", "types", "re", "collections", "gzip", "os", "sys", "subprocess",
           "argparse", "csv", "statistics", "tomllib", "importlib", "signal", "shutil", "abc",
-          "hashlib", "itertools", "concurrent", "random", "functools", "reprlib"}
+          "hashlib", "itertools", "concurrent", "random", "functools", "reprlib", "datetime",
+          "ipaddress", "secrets"}
 
 
 def _imports(path: Path) -> set[str]:

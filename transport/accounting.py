@@ -68,6 +68,14 @@ class BadMessages:
         self.node = node
         self.by_reason: Counter = Counter()
 
+    def failed(self, key: str, error: Exception) -> None:
+        """A message that passed its decoder but broke its handler: counted as
+        "handler_error", logged with its traceback once per 100, dropped; the node goes on."""
+        self.by_reason["handler_error"] += 1
+        if self.by_reason["handler_error"] % 100 == 1:
+            log.error("%s: handling a message on %s failed [%d so far]", self.node, key,
+                      self.by_reason["handler_error"], exc_info=error)
+
     def drop(self, key: str, reason: str, detail: str) -> None:
         self.by_reason[reason] += 1
         if self.by_reason[reason] % 100 == 1:

@@ -1,9 +1,9 @@
-"""Zenoh session set-up (embedded peers on 127.0.0.1, no multicast, no shared memory) and a
-small bus that turns subscriptions and liveliness changes into one ordered event queue."""
+"""A node's Zenoh session (a client of the run's router, or the sim's router itself: see
+transport.network) and a small bus that turns subscriptions, queries and liveliness changes
+into one ordered event queue."""
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
 import random
@@ -16,6 +16,7 @@ import zenoh
 
 from transport.accounting import ByteCounter
 from transport.keys import Keys
+from transport.network import OPEN, NetworkSettings, client_config, hub_endpoint, router_config
 
 log = logging.getLogger(__name__)
 
@@ -52,26 +53,6 @@ def free_tcp_port() -> int:
                        "after 200 tries")
 
 
-# A node may start before its hub listens (a run starts all its processes at once): it tries
-# to connect again after 50 ms, then at most every 400 ms, where Zenoh's default waits 1 s,
-# then up to 4 s, after a failed try.
-CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 400, "period_increase_factor": 2.0}
-
-
-def session_config(connect: list[str], listen: list[str], mode: str = "peer") -> zenoh.Config:
-    """A Zenoh config with explicit endpoints, multicast scouting off and shared memory off."""
-    if mode not in ("peer", "client", "router"):
-        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("transport/shared_memory/enabled", "false")
-    return conf
-
-
 @dataclass(frozen=True)
 class Event:
     """One thing that happened: a message (kind "msg"), a node joining/leaving, or a query
@@ -89,16 +70,20 @@ class Bus:
     Parameters
     ----------
     keys : the run's key expressions.
-    node_id : this node's id (liveliness token name).
-    hub : the hub endpoint, e.g. "tcp/127.0.0.1:7447".
-    is_hub : listen on the hub endpoint instead of connecting to it.
+    node_id : this node's id (liveliness token name, user name, certificate name).
+    hub : the sim's hub endpoint, e.g. "tcp/127.0.0.1:7447" (unused with network.router).
+    is_hub : be the run's router, listening on the hub endpoint (the sim on one host).
+    network : authentication, TLS and access control (transport.network).
+    robots : the run's robots, for the router's access rules.
     """
 
-    def __init__(self, keys: Keys, node_id: str, hub: str, is_hub: bool = False):
+    def __init__(self, keys: Keys, node_id: str, hub: str, is_hub: bool = False,
+                 network: NetworkSettings = OPEN, robots: tuple[str, ...] = ()):
         self.keys = keys
         self.node_id = node_id
-        conf = (session_config([], [hub]) if is_hub
-                else session_config([hub], ["tcp/127.0.0.1:0"]))
+        conf = (router_config(network, [hub_endpoint(network, hub)], keys, robots,
+                              name=node_id) if is_hub
+                else client_config(network, node_id, hub))
         self.session = zenoh.open(conf)
         self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self.counter = ByteCounter()
@@ -127,6 +112,12 @@ class Bus:
             self.inbox.put(Event("query", str(query.key_expr), query=query))
         self._handles.append(self.session.declare_queryable(key, on_query))
 
+    def serve_constant(self, key: str, payload: bytes) -> None:
+        """Answer every query on key with payload, from Zenoh's thread (it never changes)."""
+        def on_query(query: zenoh.Query) -> None:
+            query.reply(key, payload)
+        self._handles.append(self.session.declare_queryable(key, on_query))
+
     def reply(self, query: zenoh.Query, payloads: list[bytes], robot: str, channel: str
               ) -> None:
         """Answer a query with payloads (counted as robot's channel), then finish it."""
@@ -141,6 +132,11 @@ class Bus:
         replies = self.session.get(key, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
                                    consolidation=zenoh.ConsolidationMode.NONE)
         return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+    def alive_nodes(self, timeout_s: float = 2.0) -> set[str]:
+        """The nodes of the run whose liveliness tokens are declared now."""
+        replies = self.session.liveliness().get(self.keys.alive_all, timeout=timeout_s)
+        return {self.keys.node_of_alive(str(r.ok.key_expr)) for r in replies if r.ok is not None}
 
     def announce_alive(self) -> None:
         """Declare this node's liveliness token (after its subscriptions: it means ready)."""
@@ -197,10 +193,10 @@ class Bus:
         self.session.close()
 
 
-def run_router(listen: str) -> None:
-    """Run a Zenoh router on listen until interrupted (nodes on other machines connect to it)."""
-    with zenoh.open(session_config([], [listen], mode="router")):
-        log.info("router listening on %s", listen)
+def run_router(conf: zenoh.Config, listen: list[str]) -> None:
+    """Run a Zenoh router until interrupted (nodes on other machines connect to it)."""
+    with zenoh.open(conf):
+        log.info("router listening on %s", ", ".join(listen))
         try:
             while True:
                 time.sleep(1.0)

@@ -10,6 +10,12 @@ _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 FLEET_UP = ("delta", "fscan", "pose", "status", "snapshot")  # agent -> merger
 FLEET_DOWN = ("goal", "ack", "snapshot_query")  # merger -> agent (a query has no payload)
 
+# The robot channels each role puts on and subscribes to; the router's access rules
+# (transport.network) are made from the same lists.
+ROBOT_SENDS = ("delta", "fscan", "pose", "status", "tick", "cmd")  # an agent, its own only
+ROBOT_HEARS = ("scan", "goal", "ack", "link")  # an agent, its own only
+MERGER_HEARS = ("delta", "fscan", "pose", "status", "tick", "link")  # every robot's
+
 
 def check_id(name: str, what: str = "id") -> str:
     if not isinstance(name, str) or not _ID.match(name):
@@ -31,6 +37,11 @@ class Keys:
     @property
     def world(self) -> str:
         return f"{self.root}/world"
+
+    @property
+    def config(self) -> str:
+        """The run's resolved configuration (TOML text), served by the sim."""
+        return f"{self.root}/config"
 
     @property
     def done(self) -> str:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from transport.encodings import DEFAULT_ENCODING, ENCODINGS
+from transport.keys import check_id
 
 T = TypeVar("T")
 MERGER = "merger"  # the merger's node id (faults, liveliness)
@@ -38,6 +39,16 @@ class RunSettings:
     out_dir: str = "out"
 
     def __post_init__(self) -> None:
+        check_id(self.run_id, "run.run_id")
+        if not self.robots:
+            raise ValueError("run.robots: a run needs at least one robot")
+        for robot in self.robots:
+            check_id(robot, "run.robots: a robot id")
+        if len(set(self.robots)) != len(self.robots):
+            twice = sorted({r for r in self.robots if self.robots.count(r) > 1})
+            raise ValueError(f"run.robots: {', '.join(twice)} named more than once")
+        if {MERGER, "sim", "monitor"} & set(self.robots):
+            raise ValueError("run.robots: sim, merger and monitor are node ids, not robots")
         if not 0.0 <= self.stop_at_coverage <= 1.0:
             raise ValueError(f"run.stop_at_coverage must be in 0..1, got {self.stop_at_coverage}")
         if self.encoding not in ENCODINGS:
