@@ -120,3 +120,33 @@ def _rows(column) -> list:
         return column.to_pylist()
     return [[instance.values.to_numpy() for instance in row.values] if row.is_valid else None
             for row in column]
+
+
+@pytest.fixture()
+def fleetmap_cli():
+    """Start `fleetmap ARGS` as its own process (start(*args, **env) -> Popen, output piped);
+    finish(proc) waits for it and returns its output; any still running at teardown is
+    killed."""
+    import subprocess
+
+    from experiments.orchestrator import PYTHON_ARGV, fleetmap_env
+
+    started: list[subprocess.Popen] = []
+
+    def start(*args: str, **env: str) -> subprocess.Popen:
+        proc = subprocess.Popen([*PYTHON_ARGV, "-m", "experiments.cli", *args],
+                                env=fleetmap_env(**env), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT)
+        started.append(proc)
+        return proc
+
+    def finish(proc: subprocess.Popen, timeout_s: float = 300.0) -> str:
+        text, _ = proc.communicate(timeout=timeout_s)
+        return text.decode(errors="replace")
+
+    start.finish = finish
+    yield start
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

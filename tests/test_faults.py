@@ -121,7 +121,7 @@ def test_a_crashed_merger_restarts_from_snapshots_and_loses_nothing(tmp_path):
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.sim
-def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path):
+def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, fleetmap_cli):
     """SIGKILL of one agent that no fault planned: the run goes on, ends as it would, and
     writes every output; robots_lost names the robot, and its figures are None."""
     import os
@@ -129,33 +129,24 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path):
     import subprocess
     import time
 
-    from experiments.orchestrator import PYTHON_ARGV, fleetmap_env
-
     out = tmp_path / "run"
     config = tmp_path / "small.toml"
     config.write_text("[sim]\nworld_size_m = [14.0, 10.0]\n")
-    env = fleetmap_env(FLEETMAP_NODE_START="exec")  # each node its own process, found by name
-    proc = subprocess.Popen([*PYTHON_ARGV, "-m", "experiments.cli", "run", "--config",
-                             str(config), "--robots", "2", "--max-sim-time", "40", "--out",
-                             str(out), "--quiet"], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT)
-    try:
-        sim_log = out / "logs" / "sim.log"
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not (
-                sim_log.exists() and "nodes ready" in sim_log.read_text()):
-            time.sleep(0.2)
-        time.sleep(3.0)  # some seconds into the run
-        pids = subprocess.run(["pgrep", "-f", f"agent --config {out}/config.toml --id r1"],
-                              capture_output=True, text=True).stdout.split()
-        assert len(pids) == 1
-        os.kill(int(pids[0]), signal.SIGKILL)
-        text, _ = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, text.decode()[-2000:]
+    # each node its own process, found by its command line
+    proc = fleetmap_cli("run", "--config", str(config), "--robots", "2", "--max-sim-time",
+                        "40", "--out", str(out), "--quiet", FLEETMAP_NODE_START="exec")
+    sim_log = out / "logs" / "sim.log"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (
+            sim_log.exists() and "nodes ready" in sim_log.read_text()):
+        time.sleep(0.2)
+    time.sleep(3.0)  # some seconds into the run
+    pids = subprocess.run(["pgrep", "-f", f"agent --config {out}/config.toml --id r1"],
+                          capture_output=True, text=True).stdout.split()
+    assert len(pids) == 1
+    os.kill(int(pids[0]), signal.SIGKILL)
+    text = fleetmap_cli.finish(proc)
+    assert proc.returncode == 0, text[-2000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["end_reason"] == "max_sim_time" and m["sim_time_s"] == pytest.approx(40.0)
     assert list(m["robots_lost"]) == ["r1"] and 0.0 < m["robots_lost"]["r1"] < 40.0

@@ -1,12 +1,11 @@
 """Wire messages: every message round-trips; every decoder rejects malformed input by name."""
 
-import math
-
 import msgpack
 import numpy as np
 import pytest
 
 from transport.codec import DecodeError, decode_varints, encode_varints
+from transport.fuzzing import basic_messages, nested, sample_delta
 from transport.messages import (
     Ack,
     Clock,
@@ -15,35 +14,12 @@ from transport.messages import (
     Done,
     Goal,
     MapUpdate,
-    PoseEstimate,
     Scan,
     Status,
     TickMarker,
 )
 
-
-def _delta(**kw):
-    base = dict(robot="r1", seq=4, tick=30, pose=(1.0, -2.0, 0.5), i_min=-10, j_min=5, width=6,
-                height=4, index=np.array([0, 3, 7, 23]), value=np.array([-64, 27, 112, -13],
-                                                                        np.int8),
-                known=np.array([True, True, False, True]))
-    base.update(kw)
-    return Delta(**base)
-
-
-MESSAGES = [
-    Clock(3, 0.3, {"r0": 2}, False, ""),
-    Clock(9, 0.9, {}, True, "explored"),
-    Scan("r0", 2, np.linspace(0.2, 9.9, 360).astype(np.float32), -math.pi, 0.01745, 10.0,
-         (1.0, 2.0, -0.3)),
-    Command("r2", 5, 0.4, -1.2),
-    PoseEstimate("r0", 7, (0.1, 0.2, 0.3)),
-    Status("r0", 7, "blocked", 3),
-    TickMarker("r0", 7, 42),
-    Goal("r1", 8, 2, 3.5, -1.25),
-    Ack("r1", 8, np.array([0, 1, 5])),
-    Done(8, {"r0": 3, "r1": 0}, True),
-]
+MESSAGES = basic_messages()  # Clock, Clock, Scan, Command, PoseEstimate, Status, ...
 
 
 def _equal(a, b):
@@ -56,16 +32,18 @@ def _equal(a, b):
             assert v == w, k
 
 
-@pytest.mark.parametrize("msg", MESSAGES + [_delta(), _delta(index=np.zeros(0, np.int64),
-                                                             value=np.zeros(0, np.int8),
-                                                             known=np.zeros(0, bool))],
+EMPTY_DELTA = sample_delta(index=np.zeros(0, np.int64), value=np.zeros(0, np.int8),
+                           known=np.zeros(0, bool))
+
+
+@pytest.mark.parametrize("msg", MESSAGES + [sample_delta(), EMPTY_DELTA],
                          ids=lambda m: type(m).__name__)
 def test_every_message_round_trips(msg):
     _equal(msg, type(msg).decode(msg.encode()))
 
 
 def test_map_update_round_trips():
-    d = _delta()
+    d = sample_delta()
     m = MapUpdate(5, d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known,
                   {"r0": [10, 2, "driving", 4]})
     _equal(m, MapUpdate.decode(m.encode()))
@@ -97,7 +75,7 @@ def _pack(d) -> bytes:
     (lambda d: d.update(cells=b"not zstd at all"), "zstd"),
 ], ids=lambda x: x if isinstance(x, str) else "")
 def test_delta_decoder_rejects_malformed_input_by_name(mutate, reason):
-    d = _raw(_delta())
+    d = _raw(sample_delta())
     mutate(d)
     with pytest.raises(DecodeError) as e:
         Delta.decode(_pack(d))
@@ -109,7 +87,7 @@ def test_delta_decoder_rejects_malformed_input_by_name(mutate, reason):
 
 def test_delta_indices_outside_their_box_are_rejected():
     with pytest.raises(DecodeError) as e:
-        Delta.decode(_delta(width=4, height=4, index=np.array([0, 3, 7, 16])).encode())
+        Delta.decode(sample_delta(width=4, height=4, index=np.array([0, 3, 7, 16])).encode())
     assert e.value.reason == "index_bounds"
 
 
@@ -185,38 +163,32 @@ def test_a_zstd_bomb_is_refused_before_it_is_inflated(declared):
     assert e.value.reason == "zstd_size"
 
 
-def _nested(depth: int):
-    v = 1
-    for _ in range(depth):
-        v = [v]
-    return v
-
-
 @pytest.mark.parametrize("field", ["v", "type"])
 def test_a_field_nested_a_thousand_deep_is_a_decode_error(field):
-    body = {"v": 1, "type": "delta", field: _nested(1000)}
+    body = {"v": 1, "type": "delta", field: nested(1000)}
     with pytest.raises(DecodeError) as e:
         Delta.decode(msgpack.packb(body, use_bin_type=True))
     assert e.value.reason in ("version", "type") and len(str(e.value)) < 300
 
 
 def test_a_box_larger_than_any_map_is_refused_before_a_layer_is_sized():
-    d = _delta(i_min=-(1 << 20) + 1, j_min=-(1 << 20) + 1, width=(1 << 21) - 2,
+    d = sample_delta(i_min=-(1 << 20) + 1, j_min=-(1 << 20) + 1, width=(1 << 21) - 2,
                height=(1 << 21) - 2, index=np.array([0]), value=np.array([5], np.int8),
                known=np.array([True]))
     with pytest.raises(DecodeError) as e:
         Delta.decode(d.encode())
     assert e.value.reason == "box_bounds"
-    Delta.decode(_delta(width=8192, height=8192).encode())  # the largest box still passes
+    Delta.decode(sample_delta(width=8192, height=8192).encode())  # the largest box still passes
 
 
 def test_a_snapshot_claiming_2_62_chunks_is_refused():
     from transport.messages import SnapshotChunk
 
-    ok = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4, _delta())
+    ok = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4,
+                       sample_delta())
     assert SnapshotChunk.decode(ok.encode()).chunks == 4
     bad = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 1 << 62,
-                        _delta())
+                        sample_delta())
     with pytest.raises(DecodeError) as e:
         SnapshotChunk.decode(bad.encode())
     assert e.value.reason == "out_of_range"
@@ -240,7 +212,7 @@ def test_mutated_payloads_raise_nothing_but_decode_errors():
 
 
 def test_the_contract_check_sees_an_index_outside_its_box():
-    from transport.fuzzing import contract_broken, sample_delta
+    from transport.fuzzing import contract_broken
 
     assert contract_broken(sample_delta()) == ""
     outside = sample_delta(index=np.array([0, 3, 7, 24]))  # the box holds 6 x 4 cells

@@ -161,47 +161,37 @@ def test_settings_refuse_what_cannot_be_enforced():
 
 @pytest.mark.slow
 @pytest.mark.sim
-def test_a_local_run_is_closed_to_strangers_and_forged_clocks(tmp_path):
+def test_a_local_run_is_closed_to_strangers_and_forged_clocks(tmp_path, fleetmap_cli):
     """fleetmap run's own secret: a process on the host without it cannot join, and one with
     a robot's password (a compromised robot) can neither end the run with a forged clock nor
     put on another robot's keys."""
-    import subprocess
     import tomllib
 
-    from experiments.orchestrator import PYTHON_ARGV, fleetmap_env
-
     out = tmp_path / "run"
-    run = subprocess.Popen([*PYTHON_ARGV, "-m", "experiments.cli", "run", "--robots", "2",
-                            "--max-sim-time", "30", "--out", str(out), "--quiet"],
-                           env=fleetmap_env(), stdout=subprocess.PIPE,
-                           stderr=subprocess.STDOUT)
-    try:
-        config_path = out / "config.toml"
-        deadline = time.monotonic() + 120
-        while not config_path.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        config = tomllib.loads(config_path.read_text())
-        hub, keys = config["run"]["hub"], Keys(config["run"]["run_id"])
-        network = NetworkSettings(credentials=config["network"]["credentials"])
-        assert Path(network.credentials).stat().st_mode & 0o777 == 0o600
-        stranger = zenoh.Config()
-        stranger.insert_json5("connect/endpoints", json.dumps([hub]))
-        stranger.insert_json5("scouting/multicast/enabled", "false")
-        stranger.insert_json5("connect/timeout_ms", '{"peer": 3000}')
-        stranger.insert_json5("connect/exit_on_failure", '{"peer": true}')
-        with pytest.raises(zenoh.ZError):
-            zenoh.open(stranger)
-        with zenoh.open(client_config(network, "r1", hub)) as r1:
-            for k in range(5):
-                r1.put(keys.clock, Clock(50 + k, 5.0 + k, {}, True).encode())
-                r1.put(keys.robot("r0", "delta"), b"\x93\x01\x02\x03")
-                time.sleep(0.5)
-        text, _ = run.communicate(timeout=300)
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
-    assert run.returncode == 0, text.decode()[-2000:]
+    run = fleetmap_cli("run", "--robots", "2", "--max-sim-time", "30", "--out", str(out),
+                       "--quiet")
+    config_path = out / "config.toml"
+    deadline = time.monotonic() + 120
+    while not config_path.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    config = tomllib.loads(config_path.read_text())
+    hub, keys = config["run"]["hub"], Keys(config["run"]["run_id"])
+    network = NetworkSettings(credentials=config["network"]["credentials"])
+    assert Path(network.credentials).stat().st_mode & 0o777 == 0o600
+    stranger = zenoh.Config()
+    stranger.insert_json5("connect/endpoints", json.dumps([hub]))
+    stranger.insert_json5("scouting/multicast/enabled", "false")
+    stranger.insert_json5("connect/timeout_ms", '{"peer": 3000}')
+    stranger.insert_json5("connect/exit_on_failure", '{"peer": true}')
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(stranger)
+    with zenoh.open(client_config(network, "r1", hub)) as r1:
+        for k in range(5):
+            r1.put(keys.clock, Clock(50 + k, 5.0 + k, {}, True).encode())
+            r1.put(keys.robot("r0", "delta"), b"\x93\x01\x02\x03")
+            time.sleep(0.5)
+    text = fleetmap_cli.finish(run)
+    assert run.returncode == 0, text[-2000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["end_reason"] == "max_sim_time"
     assert metrics["sim_time_s"] == pytest.approx(30.0)

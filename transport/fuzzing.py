@@ -68,16 +68,13 @@ def sample_delta(encoding: str = "sparse-z", **fields) -> Delta:
     return Delta(**base)
 
 
-def sample_messages() -> list:
-    """One or more valid messages of every kind the wire carries."""
-    deltas = [sample_delta(e) for e in ("full", "full-z", "patch", "sparse", "sparse-z")]
+def basic_messages() -> list:
+    """One valid message of each fixed-size kind (two clocks)."""
     return [
         Clock(3, 0.3, {"r0": 2}, False, ""),
         Clock(9, 0.9, {}, True, "explored"),
         Scan("r0", 2, np.linspace(0.2, 9.9, 360).astype(np.float32), -math.pi, 0.01745, 10.0,
              (1.0, 2.0, -0.3)),
-        ForwardedScan("r0", 2, (1.0, 2.0, -0.25), np.arange(100, 460, dtype=np.uint16) * 10,
-                      -math.pi, 0.01745, 10.0),
         Command("r2", 5, 0.4, -1.2),
         PoseEstimate("r0", 7, (0.1, 0.2, 0.3)),
         Status("r0", 7, "blocked", 3),
@@ -85,6 +82,16 @@ def sample_messages() -> list:
         Goal("r1", 8, 2, 3.5, -1.25),
         Ack("r1", 8, np.array([0, 1, 5])),
         Done(8, {"r0": 3, "r1": 0}, True),
+    ]
+
+
+def sample_messages() -> list:
+    """Valid messages of every kind the wire carries, deltas in every map encoding."""
+    deltas = [sample_delta(e) for e in ("full", "full-z", "patch", "sparse", "sparse-z")]
+    return [
+        *basic_messages(),
+        ForwardedScan("r0", 2, (1.0, 2.0, -0.25), np.arange(100, 460, dtype=np.uint16) * 10,
+                      -math.pi, 0.01745, 10.0),
         LinkState("r0", 4, True, 12.5),
         MapUpdate(10, -3, -2, 5, 4, np.array([0, 4, 19]), np.array([-20, 0, 90], np.int8),
                   np.array([True, False, True]), {"r0": [10, 20, "driving", 9]}),
