@@ -196,3 +196,21 @@ def test_a_local_run_is_closed_to_strangers_and_forged_clocks(tmp_path, fleetmap
     assert metrics["end_reason"] == "max_sim_time"
     assert metrics["sim_time_s"] == pytest.approx(30.0)
     assert not any(metrics["bad_messages"].values())  # nothing forged reached a node
+
+
+def test_a_zenoh_configuration_file_is_read_first_and_fleetmaps_settings_win(tmp_path):
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ mode: "peer", scouting: { multicast: { enabled: true } },\n'
+                    '  transport: { link: { tx: { lease: 4321 } } } }\n')
+    network = NetworkSettings(credentials="", access_control=False, zenoh_config=str(path))
+    conf = client_config(network, "r0", "tcp/127.0.0.1:7447")
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 4321  # the user's
+    assert json.loads(conf.get_json("mode")) == "client"  # fleetmap's
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    (tmp_path / "bad.json5").write_text("{ mode: ")
+    with pytest.raises(ValueError, match="network.zenoh_config: .*bad.json5"):
+        client_config(NetworkSettings(credentials="", access_control=False,
+                                      zenoh_config=str(tmp_path / "bad.json5")), "r0", "")
+    with pytest.raises(ValueError, match="network.zenoh_config: no such file"):
+        client_config(NetworkSettings(credentials="", access_control=False,
+                                      zenoh_config=str(tmp_path / "missing.json5")), "r0", "")

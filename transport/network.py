@@ -94,7 +94,11 @@ def _base_config(network: NetworkSettings, mode: str) -> zenoh.Config:
         path = Path(network.zenoh_config)
         if not path.is_file():
             raise ValueError(f"network.zenoh_config: no such file {path}")
-        conf = zenoh.Config.from_file(str(path))
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as e:
+            first = str(e).splitlines()[0] if str(e) else "unreadable"
+            raise ValueError(f"network.zenoh_config: {path}: {first}") from e
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
