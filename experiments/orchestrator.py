@@ -152,7 +152,7 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
     watched = ["--monitored"] if _follows_maps(monitor, progress, recorder) else []
     try:
         # All at once: the others connect to the sim's hub when it listens
-        # (transport.bus.CONNECT_RETRY).
+        # (transport.network.CONNECT_RETRY).
         procs["sim"] = _spawn(launcher, "sim", config_path, out)
         procs["merger"] = _spawn(launcher, "merger", config_path, out, watched, name="merger")
         for r in config.run.robots if robots_here is None else robots_here:
@@ -161,13 +161,13 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
             _wait_for_port(config.run.hub, procs["sim"])
         # Nodes whose SIGKILL is no failure: the merger's first process if run.faults crashes
         # it, and every agent (a robot lost, planned or not: the run goes on without it).
-        crashing = set(config.run.robots) | {CRASHED_MERGER}
+        may_die = set(config.run.robots) | {CRASHED_MERGER}
         restart = (lambda: _spawn(launcher, "merger", config_path, out,
                                   ["--restart", *watched], name="merger-restarted")
                    ) if config.run.merger_crash_time() is not None else None
-        _monitor_until_sim_exits(config, monitor, procs, progress, crashing, end_s, recorder,
+        _monitor_until_sim_exits(config, monitor, procs, progress, may_die, end_s, recorder,
                                  restart)
-        _wait_all(procs, SHUTDOWN_GRACE_S, crashing)
+        _wait_all(procs, SHUTDOWN_GRACE_S, may_die)
     finally:
         _kill_all(procs)
         launcher.close()
@@ -226,7 +226,7 @@ def _wait_for_port(hub: str, proc: Node) -> None:
 
 def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                              procs: dict[str, Node], progress: bool,
-                             crashing: set[str], end_s: float | None = None,
+                             may_die: set[str], end_s: float | None = None,
                              recorder: Recorder | None = None,
                              restart_merger: Callable[[], Node] | None = None
                              ) -> None:
@@ -256,7 +256,7 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
             for name, p in procs.items():
                 if p.poll() is None:
                     continue
-                if not _exited_well(name, p.returncode, crashing):
+                if not _exited_well(name, p.returncode, may_die):
                     raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                        f"{p.log_path}")
                 if p.returncode != 0 and name in config.run.robots and name not in lost:
@@ -341,14 +341,14 @@ class _MapStream:
         return True
 
 
-def _exited_well(name: str, returncode: int, crashing: set[str]) -> bool:
+def _exited_well(name: str, returncode: int, may_die: set[str]) -> bool:
     """Exit code 0; the SIGKILL of a merger that run.faults crashes; or any end of an agent
     (a robot lost, planned or not: the run goes on without it)."""
     if returncode == 0:
         return True
     if name == CRASHED_MERGER:
         return returncode == -signal.SIGKILL
-    return name in crashing
+    return name in may_die
 
 
 def _wait_for_remote_robots(bus: Bus, remote: set[str]) -> None:
@@ -366,14 +366,14 @@ def _wait_for_remote_robots(bus: Bus, remote: set[str]) -> None:
         time.sleep(0.2)
 
 
-def _wait_all(procs: dict[str, Node], limit_s: float, crashing: set[str]) -> None:
+def _wait_all(procs: dict[str, Node], limit_s: float, may_die: set[str]) -> None:
     deadline = time.monotonic() + limit_s
     for name, p in procs.items():
         try:
             p.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired as e:
             raise RuntimeError(f"node {name} did not finish within {limit_s} s of the end") from e
-        if not _exited_well(name, p.returncode, crashing):
+        if not _exited_well(name, p.returncode, may_die):
             raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
                                f"{p.log_path}")
 

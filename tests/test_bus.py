@@ -85,3 +85,15 @@ def test_a_node_waits_until_its_keys_have_subscribers():
     finally:
         peer.close()
         host.close()
+
+
+def test_the_wire_overhead_is_measured_on_the_runs_own_topology():
+    """bytes per message beyond the payload, client to router on 127.0.0.1"""
+    import shutil
+
+    from transport.overhead import measure_overhead
+
+    if shutil.which("ss") is None:
+        pytest.skip("no ss (iproute2)")
+    per_message = measure_overhead(n_messages=200, payload_bytes=60, gap_s=0.0)
+    assert 1.0 < per_message < 60.0  # a few bytes of framing, not a copy of the payload

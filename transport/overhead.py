@@ -1,7 +1,8 @@
 """Measuring Zenoh's bytes per message on TCP beyond the payload (for bandwidth reports).
 
-Two sessions on 127.0.0.1, one publisher; the TCP bytes the publisher's socket got acknowledged
-(read with `ss` from iproute2) minus the payload bytes, per message.
+A router and a client on 127.0.0.1, as every run is made (transport.network), the client
+publishing; the TCP bytes the client's socket got acknowledged (read with `ss` from iproute2)
+minus the payload bytes, per message.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import time
 
 import zenoh
 
-from transport.bus import free_tcp_port, session_config
+from transport.bus import free_tcp_port
+from transport.network import OPEN, client_config, router_config
 
 
 def _acked_bytes(port: int) -> int:
@@ -31,8 +33,8 @@ def measure_overhead(n_messages: int = 1000, payload_bytes: int = 60, gap_s: flo
     hub = f"tcp/127.0.0.1:{port}"
     key = "fleetmap/overhead/robot/r0/pose"
     received = [0]
-    with zenoh.open(session_config([], [hub])) as a, \
-            zenoh.open(session_config([hub], ["tcp/127.0.0.1:0"])) as b:
+    with zenoh.open(router_config(OPEN, [hub], None, ())) as a, \
+            zenoh.open(client_config(OPEN, "r0", hub)) as b:
         sub = a.declare_subscriber(key, lambda _s: received.__setitem__(0, received[0] + 1))
         pub = b.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + 10
