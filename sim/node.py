@@ -66,7 +66,8 @@ def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
             sim.angle_min, sim.angle_inc, config.lidar_max_range_m,
             round(config.max_sim_time_s / config.tick_s), verdict_every=verdict_every,
             link_states=link_states if link.has_reachability else None,
-            drain_ticks=round(link.drain_s / config.tick_s) if link.constrained else 0)
+            drain_ticks=round(link.drain_s / config.tick_s) if link.constrained else 0,
+            join_limit_s=network.join_limit_s)
         _write_outputs(Path(run.out_dir), sim, run, end, bad)
     finally:
         bus.close()
@@ -117,7 +118,7 @@ def run_log_player(run: RunSettings, config: SimConfig, network: NetworkSettings
         end = _loop(
             bus, keys, run, config, bad, scans, move, float(angles[0]),
             float(angles[1] - angles[0]), config.log_max_range_m, n_ticks, stop_on_explored=False,
-            no_return_m=config.log_no_return_m)
+            no_return_m=config.log_no_return_m, join_limit_s=network.join_limit_s)
         reason, ticks, loop_wall_s = end.reason, end.ticks, end.loop_wall_s
         out = Path(run.out_dir) / "nodes"
         out.mkdir(parents=True, exist_ok=True)
@@ -147,7 +148,8 @@ class _End:
 def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMessages,
           scans, move, angle_min: float, angle_inc: float, max_range_m: float, max_ticks: int,
           stop_on_explored: bool = True, verdict_every: int = 0, link_states=None,
-          drain_ticks: int = 0, no_return_m: float | None = None) -> _End:
+          drain_ticks: int = 0, no_return_m: float | None = None, join_limit_s: float = 600.0
+          ) -> _End:
     """The tick protocol: clock and scans out, every command and the merger's done in, move.
 
     scans(k) -> [(ranges, odometry pose)] per robot; move([(v, w)]) applies the commands.
@@ -157,12 +159,17 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     drain_ticks > 0: when exploration ends, go on ticking (robots stop mapping: they stand, or
     drive back into reach) until every robot reports nothing pending or drain_ticks passed.
     no_return_m: how far the +inf (no-return) beams of the scans clear (Scan.no_return_m).
+    join_limit_s: wall time every node has to report ready before tick 0.
     """
     robots = list(run.robots)
     alive: set[str] = set()
     restart = _MergerRestart(run.merger_crash_time() is not None)
     expected = set(robots) | {"merger"} | ({"monitor"} if verdict_every else set())
+    deadline = time.monotonic() + join_limit_s
     while not expected <= alive:  # tick 0 starts when every node is ready
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"sim: {', '.join(sorted(expected - alive))} never joined "
+                               f"within {join_limit_s:.0f} s (network.join_limit_s)")
         ev = bus.next_event()
         if ev is not None and ev.kind == "joined":
             alive.add(ev.key)

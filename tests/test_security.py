@@ -214,3 +214,23 @@ def test_a_zenoh_configuration_file_is_read_first_and_fleetmaps_settings_win(tmp
     with pytest.raises(ValueError, match="network.zenoh_config: no such file"):
         client_config(NetworkSettings(credentials="", access_control=False,
                                       zenoh_config=str(tmp_path / "missing.json5")), "r0", "")
+
+
+@pytest.mark.sim
+def test_a_sim_whose_nodes_never_come_names_them(tmp_path):
+    from sim.config import SimConfig
+    from sim.node import run_sim
+    from sim.worlds import depot_starts, load_world
+    from transport.settings import RunSettings
+
+    config = SimConfig(world_size_m=(14.0, 10.0))
+    world = load_world(config.world, 0, config.world_size_m, config.resolution_m)
+    starts = depot_starts(world.truth, 2, 0, config.robot_radius_m)
+    run = RunSettings(run_id="lonely", hub=f"tcp/127.0.0.1:{free_tcp_port()}",
+                      robots=("r0", "r1"), starts=tuple(tuple(s) for s in starts),
+                      out_dir=str(tmp_path))
+    network = NetworkSettings(credentials="", access_control=False, join_limit_s=1.0)
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"merger, r0, r1 never joined within 1 s"):
+        run_sim(run, config, network=network)
+    assert time.monotonic() - t0 < 60.0

@@ -49,8 +49,14 @@ class NetworkSettings:
     tls_dir: str = ""  # ca.pem and NODE.pem/NODE.key (fleetmap certs); "": no TLS
     access_control: bool = True  # the router's rules (needs credentials or TLS to know nodes)
     zenoh_config: str = ""  # a Zenoh JSON5 file read first; fleetmap's settings go on top
+    # Wall time [s] the sim waits for every node to report ready before tick 0: robots on
+    # other hosts are started by hand (on one host a run is ready in seconds).
+    join_limit_s: float = 600.0
 
     def __post_init__(self) -> None:
+        if not 0 < self.join_limit_s <= 86_400:
+            raise ValueError(f"network.join_limit_s must be in (0, 86400], got "
+                             f"{self.join_limit_s}")
         if self.access_control and not (self.credentials or self.tls_dir):
             raise ValueError("network.access_control needs network.credentials or "
                              "network.tls_dir: the router cannot tell nodes apart without them")
