@@ -23,6 +23,7 @@ from experiments.monitor import Monitor
 from experiments.outputs import write_outputs
 from experiments.recorder import Recorder, check_mode
 from gridmap.scoring import reachable_area
+from sim.motion import check_starts
 from sim.worlds import World, depot_starts, load_world, spread_starts
 from transport.bus import Bus, free_tcp_port
 from transport.codec import DecodeError
@@ -62,6 +63,7 @@ def resolve(config: RunConfig, world: World) -> RunConfig:
         world.truth, len(run.robots), run.seed, config.sim.robot_radius_m))
     if len(starts) != len(run.robots):
         raise ValueError(f"{len(run.robots)} robots but {len(starts)} start poses")
+    check_starts(world.truth, [tuple(s) for s in starts], config.sim.robot_radius_m)
     if config.network.router:  # nodes elsewhere join by this run id; no hub of its own
         return config.replace(run={"starts": [list(s) for s in starts]})
     port = free_tcp_port()

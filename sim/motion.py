@@ -74,3 +74,16 @@ def path_length(poses: np.ndarray) -> float:
     if len(poses) < 2:
         return 0.0
     return float(np.hypot(*np.diff(poses[:, :2], axis=0).T).sum())
+
+
+def check_starts(truth: TruthRaster, starts: list[Pose2], robot_radius_m: float
+                 ) -> SweptDiscChecker:
+    """The motion checker of a world, once every start pose is clear of walls and of the other
+    robots; ValueError naming the first start that is not."""
+    checker = SweptDiscChecker(truth, robot_radius_m)
+    for k, (x, y, _) in enumerate(starts):
+        others = [(p[0], p[1]) for m, p in enumerate(starts) if m != k]
+        if not checker.disc_free(x, y, others):
+            raise ValueError(f"run.starts: start {k} at ({x:.2f}, {y:.2f}) overlaps a wall or "
+                             "another robot")
+    return checker

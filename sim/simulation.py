@@ -7,7 +7,7 @@ import numpy as np
 
 from gridmap.transform import Pose2, compose, invert
 from sim.config import SimConfig
-from sim.motion import DriveLimits, SweptDiscChecker, clamp_command
+from sim.motion import DriveLimits, check_starts, clamp_command
 from sim.odometry import Odometry
 from sim.scene import Scene
 from sim.worlds import World
@@ -29,11 +29,7 @@ class Simulation:
         self.world = world
         self.starts = [tuple(map(float, s)) for s in starts]
         self.poses: list[Pose2] = list(self.starts)
-        self.checker = SweptDiscChecker(world.truth, config.robot_radius_m)
-        for k, (x, y, _) in enumerate(self.starts):
-            others = [(p[0], p[1]) for m, p in enumerate(self.starts) if m != k]
-            if not self.checker.disc_free(x, y, others):
-                raise ValueError(f"start {k} at ({x:.2f}, {y:.2f}) overlaps a wall or a robot")
+        self.checker = check_starts(world.truth, self.starts, config.robot_radius_m)
         self.scene = Scene(world.truth, len(starts), config.robot_radius_m, config.robot_shape,
                            config.ray_threads)
         self.scene.place(self.poses)

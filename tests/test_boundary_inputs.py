@@ -96,3 +96,11 @@ def test_a_malformed_log_line_names_the_file_and_line(tmp_path, text, message):
     path.write_text(text)
     with pytest.raises(ValueError, match=message):
         read_carmen(path)
+
+
+def test_start_poses_on_a_wall_or_on_each_other_fail_before_any_node_starts(tmp_path):
+    from experiments.api import run
+
+    with pytest.raises(ValueError, match=r"run.starts: start 0 at \(3.00, 3.00\) overlaps"):
+        run(None, run={"robots": ["r0", "r1"], "starts": [[3.0, 3.0, 0.0], [3.0, 3.0, 0.0]],
+                       "out_dir": str(tmp_path)}, sim={"world": "maze"})
