@@ -39,13 +39,13 @@ CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 400, "period_increase_fa
 CONNECT_LIMIT_MS = 60_000
 
 
-
 @dataclass(frozen=True)
 class NetworkSettings:
     """The [network] table."""
 
     router: str = ""  # endpoint of a running router every node joins; "": the sim is the router
-    credentials: str = "auto"  # dictionary file (user:password lines); "auto": one per run; ""
+    # A dictionary file of user:password lines; "auto": fleetmap run makes one per run; "": none
+    credentials: str = "auto"
     tls_dir: str = ""  # ca.pem and NODE.pem/NODE.key (fleetmap certs); "": no TLS
     access_control: bool = True  # the router's rules (needs credentials or TLS to know nodes)
     zenoh_config: str = ""  # a Zenoh JSON5 file read first; fleetmap's settings go on top
@@ -66,10 +66,6 @@ class NetworkSettings:
                              "(fleetmap credentials makes one), or \"\" for none")
         if self.router:
             _check_endpoint(self.router, "network.router", self.tls_dir)
-
-    @property
-    def secured(self) -> bool:
-        return bool(self.credentials or self.tls_dir)
 
 
 OPEN = NetworkSettings(credentials="", access_control=False)  # tests and tools on loopback
@@ -133,11 +129,16 @@ def client_config(network: NetworkSettings, node_id: str, hub: str) -> zenoh.Con
     conf.insert_json5("listen/endpoints", "[]")
     if network.credentials:
         password = node_password(Path(network.credentials), node_id)
-        conf.insert_json5("transport/auth/usrpwd",
-                          json.dumps({"user": node_id, "password": password}))
+        _insert(conf, "transport/auth/usrpwd", {"user": node_id, "password": password})
     if network.tls_dir:
-        conf.insert_json5("transport/link/tls", json.dumps(_tls(network, node_id, "connect")))
+        _insert(conf, "transport/link/tls", _tls(network, node_id, "connect"))
     return conf
+
+
+def _insert(conf: zenoh.Config, prefix: str, fields: dict) -> None:
+    """Set fields under prefix one by one, keeping what a zenoh_config file set beside them."""
+    for key, value in fields.items():
+        conf.insert_json5(f"{prefix}/{key}", json.dumps(value))
 
 
 def router_config(network: NetworkSettings, listen: list[str], keys: Keys | None,
@@ -150,9 +151,9 @@ def router_config(network: NetworkSettings, listen: list[str], keys: Keys | None
     if network.credentials:
         path = Path(network.credentials)
         read_credentials(path)  # a malformed file fails here, with its line named
-        conf.insert_json5("transport/auth/usrpwd", json.dumps({"dictionary_file": str(path)}))
+        _insert(conf, "transport/auth/usrpwd", {"dictionary_file": str(path)})
     if network.tls_dir:
-        conf.insert_json5("transport/link/tls", json.dumps(_tls(network, name, "listen")))
+        _insert(conf, "transport/link/tls", _tls(network, name, "listen"))
     if network.access_control and keys is not None:
         conf.insert_json5("access_control", json.dumps(
             access_rules(keys, robots, bool(network.credentials), bool(network.tls_dir))))
