@@ -345,22 +345,16 @@ def _node_config(args):
     if not getattr(args, "router", None) or not getattr(args, "run_id", None):
         raise ValueError("a node needs --config, or --router and --run-id to fetch the run's")
     from experiments.config import config_from_toml, write_config
-    from transport.network import fetch_config
+    from transport.network import NetworkSettings, fetch_config
 
     network = _joining_network(args)
     node_id = getattr(args, "id", None) or args.command
-    text = fetch_config(args.run_id, node_id, _network_settings(network))
+    text = fetch_config(args.run_id, node_id, NetworkSettings(**network))
     config = config_from_toml(text, f"the configuration of run {args.run_id}")
     config = config.replace(network=network, run={"out_dir": str(args.out)})
     args.out.mkdir(parents=True, exist_ok=True)
     write_config(config, args.out / f"config-{node_id}.toml")
     return config
-
-
-def _network_settings(fields: dict):
-    from transport.network import NetworkSettings
-
-    return NetworkSettings(**fields)
 
 
 def _cmd_sim(args) -> int:
