@@ -93,17 +93,21 @@ def read_ros_map(yaml_path: str | Path) -> RosMap:
 
 
 def _open_image(yaml_path: Path, image_path: Path) -> Image.Image:
+    """The map's image, loaded once its size is known to be within MAX_MAP_PIXELS. Pillow's
+    own guard is off meanwhile (it raises at open, before the size can be read)."""
+    guard, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
     try:
-        with Image.open(image_path) as probe:
-            width, height = probe.size
+        img = Image.open(image_path)
+        width, height = img.size
         if width * height > MAX_MAP_PIXELS:
+            img.close()
             raise ValueError(f"{yaml_path}: image {image_path} has {width} x {height} pixels, "
                              f"more than {MAX_MAP_PIXELS:,} (1 km^2 at 5 cm)")
-        Image.MAX_IMAGE_PIXELS = None  # bounded above, by this reader's own limit
-        img = Image.open(image_path)
         img.load()
-    except (OSError, Image.DecompressionBombError) as e:
+    except OSError as e:
         raise ValueError(f"{yaml_path}: cannot read image {image_path}: {e}") from e
+    finally:
+        Image.MAX_IMAGE_PIXELS = guard
     return img
 
 
