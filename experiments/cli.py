@@ -406,20 +406,20 @@ def _cmd_router(args) -> int:
 
 
 def _cmd_credentials(args) -> int:
-    from transport.network import MONITOR, SIM, write_credentials
-    from transport.settings import MERGER
+    from transport.network import write_credentials
+    from transport.settings import fleet_nodes
 
-    path = write_credentials(args.out, [SIM, MERGER, MONITOR, *_ids(args.robots)])
+    path = write_credentials(args.out, fleet_nodes(_ids(args.robots)))
     print(f"credentials: {path} (give each host the file, or only its own line)")
     return 0
 
 
 def _cmd_certs(args) -> int:
     from transport.certs import make_certificates
-    from transport.network import MONITOR, ROUTER, SIM
-    from transport.settings import MERGER
+    from transport.network import ROUTER
+    from transport.settings import fleet_nodes
 
-    nodes = [ROUTER, SIM, MERGER, MONITOR, *_ids(args.robots)]
+    nodes = [ROUTER, *fleet_nodes(_ids(args.robots))]
     folder = make_certificates(args.out, nodes, tuple(_ids(args.hosts)))
     print(f"certificates: {folder} (ca.pem for every host; NODE.pem and NODE.key for each "
           "node's own; keep ca.key off the robots)")

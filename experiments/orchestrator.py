@@ -29,8 +29,8 @@ from transport.bus import Bus, free_tcp_port
 from transport.codec import DecodeError
 from transport.keys import Keys
 from transport.messages import Clock, MapUpdate, Verdict
-from transport.network import MONITOR, SIM, write_credentials
-from transport.settings import MERGER
+from transport.network import write_credentials
+from transport.settings import MERGER, MONITOR, SIM, fleet_nodes
 
 log = logging.getLogger(__name__)
 SHUTDOWN_GRACE_S = 60.0
@@ -77,8 +77,8 @@ def with_run_secret(config: RunConfig, out: Path) -> RunConfig:
     OUT/secrets/credentials (mode 0600), so nothing else on the host can join the run."""
     if config.network.credentials != "auto":
         return config
-    nodes = [SIM, MERGER, MONITOR, *config.run.robots]
-    path = write_credentials(out.resolve() / "secrets" / "credentials", nodes)
+    path = write_credentials(out.resolve() / "secrets" / "credentials",
+                             fleet_nodes(config.run.robots))
     return config.replace(network={"credentials": str(path)})
 
 

@@ -26,9 +26,8 @@ from pathlib import Path
 import zenoh
 
 from transport.keys import MERGER_HEARS, ROBOT_HEARS, ROBOT_SENDS, Keys, check_id
-from transport.settings import MERGER
+from transport.settings import MERGER, MONITOR, SIM, fleet_nodes
 
-SIM, MONITOR = "sim", "monitor"
 ROUTER = "router"  # the certificate name of a router that is not the sim
 
 # A node may start before its hub listens (a run starts all its processes at once): it tries
@@ -256,7 +255,7 @@ def access_rules(keys: Keys, robots: tuple[str, ...], by_user: bool, by_cert: bo
     if not (by_user or by_cert):
         raise ValueError("access rules need user names or certificate names to know nodes by")
     rules, subjects, policies = [], [], []
-    for node_id in (SIM, MERGER, MONITOR, *(check_id(r, "robot id") for r in robots)):
+    for node_id in fleet_nodes([check_id(r, "robot id") for r in robots]):
         own = _node_rules(keys, node_id) + _role_rules(node_id, *role_keys(keys, node_id))
         rules += own
         subject = {"id": f"subject-{node_id}"}
@@ -279,16 +278,24 @@ def write_credentials(path: Path, node_ids: list[str]) -> Path:
     for node_id in node_ids:
         check_id(node_id, "node id")
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = "".join(f"{n}:{secrets.token_urlsafe(24)}\n" for n in node_ids)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(path, 0o600)  # an existing file keeps its mode through O_CREAT
+    write_private(path, "".join(f"{n}:{secrets.token_urlsafe(24)}\n" for n in node_ids).encode())
     return path
+
+
+def write_private(path: Path, data: bytes) -> None:
+    """Write data to path, readable by its owner only (mode 0600 from the moment it exists)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, 0o600)  # an existing file keeps its mode through O_CREAT
 
 
 def read_credentials(path: Path) -> dict[str, str]:
     """{user: password} of a dictionary file; ValueError naming the file and line if bad."""
+    if str(path) == "auto":
+        raise ValueError("network.credentials is \"auto\", which only fleetmap run resolves "
+                         "(it makes the run's secret): a node or router started on its own "
+                         "needs the file's path")
     try:
         text = path.read_text()
     except OSError as e:
@@ -305,10 +312,6 @@ def read_credentials(path: Path) -> dict[str, str]:
 
 
 def node_password(path: Path, node_id: str) -> str:
-    if str(path) == "auto":
-        raise ValueError("network.credentials is \"auto\", which only fleetmap run resolves "
-                         "(it makes the run's secret): a node started on its own needs the "
-                         "file's path")
     users = read_credentials(path)
     if node_id not in users:
         raise ValueError(f"network.credentials: {path} has no line for {node_id!r}")

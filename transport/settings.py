@@ -15,7 +15,13 @@ from transport.encodings import DEFAULT_ENCODING, ENCODINGS
 from transport.keys import check_id
 
 T = TypeVar("T")
-MERGER = "merger"  # the merger's node id (faults, liveliness)
+# Node ids besides the robots' (liveliness, user and certificate names, faults).
+SIM, MERGER, MONITOR = "sim", "merger", "monitor"
+
+
+def fleet_nodes(robots: tuple[str, ...] | list[str]) -> list[str]:
+    """Every node id of a run: sim, merger, monitor, then its robots."""
+    return [SIM, MERGER, MONITOR, *robots]
 
 
 @dataclass(frozen=True)
@@ -47,7 +53,7 @@ class RunSettings:
         if len(set(self.robots)) != len(self.robots):
             twice = sorted({r for r in self.robots if self.robots.count(r) > 1})
             raise ValueError(f"run.robots: {', '.join(twice)} named more than once")
-        if {MERGER, "sim", "monitor"} & set(self.robots):
+        if {SIM, MERGER, MONITOR} & set(self.robots):
             raise ValueError("run.robots: sim, merger and monitor are node ids, not robots")
         if not 0.0 <= self.stop_at_coverage <= 1.0:
             raise ValueError(f"run.stop_at_coverage must be in 0..1, got {self.stop_at_coverage}")
