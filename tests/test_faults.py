@@ -140,7 +140,9 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
     while time.monotonic() < deadline and not (
             sim_log.exists() and "nodes ready" in sim_log.read_text()):
         time.sleep(0.2)
-    time.sleep(3.0)  # some seconds into the run
+    # Soon after the start: on a fast machine the 40 s of sim time pass in about 3 s of wall
+    # time, and a kill after the end would test nothing.
+    time.sleep(0.3)
     pids = subprocess.run(["pgrep", "-f", f"agent --config {out}/config.toml --id r1"],
                           capture_output=True, text=True).stdout.split()
     assert len(pids) == 1
@@ -149,7 +151,7 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
     assert proc.returncode == 0, text[-2000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["end_reason"] == "max_sim_time" and m["sim_time_s"] == pytest.approx(40.0)
-    assert list(m["robots_lost"]) == ["r1"] and 0.0 < m["robots_lost"]["r1"] < 40.0
+    assert list(m["robots_lost"]) == ["r1"] and 0.0 <= m["robots_lost"]["r1"] < 40.0
     assert m["robots_without_outputs"] == ["r1"]
     assert m["bytes_sent"]["r1"] is None and m["bytes_sent"]["r0"] > 0
     assert m["layers_exact"]["r0"]["equal"] is not None  # r0 saved its grid, r1 none
