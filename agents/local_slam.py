@@ -144,7 +144,8 @@ class LocalSlam:
         if c.matcher == "map":
             loop = LoopConfig(step_sigma_m=0.01, step_sigma_rad=math.radians(0.25),
                               loop_sigma_m=0.03, loop_sigma_rad=math.radians(0.5),
-                              window_growth=0.01, window_max_m=1.0, try_every_scans=5,
+                              window_growth=0.01, window_max_m=1.0, try_every_scans=10,
+                              window_rad=math.radians(5.0),
                               cycle_noise=CycleNoise(match_m=0.03, match_rad=math.radians(0.5),
                                                      drift_m_per_m=0.02,
                                                      drift_rad_per_m=math.radians(0.2)))

@@ -81,6 +81,12 @@ class LoopConfig:
     min_agreeing: int = 2
     pcm_window: int = 200  # latest candidates tested against each other (older ones settled)
     cycle_noise: CycleNoise = CycleNoise()
+    # Fit each match to the submap's walls (PointsField.refine), held towards the match with
+    # refine_hold_m, unless fewer than refine_min_near of the points lie near its hits.
+    refine: bool = True
+    refine_hold_m: float = 0.05
+    refine_sigma_m: float = 0.03
+    refine_min_near: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("window_m", "window_max_m", "window_rad", "step_rad", "sigma_cells",
@@ -261,8 +267,15 @@ class LoopCloser:
                                               c.apart_m, c.apart_rad)
             if score >= c.min_score and score - rival >= c.min_margin and \
                     (best is None or score > best[0].score):
-                best = (LoopEdge(s.anchor, k, score, rival), pose)
-        return best
+                best = (LoopEdge(s.anchor, k, score, rival), pose, s)
+        if best is None:
+            return None
+        edge, pose, s = best
+        if c.refine:
+            fitted, near = s.hits.refine(px, py, pose, c.refine_hold_m, c.refine_sigma_m)
+            if near >= c.refine_min_near and math.dist(fitted[:2], pose[:2]) <= c.apart_m:
+                pose = fitted
+        return edge, pose
 
     # --- optimisation --------------------------------------------------------------------
     def _optimise(self) -> None:

@@ -380,11 +380,20 @@ class PointsField:
         occupied = np.zeros((int(cj.max()) - self.j0 + margin + 1,
                              int(ci.max()) - self.i0 + margin + 1), bool)
         occupied[cj - self.j0, ci - self.i0] = True
+        self.occupied = occupied
         self.field = likelihood_field(occupied, sigma_cells)
         self.field_max = float(self.field.max())
         self.maxima = window_maxima(self.field, BLOCK_REACH)
         self.fine_maxima = window_maxima(self.field, SUBBLOCK_REACH)
         self.centre = (float(xs_m.mean()), float(ys_m.mean()))
+        # Where in its cell each hit fell, for refine()'s point-to-line fit.
+        at = (cj - self.j0, ci - self.i0)
+        self.sum_x = np.zeros(occupied.shape, np.float32)
+        self.sum_y = np.zeros(occupied.shape, np.float32)
+        self.hits = np.zeros(occupied.shape, np.int32)
+        np.add.at(self.sum_x, at, (xs_m / resolution_m - ci).astype(np.float32))
+        np.add.at(self.sum_y, at, (ys_m / resolution_m - cj).astype(np.float32))
+        np.add.at(self.hits, at, 1)
 
     def match(self, px_m: np.ndarray, py_m: np.ndarray, guess: tuple[float, float, float],
               window_m: float, window_rad: float, step_rad: float,
@@ -417,6 +426,25 @@ class PointsField:
         score = float(score_points(self.field, px, py, x, y, th)) / max(px.size, 1)
         return ((x + self.i0) * self.res, (y + self.j0) * self.res,
                 math.atan2(math.sin(th), math.cos(th))), score, rival
+
+
+    def refine(self, px_m: np.ndarray, py_m: np.ndarray, pose: tuple[float, float, float],
+               hold_m: float, point_sigma_m: float, max_gap_cells: float = 2.0,
+               iterations: int = 10) -> tuple[tuple[float, float, float], float]:
+        """The points' pose fitted to the hits' walls (point to line, on where in its cell each
+        hit fell) from pose, a match() result, held towards it with a sigma of hold_m; and the
+        share of the points within max_gap_cells of a hit. A likelihood field peaks on cell
+        centres, so match() alone is off by up to about half a cell and a few tenths of a
+        degree: too coarse for a loop edge between poses a chain of scan matches already
+        holds to a centimetre."""
+        res = self.res
+        x0, y0 = pose[0] / res - self.i0, pose[1] / res - self.j0
+        prior = pose_prior(x0, y0, pose[2], (res / hold_m) ** 2, 0.0)
+        x, y, th, near = point_to_line(self.occupied, self.sum_x, self.sum_y, self.hits,
+                                       px_m / res, py_m / res, x0, y0, pose[2], iterations,
+                                       max_gap_cells, (res / point_sigma_m) ** 2, prior)
+        return ((x + self.i0) * res, (y + self.j0) * res, math.atan2(math.sin(th), math.cos(th))
+                ), near / max(px_m.size, 1)
 
 
 def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:

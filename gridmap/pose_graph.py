@@ -36,11 +36,14 @@ def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: n
     graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*poses[0]),
                                      gtsam.noiseModel.Constrained.All(3)))
     huber = gtsam.noiseModel.mEstimator.Huber.Create(huber_sigmas)
+    noises: dict[tuple[float, float], object] = {}  # one model per weights: most edges share
     for a, b, zz, wx, wt in zip(ei.tolist(), ej.tolist(), z.tolist(), w_xy.tolist(),
                                 w_th.tolist(), strict=True):
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1 / wx, 1 / wx, 1 / wt]))
-        graph.add(gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(*zz),
-                                           gtsam.noiseModel.Robust.Create(huber, noise)))
+        noise = noises.get((wx, wt))
+        if noise is None:
+            noise = noises[wx, wt] = gtsam.noiseModel.Robust.Create(
+                huber, gtsam.noiseModel.Diagonal.Sigmas(np.array([1 / wx, 1 / wx, 1 / wt])))
+        graph.add(gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(*zz), noise))
     guess = gtsam.Values()
     for k, p in enumerate(poses):
         guess.insert(k, gtsam.Pose2(*p))
