@@ -43,8 +43,9 @@ class AgentConfig:
     match_rotation_weight: float = 0.0  # [1/rad]
     # Close loops in the own map (agents.loop_closure): a pose graph over the scans (each 0.2 m
     # or 2 deg from the last), optimised when a scan matches an old submap; the map is then
-    # rebuilt at the corrected poses. For long trajectories (real logs); needs scan_matching.
-    loop_closure: bool = False
+    # placed again from its submaps at the corrected poses. It corrects the scan matcher's
+    # poses, so without scan_matching (exact odometry) it does nothing.
+    loop_closure: bool = True
     submap_nodes: int = 50  # pose graph nodes (0.2 m or 2 deg apart) per submap of the map
     # With loop closure: raw odometry between nodes as edges beside the matched steps, whose
     # translation is then trusted to 0.2 m instead of 0.05 m (a matcher slides along corridors,
@@ -55,6 +56,11 @@ class AgentConfig:
     # holds the clamps); k > 1 sends round(value / k), the merger holds that times k (within
     # k/2 of the robot's value), and a cell whose sent value would not change is not resent.
     value_step: int = 1
+
+    @property
+    def closes_loops(self) -> bool:
+        """Whether the robot closes loops: loop_closure over scan matching."""
+        return self.loop_closure and self.scan_matching
 
     def __post_init__(self) -> None:
         positive = ("resolution_m", "publish_period_s", "ack_timeout_s", "robot_radius_m",
@@ -72,10 +78,9 @@ class AgentConfig:
                              f"{self.match_rotation_weight!r}")
         if self.matcher not in ("map", "recent_scans"):
             raise ValueError(f"agent.matcher must be map or recent_scans, got {self.matcher!r}")
-        if self.loop_odometry_edges and not self.loop_closure:
-            raise ValueError("agent.loop_odometry_edges needs agent.loop_closure")
-        if self.loop_closure and not self.scan_matching:
-            raise ValueError("agent.loop_closure needs agent.scan_matching")
+        if self.loop_odometry_edges and not self.closes_loops:
+            raise ValueError("agent.loop_odometry_edges needs agent.loop_closure and "
+                             "agent.scan_matching")
         if self.max_yields < 0:
             raise ValueError(f"agent.max_yields must be >= 0, got {self.max_yields}")
         if self.max_delta_cells < 1 or self.planning_factor < 1 or self.unknown_cost < 1:

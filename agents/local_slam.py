@@ -104,7 +104,7 @@ class LocalSlam:
         else:
             self.local_pose = odom  # odometry alone: the estimate is the odometry
         self.last_odometry = odom
-        if scan is None or not add_to_graph or not self.config.loop_closure:
+        if scan is None or not add_to_graph or not self.config.closes_loops:
             return None
         rebuilt = self._rebuild_map() if self._add_to_graph(scan) else None
         self._add_to_submap(scan)

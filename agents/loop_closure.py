@@ -29,7 +29,7 @@ logs).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -87,6 +87,10 @@ class LoopConfig:
     refine_hold_m: float = 0.05
     refine_sigma_m: float = 0.03
     refine_min_near: float = 0.5
+    # A refined loop pins the pose in x and y as its fit does: loop_sigma_m in the direction
+    # the walls pin best, up to max_sigma_ratio times that where they pin less.
+    shaped_loops: bool = True
+    max_sigma_ratio: float = 30.0
 
     def __post_init__(self) -> None:
         for name in ("window_m", "window_max_m", "window_rad", "step_rad", "sigma_cells",
@@ -114,6 +118,9 @@ class LoopEdge:
     node: int
     score: float
     rival: float  # best score apart from the match
+    # The xy information of the fit in the anchor's frame, scaled so its best pinned direction
+    # has loop_sigma_m (None: loop_sigma_m both ways). Along a corridor it is much weaker.
+    xy_information: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 class LoopCloser:
@@ -271,11 +278,14 @@ class LoopCloser:
         if best is None:
             return None
         edge, pose, s = best
-        if c.refine:
-            fitted, near = s.hits.refine(px, py, pose, c.refine_hold_m, c.refine_sigma_m)
-            if near >= c.refine_min_near and math.dist(fitted[:2], pose[:2]) <= c.apart_m:
-                pose = fitted
-        return edge, pose
+        if not c.refine:
+            return edge, pose
+        fitted, near = s.hits.refine(px, py, pose, c.refine_hold_m, c.refine_sigma_m)
+        if near < c.refine_min_near or math.dist(fitted[:2], pose[:2]) > c.apart_m:
+            return edge, pose
+        H = s.hits.information(px, py, fitted)[:2, :2]
+        return replace(edge, xy_information=_scaled_information(
+            H, c.loop_sigma_m, c.max_sigma_ratio)), fitted
 
     # --- optimisation --------------------------------------------------------------------
     def _optimise(self) -> None:
@@ -286,6 +296,12 @@ class LoopCloser:
         z = self._steps + [p for _, p in self.loops]
         w_xy = [1 / c.step_sigma_m] * (n - 1) + [1 / c.loop_sigma_m] * len(self.loops)
         w_th = [1 / c.step_sigma_rad] * (n - 1) + [1 / c.loop_sigma_rad] * len(self.loops)
+        information = {}
+        if c.shaped_loops:
+            for m, (edge, zz) in enumerate(self.loops):
+                if edge.xy_information is not None:
+                    information[n - 1 + m] = _edge_information(edge.xy_information, zz[2],
+                                                               c.loop_sigma_rad)
         if c.odometry_edges:
             odo = self.odometry
             for k in range(n - 1):
@@ -297,4 +313,26 @@ class LoopCloser:
                     w_th.append(1 / c.odometry_sigma_rad)
         self.poses = optimise_pose_graph(self.poses, np.array(ei), np.array(ej),
                                          np.array(z, dtype=np.float64), np.array(w_xy),
-                                         np.array(w_th), c.huber_sigmas, c.max_iterations)
+                                         np.array(w_th), c.huber_sigmas, c.max_iterations,
+                                         information)
+
+
+def _scaled_information(H: np.ndarray, sigma_m: float, max_ratio: float) -> np.ndarray:
+    """H's shape at the scale of sigma_m in its best pinned direction; no direction weaker than
+    max_ratio x sigma_m (a fit's points are not independent: their count says little)."""
+    values, vectors = np.linalg.eigh(H)
+    top = max(float(values[-1]), 1e-12)
+    values = np.clip(values, top / max_ratio ** 2, top) / (top * sigma_m ** 2)
+    return (vectors * values) @ vectors.T
+
+
+def _edge_information(xy_information: np.ndarray, heading_rad: float, sigma_rad: float
+                      ) -> np.ndarray:
+    """The (3, 3) information of a loop edge in the frame its error is measured in (the
+    measured pose's own: R^T of the anchor-frame offset), theta held by sigma_rad."""
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    R = np.array([[c, -s], [s, c]])
+    out = np.zeros((3, 3))
+    out[:2, :2] = R.T @ xy_information @ R
+    out[2, 2] = 1 / sigma_rad ** 2
+    return out

@@ -35,8 +35,6 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
     scan_matching: whether the agents match their scans; None: with odometry poses only.
     rerun: "save" records the replay to OUT/recording.rrd, "spawn" streams it to a viewer."""
     check_mode(rerun)
-    if poses == "corrected" and config.agent.loop_closure:
-        raise ValueError("agent.loop_closure corrects odometry: it is for --poses odometry")
     log = read_carmen(log_path)
     segments = split_log(log, n_robots, poses)
     robots = [f"r{k}" for k in range(n_robots)]
@@ -47,6 +45,10 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
         sim={"log": str(log_path), "log_poses": poses},
         agent={"scan_matching": poses == "odometry" if scan_matching is None
                else scan_matching})
+    if poses == "corrected" and config.agent.closes_loops:
+        raise ValueError("agent.loop_closure corrects odometry, and --poses corrected has "
+                         "none to correct: set agent.loop_closure = false or use --poses "
+                         "odometry")
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     config = with_run_secret(config, out)

@@ -446,6 +446,16 @@ class PointsField:
         return ((x + self.i0) * res, (y + self.j0) * res, math.atan2(math.sin(th), math.cos(th))
                 ), near / max(px_m.size, 1)
 
+    def information(self, px_m: np.ndarray, py_m: np.ndarray, pose: tuple[float, float, float],
+                    max_gap_cells: float = 2.0) -> np.ndarray:
+        """line_information of the points at pose, in metres and radians: (3, 3)."""
+        res = self.res
+        H = line_information(self.occupied, self.sum_x, self.sum_y, self.hits, px_m / res,
+                             py_m / res, pose[0] / res - self.i0, pose[1] / res - self.j0,
+                             pose[2], max_gap_cells)
+        scale = np.array([1 / res, 1 / res, 1.0])  # d(cells)/d(m) of x and y
+        return H * np.outer(scale, scale)
+
 
 def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     """Gaussian-blurred occupied indicator scaled so the centre line of a straight one-cell wall
@@ -536,6 +546,58 @@ def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: f
     return np.array((x, y, th, cells_weight, rad_weight))
 
 
+@njit(cache=True, inline="always")
+def _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap):
+    """(row, col, x, y) of the occupied cell whose mean hit is nearest to (wx, wy) within
+    max_gap cells, row -1 when there is none."""
+    h, w = occupied.shape
+    reach = int(math.ceil(max_gap))
+    cc0 = int(math.floor(wx))
+    rr0 = int(math.floor(wy))
+    best = max_gap * max_gap
+    qr = -1
+    qc = -1
+    qx = qy = 0.0
+    for rr in range(max(rr0 - reach, 0), min(rr0 + reach + 1, h)):
+        for cc in range(max(cc0 - reach, 0), min(cc0 + reach + 1, w)):
+            if not occupied[rr, cc]:
+                continue
+            mx, my = _mean_hit(sum_x, sum_y, hits, rr, cc)
+            d2 = (wx - mx) ** 2 + (wy - my) ** 2
+            if d2 < best:
+                best = d2
+                qr = rr
+                qc = cc
+                qx = mx
+                qy = my
+    return qr, qc, qx, qy
+
+
+@njit(cache=True)
+def line_information(occupied, sum_x, sum_y, hits, px, py, x, y, th, max_gap):
+    """The (3, 3) sum over the points paired at pose (x, y, th) of J J^T, J the gradient of
+    the point's distance to its wall's line (point_to_line's Gauss-Newton matrix, unweighted,
+    cell units and radians): how well the walls pin each direction of the pose. A corridor's
+    parallel walls leave the direction along it nearly unpinned."""
+    H = np.zeros((3, 3))
+    c = math.cos(th)
+    s = math.sin(th)
+    for k in range(px.shape[0]):
+        wx = x + c * px[k] - s * py[k]
+        wy = y + s * px[k] + c * py[k]
+        qr, qc, qx, qy = _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap)
+        if qr < 0:
+            continue
+        nx, ny = _cell_normal(occupied, sum_x, sum_y, hits, qr, qc)
+        if nx == 0.0 and ny == 0.0:
+            continue
+        J = np.array((nx, ny, nx * (-s * px[k] - c * py[k]) + ny * (c * px[k] - s * py[k])))
+        for i in range(3):
+            for j in range(3):
+                H[i, j] += J[i] * J[j]
+    return H
+
+
 @njit(cache=True)
 def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, max_gap,
                   point_weight, prior):
@@ -554,7 +616,6 @@ def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, ma
     normal_x = np.empty((h, w))
     normal_y = np.empty((h, w))
     have_normal = np.zeros((h, w), dtype=np.uint8)
-    reach = int(math.ceil(max_gap))
     near = 0
     for _ in range(iterations):
         H = np.zeros((3, 3))
@@ -566,24 +627,7 @@ def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, ma
         for k in range(px.shape[0]):
             wx = x + c * px[k] - s * py[k]
             wy = y + s * px[k] + c * py[k]
-            cc0 = int(math.floor(wx))
-            rr0 = int(math.floor(wy))
-            best = max_gap * max_gap
-            qr = -1
-            qc = -1
-            qx = qy = 0.0
-            for rr in range(max(rr0 - reach, 0), min(rr0 + reach + 1, h)):
-                for cc in range(max(cc0 - reach, 0), min(cc0 + reach + 1, w)):
-                    if not occupied[rr, cc]:
-                        continue
-                    mx, my = _mean_hit(sum_x, sum_y, hits, rr, cc)
-                    d2 = (wx - mx) ** 2 + (wy - my) ** 2
-                    if d2 < best:
-                        best = d2
-                        qr = rr
-                        qc = cc
-                        qx = mx
-                        qy = my
+            qr, qc, qx, qy = _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap)
             if qr < 0:
                 continue
             near += 1

@@ -15,12 +15,14 @@ from gridmap.transform import Pose2, wrap_angle
 
 def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: np.ndarray,
                         w_xy: np.ndarray, w_th: np.ndarray, huber_sigmas: float,
-                        max_iterations: int) -> list[Pose2]:
+                        max_iterations: int, information: dict[int, np.ndarray] | None = None
+                        ) -> list[Pose2]:
     """The poses that best fit the edges, from poses as the first guess, pose 0 held fixed.
 
     Edge e says pose ej[e] is z[e] (x, y [m], angle [rad]) in the frame of pose ei[e], with
-    weights w_xy [1/m] and w_th [1/rad] (one over the standard deviations); an edge whose
-    whitened error is beyond huber_sigmas counts linearly.
+    weights w_xy [1/m] and w_th [1/rad] (one over the standard deviations), or for the edges
+    information names the (3, 3) information matrix of its error (x, y in z[e]'s frame, then
+    the angle); an edge whose whitened error is beyond huber_sigmas counts linearly.
     """
     import gtsam  # here: a node that never closes a loop does not load it
 
@@ -37,8 +39,14 @@ def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: n
                                      gtsam.noiseModel.Constrained.All(3)))
     huber = gtsam.noiseModel.mEstimator.Huber.Create(huber_sigmas)
     noises: dict[tuple[float, float], object] = {}  # one model per weights: most edges share
-    for a, b, zz, wx, wt in zip(ei.tolist(), ej.tolist(), z.tolist(), w_xy.tolist(),
-                                w_th.tolist(), strict=True):
+    information = information or {}
+    for e, (a, b, zz, wx, wt) in enumerate(zip(ei.tolist(), ej.tolist(), z.tolist(),
+                                               w_xy.tolist(), w_th.tolist(), strict=True)):
+        if e in information:
+            shaped = gtsam.noiseModel.Gaussian.Information(np.asarray(information[e], float))
+            graph.add(gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(*zz),
+                                               gtsam.noiseModel.Robust.Create(huber, shaped)))
+            continue
         noise = noises.get((wx, wt))
         if noise is None:
             noise = noises[wx, wt] = gtsam.noiseModel.Robust.Create(

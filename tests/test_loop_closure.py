@@ -108,10 +108,10 @@ def test_loop_closure_and_matcher_settings_reject_bad_values():
         LoopConfig(submap_scans=0)
     with pytest.raises(ValueError, match="agent.matcher"):
         AgentConfig(scan_matching=True, matcher="icp")
-    with pytest.raises(ValueError, match="needs agent.scan_matching"):
-        AgentConfig(scan_matching=False, loop_closure=True)
+    assert not AgentConfig(scan_matching=False, loop_closure=True).closes_loops
+    assert AgentConfig().closes_loops  # the default: noisy odometry, matched, loops closed
     with pytest.raises(ValueError, match="needs agent.loop_closure"):
-        AgentConfig(scan_matching=True, loop_odometry_edges=True)
+        AgentConfig(scan_matching=True, loop_closure=False, loop_odometry_edges=True)
     with pytest.raises(ValueError, match="odometry_sigma_m"):
         LoopConfig(odometry_sigma_m=-0.1)
 
