@@ -101,6 +101,8 @@ class Agent:
                                sent=config.value_step > 1)
         self.integrator = ScanIntegrator(model)
         self.slam = LocalSlam(config, model, sent=config.value_step > 1)
+        self._last_odometry: Pose2 = (0.0, 0.0, 0.0)
+        self._graph_closed = False  # draining began a tick ago: no more nodes
         self.publisher = DeltaPublisher(robot_id, model, encoding, config.max_delta_cells,
                                         config.value_step,
                                         max(1, round(config.ack_timeout_s / tick_s)))
@@ -196,11 +198,12 @@ class Agent:
         return self.slam.loops_closed
 
     def match_ahead(self, scan: Scan) -> None:
-        """Match the scan of the next tick now, before its clock: the sim sends the scans
-        while the merger handles the last tick, and the match needs only the pose after the last
-        tick and the scan's odometry (the merger's goals and acks do not change it), so doing it
-        here gives step the same pose and frees the tick's own time."""
-        self.slam.match_ahead(scan)
+        """Estimate the pose of the next tick now, before its clock: the sim sends the scans
+        while the merger handles the last tick, and the estimate (the match, the pose graph and
+        its loop search) needs only the state after the last tick and the scan with its
+        odometry (the merger's goals and acks do not change it), so doing it here gives step
+        the same pose and map and frees the tick's own time."""
+        self.slam.update_ahead(scan, add_to_graph=not self._graph_closed)
 
     def step(self, tick: int, scan: Scan | None, odom: Pose2, budget: Budget | None = None
              ) -> tuple[list, Command]:
@@ -208,9 +211,13 @@ class Agent:
 
         budget: what the link can carry this tick (None: unlimited); what does not fit waits
         (cells stay dirty, the status is retried, the pose waits for the next period)."""
-        step = compose(invert(self.slam.last_odometry), odom)
+        step = compose(invert(self._last_odometry), odom)
+        self._last_odometry = odom
         self.distance_m += math.hypot(step[0], step[1])
-        rebuilt = self.slam.update(scan, odom, add_to_graph=not self.draining)
+        rebuilt = self.slam.update(scan, odom, add_to_graph=not self._graph_closed)
+        # The scans after the tick draining starts on stay out of the pose graph (the map must
+        # stop changing to be delivered whole); that tick's own may have gone in ahead.
+        self._graph_closed = self.draining
         if rebuilt is not None:  # a loop closure moved the submaps: cells that changed go again
             self.grid = adopt_rebuilt(self.grid, rebuilt)
             # The goal's path stays: the robot's frame did not move, and it is replanned on the

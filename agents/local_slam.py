@@ -71,33 +71,51 @@ class LocalSlam:
         self.scans_matched = 0
         self.loops_closed = 0  # optimisations after the trusted loops changed
         self.map_rebuilds = 0  # ... that moved the poses enough to place the submaps again
-        self._ahead: tuple[int, Pose2, bool] | None = None  # (tick, local pose, matched)
+        # A tick done ahead (update_ahead): (tick, add_to_graph, what update returns), and the
+        # pose from before it, which is the pose until that tick's update.
+        self._ahead: tuple[int, bool, Grid | None] | None = None
+        self._pose_before_ahead: Pose2 = IDENTITY
 
     @property
     def pose(self) -> Pose2:
-        """The estimate in the robot's own (start) frame."""
+        """The estimate in the robot's own (start) frame after the last update."""
+        if self._ahead is not None:
+            return self._pose_before_ahead
+        return self._estimate()
+
+    def _estimate(self) -> Pose2:
         return compose(self.correction, self.local_pose)
 
-    def match_ahead(self, scan: Scan) -> None:
-        """Match the next tick's scan now (see Agent.match_ahead)."""
-        self._match(scan, scan.odom)
-
-    def _match(self, scan: Scan, odom: Pose2) -> None:
-        if self.matcher is None or (self._ahead is not None and self._ahead[0] == scan.tick):
-            return
-        predicted = compose(self.local_pose, compose(invert(self.last_odometry), odom))
-        pose, matched = self.matcher.match(predicted, scan.ranges_m, scan.angles_rad(),
-                                           scan.max_range_m, scan.no_return_m)
-        self._ahead = (scan.tick, pose, matched)
+    def update_ahead(self, scan: Scan, add_to_graph: bool = True) -> None:
+        """Do the update of the scan's tick now (see Agent.match_ahead); that tick's update()
+        then returns what this found, and pose stays the last tick's until then."""
+        if self._ahead is not None:
+            if self._ahead[0] == scan.tick:
+                return
+            raise AssertionError(f"tick {self._ahead[0]} was done ahead and never updated")
+        before = self.pose
+        rebuilt = self._advance(scan, scan.odom, add_to_graph)
+        self._ahead = (scan.tick, add_to_graph, rebuilt)
+        self._pose_before_ahead = before
 
     def update(self, scan: Scan | None, odom: Pose2, add_to_graph: bool = True) -> Grid | None:
         """Take the tick's odometry and scan; when a loop closure moved the poses enough that
         the map must be placed again, the new map (without this tick's scan: it goes in next,
         at the corrected pose, as any scan)."""
-        if scan is not None and self.matcher is not None:
-            self._match(scan, odom)  # unless matched ahead; before last_odometry moves on
-            _, self.local_pose, matched = self._ahead
+        if scan is not None and self._ahead is not None and self._ahead[0] == scan.tick:
+            _, added, rebuilt = self._ahead
+            if added != add_to_graph:
+                raise AssertionError(f"tick {scan.tick} was done ahead with add_to_graph "
+                                     f"{added}, not {add_to_graph}")
             self._ahead = None
+            return rebuilt
+        return self._advance(scan, odom, add_to_graph)
+
+    def _advance(self, scan: Scan | None, odom: Pose2, add_to_graph: bool) -> Grid | None:
+        if scan is not None and self.matcher is not None:
+            predicted = compose(self.local_pose, compose(invert(self.last_odometry), odom))
+            self.local_pose, matched = self.matcher.match(
+                predicted, scan.ranges_m, scan.angles_rad(), scan.max_range_m, scan.no_return_m)
             self.scans_matched += int(matched)
         elif self.matcher is not None:
             self.local_pose = compose(self.local_pose, compose(invert(self.last_odometry), odom))
@@ -116,18 +134,18 @@ class LocalSlam:
                                           self._loop_config())
         lc = self.loop_closer
         nodes = len(lc.poses)
-        closed = lc.add(self.pose, scan.ranges_m, self.last_odometry)
+        closed = lc.add(self._estimate(), scan.ranges_m, self.last_odometry)
         if len(lc.poses) == nodes:
             return False
         self._node_local.append(self.local_pose)
-        self._mapped_at.append(self.pose)
+        self._mapped_at.append(self._estimate())
         if not self.anchors or nodes - self.anchors[-1] >= self.config.submap_nodes:
             self._start_submap(nodes)
         if not closed:
             return False
         self.loops_closed += 1
         self.correction = compose(lc.poses[-1], invert(self.local_pose))
-        self._mapped_at[-1] = self.pose  # this scan goes in at the corrected pose
+        self._mapped_at[-1] = self._estimate()  # this scan goes in at the corrected pose
         if not _moved(self._mapped_at, lc.poses, self.config.resolution_m / 2,
                       REBUILD_SHIFT_RAD):
             return False

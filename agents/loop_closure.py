@@ -105,11 +105,27 @@ class LoopConfig:
             raise ValueError("loop closure counts must be >= 1 (min_gap_scans >= 0)")
 
 
-@dataclass(frozen=True)
 class _Submap:
-    anchor: int  # node whose frame the submap is in
-    last: int  # its newest node
-    hits: PointsField  # its scans' hits in the anchor's frame
+    """A frozen run of nodes' hits in the frame of its first node (the anchor). Its points
+    field is built when a loop search first tries it: most submaps of an exploring robot are
+    tried late or never."""
+
+    def __init__(self, anchor: int, last: int, xs_m: np.ndarray, ys_m: np.ndarray,
+                 resolution_m: float, sigma_cells: float, margin_m: float):
+        self.anchor = anchor  # node whose frame the submap is in
+        self.last = last  # its newest node
+        self.centre = (float(xs_m.mean()), float(ys_m.mean()))
+        self._points = (xs_m, ys_m)
+        self._field_args = (resolution_m, sigma_cells, margin_m)
+        self._hits: PointsField | None = None
+
+    @property
+    def hits(self) -> PointsField:
+        """The likelihood field of its hits (and where in its cell each fell)."""
+        if self._hits is None:
+            self._hits = PointsField(*self._points, *self._field_args)
+            self._points = None
+        return self._hits
 
 
 @dataclass(frozen=True)
@@ -247,8 +263,8 @@ class LoopCloser:
         x = np.concatenate([px for px, _ in parts])
         y = np.concatenate([py for _, py in parts])
         if x.size >= self.config.min_points:
-            self.submaps.append(_Submap(first, last, PointsField(
-                x, y, self.res, self.config.sigma_cells, self.config.window_max_m)))
+            self.submaps.append(_Submap(first, last, x, y, self.res, self.config.sigma_cells,
+                                        self.config.window_max_m))
 
     def _find_loop(self, k: int) -> tuple[LoopEdge, Pose2] | None:
         """The best match of scan k against old submaps near it: (edge, pose of k in the
@@ -265,7 +281,7 @@ class LoopCloser:
             since_m = self.travelled_m[k] - self.travelled_m[s.anchor]
             window = min(c.window_max_m, c.window_m + c.window_growth * since_m)
             guess = compose(invert(self.poses[s.anchor]), self.poses[k])
-            off = math.dist(guess[:2], s.hits.centre)
+            off = math.dist(guess[:2], s.centre)
             if off <= window + c.reach_m:
                 tried.append((off, s, guess, window))
         best = None

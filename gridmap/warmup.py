@@ -17,6 +17,7 @@ from gridmap.matching import (
     SUBBLOCK_REACH,
     correlative_search,
     gauss_newton,
+    line_information,
     point_to_line,
     pose_prior,
     volume_bounds,
@@ -66,6 +67,10 @@ def warm_kernels() -> None:
     hits = np.zeros((8, 8), np.int32)
     point_to_line(occupied[window].copy(), sums[window], sums[window], hits[window], pts, pts,
                   4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
+    # ... and a loop closer's submaps (PointsField.refine and .information): whole arrays.
+    point_to_line(occupied, sums, sums, hits, pts, pts, 4.0, 4.0, 0.0, 1, 2.0, 1.0,
+                  pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
+    line_information(occupied, sums, sums, hits, pts, pts, 4.0, 4.0, 0.0, 2.0)
     # Maxima of window_maxima's shape and type, not from it: it imports scipy.ndimage, which
     # costs a node that never matches wide windows 0.5 s of start-up.
     rotated, bounds = volume_bounds(np.zeros((8 + BLOCK_REACH, 8 + BLOCK_REACH)), pts, pts,
