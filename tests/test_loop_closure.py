@@ -182,3 +182,116 @@ def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_d
     est = np.array([p[1:] for p in agent.trajectory])
     rmse = float(np.sqrt(np.mean(np.sum((est[:, :2] - truth[:len(est), :2]) ** 2, axis=1))))
     assert rmse < 0.35
+
+
+def _room_walls(half_x_m: float, half_y_m: float, step_m: float = 0.01):
+    """Points along the four walls of a rectangle centred on the origin [m]."""
+    xs = np.arange(-half_x_m, half_x_m, step_m)
+    ys = np.arange(-half_y_m, half_y_m, step_m)
+    x = np.concatenate([xs, xs, np.full_like(ys, -half_x_m), np.full_like(ys, half_x_m)])
+    y = np.concatenate([np.full_like(xs, -half_y_m), np.full_like(xs, half_y_m), ys, ys])
+    return x, y
+
+
+def _seen_from(pose, x, y, every: int, rng):
+    """The wall points in the frame of pose, every n-th, with 5 mm of range-like noise."""
+    from gridmap.transform import apply
+    px, py = apply(invert(pose), x[::every], y[::every])
+    return px + rng.normal(0, 0.005, px.size), py + rng.normal(0, 0.005, py.size)
+
+
+def test_refining_a_loop_match_on_the_walls_lands_within_millimetres():
+    """The likelihood field peaks on cell centres; fitting to where the hits fell does not."""
+    from gridmap.matching import PointsField
+    rng = np.random.default_rng(5)
+    x, y = _room_walls(3.013, 2.021)  # walls 1-2 cm off the 5 cm cells' centres
+    field = PointsField(x, y, 0.05, 1.5, 1.0)
+    true = (0.37, -0.22, 0.03)
+    corner = (x < -2.9) | (y < -1.9)  # the scan sees two walls: their biases do not cancel
+    px, py = _seen_from(true, x[corner], y[corner], 5, rng)
+    guess = (true[0] + 0.06, true[1] - 0.04, true[2] + 0.01)
+    coarse, score, _ = field.match(px, py, guess, 0.3, math.radians(3.0), math.radians(0.5))
+    fine, near = field.refine(px, py, coarse, 0.05, 0.03)
+    assert score > 0.6 and near > 0.95
+    coarse_off = math.dist(coarse[:2], true[:2])
+    fine_off = math.dist(fine[:2], true[:2])
+    assert fine_off < 0.003 and abs(wrap_angle(fine[2] - true[2])) < math.radians(0.1)
+    assert fine_off < coarse_off / 2
+
+
+def test_a_corridor_pins_a_loop_across_it_and_barely_along_it():
+    from agents.loop_closure import _scaled_information
+    from gridmap.matching import PointsField
+    rng = np.random.default_rng(6)
+    xs = np.arange(-6.0, 6.0, 0.01)
+    x, y = np.concatenate([xs, xs]), np.concatenate([np.full_like(xs, -1.0),
+                                                     np.full_like(xs, 1.0)])
+    corridor = PointsField(x, y, 0.05, 1.5, 1.0)
+    pose = (0.4, 0.1, 0.0)
+    px, py = _seen_from(pose, x, y, 5, rng)
+    H = corridor.information(px, py, pose)[:2, :2]
+    assert H[1, 1] > 100 * H[0, 0]  # across (y) against along (x)
+    info = _scaled_information(H, 0.03, 30.0)
+    sigmas = 1 / np.sqrt(np.linalg.eigvalsh(info))
+    assert sigmas == pytest.approx([0.9, 0.03], rel=1e-6)  # along capped at 30 x 3 cm
+    rx, ry = _room_walls(3.013, 2.021)
+    room = PointsField(rx, ry, 0.05, 1.5, 1.0)
+    qx, qy = _seen_from(pose, rx, ry, 5, rng)
+    Hr = room.information(qx, qy, pose)[:2, :2]
+    assert Hr[0, 0] > 0.3 * Hr[1, 1] and Hr[1, 1] > 0.3 * Hr[0, 0]  # a room pins both
+
+
+def _ring_path(side_m: float, margin_m: float, step_m: float, turn_rad: float, laps: int):
+    """Poses around a square (its corners at margin_m and side_m - margin_m), straight at
+    step_m per tick, turning on the spot at the corners by turn_rad per tick."""
+    lo, hi = margin_m, side_m - margin_m
+    corners = [(lo, lo), (hi, lo), (hi, hi), (lo, hi)]
+    out = []
+    for _ in range(laps):
+        for c in range(4):
+            (x0, y0), (x1, y1) = corners[c], corners[(c + 1) % 4]
+            heading = c * math.pi / 2
+            n = int(round(math.dist((x0, y0), (x1, y1)) / step_m))
+            out += [(x0 + (x1 - x0) * t / n, y0 + (y1 - y0) * t / n, wrap_angle(heading))
+                    for t in range(n)]
+            out += [(x1, y1, wrap_angle(heading + turn_rad * t))
+                    for t in range(int(round(math.pi / 2 / turn_rad)))]
+    return out
+
+
+def test_the_pose_graph_done_ahead_is_the_one_done_in_the_tick():
+    """update_ahead then update gives what update alone gives, loops and rebuilt maps too."""
+    from agents.local_slam import LocalSlam
+    from gridmap.scoring import TruthRaster
+    from sim.odometry import Odometry
+    from sim.scene import Scene
+    occ = np.zeros((400, 400), bool)  # a 3 m wide corridor around a 14 x 14 m block
+    occ[:2, :] = occ[-2:, :] = occ[:, :2] = occ[:, -2:] = True
+    occ[60:340, 60:340] = True  # bare walls: the scan matcher slides along the corridor
+    scene = Scene(TruthRaster(occ, 0.05, 0, 0), 1, 0.2)
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    path = _ring_path(20.0, 1.5, 0.05, math.radians(5.0), 2)[:1800]  # back past the start
+    odometer = Odometry((0.05, 0.01, 0.05, 0.01), np.random.default_rng(1))
+    lidar = np.random.default_rng(2)
+    inline, ahead = LocalSlam(AgentConfig()), LocalSlam(AgentConfig())
+    rebuilt_inline, rebuilt_ahead = [], []
+    for k, pose in enumerate(path):
+        if k:
+            odometer.update(path[k - 1], pose)
+        scene.place([pose])
+        ranges = scene.cast([pose], angles, 10.0, False)[0]
+        ranges = np.where(ranges < 10.0, ranges + lidar.normal(0, 0.01, ranges.size), ranges)
+        scan = Scan("r0", k, ranges.astype(np.float32), float(angles[0]),
+                    float(angles[1] - angles[0]), 10.0, odometer.pose)
+        before = ahead.pose
+        ahead.update_ahead(scan)
+        assert ahead.pose == before  # the last tick's until this tick's update
+        got = ahead.update(scan, odometer.pose), inline.update(scan, odometer.pose)
+        assert ahead.pose == inline.pose
+        for out, grid in zip((rebuilt_ahead, rebuilt_inline), got, strict=True):
+            if grid is not None:
+                out.append(grid["value"].copy())
+    scene.close()
+    assert inline.loops_closed > 0 and inline.map_rebuilds > 0
+    assert (ahead.loops_closed, ahead.map_rebuilds) == (inline.loops_closed, inline.map_rebuilds)
+    assert all(np.array_equal(a, b) for a, b in zip(rebuilt_ahead, rebuilt_inline, strict=True))
