@@ -14,7 +14,6 @@ import numpy as np
 
 from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
 from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
-from gridmap.frontiers import extract_frontiers
 from gridmap.grid import GridSpec, nonzero_box, robot_grid
 from gridmap.raycast import ScanIntegrator
 from gridmap.transform import Pose2, apply, compose, invert
@@ -448,16 +447,33 @@ class Merger:
             block = classes[r0:r1, c0:c1]
             block[disc & (block == OCCUPIED)] = FREE
 
-    def frontier_cells(self) -> int:
+    def frontier_cells(self) -> dict[str, int]:
         """Cells of the frontiers (clusters of at least frontier_min_cells) on the global map:
-        0 when it is truly explored."""
+        "reachable", those a robot of its cluster has a path to (0 when it is truly explored),
+        and "unreachable", those none has (free cells that rays left inside the outline of a
+        piece of furniture, beside its unknown inside). With no robot position known, every
+        frontier counts as reachable."""
         self._fuse()
+        c = self.config
         fusion = self.fusion
-        box = known_box(fusion.grid["nknown"], margin=1, align=1)
+        box = known_box(fusion.grid["nknown"], margin=2 * c.planning_factor,
+                        align=c.planning_factor)
         if box is None:
-            return 0
-        found = extract_frontiers(fusion.classes(box), self.config.frontier_min_cells)
-        return sum(f.size for f in found)
+            return {"reachable": 0, "unreachable": 0}
+        i0, j0 = fusion.grid.i0 + box[2], fusion.grid.j0 + box[0]
+        classes = fusion.classes(box)
+        main = self.graph.main.members
+        robots_xy = {r: xy for r in self.robots if r in main and r not in self.lost
+                     and (xy := self.global_xy(r)) is not None}
+        self._clear_robot_bodies(classes, robots_xy, i0, j0)
+        frontiers, cands = frontier_candidates(
+            classes, i0, j0, c.resolution_m, robots_xy, c.frontier_min_cells,
+            c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
+        reached = {x.frontier for found in cands.values() for x in found}
+        reachable = sum(f.size for k, f in enumerate(frontiers)
+                        if k in reached or not robots_xy)
+        return {"reachable": reachable,
+                "unreachable": sum(f.size for f in frontiers) - reachable}
 
     def _map_update(self, k: int) -> MapUpdate:
         """Changed cells of the global map since the last update (possibly none)."""

@@ -397,13 +397,19 @@ def _facts(merger: Merger, bus: Bus, bad: BadMessages, inbound: ByteCounter,
             "flips_deferred": merger.flips_deferred,
             "set_aside_lifts": merger.set_aside_lifts,
             "idle_with_frontier_s": merger.idle_with_frontier_s,
-            "frontier_cells_at_end": merger.frontier_cells(),
+            **_frontier_facts(merger.frontier_cells()),
             "robots_lost": dict(merger.lost),
             "downlink": {r: link.facts() for r, link in links.items()}}
 
 
+def _frontier_facts(cells: dict[str, int]) -> dict[str, int]:
+    return {"frontier_cells_at_end": cells["reachable"],
+            "frontier_cells_unreachable_at_end": cells["unreachable"]}
+
+
 # Facts of the merger's final state, not counts: after a restart the restarted merger's hold.
-_STATE_FACTS = ("overlap_ratio", "clusters", "frontier_cells_at_end")
+_STATE_FACTS = ("overlap_ratio", "clusters", "frontier_cells_at_end",
+                "frontier_cells_unreachable_at_end")
 
 
 def add_facts(before: dict, after: dict) -> dict:

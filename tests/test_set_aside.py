@@ -6,11 +6,12 @@ and 3), each giving it up only after 40 s or more. A target sent to a robot stan
 set aside for that robot only: robots started together on that plan (seed 4) reached such
 targets among each other's shadows, banned them for all and ended "explored" at 0.07 coverage."""
 
-from test_goal_flips import J0, J1, corridor_delta
+import numpy as np
+from test_goal_flips import FREE_LO, J0, J1, WALL_LO, corridor_delta
 
 from merger.config import MergerConfig
 from merger.merger import Merger
-from transport.messages import PoseEstimate, Status
+from transport.messages import Delta, PoseEstimate, Status
 
 TICK_S = 0.1
 EVERY = 10  # ticks per assignment round at assign_period_s = 1 s
@@ -135,4 +136,31 @@ def test_a_robot_left_without_a_goal_beside_a_reachable_frontier_counts_as_idle(
     for _ in range(3):
         team.round()
     assert team.merger.idle_with_frontier_s == {"r0": 0.0, "r1": 3.0}
-    assert team.merger.frontier_cells() == 2 * (J1 - J0 + 2)
+    assert team.merger.frontier_cells() == {"reachable": 2 * (J1 - J0 + 2), "unreachable": 0}
+
+
+def furniture_outline_delta(seq: int) -> Delta:
+    """Beside the corridor, beyond its top wall: a 12 x 12 cell box whose wall ring holds a
+    ring of free cells round an unknown 8 x 8 inside, as rays that went a cell into a piece
+    of furniture leave it. Its free ring is a frontier of 32 cells (corners have no unknown
+    4-neighbour) that no robot can reach."""
+    n = 12
+    r, c = np.mgrid[:n, :n]
+    ring = np.minimum(np.minimum(r, n - 1 - r), np.minimum(c, n - 1 - c))  # 0 at the edge
+    keep = ring <= 1
+    value = np.where(ring == 0, WALL_LO, FREE_LO)[keep]
+    return Delta("r0", seq, seq, (0.0, 0.0, 0.0), 0, J1 + 3, n, n,
+                 np.flatnonzero(keep.ravel()).astype(np.int64), value.astype(np.int16),
+                 np.ones(value.size, bool), value_type="i2")
+
+
+def test_a_frontier_no_robot_can_reach_is_counted_apart():
+    """frontier_cells: the inside of a box outline is a frontier, but not one a robot in a
+    closed corridor (or an open one) can reach; the corridor's open end is."""
+    merger = Merger(["r0"], MergerConfig(strategy="nearest"), TICK_S, {"r0": (0.0, 0.0, 0.0)})
+    merger.on_delta(corridor_delta(1, 0.0, b_open=False, a_open=False))
+    merger.on_delta(furniture_outline_delta(2))
+    merger.on_pose(PoseEstimate("r0", 10, (0.0, 0.0, 0.0)))
+    assert merger.frontier_cells() == {"reachable": 0, "unreachable": 32}
+    merger.on_delta(corridor_delta(3, 0.0, b_open=False, a_open=True))
+    assert merger.frontier_cells() == {"reachable": J1 - J0 + 2, "unreachable": 32}
