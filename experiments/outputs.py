@@ -89,9 +89,9 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "goal_flips_deferred": merger_facts["flips_deferred"],
         "set_aside_lifts": merger_facts["set_aside_lifts"],
         # Invariants of exploration: seconds each robot held no goal while a frontier was
-        # reachable for it, and frontier cells a robot could reach left on the merged map at
-        # the end (0 when a run that ends "explored" truly explored its world); beside them,
-        # those no robot can reach (inside the outlines of furniture).
+        # reachable for it, and frontier cells left on the merged map at the end (0 when a run
+        # that ends "explored" truly explored its world), with how many of them no robot has
+        # a path to (furniture outlines, or rooms behind a doorway the map closed).
         "idle_with_frontier_s": {r: round(merger_facts["idle_with_frontier_s"].get(r, 0.0), 3)
                                  for r in robots},
         "frontier_cells_at_end": merger_facts["frontier_cells_at_end"],

@@ -403,7 +403,7 @@ def _facts(merger: Merger, bus: Bus, bad: BadMessages, inbound: ByteCounter,
 
 
 def _frontier_facts(cells: dict[str, int]) -> dict[str, int]:
-    return {"frontier_cells_at_end": cells["reachable"],
+    return {"frontier_cells_at_end": cells["reachable"] + cells["unreachable"],
             "frontier_cells_unreachable_at_end": cells["unreachable"]}
 
 
