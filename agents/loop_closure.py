@@ -9,7 +9,9 @@ node; consecutive nodes are tied by the step the matcher estimated; every submap
 form a submap (their hits in the frame of the first one, frozen). Every try_every_scans nodes
 the newest scan is matched against the old submaps near its estimate, in a window that grows
 with the path travelled since the submap (drift grows with it); the best match scoring at least
-min_score, and min_margin more than anywhere apart from it, is a loop candidate.
+min_score, and min_margin more than anywhere apart from it, fitted point to line to the
+submap's walls (PointsField.refine: the field alone is off by up to half a cell), is a loop
+candidate, pinned in x and y as firmly as those walls pin each direction.
 
 A candidate is trusted only when others agree with it: every pair of candidates is tested for
 pairwise consistency (gridmap.consistency: the cycle of the two loops and the chains of matched
@@ -17,7 +19,7 @@ steps between their ends must close within the chains' drift), and the loop edge
 are the largest set of candidates that all agree with each other, once it holds min_agreeing of
 them. A wrong loop (a corridor's twin, a repeated room) agrees with few and is dropped, however
 well it scored; a set that a new candidate outgrows is dropped too. The graph is then optimised
-(scipy least_squares, Huber loss). Node 0 stays fixed: the robot's own frame does not move.
+(gtsam's Levenberg-Marquardt, Huber loss). Node 0 stays fixed: the robot's own frame does not move.
 
 Measured offline on the thirds of the Intel log (raw odometry, the recent-scans matcher):
 position RMSE against the corrected poses 1.30 / 1.07 / 0.95 m without loop closure, 0.20 /
