@@ -130,11 +130,11 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
     import time
 
     out = tmp_path / "run"
-    config = tmp_path / "small.toml"
-    config.write_text("[sim]\nworld_size_m = [14.0, 10.0]\n")
-    # each node its own process, found by its command line
-    proc = fleetmap_cli("run", "--config", str(config), "--robots", "2", "--max-sim-time",
-                        "40", "--out", str(out), "--quiet", FLEETMAP_NODE_START="exec")
+    # The default 30 x 20 m world: one robot (or two) cannot explore it in 40 s, however
+    # early the kill comes, so the run ends at max_sim_time. Each node is its own process,
+    # found by its command line.
+    proc = fleetmap_cli("run", "--robots", "2", "--max-sim-time", "40", "--out", str(out),
+                        "--quiet", FLEETMAP_NODE_START="exec")
     sim_log = out / "logs" / "sim.log"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not (
