@@ -55,6 +55,19 @@ def solve3(A, b):
 
 
 @njit(cache=True, inline="always")
+def _placed(px, py, x, y, c, s):
+    """Point (px, py) of a scan placed at pose (x, y, angle with cosine c and sine s)."""
+    return x + c * px - s * py, y + s * px + c * py
+
+
+@njit(cache=True, inline="always")
+def _placement_gradient(gx, gy, px, py, c, s):
+    """The gradient over the pose (x, y, angle) of a function of point (px, py) placed at the
+    pose (angle with cosine c and sine s), given its gradient (gx, gy) at the placed point."""
+    return np.array((gx, gy, gx * (-s * px - c * py) + gy * (c * px - s * py)))
+
+
+@njit(cache=True, inline="always")
 def _bilinear(field, fx, fy):
     """Value and gradient (d/dx, d/dy in cell units) of field at array position (fx, fy)."""
     h, w = field.shape
@@ -82,7 +95,8 @@ def _field_sums(field, px, py, x, y, th):
     total = 0.0
     residual = 0.0
     for k in range(px.shape[0]):
-        v, _, _ = _bilinear(field, x + c * px[k] - s * py[k], y + s * px[k] + c * py[k])
+        wx, wy = _placed(px[k], py[k], x, y, c, s)
+        v, _, _ = _bilinear(field, wx, wy)
         total += v
         residual += (1.0 - v) * (1.0 - v)
     return total, residual
@@ -289,8 +303,9 @@ def gauss_newton(field, px, py, x, y, th, iterations):
         c = math.cos(th)
         s = math.sin(th)
         for k in range(px.shape[0]):
-            v, gx, gy = _bilinear(field, x + c * px[k] - s * py[k], y + s * px[k] + c * py[k])
-            J = np.array((gx, gy, gx * (-s * px[k] - c * py[k]) + gy * (c * px[k] - s * py[k])))
+            wx, wy = _placed(px[k], py[k], x, y, c, s)
+            v, gx, gy = _bilinear(field, wx, wy)
+            J = _placement_gradient(gx, gy, px[k], py[k], c, s)
             e = 1.0 - v
             for i in range(3):
                 b[i] += J[i] * e
@@ -583,15 +598,14 @@ def line_information(occupied, sum_x, sum_y, hits, px, py, x, y, th, max_gap):
     c = math.cos(th)
     s = math.sin(th)
     for k in range(px.shape[0]):
-        wx = x + c * px[k] - s * py[k]
-        wy = y + s * px[k] + c * py[k]
+        wx, wy = _placed(px[k], py[k], x, y, c, s)
         qr, qc, qx, qy = _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap)
         if qr < 0:
             continue
         nx, ny = _cell_normal(occupied, sum_x, sum_y, hits, qr, qc)
         if nx == 0.0 and ny == 0.0:
             continue
-        J = np.array((nx, ny, nx * (-s * px[k] - c * py[k]) + ny * (c * px[k] - s * py[k])))
+        J = _placement_gradient(nx, ny, px[k], py[k], c, s)
         for i in range(3):
             for j in range(3):
                 H[i, j] += J[i] * J[j]
@@ -625,8 +639,7 @@ def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, ma
         used = 0
         near = 0
         for k in range(px.shape[0]):
-            wx = x + c * px[k] - s * py[k]
-            wy = y + s * px[k] + c * py[k]
+            wx, wy = _placed(px[k], py[k], x, y, c, s)
             qr, qc, qx, qy = _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap)
             if qr < 0:
                 continue
@@ -640,7 +653,7 @@ def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, ma
             if nx == 0.0 and ny == 0.0:
                 continue
             e = nx * (wx - qx) + ny * (wy - qy)
-            J = np.array((nx, ny, nx * (-s * px[k] - c * py[k]) + ny * (c * px[k] - s * py[k])))
+            J = _placement_gradient(nx, ny, px[k], py[k], c, s)
             for i in range(3):
                 b[i] -= point_weight * J[i] * e
                 for j in range(3):
