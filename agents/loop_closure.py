@@ -136,9 +136,9 @@ class LoopEdge:
     node: int
     score: float
     rival: float  # best score apart from the match
-    # The xy information of the fit in the anchor's frame, scaled so its best pinned direction
-    # has loop_sigma_m (None: loop_sigma_m both ways). Along a corridor it is much weaker.
-    xy_information: np.ndarray | None = field(default=None, compare=False, repr=False)
+    # The (3, 3) information of the edge's error when its fit shapes it (shaped_loops): x-y as
+    # the fit's walls pin them, much weaker along a corridor; None: the loop sigmas.
+    information: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 class LoopCloser:
@@ -301,9 +301,12 @@ class LoopCloser:
         fitted, near = s.hits.refine(px, py, pose, c.refine_hold_m, c.refine_sigma_m)
         if near < c.refine_min_near or math.dist(fitted[:2], pose[:2]) > c.apart_m:
             return edge, pose
-        H = s.hits.information(px, py, fitted)[:2, :2]
-        return replace(edge, xy_information=_scaled_information(
-            H, c.loop_sigma_m, c.max_sigma_ratio)), fitted
+        if not c.shaped_loops:
+            return edge, fitted
+        xy = _scaled_information(s.hits.information(px, py, fitted)[:2, :2], c.loop_sigma_m,
+                                 c.max_sigma_ratio)
+        return replace(edge, information=_edge_information(xy, fitted[2], c.loop_sigma_rad)
+                       ), fitted
 
     # --- optimisation --------------------------------------------------------------------
     def _optimise(self) -> None:
@@ -314,12 +317,8 @@ class LoopCloser:
         z = self._steps + [p for _, p in self.loops]
         w_xy = [1 / c.step_sigma_m] * (n - 1) + [1 / c.loop_sigma_m] * len(self.loops)
         w_th = [1 / c.step_sigma_rad] * (n - 1) + [1 / c.loop_sigma_rad] * len(self.loops)
-        information = {}
-        if c.shaped_loops:
-            for m, (edge, zz) in enumerate(self.loops):
-                if edge.xy_information is not None:
-                    information[n - 1 + m] = _edge_information(edge.xy_information, zz[2],
-                                                               c.loop_sigma_rad)
+        information = {n - 1 + m: edge.information for m, (edge, _) in enumerate(self.loops)
+                       if edge.information is not None}
         if c.odometry_edges:
             odo = self.odometry
             for k in range(n - 1):
