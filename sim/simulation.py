@@ -47,10 +47,7 @@ class Simulation:
         """Noisy ranges [m] of every robot, (R, N) float32; max range means no return."""
         c = self.config
         true = self.scene.cast(self.poses, self.angles, c.lidar_max_range_m, c.see_robots)
-        hit = true < c.lidar_max_range_m
-        noisy = true + self.rng.normal(0.0, c.lidar_noise_m, true.shape) * hit
-        noisy = np.where(hit, np.clip(noisy, 0.0, np.nextafter(c.lidar_max_range_m, 0)), true)
-        return noisy.astype(np.float32)
+        return noisy_ranges(true, c.lidar_max_range_m, c.lidar_noise_m, self.rng)
 
     def odometry(self, k: int) -> Pose2:
         """Robot k's odometry pose in its start frame (exact with perfect_odometry)."""
@@ -75,3 +72,13 @@ class Simulation:
 
     def close(self) -> None:
         self.scene.close()
+
+
+def noisy_ranges(true_m: np.ndarray, max_range_m: float, noise_m: float,
+                 rng: np.random.Generator) -> np.ndarray:
+    """True ranges [m] with Gaussian noise on the returns (kept short of max_range_m, which
+    means no return), as float32."""
+    hit = true_m < max_range_m
+    noisy = true_m + rng.normal(0.0, noise_m, true_m.shape) * hit
+    noisy = np.where(hit, np.clip(noisy, 0.0, np.nextafter(max_range_m, 0)), true_m)
+    return noisy.astype(np.float32)

@@ -31,6 +31,7 @@ from gridmap.scoring import Scorer, reachable_area, resample_to_truth
 from gridmap.transform import Pose2, compose, invert
 from sim.odometry import Odometry
 from sim.scene import Scene
+from sim.simulation import noisy_ranges
 from sim.worlds import World, load_world
 from transport.messages import Scan
 
@@ -72,11 +73,8 @@ def run_local_slam(config: RunConfig, world: World, true_world: np.ndarray, star
             pose = tuple(true_world[k])
             scene.place([pose])
             true = scene.cast([pose], angles, sim.lidar_max_range_m, False)[0]
-            hit = true < sim.lidar_max_range_m
-            noisy = true + lidar_rng.normal(0.0, sim.lidar_noise_m, true.shape) * hit
-            noisy = np.where(hit, np.clip(noisy, 0.0, np.nextafter(sim.lidar_max_range_m, 0)),
-                             true)
-            scan = Scan("r", k, noisy.astype(np.float32), amin, inc, sim.lidar_max_range_m,
+            scan = Scan("r", k, noisy_ranges(true, sim.lidar_max_range_m, sim.lidar_noise_m,
+                                             lidar_rng), amin, inc, sim.lidar_max_range_m,
                         odometer.pose)
             cast_s += time.process_time() - c0
         rebuilt = slam.update(scan, odometer.pose)
