@@ -85,10 +85,7 @@ class Agent:
                  link: LinkConfig = PERFECT_LINK, rank: int = 0):
         if config.scan_matching and model is not LOGODDS_MODEL:
             raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
-        if config.closes_loops and encoding.cells == "scans":
-            raise ValueError("agent.loop_closure rebuilds the map at corrected poses; the "
-                             "scan encoding has sent the scans at their old ones: set "
-                             "agent.loop_closure = false with run.encoding = scan")
+        config.check_sent_as(encoding.cells)
         if config.value_step > 1 and (model is not LOGODDS_MODEL or encoding.cells != "changed"):
             raise ValueError("agent.value_step > 1 quantizes log-odds cells of the sparse "
                              f"encodings, not {model.name} cells sent as {encoding.name}")

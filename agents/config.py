@@ -62,6 +62,14 @@ class AgentConfig:
         """Whether the robot closes loops: loop_closure over scan matching."""
         return self.loop_closure and self.scan_matching
 
+    def check_sent_as(self, cells: str) -> None:
+        """Refuse closing loops when the map goes out as scans (an encoding's cells "scans"):
+        each is sent once, at the pose it had then, and a loop closure moves those poses."""
+        if cells == "scans" and self.closes_loops:
+            raise ValueError("run.encoding scan sends each scan once, at the pose it had then, "
+                             "and a loop closure moves those poses: set agent.loop_closure = "
+                             "false (or agent.scan_matching = false)")
+
     def __post_init__(self) -> None:
         positive = ("resolution_m", "publish_period_s", "ack_timeout_s", "robot_radius_m",
                     "inflation_m", "replan_period_s", "lookahead_m", "goal_tolerance_m",

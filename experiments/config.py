@@ -56,10 +56,7 @@ class RunConfig:
             raise ValueError("run.cell_model: unknown starts (map alignment) need logodds")
         if model is not LOGODDS_MODEL and self.agent.scan_matching:
             raise ValueError("run.cell_model: agent.scan_matching needs logodds")
-        if encoding(self.run.encoding).cells == "scans" and self.agent.closes_loops:
-            raise ValueError("run.encoding scan sends each scan once, at the pose it had then, "
-                             "and a loop closure moves those poses: set agent.loop_closure = "
-                             "false (or agent.scan_matching = false)")
+        self.agent.check_sent_as(encoding(self.run.encoding).cells)
         self._check_link()
 
     def _check_link(self) -> None:

@@ -114,6 +114,10 @@ def test_loop_closure_and_matcher_settings_reject_bad_values():
         AgentConfig(scan_matching=True, loop_closure=False, loop_odometry_edges=True)
     with pytest.raises(ValueError, match="odometry_sigma_m"):
         LoopConfig(odometry_sigma_m=-0.1)
+    from experiments.config import RunConfig
+    with pytest.raises(ValueError, match="set agent.loop_closure = false"):
+        RunConfig().replace(run={"encoding": "scan"})
+    assert RunConfig().replace(run={"encoding": "scan"}, agent={"loop_closure": False})
 
 
 def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(data_dir):
