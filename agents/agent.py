@@ -12,24 +12,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from agents.config import AgentConfig
-from agents.local_slam import LocalSlam
-from agents.navigation import (
+from fleetmap.agents.config import AgentConfig
+from fleetmap.agents.local_slam import LocalSlam
+from fleetmap.agents.navigation import (
     TURN_IN_PLACE_RAD,
     GoalApproach,
     path_length_m,
     plan_path,
     pure_pursuit,
 )
-from agents.publishing import SNAPSHOT_CHUNK_CELLS, DeltaPublisher
-from gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
-from gridmap.grid import Grid, GridSpec, robot_grid
-from gridmap.paths import obstacle_distance_m
-from gridmap.raycast import ScanIntegrator
-from gridmap.transform import Pose2, compose, invert, wrap_angle
-from transport.encodings import ENCODINGS, Encoding
-from transport.link import PERFECT_LINK, Budget, LinkConfig
-from transport.messages import (
+from fleetmap.agents.publishing import SNAPSHOT_CHUNK_CELLS, DeltaPublisher
+from fleetmap.gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
+from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
+from fleetmap.gridmap.paths import obstacle_distance_m
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle
+from fleetmap.transport.encodings import ENCODINGS, Encoding
+from fleetmap.transport.link import PERFECT_LINK, Budget, LinkConfig
+from fleetmap.transport.messages import (
     Ack,
     Command,
     Delta,

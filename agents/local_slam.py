@@ -21,16 +21,16 @@ from dataclasses import replace
 
 import numpy as np
 
-from agents.config import AgentConfig
-from agents.loop_closure import LoopCloser, LoopConfig
-from agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
-from gridmap.cells import LOGODDS_MODEL, CellModel
-from gridmap.consistency import CycleNoise
-from gridmap.grid import Grid, GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.submaps import finished, render
-from gridmap.transform import Pose2, compose, invert, wrap_angles
-from transport.messages import Scan
+from fleetmap.agents.config import AgentConfig
+from fleetmap.agents.loop_closure import LoopCloser, LoopConfig
+from fleetmap.agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
+from fleetmap.gridmap.cells import LOGODDS_MODEL, CellModel
+from fleetmap.gridmap.consistency import CycleNoise
+from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.submaps import finished, render
+from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angles
+from fleetmap.transport.messages import Scan
 
 REBUILD_SHIFT_RAD = math.radians(0.5)  # with half a cell [m]: a correction worth a rebuild
 IDENTITY: Pose2 = (0.0, 0.0, 0.0)

@@ -35,11 +35,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from agents.scan_matching import wall_hits
-from gridmap.consistency import CycleNoise, cycle_agrees, cycle_misclosure, maximum_clique
-from gridmap.matching import PointsField
-from gridmap.pose_graph import optimise_pose_graph
-from gridmap.transform import Pose2, apply, compose, invert, moved_apart, wrap_angle
+from fleetmap.agents.scan_matching import wall_hits
+from fleetmap.gridmap.consistency import CycleNoise, cycle_agrees, cycle_misclosure, maximum_clique
+from fleetmap.gridmap.matching import PointsField
+from fleetmap.gridmap.pose_graph import optimise_pose_graph
+from fleetmap.gridmap.transform import Pose2, apply, compose, invert, moved_apart, wrap_angle
 
 
 @dataclass(frozen=True)

@@ -8,10 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridmap.cells import LOGODDS_MODEL, CellModel
-from gridmap.grid import Grid
-from gridmap.paths import shortest_costs, trace_path, traversal_costs
-from gridmap.transform import Pose2, wrap_angle
+from fleetmap.gridmap.cells import LOGODDS_MODEL, CellModel
+from fleetmap.gridmap.grid import Grid
+from fleetmap.gridmap.paths import shortest_costs, trace_path, traversal_costs
+from fleetmap.gridmap.transform import Pose2, wrap_angle
 
 TURN_IN_PLACE_RAD = 0.6  # heading error [rad] above which pure pursuit turns in place
 

@@ -11,18 +11,18 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.agent import Agent
-from agents.config import AgentConfig
-from gridmap.cells import cell_model
-from gridmap.mapio import save_cells, write_ros_map
-from gridmap.warmup import warm_kernels
-from transport.accounting import BadMessages
-from transport.bus import Bus
-from transport.codec import DecodeError
-from transport.encodings import encoding
-from transport.keys import ROBOT_HEARS, ROBOT_SENDS, Keys
-from transport.link import PERFECT_LINK, UP, Budget, LinkConfig, LinkSender
-from transport.messages import (
+from fleetmap.agents.agent import Agent
+from fleetmap.agents.config import AgentConfig
+from fleetmap.gridmap.cells import cell_model
+from fleetmap.gridmap.mapio import save_cells, write_ros_map
+from fleetmap.gridmap.warmup import warm_kernels
+from fleetmap.transport.accounting import BadMessages
+from fleetmap.transport.bus import Bus
+from fleetmap.transport.codec import DecodeError
+from fleetmap.transport.encodings import encoding
+from fleetmap.transport.keys import ROBOT_HEARS, ROBOT_SENDS, Keys
+from fleetmap.transport.link import PERFECT_LINK, UP, Budget, LinkConfig, LinkSender
+from fleetmap.transport.messages import (
     Ack,
     Clock,
     Goal,
@@ -32,8 +32,8 @@ from transport.messages import (
     Status,
     TickMarker,
 )
-from transport.network import OPEN, NetworkSettings
-from transport.settings import RunSettings, crash_tick
+from fleetmap.transport.network import OPEN, NetworkSettings
+from fleetmap.transport.settings import RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
 

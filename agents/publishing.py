@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridmap.cells import CellModel
-from gridmap.delta import (
+from fleetmap.gridmap.cells import CellModel
+from fleetmap.gridmap.delta import (
     CellPatch,
     box_patch,
     count_dirty,
@@ -18,11 +18,11 @@ from gridmap.delta import (
     mark_dirty,
     patch_from_cells,
 )
-from gridmap.grid import NEVER_SENT, Grid, nonzero_box
-from gridmap.transform import Pose2
-from transport.encodings import Encoding
-from transport.link import Budget
-from transport.messages import Ack, Delta
+from fleetmap.gridmap.grid import NEVER_SENT, Grid, nonzero_box
+from fleetmap.gridmap.transform import Pose2
+from fleetmap.transport.encodings import Encoding
+from fleetmap.transport.link import Budget
+from fleetmap.transport.messages import Ack, Delta
 
 SNAPSHOT_CHUNK_CELLS = 100_000  # cells per snapshot reply (a few hundred kB at most)
 

@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.matching import (
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.matching import (
     PointsField,
     correlative_search,
     likelihood_field,
@@ -36,8 +36,8 @@ from gridmap.matching import (
     point_to_line,
     pose_prior,
 )
-from gridmap.raycast import ScanIntegrator
-from gridmap.transform import Pose2, apply, moved_apart, wrap_angle
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.transform import Pose2, apply, moved_apart, wrap_angle
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from experiments.sweep import SEED_AXIS, mean_interval
+from fleetmap.experiments.sweep import SEED_AXIS, mean_interval
 
 ROBOTS_AXIS = "run.robots"
 STRATEGY_AXIS = "merger.strategy"

@@ -1,11 +1,11 @@
 """The Python API: the same runs as `fleetmap run`, from a script or a notebook.
 
-    from experiments.api import run
+    from fleetmap.experiments.api import run
     result = run(None, run={"robots": ["r0", "r1"], "out_dir": "out"}, sim={"world": "maze"})
     result.metrics["coverage"], result.map_yaml
     run(None, rerun="save", run={"out_dir": "out"})  # also out/recording.rrd (fleetmap[rerun])
 
-    from experiments.api import sweep
+    from fleetmap.experiments.api import sweep
     result = sweep("experiments/scenarios/smoke.toml", out="out/smoke", jobs=1)
     result.rows  # one dict per run: axis values and metrics, as in results.csv
 """
@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from experiments.config import RunConfig, load_config
-from experiments.orchestrator import RunResult, run_experiment
-from experiments.sweep import SweepResult, load_scenario, parse_shard, run_sweep
+from fleetmap.experiments.config import RunConfig, load_config
+from fleetmap.experiments.orchestrator import RunResult, run_experiment
+from fleetmap.experiments.sweep import SweepResult, load_scenario, parse_shard, run_sweep
 
 
 def run(config: RunConfig | str | Path | None = None, progress: bool = False,

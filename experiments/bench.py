@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.config import RunConfig
-from experiments.data import data_dir
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.warmup import warm_kernels
-from sim.carmen import flaser_angles, read_carmen
-from transport.overhead import measure_overhead
+from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.data import data_dir
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.warmup import warm_kernels
+from fleetmap.sim.carmen import flaser_angles, read_carmen
+from fleetmap.transport.overhead import measure_overhead
 
 N_SCANS = 50
 LOG_MAX_RANGE_M = 20.0  # mapping cap for the real log (its no-return codes are 50-82 m)
@@ -61,9 +61,9 @@ def log_scans(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def _lidar_rate() -> float:
-    from sim.config import SimConfig
-    from sim.simulation import Simulation
-    from sim.worlds import depot_starts, load_world
+    from fleetmap.sim.config import SimConfig
+    from fleetmap.sim.simulation import Simulation
+    from fleetmap.sim.worlds import depot_starts, load_world
 
     world = load_world("office")
     config = SimConfig()
@@ -80,8 +80,8 @@ def _lidar_rate() -> float:
 def _run_figures(out: Path, run_seconds: float, robots: int) -> dict:
     """A run of the default world at the default rates with `robots` robots: ticks/s, the
     real-time factor, and the recorded deltas' bytes per changed cell."""
-    from experiments.api import run
-    from transport.messages import Delta
+    from fleetmap.experiments.api import run
+    from fleetmap.transport.messages import Delta
 
     result = run(RunConfig(), run={"out_dir": str(out),
                                    "robots": [f"r{k}" for k in range(robots)]},
@@ -110,7 +110,7 @@ def _run_figures(out: Path, run_seconds: float, robots: int) -> dict:
 def _exact_odometry_run_figure(out: Path, run_seconds: float, robots: int) -> dict:
     """The same run with exact odometry and no scan matching (sim.perfect_odometry = true),
     as the committed sweeps that ask for it run."""
-    from experiments.api import run
+    from fleetmap.experiments.api import run
 
     run(RunConfig(), run={"out_dir": str(out), "robots": [f"r{k}" for k in range(robots)]},
         sim={"max_sim_time_s": run_seconds, "perfect_odometry": True},

@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _cmd_run(args) -> int:
-    from experiments.api import run
+    from fleetmap.experiments.api import run
 
     overrides: dict = {"out_dir": str(args.out)}
     sim: dict = {}
@@ -272,7 +272,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from experiments.sweep import collect, load_scenario, parse_shard, run_sweep
+    from fleetmap.experiments.sweep import collect, load_scenario, parse_shard, run_sweep
 
     if args.collect:
         if args.out is None:
@@ -295,8 +295,8 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_replay(args) -> int:
-    from experiments.config import config_sets, load_config
-    from experiments.replay import replay
+    from fleetmap.experiments.config import config_sets, load_config
+    from fleetmap.experiments.replay import replay
 
     config = load_config(args.config).replace(run={"out_dir": str(args.out)})
     # A config file that sets agent.scan_matching decides it; else only odometry poses match.
@@ -313,7 +313,7 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_score(args) -> int:
-    from experiments.scoring_cli import score_files
+    from fleetmap.experiments.scoring_cli import score_files
 
     print(json.dumps(score_files(args.map, args.run, args.truth, args.starts, args.frame,
                                  args.robot_radius), indent=2))
@@ -321,7 +321,7 @@ def _cmd_score(args) -> int:
 
 
 def _cmd_export(args) -> int:
-    from experiments.export import export_map
+    from fleetmap.experiments.export import export_map
 
     print(json.dumps(export_map(args.run_dir, args.out, args.robot, args.frame, args.mode),
                      indent=2))
@@ -329,7 +329,7 @@ def _cmd_export(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from experiments.bench import run_benchmarks
+    from fleetmap.experiments.bench import run_benchmarks
 
     print(json.dumps(run_benchmarks(args.out, args.run_seconds, args.robots), indent=2))
     return 0
@@ -338,14 +338,14 @@ def _cmd_bench(args) -> int:
 def _node_config(args):
     """A node's configuration: its --config file, or the run's as its sim serves it, joined
     through --router (this host's [network] and output folder replace the sim's)."""
-    from experiments.config import load_config
+    from fleetmap.experiments.config import load_config
 
     if args.config is not None:
         return load_config(args.config)
     if not getattr(args, "router", None) or not getattr(args, "run_id", None):
         raise ValueError("a node needs --config, or --router and --run-id to fetch the run's")
-    from experiments.config import config_from_toml, write_config
-    from transport.network import NetworkSettings, fetch_config
+    from fleetmap.experiments.config import config_from_toml, write_config
+    from fleetmap.transport.network import NetworkSettings, fetch_config
 
     network = _joining_network(args)
     node_id = getattr(args, "id", None) or args.command
@@ -358,7 +358,7 @@ def _node_config(args):
 
 
 def _cmd_sim(args) -> int:
-    from sim.node import run_sim
+    from fleetmap.sim.node import run_sim
 
     c = _node_config(args)
     # With a coverage stop the sim waits for the monitor's verdict on each map update.
@@ -368,7 +368,7 @@ def _cmd_sim(args) -> int:
 
 
 def _cmd_merger(args) -> int:
-    from merger.node import run_merger
+    from fleetmap.merger.node import run_merger
 
     c = _node_config(args)
     return run_merger(c.run, c.merger, c.sim.tick_s, c.link, restart=args.restart,
@@ -376,7 +376,7 @@ def _cmd_merger(args) -> int:
 
 
 def _cmd_agent(args) -> int:
-    from agents.node import run_agent
+    from fleetmap.agents.node import run_agent
 
     c = _node_config(args)
     return run_agent(c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks, c.link,
@@ -384,10 +384,10 @@ def _cmd_agent(args) -> int:
 
 
 def _cmd_router(args) -> int:
-    from experiments.config import load_config
-    from transport.bus import run_router
-    from transport.keys import Keys
-    from transport.network import OPEN, router_config
+    from fleetmap.experiments.config import load_config
+    from fleetmap.transport.bus import run_router
+    from fleetmap.transport.keys import Keys
+    from fleetmap.transport.network import OPEN, router_config
 
     if args.config is None:
         conf = router_config(OPEN, [args.listen], None, ())
@@ -406,8 +406,8 @@ def _cmd_router(args) -> int:
 
 
 def _cmd_credentials(args) -> int:
-    from transport.network import write_credentials
-    from transport.settings import fleet_nodes
+    from fleetmap.transport.network import write_credentials
+    from fleetmap.transport.settings import fleet_nodes
 
     path = write_credentials(args.out, fleet_nodes(_ids(args.robots)))
     print(f"credentials: {path} (give each host the file, or only its own line)")
@@ -415,9 +415,9 @@ def _cmd_credentials(args) -> int:
 
 
 def _cmd_certs(args) -> int:
-    from transport.certs import make_certificates
-    from transport.network import ROUTER
-    from transport.settings import fleet_nodes
+    from fleetmap.transport.certs import make_certificates
+    from fleetmap.transport.network import ROUTER
+    from fleetmap.transport.settings import fleet_nodes
 
     nodes = [ROUTER, *fleet_nodes(_ids(args.robots))]
     folder = make_certificates(args.out, nodes, tuple(_ids(args.hosts)))

@@ -12,14 +12,14 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from agents.config import AgentConfig
-from gridmap.cells import LOGODDS_MODEL, cell_model
-from merger.config import MergerConfig
-from sim.config import SimConfig
-from transport.encodings import encoding
-from transport.link import LinkConfig
-from transport.network import NetworkSettings
-from transport.settings import RunSettings, dump_toml, from_table, to_table
+from fleetmap.agents.config import AgentConfig
+from fleetmap.gridmap.cells import LOGODDS_MODEL, cell_model
+from fleetmap.merger.config import MergerConfig
+from fleetmap.sim.config import SimConfig
+from fleetmap.transport.encodings import encoding
+from fleetmap.transport.link import LinkConfig
+from fleetmap.transport.network import NetworkSettings
+from fleetmap.transport.settings import RunSettings, dump_toml, from_table, to_table
 
 TABLES = ("run", "sim", "agent", "merger", "link", "network")
 

@@ -6,11 +6,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from experiments.config import load_config
-from experiments.outputs import crop_to_known
-from gridmap.cells import cell_model, classify
-from gridmap.export import to_world, write_scale_map
-from gridmap.mapio import load_cells, load_npz, write_ros_map
+from fleetmap.experiments.config import load_config
+from fleetmap.experiments.outputs import crop_to_known
+from fleetmap.gridmap.cells import cell_model, classify
+from fleetmap.gridmap.export import to_world, write_scale_map
+from fleetmap.gridmap.mapio import load_cells, load_npz, write_ros_map
 
 FRAMES = ("own", "world")
 MODES = ("trinary", "scale")

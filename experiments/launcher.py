@@ -9,7 +9,7 @@ zygote pays it once per run and forks each node in milliseconds.
 The zygote is started per run with the nodes' environment (so settings read at import, such as
 NUMBA_NUM_THREADS or NPY_DISABLE_CPU_FEATURES, are the run's), and forks only while it is
 alone: no Python thread, no Zenoh session, nothing opened yet. A forked node is the process the
-command `python -m experiments.cli ROLE ...` would have been: same code, same configuration, same
+command `python -m fleetmap ROLE ...` would have been: same code, same configuration, same
 outputs. Its CPU time (`compute_s` in metrics.json) counts from the fork.
 
 FLEETMAP_NODE_START=exec starts every node as its own interpreter instead (the default where
@@ -49,7 +49,7 @@ def node_start_mode() -> str:
 
 
 class ExecLauncher:
-    """Every node a fresh interpreter: `python -P -m experiments.cli ARGV`."""
+    """Every node a fresh interpreter: `python -P -m fleetmap ARGV`."""
 
     def __init__(self, python_argv: list[str], env: dict[str, str]):
         self.python_argv = python_argv
@@ -57,7 +57,7 @@ class ExecLauncher:
 
     def start(self, argv: list[str], log_path: Path) -> subprocess.Popen:
         with open(log_path, "w") as log_file:  # the child holds its own copy
-            proc = subprocess.Popen([*self.python_argv, "-m", "experiments.cli", *argv],
+            proc = subprocess.Popen([*self.python_argv, "-m", "fleetmap", *argv],
                                     stdout=log_file, stderr=subprocess.STDOUT, env=self.env,
                                     start_new_session=True)
         proc.log_path = log_path  # type: ignore[attr-defined]
@@ -95,7 +95,7 @@ class ForkLauncher:
 
     def __init__(self, python_argv: list[str], env: dict[str, str], log_path: Path):
         with open(log_path, "w") as log_file:
-            self.proc = subprocess.Popen([*python_argv, "-m", "experiments.launcher"],
+            self.proc = subprocess.Popen([*python_argv, "-m", "fleetmap.experiments.launcher"],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          stderr=log_file, env=env, start_new_session=True)
         self.log_path = log_path
@@ -108,7 +108,7 @@ class ForkLauncher:
         self._reader.start()
 
     def start(self, argv: list[str], log_path: Path) -> ForkedNode:
-        """Fork `experiments.cli ARGV` with its output into log_path; waits for its pid (the
+        """Fork `fleetmap ARGV` with its output into log_path; waits for its pid (the
         first call waits for the zygote's imports and kernel loading)."""
         assert self.proc.stdin is not None
         try:
@@ -178,7 +178,7 @@ def make_launcher(python_argv: list[str], env: dict[str, str], log_dir: Path
                   ) -> Launcher:
     """The launcher FLEETMAP_NODE_START asks for (README: Benchmarks, start-up)."""
     if node_start_mode() == "exec":
-        from gridmap.warmup import warm_kernels
+        from fleetmap.gridmap.warmup import warm_kernels
 
         warm_kernels()  # fill the numba cache here once, not in N + 2 interpreters at once
         return ExecLauncher(python_argv, env)
@@ -189,11 +189,11 @@ def make_launcher(python_argv: list[str], env: dict[str, str], log_dir: Path
 
 def _preload() -> None:
     """Import every node's modules and load the numba kernels they share."""
-    import agents.node  # noqa: F401
-    import experiments.cli  # noqa: F401
-    import merger.node  # noqa: F401
-    import sim.node  # noqa: F401
-    from gridmap.warmup import warm_kernels
+    import fleetmap.agents.node  # noqa: F401
+    import fleetmap.experiments.cli  # noqa: F401
+    import fleetmap.merger.node  # noqa: F401
+    import fleetmap.sim.node  # noqa: F401
+    from fleetmap.gridmap.warmup import warm_kernels
 
     warm_kernels()
     if threading.active_count() != 1:  # forking a process with threads is not safe
@@ -202,7 +202,7 @@ def _preload() -> None:
 
 
 def _run_child(argv: list[str], log_path: str) -> None:
-    """In the forked child: become the node `experiments.cli ARGV`, then exit with its code."""
+    """In the forked child: become the node `fleetmap ARGV`, then exit with its code."""
     code = 1
     try:
         os.setsid()  # its own process group, as start_new_session gives an exec'd node
@@ -217,7 +217,7 @@ def _run_child(argv: list[str], log_path: str) -> None:
         _name_process(argv)
         import logging
 
-        from experiments.cli import main
+        from fleetmap.experiments.cli import main
         sys.argv = ["fleetmap", *argv]
         try:
             code = main(argv)

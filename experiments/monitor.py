@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridmap.cells import UNKNOWN, classify
-from gridmap.grid import Grid, GridSpec
-from gridmap.scoring import Scorer, TruthRaster, truth_cells_in_map
-from gridmap.transform import Pose2
-from transport.messages import MapUpdate
+from fleetmap.gridmap.cells import UNKNOWN, classify
+from fleetmap.gridmap.grid import Grid, GridSpec
+from fleetmap.gridmap.scoring import Scorer, TruthRaster, truth_cells_in_map
+from fleetmap.gridmap.transform import Pose2
+from fleetmap.transport.messages import MapUpdate
 
 
 class MapMirror:

@@ -15,22 +15,22 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments.config import RunConfig, write_config
-from experiments.data import resolve_world
-from experiments.environment import environment_record
-from experiments.launcher import Launcher, Node, kill_node, make_launcher
-from experiments.monitor import Monitor
-from experiments.outputs import write_outputs
-from experiments.recorder import Recorder, check_mode
-from gridmap.scoring import reachable_area
-from sim.motion import check_starts
-from sim.worlds import World, depot_starts, load_world, spread_starts
-from transport.bus import Bus, free_tcp_port
-from transport.codec import DecodeError
-from transport.keys import Keys
-from transport.messages import Clock, MapUpdate, Verdict
-from transport.network import write_credentials
-from transport.settings import MERGER, MONITOR, SIM, fleet_nodes
+from fleetmap.experiments.config import RunConfig, write_config
+from fleetmap.experiments.data import resolve_world
+from fleetmap.experiments.environment import environment_record
+from fleetmap.experiments.launcher import Launcher, Node, kill_node, make_launcher
+from fleetmap.experiments.monitor import Monitor
+from fleetmap.experiments.outputs import write_outputs
+from fleetmap.experiments.recorder import Recorder, check_mode
+from fleetmap.gridmap.scoring import reachable_area
+from fleetmap.sim.motion import check_starts
+from fleetmap.sim.worlds import World, depot_starts, load_world, spread_starts
+from fleetmap.transport.bus import Bus, free_tcp_port
+from fleetmap.transport.codec import DecodeError
+from fleetmap.transport.keys import Keys
+from fleetmap.transport.messages import Clock, MapUpdate, Verdict
+from fleetmap.transport.network import write_credentials
+from fleetmap.transport.settings import MERGER, MONITOR, SIM, fleet_nodes
 
 log = logging.getLogger(__name__)
 SHUTDOWN_GRACE_S = 60.0
@@ -187,8 +187,8 @@ PYTHON_ARGV = [sys.executable, "-P"]
 
 
 def fleetmap_command(*args: str) -> list[str]:
-    """`python -m experiments.cli ARGS` for a child process."""
-    return [*PYTHON_ARGV, "-m", "experiments.cli", *args]
+    """`python -m fleetmap ARGS` for a child process."""
+    return [*PYTHON_ARGV, "-m", "fleetmap", *args]
 
 
 def fleetmap_env(**extra: str) -> dict[str, str]:

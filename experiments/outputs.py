@@ -10,16 +10,16 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from experiments.config import RunConfig
-from experiments.monitor import Monitor
-from gridmap.cells import FREE, OCCUPIED, classify
-from gridmap.grid import nonzero_box
-from gridmap.mapio import load_npz, same_cells, write_ros_map
-from gridmap.scoring import resample_to_truth
-from gridmap.transform import Pose2, compose, invert, wrap_angles
-from sim.motion import path_length
-from sim.worlds import World
-from transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
+from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.monitor import Monitor
+from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
+from fleetmap.gridmap.grid import nonzero_box
+from fleetmap.gridmap.mapio import load_npz, same_cells, write_ros_map
+from fleetmap.gridmap.scoring import resample_to_truth
+from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angles
+from fleetmap.sim.motion import path_length
+from fleetmap.sim.worlds import World
+from fleetmap.transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
 
 COVERAGE_LEVELS = ("0.90", "0.95", "0.99")
 # metrics.json fields that depend on the machine; everything else is fixed by config and seed.

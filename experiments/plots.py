@@ -18,9 +18,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments.analysis import ROBOTS_AXIS, speedup, time_to  # noqa: E402
-from experiments.data import DATA_PREFIX  # noqa: E402
-from experiments.sweep import SEED_AXIS, mean_interval  # noqa: E402
+from fleetmap.experiments.analysis import ROBOTS_AXIS, speedup, time_to  # noqa: E402
+from fleetmap.experiments.data import DATA_PREFIX  # noqa: E402
+from fleetmap.experiments.sweep import SEED_AXIS, mean_interval  # noqa: E402
 
 
 def plot_sweep(out: Path, rows: list[dict], axes: list[str]) -> list[Path]:

@@ -30,12 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.monitor import MapMirror
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.mapio import load_npz
-from gridmap.scoring import TruthRaster
-from gridmap.transform import Pose2, apply, compose
-from transport.messages import MapUpdate
+from fleetmap.experiments.monitor import MapMirror
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.mapio import load_npz
+from fleetmap.gridmap.scoring import TruthRaster
+from fleetmap.gridmap.transform import Pose2, apply, compose
+from fleetmap.transport.messages import MapUpdate
 
 log = logging.getLogger(__name__)
 RERUN_MODES = ("off", "save", "spawn")

@@ -11,20 +11,26 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.config import RunConfig, write_config
-from experiments.monitor import MapMirror
-from experiments.orchestrator import RunResult, run_nodes, with_run_secret
-from experiments.outputs import draw_map, export_merged_map, trajectory_errors
-from experiments.recorder import Recorder, check_mode
-from gridmap.cells import FREE, OCCUPIED, classify
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.scoring import TruthRaster
-from gridmap.transform import compose, invert
-from gridmap.warp import warp_box
-from sim.carmen import CarmenLog, flaser_angles, mapping_ranges, no_return_code, read_carmen
-from sim.log_player import split_log
-from transport.bus import free_tcp_port
+from fleetmap.experiments.config import RunConfig, write_config
+from fleetmap.experiments.monitor import MapMirror
+from fleetmap.experiments.orchestrator import RunResult, run_nodes, with_run_secret
+from fleetmap.experiments.outputs import draw_map, export_merged_map, trajectory_errors
+from fleetmap.experiments.recorder import Recorder, check_mode
+from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.scoring import TruthRaster
+from fleetmap.gridmap.transform import compose, invert
+from fleetmap.gridmap.warp import warp_box
+from fleetmap.sim.carmen import (
+    CarmenLog,
+    flaser_angles,
+    mapping_ranges,
+    no_return_code,
+    read_carmen,
+)
+from fleetmap.sim.log_player import split_log
+from fleetmap.transport.bus import free_tcp_port
 
 
 def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,

@@ -6,9 +6,9 @@ import json
 import math
 from pathlib import Path
 
-from gridmap.cells import FREE
-from gridmap.mapio import read_ros_map
-from gridmap.scoring import TruthRaster, reachable_area, score_map
+from fleetmap.gridmap.cells import FREE
+from fleetmap.gridmap.mapio import read_ros_map
+from fleetmap.gridmap.scoring import TruthRaster, reachable_area, score_map
 
 
 def truth_from_yaml(path: Path) -> TruthRaster:

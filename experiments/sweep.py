@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from experiments.config import TABLES, RunConfig, config_from_dict
-from experiments.environment import differences, environment_id, numeric_environment
-from transport.settings import to_table
+from fleetmap.experiments.config import TABLES, RunConfig, config_from_dict
+from fleetmap.experiments.environment import differences, environment_id, numeric_environment
+from fleetmap.transport.settings import to_table
 
 log = logging.getLogger(__name__)
 SEED_AXIS = "run.seed"
@@ -229,14 +229,14 @@ def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
 
 def write_tables(out: Path, axes: list[str], rows: list[dict], plots: bool = True) -> None:
     """results.csv, summary.csv, the analysis tables and (with plots) OUT/plots/."""
-    from experiments.analysis import write_analysis
+    from fleetmap.experiments.analysis import write_analysis
 
     write_results(out / "results.csv", axes, rows)
     write_summary(out / "summary.csv", axes, rows)
     if rows:
         write_analysis(out, rows, axes)
     if plots:
-        from experiments.plots import plot_sweep
+        from fleetmap.experiments.plots import plot_sweep
         plot_sweep(out, rows, axes)
 
 
@@ -259,7 +259,7 @@ def _end_with_parent() -> None:
 
 def _run_point(tables: dict[str, dict[str, Any]], run_dir: str) -> dict:
     """One run in a worker process: the point's configuration with its own folder."""
-    from experiments.orchestrator import run_experiment
+    from fleetmap.experiments.orchestrator import run_experiment
 
     logging.basicConfig(level=logging.WARNING)
     if Path(run_dir).exists():

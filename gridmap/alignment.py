@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from gridmap.matching import gauss_newton, smooth_occupancy
+from fleetmap.gridmap.matching import gauss_newton, smooth_occupancy
 
 # From this many rotation steps on (a source reaching about 65 m from its centroid at 0.2 m),
 # rotations share the upper nodes of the search. Measured on segment maps of the shared logs

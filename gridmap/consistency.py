@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridmap.transform import Pose2, compose, invert, wrap_angle
+from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle
 
 
 @dataclass(frozen=True)

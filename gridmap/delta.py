@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from gridmap.grid import Grid, GridSpec
+from fleetmap.gridmap.grid import Grid, GridSpec
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,9 @@ import numpy as np
 import yaml
 from PIL import Image
 
-from gridmap.cells import FREE, LOGODDS, OCCUPIED, UNKNOWN
-from gridmap.scoring import world_cells_in_map
-from gridmap.transform import Pose2, apply
+from fleetmap.gridmap.cells import FREE, LOGODDS, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.scoring import world_cells_in_map
+from fleetmap.gridmap.transform import Pose2, apply
 
 # Scale-mode grey levels (map_server: p = (255 - grey) / 255; occupied when p > 0.65, free
 # when p < 0.40). Each class keeps its cells' probabilities inside these bounds, so the image

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from gridmap.cells import FREE, UNKNOWN
+from fleetmap.gridmap.cells import FREE, UNKNOWN
 
 
 @njit(cache=True)

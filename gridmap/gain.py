@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-from gridmap.cells import OCCUPIED, UNKNOWN
+from fleetmap.gridmap.cells import OCCUPIED, UNKNOWN
 
 
 @njit(cache=True)

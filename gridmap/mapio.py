@@ -10,7 +10,7 @@ import numpy as np
 import yaml
 from PIL import Image
 
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
 
 PGM_OCCUPIED, PGM_FREE, PGM_UNKNOWN = 0, 254, 205
 # The largest map image read: 1 km^2 at 5 cm (20,000 x 20,000 pixels). Pillow's own guard
@@ -168,7 +168,7 @@ def load_npz(path: str | Path) -> dict:
 def save_cells(path: str | Path, grids: dict) -> None:
     """The exact cells (value, known, and misses if any) of named grids, cropped to their known
     cells, for bit-for-bit comparison of a robot's grid with the merger's mirror of it."""
-    from gridmap.grid import nonzero_box
+    from fleetmap.gridmap.grid import nonzero_box
 
     arrays = {}
     for name, g in grids.items():

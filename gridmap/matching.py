@@ -11,9 +11,9 @@ import math
 import numpy as np
 from numba import njit
 
-from gridmap.cells import LOGODDS
-from gridmap.distance import squared_distance_cells
-from gridmap.grid import Grid
+from fleetmap.gridmap.cells import LOGODDS
+from fleetmap.gridmap.distance import squared_distance_cells
+from fleetmap.gridmap.grid import Grid
 
 EXP_ZERO_AT = 760.0  # exp(-x) is 0.0 in float64 for every x above this (745.2 and up)
 

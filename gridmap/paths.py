@@ -7,8 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.distance import distance_cells
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.distance import distance_cells
 
 LETHAL = np.inf
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridmap.transform import Pose2, wrap_angle
+from fleetmap.gridmap.transform import Pose2, wrap_angle
 
 
 def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: np.ndarray,

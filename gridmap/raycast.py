@@ -7,8 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
-from gridmap.cells import LOGODDS_MODEL, CellModel
-from gridmap.grid import Grid
+from fleetmap.gridmap.cells import LOGODDS_MODEL, CellModel
+from fleetmap.gridmap.grid import Grid
 
 
 @njit(cache=True, inline="always")

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from gridmap.cells import FREE, OCCUPIED
+from fleetmap.gridmap.cells import FREE, OCCUPIED
 
 _EIGHT = np.ones((3, 3), dtype=bool)
 

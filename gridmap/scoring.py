@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.transform import Pose2, invert
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.transform import Pose2, invert
 
 REACH_MARGIN_M = 0.5  # free cells within this distance of where the robot centre can go
 WALL_TOLERANCE_CELLS = 2  # map and truth obstacles match within this distance [cells]

@@ -13,10 +13,10 @@ import math
 import numpy as np
 from numba import njit
 
-from gridmap.cells import CellModel
-from gridmap.grid import Grid, GridSpec, nonzero_box, robot_grid
-from gridmap.transform import Pose2, invert
-from gridmap.warp import box_in_frame, source_cell
+from fleetmap.gridmap.cells import CellModel
+from fleetmap.gridmap.grid import Grid, GridSpec, nonzero_box, robot_grid
+from fleetmap.gridmap.transform import Pose2, invert
+from fleetmap.gridmap.warp import box_in_frame, source_cell
 
 
 @njit(cache=True)

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridmap.cells import FREE, OCCUPIED, classify
-from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
-from gridmap.frontiers import extract_frontiers, frontier_mask
-from gridmap.gain import GainMap, view_coverage
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.matching import (
+from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
+from fleetmap.gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
+from fleetmap.gridmap.frontiers import extract_frontiers, frontier_mask
+from fleetmap.gridmap.gain import GainMap, view_coverage
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.matching import (
     BLOCK_REACH,
     SUBBLOCK_REACH,
     correlative_search,
@@ -23,15 +23,15 @@ from gridmap.matching import (
     volume_bounds,
     volume_search,
 )
-from gridmap.paths import (
+from fleetmap.gridmap.paths import (
     coarsen_classes,
     costs_to_targets,
     obstacle_distance_m,
     shortest_costs,
     traversal_costs,
 )
-from gridmap.raycast import ScanIntegrator, first_occupied_m
-from gridmap.warp import warp_box
+from fleetmap.gridmap.raycast import ScanIntegrator, first_occupied_m
+from fleetmap.gridmap.warp import warp_box
 
 
 def warm_kernels() -> None:

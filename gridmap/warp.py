@@ -7,8 +7,8 @@ import math
 import numpy as np
 from numba import njit
 
-from gridmap.grid import Grid
-from gridmap.transform import Pose2, invert
+from fleetmap.gridmap.grid import Grid
+from fleetmap.gridmap.transform import Pose2, invert
 
 
 @njit(cache=True, inline="always")

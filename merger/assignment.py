@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridmap.frontiers import extract_frontiers
-from gridmap.paths import costs_to_targets, traversal_costs
+from fleetmap.gridmap.frontiers import extract_frontiers
+from fleetmap.gridmap.paths import costs_to_targets, traversal_costs
 
 
 def _path_threads() -> int:

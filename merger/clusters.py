@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from gridmap.alignment import Alignment, align, overlap_ambiguity, refine
-from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel, classify
-from gridmap.grid import Grid, GridSpec
-from gridmap.transform import Pose2, compose, invert
-from gridmap.warp import warp_box
-from merger.config import MergerConfig
-from merger.fusion import Fusion
+from fleetmap.gridmap.alignment import Alignment, align, overlap_ambiguity, refine
+from fleetmap.gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel, classify
+from fleetmap.gridmap.grid import Grid, GridSpec
+from fleetmap.gridmap.transform import Pose2, compose, invert
+from fleetmap.gridmap.warp import warp_box
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.fusion import Fusion
 
 
 @dataclass

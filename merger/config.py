@@ -43,7 +43,7 @@ class MergerConfig:
     end_after_rounds: int = 3  # rounds in a row without a reachable frontier
 
     def __post_init__(self) -> None:
-        from merger.strategies import available_strategies, is_known_strategy
+        from fleetmap.merger.strategies import available_strategies, is_known_strategy
 
         if not is_known_strategy(self.strategy):
             known = ", ".join(sorted(available_strategies()))

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridmap.cells import LOGODDS_MODEL, CellModel
-from gridmap.grid import Grid, GridSpec
-from gridmap.transform import Pose2
-from gridmap.warp import box_in_frame, warp_box
+from fleetmap.gridmap.cells import LOGODDS_MODEL, CellModel
+from fleetmap.gridmap.grid import Grid, GridSpec
+from fleetmap.gridmap.transform import Pose2
+from fleetmap.gridmap.warp import box_in_frame, warp_box
 
 
 class Fusion:

@@ -12,17 +12,25 @@ import time
 
 import numpy as np
 
-from gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
-from gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
-from gridmap.grid import GridSpec, nonzero_box, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.transform import Pose2, apply, compose, invert
-from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
-from merger.clusters import Cluster, MergeGraph
-from merger.config import MergerConfig
-from merger.fusion import Fusion
-from merger.strategies import make_strategy
-from transport.messages import Ack, Delta, ForwardedScan, Goal, MapUpdate, PoseEstimate, Status
+from fleetmap.gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
+from fleetmap.gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
+from fleetmap.gridmap.grid import GridSpec, nonzero_box, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.transform import Pose2, apply, compose, invert
+from fleetmap.merger.assignment import AssignmentProblem, Candidate, frontier_candidates
+from fleetmap.merger.clusters import Cluster, MergeGraph
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.fusion import Fusion
+from fleetmap.merger.strategies import make_strategy
+from fleetmap.transport.messages import (
+    Ack,
+    Delta,
+    ForwardedScan,
+    Goal,
+    MapUpdate,
+    PoseEstimate,
+    Status,
+)
 
 # Robots that failed to reach a target before it is set aside for all: one robot's failure may
 # be its own (a teammate in the way, its own map), a second one's says the target is the trouble.

@@ -11,19 +11,19 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from gridmap.cells import cell_model
-from gridmap.mapio import save_cells, save_npz
-from gridmap.transform import Pose2
-from gridmap.warmup import warm_kernels
-from merger.config import MergerConfig
-from merger.merger import Merger, SeqAheadError
-from transport.accounting import BadMessages, ByteCounter
-from transport.bus import Bus
-from transport.codec import DecodeError
-from transport.encodings import encoding
-from transport.keys import FLEET_UP, MERGER_HEARS, Keys
-from transport.link import DOWN, PERFECT_LINK, Budget, LinkConfig, LinkSender, Outbox
-from transport.messages import (
+from fleetmap.gridmap.cells import cell_model
+from fleetmap.gridmap.mapio import save_cells, save_npz
+from fleetmap.gridmap.transform import Pose2
+from fleetmap.gridmap.warmup import warm_kernels
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.merger import Merger, SeqAheadError
+from fleetmap.transport.accounting import BadMessages, ByteCounter
+from fleetmap.transport.bus import Bus
+from fleetmap.transport.codec import DecodeError
+from fleetmap.transport.encodings import encoding
+from fleetmap.transport.keys import FLEET_UP, MERGER_HEARS, Keys
+from fleetmap.transport.link import DOWN, PERFECT_LINK, Budget, LinkConfig, LinkSender, Outbox
+from fleetmap.transport.messages import (
     Clock,
     Delta,
     Done,
@@ -34,8 +34,8 @@ from transport.messages import (
     Status,
     TickMarker,
 )
-from transport.network import OPEN, NetworkSettings
-from transport.settings import MERGER, RunSettings, crash_tick
+from fleetmap.transport.network import OPEN, NetworkSettings
+from fleetmap.transport.settings import MERGER, RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
 SNAPSHOT_TIMEOUT_S = 30.0  # per query (a snapshot of a large map is a few MB)

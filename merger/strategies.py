@@ -34,12 +34,12 @@ from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from gridmap.gain import GainMap, view_coverage
-from gridmap.paths import coarsen_classes
-from merger.assignment import AssignmentProblem, Candidate
+from fleetmap.gridmap.gain import GainMap, view_coverage
+from fleetmap.gridmap.paths import coarsen_classes
+from fleetmap.merger.assignment import AssignmentProblem, Candidate
 
 if TYPE_CHECKING:
-    from merger.config import MergerConfig
+    from fleetmap.merger.config import MergerConfig
 
 ENTRY_POINT_GROUP = "fleetmap.strategies"
 
@@ -188,12 +188,12 @@ class Rooms(Strategy):
 
     def __init__(self, config: MergerConfig):
         super().__init__(config)
-        _load_at_start("scipy.optimize", "gridmap.rooms")
+        _load_at_start("scipy.optimize", "fleetmap.gridmap.rooms")
 
     def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
         """Hungarian on robots x rooms, the cost of a room being the robot's cheapest frontier
         in it; robots left over when rooms run out are matched again, rooms reused."""
-        from gridmap.rooms import RoomMap, frontier_rooms  # see _load_at_start
+        from fleetmap.gridmap.rooms import RoomMap, frontier_rooms  # see _load_at_start
 
         factor = self.config.planning_factor  # rooms need no finer cells than planning
         rooms = RoomMap(coarsen_classes(problem.classes, factor), problem.res_m * factor,

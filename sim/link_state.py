@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from gridmap.scoring import TruthRaster
+from fleetmap.gridmap.scoring import TruthRaster
 
 
 def line_of_sight(truth: TruthRaster, a_xy: tuple[float, float], b_xy: tuple[float, float]

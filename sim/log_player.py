@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridmap.transform import Pose2, compose, invert, wrap_angle
-from sim.carmen import CarmenLog, flaser_angles, mapping_ranges, no_return_code
+from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle
+from fleetmap.sim.carmen import CarmenLog, flaser_angles, mapping_ranges, no_return_code
 
 
 @dataclass(frozen=True)

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gridmap.scoring import TruthRaster
-from gridmap.transform import Pose2, wrap_angle
+from fleetmap.gridmap.scoring import TruthRaster
+from fleetmap.gridmap.transform import Pose2, wrap_angle
 
 
 @dataclass(frozen=True)

@@ -13,23 +13,23 @@ from pathlib import Path
 
 import numpy as np
 
-from gridmap.cells import FREE, OCCUPIED
-from gridmap.mapio import write_ros_map
-from gridmap.warmup import warm_kernels
-from sim.carmen import read_carmen
-from sim.config import SimConfig
-from sim.link_state import reachable
-from sim.log_player import LogPlayer
-from sim.simulation import Simulation
-from sim.worlds import load_world
-from transport.accounting import BadMessages
-from transport.bus import Bus
-from transport.codec import DecodeError
-from transport.keys import Keys
-from transport.link import PERFECT_LINK, LinkConfig
-from transport.messages import Clock, Command, Done, LinkState, Scan, Verdict
-from transport.network import OPEN, NetworkSettings
-from transport.settings import RunSettings
+from fleetmap.gridmap.cells import FREE, OCCUPIED
+from fleetmap.gridmap.mapio import write_ros_map
+from fleetmap.gridmap.warmup import warm_kernels
+from fleetmap.sim.carmen import read_carmen
+from fleetmap.sim.config import SimConfig
+from fleetmap.sim.link_state import reachable
+from fleetmap.sim.log_player import LogPlayer
+from fleetmap.sim.simulation import Simulation
+from fleetmap.sim.worlds import load_world
+from fleetmap.transport.accounting import BadMessages
+from fleetmap.transport.bus import Bus
+from fleetmap.transport.codec import DecodeError
+from fleetmap.transport.keys import Keys
+from fleetmap.transport.link import PERFECT_LINK, LinkConfig
+from fleetmap.transport.messages import Clock, Command, Done, LinkState, Scan, Verdict
+from fleetmap.transport.network import OPEN, NetworkSettings
+from fleetmap.transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
 MERGER_RESTART_LIMIT_S = 120.0  # wall time a crashed merger has to come back in

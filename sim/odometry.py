@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from gridmap.transform import Pose2, compose, invert, wrap_angle
+from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle
 
 
 class Odometry:

@@ -14,8 +14,8 @@ import math
 import numpy as np
 import pybullet as pb
 
-from gridmap.raycast import first_occupied_m
-from gridmap.scoring import TruthRaster
+from fleetmap.gridmap.raycast import first_occupied_m
+from fleetmap.gridmap.scoring import TruthRaster
 
 WALL_HEIGHT_M = 1.0
 LIDAR_HEIGHT_M = 0.3

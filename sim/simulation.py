@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from gridmap.transform import Pose2, compose, invert
-from sim.config import SimConfig
-from sim.motion import DriveLimits, check_starts, clamp_command
-from sim.odometry import Odometry
-from sim.scene import Scene
-from sim.worlds import World
+from fleetmap.gridmap.transform import Pose2, compose, invert
+from fleetmap.sim.config import SimConfig
+from fleetmap.sim.motion import DriveLimits, check_starts, clamp_command
+from fleetmap.sim.odometry import Odometry
+from fleetmap.sim.scene import Scene
+from fleetmap.sim.worlds import World
 
 
 class Simulation:

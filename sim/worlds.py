@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gridmap.cells import FREE
-from gridmap.mapio import read_ros_map
-from gridmap.scoring import TruthRaster, drivable_regions
+from fleetmap.gridmap.cells import FREE
+from fleetmap.gridmap.mapio import read_ros_map
+from fleetmap.gridmap.scoring import TruthRaster, drivable_regions
 
 BUILTIN = ("office", "repeated_office", "maze")
 

@@ -19,7 +19,7 @@ def _zenoh_sessions_only_in_network_tests(request, monkeypatch):
     Tests)."""
     if request.node.get_closest_marker("network"):
         return
-    from transport.bus import Bus
+    from fleetmap.transport.bus import Bus
 
     def refuse(*args, **kwargs):
         raise AssertionError(f"{request.node.nodeid} opens a Zenoh session: mark it network")
@@ -29,7 +29,7 @@ def _zenoh_sessions_only_in_network_tests(request, monkeypatch):
 
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
-    from experiments.data import data_dir as find
+    from fleetmap.experiments.data import data_dir as find
 
     try:
         return find()
@@ -43,8 +43,8 @@ def data_dir() -> Path:
 def willow(data_dir, tmp_path_factory):
     """The real Willow Garage plan's 30 x 20 m office crop (the held-out study's) as a truth
     raster, and three seeded start positions far apart in its free space."""
-    from experiments.studies.heldout_office import write_crop
-    from sim.worlds import load_world, spread_starts
+    from fleetmap.experiments.studies.heldout_office import write_crop
+    from fleetmap.sim.worlds import load_world, spread_starts
 
     world = load_world(str(write_crop(tmp_path_factory.mktemp("willow"))))
     starts = spread_starts(world.truth, 3, 0, 0.2)
@@ -129,12 +129,12 @@ def fleetmap_cli():
     killed."""
     import subprocess
 
-    from experiments.orchestrator import PYTHON_ARGV, fleetmap_env
+    from fleetmap.experiments.orchestrator import PYTHON_ARGV, fleetmap_env
 
     started: list[subprocess.Popen] = []
 
     def start(*args: str, **env: str) -> subprocess.Popen:
-        proc = subprocess.Popen([*PYTHON_ARGV, "-m", "experiments.cli", *args],
+        proc = subprocess.Popen([*PYTHON_ARGV, "-m", "fleetmap", *args],
                                 env=fleetmap_env(**env), stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT)
         started.append(proc)

@@ -1,6 +1,6 @@
 """Byte accounting: fleet channels by direction, everything else apart."""
 
-from transport.accounting import BadMessages, ByteCounter, direction_of
+from fleetmap.transport.accounting import BadMessages, ByteCounter, direction_of
 
 
 def test_fleet_bytes_are_split_by_direction_and_other_traffic_is_not_fleet():

@@ -5,16 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from gridmap import alignment
-from gridmap.alignment import align, precompute_max_grids, refine, rotation_groups
-from gridmap.cells import OCCUPIED, classify
-from gridmap.grid import Grid, GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.transform import compose, invert
-from merger.clusters import gated_match
-from merger.config import MergerConfig
-from sim.carmen import flaser_angles, read_carmen
-from sim.config import SimConfig
+from fleetmap.gridmap import alignment
+from fleetmap.gridmap.alignment import align, precompute_max_grids, refine, rotation_groups
+from fleetmap.gridmap.cells import OCCUPIED, classify
+from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.transform import compose, invert
+from fleetmap.merger.clusters import gated_match
+from fleetmap.merger.config import MergerConfig
+from fleetmap.sim.carmen import flaser_angles, read_carmen
+from fleetmap.sim.config import SimConfig
 
 CAP_M = 20.0
 
@@ -55,8 +55,8 @@ def test_pieces_whose_match_reaches_the_far_edges_are_found(data_dir, overlap):
     """Two pieces of the Intel map sharing their whole extent (or 30 % of it) in frames 135
     degrees apart: the true pose puts source points at the target's far edges, where a bound
     that ignored the far padding pruned the optimum (score 0, nothing found)."""
-    from experiments.replay import reference_map
-    from experiments.studies.align_vs_orb import pieces
+    from fleetmap.experiments.replay import reference_map
+    from fleetmap.experiments.studies.align_vs_orb import pieces
 
     ref = reference_map(read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
                         30.0, (0.0, 0.0, 0.0), 30.0)
@@ -113,8 +113,8 @@ def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_
                                                                            rotation_deg):
     """Two disjoint pieces of the Intel map (the same kind of walls, doors and rooms, but no cell
     in common): similar structure is no match."""
-    from experiments.replay import reference_map
-    from experiments.studies.align_vs_orb import pieces
+    from fleetmap.experiments.replay import reference_map
+    from fleetmap.experiments.studies.align_vs_orb import pieces
 
     ref = reference_map(read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
                         30.0, (0.0, 0.0, 0.0), SimConfig().log_no_return_m)
@@ -174,8 +174,8 @@ def test_one_room_along_in_identical_rooms_is_ambiguous_not_on_varied_rooms(seed
     in the world frame (true T = identity). In a row of identical rooms a pose some rooms
     along fits as well over its overlap as the truth over its own; in an office of varied
     rooms the truth stands out."""
-    from gridmap.alignment import overlap_ambiguity
-    from sim.worlds import make_office, make_repeated_office
+    from fleetmap.gridmap.alignment import overlap_ambiguity
+    from fleetmap.sim.worlds import make_office, make_repeated_office
 
     for make, ambiguous in ((make_repeated_office, True), (make_office, False)):
         truth = make((30.0, 20.0), seed)

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from experiments.config import config_from_dict, load_config
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.mapio import read_ros_map
-from sim.carmen import read_carmen
+from fleetmap.experiments.config import config_from_dict, load_config
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.mapio import read_ros_map
+from fleetmap.sim.carmen import read_carmen
 
 
 @pytest.mark.parametrize("tables, message", [
@@ -64,10 +64,10 @@ def test_a_16_bit_pgm_is_scaled_not_clipped_to_free(tmp_path):
 
 
 def test_a_map_larger_than_the_bound_is_refused_by_size(tmp_path, monkeypatch):
-    import gridmap.mapio
+    import fleetmap.gridmap.mapio as mapio
 
     Image.fromarray(np.full((30, 40), 254, np.uint8)).save(tmp_path / "m.png")
-    monkeypatch.setattr(gridmap.mapio, "MAX_MAP_PIXELS", 1000)
+    monkeypatch.setattr(mapio, "MAX_MAP_PIXELS", 1000)
     with pytest.raises(ValueError, match=r"map.yaml: image .* has 40 x 30 pixels, more than"):
         read_ros_map(_map(tmp_path, "m.png"))
 
@@ -99,7 +99,7 @@ def test_a_malformed_log_line_names_the_file_and_line(tmp_path, text, message):
 
 
 def test_start_poses_on_a_wall_or_on_each_other_fail_before_any_node_starts(tmp_path):
-    from experiments.api import run
+    from fleetmap.experiments.api import run
 
     with pytest.raises(ValueError, match=r"run.starts: start 0 at \(3.00, 3.00\) overlaps"):
         run(None, run={"robots": ["r0", "r1"], "starts": [[3.0, 3.0, 0.0], [3.0, 3.0, 0.0]],

@@ -6,17 +6,17 @@ import time
 
 import pytest
 
-from transport.bus import Bus, free_tcp_port
-from transport.keys import Keys
-from transport.messages import PoseEstimate
+from fleetmap.transport.bus import Bus, free_tcp_port
+from fleetmap.transport.keys import Keys
+from fleetmap.transport.messages import PoseEstimate
 
 pytestmark = pytest.mark.network
 
 PUBLISHER = """
 import sys, time
-from transport.bus import Bus
-from transport.keys import Keys
-from transport.messages import PoseEstimate
+from fleetmap.transport.bus import Bus
+from fleetmap.transport.keys import Keys
+from fleetmap.transport.messages import PoseEstimate
 run, hub, rid, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 keys = Keys(run)
 bus = Bus(keys, rid, hub)
@@ -91,7 +91,7 @@ def test_the_wire_overhead_is_measured_on_the_runs_own_topology():
     """bytes per message beyond the payload, client to router on 127.0.0.1"""
     import shutil
 
-    from transport.overhead import measure_overhead
+    from fleetmap.transport.overhead import measure_overhead
 
     if shutil.which("ss") is None:
         pytest.skip("no ss (iproute2)")

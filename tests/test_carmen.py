@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sim.carmen import flaser_angles, read_carmen
+from fleetmap.sim.carmen import flaser_angles, read_carmen
 
 
 def test_intel_log_reads_with_corrected_poses_and_raw_odometry(data_dir):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gridmap.cells import (
+from fleetmap.gridmap.cells import (
     COUNTING,
     FREE,
     HIMM,
@@ -14,13 +14,13 @@ from gridmap.cells import (
     cell_model,
     classify,
 )
-from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from merger.fusion import Fusion
-from sim.carmen import flaser_angles, read_carmen
-from transport.codec import DecodeError, decode_cells, encode_cells
-from transport.messages import Delta
+from fleetmap.gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.merger.fusion import Fusion
+from fleetmap.sim.carmen import flaser_angles, read_carmen
+from fleetmap.transport.codec import DecodeError, decode_cells, encode_cells
+from fleetmap.transport.messages import Delta
 
 MODELS = [LOGODDS_MODEL, HIMM, COUNTING]
 

@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from gridmap.consistency import (
+from fleetmap.gridmap.consistency import (
     CycleNoise,
     cycle_agrees,
     cycle_misclosure,
     maximum_clique,
 )
-from gridmap.pose_graph import optimise_pose_graph
-from gridmap.transform import compose, invert, wrap_angle
+from fleetmap.gridmap.pose_graph import optimise_pose_graph
+from fleetmap.gridmap.transform import compose, invert, wrap_angle
 
 
 def naive_maximum_clique(adjacent: np.ndarray) -> int:

@@ -3,12 +3,12 @@ and resending of unacknowledged cells."""
 
 import numpy as np
 
-from agents.agent import Agent
-from agents.config import AgentConfig
-from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from transport.messages import Ack, Delta, Scan
+from fleetmap.agents.agent import Agent
+from fleetmap.agents.config import AgentConfig
+from fleetmap.gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.transport.messages import Ack, Delta, Scan
 
 
 def _scans(seed, n):

@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from gridmap.distance import distance_cells
-from gridmap.matching import likelihood_field
+from fleetmap.gridmap.distance import distance_cells
+from fleetmap.gridmap.matching import likelihood_field
 
 
 @settings(max_examples=200, deadline=None)
@@ -23,7 +23,7 @@ def test_distances_equal_scipy_on_random_masks(h, w, density, seed):
 
 
 def test_distances_equal_scipy_on_real_plans(data_dir):
-    from sim.worlds import load_world
+    from fleetmap.sim.worlds import load_world
 
     plans = sorted((data_dir / "floorplans" / "ros_maps").glob("*/*.yaml"))
     plans = [p for p in plans if not p.name.startswith("UPSTREAM")][:4]

@@ -3,16 +3,16 @@
 import numpy as np
 import pytest
 
-from agents.agent import Agent
-from agents.config import AgentConfig
-from gridmap.cells import HIMM, LOGODDS_MODEL
-from gridmap.delta import CellPatch, apply_patch, layer_grid
-from merger.config import MergerConfig
-from merger.merger import Merger
-from sim.carmen import mapping_ranges, read_carmen
-from transport.codec import DecodeError
-from transport.encodings import ENCODINGS, encoding
-from transport.messages import Ack, Delta, ForwardedScan, Scan
+from fleetmap.agents.agent import Agent
+from fleetmap.agents.config import AgentConfig
+from fleetmap.gridmap.cells import HIMM, LOGODDS_MODEL
+from fleetmap.gridmap.delta import CellPatch, apply_patch, layer_grid
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.merger import Merger
+from fleetmap.sim.carmen import mapping_ranges, read_carmen
+from fleetmap.transport.codec import DecodeError
+from fleetmap.transport.encodings import ENCODINGS, encoding
+from fleetmap.transport.messages import Ack, Delta, ForwardedScan, Scan
 
 
 def intel_scans(data_dir, n):
@@ -127,8 +127,8 @@ def test_forwarded_scans_round_trip_and_bad_ones_are_named():
 
 def test_a_delta_far_ahead_of_its_robots_newest_seq_is_refused():
     """One forged delta with seq 2^40 would outrank every later delta cell by cell."""
-    from merger.merger import MAX_SEQ_AHEAD, SeqAheadError
-    from transport.fuzzing import sample_delta
+    from fleetmap.merger.merger import MAX_SEQ_AHEAD, SeqAheadError
+    from fleetmap.transport.fuzzing import sample_delta
 
     merger = Merger(["r1"], MergerConfig(), 0.1, {"r1": (0.0, 0.0, 0.0)})
     merger.on_delta(sample_delta(seq=0))

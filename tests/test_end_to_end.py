@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from experiments.api import run
-from experiments.cli import main
-from experiments.export import export_map
-from experiments.outputs import WALL_CLOCK_KEYS
-from experiments.scoring_cli import score_files
-from gridmap.mapio import read_ros_map
+from fleetmap.experiments.api import run
+from fleetmap.experiments.cli import main
+from fleetmap.experiments.export import export_map
+from fleetmap.experiments.outputs import WALL_CLOCK_KEYS
+from fleetmap.experiments.scoring_cli import score_files
+from fleetmap.gridmap.mapio import read_ros_map
 
 pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.sim]
 

@@ -7,19 +7,19 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from experiments.export import export_map
-from gridmap.cells import FREE, LOGODDS, OCCUPIED, classify
-from gridmap.export import (
+from fleetmap.experiments.export import export_map
+from fleetmap.gridmap.cells import FREE, LOGODDS, OCCUPIED, classify
+from fleetmap.gridmap.export import (
     GREY_FREE_MIN,
     GREY_OCCUPIED_MAX,
     scale_grey,
     to_world,
     write_scale_map,
 )
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.mapio import read_ros_map
-from gridmap.raycast import ScanIntegrator
-from sim.carmen import flaser_angles, read_carmen
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.mapio import read_ros_map
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.sim.carmen import flaser_angles, read_carmen
 
 RES_M = 0.05
 

@@ -9,9 +9,9 @@ import json
 import numpy as np
 import pytest
 
-from experiments.api import run
-from experiments.outputs import WALL_CLOCK_KEYS
-from transport.settings import RunSettings, crash_tick
+from fleetmap.experiments.api import run
+from fleetmap.experiments.outputs import WALL_CLOCK_KEYS
+from fleetmap.transport.settings import RunSettings, crash_tick
 
 
 @pytest.mark.parametrize("fault, message", [

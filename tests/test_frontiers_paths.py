@@ -5,9 +5,9 @@ import pytest
 from scipy.sparse import lil_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN, classify
-from gridmap.frontiers import extract_frontiers, frontier_mask
-from gridmap.paths import (
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN, classify
+from fleetmap.gridmap.frontiers import extract_frontiers, frontier_mask
+from fleetmap.gridmap.paths import (
     coarse_obstacle_distance_m,
     coarsen_classes,
     costs_to_targets,
@@ -228,7 +228,7 @@ def test_a_robot_in_a_slanted_door_gets_frontier_candidates():
     """The idle-robot cause on a tiny map: a robot standing in a 0.65 m door (walls at 20
     degrees) with unknown space beyond both ends. Planned on coarsened walls the door was
     closed around it, so the merger offered it nothing and the agent could not leave."""
-    from merger.assignment import frontier_candidates
+    from fleetmap.merger.assignment import frontier_candidates
 
     classes = slanted_corridor(CORRIDOR_RAD, 0.65)
     rr, cc = np.mgrid[0:80, 0:80]

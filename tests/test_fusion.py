@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from gridmap.cells import LOGODDS
-from gridmap.delta import layer_grid
-from gridmap.grid import GridSpec
-from gridmap.transform import compose, invert
-from gridmap.warp import warp_box
-from merger.fusion import Fusion
+from fleetmap.gridmap.cells import LOGODDS
+from fleetmap.gridmap.delta import layer_grid
+from fleetmap.gridmap.grid import GridSpec
+from fleetmap.gridmap.transform import compose, invert
+from fleetmap.gridmap.warp import warp_box
+from fleetmap.merger.fusion import Fusion
 
 
 def _random_layer(seed, spec=None):

@@ -4,9 +4,9 @@ near as closed, and the robot drove back and forth between it and a far frontier
 
 import numpy as np
 
-from merger.config import MergerConfig
-from merger.merger import Merger
-from transport.messages import Delta, Goal, PoseEstimate, Status
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.merger import Merger
+from fleetmap.transport.messages import Delta, Goal, PoseEstimate, Status
 
 TICK_S = 0.1
 FREE_LO, WALL_LO = -40, 40  # log-odds units

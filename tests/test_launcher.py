@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from experiments.launcher import LOST, ExecLauncher, ForkLauncher, node_start_mode
-from experiments.orchestrator import PYTHON_ARGV, fleetmap_env
-from transport.bus import free_tcp_port
+from fleetmap.experiments.launcher import LOST, ExecLauncher, ForkLauncher, node_start_mode
+from fleetmap.experiments.orchestrator import PYTHON_ARGV, fleetmap_env
+from fleetmap.transport.bus import free_tcp_port
 
 
 def _ended(pid: int, within_s: float = 5.0) -> bool:

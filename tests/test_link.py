@@ -6,19 +6,19 @@ cores)."""
 import numpy as np
 import pytest
 
-from agents.agent import Agent
-from agents.config import AgentConfig
-from experiments.config import RunConfig
-from gridmap.delta import extract_dirty
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from merger.config import MergerConfig
-from merger.merger import Merger
-from sim.carmen import read_carmen
-from sim.link_state import line_of_sight, reachable
-from sim.worlds import make_office
-from transport.link import DOWN, UP, Budget, LinkConfig, LinkSender, Outbox
-from transport.messages import Ack, Delta, Goal, LinkState, Scan
+from fleetmap.agents.agent import Agent
+from fleetmap.agents.config import AgentConfig
+from fleetmap.experiments.config import RunConfig
+from fleetmap.gridmap.delta import extract_dirty
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.merger import Merger
+from fleetmap.sim.carmen import read_carmen
+from fleetmap.sim.link_state import line_of_sight, reachable
+from fleetmap.sim.worlds import make_office
+from fleetmap.transport.link import DOWN, UP, Budget, LinkConfig, LinkSender, Outbox
+from fleetmap.transport.messages import Ack, Delta, Goal, LinkState, Scan
 
 TICK_S = 0.1
 

@@ -5,18 +5,18 @@ import math
 import numpy as np
 import pytest
 
-from agents.agent import Agent, adopt_rebuilt
-from agents.config import AgentConfig
-from agents.loop_closure import LoopCloser, LoopConfig, LoopEdge
-from experiments.studies.pose_graph_solvers import replay_segment
-from gridmap.cells import LOGODDS_MODEL
-from gridmap.grid import Grid, GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.submaps import render
-from gridmap.transform import compose, invert, wrap_angle
-from sim.carmen import read_carmen
-from sim.log_player import LogPlayer
-from transport.messages import Scan
+from fleetmap.agents.agent import Agent, adopt_rebuilt
+from fleetmap.agents.config import AgentConfig
+from fleetmap.agents.loop_closure import LoopCloser, LoopConfig, LoopEdge
+from fleetmap.experiments.studies.pose_graph_solvers import replay_segment
+from fleetmap.gridmap.cells import LOGODDS_MODEL
+from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.submaps import render
+from fleetmap.gridmap.transform import compose, invert, wrap_angle
+from fleetmap.sim.carmen import read_carmen
+from fleetmap.sim.log_player import LogPlayer
+from fleetmap.transport.messages import Scan
 
 
 def circle_poses(n: int, radius_m: float) -> list:
@@ -114,7 +114,7 @@ def test_loop_closure_and_matcher_settings_reject_bad_values():
         AgentConfig(scan_matching=True, loop_closure=False, loop_odometry_edges=True)
     with pytest.raises(ValueError, match="odometry_sigma_m"):
         LoopConfig(odometry_sigma_m=-0.1)
-    from experiments.config import RunConfig
+    from fleetmap.experiments.config import RunConfig
     with pytest.raises(ValueError, match="set agent.loop_closure = false"):
         RunConfig().replace(run={"encoding": "scan"})
     assert RunConfig().replace(run={"encoding": "scan"}, agent={"loop_closure": False})
@@ -199,14 +199,14 @@ def _room_walls(half_x_m: float, half_y_m: float, step_m: float = 0.01):
 
 def _seen_from(pose, x, y, every: int, rng):
     """The wall points in the frame of pose, every n-th, with 5 mm of range-like noise."""
-    from gridmap.transform import apply
+    from fleetmap.gridmap.transform import apply
     px, py = apply(invert(pose), x[::every], y[::every])
     return px + rng.normal(0, 0.005, px.size), py + rng.normal(0, 0.005, py.size)
 
 
 def test_refining_a_loop_match_on_the_walls_lands_within_millimetres():
     """The likelihood field peaks on cell centres; fitting to where the hits fell does not."""
-    from gridmap.matching import PointsField
+    from fleetmap.gridmap.matching import PointsField
     rng = np.random.default_rng(5)
     x, y = _room_walls(3.013, 2.021)  # walls 1-2 cm off the 5 cm cells' centres
     field = PointsField(x, y, 0.05, 1.5, 1.0)
@@ -224,8 +224,8 @@ def test_refining_a_loop_match_on_the_walls_lands_within_millimetres():
 
 
 def test_a_corridor_pins_a_loop_across_it_and_barely_along_it():
-    from agents.loop_closure import _scaled_information
-    from gridmap.matching import PointsField
+    from fleetmap.agents.loop_closure import _scaled_information
+    from fleetmap.gridmap.matching import PointsField
     rng = np.random.default_rng(6)
     xs = np.arange(-6.0, 6.0, 0.01)
     x, y = np.concatenate([xs, xs]), np.concatenate([np.full_like(xs, -1.0),
@@ -265,10 +265,10 @@ def _ring_path(side_m: float, margin_m: float, step_m: float, turn_rad: float, l
 
 def test_the_pose_graph_done_ahead_is_the_one_done_in_the_tick():
     """update_ahead then update gives what update alone gives, loops and rebuilt maps too."""
-    from agents.local_slam import LocalSlam
-    from gridmap.scoring import TruthRaster
-    from sim.odometry import Odometry
-    from sim.scene import Scene
+    from fleetmap.agents.local_slam import LocalSlam
+    from fleetmap.gridmap.scoring import TruthRaster
+    from fleetmap.sim.odometry import Odometry
+    from fleetmap.sim.scene import Scene
     occ = np.zeros((400, 400), bool)  # a 3 m wide corridor around a 14 x 14 m block
     occ[:2, :] = occ[-2:, :] = occ[:, :2] = occ[:, -2:] = True
     occ[60:340, 60:340] = True  # bare walls: the scan matcher slides along the corridor

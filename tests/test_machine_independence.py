@@ -19,10 +19,10 @@ import pytest
 TRACK_INTEL = """
 import hashlib, math
 import numpy as np
-from agents.scan_matching import ScanMatcher
-from experiments.data import data_dir
-from gridmap.transform import compose, invert
-from sim.carmen import flaser_angles, read_carmen
+from fleetmap.agents.scan_matching import ScanMatcher
+from fleetmap.experiments.data import data_dir
+from fleetmap.gridmap.transform import compose, invert
+from fleetmap.sim.carmen import flaser_angles, read_carmen
 
 log = read_carmen(data_dir() / "laser" / "intel" / "intel-corrected.log.gz")
 origin = invert(log.scans[0].pose)

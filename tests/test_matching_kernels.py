@@ -7,8 +7,8 @@ import pytest
 from numba import njit
 from scipy import ndimage
 
-from agents.scan_matching import ScanMatcher, wall_hits
-from gridmap.matching import (
+from fleetmap.agents.scan_matching import ScanMatcher, wall_hits
+from fleetmap.gridmap.matching import (
     BLOCK_REACH,
     SUBBLOCK_REACH,
     PointsField,
@@ -22,8 +22,8 @@ from gridmap.matching import (
     volume_best,
     window_maxima,
 )
-from gridmap.transform import apply, compose, invert
-from sim.carmen import flaser_angles, read_carmen
+from fleetmap.gridmap.transform import apply, compose, invert
+from fleetmap.sim.carmen import flaser_angles, read_carmen
 
 
 def naive_score(field, px, py, x, y, th):

@@ -6,13 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.transform import compose, invert
-from merger.clusters import MergeGraph
-from merger.config import MergerConfig
-from sim.carmen import flaser_angles, read_carmen
+from fleetmap.gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.transform import compose, invert
+from fleetmap.merger.clusters import MergeGraph
+from fleetmap.merger.config import MergerConfig
+from fleetmap.sim.carmen import flaser_angles, read_carmen
 
 CAP_M = 20.0
 SPEC = GridSpec(0.05)
@@ -140,9 +140,9 @@ def test_a_merge_whose_maps_disagree_is_undone_and_its_pose_never_taken_again(in
 def test_a_one_cell_delta_in_a_huge_box_grows_the_layer_to_the_cell_only():
     """The box a delta claims (8192 x 8192 cells here) sizes nothing: the layer grows to the
     one cell it holds, and the merger's changed box is that cell."""
-    from merger.config import MergerConfig
-    from merger.merger import Merger
-    from transport.messages import Delta
+    from fleetmap.merger.config import MergerConfig
+    from fleetmap.merger.merger import Merger
+    from fleetmap.transport.messages import Delta
 
     m = Merger(["r0"], MergerConfig(), 0.1, {"r0": (0.0, 0.0, 0.0)})
     d = Delta("r0", 0, 1, (0.0, 0.0, 0.0), -4096, -4096, 8192, 8192,

@@ -6,15 +6,15 @@ bad snapshot replies are refused by reason, and the two processes' counts add up
 import numpy as np
 import pytest
 
-from agents.agent import Agent
-from agents.config import AgentConfig
-from merger.config import MergerConfig
-from merger.merger import Merger
-from merger.node import add_facts
-from sim.carmen import read_carmen
-from sim.log_player import LogPlayer
-from transport.codec import DecodeError
-from transport.messages import Ack, Delta, Scan, SnapshotChunk, Status, TickMarker
+from fleetmap.agents.agent import Agent
+from fleetmap.agents.config import AgentConfig
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.merger import Merger
+from fleetmap.merger.node import add_facts
+from fleetmap.sim.carmen import read_carmen
+from fleetmap.sim.log_player import LogPlayer
+from fleetmap.transport.codec import DecodeError
+from fleetmap.transport.messages import Ack, Delta, Scan, SnapshotChunk, Status, TickMarker
 
 CAP_M = 20.0
 ROBOTS = ["r0", "r1"]

@@ -4,9 +4,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from transport.codec import DecodeError, decode_varints, encode_varints
-from transport.fuzzing import basic_messages, nested, sample_delta
-from transport.messages import (
+from fleetmap.transport.codec import DecodeError, decode_varints, encode_varints
+from fleetmap.transport.fuzzing import basic_messages, nested, sample_delta
+from fleetmap.transport.messages import (
     Ack,
     Clock,
     Command,
@@ -126,7 +126,7 @@ def test_varint_gaps_that_wrap_int64_are_rejected_though_the_last_index_fits():
     """2^15 gaps of 2^49 - 1 sum past 2^64: in int64 the indices between go negative while
     the last one lands at 1, inside a 256 x 256 box (a check of the last index alone passes
     it, and the merger then writes outside its layer)."""
-    from transport.codec import decode_cells
+    from fleetmap.transport.codec import decode_cells
 
     big = (1 << 49) - 1
     gaps = np.array([(1 << 15) + 1] + [big] * (1 << 15), dtype=np.uint64)
@@ -148,7 +148,7 @@ def test_a_zstd_bomb_is_refused_before_it_is_inflated(declared):
     large whether or not the frame declares its size, without inflating it."""
     import zstandard
 
-    from transport.codec import decode_cells
+    from fleetmap.transport.codec import decode_cells
 
     zeros = b"\0" * (64 << 20)
     if declared:
@@ -182,7 +182,7 @@ def test_a_box_larger_than_any_map_is_refused_before_a_layer_is_sized():
 
 
 def test_a_snapshot_claiming_2_62_chunks_is_refused():
-    from transport.messages import SnapshotChunk
+    from fleetmap.transport.messages import SnapshotChunk
 
     ok = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4,
                        sample_delta())
@@ -199,7 +199,7 @@ def test_mutated_payloads_raise_nothing_but_decode_errors():
     bytes, fields swapped for other types, nesting 1,000 deep, zstd frames, huge boxes)
     through every decoder: each input is refused with a DecodeError or decoded into a message
     that keeps its decoder's contract (indices inside the box, declared lengths)."""
-    from transport.fuzzing import ALL_DECODERS, campaign
+    from fleetmap.transport.fuzzing import ALL_DECODERS, campaign
 
     figures = campaign(3000, seed=7)
     assert set(figures) == set(ALL_DECODERS)
@@ -212,7 +212,7 @@ def test_mutated_payloads_raise_nothing_but_decode_errors():
 
 
 def test_the_contract_check_sees_an_index_outside_its_box():
-    from transport.fuzzing import contract_broken
+    from fleetmap.transport.fuzzing import contract_broken
 
     assert contract_broken(sample_delta()) == ""
     outside = sample_delta(index=np.array([0, 3, 7, 24]))  # the box holds 6 x 4 cells

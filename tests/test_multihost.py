@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 
-from experiments.orchestrator import PYTHON_ARGV, fleetmap_env
-from transport.certs import make_certificates
-from transport.network import MONITOR, ROUTER, SIM, write_credentials
-from transport.settings import MERGER
+from fleetmap.experiments.orchestrator import PYTHON_ARGV, fleetmap_env
+from fleetmap.transport.certs import make_certificates
+from fleetmap.transport.network import MONITOR, ROUTER, SIM, write_credentials
+from fleetmap.transport.settings import MERGER
 
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.sim]
 
@@ -72,7 +72,7 @@ class Hosts:
     def start(self, host: str, args: list[str], log: Path) -> subprocess.Popen:
         with open(log, "w") as out:
             return subprocess.Popen(
-                ["ip", "netns", "exec", self.ns[host], *PYTHON_ARGV, "-m", "experiments.cli",
+                ["ip", "netns", "exec", self.ns[host], *PYTHON_ARGV, "-m", "fleetmap",
                  *args], stdout=out, stderr=subprocess.STDOUT, env=fleetmap_env())
 
     def close(self) -> None:
@@ -89,7 +89,7 @@ def one_host(tmp_path_factory) -> dict:
 
 
 def _run_cli(args: list[str]) -> None:
-    subprocess.run([*PYTHON_ARGV, "-m", "experiments.cli", *args], check=True,
+    subprocess.run([*PYTHON_ARGV, "-m", "fleetmap", *args], check=True,
                    env=fleetmap_env(), timeout=LIMIT_S, capture_output=True)
 
 

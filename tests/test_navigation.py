@@ -7,15 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from agents.agent import Agent
-from agents.config import AgentConfig
-from agents.navigation import GoalApproach
-from gridmap.scoring import TruthRaster
-from gridmap.transform import apply, invert
-from sim.config import SimConfig
-from sim.simulation import Simulation
-from sim.worlds import World
-from transport.messages import Goal, Scan
+from fleetmap.agents.agent import Agent
+from fleetmap.agents.config import AgentConfig
+from fleetmap.agents.navigation import GoalApproach
+from fleetmap.gridmap.scoring import TruthRaster
+from fleetmap.gridmap.transform import apply, invert
+from fleetmap.sim.config import SimConfig
+from fleetmap.sim.simulation import Simulation
+from fleetmap.sim.worlds import World
+from fleetmap.transport.messages import Goal, Scan
 
 pytestmark = pytest.mark.sim
 

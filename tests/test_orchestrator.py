@@ -6,10 +6,10 @@ import subprocess
 import sys
 import time
 
-from experiments import orchestrator
-from experiments.orchestrator import _MapStream
-from transport import bus
-from transport.bus import HUB_PORTS_FROM, ephemeral_ports_from, free_tcp_port
+from fleetmap.experiments import orchestrator
+from fleetmap.experiments.orchestrator import _MapStream
+from fleetmap.transport import bus
+from fleetmap.transport.bus import HUB_PORTS_FROM, ephemeral_ports_from, free_tcp_port
 
 
 def _process(seconds: float) -> subprocess.Popen:

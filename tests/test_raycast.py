@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from gridmap.cells import COUNTING, HIMM, LOGODDS_MODEL
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.cells import COUNTING, HIMM, LOGODDS_MODEL
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
 
 
 def _segment_hits_cell(x0, y0, x1, y1, cx, cy):
@@ -142,7 +142,7 @@ def test_bad_scan_input_is_rejected():
 
 
 def test_first_occupied_m_finds_where_each_ray_enters_a_wall():
-    from gridmap.raycast import first_occupied_m
+    from fleetmap.gridmap.raycast import first_occupied_m
 
     occ = np.zeros((20, 30), bool)  # 0.1 m cells; lattice cell (0, 0) is array cell (5, 2)
     occ[:, 25] = True  # a wall whose near face is at x = (25 - 5) * 0.1 = 2.0 m

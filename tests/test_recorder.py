@@ -7,11 +7,11 @@ import csv
 import numpy as np
 import pytest
 
-from experiments.api import run
-from experiments.outputs import WALL_CLOCK_KEYS
-from experiments.recorder import world_to_pixels
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.scoring import TruthRaster
+from fleetmap.experiments.api import run
+from fleetmap.experiments.outputs import WALL_CLOCK_KEYS
+from fleetmap.experiments.recorder import world_to_pixels
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.scoring import TruthRaster
 
 
 def test_world_points_land_on_their_truth_pixels():
@@ -85,8 +85,8 @@ def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path, rrd_colum
 
 def _truth_of(out):
     """The run's truth raster, built again from its config.toml as the orchestrator does."""
-    from experiments.config import load_config
-    from sim.worlds import load_world
+    from fleetmap.experiments.config import load_config
+    from fleetmap.sim.worlds import load_world
 
     c = load_config(out / "config.toml")
     return load_world(c.sim.world, c.run.seed, c.sim.world_size_m, c.sim.resolution_m).truth

@@ -6,11 +6,11 @@ import re
 import numpy as np
 import pytest
 
-from experiments.config import RunConfig
-from experiments.replay import replay
-from gridmap.cells import FREE, UNKNOWN
-from sim.carmen import flaser_angles, no_return_code, read_carmen
-from sim.log_player import LogPlayer, split_log
+from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.replay import replay
+from fleetmap.gridmap.cells import FREE, UNKNOWN
+from fleetmap.sim.carmen import flaser_angles, no_return_code, read_carmen
+from fleetmap.sim.log_player import LogPlayer, split_log
 
 
 @pytest.fixture(scope="module")

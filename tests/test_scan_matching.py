@@ -5,14 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from agents.agent import Agent
-from agents.config import AgentConfig
-from agents.scan_matching import RecentScansMatcher, ScanMatcher
-from gridmap.matching import solve3
-from gridmap.transform import compose, invert, wrap_angle
-from sim.carmen import flaser_angles, read_carmen
-from sim.log_player import LogPlayer
-from transport.messages import Scan
+from fleetmap.agents.agent import Agent
+from fleetmap.agents.config import AgentConfig
+from fleetmap.agents.scan_matching import RecentScansMatcher, ScanMatcher
+from fleetmap.gridmap.matching import solve3
+from fleetmap.gridmap.transform import compose, invert, wrap_angle
+from fleetmap.sim.carmen import flaser_angles, read_carmen
+from fleetmap.sim.log_player import LogPlayer
+from fleetmap.transport.messages import Scan
 
 CAP_M = 20.0
 
@@ -172,7 +172,7 @@ def _point_to_line_twin(lines, occupied, px, py, x, y, th, iterations, max_gap, 
 def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(intel):
     """The refinement computes a cell's line only when a scan point comes near it; on the Intel
     map it gives the pose, to the bit, of the same fit to every line of the window."""
-    from gridmap.matching import point_to_line, pose_prior, wall_lines
+    from fleetmap.gridmap.matching import point_to_line, pose_prior, wall_lines
 
     matcher = ScanMatcher()
     origin = invert(intel.scans[0].pose)

@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.config import config_from_dict, config_sets, load_config
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.scoring import TruthRaster, reachable_area, score_classes
+from fleetmap.experiments.config import config_from_dict, config_sets, load_config
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.scoring import TruthRaster, reachable_area, score_classes
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -48,7 +48,7 @@ def test_wall_recall_counts_walls_within_two_cells_of_a_map_obstacle(willow):
     the raster's edge included, on a real floor plan with scattered map obstacles."""
     from scipy import ndimage
 
-    from gridmap.scoring import Scorer
+    from fleetmap.gridmap.scoring import Scorer
 
     truth, starts = willow
     scorer = Scorer(truth, reachable_area(truth, starts, 0.2))
@@ -91,14 +91,20 @@ STDLIB = {"__future__", "math", "dataclasses", "pathlib", "json", "logging", "qu
           "ipaddress", "secrets"}
 
 
+def _package(module: str) -> str:
+    """The top-level name a module path imports: fleetmap's own subpackages by their folder."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == "fleetmap" and len(parts) > 1 else parts[0]
+
+
 def _imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text())
     names = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            names |= {a.name.split(".")[0] for a in node.names}
+            names |= {_package(a.name) for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
-            names.add(node.module.split(".")[0])
+            names.add(_package(node.module))
     return names - STDLIB
 
 
@@ -139,7 +145,7 @@ def _trajectory_files(tmp_path, est_xyyaw, true_xyyaw):
 
 
 def test_trajectory_errors_separate_absolute_from_relative_error(tmp_path):
-    from experiments.outputs import trajectory_errors
+    from fleetmap.experiments.outputs import trajectory_errors
 
     n = 301  # a straight 30 m path along x, 0.1 m a pose
     true = np.column_stack([np.arange(n) * 0.1, np.zeros(n), np.zeros(n)])

@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from transport.bus import free_tcp_port
-from transport.certs import make_certificates
-from transport.keys import Keys
-from transport.messages import Clock
-from transport.network import (
+from fleetmap.transport.bus import free_tcp_port
+from fleetmap.transport.certs import make_certificates
+from fleetmap.transport.keys import Keys
+from fleetmap.transport.messages import Clock
+from fleetmap.transport.network import (
     MONITOR,
     SIM,
     NetworkSettings,
@@ -24,7 +24,7 @@ from transport.network import (
     router_config,
     write_credentials,
 )
-from transport.settings import MERGER
+from fleetmap.transport.settings import MERGER
 
 pytestmark = pytest.mark.network
 
@@ -218,10 +218,10 @@ def test_a_zenoh_configuration_file_is_read_first_and_fleetmaps_settings_win(tmp
 
 @pytest.mark.sim
 def test_a_sim_whose_nodes_never_come_names_them(tmp_path):
-    from sim.config import SimConfig
-    from sim.node import run_sim
-    from sim.worlds import depot_starts, load_world
-    from transport.settings import RunSettings
+    from fleetmap.sim.config import SimConfig
+    from fleetmap.sim.node import run_sim
+    from fleetmap.sim.worlds import depot_starts, load_world
+    from fleetmap.transport.settings import RunSettings
 
     config = SimConfig(world_size_m=(14.0, 10.0))
     world = load_world(config.world, 0, config.world_size_m, config.resolution_m)

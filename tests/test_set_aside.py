@@ -9,9 +9,9 @@ targets among each other's shadows, banned them for all and ended "explored" at 
 import numpy as np
 from test_goal_flips import FREE_LO, J0, J1, WALL_LO, corridor_delta
 
-from merger.config import MergerConfig
-from merger.merger import Merger
-from transport.messages import Delta, PoseEstimate, Status
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.merger import Merger
+from fleetmap.transport.messages import Delta, PoseEstimate, Status
 
 TICK_S = 0.1
 EVERY = 10  # ticks per assignment round at assign_period_s = 1 s

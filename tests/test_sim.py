@@ -5,13 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from gridmap.scoring import TruthRaster
-from gridmap.transform import compose, invert
-from sim.config import SimConfig
-from sim.motion import SweptDiscChecker, integrate
-from sim.scene import Scene, merge_rectangles, raster_ranges
-from sim.simulation import Simulation
-from sim.worlds import World, depot_starts, load_world, make_office
+from fleetmap.gridmap.scoring import TruthRaster
+from fleetmap.gridmap.transform import compose, invert
+from fleetmap.sim.config import SimConfig
+from fleetmap.sim.motion import SweptDiscChecker, integrate
+from fleetmap.sim.scene import Scene, merge_rectangles, raster_ranges
+from fleetmap.sim.simulation import Simulation
+from fleetmap.sim.worlds import World, depot_starts, load_world, make_office
 
 pytestmark = pytest.mark.sim
 
@@ -102,7 +102,7 @@ def test_commands_are_clipped_to_the_drive_limits():
 
 
 def test_mesh_walls_and_box_walls_give_the_same_ranges(monkeypatch):
-    import sim.scene as scene_module
+    import fleetmap.sim.scene as scene_module
 
     w = load_world("office")
     starts = depot_starts(w.truth, 1, 5, 0.2)
@@ -121,7 +121,7 @@ def test_mesh_walls_and_box_walls_give_the_same_ranges(monkeypatch):
 def test_noisy_odometry_drifts_by_the_model_and_is_seeded():
     import numpy as np
 
-    from sim.odometry import Odometry
+    from fleetmap.sim.odometry import Odometry
 
     def drive(seed, alphas):
         odo = Odometry(alphas, np.random.default_rng(seed))

@@ -10,12 +10,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.gain import GainMap, view_coverage
-from gridmap.rooms import RoomMap, frontier_rooms
-from merger.assignment import AssignmentProblem, Candidate, frontier_candidates
-from merger.config import MergerConfig
-from merger.strategies import (
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.gain import GainMap, view_coverage
+from fleetmap.gridmap.rooms import RoomMap, frontier_rooms
+from fleetmap.merger.assignment import AssignmentProblem, Candidate, frontier_candidates
+from fleetmap.merger.config import MergerConfig
+from fleetmap.merger.strategies import (
     ENTRY_POINT_GROUP,
     Greedy,
     Strategy,
@@ -241,7 +241,7 @@ def test_a_strategy_registered_in_code_is_usable_by_name():
 def test_entry_point_strategies_are_found_in_installed_packages(tmp_path, monkeypatch):
     """A package that declares [project.entry-points."fleetmap.strategies"] is found."""
     (tmp_path / "my_strategies.py").write_text(textwrap.dedent("""
-        from merger.strategies import Greedy
+        from fleetmap.merger.strategies import Greedy
 
         class Patient(Greedy):
             name = "patient"

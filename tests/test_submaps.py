@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from gridmap.cells import LOGODDS_MODEL, OCCUPIED
-from gridmap.grid import GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.submaps import finished, render
-from gridmap.transform import compose
+from fleetmap.gridmap.cells import LOGODDS_MODEL, OCCUPIED
+from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.submaps import finished, render
+from fleetmap.gridmap.transform import compose
 
 SPEC = GridSpec(0.05)
 

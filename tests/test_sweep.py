@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from experiments.analysis import paired_differences, paired_table, speedup
-from experiments.outputs import WALL_CLOCK_KEYS
-from experiments.plots import _labels, speedup_plot
-from experiments.sweep import (
+from fleetmap.experiments.analysis import paired_differences, paired_table, speedup
+from fleetmap.experiments.outputs import WALL_CLOCK_KEYS
+from fleetmap.experiments.plots import _labels, speedup_plot
+from fleetmap.experiments.sweep import (
     axis_cells,
     collect,
     group_key,
@@ -273,8 +273,8 @@ def test_the_shipped_smoke_scenario_runs(tmp_path):
 
 
 def test_mixed_environments_are_named_with_what_differs(tmp_path, caplog):
-    from experiments.environment import environment_id, numeric_environment
-    from experiments.sweep import record_environment, warn_mixed_environments
+    from fleetmap.experiments.environment import environment_id, numeric_environment
+    from fleetmap.experiments.sweep import record_environment, warn_mixed_environments
 
     here = record_environment(tmp_path)
     assert here == environment_id(numeric_environment()) and len(here) == 12

@@ -7,10 +7,10 @@ import pytest
 import yaml
 from PIL import Image
 
-from gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from gridmap.mapio import read_ros_map, write_ros_map
-from gridmap.scoring import TruthRaster, drivable_regions
-from sim.worlds import (
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
+from fleetmap.gridmap.mapio import read_ros_map, write_ros_map
+from fleetmap.gridmap.scoring import TruthRaster, drivable_regions
+from fleetmap.sim.worlds import (
     depot_starts,
     load_world,
     make_maze,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from collections import Counter, defaultdict
 
-from transport.keys import FLEET_DOWN, FLEET_UP
+from fleetmap.transport.keys import FLEET_DOWN, FLEET_UP
 
 log = logging.getLogger(__name__)
 

@@ -14,9 +14,15 @@ from pathlib import Path
 
 import zenoh
 
-from transport.accounting import ByteCounter
-from transport.keys import Keys
-from transport.network import OPEN, NetworkSettings, client_config, hub_endpoint, router_config
+from fleetmap.transport.accounting import ByteCounter
+from fleetmap.transport.keys import Keys
+from fleetmap.transport.network import (
+    OPEN,
+    NetworkSettings,
+    client_config,
+    hub_endpoint,
+    router_config,
+)
 
 log = logging.getLogger(__name__)
 

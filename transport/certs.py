@@ -14,8 +14,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from transport.keys import check_id
-from transport.network import write_private
+from fleetmap.transport.keys import check_id
+from fleetmap.transport.network import write_private
 
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 

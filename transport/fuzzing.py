@@ -3,7 +3,7 @@ refused with a DecodeError, and what is decoded can be applied without further c
 indices strictly increasing inside their box, arrays of the declared length, bounded sizes).
 
 The suite runs a few thousand inputs (tests/test_messages.py); the campaign runs 100,000 per
-decoder: `python -m experiments.studies.decoder_campaign`.
+decoder: `python -m fleetmap.experiments.studies.decoder_campaign`.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ import msgpack
 import numpy as np
 import zstandard
 
-from transport.codec import DecodeError
-from transport.encodings import ENCODINGS
-from transport.messages import (
+from fleetmap.transport.codec import DecodeError
+from fleetmap.transport.encodings import ENCODINGS
+from fleetmap.transport.messages import (
     DECODERS,
     LATTICE_LIMIT,
     MAX_BEAMS,

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
-from transport.messages import Ack, Goal
+from fleetmap.transport.accounting import ZENOH_TCP_OVERHEAD_BYTES
+from fleetmap.transport.messages import Ack, Goal
 
 UP, DOWN = 0, 1  # directions: agent -> merger, merger -> agent (seed streams)
 

@@ -14,8 +14,8 @@ import msgpack
 import numpy as np
 import zstandard
 
-from transport.codec import DecodeError, decode_cells, decompress_bounded, encode_cells
-from transport.encodings import DEFAULT_ENCODING, ENCODINGS, encoding
+from fleetmap.transport.codec import DecodeError, decode_cells, decompress_bounded, encode_cells
+from fleetmap.transport.encodings import DEFAULT_ENCODING, ENCODINGS, encoding
 
 VERSION = 1
 LATTICE_LIMIT = 2**20

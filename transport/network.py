@@ -25,8 +25,8 @@ from pathlib import Path
 
 import zenoh
 
-from transport.keys import MERGER_HEARS, ROBOT_HEARS, ROBOT_SENDS, Keys, check_id
-from transport.settings import MERGER, MONITOR, SIM, fleet_nodes
+from fleetmap.transport.keys import MERGER_HEARS, ROBOT_HEARS, ROBOT_SENDS, Keys, check_id
+from fleetmap.transport.settings import MERGER, MONITOR, SIM, fleet_nodes
 
 ROUTER = "router"  # the certificate name of a router that is not the sim
 

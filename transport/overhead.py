@@ -14,8 +14,8 @@ import time
 
 import zenoh
 
-from transport.bus import free_tcp_port
-from transport.network import OPEN, client_config, router_config
+from fleetmap.transport.bus import free_tcp_port
+from fleetmap.transport.network import OPEN, client_config, router_config
 
 
 def _acked_bytes(port: int) -> int:

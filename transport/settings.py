@@ -11,8 +11,8 @@ import typing
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from transport.encodings import DEFAULT_ENCODING, ENCODINGS
-from transport.keys import check_id
+from fleetmap.transport.encodings import DEFAULT_ENCODING, ENCODINGS
+from fleetmap.transport.keys import check_id
 
 T = TypeVar("T")
 # Node ids besides the robots' (liveliness, user and certificate names, faults).

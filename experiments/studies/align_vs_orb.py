@@ -16,7 +16,7 @@ A match is correct within 0.5 m and 5 deg of the truth and wrong otherwise (the 
 wrong merges); times are CPU seconds per pair. OpenCV is needed here only:
 pip install opencv-python-headless.
 
-    python -m experiments.studies.align_vs_orb  ->  experiments/results/align_vs_orb/
+    python -m fleetmap.experiments.studies.align_vs_orb  ->  experiments/results/align_vs_orb/
 """
 
 from __future__ import annotations
@@ -29,16 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.data import data_dir
-from experiments.replay import reference_map
-from experiments.studies.common import write_csv
-from gridmap.cells import FREE, OCCUPIED, classify
-from gridmap.grid import Grid
-from gridmap.transform import Pose2, compose, invert, wrap_angle
-from gridmap.warp import box_in_frame, warp_box
-from merger.clusters import gated_match
-from merger.config import MergerConfig
-from sim.carmen import read_carmen
+from fleetmap.experiments.data import data_dir
+from fleetmap.experiments.replay import reference_map
+from fleetmap.experiments.studies.common import write_csv
+from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
+from fleetmap.gridmap.grid import Grid
+from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle
+from fleetmap.gridmap.warp import box_in_frame, warp_box
+from fleetmap.merger.clusters import gated_match
+from fleetmap.merger.config import MergerConfig
+from fleetmap.sim.carmen import read_carmen
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "align_vs_orb"
 LOGS = {"intel": "intel/intel-corrected.log.gz", "aces": "aces/aces-corrected.log.gz",

@@ -8,8 +8,8 @@ import statistics
 import tomllib
 from pathlib import Path
 
-from experiments.api import run
-from experiments.config import RunConfig
+from fleetmap.experiments.api import run
+from fleetmap.experiments.config import RunConfig
 
 
 def run_or_load(out: Path, config: RunConfig, **tables: dict) -> dict:

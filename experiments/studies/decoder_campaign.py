@@ -3,7 +3,7 @@ against the marks a node relies on: no exception but DecodeError, no decoded mes
 breaks its contract, no decode over 100 ms, and the process's peak memory under 100 MB above
 where it started. Figures into experiments/results/decoder_campaign.
 
-    python -m experiments.studies.decoder_campaign [--inputs 100000] [--seed 1]
+    python -m fleetmap.experiments.studies.decoder_campaign [--inputs 100000] [--seed 1]
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from transport.fuzzing import campaign
+from fleetmap.transport.fuzzing import campaign
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "decoder_campaign"
 MAX_DECODE_MS = 100.0

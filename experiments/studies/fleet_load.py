@@ -3,7 +3,7 @@ settings), each run to "explored" or 1800 s of sim time, one row per fleet size 
 experiments/results/fleet_load: how the run ended, the sim's and the merger's CPU per tick,
 the fleet's bytes and the real-time factor. Runs resume from their folders.
 
-    python -m experiments.studies.fleet_load [--robots 4 8 16] [--out out/fleet_load]
+    python -m fleetmap.experiments.studies.fleet_load [--robots 4 8 16] [--out out/fleet_load]
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.config import RunConfig
-from experiments.studies.common import run_or_load, write_csv
+from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.studies.common import run_or_load, write_csv
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "fleet_load"
 WORLD = {"world": "office", "world_size_m": [60.0, 40.0], "max_sim_time_s": 1800.0}

@@ -1,7 +1,7 @@
 """Held-out office: a 30 x 20 m crop of the real Willow Garage map (ROS YAML + PGM), explored
 by 3 robots started near each other; the run's figures go to experiments/results/heldout_office.
 
-    python -m experiments.studies.heldout_office [--work DIR]
+    python -m fleetmap.experiments.studies.heldout_office [--work DIR]
 """
 
 from __future__ import annotations
@@ -15,11 +15,11 @@ import numpy as np
 import yaml
 from PIL import Image
 
-from experiments.config import RunConfig
-from experiments.data import data_dir
-from experiments.scoring_cli import score_files
-from experiments.studies.common import run_or_load
-from sim.worlds import depot_starts, load_world
+from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.data import data_dir
+from fleetmap.experiments.scoring_cli import score_files
+from fleetmap.experiments.studies.common import run_or_load
+from fleetmap.sim.worlds import depot_starts, load_world
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "heldout_office"
 CROP_PX = (0, 0, 400, 600)  # rows, cols of the 0.05 m PGM: top-left 20 x 30 m (offices)

@@ -3,7 +3,7 @@ one row per run of a sweep of experiments/scenarios/one_robot_office.toml, into
 experiments/results/one_robot_office.
 
     fleetmap sweep experiments/scenarios/one_robot_office.toml --out SWEEP
-    python -m experiments.studies.one_robot SWEEP
+    python -m fleetmap.experiments.studies.one_robot SWEEP
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.studies.common import sweep_metrics, write_csv
+from fleetmap.experiments.studies.common import sweep_metrics, write_csv
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "one_robot_office"
 PASS = {"ate_m": 0.05, "occ_precision": 0.97, "wall_recall": 0.95, "frontier_cells": 0}

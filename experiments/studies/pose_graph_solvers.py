@@ -7,7 +7,7 @@ odometry with the recent-scans matcher (as `fleetmap replay --poses odometry` do
 edges the trusted (pairwise consistent) ones at the end. Each solver starts from the chain of
 matched steps; CPU times are medians of 5 solves.
 
-    python -m experiments.studies.pose_graph_solvers [--log intel]
+    python -m fleetmap.experiments.studies.pose_graph_solvers [--log intel]
 """
 
 from __future__ import annotations
@@ -20,13 +20,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.loop_closure import LoopCloser
-from agents.scan_matching import RecentScansMatcher
-from experiments.data import data_dir
-from gridmap.pose_graph import optimise_pose_graph
-from gridmap.transform import Pose2, compose, invert, wrap_angle, wrap_angles
-from sim.carmen import read_carmen
-from sim.log_player import LogPlayer
+from fleetmap.agents.loop_closure import LoopCloser
+from fleetmap.agents.scan_matching import RecentScansMatcher
+from fleetmap.experiments.data import data_dir
+from fleetmap.gridmap.pose_graph import optimise_pose_graph
+from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle, wrap_angles
+from fleetmap.sim.carmen import read_carmen
+from fleetmap.sim.log_player import LogPlayer
 
 if TYPE_CHECKING:
     from scipy.sparse import csr_matrix

@@ -3,7 +3,7 @@ experiments/scenarios/repeated_rooms.toml, one row per run (merges, alignment er
 quality) and a summary against issue 33's pass marks, into experiments/results/repeated_rooms.
 
     fleetmap sweep experiments/scenarios/repeated_rooms.toml --out SWEEP
-    python -m experiments.studies.repeated_rooms SWEEP --name NAME
+    python -m fleetmap.experiments.studies.repeated_rooms SWEEP --name NAME
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import json
 import math
 from pathlib import Path
 
-from experiments.studies.common import sweep_metrics, write_csv
+from fleetmap.experiments.studies.common import sweep_metrics, write_csv
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "repeated_rooms"
 # Issue 33's pass marks for every run of the study.

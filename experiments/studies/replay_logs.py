@@ -1,7 +1,7 @@
 """Replay every shared laser log as 3 robots, with corrected and with odometry poses; one row
 per log and mode into experiments/results/replay/runs.csv (runs resume from --work).
 
-    python -m experiments.studies.replay_logs [--timeout 600] [--work runs/replay]
+    python -m fleetmap.experiments.studies.replay_logs [--timeout 600] [--work runs/replay]
         [--logs intel aces] [--modes corrected] [--config C.toml --table runs_C.csv]
 
 With --logs or --modes only those rows are run again; the table keeps the other rows. With
@@ -18,9 +18,9 @@ import json
 import subprocess
 from pathlib import Path
 
-from experiments.data import data_dir
-from experiments.orchestrator import fleetmap_command, fleetmap_env
-from experiments.studies.common import write_csv
+from fleetmap.experiments.data import data_dir
+from fleetmap.experiments.orchestrator import fleetmap_command, fleetmap_env
+from fleetmap.experiments.studies.common import write_csv
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "replay"
 FIRST = ("intel", "aces", "freiburg-079")  # the logs the acceptance names, then the rest

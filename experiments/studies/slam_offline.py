@@ -3,7 +3,7 @@ odometry and lidar noise, through the agents' LocalSlam alone (no bus, no merger
 so a change to the pose estimate is measured on the very path the robot drove, in a fraction
 of the run's time.
 
-    python -m experiments.studies.slam_offline RUN [--set agent.loop_closure=true ...]
+    python -m fleetmap.experiments.studies.slam_offline RUN [--set agent.loop_closure=true ...]
 
 Prints, per robot, the ATE of the online estimate (the pose the robot held at each tick, as
 a run's trajectory_errors), of the final pose graph's nodes (what the map is placed by) and
@@ -22,18 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.local_slam import LocalSlam
-from experiments.config import RunConfig, config_from_dict
-from gridmap.cells import LOGODDS_MODEL
-from gridmap.grid import Grid, GridSpec, robot_grid
-from gridmap.raycast import ScanIntegrator
-from gridmap.scoring import Scorer, reachable_area, resample_to_truth
-from gridmap.transform import Pose2, compose, invert
-from sim.odometry import Odometry
-from sim.scene import Scene
-from sim.simulation import noisy_ranges
-from sim.worlds import World, load_world
-from transport.messages import Scan
+from fleetmap.agents.local_slam import LocalSlam
+from fleetmap.experiments.config import RunConfig, config_from_dict
+from fleetmap.gridmap.cells import LOGODDS_MODEL
+from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
+from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.scoring import Scorer, reachable_area, resample_to_truth
+from fleetmap.gridmap.transform import Pose2, compose, invert
+from fleetmap.sim.odometry import Odometry
+from fleetmap.sim.scene import Scene
+from fleetmap.sim.simulation import noisy_ranges
+from fleetmap.sim.worlds import World, load_world
+from fleetmap.transport.messages import Scan
 
 
 @dataclass

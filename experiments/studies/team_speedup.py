@@ -1,7 +1,7 @@
 """Team speed-up: sim time to 95 % coverage of 1 robot vs 3 robots on the default world over
 seeds; table and plot into experiments/results/team_speedup (runs resume from --work).
 
-    python -m experiments.studies.team_speedup [--seeds 5] [--work runs/team_speedup]
+    python -m fleetmap.experiments.studies.team_speedup [--seeds 5] [--work runs/team_speedup]
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from pathlib import Path
 
 from matplotlib.figure import Figure
 
-from experiments.config import RunConfig
-from experiments.studies.common import mean_sd, run_or_load, write_csv
+from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.studies.common import mean_sd, run_or_load, write_csv
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "team_speedup"
 TEAMS = (1, 3)

@@ -2,7 +2,7 @@
 on 30 x 20 m crops of the real Willow Garage map, the merger aligning their maps; per run
 the merge outcome and map quality go to experiments/results/unknown_starts/<mode>.
 
-    python -m experiments.studies.unknown_starts [--mode perfect|noisy] [--seeds 5]
+    python -m fleetmap.experiments.studies.unknown_starts [--mode perfect|noisy] [--seeds 5]
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ import json
 import math
 from pathlib import Path
 
-from experiments.config import RunConfig
-from experiments.studies.common import run_or_load, write_csv
-from experiments.studies.heldout_office import write_crop
+from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.studies.common import run_or_load, write_csv
+from fleetmap.experiments.studies.heldout_office import write_crop
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "unknown_starts"
 CROPS = {"willow_tl": (0, 0, 400, 600), "willow_tr": (0, 565, 400, 600)}

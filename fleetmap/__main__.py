@@ -1,0 +1,7 @@
+"""`python -m fleetmap ...` is the `fleetmap` command."""
+
+import sys
+
+from fleetmap.experiments.cli import main
+
+sys.exit(main())
