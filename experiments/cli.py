@@ -99,7 +99,8 @@ def _build_parser() -> argparse.ArgumentParser:
     score.add_argument("--robot-radius", type=float, default=0.2, help="[m]")
 
     rp = sub.add_parser("replay", help="a real CARMEN log split into N robots")
-    rp.add_argument("log", type=Path, help="CARMEN log (.log or .log.gz)")
+    rp.add_argument("log", help="a CARMEN log (.log or .log.gz), or a log of the carmen "
+                    "dataset by name: intel, aces, freiburg-079, ...")
     rp.add_argument("--robots", type=int, default=3)
     rp.add_argument("--poses", choices=("corrected", "odometry"), default="corrected")
     rp.add_argument("--config", type=Path, help="run configuration TOML")
@@ -146,6 +147,16 @@ def _build_parser() -> argparse.ArgumentParser:
             node.add_argument("--monitored", action="store_true",
                               help="a monitor follows the map stream (started by run): wait "
                                    "for its subscription before reporting ready")
+
+    data = sub.add_parser("data", help="the real datasets the tests and studies use")
+    data_sub = data.add_subparsers(dest="data_command", required=True)
+    data_sub.add_parser("list", help="what exists, its licence and citation, what is present")
+    fetch = data_sub.add_parser("fetch", help="download datasets, each file's SHA-256 checked")
+    fetch.add_argument("names", nargs="*", metavar="NAME", help="datasets (default: all)")
+    fetch.add_argument("--dir", type=Path,
+                       help="data root to fill (default: the user cache, ~/.cache/fleetmap)")
+    fetch.add_argument("--mirror", metavar="URL",
+                       help="fetch from a copy of a data root served at URL, not upstream")
 
     router = sub.add_parser("router", help="a Zenoh router for nodes on several machines")
     router.add_argument("--listen", default="tcp/0.0.0.0:7447", help="endpoint to listen on")
@@ -296,19 +307,45 @@ def _cmd_sweep(args) -> int:
 
 def _cmd_replay(args) -> int:
     from fleetmap.experiments.config import config_sets, load_config
+    from fleetmap.experiments.data import carmen_log
     from fleetmap.experiments.replay import replay
 
     config = load_config(args.config).replace(run={"out_dir": str(args.out)})
     # A config file that sets agent.scan_matching decides it; else only odometry poses match.
     matching = config.agent.scan_matching if config_sets(args.config, "agent",
                                                          "scan_matching") else None
-    m = replay(config, args.log, args.robots, args.poses, progress=not args.quiet,
+    m = replay(config, carmen_log(args.log), args.robots, args.poses, progress=not args.quiet,
                scan_matching=matching, rerun=args.rerun).metrics
     segs = "; ".join(f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in
                      m["segments"].items())
     print(f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "
           f"{m['free_agreement']:.3f}, reference covered {m['reference_covered']:.3f}")
     print(f"map: {args.out / 'map.yaml'}  metrics: {args.out / 'metrics.json'}")
+    return 0
+
+
+def _cmd_data(args) -> int:
+    from fleetmap.experiments import data
+
+    if args.data_command == "fetch":
+        dest = args.dir or data.cache_dir()
+        got = data.fetch(args.names, dest, args.mirror)
+        print(f"{sum(got.values())} files downloaded into {dest} "
+              f"({', '.join(f'{n}: {k}' for n, k in got.items())}); the rest were there")
+        return 0
+    try:
+        root = data.data_dir()
+    except ValueError as e:
+        root, where = None, str(e)
+    else:
+        where = f"data folder: {root}"
+    print(where)
+    for d in data.DATASETS.values():
+        have = data.present(d, root) if root else 0
+        state = "present" if have == len(d.files) else (
+            f"missing: fleetmap data fetch {d.name}" + (f" --dir {root}" if root else ""))
+        print(f"\n{d.name}  {have}/{len(d.files)} files, {state}\n  {d.about}\n"
+              f"  licence: {d.licence}\n  cite: {d.citation}")
     return 0
 
 
@@ -427,6 +464,7 @@ def _cmd_certs(args) -> int:
 
 
 _COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "replay": _cmd_replay, "score": _cmd_score,
+             "data": _cmd_data,
              "export": _cmd_export, "bench": _cmd_bench, "sim": _cmd_sim,
              "merger": _cmd_merger, "agent": _cmd_agent, "router": _cmd_router,
              "credentials": _cmd_credentials, "certs": _cmd_certs}

@@ -29,14 +29,28 @@ def _zenoh_sessions_only_in_network_tests(request, monkeypatch):
 
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
+    """The data root, skipping (failing in CI) with the `fleetmap data fetch` that would bring
+    what it lacks."""
+    from fleetmap.experiments.data import DATASETS, cache_dir
     from fleetmap.experiments.data import data_dir as find
 
     try:
-        return find()
+        root = find()
     except ValueError as e:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"CI needs the shared data: {e}")
-        pytest.skip(str(e))
+        _no_data(str(e))
+    lacking = [d.name for d in DATASETS.values()
+               if not all((root / f.path).is_file() for f in d.files)]
+    if lacking:
+        where = "" if root == cache_dir() else f" --dir {root}"
+        _no_data(f"{root} lacks {', '.join(lacking)}: `fleetmap data fetch {' '.join(lacking)}"
+                 f"{where}` brings them")
+    return root
+
+
+def _no_data(why: str) -> None:
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"CI needs the data: {why}")
+    pytest.skip(why)
 
 
 @pytest.fixture(scope="session")
