@@ -7,19 +7,19 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class AgentConfig:
-    resolution_m: float = 0.05
-    publish_period_s: float = 1.0
+    resolution_m: float = 0.05  # cell side of the robot's grid
+    publish_period_s: float = 1.0  # a map delta every this long
     max_delta_cells: int = 40_000  # cap per delta; the rest goes in the next one
     ack_timeout_s: float = 3.0  # unacknowledged cells are marked dirty again after this
-    robot_radius_m: float = 0.2
+    robot_radius_m: float = 0.2  # for planning: the body's radius
     inflation_m: float = 0.4  # paths keep the robot centre this far from obstacles if they can
     planning_factor: int = 2  # plan on cells of planning_factor x resolution
     unknown_cost: float = 2.0  # cost multiplier of unknown cells (traversable)
-    replan_period_s: float = 1.0
-    lookahead_m: float = 0.35
-    goal_tolerance_m: float = 0.3
-    v_max_mps: float = 0.5
-    w_max_radps: float = 1.5
+    replan_period_s: float = 1.0  # the path to the goal is planned again this often
+    lookahead_m: float = 0.35  # pure pursuit follows the path point this far ahead
+    goal_tolerance_m: float = 0.3  # a goal is reached within this distance
+    v_max_mps: float = 0.5  # largest commanded forward speed
+    w_max_radps: float = 1.5  # largest commanded turn rate
     blocked_after_s: float = 3.0  # no progress for this long while driving: blocked
     max_replans_blocked: int = 3  # then the goal is reported unreachable
     # Driving, but the planned path to the goal not 0.5 m shorter than its shortest yet for this
@@ -30,15 +30,15 @@ class AgentConfig:
     # yield_wait_s x (1 + the robot's rank in the run), so two such robots do not come back
     # together, and plan again, up to max_yields times per goal; then the goal is unreachable.
     yield_m: float = 1.0
-    yield_wait_s: float = 2.0
-    max_yields: int = 1
+    yield_wait_s: float = 2.0  # see yield_m
+    max_yields: int = 1  # see yield_m
     scan_matching: bool = True  # correct odometry by matching each scan to the own map
     # What a scan is matched against: "map", the own map in a small window (0.15 m, 4 deg;
     # for a sensor at 10 Hz), or "recent_scans", the last 10 scans in a wide one (0.4 m,
     # 12 deg; for the thinned scans of real logs, 0.5-0.9 m apart).
     matcher: str = "map"
     match_window_m: float = 0.15  # search half-width around the odometry prediction
-    match_window_deg: float = 4.0
+    match_window_deg: float = 4.0  # search half-width in heading
     match_translation_weight: float = 20.0  # pull towards the odometry prediction [1/m]
     match_rotation_weight: float = 0.0  # [1/rad]
     # Close loops in the own map (agents.loop_closure): a pose graph over the scans (each 0.2 m

@@ -7,15 +7,15 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class MergerConfig:
-    resolution_m: float = 0.05
-    assign_period_s: float = 1.0
+    resolution_m: float = 0.05  # cell side of the global map
+    assign_period_s: float = 1.0  # frontiers are assigned this often
     map_period_s: float = 1.0  # monitor stream
     strategy: str = "greedy"  # a name from merger.strategies.available_strategies()
     frontier_min_cells: int = 8  # 0.4 m of frontier at 5 cm
-    planning_factor: int = 2
-    robot_radius_m: float = 0.2
-    inflation_m: float = 0.4
-    unknown_cost: float = 2.0
+    planning_factor: int = 2  # plan on cells of planning_factor x resolution
+    robot_radius_m: float = 0.2  # for planning: a robot body's radius
+    inflation_m: float = 0.4  # paths keep a robot's centre this far from obstacles if they can
+    unknown_cost: float = 2.0  # cost multiplier of unknown cells (traversable)
     utility_weight_m: float = 12.0  # a fresh frontier is worth this much path [m]
     discount_radius_m: float = 4.0  # utility discounted near assigned targets (Burgard)
     hysteresis_m: float = 2.0  # bonus of a robot's current target
@@ -23,7 +23,7 @@ class MergerConfig:
     passage_width_m: float = 1.2  # "rooms": openings up to this wide (doors) separate rooms
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
     goal_flip_limit: int = 3  # moved off a target this often: not sent back till its goal ends
-    min_explore_time_s: float = 3.0
+    min_explore_time_s: float = 3.0  # a run is not "explored" before this sim time
     # Map alignment (unknown starts): attempts, gate and consistency.
     align_period_s: float = 5.0
     align_min_occupied: int = 1000  # occupied cells each map needs before an attempt
@@ -33,13 +33,15 @@ class MergerConfig:
     align_max_occupied_conflict: float = 0.3  # source occupied far inside target free space
     align_max_free_conflict: float = 0.05  # source free far inside target obstacles
     align_conflict_free_at: int = -26  # log-odds units: target free seen free twice
+    # estimates in a row that must agree before a merge is committed
     align_consistent_needed: int = 3
-    align_consistent_m: float = 0.2
+    align_consistent_m: float = 0.2  # how near two estimates must be to agree
     align_consistent_rad: float = 0.035  # 2 deg; also how far refinements may move a merge
     align_budget: int = 3_000_000_000  # point lookups per attempt (deterministic)
+    # each merge is refined and tested again this often (undone if it fails)
     refine_period_s: float = 10.0
-    refine_max_change_m: float = 0.3
-    refine_max_change_rad: float = 0.05
+    refine_max_change_m: float = 0.3  # a refinement that moves a merge more than this is not taken
+    refine_max_change_rad: float = 0.05  # the same in heading
     end_after_rounds: int = 3  # rounds in a row without a reachable frontier
 
     def __post_init__(self) -> None:

@@ -15,28 +15,30 @@ class SimConfig:
     world: str = "office"  # built-in name or a map YAML path
     world_size_m: tuple[float, float] = (30.0, 20.0)  # built-in worlds only
     resolution_m: float = 0.05  # truth raster
-    tick_s: float = 0.1
-    robot_radius_m: float = 0.2
+    tick_s: float = 0.1  # the lock step's period: every node handles one tick per step
+    robot_radius_m: float = 0.2  # the robot body's radius
     robot_shape: str = "sphere"  # "cylinder" or "sphere": same disc in the scan plane
-    v_max_mps: float = 0.5
-    w_max_radps: float = 1.5
-    lidar_beams: int = 360
-    lidar_fov_rad: float = 2 * math.pi
-    lidar_max_range_m: float = 10.0
-    lidar_noise_m: float = 0.01
-    lidar_rate_hz: float = 10.0
+    v_max_mps: float = 0.5  # the body's largest forward speed
+    w_max_radps: float = 1.5  # the body's largest turn rate
+    lidar_beams: int = 360  # rays per scan
+    lidar_fov_rad: float = 2 * math.pi  # field of view of a scan, centred ahead
+    lidar_max_range_m: float = 10.0  # rays end here; longer ones clear free space up to it
+    lidar_noise_m: float = 0.01  # standard deviation of the Gaussian range noise
+    lidar_rate_hz: float = 10.0  # scans per second
     # rayTestBatch threads (0: all cores). Any value gives the same ranges; 2 casts a 4-robot
     # scan 1.5x faster while the rest of the lock step waits for it, at ~10 % more CPU.
     ray_threads: int = 2
-    see_robots: bool = True
+    see_robots: bool = True  # lidars see the other robots' bodies
     # Pace the ticks to the wall clock (a demo, e.g. with --rerun spawn): the same results,
     # never faster than real time.
     realtime: bool = False
+    # alpha1..4 of the odometry motion model (Thrun et al.): rotation from rotation, rotation from
+    # translation, translation from translation, translation from rotation
     odometry_alphas: tuple[float, float, float, float] = (0.05, 0.01, 0.05, 0.01)
     # Odometry drifts by the motion model above (agent.scan_matching corrects it); true:
     # exact odometry (then set agent.scan_matching = false: nothing to correct).
     perfect_odometry: bool = False
-    max_sim_time_s: float = 1800.0
+    max_sim_time_s: float = 1800.0  # the run ends here if nothing ended it before
     log: str = ""  # a CARMEN log to replay instead of simulating (fleetmap replay)
     log_poses: str = "corrected"  # "corrected" or "odometry" local poses in replay
     log_max_range_m: float = 30.0  # mapping cap of log beams; longer returns: free only

@@ -28,12 +28,14 @@ def fleet_nodes(robots: tuple[str, ...] | list[str]) -> list[str]:
 class RunSettings:
     """Facts of one run that sim, agents and merger all need."""
 
-    run_id: str = "run"
+    run_id: str = "run"  # the run's id in every key (robots on other hosts join by it)
+    # Zenoh endpoint of the run's router (fleetmap run picks a free port)
     hub: str = "tcp/127.0.0.1:7447"
+    # robot ids; an integer N means N robots r0..r(N-1)
     robots: tuple[str, ...] = ("r0", "r1", "r2")
-    seed: int = 0
+    seed: int = 0  # seeds the world, the starts, the noise and the links
     starts: tuple[tuple[float, float, float], ...] = ()  # world frame (x [m], y [m], yaw [rad])
-    known_starts: bool = True
+    known_starts: bool = True  # false: the merger aligns the robots' maps (unknown starts)
     start_layout: str = "depot"  # without starts: "depot" (together) or "spread" (apart)
     stop_at_coverage: float = 0.0  # end when the monitor scores this coverage (0: off)
     cell_model: str = "logodds"  # "logodds", "himm" or "counting" (gridmap.cells)
@@ -42,7 +44,7 @@ class RunSettings:
     # at that sim time. A crashed merger is started again and rebuilds every layer from the
     # agents' snapshots.
     faults: tuple[str, ...] = ()
-    out_dir: str = "out"
+    out_dir: str = "out"  # folder the run's outputs go to
 
     def __post_init__(self) -> None:
         check_id(self.run_id, "run.run_id")
