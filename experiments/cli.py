@@ -1,7 +1,7 @@
-"""The fleetmap command: run | sweep | score | export | bench | replay | sim | agent | merger |
-router.
+"""fleetmap: multi-robot collaborative mapping and exploration over Zenoh.
 
-Heavy imports live inside the subcommands so --help is instant.
+The `fleetmap` command and its subcommands. Heavy imports live inside the subcommands so
+--help is instant.
 """
 
 from __future__ import annotations
@@ -29,36 +29,78 @@ def parse_poses(text: str) -> list[tuple[float, float, float]]:
     return poses
 
 
+class _Help(argparse.HelpFormatter):
+    """Help whose {placeholders} name the registries' choices and the configuration's defaults,
+    filled only when help is shown (reading the registries loads numpy), and that shows the
+    default of every flag that has one."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "{" in text:
+            text = text.format_map(_help_values()).replace("%", "%%")
+        shown = action.default not in (None, False, argparse.SUPPRESS) and "default" not in text
+        return f"{text} (default: %(default)s)" if shown else text
+
+
+def _parser_class() -> type[argparse.ArgumentParser]:
+    class Parser(argparse.ArgumentParser):
+        def __init__(self, *args, **kwargs):
+            kwargs.setdefault("formatter_class", _Help)
+            super().__init__(*args, **kwargs)
+
+    return Parser
+
+
+def _help_values() -> dict:
+    from fleetmap.experiments.config import RunConfig
+    from fleetmap.merger.strategies import available_strategies
+    from fleetmap.sim.config import BUILTIN_WORLDS
+    from fleetmap.transport.encodings import ENCODINGS
+
+    config = RunConfig()
+    return {"worlds": ", ".join(BUILTIN_WORLDS), "strategies": ", ".join(available_strategies()),
+            "encodings": ", ".join(ENCODINGS), "robots": len(config.run.robots),
+            **{t: getattr(config, t) for t in ("run", "sim", "agent", "merger", "link")}}
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fleetmap", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="fleetmap", description=__doc__.splitlines()[0],
+                                formatter_class=_Help)
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_parser_class())
 
     run = sub.add_parser("run", help="robots explore a world; outputs into --out")
     run.add_argument("--config", type=Path, help="run configuration TOML")
-    run.add_argument("--world", help="office | repeated_office | maze | path to a map YAML")
-    run.add_argument("--robots", type=int, help="number of robots")
-    run.add_argument("--seed", type=int)
-    run.add_argument("--starts", type=parse_poses, help='world-frame poses "x,y,yaw;..."')
-    run.add_argument("--max-sim-time", type=float, help="end the run after this [s]")
+    run.add_argument("--world", help="a built-in world ({worlds}) or a map YAML "
+                     "(default: {sim.world})")
+    run.add_argument("--robots", type=int, help="number of robots (default: {robots})")
+    run.add_argument("--seed", type=int, help="seeds the world, starts, noise and links "
+                     "(default: {run.seed})")
+    run.add_argument("--starts", type=parse_poses, help='world-frame poses "x,y,yaw;..." (default: seeded, at a depot)')
+    run.add_argument("--max-sim-time", type=float,
+                     help="end the run after this [s] (default: {sim.max_sim_time_s})")
     run.add_argument("--spread-starts", action="store_true",
                      help="seeded starts far apart instead of together at a depot")
     run.add_argument("--unknown-starts", action="store_true",
                      help="the merger aligns the robots' maps (no start poses given)")
     run.add_argument("--perfect-odometry", action="store_true",
-                     help="exact odometry and no scan matching (default, as in the Python "
-                          "API and sweeps: noisy odometry, alpha1..4 of "
-                          "sim.odometry_alphas, corrected by scan matching)")
-    run.add_argument("--strategy", help="assignment strategy: nearest | greedy | hungarian | "
-                     "gain | a registered name")
-    run.add_argument("--encoding", help="map deltas on the wire: full | full-z | patch | "
-                     "sparse | sparse-z (default)")
+                     help="exact odometry and no local SLAM (the default, as in the Python "
+                          "API and sweeps, is noisy odometry, sim.odometry_alphas, corrected "
+                          "by scan matching and loop closure)")
+    run.add_argument("--strategy", help="assignment strategy: {strategies} "
+                     "(default: {merger.strategy})")
+    run.add_argument("--encoding", help="map deltas on the wire: {encodings} "
+                     "(default: {run.encoding})")
     run.add_argument("--link-cap", type=float, metavar="KBPS",
-                     help="link cap per robot and direction, kB/s of payload + overhead")
-    run.add_argument("--link-loss", type=float, metavar="P", help="message loss probability")
-    run.add_argument("--link-latency", type=float, metavar="S", help="link latency [s]")
+                     help="link cap per robot and direction, kB/s of payload + overhead "
+                          "(default: unlimited)")
+    run.add_argument("--link-loss", type=float, metavar="P",
+                     help="message loss probability (default: {link.loss})")
+    run.add_argument("--link-latency", type=float, metavar="S",
+                     help="link latency [s] (default: {link.latency_s})")
     run.add_argument("--link-range", type=float, metavar="M",
-                     help="robots reach the base station within this distance [m]")
+                     help="robots reach the base station within this distance [m] "
+                          "(default: anywhere)")
     run.add_argument("--line-of-sight", action="store_true",
                      help="with --link-range: walls between robot and base cut the link")
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
@@ -101,10 +143,11 @@ def _build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("replay", help="a real CARMEN log split into N robots")
     rp.add_argument("log", help="a CARMEN log (.log or .log.gz), or a log of the carmen "
                     "dataset by name: intel, aces, freiburg-079, ...")
-    rp.add_argument("--robots", type=int, default=3)
-    rp.add_argument("--poses", choices=("corrected", "odometry"), default="corrected")
+    rp.add_argument("--robots", type=int, default=3, help="consecutive segments, one robot each")
+    rp.add_argument("--poses", choices=("corrected", "odometry"), default="corrected",
+                    help="the log's corrected poses, or raw odometry corrected by scan matching")
     rp.add_argument("--config", type=Path, help="run configuration TOML")
-    rp.add_argument("--out", type=Path, default=Path("out-replay"))
+    rp.add_argument("--out", type=Path, default=Path("out-replay"), help="output folder")
     rp.add_argument("--rerun", choices=("off", "save", "spawn"), default="off",
                     help="record the replay for the rerun viewer: save to OUT/recording.rrd, "
                          "or spawn a viewer (needs pip install 'fleetmap[rerun]')")
@@ -125,7 +168,8 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--run-seconds", type=float, default=120.0,
                        help="sim time of the run measured [s]")
     bench.add_argument("--robots", type=int, default=4, help="robots of the run measured")
-    bench.add_argument("--out", type=Path, default=Path("out-bench"))
+    bench.add_argument("--out", type=Path, default=Path("out-bench"),
+                       help="folder of the measured runs")
 
     for role in ("sim", "merger", "agent"):
         node = sub.add_parser(role, help=f"the {role} node (started by run, or by hand on "
@@ -209,6 +253,30 @@ def _joining_network(args) -> dict:
     return network
 
 
+# Commands whose --out is a folder they write into.
+_OUT_FOLDERS = {"run", "replay", "sweep", "bench", "certs", "agent", "merger"}
+
+
+def _check_out_folder(args) -> None:
+    out = getattr(args, "out", None)
+    if args.command in _OUT_FOLDERS and out is not None and out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file: give a folder to write the outputs into")
+
+
+def _check_world(spec: str) -> None:
+    """A world a run can load: a built-in name, a data: path, or a map file that exists."""
+    from fleetmap.sim.config import BUILTIN_WORLDS
+
+    if spec in BUILTIN_WORLDS or spec.startswith("data:"):
+        return
+    path = Path(spec)
+    if path.suffix.lower() not in (".yaml", ".yml", ".png", ".pgm"):
+        raise ValueError(f"sim.world {spec!r} is neither a built-in world "
+                         f"({', '.join(BUILTIN_WORLDS)}) nor a map YAML")
+    if not path.exists():
+        raise ValueError(f"sim.world: {path} does not exist")
+
+
 def _ids(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
@@ -218,8 +286,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
+        _check_out_folder(args)
         return _COMMANDS[args.command](args)
     except ValueError as e:
+        print(f"fleetmap {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file or folder the command was given or writes
         print(f"fleetmap {args.command}: error: {e}", file=sys.stderr)
         return 2
     except RuntimeError as e:
@@ -228,16 +300,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _cmd_run(args) -> int:
-    from fleetmap.experiments.api import run
+    from fleetmap.experiments.config import load_config
+    from fleetmap.transport.settings import robot_names
 
     overrides: dict = {"out_dir": str(args.out)}
     sim: dict = {}
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.robots is not None:
-        if args.robots < 1:
-            raise ValueError(f"--robots must be >= 1, got {args.robots}")
-        overrides["robots"] = [f"r{k}" for k in range(args.robots)]
+        overrides["robots"] = robot_names(args.robots, "--robots")
     if args.starts is not None:
         overrides["starts"] = [list(s) for s in args.starts]
     if args.world is not None:
@@ -267,9 +338,14 @@ def _cmd_run(args) -> int:
     if args.run_id:
         overrides["run_id"] = args.run_id
     only = tuple(_ids(args.only)) if args.only else None
-    result = run(args.config, run=overrides, sim=sim, agent=agent, merger=merger, link=link,
-                 network=_network_overrides(args), progress=not args.quiet, rerun=args.rerun,
-                 only=only)
+    # Validate before the run's heavy imports, so a wrong setting answers at once.
+    tables = {"run": overrides, "sim": sim, "agent": agent, "merger": merger, "link": link,
+              "network": _network_overrides(args)}
+    config = load_config(args.config).replace(**{t: v for t, v in tables.items() if v})
+    _check_world(config.sim.world)
+    from fleetmap.experiments.api import run
+
+    result = run(config, progress=not args.quiet, rerun=args.rerun, only=only)
     m = result.metrics
     q = m["map_quality"]
     print(f"end: {m['end_reason']} at {m['sim_time_s']:.1f} s sim ({m['realtime_factor']:.1f}x "

@@ -32,8 +32,10 @@ def _version(package: str) -> str | None:
 
 
 def _cpu_features() -> dict[str, bool]:
-    from numpy._core._multiarray_umath import __cpu_features__
-
+    try:  # numpy 2 moved its core to the private numpy._core
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # numpy 1.26
+        from numpy.core._multiarray_umath import __cpu_features__
     return dict(__cpu_features__)
 
 

@@ -28,6 +28,8 @@ def score_files(map_yaml: Path, run_dir: Path | None, truth_yaml: Path | None,
     With run_dir, truth, starts and frame come from the run's truth.yaml and metrics.json.
     """
     if run_dir is not None:
+        if not (run_dir / "metrics.json").is_file():
+            raise ValueError(f"--run {run_dir} is no finished run folder: no metrics.json")
         metrics = json.loads((run_dir / "metrics.json").read_text())
         truth_yaml = truth_yaml or run_dir / "truth.yaml"
         starts = starts or list(metrics["true_start_poses"].values())

@@ -103,11 +103,6 @@ def parse_scenario(data: dict, text: str, name: str, where: str) -> Scenario:
 def _normalised(tables: dict[str, dict[str, Any]], where: str) -> dict[str, dict[str, Any]]:
     """The tables with robot counts expanded, checked by building the RunConfig."""
     tables = {t: dict(v) for t, v in tables.items()}
-    robots = tables.get("run", {}).get("robots")
-    if isinstance(robots, int) and not isinstance(robots, bool):
-        if robots < 1:
-            raise ValueError(f"{where}: run.robots must be >= 1, got {robots}")
-        tables["run"]["robots"] = [f"r{k}" for k in range(robots)]
     config = config_from_dict(tables, where)
     # Back to plain values through the config types (e.g. 40 -> 40.0 where a float is meant).
     return {t: {k: to_table(getattr(config, t))[k] for k in fields}

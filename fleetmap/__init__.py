@@ -7,13 +7,18 @@ frontiers, assignment), `fleetmap.transport` (keys, wire format, sessions) and
 `fleetmap.experiments` (CLI, runs, sweeps, studies).
 """
 
-from importlib import metadata as _metadata
 from pathlib import Path as _Path
 
-try:
-    __version__ = _metadata.version("fleetmap")
-except _metadata.PackageNotFoundError:
-    __version__ = "unknown"
+
+def __getattr__(name: str) -> str:
+    if name == "__version__":  # read on use: importlib.metadata costs a tenth of a second
+        from importlib import metadata
+
+        try:
+            return metadata.version("fleetmap")
+        except metadata.PackageNotFoundError:
+            return "unknown"
+    raise AttributeError(f"module 'fleetmap' has no attribute {name!r}")
 
 # In a source checkout on PYTHONPATH (no install) the subpackages are this folder's siblings;
 # an installed wheel has them inside it, and then nothing is added.

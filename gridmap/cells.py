@@ -6,7 +6,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 UNKNOWN = 0
 FREE = 1
@@ -97,7 +96,9 @@ class CellModel:
             out[k & (n >= 1) & (2 * hits < n)] = FREE
             out[k & (n >= 2) & (2 * hits >= n)] = OCCUPIED
             return out
-        _classify_single(np.ravel(values), np.ravel(known), self.lo, self.hi, self.free_at,
+        from fleetmap.gridmap.classify_kernel import classify_single  # numba: loaded on use
+
+        classify_single(np.ravel(values), np.ravel(known), self.lo, self.hi, self.free_at,
                          self.occupied_at, out.ravel())
         return out
 
@@ -119,20 +120,6 @@ class CellModel:
         out[classes == FREE] = LOGODDS.lo_min
         out[classes == OCCUPIED] = LOGODDS.lo_max
         return out
-
-
-@njit(cache=True)
-def _classify_single(values, known, lo, hi, free_at, occupied_at, out):
-    """One pass of the single-channel rule (the value clamped to lo..hi, then compared): the
-    planners classify whole maps every second, and numpy's masks took 4 passes."""
-    for k in range(values.size):
-        if not known[k]:
-            continue
-        v = min(max(values[k], lo), hi)
-        if v >= occupied_at:
-            out[k] = OCCUPIED
-        elif v <= free_at:
-            out[k] = FREE
 
 
 LOGODDS_MODEL = CellModel("logodds", LOGODDS.l_occ, LOGODDS.l_free, LOGODDS.lo_min,

@@ -17,8 +17,9 @@ import numpy as np
 from fleetmap.gridmap.cells import FREE
 from fleetmap.gridmap.mapio import read_ros_map
 from fleetmap.gridmap.scoring import TruthRaster, drivable_regions
+from fleetmap.sim.config import BUILTIN_WORLDS
 
-BUILTIN = ("office", "repeated_office", "maze")
+BUILTIN = BUILTIN_WORLDS
 
 
 @dataclass(frozen=True)

@@ -69,6 +69,7 @@ def test_pieces_whose_match_reaches_the_far_edges_are_found(data_dir, overlap):
     assert math.hypot(err[0], err[1]) < 0.3 and abs(err[2]) < math.radians(3.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(3))
 def test_known_transforms_of_real_map_pieces_are_recovered(intel, seed):
     rng = np.random.default_rng(seed)
@@ -84,6 +85,7 @@ def test_known_transforms_of_real_map_pieces_are_recovered(intel, seed):
     assert abs(err[2]) < math.radians(0.5)
 
 
+@pytest.mark.slow
 def test_maps_of_different_buildings_do_not_pass_the_gate(intel, aces):
     target, occ_t = _map(intel[:300], (0.0, 0.0, 0.0))
     source, occ_s = _map(aces[:200], (0.0, 0.0, 0.0))
@@ -96,6 +98,7 @@ def _as_layer(g):
     return Grid.of_arrays(g.spec, g.i0, g.j0, value=g["value"], known=g["known"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("intel_part", "aces_part"), [(0, 0), (1, 0), (0, 1)])
 def test_the_merge_gate_rejects_maps_of_different_buildings(intel, aces, intel_part,
                                                             aces_part):
@@ -108,6 +111,7 @@ def test_the_merge_gate_rejects_maps_of_different_buildings(intel, aces, intel_p
     assert match is not None and match.reason != ""
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rotation_deg", [0.0, 90.0, 180.0])
 def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_dir,
                                                                            rotation_deg):
@@ -141,6 +145,7 @@ def test_rotation_groups_hold_every_member_rotation_within_their_spread():
                                       (rot_c[members] - min_c[row]).max())
 
 
+@pytest.mark.slow
 def test_grouped_rotations_find_what_a_tree_per_rotation_finds(intel, monkeypatch):
     """The search sharing nodes among rotations (used for sources reaching far, on campus
     scales) is exact: on an Intel pair the same pose, score and runner-up, for a different

@@ -67,6 +67,7 @@ def test_each_encoding_rebuilds_the_robots_grid_exactly(data_dir, name):
         np.testing.assert_array_equal(layer[ch][r:r + h, c:c + w], g[ch], err_msg=ch)
 
 
+@pytest.mark.slow
 def test_encodings_differ_in_bytes_as_designed(data_dir):
     sizes = {name: sum(len(p) for p in run_agent(data_dir, name)[1]) for name in ENCODINGS
              if name != "scan"}

@@ -174,6 +174,7 @@ def layer_equals_grid(agent, merger):
             and np.array_equal(layer["value"][r:r + h, c:c + w][known], g["value"][known]))
 
 
+@pytest.mark.slow
 def test_loss_and_repair_through_the_cap_converge_to_the_lossless_layer(data_dir):
     link = LinkConfig(cap_bytes_per_s=2000.0, loss=0.3)
     agent, merger, up, deltas = run_through_links(data_dir, 300, link)
@@ -184,6 +185,7 @@ def test_loss_and_repair_through_the_cap_converge_to_the_lossless_layer(data_dir
     assert max(len(d.encode()) for d in deltas) <= 2000.0 - link.overhead_bytes
 
 
+@pytest.mark.slow
 def test_cells_buffered_while_the_link_was_down_are_sent_once(data_dir):
     link = LinkConfig(range_m=10.0)  # reachability only: no cap, no loss
     agent, merger, _, deltas = run_through_links(data_dir, 200, link, blackout=range(5, 200))
@@ -223,6 +225,7 @@ def test_link_settings_are_checked_with_the_key_named():
         RunConfig().replace(link={"bandwidth": 3})
 
 
+@pytest.mark.slow
 def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(data_dir):
     def run(step):
         agent = Agent("r0", AgentConfig(value_step=step), TICK_S)

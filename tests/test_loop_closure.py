@@ -120,6 +120,7 @@ def test_loop_closure_and_matcher_settings_reject_bad_values():
     assert RunConfig().replace(run={"encoding": "scan"}, agent={"loop_closure": False})
 
 
+@pytest.mark.slow
 def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(data_dir):
     """The first third of the Intel lab log, raw odometry, matched scan by scan against the
     recent scans (as replay does): without loop closure the estimate drifts about a metre off
@@ -146,6 +147,7 @@ def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(da
     assert np.sqrt(np.mean(errors(closed) ** 2)) < 0.35
 
 
+@pytest.mark.slow
 def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_dir,
                                                                         window_in):
     """An agent fed the Intel log's first third (raw odometry, as replay feeds it): loop
@@ -263,6 +265,7 @@ def _ring_path(side_m: float, margin_m: float, step_m: float, turn_rad: float, l
     return out
 
 
+@pytest.mark.slow
 def test_the_pose_graph_done_ahead_is_the_one_done_in_the_tick():
     """update_ahead then update gives what update alone gives, loops and rebuilt maps too."""
     from fleetmap.agents.local_slam import LocalSlam

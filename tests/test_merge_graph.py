@@ -44,6 +44,7 @@ def intel(data_dir):
     return read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz").scans
 
 
+@pytest.mark.slow
 def test_overlapping_robots_merge_after_three_consistent_estimates(intel):
     n = len(intel)
     T_world_b = (4.0, -3.0, 2.5)  # where robot b's own frame sits in robot a's (world) frame
@@ -64,6 +65,7 @@ def test_overlapping_robots_merge_after_three_consistent_estimates(intel):
     np.testing.assert_array_equal(g["sum"], g["lo:a"].astype(np.int32) + g["lo:b"])
 
 
+@pytest.mark.slow
 def test_robots_in_different_buildings_never_merge(intel, data_dir):
     aces = read_carmen(data_dir / "laser" / "aces" / "aces-corrected.log.gz").scans
     layers = {"a": _layer(intel[:400], (0.0, 0.0, 0.0)), "b": _layer(aces[:250], (0, 0, 0))}
@@ -73,6 +75,7 @@ def test_robots_in_different_buildings_never_merge(intel, data_dir):
     assert len(graph.clusters) == 2 and graph.rejected == 4 and not graph.merges
 
 
+@pytest.mark.slow
 def test_refinement_does_not_follow_a_slip_away_from_the_merged_estimate(intel):
     """After b merges, its pose estimate slips (a bad scan match) and it maps the rest of the
     log 0.25 m and 1.5 deg off. Refining b's alignment against a map that grew meanwhile
@@ -108,6 +111,7 @@ def test_refinement_does_not_follow_a_slip_away_from_the_merged_estimate(intel):
     assert math.hypot(moved[0], moved[1]) < 0.05
 
 
+@pytest.mark.slow
 def test_a_merge_whose_maps_disagree_is_undone_and_its_pose_never_taken_again(intel):
     """A merge committed 3 m off (as a repeated room would fit) is undone on the next check:
     the clusters are as before it, each fused map holds its own robots' layers only, and the

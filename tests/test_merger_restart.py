@@ -66,6 +66,7 @@ def _differing(agent: Agent, layer) -> np.ndarray:
             | ((layer["known"][r:r + h, c:c + w] > 0) != (g["known"] > 0)))
 
 
+@pytest.mark.slow
 def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(intel):
     player = LogPlayer(intel, 2, "corrected", CAP_M)
     agents = {r: Agent(r, AgentConfig(), 0.1) for r in ROBOTS}

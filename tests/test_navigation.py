@@ -56,6 +56,7 @@ def _goal_in_own_frame(sim: Simulation, n: int, goal_id: int, xy: tuple[float, f
     return Goal(f"r{n}", 0, goal_id, local[0], local[1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("max_yields", [0, 1])
 def test_robots_that_block_each_other_in_a_door_yield_by_rank_and_both_get_through(max_yields):
     # Facing each other across the door, 3 m apart; each wants the other's room.

@@ -199,6 +199,7 @@ def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(in
     assert checked >= 5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("matcher", ["map", "recent_scans"])
 def test_matching_ahead_of_the_tick_changes_nothing(intel, matcher):
     """The agent node matches a scan when it arrives, before its clock; the agent must end

@@ -19,6 +19,16 @@ T = TypeVar("T")
 SIM, MERGER, MONITOR = "sim", "merger", "monitor"
 
 
+MAX_ROBOTS = 1000
+
+
+def robot_names(count: int, where: str = "run.robots") -> list[str]:
+    """"r0".."r(count-1)": the robots of a run given by number."""
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_ROBOTS:
+        raise ValueError(f"{where}: a number of robots must be 1..{MAX_ROBOTS}, got {count!r}")
+    return [f"r{k}" for k in range(count)]
+
+
 def fleet_nodes(robots: tuple[str, ...] | list[str]) -> list[str]:
     """Every node id of a run: sim, merger, monitor, then its robots."""
     return [SIM, MERGER, MONITOR, *robots]
@@ -27,6 +37,11 @@ def fleet_nodes(robots: tuple[str, ...] | list[str]) -> list[str]:
 @dataclass(frozen=True)
 class RunSettings:
     """Facts of one run that sim, agents and merger all need."""
+
+    # Keys a TOML table may give in another form: robots = 3 means three robots r0, r1, r2.
+    TOML_FORMS: typing.ClassVar[dict[str, Any]] = {
+        "robots": lambda v: robot_names(v) if isinstance(v, int) and not isinstance(v, bool)
+        else v}
 
     run_id: str = "run"  # the run's id in every key (robots on other hosts join by it)
     # Zenoh endpoint of the run's router (fleetmap run picks a free port)
@@ -113,7 +128,8 @@ def from_table(cls: type[T], table: dict[str, Any], where: str) -> T:
     for key, value in table.items():
         if key not in fields:
             raise ValueError(f"unknown key '{where}.{key}' (known: {', '.join(sorted(fields))})")
-        kwargs[key] = _convert(value, hints[key], f"{where}.{key}")
+        form = getattr(cls, "TOML_FORMS", {}).get(key)
+        kwargs[key] = _convert(form(value) if form else value, hints[key], f"{where}.{key}")
     return cls(**kwargs)
 
 
