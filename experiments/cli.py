@@ -76,7 +76,8 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--robots", type=int, help="number of robots (default: {robots})")
     run.add_argument("--seed", type=int, help="seeds the world, starts, noise and links "
                      "(default: {run.seed})")
-    run.add_argument("--starts", type=parse_poses, help='world-frame poses "x,y,yaw;..." (default: seeded, at a depot)')
+    run.add_argument("--starts", type=parse_poses,
+                     help='world-frame poses "x,y,yaw;..." (default: seeded, at a depot)')
     run.add_argument("--max-sim-time", type=float,
                      help="end the run after this [s] (default: {sim.max_sim_time_s})")
     run.add_argument("--spread-starts", action="store_true",

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import fleetmap
 from fleetmap.experiments.config import RunConfig, write_config
 from fleetmap.experiments.data import resolve_world
 from fleetmap.experiments.environment import environment_record
@@ -175,9 +176,10 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         launcher.close()
 
 
-# Where this process imported fleetmap from (site-packages, or the checkout of an editable
-# install or of PYTHONPATH).
-FLEETMAP_ROOT = str(Path(__file__).resolve().parent.parent)
+# The folder this process imported the fleetmap package from (site-packages, or the checkout
+# of an editable install or of PYTHONPATH): the one that holds fleetmap/, so that children
+# import fleetmap.agents from there and never a top-level `agents`.
+FLEETMAP_ROOT = str(Path(fleetmap.__file__).resolve().parent.parent)
 
 
 # The interpreter of child processes. -P keeps the working directory off their path: a node

@@ -8,6 +8,7 @@ import pytest
 from fleetmap.experiments.api import run
 from fleetmap.experiments.cli import main
 from fleetmap.experiments.export import export_map
+from fleetmap.experiments.metrics_schema import METRICS_SCHEMA
 from fleetmap.experiments.outputs import WALL_CLOCK_KEYS
 from fleetmap.experiments.scoring_cli import score_files
 from fleetmap.gridmap.mapio import read_ros_map
@@ -35,6 +36,11 @@ def test_two_robots_explore_a_small_office_and_map_it_well(small_run):
     assert m["time_to_coverage_s"]["0.90"] <= m["sim_time_s"]
     # contacts with a wall stop the robot; they must stay rare (< 2 % of robot-ticks)
     assert sum(m["collisions"].values()) < 0.02 * m["ticks"] * len(m["robots"])
+
+
+def test_metrics_json_holds_the_schemas_keys(small_run):
+    written = json.loads((small_run.out_dir / "metrics.json").read_text())
+    assert list(written) == list(METRICS_SCHEMA)
 
 
 def test_all_outputs_are_written(small_run):
@@ -78,9 +84,10 @@ def test_same_config_and_seed_give_identical_metrics(tmp_path):
 def test_nodes_import_fleetmap_from_where_the_run_did_not_the_working_directory(
         tmp_path, monkeypatch):
     shadow = tmp_path / "checkout"  # a source tree that is not the code running this test
-    (shadow / "experiments").mkdir(parents=True)
-    (shadow / "experiments" / "__init__.py").write_text(
-        "raise ImportError('a node imported the working directory')\n")
+    for package in ("fleetmap", "experiments"):
+        (shadow / package).mkdir(parents=True)
+        (shadow / package / "__init__.py").write_text(
+            "raise ImportError('a node imported the working directory')\n")
     monkeypatch.chdir(shadow)
     m = run(None, run={"robots": ["r0"], "out_dir": str(tmp_path / "out")},
             sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 3.0}).metrics
