@@ -54,7 +54,7 @@ class _GoalState:
     goal_id: int = -1
     xy: tuple[float, float] | None = None
     path: list[tuple[float, float]] = field(default_factory=list)
-    last_plan_tick: int = -10**9
+    last_plan_tick: int = -(10**9)
     replans_blocked: int = 0
     progress_pose: Pose2 | None = None
     progress_tick: int = 0
@@ -80,29 +80,44 @@ class Agent:
     rank : its index among the run's robots (how long it waits after backing away).
     """
 
-    def __init__(self, robot_id: str, config: AgentConfig, tick_s: float,
-                 model: CellModel = LOGODDS_MODEL, encoding: Encoding = ENCODINGS["sparse-z"],
-                 link: LinkConfig = PERFECT_LINK, rank: int = 0):
+    def __init__(
+        self,
+        robot_id: str,
+        config: AgentConfig,
+        tick_s: float,
+        model: CellModel = LOGODDS_MODEL,
+        encoding: Encoding = ENCODINGS["sparse-z"],
+        link: LinkConfig = PERFECT_LINK,
+        rank: int = 0,
+    ):
         if config.scan_matching and model is not LOGODDS_MODEL:
             raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
         config.check_sent_as(encoding.cells)
         if config.value_step > 1 and (model is not LOGODDS_MODEL or encoding.cells != "changed"):
-            raise ValueError("agent.value_step > 1 quantizes log-odds cells of the sparse "
-                             f"encodings, not {model.name} cells sent as {encoding.name}")
+            raise ValueError(
+                "agent.value_step > 1 quantizes log-odds cells of the sparse "
+                f"encodings, not {model.name} cells sent as {encoding.name}"
+            )
         self.robot_id = robot_id
         self.config = config
         self.tick_s = tick_s
         self.model = model
         self.encoding = encoding
-        self.grid = robot_grid(GridSpec(config.resolution_m), misses=model.has_misses,
-                               sent=config.value_step > 1)
+        self.grid = robot_grid(
+            GridSpec(config.resolution_m), misses=model.has_misses, sent=config.value_step > 1
+        )
         self.integrator = ScanIntegrator(model)
         self.slam = LocalSlam(config, model, sent=config.value_step > 1)
         self._last_odometry: Pose2 = (0.0, 0.0, 0.0)
         self._graph_closed = False  # draining began a tick ago: no more nodes
-        self.publisher = DeltaPublisher(robot_id, model, encoding, config.max_delta_cells,
-                                        config.value_step,
-                                        max(1, round(config.ack_timeout_s / tick_s)))
+        self.publisher = DeltaPublisher(
+            robot_id,
+            model,
+            encoding,
+            config.max_delta_cells,
+            config.value_step,
+            max(1, round(config.ack_timeout_s / tick_s)),
+        )
         self.trajectory: list[tuple[int, float, float, float]] = []
         self.rank = rank
         self.state = "idle"
@@ -202,8 +217,9 @@ class Agent:
         the same pose and map and frees the tick's own time."""
         self.slam.update_ahead(scan, add_to_graph=not self._graph_closed)
 
-    def step(self, tick: int, scan: Scan | None, odom: Pose2, budget: Budget | None = None
-             ) -> tuple[list, Command]:
+    def step(
+        self, tick: int, scan: Scan | None, odom: Pose2, budget: Budget | None = None
+    ) -> tuple[list, Command]:
         """Advance one tick; returns ([(channel, message), ...] for the merger, command).
 
         budget: what the link can carry this tick (None: unlimited); what does not fit waits
@@ -252,8 +268,10 @@ class Agent:
         held, to a point 5 s before it broke (and further back each time a point is reached
         and the link is still down). Back in reach it holds there until its backlog is out
         (link.hold_pending_cells, at most link.hold_max_s)."""
-        if self.holding and (self.pending_cells <= self.hold_pending_cells
-                             or tick - self._hold_since >= self.hold_ticks):
+        if self.holding and (
+            self.pending_cells <= self.hold_pending_cells
+            or tick - self._hold_since >= self.hold_ticks
+        ):
             self.holding = self.returning = False  # delivered: the merger assigns anew
             self.state = "idle"
         if self.link_up or not self.return_after or self.draining:
@@ -263,8 +281,9 @@ class Agent:
                 return
             before = self._return_from_tick  # that point did not bring the link back
         elif self.pending_cells > 0 and (
-                self.state in ("idle", "reached", "unreachable")
-                or tick - self._down_since >= self.return_after):
+            self.state in ("idle", "reached", "unreachable")
+            or tick - self._down_since >= self.return_after
+        ):
             before = self._down_since - round(5.0 / self.tick_s)
         else:
             return
@@ -283,12 +302,21 @@ class Agent:
         out = []
         if self.encoding.cells == "scans":
             mm, pose = ForwardedScan.quantize(scan.ranges_m, self.pose)
-            fs = ForwardedScan(self.robot_id, tick, pose, mm, scan.angle_min_rad,
-                               scan.angle_increment_rad, scan.max_range_m, scan.no_return_m)
+            fs = ForwardedScan(
+                self.robot_id,
+                tick,
+                pose,
+                mm,
+                scan.angle_min_rad,
+                scan.angle_increment_rad,
+                scan.max_range_m,
+                scan.no_return_m,
+            )
             ranges, angles = fs.ranges_m(), fs.angles_rad()
             out.append(("fscan", fs))
-        self.cells_updated += self.integrator.integrate(self.grid, *pose, ranges, angles,
-                                                        scan.max_range_m, scan.no_return_m)
+        self.cells_updated += self.integrator.integrate(
+            self.grid, *pose, ranges, angles, scan.max_range_m, scan.no_return_m
+        )
         return out
 
     def _scan_view(self, scan: Scan) -> Grid:
@@ -296,8 +324,9 @@ class Agent:
         changing (so it can be delivered whole), yet the robot must still see its teammates."""
         g = self.grid
         view = Grid.of_arrays(g.spec, g.i0, g.j0, **{k: a.copy() for k, a in g.arrays.items()})
-        self.integrator.integrate(view, *self.pose, scan.ranges_m, scan.angles_rad(),
-                                  scan.max_range_m, scan.no_return_m)
+        self.integrator.integrate(
+            view, *self.pose, scan.ranges_m, scan.angles_rad(), scan.max_range_m, scan.no_return_m
+        )
         return view
 
     # --- navigation ----------------------------------------------------------------------
@@ -317,10 +346,21 @@ class Agent:
             self.state = "reached"
             return 0.0, 0.0
         since_plan = tick - g.last_plan_tick
-        if not g.path or since_plan >= self.replan_every or (since_plan >= 3
-                                                             and self._path_blocked()):
-            path = plan_path(self._nav_grid, self.pose, g.xy, c.planning_factor, c.robot_radius_m,
-                             c.inflation_m, c.unknown_cost, model=self.model)
+        if (
+            not g.path
+            or since_plan >= self.replan_every
+            or (since_plan >= 3 and self._path_blocked())
+        ):
+            path = plan_path(
+                self._nav_grid,
+                self.pose,
+                g.xy,
+                c.planning_factor,
+                c.robot_radius_m,
+                c.inflation_m,
+                c.unknown_cost,
+                model=self.model,
+            )
             g.last_plan_tick = tick
             if path is None:
                 return self._retreat_or_give_up(tick)
@@ -346,11 +386,18 @@ class Agent:
             self.state = "reached"  # the nearest reachable point of the goal
             return 0.0, 0.0
         self.state = "driving"
-        near_block = g.blocked_at is not None and \
-            math.dist(self.pose[:2], g.blocked_at[:2]) < CLEAR_OF_BLOCK_M
+        near_block = (
+            g.blocked_at is not None
+            and math.dist(self.pose[:2], g.blocked_at[:2]) < CLEAR_OF_BLOCK_M
+        )
         v, w, nearest = pure_pursuit(
-            self.pose, g.path, c.lookahead_m / 2 if near_block else c.lookahead_m, c.v_max_mps,
-            c.w_max_radps, ALIGNED_RAD if near_block else TURN_IN_PLACE_RAD)
+            self.pose,
+            g.path,
+            c.lookahead_m / 2 if near_block else c.lookahead_m,
+            c.v_max_mps,
+            c.w_max_radps,
+            ALIGNED_RAD if near_block else TURN_IN_PLACE_RAD,
+        )
         del g.path[:nearest]
         return v, w
 
@@ -380,7 +427,7 @@ class Agent:
         g.ensure_disc(x, y, distance_m + 1.0)
         r0, c0 = math.floor(y / res) - g.j0, math.floor(x / res) - g.i0
         n = int(math.ceil((distance_m + 1.0) / res))
-        box = np.s_[max(r0 - n, 0):r0 + n + 1, max(c0 - n, 0):c0 + n + 1]
+        box = np.s_[max(r0 - n, 0) : r0 + n + 1, max(c0 - n, 0) : c0 + n + 1]
         clearance_m = obstacle_distance_m(self.model.classify_grid(g, box) == OCCUPIED, res)
         top, left = box[0].start, box[1].start
         radius = self.config.robot_radius_m
@@ -401,12 +448,13 @@ class Agent:
         """Drive to the escape point; there (or stuck) wait by rank, then plan again."""
         g, c = self.goal, self.config
         x, y, _ = self.pose
-        if math.hypot(g.path[-1][0] - x, g.path[-1][1] - y) <= c.goal_tolerance_m or \
-                self._no_progress(tick):
+        if math.hypot(
+            g.path[-1][0] - x, g.path[-1][1] - y
+        ) <= c.goal_tolerance_m or self._no_progress(tick):
             g.retreating = False
             g.path = []
             g.resume_tick = tick + round(c.yield_wait_s * (1 + self.rank) / self.tick_s)
-            g.last_plan_tick = -10**9  # plan as soon as the wait is over
+            g.last_plan_tick = -(10**9)  # plan as soon as the wait is over
             g.progress_pose, g.progress_tick = None, tick
             return 0.0, 0.0
         v, w, nearest = pure_pursuit(self.pose, g.path, c.lookahead_m, c.v_max_mps, c.w_max_radps)
@@ -422,8 +470,7 @@ class Agent:
         g = self.goal
         x, y, yaw = self.pose
         p = g.progress_pose
-        if p is None or math.hypot(x - p[0], y - p[1]) > 0.15 or \
-                abs(wrap_angle(yaw - p[2])) > 0.5:
+        if p is None or math.hypot(x - p[0], y - p[1]) > 0.15 or abs(wrap_angle(yaw - p[2])) > 0.5:
             g.progress_pose, g.progress_tick = self.pose, tick
             return False
         return (tick - g.progress_tick) * self.tick_s > self.config.blocked_after_s
@@ -441,8 +488,12 @@ class Agent:
                 break
             r = int(math.floor(py / res)) - g.j0
             c = int(math.floor(px / res)) - g.i0
-            sq = (max(r - r_cells, 0), min(r + r_cells + 1, h), max(c - r_cells, 0),
-                  min(c + r_cells + 1, w))
+            sq = (
+                max(r - r_cells, 0),
+                min(r + r_cells + 1, h),
+                max(c - r_cells, 0),
+                min(c + r_cells + 1, w),
+            )
             if sq[0] < sq[1] and sq[2] < sq[3]:
                 squares.append(sq)
         if not squares:
@@ -451,7 +502,9 @@ class Agent:
         R0, R1 = min(q[0] for q in squares), max(q[1] for q in squares)
         C0, C1 = min(q[2] for q in squares), max(q[3] for q in squares)
         occupied = self.model.classify_grid(g, np.s_[R0:R1, C0:C1]) == OCCUPIED
-        return any(occupied[r0 - R0:r1 - R0, c0 - C0:c1 - C0].any() for r0, r1, c0, c1 in squares)
+        return any(
+            occupied[r0 - R0 : r1 - R0, c0 - C0 : c1 - C0].any() for r0, r1, c0, c1 in squares
+        )
 
 
 def adopt_rebuilt(old: Grid, fresh: Grid) -> Grid:

@@ -66,29 +66,46 @@ class AgentConfig:
         """Refuse closing loops when the map goes out as scans (an encoding's cells "scans"):
         each is sent once, at the pose it had then, and a loop closure moves those poses."""
         if cells == "scans" and self.closes_loops:
-            raise ValueError("run.encoding scan sends each scan once, at the pose it had then, "
-                             "and a loop closure moves those poses: set agent.loop_closure = "
-                             "false (or agent.scan_matching = false)")
+            raise ValueError(
+                "run.encoding scan sends each scan once, at the pose it had then, "
+                "and a loop closure moves those poses: set agent.loop_closure = "
+                "false (or agent.scan_matching = false)"
+            )
 
     def __post_init__(self) -> None:
-        positive = ("resolution_m", "publish_period_s", "ack_timeout_s", "robot_radius_m",
-                    "inflation_m", "replan_period_s", "lookahead_m", "goal_tolerance_m",
-                    "v_max_mps", "w_max_radps", "blocked_after_s", "yield_m", "yield_wait_s",
-                    "stall_after_s")
+        positive = (
+            "resolution_m",
+            "publish_period_s",
+            "ack_timeout_s",
+            "robot_radius_m",
+            "inflation_m",
+            "replan_period_s",
+            "lookahead_m",
+            "goal_tolerance_m",
+            "v_max_mps",
+            "w_max_radps",
+            "blocked_after_s",
+            "yield_m",
+            "yield_wait_s",
+            "stall_after_s",
+        )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"agent.{name} must be positive, got {getattr(self, name)!r}")
         if not 1 <= self.value_step <= 64:
             raise ValueError(f"agent.value_step must be in 1..64, got {self.value_step}")
         if not (self.match_translation_weight >= 0 and self.match_rotation_weight >= 0):
-            raise ValueError("agent.match_translation_weight and match_rotation_weight must be "
-                             f">= 0, got {self.match_translation_weight!r}, "
-                             f"{self.match_rotation_weight!r}")
+            raise ValueError(
+                "agent.match_translation_weight and match_rotation_weight must be "
+                f">= 0, got {self.match_translation_weight!r}, "
+                f"{self.match_rotation_weight!r}"
+            )
         if self.matcher not in ("map", "recent_scans"):
             raise ValueError(f"agent.matcher must be map or recent_scans, got {self.matcher!r}")
         if self.loop_odometry_edges and not self.closes_loops:
-            raise ValueError("agent.loop_odometry_edges needs agent.loop_closure and "
-                             "agent.scan_matching")
+            raise ValueError(
+                "agent.loop_odometry_edges needs agent.loop_closure and agent.scan_matching"
+            )
         if self.max_yields < 0:
             raise ValueError(f"agent.max_yields must be >= 0, got {self.max_yields}")
         if self.max_delta_cells < 1 or self.planning_factor < 1 or self.unknown_cost < 1:

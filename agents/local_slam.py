@@ -57,10 +57,15 @@ class LocalSlam:
         if config.scan_matching and config.matcher == "recent_scans":
             self.matcher = RecentScansMatcher(resolution_m=config.resolution_m)
         elif config.scan_matching:
-            self.matcher = ScanMatcher(MatcherConfig(
-                window_m=config.match_window_m, window_rad=math.radians(config.match_window_deg),
-                translation_weight=config.match_translation_weight,
-                rotation_weight=config.match_rotation_weight), config.resolution_m)
+            self.matcher = ScanMatcher(
+                MatcherConfig(
+                    window_m=config.match_window_m,
+                    window_rad=math.radians(config.match_window_deg),
+                    translation_weight=config.match_translation_weight,
+                    rotation_weight=config.match_rotation_weight,
+                ),
+                config.resolution_m,
+            )
         self.loop_closer: LoopCloser | None = None  # made at the first scan (its beam angles)
         self.submaps: list[Grid] = []  # finished ones cropped; the last one grows
         self.anchors: list[int] = []  # the node each submap's frame is at
@@ -105,8 +110,9 @@ class LocalSlam:
         if scan is not None and self._ahead is not None and self._ahead[0] == scan.tick:
             _, added, rebuilt = self._ahead
             if added != add_to_graph:
-                raise AssertionError(f"tick {scan.tick} was done ahead with add_to_graph "
-                                     f"{added}, not {add_to_graph}")
+                raise AssertionError(
+                    f"tick {scan.tick} was done ahead with add_to_graph {added}, not {add_to_graph}"
+                )
             self._ahead = None
             return rebuilt
         return self._advance(scan, odom, add_to_graph)
@@ -115,7 +121,8 @@ class LocalSlam:
         if scan is not None and self.matcher is not None:
             predicted = compose(self.local_pose, compose(invert(self.last_odometry), odom))
             self.local_pose, matched = self.matcher.match(
-                predicted, scan.ranges_m, scan.angles_rad(), scan.max_range_m, scan.no_return_m)
+                predicted, scan.ranges_m, scan.angles_rad(), scan.max_range_m, scan.no_return_m
+            )
             self.scans_matched += int(matched)
         elif self.matcher is not None:
             self.local_pose = compose(self.local_pose, compose(invert(self.last_odometry), odom))
@@ -130,8 +137,9 @@ class LocalSlam:
 
     def _add_to_graph(self, scan: Scan) -> bool:
         if self.loop_closer is None:
-            self.loop_closer = LoopCloser(scan.angles_rad(), self.config.resolution_m,
-                                          self._loop_config())
+            self.loop_closer = LoopCloser(
+                scan.angles_rad(), self.config.resolution_m, self._loop_config()
+            )
         lc = self.loop_closer
         nodes = len(lc.poses)
         closed = lc.add(self._estimate(), scan.ranges_m, self.last_odometry)
@@ -146,8 +154,7 @@ class LocalSlam:
         self.loops_closed += 1
         self.correction = compose(lc.poses[-1], invert(self.local_pose))
         self._mapped_at[-1] = self._estimate()  # this scan goes in at the corrected pose
-        if not _moved(self._mapped_at, lc.poses, self.config.resolution_m / 2,
-                      REBUILD_SHIFT_RAD):
+        if not _moved(self._mapped_at, lc.poses, self.config.resolution_m / 2, REBUILD_SHIFT_RAD):
             return False
         self.map_rebuilds += 1
         self._mapped_at = list(lc.poses)
@@ -160,13 +167,22 @@ class LocalSlam:
         needs the loose defaults."""
         c = self.config
         if c.matcher == "map":
-            loop = LoopConfig(step_sigma_m=0.01, step_sigma_rad=math.radians(0.25),
-                              loop_sigma_m=0.03, loop_sigma_rad=math.radians(0.5),
-                              window_growth=0.01, window_max_m=1.0, try_every_scans=10,
-                              window_rad=math.radians(5.0),
-                              cycle_noise=CycleNoise(match_m=0.03, match_rad=math.radians(0.5),
-                                                     drift_m_per_m=0.02,
-                                                     drift_rad_per_m=math.radians(0.2)))
+            loop = LoopConfig(
+                step_sigma_m=0.01,
+                step_sigma_rad=math.radians(0.25),
+                loop_sigma_m=0.03,
+                loop_sigma_rad=math.radians(0.5),
+                window_growth=0.01,
+                window_max_m=1.0,
+                try_every_scans=10,
+                window_rad=math.radians(5.0),
+                cycle_noise=CycleNoise(
+                    match_m=0.03,
+                    match_rad=math.radians(0.5),
+                    drift_m_per_m=0.02,
+                    drift_rad_per_m=math.radians(0.2),
+                ),
+            )
         else:
             loop = LoopConfig()
         if c.loop_odometry_edges:
@@ -183,8 +199,16 @@ class LocalSlam:
     def _add_to_submap(self, scan: Scan) -> None:
         """Integrate the scan into the growing submap, in its anchor's frame."""
         x, y, yaw = compose(invert(self._anchor_local), self.local_pose)
-        self._integrator.integrate(self.submaps[-1], x, y, yaw, scan.ranges_m,
-                                   scan.angles_rad(), scan.max_range_m, scan.no_return_m)
+        self._integrator.integrate(
+            self.submaps[-1],
+            x,
+            y,
+            yaw,
+            scan.ranges_m,
+            scan.angles_rad(),
+            scan.max_range_m,
+            scan.no_return_m,
+        )
 
     def submap_poses(self) -> list[Pose2]:
         """Each submap's frame in the own frame: its anchor node's corrected pose."""
@@ -192,8 +216,13 @@ class LocalSlam:
 
     def _rebuild_map(self) -> Grid:
         """The map of every submap at its corrected pose."""
-        return render(self.submaps, self.submap_poses(), GridSpec(self.config.resolution_m),
-                      self.model, self.sent)
+        return render(
+            self.submaps,
+            self.submap_poses(),
+            GridSpec(self.config.resolution_m),
+            self.model,
+            self.sent,
+        )
 
 
 def _moved(before: list[Pose2], after: list[Pose2], shift_m: float, shift_rad: float) -> bool:

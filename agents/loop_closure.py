@@ -95,15 +95,39 @@ class LoopConfig:
     max_sigma_ratio: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("window_m", "window_max_m", "window_rad", "step_rad", "sigma_cells",
-                     "range_cap_m", "step_sigma_m", "step_sigma_rad", "loop_sigma_m",
-                     "loop_sigma_rad", "huber_sigmas", "odometry_sigma_m", "odometry_sigma_rad"):
+        for name in (
+            "window_m",
+            "window_max_m",
+            "window_rad",
+            "step_rad",
+            "sigma_cells",
+            "range_cap_m",
+            "step_sigma_m",
+            "step_sigma_rad",
+            "loop_sigma_m",
+            "loop_sigma_rad",
+            "huber_sigmas",
+            "odometry_sigma_m",
+            "odometry_sigma_rad",
+        ):
             if not getattr(self, name) > 0:
-                raise ValueError(f"loop closure {name} must be positive, got "
-                                 f"{getattr(self, name)!r}")
-        if min(self.submap_scans, self.try_every_scans, self.max_candidates, self.beam_stride,
-               self.min_points, self.max_iterations, self.min_agreeing, self.pcm_window) < 1 \
-                or self.min_gap_scans < 0:
+                raise ValueError(
+                    f"loop closure {name} must be positive, got {getattr(self, name)!r}"
+                )
+        if (
+            min(
+                self.submap_scans,
+                self.try_every_scans,
+                self.max_candidates,
+                self.beam_stride,
+                self.min_points,
+                self.max_iterations,
+                self.min_agreeing,
+                self.pcm_window,
+            )
+            < 1
+            or self.min_gap_scans < 0
+        ):
             raise ValueError("loop closure counts must be >= 1 (min_gap_scans >= 0)")
 
 
@@ -112,8 +136,16 @@ class _Submap:
     field is built when a loop search first tries it: most submaps of an exploring robot are
     tried late or never."""
 
-    def __init__(self, anchor: int, last: int, xs_m: np.ndarray, ys_m: np.ndarray,
-                 resolution_m: float, sigma_cells: float, margin_m: float):
+    def __init__(
+        self,
+        anchor: int,
+        last: int,
+        xs_m: np.ndarray,
+        ys_m: np.ndarray,
+        resolution_m: float,
+        sigma_cells: float,
+        margin_m: float,
+    ):
         self.anchor = anchor  # node whose frame the submap is in
         self.last = last  # its newest node
         self.centre = (float(xs_m.mean()), float(ys_m.mean()))
@@ -144,8 +176,9 @@ class LoopEdge:
 class LoopCloser:
     """The pose graph of one robot's scans; add() each scan with its matched pose."""
 
-    def __init__(self, angles_rad: np.ndarray, resolution_m: float,
-                 config: LoopConfig = LoopConfig()):
+    def __init__(
+        self, angles_rad: np.ndarray, resolution_m: float, config: LoopConfig = LoopConfig()
+    ):
         self.config = config
         self.angles = np.asarray(angles_rad, dtype=np.float64)
         self.res = resolution_m
@@ -227,8 +260,11 @@ class LoopCloser:
             self._clique = self._clique + [n]
         else:
             self._clique = maximum_clique(agree)
-        window = [self.candidates[m] for m in self._clique] \
-            if len(self._clique) >= self.config.min_agreeing else []
+        window = (
+            [self.candidates[m] for m in self._clique]
+            if len(self._clique) >= self.config.min_agreeing
+            else []
+        )
         loops = self.settled + window
         before = {(e.anchor, e.node) for e, _ in self.loops}
         added = [loop for loop in loops if (loop[0].anchor, loop[0].node) not in before]
@@ -240,17 +276,22 @@ class LoopCloser:
         """Whether the current poses already hold the loop within its sigmas."""
         edge, z = loop
         now = compose(invert(self.poses[edge.anchor]), self.poses[edge.node])
-        return math.dist(now[:2], z[:2]) <= self.config.loop_sigma_m and \
-            abs(wrap_angle(now[2] - z[2])) <= self.config.loop_sigma_rad
+        return (
+            math.dist(now[:2], z[:2]) <= self.config.loop_sigma_m
+            and abs(wrap_angle(now[2] - z[2])) <= self.config.loop_sigma_rad
+        )
 
     def _agreeing(self, one: tuple[LoopEdge, Pose2], other: tuple[LoopEdge, Pose2]) -> bool:
         """Whether two loop candidates' cycle closes through the chains of matched steps."""
         (e1, z1), (e2, z2) = one, other
         chain, walked = self._chain, self.travelled_m
-        miss = cycle_misclosure(z1, z2, compose(invert(chain[e1.node]), chain[e2.node]),
-                                compose(invert(chain[e2.anchor]), chain[e1.anchor]))
-        length = abs(walked[e2.node] - walked[e1.node]) + abs(walked[e1.anchor]
-                                                             - walked[e2.anchor])
+        miss = cycle_misclosure(
+            z1,
+            z2,
+            compose(invert(chain[e1.node]), chain[e2.node]),
+            compose(invert(chain[e2.anchor]), chain[e1.anchor]),
+        )
+        length = abs(walked[e2.node] - walked[e1.node]) + abs(walked[e1.anchor] - walked[e2.anchor])
         return cycle_agrees(miss, length, self.config.cycle_noise)
 
     # --- submaps and loop search ---------------------------------------------------------
@@ -260,20 +301,24 @@ class LoopCloser:
 
     def _freeze_submap(self, first: int, last: int) -> None:
         anchor = invert(self.poses[first])
-        parts = [apply(compose(anchor, self.poses[k]), *self._points(k))
-                 for k in range(first, last + 1)]
+        parts = [
+            apply(compose(anchor, self.poses[k]), *self._points(k)) for k in range(first, last + 1)
+        ]
         x = np.concatenate([px for px, _ in parts])
         y = np.concatenate([py for _, py in parts])
         if x.size >= self.config.min_points:
-            self.submaps.append(_Submap(first, last, x, y, self.res, self.config.sigma_cells,
-                                        self.config.window_max_m))
+            self.submaps.append(
+                _Submap(
+                    first, last, x, y, self.res, self.config.sigma_cells, self.config.window_max_m
+                )
+            )
 
     def _find_loop(self, k: int) -> tuple[LoopEdge, Pose2] | None:
         """The best match of scan k against old submaps near it: (edge, pose of k in the
         anchor's frame), or None when none scores min_score."""
         c = self.config
         px, py = self._points(k)
-        px, py = px[::c.beam_stride], py[::c.beam_stride]
+        px, py = px[:: c.beam_stride], py[:: c.beam_stride]
         if px.size < c.min_points:
             return None
         tried = []
@@ -287,11 +332,15 @@ class LoopCloser:
             if off <= window + c.reach_m:
                 tried.append((off, s, guess, window))
         best = None
-        for _, s, guess, window in sorted(tried, key=lambda t: t[0])[:c.max_candidates]:
-            pose, score, rival = s.hits.match(px, py, guess, window, c.window_rad, c.step_rad,
-                                              c.apart_m, c.apart_rad)
-            if score >= c.min_score and score - rival >= c.min_margin and \
-                    (best is None or score > best[0].score):
+        for _, s, guess, window in sorted(tried, key=lambda t: t[0])[: c.max_candidates]:
+            pose, score, rival = s.hits.match(
+                px, py, guess, window, c.window_rad, c.step_rad, c.apart_m, c.apart_rad
+            )
+            if (
+                score >= c.min_score
+                and score - rival >= c.min_margin
+                and (best is None or score > best[0].score)
+            ):
                 best = (LoopEdge(s.anchor, k, score, rival), pose, s)
         if best is None:
             return None
@@ -303,10 +352,10 @@ class LoopCloser:
             return edge, pose
         if not c.shaped_loops:
             return edge, fitted
-        xy = _scaled_information(s.hits.information(px, py, fitted)[:2, :2], c.loop_sigma_m,
-                                 c.max_sigma_ratio)
-        return replace(edge, information=_edge_information(xy, fitted[2], c.loop_sigma_rad)
-                       ), fitted
+        xy = _scaled_information(
+            s.hits.information(px, py, fitted)[:2, :2], c.loop_sigma_m, c.max_sigma_ratio
+        )
+        return replace(edge, information=_edge_information(xy, fitted[2], c.loop_sigma_rad)), fitted
 
     # --- optimisation --------------------------------------------------------------------
     def _optimise(self) -> None:
@@ -317,8 +366,11 @@ class LoopCloser:
         z = self._steps + [p for _, p in self.loops]
         w_xy = [1 / c.step_sigma_m] * (n - 1) + [1 / c.loop_sigma_m] * len(self.loops)
         w_th = [1 / c.step_sigma_rad] * (n - 1) + [1 / c.loop_sigma_rad] * len(self.loops)
-        information = {n - 1 + m: edge.information for m, (edge, _) in enumerate(self.loops)
-                       if edge.information is not None}
+        information = {
+            n - 1 + m: edge.information
+            for m, (edge, _) in enumerate(self.loops)
+            if edge.information is not None
+        }
         if c.odometry_edges:
             odo = self.odometry
             for k in range(n - 1):
@@ -328,10 +380,17 @@ class LoopCloser:
                     z.append(compose(invert(odo[k]), odo[k + 1]))
                     w_xy.append(1 / c.odometry_sigma_m)
                     w_th.append(1 / c.odometry_sigma_rad)
-        self.poses = optimise_pose_graph(self.poses, np.array(ei), np.array(ej),
-                                         np.array(z, dtype=np.float64), np.array(w_xy),
-                                         np.array(w_th), c.huber_sigmas, c.max_iterations,
-                                         information)
+        self.poses = optimise_pose_graph(
+            self.poses,
+            np.array(ei),
+            np.array(ej),
+            np.array(z, dtype=np.float64),
+            np.array(w_xy),
+            np.array(w_th),
+            c.huber_sigmas,
+            c.max_iterations,
+            information,
+        )
 
 
 def _scaled_information(H: np.ndarray, sigma_m: float, max_ratio: float) -> np.ndarray:
@@ -339,17 +398,18 @@ def _scaled_information(H: np.ndarray, sigma_m: float, max_ratio: float) -> np.n
     max_ratio x sigma_m (a fit's points are not independent: their count says little)."""
     values, vectors = np.linalg.eigh(H)
     top = max(float(values[-1]), 1e-12)
-    values = np.clip(values, top / max_ratio ** 2, top) / (top * sigma_m ** 2)
+    values = np.clip(values, top / max_ratio**2, top) / (top * sigma_m**2)
     return (vectors * values) @ vectors.T
 
 
-def _edge_information(xy_information: np.ndarray, heading_rad: float, sigma_rad: float
-                      ) -> np.ndarray:
+def _edge_information(
+    xy_information: np.ndarray, heading_rad: float, sigma_rad: float
+) -> np.ndarray:
     """The (3, 3) information of a loop edge in the frame its error is measured in (the
     measured pose's own: R^T of the anchor-frame offset), theta held by sigma_rad."""
     c, s = math.cos(heading_rad), math.sin(heading_rad)
     R = np.array([[c, -s], [s, c]])
     out = np.zeros((3, 3))
     out[:2, :2] = R.T @ xy_information @ R
-    out[2, 2] = 1 / sigma_rad ** 2
+    out[2, 2] = 1 / sigma_rad**2
     return out

@@ -41,22 +41,32 @@ def path_length_m(pose: Pose2, path: list[tuple[float, float]]) -> float:
     return sum(math.dist(a, b) for a, b in zip(points[:-1], points[1:], strict=True))
 
 
-def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int,
-              robot_radius_m: float, inflation_m: float, unknown_cost: float,
-              goal_slack_m: float = 0.6, model: CellModel = LOGODDS_MODEL
-              ) -> list[tuple[float, float]] | None:
+def plan_path(
+    grid: Grid,
+    pose: Pose2,
+    goal_xy: tuple[float, float],
+    factor: int,
+    robot_radius_m: float,
+    inflation_m: float,
+    unknown_cost: float,
+    goal_slack_m: float = 0.6,
+    model: CellModel = LOGODDS_MODEL,
+) -> list[tuple[float, float]] | None:
     """Waypoints (x, y) [m] in the grid frame from pose to the reachable cell nearest goal_xy
     (within goal_slack_m), or None when no such cell is reachable."""
     res = grid.spec.resolution_m
     grid.ensure_disc(goal_xy[0], goal_xy[1], 1.0)
     grid.ensure_disc(pose[0], pose[1], 1.0)
     cell = res * factor
-    cost = traversal_costs(model.classify_grid(grid), res, factor, robot_radius_m, inflation_m,
-                           unknown_cost)
+    cost = traversal_costs(
+        model.classify_grid(grid), res, factor, robot_radius_m, inflation_m, unknown_cost
+    )
 
     def rc(x: float, y: float) -> tuple[int, int]:
-        return (int(math.floor((y / res - grid.j0) / factor)),
-                int(math.floor((x / res - grid.i0) / factor)))
+        return (
+            int(math.floor((y / res - grid.j0) / factor)),
+            int(math.floor((x / res - grid.i0) / factor)),
+        )
 
     start = rc(pose[0], pose[1])
     target = _nearest_free(cost, rc(*goal_xy), max(1, int(round(goal_slack_m / cell))))
@@ -70,8 +80,10 @@ def plan_path(grid: Grid, pose: Pose2, goal_xy: tuple[float, float], factor: int
     cells = trace_path(parent, target)
     if not cells:
         return None
-    return [((grid.i0 + (c + 0.5) * factor) * res, (grid.j0 + (r + 0.5) * factor) * res)
-            for r, c in cells[1:]]
+    return [
+        ((grid.i0 + (c + 0.5) * factor) * res, (grid.j0 + (r + 0.5) * factor) * res)
+        for r, c in cells[1:]
+    ]
 
 
 def _nearest_free(cost: np.ndarray, goal: tuple[int, int], slack: int) -> tuple[int, int] | None:
@@ -90,9 +102,14 @@ def _nearest_free(cost: np.ndarray, goal: tuple[int, int], slack: int) -> tuple[
     return r0 + k // (c1 - c0), c0 + k % (c1 - c0)
 
 
-def pure_pursuit(pose: Pose2, path: list[tuple[float, float]], lookahead_m: float,
-                 v_max_mps: float, w_max_radps: float,
-                 turn_in_place_rad: float = TURN_IN_PLACE_RAD) -> tuple[float, float, int]:
+def pure_pursuit(
+    pose: Pose2,
+    path: list[tuple[float, float]],
+    lookahead_m: float,
+    v_max_mps: float,
+    w_max_radps: float,
+    turn_in_place_rad: float = TURN_IN_PLACE_RAD,
+) -> tuple[float, float, int]:
     """Velocity (v, w) toward the path point lookahead_m ahead; returns the index of the
     nearest waypoint so the caller can drop passed ones."""
     x, y, yaw = pose
@@ -108,6 +125,9 @@ def pure_pursuit(pose: Pose2, path: list[tuple[float, float]], lookahead_m: floa
     w = max(-w_max_radps, min(w_max_radps, 2.5 * err))
     if abs(err) > turn_in_place_rad:
         return 0.0, w, nearest  # turn in place first
-    v = v_max_mps * math.cos(err) * min(1.0, math.hypot(path[-1][0] - x, path[-1][1] - y) / 0.5
-                                        + 0.3)
+    v = (
+        v_max_mps
+        * math.cos(err)
+        * min(1.0, math.hypot(path[-1][0] - x, path[-1][1] - y) / 0.5 + 0.3)
+    )
     return max(0.0, min(v_max_mps, v)), w, nearest

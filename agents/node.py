@@ -43,16 +43,29 @@ SENT_CHANNELS = ("delta", "pose", "status", "tick", "cmd")
 assert set(SENT_CHANNELS) <= set(ROBOT_SENDS)  # what the router lets it put
 
 
-def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: float,
-              scan_every_ticks: int, link: LinkConfig = PERFECT_LINK,
-              network: NetworkSettings = OPEN) -> int:
+def run_agent(
+    run: RunSettings,
+    config: AgentConfig,
+    robot_id: str,
+    tick_s: float,
+    scan_every_ticks: int,
+    link: LinkConfig = PERFECT_LINK,
+    network: NetworkSettings = OPEN,
+) -> int:
     """Run one robot until the sim ends the run (or disappears)."""
     if robot_id not in run.robots:
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
     warm_kernels()  # before it reports ready, not in its first ticks
     keys = Keys(run.run_id)
-    agent = Agent(robot_id, config, tick_s, cell_model(run.cell_model), encoding(run.encoding),
-                  link, rank=run.robots.index(robot_id))
+    agent = Agent(
+        robot_id,
+        config,
+        tick_s,
+        cell_model(run.cell_model),
+        encoding(run.encoding),
+        link,
+        rank=run.robots.index(robot_id),
+    )
     uplink = LinkSender.for_robot(link, tick_s, run.seed, run.robots.index(robot_id), UP)
     bus = Bus(keys, robot_id, run.hub, network=network)
     bad = BadMessages(robot_id)
@@ -70,8 +83,7 @@ def run_agent(run: RunSettings, config: AgentConfig, robot_id: str, tick_s: floa
         pending = [0]
         crash_at = run.crash_times().get(robot_id)
         crash_k = None if crash_at is None else crash_tick(crash_at, tick_s)
-        crashed = _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record, pending,
-                        crash_k)
+        crashed = _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record, pending, crash_k)
         _write_outputs(Path(run.out_dir), agent, uplink, bus, bad, pending[0])
         if crashed and crash_k is not None:
             _crash(robot_id, crash_k)
@@ -89,9 +101,17 @@ def _crash(robot_id: str, k: int) -> None:
     os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: int,
-          bad: BadMessages, record: Path | None, pending: list[int], crash_k: int | None
-          ) -> bool:
+def _loop(
+    bus: Bus,
+    keys: Keys,
+    agent: Agent,
+    uplink: LinkSender,
+    scan_every: int,
+    bad: BadMessages,
+    record: Path | None,
+    pending: list[int],
+    crash_k: int | None,
+) -> bool:
     """Step on the sim's clock until the run ends, or until tick crash_k is in hand (then
     True, before the tick is done: the sim and the merger wait for it until the robot's
     liveliness token goes, so every run drops the robot at that same tick); pending[0] is what
@@ -168,28 +188,36 @@ def _loop(bus: Bus, keys: Keys, agent: Agent, uplink: LinkSender, scan_every: in
                 sent += 1
             bus.publish(keys.robot(rid, "cmd"), cmd.encode(), rid, "cmd")
             pending[0] = agent.pending_cells
-            bus.publish(keys.robot(rid, "tick"), TickMarker(rid, k, sent, pending[0]).encode(),
-                        rid, "tick")
+            bus.publish(
+                keys.robot(rid, "tick"), TickMarker(rid, k, sent, pending[0]).encode(), rid, "tick"
+            )
             k += 1
 
 
-def _answer_snapshot(bus: Bus, query, agent: Agent, marker: TickMarker, received: int
-                     ) -> None:
+def _answer_snapshot(bus: Bus, query, agent: Agent, marker: TickMarker, received: int) -> None:
     """Reply to a snapshot query with the whole grid in chunks; the replies are fleet bytes
     on the snapshot channel (they bypass the link model: a restart is a recovery path)."""
     rid = agent.robot_id
     chunks = agent.snapshot(marker.tick)
     status = Status(rid, marker.tick, agent.state, agent.goal.goal_id)
-    payloads = [SnapshotChunk(marker, received, status, n, len(chunks), d).encode()
-                for n, d in enumerate(chunks)]
+    payloads = [
+        SnapshotChunk(marker, received, status, n, len(chunks), d).encode()
+        for n, d in enumerate(chunks)
+    ]
     bus.reply(query, payloads, rid, "snapshot")
-    log.info("agent %s: sent a snapshot after tick %d (%d cells in %d chunks, %d bytes)", rid,
-             marker.tick, sum(d.index.size for d in chunks), len(chunks),
-             sum(map(len, payloads)))
+    log.info(
+        "agent %s: sent a snapshot after tick %d (%d cells in %d chunks, %d bytes)",
+        rid,
+        marker.tick,
+        sum(d.index.size for d in chunks),
+        len(chunks),
+        sum(map(len, payloads)),
+    )
 
 
-def _tick_ready(k: int, clocks: dict, scans: dict, links: dict | None, scan_every: int,
-                received: int, rid: str) -> bool:
+def _tick_ready(
+    k: int, clocks: dict, scans: dict, links: dict | None, scan_every: int, received: int, rid: str
+) -> bool:
     """Tick k can run: its clock, its scan, its link state (with a range limit) and every
     message the merger announced are in hand."""
     clock = clocks.get(k)
@@ -200,22 +228,34 @@ def _tick_ready(k: int, clocks: dict, scans: dict, links: dict | None, scan_ever
     return links is None or k in links
 
 
-def _write_outputs(out: Path, agent: Agent, uplink: LinkSender, bus: Bus,
-                   bad: BadMessages, pending_cells: int) -> None:
+def _write_outputs(
+    out: Path, agent: Agent, uplink: LinkSender, bus: Bus, bad: BadMessages, pending_cells: int
+) -> None:
     (out / "robots").mkdir(parents=True, exist_ok=True)
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     g = agent.grid
     res = g.spec.resolution_m
-    write_ros_map(out / "robots" / f"{agent.robot_id}.yaml", agent.model.classify_grid(g),
-                  res, (g.i0 * res, g.j0 * res))
-    facts = {"bytes_sent": bus.counter.fleet_bytes("up").get(agent.robot_id, 0),
-             "messages_sent": bus.counter.fleet_messages("up").get(agent.robot_id, 0),
-             "by_channel": bus.counter.by_channel(), "distance_m": agent.distance_m,
-             "cells_updated": agent.cells_updated, "bad_messages": dict(bad.by_reason),
-             "final_state": agent.state, "scans_matched": agent.scans_matched,
-             "loops_closed": agent.loops_closed, "map_rebuilds": agent.slam.map_rebuilds,
-             "pending_cells": pending_cells, "uplink": uplink.facts(),
-             "cpu_s": time.process_time()}
+    write_ros_map(
+        out / "robots" / f"{agent.robot_id}.yaml",
+        agent.model.classify_grid(g),
+        res,
+        (g.i0 * res, g.j0 * res),
+    )
+    facts = {
+        "bytes_sent": bus.counter.fleet_bytes("up").get(agent.robot_id, 0),
+        "messages_sent": bus.counter.fleet_messages("up").get(agent.robot_id, 0),
+        "by_channel": bus.counter.by_channel(),
+        "distance_m": agent.distance_m,
+        "cells_updated": agent.cells_updated,
+        "bad_messages": dict(bad.by_reason),
+        "final_state": agent.state,
+        "scans_matched": agent.scans_matched,
+        "loops_closed": agent.loops_closed,
+        "map_rebuilds": agent.slam.map_rebuilds,
+        "pending_cells": pending_cells,
+        "uplink": uplink.facts(),
+        "cpu_s": time.process_time(),
+    }
     save_cells(out / "robots" / f"{agent.robot_id}_cells.npz", {agent.robot_id: g})
     np.save(out / "nodes" / f"{agent.robot_id}_trajectory.npy", np.asarray(agent.trajectory))
     (out / "nodes" / f"{agent.robot_id}.json").write_text(json.dumps(facts, indent=1))

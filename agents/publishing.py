@@ -47,8 +47,15 @@ class DeltaPublisher:
     ack_timeout_ticks : unacknowledged cells are sent again after this many ticks.
     """
 
-    def __init__(self, robot_id: str, model: CellModel, encoding: Encoding,
-                 max_delta_cells: int, value_step: int, ack_timeout_ticks: int):
+    def __init__(
+        self,
+        robot_id: str,
+        model: CellModel,
+        encoding: Encoding,
+        max_delta_cells: int,
+        value_step: int,
+        ack_timeout_ticks: int,
+    ):
         self.robot_id = robot_id
         self.model = model
         self.encoding = encoding
@@ -67,8 +74,9 @@ class DeltaPublisher:
         """Cells the merger may not hold yet: changed and unsent, or sent and unacknowledged."""
         return count_dirty(grid) + sum(f.i.size for f in self.in_flight.values())
 
-    def make_delta(self, grid: Grid, tick: int, pose: Pose2, budget: Budget | None = None
-                   ) -> Delta | None:
+    def make_delta(
+        self, grid: Grid, tick: int, pose: Pose2, budget: Budget | None = None
+    ) -> Delta | None:
         """The changed cells (up to max_delta_cells), as the run's encoding sends them: those
         cells, the box around them, or every known cell's box (full: every period).
 
@@ -94,8 +102,9 @@ class DeltaPublisher:
                 return None
             cap = max(1, int(cap * room / size * 0.9))
 
-    def _build_delta(self, grid: Grid, tick: int, pose: Pose2, cap: int, newest_first: bool
-                     ) -> Delta | None:
+    def _build_delta(
+        self, grid: Grid, tick: int, pose: Pose2, cap: int, newest_first: bool
+    ) -> Delta | None:
         e = self.encoding
         changed = extract_dirty(grid, cap, newest_first)
         patch = changed
@@ -115,12 +124,27 @@ class DeltaPublisher:
         if changed is not None:  # resends repair what changed; the rest was never news
             i, j = changed.lattice_cells()
             self.in_flight[seq] = _InFlight(tick, i, j)
-        return Delta(self.robot_id, seq, tick, pose, patch.i_min, patch.j_min, patch.width,
-                     patch.height, patch.index, patch.value, patch.known, self._wire_value_type,
-                     patch.misses, e.name, step)
+        return Delta(
+            self.robot_id,
+            seq,
+            tick,
+            pose,
+            patch.i_min,
+            patch.j_min,
+            patch.width,
+            patch.height,
+            patch.index,
+            patch.value,
+            patch.known,
+            self._wire_value_type,
+            patch.misses,
+            e.name,
+            step,
+        )
 
-    def snapshot(self, grid: Grid, tick: int, pose: Pose2,
-                 chunk_cells: int = SNAPSHOT_CHUNK_CELLS) -> list[Delta]:
+    def snapshot(
+        self, grid: Grid, tick: int, pose: Pose2, chunk_cells: int = SNAPSHOT_CHUNK_CELLS
+    ) -> list[Delta]:
         """The whole grid for a restarted merger: every cell ever set, exact (no value_step),
         in chunks of whole rows of the grid's window, each at most chunk_cells cells (or one
         row, if a row holds more), all with one new seq, so every later delta overrides them.
@@ -133,22 +157,47 @@ class DeltaPublisher:
         self.next_seq += 1
 
         def delta(p: CellPatch) -> Delta:
-            return Delta(self.robot_id, seq, tick, pose, p.i_min, p.j_min, p.width,
-                         p.height, p.index, p.value, p.known, self._wire_value_type, p.misses)
+            return Delta(
+                self.robot_id,
+                seq,
+                tick,
+                pose,
+                p.i_min,
+                p.j_min,
+                p.width,
+                p.height,
+                p.index,
+                p.value,
+                p.known,
+                self._wire_value_type,
+                p.misses,
+            )
 
         if rows.size == 0:
             empty = np.zeros(0, np.int64)
-            return [delta(CellPatch(g.i0, g.j0, 1, 1, empty, empty.astype(np.int16),
-                                    empty.astype(bool), None if misses is None
-                                    else empty.astype(np.int16)))]
+            return [
+                delta(
+                    CellPatch(
+                        g.i0,
+                        g.j0,
+                        1,
+                        1,
+                        empty,
+                        empty.astype(np.int16),
+                        empty.astype(bool),
+                        None if misses is None else empty.astype(np.int16),
+                    )
+                )
+            ]
         # Chunk boundaries at row starts, so no row is split (rows come sorted).
         starts = np.searchsorted(rows, np.arange(int(rows[-1]) + 2), side="left")
         out, a = [], 0
         while a < rows.size:
             last_row = int(np.searchsorted(starts, a + chunk_cells, side="right")) - 1
             b = max(int(starts[last_row]), int(starts[rows[a] + 1]))  # at least one row
-            out.append(delta(patch_from_cells(g, rows[a:b], cols[a:b], g["value"], g["known"],
-                                              misses)))
+            out.append(
+                delta(patch_from_cells(g, rows[a:b], cols[a:b], g["value"], g["known"], misses))
+            )
             a = b
         return out
 
@@ -167,8 +216,15 @@ class DeltaPublisher:
         if not news.any():
             return None
         sent[r[news], c[news]] = q[news]
-        return CellPatch(patch.i_min, patch.j_min, patch.width, patch.height,
-                         patch.index[news], q[news], patch.known[news])
+        return CellPatch(
+            patch.i_min,
+            patch.j_min,
+            patch.width,
+            patch.height,
+            patch.index[news],
+            q[news],
+            patch.known[news],
+        )
 
     def _redirty(self, grid: Grid, i: np.ndarray, j: np.ndarray) -> None:
         """Cells to send again (unacknowledged, or built into a delta that was not sent)."""

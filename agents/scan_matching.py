@@ -94,8 +94,14 @@ class ScanMatcher:
         self._last_inserted: Pose2 | None = None
         self._surface: _Surface | None = None
 
-    def rebuild(self, poses: list[Pose2], ranges: list[np.ndarray], angles_rad: np.ndarray,
-                max_range_m: float, no_return_m: float | None = None) -> None:
+    def rebuild(
+        self,
+        poses: list[Pose2],
+        ranges: list[np.ndarray],
+        angles_rad: np.ndarray,
+        max_range_m: float,
+        no_return_m: float | None = None,
+    ) -> None:
         """Start the reference map over from the scans at corrected poses (a loop closed),
         through the same motion filter as match()."""
         self._start_reference()
@@ -103,8 +109,14 @@ class ScanMatcher:
             if self._moved_enough(pose):
                 self.insert(pose, r, angles_rad, max_range_m, no_return_m)
 
-    def match(self, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
-              max_range_m: float, no_return_m: float | None = None) -> tuple[Pose2, bool]:
+    def match(
+        self,
+        predicted: Pose2,
+        ranges_m: np.ndarray,
+        angles_rad: np.ndarray,
+        max_range_m: float,
+        no_return_m: float | None = None,
+    ) -> tuple[Pose2, bool]:
         """Estimate the scan's pose, then insert the scan into the reference map at it if the
         robot moved enough since the last insertion. Returns (pose, matched), pose being the
         prediction when the map or the scan is too sparse to match against."""
@@ -117,11 +129,18 @@ class ScanMatcher:
         """The motion filter: moved insert_distance_m or turned insert_angle_rad since the
         last scan went into the reference map (or none went in yet)."""
         last = self._last_inserted
-        return last is None or moved_apart(last, pose, self.config.insert_distance_m,
-                                           self.config.insert_angle_rad)
+        return last is None or moved_apart(
+            last, pose, self.config.insert_distance_m, self.config.insert_angle_rad
+        )
 
-    def insert(self, pose: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
-               max_range_m: float, no_return_m: float | None = None) -> None:
+    def insert(
+        self,
+        pose: Pose2,
+        ranges_m: np.ndarray,
+        angles_rad: np.ndarray,
+        max_range_m: float,
+        no_return_m: float | None = None,
+    ) -> None:
         """Integrate a scan taken at pose into the reference map, keeping where its hits fell."""
         g = self.reference
         self._integrator.integrate(g, *pose, ranges_m, angles_rad, max_range_m, no_return_m)
@@ -138,13 +157,14 @@ class ScanMatcher:
         np.add.at(g["sum_y"], at, (fy - j)[inside].astype(np.float32))
         np.add.at(g["hits"], at, 1)
 
-    def estimate(self, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
-                 max_range_m: float) -> tuple[Pose2, bool]:
+    def estimate(
+        self, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray, max_range_m: float
+    ) -> tuple[Pose2, bool]:
         """(pose, matched): the scan's pose matched against the reference map, or the
         prediction when the map or the scan is too sparse to match against."""
         c = self.config
         self.scans_seen += 1
-        idx = np.flatnonzero(_wall_returns(ranges_m, max_range_m))[::c.beam_stride]
+        idx = np.flatnonzero(_wall_returns(ranges_m, max_range_m))[:: c.beam_stride]
         if idx.size < c.min_points:
             return predicted, False
         surface = self._surface_at(predicted, max_range_m)
@@ -157,19 +177,33 @@ class ScanMatcher:
         y0 = predicted[1] / res - surface.j0
         half = max(1, int(round(c.window_m / res)))
         n_th = max(0, int(round(c.window_rad / c.step_rad)))
-        x, y, th, _ = correlative_search(surface.field, px, py, x0, y0, predicted[2], half,
-                                          n_th, c.step_rad, surface.field_max)
+        x, y, th, _ = correlative_search(
+            surface.field, px, py, x0, y0, predicted[2], half, n_th, c.step_rad, surface.field_max
+        )
         # Refine in the window of the walls' lines, then come back to the field's.
         cells, li0, lj0 = self._wall_cells_at(predicted, max_range_m + c.window_m)
         sx, sy = surface.i0 - li0, surface.j0 - lj0
-        prior = pose_prior(x0 + sx, y0 + sy, predicted[2], (c.translation_weight * res) ** 2,
-                           c.rotation_weight ** 2)
-        x, y, th, paired = point_to_line(*cells, px, py, x + sx, y + sy, th,
-                                         c.refine_iterations, c.max_gap_cells,
-                                         (res / c.point_sigma_m) ** 2, prior)
+        prior = pose_prior(
+            x0 + sx, y0 + sy, predicted[2], (c.translation_weight * res) ** 2, c.rotation_weight**2
+        )
+        x, y, th, paired = point_to_line(
+            *cells,
+            px,
+            py,
+            x + sx,
+            y + sy,
+            th,
+            c.refine_iterations,
+            c.max_gap_cells,
+            (res / c.point_sigma_m) ** 2,
+            prior,
+        )
         x, y = x - sx, y - sy
-        if abs(x - x0) > 2 * half or abs(y - y0) > 2 * half or \
-                abs(wrap_angle(th - predicted[2])) > 2 * c.window_rad:
+        if (
+            abs(x - x0) > 2 * half
+            or abs(y - y0) > 2 * half
+            or abs(wrap_angle(th - predicted[2])) > 2 * c.window_rad
+        ):
             return predicted, False
         # A match that leaves most points off the walls is no evidence: keep the odometry.
         if paired < c.min_fit * px.size:
@@ -181,8 +215,11 @@ class ScanMatcher:
         (None while the map is too empty to match against)."""
         c = self.config
         s = self._surface
-        if s is not None and self.scans_seen - s.built_at < c.refresh_scans and \
-                math.hypot(pose[0] - s.centre[0], pose[1] - s.centre[1]) < c.refresh_m:
+        if (
+            s is not None
+            and self.scans_seen - s.built_at < c.refresh_scans
+            and math.hypot(pose[0] - s.centre[0], pose[1] - s.centre[1]) < c.refresh_m
+        ):
             return s
         g = self.reference
         found = occupied_window(g, pose[0], pose[1], max_range_m + c.window_m + c.refresh_m)
@@ -192,12 +229,14 @@ class ScanMatcher:
         if int(occupied.sum()) < c.min_occupied_cells:
             return None
         field = likelihood_field(occupied, c.smoothing_cells)
-        self._surface = _Surface(field, i0, j0, (pose[0], pose[1]), self.scans_seen,
-                                 float(field.max()))
+        self._surface = _Surface(
+            field, i0, j0, (pose[0], pose[1]), self.scans_seen, float(field.max())
+        )
         return self._surface
 
-    def _wall_cells_at(self, pose: Pose2, reach_m: float
-                       ) -> tuple[tuple[np.ndarray, ...], int, int]:
+    def _wall_cells_at(
+        self, pose: Pose2, reach_m: float
+    ) -> tuple[tuple[np.ndarray, ...], int, int]:
         """What point_to_line fits to within reach_m of pose: the window's occupied cells and
         its sums of hit positions and counts, with the lattice cell of its cell (0, 0)."""
         g = self.reference
@@ -210,8 +249,9 @@ def _wall_returns(ranges_m: np.ndarray, max_range_m: float) -> np.ndarray:
     return np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
 
 
-def wall_hits(ranges_m: np.ndarray, angles_rad: np.ndarray, max_range_m: float
-              ) -> tuple[np.ndarray, np.ndarray]:
+def wall_hits(
+    ranges_m: np.ndarray, angles_rad: np.ndarray, max_range_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Where the beams that hit something (short of max_range_m) hit, in the scan's frame
     (x, y [m])."""
     ok = _wall_returns(ranges_m, max_range_m)
@@ -237,8 +277,9 @@ class RecentScansConfig:
     def __post_init__(self) -> None:
         for name in ("window_m", "window_rad", "step_rad", "sigma_cells", "range_cap_m"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"recent-scans matcher {name} must be positive, got "
-                                 f"{getattr(self, name)!r}")
+                raise ValueError(
+                    f"recent-scans matcher {name} must be positive, got {getattr(self, name)!r}"
+                )
         if min(self.recent_scans, self.beam_stride, self.min_points) < 1:
             raise ValueError("recent-scans matcher counts must be >= 1")
 
@@ -254,15 +295,20 @@ class RecentScansMatcher:
     It is no cure: on the other thirds of ACES and Intel it drifts further than raw odometry
     (README, Real logs)."""
 
-    def __init__(self, config: RecentScansConfig = RecentScansConfig(),
-                 resolution_m: float = 0.05):
+    def __init__(self, config: RecentScansConfig = RecentScansConfig(), resolution_m: float = 0.05):
         self.config = config
         self.resolution_m = resolution_m
         self._recent: list[tuple[Pose2, np.ndarray, np.ndarray]] = []  # pose, hits x, y [m]
         self._field: PointsField | None = None  # of the recent scans, until they change
 
-    def match(self, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray,
-              max_range_m: float, no_return_m: float | None = None) -> tuple[Pose2, bool]:
+    def match(
+        self,
+        predicted: Pose2,
+        ranges_m: np.ndarray,
+        angles_rad: np.ndarray,
+        max_range_m: float,
+        no_return_m: float | None = None,
+    ) -> tuple[Pose2, bool]:
         """(pose, matched): the scan matched against the recent scans, or the prediction when
         there are none yet, the scan is too sparse or the best match scores below min_score.
         The scan then joins the recent ones at that pose."""
@@ -271,30 +317,43 @@ class RecentScansMatcher:
         pose, matched = predicted, False
         field = self._submap_field()
         if field is not None and px.size >= c.min_points:
-            found, score, _ = field.match(px[::c.beam_stride], py[::c.beam_stride], predicted,
-                                          c.window_m, c.window_rad, c.step_rad)
+            found, score, _ = field.match(
+                px[:: c.beam_stride],
+                py[:: c.beam_stride],
+                predicted,
+                c.window_m,
+                c.window_rad,
+                c.step_rad,
+            )
             if score >= c.min_score:
                 pose, matched = found, True
         self._remember(pose, px, py)
         return pose, matched
 
-    def rebuild(self, poses: list[Pose2], ranges: list[np.ndarray], angles_rad: np.ndarray,
-                max_range_m: float, no_return_m: float | None = None) -> None:
+    def rebuild(
+        self,
+        poses: list[Pose2],
+        ranges: list[np.ndarray],
+        angles_rad: np.ndarray,
+        max_range_m: float,
+        no_return_m: float | None = None,
+    ) -> None:
         """Take the latest scans at corrected poses (a loop closed)."""
         c = self.config
         self._recent, self._field = [], None
-        for pose, r in zip(poses[-c.recent_scans:], ranges[-c.recent_scans:], strict=True):
+        for pose, r in zip(poses[-c.recent_scans :], ranges[-c.recent_scans :], strict=True):
             self._remember(pose, *wall_hits(r, angles_rad, min(max_range_m, c.range_cap_m)))
 
     def _remember(self, pose: Pose2, px: np.ndarray, py: np.ndarray) -> None:
         """Keep the scan among the recent ones, unless it was taken within keep_distance_m
         and keep_angle_rad of the newest one."""
         c = self.config
-        if self._recent and not moved_apart(self._recent[-1][0], pose, c.keep_distance_m,
-                                            c.keep_angle_rad):
+        if self._recent and not moved_apart(
+            self._recent[-1][0], pose, c.keep_distance_m, c.keep_angle_rad
+        ):
             return
         self._recent.append((pose, px, py))
-        del self._recent[:-c.recent_scans]
+        del self._recent[: -c.recent_scans]
         self._field = None
 
     def _submap_field(self) -> PointsField | None:
@@ -305,6 +364,7 @@ class RecentScansMatcher:
             xs = np.concatenate([np.zeros(0)] + [x for x, _ in parts])
             ys = np.concatenate([np.zeros(0)] + [y for _, y in parts])
             if xs.size >= self.config.min_points:
-                self._field = PointsField(xs, ys, self.resolution_m, self.config.sigma_cells,
-                                          self.config.window_m)
+                self._field = PointsField(
+                    xs, ys, self.resolution_m, self.config.sigma_cells, self.config.window_m
+                )
         return self._field

@@ -37,13 +37,24 @@ def speedup(rows: list[dict], axes: list[str], level: str = "95") -> list[dict[s
         if 1 not in counts:
             continue  # no single-robot runs to compare with
         for n in counts:
-            ratios = {s: time_to(by[(key, 1, s)], level) / time_to(by[(key, n, s)], level)
-                      for (g, m, s) in by if g == key and m == n and (key, 1, s) in by}
+            ratios = {
+                s: time_to(by[(key, 1, s)], level) / time_to(by[(key, n, s)], level)
+                for (g, m, s) in by
+                if g == key and m == n and (key, 1, s) in by
+            }
             mean, std, lo, hi = mean_interval(list(ratios.values()))
-            out.append({**dict(zip(others, key, strict=True)), "robots": n,
-                        "seeds": len(ratios), f"speedup_t{level}_mean": mean,
-                        "std": std, "ci95_lo": lo, "ci95_hi": hi,
-                        "per_seed": " ".join(f"{s}:{v:.3f}" for s, v in sorted(ratios.items()))})
+            out.append(
+                {
+                    **dict(zip(others, key, strict=True)),
+                    "robots": n,
+                    "seeds": len(ratios),
+                    f"speedup_t{level}_mean": mean,
+                    "std": std,
+                    "ci95_lo": lo,
+                    "ci95_hi": hi,
+                    "per_seed": " ".join(f"{s}:{v:.3f}" for s, v in sorted(ratios.items())),
+                }
+            )
     return out
 
 
@@ -51,8 +62,10 @@ def speedup(rows: list[dict], axes: list[str], level: str = "95") -> list[dict[s
 # coverage level count the max sim time when never reached; "end" is the sim time the run ended
 # (explored, at its coverage stop, or at max sim time); "distance" the team's path length.
 PAIRED_METRICS: dict[str, tuple[Callable[[dict], float | None], str]] = {
-    **{f"t{level}": (lambda row, level=level: time_to(row, level), "s")
-       for level in ("90", "95", "99")},
+    **{
+        f"t{level}": (lambda row, level=level: time_to(row, level), "s")
+        for level in ("90", "95", "99")
+    },
     "end": (lambda row: _number(row.get("sim_time_s")), "s"),
     "distance": (lambda row: _number(row.get("distance_total_m")), "m"),
 }
@@ -63,8 +76,9 @@ def _number(value: Any) -> float | None:
     return float(value) if isinstance(value, int | float) else None
 
 
-def paired_differences(rows: list[dict], axes: list[str], baseline: str,
-                       metric: str = "t95") -> list[dict[str, Any]]:
+def paired_differences(
+    rows: list[dict], axes: list[str], baseline: str, metric: str = "t95"
+) -> list[dict[str, Any]]:
     """Per robot count and strategy: mean of metric(strategy) - metric(baseline) over the
     seeds both ran, with its 95 % t-interval; 'excludes_0' says whether the interval leaves out
     zero. metric: a name of PAIRED_METRICS; a seed where either run lacks the value is left
@@ -81,14 +95,26 @@ def paired_differences(rows: list[dict], axes: list[str], baseline: str,
     for key in sorted({k[0] for k in by}, key=str):
         seeds = sorted({k[2] for k in by if k[0] == key and k[1] == baseline})
         for strategy in strategies:
-            pairs = [(value(by[(key, strategy, s)]), value(by[(key, baseline, s)]))
-                     for s in seeds if (key, strategy, s) in by]
+            pairs = [
+                (value(by[(key, strategy, s)]), value(by[(key, baseline, s)]))
+                for s in seeds
+                if (key, strategy, s) in by
+            ]
             diffs = [a - b for a, b in pairs if a is not None and b is not None]
             mean, std, lo, hi = mean_interval(diffs)
-            out.append({**dict(zip(others, key, strict=True)), "strategy": strategy,
-                        "baseline": baseline, "seeds": len(diffs),
-                        f"diff_{metric}_mean_{unit}": mean, "std": std, "ci95_lo": lo,
-                        "ci95_hi": hi, "excludes_0": lo is not None and (hi < 0 or lo > 0)})
+            out.append(
+                {
+                    **dict(zip(others, key, strict=True)),
+                    "strategy": strategy,
+                    "baseline": baseline,
+                    "seeds": len(diffs),
+                    f"diff_{metric}_mean_{unit}": mean,
+                    "std": std,
+                    "ci95_lo": lo,
+                    "ci95_hi": hi,
+                    "excludes_0": lo is not None and (hi < 0 or lo > 0),
+                }
+            )
     return out
 
 
@@ -99,8 +125,10 @@ def paired_table(rows: list[dict], axes: list[str], baseline: str) -> list[dict[
     for metric, (_, unit) in PAIRED_METRICS.items():
         for row in paired_differences(rows, axes, baseline, metric):
             mean_key = f"diff_{metric}_mean_{unit}"
-            out.append({("diff_mean" if k == mean_key else k): v for k, v in row.items()}
-                       | {"metric": metric, "unit": unit})
+            out.append(
+                {("diff_mean" if k == mean_key else k): v for k, v in row.items()}
+                | {"metric": metric, "unit": unit}
+            )
     return out
 
 
@@ -122,7 +150,7 @@ def write_analysis(out: Path, rows: list[dict], axes: list[str]) -> None:
     strategies = {r.get(STRATEGY_AXIS) for r in rows}
     for baseline in ("nearest", "greedy"):
         if baseline in strategies and len(strategies) > 1:
-            write_table(out / f"paired_vs_{baseline}.csv",
-                        paired_differences(rows, axes, baseline))
-            write_table(out / f"paired_vs_{baseline}_metrics.csv",
-                        paired_table(rows, axes, baseline))
+            write_table(out / f"paired_vs_{baseline}.csv", paired_differences(rows, axes, baseline))
+            write_table(
+                out / f"paired_vs_{baseline}_metrics.csv", paired_table(rows, axes, baseline)
+            )

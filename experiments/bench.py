@@ -34,8 +34,10 @@ def _integration_rate(scans: list[tuple[np.ndarray, np.ndarray]], max_range_m: f
         dt = time.perf_counter() - t
         rates.append(n / dt)
         cells.append(n)
-    return {"cell_updates_per_s": statistics.median(rates),
-            "cells_per_scan": statistics.median(cells)}
+    return {
+        "cell_updates_per_s": statistics.median(rates),
+        "cells_per_scan": statistics.median(cells),
+    }
 
 
 def synthetic_scans(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -83,9 +85,12 @@ def _run_figures(out: Path, run_seconds: float, robots: int) -> dict:
     from fleetmap.experiments.api import run
     from fleetmap.transport.messages import Delta
 
-    result = run(RunConfig(), run={"out_dir": str(out),
-                                   "robots": [f"r{k}" for k in range(robots)]},
-                 sim={"max_sim_time_s": run_seconds}, agent={"record_deltas": True})
+    result = run(
+        RunConfig(),
+        run={"out_dir": str(out), "robots": [f"r{k}" for k in range(robots)]},
+        sim={"max_sim_time_s": run_seconds},
+        agent={"record_deltas": True},
+    )
     per_cell, decode_us = [], []
     for path in sorted((out / "deltas").glob("*.bin")):
         payload = path.read_bytes()
@@ -112,12 +117,16 @@ def _exact_odometry_run_figure(out: Path, run_seconds: float, robots: int) -> di
     as the committed sweeps that ask for it run."""
     from fleetmap.experiments.api import run
 
-    run(RunConfig(), run={"out_dir": str(out), "robots": [f"r{k}" for k in range(robots)]},
+    run(
+        RunConfig(),
+        run={"out_dir": str(out), "robots": [f"r{k}" for k in range(robots)]},
         sim={"max_sim_time_s": run_seconds, "perfect_odometry": True},
-        agent={"scan_matching": False})
+        agent={"scan_matching": False},
+    )
     sim_facts = json.loads((out / "nodes" / "sim.json").read_text())
-    return {"run_exact_odometry_realtime_factor":
-            sim_facts["sim_time_s"] / sim_facts["loop_wall_s"]}
+    return {
+        "run_exact_odometry_realtime_factor": sim_facts["sim_time_s"] / sim_facts["loop_wall_s"]
+    }
 
 
 def run_benchmarks(out: Path, run_seconds: float, robots: int = 4) -> dict:
@@ -126,8 +135,10 @@ def run_benchmarks(out: Path, run_seconds: float, robots: int = 4) -> dict:
         "ray_integration_synthetic": _integration_rate(synthetic_scans(N_SCANS), 10.0),
         "ray_integration_intel_log": _integration_rate(log_scans(N_SCANS), LOG_MAX_RANGE_M),
         "lidar_rays_per_s": _lidar_rate(),
-        "zenoh_overhead_bytes_per_message": {"spaced_2ms": measure_overhead(gap_s=0.002),
-                                             "burst": measure_overhead(gap_s=0.0)},
+        "zenoh_overhead_bytes_per_message": {
+            "spaced_2ms": measure_overhead(gap_s=0.002),
+            "burst": measure_overhead(gap_s=0.0),
+        },
     }
     result.update(_run_figures(out, run_seconds, robots))
     result.update(_exact_odometry_run_figure(out / "exact_odometry", run_seconds, robots))

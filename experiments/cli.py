@@ -14,7 +14,7 @@ from pathlib import Path
 
 
 def parse_poses(text: str) -> list[tuple[float, float, float]]:
-    """"x,y,yaw;x,y,yaw" -> poses (metres, radians)."""
+    """ "x,y,yaw;x,y,yaw" -> poses (metres, radians)."""
     poses = []
     for part in filter(None, (p.strip() for p in text.split(";"))):
         vals = part.split(",")
@@ -58,77 +58,136 @@ def _help_values() -> dict:
     from fleetmap.transport.encodings import ENCODINGS
 
     config = RunConfig()
-    return {"worlds": ", ".join(BUILTIN_WORLDS), "strategies": ", ".join(available_strategies()),
-            "encodings": ", ".join(ENCODINGS), "robots": len(config.run.robots),
-            **{t: getattr(config, t) for t in ("run", "sim", "agent", "merger", "link")}}
+    return {
+        "worlds": ", ".join(BUILTIN_WORLDS),
+        "strategies": ", ".join(available_strategies()),
+        "encodings": ", ".join(ENCODINGS),
+        "robots": len(config.run.robots),
+        **{t: getattr(config, t) for t in ("run", "sim", "agent", "merger", "link")},
+    }
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fleetmap", description=__doc__.splitlines()[0],
-                                formatter_class=_Help)
+    p = argparse.ArgumentParser(
+        prog="fleetmap", description=__doc__.splitlines()[0], formatter_class=_Help
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_parser_class())
 
     run = sub.add_parser("run", help="robots explore a world; outputs into --out")
     run.add_argument("--config", type=Path, help="run configuration TOML")
-    run.add_argument("--world", help="a built-in world ({worlds}) or a map YAML "
-                     "(default: {sim.world})")
+    run.add_argument(
+        "--world", help="a built-in world ({worlds}) or a map YAML (default: {sim.world})"
+    )
     run.add_argument("--robots", type=int, help="number of robots (default: {robots})")
-    run.add_argument("--seed", type=int, help="seeds the world, starts, noise and links "
-                     "(default: {run.seed})")
-    run.add_argument("--starts", type=parse_poses,
-                     help='world-frame poses "x,y,yaw;..." (default: seeded, at a depot)')
-    run.add_argument("--max-sim-time", type=float,
-                     help="end the run after this [s] (default: {sim.max_sim_time_s})")
-    run.add_argument("--spread-starts", action="store_true",
-                     help="seeded starts far apart instead of together at a depot")
-    run.add_argument("--unknown-starts", action="store_true",
-                     help="the merger aligns the robots' maps (no start poses given)")
-    run.add_argument("--perfect-odometry", action="store_true",
-                     help="exact odometry and no local SLAM (the default, as in the Python "
-                          "API and sweeps, is noisy odometry, sim.odometry_alphas, corrected "
-                          "by scan matching and loop closure)")
-    run.add_argument("--strategy", help="assignment strategy: {strategies} "
-                     "(default: {merger.strategy})")
-    run.add_argument("--encoding", help="map deltas on the wire: {encodings} "
-                     "(default: {run.encoding})")
-    run.add_argument("--link-cap", type=float, metavar="KBPS",
-                     help="link cap per robot and direction, kB/s of payload + overhead "
-                          "(default: unlimited)")
-    run.add_argument("--link-loss", type=float, metavar="P",
-                     help="message loss probability (default: {link.loss})")
-    run.add_argument("--link-latency", type=float, metavar="S",
-                     help="link latency [s] (default: {link.latency_s})")
-    run.add_argument("--link-range", type=float, metavar="M",
-                     help="robots reach the base station within this distance [m] "
-                          "(default: anywhere)")
-    run.add_argument("--line-of-sight", action="store_true",
-                     help="with --link-range: walls between robot and base cut the link")
+    run.add_argument(
+        "--seed", type=int, help="seeds the world, starts, noise and links (default: {run.seed})"
+    )
+    run.add_argument(
+        "--starts",
+        type=parse_poses,
+        help='world-frame poses "x,y,yaw;..." (default: seeded, at a depot)',
+    )
+    run.add_argument(
+        "--max-sim-time",
+        type=float,
+        help="end the run after this [s] (default: {sim.max_sim_time_s})",
+    )
+    run.add_argument(
+        "--spread-starts",
+        action="store_true",
+        help="seeded starts far apart instead of together at a depot",
+    )
+    run.add_argument(
+        "--unknown-starts",
+        action="store_true",
+        help="the merger aligns the robots' maps (no start poses given)",
+    )
+    run.add_argument(
+        "--perfect-odometry",
+        action="store_true",
+        help="exact odometry and no local SLAM (the default, as in the Python "
+        "API and sweeps, is noisy odometry, sim.odometry_alphas, corrected "
+        "by scan matching and loop closure)",
+    )
+    run.add_argument(
+        "--strategy", help="assignment strategy: {strategies} (default: {merger.strategy})"
+    )
+    run.add_argument(
+        "--encoding", help="map deltas on the wire: {encodings} (default: {run.encoding})"
+    )
+    run.add_argument(
+        "--link-cap",
+        type=float,
+        metavar="KBPS",
+        help="link cap per robot and direction, kB/s of payload + overhead (default: unlimited)",
+    )
+    run.add_argument(
+        "--link-loss",
+        type=float,
+        metavar="P",
+        help="message loss probability (default: {link.loss})",
+    )
+    run.add_argument(
+        "--link-latency",
+        type=float,
+        metavar="S",
+        help="link latency [s] (default: {link.latency_s})",
+    )
+    run.add_argument(
+        "--link-range",
+        type=float,
+        metavar="M",
+        help="robots reach the base station within this distance [m] (default: anywhere)",
+    )
+    run.add_argument(
+        "--line-of-sight",
+        action="store_true",
+        help="with --link-range: walls between robot and base cut the link",
+    )
     run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
-    run.add_argument("--faults", metavar="SPEC",
-                     help='nodes that crash: "r1@60" (r1\'s agent at 60 s of sim time), '
-                          '"r1@60,r2@90"; "merger@60": the merger, started again, rebuilds '
-                          'the map from the agents\' snapshots')
-    run.add_argument("--realtime", action="store_true",
-                     help="pace the ticks to the wall clock (a demo; the same results)")
-    run.add_argument("--rerun", choices=("off", "save", "spawn"), default="off",
-                     help="record the run for the rerun viewer: save to OUT/recording.rrd, or "
-                          "spawn a viewer (needs pip install 'fleetmap[rerun]')")
+    run.add_argument(
+        "--faults",
+        metavar="SPEC",
+        help='nodes that crash: "r1@60" (r1\'s agent at 60 s of sim time), '
+        '"r1@60,r2@90"; "merger@60": the merger, started again, rebuilds '
+        "the map from the agents' snapshots",
+    )
+    run.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the ticks to the wall clock (a demo; the same results)",
+    )
+    run.add_argument(
+        "--rerun",
+        choices=("off", "save", "spawn"),
+        default="off",
+        help="record the run for the rerun viewer: save to OUT/recording.rrd, or "
+        "spawn a viewer (needs pip install 'fleetmap[rerun]')",
+    )
     run.add_argument("--quiet", action="store_true", help="no progress line")
     _network_arguments(run)
     run.add_argument("--run-id", help="the run's id (robots on other hosts join by it)")
-    run.add_argument("--only", metavar="NODES",
-                     help="start only these here: sim,merger and any robot ids; the other "
-                          "robots join through --router from their hosts")
+    run.add_argument(
+        "--only",
+        metavar="NODES",
+        help="start only these here: sim,merger and any robot ids; the other "
+        "robots join through --router from their hosts",
+    )
 
     sw = sub.add_parser("sweep", help="every combination of a scenario's axes; resumable")
     sw.add_argument("scenario", nargs="?", type=Path, help="scenario TOML ([base], [axes])")
     sw.add_argument("--jobs", type=int, help="runs at a time (default: one per two cores)")
     sw.add_argument("--out", type=Path, help="sweep folder (default out/sweeps/<scenario>)")
     sw.add_argument("--shard", default="1/1", help="K/N: run only the K-th of N slices")
-    sw.add_argument("--collect", nargs="+", type=Path, metavar="DIR",
-                    help="merge these sweep folders (shards) into --out instead of running; "
-                    "with SCENARIO, folders of parts of it (sub-scenarios)")
+    sw.add_argument(
+        "--collect",
+        nargs="+",
+        type=Path,
+        metavar="DIR",
+        help="merge these sweep folders (shards) into --out instead of running; "
+        "with SCENARIO, folders of parts of it (sub-scenarios)",
+    )
     sw.add_argument("--no-plots", action="store_true", help="tables only")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -137,99 +196,158 @@ def _build_parser() -> argparse.ArgumentParser:
     score.add_argument("--run", type=Path, help="a run folder (truth, starts, frame from it)")
     score.add_argument("--truth", type=Path, help="truth map YAML")
     score.add_argument("--starts", type=parse_poses, help='true start poses "x,y,yaw;..."')
-    score.add_argument("--frame", type=lambda s: parse_poses(s)[0],
-                       help="the map frame in the world, x,y,yaw")
+    score.add_argument(
+        "--frame", type=lambda s: parse_poses(s)[0], help="the map frame in the world, x,y,yaw"
+    )
     score.add_argument("--robot-radius", type=float, default=0.2, help="[m]")
 
     rp = sub.add_parser("replay", help="a real CARMEN log split into N robots")
-    rp.add_argument("log", help="a CARMEN log (.log or .log.gz), or a log of the carmen "
-                    "dataset by name: intel, aces, freiburg-079, ...")
+    rp.add_argument(
+        "log",
+        help="a CARMEN log (.log or .log.gz), or a log of the carmen "
+        "dataset by name: intel, aces, freiburg-079, ...",
+    )
     rp.add_argument("--robots", type=int, default=3, help="consecutive segments, one robot each")
-    rp.add_argument("--poses", choices=("corrected", "odometry"), default="corrected",
-                    help="the log's corrected poses, or raw odometry corrected by scan matching")
+    rp.add_argument(
+        "--poses",
+        choices=("corrected", "odometry"),
+        default="corrected",
+        help="the log's corrected poses, or raw odometry corrected by scan matching",
+    )
     rp.add_argument("--config", type=Path, help="run configuration TOML")
     rp.add_argument("--out", type=Path, default=Path("out-replay"), help="output folder")
-    rp.add_argument("--rerun", choices=("off", "save", "spawn"), default="off",
-                    help="record the replay for the rerun viewer: save to OUT/recording.rrd, "
-                         "or spawn a viewer (needs pip install 'fleetmap[rerun]')")
+    rp.add_argument(
+        "--rerun",
+        choices=("off", "save", "spawn"),
+        default="off",
+        help="record the replay for the rerun viewer: save to OUT/recording.rrd, "
+        "or spawn a viewer (needs pip install 'fleetmap[rerun]')",
+    )
     rp.add_argument("--quiet", action="store_true", help="no progress line")
 
-    ex = sub.add_parser("export", help="a run's map as a map_server map, in its frame or the "
-                                       "world's, trinary or with probabilities")
+    ex = sub.add_parser(
+        "export",
+        help="a run's map as a map_server map, in its frame or the "
+        "world's, trinary or with probabilities",
+    )
     ex.add_argument("run_dir", type=Path, help="a finished run folder")
     ex.add_argument("--out", type=Path, required=True, help="map YAML to write (and its .pgm)")
     ex.add_argument("--robot", help="that robot's own map instead of the merged one")
-    ex.add_argument("--frame", choices=("own", "world"), default="own",
-                    help="own: the map's frame (merged: global; robot: its start); world: "
-                         "resampled into the world frame")
-    ex.add_argument("--mode", choices=("trinary", "scale"), default="trinary",
-                    help="trinary classes, or occupancy probabilities (map_server scale)")
+    ex.add_argument(
+        "--frame",
+        choices=("own", "world"),
+        default="own",
+        help="own: the map's frame (merged: global; robot: its start); world: "
+        "resampled into the world frame",
+    )
+    ex.add_argument(
+        "--mode",
+        choices=("trinary", "scale"),
+        default="trinary",
+        help="trinary classes, or occupancy probabilities (map_server scale)",
+    )
 
     bench = sub.add_parser("bench", help="benchmarks; prints one JSON object")
-    bench.add_argument("--run-seconds", type=float, default=120.0,
-                       help="sim time of the run measured [s]")
+    bench.add_argument(
+        "--run-seconds", type=float, default=120.0, help="sim time of the run measured [s]"
+    )
     bench.add_argument("--robots", type=int, default=4, help="robots of the run measured")
-    bench.add_argument("--out", type=Path, default=Path("out-bench"),
-                       help="folder of the measured runs")
+    bench.add_argument(
+        "--out", type=Path, default=Path("out-bench"), help="folder of the measured runs"
+    )
 
     for role in ("sim", "merger", "agent"):
-        node = sub.add_parser(role, help=f"the {role} node (started by run, or by hand on "
-                                         "another host with --router and --run-id)")
-        node.add_argument("--config", type=Path,
-                          help="the run's configuration (else fetched from the run's sim "
-                               "through --router)")
+        node = sub.add_parser(
+            role,
+            help=f"the {role} node (started by run, or by hand on "
+            "another host with --router and --run-id)",
+        )
+        node.add_argument(
+            "--config",
+            type=Path,
+            help="the run's configuration (else fetched from the run's sim through --router)",
+        )
         if role != "sim":
             _network_arguments(node)
             node.add_argument("--run-id", help="with --router: the run to join")
-            node.add_argument("--out", type=Path, default=Path("out"),
-                              help="with --router: where this node writes its outputs")
+            node.add_argument(
+                "--out",
+                type=Path,
+                default=Path("out"),
+                help="with --router: where this node writes its outputs",
+            )
         if role == "agent":
             node.add_argument("--id", required=True, help="robot id")
         if role == "merger":
-            node.add_argument("--restart", action="store_true",
-                              help="started again after the crash run.faults asks for: "
-                                   "rebuild the layers from the agents' snapshots")
-            node.add_argument("--monitored", action="store_true",
-                              help="a monitor follows the map stream (started by run): wait "
-                                   "for its subscription before reporting ready")
+            node.add_argument(
+                "--restart",
+                action="store_true",
+                help="started again after the crash run.faults asks for: "
+                "rebuild the layers from the agents' snapshots",
+            )
+            node.add_argument(
+                "--monitored",
+                action="store_true",
+                help="a monitor follows the map stream (started by run): wait "
+                "for its subscription before reporting ready",
+            )
 
     data = sub.add_parser("data", help="the real datasets the tests and studies use")
     data_sub = data.add_subparsers(dest="data_command", required=True)
     data_sub.add_parser("list", help="what exists, its licence and citation, what is present")
     fetch = data_sub.add_parser("fetch", help="download datasets, each file's SHA-256 checked")
     fetch.add_argument("names", nargs="*", metavar="NAME", help="datasets (default: all)")
-    fetch.add_argument("--dir", type=Path,
-                       help="data root to fill (default: the user cache, ~/.cache/fleetmap)")
-    fetch.add_argument("--mirror", metavar="URL",
-                       help="fetch from a copy of a data root served at URL, not upstream")
+    fetch.add_argument(
+        "--dir", type=Path, help="data root to fill (default: the user cache, ~/.cache/fleetmap)"
+    )
+    fetch.add_argument(
+        "--mirror",
+        metavar="URL",
+        help="fetch from a copy of a data root served at URL, not upstream",
+    )
 
     router = sub.add_parser("router", help="a Zenoh router for nodes on several machines")
     router.add_argument("--listen", default="tcp/0.0.0.0:7447", help="endpoint to listen on")
-    router.add_argument("--config", type=Path,
-                        help="a run configuration: admit only its nodes ([network] "
-                             "credentials and/or tls_dir) and enforce its access rules")
-    router.add_argument("--write", type=Path, metavar="JSON5",
-                        help="write the router's Zenoh configuration there (for a stock "
-                             "zenohd -c JSON5) instead of running it")
+    router.add_argument(
+        "--config",
+        type=Path,
+        help="a run configuration: admit only its nodes ([network] "
+        "credentials and/or tls_dir) and enforce its access rules",
+    )
+    router.add_argument(
+        "--write",
+        type=Path,
+        metavar="JSON5",
+        help="write the router's Zenoh configuration there (for a stock "
+        "zenohd -c JSON5) instead of running it",
+    )
 
     creds = sub.add_parser("credentials", help="a password file for a run's nodes (mode 0600)")
     creds.add_argument("--out", type=Path, required=True, help="file to write")
     creds.add_argument("--robots", default="r0,r1,r2", help="robot ids, comma separated")
 
-    certs = sub.add_parser("certs", help="a certificate authority and a TLS certificate per "
-                                         "node of a run")
+    certs = sub.add_parser(
+        "certs", help="a certificate authority and a TLS certificate per node of a run"
+    )
     certs.add_argument("--out", type=Path, required=True, help="folder to write")
     certs.add_argument("--robots", default="r0,r1,r2", help="robot ids, comma separated")
-    certs.add_argument("--hosts", default="localhost,127.0.0.1",
-                       help="names and addresses the router is reached at, comma separated")
+    certs.add_argument(
+        "--hosts",
+        default="localhost,127.0.0.1",
+        help="names and addresses the router is reached at, comma separated",
+    )
     return p
 
 
 def _network_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--router", metavar="ENDPOINT",
-                        help="join the run through this Zenoh router, e.g. tcp/10.0.0.1:7447")
-    parser.add_argument("--credentials", type=Path,
-                        help="the run's password file (fleetmap credentials)")
+    parser.add_argument(
+        "--router",
+        metavar="ENDPOINT",
+        help="join the run through this Zenoh router, e.g. tcp/10.0.0.1:7447",
+    )
+    parser.add_argument(
+        "--credentials", type=Path, help="the run's password file (fleetmap credentials)"
+    )
     parser.add_argument("--tls-dir", type=Path, help="the run's certificates (fleetmap certs)")
 
 
@@ -272,8 +390,10 @@ def _check_world(spec: str) -> None:
         return
     path = Path(spec)
     if path.suffix.lower() not in (".yaml", ".yml", ".png", ".pgm"):
-        raise ValueError(f"sim.world {spec!r} is neither a built-in world "
-                         f"({', '.join(BUILTIN_WORLDS)}) nor a map YAML")
+        raise ValueError(
+            f"sim.world {spec!r} is neither a built-in world "
+            f"({', '.join(BUILTIN_WORLDS)}) nor a map YAML"
+        )
     if not path.exists():
         raise ValueError(f"sim.world: {path} does not exist")
 
@@ -284,8 +404,10 @@ def _ids(text: str) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
     try:
         _check_out_folder(args)
         return _COMMANDS[args.command](args)
@@ -332,16 +454,29 @@ def _cmd_run(args) -> int:
         agent["scan_matching"] = False
     merger = {"strategy": args.strategy} if args.strategy else {}
     cap = None if args.link_cap is None else args.link_cap * 1000.0  # kB/s -> B/s
-    link = {key: value for key, value in (
-        ("cap_bytes_per_s", cap), ("loss", args.link_loss), ("latency_s", args.link_latency),
-        ("range_m", args.link_range), ("line_of_sight", args.line_of_sight or None))
-        if value is not None}
+    link = {
+        key: value
+        for key, value in (
+            ("cap_bytes_per_s", cap),
+            ("loss", args.link_loss),
+            ("latency_s", args.link_latency),
+            ("range_m", args.link_range),
+            ("line_of_sight", args.line_of_sight or None),
+        )
+        if value is not None
+    }
     if args.run_id:
         overrides["run_id"] = args.run_id
     only = tuple(_ids(args.only)) if args.only else None
     # Validate before the run's heavy imports, so a wrong setting answers at once.
-    tables = {"run": overrides, "sim": sim, "agent": agent, "merger": merger, "link": link,
-              "network": _network_overrides(args)}
+    tables = {
+        "run": overrides,
+        "sim": sim,
+        "agent": agent,
+        "merger": merger,
+        "link": link,
+        "network": _network_overrides(args),
+    }
     config = load_config(args.config).replace(**{t: v for t, v in tables.items() if v})
     _check_world(config.sim.world)
     from fleetmap.experiments.api import run
@@ -349,10 +484,12 @@ def _cmd_run(args) -> int:
     result = run(config, progress=not args.quiet, rerun=args.rerun, only=only)
     m = result.metrics
     q = m["map_quality"]
-    print(f"end: {m['end_reason']} at {m['sim_time_s']:.1f} s sim ({m['realtime_factor']:.1f}x "
-          f"real time); coverage {q['coverage']:.3f}, occupied precision "
-          f"{q['occ_precision']:.3f}, wall recall {q['wall_recall']:.3f}, false free "
-          f"{q['false_free']:.4f}")
+    print(
+        f"end: {m['end_reason']} at {m['sim_time_s']:.1f} s sim ({m['realtime_factor']:.1f}x "
+        f"real time); coverage {q['coverage']:.3f}, occupied precision "
+        f"{q['occ_precision']:.3f}, wall recall {q['wall_recall']:.3f}, false free "
+        f"{q['false_free']:.4f}"
+    )
     recording = result.out_dir / "recording.rrd"
     also = f"  recording: {recording}" if args.rerun == "save" else ""
     print(f"map: {result.map_yaml}  metrics: {result.metrics_json}{also}")
@@ -372,12 +509,21 @@ def _cmd_sweep(args) -> int:
             raise ValueError("give a scenario TOML (or --collect DIR...)")
         scenario = load_scenario(args.scenario)
         out = args.out or Path("out") / "sweeps" / scenario.name
-        result = run_sweep(scenario, out, args.jobs, parse_shard(args.shard),
-                           progress=not args.quiet, plots=not args.no_plots)
+        result = run_sweep(
+            scenario,
+            out,
+            args.jobs,
+            parse_shard(args.shard),
+            progress=not args.quiet,
+            plots=not args.no_plots,
+        )
     print(f"{len(result.rows)} runs in {result.results_csv}; summary {result.summary_csv}")
     if result.failed:
-        print(f"{len(result.failed)} runs failed (see {result.out_dir / 'failed.json'}); "
-              "rerun the same command to retry them", file=sys.stderr)
+        print(
+            f"{len(result.failed)} runs failed (see {result.out_dir / 'failed.json'}); "
+            "rerun the same command to retry them",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
@@ -389,14 +535,25 @@ def _cmd_replay(args) -> int:
 
     config = load_config(args.config).replace(run={"out_dir": str(args.out)})
     # A config file that sets agent.scan_matching decides it; else only odometry poses match.
-    matching = config.agent.scan_matching if config_sets(args.config, "agent",
-                                                         "scan_matching") else None
-    m = replay(config, carmen_log(args.log), args.robots, args.poses, progress=not args.quiet,
-               scan_matching=matching, rerun=args.rerun).metrics
-    segs = "; ".join(f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in
-                     m["segments"].items())
-    print(f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "
-          f"{m['free_agreement']:.3f}, reference covered {m['reference_covered']:.3f}")
+    matching = (
+        config.agent.scan_matching if config_sets(args.config, "agent", "scan_matching") else None
+    )
+    m = replay(
+        config,
+        carmen_log(args.log),
+        args.robots,
+        args.poses,
+        progress=not args.quiet,
+        scan_matching=matching,
+        rerun=args.rerun,
+    ).metrics
+    segs = "; ".join(
+        f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in m["segments"].items()
+    )
+    print(
+        f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "
+        f"{m['free_agreement']:.3f}, reference covered {m['reference_covered']:.3f}"
+    )
     print(f"map: {args.out / 'map.yaml'}  metrics: {args.out / 'metrics.json'}")
     return 0
 
@@ -407,8 +564,10 @@ def _cmd_data(args) -> int:
     if args.data_command == "fetch":
         dest = args.dir or data.cache_dir()
         got = data.fetch(args.names, dest, args.mirror)
-        print(f"{sum(got.values())} files downloaded into {dest} "
-              f"({', '.join(f'{n}: {k}' for n, k in got.items())}); the rest were there")
+        print(
+            f"{sum(got.values())} files downloaded into {dest} "
+            f"({', '.join(f'{n}: {k}' for n, k in got.items())}); the rest were there"
+        )
         return 0
     try:
         root = data.data_dir()
@@ -419,26 +578,36 @@ def _cmd_data(args) -> int:
     print(where)
     for d in data.DATASETS.values():
         have = data.present(d, root) if root else 0
-        state = "present" if have == len(d.files) else (
-            f"missing: fleetmap data fetch {d.name}" + (f" --dir {root}" if root else ""))
-        print(f"\n{d.name}  {have}/{len(d.files)} files, {state}\n  {d.about}\n"
-              f"  licence: {d.licence}\n  cite: {d.citation}")
+        state = (
+            "present"
+            if have == len(d.files)
+            else (f"missing: fleetmap data fetch {d.name}" + (f" --dir {root}" if root else ""))
+        )
+        print(
+            f"\n{d.name}  {have}/{len(d.files)} files, {state}\n  {d.about}\n"
+            f"  licence: {d.licence}\n  cite: {d.citation}"
+        )
     return 0
 
 
 def _cmd_score(args) -> int:
     from fleetmap.experiments.scoring_cli import score_files
 
-    print(json.dumps(score_files(args.map, args.run, args.truth, args.starts, args.frame,
-                                 args.robot_radius), indent=2))
+    print(
+        json.dumps(
+            score_files(args.map, args.run, args.truth, args.starts, args.frame, args.robot_radius),
+            indent=2,
+        )
+    )
     return 0
 
 
 def _cmd_export(args) -> int:
     from fleetmap.experiments.export import export_map
 
-    print(json.dumps(export_map(args.run_dir, args.out, args.robot, args.frame, args.mode),
-                     indent=2))
+    print(
+        json.dumps(export_map(args.run_dir, args.out, args.robot, args.frame, args.mode), indent=2)
+    )
     return 0
 
 
@@ -476,8 +645,7 @@ def _cmd_sim(args) -> int:
 
     c = _node_config(args)
     # With a coverage stop the sim waits for the monitor's verdict on each map update.
-    verdict_every = (c.merger.map_every_ticks(c.sim.tick_s) if c.run.stop_at_coverage > 0
-                     else 0)
+    verdict_every = c.merger.map_every_ticks(c.sim.tick_s) if c.run.stop_at_coverage > 0 else 0
     return run_sim(c.run, c.sim, verdict_every, c.link, c.network, args.config.read_text())
 
 
@@ -485,16 +653,24 @@ def _cmd_merger(args) -> int:
     from fleetmap.merger.node import run_merger
 
     c = _node_config(args)
-    return run_merger(c.run, c.merger, c.sim.tick_s, c.link, restart=args.restart,
-                      monitored=args.monitored, network=c.network)
+    return run_merger(
+        c.run,
+        c.merger,
+        c.sim.tick_s,
+        c.link,
+        restart=args.restart,
+        monitored=args.monitored,
+        network=c.network,
+    )
 
 
 def _cmd_agent(args) -> int:
     from fleetmap.agents.node import run_agent
 
     c = _node_config(args)
-    return run_agent(c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks, c.link,
-                     c.network)
+    return run_agent(
+        c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks, c.link, c.network
+    )
 
 
 def _cmd_router(args) -> int:
@@ -508,8 +684,10 @@ def _cmd_router(args) -> int:
     else:
         c = load_config(args.config)
         if c.network.credentials == "auto":
-            raise ValueError(f"{args.config}: network.credentials must name the run's "
-                             "password file (fleetmap credentials makes one)")
+            raise ValueError(
+                f"{args.config}: network.credentials must name the run's "
+                "password file (fleetmap credentials makes one)"
+            )
         conf = router_config(c.network, [args.listen], Keys(c.run.run_id), c.run.robots)
     if args.write:
         args.write.write_text(str(conf) + "\n")
@@ -535,16 +713,28 @@ def _cmd_certs(args) -> int:
 
     nodes = [ROUTER, *fleet_nodes(_ids(args.robots))]
     folder = make_certificates(args.out, nodes, tuple(_ids(args.hosts)))
-    print(f"certificates: {folder} (ca.pem for every host; NODE.pem and NODE.key for each "
-          "node's own; keep ca.key off the robots)")
+    print(
+        f"certificates: {folder} (ca.pem for every host; NODE.pem and NODE.key for each "
+        "node's own; keep ca.key off the robots)"
+    )
     return 0
 
 
-_COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "replay": _cmd_replay, "score": _cmd_score,
-             "data": _cmd_data,
-             "export": _cmd_export, "bench": _cmd_bench, "sim": _cmd_sim,
-             "merger": _cmd_merger, "agent": _cmd_agent, "router": _cmd_router,
-             "credentials": _cmd_credentials, "certs": _cmd_certs}
+_COMMANDS = {
+    "run": _cmd_run,
+    "sweep": _cmd_sweep,
+    "replay": _cmd_replay,
+    "score": _cmd_score,
+    "data": _cmd_data,
+    "export": _cmd_export,
+    "bench": _cmd_bench,
+    "sim": _cmd_sim,
+    "merger": _cmd_merger,
+    "agent": _cmd_agent,
+    "router": _cmd_router,
+    "credentials": _cmd_credentials,
+    "certs": _cmd_certs,
+}
 
 if __name__ == "__main__":
     sys.exit(main())

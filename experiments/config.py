@@ -62,19 +62,27 @@ class RunConfig:
     def _check_link(self) -> None:
         link, cells = self.link, encoding(self.run.encoding).cells
         if cells == "scans" and link.constrained:
-            raise ValueError("run.encoding scan forwards every scan once and cannot repair "
-                             "losses or wait for a link: use an unlimited link")
+            raise ValueError(
+                "run.encoding scan forwards every scan once and cannot repair "
+                "losses or wait for a link: use an unlimited link"
+            )
         if cells == "known_box" and link.cap_bytes_per_s > 0:
-            raise ValueError(f"run.encoding {self.run.encoding} sends the whole map box every "
-                             "period and cannot be split to fit link.cap_bytes_per_s: use "
-                             "sparse-z, sparse or patch")
+            raise ValueError(
+                f"run.encoding {self.run.encoding} sends the whole map box every "
+                "period and cannot be split to fit link.cap_bytes_per_s: use "
+                "sparse-z, sparse or patch"
+            )
         round_trip = 2 * link.latency_s + self.agent.publish_period_s
         if link.constrained and self.agent.ack_timeout_s <= round_trip:
-            raise ValueError(f"agent.ack_timeout_s ({self.agent.ack_timeout_s}) must exceed "
-                             f"2 x link.latency_s + agent.publish_period_s ({round_trip})")
+            raise ValueError(
+                f"agent.ack_timeout_s ({self.agent.ack_timeout_s}) must exceed "
+                f"2 x link.latency_s + agent.publish_period_s ({round_trip})"
+            )
         if 0 < link.cap_bytes_per_s < 4 * link.overhead_bytes + 200:
-            raise ValueError(f"link.cap_bytes_per_s {link.cap_bytes_per_s} leaves no room for "
-                             f"a message of a few cells ({link.overhead_bytes} B overhead each)")
+            raise ValueError(
+                f"link.cap_bytes_per_s {link.cap_bytes_per_s} leaves no room for "
+                f"a message of a few cells ({link.overhead_bytes} B overhead each)"
+            )
 
 
 def config_from_dict(data: dict[str, Any], where: str = "config") -> RunConfig:
@@ -120,9 +128,13 @@ def config_sets(path: str | Path | None, table: str, key: str) -> bool:
 def write_config(config: RunConfig, path: Path) -> None:
     """Write the resolved configuration with versions and the git revision in [meta]."""
     tables = {t: to_table(getattr(config, t)) for t in TABLES}
-    tables["meta"] = {"versions": [f"{p}={_version(p)}" for p in
-                                   ("fleetmap", "numpy", "numba", "eclipse-zenoh", "pybullet")],
-                      "git_revision": git_revision()}
+    tables["meta"] = {
+        "versions": [
+            f"{p}={_version(p)}"
+            for p in ("fleetmap", "numpy", "numba", "eclipse-zenoh", "pybullet")
+        ],
+        "git_revision": git_revision(),
+    }
     path.write_text(dump_toml(tables))
 
 
@@ -135,8 +147,13 @@ def _version(package: str) -> str:
 
 def git_revision() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            timeout=5,
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"

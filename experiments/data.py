@@ -42,12 +42,20 @@ def _load_manifest() -> dict[str, Dataset]:
     raw = json.loads(resources.files(__package__).joinpath("datasets.json").read_text())
     datasets = {}
     for name, d in raw.items():
-        files = [DataFile(f["path"], f.get("url"), f.get("sha256"), f.get("text"))
-                 for f in d["files"]]
+        files = [
+            DataFile(f["path"], f.get("url"), f.get("sha256"), f.get("text")) for f in d["files"]
+        ]
         if "sidecar_yaml" in d:  # one YAML per image, the same but for the image's name
-            files += [DataFile(str(Path(f.path).with_suffix(".yaml")), None, None,
-                               d["sidecar_yaml"].replace("{image}", Path(f.path).name))
-                      for f in list(files) if f.url]
+            files += [
+                DataFile(
+                    str(Path(f.path).with_suffix(".yaml")),
+                    None,
+                    None,
+                    d["sidecar_yaml"].replace("{image}", Path(f.path).name),
+                )
+                for f in list(files)
+                if f.url
+            ]
         datasets[name] = Dataset(name, d["about"], d["licence"], d["citation"], tuple(files))
     return datasets
 
@@ -75,8 +83,10 @@ def data_dir() -> Path:
     for path in candidates:
         if path.is_dir():
             return path
-    raise ValueError(f"no data folder at {', '.join(map(str, candidates))}: run `fleetmap data "
-                     "fetch` or set FLEETMAP_DATA to a copy of the data")
+    raise ValueError(
+        f"no data folder at {', '.join(map(str, candidates))}: run `fleetmap data "
+        "fetch` or set FLEETMAP_DATA to a copy of the data"
+    )
 
 
 def dataset_of(path: str) -> Dataset | None:
@@ -94,8 +104,15 @@ def data_file(path: str) -> Path:
     if found.is_file():
         return found
     d = dataset_of(path)
-    how = (f"`fleetmap data fetch {d.name}" + ("" if root == cache_dir() else f" --dir {root}")
-           + "` brings it") if d else "no dataset of `fleetmap data list` has it"
+    how = (
+        (
+            f"`fleetmap data fetch {d.name}"
+            + ("" if root == cache_dir() else f" --dir {root}")
+            + "` brings it"
+        )
+        if d
+        else "no dataset of `fleetmap data list` has it"
+    )
     raise ValueError(f"{path} is missing from {root}: {how}")
 
 
@@ -106,8 +123,9 @@ def carmen_log(name_or_path: str) -> Path:
         return path
     names = sorted(Path(f.path).parts[1] for f in DATASETS["carmen"].files)
     if name_or_path not in names:
-        raise ValueError(f"{name_or_path}: no such file, nor a log of the carmen dataset "
-                         f"({', '.join(names)})")
+        raise ValueError(
+            f"{name_or_path}: no such file, nor a log of the carmen dataset ({', '.join(names)})"
+        )
     return data_file(f"laser/{name_or_path}/{name_or_path}-corrected.log.gz")
 
 
@@ -115,7 +133,7 @@ def resolve_world(spec: str) -> str:
     """A world spec with "data:" (a path inside the data root) made absolute, so scenarios name
     real floor plans the same way on every machine."""
     if spec.startswith(DATA_PREFIX):
-        return str(data_dir() / spec[len(DATA_PREFIX):])
+        return str(data_dir() / spec[len(DATA_PREFIX) :])
     return spec
 
 
@@ -162,14 +180,22 @@ def fetch(names: list[str], dest: Path, mirror: str | None = None) -> dict[str, 
                 continue
             url = f"{mirror.rstrip('/')}/{f.path}" if mirror else f.url
             try:
-                pooch.retrieve(url, known_hash=f"sha256:{f.sha256}", fname=target.name,
-                               path=target.parent, progressbar=False)
+                pooch.retrieve(
+                    url,
+                    known_hash=f"sha256:{f.sha256}",
+                    fname=target.name,
+                    path=target.parent,
+                    progressbar=False,
+                )
             except ValueError as e:  # pooch: the hash does not match; the file is removed
-                raise ValueError(f"{f.path}: downloaded from {url}, SHA-256 does not match "
-                                 f"the manifest's {f.sha256[:12]}...: {_first_line(e)}") from None
+                raise ValueError(
+                    f"{f.path}: downloaded from {url}, SHA-256 does not match "
+                    f"the manifest's {f.sha256[:12]}...: {_first_line(e)}"
+                ) from None
             except Exception as e:  # requests' errors: unreachable, 404, ...
-                raise ValueError(f"{f.path}: download from {url} failed: "
-                                 f"{_first_line(e)}") from None
+                raise ValueError(
+                    f"{f.path}: download from {url} failed: {_first_line(e)}"
+                ) from None
             downloaded[name] += 1
     return downloaded
 

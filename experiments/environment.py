@@ -17,11 +17,24 @@ from importlib import metadata
 from typing import Any
 
 # Packages whose versions can change a run's numbers or bytes (zstandard: the compressed sizes).
-NUMERIC_PACKAGES = ("numpy", "numba", "llvmlite", "scipy", "gtsam", "pybullet", "msgpack",
-                    "zstandard")
+NUMERIC_PACKAGES = (
+    "numpy",
+    "numba",
+    "llvmlite",
+    "scipy",
+    "gtsam",
+    "pybullet",
+    "msgpack",
+    "zstandard",
+)
 # Settings that switch the CPU paths of NumPy, OpenBLAS, glibc or numba: recorded when set.
-CPU_SETTINGS = ("NPY_DISABLE_CPU_FEATURES", "OPENBLAS_CORETYPE", "GLIBC_TUNABLES",
-                "NUMBA_CPU_NAME", "NUMBA_CPU_FEATURES")
+CPU_SETTINGS = (
+    "NPY_DISABLE_CPU_FEATURES",
+    "OPENBLAS_CORETYPE",
+    "GLIBC_TUNABLES",
+    "NUMBA_CPU_NAME",
+    "NUMBA_CPU_FEATURES",
+)
 
 
 def _version(package: str) -> str | None:
@@ -64,12 +77,21 @@ def machine_facts() -> dict[str, Any]:
     model = platform.processor()
     try:
         with open("/proc/cpuinfo") as f:
-            model = next((line.split(":", 1)[1].strip() for line in f
-                          if line.startswith(("model name", "Model"))), model)
+            model = next(
+                (
+                    line.split(":", 1)[1].strip()
+                    for line in f
+                    if line.startswith(("model name", "Model"))
+                ),
+                model,
+            )
     except OSError:
         pass
-    return {"cpu": model, "cores": os.cpu_count(),
-            "numpy_simd": sorted(k for k, v in _cpu_features().items() if v)}
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "numpy_simd": sorted(k for k, v in _cpu_features().items() if v),
+    }
 
 
 def environment_record() -> dict[str, Any]:

@@ -16,8 +16,13 @@ FRAMES = ("own", "world")
 MODES = ("trinary", "scale")
 
 
-def export_map(run_dir: str | Path, out_yaml: str | Path, robot: str | None = None,
-               frame: str = "own", mode: str = "trinary") -> dict:
+def export_map(
+    run_dir: str | Path,
+    out_yaml: str | Path,
+    robot: str | None = None,
+    frame: str = "own",
+    mode: str = "trinary",
+) -> dict:
     """Write run_dir's merged map (or robot's) to out_yaml and its image (trinary: PGM;
     scale: grey + alpha PNG); returns what it wrote.
 
@@ -49,11 +54,24 @@ def export_map(run_dir: str | Path, out_yaml: str | Path, robot: str | None = No
     if mode == "trinary":
         write_ros_map(out_yaml, classes, res, origin)
     else:
-        write_scale_map(out_yaml, values[r0:r0 + h, c0:c0 + w], known[r0:r0 + h, c0:c0 + w],
-                        classes, res, origin)
-    return {"map": str(out_yaml), "source": robot or "merged", "frame": frame, "mode": mode,
-            "resolution_m": res, "origin_m": list(origin), "shape": [h, w],
-            "frame_in_world": list(T_world_map) if frame == "own" else [0.0, 0.0, 0.0]}
+        write_scale_map(
+            out_yaml,
+            values[r0 : r0 + h, c0 : c0 + w],
+            known[r0 : r0 + h, c0 : c0 + w],
+            classes,
+            res,
+            origin,
+        )
+    return {
+        "map": str(out_yaml),
+        "source": robot or "merged",
+        "frame": frame,
+        "mode": mode,
+        "resolution_m": res,
+        "origin_m": list(origin),
+        "shape": [h, w],
+        "frame_in_world": list(T_world_map) if frame == "own" else [0.0, 0.0, 0.0],
+    }
 
 
 def _source(run_dir: Path, metrics: dict, robot: str | None) -> tuple:
@@ -61,8 +79,14 @@ def _source(run_dir: Path, metrics: dict, robot: str | None) -> tuple:
     map, or of robot's own map."""
     if robot is None:
         m = load_npz(run_dir / "map.npz")
-        return (m["logodds"], m["known"], float(m["resolution_m"]), int(m["i0"]), int(m["j0"]),
-                tuple(metrics["global_frame_in_world"]))
+        return (
+            m["logodds"],
+            m["known"],
+            float(m["resolution_m"]),
+            int(m["i0"]),
+            int(m["j0"]),
+            tuple(metrics["global_frame_in_world"]),
+        )
     if robot not in metrics["robots"]:
         raise ValueError(f"robot {robot!r} is not one of the run's robots {metrics['robots']}")
     g = load_cells(run_dir / "robots" / f"{robot}_cells.npz", robot)

@@ -39,7 +39,7 @@ LOST = 255  # the returncode of a node whose zygote went away before it ended
 
 
 def node_start_mode() -> str:
-    """"fork" (through a zygote) or "exec" (FLEETMAP_NODE_START, default fork where it can)."""
+    """ "fork" (through a zygote) or "exec" (FLEETMAP_NODE_START, default fork where it can)."""
     mode = os.environ.get("FLEETMAP_NODE_START", "fork" if hasattr(os, "fork") else "exec")
     if mode not in ("fork", "exec"):
         raise ValueError(f"FLEETMAP_NODE_START must be fork or exec, got {mode!r}")
@@ -57,9 +57,13 @@ class ExecLauncher:
 
     def start(self, argv: list[str], log_path: Path) -> subprocess.Popen:
         with open(log_path, "w") as log_file:  # the child holds its own copy
-            proc = subprocess.Popen([*self.python_argv, "-m", "fleetmap", *argv],
-                                    stdout=log_file, stderr=subprocess.STDOUT, env=self.env,
-                                    start_new_session=True)
+            proc = subprocess.Popen(
+                [*self.python_argv, "-m", "fleetmap", *argv],
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+                env=self.env,
+                start_new_session=True,
+            )
         proc.log_path = log_path  # type: ignore[attr-defined]
         return proc
 
@@ -84,8 +88,7 @@ class ForkedNode:
 
     def wait(self, timeout: float | None = None) -> int:
         with self._launcher.changed:
-            if not self._launcher.changed.wait_for(lambda: self.returncode is not None,
-                                                   timeout):
+            if not self._launcher.changed.wait_for(lambda: self.returncode is not None, timeout):
                 raise subprocess.TimeoutExpired(f"node {self.pid}", timeout or 0.0)
         return self.returncode  # type: ignore[return-value]
 
@@ -95,9 +98,14 @@ class ForkLauncher:
 
     def __init__(self, python_argv: list[str], env: dict[str, str], log_path: Path):
         with open(log_path, "w") as log_file:
-            self.proc = subprocess.Popen([*python_argv, "-m", "fleetmap.experiments.launcher"],
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=log_file, env=env, start_new_session=True)
+            self.proc = subprocess.Popen(
+                [*python_argv, "-m", "fleetmap.experiments.launcher"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=log_file,
+                env=env,
+                start_new_session=True,
+            )
         self.log_path = log_path
         self.exit_codes: dict[int, int] = {}
         self.changed = threading.Condition()
@@ -112,15 +120,18 @@ class ForkLauncher:
         first call waits for the zygote's imports and kernel loading)."""
         assert self.proc.stdin is not None
         try:
-            self.proc.stdin.write((json.dumps({"argv": argv, "log": str(log_path)}) + "\n"
-                                   ).encode())
+            self.proc.stdin.write(
+                (json.dumps({"argv": argv, "log": str(log_path)}) + "\n").encode()
+            )
             self.proc.stdin.flush()
         except BrokenPipeError:
             pass  # the zygote is gone: its exit code is reported below
         with self.changed:
             if not self.changed.wait_for(lambda: self._pids or self._error, STARTUP_LIMIT_S):
-                raise RuntimeError(f"the node launcher did not start {argv[0]} within "
-                                   f"{STARTUP_LIMIT_S:.0f} s; see {self.log_path}")
+                raise RuntimeError(
+                    f"the node launcher did not start {argv[0]} within "
+                    f"{STARTUP_LIMIT_S:.0f} s; see {self.log_path}"
+                )
             if not self._pids:
                 raise RuntimeError(f"the node launcher {self._error}; see {self.log_path}")
             pid = self._pids.pop(0)
@@ -174,8 +185,7 @@ Node = subprocess.Popen | ForkedNode  # a started node: poll, wait, returncode, 
 Launcher = ExecLauncher | ForkLauncher
 
 
-def make_launcher(python_argv: list[str], env: dict[str, str], log_dir: Path
-                  ) -> Launcher:
+def make_launcher(python_argv: list[str], env: dict[str, str], log_dir: Path) -> Launcher:
     """The launcher FLEETMAP_NODE_START asks for (README: Benchmarks, start-up)."""
     if node_start_mode() == "exec":
         from fleetmap.gridmap.warmup import warm_kernels
@@ -187,6 +197,7 @@ def make_launcher(python_argv: list[str], env: dict[str, str], log_dir: Path
 
 # The zygote's side.
 
+
 def _preload() -> None:
     """Import every node's modules and load the numba kernels they share."""
     import fleetmap.agents.node  # noqa: F401
@@ -197,8 +208,10 @@ def _preload() -> None:
 
     warm_kernels()
     if threading.active_count() != 1:  # forking a process with threads is not safe
-        raise RuntimeError(f"the zygote has {threading.active_count()} Python threads after "
-                           "its imports; set FLEETMAP_NODE_START=exec")
+        raise RuntimeError(
+            f"the zygote has {threading.active_count()} Python threads after "
+            "its imports; set FLEETMAP_NODE_START=exec"
+        )
 
 
 def _run_child(argv: list[str], log_path: str) -> None:
@@ -218,6 +231,7 @@ def _run_child(argv: list[str], log_path: str) -> None:
         import logging
 
         from fleetmap.experiments.cli import main
+
         sys.argv = ["fleetmap", *argv]
         try:
             code = main(argv)

@@ -20,8 +20,7 @@ class MapMirror:
     another frame (the truth's; a replay's reference map)."""
 
     def __init__(self, resolution_m: float, raster: TruthRaster, T_raster_global: Pose2):
-        self.grid = Grid(GridSpec(resolution_m), {"value": (np.int16, 0),
-                                                   "known": (np.uint8, 0)})
+        self.grid = Grid(GridSpec(resolution_m), {"value": (np.int16, 0), "known": (np.uint8, 0)})
         self.last_stats: dict[str, list] = {}
         # Lattice cell (in the global frame) of every raster cell centre.
         self._gi, self._gj = truth_cells_in_map(raster, T_raster_global, resolution_m)
@@ -32,8 +31,12 @@ class MapMirror:
 
     def apply(self, update: MapUpdate) -> None:
         g = self.grid
-        g.ensure(update.i_min, update.j_min, update.i_min + update.width - 1,
-                 update.j_min + update.height - 1)
+        g.ensure(
+            update.i_min,
+            update.j_min,
+            update.i_min + update.width - 1,
+            update.j_min + update.height - 1,
+        )
         jj, ii = np.divmod(update.index, update.width)
         rr, cc = g.to_index(ii + update.i_min, jj + update.j_min)
         g["value"][rr, cc] = update.value
@@ -43,9 +46,11 @@ class MapMirror:
     def fleet(self) -> dict:
         """Fleet bytes up and down so far and the robots' states, from the last update."""
         stats = self.last_stats
-        return {"bytes_up": sum(int(v[0]) for v in stats.values()),
-                "bytes_down": sum(int(v[1]) for v in stats.values()),
-                "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items()))}
+        return {
+            "bytes_up": sum(int(v[0]) for v in stats.values()),
+            "bytes_down": sum(int(v[1]) for v in stats.values()),
+            "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items())),
+        }
 
     def on_raster(self) -> np.ndarray:
         """The mirrored map's classes at every raster cell (UNKNOWN outside the map)."""
@@ -60,16 +65,18 @@ class MapMirror:
             self._raster_inside = np.flatnonzero(inside)
             self._grid_cell = (rr * w + cc).ravel()[self._raster_inside]
             self._window = (g.i0, g.j0, h, w)
-        out.ravel()[self._raster_inside] = classify(g["value"].ravel()[self._grid_cell],
-                                                    g["known"].ravel()[self._grid_cell])
+        out.ravel()[self._raster_inside] = classify(
+            g["value"].ravel()[self._grid_cell], g["known"].ravel()[self._grid_cell]
+        )
         return out
 
 
 class Monitor(MapMirror):
     """Global map mirror plus its score against the truth, one timeline row per update."""
 
-    def __init__(self, resolution_m: float, truth: TruthRaster, reachable: np.ndarray,
-                 T_world_global: Pose2):
+    def __init__(
+        self, resolution_m: float, truth: TruthRaster, reachable: np.ndarray, T_world_global: Pose2
+    ):
         super().__init__(resolution_m, truth, T_world_global)
         self.scorer = Scorer(truth, reachable)
         self.rows: list[dict] = []
@@ -81,8 +88,11 @@ class Monitor(MapMirror):
         stats = self.last_stats
         self.last_classes = self.on_raster()
         quality = self.scorer.score_on_truth(self.last_classes)
-        row = {"t_s": round(time_s, 3), **{k: round(v, 5) for k, v in quality.items()},
-               **self.fleet()}
+        row = {
+            "t_s": round(time_s, 3),
+            **{k: round(v, 5) for k, v in quality.items()},
+            **self.fleet(),
+        }
         for r, v in sorted(stats.items()):
             row[f"up:{r}"] = int(v[0])
             row[f"age:{r}"] = round(time_s - v[3] * tick_s, 3) if v[3] >= 0 else None

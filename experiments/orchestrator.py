@@ -60,8 +60,9 @@ def resolve(config: RunConfig, world: World) -> RunConfig:
     layouts = {"depot": depot_starts, "spread": spread_starts}
     if run.start_layout not in layouts:
         raise ValueError(f"run.start_layout must be depot or spread, got {run.start_layout!r}")
-    starts = run.starts or tuple(layouts[run.start_layout](
-        world.truth, len(run.robots), run.seed, config.sim.robot_radius_m))
+    starts = run.starts or tuple(
+        layouts[run.start_layout](world.truth, len(run.robots), run.seed, config.sim.robot_radius_m)
+    )
     if len(starts) != len(run.robots):
         raise ValueError(f"{len(run.robots)} robots but {len(starts)} start poses")
     check_starts(world.truth, [tuple(s) for s in starts], config.sim.robot_radius_m)
@@ -69,8 +70,9 @@ def resolve(config: RunConfig, world: World) -> RunConfig:
         return config.replace(run={"starts": [list(s) for s in starts]})
     port = free_tcp_port()
     run_id = f"{run.run_id}-{os.getpid()}-{port}"
-    return config.replace(run={"starts": [list(s) for s in starts], "run_id": run_id,
-                               "hub": f"tcp/127.0.0.1:{port}"})
+    return config.replace(
+        run={"starts": [list(s) for s in starts], "run_id": run_id, "hub": f"tcp/127.0.0.1:{port}"}
+    )
 
 
 def with_run_secret(config: RunConfig, out: Path) -> RunConfig:
@@ -78,8 +80,9 @@ def with_run_secret(config: RunConfig, out: Path) -> RunConfig:
     OUT/secrets/credentials (mode 0600), so nothing else on the host can join the run."""
     if config.network.credentials != "auto":
         return config
-    path = write_credentials(out.resolve() / "secrets" / "credentials",
-                             fleet_nodes(config.run.robots))
+    path = write_credentials(
+        out.resolve() / "secrets" / "credentials", fleet_nodes(config.run.robots)
+    )
     return config.replace(network={"credentials": str(path)})
 
 
@@ -91,26 +94,35 @@ def local_robots(config: RunConfig, only: tuple[str, ...] | None) -> tuple[str, 
         return config.run.robots
     unknown = set(only) - {SIM, MERGER, *config.run.robots}
     if unknown:
-        raise ValueError(f"--only: {', '.join(sorted(unknown))} is neither sim, merger nor a "
-                         f"robot of the run ({', '.join(config.run.robots)})")
+        raise ValueError(
+            f"--only: {', '.join(sorted(unknown))} is neither sim, merger nor a "
+            f"robot of the run ({', '.join(config.run.robots)})"
+        )
     if not {SIM, MERGER} <= set(only):
         raise ValueError("--only must name sim and merger: they run beside the orchestrator")
     if not config.network.router and set(config.run.robots) - set(only):
-        raise ValueError("--only leaves robots to other hosts, which need network.router "
-                         "(--router ENDPOINT) to reach this run")
+        raise ValueError(
+            "--only leaves robots to other hosts, which need network.router "
+            "(--router ENDPOINT) to reach this run"
+        )
     return tuple(r for r in config.run.robots if r in only)
 
 
-def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off",
-                   only: tuple[str, ...] | None = None) -> RunResult:
+def run_experiment(
+    config: RunConfig,
+    progress: bool = False,
+    rerun: str = "off",
+    only: tuple[str, ...] | None = None,
+) -> RunResult:
     """Run one experiment to its end and write its outputs into config.run.out_dir; rerun
     "save" also records it to OUT/recording.rrd, "spawn" streams that to a rerun viewer;
     only: the nodes this host starts (local_robots), None for all."""
     check_mode(rerun)
     robots_here = local_robots(config, only)
     config = config.replace(sim={"world": resolve_world(config.sim.world)})
-    world = load_world(config.sim.world, config.run.seed, config.sim.world_size_m,
-                       config.sim.resolution_m)
+    world = load_world(
+        config.sim.world, config.run.seed, config.sim.world_size_m, config.sim.resolution_m
+    )
     config = resolve(config, world)
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
@@ -121,15 +133,18 @@ def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off"
     starts_xy = [(s[0], s[1]) for s in config.run.starts]
     reachable = reachable_area(world.truth, starts_xy, config.sim.robot_radius_m)
     # Known starts: the global frame is the world frame; else the first robot's start frame.
-    T_world_global = ((0.0, 0.0, 0.0) if config.run.known_starts
-                      else tuple(config.run.starts[0]))
+    T_world_global = (0.0, 0.0, 0.0) if config.run.known_starts else tuple(config.run.starts[0])
     monitor = Monitor(config.merger.resolution_m, world.truth, reachable, T_world_global)
-    recorder = None if rerun == "off" else Recorder(
-        rerun, out, world.truth, config.run.run_id, config.sim.robot_radius_m)
+    recorder = (
+        None
+        if rerun == "off"
+        else Recorder(rerun, out, world.truth, config.run.run_id, config.sim.robot_radius_m)
+    )
     try:
         t_start = time.monotonic()
-        run_nodes(config, config_path, out, monitor, progress, recorder=recorder,
-                  robots_here=robots_here)
+        run_nodes(
+            config, config_path, out, monitor, progress, recorder=recorder, robots_here=robots_here
+        )
         wall_s = time.monotonic() - t_start
         metrics = write_outputs(out, config, world, monitor, T_world_global, wall_s)
         if recorder is not None:
@@ -141,15 +156,22 @@ def run_experiment(config: RunConfig, progress: bool = False, rerun: str = "off"
     return RunResult(out, metrics)
 
 
-def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor | None,
-              progress: bool, end_s: float | None = None, recorder: Recorder | None = None,
-              robots_here: tuple[str, ...] | None = None) -> None:
+def run_nodes(
+    config: RunConfig,
+    config_path: Path,
+    out: Path,
+    monitor: Monitor | None,
+    progress: bool,
+    end_s: float | None = None,
+    recorder: Recorder | None = None,
+    robots_here: tuple[str, ...] | None = None,
+) -> None:
     """Start sim, merger and agents (those of robots_here; None: all), follow the run until
     the sim ends, then stop them all. Without a monitor (no truth: a replayed log) the
     progress line shows the sim time of the merger's map stream against end_s."""
-    launcher = make_launcher(PYTHON_ARGV,
-                             fleetmap_env(NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1"),
-                             out / "logs")
+    launcher = make_launcher(
+        PYTHON_ARGV, fleetmap_env(NUMBA_NUM_THREADS="1", PYTHONUNBUFFERED="1"), out / "logs"
+    )
     procs: dict[str, Node] = {}
     # The map updates are changes since the last: a monitor that follows them needs them all.
     watched = ["--monitored"] if _follows_maps(monitor, progress, recorder) else []
@@ -165,11 +187,23 @@ def run_nodes(config: RunConfig, config_path: Path, out: Path, monitor: Monitor 
         # Nodes whose SIGKILL is no failure: the merger's first process if run.faults crashes
         # it, and every agent (a robot lost, planned or not: the run goes on without it).
         may_die = set(config.run.robots) | {CRASHED_MERGER}
-        restart = (lambda: _spawn(launcher, "merger", config_path, out,
-                                  ["--restart", *watched], name="merger-restarted")
-                   ) if config.run.merger_crash_time() is not None else None
-        _monitor_until_sim_exits(config, monitor, procs, progress, may_die, end_s, recorder,
-                                 restart)
+        restart = (
+            (
+                lambda: _spawn(
+                    launcher,
+                    "merger",
+                    config_path,
+                    out,
+                    ["--restart", *watched],
+                    name="merger-restarted",
+                )
+            )
+            if config.run.merger_crash_time() is not None
+            else None
+        )
+        _monitor_until_sim_exits(
+            config, monitor, procs, progress, may_die, end_s, recorder, restart
+        )
         _wait_all(procs, SHUTDOWN_GRACE_S, may_die)
     finally:
         _kill_all(procs)
@@ -200,12 +234,19 @@ def fleetmap_env(**extra: str) -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=path, **extra)
 
 
-def _spawn(launcher: Launcher, role: str, config_path: Path, out: Path,
-           extra: list[str] | None = None, name: str | None = None) -> Node:
+def _spawn(
+    launcher: Launcher,
+    role: str,
+    config_path: Path,
+    out: Path,
+    extra: list[str] | None = None,
+    name: str | None = None,
+) -> Node:
     """Start a node; its output goes to OUT/logs/<name>.log (name: its robot id, or role)."""
     name = name or (extra[-1] if extra else role)
-    return launcher.start([role, "--config", str(config_path), *(extra or [])],
-                          out / "logs" / f"{name}.log")
+    return launcher.start(
+        [role, "--config", str(config_path), *(extra or [])], out / "logs" / f"{name}.log"
+    )
 
 
 def _follows_maps(monitor: Monitor | None, progress: bool, recorder: Recorder | None) -> bool:
@@ -219,8 +260,9 @@ def _wait_for_port(hub: str, proc: Node) -> None:
     deadline = time.monotonic() + STARTUP_LIMIT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"the sim exited with code {proc.returncode} before listening; "
-                               f"see {proc.log_path}")
+            raise RuntimeError(
+                f"the sim exited with code {proc.returncode} before listening; see {proc.log_path}"
+            )
         with socket.socket() as s:
             if s.connect_ex((host, int(port))) == 0:
                 return
@@ -228,12 +270,16 @@ def _wait_for_port(hub: str, proc: Node) -> None:
     raise RuntimeError(f"the sim did not listen on {hub} within {STARTUP_LIMIT_S} s")
 
 
-def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
-                             procs: dict[str, Node], progress: bool,
-                             may_die: set[str], end_s: float | None = None,
-                             recorder: Recorder | None = None,
-                             restart_merger: Callable[[], Node] | None = None
-                             ) -> None:
+def _monitor_until_sim_exits(
+    config: RunConfig,
+    monitor: Monitor | None,
+    procs: dict[str, Node],
+    progress: bool,
+    may_die: set[str],
+    end_s: float | None = None,
+    recorder: Recorder | None = None,
+    restart_merger: Callable[[], Node] | None = None,
+) -> None:
     keys = Keys(config.run.run_id)
     bus = Bus(keys, MONITOR, config.run.hub, network=config.network)
     tick_s = config.sim.tick_s
@@ -252,8 +298,11 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
         lost: set[str] = set()
         while procs["sim"].poll() is None or not stream.read_out(procs["merger"]):
             merger = procs["merger"]
-            if (restart_merger is not None and CRASHED_MERGER not in procs
-                    and merger.poll() == -signal.SIGKILL):  # the crash run.faults asked for
+            if (
+                restart_merger is not None
+                and CRASHED_MERGER not in procs
+                and merger.poll() == -signal.SIGKILL
+            ):  # the crash run.faults asked for
                 procs[CRASHED_MERGER] = merger
                 procs["merger"] = restart_merger()
                 log.info("the merger crashed as asked; started it again")
@@ -261,12 +310,17 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
                 if p.poll() is None:
                     continue
                 if not _exited_well(name, p.returncode, may_die):
-                    raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
-                                       f"{p.log_path}")
+                    raise RuntimeError(
+                        f"node {name} exited with code {p.returncode}; see {p.log_path}"
+                    )
                 if p.returncode != 0 and name in config.run.robots and name not in lost:
                     lost.add(name)
-                    log.warning("node %s ended with code %d: a lost robot, the run goes on "
-                                "(see %s)", name, p.returncode, p.log_path)
+                    log.warning(
+                        "node %s ended with code %d: a lost robot, the run goes on (see %s)",
+                        name,
+                        p.returncode,
+                        p.log_path,
+                    )
             ev = bus.next_event(0.2)
             if ev is None or ev.kind != "msg" or not uses_maps:
                 continue
@@ -293,19 +347,26 @@ def _monitor_until_sim_exits(config: RunConfig, monitor: Monitor | None,
             if recorder is not None:
                 recorder.on_second(row["t_s"], monitor.last_classes, row)
             if stop_at > 0:
-                bus.publish(keys.verdict, Verdict(update.tick, row["coverage"],
-                                                  row["coverage"] >= stop_at).encode())
+                bus.publish(
+                    keys.verdict,
+                    Verdict(update.tick, row["coverage"], row["coverage"] >= stop_at).encode(),
+                )
             if progress and time.monotonic() - last_print > 1.0:
                 last_print = time.monotonic()
-                print(f"\rsim {row['t_s']:7.1f} s  coverage {row['coverage']:6.1%}  "
-                      f"fleet {(row['bytes_up'] + row['bytes_down']) / 1000:9.1f} kB  "
-                      f"{row['states']}", end="", flush=True)
+                print(
+                    f"\rsim {row['t_s']:7.1f} s  coverage {row['coverage']:6.1%}  "
+                    f"fleet {(row['bytes_up'] + row['bytes_down']) / 1000:9.1f} kB  "
+                    f"{row['states']}",
+                    end="",
+                    flush=True,
+                )
         if progress:
             print()
         _wait_for_remote_robots(bus, set(config.run.robots) - set(procs))
         if procs["sim"].returncode != 0:
-            raise RuntimeError(f"the sim exited with code {procs['sim'].returncode}; see "
-                               f"{procs['sim'].log_path}")
+            raise RuntimeError(
+                f"the sim exited with code {procs['sim'].returncode}; see {procs['sim'].log_path}"
+            )
     finally:
         bus.close()
 
@@ -340,8 +401,11 @@ class _MapStream:
             self.tail_deadline = time.monotonic() + MAP_TAIL_LIMIT_S
         if time.monotonic() < self.tail_deadline:
             return False
-        log.warning("monitor: the map update of tick %d never came (last handled: %d)",
-                    self.last, self.handled)
+        log.warning(
+            "monitor: the map update of tick %d never came (last handled: %d)",
+            self.last,
+            self.handled,
+        )
         return True
 
 
@@ -364,8 +428,11 @@ def _wait_for_remote_robots(bus: Bus, remote: set[str]) -> None:
         if not still:
             return
         if time.monotonic() > deadline:
-            log.warning("robots %s on other hosts did not leave within %.0f s of the end",
-                        ", ".join(sorted(still)), SHUTDOWN_GRACE_S)
+            log.warning(
+                "robots %s on other hosts did not leave within %.0f s of the end",
+                ", ".join(sorted(still)),
+                SHUTDOWN_GRACE_S,
+            )
             return
         time.sleep(0.2)
 
@@ -378,8 +445,7 @@ def _wait_all(procs: dict[str, Node], limit_s: float, may_die: set[str]) -> None
         except subprocess.TimeoutExpired as e:
             raise RuntimeError(f"node {name} did not finish within {limit_s} s of the end") from e
         if not _exited_well(name, p.returncode, may_die):
-            raise RuntimeError(f"node {name} exited with code {p.returncode}; see "
-                               f"{p.log_path}")
+            raise RuntimeError(f"node {name} exited with code {p.returncode}; see {p.log_path}")
 
 
 def _kill_all(procs: dict[str, Node]) -> None:

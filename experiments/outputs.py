@@ -26,8 +26,14 @@ COVERAGE_LEVELS = ("0.90", "0.95", "0.99")
 WALL_CLOCK_KEYS = ("wall_time_s", "realtime_factor", "compute_s")
 
 
-def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
-                  T_world_global: Pose2, wall_s: float) -> dict:
+def write_outputs(
+    out: Path,
+    config: RunConfig,
+    world: World,
+    monitor: Monitor,
+    T_world_global: Pose2,
+    wall_s: float,
+) -> dict:
     """Write map.yaml/.pgm/.png, timeline.csv and metrics.json; return the metrics."""
     nodes = out / "nodes"
     sim_facts = json.loads((nodes / "sim.json").read_text())
@@ -43,14 +49,17 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
     res = float(m["resolution_m"])
     # The monitor's scorer already holds the truth's distance fields.
     quality = monitor.scorer.score_on_truth(
-        resample_to_truth(classes, res, i0, j0, T_world_global, world.truth))
+        resample_to_truth(classes, res, i0, j0, T_world_global, world.truth)
+    )
     _write_timeline(out / "timeline.csv", monitor.rows)
     draw_map(out / "map.png", classes, res, i0, j0, trajectories, T_world_global)
 
     sim_time = float(sim_facts["sim_time_s"])
     distances = {r: path_length(trajectories[r]) for r in robots}
-    errors = {r: trajectory_errors(nodes / f"{r}_trajectory.npy", trajectories[r],
-                                   config.run.starts[k]) for k, r in enumerate(robots)}
+    errors = {
+        r: trajectory_errors(nodes / f"{r}_trajectory.npy", trajectories[r], config.run.starts[k])
+        for k, r in enumerate(robots)
+    }
     metrics = {
         "schema": 1,
         "world": world.name,
@@ -66,22 +75,32 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "map_quality": quality,
         "bytes_sent": {r: _fact(agent_facts[r], "bytes_sent") for r in robots},
         "bytes_sent_with_overhead": {
-            r: agent_facts[r] and round(agent_facts[r]["bytes_sent"]
-                                        + agent_facts[r]["messages_sent"]
-                                        * ZENOH_TCP_OVERHEAD_BYTES)
-            for r in robots},
+            r: agent_facts[r]
+            and round(
+                agent_facts[r]["bytes_sent"]
+                + agent_facts[r]["messages_sent"] * ZENOH_TCP_OVERHEAD_BYTES
+            )
+            for r in robots
+        },
         "bytes_received": {r: merger_facts["bytes_sent"].get(r, 0) for r in robots},
         # fleet payload bytes (both directions) per m^2 the merged map knows
         "bytes_per_m2_mapped": round(
-            (sum(agent_facts[r]["bytes_sent"] for r in reported)
-             + sum(merger_facts["bytes_sent"].values()))
-            / max(float(np.count_nonzero(m["known"])) * res * res, 1e-9), 3),
+            (
+                sum(agent_facts[r]["bytes_sent"] for r in reported)
+                + sum(merger_facts["bytes_sent"].values())
+            )
+            / max(float(np.count_nonzero(m["known"])) * res * res, 1e-9),
+            3,
+        ),
         "messages_sent": {r: _fact(agent_facts[r], "messages_sent") for r in robots},
         "messages_received": {r: merger_facts["messages_sent"].get(r, 0) for r in robots},
         "bytes_received_with_overhead": {
-            r: round(merger_facts["bytes_sent"].get(r, 0)
-                     + merger_facts["messages_sent"].get(r, 0) * ZENOH_TCP_OVERHEAD_BYTES)
-            for r in robots},
+            r: round(
+                merger_facts["bytes_sent"].get(r, 0)
+                + merger_facts["messages_sent"].get(r, 0) * ZENOH_TCP_OVERHEAD_BYTES
+            )
+            for r in robots
+        },
         "distance_m": {r: round(d, 3) for r, d in distances.items()},
         "distance_total_m": round(sum(distances.values()), 3),
         "idle_time_s": {r: idle_time_s(trajectories[r], config.sim.tick_s) for r in robots},
@@ -92,13 +111,15 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         # reachable for it, and frontier cells left on the merged map at the end (0 when a run
         # that ends "explored" truly explored its world), with how many of them no robot has
         # a path to (furniture outlines, or rooms behind a doorway the map closed).
-        "idle_with_frontier_s": {r: round(merger_facts["idle_with_frontier_s"].get(r, 0.0), 3)
-                                 for r in robots},
+        "idle_with_frontier_s": {
+            r: round(merger_facts["idle_with_frontier_s"].get(r, 0.0), 3) for r in robots
+        },
         "frontier_cells_at_end": merger_facts["frontier_cells_at_end"],
         "frontier_cells_unreachable_at_end": merger_facts["frontier_cells_unreachable_at_end"],
         # Robots whose agent went (run.faults), with the sim time the merger dropped them at.
-        "robots_lost": {r: round(k * config.sim.tick_s, 3)
-                        for r, k in merger_facts["robots_lost"].items()},
+        "robots_lost": {
+            r: round(k * config.sim.tick_s, 3) for r, k in merger_facts["robots_lost"].items()
+        },
         # Robots whose agent ended without writing its facts (an unplanned crash).
         "robots_without_outputs": [r for r in robots if agent_facts[r] is None],
         # A merger that run.faults crashed, started again: when, and what it rebuilt its
@@ -107,11 +128,14 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "strategy": config.merger.strategy,
         "cell_model": config.run.cell_model,
         "encoding": config.run.encoding,
-        "compute_s": {"assignment": round(merger_facts["assign_compute_s"], 3),
-                      "cpu": {"sim": round(sim_facts.get("cpu_s", 0.0), 3),
-                              "merger": round(merger_facts["cpu_s"], 3),
-                              **{r: agent_facts[r] and round(agent_facts[r]["cpu_s"], 3)
-                                 for r in robots}}},
+        "compute_s": {
+            "assignment": round(merger_facts["assign_compute_s"], 3),
+            "cpu": {
+                "sim": round(sim_facts.get("cpu_s", 0.0), 3),
+                "merger": round(merger_facts["cpu_s"], 3),
+                **{r: agent_facts[r] and round(agent_facts[r]["cpu_s"], 3) for r in robots},
+            },
+        },
         "trajectory_ate_rmse_m": {r: e and e["ate_rmse_m"] for r, e in errors.items()},
         # ATE and relative pose errors over RPE_PATH_M of path, per robot.
         "trajectory_errors": errors,
@@ -127,9 +151,13 @@ def write_outputs(out: Path, config: RunConfig, world: World, monitor: Monitor,
         "merges_wrong": _wrong_merges(merger_facts["merges"], config),
         "merges_undone": sum("undone_at_s" in m for m in merger_facts["merges"]),
         "merges_wrong_kept": _wrong_merges(
-            [m for m in merger_facts["merges"] if "undone_at_s" not in m], config),
-        "bad_messages": {"sim": sim_facts["bad_messages"], "merger": merger_facts["bad_messages"],
-                         **{r: _fact(agent_facts[r], "bad_messages") for r in robots}},
+            [m for m in merger_facts["merges"] if "undone_at_s" not in m], config
+        ),
+        "bad_messages": {
+            "sim": sim_facts["bad_messages"],
+            "merger": merger_facts["bad_messages"],
+            **{r: _fact(agent_facts[r], "bad_messages") for r in robots},
+        },
         "ticks": sim_facts["ticks"],
         "link": link_metrics(config, sim_facts, merger_facts, agent_facts),
         "layers_exact": layers_exact(out, robots, config.agent.value_step),
@@ -149,38 +177,43 @@ def _fact(facts: dict | None, key: str):
     return None if facts is None else facts[key]
 
 
-def link_metrics(config: RunConfig, sim_facts: dict, merger_facts: dict,
-                 agent_facts: dict) -> dict:
+def link_metrics(config: RunConfig, sim_facts: dict, merger_facts: dict, agent_facts: dict) -> dict:
     """Per robot and direction what went on the link (payload + overhead, messages, losses,
     the busiest second), seconds over the cap, time out of reach and the end-of-run drain."""
     link = config.link
     cap = link.cap()
     robots = list(config.run.robots)
-    ticks = max(1, sim_facts["ticks"] + round(sim_facts.get("drain_time_s", 0.0)
-                                             / config.sim.tick_s))
+    ticks = max(
+        1, sim_facts["ticks"] + round(sim_facts.get("drain_time_s", 0.0) / config.sim.tick_s)
+    )
 
     def side(facts: dict) -> dict:
         per_second = facts["bytes_by_second"].values()
-        return {"bytes_with_overhead": round(sum(per_second)),
-                "messages": facts["sent_messages"],
-                "lost": facts["lost_messages"] + facts["lost_in_air"],
-                "max_second_bytes": facts["max_second_bytes"],
-                "seconds_over_cap": sum(b > cap + 1e-6 for b in per_second) if cap else 0}
+        return {
+            "bytes_with_overhead": round(sum(per_second)),
+            "messages": facts["sent_messages"],
+            "lost": facts["lost_messages"] + facts["lost_in_air"],
+            "max_second_bytes": facts["max_second_bytes"],
+            "seconds_over_cap": sum(b > cap + 1e-6 for b in per_second) if cap else 0,
+        }
 
     up = {r: agent_facts[r] and side(agent_facts[r]["uplink"]) for r in robots}
     down = {r: side(merger_facts["downlink"][r]) for r in robots}
     unreachable = sim_facts.get("unreachable_ticks", {})
-    return {"cap_bytes_per_s": link.cap_bytes_per_s, "loss": link.loss,
-            "latency_s": link.latency_s, "range_m": link.range_m,
-            "line_of_sight": link.line_of_sight, "up": up, "down": down,
-            "seconds_over_cap": sum(v["seconds_over_cap"] for v in [*up.values(),
-                                                                     *down.values()] if v),
-            "unreachable_fraction": {r: round(unreachable.get(r, 0) / ticks, 6)
-                                     for r in robots},
-            "drain_time_s": sim_facts.get("drain_time_s", 0.0),
-            "drained": sim_facts.get("drained", False),
-            "pending_cells_at_end": {r: _fact(agent_facts[r], "pending_cells")
-                                     for r in robots}}
+    return {
+        "cap_bytes_per_s": link.cap_bytes_per_s,
+        "loss": link.loss,
+        "latency_s": link.latency_s,
+        "range_m": link.range_m,
+        "line_of_sight": link.line_of_sight,
+        "up": up,
+        "down": down,
+        "seconds_over_cap": sum(v["seconds_over_cap"] for v in [*up.values(), *down.values()] if v),
+        "unreachable_fraction": {r: round(unreachable.get(r, 0) / ticks, 6) for r in robots},
+        "drain_time_s": sim_facts.get("drain_time_s", 0.0),
+        "drained": sim_facts.get("drained", False),
+        "pending_cells_at_end": {r: _fact(agent_facts[r], "pending_cells") for r in robots},
+    }
 
 
 def layers_exact(out: Path, robots: list[str], value_step: int = 1) -> dict:
@@ -195,8 +228,11 @@ def layers_exact(out: Path, robots: list[str], value_step: int = 1) -> dict:
             result[r] = {"equal": None, "cells_differing": None, "max_abs_error": None}
             continue
         same = same_cells(grid, r, layers, r)
-        result[r] = {"equal": same["equal"], "cells_differing": same["cells_differing"],
-                     "max_abs_error": same["max_abs_error"]}
+        result[r] = {
+            "equal": same["equal"],
+            "cells_differing": same["cells_differing"],
+            "max_abs_error": same["max_abs_error"],
+        }
         if value_step > 1:
             result[r]["equal_quantized"] = same_cells(grid, r, layers, r, value_step)["equal"]
     return result
@@ -208,24 +244,32 @@ def staleness(rows: list[dict], robots: list[str]) -> dict:
     out = {}
     for r in robots:
         ages = [row[f"age:{r}"] for row in rows if row.get(f"age:{r}") is not None]
-        out[r] = ({"median": round(float(np.median(ages)), 3), "max": round(max(ages), 3)}
-                  if ages else {"median": None, "max": None})
+        out[r] = (
+            {"median": round(float(np.median(ages)), 3), "max": round(max(ages), 3)}
+            if ages
+            else {"median": None, "max": None}
+        )
     return out
 
 
-def write_link_timeline(path: Path, merger_facts: dict, agent_facts: dict,
-                        robots: list[str]) -> None:
+def write_link_timeline(
+    path: Path, merger_facts: dict, agent_facts: dict, robots: list[str]
+) -> None:
     """Bytes (payload + overhead) per sim second per robot and direction."""
-    up = {r: agent_facts[r]["uplink"]["bytes_by_second"] if agent_facts[r] else {}
-          for r in robots}
+    up = {r: agent_facts[r]["uplink"]["bytes_by_second"] if agent_facts[r] else {} for r in robots}
     down = {r: merger_facts["downlink"][r]["bytes_by_second"] for r in robots}
     seconds = sorted({int(s) for d in [*up.values(), *down.values()] for s in d})
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["t_s", *[f"up:{r}" for r in robots], *[f"down:{r}" for r in robots]])
         for s in seconds:
-            w.writerow([s, *[up[r].get(str(s), 0) for r in robots],
-                        *[down[r].get(str(s), 0) for r in robots]])
+            w.writerow(
+                [
+                    s,
+                    *[up[r].get(str(s), 0) for r in robots],
+                    *[down[r].get(str(s), 0) for r in robots],
+                ]
+            )
 
 
 def idle_time_s(trajectory: np.ndarray, tick_s: float) -> float:
@@ -252,18 +296,20 @@ def export_merged_map(out: Path) -> tuple[dict, tuple, tuple]:
     return m, (classes, i0, j0), cropped
 
 
-def crop_to_known(classes: np.ndarray, known: np.ndarray, i0: int, j0: int,
-                  margin: int = 10) -> tuple[np.ndarray, int, int]:
+def crop_to_known(
+    classes: np.ndarray, known: np.ndarray, i0: int, j0: int, margin: int = 10
+) -> tuple[np.ndarray, int, int]:
     """The class map cut to its known cells plus a margin; only unknown cells are dropped."""
     box = nonzero_box(known)
     if box is None:
         return classes, i0, j0
     r0, c0 = max(box[0] - margin, 0), max(box[2] - margin, 0)
-    return classes[r0:box[1] + margin, c0:box[3] + margin], i0 + c0, j0 + r0
+    return classes[r0 : box[1] + margin, c0 : box[3] + margin], i0 + c0, j0 + r0
 
 
-def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2,
-                      merger_facts: dict) -> dict:
+def _alignment_errors(
+    alignments: dict, config: RunConfig, T_world_global: Pose2, merger_facts: dict
+) -> dict:
     """Error of each T_global_r against ground truth at the robot's start pose."""
     out = {}
     first = merger_facts.get("first_merge_s", {})
@@ -274,8 +320,11 @@ def _alignment_errors(alignments: dict, config: RunConfig, T_world_global: Pose2
         true_T = compose(invert(T_world_global), tuple(start))
         err = compose(invert(true_T), alignments[r])
         merged_at = 0.0 if config.run.known_starts or k == 0 else first.get(r)
-        out[r] = {"merged_at_s": merged_at, "error_m": round(math.hypot(err[0], err[1]), 6),
-                  "error_rad": round(abs(err[2]), 6)}
+        out[r] = {
+            "merged_at_s": merged_at,
+            "error_m": round(math.hypot(err[0], err[1]), 6),
+            "error_rad": round(abs(err[2]), 6),
+        }
     return out
 
 
@@ -293,8 +342,9 @@ def _wrong_merges(merges: list[dict], config: RunConfig) -> int:
 RPE_PATH_M = (1.0, 10.0)  # path lengths of the relative pose errors
 
 
-def _estimate_and_truth(estimate_file: Path, true_world: np.ndarray, start: list
-                        ) -> tuple[np.ndarray, np.ndarray] | None:
+def _estimate_and_truth(
+    estimate_file: Path, true_world: np.ndarray, start: list
+) -> tuple[np.ndarray, np.ndarray] | None:
     """The robot's own pose estimates (N, 3) and its true poses in its start frame (N, 3).
 
     The estimate of tick k is the pose the robot used for the scan at tick k, i.e. the true
@@ -309,7 +359,7 @@ def _estimate_and_truth(estimate_file: Path, true_world: np.ndarray, start: list
     ticks = est[:, 0].astype(int)
     ticks = ticks[ticks < len(true_world)]
     true_local = np.array([compose(T, tuple(true_world[k])) for k in ticks])
-    return est[:len(ticks), 1:4], true_local
+    return est[: len(ticks), 1:4], true_local
 
 
 def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) -> dict | None:
@@ -337,9 +387,11 @@ def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) 
         # inv(true_rel) o est_rel: its translation is est_rel's less true_rel's, rotated.
         trans = np.hypot(est_rel[:, 0] - true_rel[:, 0], est_rel[:, 1] - true_rel[:, 1])
         rot = np.abs((est_rel[:, 2] - true_rel[:, 2] + np.pi) % (2 * np.pi) - np.pi)
-        out[key] = {"translation_m": round(float(trans.mean()), 6),
-                    "rotation_deg": round(math.degrees(float(rot.mean())), 6),
-                    "pairs": int(i.size)}
+        out[key] = {
+            "translation_m": round(float(trans.mean()), 6),
+            "rotation_deg": round(math.degrees(float(rot.mean())), 6),
+            "pairs": int(i.size),
+        }
     return out
 
 
@@ -351,10 +403,20 @@ def _relative(poses: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _write_timeline(path: Path, rows: list[dict]) -> None:
-    fields = ["t_s", "coverage", "occ_precision", "wall_recall", "false_free", "bytes_up",
-              "bytes_down", "states"]
-    fields += sorted({k for r in rows for k in r if k.startswith(("up:", "age:"))},
-                     key=lambda k: (k.split(":")[1], k))
+    fields = [
+        "t_s",
+        "coverage",
+        "occ_precision",
+        "wall_recall",
+        "false_free",
+        "bytes_up",
+        "bytes_down",
+        "states",
+    ]
+    fields += sorted(
+        {k for r in rows for k in r if k.startswith(("up:", "age:"))},
+        key=lambda k: (k.split(":")[1], k),
+    )
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
@@ -365,8 +427,15 @@ def _write_timeline(path: Path, rows: list[dict]) -> None:
             last = row
 
 
-def draw_map(path: Path, classes: np.ndarray, res: float, i0: int, j0: int,
-              trajectories: dict[str, np.ndarray], T_world_global: Pose2) -> None:
+def draw_map(
+    path: Path,
+    classes: np.ndarray,
+    res: float,
+    i0: int,
+    j0: int,
+    trajectories: dict[str, np.ndarray],
+    T_world_global: Pose2,
+) -> None:
     img = np.full(classes.shape, 0.75)
     img[classes == FREE] = 1.0
     img[classes == OCCUPIED] = 0.0
@@ -374,8 +443,9 @@ def draw_map(path: Path, classes: np.ndarray, res: float, i0: int, j0: int,
     extent = (i0 * res, (i0 + w) * res, j0 * res, (j0 + h) * res)
     fig = Figure(figsize=(10, 10 * h / max(w, 1) + 0.5), dpi=110)
     ax = fig.add_subplot()
-    ax.imshow(img, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent,
-              interpolation="nearest")
+    ax.imshow(
+        img, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent, interpolation="nearest"
+    )
     T = invert(T_world_global)
     for r, traj in trajectories.items():
         pts = np.array([compose(T, tuple(p))[:2] for p in traj[::5]])

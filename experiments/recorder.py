@@ -41,8 +41,11 @@ log = logging.getLogger(__name__)
 RERUN_MODES = ("off", "save", "spawn")
 VIEWER_FLUSH_LIMIT_S = 30.0
 RECORDING_FILE = "recording.rrd"
-CLASS_COLOURS = ((UNKNOWN, "unknown", (150, 150, 150)), (FREE, "free", (255, 255, 255)),
-                 (OCCUPIED, "occupied", (20, 20, 20)))
+CLASS_COLOURS = (
+    (UNKNOWN, "unknown", (150, 150, 150)),
+    (FREE, "free", (255, 255, 255)),
+    (OCCUPIED, "occupied", (20, 20, 20)),
+)
 
 
 def check_mode(mode: str) -> str:
@@ -63,9 +66,16 @@ def world_to_pixels(truth: TruthRaster, x_m: np.ndarray, y_m: np.ndarray) -> np.
 class Recorder:
     """One run's rerun recording, saved to OUT/recording.rrd or streamed to a spawned viewer."""
 
-    def __init__(self, mode: str, out: Path, truth: TruthRaster, run_id: str,
-                 robot_radius_m: float, background: np.ndarray | None = None,
-                 mirror: MapMirror | None = None):
+    def __init__(
+        self,
+        mode: str,
+        out: Path,
+        truth: TruthRaster,
+        run_id: str,
+        robot_radius_m: float,
+        background: np.ndarray | None = None,
+        mirror: MapMirror | None = None,
+    ):
         """truth: the raster every image lies on. background: its classes, when it is not a
         truth (a replay's reference map, with unknown cells). mirror: for a replay, the map
         mirror that on_map_update feeds (a run's monitor calls on_second itself)."""
@@ -86,10 +96,14 @@ class Recorder:
         else:
             self._spawn_viewer()
         self.rec.log("world", rr.AnnotationContext(CLASS_COLOURS), static=True)
-        classes = (np.where(truth.occupied, OCCUPIED, FREE).astype(np.uint8)
-                   if background is None else background)
-        self.rec.log("world/truth", rr.SegmentationImage(np.flipud(classes), draw_order=0.0),
-                     static=True)
+        classes = (
+            np.where(truth.occupied, OCCUPIED, FREE).astype(np.uint8)
+            if background is None
+            else background
+        )
+        self.rec.log(
+            "world/truth", rr.SegmentationImage(np.flipud(classes), draw_order=0.0), static=True
+        )
         self._states = ""
         self.mirror = mirror
 
@@ -114,8 +128,7 @@ class Recorder:
         self.mirror.apply(update)
         self.on_second(update.tick * tick_s, self.mirror.on_raster(), self.mirror.fleet())
 
-    def finish(self, out: Path, T_world_global: Pose2, tick_s: float, known_starts: bool
-               ) -> None:
+    def finish(self, out: Path, T_world_global: Pose2, tick_s: float, known_starts: bool) -> None:
         """The robots' true poses (every tick), paths and goals from the run's outputs; then
         the recording is flushed and closed. Goals only with known starts: the merger logs
         each in its robot's cluster frame, which is the global frame only then."""
@@ -125,8 +138,9 @@ class Recorder:
         for robot, T_global_robot in load_npz(out / "map.npz")["alignments"].items():
             estimate = out / "nodes" / f"{robot}_trajectory.npy"
             if np.isfinite(T_global_robot).all() and estimate.exists():
-                self._log_estimate(robot, np.load(estimate),
-                                   compose(T_world_global, T_global_robot), tick_s)
+                self._log_estimate(
+                    robot, np.load(estimate), compose(T_world_global, T_global_robot), tick_s
+                )
         if known_starts:
             self._log_goals(out / "nodes" / "goals.csv", T_world_global)
         self.close()
@@ -150,8 +164,10 @@ class Recorder:
         try:
             self.rec.spawn()
         except RuntimeError as e:
-            raise RuntimeError(f"cannot start the rerun viewer ({e}); --rerun save writes "
-                               f"OUT/{RECORDING_FILE} for `rerun` to open later") from e
+            raise RuntimeError(
+                f"cannot start the rerun viewer ({e}); --rerun save writes "
+                f"OUT/{RECORDING_FILE} for `rerun` to open later"
+            ) from e
 
     def _log_trajectory(self, robot: str, poses: np.ndarray, tick_s: float) -> None:
         rr, rec = self.rr, self.rec
@@ -161,13 +177,19 @@ class Recorder:
         rec.log(f"{entity}/path", rr.LineStrips2D([xy], draw_order=2.0), static=True)
         for k in range(len(poses)):
             rec.set_time("sim_time", duration=k * tick_s)
-            rec.log(entity, rr.Points2D(xy[k:k + 1], radii=self.robot_radius_px,
-                                        labels=[robot], draw_order=3.0),
-                    rr.Arrows2D(origins=xy[k:k + 1],
-                                vectors=heading[k:k + 1] * 2 * self.robot_radius_px))
+            rec.log(
+                entity,
+                rr.Points2D(
+                    xy[k : k + 1], radii=self.robot_radius_px, labels=[robot], draw_order=3.0
+                ),
+                rr.Arrows2D(
+                    origins=xy[k : k + 1], vectors=heading[k : k + 1] * 2 * self.robot_radius_px
+                ),
+            )
 
-    def _log_estimate(self, robot: str, estimate: np.ndarray, T_world_robot: Pose2,
-                      tick_s: float) -> None:
+    def _log_estimate(
+        self, robot: str, estimate: np.ndarray, T_world_robot: Pose2, tick_s: float
+    ) -> None:
         """The robot's own pose estimates (tick, x, y, yaw in its start frame), placed in the
         world by the merger's final alignment of its map: drift and misalignment both show."""
         if estimate.size == 0:
@@ -179,8 +201,9 @@ class Recorder:
         rec.log(f"{entity}_path", rr.LineStrips2D([xy], draw_order=2.0), static=True)
         for k, tick in enumerate(estimate[:, 0].astype(int)):
             rec.set_time("sim_time", duration=tick * tick_s)
-            rec.log(entity, rr.Points2D(xy[k:k + 1], radii=0.5 * self.robot_radius_px,
-                                        draw_order=3.0))
+            rec.log(
+                entity, rr.Points2D(xy[k : k + 1], radii=0.5 * self.robot_radius_px, draw_order=3.0)
+            )
 
     def _log_goals(self, goals_csv: Path, T_world_global: Pose2) -> None:
         """Each goal from when it was sent until it was reached, given up or replaced."""
@@ -192,7 +215,9 @@ class Recorder:
                 if event["event"] != "sent":
                     rec.log(entity, rr.Clear(recursive=False))
                     continue
-                xy = world_to_pixels(self.truth, *apply(T_world_global, float(event["x_m"]),
-                                                          float(event["y_m"])))
-                rec.log(entity, rr.Points2D(xy[None], radii=0.5 * self.robot_radius_px,
-                                            draw_order=3.0))
+                xy = world_to_pixels(
+                    self.truth, *apply(T_world_global, float(event["x_m"]), float(event["y_m"]))
+                )
+                rec.log(
+                    entity, rr.Points2D(xy[None], radii=0.5 * self.robot_radius_px, draw_order=3.0)
+                )

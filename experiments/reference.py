@@ -24,9 +24,20 @@ from fleetmap.experiments.metrics_schema import METRICS_SCHEMA
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "reference"
 
 # Field-name suffixes and the unit they carry.
-UNITS = (("_mps", "m/s"), ("_radps", "rad/s"), ("_rad", "rad"), ("_deg", "deg"), ("_m2", "m²"),
-         ("_m", "m"), ("_s", "s"), ("_hz", "Hz"), ("_bytes_per_s", "B/s"), ("_bytes", "B"),
-         ("_kbps", "kB/s"), ("_cells", "cells"))
+UNITS = (
+    ("_mps", "m/s"),
+    ("_radps", "rad/s"),
+    ("_rad", "rad"),
+    ("_deg", "deg"),
+    ("_m2", "m²"),
+    ("_m", "m"),
+    ("_s", "s"),
+    ("_hz", "Hz"),
+    ("_bytes_per_s", "B/s"),
+    ("_bytes", "B"),
+    ("_kbps", "kB/s"),
+    ("_cells", "cells"),
+)
 
 
 def unit_of(name: str) -> str:
@@ -104,23 +115,35 @@ def _type(f: dataclasses.Field) -> str:
 
 def config_reference() -> str:
     """The configuration reference page, Markdown."""
-    out = ["# Configuration reference", "",
-           "Every key of a run configuration TOML, by table: its type, default, unit and "
-           "meaning. Unknown keys are errors naming the key. `fleetmap run` writes the "
-           "resolved configuration of every run to `OUT/config.toml`.", "",
-           "This page is generated from the configuration classes "
-           "(`python -m fleetmap.experiments.reference`); a test fails when it is stale.", ""]
+    out = [
+        "# Configuration reference",
+        "",
+        "Every key of a run configuration TOML, by table: its type, default, unit and "
+        "meaning. Unknown keys are errors naming the key. `fleetmap run` writes the "
+        "resolved configuration of every run to `OUT/config.toml`.",
+        "",
+        "This page is generated from the configuration classes "
+        "(`python -m fleetmap.experiments.reference`); a test fails when it is stale.",
+        "",
+    ]
     config = RunConfig()
     for table in TABLES:
         cls = type(getattr(config, table))
         comments = field_comments(cls)
         doc = _summary(cls)
-        out += [f"## [{table}]", "", f"`{cls.__module__}.{cls.__qualname__}`. {doc}".strip(), "",
-                "| key | type | default | unit | meaning |", "|---|---|---|---|---|"]
+        out += [
+            f"## [{table}]",
+            "",
+            f"`{cls.__module__}.{cls.__qualname__}`. {doc}".strip(),
+            "",
+            "| key | type | default | unit | meaning |",
+            "|---|---|---|---|---|",
+        ]
         for f in dataclasses.fields(cls):
             meaning = comments.get(f.name, "").replace("|", "\\|")
-            out.append(f"| `{f.name}` | `{_type(f)}` | `{_default(f)}` | {unit_of(f.name)} | "
-                       f"{meaning} |")
+            out.append(
+                f"| `{f.name}` | `{_type(f)}` | `{_default(f)}` | {unit_of(f.name)} | {meaning} |"
+            )
         out.append("")
     return "\n".join(out)
 
@@ -140,21 +163,28 @@ def undocumented_fields() -> list[str]:
     for table in TABLES:
         cls = type(getattr(config, table))
         comments = field_comments(cls)
-        missing += [f"{table}.{f.name}" for f in dataclasses.fields(cls)
-                    if not comments.get(f.name)]
+        missing += [
+            f"{table}.{f.name}" for f in dataclasses.fields(cls) if not comments.get(f.name)
+        ]
     return missing
 
 
 def metrics_reference() -> str:
     """The metrics.json reference page, Markdown."""
-    out = ["# metrics.json", "",
-           "What every run writes to `OUT/metrics.json`, key by key. Per-robot values are "
-           "objects keyed by robot id; a robot whose agent died unplanned has `null` for the "
-           "figures only it could give.", "",
-           "This page is generated from `fleetmap.experiments.metrics_schema` "
-           "(`python -m fleetmap.experiments.reference`); a test fails when a run writes a key "
-           "the schema lacks, or the schema names one no run writes.", "",
-           "| key | type | unit | meaning |", "|---|---|---|---|"]
+    out = [
+        "# metrics.json",
+        "",
+        "What every run writes to `OUT/metrics.json`, key by key. Per-robot values are "
+        "objects keyed by robot id; a robot whose agent died unplanned has `null` for the "
+        "figures only it could give.",
+        "",
+        "This page is generated from `fleetmap.experiments.metrics_schema` "
+        "(`python -m fleetmap.experiments.reference`); a test fails when a run writes a key "
+        "the schema lacks, or the schema names one no run writes.",
+        "",
+        "| key | type | unit | meaning |",
+        "|---|---|---|---|",
+    ]
     for key, (kind, unit, meaning) in METRICS_SCHEMA.items():
         out.append(f"| `{key}` | {kind} | {unit} | {meaning} |")
     return "\n".join(out) + "\n"
@@ -178,8 +208,10 @@ def main() -> int:
             path.write_text(text)
             print(f"wrote {path}")
     if stale:
-        print(f"stale: {', '.join(stale)}: run python -m fleetmap.experiments.reference",
-              file=sys.stderr)
+        print(
+            f"stale: {', '.join(stale)}: run python -m fleetmap.experiments.reference",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

@@ -33,9 +33,15 @@ from fleetmap.sim.log_player import split_log
 from fleetmap.transport.bus import free_tcp_port
 
 
-def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
-           progress: bool = False, scan_matching: bool | None = None, rerun: str = "off"
-           ) -> RunResult:
+def replay(
+    config: RunConfig,
+    log_path: Path,
+    n_robots: int,
+    poses: str,
+    progress: bool = False,
+    scan_matching: bool | None = None,
+    rerun: str = "off",
+) -> RunResult:
     """Replay log_path as n_robots with poses "corrected" or "odometry"; outputs in out_dir.
     progress: a line with the sim time, against the end (the longest segment and the drain).
     scan_matching: whether the agents match their scans; None: with odometry poses only.
@@ -46,15 +52,22 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
     robots = [f"r{k}" for k in range(n_robots)]
     port = free_tcp_port()
     config = config.replace(
-        run={"robots": robots, "known_starts": False, "hub": f"tcp/127.0.0.1:{port}",
-             "run_id": f"replay-{port}", "starts": [list(s.start) for s in segments]},
+        run={
+            "robots": robots,
+            "known_starts": False,
+            "hub": f"tcp/127.0.0.1:{port}",
+            "run_id": f"replay-{port}",
+            "starts": [list(s.start) for s in segments],
+        },
         sim={"log": str(log_path), "log_poses": poses},
-        agent={"scan_matching": poses == "odometry" if scan_matching is None
-               else scan_matching})
+        agent={"scan_matching": poses == "odometry" if scan_matching is None else scan_matching},
+    )
     if poses == "corrected" and config.agent.closes_loops:
-        raise ValueError("agent.loop_closure corrects odometry, and --poses corrected has "
-                         "none to correct: set agent.loop_closure = false or use --poses "
-                         "odometry")
+        raise ValueError(
+            "agent.loop_closure corrects odometry, and --poses corrected has "
+            "none to correct: set agent.loop_closure = false or use --poses "
+            "odometry"
+        )
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     config = with_run_secret(config, out)
@@ -63,8 +76,7 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
     recorder = None if rerun == "off" else _recorder(rerun, out, config, log, T_log_global)
     try:
         t0 = time.monotonic()
-        end_s = (max(len(s.ranges) for s in segments) * config.sim.tick_s
-                 + config.sim.log_drain_s)
+        end_s = max(len(s.ranges) for s in segments) * config.sim.tick_s + config.sim.log_drain_s
         run_nodes(config, out / "config.toml", out, None, progress, end_s, recorder)
         wall_s = time.monotonic() - t0
         metrics = _write_outputs(out, config, log, segments, poses, wall_s, log_path)
@@ -77,21 +89,29 @@ def replay(config: RunConfig, log_path: Path, n_robots: int, poses: str,
     return RunResult(out, metrics)
 
 
-def _recorder(mode: str, out: Path, config: RunConfig, log: CarmenLog, T_log_global: tuple
-              ) -> Recorder:
+def _recorder(
+    mode: str, out: Path, config: RunConfig, log: CarmenLog, T_log_global: tuple
+) -> Recorder:
     """A recording in the log's frame over the reference map (the whole log at its corrected
     poses), with the merged map mirrored onto it every sim second."""
-    ref = reference_map(log, config.sim.log_max_range_m, (0.0, 0.0, 0.0),
-                        config.sim.log_no_return_m)
+    ref = reference_map(
+        log, config.sim.log_max_range_m, (0.0, 0.0, 0.0), config.sim.log_no_return_m
+    )
     classes = classify(ref["value"], ref["known"])
     raster = TruthRaster(classes == OCCUPIED, ref.spec.resolution_m, ref.i0, ref.j0)
     mirror = MapMirror(config.merger.resolution_m, raster, T_log_global)
-    return Recorder(mode, out, raster, config.run.run_id, config.sim.robot_radius_m,
-                    background=classes, mirror=mirror)
+    return Recorder(
+        mode,
+        out,
+        raster,
+        config.run.run_id,
+        config.sim.robot_radius_m,
+        background=classes,
+        mirror=mirror,
+    )
 
 
-def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple,
-                  no_return_m: float) -> tuple:
+def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple, no_return_m: float) -> tuple:
     """The whole log integrated with its corrected poses, in frame T_frame_log; beams treated
     as the robots' (mapping_ranges; no-returns clear no_return_m, sim.log_no_return_m in a
     replay)."""
@@ -99,9 +119,14 @@ def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple,
     integ = ScanIntegrator()
     code = no_return_code(log)
     for s in log.scans:
-        integ.integrate(grid, *compose(T_frame_log, s.pose),
-                        mapping_ranges(s.ranges_m, cap_m, code),
-                        flaser_angles(s.ranges_m.size), cap_m, no_return_m)
+        integ.integrate(
+            grid,
+            *compose(T_frame_log, s.pose),
+            mapping_ranges(s.ranges_m, cap_m, code),
+            flaser_angles(s.ranges_m.size),
+            cap_m,
+            no_return_m,
+        )
     return grid
 
 
@@ -115,14 +140,22 @@ def agreement(merged_cls: np.ndarray, ref_cls: np.ndarray) -> dict:
     ref_occ_near = ndimage.binary_dilation(ref_cls == OCCUPIED, np.ones((3, 3), bool))
     m_occ = (merged_cls == OCCUPIED) & ref_known
     m_free = (merged_cls == FREE) & ref_known
-    return {"occupied_agreement": float((m_occ & ref_occ_near).sum() / max(1, m_occ.sum())),
-            "free_agreement": float((m_free & (ref_cls == FREE)).sum() / max(1, m_free.sum())),
-            "reference_covered": float(((merged_cls != 0) & ref_known).sum()
-                                       / max(1, ref_known.sum()))}
+    return {
+        "occupied_agreement": float((m_occ & ref_occ_near).sum() / max(1, m_occ.sum())),
+        "free_agreement": float((m_free & (ref_cls == FREE)).sum() / max(1, m_free.sum())),
+        "reference_covered": float(((merged_cls != 0) & ref_known).sum() / max(1, ref_known.sum())),
+    }
 
 
-def _write_outputs(out: Path, config: RunConfig, log: CarmenLog, segments, poses: str,
-                   wall_s: float, log_path: Path) -> dict:
+def _write_outputs(
+    out: Path,
+    config: RunConfig,
+    log: CarmenLog,
+    segments,
+    poses: str,
+    wall_s: float,
+    log_path: Path,
+) -> dict:
     nodes = out / "nodes"
     sim_facts = json.loads((nodes / "sim.json").read_text())
     merger_facts = json.loads((nodes / "merger.json").read_text())
@@ -134,8 +167,7 @@ def _write_outputs(out: Path, config: RunConfig, log: CarmenLog, segments, poses
         paths = {r: np.array([compose(T_global_log, tuple(p)) for p in z[r]]) for r in robots}
     draw_map(out / "map.png", merged, res, i0, j0, paths, (0.0, 0.0, 0.0))
     # Reference in the global frame, sampled on the merged map's window.
-    ref = reference_map(log, config.sim.log_max_range_m, T_global_log,
-                        config.sim.log_no_return_m)
+    ref = reference_map(log, config.sim.log_max_range_m, T_global_log, config.sim.log_no_return_m)
     h, w = merged.shape
     lo, kn = np.zeros((h, w), np.int16), np.zeros((h, w), np.uint8)
     warp_box(ref, (0.0, 0.0, 0.0), lo, kn, i0, j0, (0, h), (0, w))
@@ -143,34 +175,51 @@ def _write_outputs(out: Path, config: RunConfig, log: CarmenLog, segments, poses
     # Reference cells outside the merged window are known cells the merged map lacks.
     ref_known_total = int((classify(ref["value"], ref["known"]) != 0).sum())
     agree = agreement(merged, ref_cls)
-    agree["reference_covered"] = float(((merged != 0) & (ref_cls != 0)).sum()
-                                       / max(1, ref_known_total))
+    agree["reference_covered"] = float(
+        ((merged != 0) & (ref_cls != 0)).sum() / max(1, ref_known_total)
+    )
     segs = {}
     first = merger_facts.get("first_merge_s", {})
     with np.load(nodes / "trajectories.npz") as z:  # the corrected poses, in the log frame
-        trajectory = {r: trajectory_errors(nodes / f"{r}_trajectory.npy", z[r],
-                                           list(segments[k].start))
-                      for k, r in enumerate(robots)}
+        trajectory = {
+            r: trajectory_errors(nodes / f"{r}_trajectory.npy", z[r], list(segments[k].start))
+            for k, r in enumerate(robots)
+        }
     for k, r in enumerate(robots):
         T_est = m["alignments"].get(r)
         truth = compose(T_global_log, segments[k].start)
         if T_est is None:
-            segs[r] = {"merged_at_s": None, "error_m": None, "error_deg": None,
-                       "trajectory": trajectory[r]}
+            segs[r] = {
+                "merged_at_s": None,
+                "error_m": None,
+                "error_deg": None,
+                "trajectory": trajectory[r],
+            }
             continue
         err = compose(invert(truth), T_est)
-        segs[r] = {"merged_at_s": 0.0 if k == 0 else first.get(r),
-                   "error_m": round(math.hypot(err[0], err[1]), 4),
-                   "error_deg": round(math.degrees(abs(err[2])), 4),
-                   "trajectory": trajectory[r]}
-    metrics = {"schema": 1, "log": str(log_path), "poses": poses, "robots": robots,
-               "scans": len(log.scans), "sim_time_s": sim_facts["sim_time_s"],
-               "wall_time_s": round(wall_s, 3), "end_reason": sim_facts["end_reason"],
-               "segments": segs, **agree,
-               "all_merged": all(s["merged_at_s"] is not None for s in segs.values()),
-               "merges_rejected": merger_facts["merges_rejected"],
-               "merges_rejected_by": merger_facts.get("merges_rejected_by", {}),
-               "bytes_sent": {r: json.loads((nodes / f"{r}.json").read_text())["bytes_sent"]
-                              for r in robots}}
+        segs[r] = {
+            "merged_at_s": 0.0 if k == 0 else first.get(r),
+            "error_m": round(math.hypot(err[0], err[1]), 4),
+            "error_deg": round(math.degrees(abs(err[2])), 4),
+            "trajectory": trajectory[r],
+        }
+    metrics = {
+        "schema": 1,
+        "log": str(log_path),
+        "poses": poses,
+        "robots": robots,
+        "scans": len(log.scans),
+        "sim_time_s": sim_facts["sim_time_s"],
+        "wall_time_s": round(wall_s, 3),
+        "end_reason": sim_facts["end_reason"],
+        "segments": segs,
+        **agree,
+        "all_merged": all(s["merged_at_s"] is not None for s in segs.values()),
+        "merges_rejected": merger_facts["merges_rejected"],
+        "merges_rejected_by": merger_facts.get("merges_rejected_by", {}),
+        "bytes_sent": {
+            r: json.loads((nodes / f"{r}.json").read_text())["bytes_sent"] for r in robots
+        },
+    }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics

@@ -21,8 +21,14 @@ def truth_from_yaml(path: Path) -> TruthRaster:
     return TruthRaster(m.classes != FREE, res, i0, j0)
 
 
-def score_files(map_yaml: Path, run_dir: Path | None, truth_yaml: Path | None,
-                starts: list | None, frame: tuple | None, robot_radius_m: float) -> dict:
+def score_files(
+    map_yaml: Path,
+    run_dir: Path | None,
+    truth_yaml: Path | None,
+    starts: list | None,
+    frame: tuple | None,
+    robot_radius_m: float,
+) -> dict:
     """Coverage, occupied precision, wall recall and false free of map_yaml.
 
     With run_dir, truth, starts and frame come from the run's truth.yaml and metrics.json.

@@ -87,8 +87,9 @@ def parse_scenario(data: dict, text: str, name: str, where: str) -> Scenario:
     for key, values in axes.items():
         table, _, field = key.partition(".")
         if table not in TABLES or not field or "." in field:
-            raise ValueError(f"{where}: axis {key!r} must be table.field with table one of "
-                             f"{', '.join(TABLES)}")
+            raise ValueError(
+                f"{where}: axis {key!r} must be table.field with table one of {', '.join(TABLES)}"
+            )
         if key in _NOT_PARAMETERS:
             raise ValueError(f"{where}: axis {key!r} is set by the sweep itself")
         if not isinstance(values, list) or not values:
@@ -105,14 +106,19 @@ def _normalised(tables: dict[str, dict[str, Any]], where: str) -> dict[str, dict
     tables = {t: dict(v) for t, v in tables.items()}
     config = config_from_dict(tables, where)
     # Back to plain values through the config types (e.g. 40 -> 40.0 where a float is meant).
-    return {t: {k: to_table(getattr(config, t))[k] for k in fields}
-            for t, fields in tables.items() if t in TABLES}
+    return {
+        t: {k: to_table(getattr(config, t))[k] for k in fields}
+        for t, fields in tables.items()
+        if t in TABLES
+    }
 
 
 def run_hash(tables: dict[str, dict[str, Any]]) -> str:
     """16 hex digits of SHA-256 over the canonical JSON of a run's parameter tables."""
-    params = {t: {k: v for k, v in fields.items() if f"{t}.{k}" not in _NOT_PARAMETERS}
-              for t, fields in tables.items()}
+    params = {
+        t: {k: v for k, v in fields.items() if f"{t}.{k}" not in _NOT_PARAMETERS}
+        for t, fields in tables.items()
+    }
     text = json.dumps(params, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -127,12 +133,13 @@ def points(scenario: Scenario) -> list[RunPoint]:
             table, _, field = key.partition(".")
             tables.setdefault(table, {})[field] = value
         tables = _normalised(tables, f"scenario {scenario.name} run {index}")
-        out.append(RunPoint(index, dict(zip(keys, combo, strict=True)), tables,
-                            run_hash(tables)))
+        out.append(RunPoint(index, dict(zip(keys, combo, strict=True)), tables, run_hash(tables)))
     hashes = [p.run_hash for p in out]
     if len(set(hashes)) != len(hashes):
-        raise ValueError(f"scenario {scenario.name}: two combinations give the same run "
-                         "(an axis repeats a value)")
+        raise ValueError(
+            f"scenario {scenario.name}: two combinations give the same run "
+            "(an axis repeats a value)"
+        )
     return out
 
 
@@ -175,9 +182,14 @@ class SweepResult:
         return self.out_dir / "summary.csv"
 
 
-def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
-              shard: tuple[int, int] = (1, 1), progress: bool = True,
-              plots: bool = True) -> SweepResult:
+def run_sweep(
+    scenario: Scenario,
+    out: Path,
+    jobs: int | None = None,
+    shard: tuple[int, int] = (1, 1),
+    progress: bool = True,
+    plots: bool = True,
+) -> SweepResult:
     """Run the scenario's runs that results.csv does not already hold; write the tables."""
     jobs = jobs or default_jobs()
     if jobs < 1:
@@ -189,18 +201,26 @@ def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
     mine = shard_of(all_points, shard)
     rows = {r["run_hash"]: r for r in read_results(out / "results.csv")}
     todo = [p for p in mine if p.run_hash not in rows]
-    log.info("sweep %s: %d runs in this shard, %d already done, %d to run, %d at a time",
-             scenario.name, len(mine), len(mine) - len(todo), len(todo), jobs)
+    log.info(
+        "sweep %s: %d runs in this shard, %d already done, %d to run, %d at a time",
+        scenario.name,
+        len(mine),
+        len(mine) - len(todo),
+        len(todo),
+        jobs,
+    )
     here = record_environment(out)
     if todo:
         warn_mixed_environments(out, list(rows.values()), here)
     failed: dict[str, str] = {}
     bar = _progress_bar(len(mine), len(mine) - len(todo)) if progress else None
     ctx = multiprocessing.get_context("spawn")  # never fork a process that may hold sessions
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
-                             initializer=_end_with_parent) as pool:
-        futures = {pool.submit(_run_point, p.tables, str(out / "runs" / p.run_hash)): p
-                   for p in todo}
+    with ProcessPoolExecutor(
+        max_workers=jobs, mp_context=ctx, initializer=_end_with_parent
+    ) as pool:
+        futures = {
+            pool.submit(_run_point, p.tables, str(out / "runs" / p.run_hash)): p for p in todo
+        }
         for fut in as_completed(futures):
             p = futures[fut]
             try:
@@ -210,8 +230,7 @@ def run_sweep(scenario: Scenario, out: Path, jobs: int | None = None,
                 log.error("run %s %s failed: %s", p.run_hash, p.values, e)
             else:
                 rows[p.run_hash] = result_row(p, metrics, f"runs/{p.run_hash}", here)
-                write_results(out / "results.csv", list(scenario.axes), _ordered(rows,
-                                                                                 all_points))
+                write_results(out / "results.csv", list(scenario.axes), _ordered(rows, all_points))
             if bar is not None:
                 bar.update(1)
     if bar is not None:
@@ -232,6 +251,7 @@ def write_tables(out: Path, axes: list[str], rows: list[dict], plots: bool = Tru
         write_analysis(out, rows, axes)
     if plots:
         from fleetmap.experiments.plots import plot_sweep
+
         plot_sweep(out, rows, axes)
 
 
@@ -276,8 +296,9 @@ def _claim_folder(out: Path, scenario: Scenario) -> None:
         old = tomllib.loads(path.read_text())
         new = tomllib.loads(scenario.source)
         if old != new:
-            raise ValueError(f"{out} holds the results of a different scenario "
-                             f"({path}); choose another --out")
+            raise ValueError(
+                f"{out} holds the results of a different scenario ({path}); choose another --out"
+            )
     else:
         path.write_text(scenario.source)
 
@@ -304,20 +325,47 @@ def _write_failed(path: Path, failed: dict[str, str]) -> None:
 
 # --- tables --------------------------------------------------------------------------------
 METRIC_COLUMNS = (
-    "end_reason", "sim_time_s", "max_sim_time_s", "coverage", "t90_s", "t95_s", "t99_s",
-    "occ_precision", "wall_recall", "false_free", "bytes_up", "bytes_down", "messages_up",
-    "distance_total_m", "distance_balance", "idle_total_s", "overlap_ratio", "merges_wrong",
-    "collisions", "layers_exact", "seconds_over_cap", "lost_messages", "unreachable_fraction",
-    "staleness_median_s", "drain_time_s",
-    "assignment_compute_s", "wall_time_s", "realtime_factor")
+    "end_reason",
+    "sim_time_s",
+    "max_sim_time_s",
+    "coverage",
+    "t90_s",
+    "t95_s",
+    "t99_s",
+    "occ_precision",
+    "wall_recall",
+    "false_free",
+    "bytes_up",
+    "bytes_down",
+    "messages_up",
+    "distance_total_m",
+    "distance_balance",
+    "idle_total_s",
+    "overlap_ratio",
+    "merges_wrong",
+    "collisions",
+    "layers_exact",
+    "seconds_over_cap",
+    "lost_messages",
+    "unreachable_fraction",
+    "staleness_median_s",
+    "drain_time_s",
+    "assignment_compute_s",
+    "wall_time_s",
+    "realtime_factor",
+)
 
 
-def result_row(point: RunPoint, metrics: dict, run_dir: str, environment: str
-               ) -> dict[str, Any]:
+def result_row(point: RunPoint, metrics: dict, run_dir: str, environment: str) -> dict[str, Any]:
     """One results.csv row: identity, axis values, metrics, the id of the environment that
     made it (experiments.environment)."""
-    return {"run_hash": point.run_hash, **axis_cells(point), **metric_columns(metrics),
-            "environment": environment, "run_dir": run_dir}
+    return {
+        "run_hash": point.run_hash,
+        **axis_cells(point),
+        **metric_columns(metrics),
+        "environment": environment,
+        "run_dir": run_dir,
+    }
 
 
 # --- environments --------------------------------------------------------------------------
@@ -359,21 +407,38 @@ def warn_mixed_environments(out: Path, rows: list[dict], here: str | None) -> No
         if env_id == here:
             continue
         if env_id is None:
-            log.warning("%s: %d rows were made before environments were recorded; a rerun may "
-                        "differ from them in its last bits", out, n)
+            log.warning(
+                "%s: %d rows were made before environments were recorded; a rerun may "
+                "differ from them in its last bits",
+                out,
+                n,
+            )
             continue
-        what = ("; ".join(differences(known[here], known[env_id])) or "the same facts"
-                if env_id in known and here in known else "facts not recorded here")
-        log.warning("%s: %d rows come from environment %s, not %s (%s); runs in the two may "
-                    "differ in their last bits: sweep into a new folder for one environment",
-                    out, n, env_id, here, what)
+        what = (
+            "; ".join(differences(known[here], known[env_id])) or "the same facts"
+            if env_id in known and here in known
+            else "facts not recorded here"
+        )
+        log.warning(
+            "%s: %d rows come from environment %s, not %s (%s); runs in the two may "
+            "differ in their last bits: sweep into a new folder for one environment",
+            out,
+            n,
+            env_id,
+            here,
+            what,
+        )
 
 
 def axis_cells(point: RunPoint) -> dict[str, Any]:
     """A run's axis values as results.csv holds them: robot counts as counts, other lists as
     JSON text (as they read back from the table, so fresh and resumed rows group together)."""
-    return {k: (len(v) if k == "run.robots" else json.dumps(v, separators=(",", ":")))
-            if isinstance(v, list) else v for k, v in point.values.items()}
+    return {
+        k: (len(v) if k == "run.robots" else json.dumps(v, separators=(",", ":")))
+        if isinstance(v, list)
+        else v
+        for k, v in point.values.items()
+    }
 
 
 def metric_columns(m: dict) -> dict[str, Any]:
@@ -382,23 +447,31 @@ def metric_columns(m: dict) -> dict[str, Any]:
     ttc = m["time_to_coverage_s"]
     q = m["map_quality"]
     return {
-        "end_reason": m["end_reason"], "sim_time_s": m["sim_time_s"],
+        "end_reason": m["end_reason"],
+        "sim_time_s": m["sim_time_s"],
         "max_sim_time_s": m["max_sim_time_s"],
-        "coverage": round(m["coverage"], 6), "t90_s": ttc["0.90"], "t95_s": ttc["0.95"],
-        "t99_s": ttc["0.99"], "occ_precision": round(q["occ_precision"], 6),
-        "wall_recall": round(q["wall_recall"], 6), "false_free": round(q["false_free"], 6),
+        "coverage": round(m["coverage"], 6),
+        "t90_s": ttc["0.90"],
+        "t95_s": ttc["0.95"],
+        "t99_s": ttc["0.99"],
+        "occ_precision": round(q["occ_precision"], 6),
+        "wall_recall": round(q["wall_recall"], 6),
+        "false_free": round(q["false_free"], 6),
         "bytes_up": sum(m["bytes_sent"].values()),
         "bytes_down": sum(m["bytes_received"].values()),
         "messages_up": sum(m["messages_sent"].values()),
         "distance_total_m": m["distance_total_m"],
         "distance_balance": round(min(distances) / max(distances), 6)
-        if distances and max(distances) > 0 else 1.0,
+        if distances and max(distances) > 0
+        else 1.0,
         "idle_total_s": round(sum(m["idle_time_s"].values()), 3),
-        "overlap_ratio": m["overlap_ratio"], "merges_wrong": m["merges_wrong"],
+        "overlap_ratio": m["overlap_ratio"],
+        "merges_wrong": m["merges_wrong"],
         "collisions": sum(m["collisions"].values()),
         **link_columns(m),
         "assignment_compute_s": m["compute_s"]["assignment"],
-        "wall_time_s": m["wall_time_s"], "realtime_factor": m["realtime_factor"],
+        "wall_time_s": m["wall_time_s"],
+        "realtime_factor": m["realtime_factor"],
     }
 
 
@@ -408,13 +481,16 @@ def link_columns(m: dict) -> dict[str, Any]:
     if link is None:
         return {}
     stale = [v["median"] for v in m["staleness_s"].values() if v["median"] is not None]
-    return {"layers_exact": int(all(v["equal"] for v in m["layers_exact"].values())),
-            "seconds_over_cap": link["seconds_over_cap"],
-            "lost_messages": sum(v["lost"] for d in ("up", "down") for v in link[d].values()),
-            "unreachable_fraction": round(float(np.mean(list(
-                link["unreachable_fraction"].values()))), 6),
-            "staleness_median_s": round(float(np.mean(stale)), 3) if stale else None,
-            "drain_time_s": link["drain_time_s"]}
+    return {
+        "layers_exact": int(all(v["equal"] for v in m["layers_exact"].values())),
+        "seconds_over_cap": link["seconds_over_cap"],
+        "lost_messages": sum(v["lost"] for d in ("up", "down") for v in link[d].values()),
+        "unreachable_fraction": round(
+            float(np.mean(list(link["unreachable_fraction"].values()))), 6
+        ),
+        "staleness_median_s": round(float(np.mean(stale)), 3) if stale else None,
+        "drain_time_s": link["drain_time_s"],
+    }
 
 
 def write_results(path: Path, axes: list[str], rows: list[dict]) -> None:
@@ -436,8 +512,9 @@ def read_results(path: Path) -> list[dict[str, Any]]:
         rows = list(csv.DictReader(f))
     if rows and "run_hash" not in rows[0]:
         raise ValueError(f"{path} is not a sweep results table (no run_hash column)")
-    return [{k: (v or None) if k in TEXT_COLUMNS else _parse(v) for k, v in r.items()}
-            for r in rows]
+    return [
+        {k: (v or None) if k in TEXT_COLUMNS else _parse(v) for k, v in r.items()} for r in rows
+    ]
 
 
 TEXT_COLUMNS = ("run_hash", "environment", "run_dir")  # hex ids may look like numbers
@@ -473,12 +550,19 @@ def write_summary(path: Path, axes: list[str], rows: list[dict]) -> list[dict]:
         for c in numeric:
             vals = [m[c] for m in members if isinstance(m.get(c), int | float)]
             mean, std, lo, hi = mean_interval(vals)
-            s.update({f"{c}_mean": mean, f"{c}_std": std, f"{c}_ci95_lo": lo,
-                      f"{c}_ci95_hi": hi, f"{c}_n": len(vals)})
+            s.update(
+                {
+                    f"{c}_mean": mean,
+                    f"{c}_std": std,
+                    f"{c}_ci95_lo": lo,
+                    f"{c}_ci95_hi": hi,
+                    f"{c}_n": len(vals),
+                }
+            )
         out.append(s)
-    columns = [*group_axes, "n", "explored"] + [f"{c}_{x}" for c in numeric
-                                                  for x in ("mean", "std", "ci95_lo", "ci95_hi",
-                                                            "n")]
+    columns = [*group_axes, "n", "explored"] + [
+        f"{c}_{x}" for c in numeric for x in ("mean", "std", "ci95_lo", "ci95_hi", "n")
+    ]
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, columns)
         w.writeheader()
@@ -487,8 +571,9 @@ def write_summary(path: Path, axes: list[str], rows: list[dict]) -> list[dict]:
     return out
 
 
-def mean_interval(values: list[float], level: float = 0.95
-                  ) -> tuple[float | None, float | None, float | None, float | None]:
+def mean_interval(
+    values: list[float], level: float = 0.95
+) -> tuple[float | None, float | None, float | None, float | None]:
     """(mean, sample std, low, high) of a Student t-interval; None where n is too small."""
     from scipy import stats
 
@@ -504,8 +589,9 @@ def mean_interval(values: list[float], level: float = 0.95
 
 
 # --- several machines ----------------------------------------------------------------------
-def collect(dirs: list[Path], out: Path, plots: bool = True,
-            scenario: Scenario | None = None) -> SweepResult:
+def collect(
+    dirs: list[Path], out: Path, plots: bool = True, scenario: Scenario | None = None
+) -> SweepResult:
     """Merge the results of sweep folders into OUT (tables and plots).
 
     Without a scenario the folders must hold one and the same scenario (shards). With one, they
@@ -521,8 +607,10 @@ def collect(dirs: list[Path], out: Path, plots: bool = True,
         sources.append(tomllib.loads(path.read_text()))
     if scenario is None:
         if any(s != sources[0] for s in sources[1:]):
-            raise ValueError("the folders hold different scenarios; collect one scenario at a "
-                             "time, or name the scenario they are parts of")
+            raise ValueError(
+                "the folders hold different scenarios; collect one scenario at a "
+                "time, or name the scenario they are parts of"
+            )
         first = Path(dirs[0]) / "scenario.toml"
         scenario = parse_scenario(sources[0], first.read_text(), first.parent.name, str(first))
     out = Path(out)
@@ -536,9 +624,11 @@ def collect(dirs: list[Path], out: Path, plots: bool = True,
         known.update(_read_environments(d))
         found = read_results(Path(d) / "results.csv")
         if foreign := [r for r in found if r["run_hash"] not in wanted]:
-            raise ValueError(f"{d} holds {len(foreign)} runs that are not runs of scenario "
-                             f"{scenario.name} (first: {foreign[0]['run_hash']}); collect only "
-                             "parts of it")
+            raise ValueError(
+                f"{d} holds {len(foreign)} runs that are not runs of scenario "
+                f"{scenario.name} (first: {foreign[0]['run_hash']}); collect only "
+                "parts of it"
+            )
         for r in found:
             if r["run_hash"] in rows:
                 continue  # the same run in two folders: the first one counts

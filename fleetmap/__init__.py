@@ -20,6 +20,7 @@ def __getattr__(name: str) -> str:
             return "unknown"
     raise AttributeError(f"module 'fleetmap' has no attribute {name!r}")
 
+
 # In a source checkout on PYTHONPATH (no install) the subpackages are this folder's siblings;
 # an installed wheel has them inside it, and then nothing is added.
 _checkout = _Path(__file__).resolve().parent.parent

@@ -57,7 +57,7 @@ def precompute_max_grids(field: np.ndarray, levels: int) -> np.ndarray:
     pad = 1 << levels
     out = np.zeros((levels + 1, h + 2 * pad, w + 2 * pad))
     base = np.zeros((h + 2 * pad, w + 2 * pad))
-    base[pad:pad + h, pad:pad + w] = field
+    base[pad : pad + h, pad : pad + w] = field
     out[0] = base
     for lv in range(1, levels + 1):
         s = 1 << (lv - 1)
@@ -85,8 +85,9 @@ def _bound(grids, level, pr, pc, dy, dx, pad):
     return total / pr.shape[0]
 
 
-def rotation_groups(rot_r: np.ndarray, rot_c: np.ndarray, max_spread: int
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def rotation_groups(
+    rot_r: np.ndarray, rot_c: np.ndarray, max_spread: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rotations in groups of 2^g consecutive steps, g = 0, 1, ... while no point's cell offsets
     spread over more than max_spread cells within a group: per group and point the smallest row
     and column offset over its rotations, and per group the largest spread (a point's cells over
@@ -129,14 +130,32 @@ def _node_bound(grids, first, min_r, min_c, spread, g, k, lv, dy, dx, pad):
     """Upper bound of the score over rotation group k of level g and offsets [dy, dy + 2^lv) x
     [dx, dx + 2^lv): each point's cells lie in a window of 2^lv + spread cells."""
     row = first[g] + k
-    return _bound(grids, _grid_level((1 << lv) + spread[row]), min_r[row], min_c[row], dy, dx,
-                  pad)
+    return _bound(grids, _grid_level((1 << lv) + spread[row]), min_r[row], min_c[row], dy, dx, pad)
 
 
 @njit(cache=True)
-def _branch_and_bound(grids, root_level, pad, first, min_r, min_c, spread, group_levels, n_rot,
-                      dy_lo, dy_hi, dx_lo, dx_hi, min_score, budget, ex_t, ex_dy, ex_dx,
-                      ex_cells, ex_rot):
+def _branch_and_bound(
+    grids,
+    root_level,
+    pad,
+    first,
+    min_r,
+    min_c,
+    spread,
+    group_levels,
+    n_rot,
+    dy_lo,
+    dy_hi,
+    dx_lo,
+    dx_hi,
+    min_score,
+    budget,
+    ex_t,
+    ex_dy,
+    ex_dx,
+    ex_cells,
+    ex_rot,
+):
     """Best leaf (rotation index, dy, dx, score) over all rotations and offsets.
 
     A node is a group of 2^g consecutive rotations and a block of 2^lv x 2^lv offsets; it is
@@ -159,8 +178,18 @@ def _branch_and_bound(grids, root_level, pad, first, min_r, min_c, spread, group
         for a in range(ny):
             for b in range(nx):
                 root_b[(k * ny + a) * nx + b] = _node_bound(
-                    grids, first, min_r, min_c, spread, group_levels, k, root_level,
-                    dy_lo + a * step, dx_lo + b * step, pad)
+                    grids,
+                    first,
+                    min_r,
+                    min_c,
+                    spread,
+                    group_levels,
+                    k,
+                    root_level,
+                    dy_lo + a * step,
+                    dx_lo + b * step,
+                    pad,
+                )
     work = n_roots * n_pts
     order = np.argsort(-root_b)
     best_t, best_dy, best_dx, best = -1, 0, 0, min_score
@@ -204,16 +233,18 @@ def _branch_and_bound(grids, root_level, pad, first, min_r, min_c, spread, group
                     kk = 2 * k + half
                     if kk < first[g] - first[g - 1]:
                         cg[n], ck[n], cy[n], cx[n] = g - 1, kk, y, x
-                        cb[n] = _node_bound(grids, first, min_r, min_c, spread, g - 1, kk, lv,
-                                            y, x, pad)
+                        cb[n] = _node_bound(
+                            grids, first, min_r, min_c, spread, g - 1, kk, lv, y, x, pad
+                        )
                         n += 1
                 nl = lv
             else:
                 half = 1 << (lv - 1)
                 for q in range(4):  # split the offsets
                     cg[n], ck[n], cy[n], cx[n] = g, k, y + (q // 2) * half, x + (q % 2) * half
-                    cb[n] = _node_bound(grids, first, min_r, min_c, spread, g, k, lv - 1,
-                                        cy[n], cx[n], pad)
+                    cb[n] = _node_bound(
+                        grids, first, min_r, min_c, spread, g, k, lv - 1, cy[n], cx[n], pad
+                    )
                     n += 1
                 nl = lv - 1
             work += n * n_pts
@@ -226,12 +257,24 @@ def _branch_and_bound(grids, root_level, pad, first, min_r, min_c, spread, group
     return best_t, best_dy, best_dx, best, work, True
 
 
-def align(source_occ: np.ndarray, source_i0: int, source_j0: int, target_occ: np.ndarray,
-          target_i0: int, target_j0: int, res_m: float, coarse_factor: int = 4,
-          max_points: int = 800, rotation_step_rad: float | None = None,
-          min_score: float = 0.2, min_margin: float = 0.1, budget: int = 4_000_000_000,
-          exclusion_m: float = 1.0,
-          exclusion_rad: float = math.radians(10.0), sigma_cells: float = 1.0) -> Alignment:
+def align(
+    source_occ: np.ndarray,
+    source_i0: int,
+    source_j0: int,
+    target_occ: np.ndarray,
+    target_i0: int,
+    target_j0: int,
+    res_m: float,
+    coarse_factor: int = 4,
+    max_points: int = 800,
+    rotation_step_rad: float | None = None,
+    min_score: float = 0.2,
+    min_margin: float = 0.1,
+    budget: int = 4_000_000_000,
+    exclusion_m: float = 1.0,
+    exclusion_rad: float = math.radians(10.0),
+    sigma_cells: float = 1.0,
+) -> Alignment:
     """Search T_target_source over every rotation and every translation that overlaps.
 
     source_occ, target_occ : (H, W) bool occupied cells of each map, row 0 at the lowest y;
@@ -283,35 +326,64 @@ def align(source_occ: np.ndarray, source_i0: int, source_j0: int, target_occ: np
     dy_lo, dy_hi, dx_lo, dx_hi = 0, h, 0, w
     ex_cells = exclusion_m / cres
     ex_rot = int(exclusion_rad / (2 * math.pi / n_rot))
-    search = (grids, root_level, pad, first, min_r, min_c, spread, group_levels, n_rot,
-              dy_lo, dy_hi, dx_lo, dx_hi)
-    t, dy, dx, best, work, done = _branch_and_bound(*search, min_score, budget, -1, 0, 0,
-                                                    ex_cells, ex_rot)
+    search = (
+        grids,
+        root_level,
+        pad,
+        first,
+        min_r,
+        min_c,
+        spread,
+        group_levels,
+        n_rot,
+        dy_lo,
+        dy_hi,
+        dx_lo,
+        dx_hi,
+    )
+    t, dy, dx, best, work, done = _branch_and_bound(
+        *search, min_score, budget, -1, 0, 0, ex_cells, ex_rot
+    )
     if t < 0:
         return Alignment((0.0, 0.0, 0.0), 0.0, 0.0, int(work), not done)
     T = _source_pose(thetas[t], dy, dx, cres, tx0, ty0, mx, my)
     if not done:  # out of budget: the attempt fails whatever the runner-up; spare its search
         return Alignment(T, float(best), 0.0, int(work), True)
     # The runner-up only matters if it comes within min_margin of the best: search above that.
-    t2, _, _, second, work2, done2 = _branch_and_bound(*search, best - min_margin, budget, t,
-                                                       dy, dx, ex_cells, ex_rot)
-    return Alignment(T, float(best), float(second) if t2 >= 0 else None, int(work + work2),
-                     not done2)
+    t2, _, _, second, work2, done2 = _branch_and_bound(
+        *search, best - min_margin, budget, t, dy, dx, ex_cells, ex_rot
+    )
+    return Alignment(
+        T, float(best), float(second) if t2 >= 0 else None, int(work + work2), not done2
+    )
 
 
-def _source_pose(theta: float, dy: int, dx: int, cres: float, tx0: float, ty0: float,
-                 mx: float, my: float) -> tuple[float, float, float]:
+def _source_pose(
+    theta: float, dy: int, dx: int, cres: float, tx0: float, ty0: float, mx: float, my: float
+) -> tuple[float, float, float]:
     """T_target_source of a leaf: the source centroid (mx, my), rotated by theta, lands at
     coarse cell (dx, dy) of the target (whose cell 0 is at (tx0, ty0)) [m]."""
     c, s = math.cos(theta), math.sin(theta)
-    return (dx * cres + tx0 - (c * mx - s * my), dy * cres + ty0 - (s * mx + c * my),
-            (theta + math.pi) % (2 * math.pi) - math.pi)
+    return (
+        dx * cres + tx0 - (c * mx - s * my),
+        dy * cres + ty0 - (s * mx + c * my),
+        (theta + math.pi) % (2 * math.pi) - math.pi,
+    )
 
 
-def refine(T: tuple[float, float, float], source_occ: np.ndarray, source_i0: int,
-           source_j0: int, target_occ: np.ndarray, target_i0: int, target_j0: int, res_m: float,
-           max_points: int = 3000, sigma_cells: float = 1.0, iterations: int = 30
-           ) -> tuple[float, float, float]:
+def refine(
+    T: tuple[float, float, float],
+    source_occ: np.ndarray,
+    source_i0: int,
+    source_j0: int,
+    target_occ: np.ndarray,
+    target_i0: int,
+    target_j0: int,
+    res_m: float,
+    max_points: int = 3000,
+    sigma_cells: float = 1.0,
+    iterations: int = 30,
+) -> tuple[float, float, float]:
     """Levenberg-Marquardt refinement of T_target_source at full resolution."""
     field = smooth_occupancy(target_occ, sigma_cells)
     rr, cc = np.nonzero(source_occ)
@@ -320,10 +392,14 @@ def refine(T: tuple[float, float, float], source_occ: np.ndarray, source_i0: int
     py = rr[keep] + 0.5 + source_j0
     x = T[0] / res_m - target_i0
     y = T[1] / res_m - target_j0
-    x, y, th = gauss_newton(field, px.astype(np.float64), py.astype(np.float64), x, y, T[2],
-                            iterations)
-    return (x + target_i0) * res_m, (y + target_j0) * res_m, (th + math.pi) % (2 * math.pi) - \
-        math.pi
+    x, y, th = gauss_newton(
+        field, px.astype(np.float64), py.astype(np.float64), x, y, T[2], iterations
+    )
+    return (
+        (x + target_i0) * res_m,
+        (y + target_j0) * res_m,
+        (th + math.pi) % (2 * math.pi) - math.pi,
+    )
 
 
 @dataclass(frozen=True)
@@ -344,12 +420,24 @@ class Ambiguity:
     rival_pose: tuple[float, float, float] | None
 
 
-def overlap_ambiguity(T: tuple[float, float, float], source_occ: np.ndarray, source_i0: int,
-                      source_j0: int, target_occ: np.ndarray, target_known: np.ndarray,
-                      target_i0: int, target_j0: int, res_m: float, coarse_factor: int = 4,
-                      max_points: int = 800, rotation_steps: int = 2,
-                      exclusion_m: float = 1.0, exclusion_rad: float = math.radians(10.0),
-                      min_overlap_share: float = 0.5, sigma_cells: float = 1.0) -> Ambiguity:
+def overlap_ambiguity(
+    T: tuple[float, float, float],
+    source_occ: np.ndarray,
+    source_i0: int,
+    source_j0: int,
+    target_occ: np.ndarray,
+    target_known: np.ndarray,
+    target_i0: int,
+    target_j0: int,
+    res_m: float,
+    coarse_factor: int = 4,
+    max_points: int = 800,
+    rotation_steps: int = 2,
+    exclusion_m: float = 1.0,
+    exclusion_rad: float = math.radians(10.0),
+    min_overlap_share: float = 0.5,
+    sigma_cells: float = 1.0,
+) -> Ambiguity:
     """Score T and its rivals by the mean field over the source points that land on known
     target cells, not over all of them. The search's score (align) counts a point that falls
     outside the target's map as a miss, so of two poses that both fit, the one overlapping
@@ -392,16 +480,45 @@ def overlap_ambiguity(T: tuple[float, float, float], source_occ: np.ndarray, sou
     for quarter in range(4):
         for k in range(-rotation_steps, rotation_steps + 1):
             th = T[2] + quarter * math.pi / 2 + k * step
-            rival = _best_translation(th, sx - mx, sy - my, field, known, cres, tx0, ty0, mx, my,
-                                      T, exclusion_m, exclusion_rad,
-                                      max(1, math.ceil(min_overlap_share * overlap)), correlate)
+            rival = _best_translation(
+                th,
+                sx - mx,
+                sy - my,
+                field,
+                known,
+                cres,
+                tx0,
+                ty0,
+                mx,
+                my,
+                T,
+                exclusion_m,
+                exclusion_rad,
+                max(1, math.ceil(min_overlap_share * overlap)),
+                correlate,
+            )
             if rival is not None and (best[0] is None or rival[0] > best[0]):
                 best = rival
     return Ambiguity(score, overlap, best[0], best[1], best[2])
 
 
-def _best_translation(th, rel_x, rel_y, field, known, cres, tx0, ty0, mx, my, T, exclusion_m,
-                      exclusion_rad, min_overlap, correlate):
+def _best_translation(
+    th,
+    rel_x,
+    rel_y,
+    field,
+    known,
+    cres,
+    tx0,
+    ty0,
+    mx,
+    my,
+    T,
+    exclusion_m,
+    exclusion_rad,
+    min_overlap,
+    correlate,
+):
     """(score, overlap, pose) of the best overlap-normalised translation at rotation th, outside
     the exclusion zone around T; None when no translation overlaps min_overlap points."""
     c, s = math.cos(th), math.sin(th)

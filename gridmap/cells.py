@@ -82,8 +82,9 @@ class CellModel:
     def clamp(self, values: np.ndarray) -> np.ndarray:
         return np.clip(values, self.lo, self.hi).astype(np.int16)
 
-    def classify(self, values: np.ndarray, known: np.ndarray,
-                 misses: np.ndarray | None = None) -> np.ndarray:
+    def classify(
+        self, values: np.ndarray, known: np.ndarray, misses: np.ndarray | None = None
+    ) -> np.ndarray:
         """(H, W) uint8 UNKNOWN / FREE / OCCUPIED from (fused) channels; sums are clamped."""
         out = np.zeros(np.shape(values), dtype=np.uint8)
         if self.has_misses:  # counting: occupied at hits / (hits + misses) >= 0.5, n >= 2
@@ -98,19 +99,28 @@ class CellModel:
             return out
         from fleetmap.gridmap.classify_kernel import classify_single  # numba: loaded on use
 
-        classify_single(np.ravel(values), np.ravel(known), self.lo, self.hi, self.free_at,
-                         self.occupied_at, out.ravel())
+        classify_single(
+            np.ravel(values),
+            np.ravel(known),
+            self.lo,
+            self.hi,
+            self.free_at,
+            self.occupied_at,
+            out.ravel(),
+        )
         return out
 
     def classify_grid(self, grid, box: tuple[slice, slice] = np.s_[:, :]) -> np.ndarray:
         """Classes of a Grid holding this model's channels ("value", "known", ["misses"]), or
         of the array box (a pair of slices) of it."""
         misses = grid.arrays.get("misses")
-        return self.classify(grid["value"][box], grid["known"][box],
-                             None if misses is None else misses[box])
+        return self.classify(
+            grid["value"][box], grid["known"][box], None if misses is None else misses[box]
+        )
 
-    def display(self, values: np.ndarray, known: np.ndarray,
-                misses: np.ndarray | None = None) -> np.ndarray:
+    def display(
+        self, values: np.ndarray, known: np.ndarray, misses: np.ndarray | None = None
+    ) -> np.ndarray:
         """int8 log-odds units that classify (log-odds rule) as this model classifies: what the
         map stream, map.npz and the exports carry. For log-odds this is the clamped value."""
         if self is LOGODDS_MODEL:
@@ -122,8 +132,15 @@ class CellModel:
         return out
 
 
-LOGODDS_MODEL = CellModel("logodds", LOGODDS.l_occ, LOGODDS.l_free, LOGODDS.lo_min,
-                          LOGODDS.lo_max, occupied_at=LOGODDS.occupied_at, free_at=LOGODDS.free_at)
+LOGODDS_MODEL = CellModel(
+    "logodds",
+    LOGODDS.l_occ,
+    LOGODDS.l_free,
+    LOGODDS.lo_min,
+    LOGODDS.lo_max,
+    occupied_at=LOGODDS.occupied_at,
+    free_at=LOGODDS.free_at,
+)
 # Borenstein & Koren's histogramic in-motion mapping: +3 on a hit, -1 on a pass, 0..15.
 # Occupied from one clean hit (3); free when passes outweigh hits (a cell passed stays at 0).
 HIMM = CellModel("himm", 3, -1, 0, 15, occupied_at=3, free_at=1)

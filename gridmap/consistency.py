@@ -37,20 +37,21 @@ class CycleNoise:
     def __post_init__(self) -> None:
         for name in ("match_m", "match_rad", "drift_m_per_m", "drift_rad_per_m", "gate_sigmas"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"cycle noise {name} must be positive, got "
-                                 f"{getattr(self, name)!r}")
+                raise ValueError(
+                    f"cycle noise {name} must be positive, got {getattr(self, name)!r}"
+                )
 
 
-def cycle_misclosure(z1: Pose2, z2: Pose2, chain_n1_n2: Pose2, chain_a2_a1: Pose2
-                     ) -> tuple[float, float]:
+def cycle_misclosure(
+    z1: Pose2, z2: Pose2, chain_n1_n2: Pose2, chain_a2_a1: Pose2
+) -> tuple[float, float]:
     """(translation [m], |rotation| [rad]) by which z1, chain(n1 -> n2), inv(z2),
     chain(a2 -> a1) misses the identity."""
     e = compose(compose(compose(z1, chain_n1_n2), invert(z2)), chain_a2_a1)
     return math.hypot(e[0], e[1]), abs(wrap_angle(e[2]))
 
 
-def cycle_agrees(misclosure: tuple[float, float], chain_length_m: float,
-                 noise: CycleNoise) -> bool:
+def cycle_agrees(misclosure: tuple[float, float], chain_length_m: float, noise: CycleNoise) -> bool:
     """Whether a cycle's misclosure is within noise.gate_sigmas of what two matches and
     chains of chain_length_m [m] in all allow."""
     t, r = misclosure

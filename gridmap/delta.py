@@ -30,10 +30,14 @@ class CellPatch:
 
     def __post_init__(self) -> None:
         n = self.index.shape[0]
-        if self.value.shape != (n,) or self.known.shape != (n,) or \
-                (self.misses is not None and self.misses.shape != (n,)):
-            raise ValueError(f"patch arrays differ in length: {n}, {self.value.shape}, "
-                             f"{self.known.shape}")
+        if (
+            self.value.shape != (n,)
+            or self.known.shape != (n,)
+            or (self.misses is not None and self.misses.shape != (n,))
+        ):
+            raise ValueError(
+                f"patch arrays differ in length: {n}, {self.value.shape}, {self.known.shape}"
+            )
         if self.width <= 0 or self.height <= 0:
             raise ValueError(f"patch box must be non-empty, got {self.width}x{self.height}")
 
@@ -66,7 +70,7 @@ def extract_dirty(grid: Grid, max_cells: int, newest_first: bool = False) -> Cel
     if any_rows.size == 0:
         return None
     r_lo = int(any_rows[0])
-    rows, cols = np.nonzero(dirty[r_lo:int(any_rows[-1]) + 1])
+    rows, cols = np.nonzero(dirty[r_lo : int(any_rows[-1]) + 1])
     rows = rows + r_lo
     if rows.size > max_cells:
         if newest_first:
@@ -76,8 +80,9 @@ def extract_dirty(grid: Grid, max_cells: int, newest_first: bool = False) -> Cel
             keep = slice(0, max_cells)
         rows, cols = rows[keep], cols[keep]
     dirty[rows, cols] = 0
-    return patch_from_cells(grid, rows, cols, grid["value"], grid["known"],
-                            grid.arrays.get("misses"))
+    return patch_from_cells(
+        grid, rows, cols, grid["value"], grid["known"], grid.arrays.get("misses")
+    )
 
 
 def count_dirty(grid: Grid) -> int:
@@ -85,8 +90,14 @@ def count_dirty(grid: Grid) -> int:
     return int(np.count_nonzero(grid["dirty"])) if grid.shape[0] else 0
 
 
-def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
-                     known: np.ndarray, misses: np.ndarray | None = None) -> CellPatch:
+def patch_from_cells(
+    grid: Grid,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    values: np.ndarray,
+    known: np.ndarray,
+    misses: np.ndarray | None = None,
+) -> CellPatch:
     """A patch holding the given array cells of grid, with values, known flags (and misses)
     read from the (H, W) arrays of the grid's window."""
     r0, r1 = int(rows.min()), int(rows.max())
@@ -96,9 +107,15 @@ def patch_from_cells(grid: Grid, rows: np.ndarray, cols: np.ndarray, values: np.
     order = np.argsort(index, kind="stable")
     rows, cols, index = rows[order], cols[order], index[order]
     return CellPatch(
-        i_min=grid.i0 + c0, j_min=grid.j0 + r0, width=width, height=r1 - r0 + 1, index=index,
-        value=values[rows, cols].astype(np.int16), known=known[rows, cols] > 0,
-        misses=None if misses is None else misses[rows, cols].astype(np.int16))
+        i_min=grid.i0 + c0,
+        j_min=grid.j0 + r0,
+        width=width,
+        height=r1 - r0 + 1,
+        index=index,
+        value=values[rows, cols].astype(np.int16),
+        known=known[rows, cols] > 0,
+        misses=None if misses is None else misses[rows, cols].astype(np.int16),
+    )
 
 
 def box_patch(grid: Grid, r0: int, r1: int, c0: int, c1: int) -> CellPatch:
@@ -108,9 +125,16 @@ def box_patch(grid: Grid, r0: int, r1: int, c0: int, c1: int) -> CellPatch:
         raise ValueError(f"empty box rows {r0}:{r1} columns {c0}:{c1}")
     sl = np.s_[r0:r1, c0:c1]
     misses = grid.arrays.get("misses")
-    return CellPatch(grid.i0 + c0, grid.j0 + r0, w, h, np.arange(h * w, dtype=np.int64),
-                     grid["value"][sl].ravel().astype(np.int16), grid["known"][sl].ravel() > 0,
-                     None if misses is None else misses[sl].ravel().astype(np.int16))
+    return CellPatch(
+        grid.i0 + c0,
+        grid.j0 + r0,
+        w,
+        h,
+        np.arange(h * w, dtype=np.int64),
+        grid["value"][sl].ravel().astype(np.int16),
+        grid["known"][sl].ravel() > 0,
+        None if misses is None else misses[sl].ravel().astype(np.int16),
+    )
 
 
 def mark_dirty(grid: Grid, i: np.ndarray, j: np.ndarray) -> None:
@@ -165,6 +189,17 @@ def apply_patch(layer: Grid, patch: CellPatch, seq: int) -> int:
         raise ValueError("a patch with misses goes to a layer with misses, and only there")
     misses = layer["misses"] if has_misses else np.zeros((1, 1), np.int16)
     missed = patch.misses.astype(np.int16) if has_misses else np.zeros(0, np.int16)
-    return int(_apply_cells(layer["value"], layer["known"], layer["seq"], misses,
-                            r.astype(np.int64), c.astype(np.int64), patch.value.astype(np.int16),
-                            patch.known.astype(np.uint8), missed, np.int64(seq)))
+    return int(
+        _apply_cells(
+            layer["value"],
+            layer["known"],
+            layer["seq"],
+            misses,
+            r.astype(np.int64),
+            c.astype(np.int64),
+            patch.value.astype(np.int16),
+            patch.known.astype(np.uint8),
+            missed,
+            np.int64(seq),
+        )
+    )

@@ -28,21 +28,24 @@ GREY_FREE_MIN = 154  # p = 0.396
 GREY_NEVER_SEEN = 128  # p = 0.498, between the thresholds; and transparent
 
 
-def world_window(shape: tuple[int, int], res_m: float, i0: int, j0: int, T_world_map: Pose2
-                 ) -> tuple[int, int, int, int]:
+def world_window(
+    shape: tuple[int, int], res_m: float, i0: int, j0: int, T_world_map: Pose2
+) -> tuple[int, int, int, int]:
     """(i0, j0, h, w) of the world-frame lattice window (same resolution) that holds every
     cell of an (H, W) map window whose first cell is map lattice cell (i0, j0)."""
     h, w = shape
-    corners = [apply(T_world_map, (i0 + di) * res_m, (j0 + dj) * res_m)
-               for di in (0, w) for dj in (0, h)]
+    corners = [
+        apply(T_world_map, (i0 + di) * res_m, (j0 + dj) * res_m) for di in (0, w) for dj in (0, h)
+    ]
     xs, ys = [c[0] for c in corners], [c[1] for c in corners]
     wi0, wj0 = math.floor(min(xs) / res_m + 1e-9), math.floor(min(ys) / res_m + 1e-9)
     wi1, wj1 = math.ceil(max(xs) / res_m - 1e-9), math.ceil(max(ys) / res_m - 1e-9)
     return wi0, wj0, wj1 - wj0, wi1 - wi0
 
 
-def to_world(values: np.ndarray, known: np.ndarray, res_m: float, i0: int, j0: int,
-             T_world_map: Pose2) -> tuple[np.ndarray, np.ndarray, int, int]:
+def to_world(
+    values: np.ndarray, known: np.ndarray, res_m: float, i0: int, j0: int, T_world_map: Pose2
+) -> tuple[np.ndarray, np.ndarray, int, int]:
     """The map's values and known flags at every cell centre of the world-frame window that
     holds it (nearest cell; never seen outside the map). Returns (values, known, i0, j0) with
     (i0, j0) the window's first world lattice cell. An identity frame returns a copy."""
@@ -72,8 +75,15 @@ def scale_grey(values: np.ndarray, classes: np.ndarray) -> np.ndarray:
     lo = int(values.min(initial=0))
     hi = int(values.max(initial=0))
     # exp(700) is about 1e304, so p is below 1e-304 there: grey 255, as with inf.
-    table = np.array([round(255.0 * (1.0 - 1.0 / (1.0 + math.exp(
-        min(-v / LOGODDS.units_per_logodds, 700.0))))) for v in range(lo, hi + 1)], dtype=np.int64)
+    table = np.array(
+        [
+            round(
+                255.0 * (1.0 - 1.0 / (1.0 + math.exp(min(-v / LOGODDS.units_per_logodds, 700.0))))
+            )
+            for v in range(lo, hi + 1)
+        ],
+        dtype=np.int64,
+    )
     grey = table[values.astype(np.int64) - lo]
     out = np.clip(grey, GREY_OCCUPIED_MAX + 1, GREY_FREE_MIN - 1)
     out[classes == OCCUPIED] = np.minimum(grey, GREY_OCCUPIED_MAX)[classes == OCCUPIED]
@@ -81,9 +91,14 @@ def scale_grey(values: np.ndarray, classes: np.ndarray) -> np.ndarray:
     return out.astype(np.uint8)
 
 
-def write_scale_map(yaml_path: str | Path, values: np.ndarray, known: np.ndarray,
-                    classes: np.ndarray, resolution_m: float, origin_xy: tuple[float, float]
-                    ) -> None:
+def write_scale_map(
+    yaml_path: str | Path,
+    values: np.ndarray,
+    known: np.ndarray,
+    classes: np.ndarray,
+    resolution_m: float,
+    origin_xy: tuple[float, float],
+) -> None:
     """A map_server "scale" map: the cells' occupancy probabilities as grey levels (row 0 at
     the lowest y) in a PNG whose never-seen cells are transparent, with thresholds under
     which it reloads as classes."""
@@ -94,7 +109,13 @@ def write_scale_map(yaml_path: str | Path, values: np.ndarray, known: np.ndarray
     alpha = np.where(never_seen, 0, 255).astype(np.uint8)
     png_path = yaml_path.with_suffix(".png")
     Image.fromarray(np.flipud(np.stack([grey, alpha], axis=-1))).save(png_path)  # "LA"
-    meta = {"image": png_path.name, "mode": "scale", "resolution": float(resolution_m),
-            "origin": [float(origin_xy[0]), float(origin_xy[1]), 0.0], "negate": 0,
-            "occupied_thresh": SCALE_OCCUPIED_THRESH, "free_thresh": SCALE_FREE_THRESH}
+    meta = {
+        "image": png_path.name,
+        "mode": "scale",
+        "resolution": float(resolution_m),
+        "origin": [float(origin_xy[0]), float(origin_xy[1]), 0.0],
+        "negate": 0,
+        "occupied_thresh": SCALE_OCCUPIED_THRESH,
+        "free_thresh": SCALE_FREE_THRESH,
+    }
     yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))

@@ -112,7 +112,7 @@ def extract_frontiers(classes: np.ndarray, min_size: int) -> list[Frontier]:
     for lab in range(1, n + 1):
         if counts[lab] < min_size:
             continue
-        idx = order[starts[lab - 1]:starts[lab]]
+        idx = order[starts[lab - 1] : starts[lab]]
         rows, cols = np.divmod(idx, w)
         out.append(Frontier(rows, cols, (float(rows.mean()), float(cols.mean()))))
     return out

@@ -63,8 +63,19 @@ class GainMap:
 
     def _query(self, rc: tuple[int, int], claim: bool) -> int:
         self._stamp_id += 1
-        return int(_visible_unknown(self.classes, self.claimed, self.stamp, self._stamp_id,
-                                    rc[0], rc[1], self.radius_cells, self.n_rays, claim))
+        return int(
+            _visible_unknown(
+                self.classes,
+                self.claimed,
+                self.stamp,
+                self._stamp_id,
+                rc[0],
+                rc[1],
+                self.radius_cells,
+                self.n_rays,
+                claim,
+            )
+        )
 
     def gain(self, rc: tuple[int, int]) -> float:
         """Unclaimed unknown cells visible from array cell rc, as a share of the sensor disc."""
@@ -98,15 +109,26 @@ def _view_coverage(classes, r0, c0, rows, cols, radius_cells):
     return total / max(rows.size, 1)
 
 
-def view_coverage(classes: np.ndarray, view_rc: tuple[int, int], rows: np.ndarray,
-                  cols: np.ndarray, radius_cells: float) -> float:
+def view_coverage(
+    classes: np.ndarray,
+    view_rc: tuple[int, int],
+    rows: np.ndarray,
+    cols: np.ndarray,
+    radius_cells: float,
+) -> float:
     """Mean over the cells (rows, cols) of the chance a sensor at view_rc sees them: 0 when an
     occupied cell lies on the straight line between (walls hide), else 1 - distance / radius
     (0 beyond it). Unknown cells do not hide: what is unknown near a frontier is what a robot
     there is about to see."""
     if radius_cells <= 0:
         raise ValueError(f"radius_cells must be positive, got {radius_cells}")
-    return float(_view_coverage(np.ascontiguousarray(classes, dtype=np.uint8),
-                                int(view_rc[0]), int(view_rc[1]),
-                                np.ascontiguousarray(rows, dtype=np.int64),
-                                np.ascontiguousarray(cols, dtype=np.int64), float(radius_cells)))
+    return float(
+        _view_coverage(
+            np.ascontiguousarray(classes, dtype=np.uint8),
+            int(view_rc[0]),
+            int(view_rc[1]),
+            np.ascontiguousarray(rows, dtype=np.int64),
+            np.ascontiguousarray(cols, dtype=np.int64),
+            float(radius_cells),
+        )
+    )

@@ -91,8 +91,14 @@ class Grid:
             if abs(v) >= LATTICE_LIMIT:
                 raise ValueError(f"lattice coordinate {v} is outside +-{LATTICE_LIMIT}")
         h, w = self.shape
-        if h and w and i_min >= self.i0 and j_min >= self.j0 and \
-                i_max < self.i0 + w and j_max < self.j0 + h:
+        if (
+            h
+            and w
+            and i_min >= self.i0
+            and j_min >= self.j0
+            and i_max < self.i0 + w
+            and j_max < self.j0 + h
+        ):
             return
         if h and w:
             i_min, j_min = min(i_min, self.i0), min(j_min, self.j0)
@@ -105,15 +111,19 @@ class Grid:
             new = np.full((nj1 - nj0, ni1 - ni0), fill, dtype=dtype)
             if h and w:
                 r, c = self.j0 - nj0, self.i0 - ni0
-                new[r:r + h, c:c + w] = old
+                new[r : r + h, c : c + w] = old
             self.arrays[name] = new
         self.i0, self.j0 = ni0, nj0
 
     def ensure_disc(self, x_m: float, y_m: float, radius_m: float) -> None:
         """Grow the window to hold every cell within radius_m of (x, y)."""
         res = self.spec.resolution_m
-        self.ensure(math.floor((x_m - radius_m) / res) - 1, math.floor((y_m - radius_m) / res) - 1,
-                    math.floor((x_m + radius_m) / res) + 1, math.floor((y_m + radius_m) / res) + 1)
+        self.ensure(
+            math.floor((x_m - radius_m) / res) - 1,
+            math.floor((y_m - radius_m) / res) - 1,
+            math.floor((x_m + radius_m) / res) + 1,
+            math.floor((y_m + radius_m) / res) + 1,
+        )
 
     def to_index(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Array (row, col) of lattice cells (i, j)."""
@@ -136,8 +146,12 @@ def robot_grid(spec: GridSpec, misses: bool = False, sent: bool = False) -> Grid
     """A robot's local map: value (log-odds units, or the cell model's value), known flag,
     dirty flag and the per-scan stamp; misses too for counting models; with sent, the
     quantized value last transmitted (quantized deltas)."""
-    channels = {"value": (np.int16, 0), "known": (np.uint8, 0), "dirty": (np.uint8, 0),
-                "stamp": (np.int32, -1)}
+    channels = {
+        "value": (np.int16, 0),
+        "known": (np.uint8, 0),
+        "dirty": (np.uint8, 0),
+        "stamp": (np.int32, -1),
+    }
     if misses:
         channels["misses"] = (np.int16, 0)
     if sent:

@@ -46,13 +46,21 @@ def read_ros_map(yaml_path: str | Path) -> RosMap:
         if key not in meta:
             raise ValueError(f"{yaml_path}: missing field '{key}'")
     res = meta["resolution"]
-    if (isinstance(res, bool) or not isinstance(res, int | float)
-            or not (res > 0 and math.isfinite(res))):
+    if (
+        isinstance(res, bool)
+        or not isinstance(res, int | float)
+        or not (res > 0 and math.isfinite(res))
+    ):
         raise ValueError(f"{yaml_path}: resolution must be a positive number, got {res!r}")
     origin = meta["origin"]
-    if (not isinstance(origin, list) or len(origin) != 3
-            or not all(isinstance(v, int | float) and not isinstance(v, bool)
-                       and math.isfinite(v) for v in origin)):
+    if (
+        not isinstance(origin, list)
+        or len(origin) != 3
+        or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in origin
+        )
+    ):
         raise ValueError(f"{yaml_path}: origin must be [x, y, yaw], got {origin!r}")
     if origin[2] != 0:
         raise ValueError(f"{yaml_path}: rotated map origins (yaw={origin[2]}) are not supported")
@@ -69,12 +77,16 @@ def read_ros_map(yaml_path: str | Path) -> RosMap:
     if negate not in (0, 1):  # True and False are 1 and 0
         raise ValueError(f"{yaml_path}: negate must be 0 or 1, got {negate!r}")
     if not 0 <= free_t <= occ_t <= 1:
-        raise ValueError(f"{yaml_path}: need 0 <= free_thresh <= occupied_thresh <= 1, "
-                         f"got {free_t}, {occ_t}")
+        raise ValueError(
+            f"{yaml_path}: need 0 <= free_thresh <= occupied_thresh <= 1, got {free_t}, {occ_t}"
+        )
     pixels = _grey_levels(img)
     # Scale mode: a transparent pixel is unknown, whatever its grey (map_server's rule).
-    transparent = (np.asarray(img.getchannel("A")) < 255 if mode == "scale"
-                   and "A" in img.getbands() else np.zeros(pixels.shape, dtype=bool))
+    transparent = (
+        np.asarray(img.getchannel("A")) < 255
+        if mode == "scale" and "A" in img.getbands()
+        else np.zeros(pixels.shape, dtype=bool)
+    )
     # The class of each of the 256 grey levels, then looked up per pixel: no float image is
     # made (a 20,000 x 20,000 map would take 3.2 GB as float64).
     levels = np.arange(256, dtype=np.float64)
@@ -101,8 +113,10 @@ def _open_image(yaml_path: Path, image_path: Path) -> Image.Image:
         width, height = img.size
         if width * height > MAX_MAP_PIXELS:
             img.close()
-            raise ValueError(f"{yaml_path}: image {image_path} has {width} x {height} pixels, "
-                             f"more than {MAX_MAP_PIXELS:,} (1 km^2 at 5 cm)")
+            raise ValueError(
+                f"{yaml_path}: image {image_path} has {width} x {height} pixels, "
+                f"more than {MAX_MAP_PIXELS:,} (1 km^2 at 5 cm)"
+            )
         img.load()
     except OSError as e:
         raise ValueError(f"{yaml_path}: cannot read image {image_path}: {e}") from e
@@ -127,8 +141,9 @@ def _number(meta: dict, key: str, default: float, yaml_path: Path) -> float:
     return float(value)
 
 
-def write_ros_map(yaml_path: str | Path, classes: np.ndarray, resolution_m: float,
-                  origin_xy: tuple[float, float]) -> None:
+def write_ros_map(
+    yaml_path: str | Path, classes: np.ndarray, resolution_m: float, origin_xy: tuple[float, float]
+) -> None:
     """Write a trinary map_server map (PGM 0 occupied, 254 free, 205 unknown) and its YAML.
 
     classes : (H, W) uint8, row 0 at the lowest y. free_thresh 0.196 so unknown (205,
@@ -140,28 +155,49 @@ def write_ros_map(yaml_path: str | Path, classes: np.ndarray, resolution_m: floa
     pgm[classes == OCCUPIED] = PGM_OCCUPIED
     pgm_path = yaml_path.with_suffix(".pgm")
     Image.fromarray(np.flipud(pgm)).save(pgm_path)
-    meta = {"image": pgm_path.name, "mode": "trinary", "resolution": float(resolution_m),
-            "origin": [float(origin_xy[0]), float(origin_xy[1]), 0.0], "negate": 0,
-            "occupied_thresh": 0.65, "free_thresh": 0.196}
+    meta = {
+        "image": pgm_path.name,
+        "mode": "trinary",
+        "resolution": float(resolution_m),
+        "origin": [float(origin_xy[0]), float(origin_xy[1]), 0.0],
+        "negate": 0,
+        "occupied_thresh": 0.65,
+        "free_thresh": 0.196,
+    }
     yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))
 
 
-def save_npz(path: str | Path, logodds: np.ndarray, known: np.ndarray, resolution_m: float,
-             i0: int, j0: int, alignments: dict[str, tuple[float, float, float]]) -> None:
+def save_npz(
+    path: str | Path,
+    logodds: np.ndarray,
+    known: np.ndarray,
+    resolution_m: float,
+    i0: int,
+    j0: int,
+    alignments: dict[str, tuple[float, float, float]],
+) -> None:
     """fleetmap's lossless map file: values, known flags, lattice window and T_global_r."""
     names = sorted(alignments)
     np.savez_compressed(
-        path, logodds=logodds, known=known.astype(np.uint8), resolution_m=resolution_m,
-        i0=i0, j0=j0, robots=np.array(names), alignments=np.array([alignments[n] for n in names],
-                                                                  dtype=np.float64).reshape(-1, 3))
+        path,
+        logodds=logodds,
+        known=known.astype(np.uint8),
+        resolution_m=resolution_m,
+        i0=i0,
+        j0=j0,
+        robots=np.array(names),
+        alignments=np.array([alignments[n] for n in names], dtype=np.float64).reshape(-1, 3),
+    )
 
 
 def load_npz(path: str | Path) -> dict:
     """Read a file written by save_npz into a dict of its fields."""
     with np.load(path) as z:
         out = {k: z[k] for k in z.files}
-    out["alignments"] = {str(n): tuple(float(v) for v in row)
-                         for n, row in zip(out.pop("robots"), out["alignments"], strict=True)}
+    out["alignments"] = {
+        str(n): tuple(float(v) for v in row)
+        for n, row in zip(out.pop("robots"), out["alignments"], strict=True)
+    }
     return out
 
 
@@ -192,8 +228,9 @@ def load_cells(path: str | Path, name: str) -> dict:
     return g
 
 
-def same_cells(a_path: str | Path, a_name: str, b_path: str | Path, b_name: str,
-               a_value_step: int = 1) -> dict:
+def same_cells(
+    a_path: str | Path, a_name: str, b_path: str | Path, b_name: str, a_value_step: int = 1
+) -> dict:
     """Compare two grids saved by save_cells: {"equal": bool, "cells_differing": n,
     "max_abs_error": e}.
 
@@ -215,7 +252,7 @@ def same_cells(a_path: str | Path, a_name: str, b_path: str | Path, b_name: str,
         if channel in g:
             r, c = g["origin"][1] - j0, g["origin"][0] - i0
             h, w = g[channel].shape
-            out[r:r + h, c:c + w] = g[channel]
+            out[r : r + h, c : c + w] = g[channel]
         return out
 
     ka, kb = placed(ga, "known") > 0, placed(gb, "known") > 0
@@ -227,5 +264,8 @@ def same_cells(a_path: str | Path, a_name: str, b_path: str | Path, b_name: str,
     differ |= (ka & kb) & (va != placed(gb, "value"))
     differ |= (ka & kb) & (placed(ga, "misses") != placed(gb, "misses"))
     n = int(differ.sum())
-    return {"equal": n == 0, "cells_differing": n,
-            "max_abs_error": int(error.max()) if error.size else 0}
+    return {
+        "equal": n == 0,
+        "cells_differing": n,
+        "max_abs_error": int(error.max()) if error.size else 0,
+    }

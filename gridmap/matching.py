@@ -171,12 +171,13 @@ def window_maxima(field: np.ndarray, size: int) -> np.ndarray:
     """M[R, C] = the largest field value in rows R - size .. R - 1 and columns C - size .. C - 1,
     0.0 where those lie outside the field (whose values are >= 0); shape (H + size, W + size)."""
     from scipy import ndimage  # here, not at the top: 0.5 s of start-up a node that never matches
+
     padded = np.pad(field, size)  # zeros on every side
     # maximum_filter1d's window at x with origin -(size // 2) is x .. x + size - 1; padded index
     # x = R is field row R - size.
     out = ndimage.maximum_filter1d(padded, size, axis=0, origin=-(size // 2), mode="constant")
     out = ndimage.maximum_filter1d(out, size, axis=1, origin=-(size // 2), mode="constant")
-    return np.ascontiguousarray(out[:field.shape[0] + size, :field.shape[1] + size])
+    return np.ascontiguousarray(out[: field.shape[0] + size, : field.shape[1] + size])
 
 
 @njit(cache=True)
@@ -196,8 +197,9 @@ def _block_bound(maxima, reach, cpx, spx, cpy, spy, x, y):
 
 
 @njit(cache=True)
-def volume_best(field, maxima, fine_maxima, px, py, x0, y0, th0, half_cells, n_th, step_th,
-                field_max, among):
+def volume_best(
+    field, maxima, fine_maxima, px, py, x0, y0, th0, half_cells, n_th, step_th, field_max, among
+):
     """The largest score_points among the poses (x0 + i, y0 + j, th0 + a step_th), |i|, |j| <=
     half_cells and |a| <= n_th, where among[a + n_th, j + half_cells, i + half_cells] holds,
     and that index (a, j, i) into the volume of all their scores: the first in that volume's
@@ -213,8 +215,9 @@ def volume_best(field, maxima, fine_maxima, px, py, x0, y0, th0, half_cells, n_t
     is scored in full, for its index. Two searches of one window (the best, then the best far
     from it) share volume_bounds' work: call it once and volume_search for each."""
     rotated, bounds = volume_bounds(maxima, px, py, x0, y0, th0, half_cells, n_th, step_th)
-    return volume_search(field, fine_maxima, rotated, bounds, x0, y0, half_cells, n_th,
-                         field_max, among)
+    return volume_search(
+        field, fine_maxima, rotated, bounds, x0, y0, half_cells, n_th, field_max, among
+    )
 
 
 @njit(cache=True)
@@ -238,14 +241,20 @@ def volume_bounds(maxima, px, py, x0, y0, th0, half_cells, n_th, step_th):
         for jb in range(nb):
             for ib in range(nb):
                 bounds[(a * nb + jb) * nb + ib] = _block_bound(
-                    maxima, BLOCK_REACH, rotated[a, 0], rotated[a, 1], rotated[a, 2], rotated[a, 3],
-                    x0 + (ib * BLOCK_CELLS - half_cells), y0 + (jb * BLOCK_CELLS - half_cells))
+                    maxima,
+                    BLOCK_REACH,
+                    rotated[a, 0],
+                    rotated[a, 1],
+                    rotated[a, 2],
+                    rotated[a, 3],
+                    x0 + (ib * BLOCK_CELLS - half_cells),
+                    y0 + (jb * BLOCK_CELLS - half_cells),
+                )
     return rotated, bounds
 
 
 @njit(cache=True)
-def volume_search(field, fine_maxima, rotated, bounds, x0, y0, half_cells, n_th, field_max,
-                  among):
+def volume_search(field, fine_maxima, rotated, bounds, x0, y0, half_cells, n_th, field_max, among):
     """volume_best's search, on volume_bounds' rotated points and block bounds of the same
     window (x0, y0, half_cells, n_th)."""
     v_max = field_max * (1.0 + 1e-12) + 1e-12
@@ -264,9 +273,15 @@ def volume_search(field, fine_maxima, rotated, bounds, x0, y0, half_cells, n_th,
         for u in range(per):
             for v in range(per):
                 fine[u * per + v] = _block_bound(
-                    fine_maxima, SUBBLOCK_REACH, cpx, spx, cpy, spy,
+                    fine_maxima,
+                    SUBBLOCK_REACH,
+                    cpx,
+                    spx,
+                    cpy,
+                    spy,
                     x0 + (ib * BLOCK_CELLS + v * SUBBLOCK_CELLS - half_cells),
-                    y0 + (jb * BLOCK_CELLS + u * SUBBLOCK_CELLS - half_cells))
+                    y0 + (jb * BLOCK_CELLS + u * SUBBLOCK_CELLS - half_cells),
+                )
         for f in np.argsort(-fine):
             if fine[f] < best:
                 break
@@ -276,8 +291,17 @@ def volume_search(field, fine_maxima, rotated, bounds, x0, y0, half_cells, n_th,
                 for i in range(i_lo, min(i_lo + SUBBLOCK_CELLS, n_off)):
                     if not among[a, j, i]:
                         continue
-                    sc = _bounded_score(field, cpx, spx, cpy, spy, x0 + (i - half_cells),
-                                        y0 + (j - half_cells), v_max, best)
+                    sc = _bounded_score(
+                        field,
+                        cpx,
+                        spx,
+                        cpy,
+                        spy,
+                        x0 + (i - half_cells),
+                        y0 + (j - half_cells),
+                        v_max,
+                        best,
+                    )
                     index = (a * n_off + j) * n_off + i
                     if sc > best or (sc == best and index < best_index):
                         best, best_index = sc, index
@@ -330,8 +354,9 @@ def gauss_newton(field, px, py, x, y, th, iterations):
     return x, y, th
 
 
-def occupied_window(grid: Grid, x_m: float, y_m: float, reach_m: float
-                    ) -> tuple[np.ndarray, int, int, tuple[slice, slice]] | None:
+def occupied_window(
+    grid: Grid, x_m: float, y_m: float, reach_m: float
+) -> tuple[np.ndarray, int, int, tuple[slice, slice]] | None:
     """The occupied cells of the grid within reach_m of (x, y), as a window.
 
     Returns (occupied (H, W) bool, lattice i0, j0 of its cell (0, 0), the window's (rows, cols)
@@ -359,7 +384,7 @@ def likelihood_field(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     middle of thick walls (on a true-pose map: 5 mm median error against 8 mm)."""
     squared = squared_distance_cells(occupied)
     # The exp of each squared distance once, from a table; past EXP_ZERO_AT the value is 0.0.
-    size = min(int(squared.max()) + 1, int(math.ceil(2.0 * sigma_cells ** 2 * EXP_ZERO_AT)) + 1)
+    size = min(int(squared.max()) + 1, int(math.ceil(2.0 * sigma_cells**2 * EXP_ZERO_AT)) + 1)
     table = _gaussian_table(size, sigma_cells)
     return table[np.where((squared < 0) | (squared >= size), size, squared)]
 
@@ -383,8 +408,14 @@ class PointsField:
     margin_m : room around the hits, so a match may move a scan this far out of them.
     """
 
-    def __init__(self, xs_m: np.ndarray, ys_m: np.ndarray, resolution_m: float,
-                 sigma_cells: float, margin_m: float):
+    def __init__(
+        self,
+        xs_m: np.ndarray,
+        ys_m: np.ndarray,
+        resolution_m: float,
+        sigma_cells: float,
+        margin_m: float,
+    ):
         if xs_m.size == 0:
             raise ValueError("a points field needs at least one point")
         self.res = resolution_m
@@ -392,8 +423,9 @@ class PointsField:
         cj = np.floor(ys_m / resolution_m).astype(np.int64)
         margin = int(math.ceil(margin_m / resolution_m)) + 2
         self.i0, self.j0 = int(ci.min()) - margin, int(cj.min()) - margin
-        occupied = np.zeros((int(cj.max()) - self.j0 + margin + 1,
-                             int(ci.max()) - self.i0 + margin + 1), bool)
+        occupied = np.zeros(
+            (int(cj.max()) - self.j0 + margin + 1, int(ci.max()) - self.i0 + margin + 1), bool
+        )
         occupied[cj - self.j0, ci - self.i0] = True
         self.occupied = occupied
         self.field = likelihood_field(occupied, sigma_cells)
@@ -410,10 +442,17 @@ class PointsField:
         np.add.at(self.sum_y, at, (ys_m / resolution_m - cj).astype(np.float32))
         np.add.at(self.hits, at, 1)
 
-    def match(self, px_m: np.ndarray, py_m: np.ndarray, guess: tuple[float, float, float],
-              window_m: float, window_rad: float, step_rad: float,
-              apart_m: float | None = None, apart_rad: float = 0.0
-              ) -> tuple[tuple[float, float, float], float, float]:
+    def match(
+        self,
+        px_m: np.ndarray,
+        py_m: np.ndarray,
+        guess: tuple[float, float, float],
+        window_m: float,
+        window_rad: float,
+        step_rad: float,
+        apart_m: float | None = None,
+        apart_rad: float = 0.0,
+    ) -> tuple[tuple[float, float, float], float, float]:
         """Best pose of the points (x, y [m] in their own frame) within window_m and window_rad
         of guess (the best of every pose's score, then Gauss-Newton), its score: the mean field
         value at the points (0..1; 1 when every point lies on a hit), and, with apart_m, the best
@@ -425,27 +464,40 @@ class PointsField:
         n_th = int(round(window_rad / step_rad))
         # The window's best pose, then the best score far from it.
         shape = (2 * n_th + 1, 2 * half + 1, 2 * half + 1)
-        rotated, bounds = volume_bounds(self.maxima, px, py, x0, y0, guess[2], half, n_th,
-                                        step_rad)
-        search = (self.field, self.fine_maxima, rotated, bounds, x0, y0, half, n_th,
-                  self.field_max)
+        rotated, bounds = volume_bounds(self.maxima, px, py, x0, y0, guess[2], half, n_th, step_rad)
+        search = (self.field, self.fine_maxima, rotated, bounds, x0, y0, half, n_th, self.field_max)
         a, j, i, _ = volume_search(*search, np.ones(shape, bool))
         rival = 0.0
         if apart_m is not None:
-            aa, jj, ii = np.ogrid[:shape[0], :shape[1], :shape[2]]
-            far = (np.hypot(ii - i, jj - j) * self.res > apart_m) | \
-                (np.abs(aa - a) * step_rad > apart_rad)
+            aa, jj, ii = np.ogrid[: shape[0], : shape[1], : shape[2]]
+            far = (np.hypot(ii - i, jj - j) * self.res > apart_m) | (
+                np.abs(aa - a) * step_rad > apart_rad
+            )
             rival = max(volume_search(*search, far)[3], 0.0) / max(px.size, 1)
-        x, y, th = gauss_newton(self.field, px, py, x0 + i - half, y0 + j - half,
-                                guess[2] + (a - n_th) * step_rad, 10)
+        x, y, th = gauss_newton(
+            self.field, px, py, x0 + i - half, y0 + j - half, guess[2] + (a - n_th) * step_rad, 10
+        )
         score = float(score_points(self.field, px, py, x, y, th)) / max(px.size, 1)
-        return ((x + self.i0) * self.res, (y + self.j0) * self.res,
-                math.atan2(math.sin(th), math.cos(th))), score, rival
+        return (
+            (
+                (x + self.i0) * self.res,
+                (y + self.j0) * self.res,
+                math.atan2(math.sin(th), math.cos(th)),
+            ),
+            score,
+            rival,
+        )
 
-
-    def refine(self, px_m: np.ndarray, py_m: np.ndarray, pose: tuple[float, float, float],
-               hold_m: float, point_sigma_m: float, max_gap_cells: float = 2.0,
-               iterations: int = 10) -> tuple[tuple[float, float, float], float]:
+    def refine(
+        self,
+        px_m: np.ndarray,
+        py_m: np.ndarray,
+        pose: tuple[float, float, float],
+        hold_m: float,
+        point_sigma_m: float,
+        max_gap_cells: float = 2.0,
+        iterations: int = 10,
+    ) -> tuple[tuple[float, float, float], float]:
         """The points' pose fitted to the hits' walls (point to line, on where in its cell each
         hit fell) from pose, a match() result, held towards it with a sigma of hold_m; and the
         share of the points within max_gap_cells of a hit. A likelihood field peaks on cell
@@ -455,19 +507,48 @@ class PointsField:
         res = self.res
         x0, y0 = pose[0] / res - self.i0, pose[1] / res - self.j0
         prior = pose_prior(x0, y0, pose[2], (res / hold_m) ** 2, 0.0)
-        x, y, th, near = point_to_line(self.occupied, self.sum_x, self.sum_y, self.hits,
-                                       px_m / res, py_m / res, x0, y0, pose[2], iterations,
-                                       max_gap_cells, (res / point_sigma_m) ** 2, prior)
-        return ((x + self.i0) * res, (y + self.j0) * res, math.atan2(math.sin(th), math.cos(th))
-                ), near / max(px_m.size, 1)
+        x, y, th, near = point_to_line(
+            self.occupied,
+            self.sum_x,
+            self.sum_y,
+            self.hits,
+            px_m / res,
+            py_m / res,
+            x0,
+            y0,
+            pose[2],
+            iterations,
+            max_gap_cells,
+            (res / point_sigma_m) ** 2,
+            prior,
+        )
+        return (
+            (x + self.i0) * res,
+            (y + self.j0) * res,
+            math.atan2(math.sin(th), math.cos(th)),
+        ), near / max(px_m.size, 1)
 
-    def information(self, px_m: np.ndarray, py_m: np.ndarray, pose: tuple[float, float, float],
-                    max_gap_cells: float = 2.0) -> np.ndarray:
+    def information(
+        self,
+        px_m: np.ndarray,
+        py_m: np.ndarray,
+        pose: tuple[float, float, float],
+        max_gap_cells: float = 2.0,
+    ) -> np.ndarray:
         """line_information of the points at pose, in metres and radians: (3, 3)."""
         res = self.res
-        H = line_information(self.occupied, self.sum_x, self.sum_y, self.hits, px_m / res,
-                             py_m / res, pose[0] / res - self.i0, pose[1] / res - self.j0,
-                             pose[2], max_gap_cells)
+        H = line_information(
+            self.occupied,
+            self.sum_x,
+            self.sum_y,
+            self.hits,
+            px_m / res,
+            py_m / res,
+            pose[0] / res - self.i0,
+            pose[1] / res - self.j0,
+            pose[2],
+            max_gap_cells,
+        )
         scale = np.array([1 / res, 1 / res, 1.0])  # d(cells)/d(m) of x and y
         return H * np.outer(scale, scale)
 
@@ -476,6 +557,7 @@ def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
     """Gaussian-blurred occupied indicator scaled so the centre line of a straight one-cell wall
     is 1 (clipped at 1): points on walls score about 1 and Gauss-Newton residuals vanish."""
     from scipy import ndimage  # here: see window_maxima
+
     field = ndimage.gaussian_filter(occupied.astype(np.float64), sigma_cells)
     return np.minimum(field * math.sqrt(2 * math.pi) * sigma_cells, 1.0)
 
@@ -554,8 +636,7 @@ def wall_lines(occupied, sum_x, sum_y, hits):
     return point_x, point_y, normal_x, normal_y
 
 
-def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: float
-               ) -> np.ndarray:
+def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: float) -> np.ndarray:
     """point_to_line's prior: hold (x, y, th) (cell units) with these weights per squared cell
     and per squared radian of offset."""
     return np.array((x, y, th, cells_weight, rad_weight))
@@ -613,8 +694,9 @@ def line_information(occupied, sum_x, sum_y, hits, px, py, x, y, th, max_gap):
 
 
 @njit(cache=True)
-def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, max_gap,
-                  point_weight, prior):
+def point_to_line(
+    occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, max_gap, point_weight, prior
+):
     """Gauss-Newton on sum point_weight * (n . (T p - q))^2 + the prior's pull (pose_prior:
     prior[3] x squared cell offset + prior[4] x squared angle offset from its pose): each scan
     point p, placed at pose (x, y, th), is paired with the nearest mean hit q of an occupied
@@ -645,8 +727,9 @@ def point_to_line(occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, ma
                 continue
             near += 1
             if not have_normal[qr, qc]:
-                normal_x[qr, qc], normal_y[qr, qc] = _cell_normal(occupied, sum_x, sum_y, hits,
-                                                                  qr, qc)
+                normal_x[qr, qc], normal_y[qr, qc] = _cell_normal(
+                    occupied, sum_x, sum_y, hits, qr, qc
+                )
                 have_normal[qr, qc] = 1
             nx = normal_x[qr, qc]
             ny = normal_y[qr, qc]

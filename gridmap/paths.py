@@ -46,8 +46,9 @@ def obstacle_distance_m(occupied: np.ndarray, cell_m: float) -> np.ndarray:
     return distance_cells(occupied) * cell_m
 
 
-def coarse_obstacle_distance_m(occupied: np.ndarray, res_m: float, factor: int, max_m: float
-                               ) -> np.ndarray:
+def coarse_obstacle_distance_m(
+    occupied: np.ndarray, res_m: float, factor: int, max_m: float
+) -> np.ndarray:
     """Distance [m] from each coarse cell's centre (blocks of factor x factor cells, the array
     padded as coarsen_classes pads it) to the nearest occupied fine cell's centre, inf beyond
     max_m. Measured on the fine cells, so coarsening does not widen obstacles: a coarse cell
@@ -81,9 +82,17 @@ def _stamp_coarse_distances(rows, cols, factor, res_m, max_m, out):
                     out[R, C] = d
 
 
-def traversal_costs(classes: np.ndarray, res_m: float, factor: int, robot_radius_m: float,
-                    inflation_m: float, unknown_cost: float, inflated_cost: float = 8.0,
-                    near_wall_m: float = 0.6, near_wall_cost: float = 2.0) -> np.ndarray:
+def traversal_costs(
+    classes: np.ndarray,
+    res_m: float,
+    factor: int,
+    robot_radius_m: float,
+    inflation_m: float,
+    unknown_cost: float,
+    inflated_cost: float = 8.0,
+    near_wall_m: float = 0.6,
+    near_wall_cost: float = 2.0,
+) -> np.ndarray:
     """Cost per coarse cell entered (blocks of factor x factor cells of res_m), from a class map.
 
     inf where the robot would touch an obstacle (its centre within robot_radius_m plus half a
@@ -98,18 +107,37 @@ def traversal_costs(classes: np.ndarray, res_m: float, factor: int, robot_radius
     """
     lethal_m = robot_radius_m + 0.5 * res_m
     # Only distances up to the widest band below matter; farther cells cost 1 either way.
-    dist_m = coarse_obstacle_distance_m(classes == OCCUPIED, res_m, factor,
-                                        max(near_wall_m, inflation_m, lethal_m))
+    dist_m = coarse_obstacle_distance_m(
+        classes == OCCUPIED, res_m, factor, max(near_wall_m, inflation_m, lethal_m)
+    )
     coarse = coarsen_classes(classes, factor)
     cost = np.empty(coarse.shape, dtype=np.float64)
-    _costs(coarse, dist_m, near_wall_m, near_wall_cost, inflation_m, inflated_cost,
-           unknown_cost, lethal_m, cost)
+    _costs(
+        coarse,
+        dist_m,
+        near_wall_m,
+        near_wall_cost,
+        inflation_m,
+        inflated_cost,
+        unknown_cost,
+        lethal_m,
+        cost,
+    )
     return cost
 
 
 @njit(cache=True)
-def _costs(classes, dist_m, near_wall_m, near_wall_cost, inflation_m, inflated_cost,
-           unknown_cost, lethal_m, cost):
+def _costs(
+    classes,
+    dist_m,
+    near_wall_m,
+    near_wall_cost,
+    inflation_m,
+    inflated_cost,
+    unknown_cost,
+    lethal_m,
+    cost,
+):
     """traversal_costs' rule cell by cell (one pass; the same float operations in the same
     order as the array version it replaced, so the same costs)."""
     h, w = classes.shape
@@ -229,8 +257,9 @@ def _dijkstra(cost, start, goal, dist, parent):
     return dist
 
 
-def shortest_costs(cost: np.ndarray, start_rc: tuple[int, int],
-                   goal_rc: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def shortest_costs(
+    cost: np.ndarray, start_rc: tuple[int, int], goal_rc: tuple[int, int] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Path cost (in cell units) from start to every cell, or until goal is settled (then
     unsettled cells hold upper bounds or inf). Costs to many cells: costs_to_targets.
 
@@ -257,8 +286,9 @@ def shortest_costs(cost: np.ndarray, start_rc: tuple[int, int],
 MAX_BUCKETS = 1 << 20  # costs_to_targets' bucket ring; traversal costs need a few dozen
 
 
-def costs_to_targets(cost: np.ndarray, start_rc: tuple[int, int], targets: np.ndarray
-                     ) -> np.ndarray:
+def costs_to_targets(
+    cost: np.ndarray, start_rc: tuple[int, int], targets: np.ndarray
+) -> np.ndarray:
     """Path cost (in cell units) from start to every cell of the (H, W) bool mask targets:
     the same values as shortest_costs gives there, bit for bit, faster.
 
@@ -289,8 +319,14 @@ def costs_to_targets(cost: np.ndarray, start_rc: tuple[int, int], targets: np.nd
     n_buckets = 1 << (int(math.ceil(1.5 * finite.max())) + 2).bit_length()
     if n_buckets > MAX_BUCKETS:  # costs in the millions: the heap, with the same bits
         return shortest_costs(cost, start_rc)[0]
-    dist = _dial(padded.ravel(), w + 2, (start_rc[0] + 1) * (w + 2) + start_rc[1] + 1,
-                 flags.ravel(), int(flags.sum()), n_buckets)
+    dist = _dial(
+        padded.ravel(),
+        w + 2,
+        (start_rc[0] + 1) * (w + 2) + start_rc[1] + 1,
+        flags.ravel(),
+        int(flags.sum()),
+        n_buckets,
+    )
     return dist.reshape(h + 2, w + 2)[1:-1, 1:-1].copy()
 
 
@@ -308,8 +344,21 @@ def _dial(cost, w, start, targets, n_targets, n_buckets):
     entry_next = np.empty(cap, dtype=np.int64)
     offsets = np.array((-w - 1, -w, -w + 1, -1, 1, w - 1, w, w + 1))
     # step * 0.5 of _dijkstra's expression, for the diagonal and the straight neighbours
-    half_step = np.array((1.4142135623730951, 1.0, 1.4142135623730951, 1.0, 1.0,
-                          1.4142135623730951, 1.0, 1.4142135623730951)) * 0.5
+    half_step = (
+        np.array(
+            (
+                1.4142135623730951,
+                1.0,
+                1.4142135623730951,
+                1.0,
+                1.0,
+                1.4142135623730951,
+                1.0,
+                1.4142135623730951,
+            )
+        )
+        * 0.5
+    )
     dist[start] = 0.0
     entry_cell[0], entry_key[0], entry_next[0] = start, 0.0, -1
     head[0] = 0

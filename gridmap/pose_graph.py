@@ -13,10 +13,17 @@ import numpy as np
 from fleetmap.gridmap.transform import Pose2, wrap_angle
 
 
-def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: np.ndarray,
-                        w_xy: np.ndarray, w_th: np.ndarray, huber_sigmas: float,
-                        max_iterations: int, information: dict[int, np.ndarray] | None = None
-                        ) -> list[Pose2]:
+def optimise_pose_graph(
+    poses: list[Pose2],
+    ei: np.ndarray,
+    ej: np.ndarray,
+    z: np.ndarray,
+    w_xy: np.ndarray,
+    w_th: np.ndarray,
+    huber_sigmas: float,
+    max_iterations: int,
+    information: dict[int, np.ndarray] | None = None,
+) -> list[Pose2]:
     """The poses that best fit the edges, from poses as the first guess, pose 0 held fixed.
 
     Edge e says pose ej[e] is z[e] (x, y [m], angle [rad]) in the frame of pose ei[e], with
@@ -35,22 +42,28 @@ def optimise_pose_graph(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: n
     if edges and (min(ei.min(), ej.min()) < 0 or max(ei.max(), ej.max()) >= n):
         raise ValueError(f"edge ends outside the {n} poses")
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*poses[0]),
-                                     gtsam.noiseModel.Constrained.All(3)))
+    graph.add(
+        gtsam.PriorFactorPose2(0, gtsam.Pose2(*poses[0]), gtsam.noiseModel.Constrained.All(3))
+    )
     huber = gtsam.noiseModel.mEstimator.Huber.Create(huber_sigmas)
     noises: dict[tuple[float, float], object] = {}  # one model per weights: most edges share
     information = information or {}
-    for e, (a, b, zz, wx, wt) in enumerate(zip(ei.tolist(), ej.tolist(), z.tolist(),
-                                               w_xy.tolist(), w_th.tolist(), strict=True)):
+    for e, (a, b, zz, wx, wt) in enumerate(
+        zip(ei.tolist(), ej.tolist(), z.tolist(), w_xy.tolist(), w_th.tolist(), strict=True)
+    ):
         if e in information:
             shaped = gtsam.noiseModel.Gaussian.Information(np.asarray(information[e], float))
-            graph.add(gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(*zz),
-                                               gtsam.noiseModel.Robust.Create(huber, shaped)))
+            graph.add(
+                gtsam.BetweenFactorPose2(
+                    a, b, gtsam.Pose2(*zz), gtsam.noiseModel.Robust.Create(huber, shaped)
+                )
+            )
             continue
         noise = noises.get((wx, wt))
         if noise is None:
             noise = noises[wx, wt] = gtsam.noiseModel.Robust.Create(
-                huber, gtsam.noiseModel.Diagonal.Sigmas(np.array([1 / wx, 1 / wx, 1 / wt])))
+                huber, gtsam.noiseModel.Diagonal.Sigmas(np.array([1 / wx, 1 / wx, 1 / wt]))
+            )
         graph.add(gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(*zz), noise))
     guess = gtsam.Values()
     for k, p in enumerate(poses):

@@ -33,9 +33,27 @@ def _update_cell(value, misses, known, dirty, r, c, d_value, d_misses, lo, hi):
 
 
 @njit(cache=True)
-def _integrate_scan(value, misses, known, dirty, stamp, scan_id, fx, fy, yaw, ranges, angles,
-                    max_range_cells, no_return_cells, hit_value, pass_value, hit_misses,
-                    pass_misses, lo, hi):
+def _integrate_scan(
+    value,
+    misses,
+    known,
+    dirty,
+    stamp,
+    scan_id,
+    fx,
+    fy,
+    yaw,
+    ranges,
+    angles,
+    max_range_cells,
+    no_return_cells,
+    hit_value,
+    pass_value,
+    hit_misses,
+    pass_misses,
+    lo,
+    hi,
+):
     """Apply one scan; each cell at most once, hits win over passes. Returns cells updated.
 
     fx, fy: sensor position in array cell units (column, row as floats); ranges in cells.
@@ -124,9 +142,17 @@ class ScanIntegrator:
         self._no_misses = np.zeros((1, 1), dtype=np.int16)
         self.scan_id = 0
 
-    def integrate(self, grid: Grid, x_m: float, y_m: float, yaw_rad: float, ranges_m: np.ndarray,
-                  angles_rad: np.ndarray, max_range_m: float,
-                  no_return_m: float | None = None) -> int:
+    def integrate(
+        self,
+        grid: Grid,
+        x_m: float,
+        y_m: float,
+        yaw_rad: float,
+        ranges_m: np.ndarray,
+        angles_rad: np.ndarray,
+        max_range_m: float,
+        no_return_m: float | None = None,
+    ) -> int:
         """Integrate one scan taken at sensor pose (x, y, yaw) in the grid's frame.
 
         Parameters
@@ -146,8 +172,9 @@ class ScanIntegrator:
         ranges_m = np.ascontiguousarray(ranges_m, dtype=np.float64)
         angles_rad = np.ascontiguousarray(angles_rad, dtype=np.float64)
         if ranges_m.shape != angles_rad.shape or ranges_m.ndim != 1:
-            raise ValueError(f"ranges {ranges_m.shape} and angles {angles_rad.shape} must be "
-                             "equal 1-D shapes")
+            raise ValueError(
+                f"ranges {ranges_m.shape} and angles {angles_rad.shape} must be equal 1-D shapes"
+            )
         if not (max_range_m > 0 and math.isfinite(max_range_m)):
             raise ValueError(f"max_range_m must be positive and finite, got {max_range_m}")
         no_return_m = max_range_m if no_return_m is None else min(no_return_m, max_range_m)
@@ -160,11 +187,29 @@ class ScanIntegrator:
         self.scan_id += 1
         m = self.model
         misses = grid["misses"] if m.has_misses else self._no_misses
-        return int(_integrate_scan(
-            grid["value"], misses, grid["known"], grid["dirty"], grid["stamp"], self.scan_id,
-            x_m * inv - grid.i0, y_m * inv - grid.j0, yaw_rad, ranges_m * inv, angles_rad,
-            max_range_m * inv, no_return_m * inv, m.hit_value, m.pass_value, m.hit_misses,
-            m.pass_misses, m.lo, m.hi))
+        return int(
+            _integrate_scan(
+                grid["value"],
+                misses,
+                grid["known"],
+                grid["dirty"],
+                grid["stamp"],
+                self.scan_id,
+                x_m * inv - grid.i0,
+                y_m * inv - grid.j0,
+                yaw_rad,
+                ranges_m * inv,
+                angles_rad,
+                max_range_m * inv,
+                no_return_m * inv,
+                m.hit_value,
+                m.pass_value,
+                m.hit_misses,
+                m.pass_misses,
+                m.lo,
+                m.hi,
+            )
+        )
 
 
 @njit(cache=True)

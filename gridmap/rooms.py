@@ -27,21 +27,24 @@ class RoomMap:
 
     def __init__(self, classes: np.ndarray, res_m: float, passage_width_m: float):
         if not (res_m > 0 and passage_width_m > 0):
-            raise ValueError(f"res_m and passage_width_m must be positive, got {res_m!r}, "
-                             f"{passage_width_m!r}")
+            raise ValueError(
+                f"res_m and passage_width_m must be positive, got {res_m!r}, {passage_width_m!r}"
+            )
         self.classes = classes
         self.half_width_cells = passage_width_m / 2 / res_m
         occupied = classes == OCCUPIED
         if occupied.any():
             clearance, self._nearest_wall = ndimage.distance_transform_edt(
-                ~occupied, return_indices=True)
+                ~occupied, return_indices=True
+            )
         else:
             clearance, self._nearest_wall = np.full(classes.shape, np.inf), None
         core = (classes == FREE) & (clearance > self.half_width_cells)
         labels, self.n_rooms = ndimage.label(core, structure=_EIGHT)
         self.labels = labels.astype(np.int32)
         self._core_gap, self._nearest_core = ndimage.distance_transform_edt(
-            ~core, return_indices=True)
+            ~core, return_indices=True
+        )
 
     def in_passage(self, r: int, c: int) -> bool:
         """True when cell (r, c) lies between two obstacles less than a passage width apart:
@@ -75,8 +78,7 @@ class RoomMap:
         return int(self.labels[self._nearest_core[0, r, c], self._nearest_core[1, r, c]])
 
 
-def frontier_rooms(rooms: RoomMap, frontier_rc: list[tuple[np.ndarray, np.ndarray]]
-                   ) -> list[int]:
+def frontier_rooms(rooms: RoomMap, frontier_rc: list[tuple[np.ndarray, np.ndarray]]) -> list[int]:
     """The room of each frontier; frontiers in no room (0) get a room of their own each,
     numbered from rooms.n_rooms + 1 in frontier order."""
     out = []

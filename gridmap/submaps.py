@@ -20,8 +20,25 @@ from fleetmap.gridmap.warp import box_in_frame, source_cell
 
 
 @njit(cache=True)
-def _add_warped(src_value, src_known, src_i0, src_j0, acc, known, dst_i0, dst_j0, r0, r1, c0,
-                c1, cos_t, sin_t, tx, ty, res):
+def _add_warped(
+    src_value,
+    src_known,
+    src_i0,
+    src_j0,
+    acc,
+    known,
+    dst_i0,
+    dst_j0,
+    r0,
+    r1,
+    c0,
+    c1,
+    cos_t,
+    sin_t,
+    tx,
+    ty,
+    res,
+):
     """acc[r0:r1, c0:c1] += src sampled at T_src_dst * (each destination cell centre)."""
     h, w = src_value.shape
     inv = 1.0 / res
@@ -39,16 +56,26 @@ def finished(grid: Grid) -> Grid:
     known cells only (a third of the bytes of a growing robot grid, and a smaller window)."""
     box = nonzero_box(grid["known"])
     if box is None:
-        return Grid.of_arrays(grid.spec, grid.i0, grid.j0,
-                              value=np.zeros((0, 0), np.int16), known=np.zeros((0, 0), np.uint8))
+        return Grid.of_arrays(
+            grid.spec,
+            grid.i0,
+            grid.j0,
+            value=np.zeros((0, 0), np.int16),
+            known=np.zeros((0, 0), np.uint8),
+        )
     r0, r1, c0, c1 = box
-    return Grid.of_arrays(grid.spec, grid.i0 + c0, grid.j0 + r0,
-                          value=grid["value"][r0:r1, c0:c1].copy(),
-                          known=grid["known"][r0:r1, c0:c1].copy())
+    return Grid.of_arrays(
+        grid.spec,
+        grid.i0 + c0,
+        grid.j0 + r0,
+        value=grid["value"][r0:r1, c0:c1].copy(),
+        known=grid["known"][r0:r1, c0:c1].copy(),
+    )
 
 
-def render(submaps: list[Grid], poses: list[Pose2], spec: GridSpec, model: CellModel,
-           sent: bool = False) -> Grid:
+def render(
+    submaps: list[Grid], poses: list[Pose2], spec: GridSpec, model: CellModel, sent: bool = False
+) -> Grid:
     """The robot grid (gridmap.grid.robot_grid) of the submaps placed at poses (each submap's
     frame in the robot's frame) on spec's lattice: values summed, then clamped to the model's
     range. Only the log-odds channels: a counting model's misses are not submapped."""
@@ -65,14 +92,34 @@ def render(submaps: list[Grid], poses: list[Pose2], spec: GridSpec, model: CellM
             boxes.append((g, pose, box_in_frame(pose, res, g.i0, g.j0, g.i0 + w, g.j0 + h)))
     if not boxes:
         return out
-    out.ensure(min(b[0] for *_, b in boxes), min(b[1] for *_, b in boxes),
-               max(b[2] for *_, b in boxes), max(b[3] for *_, b in boxes))
+    out.ensure(
+        min(b[0] for *_, b in boxes),
+        min(b[1] for *_, b in boxes),
+        max(b[2] for *_, b in boxes),
+        max(b[3] for *_, b in boxes),
+    )
     acc = np.zeros(out.shape, np.int32)
     known = out["known"]
     for g, pose, (i0, j0, i1, j1) in boxes:
         tx, ty, t = invert(pose)
-        _add_warped(g["value"], g["known"], g.i0, g.j0, acc, known, out.i0, out.j0,
-                    j0 - out.j0, j1 - out.j0, i0 - out.i0, i1 - out.i0, math.cos(t),
-                    math.sin(t), tx, ty, res)
+        _add_warped(
+            g["value"],
+            g["known"],
+            g.i0,
+            g.j0,
+            acc,
+            known,
+            out.i0,
+            out.j0,
+            j0 - out.j0,
+            j1 - out.j0,
+            i0 - out.i0,
+            i1 - out.i0,
+            math.cos(t),
+            math.sin(t),
+            tx,
+            ty,
+            res,
+        )
     out["value"][:] = np.clip(acc, model.lo, model.hi)
     return out

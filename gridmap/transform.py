@@ -13,8 +13,11 @@ def compose(T_a_b: Pose2, T_b_c: Pose2) -> Pose2:
     """T_a_c = T_a_b * T_b_c."""
     x, y, t = T_a_b
     c, s = math.cos(t), math.sin(t)
-    return (x + c * T_b_c[0] - s * T_b_c[1], y + s * T_b_c[0] + c * T_b_c[1],
-            wrap_angle(t + T_b_c[2]))
+    return (
+        x + c * T_b_c[0] - s * T_b_c[1],
+        y + s * T_b_c[0] + c * T_b_c[1],
+        wrap_angle(t + T_b_c[2]),
+    )
 
 
 def invert(T_a_b: Pose2) -> Pose2:
@@ -44,5 +47,7 @@ def wrap_angles(a: np.ndarray) -> np.ndarray:
 
 def moved_apart(a: Pose2, b: Pose2, distance_m: float, angle_rad: float) -> bool:
     """Whether pose b lies distance_m or more from pose a, or is turned angle_rad or more."""
-    return math.hypot(b[0] - a[0], b[1] - a[1]) >= distance_m or \
-        abs(wrap_angle(b[2] - a[2])) >= angle_rad
+    return (
+        math.hypot(b[0] - a[0], b[1] - a[1]) >= distance_m
+        or abs(wrap_angle(b[2] - a[2])) >= angle_rad
+    )

@@ -43,8 +43,19 @@ def warm_kernels() -> None:
     patch = extract_dirty(grid, 1000)
     layer = layer_grid(spec)
     if patch is not None:
-        apply_patch(layer, CellPatch(patch.i_min, patch.j_min, patch.width, patch.height,
-                                     patch.index, patch.value, patch.known), 0)
+        apply_patch(
+            layer,
+            CellPatch(
+                patch.i_min,
+                patch.j_min,
+                patch.width,
+                patch.height,
+                patch.index,
+                patch.value,
+                patch.known,
+            ),
+            0,
+        )
     lo = np.zeros((4, 4), np.int16)
     kn = np.zeros((4, 4), np.uint8)
     warp_box(layer, (0.1, 0.0, 0.5), lo, kn, 0, 0, (0, 4), (0, 4))
@@ -65,17 +76,54 @@ def warm_kernels() -> None:
     # Windows of the scan matcher's reference map: views, so numba's non-contiguous versions.
     window = np.s_[1:7, 1:7]
     hits = np.zeros((8, 8), np.int32)
-    point_to_line(occupied[window].copy(), sums[window], sums[window], hits[window], pts, pts,
-                  4.0, 4.0, 0.0, 1, 2.0, 1.0, pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
+    point_to_line(
+        occupied[window].copy(),
+        sums[window],
+        sums[window],
+        hits[window],
+        pts,
+        pts,
+        4.0,
+        4.0,
+        0.0,
+        1,
+        2.0,
+        1.0,
+        pose_prior(4.0, 4.0, 0.0, 1.0, 0.0),
+    )
     # ... and a loop closer's submaps (PointsField.refine and .information): whole arrays.
-    point_to_line(occupied, sums, sums, hits, pts, pts, 4.0, 4.0, 0.0, 1, 2.0, 1.0,
-                  pose_prior(4.0, 4.0, 0.0, 1.0, 0.0))
+    point_to_line(
+        occupied,
+        sums,
+        sums,
+        hits,
+        pts,
+        pts,
+        4.0,
+        4.0,
+        0.0,
+        1,
+        2.0,
+        1.0,
+        pose_prior(4.0, 4.0, 0.0, 1.0, 0.0),
+    )
     line_information(occupied, sums, sums, hits, pts, pts, 4.0, 4.0, 0.0, 2.0)
     # Maxima of window_maxima's shape and type, not from it: it imports scipy.ndimage, which
     # costs a node that never matches wide windows 0.5 s of start-up.
-    rotated, bounds = volume_bounds(np.zeros((8 + BLOCK_REACH, 8 + BLOCK_REACH)), pts, pts,
-                                    4.0, 4.0, 0.0, 1, 1, 0.01)
-    volume_search(field, np.zeros((8 + SUBBLOCK_REACH, 8 + SUBBLOCK_REACH)), rotated, bounds,
-                  4.0, 4.0, 1, 1, 1.0, np.ones((3, 3, 3), bool))
+    rotated, bounds = volume_bounds(
+        np.zeros((8 + BLOCK_REACH, 8 + BLOCK_REACH)), pts, pts, 4.0, 4.0, 0.0, 1, 1, 0.01
+    )
+    volume_search(
+        field,
+        np.zeros((8 + SUBBLOCK_REACH, 8 + SUBBLOCK_REACH)),
+        rotated,
+        bounds,
+        4.0,
+        4.0,
+        1,
+        1,
+        1.0,
+        np.ones((3, 3, 3), bool),
+    )
     view_coverage(classes, (32, 32), np.array([33]), np.array([33]), 4.0)
     GainMap(classes, 2).gain((32, 32))

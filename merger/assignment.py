@@ -64,8 +64,7 @@ class AssignmentProblem:
 
     def cell_of(self, xy: tuple[float, float]) -> tuple[int, int]:
         """The (row, col) of classes holding point xy (global frame) [m]."""
-        return (math.floor(xy[1] / self.res_m - self.j0),
-                math.floor(xy[0] / self.res_m - self.i0))
+        return (math.floor(xy[1] / self.res_m - self.j0), math.floor(xy[0] / self.res_m - self.i0))
 
     def robots(self) -> list[str]:
         """Robots with at least one candidate, sorted (the tie-break order of every strategy)."""
@@ -77,10 +76,18 @@ class AssignmentProblem:
         return cur is not None and math.dist(cur, cand.target_xy) < within_m
 
 
-def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
-                        robots_xy: dict[str, tuple[float, float]], min_cells: int, factor: int,
-                        robot_radius_m: float, inflation_m: float, unknown_cost: float
-                        ) -> tuple[list, dict[str, list[Candidate]]]:
+def frontier_candidates(
+    classes: np.ndarray,
+    i0: int,
+    j0: int,
+    res_m: float,
+    robots_xy: dict[str, tuple[float, float]],
+    min_cells: int,
+    factor: int,
+    robot_radius_m: float,
+    inflation_m: float,
+    unknown_cost: float,
+) -> tuple[list, dict[str, list[Candidate]]]:
     """Frontier clusters of the global class map and, per robot, the reachable ones.
 
     classes : (H, W) uint8 global classes; array cell (0, 0) is lattice (i0, j0).
@@ -100,8 +107,10 @@ def frontier_candidates(classes: np.ndarray, i0: int, j0: int, res_m: float,
         c = int(math.floor((x / res_m - i0) / factor))
         if 0 <= r < h and 0 <= c < w:
             starts[robot] = (r, c)
-    searches = {robot: _path_pool.submit(costs_to_targets, cost, rc, targets)
-                for robot, rc in starts.items()}
+    searches = {
+        robot: _path_pool.submit(costs_to_targets, cost, rc, targets)
+        for robot, rc in starts.items()
+    }
     out: dict[str, list[Candidate]] = {}
     for robot in robots_xy:
         if robot not in searches:

@@ -63,8 +63,14 @@ class _PairState:
 class MergeGraph:
     """Clusters of aligned robots and their fused maps."""
 
-    def __init__(self, robots: list[str], spec: GridSpec, config: MergerConfig,
-                 known: dict[str, Pose2] | None, model: CellModel = LOGODDS_MODEL):
+    def __init__(
+        self,
+        robots: list[str],
+        spec: GridSpec,
+        config: MergerConfig,
+        known: dict[str, Pose2] | None,
+        model: CellModel = LOGODDS_MODEL,
+    ):
         self.robots = list(robots)
         self.spec = spec
         self.config = config
@@ -73,8 +79,7 @@ class MergeGraph:
             self.clusters.append(Cluster(robots[0], dict(known), Fusion(spec, robots, model)))
         else:
             for r in robots:
-                self.clusters.append(Cluster(r, {r: (0.0, 0.0, 0.0)},
-                                             Fusion(spec, robots, model)))
+                self.clusters.append(Cluster(r, {r: (0.0, 0.0, 0.0)}, Fusion(spec, robots, model)))
         for c in self.clusters:
             for r, T in c.members.items():
                 c.fusion.alignments[r] = T
@@ -107,7 +112,7 @@ class MergeGraph:
         order = {r: k for k, r in enumerate(self.robots)}
         clusters = sorted(self.clusters, key=lambda c: order[c.anchor])
         for a_idx, a in enumerate(clusters):
-            for b in clusters[a_idx + 1:]:
+            for b in clusters[a_idx + 1 :]:
                 if a in self.clusters and b in self.clusters:
                     self._attempt(time_s, a, b, layers)
 
@@ -116,10 +121,11 @@ class MergeGraph:
         va, ka = a.fusion.values()
         vb, kb = b.fusion.values()
         ga, gb = a.fusion.grid, b.fusion.grid
-        match = gated_match(Grid.of_arrays(self.spec, ga.i0, ga.j0, value=va,
-                                           known=ka.astype(np.uint8)),
-                            Grid.of_arrays(self.spec, gb.i0, gb.j0, value=vb,
-                                           known=kb.astype(np.uint8)), c)
+        match = gated_match(
+            Grid.of_arrays(self.spec, ga.i0, ga.j0, value=va, known=ka.astype(np.uint8)),
+            Grid.of_arrays(self.spec, gb.i0, gb.j0, value=vb, known=kb.astype(np.uint8)),
+            c,
+        )
         if match is None:
             return  # too little mapped yet: no attempt
         self.alignment_work += match.work
@@ -137,15 +143,23 @@ class MergeGraph:
             self.rejected_by["vetoed"] = self.rejected_by.get("vetoed", 0) + 1
             state.estimates.clear()
             return
-        if state.estimates and not _close(state.estimates[-1], T, c.align_consistent_m,
-                                          c.align_consistent_rad):
+        if state.estimates and not _close(
+            state.estimates[-1], T, c.align_consistent_m, c.align_consistent_rad
+        ):
             state.estimates.clear()
         state.estimates.append(T)
         if len(state.estimates) >= c.align_consistent_needed:
             self._merge(time_s, a, b, T, match.found.score, layers)
 
-    def _merge(self, time_s: float, a: Cluster, b: Cluster, T_a_b: Pose2, score: float,
-               layers: dict[str, Grid]) -> None:
+    def _merge(
+        self,
+        time_s: float,
+        a: Cluster,
+        b: Cluster,
+        T_a_b: Pose2,
+        score: float,
+        layers: dict[str, Grid],
+    ) -> None:
         for r, T_b_r in b.members.items():
             T = compose(T_a_b, T_b_r)
             a.members[r] = T
@@ -154,9 +168,17 @@ class MergeGraph:
             self.first_merge_s.setdefault(r, time_s)
         self.first_merge_s.setdefault(a.anchor, time_s)
         self.clusters.remove(b)
-        self.merges.append(MergeRecord(time_s, a.anchor, b.anchor, T_a_b, score,
-                                       tuple(sorted(b.members)),
-                                       tuple(sorted(r for r in a.members if r not in b.members))))
+        self.merges.append(
+            MergeRecord(
+                time_s,
+                a.anchor,
+                b.anchor,
+                T_a_b,
+                score,
+                tuple(sorted(b.members)),
+                tuple(sorted(r for r in a.members if r not in b.members)),
+            )
+        )
         self.pairs = {k: v for k, v in self.pairs.items() if b.anchor not in k}
 
     # --- undoing merges ----------------------------------------------------------------
@@ -173,9 +195,13 @@ class MergeGraph:
         undone: list[UndoRecord] = []
         while (undo := self._first_disagreeing(time_s)) is not None:
             cl = self.cluster_of(undo.merge.source)
-            self._split(cl, [r for r in undo.merge.members if r in cl.members],
-                        undo.merge.source,
-                        [r for r in undo.merge.target_members if r in cl.members], layers)
+            self._split(
+                cl,
+                [r for r in undo.merge.members if r in cl.members],
+                undo.merge.source,
+                [r for r in undo.merge.target_members if r in cl.members],
+                layers,
+            )
             self.undone.append(undo)
             undone.append(undo)
         return undone
@@ -192,8 +218,14 @@ class MergeGraph:
                 return UndoRecord(time_s, rec, conflicts)
         return None
 
-    def _split(self, cl: Cluster, group: list[str], anchor: str, against: list[str],
-               layers: dict[str, Grid]) -> None:
+    def _split(
+        self,
+        cl: Cluster,
+        group: list[str],
+        anchor: str,
+        against: list[str],
+        layers: dict[str, Grid],
+    ) -> None:
         """Take group out of cl as a cluster of its own, in anchor's frame; its poses against
         the robots of against are vetoed."""
         T_anchor_cl = invert(cl.members[anchor])
@@ -216,8 +248,7 @@ class MergeGraph:
         if len(cl.members) == 1:
             self.first_merge_s.pop(cl.anchor, None)
         self.clusters.append(new)
-        self.pairs = {k: v for k, v in self.pairs.items()
-                      if cl.anchor not in k and anchor not in k}
+        self.pairs = {k: v for k, v in self.pairs.items() if cl.anchor not in k and anchor not in k}
 
     def _vetoed(self, a: Cluster, b: Cluster, T_a_b: Pose2) -> bool:
         """True when T_a_b places a robot of b where an undone merge had it against one of a
@@ -254,11 +285,14 @@ class MergeGraph:
                 T_old = cl.members[r]
                 T_new = refine(T_old, occ_r, layer.i0, layer.j0, occ_rest, g.i0, g.j0, res)
                 d = compose(invert(T_old), T_new)
-                if math.hypot(d[0], d[1]) > c.refine_max_change_m or \
-                        abs(d[2]) > c.refine_max_change_rad:
+                if (
+                    math.hypot(d[0], d[1]) > c.refine_max_change_m
+                    or abs(d[2]) > c.refine_max_change_rad
+                ):
                     continue  # a jump is not a refinement: keep the committed alignment
-                if not _close(cl.committed.get(r, T_new), T_new, c.align_consistent_m,
-                              c.align_consistent_rad):
+                if not _close(
+                    cl.committed.get(r, T_new), T_new, c.align_consistent_m, c.align_consistent_rad
+                ):
                     continue
                 if math.hypot(d[0], d[1]) > 0.005 or abs(d[2]) > 0.0005:
                     cl.members[r] = T_new
@@ -291,26 +325,44 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
     if occ_t.sum() < c.align_min_occupied or occ_s.sum() < c.align_min_occupied:
         return None
     res = target.spec.resolution_m
-    found = align(occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res,
-                  min_score=c.align_min_score, min_margin=c.align_min_margin,
-                  budget=c.align_budget)
-    reason = ("budget" if found.exhausted else "score" if found.score < c.align_min_score
-              else "margin" if found.second_score is not None else "")
+    found = align(
+        occ_s,
+        source.i0,
+        source.j0,
+        occ_t,
+        target.i0,
+        target.j0,
+        res,
+        min_score=c.align_min_score,
+        min_margin=c.align_min_margin,
+        budget=c.align_budget,
+    )
+    reason = (
+        "budget"
+        if found.exhausted
+        else "score"
+        if found.score < c.align_min_score
+        else "margin"
+        if found.second_score is not None
+        else ""
+    )
     T, conflicts = found.T, None
     if not reason:
         T = refine(found.T, occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
         agrees, conflicts = _agreement(target, source, T, c)
         reason = "" if agrees else "agreement"
     if not reason:
-        amb = overlap_ambiguity(T, occ_s, source.i0, source.j0, occ_t, target["known"],
-                                target.i0, target.j0, res)
+        amb = overlap_ambiguity(
+            T, occ_s, source.i0, source.j0, occ_t, target["known"], target.i0, target.j0, res
+        )
         if amb.rival_score is not None and amb.rival_score >= amb.score - c.align_min_margin:
             reason = "ambiguous"
     return Match(T, reason, found, found.work, conflicts)
 
 
-def _agreement(target: Grid, source: Grid, T: Pose2, c: MergerConfig
-               ) -> tuple[bool, tuple[float, float] | None]:
+def _agreement(
+    target: Grid, source: Grid, T: Pose2, c: MergerConfig
+) -> tuple[bool, tuple[float, float] | None]:
     """Gate: enough overlap, and occupied and free cells of source agree with target there.
 
     Returns (agrees, (occupied conflict share, free conflict share) or None without overlap).
@@ -323,8 +375,9 @@ def _agreement(target: Grid, source: Grid, T: Pose2, c: MergerConfig
     return conflicts is not None and _agrees(conflicts, c), conflicts
 
 
-def group_conflicts(fusion: Fusion, group: list[str], against: list[str], c: MergerConfig
-                    ) -> tuple[float, float] | None:
+def group_conflicts(
+    fusion: Fusion, group: list[str], against: list[str], c: MergerConfig
+) -> tuple[float, float] | None:
     """map_conflicts of the group's robots' layers (as source) against the layers of the
     robots against (as target), both as placed in the fusion's frame."""
     g = fusion.grid
@@ -340,9 +393,13 @@ def group_conflicts(fusion: Fusion, group: list[str], against: list[str], c: Mer
     return map_conflicts(*summed(against), *summed(group), c)
 
 
-def map_conflicts(target_value: np.ndarray, target_known: np.ndarray,
-                  source_value: np.ndarray, source_known: np.ndarray, c: MergerConfig
-                  ) -> tuple[float, float] | None:
+def map_conflicts(
+    target_value: np.ndarray,
+    target_known: np.ndarray,
+    source_value: np.ndarray,
+    source_known: np.ndarray,
+    c: MergerConfig,
+) -> tuple[float, float] | None:
     """(occupied conflict share, free conflict share) of source against target on one lattice,
     None when they overlap in fewer than align_min_overlap_cells.
 
@@ -361,13 +418,16 @@ def map_conflicts(target_value: np.ndarray, target_known: np.ndarray,
     firmly_free = (cls_a == FREE) & (target_value <= c.align_conflict_free_at)
     a_free_far = firmly_free & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
     a_occ_far = (cls_a == OCCUPIED) & ~ndimage.binary_dilation(cls_a == FREE, near)
-    return (float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
-            float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))))
+    return (
+        float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
+        float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))),
+    )
 
 
 def _agrees(conflicts: tuple[float, float], c: MergerConfig) -> bool:
-    return conflicts[0] <= c.align_max_occupied_conflict and \
-        conflicts[1] <= c.align_max_free_conflict
+    return (
+        conflicts[0] <= c.align_max_occupied_conflict and conflicts[1] <= c.align_max_free_conflict
+    )
 
 
 def _close(a: Pose2, b: Pose2, tol_m: float, tol_rad: float) -> bool:

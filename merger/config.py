@@ -50,15 +50,31 @@ class MergerConfig:
         if not is_known_strategy(self.strategy):
             known = ", ".join(sorted(available_strategies()))
             raise ValueError(f"merger.strategy must be one of {known}, got {self.strategy!r}")
-        for name in ("resolution_m", "assign_period_s", "map_period_s", "inflation_m",
-                     "discount_radius_m", "set_aside_radius_m", "gain_radius_m",
-                     "passage_width_m"):
+        for name in (
+            "resolution_m",
+            "assign_period_s",
+            "map_period_s",
+            "inflation_m",
+            "discount_radius_m",
+            "set_aside_radius_m",
+            "gain_radius_m",
+            "passage_width_m",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"merger.{name} must be positive, got {getattr(self, name)!r}")
-        if min(self.frontier_min_cells, self.planning_factor, self.end_after_rounds,
-               self.goal_flip_limit) < 1:
-            raise ValueError("merger.frontier_min_cells, planning_factor, end_after_rounds, "
-                             "goal_flip_limit must be >= 1")
+        if (
+            min(
+                self.frontier_min_cells,
+                self.planning_factor,
+                self.end_after_rounds,
+                self.goal_flip_limit,
+            )
+            < 1
+        ):
+            raise ValueError(
+                "merger.frontier_min_cells, planning_factor, end_after_rounds, "
+                "goal_flip_limit must be >= 1"
+            )
 
     def map_every_ticks(self, tick_s: float) -> int:
         """The merger publishes its map update on the ticks that are multiples of this."""

@@ -55,7 +55,7 @@ class Fusion:
         g = self.grid
         rows = (gj0 - g.j0, gj1 - g.j0)
         cols = (gi0 - g.i0, gi1 - g.i0)
-        sl = np.s_[rows[0]:rows[1], cols[0]:cols[1]]
+        sl = np.s_[rows[0] : rows[1], cols[0] : cols[1]]
         lo, kn = g[f"lo:{robot}"], g[f"kn:{robot}"]
         old_lo, old_kn = lo[sl].astype(np.int32), kn[sl].copy()
         warp_box(layer, T, lo, kn, g.i0, g.j0, rows, cols)
@@ -82,8 +82,9 @@ class Fusion:
         for name in ("lo", "kn", "mi") if self.model.has_misses else ("lo", "kn"):
             g[f"{name}:{robot}"][:] = 0
 
-    def _apply_difference(self, sl, d_lo: np.ndarray, d_kn: np.ndarray,
-                          d_mi: np.ndarray | None) -> None:
+    def _apply_difference(
+        self, sl, d_lo: np.ndarray, d_kn: np.ndarray, d_mi: np.ndarray | None
+    ) -> None:
         g = self.grid
         before = self._read(sl)
         g["sum"][sl] += d_lo
@@ -101,8 +102,7 @@ class Fusion:
         misses = m.clamp(g["msum"][sl]) if m.has_misses else None
         return m.clamp(g["sum"][sl]), g["nknown"][sl] > 0, misses
 
-    def values(self, box: tuple[int, int, int, int] | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+    def values(self, box: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Clamped global log-odds (H, W) int16 and known (H, W) bool of the window, or of its
         array rows r0:r1 and columns c0:c1 when box = (r0, r1, c0, c1) is given."""
         return self._read(self._slice(box))[:2]
@@ -110,11 +110,13 @@ class Fusion:
     def classes(self, box: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """The cell model's classes of the window (or of box, as in values)."""
         g, sl = self.grid, self._slice(box)  # classify clamps the sums itself
-        return self.model.classify(g["sum"][sl], g["nknown"][sl],
-                                   g["msum"][sl] if self.model.has_misses else None)
+        return self.model.classify(
+            g["sum"][sl], g["nknown"][sl], g["msum"][sl] if self.model.has_misses else None
+        )
 
-    def display(self, box: tuple[int, int, int, int] | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def display(
+        self, box: tuple[int, int, int, int] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """int8 log-odds units that classify as the model does (gridmap.cells), and known: what
         the map stream and the exported maps carry. For log-odds the clamped sums."""
         value, known, misses = self._read(self._slice(box))
@@ -122,4 +124,4 @@ class Fusion:
 
     @staticmethod
     def _slice(box: tuple[int, int, int, int] | None):
-        return np.s_[:, :] if box is None else np.s_[box[0]:box[1], box[2]:box[3]]
+        return np.s_[:, :] if box is None else np.s_[box[0] : box[1], box[2] : box[3]]

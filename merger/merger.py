@@ -38,8 +38,7 @@ UNREACHABLE_FOR_ALL = 2
 LIFT_AFTER_GROWTH = 1.1  # set-asides lifted again once the map has 10 % more known cells
 
 
-def known_box(nknown: np.ndarray, margin: int, align: int
-              ) -> tuple[int, int, int, int] | None:
+def known_box(nknown: np.ndarray, margin: int, align: int) -> tuple[int, int, int, int] | None:
     """(r0, r1, c0, c1) of the cells known to any robot plus margin cells, with r0 and c0
     multiples of align (so coarse planning cells stay where they were); None if none known."""
     box = nonzero_box(nknown)
@@ -77,19 +76,28 @@ class Merger:
         is then a grid the merger integrates them into.
     """
 
-    def __init__(self, robots: list[str], config: MergerConfig, tick_s: float,
-                 T_global_r: dict[str, Pose2] | None, model: CellModel = LOGODDS_MODEL,
-                 scans: bool = False):
+    def __init__(
+        self,
+        robots: list[str],
+        config: MergerConfig,
+        tick_s: float,
+        T_global_r: dict[str, Pose2] | None,
+        model: CellModel = LOGODDS_MODEL,
+        scans: bool = False,
+    ):
         if T_global_r is None and model is not LOGODDS_MODEL:
-            raise ValueError("unknown starts (map alignment) need the logodds cell model, "
-                             f"not {model.name}")
+            raise ValueError(
+                f"unknown starts (map alignment) need the logodds cell model, not {model.name}"
+            )
         self.robots = list(robots)
         self.config = config
         self.tick_s = tick_s
         self.model = model
         spec = GridSpec(config.resolution_m)
-        self.layers = {r: (robot_grid(spec, model.has_misses) if scans
-                           else layer_grid(spec, model.has_misses)) for r in robots}
+        self.layers = {
+            r: (robot_grid(spec, model.has_misses) if scans else layer_grid(spec, model.has_misses))
+            for r in robots
+        }
         self.integrators = {r: ScanIntegrator(model) for r in robots} if scans else {}
         self.graph = MergeGraph(self.robots, spec, config, T_global_r, model)
         self.known_starts = T_global_r is not None  # known alignments are never re-estimated
@@ -149,16 +157,19 @@ class Merger:
         if self.integrators:
             raise ValueError(f"a map delta of {d.robot}, but the run forwards scans")
         if (d.misses is not None) != self.model.has_misses:
-            raise ValueError(f"delta of {d.robot} {'has' if d.misses is not None else 'lacks'} "
-                             f"misses; the {self.model.name} cell model "
-                             f"{'needs' if self.model.has_misses else 'has'} none")
+            raise ValueError(
+                f"delta of {d.robot} {'has' if d.misses is not None else 'lacks'} "
+                f"misses; the {self.model.name} cell model "
+                f"{'needs' if self.model.has_misses else 'has'} none"
+            )
         if ack and d.seq > self.newest_seq[d.robot] + MAX_SEQ_AHEAD:
-            raise SeqAheadError(f"delta seq {d.seq} of {d.robot} is more than {MAX_SEQ_AHEAD} "
-                           f"ahead of its newest, {self.newest_seq[d.robot]}")
+            raise SeqAheadError(
+                f"delta seq {d.seq} of {d.robot} is more than {MAX_SEQ_AHEAD} "
+                f"ahead of its newest, {self.newest_seq[d.robot]}"
+            )
         self.newest_seq[d.robot] = max(self.newest_seq[d.robot], d.seq)
         value = d.value if d.value_step == 1 else d.value.astype(np.int16) * d.value_step
-        patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, value, d.known,
-                          d.misses)
+        patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, value, d.known, d.misses)
         self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
         if ack:
             self.pending_acks[d.robot].append(d.seq)
@@ -172,21 +183,37 @@ class Merger:
         layer = self.layers[s.robot]
         x, y, _ = s.pose
         self.cells_applied += self.integrators[s.robot].integrate(
-            layer, *s.pose, s.ranges_m(), s.angles_rad(), s.max_range_m, s.no_return_m)
+            layer, *s.pose, s.ranges_m(), s.angles_rad(), s.max_range_m, s.no_return_m
+        )
         res = layer.spec.resolution_m
         r = s.max_range_m
-        self._touched(s.robot, [math.floor((x - r) / res) - 1, math.floor((y - r) / res) - 1,
-                                math.floor((x + r) / res) + 2, math.floor((y + r) / res) + 2],
-                      s.tick, s.pose)
+        self._touched(
+            s.robot,
+            [
+                math.floor((x - r) / res) - 1,
+                math.floor((y - r) / res) - 1,
+                math.floor((x + r) / res) + 2,
+                math.floor((y + r) / res) + 2,
+            ],
+            s.tick,
+            s.pose,
+        )
 
     def _touched(self, robot: str, box: list[int] | None, tick: int, pose: Pose2) -> None:
         """A layer changed in lattice box (i_min, j_min, i_end, j_end; None: no cell) with
         data of tick."""
         old = self.dirty_box[robot]
         if box is not None:
-            self.dirty_box[robot] = box if old is None else [
-                min(old[0], box[0]), min(old[1], box[1]), max(old[2], box[2]),
-                max(old[3], box[3])]
+            self.dirty_box[robot] = (
+                box
+                if old is None
+                else [
+                    min(old[0], box[0]),
+                    min(old[1], box[1]),
+                    max(old[2], box[2]),
+                    max(old[3], box[3]),
+                ]
+            )
         self.poses[robot] = pose
         self.newest_data_tick[robot] = max(self.newest_data_tick[robot], tick)
 
@@ -253,8 +280,12 @@ class Merger:
             before = self._anchors()
             self.graph.try_merges(k * self.tick_s, self.layers)
             self._forget_old_frames(before)
-        if not self.known_starts and k % self.refine_every == 0 and k > 0 and \
-                any(len(c.members) > 1 for c in self.graph.clusters):
+        if (
+            not self.known_starts
+            and k % self.refine_every == 0
+            and k > 0
+            and any(len(c.members) > 1 for c in self.graph.clusters)
+        ):
             self._fuse()
             before = self._anchors()
             self.graph.check_merges(k * self.tick_s, self.layers)
@@ -318,17 +349,23 @@ class Merger:
             out += goals
             anything |= found
         self.rounds_without_frontier = 0 if anything else self.rounds_without_frontier + 1
-        explored = (k * self.tick_s >= self.config.min_explore_time_s
-                    and self.rounds_without_frontier >= self.config.end_after_rounds)
+        explored = (
+            k * self.tick_s >= self.config.min_explore_time_s
+            and self.rounds_without_frontier >= self.config.end_after_rounds
+        )
         return out, explored
 
     def _assign_cluster(self, k: int, cluster: Cluster) -> tuple[list, bool]:
         c = self.config
         fusion = cluster.fusion
-        robots_xy = {r: xy for r in self.robots if r in cluster.members and r not in self.lost
-                     and (xy := self.global_xy(r)) is not None}
-        box = known_box(fusion.grid["nknown"], margin=2 * c.planning_factor,
-                        align=c.planning_factor)
+        robots_xy = {
+            r: xy
+            for r in self.robots
+            if r in cluster.members and r not in self.lost and (xy := self.global_xy(r)) is not None
+        }
+        box = known_box(
+            fusion.grid["nknown"], margin=2 * c.planning_factor, align=c.planning_factor
+        )
         if not robots_xy or box is None:
             return [], False
         # Plan inside the known cells' box: the grids' windows reach a sensor range beyond
@@ -337,21 +374,41 @@ class Merger:
         classes = fusion.classes(box)
         self._clear_robot_bodies(classes, robots_xy, i0, j0)
         frontiers, cands = frontier_candidates(
-            classes, i0, j0, c.resolution_m, robots_xy, c.frontier_min_cells,
-            c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
+            classes,
+            i0,
+            j0,
+            c.resolution_m,
+            robots_xy,
+            c.frontier_min_cells,
+            c.planning_factor,
+            c.robot_radius_m,
+            c.inflation_m,
+            c.unknown_cost,
+        )
         self.n_frontiers += len(frontiers)
         reachable = {r: list(x) for r, x in cands.items()}
         self._drop_set_aside(cands)
-        if any(reachable.values()) and not any(cands.values()) and \
-                self._lift_set_asides(cluster):
+        if any(reachable.values()) and not any(cands.values()) and self._lift_set_asides(cluster):
             cands = reachable
             self._drop_set_aside(cands)
         res = c.resolution_m
-        frontier_xy = [((i0 + f.centroid_rc[1] + 0.5) * res,
-                        (j0 + f.centroid_rc[0] + 0.5) * res) for f in frontiers]
-        chosen = self.strategy.assign(AssignmentProblem(
-            cands, frontier_xy, [f.size for f in frontiers], self.targets, classes, i0, j0, res,
-            [(f.rows, f.cols) for f in frontiers]))
+        frontier_xy = [
+            ((i0 + f.centroid_rc[1] + 0.5) * res, (j0 + f.centroid_rc[0] + 0.5) * res)
+            for f in frontiers
+        ]
+        chosen = self.strategy.assign(
+            AssignmentProblem(
+                cands,
+                frontier_xy,
+                [f.size for f in frontiers],
+                self.targets,
+                classes,
+                i0,
+                j0,
+                res,
+                [(f.rows, f.cols) for f in frontiers],
+            )
+        )
         out = []
         for r in self.robots:
             if r not in robots_xy:
@@ -405,13 +462,15 @@ class Merger:
             self.set_aside[r], self.gave_up[r], self.deferred[r] = [], [], []
         return True
 
-    def _log_goal(self, k: int, robot: str, goal_id: int, event: str,
-                  xy: tuple[float, float] | None) -> None:
+    def _log_goal(
+        self, k: int, robot: str, goal_id: int, event: str, xy: tuple[float, float] | None
+    ) -> None:
         x, y = xy if xy is not None else (math.nan, math.nan)
         self.goal_log.append((round(k * self.tick_s, 3), robot, goal_id, event, x, y))
 
-    def _flip_flop(self, robot: str, current: tuple[float, float] | None,
-                   new: tuple[float, float]) -> bool:
+    def _flip_flop(
+        self, robot: str, current: tuple[float, float] | None, new: tuple[float, float]
+    ) -> bool:
         """Record that robot is moved off its current target for new; True, with new deferred
         for the robot until its current goal ends (reached or unreachable), when it has one and
         was moved off new goal_flip_limit times already. A frontier that comes and goes as the
@@ -437,8 +496,7 @@ class Merger:
     def _clear_of(self, xy: tuple[float, float], points: list[tuple[float, float]]) -> bool:
         return all(math.dist(xy, p) > self.config.set_aside_radius_m for p in points)
 
-    def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, i0: int, j0: int
-                            ) -> None:
+    def _clear_robot_bodies(self, classes: np.ndarray, robots_xy: dict, i0: int, j0: int) -> None:
         """Robots see each other as obstacles; for planning, the discs where robots stand now
         are not obstacles (they move), so no robot is boxed in by a teammate's view of it."""
         res = self.config.resolution_m
@@ -464,24 +522,35 @@ class Merger:
         self._fuse()
         c = self.config
         fusion = self.fusion
-        box = known_box(fusion.grid["nknown"], margin=2 * c.planning_factor,
-                        align=c.planning_factor)
+        box = known_box(
+            fusion.grid["nknown"], margin=2 * c.planning_factor, align=c.planning_factor
+        )
         if box is None:
             return {"reachable": 0, "unreachable": 0}
         i0, j0 = fusion.grid.i0 + box[2], fusion.grid.j0 + box[0]
         classes = fusion.classes(box)
         main = self.graph.main.members
-        robots_xy = {r: xy for r in self.robots if r in main and r not in self.lost
-                     and (xy := self.global_xy(r)) is not None}
+        robots_xy = {
+            r: xy
+            for r in self.robots
+            if r in main and r not in self.lost and (xy := self.global_xy(r)) is not None
+        }
         self._clear_robot_bodies(classes, robots_xy, i0, j0)
         frontiers, cands = frontier_candidates(
-            classes, i0, j0, c.resolution_m, robots_xy, c.frontier_min_cells,
-            c.planning_factor, c.robot_radius_m, c.inflation_m, c.unknown_cost)
+            classes,
+            i0,
+            j0,
+            c.resolution_m,
+            robots_xy,
+            c.frontier_min_cells,
+            c.planning_factor,
+            c.robot_radius_m,
+            c.inflation_m,
+            c.unknown_cost,
+        )
         reached = {x.frontier for found in cands.values() for x in found}
-        reachable = sum(f.size for k, f in enumerate(frontiers)
-                        if k in reached or not robots_xy)
-        return {"reachable": reachable,
-                "unreachable": sum(f.size for f in frontiers) - reachable}
+        reachable = sum(f.size for k, f in enumerate(frontiers) if k in reached or not robots_xy)
+        return {"reachable": reachable, "unreachable": sum(f.size for f in frontiers) - reachable}
 
     def _map_update(self, k: int) -> MapUpdate:
         """Changed cells of the global map since the last update (possibly none)."""

@@ -40,8 +40,14 @@ from fleetmap.transport.settings import MERGER, RunSettings, crash_tick
 log = logging.getLogger(__name__)
 SNAPSHOT_TIMEOUT_S = 30.0  # per query (a snapshot of a large map is a few MB)
 SNAPSHOT_TRIES = 3
-_DECODE = {"delta": Delta.decode, "fscan": ForwardedScan.decode, "pose": PoseEstimate.decode,
-           "status": Status.decode, "tick": TickMarker.decode, "link": LinkState.decode}
+_DECODE = {
+    "delta": Delta.decode,
+    "fscan": ForwardedScan.decode,
+    "pose": PoseEstimate.decode,
+    "status": Status.decode,
+    "tick": TickMarker.decode,
+    "link": LinkState.decode,
+}
 assert set(_DECODE) == set(MERGER_HEARS)
 
 
@@ -54,9 +60,15 @@ def known_alignments(run: RunSettings) -> dict[str, Pose2] | None:
     return {r: tuple(s) for r, s in zip(run.robots, run.starts, strict=True)}
 
 
-def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
-               link: LinkConfig = PERFECT_LINK, restart: bool = False,
-               monitored: bool = False, network: NetworkSettings = OPEN) -> int:
+def run_merger(
+    run: RunSettings,
+    config: MergerConfig,
+    tick_s: float,
+    link: LinkConfig = PERFECT_LINK,
+    restart: bool = False,
+    monitored: bool = False,
+    network: NetworkSettings = OPEN,
+) -> int:
     """Run the merger until the sim ends the run. run.faults may crash it at a tick ("merger@T");
     restart: it is the merger started again after that crash, and rebuilds every layer from the
     agents' snapshots before it handles that tick. monitored: a monitor follows the map stream
@@ -68,8 +80,14 @@ def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
     crash_k = None if crash_at is None else crash_tick(crash_at, tick_s)
     warm_kernels()  # before it reports ready, not in its first ticks
     keys = Keys(run.run_id)
-    merger = Merger(list(run.robots), config, tick_s, known_alignments(run),
-                    cell_model(run.cell_model), scans=encoding(run.encoding).cells == "scans")
+    merger = Merger(
+        list(run.robots),
+        config,
+        tick_s,
+        known_alignments(run),
+        cell_model(run.cell_model),
+        scans=encoding(run.encoding).cells == "scans",
+    )
     bus = Bus(keys, MERGER, run.hub, network=network)
     bad = BadMessages(MERGER)
     out = Path(run.out_dir)
@@ -79,17 +97,21 @@ def run_merger(run: RunSettings, config: MergerConfig, tick_s: float,
         bus.subscribe(keys.clock)
         bus.watch_nodes()
         gone = _gone_before(run, crash_k, tick_s) if restart else set()
-        bus.wait_for_subscribers([keys.robot(r, c) for r in run.robots if r not in gone
-                                  for c in ("goal", "ack")] + [keys.done]
-                                 + ([keys.map] if monitored else []))
+        bus.wait_for_subscribers(
+            [keys.robot(r, c) for r in run.robots if r not in gone for c in ("goal", "ack")]
+            + [keys.done]
+            + ([keys.map] if monitored else [])
+        )
         inbound = ByteCounter()
-        resume = (_rebuild(bus, keys, merger, run, crash_k, gone, bad, inbound) if restart
-                  else None)
+        resume = _rebuild(bus, keys, merger, run, crash_k, gone, bad, inbound) if restart else None
         bus.announce_alive()
-        links = {r: LinkSender.for_robot(link, tick_s, run.seed, idx, DOWN)
-                 for idx, r in enumerate(run.robots)}
-        crashed = _loop(bus, keys, merger, run, bad, inbound, links,
-                        None if restart else crash_k, resume, gone)
+        links = {
+            r: LinkSender.for_robot(link, tick_s, run.seed, idx, DOWN)
+            for idx, r in enumerate(run.robots)
+        }
+        crashed = _loop(
+            bus, keys, merger, run, bad, inbound, links, None if restart else crash_k, resume, gone
+        )
         if crashed:
             _write_outputs(out, merger, bus, bad, inbound, links, crash_k)
             _crash(crash_k)
@@ -127,8 +149,16 @@ def _gone_before(run: RunSettings, k: int, tick_s: float) -> set[str]:
     return {r for r, t in run.crash_times().items() if crash_tick(t, tick_s) <= k}
 
 
-def _rebuild(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, k: int, gone: set[str],
-             bad: BadMessages, inbound: ByteCounter) -> _Resume:
+def _rebuild(
+    bus: Bus,
+    keys: Keys,
+    merger: Merger,
+    run: RunSettings,
+    k: int,
+    gone: set[str],
+    bad: BadMessages,
+    inbound: ByteCounter,
+) -> _Resume:
     """Every robot's layer from its snapshot (a fresh layer per robot); robots gone have none
     and are dropped (what they mapped went with the old merger). The agents are idle
     meanwhile: they wait for the clock, which waits for this merger's done of tick k."""
@@ -147,13 +177,17 @@ def _rebuild(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, k: int, gon
         resume.sent[r] = head.received
         resume.cells[r] = sum(c.delta.index.size for c in chunks)
         resume.snapshot_bytes[r] = inbound.fleet_bytes("up").get(r, 0)
-    log.info("merger: restarted at tick %d; layers rebuilt from snapshots: %s", k,
-             ", ".join(f"{r} {n} cells" for r, n in resume.cells.items()))
+    log.info(
+        "merger: restarted at tick %d; layers rebuilt from snapshots: %s",
+        k,
+        ", ".join(f"{r} {n} cells" for r, n in resume.cells.items()),
+    )
     return resume
 
 
-def _snapshot_of(bus: Bus, keys: Keys, robot: str, k: int, bad: BadMessages,
-                 inbound: ByteCounter) -> list[SnapshotChunk]:
+def _snapshot_of(
+    bus: Bus, keys: Keys, robot: str, k: int, bad: BadMessages, inbound: ByteCounter
+) -> list[SnapshotChunk]:
     """The robot's snapshot after tick k, whole (every chunk, one seq), asked up to
     SNAPSHOT_TRIES times; RuntimeError naming the robot if it never comes whole."""
     key = keys.robot(robot, "snapshot")
@@ -171,8 +205,10 @@ def _snapshot_of(bus: Bus, keys: Keys, robot: str, k: int, bad: BadMessages,
         if not why:
             return sorted(chunks, key=lambda c: c.chunk)
         log.warning("merger: snapshot of %s: %s; asking again", robot, why)
-    raise RuntimeError(f"merger restart: robot {robot} gave no whole snapshot after tick {k} "
-                       f"({why}, {SNAPSHOT_TRIES} tries of {SNAPSHOT_TIMEOUT_S:.0f} s)")
+    raise RuntimeError(
+        f"merger restart: robot {robot} gave no whole snapshot after tick {k} "
+        f"({why}, {SNAPSHOT_TRIES} tries of {SNAPSHOT_TIMEOUT_S:.0f} s)"
+    )
 
 
 def _incomplete(chunks: list[SnapshotChunk], robot: str, k: int) -> str:
@@ -184,18 +220,28 @@ def _incomplete(chunks: list[SnapshotChunk], robot: str, k: int) -> str:
         return "a chunk of another robot"
     if sorted(c.chunk for c in chunks) != list(range(head.chunks)):
         return f"{len(chunks)} chunks of {head.chunks}"
-    if any((c.marker, c.delta.seq, c.chunks) != (head.marker, head.delta.seq, head.chunks)
-           for c in chunks):
+    if any(
+        (c.marker, c.delta.seq, c.chunks) != (head.marker, head.delta.seq, head.chunks)
+        for c in chunks
+    ):
         return "chunks of different snapshots"
     if head.marker.tick != k:
         return f"taken after tick {head.marker.tick}, not {k}"
     return ""
 
 
-def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessages,
-          inbound: ByteCounter, links: dict[str, LinkSender], crash_k: int | None = None,
-          resume: _Resume | None = None, gone_before: frozenset[str] | set[str] = frozenset()
-          ) -> bool:
+def _loop(
+    bus: Bus,
+    keys: Keys,
+    merger: Merger,
+    run: RunSettings,
+    bad: BadMessages,
+    inbound: ByteCounter,
+    links: dict[str, LinkSender],
+    crash_k: int | None = None,
+    resume: _Resume | None = None,
+    gone_before: frozenset[str] | set[str] = frozenset(),
+) -> bool:
     """Handle ticks until the run ends (False), or until tick crash_k is ready (True: crash
     then, before handling it). resume: a restarted merger's start, at its rebuilt tick;
     gone_before: robots whose agents went before it."""
@@ -208,7 +254,8 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
     received = {r: 0 for r in robots}  # fleet messages received per robot
     markers: dict[int, dict[str, TickMarker]] = {}
     link_states: dict[int, dict[str, LinkState]] | None = (
-        {} if next(iter(links.values())).config.has_reachability else None)
+        {} if next(iter(links.values())).config.has_reachability else None
+    )
     outboxes = {r: Outbox(r) for r in robots}
     sent = {r: 0 for r in robots}
     # Robots whose liveliness token went, dropped when the next tick runs without them: agents
@@ -245,8 +292,17 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
                     bad.drop(ev.key, e.reason, str(e))
             else:
                 try:
-                    _on_robot_message(ev.key, ev.payload, keys, merger, received, markers, bad,
-                                      inbound, link_states)
+                    _on_robot_message(
+                        ev.key,
+                        ev.payload,
+                        keys,
+                        merger,
+                        received,
+                        markers,
+                        bad,
+                        inbound,
+                        link_states,
+                    )
                 except Exception as e:  # one message must not end the map
                     bad.failed(ev.key, e)
         while _tick_ready(k, robots, alive | unseen, markers, received, link_states):
@@ -270,8 +326,10 @@ def _loop(bus: Bus, keys: Keys, merger: Merger, run: RunSettings, bad: BadMessag
             if update is not None:
                 up = inbound.fleet_bytes("up")
                 down = bus.counter.fleet_bytes("down")
-                stats = {r: [up.get(r, 0), down.get(r, 0), merger.states[r],
-                             merger.newest_data_tick[r]] for r in robots}
+                stats = {
+                    r: [up.get(r, 0), down.get(r, 0), merger.states[r], merger.newest_data_tick[r]]
+                    for r in robots
+                }
                 update = type(update)(**{**update.__dict__, "stats": stats})
                 bus.publish(keys.map, update.encode())
             drained = all(m.pending == 0 for m in have.values())
@@ -285,9 +343,17 @@ def _drop(merger: Merger, gone: set[str], k: int) -> None:
     gone.clear()
 
 
-def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
-                      received: dict[str, int], markers: dict, bad: BadMessages,
-                      inbound: ByteCounter, link_states: dict | None) -> None:
+def _on_robot_message(
+    key: str,
+    payload: bytes,
+    keys: Keys,
+    merger: Merger,
+    received: dict[str, int],
+    markers: dict,
+    bad: BadMessages,
+    inbound: ByteCounter,
+    link_states: dict | None,
+) -> None:
     try:
         robot, channel = keys.split_robot_key(key)
     except ValueError as e:
@@ -329,8 +395,14 @@ def _on_robot_message(key: str, payload: bytes, keys: Keys, merger: Merger,
         merger.on_status(msg)
 
 
-def _tick_ready(k: int, robots: list[str], alive: set[str], markers: dict,
-                received: dict[str, int], link_states: dict | None) -> bool:
+def _tick_ready(
+    k: int,
+    robots: list[str],
+    alive: set[str],
+    markers: dict,
+    received: dict[str, int],
+    link_states: dict | None,
+) -> bool:
     live = [r for r in robots if r in alive]
     if not live:
         return False
@@ -340,9 +412,16 @@ def _tick_ready(k: int, robots: list[str], alive: set[str], markers: dict,
     return all(r in have and received[r] >= have[r].sent for r in live)
 
 
-def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
-                   inbound: ByteCounter, links: dict[str, LinkSender],
-                   crashed_at: int | None = None, resume: _Resume | None = None) -> None:
+def _write_outputs(
+    out: Path,
+    merger: Merger,
+    bus: Bus,
+    bad: BadMessages,
+    inbound: ByteCounter,
+    links: dict[str, LinkSender],
+    crashed_at: int | None = None,
+    resume: _Resume | None = None,
+) -> None:
     """Map, layers, facts and goal log into out. A merger about to crash (at tick crashed_at)
     writes only its facts, with its goal log, to nodes/merger_crashed.json; its restarted self
     (resume) adds them to its own."""
@@ -360,56 +439,84 @@ def _write_outputs(out: Path, merger: Merger, bus: Bus, bad: BadMessages,
         goal_log = [tuple(row) for row in before.pop("goal_log")] + goal_log
         del before["crashed_at_tick"]
         facts = add_facts(before, facts)
-        facts["restarts"] = [{"time_s": round(resume.k * merger.tick_s, 6),
-                              "cells": resume.cells, "snapshot_bytes": resume.snapshot_bytes}]
+        facts["restarts"] = [
+            {
+                "time_s": round(resume.k * merger.tick_s, 6),
+                "cells": resume.cells,
+                "snapshot_bytes": resume.snapshot_bytes,
+            }
+        ]
     values, known = merger.fusion.display()
     g = merger.fusion.grid
-    save_npz(out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0,
-             merger.fusion.alignments)
+    save_npz(
+        out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0, merger.fusion.alignments
+    )
     save_cells(nodes / "layers.npz", merger.layers)
     (nodes / "merger.json").write_text(json.dumps(facts, indent=1))
     _write_goal_log(nodes / "goals.csv", goal_log)
 
 
-def _facts(merger: Merger, bus: Bus, bad: BadMessages, inbound: ByteCounter,
-           links: dict[str, LinkSender]) -> dict:
+def _facts(
+    merger: Merger, bus: Bus, bad: BadMessages, inbound: ByteCounter, links: dict[str, LinkSender]
+) -> dict:
     """What the merger counted, for nodes/merger.json (the orchestrator's metrics read it)."""
     graph = merger.graph
-    undone = {id(u.merge): {"undone_at_s": u.time_s, "undone_conflicts": list(u.conflicts)}
-              for u in graph.undone}
+    undone = {
+        id(u.merge): {"undone_at_s": u.time_s, "undone_conflicts": list(u.conflicts)}
+        for u in graph.undone
+    }
     nknown = merger.fusion.grid["nknown"]
     seen = int((nknown > 0).sum())
-    return {"overlap_ratio": round(int((nknown > 1).sum()) / seen, 6) if seen else 0.0,
-            "merges": [{"time_s": m.time_s, "target": m.target, "source": m.source,
-                        "T": list(m.T), "score": m.score, **undone.get(id(m), {})}
-                       for m in graph.merges],
-            "merges_rejected": graph.rejected, "merges_rejected_by": graph.rejected_by,
-            "first_merge_s": graph.first_merge_s,
-            "clusters": [sorted(c.members) for c in graph.clusters],
-            "alignment_work": graph.alignment_work,
-            "bytes_received": inbound.fleet_bytes("up"),
-            "messages_received": inbound.fleet_messages("up"),
-            "bytes_sent": bus.counter.fleet_bytes("down"),
-            "messages_sent": bus.counter.fleet_messages("down"),
-            "by_channel": bus.counter.by_channel(), "cells_applied": merger.cells_applied,
-            "bad_messages": dict(bad.by_reason), "cpu_s": time.process_time(),
-            "assign_compute_s": merger.assign_compute_s,
-            "flips_deferred": merger.flips_deferred,
-            "set_aside_lifts": merger.set_aside_lifts,
-            "idle_with_frontier_s": merger.idle_with_frontier_s,
-            **_frontier_facts(merger.frontier_cells()),
-            "robots_lost": dict(merger.lost),
-            "downlink": {r: link.facts() for r, link in links.items()}}
+    return {
+        "overlap_ratio": round(int((nknown > 1).sum()) / seen, 6) if seen else 0.0,
+        "merges": [
+            {
+                "time_s": m.time_s,
+                "target": m.target,
+                "source": m.source,
+                "T": list(m.T),
+                "score": m.score,
+                **undone.get(id(m), {}),
+            }
+            for m in graph.merges
+        ],
+        "merges_rejected": graph.rejected,
+        "merges_rejected_by": graph.rejected_by,
+        "first_merge_s": graph.first_merge_s,
+        "clusters": [sorted(c.members) for c in graph.clusters],
+        "alignment_work": graph.alignment_work,
+        "bytes_received": inbound.fleet_bytes("up"),
+        "messages_received": inbound.fleet_messages("up"),
+        "bytes_sent": bus.counter.fleet_bytes("down"),
+        "messages_sent": bus.counter.fleet_messages("down"),
+        "by_channel": bus.counter.by_channel(),
+        "cells_applied": merger.cells_applied,
+        "bad_messages": dict(bad.by_reason),
+        "cpu_s": time.process_time(),
+        "assign_compute_s": merger.assign_compute_s,
+        "flips_deferred": merger.flips_deferred,
+        "set_aside_lifts": merger.set_aside_lifts,
+        "idle_with_frontier_s": merger.idle_with_frontier_s,
+        **_frontier_facts(merger.frontier_cells()),
+        "robots_lost": dict(merger.lost),
+        "downlink": {r: link.facts() for r, link in links.items()},
+    }
 
 
 def _frontier_facts(cells: dict[str, int]) -> dict[str, int]:
-    return {"frontier_cells_at_end": cells["reachable"] + cells["unreachable"],
-            "frontier_cells_unreachable_at_end": cells["unreachable"]}
+    return {
+        "frontier_cells_at_end": cells["reachable"] + cells["unreachable"],
+        "frontier_cells_unreachable_at_end": cells["unreachable"],
+    }
 
 
 # Facts of the merger's final state, not counts: after a restart the restarted merger's hold.
-_STATE_FACTS = ("overlap_ratio", "clusters", "frontier_cells_at_end",
-                "frontier_cells_unreachable_at_end")
+_STATE_FACTS = (
+    "overlap_ratio",
+    "clusters",
+    "frontier_cells_at_end",
+    "frontier_cells_unreachable_at_end",
+)
 
 
 def add_facts(before: dict, after: dict) -> dict:

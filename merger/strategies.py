@@ -61,8 +61,12 @@ class Strategy(ABC):
         bonus = self.config.hysteresis_m if problem.keeps_target(robot, cand) else 0.0
         return cand.cost_m - bonus
 
-    def sequential(self, problem: AssignmentProblem, utility: Callable[[Candidate], float],
-                   chosen_one: Callable[[Candidate], None]) -> dict[str, Candidate]:
+    def sequential(
+        self,
+        problem: AssignmentProblem,
+        utility: Callable[[Candidate], float],
+        chosen_one: Callable[[Candidate], None],
+    ) -> dict[str, Candidate]:
         """Burgard's sequential assignment: repeatedly give the (robot, candidate) pair of
         highest utility x utility_weight_m - cost to its robot, then tell chosen_one (which
         lowers the utilities the choice covers). Ties go to the first in sorted robot order."""
@@ -70,8 +74,13 @@ class Strategy(ABC):
         chosen: dict[str, Candidate] = {}
         while left:
             _, robot, cand = max(
-                ((utility(x) * self.config.utility_weight_m - self.cost(problem, r, x), r, x)
-                 for r in left for x in problem.candidates[r]), key=lambda t: t[0])
+                (
+                    (utility(x) * self.config.utility_weight_m - self.cost(problem, r, x), r, x)
+                    for r in left
+                    for x in problem.candidates[r]
+                ),
+                key=lambda t: t[0],
+            )
             chosen[robot] = cand
             left.remove(robot)
             chosen_one(cand)
@@ -92,16 +101,21 @@ def one_to_one(costs: dict[str, dict[int, float]]) -> dict[str, int]:
         for b, o in enumerate(options):
             if o in costs[r]:
                 matrix[a, b] = costs[r][o]
-    return {robots[a]: options[b] for a, b in zip(*linear_sum_assignment(matrix), strict=True)
-            if matrix[a, b] < unreachable}
+    return {
+        robots[a]: options[b]
+        for a, b in zip(*linear_sum_assignment(matrix), strict=True)
+        if matrix[a, b] < unreachable
+    }
 
 
 class Nearest(Strategy):
     name = "nearest"
 
     def assign(self, problem: AssignmentProblem) -> dict[str, Candidate]:
-        return {r: min(problem.candidates[r], key=lambda c, r=r: self.cost(problem, r, c))
-                for r in problem.robots()}
+        return {
+            r: min(problem.candidates[r], key=lambda c, r=r: self.cost(problem, r, c))
+            for r in problem.robots()
+        }
 
 
 class Greedy(Strategy):
@@ -119,8 +133,9 @@ class Greedy(Strategy):
             view = problem.cell_of(cand.target_xy)
             for f, (rows, cols) in enumerate(problem.frontier_rc):
                 if utility[f] > 0.0:
-                    utility[f] *= 1.0 - view_coverage(problem.classes, view, rows, cols,
-                                                      radius_cells)
+                    utility[f] *= 1.0 - view_coverage(
+                        problem.classes, view, rows, cols, radius_cells
+                    )
 
         return self.sequential(problem, lambda x: utility[x.frontier], discount)
 
@@ -146,8 +161,9 @@ class Hungarian(Strategy):
         if not robots:
             return {}
         by_frontier = {r: {x.frontier: x for x in problem.candidates[r]} for r in robots}
-        matched = one_to_one({r: {f: self.cost(problem, r, x) for f, x in by_frontier[r].items()}
-                              for r in robots})
+        matched = one_to_one(
+            {r: {f: self.cost(problem, r, x) for f, x in by_frontier[r].items()} for r in robots}
+        )
         chosen = {r: by_frontier[r][f] for r, f in matched.items()}
         for r in robots:  # more robots than frontiers they can reach: double up, cheapest first
             if r not in chosen:
@@ -164,15 +180,19 @@ class InformationGain(Strategy):
         c = self.config
         factor = c.planning_factor  # gain needs no finer cells than planning
         cell_m = problem.res_m * factor
-        gains = GainMap(coarsen_classes(problem.classes, factor),
-                        max(1, round(c.gain_radius_m / cell_m)))
+        gains = GainMap(
+            coarsen_classes(problem.classes, factor), max(1, round(c.gain_radius_m / cell_m))
+        )
 
         def cell(xy: tuple[float, float]) -> tuple[int, int]:
             r, col = problem.cell_of(xy)
             return r // factor, col // factor
 
-        utility = {x.target_xy: gains.gain(cell(x.target_xy))
-                   for r in problem.robots() for x in problem.candidates[r]}
+        utility = {
+            x.target_xy: gains.gain(cell(x.target_xy))
+            for r in problem.robots()
+            for x in problem.candidates[r]
+        }
 
         def claim(cand: Candidate) -> None:
             gains.claim(cell(cand.target_xy))
@@ -196,10 +216,14 @@ class Rooms(Strategy):
         from fleetmap.gridmap.rooms import RoomMap, frontier_rooms  # see _load_at_start
 
         factor = self.config.planning_factor  # rooms need no finer cells than planning
-        rooms = RoomMap(coarsen_classes(problem.classes, factor), problem.res_m * factor,
-                        self.config.passage_width_m)
-        room_of = frontier_rooms(rooms, [(rows // factor, cols // factor)
-                                         for rows, cols in problem.frontier_rc])
+        rooms = RoomMap(
+            coarsen_classes(problem.classes, factor),
+            problem.res_m * factor,
+            self.config.passage_width_m,
+        )
+        room_of = frontier_rooms(
+            rooms, [(rows // factor, cols // factor) for rows, cols in problem.frontier_rc]
+        )
         best: dict[str, dict[int, tuple[float, Candidate]]] = {}
         for r in problem.robots():
             best[r] = {}
@@ -219,7 +243,8 @@ class Rooms(Strategy):
 
 
 _BUILTIN: dict[str, type[Strategy]] = {
-    s.name: s for s in (Nearest, Greedy, Hungarian, InformationGain, Rooms)}
+    s.name: s for s in (Nearest, Greedy, Hungarian, InformationGain, Rooms)
+}
 _registered: dict[str, type[Strategy]] = {}
 
 
@@ -257,12 +282,14 @@ def make_strategy(name: str, config: MergerConfig) -> Strategy:
     """The strategy called name, set up with the merger's config."""
     known = available_strategies()
     if name not in known:
-        raise ValueError(f"unknown assignment strategy {name!r} "
-                         f"(known: {', '.join(sorted(known))})")
+        raise ValueError(
+            f"unknown assignment strategy {name!r} (known: {', '.join(sorted(known))})"
+        )
     cls = known[name]
     if isinstance(cls, metadata.EntryPoint):
         cls = cls.load()
         if not (isinstance(cls, type) and issubclass(cls, Strategy)):
-            raise ValueError(f"entry point {name!r} of {ENTRY_POINT_GROUP} is not a Strategy "
-                             f"subclass: {cls!r}")
+            raise ValueError(
+                f"entry point {name!r} of {ENTRY_POINT_GROUP} is not a Strategy subclass: {cls!r}"
+            )
     return cls(config)

@@ -50,8 +50,9 @@ def read_carmen(path: str | Path) -> CarmenLog:
                         drop_next_odom = False  # the repeated corrected pose
                         continue
                     if len(parts) < 4:
-                        raise ValueError(f"{path}:{n}: ODOM needs x y theta, got "
-                                         f"{len(parts) - 1} fields")
+                        raise ValueError(
+                            f"{path}:{n}: ODOM needs x y theta, got {len(parts) - 1} fields"
+                        )
                     pose = _floats(parts[1:4], path, n, "ODOM pose")
                     log.odometry.append((n, (pose[0], pose[1], pose[2])))
     except (OSError, EOFError, UnicodeDecodeError) as e:
@@ -91,8 +92,8 @@ def _flaser(parts: list[str], path: Path, n: int) -> LaserScan:
         raise ValueError(f"{path}:{n}: FLASER without a beam count") from e
     if count < 1 or len(parts) < 2 + count + 6:
         raise ValueError(f"{path}:{n}: FLASER with {count} beams has {len(parts)} fields")
-    ranges = np.array(_floats(parts[2:2 + count], path, n, "FLASER ranges"))
-    pose = _floats(parts[2 + count:5 + count], path, n, "FLASER pose")
+    ranges = np.array(_floats(parts[2 : 2 + count], path, n, "FLASER ranges"))
+    pose = _floats(parts[2 + count : 5 + count], path, n, "FLASER pose")
     return LaserScan(ranges, (pose[0], pose[1], pose[2]), n)
 
 

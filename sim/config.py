@@ -48,28 +48,34 @@ class SimConfig:
     # (a merge needs 3 consistent attempts 5 s apart, and clusters join one pair at a time)
 
     def __post_init__(self) -> None:
-        checks = {"tick_s": MIN_TICK_S <= self.tick_s <= 10.0,
-                  "resolution_m": 0.005 <= self.resolution_m <= 1.0,
-                  "world_size_m": all(0 < v <= MAX_WORLD_SIDE_M for v in self.world_size_m),
-                  "robot_radius_m": self.robot_radius_m > 0,
-                  "lidar_beams": self.lidar_beams >= 1,
-                  "lidar_max_range_m": self.lidar_max_range_m > 0,
-                  "lidar_noise_m": self.lidar_noise_m >= 0,
-                  "lidar_rate_hz": self.lidar_rate_hz > 0, "ray_threads": self.ray_threads >= 0,
-                  "v_max_mps": self.v_max_mps > 0,
-                  "w_max_radps": self.w_max_radps > 0, "max_sim_time_s": self.max_sim_time_s > 0,
-                  "lidar_fov_rad": 0 < self.lidar_fov_rad <= 2 * math.pi + 1e-9,
-                  "log_no_return_m": 0 <= self.log_no_return_m <= self.log_max_range_m}
+        checks = {
+            "tick_s": MIN_TICK_S <= self.tick_s <= 10.0,
+            "resolution_m": 0.005 <= self.resolution_m <= 1.0,
+            "world_size_m": all(0 < v <= MAX_WORLD_SIDE_M for v in self.world_size_m),
+            "robot_radius_m": self.robot_radius_m > 0,
+            "lidar_beams": self.lidar_beams >= 1,
+            "lidar_max_range_m": self.lidar_max_range_m > 0,
+            "lidar_noise_m": self.lidar_noise_m >= 0,
+            "lidar_rate_hz": self.lidar_rate_hz > 0,
+            "ray_threads": self.ray_threads >= 0,
+            "v_max_mps": self.v_max_mps > 0,
+            "w_max_radps": self.w_max_radps > 0,
+            "max_sim_time_s": self.max_sim_time_s > 0,
+            "lidar_fov_rad": 0 < self.lidar_fov_rad <= 2 * math.pi + 1e-9,
+            "log_no_return_m": 0 <= self.log_no_return_m <= self.log_max_range_m,
+        }
         for name, ok in checks.items():
             if not ok:
                 raise ValueError(f"sim.{name} is out of range: {getattr(self, name)!r}")
         ticks = self.max_sim_time_s / self.tick_s
         if ticks > MAX_TICKS:
-            raise ValueError(f"sim.max_sim_time_s / sim.tick_s is {ticks:.3g} ticks, more than "
-                             f"{MAX_TICKS:,}")
+            raise ValueError(
+                f"sim.max_sim_time_s / sim.tick_s is {ticks:.3g} ticks, more than {MAX_TICKS:,}"
+            )
         if self.robot_shape not in ("cylinder", "sphere"):
-            raise ValueError("sim.robot_shape must be cylinder or sphere, got "
-                             f"{self.robot_shape!r}")
+            raise ValueError(
+                f"sim.robot_shape must be cylinder or sphere, got {self.robot_shape!r}"
+            )
 
     @property
     def scan_every_ticks(self) -> int:

@@ -13,8 +13,7 @@ import numpy as np
 from fleetmap.gridmap.scoring import TruthRaster
 
 
-def line_of_sight(truth: TruthRaster, a_xy: tuple[float, float], b_xy: tuple[float, float]
-                  ) -> bool:
+def line_of_sight(truth: TruthRaster, a_xy: tuple[float, float], b_xy: tuple[float, float]) -> bool:
     """No occupied truth cell on the segment a-b (sampled every half cell; the end cells are
     not checked, so a base station or robot touching a wall still sees along it)."""
     res = truth.resolution_m
@@ -32,8 +31,13 @@ def line_of_sight(truth: TruthRaster, a_xy: tuple[float, float], b_xy: tuple[flo
     return not truth.occupied[rows, cols].any()
 
 
-def reachable(truth: TruthRaster, base_xy: tuple[float, float], robot_xy: tuple[float, float],
-              range_m: float, need_line_of_sight: bool) -> tuple[bool, float]:
+def reachable(
+    truth: TruthRaster,
+    base_xy: tuple[float, float],
+    robot_xy: tuple[float, float],
+    range_m: float,
+    need_line_of_sight: bool,
+) -> tuple[bool, float]:
     """(link up, distance to the base [m]) for one robot; range_m 0 means no range limit."""
     d = math.dist(base_xy, robot_xy)
     if range_m > 0 and d > range_m:

@@ -44,8 +44,13 @@ def odometry_at_scans(log: CarmenLog) -> list[Pose2]:
             continue
         w = (scan.line - lines[a]) / (lines[b] - lines[a])
         pa, pb = poses[a], poses[b]
-        out.append((pa[0] + w * (pb[0] - pa[0]), pa[1] + w * (pb[1] - pa[1]),
-                    wrap_angle(pa[2] + w * wrap_angle(pb[2] - pa[2]))))
+        out.append(
+            (
+                pa[0] + w * (pb[0] - pa[0]),
+                pa[1] + w * (pb[1] - pa[1]),
+                wrap_angle(pa[2] + w * wrap_angle(pb[2] - pa[2])),
+            )
+        )
     return out
 
 
@@ -60,9 +65,13 @@ def split_log(log: CarmenLog, n_robots: int, poses: str) -> list[Segment]:
     out = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
         origin = invert(source[a])
-        out.append(Segment([s.ranges_m for s in log.scans[a:b]],
-                           [s.pose for s in log.scans[a:b]],
-                           [compose(origin, p) for p in source[a:b]]))
+        out.append(
+            Segment(
+                [s.ranges_m for s in log.scans[a:b]],
+                [s.pose for s in log.scans[a:b]],
+                [compose(origin, p) for p in source[a:b]],
+            )
+        )
     return out
 
 

@@ -21,8 +21,10 @@ def clamp_command(v_mps: float, w_radps: float, limits: DriveLimits) -> tuple[fl
     """Velocities clipped to the limits; non-finite commands become a stop."""
     if not (math.isfinite(v_mps) and math.isfinite(w_radps)):
         return 0.0, 0.0
-    return (max(-limits.v_max_mps, min(limits.v_max_mps, v_mps)),
-            max(-limits.w_max_radps, min(limits.w_max_radps, w_radps)))
+    return (
+        max(-limits.v_max_mps, min(limits.v_max_mps, v_mps)),
+        max(-limits.w_max_radps, min(limits.w_max_radps, w_radps)),
+    )
 
 
 def integrate(pose: Pose2, v_mps: float, w_radps: float, dt_s: float) -> Pose2:
@@ -32,8 +34,11 @@ def integrate(pose: Pose2, v_mps: float, w_radps: float, dt_s: float) -> Pose2:
         return x + v_mps * dt_s * math.cos(t), y + v_mps * dt_s * math.sin(t), t
     t1 = t + w_radps * dt_s
     r = v_mps / w_radps
-    return x + r * (math.sin(t1) - math.sin(t)), y - r * (math.cos(t1) - math.cos(t)), \
-        wrap_angle(t1)
+    return (
+        x + r * (math.sin(t1) - math.sin(t)),
+        y - r * (math.cos(t1) - math.cos(t)),
+        wrap_angle(t1),
+    )
 
 
 class SweptDiscChecker:
@@ -55,8 +60,14 @@ class SweptDiscChecker:
             return False
         return all(math.hypot(x - ox, y - oy) >= 2 * self.radius for ox, oy in others)
 
-    def move(self, pose: Pose2, v_mps: float, w_radps: float, dt_s: float,
-             others: list[tuple[float, float]]) -> tuple[Pose2, bool]:
+    def move(
+        self,
+        pose: Pose2,
+        v_mps: float,
+        w_radps: float,
+        dt_s: float,
+        others: list[tuple[float, float]],
+    ) -> tuple[Pose2, bool]:
         """The pose after the motion, stopped at the last free sample; (pose, collided)."""
         dist = abs(v_mps) * dt_s
         n = max(1, math.ceil(dist / self.step), math.ceil(abs(w_radps) * dt_s / 0.1))
@@ -76,14 +87,16 @@ def path_length(poses: np.ndarray) -> float:
     return float(np.hypot(*np.diff(poses[:, :2], axis=0).T).sum())
 
 
-def check_starts(truth: TruthRaster, starts: list[Pose2], robot_radius_m: float
-                 ) -> SweptDiscChecker:
+def check_starts(
+    truth: TruthRaster, starts: list[Pose2], robot_radius_m: float
+) -> SweptDiscChecker:
     """The motion checker of a world, once every start pose is clear of walls and of the other
     robots; ValueError naming the first start that is not."""
     checker = SweptDiscChecker(truth, robot_radius_m)
     for k, (x, y, _) in enumerate(starts):
         others = [(p[0], p[1]) for m, p in enumerate(starts) if m != k]
         if not checker.disc_free(x, y, others):
-            raise ValueError(f"run.starts: start {k} at ({x:.2f}, {y:.2f}) overlaps a wall or "
-                             "another robot")
+            raise ValueError(
+                f"run.starts: start {k} at ({x:.2f}, {y:.2f}) overlaps a wall or another robot"
+            )
     return checker

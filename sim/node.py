@@ -35,9 +35,14 @@ log = logging.getLogger(__name__)
 MERGER_RESTART_LIMIT_S = 120.0  # wall time a crashed merger has to come back in
 
 
-def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
-            link: LinkConfig = PERFECT_LINK, network: NetworkSettings = OPEN,
-            config_text: str = "") -> int:
+def run_sim(
+    run: RunSettings,
+    config: SimConfig,
+    verdict_every: int = 0,
+    link: LinkConfig = PERFECT_LINK,
+    network: NetworkSettings = OPEN,
+    config_text: str = "",
+) -> int:
     """Run the sim node until exploration ends, max sim time passes or the merger is gone
     (then, on constrained links, until the links have drained or link.drain_s passed)."""
     if config.log:
@@ -48,8 +53,9 @@ def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
     base = tuple(link.base) if link.base else tuple(run.starts[0][:2])
 
     def link_states(_k: int) -> list[tuple[bool, float]]:
-        return [reachable(world.truth, base, p[:2], link.range_m, link.line_of_sight)
-                for p in sim.poses]
+        return [
+            reachable(world.truth, base, p[:2], link.range_m, link.line_of_sight) for p in sim.poses
+        ]
 
     keys = Keys(run.run_id)
     bus = _open_bus(keys, run, network, config_text)
@@ -61,13 +67,22 @@ def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
         bus.watch_nodes()
         bus.announce_alive()
         end = _loop(
-            bus, keys, run, config, bad,
-            lambda _k: [(r, sim.odometry(i)) for i, r in enumerate(sim.scans())], sim.move,
-            sim.angle_min, sim.angle_inc, config.lidar_max_range_m,
-            round(config.max_sim_time_s / config.tick_s), verdict_every=verdict_every,
+            bus,
+            keys,
+            run,
+            config,
+            bad,
+            lambda _k: [(r, sim.odometry(i)) for i, r in enumerate(sim.scans())],
+            sim.move,
+            sim.angle_min,
+            sim.angle_inc,
+            config.lidar_max_range_m,
+            round(config.max_sim_time_s / config.tick_s),
+            verdict_every=verdict_every,
             link_states=link_states if link.has_reachability else None,
             drain_ticks=round(link.drain_s / config.tick_s) if link.constrained else 0,
-            join_limit_s=network.join_limit_s)
+            join_limit_s=network.join_limit_s,
+        )
         _write_outputs(Path(run.out_dir), sim, run, end, bad)
     finally:
         bus.close()
@@ -75,23 +90,23 @@ def run_sim(run: RunSettings, config: SimConfig, verdict_every: int = 0,
     return 0
 
 
-def _open_bus(keys: Keys, run: RunSettings, network: NetworkSettings, config_text: str
-              ) -> Bus:
+def _open_bus(keys: Keys, run: RunSettings, network: NetworkSettings, config_text: str) -> Bus:
     """The sim's session: the run's router on one host (no network.router), and the server of
     the run's configuration, so a node on another host needs only the router, the run id and
     its own id."""
-    bus = Bus(keys, "sim", run.hub, is_hub=not network.router, network=network,
-              robots=run.robots)
+    bus = Bus(keys, "sim", run.hub, is_hub=not network.router, network=network, robots=run.robots)
     if config_text:
         bus.serve_constant(keys.config, config_text.encode())
     return bus
 
 
-def run_log_player(run: RunSettings, config: SimConfig, network: NetworkSettings = OPEN,
-                   config_text: str = "") -> int:
+def run_log_player(
+    run: RunSettings, config: SimConfig, network: NetworkSettings = OPEN, config_text: str = ""
+) -> int:
     """The sim node replaying a log: each robot's scans and odometry come from its segment."""
-    player = LogPlayer(read_carmen(config.log), len(run.robots), config.log_poses,
-                       config.log_max_range_m)
+    player = LogPlayer(
+        read_carmen(config.log), len(run.robots), config.log_poses, config.log_max_range_m
+    )
     keys = Keys(run.run_id)
     bus = _open_bus(keys, run, network, config_text)
     bad = BadMessages("sim")
@@ -116,17 +131,36 @@ def run_log_player(run: RunSettings, config: SimConfig, network: NetworkSettings
         bus.announce_alive()
         angles = player.angles
         end = _loop(
-            bus, keys, run, config, bad, scans, move, float(angles[0]),
-            float(angles[1] - angles[0]), config.log_max_range_m, n_ticks, stop_on_explored=False,
-            no_return_m=config.log_no_return_m, join_limit_s=network.join_limit_s)
+            bus,
+            keys,
+            run,
+            config,
+            bad,
+            scans,
+            move,
+            float(angles[0]),
+            float(angles[1] - angles[0]),
+            config.log_max_range_m,
+            n_ticks,
+            stop_on_explored=False,
+            no_return_m=config.log_no_return_m,
+            join_limit_s=network.join_limit_s,
+        )
         reason, ticks, loop_wall_s = end.reason, end.ticks, end.loop_wall_s
         out = Path(run.out_dir) / "nodes"
         out.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / "trajectories.npz", **{
-            r: np.asarray(player.segments[k].corrected) for k, r in enumerate(run.robots)})
-        facts = {"end_reason": "log_end" if reason == "max_sim_time" else reason,
-                 "ticks": ticks, "sim_time_s": ticks * config.tick_s, "loop_wall_s": loop_wall_s,
-                 "log_ticks": player.n_ticks, "bad_messages": dict(bad.by_reason)}
+        np.savez_compressed(
+            out / "trajectories.npz",
+            **{r: np.asarray(player.segments[k].corrected) for k, r in enumerate(run.robots)},
+        )
+        facts = {
+            "end_reason": "log_end" if reason == "max_sim_time" else reason,
+            "ticks": ticks,
+            "sim_time_s": ticks * config.tick_s,
+            "loop_wall_s": loop_wall_s,
+            "log_ticks": player.n_ticks,
+            "bad_messages": dict(bad.by_reason),
+        }
         (out / "sim.json").write_text(json.dumps(facts, indent=1))
     finally:
         bus.close()
@@ -145,11 +179,25 @@ class _End:
     unreachable_ticks: list[int] = field(default_factory=list)
 
 
-def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMessages,
-          scans, move, angle_min: float, angle_inc: float, max_range_m: float, max_ticks: int,
-          stop_on_explored: bool = True, verdict_every: int = 0, link_states=None,
-          drain_ticks: int = 0, no_return_m: float | None = None, join_limit_s: float = 600.0
-          ) -> _End:
+def _loop(
+    bus: Bus,
+    keys: Keys,
+    run: RunSettings,
+    config: SimConfig,
+    bad: BadMessages,
+    scans,
+    move,
+    angle_min: float,
+    angle_inc: float,
+    max_range_m: float,
+    max_ticks: int,
+    stop_on_explored: bool = True,
+    verdict_every: int = 0,
+    link_states=None,
+    drain_ticks: int = 0,
+    no_return_m: float | None = None,
+    join_limit_s: float = 600.0,
+) -> _End:
     """The tick protocol: clock and scans out, every command and the merger's done in, move.
 
     scans(k) -> [(ranges, odometry pose)] per robot; move([(v, w)]) applies the commands.
@@ -168,8 +216,10 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
     deadline = time.monotonic() + join_limit_s
     while not expected <= alive:  # tick 0 starts when every node is ready
         if time.monotonic() > deadline:
-            raise RuntimeError(f"sim: {', '.join(sorted(expected - alive))} never joined "
-                               f"within {join_limit_s:.0f} s (network.join_limit_s)")
+            raise RuntimeError(
+                f"sim: {', '.join(sorted(expected - alive))} never joined "
+                f"within {join_limit_s:.0f} s (network.join_limit_s)"
+            )
         ev = bus.next_event()
         if ev is not None and ev.kind == "joined":
             alive.add(ev.key)
@@ -206,10 +256,13 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
         if link_states is not None:
             for idx, (up, distance) in enumerate(link_states(k)):
                 unreachable[idx] += int(not up)
-                bus.publish(keys.robot(robots[idx], "link"),
-                            LinkState(robots[idx], k, up, distance).encode())
-        judged = (k - verdict_every if verdict_every and not draining and k % verdict_every == 0
-                  else -1)
+                bus.publish(
+                    keys.robot(robots[idx], "link"),
+                    LinkState(robots[idx], k, up, distance).encode(),
+                )
+        judged = (
+            k - verdict_every if verdict_every and not draining and k % verdict_every == 0 else -1
+        )
         tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged, restart)
         lost = _wait(bus, tick, tick.commands_in, by_tick, verdict_every, bad, keys)
         if lost:
@@ -231,14 +284,22 @@ def _loop(bus: Bus, keys: Keys, run: RunSettings, config: SimConfig, bad: BadMes
             continue
         explored = done.explored and stop_on_explored
         covered = judged >= 0 and verdicts.pop(judged).stop
-        end_reason = ("explored" if explored else "coverage" if covered
-                      else "max_sim_time" if k >= max_ticks else "")
+        end_reason = (
+            "explored"
+            if explored
+            else "coverage"
+            if covered
+            else "max_sim_time"
+            if k >= max_ticks
+            else ""
+        )
         if end_reason:
             end = _End(end_reason, k, 0.0)
             if not drain_ticks:
                 break
-    bus.publish(keys.clock, Clock(k, k * config.tick_s, dict(merger_sent), True,
-                                  end.reason).encode())
+    bus.publish(
+        keys.clock, Clock(k, k * config.tick_s, dict(merger_sent), True, end.reason).encode()
+    )
     end.loop_wall_s = time.monotonic() - loop_start
     end.unreachable_ticks = unreachable
     return end
@@ -287,8 +348,15 @@ class _TickInbox:
         return self.k in self.dones and (self.judged < 0 or self.judged in self.verdicts)
 
 
-def _wait(bus: Bus, tick: _TickInbox, ready: Callable[[], bool], by_tick: dict,
-          verdict_every: int, bad: BadMessages, keys: Keys) -> str:
+def _wait(
+    bus: Bus,
+    tick: _TickInbox,
+    ready: Callable[[], bool],
+    by_tick: dict,
+    verdict_every: int,
+    bad: BadMessages,
+    keys: Keys,
+) -> str:
     """Take events until ready() holds; returns "" or why the run cannot go on (a node it
     needs is gone)."""
     alive, robots = tick.alive, tick.robots
@@ -333,22 +401,35 @@ def _wait(bus: Bus, tick: _TickInbox, ready: Callable[[], bool], by_tick: dict,
                 bad.failed(ev.key, e)
 
 
-def _write_outputs(out: Path, sim: Simulation, run: RunSettings, end: _End,
-                   bad: BadMessages) -> None:
+def _write_outputs(
+    out: Path, sim: Simulation, run: RunSettings, end: _End, bad: BadMessages
+) -> None:
     """Truth map, true trajectories and the sim's own facts for the orchestrator."""
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     truth = sim.world.truth
     classes = np.where(truth.occupied, OCCUPIED, FREE).astype(np.uint8)
-    write_ros_map(out / "truth.yaml", classes, truth.resolution_m,
-                  (truth.i0 * truth.resolution_m, truth.j0 * truth.resolution_m))
-    np.savez_compressed(out / "nodes" / "trajectories.npz",
-                        **{r: np.asarray(sim.trajectory[k]) for k, r in enumerate(run.robots)})
+    write_ros_map(
+        out / "truth.yaml",
+        classes,
+        truth.resolution_m,
+        (truth.i0 * truth.resolution_m, truth.j0 * truth.resolution_m),
+    )
+    np.savez_compressed(
+        out / "nodes" / "trajectories.npz",
+        **{r: np.asarray(sim.trajectory[k]) for k, r in enumerate(run.robots)},
+    )
     tick_s = sim.config.tick_s
-    facts = {"end_reason": end.reason, "ticks": end.ticks, "sim_time_s": end.ticks * tick_s,
-             "loop_wall_s": end.loop_wall_s,
-             "drain_time_s": round(end.drain_ticks * tick_s, 6), "drained": end.drained,
-             "unreachable_ticks": dict(zip(run.robots, end.unreachable_ticks, strict=True)),
-             "collisions": dict(zip(run.robots, sim.collisions, strict=True)),
-             "bad_messages": dict(bad.by_reason), "wall_rectangles": sim.scene.n_rectangles,
-             "cpu_s": time.process_time()}
+    facts = {
+        "end_reason": end.reason,
+        "ticks": end.ticks,
+        "sim_time_s": end.ticks * tick_s,
+        "loop_wall_s": end.loop_wall_s,
+        "drain_time_s": round(end.drain_ticks * tick_s, 6),
+        "drained": end.drained,
+        "unreachable_ticks": dict(zip(run.robots, end.unreachable_ticks, strict=True)),
+        "collisions": dict(zip(run.robots, sim.collisions, strict=True)),
+        "bad_messages": dict(bad.by_reason),
+        "wall_rectangles": sim.scene.n_rectangles,
+        "cpu_s": time.process_time(),
+    }
     (out / "nodes" / "sim.json").write_text(json.dumps(facts, indent=1))

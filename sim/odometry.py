@@ -45,6 +45,9 @@ class Odometry:
             trans -= self.rng.normal(0.0, math.sqrt(a3 * t * t + a4 * (r1 * r1 + r2 * r2)))
             rot2 -= self.rng.normal(0.0, math.sqrt(a1 * r2 * r2 + a2 * t * t))
         x, y, th = self.pose
-        self.pose = (x + trans * math.cos(th + rot1), y + trans * math.sin(th + rot1),
-                     wrap_angle(th + rot1 + rot2))
+        self.pose = (
+            x + trans * math.cos(th + rot1),
+            y + trans * math.sin(th + rot1),
+            wrap_angle(th + rot1 + rot2),
+        )
         return self.pose

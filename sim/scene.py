@@ -38,8 +38,9 @@ def merge_rectangles(occupied: np.ndarray) -> list[tuple[int, int, int, int]]:
         if r < h:
             row = np.concatenate([[False], occupied[r], [False]]).astype(np.int8)
             d = np.diff(row)
-            runs = set(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(),
-                           strict=True))
+            runs = set(
+                zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True)
+            )
         for key in list(open_rects):
             if key not in runs:
                 out.append((open_rects.pop(key), key[0], r, key[1]))
@@ -51,8 +52,14 @@ def merge_rectangles(occupied: np.ndarray) -> list[tuple[int, int, int, int]]:
 class Scene:
     """A PyBullet DIRECT world holding the walls and the robots' bodies."""
 
-    def __init__(self, truth: TruthRaster, n_robots: int, robot_radius_m: float,
-                 robot_shape: str = "cylinder", ray_threads: int = 1):
+    def __init__(
+        self,
+        truth: TruthRaster,
+        n_robots: int,
+        robot_radius_m: float,
+        robot_shape: str = "cylinder",
+        ray_threads: int = 1,
+    ):
         self.client = pb.connect(pb.DIRECT)
         self.ray_threads = ray_threads  # rayTestBatch threads (0: all cores); same ranges
         self.robot_radius_m = robot_radius_m
@@ -64,39 +71,54 @@ class Scene:
         else:
             self.walls = [self._static_mesh(truth, rects)]
         for body in self.walls:
-            pb.setCollisionFilterGroupMask(body, -1, GROUP_WALLS, 0xFF,
-                                           physicsClientId=self.client)
+            pb.setCollisionFilterGroupMask(body, -1, GROUP_WALLS, 0xFF, physicsClientId=self.client)
         # Cylinder by default; Bullet ray-tests cylinders by GJK, 4x slower here than a sphere
         # whose section in the scan plane is the same disc (robot_shape="sphere").
         if robot_shape == "cylinder":
-            cyl = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=robot_radius_m,
-                                          height=ROBOT_HEIGHT_M, physicsClientId=self.client)
+            cyl = pb.createCollisionShape(
+                pb.GEOM_CYLINDER,
+                radius=robot_radius_m,
+                height=ROBOT_HEIGHT_M,
+                physicsClientId=self.client,
+            )
         elif robot_shape == "sphere":
-            cyl = pb.createCollisionShape(pb.GEOM_SPHERE, radius=robot_radius_m,
-                                          collisionFramePosition=[0, 0, LIDAR_HEIGHT_M
-                                                                  - ROBOT_HEIGHT_M / 2],
-                                          physicsClientId=self.client)
+            cyl = pb.createCollisionShape(
+                pb.GEOM_SPHERE,
+                radius=robot_radius_m,
+                collisionFramePosition=[0, 0, LIDAR_HEIGHT_M - ROBOT_HEIGHT_M / 2],
+                physicsClientId=self.client,
+            )
         else:
             raise ValueError(f"robot_shape must be cylinder or sphere, got {robot_shape!r}")
         self.robots = []
         for k in range(n_robots):
-            body = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=cyl,
-                                      basePosition=[1000.0 + 10 * k, 1000.0, ROBOT_HEIGHT_M / 2],
-                                      physicsClientId=self.client)
-            pb.setCollisionFilterGroupMask(body, -1, GROUP_ROBOTS, 0xFF,
-                                           physicsClientId=self.client)
+            body = pb.createMultiBody(
+                baseMass=0,
+                baseCollisionShapeIndex=cyl,
+                basePosition=[1000.0 + 10 * k, 1000.0, ROBOT_HEIGHT_M / 2],
+                physicsClientId=self.client,
+            )
+            pb.setCollisionFilterGroupMask(
+                body, -1, GROUP_ROBOTS, 0xFF, physicsClientId=self.client
+            )
             self.robots.append(body)
 
     def _static_box(self, truth: TruthRaster, rect: tuple[int, int, int, int]) -> int:
         r0, c0, r1, c1 = rect
         res = truth.resolution_m
         half = [(c1 - c0) * res / 2, (r1 - r0) * res / 2, WALL_HEIGHT_M / 2]
-        centre = [((c0 + c1) / 2 + truth.i0) * res, ((r0 + r1) / 2 + truth.j0) * res,
-                  WALL_HEIGHT_M / 2]
-        shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half,
-                                        physicsClientId=self.client)
-        return pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape,
-                                  basePosition=centre, physicsClientId=self.client)
+        centre = [
+            ((c0 + c1) / 2 + truth.i0) * res,
+            ((r0 + r1) / 2 + truth.j0) * res,
+            WALL_HEIGHT_M / 2,
+        ]
+        shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=self.client)
+        return pb.createMultiBody(
+            baseMass=0,
+            baseCollisionShapeIndex=shape,
+            basePosition=centre,
+            physicsClientId=self.client,
+        )
 
     def _static_mesh(self, truth: TruthRaster, rects: list[tuple[int, int, int, int]]) -> int:
         """One concave mesh of the vertical side faces of every rectangle."""
@@ -112,23 +134,36 @@ class Scene:
             for k in range(4):
                 a, b = base + 2 * k, base + 2 * ((k + 1) % 4)
                 tris += [a, b, b + 1, a, b + 1, a + 1]
-        shape = pb.createCollisionShape(pb.GEOM_MESH, vertices=verts, indices=tris,
-                                        flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
-                                        physicsClientId=self.client)
+        shape = pb.createCollisionShape(
+            pb.GEOM_MESH,
+            vertices=verts,
+            indices=tris,
+            flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
+            physicsClientId=self.client,
+        )
         if shape < 0:
             raise RuntimeError("pybullet could not build the wall mesh")
-        return pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape,
-                                  physicsClientId=self.client)
+        return pb.createMultiBody(
+            baseMass=0, baseCollisionShapeIndex=shape, physicsClientId=self.client
+        )
 
     def place(self, poses: list[tuple[float, float, float]]) -> None:
         """Move every robot body to its true pose (kinematic)."""
         for body, (x, y, yaw) in zip(self.robots, poses, strict=True):
             pb.resetBasePositionAndOrientation(
-                body, [x, y, ROBOT_HEIGHT_M / 2], pb.getQuaternionFromEuler([0, 0, yaw]),
-                physicsClientId=self.client)
+                body,
+                [x, y, ROBOT_HEIGHT_M / 2],
+                pb.getQuaternionFromEuler([0, 0, yaw]),
+                physicsClientId=self.client,
+            )
 
-    def cast(self, poses: list[tuple[float, float, float]], angles_rad: np.ndarray,
-             max_range_m: float, see_robots: bool = True) -> np.ndarray:
+    def cast(
+        self,
+        poses: list[tuple[float, float, float]],
+        angles_rad: np.ndarray,
+        max_range_m: float,
+        see_robots: bool = True,
+    ) -> np.ndarray:
         """True ranges [m] of every robot's beams, (R, N) float64; max_range_m where no hit.
 
         Rays start just outside the robot's own body, so it never sees itself. Each ray is cast
@@ -143,31 +178,51 @@ class Scene:
         start_r = self.robot_radius_m + 0.005
         centre, direction = self._rays(poses, angles_rad)
         t = self.truth
-        reach = np.concatenate([
-            np.minimum(first_occupied_m(t.occupied, t.i0, t.j0, t.resolution_m, x, y,
-                                        yaw + angles_rad, max_range_m) + RAY_MARGIN_M,
-                       max_range_m) for x, y, yaw in poses])
+        reach = np.concatenate(
+            [
+                np.minimum(
+                    first_occupied_m(
+                        t.occupied, t.i0, t.j0, t.resolution_m, x, y, yaw + angles_rad, max_range_m
+                    )
+                    + RAY_MARGIN_M,
+                    max_range_m,
+                )
+                for x, y, yaw in poses
+            ]
+        )
         fractions, bodies = self._fractions(centre, direction, start_r, reach, see_robots)
         again = ((fractions >= 1.0) & (reach < max_range_m)) | np.isin(bodies, self.robots)
         if again.any():
             reach[again] = max_range_m
-            fractions[again] = self._fractions(centre[again], direction[again], start_r,
-                                               reach[again], see_robots)[0]
+            fractions[again] = self._fractions(
+                centre[again], direction[again], start_r, reach[again], see_robots
+            )[0]
         ranges = start_r + fractions * (reach - start_r)
         return ranges.reshape(len(poses), angles_rad.size)
 
     @staticmethod
-    def _rays(poses: list[tuple[float, float, float]], angles_rad: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
+    def _rays(
+        poses: list[tuple[float, float, float]], angles_rad: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Every robot's beams, robot by robot: (R*N, 2) centres [m] and unit directions."""
         n = angles_rad.size
         centre = np.concatenate([np.tile((x, y), (n, 1)) for x, y, _ in poses])
-        direction = np.concatenate([np.stack([np.cos(yaw + angles_rad), np.sin(yaw + angles_rad)],
-                                             axis=1) for _, _, yaw in poses])
+        direction = np.concatenate(
+            [
+                np.stack([np.cos(yaw + angles_rad), np.sin(yaw + angles_rad)], axis=1)
+                for _, _, yaw in poses
+            ]
+        )
         return centre, direction
 
-    def _fractions(self, centre: np.ndarray, direction: np.ndarray, start_r: float,
-                   reach_m: np.ndarray, see_robots: bool) -> tuple[np.ndarray, np.ndarray]:
+    def _fractions(
+        self,
+        centre: np.ndarray,
+        direction: np.ndarray,
+        start_r: float,
+        reach_m: np.ndarray,
+        see_robots: bool,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """rayTestBatch hit fractions (1.0: no hit) and the bodies hit (-1: none) of the rays
         from start_r to reach_m along each direction from its centre."""
         z = np.full((len(centre), 1), LIDAR_HEIGHT_M)
@@ -177,11 +232,15 @@ class Scene:
         fractions = np.empty(len(frm))
         bodies = np.empty(len(frm), dtype=np.int64)
         for k in range(0, len(frm), MAX_RAYS_PER_BATCH):
-            hits = pb.rayTestBatch(frm[k:k + MAX_RAYS_PER_BATCH], to[k:k + MAX_RAYS_PER_BATCH],
-                                   numThreads=self.ray_threads, collisionFilterMask=mask,
-                                   physicsClientId=self.client)
-            fractions[k:k + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
-            bodies[k:k + len(hits)] = [h[0] for h in hits]
+            hits = pb.rayTestBatch(
+                frm[k : k + MAX_RAYS_PER_BATCH],
+                to[k : k + MAX_RAYS_PER_BATCH],
+                numThreads=self.ray_threads,
+                collisionFilterMask=mask,
+                physicsClientId=self.client,
+            )
+            fractions[k : k + len(hits)] = [h[2] if h[0] >= 0 else 1.0 for h in hits]
+            bodies[k : k + len(hits)] = [h[0] for h in hits]
         return fractions, bodies
 
     def close(self) -> None:
@@ -189,8 +248,13 @@ class Scene:
             pb.disconnect(self.client)
 
 
-def raster_ranges(truth: TruthRaster, pose: tuple[float, float, float], angles_rad: np.ndarray,
-                  max_range_m: float, step_m: float = 0.005) -> np.ndarray:
+def raster_ranges(
+    truth: TruthRaster,
+    pose: tuple[float, float, float],
+    angles_rad: np.ndarray,
+    max_range_m: float,
+    step_m: float = 0.005,
+) -> np.ndarray:
     """Ranges to the first occupied truth cell along each beam, by dense marching (a slow,
     obvious reference for the PyBullet lidar)."""
     x, y, yaw = pose

@@ -30,8 +30,9 @@ class Simulation:
         self.starts = [tuple(map(float, s)) for s in starts]
         self.poses: list[Pose2] = list(self.starts)
         self.checker = check_starts(world.truth, self.starts, config.robot_radius_m)
-        self.scene = Scene(world.truth, len(starts), config.robot_radius_m, config.robot_shape,
-                           config.ray_threads)
+        self.scene = Scene(
+            world.truth, len(starts), config.robot_radius_m, config.robot_shape, config.ray_threads
+        )
         self.scene.place(self.poses)
         self.rng = np.random.default_rng([seed, 0x5CA7])
         amin, inc = config.beam_angles()
@@ -39,8 +40,9 @@ class Simulation:
         self.angles = amin + inc * np.arange(config.lidar_beams)
         self.collisions = [0] * len(starts)
         alphas = (0.0, 0.0, 0.0, 0.0) if config.perfect_odometry else config.odometry_alphas
-        self.odometers = [Odometry(alphas, np.random.default_rng([seed, k, 0x0D0]))
-                          for k in range(len(starts))]
+        self.odometers = [
+            Odometry(alphas, np.random.default_rng([seed, k, 0x0D0])) for k in range(len(starts))
+        ]
         self.trajectory: list[list[Pose2]] = [[p] for p in self.poses]
 
     def scans(self) -> np.ndarray:
@@ -74,8 +76,9 @@ class Simulation:
         self.scene.close()
 
 
-def noisy_ranges(true_m: np.ndarray, max_range_m: float, noise_m: float,
-                 rng: np.random.Generator) -> np.ndarray:
+def noisy_ranges(
+    true_m: np.ndarray, max_range_m: float, noise_m: float, rng: np.random.Generator
+) -> np.ndarray:
     """True ranges [m] with Gaussian noise on the returns (kept short of max_range_m, which
     means no return), as float32."""
     hit = true_m < max_range_m

@@ -35,22 +35,26 @@ class World:
         return w * self.truth.resolution_m, h * self.truth.resolution_m
 
 
-def load_world(spec: str, seed: int = 0, size_m: tuple[float, float] = (30.0, 20.0),
-               resolution_m: float = 0.05) -> World:
+def load_world(
+    spec: str, seed: int = 0, size_m: tuple[float, float] = (30.0, 20.0), resolution_m: float = 0.05
+) -> World:
     """A built-in world by name (BUILTIN) or a floor-plan YAML (or image with a YAML beside
     it). Raises ValueError naming the problem."""
     if spec in BUILTIN:
         if not (size_m[0] >= 6 and size_m[1] >= 6):
             raise ValueError(f"world size must be at least 6 x 6 m, got {size_m}")
-        make = {"office": make_office, "repeated_office": make_repeated_office,
-                "maze": make_maze}[spec]
+        make = {"office": make_office, "repeated_office": make_repeated_office, "maze": make_maze}[
+            spec
+        ]
         return World(spec, make(size_m, seed, resolution_m))
     path = Path(spec)
     if path.suffix.lower() in (".png", ".pgm") and path.with_suffix(".yaml").exists():
         path = path.with_suffix(".yaml")
     if path.suffix.lower() not in (".yaml", ".yml"):
-        raise ValueError(f"world {spec!r} is neither a built-in world {BUILTIN} nor a map "
-                         "YAML (or an image with a .yaml beside it)")
+        raise ValueError(
+            f"world {spec!r} is neither a built-in world {BUILTIN} nor a map "
+            "YAML (or an image with a .yaml beside it)"
+        )
     if not path.exists():
         raise ValueError(f"world file {path} does not exist")
     ros = read_ros_map(path)
@@ -60,8 +64,9 @@ def load_world(spec: str, seed: int = 0, size_m: tuple[float, float] = (30.0, 20
     return World(path.stem, truth)
 
 
-def rasterize(blocked: np.ndarray, src_res_m: float, origin_xy: tuple[float, float],
-              res_m: float) -> TruthRaster:
+def rasterize(
+    blocked: np.ndarray, src_res_m: float, origin_xy: tuple[float, float], res_m: float
+) -> TruthRaster:
     """Resample a source raster (True = obstacle, row 0 lowest y) onto the world lattice.
 
     A target cell is occupied if any source pixel overlapping it is blocked, or if no source
@@ -79,8 +84,12 @@ def rasterize(blocked: np.ndarray, src_res_m: float, origin_xy: tuple[float, flo
     sat[1:, 1:] = np.cumsum(np.cumsum(blocked, axis=0), axis=1)
     r_lo, r_hi, r_ok = rows
     c_lo, c_hi, c_ok = cols
-    count = (sat[r_hi[:, None] + 1, c_hi[None, :] + 1] - sat[r_lo[:, None], c_hi[None, :] + 1]
-             - sat[r_hi[:, None] + 1, c_lo[None, :]] + sat[r_lo[:, None], c_lo[None, :]])
+    count = (
+        sat[r_hi[:, None] + 1, c_hi[None, :] + 1]
+        - sat[r_lo[:, None], c_hi[None, :] + 1]
+        - sat[r_hi[:, None] + 1, c_lo[None, :]]
+        + sat[r_lo[:, None], c_lo[None, :]]
+    )
     occupied = (count > 0) | ~(r_ok[:, None] & c_ok[None, :])
     occupied[0, :] = occupied[-1, :] = True
     occupied[:, 0] = occupied[:, -1] = True
@@ -105,7 +114,7 @@ class _Canvas:
     def box(self, x0: float, y0: float, x1: float, y1: float, value: bool = True) -> None:
         c0, c1 = sorted((round(x0 / self.res), round(x1 / self.res)))
         r0, r1 = sorted((round(y0 / self.res), round(y1 / self.res)))
-        self.occ[max(r0, 0):max(r1, r0 + 1), max(c0, 0):max(c1, c0 + 1)] = value
+        self.occ[max(r0, 0) : max(r1, r0 + 1), max(c0, 0) : max(c1, c0 + 1)] = value
 
     def truth(self) -> TruthRaster:
         occ = self.occ.copy()
@@ -149,8 +158,9 @@ def make_office(size_m: tuple[float, float], seed: int, res_m: float = 0.05) -> 
     return cv.truth()
 
 
-def make_repeated_office(size_m: tuple[float, float], seed: int, res_m: float = 0.05
-                         ) -> TruthRaster:
+def make_repeated_office(
+    size_m: tuple[float, float], seed: int, res_m: float = 0.05
+) -> TruthRaster:
     """An office of identical rooms: a corridor along x, rooms of one width on both sides,
     each with its door at the same place and the same furniture, the last room on each side
     taking what is left. A map that has seen a room or two fits one room along almost as well
@@ -186,8 +196,9 @@ def make_repeated_office(size_m: tuple[float, float], seed: int, res_m: float = 
     return cv.truth()
 
 
-def _furniture_layout(rng, room_w: float, room_h: float, door_x: float, door_y: float
-                      ) -> list[tuple[float, float, float, float]]:
+def _furniture_layout(
+    rng, room_w: float, room_h: float, door_x: float, door_y: float
+) -> list[tuple[float, float, float, float]]:
     """_furnish's rule, drawn once in room coordinates: [(x, y, w, h), ...] [m]."""
     out = []
     for _ in range(int(rng.integers(1, 4))):
@@ -205,8 +216,9 @@ def _furniture_layout(rng, room_w: float, room_h: float, door_x: float, door_y: 
     return out
 
 
-def _furnish(cv: _Canvas, rng, room: tuple[float, float, float, float], door_x: float,
-             door_y: float) -> None:
+def _furnish(
+    cv: _Canvas, rng, room: tuple[float, float, float, float], door_x: float, door_y: float
+) -> None:
     """1-3 desks or cabinets, kept 0.8 m from the walls and 1.5 m from the door."""
     x0, y0, x1, y1 = room
     for _ in range(int(rng.integers(1, 4))):
@@ -223,8 +235,9 @@ def _furnish(cv: _Canvas, rng, room: tuple[float, float, float, float], door_x: 
         cv.box(fx, fy, fx + w, fy + h)
 
 
-def make_maze(size_m: tuple[float, float], seed: int, res_m: float = 0.05,
-              cell_m: float = 2.0) -> TruthRaster:
+def make_maze(
+    size_m: tuple[float, float], seed: int, res_m: float = 0.05, cell_m: float = 2.0
+) -> TruthRaster:
     """A perfect maze (randomised depth-first search) of cell_m corridors."""
     rng = np.random.default_rng([seed, 0x3A2E])
     nx, ny = int(size_m[0] // cell_m), int(size_m[1] // cell_m)
@@ -239,8 +252,11 @@ def make_maze(size_m: tuple[float, float], seed: int, res_m: float = 0.05,
     seen[0, 0] = True
     while stack:
         i, j = stack[-1]
-        nbrs = [(i + di, j + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))
-                if 0 <= i + di < nx and 0 <= j + dj < ny and not seen[i + di, j + dj]]
+        nbrs = [
+            (i + di, j + dj)
+            for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))
+            if 0 <= i + di < nx and 0 <= j + dj < ny and not seen[i + di, j + dj]
+        ]
         if not nbrs:
             stack.pop()
             continue
@@ -256,8 +272,13 @@ def make_maze(size_m: tuple[float, float], seed: int, res_m: float = 0.05,
     return cv.truth()
 
 
-def spread_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: float,
-                  min_separation_m: float = 6.0) -> list[tuple[float, float, float]]:
+def spread_starts(
+    truth: TruthRaster,
+    n_robots: int,
+    seed: int,
+    robot_radius_m: float,
+    min_separation_m: float = 6.0,
+) -> list[tuple[float, float, float]]:
     """Seeded start poses far apart (pairwise >= min_separation_m, so usually in different
     rooms), all in the free space connected to the first one, which lies in the world's
     largest drivable region."""
@@ -281,8 +302,13 @@ def spread_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: 
     raise ValueError(f"no room for {n_robots} robots {min_separation_m} m apart")
 
 
-def _place_apart(candidates_xy: np.ndarray, starts: list, spacing_m: float, n_robots: int,
-                 rng: np.random.Generator) -> bool:
+def _place_apart(
+    candidates_xy: np.ndarray,
+    starts: list,
+    spacing_m: float,
+    n_robots: int,
+    rng: np.random.Generator,
+) -> bool:
     """Append candidates (in order) at least spacing_m from every start, with random headings,
     until there are n_robots; True when there are."""
     for x, y in candidates_xy:
@@ -293,8 +319,9 @@ def _place_apart(candidates_xy: np.ndarray, starts: list, spacing_m: float, n_ro
     return len(starts) == n_robots
 
 
-def _pick_in_main_region(labels: np.ndarray, sizes: np.ndarray, candidates: np.ndarray,
-                         rng: np.random.Generator) -> np.ndarray:
+def _pick_in_main_region(
+    labels: np.ndarray, sizes: np.ndarray, candidates: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
     """A seeded pick among candidate cells (rows of (row, col)) in the largest drivable region
     (labels and sizes of gridmap.scoring.drivable_regions) that holds any of them: on a real
     plan the building, not a room whose door the plan draws shut. A first draw among all
@@ -312,8 +339,9 @@ def _pick_in_main_region(labels: np.ndarray, sizes: np.ndarray, candidates: np.n
     return inside[int(rng.integers(len(inside)))]
 
 
-def depot_starts(truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: float,
-                 spacing_m: float = 0.8) -> list[tuple[float, float, float]]:
+def depot_starts(
+    truth: TruthRaster, n_robots: int, seed: int, robot_radius_m: float, spacing_m: float = 0.8
+) -> list[tuple[float, float, float]]:
     """Seeded start poses: a depot point with clearance in the world's largest drivable
     region, the robots placed around it."""
     if n_robots < 1:

@@ -38,12 +38,15 @@ def data_dir() -> Path:
         root = find()
     except ValueError as e:
         _no_data(str(e))
-    lacking = [d.name for d in DATASETS.values()
-               if not all((root / f.path).is_file() for f in d.files)]
+    lacking = [
+        d.name for d in DATASETS.values() if not all((root / f.path).is_file() for f in d.files)
+    ]
     if lacking:
         where = "" if root == cache_dir() else f" --dir {root}"
-        _no_data(f"{root} lacks {', '.join(lacking)}: `fleetmap data fetch {' '.join(lacking)}"
-                 f"{where}` brings them")
+        _no_data(
+            f"{root} lacks {', '.join(lacking)}: `fleetmap data fetch {' '.join(lacking)}"
+            f"{where}` brings them"
+        )
     return root
 
 
@@ -69,12 +72,14 @@ def willow(data_dir, tmp_path_factory):
 def window_in():
     """window_in(grid, other): the array slice of grid over other's window, grid grown to hold
     it, so two grids compare cell for cell: grid["value"][window_in(grid, other)]."""
+
     def window(grid, other) -> tuple[slice, slice]:
         i0, j0, i1, j1 = other.bounds
         grid.ensure(i0, j0, i1 - 1, j1 - 1)
         r0, c0 = other.j0 - grid.j0, other.i0 - grid.i0
         h, w = other.shape
-        return np.s_[r0:r0 + h, c0:c0 + w]
+        return np.s_[r0 : r0 + h, c0 : c0 + w]
+
     return window
 
 
@@ -92,8 +97,7 @@ def older_cpus() -> list[dict[str, str]]:
         cores = ["ARMV8"]
     else:
         pytest.skip(f"no OpenBLAS core names known here for {arch}")
-    return [{"NPY_DISABLE_CPU_FEATURES": dispatched, "OPENBLAS_CORETYPE": core}
-            for core in cores]
+    return [{"NPY_DISABLE_CPU_FEATURES": dispatched, "OPENBLAS_CORETYPE": core} for core in cores]
 
 
 @pytest.fixture(scope="session")
@@ -110,8 +114,11 @@ def _entity_columns(path) -> dict:
     for chunk in rerun.chunk.RrdReader(path).store().stream():
         batch = chunk.to_record_batch()
         columns = out.setdefault(chunk.entity_path, {})
-        order = (np.argsort(batch.column("sim_time").cast("int64").to_numpy(), kind="stable")
-                 if "sim_time" in batch.schema.names else np.arange(batch.num_rows))
+        order = (
+            np.argsort(batch.column("sim_time").cast("int64").to_numpy(), kind="stable")
+            if "sim_time" in batch.schema.names
+            else np.arange(batch.num_rows)
+        )
         for name in batch.schema.names:
             if name == "sim_time":
                 values = (batch.column(name).cast("int64").to_numpy() / 1e9).tolist()
@@ -129,11 +136,16 @@ def _rows(column) -> list:
     import pyarrow as pa
 
     t = column.type
-    if not (pa.types.is_list(t) and pa.types.is_list(t.value_type)
-            and pa.types.is_integer(t.value_type.value_type)):
+    if not (
+        pa.types.is_list(t)
+        and pa.types.is_list(t.value_type)
+        and pa.types.is_integer(t.value_type.value_type)
+    ):
         return column.to_pylist()
-    return [[instance.values.to_numpy() for instance in row.values] if row.is_valid else None
-            for row in column]
+    return [
+        [instance.values.to_numpy() for instance in row.values] if row.is_valid else None
+        for row in column
+    ]
 
 
 @pytest.fixture()
@@ -148,9 +160,12 @@ def fleetmap_cli():
     started: list[subprocess.Popen] = []
 
     def start(*args: str, **env: str) -> subprocess.Popen:
-        proc = subprocess.Popen([*PYTHON_ARGV, "-m", "fleetmap", *args],
-                                env=fleetmap_env(**env), stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [*PYTHON_ARGV, "-m", "fleetmap", *args],
+            env=fleetmap_env(**env),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
         started.append(proc)
         return proc
 

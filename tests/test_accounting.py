@@ -5,9 +5,16 @@ from fleetmap.transport.accounting import BadMessages, ByteCounter, direction_of
 
 def test_fleet_bytes_are_split_by_direction_and_other_traffic_is_not_fleet():
     c = ByteCounter()
-    for robot, channel, n in [("r0", "delta", 100), ("r0", "pose", 20), ("r1", "delta", 7),
-                              ("r0", "goal", 30), ("r0", "ack", 4), ("r0", "scan", 1000),
-                              ("r0", "cmd", 50), ("r0", "tick", 9)]:
+    for robot, channel, n in [
+        ("r0", "delta", 100),
+        ("r0", "pose", 20),
+        ("r1", "delta", 7),
+        ("r0", "goal", 30),
+        ("r0", "ack", 4),
+        ("r0", "scan", 1000),
+        ("r0", "cmd", 50),
+        ("r0", "tick", 9),
+    ]:
         c.add(robot, channel, n)
     assert c.fleet_bytes("up") == {"r0": 120, "r1": 7}
     assert c.fleet_bytes("down") == {"r0": 34}

@@ -23,8 +23,13 @@ def _map(scans, T_frame_world):
     g = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
     for s in scans:
-        integ.integrate(g, *compose(T_frame_world, s.pose), np.minimum(s.ranges_m, CAP_M),
-                        flaser_angles(s.ranges_m.size), CAP_M)
+        integ.integrate(
+            g,
+            *compose(T_frame_world, s.pose),
+            np.minimum(s.ranges_m, CAP_M),
+            flaser_angles(s.ranges_m.size),
+            CAP_M,
+        )
     return g, classify(g["value"], g["known"]) == OCCUPIED
 
 
@@ -46,7 +51,7 @@ def test_max_grids_bound_every_window_also_past_the_far_edges():
         w = 1 << lv
         for r in range(13 + w - 1):  # windows ending past the last row still see its cells
             for c in range(17 + w - 1):
-                window = field[max(r - w + 1, 0):r + 1, max(c - w + 1, 0):c + 1]
+                window = field[max(r - w + 1, 0) : r + 1, max(c - w + 1, 0) : c + 1]
                 assert grids[lv, r + pad, c + pad] == window.max()
 
 
@@ -58,8 +63,12 @@ def test_pieces_whose_match_reaches_the_far_edges_are_found(data_dir, overlap):
     from fleetmap.experiments.replay import reference_map
     from fleetmap.experiments.studies.align_vs_orb import pieces
 
-    ref = reference_map(read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
-                        30.0, (0.0, 0.0, 0.0), 30.0)
+    ref = reference_map(
+        read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
+        30.0,
+        (0.0, 0.0, 0.0),
+        30.0,
+    )
     a, b, truth = pieces(ref, overlap, math.radians(135.0))
     occ_a = classify(a["value"], a["known"]) == OCCUPIED
     occ_b = classify(b["value"], b["known"]) == OCCUPIED
@@ -75,8 +84,8 @@ def test_known_transforms_of_real_map_pieces_are_recovered(intel, seed):
     rng = np.random.default_rng(seed)
     n = len(intel)
     T_true = (rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-math.pi, math.pi))
-    target, occ_t = _map(intel[:n // 2], (0.0, 0.0, 0.0))  # world frame
-    source, occ_s = _map(intel[n // 3:], invert(T_true))  # overlaps a sixth of the log
+    target, occ_t = _map(intel[: n // 2], (0.0, 0.0, 0.0))  # world frame
+    source, occ_s = _map(intel[n // 3 :], invert(T_true))  # overlaps a sixth of the log
     a = align(occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, 0.05)
     assert a.score >= 0.4 and a.second_score is None and not a.exhausted
     T = refine(a.T, occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, 0.05)
@@ -100,28 +109,30 @@ def _as_layer(g):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("intel_part", "aces_part"), [(0, 0), (1, 0), (0, 1)])
-def test_the_merge_gate_rejects_maps_of_different_buildings(intel, aces, intel_part,
-                                                            aces_part):
+def test_the_merge_gate_rejects_maps_of_different_buildings(intel, aces, intel_part, aces_part):
     """Thirds of the Intel and ACES logs (about as much as a robot maps before its first
     attempts) through the merger's own gate with its default settings."""
     ni, na = len(intel) // 3, len(aces) // 3
-    target, _ = _map(intel[intel_part * ni:(intel_part + 1) * ni], (0.0, 0.0, 0.0))
-    source, _ = _map(aces[aces_part * na:(aces_part + 1) * na], (0.0, 0.0, 0.0))
+    target, _ = _map(intel[intel_part * ni : (intel_part + 1) * ni], (0.0, 0.0, 0.0))
+    source, _ = _map(aces[aces_part * na : (aces_part + 1) * na], (0.0, 0.0, 0.0))
     match = gated_match(_as_layer(target), _as_layer(source), MergerConfig())
     assert match is not None and match.reason != ""
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("rotation_deg", [0.0, 90.0, 180.0])
-def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_dir,
-                                                                           rotation_deg):
+def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_dir, rotation_deg):
     """Two disjoint pieces of the Intel map (the same kind of walls, doors and rooms, but no cell
     in common): similar structure is no match."""
     from fleetmap.experiments.replay import reference_map
     from fleetmap.experiments.studies.align_vs_orb import pieces
 
-    ref = reference_map(read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
-                        30.0, (0.0, 0.0, 0.0), SimConfig().log_no_return_m)
+    ref = reference_map(
+        read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
+        30.0,
+        (0.0, 0.0, 0.0),
+        SimConfig().log_no_return_m,
+    )
     a, b, _ = pieces(ref, 0.0, math.radians(rotation_deg))
     match = gated_match(a, b, MergerConfig())
     assert match is not None and match.reason != ""
@@ -141,8 +152,9 @@ def test_rotation_groups_hold_every_member_rotation_within_their_spread():
             row = first[g] + k
             assert (min_r[row] == rot_r[members].min(axis=0)).all()
             assert (min_c[row] == rot_c[members].min(axis=0)).all()
-            assert spread[row] == max((rot_r[members] - min_r[row]).max(),
-                                      (rot_c[members] - min_c[row]).max())
+            assert spread[row] == max(
+                (rot_r[members] - min_r[row]).max(), (rot_c[members] - min_c[row]).max()
+            )
 
 
 @pytest.mark.slow
@@ -152,8 +164,8 @@ def test_grouped_rotations_find_what_a_tree_per_rotation_finds(intel, monkeypatc
     number of lookups."""
     n = len(intel)
     T_true = (3.0, -2.0, 2.0)
-    target, occ_t = _map(intel[:n // 2], (0.0, 0.0, 0.0))
-    source, occ_s = _map(intel[n // 3:], invert(T_true))
+    target, occ_t = _map(intel[: n // 2], (0.0, 0.0, 0.0))
+    source, occ_s = _map(intel[n // 3 :], invert(T_true))
     args = (occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, 0.05)
     per_rotation = align(*args, min_score=0.3, min_margin=0.4)
     monkeypatch.setattr(alignment, "GROUPED_ROTATIONS", 0)
@@ -169,7 +181,7 @@ def _crop_known(truth, x0_m, x1_m):
     res = truth.resolution_m
     occ = truth.occupied.copy()
     known = np.zeros(occ.shape, bool)
-    known[:, round(x0_m / res):round(x1_m / res)] = True
+    known[:, round(x0_m / res) : round(x1_m / res)] = True
     return occ & known, known
 
 
@@ -186,8 +198,9 @@ def test_one_room_along_in_identical_rooms_is_ambiguous_not_on_varied_rooms(seed
         truth = make((30.0, 20.0), seed)
         src, src_known = _crop_known(truth, 8.0, 16.0)
         tgt, tgt_known = _crop_known(truth, 0.0, 14.0)
-        amb = overlap_ambiguity((0.0, 0.0, 0.0), src, 0, 0, tgt, tgt_known, 0, 0,
-                                truth.resolution_m)
+        amb = overlap_ambiguity(
+            (0.0, 0.0, 0.0), src, 0, 0, tgt, tgt_known, 0, 0, truth.resolution_m
+        )
         assert amb.score > 0.8 and amb.rival_score is not None
         if ambiguous:
             assert amb.rival_score >= amb.score - 0.03

@@ -13,17 +13,20 @@ from fleetmap.gridmap.mapio import read_ros_map
 from fleetmap.sim.carmen import read_carmen
 
 
-@pytest.mark.parametrize("tables, message", [
-    ({"sim": {"resolution_m": 0}}, "sim.resolution_m is out of range"),
-    ({"sim": {"tick_s": 1e-300}}, "sim.tick_s is out of range"),
-    ({"sim": {"tick_s": 0.001, "max_sim_time_s": 1e9}}, "more than 10,000,000"),
-    ({"sim": {"world_size_m": [30.0, -1.0]}}, "sim.world_size_m is out of range"),
-    ({"run": {"robots": ["r0", "r0"]}}, "r0 named more than once"),
-    ({"run": {"robots": ["r/0"]}}, "robot id must be 1-64 of"),
-    ({"run": {"robots": []}}, "at least one robot"),
-    ({"run": {"robots": ["merger"]}}, "node ids, not robots"),
-    ({"run": {"run_id": "../x"}}, "run.run_id must be"),
-])
+@pytest.mark.parametrize(
+    "tables, message",
+    [
+        ({"sim": {"resolution_m": 0}}, "sim.resolution_m is out of range"),
+        ({"sim": {"tick_s": 1e-300}}, "sim.tick_s is out of range"),
+        ({"sim": {"tick_s": 0.001, "max_sim_time_s": 1e9}}, "more than 10,000,000"),
+        ({"sim": {"world_size_m": [30.0, -1.0]}}, "sim.world_size_m is out of range"),
+        ({"run": {"robots": ["r0", "r0"]}}, "r0 named more than once"),
+        ({"run": {"robots": ["r/0"]}}, "robot id must be 1-64 of"),
+        ({"run": {"robots": []}}, "at least one robot"),
+        ({"run": {"robots": ["merger"]}}, "node ids, not robots"),
+        ({"run": {"run_id": "../x"}}, "run.run_id must be"),
+    ],
+)
 def test_a_bad_configuration_names_its_file_and_field(tmp_path, tables, message):
     with pytest.raises(ValueError, match=message):
         config_from_dict(tables)
@@ -41,8 +44,7 @@ def test_a_bad_configuration_names_its_file_and_field(tmp_path, tables, message)
 
 def _map(tmp_path, image: str, resolution: str = "0.05", extra: str = ""):
     yaml_path = tmp_path / "map.yaml"
-    yaml_path.write_text(f"image: {image}\nresolution: {resolution}\norigin: [0, 0, 0]\n"
-                         f"{extra}")
+    yaml_path.write_text(f"image: {image}\nresolution: {resolution}\norigin: [0, 0, 0]\n{extra}")
     return yaml_path
 
 
@@ -85,12 +87,15 @@ def test_a_plan_larger_than_pillows_own_guard_loads(tmp_path):
     assert int(np.count_nonzero(classes == OCCUPIED)) == side
 
 
-@pytest.mark.parametrize("text, message", [
-    ("ODOM 1.0\n", r"log:1: ODOM needs x y theta, got 1 fields"),
-    ("FLASER\n", r"log:1: FLASER without a beam count"),
-    ("FLASER 3 1 2\n", r"log:1: FLASER with 3 beams has 4 fields"),
-    ("FLASER 1 nan 0 0 0 0 0 0 0\n", r"log:1: FLASER ranges is not finite"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("ODOM 1.0\n", r"log:1: ODOM needs x y theta, got 1 fields"),
+        ("FLASER\n", r"log:1: FLASER without a beam count"),
+        ("FLASER 3 1 2\n", r"log:1: FLASER with 3 beams has 4 fields"),
+        ("FLASER 1 nan 0 0 0 0 0 0 0\n", r"log:1: FLASER ranges is not finite"),
+    ],
+)
 def test_a_malformed_log_line_names_the_file_and_line(tmp_path, text, message):
     path = tmp_path / "bad.log"
     path.write_text(text)
@@ -102,5 +107,12 @@ def test_start_poses_on_a_wall_or_on_each_other_fail_before_any_node_starts(tmp_
     from fleetmap.experiments.api import run
 
     with pytest.raises(ValueError, match=r"run.starts: start 0 at \(3.00, 3.00\) overlaps"):
-        run(None, run={"robots": ["r0", "r1"], "starts": [[3.0, 3.0, 0.0], [3.0, 3.0, 0.0]],
-                       "out_dir": str(tmp_path)}, sim={"world": "maze"})
+        run(
+            None,
+            run={
+                "robots": ["r0", "r1"],
+                "starts": [[3.0, 3.0, 0.0], [3.0, 3.0, 0.0]],
+                "out_dir": str(tmp_path),
+            },
+            sim={"world": "maze"},
+        )

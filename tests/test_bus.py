@@ -43,14 +43,17 @@ def test_two_publisher_processes_deliver_every_message_exactly_once():
     bus.watch_nodes()
     bus.announce_alive()
     n = {"a": 300, "b": 150}
-    procs = [subprocess.Popen([sys.executable, "-c", PUBLISHER, "bustest", hub, rid, str(k)])
-             for rid, k in n.items()]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", PUBLISHER, "bustest", hub, rid, str(k)])
+        for rid, k in n.items()
+    ]
     got = {"a": [], "b": []}
     done = set()
     deadline = time.monotonic() + 40
     try:
-        while time.monotonic() < deadline and not (set(n) <= done and
-                                                   all(len(got[r]) == n[r] for r in n)):
+        while time.monotonic() < deadline and not (
+            set(n) <= done and all(len(got[r]) == n[r] for r in n)
+        ):
             ev = bus.next_event(0.2)
             if ev is None:
                 continue

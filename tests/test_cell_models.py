@@ -30,7 +30,13 @@ def test_counting_classifies_by_the_hit_ratio_with_two_observations():
     misses = np.array([0, 1, 2, 1, 2, 0])
     known = np.array([1, 1, 1, 1, 1, 0], bool)
     assert COUNTING.classify(hits, known, misses).tolist() == [
-        UNKNOWN, OCCUPIED, FREE, FREE, OCCUPIED, UNKNOWN]
+        UNKNOWN,
+        OCCUPIED,
+        FREE,
+        FREE,
+        OCCUPIED,
+        UNKNOWN,
+    ]
     with pytest.raises(ValueError, match="misses"):
         COUNTING.classify(hits, known)
 
@@ -50,17 +56,24 @@ def test_logodds_model_is_the_design_rule_and_display_keeps_every_models_classes
     for model in (LOGODDS_MODEL, HIMM):  # the single-channel rule, on strided int8 too
         for values, kn in ((v, known), (v.astype(np.int8)[::2, 1::3], known[::2, 1::3])):
             c = np.clip(values, model.lo, model.hi)
-            rule = np.where(~kn, UNKNOWN, np.where(c >= model.occupied_at, OCCUPIED,
-                                                   np.where(c <= model.free_at, FREE, UNKNOWN)))
+            rule = np.where(
+                ~kn,
+                UNKNOWN,
+                np.where(
+                    c >= model.occupied_at, OCCUPIED, np.where(c <= model.free_at, FREE, UNKNOWN)
+                ),
+            )
             np.testing.assert_array_equal(model.classify(values, kn.astype(np.uint8)), rule)
-    np.testing.assert_array_equal(LOGODDS_MODEL.display(v, known),
-                                  np.clip(v, LOGODDS.lo_min, LOGODDS.lo_max))
+    np.testing.assert_array_equal(
+        LOGODDS_MODEL.display(v, known), np.clip(v, LOGODDS.lo_min, LOGODDS.lo_max)
+    )
     misses = rng.integers(0, 5, (40, 40))
     for model in MODELS:
         m = misses if model.has_misses else None
         vals = np.abs(v) % 20 if model is not LOGODDS_MODEL else v
-        np.testing.assert_array_equal(classify(model.display(vals, known, m), known),
-                                      model.classify(vals, known, m))
+        np.testing.assert_array_equal(
+            classify(model.display(vals, known, m), known), model.classify(vals, known, m)
+        )
     with pytest.raises(ValueError, match="himm"):
         cell_model("HIMM")
 
@@ -71,8 +84,7 @@ def intel_scans(data_dir, n: int):
 
 
 @pytest.mark.parametrize("model", MODELS, ids=lambda m: m.name)
-def test_a_layer_rebuilt_from_wire_deltas_equals_the_robots_grid_on_the_intel_log(data_dir,
-                                                                                   model):
+def test_a_layer_rebuilt_from_wire_deltas_equals_the_robots_grid_on_the_intel_log(data_dir, model):
     """300 real Intel-lab scans integrated by the model; every 10 scans a delta goes through
     the wire codec into a mirror layer, which ends equal to the grid, channel by channel."""
     grid = robot_grid(GridSpec(0.05), misses=model.has_misses)
@@ -84,17 +96,33 @@ def test_a_layer_rebuilt_from_wire_deltas_equals_the_robots_grid_on_the_intel_lo
         integ.integrate(grid, *scan.pose, ranges, flaser_angles(ranges.size), 20.0)
         if k % 10 == 9:
             p = extract_dirty(grid, 10**7)
-            wire = Delta("r0", k, k, (0.0, 0.0, 0.0), p.i_min, p.j_min, p.width, p.height,
-                         p.index, p.value, p.known, vt, p.misses).encode()
+            wire = Delta(
+                "r0",
+                k,
+                k,
+                (0.0, 0.0, 0.0),
+                p.i_min,
+                p.j_min,
+                p.width,
+                p.height,
+                p.index,
+                p.value,
+                p.known,
+                vt,
+                p.misses,
+            ).encode()
             d = Delta.decode(wire)
-            apply_patch(layer, CellPatch(d.i_min, d.j_min, d.width, d.height, d.index,
-                                         d.value, d.known, d.misses), k)
+            apply_patch(
+                layer,
+                CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known, d.misses),
+                k,
+            )
     i0, j0, i1, j1 = grid.bounds
     layer.ensure(i0, j0, i1 - 1, j1 - 1)
     r, c = j0 - layer.j0, i0 - layer.i0
     h, w = grid.shape
     for ch in ("value", "known") + (("misses",) if model.has_misses else ()):
-        np.testing.assert_array_equal(layer[ch][r:r + h, c:c + w], grid[ch], err_msg=ch)
+        np.testing.assert_array_equal(layer[ch][r : r + h, c : c + w], grid[ch], err_msg=ch)
     classes = model.classify_grid(grid)
     assert (classes == OCCUPIED).sum() > 2000 and (classes == FREE).sum() > 20000
     if model is COUNTING:
@@ -131,8 +159,12 @@ def test_wire_values_keep_their_type_and_bad_types_are_named():
     known = np.array([True, False, True])
     blob = encode_cells(index, value, known, "i2", misses)
     i, v, k, m = decode_cells(blob, 3, 10, "i2", True)
-    assert v.tolist() == value.tolist() and m.tolist() == misses.tolist() and k.tolist() == [
-        True, False, True] and i.tolist() == [0, 5, 9]
+    assert (
+        v.tolist() == value.tolist()
+        and m.tolist() == misses.tolist()
+        and k.tolist() == [True, False, True]
+        and i.tolist() == [0, 5, 9]
+    )
     with pytest.raises(ValueError, match="outside i1"):
         encode_cells(index, value, known, "i1")
     with pytest.raises(DecodeError) as e:

@@ -41,13 +41,16 @@ def test_run_help_lists_every_registered_choice_and_the_defaults(capsys):
     assert "output folder (default: out)" in text
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["run", "--robots", "0"], "--robots: a number of robots must be 1..1000, got 0"),
-    (["run", "--strategy", "nope"], "merger.strategy must be one of"),
-    (["run", "--world", "nosuchworld"], "sim.world 'nosuchworld' is neither a built-in world"),
-    (["run", "--world", "/nonexistent/map.yaml"], "sim.world: /nonexistent/map.yaml does not"),
-    (["run", "--encoding", "zip"], "run.encoding must be one of"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["run", "--robots", "0"], "--robots: a number of robots must be 1..1000, got 0"),
+        (["run", "--strategy", "nope"], "merger.strategy must be one of"),
+        (["run", "--world", "nosuchworld"], "sim.world 'nosuchworld' is neither a built-in world"),
+        (["run", "--world", "/nonexistent/map.yaml"], "sim.world: /nonexistent/map.yaml does not"),
+        (["run", "--encoding", "zip"], "run.encoding must be one of"),
+    ],
+)
 def test_a_bad_run_gives_one_line_and_leaves_no_folder(tmp_path, capsys, argv, message):
     out = tmp_path / "out"
     started = time.process_time()
@@ -73,8 +76,11 @@ def test_out_that_is_a_file_and_a_missing_run_folder_are_one_line_errors(tmp_pat
     afile = tmp_path / "file"
     afile.write_text("")
     assert main(["run", "--out", str(afile)]) == 2
-    assert capsys.readouterr().err == (f"fleetmap run: error: --out {afile} is a file: give a "
-                                       "folder to write the outputs into\n")
+    assert capsys.readouterr().err == (
+        f"fleetmap run: error: --out {afile} is a file: give a folder to write the outputs into\n"
+    )
     assert main(["score", str(tmp_path / "m.yaml"), "--run", str(tmp_path / "none")]) == 2
-    assert capsys.readouterr().err == (f"fleetmap score: error: --run {tmp_path / 'none'} is "
-                                       "no finished run folder: no metrics.json\n")
+    assert capsys.readouterr().err == (
+        f"fleetmap score: error: --run {tmp_path / 'none'} is "
+        "no finished run folder: no metrics.json\n"
+    )

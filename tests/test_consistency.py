@@ -48,8 +48,9 @@ def square_walk() -> list:
     lap = []
     for side in range(4):
         for k in range(20):
-            x, y = [(0.5 * k, 0.0), (10.0, 0.5 * k), (10.0 - 0.5 * k, 10.0), (0.0, 10.0 - 0.5 * k)
-                    ][side]
+            x, y = [(0.5 * k, 0.0), (10.0, 0.5 * k), (10.0 - 0.5 * k, 10.0), (0.0, 10.0 - 0.5 * k)][
+                side
+            ]
             lap.append((x, y, wrap_angle(side * math.pi / 2)))
     return lap + lap
 
@@ -71,8 +72,11 @@ def test_pairwise_consistency_rejects_a_planted_wrong_loop_among_true_ones():
     for node in range(84, 160, 9):  # second lap, node - 80 is the same place on the first
         anchor = node - 80
         z = compose(invert(truth[anchor]), truth[node])
-        z = (z[0] + rng.normal(0, 0.03), z[1] + rng.normal(0, 0.03),
-             z[2] + rng.normal(0, math.radians(0.5)))
+        z = (
+            z[0] + rng.normal(0, 0.03),
+            z[1] + rng.normal(0, 0.03),
+            z[2] + rng.normal(0, math.radians(0.5)),
+        )
         loops.append((anchor, node, z))
     wrong = (30, 120, compose(compose(invert(truth[30]), truth[120]), (2.0, 0.0, 0.0)))
     loops.insert(4, wrong)
@@ -81,8 +85,9 @@ def test_pairwise_consistency_rejects_a_planted_wrong_loop_among_true_ones():
     adjacent = np.zeros((n, n), bool)
     for p, q in itertools.combinations(range(n), 2):
         (a1, n1, z1), (a2, n2, z2) = loops[p], loops[q]
-        miss = cycle_misclosure(z1, z2, compose(invert(chain[n1]), chain[n2]),
-                                compose(invert(chain[a2]), chain[a1]))
+        miss = cycle_misclosure(
+            z1, z2, compose(invert(chain[n1]), chain[n2]), compose(invert(chain[a2]), chain[a1])
+        )
         length = abs(travelled[n2] - travelled[n1]) + abs(travelled[a1] - travelled[a2])
         adjacent[p, q] = adjacent[q, p] = cycle_agrees(miss, length, noise)
     true = [k for k in range(n) if k != 4]
@@ -93,8 +98,12 @@ def test_pairwise_consistency_rejects_a_planted_wrong_loop_among_true_ones():
 def test_a_cycle_of_exact_measurements_closes():
     a, b = (1.0, 2.0, 0.3), (4.0, -1.0, 2.0)
     n1, n2 = (1.5, 2.2, 0.1), (3.0, -0.5, 1.9)
-    miss = cycle_misclosure(compose(invert(a), n1), compose(invert(b), n2),
-                            compose(invert(n1), n2), compose(invert(b), a))
+    miss = cycle_misclosure(
+        compose(invert(a), n1),
+        compose(invert(b), n2),
+        compose(invert(n1), n2),
+        compose(invert(b), a),
+    )
     assert miss[0] < 1e-12 and miss[1] < 1e-12
     assert cycle_agrees(miss, 0.0, CycleNoise())
     assert not cycle_agrees((0.5, 0.0), 1.0, CycleNoise())  # 0.5 m after 1 m of chain
@@ -119,8 +128,9 @@ def dense_gauss_newton(poses, edges, iterations=30):
 
     for _ in range(iterations):
         r = residuals(x)
-        J = np.column_stack([(residuals(x + d) - residuals(x - d)) / 2e-7
-                             for d in np.eye(x.size) * 1e-7])
+        J = np.column_stack(
+            [(residuals(x + d) - residuals(x - d)) / 2e-7 for d in np.eye(x.size) * 1e-7]
+        )
         x = x - np.linalg.solve(J.T @ J, J.T @ r)
     return [first] + [tuple(p) for p in x.reshape(-1, 3)]
 
@@ -130,8 +140,10 @@ def test_the_pose_graph_matches_a_dense_gauss_newton_twin():
     the dense twin's agree to 1e-6 (a Huber scale far beyond every residual: plain least
     squares)."""
     rng = np.random.default_rng(5)
-    truth = [(2.0 * math.cos(a), 2.0 * math.sin(a), wrap_angle(a + math.pi / 2))
-             for a in np.linspace(0, 2 * math.pi, 10, endpoint=False)]
+    truth = [
+        (2.0 * math.cos(a), 2.0 * math.sin(a), wrap_angle(a + math.pi / 2))
+        for a in np.linspace(0, 2 * math.pi, 10, endpoint=False)
+    ]
     edges = []
     for i, j in [(k, k + 1) for k in range(9)] + [(0, 9), (2, 7)]:
         z = compose(invert(truth[i]), truth[j])
@@ -143,9 +155,16 @@ def test_the_pose_graph_matches_a_dense_gauss_newton_twin():
     ei = np.array([e[0] for e in edges])
     ej = np.array([e[1] for e in edges])
     z = np.array([e[2] for e in edges])
-    got = optimise_pose_graph(start, ei, ej, z, np.array([e[3] for e in edges]),
-                              np.array([e[4] for e in edges]), huber_sigmas=1e6,
-                              max_iterations=100)
+    got = optimise_pose_graph(
+        start,
+        ei,
+        ej,
+        z,
+        np.array([e[3] for e in edges]),
+        np.array([e[4] for e in edges]),
+        huber_sigmas=1e6,
+        max_iterations=100,
+    )
     twin = dense_gauss_newton(start, edges)
     assert np.abs(np.array(got) - np.array(twin)).max() < 1e-6
     # the loops moved the chain: the twins agree on a solution, not on the start

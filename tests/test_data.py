@@ -30,7 +30,8 @@ def served(tmp_path):
             requested.append(self.path)
 
     server = http.server.ThreadingHTTPServer(
-        ("127.0.0.1", 0), functools.partial(Handler, directory=str(root)))
+        ("127.0.0.1", 0), functools.partial(Handler, directory=str(root))
+    )
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     try:
@@ -64,8 +65,11 @@ def test_a_file_with_the_wrong_hash_is_refused_and_not_kept(served, tmp_path):
     image = root / "floorplans/stage_bitmaps/cave.png"
     image.write_bytes(image.read_bytes()[:-1] + b"x")
     dest = tmp_path / "cache"
-    with pytest.raises(ValueError, match=r"floorplans/stage_bitmaps/cave.png: downloaded from "
-                                         r"http://127.0.0.1:\d+/.*SHA-256 does not match"):
+    with pytest.raises(
+        ValueError,
+        match=r"floorplans/stage_bitmaps/cave.png: downloaded from "
+        r"http://127.0.0.1:\d+/.*SHA-256 does not match",
+    ):
         data.fetch(["stage"], dest, mirror=url)
     assert not (dest / "floorplans/stage_bitmaps/cave.png").exists()
 
@@ -79,8 +83,11 @@ def test_an_unreachable_mirror_and_an_unknown_dataset_are_named(tmp_path):
 
 def test_a_missing_file_says_which_fetch_brings_it(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("FLEETMAP_DATA", str(tmp_path))
-    with pytest.raises(ValueError, match=rf"laser/intel/intel-corrected.log.gz is missing from "
-                                         rf"{tmp_path}: `fleetmap data fetch carmen --dir "):
+    with pytest.raises(
+        ValueError,
+        match=rf"laser/intel/intel-corrected.log.gz is missing from "
+        rf"{tmp_path}: `fleetmap data fetch carmen --dir ",
+    ):
         data.carmen_log("intel")
     assert main(["data", "list"]) == 0
     out = capsys.readouterr().out

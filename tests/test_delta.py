@@ -23,8 +23,8 @@ def _mirror_matches(grid, layer):
     layer.ensure(i0, j0, i1 - 1, j1 - 1)
     r, c = j0 - layer.j0, i0 - layer.i0
     h, w = grid.shape
-    np.testing.assert_array_equal(layer["value"][r:r + h, c:c + w], grid["value"])
-    np.testing.assert_array_equal(layer["known"][r:r + h, c:c + w], grid["known"])
+    np.testing.assert_array_equal(layer["value"][r : r + h, c : c + w], grid["value"])
+    np.testing.assert_array_equal(layer["known"][r : r + h, c : c + w], grid["known"])
 
 
 def test_deltas_with_duplicates_and_reordering_rebuild_the_grid_exactly():
@@ -41,10 +41,24 @@ def test_deltas_with_duplicates_and_reordering_rebuild_the_grid_exactly():
     layer = layer_grid(spec)
     for seq, p in wire:
         # through the wire format, as the merger sees it
-        d = Delta.decode(Delta("r0", seq, 0, (0.0, 0.0, 0.0), p.i_min, p.j_min, p.width,
-                               p.height, p.index, p.value, p.known).encode())
-        apply_patch(layer, CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value,
-                                     d.known), d.seq)
+        d = Delta.decode(
+            Delta(
+                "r0",
+                seq,
+                0,
+                (0.0, 0.0, 0.0),
+                p.i_min,
+                p.j_min,
+                p.width,
+                p.height,
+                p.index,
+                p.value,
+                p.known,
+            ).encode()
+        )
+        apply_patch(
+            layer, CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known), d.seq
+        )
     _mirror_matches(grid, layer)
 
 
@@ -60,8 +74,9 @@ def test_older_seq_never_overwrites_newer():
 
 def test_extract_respects_the_cap_and_leaves_the_rest_dirty():
     grid = robot_grid(GridSpec(0.05))
-    ScanIntegrator().integrate(grid, 0, 0, 0, np.full(90, 3.0),
-                               np.linspace(-np.pi, np.pi, 90, endpoint=False), 5.0)
+    ScanIntegrator().integrate(
+        grid, 0, 0, 0, np.full(90, 3.0), np.linspace(-np.pi, np.pi, 90, endpoint=False), 5.0
+    )
     total = int(grid["dirty"].sum())
     first = extract_dirty(grid, 100)
     assert first.n_cells == 100
@@ -71,8 +86,15 @@ def test_extract_respects_the_cap_and_leaves_the_rest_dirty():
 
 def _scan(k):
     angles = np.linspace(-np.pi, np.pi, 90, endpoint=False).astype(np.float32)
-    return Scan("r0", k, np.full(90, 2.0 + 0.1 * k, np.float32), float(angles[0]),
-                float(angles[1] - angles[0]), 5.0, (0.0, 0.0, 0.0))
+    return Scan(
+        "r0",
+        k,
+        np.full(90, 2.0 + 0.1 * k, np.float32),
+        float(angles[0]),
+        float(angles[1] - angles[0]),
+        5.0,
+        (0.0, 0.0, 0.0),
+    )
 
 
 def test_unacknowledged_cells_are_sent_again_and_acknowledged_ones_are_not():

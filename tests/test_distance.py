@@ -13,8 +13,12 @@ from fleetmap.gridmap.matching import likelihood_field
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.integers(1, 40), st.integers(1, 40), st.sampled_from([0.002, 0.03, 0.3, 0.9]),
-       st.integers(0, 2**32 - 1))
+@given(
+    st.integers(1, 40),
+    st.integers(1, 40),
+    st.sampled_from([0.002, 0.03, 0.3, 0.9]),
+    st.integers(0, 2**32 - 1),
+)
 def test_distances_equal_scipy_on_random_masks(h, w, density, seed):
     rng = np.random.default_rng(seed)
     occupied = rng.random((h, w)) < density
@@ -37,8 +41,9 @@ def test_distances_equal_scipy_on_real_plans(data_dir):
             # The C library's exp, as the field's table has it: NumPy's own exp gives other
             # last bits on CPUs with AVX-512 (tests/test_machine_independence.py).
             gaussian = np.vectorize(lambda d, s=sigma_cells: math.exp(-0.5 * ((d / s) * (d / s))))
-            assert np.array_equal(likelihood_field(walls, sigma_cells), gaussian(expected)), \
+            assert np.array_equal(likelihood_field(walls, sigma_cells), gaussian(expected)), (
                 plan.name
+            )
 
 
 def test_no_true_cell_is_infinitely_far_and_bad_shapes_are_refused():

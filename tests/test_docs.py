@@ -37,17 +37,25 @@ def test_no_history_in_the_readme_or_the_docs(page):
 def test_the_generated_references_match_the_code():
     for name, make in PAGES.items():
         assert (DOCS / name).read_text() == make(), (
-            f"docs/reference/{name} is stale: python -m fleetmap.experiments.reference")
+            f"docs/reference/{name} is stale: python -m fleetmap.experiments.reference"
+        )
     assert undocumented_fields() == []
 
 
-@pytest.mark.skipif(shutil.which("mkdocs") is None and
-                    subprocess.run([sys.executable, "-c", "import mkdocs"]).returncode != 0,
-                    reason="mkdocs is not installed: pip install '.[docs]'")
+@pytest.mark.skipif(
+    shutil.which("mkdocs") is None
+    and subprocess.run([sys.executable, "-c", "import mkdocs"]).returncode != 0,
+    reason="mkdocs is not installed: pip install '.[docs]'",
+)
 def test_the_docs_site_builds_strict(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-d",
-                           str(tmp_path / "site")], cwd=ROOT, capture_output=True, text=True,
-                          timeout=120, env={"NO_MKDOCS_2_WARNING": "1", "PATH": "/usr/bin:/bin"})
+    done = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-d", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={"NO_MKDOCS_2_WARNING": "1", "PATH": "/usr/bin:/bin"},
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "site" / "reference" / "config" / "index.html").is_file()
     assert (tmp_path / "site" / "changelog" / "index.html").is_file()

@@ -23,13 +23,15 @@ def run_agent(data_dir, name, model=LOGODDS_MODEL, n=150):
     """An agent fed real Intel-lab scans (8 m cap, no-returns clearing 2 m) with their
     corrected poses as odometry, publishing every 0.5 s; returns the agent and every delta
     payload it sent."""
-    agent = Agent("r0", AgentConfig(publish_period_s=0.5, scan_matching=False), 0.1, model,
-                  encoding(name))
+    agent = Agent(
+        "r0", AgentConfig(publish_period_s=0.5, scan_matching=False), 0.1, model, encoding(name)
+    )
     payloads = []
     for k, s in enumerate(intel_scans(data_dir, n)):
         ranges = mapping_ranges(s.ranges_m, 8.0, 81.83)
-        scan = Scan("r0", k, ranges, -np.pi / 2, np.pi / (ranges.size - 1), 8.0, s.pose,
-                    no_return_m=2.0)
+        scan = Scan(
+            "r0", k, ranges, -np.pi / 2, np.pi / (ranges.size - 1), 8.0, s.pose, no_return_m=2.0
+        )
         payloads += publish(agent, k, scan, s.pose)
     for k in range(n, n + 50):  # no more scans: what is still dirty goes out
         payloads += publish(agent, k, None, s.pose)
@@ -64,13 +66,16 @@ def test_each_encoding_rebuilds_the_robots_grid_exactly(data_dir, name):
     r, c = j0 - layer.j0, i0 - layer.i0
     h, w = g.shape
     for ch in ("value", "known"):
-        np.testing.assert_array_equal(layer[ch][r:r + h, c:c + w], g[ch], err_msg=ch)
+        np.testing.assert_array_equal(layer[ch][r : r + h, c : c + w], g[ch], err_msg=ch)
 
 
 @pytest.mark.slow
 def test_encodings_differ_in_bytes_as_designed(data_dir):
-    sizes = {name: sum(len(p) for p in run_agent(data_dir, name)[1]) for name in ENCODINGS
-             if name != "scan"}
+    sizes = {
+        name: sum(len(p) for p in run_agent(data_dir, name)[1])
+        for name in ENCODINGS
+        if name != "scan"
+    }
     # full resends every known cell every period, patch the box of what changed, sparse only
     # the changed cells; compression only shrinks
     assert sizes["full"] > sizes["patch"] > sizes["sparse"] > sizes["sparse-z"]
@@ -83,8 +88,11 @@ def test_dense_patches_carry_counting_misses_and_himm_values(data_dir):
         layer = layer_grid(agent.grid.spec, model.has_misses)
         for k, p in enumerate(payloads):
             d = Delta.decode(p)
-            apply_patch(layer, CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value,
-                                         d.known, d.misses), k)
+            apply_patch(
+                layer,
+                CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known, d.misses),
+                k,
+            )
         assert int(layer["value"].max()) == int(agent.grid["value"].max()) <= 15
 
 
@@ -92,8 +100,20 @@ def test_a_bad_encoding_or_a_box_that_does_not_fill_is_named():
     idx = np.arange(6)
 
     def delta(width, height, name):
-        return Delta("r0", 0, 0, (0.0, 0.0, 0.0), 0, 0, width, height, idx,
-                     np.zeros(6, np.int16), np.ones(6, bool), encoding=name)
+        return Delta(
+            "r0",
+            0,
+            0,
+            (0.0, 0.0, 0.0),
+            0,
+            0,
+            width,
+            height,
+            idx,
+            np.zeros(6, np.int16),
+            np.ones(6, bool),
+            encoding=name,
+        )
 
     assert Delta.decode(delta(3, 2, "patch").encode()).index.tolist() == idx.tolist()
     with pytest.raises(DecodeError) as e:  # 6 cells cannot fill a dense 3 x 3 box
@@ -108,8 +128,9 @@ def test_a_bad_encoding_or_a_box_that_does_not_fill_is_named():
 
 
 def test_forwarded_scans_round_trip_and_bad_ones_are_named():
-    mm, pose = ForwardedScan.quantize(np.array([0.5, np.nan, -1.0, 12.3456, 70.0, np.inf]),
-                                      (1.23456789, -2.0, 0.1))
+    mm, pose = ForwardedScan.quantize(
+        np.array([0.5, np.nan, -1.0, 12.3456, 70.0, np.inf]), (1.23456789, -2.0, 0.1)
+    )
     assert mm.tolist() == [500, 0, 0, 12346, 65534, 65535]
     assert pose[0] == float(np.float32(1.23456789))
     fs = ForwardedScan("r1", 7, pose, mm, -1.0, 0.5, 10.0, no_return_m=3.0)

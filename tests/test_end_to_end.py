@@ -16,12 +16,14 @@ from fleetmap.gridmap.mapio import read_ros_map
 pytestmark = [pytest.mark.slow, pytest.mark.network, pytest.mark.sim]
 
 
-
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("e2e")
-    return run(None, run={"robots": ["r0", "r1"], "seed": 1, "out_dir": str(out)},
-               sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 400.0})
+    return run(
+        None,
+        run={"robots": ["r0", "r1"], "seed": 1, "out_dir": str(out)},
+        sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 400.0},
+    )
 
 
 def test_two_robots_explore_a_small_office_and_map_it_well(small_run):
@@ -45,9 +47,19 @@ def test_metrics_json_holds_the_schemas_keys(small_run):
 
 def test_all_outputs_are_written(small_run):
     out = small_run.out_dir
-    for name in ("config.toml", "map.yaml", "map.pgm", "map.npz", "map.png", "truth.yaml",
-                 "truth.pgm", "metrics.json", "timeline.csv", "robots/r0.yaml",
-                 "robots/r1.yaml"):
+    for name in (
+        "config.toml",
+        "map.yaml",
+        "map.pgm",
+        "map.npz",
+        "map.png",
+        "truth.yaml",
+        "truth.pgm",
+        "metrics.json",
+        "timeline.csv",
+        "robots/r0.yaml",
+        "robots/r1.yaml",
+    ):
         assert (out / name).exists(), name
     rows = (out / "timeline.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,coverage")
@@ -71,9 +83,14 @@ def test_fleet_bytes_are_counted_the_same_at_both_ends(small_run):
 
 
 def test_same_config_and_seed_give_identical_metrics(tmp_path):
-    results = [run(None, run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / k)},
-                   sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0}).metrics
-               for k in ("a", "b")]
+    results = [
+        run(
+            None,
+            run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / k)},
+            sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0},
+        ).metrics
+        for k in ("a", "b")
+    ]
     a, b = ({k: v for k, v in r.items() if k not in WALL_CLOCK_KEYS} for r in results)
     assert a == b
     assert a["ticks"] == 150
@@ -82,33 +99,50 @@ def test_same_config_and_seed_give_identical_metrics(tmp_path):
 
 
 def test_nodes_import_fleetmap_from_where_the_run_did_not_the_working_directory(
-        tmp_path, monkeypatch):
+    tmp_path, monkeypatch
+):
     shadow = tmp_path / "checkout"  # a source tree that is not the code running this test
     for package in ("fleetmap", "experiments"):
         (shadow / package).mkdir(parents=True)
         (shadow / package / "__init__.py").write_text(
-            "raise ImportError('a node imported the working directory')\n")
+            "raise ImportError('a node imported the working directory')\n"
+        )
     monkeypatch.chdir(shadow)
-    m = run(None, run={"robots": ["r0"], "out_dir": str(tmp_path / "out")},
-            sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 3.0}).metrics
+    m = run(
+        None,
+        run={"robots": ["r0"], "out_dir": str(tmp_path / "out")},
+        sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 3.0},
+    ).metrics
     assert m["ticks"] == 30
 
 
 def test_realtime_paces_the_ticks_and_changes_nothing_else(tmp_path):
-    runs = [run(None, run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / k)},
-                sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 6.0, "realtime": paced})
-            for k, paced in (("plain", False), ("paced", True))]
-    plain, paced = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS}
-                    for r in runs)
+    runs = [
+        run(
+            None,
+            run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / k)},
+            sim={"world_size_m": [12.0, 8.0], "max_sim_time_s": 6.0, "realtime": paced},
+        )
+        for k, paced in (("plain", False), ("paced", True))
+    ]
+    plain, paced = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS} for r in runs)
     assert plain == paced and plain["ticks"] == 60
     sim = json.loads((runs[1].out_dir / "nodes" / "sim.json").read_text())
     assert sim["loop_wall_s"] >= 5.9  # the clock of tick 59 waited for 5.9 s of wall time
 
 
 def test_robots_started_apart_with_unknown_starts_are_merged_correctly(tmp_path):
-    m = run(None, run={"robots": ["r0", "r1"], "seed": 2, "out_dir": str(tmp_path),
-                       "known_starts": False, "start_layout": "spread"},
-            sim={"world_size_m": [16.0, 10.0], "max_sim_time_s": 500.0}).metrics
+    m = run(
+        None,
+        run={
+            "robots": ["r0", "r1"],
+            "seed": 2,
+            "out_dir": str(tmp_path),
+            "known_starts": False,
+            "start_layout": "spread",
+        },
+        sim={"world_size_m": [16.0, 10.0], "max_sim_time_s": 500.0},
+    ).metrics
     assert m["merges_wrong"] == 0 and m["merges_accepted"] == 1
     a = m["alignment"]["r1"]
     assert a["merged_at_s"] is not None and a["merged_at_s"] < m["sim_time_s"]
@@ -120,8 +154,10 @@ def test_robots_started_apart_with_unknown_starts_are_merged_correctly(tmp_path)
     world = tmp_path / "export" / "world.yaml"
     assert main(["export", str(tmp_path), "--out", str(world), "--frame", "world"]) == 0
     starts = list(m["true_start_poses"].values())
-    assert score_files(world, None, tmp_path / "truth.yaml", starts, (0.0, 0.0, 0.0),
-                       0.2) == m["map_quality"]
+    assert (
+        score_files(world, None, tmp_path / "truth.yaml", starts, (0.0, 0.0, 0.0), 0.2)
+        == m["map_quality"]
+    )
     # A robot's own map exported in its frame is the map its agent wrote.
     own = tmp_path / "export" / "r1.yaml"
     export_map(tmp_path, own, robot="r1", mode="scale")
@@ -133,18 +169,21 @@ def _classified_cells(m) -> set:
     """(i, j, class) of every free or occupied cell of a map, on its lattice."""
     rows, cols = np.nonzero(m.classes)
     i0, j0 = (round(v / m.resolution_m) for v in m.origin[:2])
-    return set(zip((cols + i0).tolist(), (rows + j0).tolist(), m.classes[rows, cols].tolist(),
-                   strict=True))
+    return set(
+        zip((cols + i0).tolist(), (rows + j0).tolist(), m.classes[rows, cols].tolist(), strict=True)
+    )
 
 
 @pytest.fixture(scope="module")
 def link_run(tmp_path_factory):
     """A capped, lossy, delayed, range-limited link on a small office."""
     out = tmp_path_factory.mktemp("e2e-link")
-    return run(None, run={"robots": ["r0", "r1"], "seed": 1, "out_dir": str(out)},
-               sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 150.0},
-               link={"cap_bytes_per_s": 1500.0, "loss": 0.2, "latency_s": 0.2,
-                     "range_m": 6.0})
+    return run(
+        None,
+        run={"robots": ["r0", "r1"], "seed": 1, "out_dir": str(out)},
+        sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 150.0},
+        link={"cap_bytes_per_s": 1500.0, "loss": 0.2, "latency_s": 0.2, "range_m": 6.0},
+    )
 
 
 def test_a_constrained_link_drains_to_layers_equal_to_the_robots_grids(link_run):
@@ -153,8 +192,9 @@ def test_a_constrained_link_drains_to_layers_equal_to_the_robots_grids(link_run)
     assert link["drained"] and link["drain_time_s"] > 0
     assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
     assert link["seconds_over_cap"] == 0
-    assert all(v["max_second_bytes"] <= 1500.0 for v in [*link["up"].values(),
-                                                          *link["down"].values()])
+    assert all(
+        v["max_second_bytes"] <= 1500.0 for v in [*link["up"].values(), *link["down"].values()]
+    )
     assert sum(v["lost"] for v in link["up"].values()) > 0  # losses were repaired
     assert max(link["unreachable_fraction"].values()) > 0  # robots left the range
     rows = (link_run.out_dir / "link_timeline.csv").read_text().splitlines()

@@ -63,11 +63,21 @@ def test_scale_greys_are_the_c_library_probabilities_of_every_value(dtype):
     values = np.arange(info.min, info.max + 1, 1 if dtype == np.int8 else 7).astype(dtype)
     classes = classify(values, np.ones(values.shape, bool))
     u = LOGODDS.units_per_logodds
-    raw = np.array([255 if -int(v) / u > 700 else round(255 * (1 - 1 / (1 + math.exp(-int(v) / u))))
-                    for v in values])
-    band = np.where(classes == OCCUPIED, np.minimum(raw, GREY_OCCUPIED_MAX),
-                    np.where(classes == FREE, np.maximum(raw, GREY_FREE_MIN),
-                             np.clip(raw, GREY_OCCUPIED_MAX + 1, GREY_FREE_MIN - 1)))
+    raw = np.array(
+        [
+            255 if -int(v) / u > 700 else round(255 * (1 - 1 / (1 + math.exp(-int(v) / u))))
+            for v in values
+        ]
+    )
+    band = np.where(
+        classes == OCCUPIED,
+        np.minimum(raw, GREY_OCCUPIED_MAX),
+        np.where(
+            classes == FREE,
+            np.maximum(raw, GREY_FREE_MIN),
+            np.clip(raw, GREY_OCCUPIED_MAX + 1, GREY_FREE_MIN - 1),
+        ),
+    )
     got = scale_grey(values, classes)
     assert got.dtype == np.uint8 and np.array_equal(got, band)
     assert set(np.unique(classes)) >= {OCCUPIED, FREE}

@@ -14,10 +14,15 @@ from fleetmap.experiments.outputs import WALL_CLOCK_KEYS
 from fleetmap.transport.settings import RunSettings, crash_tick
 
 
-@pytest.mark.parametrize("fault, message", [
-    ("r1", "must be NODE@SECONDS"), ("r1@-2", "must be NODE@SECONDS"),
-    ("r1@soon", "must be NODE@SECONDS"), ("r7@10", "names neither the merger nor a robot"),
-])
+@pytest.mark.parametrize(
+    "fault, message",
+    [
+        ("r1", "must be NODE@SECONDS"),
+        ("r1@-2", "must be NODE@SECONDS"),
+        ("r1@soon", "must be NODE@SECONDS"),
+        ("r7@10", "names neither the merger nor a robot"),
+    ],
+)
 def test_malformed_faults_are_refused_naming_the_fault(fault, message):
     with pytest.raises(ValueError, match=f"run.faults: .*{message}"):
         RunSettings(robots=("r0", "r1"), faults=(fault,))
@@ -33,10 +38,20 @@ def test_a_crash_happens_as_the_first_tick_at_or_after_its_time_begins():
 def _twin_runs(tmp_path, faults: list[str], **tables) -> list:
     """The same 3-robot run with faults twice (40 s on a 14 x 10 m office); the second's
     metrics must equal the first's apart from the wall-clock fields."""
-    runs = [run(None, run={"robots": ["r0", "r1", "r2"], "seed": 1, "faults": faults,
-                           "out_dir": str(tmp_path / k)},
-                sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0}, **tables)
-            for k in "ab"]
+    runs = [
+        run(
+            None,
+            run={
+                "robots": ["r0", "r1", "r2"],
+                "seed": 1,
+                "faults": faults,
+                "out_dir": str(tmp_path / k),
+            },
+            sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0},
+            **tables,
+        )
+        for k in "ab"
+    ]
     a, b = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS} for r in runs)
     assert a == b  # the crash happens at the same tick in every run, and so does what follows
     for r in runs:  # the monitor read the merger's last map update (one every 10 ticks)
@@ -62,10 +77,12 @@ def test_a_crashed_agent_is_dropped_at_its_tick_and_the_others_carry_on(tmp_path
     for poses in others:  # the others drive on
         assert np.hypot(*np.diff(poses[150:, :2], axis=0).T).sum() > 3.0
     goals = list(csv.DictReader(open(out / "nodes" / "goals.csv")))
-    assert not [g for g in goals if g["robot"] == "r1" and float(g["t_s"]) >= 15.0
-                and g["event"] != "lost"]
-    assert [g for g in goals if g["robot"] != "r1" and float(g["t_s"]) > 15.0
-            and g["event"] == "sent"]
+    assert not [
+        g for g in goals if g["robot"] == "r1" and float(g["t_s"]) >= 15.0 and g["event"] != "lost"
+    ]
+    assert [
+        g for g in goals if g["robot"] != "r1" and float(g["t_s"]) > 15.0 and g["event"] == "sent"
+    ]
     timeline = list(csv.DictReader(open(out / "timeline.csv")))
     after = [r for r in timeline if float(r["t_s"]) >= 16.0]
     assert after and all("r1:lost" in r["states"] for r in after)
@@ -77,8 +94,7 @@ def test_a_crashed_agent_is_dropped_at_its_tick_and_the_others_carry_on(tmp_path
 
 def test_a_fault_naming_no_robot_of_the_run_fails_before_it_starts(tmp_path):
     with pytest.raises(ValueError, match="names neither the merger nor a robot"):
-        run(None, run={"robots": ["r0", "r1"], "faults": ["r2@5"],
-                       "out_dir": str(tmp_path / "x")})
+        run(None, run={"robots": ["r0", "r1"], "faults": ["r2@5"], "out_dir": str(tmp_path / "x")})
     assert not (tmp_path / "x").exists()
 
 
@@ -133,18 +149,29 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
     # The default 30 x 20 m world: one robot (or two) cannot explore it in 40 s, however
     # early the kill comes, so the run ends at max_sim_time. Each node is its own process,
     # found by its command line.
-    proc = fleetmap_cli("run", "--robots", "2", "--max-sim-time", "40", "--out", str(out),
-                        "--quiet", FLEETMAP_NODE_START="exec")
+    proc = fleetmap_cli(
+        "run",
+        "--robots",
+        "2",
+        "--max-sim-time",
+        "40",
+        "--out",
+        str(out),
+        "--quiet",
+        FLEETMAP_NODE_START="exec",
+    )
     sim_log = out / "logs" / "sim.log"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not (
-            sim_log.exists() and "nodes ready" in sim_log.read_text()):
+        sim_log.exists() and "nodes ready" in sim_log.read_text()
+    ):
         time.sleep(0.2)
     # Soon after the start: on a fast machine the 40 s of sim time pass in about 3 s of wall
     # time, and a kill after the end would test nothing.
     time.sleep(0.3)
-    pids = subprocess.run(["pgrep", "-f", f"agent --config {out}/config.toml --id r1"],
-                          capture_output=True, text=True).stdout.split()
+    pids = subprocess.run(
+        ["pgrep", "-f", f"agent --config {out}/config.toml --id r1"], capture_output=True, text=True
+    ).stdout.split()
     assert len(pids) == 1
     os.kill(int(pids[0]), signal.SIGKILL)
     text = fleetmap_cli.finish(proc)

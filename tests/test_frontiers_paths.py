@@ -35,12 +35,15 @@ def test_frontier_mask_matches_naive_twin(seed):
 
 def test_frontier_clusters_on_a_tiny_map():
     U, F, W = UNKNOWN, FREE, OCCUPIED
-    classes = np.array([
-        [U, U, U, U, U, U],
-        [F, F, F, W, F, F],
-        [F, F, F, W, F, F],
-        [F, F, F, W, W, W],
-    ], dtype=np.uint8)
+    classes = np.array(
+        [
+            [U, U, U, U, U, U],
+            [F, F, F, W, F, F],
+            [F, F, F, W, F, F],
+            [F, F, F, W, W, W],
+        ],
+        dtype=np.uint8,
+    )
     clusters = extract_frontiers(classes, min_size=1)
     assert sorted(c.size for c in clusters) == [2, 3]
     assert [c.size for c in extract_frontiers(classes, min_size=3)] == [3]
@@ -51,8 +54,9 @@ def test_frontier_clusters_are_scipys_8_connected_components_in_label_order(seed
     from scipy import ndimage
 
     rng = np.random.default_rng(seed)
-    classes = rng.choice([UNKNOWN, FREE, OCCUPIED], p=[0.5, 0.3, 0.2],
-                         size=(61, 83)).astype(np.uint8)
+    classes = rng.choice([UNKNOWN, FREE, OCCUPIED], p=[0.5, 0.3, 0.2], size=(61, 83)).astype(
+        np.uint8
+    )
     labels, n = ndimage.label(naive_frontier_mask(classes), structure=np.ones((3, 3), bool))
     clusters = extract_frontiers(classes, min_size=1)
     assert n > 200 and len(clusters) == n  # hundreds of clusters, some of dozens of cells
@@ -60,15 +64,17 @@ def test_frontier_clusters_are_scipys_8_connected_components_in_label_order(seed
         rows, cols = np.nonzero(labels == lab)  # row-major order, as the clusters keep it
         np.testing.assert_array_equal(cluster.rows, rows)
         np.testing.assert_array_equal(cluster.cols, cols)
-    assert [c.size for c in extract_frontiers(classes, min_size=3)] == \
-        [c.size for c in clusters if c.size >= 3]
+    assert [c.size for c in extract_frontiers(classes, min_size=3)] == [
+        c.size for c in clusters if c.size >= 3
+    ]
 
 
 def test_classify_uses_the_design_thresholds():
     values = np.array([[-13, -12, 19, 20, 500, -500]])
     known = np.array([[1, 1, 1, 1, 1, 0]])
-    assert classify(values, known).tolist() == [[FREE, UNKNOWN, UNKNOWN, OCCUPIED, OCCUPIED,
-                                                 UNKNOWN]]
+    assert classify(values, known).tolist() == [
+        [FREE, UNKNOWN, UNKNOWN, OCCUPIED, OCCUPIED, UNKNOWN]
+    ]
 
 
 def naive_coarsen(classes, f):
@@ -76,9 +82,12 @@ def naive_coarsen(classes, f):
     out = np.zeros((-(-h // f), -(-w // f)), np.uint8)
     for R in range(out.shape[0]):
         for C in range(out.shape[1]):
-            block = classes[R * f:(R + 1) * f, C * f:(C + 1) * f]
-            out[R, C] = OCCUPIED if (block == OCCUPIED).any() else (
-                FREE if (block == FREE).any() else UNKNOWN)
+            block = classes[R * f : (R + 1) * f, C * f : (C + 1) * f]
+            out[R, C] = (
+                OCCUPIED
+                if (block == OCCUPIED).any()
+                else (FREE if (block == FREE).any() else UNKNOWN)
+            )
     return out
 
 
@@ -96,8 +105,13 @@ def naive_costs(cost, start):
             for dr in (-1, 0, 1):
                 for dc in (-1, 0, 1):
                     rr, cc = r + dr, c + dc
-                    if (dr or dc) and 0 <= rr < h and 0 <= cc < w and np.isfinite(cost[rr, cc]) \
-                            and (np.isfinite(cost[r, c]) or (r, c) == start):
+                    if (
+                        (dr or dc)
+                        and 0 <= rr < h
+                        and 0 <= cc < w
+                        and np.isfinite(cost[rr, cc])
+                        and (np.isfinite(cost[r, c]) or (r, c) == start)
+                    ):
                         cu = cost[r, c] if np.isfinite(cost[r, c]) else 1.0
                         g[r * w + c, rr * w + cc] = np.hypot(dr, dc) * 0.5 * (cu + cost[rr, cc])
     return dijkstra(g.tocsr(), indices=start[0] * w + start[1]).reshape(h, w)
@@ -135,8 +149,9 @@ def test_costs_to_targets_equal_the_full_dijkstra_bit_for_bit(seed):
     everything = costs_to_targets(cost, start, np.ones_like(targets))
     assert np.array_equal(everything, full)
     huge = np.where(np.isfinite(cost), cost * 1e6, np.inf)  # too many buckets: the heap
-    assert np.array_equal(costs_to_targets(huge, start, targets)[targets],
-                          shortest_costs(huge, start)[0][targets])
+    assert np.array_equal(
+        costs_to_targets(huge, start, targets)[targets], shortest_costs(huge, start)[0][targets]
+    )
 
 
 def test_costs_to_targets_refuse_what_buckets_cannot_order():
@@ -156,8 +171,16 @@ def test_traversal_costs_inflate_obstacles_and_price_unknown():
     classes = np.full((9, 9), FREE, np.uint8)
     classes[4, 4] = OCCUPIED
     classes[0, :] = UNKNOWN
-    cost = traversal_costs(classes, 0.1, 1, robot_radius_m=0.16, inflation_m=0.35,
-                           unknown_cost=3.0, inflated_cost=8.0, near_wall_m=0.0)
+    cost = traversal_costs(
+        classes,
+        0.1,
+        1,
+        robot_radius_m=0.16,
+        inflation_m=0.35,
+        unknown_cost=3.0,
+        inflated_cost=8.0,
+        near_wall_m=0.0,
+    )
     assert np.isinf(cost[4, 4]) and np.isinf(cost[4, 6]) and np.isinf(cost[6, 4])  # <= 0.21 m
     assert cost[4, 7] == 9.0 and cost[2, 6] == 9.0  # 0.3 m and 0.28 m: inflated, passable
     assert cost[4, 8] == 1.0  # 0.4 m: free
@@ -172,8 +195,9 @@ def naive_coarse_distance(occupied, res_m, f):
     for R in range(H):
         for C in range(W):
             if rr.size:  # centres in metres: fine (r + 0.5) res, coarse (R + 0.5) f res
-                out[R, C] = np.hypot((R + 0.5) * f - (rr + 0.5), (C + 0.5) * f - (cc + 0.5)
-                                     ).min() * res_m
+                out[R, C] = (
+                    np.hypot((R + 0.5) * f - (rr + 0.5), (C + 0.5) * f - (cc + 0.5)).min() * res_m
+                )
     return out
 
 
@@ -233,7 +257,16 @@ def test_a_robot_in_a_slanted_door_gets_frontier_candidates():
     classes = slanted_corridor(CORRIDOR_RAD, 0.65)
     rr, cc = np.mgrid[0:80, 0:80]
     classes[np.hypot(rr - 39.5, cc - 39.5) > 30] = UNKNOWN
-    frontiers, cands = frontier_candidates(classes, 0, 0, 0.05, {"r0": (2.0, 2.0)}, 8, 2,
-                                           robot_radius_m=0.2, inflation_m=0.4,
-                                           unknown_cost=2.0)
+    frontiers, cands = frontier_candidates(
+        classes,
+        0,
+        0,
+        0.05,
+        {"r0": (2.0, 2.0)},
+        8,
+        2,
+        robot_radius_m=0.2,
+        inflation_m=0.4,
+        unknown_cost=2.0,
+    )
     assert len(frontiers) >= 2 and len(cands["r0"]) >= 2  # both ends of the door

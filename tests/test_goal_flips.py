@@ -17,8 +17,13 @@ FREE_LO, WALL_LO = -40, 40  # log-odds units
 I0, I1, J0, J1 = -100, 200, -10, 10
 
 
-def corridor_delta(seq: int, x_m: float, b_open: bool = True, a_open: bool = True,
-                   top_open_from_m: float | None = None) -> Delta:
+def corridor_delta(
+    seq: int,
+    x_m: float,
+    b_open: bool = True,
+    a_open: bool = True,
+    top_open_from_m: float | None = None,
+) -> Delta:
     i, j = np.meshgrid(np.arange(I0, I1), np.arange(J0 - 1, J1 + 1))
     value = np.where((j < J0) | (j >= J1), WALL_LO, FREE_LO)
     value[:, 0] = FREE_LO if b_open else WALL_LO
@@ -27,8 +32,20 @@ def corridor_delta(seq: int, x_m: float, b_open: bool = True, a_open: bool = Tru
     known = ~((j >= J1) & (i >= top_i))
     width, height = I1 - I0, J1 - J0 + 2
     index = ((j - (J0 - 1)) * width + (i - I0)).ravel().astype(np.int64)
-    return Delta("r0", seq, seq, (x_m, 0.0, 0.0), I0, J0 - 1, width, height, index,
-                 value.ravel().astype(np.int16), known.ravel(), value_type="i2")
+    return Delta(
+        "r0",
+        seq,
+        seq,
+        (x_m, 0.0, 0.0),
+        I0,
+        J0 - 1,
+        width,
+        height,
+        index,
+        value.ravel().astype(np.int16),
+        known.ravel(),
+        value_type="i2",
+    )
 
 
 class Corridor:
@@ -46,8 +63,11 @@ class Corridor:
         k = self.n * self.every
         self.merger.on_delta(corridor_delta(self.n, x_m, **ends))
         self.merger.on_pose(PoseEstimate("r0", k, (x_m, 0.0, 0.0)))
-        new = [g for _, ch, g in self.merger.tick(k)[0] if ch == "goal"
-               and (self.goal is None or g.goal_id != self.goal.goal_id)]
+        new = [
+            g
+            for _, ch, g in self.merger.tick(k)[0]
+            if ch == "goal" and (self.goal is None or g.goal_id != self.goal.goal_id)
+        ]
         self.goal = new[-1] if new else self.goal
         return new
 

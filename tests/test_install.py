@@ -27,13 +27,25 @@ def fresh_venv(tmp_path_factory) -> Path:
     dependencies come from this interpreter's site-packages (a .pth line, which runs none of
     that folder's own .pth files, so this checkout's editable install stays out)."""
     work = tmp_path_factory.mktemp("install")
-    _sh(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-        "-w", str(work / "dist"), str(ROOT), timeout=300)
+    _sh(
+        sys.executable,
+        "-m",
+        "pip",
+        "wheel",
+        "--no-deps",
+        "--no-build-isolation",
+        "-q",
+        "-w",
+        str(work / "dist"),
+        str(ROOT),
+        timeout=300,
+    )
     wheel = next((work / "dist").glob("fleetmap-*.whl"))
     other = work / "other"
     (other / "agents").mkdir(parents=True)
     (other / "agents" / "__init__.py").write_text("WHOSE = 'another package'\n")
-    (other / "pyproject.toml").write_text(textwrap.dedent("""
+    (other / "pyproject.toml").write_text(
+        textwrap.dedent("""
         [build-system]
         requires = ["setuptools>=68"]
         build-backend = "setuptools.build_meta"
@@ -42,31 +54,61 @@ def fresh_venv(tmp_path_factory) -> Path:
         version = "1.0"
         [tool.setuptools]
         packages = ["agents"]
-    """))
+    """)
+    )
     env_dir = work / "venv"
     venv.EnvBuilder(with_pip=False).create(env_dir)
     python = env_dir / "bin" / "python"
-    site = Path(_sh(str(python), "-c", "import sysconfig; print(sysconfig.get_paths()"
-                    "['purelib'])").stdout.strip())
+    site = Path(
+        _sh(
+            str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"
+        ).stdout.strip()
+    )
     (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     for package in (wheel, other):
-        _sh(str(python), "-m", "pip", "install", "--no-deps", "--no-build-isolation", "-q",
-            str(package), timeout=300)
+        _sh(
+            str(python),
+            "-m",
+            "pip",
+            "install",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            str(package),
+            timeout=300,
+        )
     return env_dir
 
 
 def test_fleetmap_imports_beside_a_top_level_agents_package(fresh_venv, tmp_path):
     python = fresh_venv / "bin" / "python"
-    out = _sh(str(python), "-P", "-c", textwrap.dedent("""
+    out = _sh(
+        str(python),
+        "-P",
+        "-c",
+        textwrap.dedent("""
         import agents, fleetmap, fleetmap.agents.agent, fleetmap.merger.strategies
         print(agents.WHOSE, fleetmap.__version__, fleetmap.agents.__file__)
-    """), cwd=tmp_path).stdout
+    """),
+        cwd=tmp_path,
+    ).stdout
     assert out.startswith("another package 0.1.0 ")
     assert f"{fresh_venv}/lib/" in out and "/site-packages/fleetmap/agents/" in out
 
 
 def test_fleetmap_run_works_from_the_wheel(fresh_venv, tmp_path):
-    done = _sh(str(fresh_venv / "bin" / "fleetmap"), "run", "--robots", "1", "--max-sim-time",
-               "3", "--quiet", "--out", str(tmp_path / "run"), cwd=tmp_path, timeout=600)
+    done = _sh(
+        str(fresh_venv / "bin" / "fleetmap"),
+        "run",
+        "--robots",
+        "1",
+        "--max-sim-time",
+        "3",
+        "--quiet",
+        "--out",
+        str(tmp_path / "run"),
+        cwd=tmp_path,
+        timeout=600,
+    )
     assert "end: max_sim_time at 3.0 s sim" in done.stdout
     assert (tmp_path / "run" / "metrics.json").is_file()

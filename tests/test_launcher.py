@@ -31,8 +31,9 @@ def _ended(pid: int, within_s: float = 5.0) -> bool:
 
 @pytest.fixture
 def zygote(tmp_path):
-    launcher = ForkLauncher(PYTHON_ARGV, fleetmap_env(PYTHONUNBUFFERED="1"),
-                            tmp_path / "zygote.log")
+    launcher = ForkLauncher(
+        PYTHON_ARGV, fleetmap_env(PYTHONUNBUFFERED="1"), tmp_path / "zygote.log"
+    )
     yield launcher
     launcher.close()
 
@@ -40,8 +41,11 @@ def zygote(tmp_path):
 @pytest.fixture(params=["fork", "exec"])
 def launcher(request, tmp_path):
     env = fleetmap_env(PYTHONUNBUFFERED="1")
-    made = (ForkLauncher(PYTHON_ARGV, env, tmp_path / "zygote.log") if request.param == "fork"
-            else ExecLauncher(PYTHON_ARGV, env))
+    made = (
+        ForkLauncher(PYTHON_ARGV, env, tmp_path / "zygote.log")
+        if request.param == "fork"
+        else ExecLauncher(PYTHON_ARGV, env)
+    )
     yield made
     made.close()
 
@@ -49,8 +53,9 @@ def launcher(request, tmp_path):
 def test_a_node_exits_with_the_command_s_code_and_its_output_in_its_log(launcher, tmp_path):
     helped = launcher.start(["--help"], tmp_path / "help.log")
     wrong = launcher.start(["no-such-command"], tmp_path / "wrong.log")
-    missing = launcher.start(["sim", "--config", str(tmp_path / "absent.toml")],
-                             tmp_path / "missing.log")
+    missing = launcher.start(
+        ["sim", "--config", str(tmp_path / "absent.toml")], tmp_path / "missing.log"
+    )
     assert helped.wait(timeout=60) == 0
     assert "usage: fleetmap" in (tmp_path / "help.log").read_text()
     assert wrong.wait(timeout=60) == 2  # argparse's code for a bad command line
@@ -62,8 +67,9 @@ def test_a_node_exits_with_the_command_s_code_and_its_output_in_its_log(launcher
 
 @pytest.mark.network
 def test_a_killed_node_reports_the_signal_and_has_its_own_process_group(launcher, tmp_path):
-    router = launcher.start(["router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
-                            tmp_path / "router.log")
+    router = launcher.start(
+        ["router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"], tmp_path / "router.log"
+    )
     try:
         with pytest.raises(subprocess.TimeoutExpired):
             router.wait(timeout=1.0)  # a router runs until it is stopped
@@ -76,8 +82,9 @@ def test_a_killed_node_reports_the_signal_and_has_its_own_process_group(launcher
 
 @pytest.mark.network
 def test_the_zygote_s_end_ends_the_nodes_it_forked(zygote, tmp_path):
-    router = zygote.start(["router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
-                          tmp_path / "router.log")
+    router = zygote.start(
+        ["router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"], tmp_path / "router.log"
+    )
     time.sleep(0.5)
     zygote.close()
     assert router.returncode == -signal.SIGKILL
@@ -86,8 +93,9 @@ def test_the_zygote_s_end_ends_the_nodes_it_forked(zygote, tmp_path):
 
 @pytest.mark.network
 def test_nodes_of_a_zygote_that_died_are_ended_and_reported_lost(zygote, tmp_path):
-    router = zygote.start(["router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"],
-                          tmp_path / "router.log")
+    router = zygote.start(
+        ["router", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}"], tmp_path / "router.log"
+    )
     zygote.proc.kill()
     assert router.wait(timeout=30) == LOST
     assert _ended(router.pid)

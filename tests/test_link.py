@@ -24,8 +24,7 @@ TICK_S = 0.1
 
 
 def sender(**config) -> LinkSender:
-    return LinkSender.for_robot(LinkConfig(**config), TICK_S, seed=3, robot_index=0,
-                                direction=UP)
+    return LinkSender.for_robot(LinkConfig(**config), TICK_S, seed=3, robot_index=0, direction=UP)
 
 
 def test_the_bucket_holds_its_rate_in_sim_time_and_no_second_exceeds_the_cap():
@@ -80,6 +79,7 @@ def test_loss_is_seeded_and_close_to_its_probability():
         for k in range(5000):
             link.send(k, "ack", b"a")
         return link.lost_messages
+
     n = losses(11)
     assert n == losses(11)  # the same seed drops the same messages
     assert abs(n - 1500) < 3 * np.sqrt(5000 * 0.3 * 0.7)
@@ -170,8 +170,9 @@ def layer_equals_grid(agent, merger):
     r, c = j0 - layer.j0, i0 - layer.i0
     h, w = g.shape
     known = g["known"] > 0
-    return (np.array_equal(layer["known"][r:r + h, c:c + w] > 0, known)
-            and np.array_equal(layer["value"][r:r + h, c:c + w][known], g["value"][known]))
+    return np.array_equal(layer["known"][r : r + h, c : c + w] > 0, known) and np.array_equal(
+        layer["value"][r : r + h, c : c + w][known], g["value"][known]
+    )
 
 
 @pytest.mark.slow
@@ -192,8 +193,12 @@ def test_cells_buffered_while_the_link_was_down_are_sent_once(data_dir):
     assert layer_equals_grid(agent, merger)
     assert [d for d in deltas if 5 <= d.tick < 200] == []
     after = [d for d in deltas if d.tick >= 200]
-    cells = np.concatenate([(d.j_min + d.index // d.width + 2**20) * 2**21
-                            + d.i_min + d.index % d.width + 2**20 for d in after])
+    cells = np.concatenate(
+        [
+            (d.j_min + d.index // d.width + 2**20) * 2**21 + d.i_min + d.index % d.width + 2**20
+            for d in after
+        ]
+    )
     assert np.unique(cells).size == cells.size  # each buffered cell went out once
     assert cells.size * 3 < agent.cells_updated  # though cells changed many times while away
 
@@ -241,6 +246,7 @@ def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(
                     merger.on_delta(Delta.decode(payload))
                     agent.on_ack(Ack("r0", k, np.array([msg.seq])))
         return agent, merger, cells, n_bytes
+
     exact_agent, exact_merger, exact_cells, exact_bytes = run(1)
     agent, merger, cells, n_bytes = run(8)
     assert layer_equals_grid(exact_agent, exact_merger)
@@ -249,7 +255,7 @@ def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(
     layer.ensure(i0, j0, i1 - 1, j1 - 1)
     r, c = j0 - layer.j0, i0 - layer.i0
     known = g["known"] > 0
-    mirrored = layer["value"][r:r + g.shape[0], c:c + g.shape[1]][known]
+    mirrored = layer["value"][r : r + g.shape[0], c : c + g.shape[1]][known]
     np.testing.assert_array_equal(mirrored, np.round(g["value"][known] / 8) * 8)
     assert np.abs(mirrored - g["value"][known]).max() <= 4
     assert cells < exact_cells and n_bytes < exact_bytes  # steps that did not change: not sent
@@ -258,16 +264,16 @@ def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(
 def test_a_lossy_link_repeats_the_status_every_period_so_a_lost_one_is_repaired():
     def statuses(link):
         agent = Agent("r0", AgentConfig(), TICK_S, link=link)
-        return sum(ch == "status" for k in range(50)
-                   for ch, _ in agent.step(k, None, (0.0, 0.0, 0.0))[0])
+        return sum(
+            ch == "status" for k in range(50) for ch, _ in agent.step(k, None, (0.0, 0.0, 0.0))[0]
+        )
+
     assert statuses(LinkConfig()) == 1  # only when it changes
     assert statuses(LinkConfig(loss=0.1)) == 5  # and once per publish period
 
 
-def test_a_robot_out_of_reach_returns_and_holds_in_reach_until_its_cells_are_delivered(
-        data_dir):
-    agent = Agent("r0", AgentConfig(), TICK_S, link=LinkConfig(range_m=10.0,
-                                                               hold_pending_cells=0))
+def test_a_robot_out_of_reach_returns_and_holds_in_reach_until_its_cells_are_delivered(data_dir):
+    agent = Agent("r0", AgentConfig(), TICK_S, link=LinkConfig(range_m=10.0, hold_pending_cells=0))
     scans = list(intel_scans(data_dir, 30))
     for k, (scan, pose) in enumerate(scans):  # in reach at first, then out of it
         agent.on_link(LinkState("r0", k, k < 12, 0.0))

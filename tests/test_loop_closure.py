@@ -88,14 +88,18 @@ def test_adopting_a_rebuilt_map_marks_exactly_the_changed_cells_dirty():
     old["dirty"][:] = 0  # all delivered
     ScanIntegrator().integrate(fresh, 0.0, 0.0, 0.0, np.full(90, 2.0), angles, 5.0)
     ScanIntegrator().integrate(fresh, 4.0, 0.0, 0.0, np.full(90, 2.0), angles, 5.0)
-    old_cells = {(r + old.j0, c + old.i0): (old["value"][r, c], old["known"][r, c])
-                 for r, c in zip(*np.nonzero(old["known"]), strict=True)}
+    old_cells = {
+        (r + old.j0, c + old.i0): (old["value"][r, c], old["known"][r, c])
+        for r, c in zip(*np.nonzero(old["known"]), strict=True)
+    }
     grid = adopt_rebuilt(old, fresh)
     assert grid is fresh and grid.bounds == old.bounds
     rows, cols = np.nonzero(grid["known"])
-    changed = [(r, c) for r, c in zip(rows, cols, strict=True)
-               if old_cells.get((r + grid.j0, c + grid.i0)) != (grid["value"][r, c],
-                                                                 grid["known"][r, c])]
+    changed = [
+        (r, c)
+        for r, c in zip(rows, cols, strict=True)
+        if old_cells.get((r + grid.j0, c + grid.i0)) != (grid["value"][r, c], grid["known"][r, c])
+    ]
     assert len(changed) > 1000  # the second scan's cells
     assert all(grid["dirty"][r, c] for r, c in changed)
     assert int(grid["dirty"].sum()) == len(changed)  # the first scan's cells stay delivered
@@ -115,6 +119,7 @@ def test_loop_closure_and_matcher_settings_reject_bad_values():
     with pytest.raises(ValueError, match="odometry_sigma_m"):
         LoopConfig(odometry_sigma_m=-0.1)
     from fleetmap.experiments.config import RunConfig
+
     with pytest.raises(ValueError, match="set agent.loop_closure = false"):
         RunConfig().replace(run={"encoding": "scan"})
     assert RunConfig().replace(run={"encoding": "scan"}, agent={"loop_closure": False})
@@ -140,16 +145,16 @@ def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(da
     for edge, z in closed.loops:
         anchor, node = closed.node_scans[edge.anchor], closed.node_scans[edge.node]
         true_z = compose(invert(tuple(truth[anchor])), tuple(truth[node]))
-        wrong += math.dist(true_z[:2], z[:2]) > 0.3 or \
-            abs(wrap_angle(true_z[2] - z[2])) > math.radians(3.0)
+        wrong += math.dist(true_z[:2], z[:2]) > 0.3 or abs(
+            wrap_angle(true_z[2] - z[2])
+        ) > math.radians(3.0)
     assert np.sqrt(np.mean(errors(open_loop) ** 2)) > 0.7
     assert len(closed.loops) >= 10 and wrong <= 0.1 * len(closed.loops)
     assert np.sqrt(np.mean(errors(closed) ** 2)) < 0.35
 
 
 @pytest.mark.slow
-def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_dir,
-                                                                        window_in):
+def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_dir, window_in):
     """An agent fed the Intel log's first third (raw odometry, as replay feeds it): loop
     closures move its submaps; its map right after each rebuild is exactly the submaps placed
     at the graph's poses plus that tick's scan (no scan integrated twice), and its trajectory
@@ -163,18 +168,17 @@ def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_d
     checked = 0
     for k in range(len(seg.ranges)):
         ranges, odo = player.at(0, k)
-        scan = Scan("r0", k, ranges, float(angles[0]), float(angles[1] - angles[0]), 30.0, odo,
-                    0.0)
+        scan = Scan("r0", k, ranges, float(angles[0]), float(angles[1] - angles[0]), 30.0, odo, 0.0)
         before = agent.slam.map_rebuilds
         if checked < 3:
-            kept = [(g["value"].copy(), g["known"].copy(), g.i0, g.j0)
-                    for g in agent.slam.submaps]
+            kept = [(g["value"].copy(), g["known"].copy(), g.i0, g.j0) for g in agent.slam.submaps]
         agent.step(k, scan, odo)
         if agent.slam.map_rebuilds > before and checked < 3:
             checked += 1
-            submaps = [Grid.of_arrays(GridSpec(0.05), i0, j0, value=v, known=kn)
-                       for v, kn, i0, j0 in kept]
-            poses = agent.slam.submap_poses()[:len(submaps)]
+            submaps = [
+                Grid.of_arrays(GridSpec(0.05), i0, j0, value=v, known=kn) for v, kn, i0, j0 in kept
+            ]
+            poses = agent.slam.submap_poses()[: len(submaps)]
             expected = render(submaps, poses, GridSpec(0.05), LOGODDS_MODEL)
             ScanIntegrator().integrate(expected, *agent.pose, ranges, angles, 30.0, 0.0)
             got = agent.grid
@@ -186,7 +190,7 @@ def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_d
     origin = invert(seg.corrected[0])
     truth = np.array([compose(origin, p) for p in seg.corrected])
     est = np.array([p[1:] for p in agent.trajectory])
-    rmse = float(np.sqrt(np.mean(np.sum((est[:, :2] - truth[:len(est), :2]) ** 2, axis=1))))
+    rmse = float(np.sqrt(np.mean(np.sum((est[:, :2] - truth[: len(est), :2]) ** 2, axis=1))))
     assert rmse < 0.35
 
 
@@ -202,6 +206,7 @@ def _room_walls(half_x_m: float, half_y_m: float, step_m: float = 0.01):
 def _seen_from(pose, x, y, every: int, rng):
     """The wall points in the frame of pose, every n-th, with 5 mm of range-like noise."""
     from fleetmap.gridmap.transform import apply
+
     px, py = apply(invert(pose), x[::every], y[::every])
     return px + rng.normal(0, 0.005, px.size), py + rng.normal(0, 0.005, py.size)
 
@@ -209,6 +214,7 @@ def _seen_from(pose, x, y, every: int, rng):
 def test_refining_a_loop_match_on_the_walls_lands_within_millimetres():
     """The likelihood field peaks on cell centres; fitting to where the hits fell does not."""
     from fleetmap.gridmap.matching import PointsField
+
     rng = np.random.default_rng(5)
     x, y = _room_walls(3.013, 2.021)  # walls 1-2 cm off the 5 cm cells' centres
     field = PointsField(x, y, 0.05, 1.5, 1.0)
@@ -228,10 +234,10 @@ def test_refining_a_loop_match_on_the_walls_lands_within_millimetres():
 def test_a_corridor_pins_a_loop_across_it_and_barely_along_it():
     from fleetmap.agents.loop_closure import _scaled_information
     from fleetmap.gridmap.matching import PointsField
+
     rng = np.random.default_rng(6)
     xs = np.arange(-6.0, 6.0, 0.01)
-    x, y = np.concatenate([xs, xs]), np.concatenate([np.full_like(xs, -1.0),
-                                                     np.full_like(xs, 1.0)])
+    x, y = np.concatenate([xs, xs]), np.concatenate([np.full_like(xs, -1.0), np.full_like(xs, 1.0)])
     corridor = PointsField(x, y, 0.05, 1.5, 1.0)
     pose = (0.4, 0.1, 0.0)
     px, py = _seen_from(pose, x, y, 5, rng)
@@ -258,10 +264,14 @@ def _ring_path(side_m: float, margin_m: float, step_m: float, turn_rad: float, l
             (x0, y0), (x1, y1) = corners[c], corners[(c + 1) % 4]
             heading = c * math.pi / 2
             n = int(round(math.dist((x0, y0), (x1, y1)) / step_m))
-            out += [(x0 + (x1 - x0) * t / n, y0 + (y1 - y0) * t / n, wrap_angle(heading))
-                    for t in range(n)]
-            out += [(x1, y1, wrap_angle(heading + turn_rad * t))
-                    for t in range(int(round(math.pi / 2 / turn_rad)))]
+            out += [
+                (x0 + (x1 - x0) * t / n, y0 + (y1 - y0) * t / n, wrap_angle(heading))
+                for t in range(n)
+            ]
+            out += [
+                (x1, y1, wrap_angle(heading + turn_rad * t))
+                for t in range(int(round(math.pi / 2 / turn_rad)))
+            ]
     return out
 
 
@@ -272,6 +282,7 @@ def test_the_pose_graph_done_ahead_is_the_one_done_in_the_tick():
     from fleetmap.gridmap.scoring import TruthRaster
     from fleetmap.sim.odometry import Odometry
     from fleetmap.sim.scene import Scene
+
     occ = np.zeros((400, 400), bool)  # a 3 m wide corridor around a 14 x 14 m block
     occ[:2, :] = occ[-2:, :] = occ[:, :2] = occ[:, -2:] = True
     occ[60:340, 60:340] = True  # bare walls: the scan matcher slides along the corridor
@@ -288,8 +299,15 @@ def test_the_pose_graph_done_ahead_is_the_one_done_in_the_tick():
         scene.place([pose])
         ranges = scene.cast([pose], angles, 10.0, False)[0]
         ranges = np.where(ranges < 10.0, ranges + lidar.normal(0, 0.01, ranges.size), ranges)
-        scan = Scan("r0", k, ranges.astype(np.float32), float(angles[0]),
-                    float(angles[1] - angles[0]), 10.0, odometer.pose)
+        scan = Scan(
+            "r0",
+            k,
+            ranges.astype(np.float32),
+            float(angles[0]),
+            float(angles[1] - angles[0]),
+            10.0,
+            odometer.pose,
+        )
         before = ahead.pose
         ahead.update_ahead(scan)
         assert ahead.pose == before  # the last tick's until this tick's update

@@ -75,10 +75,13 @@ def test_correlative_search_finds_the_naive_best_pose(seed):
     px = cells[:, 1] + 0.5 - 30.0
     py = cells[:, 0] + 0.5 - 30.0
     x0, y0, th0 = 31.0, 28.0, 0.02
-    bx, by, bth, best = correlative_search(field, px, py, x0, y0, th0, 3, 4, 0.01,
-                                           field.max())
-    grid = [(naive_score(field, px, py, x0 + i, y0 + j, th0 + a * 0.01), i, j, a)
-            for a in range(-4, 5) for i in range(-3, 4) for j in range(-3, 4)]
+    bx, by, bth, best = correlative_search(field, px, py, x0, y0, th0, 3, 4, 0.01, field.max())
+    grid = [
+        (naive_score(field, px, py, x0 + i, y0 + j, th0 + a * 0.01), i, j, a)
+        for a in range(-4, 5)
+        for i in range(-3, 4)
+        for j in range(-3, 4)
+    ]
     ref = max(grid)
     assert best == pytest.approx(ref[0], rel=1e-9)
     assert (bx, by) == (x0 + ref[1], y0 + ref[2]) and bth == pytest.approx(th0 + ref[3] * 0.01)
@@ -136,8 +139,9 @@ def test_the_bounded_search_gives_the_exhaustive_answer_on_real_scans(data_dir):
         x0 = (x + rng.uniform(-0.15, 0.15)) / res - i0
         y0 = (y + rng.uniform(-0.15, 0.15)) / res - j0
         th0 = th + rng.uniform(-0.07, 0.07)
-        got = correlative_search(field, px, py, x0, y0, th0, 3, 8, math.radians(0.5),
-                                 float(field.max()))
+        got = correlative_search(
+            field, px, py, x0, y0, th0, 3, 8, math.radians(0.5), float(field.max())
+        )
         assert got == _exhaustive(field, px, py, x0, y0, th0, 3, 8, math.radians(0.5))
 
 
@@ -161,8 +165,9 @@ def _score_volume(field, px, py, x0, y0, th0, half, n_th, step):
     for a in range(-n_th, n_th + 1):
         for j in range(-half, half + 1):
             for i in range(-half, half + 1):
-                out[a + n_th, j + half, i + half] = score_points(field, px, py, x0 + i, y0 + j,
-                                                                 th0 + a * step)
+                out[a + n_th, j + half, i + half] = score_points(
+                    field, px, py, x0 + i, y0 + j, th0 + a * step
+                )
     return out
 
 
@@ -174,7 +179,7 @@ def test_window_maxima_are_the_largest_value_of_each_window():
         assert got.shape == (h + size, w + size)
         for r in range(h + size):
             for c in range(w + size):
-                window = field[max(r - size, 0):r, max(c - size, 0):c]
+                window = field[max(r - size, 0) : r, max(c - size, 0) : c]
                 assert got[r, c] == (window.max() if window.size else 0.0)
 
 
@@ -191,10 +196,17 @@ def test_the_block_search_gives_the_exhaustive_answer_on_real_submaps(data_dir):
     contrast = []
     for t in range(12, 400, 40):
         origin = invert(log.scans[t - 12].pose)
-        parts = [apply(compose(origin, s.pose), *wall_hits(s.ranges_m, angles, 12.0))
-                 for s in log.scans[t - 12:t - 2]]
-        f = PointsField(np.concatenate([x for x, _ in parts]),
-                        np.concatenate([y for _, y in parts]), 0.05, 1.5, 2.0)
+        parts = [
+            apply(compose(origin, s.pose), *wall_hits(s.ranges_m, angles, 12.0))
+            for s in log.scans[t - 12 : t - 2]
+        ]
+        f = PointsField(
+            np.concatenate([x for x, _ in parts]),
+            np.concatenate([y for _, y in parts]),
+            0.05,
+            1.5,
+            2.0,
+        )
         x, y, th = compose(origin, log.scans[t].pose)
         hx, hy = wall_hits(log.scans[t].ranges_m, angles, 12.0)
         px, py = hx[::2] / f.res, hy[::2] / f.res
@@ -202,12 +214,24 @@ def test_the_block_search_gives_the_exhaustive_answer_on_real_submaps(data_dir):
         y0 = (y + rng.uniform(-0.5, 0.5)) / f.res - f.j0
         th0 = th + math.radians(rng.uniform(-8, 8))
         volume = _score_volume(f.field, px, py, x0, y0, th0, half, n_th, step)
-        search = (f.field, f.maxima, f.fine_maxima, px, py, x0, y0, th0, half, n_th, step,
-                  f.field_max)
+        search = (
+            f.field,
+            f.maxima,
+            f.fine_maxima,
+            px,
+            py,
+            x0,
+            y0,
+            th0,
+            half,
+            n_th,
+            step,
+            f.field_max,
+        )
         a, j, i, best = volume_best(*search, np.ones(volume.shape, bool))
         assert (a, j, i) == np.unravel_index(np.argmax(volume), volume.shape)
         assert best == volume.max()
-        aa, jj, ii = np.ogrid[:volume.shape[0], :volume.shape[1], :volume.shape[2]]
+        aa, jj, ii = np.ogrid[: volume.shape[0], : volume.shape[1], : volume.shape[2]]
         far = (np.hypot(ii - i, jj - j) * f.res > 0.3) | (np.abs(aa - a) * step > math.radians(3))
         assert volume_best(*search, far)[3] == volume[far].max()
         contrast.append(best / px.size - np.median(volume) / px.size)
@@ -223,8 +247,10 @@ def test_the_block_search_keeps_the_first_of_tied_poses_and_needs_true_maxima():
     volume = _score_volume(field, *window)
     assert (volume == volume.max()).sum() > 100  # many ties
     everywhere = np.ones(volume.shape, bool)
-    assert volume_best(field, *maxima, *window, 0.5, everywhere) == \
-        (*np.unravel_index(np.argmax(volume), volume.shape), volume.max())
+    assert volume_best(field, *maxima, *window, 0.5, everywhere) == (
+        *np.unravel_index(np.argmax(volume), volume.shape),
+        volume.max(),
+    )
     among = everywhere.copy()
     among[:2] = False
     among[2, :3] = False

@@ -23,12 +23,16 @@ def _layer(scans, T_frame_world):
     g = robot_grid(SPEC)
     integ = ScanIntegrator()
     for s in scans:
-        integ.integrate(g, *compose(T_frame_world, s.pose), np.minimum(s.ranges_m, CAP_M),
-                        flaser_angles(s.ranges_m.size), CAP_M)
+        integ.integrate(
+            g,
+            *compose(T_frame_world, s.pose),
+            np.minimum(s.ranges_m, CAP_M),
+            flaser_angles(s.ranges_m.size),
+            CAP_M,
+        )
     p = extract_dirty(g, 10**8)
     layer = layer_grid(SPEC)
-    apply_patch(layer, CellPatch(p.i_min, p.j_min, p.width, p.height, p.index, p.value,
-                                 p.known), 0)
+    apply_patch(layer, CellPatch(p.i_min, p.j_min, p.width, p.height, p.index, p.value, p.known), 0)
     return layer
 
 
@@ -48,8 +52,10 @@ def intel(data_dir):
 def test_overlapping_robots_merge_after_three_consistent_estimates(intel):
     n = len(intel)
     T_world_b = (4.0, -3.0, 2.5)  # where robot b's own frame sits in robot a's (world) frame
-    layers = {"a": _layer(intel[:n // 2], (0.0, 0.0, 0.0)),
-              "b": _layer(intel[n // 3:], invert(T_world_b))}
+    layers = {
+        "a": _layer(intel[: n // 2], (0.0, 0.0, 0.0)),
+        "b": _layer(intel[n // 3 :], invert(T_world_b)),
+    }
     graph = _graph(layers)
     for attempt in range(2):
         graph.try_merges(5.0 * attempt, layers)
@@ -83,9 +89,8 @@ def test_refinement_does_not_follow_a_slip_away_from_the_merged_estimate(intel):
     beyond the consistency tolerances (0.2 m, 2 deg) of the estimate the gate accepted."""
     n = len(intel)
     T_world_b = (4.0, -3.0, 2.5)
-    early, late = intel[n // 3:n // 2], intel[n // 2:]
-    layers = {"a": _layer(intel[:n // 2], (0.0, 0.0, 0.0)),
-              "b": _layer(early, invert(T_world_b))}
+    early, late = intel[n // 3 : n // 2], intel[n // 2 :]
+    layers = {"a": _layer(intel[: n // 2], (0.0, 0.0, 0.0)), "b": _layer(early, invert(T_world_b))}
     graph = _graph(layers)
     for attempt in range(3):
         graph.try_merges(5.0 * attempt, layers)
@@ -95,11 +100,17 @@ def test_refinement_does_not_follow_a_slip_away_from_the_merged_estimate(intel):
     g = robot_grid(SPEC)
     integ = ScanIntegrator()
     for s in late:
-        integ.integrate(g, *compose(slip, compose(invert(T_world_b), s.pose)),
-                        np.minimum(s.ranges_m, CAP_M), flaser_angles(s.ranges_m.size), CAP_M)
+        integ.integrate(
+            g,
+            *compose(slip, compose(invert(T_world_b), s.pose)),
+            np.minimum(s.ranges_m, CAP_M),
+            flaser_angles(s.ranges_m.size),
+            CAP_M,
+        )
     p = extract_dirty(g, 10**8)
-    apply_patch(layers["b"], CellPatch(p.i_min, p.j_min, p.width, p.height, p.index, p.value,
-                                       p.known), 1)
+    apply_patch(
+        layers["b"], CellPatch(p.i_min, p.j_min, p.width, p.height, p.index, p.value, p.known), 1
+    )
     layers["a"] = _layer(intel, (0.0, 0.0, 0.0))  # a maps the whole building meanwhile
     for r, layer in layers.items():
         graph.update_layer(r, layer, layer.bounds)
@@ -118,8 +129,10 @@ def test_a_merge_whose_maps_disagree_is_undone_and_its_pose_never_taken_again(in
     same relative pose is refused from then on, while the true one still merges."""
     n = len(intel)
     T_world_b = (4.0, -3.0, 2.5)
-    layers = {"a": _layer(intel[:n // 2], (0.0, 0.0, 0.0)),
-              "b": _layer(intel[n // 3:], invert(T_world_b))}
+    layers = {
+        "a": _layer(intel[: n // 2], (0.0, 0.0, 0.0)),
+        "b": _layer(intel[n // 3 :], invert(T_world_b)),
+    }
     graph = _graph(layers)
     a, b = graph.clusters
     wrong = compose((3.0, 0.0, 0.0), T_world_b)
@@ -149,8 +162,19 @@ def test_a_one_cell_delta_in_a_huge_box_grows_the_layer_to_the_cell_only():
     from fleetmap.transport.messages import Delta
 
     m = Merger(["r0"], MergerConfig(), 0.1, {"r0": (0.0, 0.0, 0.0)})
-    d = Delta("r0", 0, 1, (0.0, 0.0, 0.0), -4096, -4096, 8192, 8192,
-              np.array([8192 * 4096 + 4096]), np.array([40], np.int8), np.array([True]))
+    d = Delta(
+        "r0",
+        0,
+        1,
+        (0.0, 0.0, 0.0),
+        -4096,
+        -4096,
+        8192,
+        8192,
+        np.array([8192 * 4096 + 4096]),
+        np.array([40], np.int8),
+        np.array([True]),
+    )
     m.on_delta(Delta.decode(d.encode()))
     layer = m.layers["r0"]
     assert layer.shape[0] * layer.shape[1] <= 128 * 128  # a tile or so, not 67 M cells

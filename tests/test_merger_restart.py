@@ -2,7 +2,6 @@
 from the agents' snapshots equal the robots' grids bit for bit, later deltas go on from them,
 bad snapshot replies are refused by reason, and the two processes' counts add up."""
 
-
 import numpy as np
 import pytest
 
@@ -34,8 +33,7 @@ def _step(agents: dict, player: LogPlayer, k: int, mergers: list[Merger]) -> Non
     angles = player.angles
     for idx, (r, agent) in enumerate(agents.items()):
         ranges, odo = player.at(idx, k)
-        scan = Scan(r, k, ranges, float(angles[0]), float(angles[1] - angles[0]), CAP_M, odo,
-                    0.0)
+        scan = Scan(r, k, ranges, float(angles[0]), float(angles[1] - angles[0]), CAP_M, odo, 0.0)
         out, _ = agent.step(k, scan, odo)
         for channel, msg in out:
             if channel == "delta":
@@ -51,8 +49,10 @@ def _snapshot_through_the_wire(agent: Agent, k: int, chunk_cells: int) -> list[S
     marker = TickMarker(agent.robot_id, k, 40, 0)
     status = Status(agent.robot_id, k, agent.state, agent.goal.goal_id)
     chunks = agent.snapshot(k, chunk_cells)
-    return [SnapshotChunk.decode(SnapshotChunk(marker, 7, status, n, len(chunks), d).encode())
-            for n, d in enumerate(chunks)]
+    return [
+        SnapshotChunk.decode(SnapshotChunk(marker, 7, status, n, len(chunks), d).encode())
+        for n, d in enumerate(chunks)
+    ]
 
 
 def _differing(agent: Agent, layer) -> np.ndarray:
@@ -62,8 +62,9 @@ def _differing(agent: Agent, layer) -> np.ndarray:
     layer.ensure(i0, j0, i1 - 1, j1 - 1)
     r, c = j0 - layer.j0, i0 - layer.i0
     h, w = g.shape
-    return ((layer["value"][r:r + h, c:c + w] != g["value"])
-            | ((layer["known"][r:r + h, c:c + w] > 0) != (g["known"] > 0)))
+    return (layer["value"][r : r + h, c : c + w] != g["value"]) | (
+        (layer["known"][r : r + h, c : c + w] > 0) != (g["known"] > 0)
+    )
 
 
 @pytest.mark.slow
@@ -80,14 +81,17 @@ def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(in
         assert len(chunks) >= 3  # chunked, whole rows each, one new seq for all
         assert {c.delta.seq for c in chunks} == {seq_before} and agent.next_seq == seq_before + 1
         rows = [set(np.divmod(c.delta.index, c.delta.width)[0] + c.delta.j_min) for c in chunks]
-        assert all(not (a & b) for n, a in enumerate(rows) for b in rows[n + 1:])
+        assert all(not (a & b) for n, a in enumerate(rows) for b in rows[n + 1 :])
         assert all(c.delta.index.size <= 5000 for c in chunks)
         for c in chunks:
             rebuilt.on_delta(c.delta, ack=False)
         rebuilt.resume_robot(chunks[0].status)
         assert not rebuilt.pending_acks[r]  # no robot waits for a snapshot's ack
-        assert int(np.count_nonzero(rebuilt.layers[r]["known"])) == \
-            int(np.count_nonzero(agent.grid["known"])) > 20000
+        assert (
+            int(np.count_nonzero(rebuilt.layers[r]["known"]))
+            == int(np.count_nonzero(agent.grid["known"]))
+            > 20000
+        )
         assert not _differing(agent, rebuilt.layers[r]).any()  # bit for bit
     for k in range(120, 181):  # the crashed one's deltas no longer arrive; both get the new
         _step(agents, player, k, [rebuilt, first])
@@ -112,12 +116,20 @@ def test_bad_snapshot_replies_are_refused_by_reason():
     marker, status = TickMarker("r0", 3, 5, 0), Status("r0", 3, "idle", -1)
     good = SnapshotChunk(marker, 2, status, 0, 1, d)
     back = SnapshotChunk.decode(good.encode())
-    assert (back.marker, back.received, back.status, back.chunk, back.chunks) == \
-        (marker, 2, status, 0, 1)
+    assert (back.marker, back.received, back.status, back.chunk, back.chunks) == (
+        marker,
+        2,
+        status,
+        0,
+        1,
+    )
     assert back.delta.seq == d.seq and back.delta.index.size == 0
-    bad = {"out_of_range": SnapshotChunk(marker, 2, status, 1, 1, d),  # chunk 1 of 1
-           "wrong_robot": SnapshotChunk(TickMarker("r1", 3, 5, 0), 2,
-                                        Status("r1", 3, "idle", -1), 0, 1, d)}
+    bad = {
+        "out_of_range": SnapshotChunk(marker, 2, status, 1, 1, d),  # chunk 1 of 1
+        "wrong_robot": SnapshotChunk(
+            TickMarker("r1", 3, 5, 0), 2, Status("r1", 3, "idle", -1), 0, 1, d
+        ),
+    }
     for reason, chunk in bad.items():
         with pytest.raises(DecodeError) as e:
             SnapshotChunk.decode(chunk.encode())
@@ -127,15 +139,30 @@ def test_bad_snapshot_replies_are_refused_by_reason():
 
 
 def test_the_facts_of_a_crashed_merger_add_to_its_restarted_self():
-    before = {"bytes_sent": {"r0": 10, "r1": 5}, "cells_applied": 100, "merges": [1],
-              "robots_lost": {"r1": 50}, "first_merge_s": {"r0": 3.0}, "overlap_ratio": 0.1,
-              "downlink": {"r0": {"max_second_bytes": 9.0, "bytes_by_second": {"1": 4.0}}}}
-    after = {"bytes_sent": {"r0": 1}, "cells_applied": 7, "merges": [2],
-             "robots_lost": {"r1": 90}, "first_merge_s": {"r0": 8.0, "r1": 9.0},
-             "overlap_ratio": 0.3,
-             "downlink": {"r0": {"max_second_bytes": 2.0, "bytes_by_second": {"1": 1.0,
-                                                                               "2": 2.0}}}}
+    before = {
+        "bytes_sent": {"r0": 10, "r1": 5},
+        "cells_applied": 100,
+        "merges": [1],
+        "robots_lost": {"r1": 50},
+        "first_merge_s": {"r0": 3.0},
+        "overlap_ratio": 0.1,
+        "downlink": {"r0": {"max_second_bytes": 9.0, "bytes_by_second": {"1": 4.0}}},
+    }
+    after = {
+        "bytes_sent": {"r0": 1},
+        "cells_applied": 7,
+        "merges": [2],
+        "robots_lost": {"r1": 90},
+        "first_merge_s": {"r0": 8.0, "r1": 9.0},
+        "overlap_ratio": 0.3,
+        "downlink": {"r0": {"max_second_bytes": 2.0, "bytes_by_second": {"1": 1.0, "2": 2.0}}},
+    }
     assert add_facts(before, after) == {
-        "bytes_sent": {"r0": 11, "r1": 5}, "cells_applied": 107, "merges": [1, 2],
-        "robots_lost": {"r1": 50}, "first_merge_s": {"r0": 3.0, "r1": 9.0}, "overlap_ratio": 0.3,
-        "downlink": {"r0": {"max_second_bytes": 9.0, "bytes_by_second": {"1": 5.0, "2": 2.0}}}}
+        "bytes_sent": {"r0": 11, "r1": 5},
+        "cells_applied": 107,
+        "merges": [1, 2],
+        "robots_lost": {"r1": 50},
+        "first_merge_s": {"r0": 3.0, "r1": 9.0},
+        "overlap_ratio": 0.3,
+        "downlink": {"r0": {"max_second_bytes": 9.0, "bytes_by_second": {"1": 5.0, "2": 2.0}}},
+    }

@@ -32,20 +32,31 @@ def _equal(a, b):
             assert v == w, k
 
 
-EMPTY_DELTA = sample_delta(index=np.zeros(0, np.int64), value=np.zeros(0, np.int8),
-                           known=np.zeros(0, bool))
+EMPTY_DELTA = sample_delta(
+    index=np.zeros(0, np.int64), value=np.zeros(0, np.int8), known=np.zeros(0, bool)
+)
 
 
-@pytest.mark.parametrize("msg", MESSAGES + [sample_delta(), EMPTY_DELTA],
-                         ids=lambda m: type(m).__name__)
+@pytest.mark.parametrize(
+    "msg", MESSAGES + [sample_delta(), EMPTY_DELTA], ids=lambda m: type(m).__name__
+)
 def test_every_message_round_trips(msg):
     _equal(msg, type(msg).decode(msg.encode()))
 
 
 def test_map_update_round_trips():
     d = sample_delta()
-    m = MapUpdate(5, d.i_min, d.j_min, d.width, d.height, d.index, d.value, d.known,
-                  {"r0": [10, 2, "driving", 4]})
+    m = MapUpdate(
+        5,
+        d.i_min,
+        d.j_min,
+        d.width,
+        d.height,
+        d.index,
+        d.value,
+        d.known,
+        {"r0": [10, 2, "driving", 4]},
+    )
     _equal(m, MapUpdate.decode(m.encode()))
 
 
@@ -57,23 +68,27 @@ def _pack(d) -> bytes:
     return msgpack.packb(d, use_bin_type=True)
 
 
-@pytest.mark.parametrize("mutate,reason", [
-    (lambda d: d.update(v=2), "version"),
-    (lambda d: d.update(type="pose"), "type"),
-    (lambda d: d.pop("seq"), "missing_field"),
-    (lambda d: d.update(seq="4"), "field_type"),
-    (lambda d: d.update(seq=True), "field_type"),
-    (lambda d: d.update(seq=-1), "out_of_range"),
-    (lambda d: d.update(pose=[1.0, float("nan"), 0.0]), "non_finite"),
-    (lambda d: d.update(pose=[1.0, 2.0]), "field_type"),
-    (lambda d: d.update(box=[2**20, 0, 5, 5]), "box_bounds"),
-    (lambda d: d.update(box=[0, -2**20, 5, 5]), "box_bounds"),
-    (lambda d: d.update(box=[0, 0, 0, 5]), "box_bounds"),
-    (lambda d: d.update(box=[0, 0, 2, 2]), "out_of_range"),  # 4 cells cannot hold n=4 at 23
-    (lambda d: d.update(n=5), "varint_length"),
-    (lambda d: d.update(cells=d["cells"][:-3]), "zstd"),
-    (lambda d: d.update(cells=b"not zstd at all"), "zstd"),
-], ids=lambda x: x if isinstance(x, str) else "")
+@pytest.mark.parametrize(
+    "mutate,reason",
+    [
+        (lambda d: d.update(v=2), "version"),
+        (lambda d: d.update(type="pose"), "type"),
+        (lambda d: d.pop("seq"), "missing_field"),
+        (lambda d: d.update(seq="4"), "field_type"),
+        (lambda d: d.update(seq=True), "field_type"),
+        (lambda d: d.update(seq=-1), "out_of_range"),
+        (lambda d: d.update(pose=[1.0, float("nan"), 0.0]), "non_finite"),
+        (lambda d: d.update(pose=[1.0, 2.0]), "field_type"),
+        (lambda d: d.update(box=[2**20, 0, 5, 5]), "box_bounds"),
+        (lambda d: d.update(box=[0, -(2**20), 5, 5]), "box_bounds"),
+        (lambda d: d.update(box=[0, 0, 0, 5]), "box_bounds"),
+        (lambda d: d.update(box=[0, 0, 2, 2]), "out_of_range"),  # 4 cells cannot hold n=4 at 23
+        (lambda d: d.update(n=5), "varint_length"),
+        (lambda d: d.update(cells=d["cells"][:-3]), "zstd"),
+        (lambda d: d.update(cells=b"not zstd at all"), "zstd"),
+    ],
+    ids=lambda x: x if isinstance(x, str) else "",
+)
 def test_delta_decoder_rejects_malformed_input_by_name(mutate, reason):
     d = _raw(sample_delta())
     mutate(d)
@@ -91,17 +106,21 @@ def test_delta_indices_outside_their_box_are_rejected():
     assert e.value.reason == "index_bounds"
 
 
-@pytest.mark.parametrize("decode,payload,reason", [
-    (Scan.decode, lambda: {**_raw(MESSAGES[2]), "ranges": b"\0" * 10}, "array_length"),
-    (Scan.decode, lambda: {**_raw(MESSAGES[2]), "rmax": -1.0}, "out_of_range"),
-    (Scan.decode, lambda: {**_raw(MESSAGES[2]), "odom": [0, 0, float("inf")]}, "non_finite"),
-    (Goal.decode, lambda: {**_raw(MESSAGES[7]), "x": float("nan")}, "non_finite"),
-    (Status.decode, lambda: {**_raw(MESSAGES[5]), "state": "flying"}, "out_of_range"),
-    (Ack.decode, lambda: {**_raw(MESSAGES[8]), "seqs": b"\0" * 7}, "array_length"),
-    (Clock.decode, lambda: {**_raw(MESSAGES[0]), "sent": {"r0": -1}}, "field_type"),
-    (Done.decode, lambda: {**_raw(MESSAGES[9]), "explored": 1}, "field_type"),
-    (Command.decode, lambda: [1, 2, 3], "not_a_map"),
-], ids=lambda x: x if isinstance(x, str) else "")
+@pytest.mark.parametrize(
+    "decode,payload,reason",
+    [
+        (Scan.decode, lambda: {**_raw(MESSAGES[2]), "ranges": b"\0" * 10}, "array_length"),
+        (Scan.decode, lambda: {**_raw(MESSAGES[2]), "rmax": -1.0}, "out_of_range"),
+        (Scan.decode, lambda: {**_raw(MESSAGES[2]), "odom": [0, 0, float("inf")]}, "non_finite"),
+        (Goal.decode, lambda: {**_raw(MESSAGES[7]), "x": float("nan")}, "non_finite"),
+        (Status.decode, lambda: {**_raw(MESSAGES[5]), "state": "flying"}, "out_of_range"),
+        (Ack.decode, lambda: {**_raw(MESSAGES[8]), "seqs": b"\0" * 7}, "array_length"),
+        (Clock.decode, lambda: {**_raw(MESSAGES[0]), "sent": {"r0": -1}}, "field_type"),
+        (Done.decode, lambda: {**_raw(MESSAGES[9]), "explored": 1}, "field_type"),
+        (Command.decode, lambda: [1, 2, 3], "not_a_map"),
+    ],
+    ids=lambda x: x if isinstance(x, str) else "",
+)
 def test_other_decoders_reject_malformed_input_by_name(decode, payload, reason):
     with pytest.raises(DecodeError) as e:
         decode(_pack(payload()))
@@ -132,8 +151,11 @@ def test_varint_gaps_that_wrap_int64_are_rejected_though_the_last_index_fits():
     gaps = np.array([(1 << 15) + 1] + [big] * (1 << 15), dtype=np.uint64)
     assert int(np.cumsum(gaps.astype(np.int64))[-1]) == 1  # the wrap the decoder must catch
     n = gaps.size
-    raw = encode_varints(gaps) + np.zeros(n, np.int8).tobytes() + np.packbits(np.ones(n, bool)
-                                                                            ).tobytes()
+    raw = (
+        encode_varints(gaps)
+        + np.zeros(n, np.int8).tobytes()
+        + np.packbits(np.ones(n, bool)).tobytes()
+    )
     import zstandard
 
     blob = zstandard.ZstdCompressor().compress(raw)
@@ -172,9 +194,15 @@ def test_a_field_nested_a_thousand_deep_is_a_decode_error(field):
 
 
 def test_a_box_larger_than_any_map_is_refused_before_a_layer_is_sized():
-    d = sample_delta(i_min=-(1 << 20) + 1, j_min=-(1 << 20) + 1, width=(1 << 21) - 2,
-               height=(1 << 21) - 2, index=np.array([0]), value=np.array([5], np.int8),
-               known=np.array([True]))
+    d = sample_delta(
+        i_min=-(1 << 20) + 1,
+        j_min=-(1 << 20) + 1,
+        width=(1 << 21) - 2,
+        height=(1 << 21) - 2,
+        index=np.array([0]),
+        value=np.array([5], np.int8),
+        known=np.array([True]),
+    )
     with pytest.raises(DecodeError) as e:
         Delta.decode(d.encode())
     assert e.value.reason == "box_bounds"
@@ -184,11 +212,13 @@ def test_a_box_larger_than_any_map_is_refused_before_a_layer_is_sized():
 def test_a_snapshot_claiming_2_62_chunks_is_refused():
     from fleetmap.transport.messages import SnapshotChunk
 
-    ok = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4,
-                       sample_delta())
+    ok = SnapshotChunk(
+        TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4, sample_delta()
+    )
     assert SnapshotChunk.decode(ok.encode()).chunks == 4
-    bad = SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 1 << 62,
-                        sample_delta())
+    bad = SnapshotChunk(
+        TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 1 << 62, sample_delta()
+    )
     with pytest.raises(DecodeError) as e:
         SnapshotChunk.decode(bad.encode())
     assert e.value.reason == "out_of_range"

@@ -61,8 +61,21 @@ class Hosts:
             _sh("ip", "-n", ns, "link", "set", "lo", "up")
         for k, name in enumerate(names, start=1):
             a, b = f"fm{tag}{k}a", f"fm{tag}{k}b"
-            _sh("ip", "link", "add", a, "netns", self.ns["router"], "type", "veth", "peer",
-                "name", b, "netns", self.ns[name])
+            _sh(
+                "ip",
+                "link",
+                "add",
+                a,
+                "netns",
+                self.ns["router"],
+                "type",
+                "veth",
+                "peer",
+                "name",
+                b,
+                "netns",
+                self.ns[name],
+            )
             _sh("ip", "-n", self.ns["router"], "addr", "add", f"10.{self.net}.{k}.1/30", "dev", a)
             _sh("ip", "-n", self.ns[name], "addr", "add", f"10.{self.net}.{k}.2/30", "dev", b)
             _sh("ip", "-n", self.ns["router"], "link", "set", a, "up")
@@ -72,8 +85,11 @@ class Hosts:
     def start(self, host: str, args: list[str], log: Path) -> subprocess.Popen:
         with open(log, "w") as out:
             return subprocess.Popen(
-                ["ip", "netns", "exec", self.ns[host], *PYTHON_ARGV, "-m", "fleetmap",
-                 *args], stdout=out, stderr=subprocess.STDOUT, env=fleetmap_env())
+                ["ip", "netns", "exec", self.ns[host], *PYTHON_ARGV, "-m", "fleetmap", *args],
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                env=fleetmap_env(),
+            )
 
     def close(self) -> None:
         for ns in self.ns.values():
@@ -83,14 +99,20 @@ class Hosts:
 @pytest.fixture(scope="module")
 def one_host(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("one-host")
-    _run_cli(["run", "--robots", str(len(ROBOTS)), "--max-sim-time", RUN_S, "--out", str(out),
-              "--quiet"])
+    _run_cli(
+        ["run", "--robots", str(len(ROBOTS)), "--max-sim-time", RUN_S, "--out", str(out), "--quiet"]
+    )
     return json.loads((out / "metrics.json").read_text())
 
 
 def _run_cli(args: list[str]) -> None:
-    subprocess.run([*PYTHON_ARGV, "-m", "fleetmap", *args], check=True,
-                   env=fleetmap_env(), timeout=LIMIT_S, capture_output=True)
+    subprocess.run(
+        [*PYTHON_ARGV, "-m", "fleetmap", *args],
+        check=True,
+        env=fleetmap_env(),
+        timeout=LIMIT_S,
+        capture_output=True,
+    )
 
 
 def _without_wall_clock(metrics: dict) -> dict:
@@ -106,28 +128,72 @@ def _several_hosts(tmp: Path, secure: bool) -> dict:
     secrets = []
     if secure:
         creds = write_credentials(tmp / "credentials", [SIM, MERGER, MONITOR, *ROBOTS])
-        certs = make_certificates(tmp / "certs", [ROUTER, SIM, MERGER, MONITOR, *ROBOTS],
-                                  hosts=tuple(hosts.router_ip.values()))
+        certs = make_certificates(
+            tmp / "certs",
+            [ROUTER, SIM, MERGER, MONITOR, *ROBOTS],
+            hosts=tuple(hosts.router_ip.values()),
+        )
         secrets = ["--credentials", str(creds), "--tls-dir", str(certs)]
         network = f'credentials = "{creds}"\ntls_dir = "{certs}"\n'
     else:
         network = 'credentials = ""\naccess_control = false\n'
     router_toml = tmp / "fleet.toml"  # the router's and the run's
-    router_toml.write_text(f'[run]\nrun_id = "multi"\nrobots = {list(ROBOTS)!r}\n'
-                           f"[network]\n{network}".replace("'", '"'))
+    router_toml.write_text(
+        f'[run]\nrun_id = "multi"\nrobots = {list(ROBOTS)!r}\n[network]\n{network}'.replace(
+            "'", '"'
+        )
+    )
     out = tmp / "run"
     procs = []
     try:
-        procs.append(hosts.start("router", ["router", "--listen", f"{proto}/0.0.0.0:{PORT}",
-                                            "--config", str(router_toml)], tmp / "router.log"))
+        procs.append(
+            hosts.start(
+                "router",
+                ["router", "--listen", f"{proto}/0.0.0.0:{PORT}", "--config", str(router_toml)],
+                tmp / "router.log",
+            )
+        )
         for r in ROBOTS:
-            procs.append(hosts.start(r, [
-                "agent", "--router", f"{proto}/{hosts.router_ip[r]}:{PORT}", "--run-id",
-                "multi", "--id", r, "--out", str(out), *secrets], tmp / f"{r}.log"))
-        run = hosts.start("run", [
-            "run", "--robots", str(len(ROBOTS)), "--max-sim-time", RUN_S, "--out", str(out),
-            "--router", f"{proto}/{hosts.router_ip['run']}:{PORT}", "--run-id", "multi",
-            "--only", "sim,merger", "--quiet", "--config", str(router_toml)], tmp / "run.log")
+            procs.append(
+                hosts.start(
+                    r,
+                    [
+                        "agent",
+                        "--router",
+                        f"{proto}/{hosts.router_ip[r]}:{PORT}",
+                        "--run-id",
+                        "multi",
+                        "--id",
+                        r,
+                        "--out",
+                        str(out),
+                        *secrets,
+                    ],
+                    tmp / f"{r}.log",
+                )
+            )
+        run = hosts.start(
+            "run",
+            [
+                "run",
+                "--robots",
+                str(len(ROBOTS)),
+                "--max-sim-time",
+                RUN_S,
+                "--out",
+                str(out),
+                "--router",
+                f"{proto}/{hosts.router_ip['run']}:{PORT}",
+                "--run-id",
+                "multi",
+                "--only",
+                "sim,merger",
+                "--quiet",
+                "--config",
+                str(router_toml),
+            ],
+            tmp / "run.log",
+        )
         procs.append(run)
         code = run.wait(timeout=LIMIT_S)
         assert code == 0, (tmp / "run.log").read_text()[-2000:]

@@ -42,8 +42,15 @@ def _run(agents: list[Agent], sim: Simulation, ticks: int, start_tick: int = 0) 
         commands = []
         for n, agent in enumerate(agents):
             odom = sim.odometry(n)
-            scan = Scan(agent.robot_id, k, ranges[n], sim.angle_min, sim.angle_inc,
-                        c.lidar_max_range_m, odom)
+            scan = Scan(
+                agent.robot_id,
+                k,
+                ranges[n],
+                sim.angle_min,
+                sim.angle_inc,
+                c.lidar_max_range_m,
+                odom,
+            )
             _, cmd = agent.step(k, scan, odom)
             commands.append((cmd.v_mps, cmd.w_radps))
             states[n].append(agent.state)
@@ -118,8 +125,7 @@ def test_a_robot_that_comes_no_nearer_its_goal_gives_it_up(stall_after_s):
     """The robot is held still (its commands turn it, never move it) with blocked_after_s long:
     the goal ends as unreachable stall_after_s after its first plan."""
     sim = Simulation(_two_rooms(), [(1.0, 2.0, 0.0)], EXACT_SIM, 0)
-    config = AgentConfig(stall_after_s=stall_after_s, blocked_after_s=1000.0,
-                         scan_matching=False)
+    config = AgentConfig(stall_after_s=stall_after_s, blocked_after_s=1000.0, scan_matching=False)
     agent = Agent("r0", config, TICK_S)
     agent.on_goal(_goal_in_own_frame(sim, 0, 1, (3.0, 2.0)))
     states = []
@@ -143,7 +149,7 @@ def _door_world(width_m: float) -> World:
     occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
     occ[:, 80:84] = True
     half = round(width_m / 0.05 / 2)
-    occ[40 - half:40 + half, 80:84] = False
+    occ[40 - half : 40 + half, 80:84] = False
     return World("door", TruthRaster(occ, 0.05, 0, 0))
 
 

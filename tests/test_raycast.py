@@ -24,8 +24,9 @@ def _segment_hits_cell(x0, y0, x1, y1, cx, cy):
     return t0 < t1
 
 
-def naive_integrate(lo, known, fx, fy, yaw, ranges, angles, max_range, model=LOGODDS_MODEL,
-                    misses=None):
+def naive_integrate(
+    lo, known, fx, fy, yaw, ranges, angles, max_range, model=LOGODDS_MODEL, misses=None
+):
     """Cells in array units; hits first, then passes; each cell once; clamp as the model."""
     m = model
     h, w = lo.shape
@@ -46,8 +47,10 @@ def naive_integrate(lo, known, fx, fy, yaw, ranges, angles, max_range, model=LOG
                 passes.add((cy, cx))
     updated = 0
     dirty = np.zeros_like(known)
-    for cells, delta, d_miss in ((hits, m.hit_value, m.hit_misses),
-                                 (passes - hits, m.pass_value, m.pass_misses)):
+    for cells, delta, d_miss in (
+        (hits, m.hit_value, m.hit_misses),
+        (passes - hits, m.pass_value, m.pass_misses),
+    ):
         for r, c in cells:
             if not (0 <= r < h and 0 <= c < w):
                 continue
@@ -85,8 +88,17 @@ def test_kernel_matches_naive_twin_on_random_scans(seed, model):
         grid["dirty"][:] = 0
         n_kernel = integ.integrate(grid, x, y, yaw, ranges, angles, max_range)
         n_naive, dirty_ref = naive_integrate(
-            lo_ref, known_ref, x / res - grid.i0, y / res - grid.j0, yaw, ranges / res,
-            angles, max_range / res, model, misses_ref)
+            lo_ref,
+            known_ref,
+            x / res - grid.i0,
+            y / res - grid.j0,
+            yaw,
+            ranges / res,
+            angles,
+            max_range / res,
+            model,
+            misses_ref,
+        )
         assert n_kernel == n_naive
         if model.has_misses:
             np.testing.assert_array_equal(grid["misses"], misses_ref)
@@ -109,8 +121,9 @@ def test_hit_wins_over_pass_and_max_range_marks_free_only():
 @pytest.mark.parametrize(("no_return_m", "free_cells"), [(None, 6), (2.0, 3), (0.0, 0)])
 def test_a_no_return_beam_clears_only_as_far_as_no_return_m(no_return_m, free_cells):
     grid = robot_grid(GridSpec(1.0))
-    n = ScanIntegrator().integrate(grid, 0.5, 0.5, 0.0, np.array([np.inf]), np.zeros(1), 5.0,
-                                   no_return_m)
+    n = ScanIntegrator().integrate(
+        grid, 0.5, 0.5, 0.0, np.array([np.inf]), np.zeros(1), 5.0, no_return_m
+    )
     r, c = grid.to_index(np.arange(7), np.zeros(7, dtype=int))
     values = grid["value"][r, c].tolist()
     assert values == [-13] * free_cells + [0] * (7 - free_cells)  # free only, never a hit

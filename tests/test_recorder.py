@@ -33,13 +33,22 @@ def test_a_bad_mode_is_refused_before_anything_runs(tmp_path):
 @pytest.mark.sim
 def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path, rrd_columns):
     # Exact odometry: the estimates must then lie on the true poses (checked below).
-    settings = {"sim": {"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0,
-                        "perfect_odometry": True}, "agent": {"scan_matching": False}}
-    plain, recorded = (run(None, rerun=mode, run={"robots": ["r0", "r1"], "seed": 4,
-                                                  "out_dir": str(tmp_path / mode)}, **settings)
-                       for mode in ("off", "save"))
-    strip = ({k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS}
-             for r in (plain, recorded))
+    settings = {
+        "sim": {"world_size_m": [12.0, 8.0], "max_sim_time_s": 15.0, "perfect_odometry": True},
+        "agent": {"scan_matching": False},
+    }
+    plain, recorded = (
+        run(
+            None,
+            rerun=mode,
+            run={"robots": ["r0", "r1"], "seed": 4, "out_dir": str(tmp_path / mode)},
+            **settings,
+        )
+        for mode in ("off", "save")
+    )
+    strip = (
+        {k: v for k, v in r.metrics.items() if k not in WALL_CLOCK_KEYS} for r in (plain, recorded)
+    )
     assert next(strip) == next(strip)
     assert not (plain.out_dir / "recording.rrd").exists()
 
@@ -67,15 +76,18 @@ def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path, rrd_colum
             poses = z[robot]
             positions = rec[f"/world/robots/{robot}"]["Points2D:positions"]
             assert len(positions) == metrics["ticks"] + 1 == len(poses)
-            assert positions[-1][0] == pytest.approx(world_to_pixels(
-                _truth_of(recorded.out_dir), poses[-1, 0], poses[-1, 1]).tolist(), abs=1e-4)
+            assert positions[-1][0] == pytest.approx(
+                world_to_pixels(_truth_of(recorded.out_dir), poses[-1, 0], poses[-1, 1]).tolist(),
+                abs=1e-4,
+            )
             # ... which is free in the truth image: robots and images line up.
             u, v = np.floor(np.array([p[0] for p in positions])).astype(int).T
             assert (truth[v, u] == FREE).all()
             # With exact odometry the robot's own estimate, placed by the merger's alignment,
             # lies on its true pose (estimate k is the pose before the move of tick k).
-            estimate = np.array([p[0] for p in rec[f"/world/robots/{robot}/estimate"]
-                                 ["Points2D:positions"]])
+            estimate = np.array(
+                [p[0] for p in rec[f"/world/robots/{robot}/estimate"]["Points2D:positions"]]
+            )
             assert len(estimate) == metrics["ticks"]
             assert np.abs(estimate - np.array([p[0] for p in positions[:-1]])).max() < 1e-3
     goals = list(csv.DictReader(open(recorded.out_dir / "nodes" / "goals.csv")))

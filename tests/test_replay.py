@@ -30,8 +30,11 @@ def test_odometry_mode_poses_differ_from_the_corrected_poses(intel_path):
     log = read_carmen(intel_path)
     corrected = split_log(log, 3, "corrected")
     odometry = split_log(log, 3, "odometry")
-    gaps = [math.dist(c[:2], o[:2]) for sc, so in zip(corrected, odometry, strict=True)
-            for c, o in zip(sc.local, so.local, strict=True)]
+    gaps = [
+        math.dist(c[:2], o[:2])
+        for sc, so in zip(corrected, odometry, strict=True)
+        for c, o in zip(sc.local, so.local, strict=True)
+    ]
     assert max(gaps) > 0.5  # raw odometry drifts from the SLAM-corrected trajectory
     assert gaps[0] == pytest.approx(0.0, abs=1e-9)
 
@@ -59,10 +62,17 @@ def test_a_largest_range_held_by_few_beams_is_a_return_not_a_code(intel_path):
 
 @pytest.mark.slow
 @pytest.mark.network
-def test_intel_replay_with_corrected_poses_merges_every_segment(intel_path, tmp_path, capsys,
-                                                                rrd_columns):
-    m = replay(RunConfig().replace(run={"out_dir": str(tmp_path)}), intel_path, 3,
-               "corrected", progress=True, rerun="save").metrics
+def test_intel_replay_with_corrected_poses_merges_every_segment(
+    intel_path, tmp_path, capsys, rrd_columns
+):
+    m = replay(
+        RunConfig().replace(run={"out_dir": str(tmp_path)}),
+        intel_path,
+        3,
+        "corrected",
+        progress=True,
+        rerun="save",
+    ).metrics
     # The progress line counts sim time up to the end: the longest segment (910 scans in 3,
     # one per 0.1 s tick) and the 60 s drain.
     shown = re.findall(r"sim +([0-9.]+) s of ([0-9.]+) s", capsys.readouterr().out)
@@ -88,8 +98,10 @@ def _check_recording(rec, out, m):
     fmt = rec["/world/map"]["SegmentationImage:format"][-1][0]
     ref = np.array(rec["/world/truth"]["SegmentationImage:buffer"][0][0], np.uint8)
     ref = ref.reshape(fmt["height"], fmt["width"])
-    first, last = (np.array(rec["/world/map"]["SegmentationImage:buffer"][k][0], np.uint8)
-                   .reshape(ref.shape) for k in (0, -1))
+    first, last = (
+        np.array(rec["/world/map"]["SegmentationImage:buffer"][k][0], np.uint8).reshape(ref.shape)
+        for k in (0, -1)
+    )
     assert (last != UNKNOWN).sum() > 10 * (first != UNKNOWN).sum()
     assert (ref[last == FREE] == FREE).mean() >= 0.95  # the images line up
     with np.load(out / "nodes" / "trajectories.npz") as z:
@@ -99,6 +111,7 @@ def _check_recording(rec, out, m):
             assert (ref[true_px[:, 1].astype(int), true_px[:, 0].astype(int)] == FREE).mean() > 0.9
             # Corrected poses: the robot's estimate, placed by the merger's alignment of its
             # map, lies on its log pose within the alignment's error (0.10 m: 2 pixels).
-            est_px = np.array([p[0] for p in
-                               rec[f"/world/robots/{robot}/estimate"]["Points2D:positions"]])
-            assert np.abs(est_px[:len(true_px)] - true_px).max() < 2.0
+            est_px = np.array(
+                [p[0] for p in rec[f"/world/robots/{robot}/estimate"]["Points2D:positions"]]
+            )
+            assert np.abs(est_px[: len(true_px)] - true_px).max() < 2.0

@@ -36,15 +36,17 @@ def test_perturbed_poses_are_recovered_on_the_intel_map(intel):
     refused = 0
     for s in intel.scans[40:60]:  # scans not yet in the map, near the mapped part
         truth = compose(origin, s.pose)
-        guess = (truth[0] + rng.uniform(-0.1, 0.1), truth[1] + rng.uniform(-0.1, 0.1),
-                 truth[2] + math.radians(rng.uniform(-3, 3)))
+        guess = (
+            truth[0] + rng.uniform(-0.1, 0.1),
+            truth[1] + rng.uniform(-0.1, 0.1),
+            truth[2] + math.radians(rng.uniform(-3, 3)),
+        )
         est, matched = matcher.estimate(guess, _capped(s), flaser_angles(180), CAP_M)
         if not matched:  # too little of the scan falls on the map to trust a match
             assert est == guess
             refused += 1
             continue
-        errors.append((math.hypot(est[0] - truth[0], est[1] - truth[1]),
-                       abs(est[2] - truth[2])))
+        errors.append((math.hypot(est[0] - truth[0], est[1] - truth[1]), abs(est[2] - truth[2])))
         matcher.insert(truth, _capped(s), flaser_angles(180), CAP_M)
     assert refused <= 12  # at least 8 of 20 scans overlap the map enough to be matched
     e = np.array(errors)
@@ -54,8 +56,9 @@ def test_perturbed_poses_are_recovered_on_the_intel_map(intel):
 
 
 def test_an_empty_map_gives_back_the_prediction():
-    pose, matched = ScanMatcher().estimate((1.0, 2.0, 0.3), np.full(180, 3.0),
-                                           flaser_angles(180), 10.0)
+    pose, matched = ScanMatcher().estimate(
+        (1.0, 2.0, 0.3), np.full(180, 3.0), flaser_angles(180), 10.0
+    )
     assert not matched and pose == (1.0, 2.0, 0.3)
 
 
@@ -67,8 +70,9 @@ def _room_scan(pose, angles, rng, noise_m=0.01):
     with np.errstate(divide="ignore", invalid="ignore"):
         tx = np.where(c > 0, (6.013 - x) / c, (0.013 - x) / c)
         ty = np.where(s > 0, (4.037 - y) / s, (0.037 - y) / s)
-    return np.minimum(np.where(tx > 0, tx, np.inf), np.where(ty > 0, ty, np.inf)) + \
-        rng.normal(0.0, noise_m, angles.size)
+    return np.minimum(np.where(tx > 0, tx, np.inf), np.where(ty > 0, ty, np.inf)) + rng.normal(
+        0.0, noise_m, angles.size
+    )
 
 
 def test_matching_is_sub_cell_accurate_against_walls_inside_their_cells():
@@ -80,8 +84,11 @@ def test_matching_is_sub_cell_accurate_against_walls_inside_their_cells():
     errors = []
     for k in range(20):
         truth = (3.0 + 0.02 * k, 2.0 - 0.01 * k, 0.01 * k)
-        guess = (truth[0] + rng.uniform(-0.08, 0.08), truth[1] + rng.uniform(-0.08, 0.08),
-                 truth[2] + math.radians(rng.uniform(-2, 2)))
+        guess = (
+            truth[0] + rng.uniform(-0.08, 0.08),
+            truth[1] + rng.uniform(-0.08, 0.08),
+            truth[2] + math.radians(rng.uniform(-2, 2)),
+        )
         est, matched = matcher.estimate(guess, _room_scan(truth, angles, rng), angles, 10.0)
         assert matched
         errors.append((math.hypot(est[0] - truth[0], est[1] - truth[1]), abs(est[2] - truth[2])))
@@ -89,7 +96,6 @@ def test_matching_is_sub_cell_accurate_against_walls_inside_their_cells():
     # Walls 1.3 and 3.7 cm into their 5 cm cells: a fit to cell centres would be off by ~1 cm.
     assert np.median(e[:, 0]) < 0.004 and np.max(e[:, 0]) < 0.01
     assert np.max(e[:, 1]) < math.radians(0.2)
-
 
 
 def test_recent_scans_matching_corrects_the_headings_of_the_sparse_aces_log(data_dir):
@@ -157,8 +163,9 @@ def _point_to_line_twin(lines, occupied, px, py, x, y, th, iterations, max_gap, 
         H[0, 0] += prior[3]
         H[1, 1] += prior[3]
         H[2, 2] += prior[4]
-        b -= np.array([prior[3] * (x - prior[0]), prior[3] * (y - prior[1]),
-                       prior[4] * (th - prior[2])])
+        b -= np.array(
+            [prior[3] * (x - prior[0]), prior[3] * (y - prior[1]), prior[4] * (th - prior[2])]
+        )
         if used < 3:
             break
         H += np.eye(3) * 1e-9
@@ -192,8 +199,9 @@ def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(in
         th = truth[2] + rng.uniform(-0.03, 0.03)
         prior = pose_prior(x, y, th, 0.25, 0.0)
         lazy = point_to_line(*cells, px, py, x, y, th, 10, 2.0, 4.0, prior)
-        twin = _point_to_line_twin(wall_lines(*cells), cells[0], px, py, x, y, th, 10, 2.0, 4.0,
-                                   prior)
+        twin = _point_to_line_twin(
+            wall_lines(*cells), cells[0], px, py, x, y, th, 10, 2.0, 4.0, prior
+        )
         assert lazy == twin
         checked += int(lazy[3] > 0.5 * px.size)  # most points paired: a real fit
     assert checked >= 5
@@ -210,8 +218,9 @@ def test_matching_ahead_of_the_tick_changes_nothing(intel, matcher):
     angles = player.angles
     for k in range(150):
         ranges, odo = player.at(0, k)
-        scan = Scan("r0", k, ranges, float(angles[0]), float(angles[1] - angles[0]), CAP_M,
-                    odo, 0.0)
+        scan = Scan(
+            "r0", k, ranges, float(angles[0]), float(angles[1] - angles[0]), CAP_M, odo, 0.0
+        )
         ahead.match_ahead(scan)
         ahead.match_ahead(scan)  # a second call for the same tick does nothing
         ahead.step(k, scan, odo)

@@ -74,8 +74,9 @@ def test_unauthenticated_and_wrong_password_clients_are_refused(secret, tmp_path
             conf.insert_json5("connect/endpoints", json.dumps([hub]))
             conf.insert_json5("scouting/multicast/enabled", "false")
             if user:
-                conf.insert_json5("transport/auth/usrpwd",
-                                  json.dumps({"user": user, "password": password}))
+                conf.insert_json5(
+                    "transport/auth/usrpwd", json.dumps({"user": user, "password": password})
+                )
             with pytest.raises(zenoh.ZError):
                 zenoh.open(conf)
         with zenoh.open(client_config(secret, "r0", hub)):  # the right one gets in
@@ -85,9 +86,12 @@ def test_unauthenticated_and_wrong_password_clients_are_refused(secret, tmp_path
 def test_a_robot_cannot_speak_for_another_or_for_the_sim(secret):
     keys = Keys("sec")
     router, hub = _router(secret, keys)
-    with (router, zenoh.open(client_config(secret, MERGER, hub)) as merger,
-          zenoh.open(client_config(secret, "r0", hub)) as r0,
-          zenoh.open(client_config(secret, "r1", hub)) as r1):
+    with (
+        router,
+        zenoh.open(client_config(secret, MERGER, hub)) as merger,
+        zenoh.open(client_config(secret, "r0", hub)) as r0,
+        zenoh.open(client_config(secret, "r1", hub)) as r1,
+    ):
         deltas = _received(merger, keys.robots_all("delta"))
         clocks = _received(r0, keys.clock)
         time.sleep(0.3)  # the subscriptions reach the router
@@ -117,8 +121,10 @@ def test_tls_needs_a_certificate_of_the_runs_authority(tmp_path):
     network = NetworkSettings(credentials="", tls_dir=str(run_dir))
     router, hub = _router(network, keys, proto="tls")
     with router:
-        with zenoh.open(client_config(network, "r0", hub)) as r0, \
-                zenoh.open(client_config(network, MERGER, hub)) as merger:
+        with (
+            zenoh.open(client_config(network, "r0", hub)) as r0,
+            zenoh.open(client_config(network, MERGER, hub)) as merger,
+        ):
             deltas = _received(merger, keys.robots_all("delta"))
             time.sleep(0.3)
             r0.put(keys.robot("r0", "delta"), b"own")
@@ -140,11 +146,13 @@ def test_access_rules_name_every_node_and_deny_by_default():
     assert [s["usernames"] for s in rules["subjects"]] == [[n] for n in NODES]
     assert [s["cert_common_names"] for s in rules["subjects"]] == [[n] for n in NODES]
     by_id = {r["id"]: r for r in rules["rules"]}
-    assert by_id["r0-put"]["key_exprs"] == [f"fleetmap/x/robot/r0/{c}" for c in
-                                            ("delta", "fscan", "pose", "status", "tick", "cmd")]
+    assert by_id["r0-put"]["key_exprs"] == [
+        f"fleetmap/x/robot/r0/{c}" for c in ("delta", "fscan", "pose", "status", "tick", "cmd")
+    ]
     assert "fleetmap/x/clock" in by_id["sim-put"]["key_exprs"]
-    assert not any("clock" in k for r in rules["rules"] if r["id"].startswith("r0-put")
-                   for k in r["key_exprs"])
+    assert not any(
+        "clock" in k for r in rules["rules"] if r["id"].startswith("r0-put") for k in r["key_exprs"]
+    )
 
 
 def test_settings_refuse_what_cannot_be_enforced():
@@ -155,8 +163,9 @@ def test_settings_refuse_what_cannot_be_enforced():
     with pytest.raises(ValueError, match="endpoint"):
         NetworkSettings(router="10.0.0.1:7447", credentials="", access_control=False)
     with pytest.raises(ValueError, match="tls/"):
-        NetworkSettings(router="tcp/10.0.0.1:7447", credentials="", tls_dir="certs",
-                        access_control=False)
+        NetworkSettings(
+            router="tcp/10.0.0.1:7447", credentials="", tls_dir="certs", access_control=False
+        )
 
 
 @pytest.mark.slow
@@ -168,8 +177,7 @@ def test_a_local_run_is_closed_to_strangers_and_forged_clocks(tmp_path, fleetmap
     import tomllib
 
     out = tmp_path / "run"
-    run = fleetmap_cli("run", "--robots", "2", "--max-sim-time", "30", "--out", str(out),
-                       "--quiet")
+    run = fleetmap_cli("run", "--robots", "2", "--max-sim-time", "30", "--out", str(out), "--quiet")
     config_path = out / "config.toml"
     deadline = time.monotonic() + 120
     while not config_path.exists() and time.monotonic() < deadline:
@@ -200,8 +208,10 @@ def test_a_local_run_is_closed_to_strangers_and_forged_clocks(tmp_path, fleetmap
 
 def test_a_zenoh_configuration_file_is_read_first_and_fleetmaps_settings_win(tmp_path):
     path = tmp_path / "zenoh.json5"
-    path.write_text('{ mode: "peer", scouting: { multicast: { enabled: true } },\n'
-                    '  transport: { link: { tx: { lease: 4321 } } } }\n')
+    path.write_text(
+        '{ mode: "peer", scouting: { multicast: { enabled: true } },\n'
+        "  transport: { link: { tx: { lease: 4321 } } } }\n"
+    )
     network = NetworkSettings(credentials="", access_control=False, zenoh_config=str(path))
     conf = client_config(network, "r0", "tcp/127.0.0.1:7447")
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 4321  # the user's
@@ -209,11 +219,21 @@ def test_a_zenoh_configuration_file_is_read_first_and_fleetmaps_settings_win(tmp
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     (tmp_path / "bad.json5").write_text("{ mode: ")
     with pytest.raises(ValueError, match="network.zenoh_config: .*bad.json5"):
-        client_config(NetworkSettings(credentials="", access_control=False,
-                                      zenoh_config=str(tmp_path / "bad.json5")), "r0", "")
+        client_config(
+            NetworkSettings(
+                credentials="", access_control=False, zenoh_config=str(tmp_path / "bad.json5")
+            ),
+            "r0",
+            "",
+        )
     with pytest.raises(ValueError, match="network.zenoh_config: no such file"):
-        client_config(NetworkSettings(credentials="", access_control=False,
-                                      zenoh_config=str(tmp_path / "missing.json5")), "r0", "")
+        client_config(
+            NetworkSettings(
+                credentials="", access_control=False, zenoh_config=str(tmp_path / "missing.json5")
+            ),
+            "r0",
+            "",
+        )
 
 
 @pytest.mark.sim
@@ -226,9 +246,13 @@ def test_a_sim_whose_nodes_never_come_names_them(tmp_path):
     config = SimConfig(world_size_m=(14.0, 10.0))
     world = load_world(config.world, 0, config.world_size_m, config.resolution_m)
     starts = depot_starts(world.truth, 2, 0, config.robot_radius_m)
-    run = RunSettings(run_id="lonely", hub=f"tcp/127.0.0.1:{free_tcp_port()}",
-                      robots=("r0", "r1"), starts=tuple(tuple(s) for s in starts),
-                      out_dir=str(tmp_path))
+    run = RunSettings(
+        run_id="lonely",
+        hub=f"tcp/127.0.0.1:{free_tcp_port()}",
+        robots=("r0", "r1"),
+        starts=tuple(tuple(s) for s in starts),
+        out_dir=str(tmp_path),
+    )
     network = NetworkSettings(credentials="", access_control=False, join_limit_s=1.0)
     t0 = time.monotonic()
     with pytest.raises(RuntimeError, match=r"merger, r0, r1 never joined within 1 s"):

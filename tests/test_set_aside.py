@@ -24,8 +24,12 @@ class Team:
     def __init__(self, xs_m: list[float]):
         self.robots = [f"r{n}" for n in range(len(xs_m))]
         self.xs_m = xs_m
-        self.merger = Merger(self.robots, MergerConfig(strategy="nearest"), TICK_S,
-                             {r: (0.0, 0.0, 0.0) for r in self.robots})
+        self.merger = Merger(
+            self.robots,
+            MergerConfig(strategy="nearest"),
+            TICK_S,
+            {r: (0.0, 0.0, 0.0) for r in self.robots},
+        )
         self.n = 0
         self.goal_ids = {r: -1 for r in self.robots}
         self.targets: dict[str, str] = {}
@@ -92,8 +96,16 @@ def test_a_target_two_robots_cannot_reach_is_set_aside_for_all():
     team.ends("r1", "unreachable")
     assert team.round() == {"r0": FAR, "r1": FAR, "r2": FAR}
     events = [(r, event) for _, r, _, event, _, _ in team.merger.goal_log]
-    assert events == [("r0", "sent"), ("r1", "sent"), ("r2", "sent"), ("r0", "unreachable"),
-                      ("r0", "sent"), ("r1", "unreachable"), ("r1", "sent"), ("r2", "sent")]
+    assert events == [
+        ("r0", "sent"),
+        ("r1", "sent"),
+        ("r2", "sent"),
+        ("r0", "unreachable"),
+        ("r0", "sent"),
+        ("r1", "unreachable"),
+        ("r1", "sent"),
+        ("r2", "sent"),
+    ]
 
 
 def give_up_both(team: Team) -> None:
@@ -149,9 +161,20 @@ def furniture_outline_delta(seq: int) -> Delta:
     ring = np.minimum(np.minimum(r, n - 1 - r), np.minimum(c, n - 1 - c))  # 0 at the edge
     keep = ring <= 1
     value = np.where(ring == 0, WALL_LO, FREE_LO)[keep]
-    return Delta("r0", seq, seq, (0.0, 0.0, 0.0), 0, J1 + 3, n, n,
-                 np.flatnonzero(keep.ravel()).astype(np.int64), value.astype(np.int16),
-                 np.ones(value.size, bool), value_type="i2")
+    return Delta(
+        "r0",
+        seq,
+        seq,
+        (0.0, 0.0, 0.0),
+        0,
+        J1 + 3,
+        n,
+        n,
+        np.flatnonzero(keep.ravel()).astype(np.int64),
+        value.astype(np.int16),
+        np.ones(value.size, bool),
+        value_type="i2",
+    )
 
 
 def test_a_frontier_no_robot_can_reach_is_counted_apart():

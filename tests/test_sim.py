@@ -51,8 +51,9 @@ def test_robots_see_each_other_unless_hidden():
     sim = Simulation(w, [(2.0, 2.5, 0.0), (3.0, 2.5, math.pi)], SimConfig(lidar_noise_m=0.0), 0)
     k = int(np.argmin(np.abs(sim.angles - 0.0)))
     assert sim.scans()[0, k] == pytest.approx(0.8, abs=0.01)  # 1 m apart, 0.2 m radius
-    hidden = Simulation(w, [(2.0, 2.5, 0.0), (3.0, 2.5, math.pi)],
-                        SimConfig(lidar_noise_m=0.0, see_robots=False), 0)
+    hidden = Simulation(
+        w, [(2.0, 2.5, 0.0), (3.0, 2.5, math.pi)], SimConfig(lidar_noise_m=0.0, see_robots=False), 0
+    )
     assert hidden.scans()[0, k] > 1.0
     sim.close()
     hidden.close()
@@ -160,8 +161,9 @@ def test_rays_cast_to_the_raster_wall_give_the_full_length_ranges(plan, request)
     ranges = scene.cast(poses, angles, 10.0)
     start_r = 0.205
     centre, direction = scene._rays(poses, angles)
-    full = start_r + scene._fractions(centre, direction, start_r, np.full(ranges.size, 10.0),
-                                      True)[0] * (10.0 - start_r)
+    full = start_r + scene._fractions(centre, direction, start_r, np.full(ranges.size, 10.0), True)[
+        0
+    ] * (10.0 - start_r)
     hits = ranges < 10.0
     assert 0.5 < hits.mean() and ranges[hits].mean() < 6.0  # mostly walls well short of 10 m
     full = full.reshape(ranges.shape)

@@ -30,23 +30,33 @@ CONFIG = MergerConfig()
 def problem(candidates, frontier_xy, classes=None, current=None, res=0.05):
     """Frontiers of one cell each, at frontier_xy; an open plane unless classes are given."""
     classes = np.zeros((10, 10), np.uint8) if classes is None else classes
-    cells = [(np.array([math.floor(y / res)]), np.array([math.floor(x / res)]))
-             for x, y in frontier_xy]
-    return AssignmentProblem(candidates, frontier_xy, [1] * len(frontier_xy),
-                             current or {}, classes, 0, 0, res, cells)
+    cells = [
+        (np.array([math.floor(y / res)]), np.array([math.floor(x / res)])) for x, y in frontier_xy
+    ]
+    return AssignmentProblem(
+        candidates, frontier_xy, [1] * len(frontier_xy), current or {}, classes, 0, 0, res, cells
+    )
 
 
 def test_nearest_takes_the_cheapest_frontier_without_coordination():
-    cands = {"a": [Candidate(0, (1.0, 0.0), 1.0), Candidate(1, (9.0, 0.0), 9.0)],
-             "b": [Candidate(0, (1.0, 0.0), 2.0), Candidate(1, (9.0, 0.0), 7.5)]}
+    cands = {
+        "a": [Candidate(0, (1.0, 0.0), 1.0), Candidate(1, (9.0, 0.0), 9.0)],
+        "b": [Candidate(0, (1.0, 0.0), 2.0), Candidate(1, (9.0, 0.0), 7.5)],
+    }
     chosen = make_strategy("nearest", CONFIG).assign(problem(cands, [(1, 0), (9, 0)]))
     assert chosen["a"].frontier == 0 and chosen["b"].frontier == 0
 
 
 def test_greedy_discounts_frontiers_near_an_assigned_target():
     # Both robots are nearest to frontier 0; frontier 1 is 2 m from it, frontier 2 far away.
-    cands = {r: [Candidate(0, (0.0, 0.0), 1.0), Candidate(1, (2.0, 0.0), 2.0),
-                 Candidate(2, (20.0, 0.0), 6.0)] for r in ("a", "b")}
+    cands = {
+        r: [
+            Candidate(0, (0.0, 0.0), 1.0),
+            Candidate(1, (2.0, 0.0), 2.0),
+            Candidate(2, (20.0, 0.0), 6.0),
+        ]
+        for r in ("a", "b")
+    }
     chosen = make_strategy("greedy", CONFIG).assign(problem(cands, [(0, 0), (2, 0), (20, 0)]))
     assert chosen["a"].frontier == 0  # first pick: best score, sorted robot order on ties
     # frontier 1's utility is discounted to 2/4 = 0.5: 0.5 * 12 - 2 = 4 < 12 - 6 = 6
@@ -62,8 +72,10 @@ def test_greedy_does_not_discount_a_frontier_behind_a_wall():
     walled = open_plane.copy()
     walled[30, :] = OCCUPIED  # y = 3 m
     xy = [(1.0, 2.0), (3.0, 2.0), (1.0, 4.0)]
-    cands = {"a": [Candidate(0, xy[0], 1.0), Candidate(1, xy[1], 3.0), Candidate(2, xy[2], 5.0)],
-             "b": [Candidate(0, xy[0], 1.5), Candidate(1, xy[1], 2.0), Candidate(2, xy[2], 2.5)]}
+    cands = {
+        "a": [Candidate(0, xy[0], 1.0), Candidate(1, xy[1], 3.0), Candidate(2, xy[2], 5.0)],
+        "b": [Candidate(0, xy[0], 1.5), Candidate(1, xy[1], 2.0), Candidate(2, xy[2], 2.5)],
+    }
     greedy = make_strategy("greedy", CONFIG)
     walls = greedy.assign(problem(cands, xy, classes=walled, res=res))
     assert walls["a"].frontier == 0
@@ -79,14 +91,17 @@ def test_view_coverage_weighs_cells_by_distance_and_hides_them_behind_walls():
     closet_rows, closet_cols = np.mgrid[64:68, 34:38]
     assert view_coverage(classes, view, closet_rows.ravel(), closet_cols.ravel(), 60) == 0.0
     # Cells in the open room 1 m (20 cells) east of the view: seen with chance 1 - 20 / 60.
-    assert view_coverage(classes, view, np.array([45]), np.array([90]), 60) == \
-        pytest.approx(1 - 20 / 60)
+    assert view_coverage(classes, view, np.array([45]), np.array([90]), 60) == pytest.approx(
+        1 - 20 / 60
+    )
     # Through the door the closet is in sight.
-    assert view_coverage(classes, (80, 70), np.array([80]), np.array([50]), 60) == \
-        pytest.approx(1 - 20 / 60)
+    assert view_coverage(classes, (80, 70), np.array([80]), np.array([50]), 60) == pytest.approx(
+        1 - 20 / 60
+    )
     # Beyond the radius nothing is counted; a set's coverage is the mean over its cells.
-    assert view_coverage(classes, view, np.array([45, 45]), np.array([90, 140]), 60) == \
-        pytest.approx((1 - 20 / 60) / 2)
+    assert view_coverage(
+        classes, view, np.array([45, 45]), np.array([90, 140]), 60
+    ) == pytest.approx((1 - 20 / 60) / 2)
     with pytest.raises(ValueError, match="radius"):
         view_coverage(classes, view, np.array([45]), np.array([90]), 0)
 
@@ -101,20 +116,29 @@ def test_hysteresis_keeps_a_robot_on_its_current_target():
 @settings(max_examples=40, deadline=None)
 @given(st.integers(1, 4), st.integers(1, 5), st.data())
 def test_hungarian_is_the_optimal_one_to_one_assignment(n_robots, n_frontiers, data):
-    costs = data.draw(st.lists(st.lists(st.floats(0.5, 50.0), min_size=n_frontiers,
-                                        max_size=n_frontiers),
-                               min_size=n_robots, max_size=n_robots))
+    costs = data.draw(
+        st.lists(
+            st.lists(st.floats(0.5, 50.0), min_size=n_frontiers, max_size=n_frontiers),
+            min_size=n_robots,
+            max_size=n_robots,
+        )
+    )
     robots = [f"r{k}" for k in range(n_robots)]
-    cands = {r: [Candidate(f, (float(f), 0.0), costs[k][f]) for f in range(n_frontiers)]
-             for k, r in enumerate(robots)}
+    cands = {
+        r: [Candidate(f, (float(f), 0.0), costs[k][f]) for f in range(n_frontiers)]
+        for k, r in enumerate(robots)
+    }
     chosen = make_strategy("hungarian", CONFIG).assign(
-        problem(cands, [(float(f), 0.0) for f in range(n_frontiers)]))
+        problem(cands, [(float(f), 0.0) for f in range(n_frontiers)])
+    )
     assert set(chosen) == set(robots)  # everyone gets a target, doubling up if needed
     m = min(n_robots, n_frontiers)
     assert len({chosen[r].frontier for r in robots}) == m
     if n_robots <= n_frontiers:  # one-to-one: exactly the optimum of all assignments
-        best = min(sum(costs[k][f] for k, f in enumerate(fs))
-                   for fs in itertools.permutations(range(n_frontiers), n_robots))
+        best = min(
+            sum(costs[k][f] for k, f in enumerate(fs))
+            for fs in itertools.permutations(range(n_frontiers), n_robots)
+        )
         assert sum(chosen[r].cost_m for r in robots) == pytest.approx(best)
 
 
@@ -157,15 +181,25 @@ def test_gain_strategy_prefers_the_view_into_the_large_unknown_and_spreads_robot
     robots_xy = {"a": (6.0, 4.0), "b": (6.2, 4.0)}  # in the room's middle
     frontiers, cands = frontier_candidates(classes, 0, 0, res, robots_xy, 8, 2, 0.2, 0.4, 2.0)
     xy = [((f.centroid_rc[1] + 0.5) * res, (f.centroid_rc[0] + 0.5) * res) for f in frontiers]
-    p = AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, 0, 0, res,
-                          [(f.rows, f.cols) for f in frontiers])
+    p = AssignmentProblem(
+        cands,
+        xy,
+        [f.size for f in frontiers],
+        {},
+        classes,
+        0,
+        0,
+        res,
+        [(f.rows, f.cols) for f in frontiers],
+    )
     chosen = make_strategy("gain", CONFIG).assign(p)
     east = [x for x in ("a", "b") if chosen[x].target_xy[0] > 6.0]
     assert len(east) == 1  # one robot into the hall; what it will see is claimed
     # nearest sends both to the west door, which is closer for both (3 m vs 3 m + 0.2)
     nearest = make_strategy("nearest", CONFIG).assign(p)
-    assert {round(nearest[r].target_xy[0]) for r in ("a", "b")} != {round(chosen[r].target_xy[0])
-                                                                  for r in ("a", "b")}
+    assert {round(nearest[r].target_xy[0]) for r in ("a", "b")} != {
+        round(chosen[r].target_xy[0]) for r in ("a", "b")
+    }
 
 
 def two_rooms(door_m=1.0, east_seen=False):
@@ -178,7 +212,7 @@ def two_rooms(door_m=1.0, east_seen=False):
     classes[[0, 1, 98, 99], :] = OCCUPIED
     classes[:, [0, 1, 80, 81, 180, 181]] = OCCUPIED
     half = round(door_m / 0.05 / 2)
-    classes[50 - half:50 + half, 80:82] = FREE
+    classes[50 - half : 50 + half, 80:82] = FREE
     classes[70:80, 40:50] = UNKNOWN  # not seen yet: what the west room's frontier borders
     return classes
 
@@ -201,8 +235,10 @@ def test_rooms_sends_a_second_robot_to_another_room_where_hungarian_keeps_both_i
     The cheapest one-to-one assignment on frontiers puts both robots in the west room (1 + 1.5);
     by room, b takes the door (1 + 4 < 5 + 1.2)."""
     xy = [(2.2, 3.45), (2.0, 1.0), (4.05, 2.5)]
-    cands = {"a": [Candidate(0, xy[0], 1.0), Candidate(1, xy[1], 2.0), Candidate(2, xy[2], 5.0)],
-             "b": [Candidate(0, xy[0], 1.2), Candidate(1, xy[1], 1.5), Candidate(2, xy[2], 4.0)]}
+    cands = {
+        "a": [Candidate(0, xy[0], 1.0), Candidate(1, xy[1], 2.0), Candidate(2, xy[2], 5.0)],
+        "b": [Candidate(0, xy[0], 1.2), Candidate(1, xy[1], 1.5), Candidate(2, xy[2], 4.0)],
+    }
     p = problem(cands, xy, classes=two_rooms())
     hungarian = make_strategy("hungarian", CONFIG).assign(p)
     assert (hungarian["a"].frontier, hungarian["b"].frontier) == (0, 1)
@@ -232,25 +268,30 @@ def test_a_strategy_registered_in_code_is_usable_by_name():
 
     assert MergerConfig(strategy="first-listed").strategy == "first-listed"
     cands = {"a": [Candidate(1, (3.0, 0.0), 3.0), Candidate(0, (1.0, 0.0), 1.0)]}
-    assert make_strategy("first-listed", CONFIG).assign(problem(cands, [(1, 0), (3, 0)]))[
-        "a"].frontier == 1
+    assert (
+        make_strategy("first-listed", CONFIG).assign(problem(cands, [(1, 0), (3, 0)]))["a"].frontier
+        == 1
+    )
     with pytest.raises(TypeError):
         register_strategy(int)
 
 
 def test_entry_point_strategies_are_found_in_installed_packages(tmp_path, monkeypatch):
     """A package that declares [project.entry-points."fleetmap.strategies"] is found."""
-    (tmp_path / "my_strategies.py").write_text(textwrap.dedent("""
+    (tmp_path / "my_strategies.py").write_text(
+        textwrap.dedent("""
         from fleetmap.merger.strategies import Greedy
 
         class Patient(Greedy):
             name = "patient"
-    """))
+    """)
+    )
     info = tmp_path / "my_strategies-1.0.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-strategies\nVersion: 1.0\n")
-    (info / "entry_points.txt").write_text(f"[{ENTRY_POINT_GROUP}]\n"
-                                           "patient = my_strategies:Patient\n")
+    (info / "entry_points.txt").write_text(
+        f"[{ENTRY_POINT_GROUP}]\npatient = my_strategies:Patient\n"
+    )
     with pytest.raises(ValueError, match="merger.strategy must be one of .*'patient'"):
         MergerConfig(strategy="patient")  # not installed yet
     monkeypatch.syspath_prepend(str(tmp_path))
@@ -266,20 +307,32 @@ def test_every_builtin_strategy_gives_each_robot_a_reachable_frontier_on_a_real_
     robots: each strategy returns one candidate per robot, from that robot's own list."""
     truth, starts = willow
     classes = np.full(truth.occupied.shape, UNKNOWN, np.uint8)
-    rr, cc = np.mgrid[0:classes.shape[0], 0:classes.shape[1]]
+    rr, cc = np.mgrid[0 : classes.shape[0], 0 : classes.shape[1]]
     res = truth.resolution_m
     seen = np.zeros(classes.shape, bool)
     for x, y in starts:
         seen |= np.hypot(cc * res + truth.i0 * res - x, rr * res + truth.j0 * res - y) < 6.0
     classes[seen] = np.where(truth.occupied[seen], OCCUPIED, FREE)
     robots_xy = {f"r{k}": s for k, s in enumerate(starts)}
-    frontiers, cands = frontier_candidates(classes, truth.i0, truth.j0, res, robots_xy, 8, 2,
-                                           0.2, 0.4, 2.0)
+    frontiers, cands = frontier_candidates(
+        classes, truth.i0, truth.j0, res, robots_xy, 8, 2, 0.2, 0.4, 2.0
+    )
     assert len(frontiers) >= 3 and all(cands.values())
-    xy = [((truth.i0 + f.centroid_rc[1] + 0.5) * res, (truth.j0 + f.centroid_rc[0] + 0.5) * res)
-          for f in frontiers]
-    p = AssignmentProblem(cands, xy, [f.size for f in frontiers], {}, classes, truth.i0,
-                          truth.j0, res, [(f.rows, f.cols) for f in frontiers])
+    xy = [
+        ((truth.i0 + f.centroid_rc[1] + 0.5) * res, (truth.j0 + f.centroid_rc[0] + 0.5) * res)
+        for f in frontiers
+    ]
+    p = AssignmentProblem(
+        cands,
+        xy,
+        [f.size for f in frontiers],
+        {},
+        classes,
+        truth.i0,
+        truth.j0,
+        res,
+        [(f.rows, f.cols) for f in frontiers],
+    )
     for name in ("nearest", "greedy", "hungarian", "gain", "rooms"):
         chosen = make_strategy(name, CONFIG).assign(p)
         assert set(chosen) == set(robots_xy), name

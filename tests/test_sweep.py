@@ -59,33 +59,39 @@ def test_unknown_keys_tables_and_bad_axes_are_errors_naming_them():
 
 
 def test_points_are_the_cartesian_product_with_stable_identities():
-    s = scenario(BASE + '[axes]\n"run.robots" = [1, 3]\n"merger.strategy" = ["nearest", '
-                 '"greedy", "gain"]\n"run.seed" = [0, 1]\n')
+    s = scenario(
+        BASE + '[axes]\n"run.robots" = [1, 3]\n"merger.strategy" = ["nearest", '
+        '"greedy", "gain"]\n"run.seed" = [0, 1]\n'
+    )
     pts = points(s)
     assert len(pts) == 12 and [p.index for p in pts] == list(range(12))
     assert pts[0].tables["run"]["robots"] == ["r0"]
     assert pts[-1].tables["run"]["robots"] == ["r0", "r1", "r2"]
     assert len({p.run_hash for p in pts}) == 12
     # The same parameters written another way give the same identity (40 vs 40.0, order).
-    other = scenario('[axes]\n"run.seed" = [0, 1]\n"merger.strategy" = ["nearest", "greedy", '
-                     '"gain"]\n"run.robots" = [1, 3]\n[base.sim]\nmax_sim_time_s = 10\n'
-                     'world_size_m = [12, 8]\n[base.run]\nrobots = 2\n')
+    other = scenario(
+        '[axes]\n"run.seed" = [0, 1]\n"merger.strategy" = ["nearest", "greedy", '
+        '"gain"]\n"run.robots" = [1, 3]\n[base.sim]\nmax_sim_time_s = 10\n'
+        "world_size_m = [12, 8]\n[base.run]\nrobots = 2\n"
+    )
     assert {p.run_hash for p in points(other)} == {p.run_hash for p in pts}
-    changed = scenario(BASE.replace("10.0", "11.0") + '[axes]\n"run.robots" = [1, 3]\n'
-                       '"merger.strategy" = ["nearest", "greedy", "gain"]\n"run.seed" = [0, 1]\n')
+    changed = scenario(
+        BASE.replace("10.0", "11.0") + '[axes]\n"run.robots" = [1, 3]\n'
+        '"merger.strategy" = ["nearest", "greedy", "gain"]\n"run.seed" = [0, 1]\n'
+    )
     assert not {p.run_hash for p in points(changed)} & {p.run_hash for p in pts}
 
 
 def test_list_valued_axes_group_the_same_fresh_and_read_back(tmp_path):
-    s = scenario(BASE + '[axes]\n"run.faults" = [[], ["r1@5"]]\n"run.robots" = [2, 3]\n'
-                 '"run.seed" = [0, 1]\n')
+    s = scenario(
+        BASE + '[axes]\n"run.faults" = [[], ["r1@5"]]\n"run.robots" = [2, 3]\n"run.seed" = [0, 1]\n'
+    )
     rows = [{"run_hash": p.run_hash, **axis_cells(p)} for p in points(s)]
     assert {r["run.faults"] for r in rows} == {"[]", '["r1@5"]'}
     assert {r["run.robots"] for r in rows} == {2, 3}
     write_results(tmp_path / "results.csv", list(s.axes), rows)
     back = read_results(tmp_path / "results.csv")
-    assert [group_key(r, list(s.axes)) for r in back] == \
-        [group_key(r, list(s.axes)) for r in rows]
+    assert [group_key(r, list(s.axes)) for r in back] == [group_key(r, list(s.axes)) for r in rows]
     assert len({group_key(r, list(s.axes)) for r in back}) == 4  # seeds pooled
 
 
@@ -111,18 +117,32 @@ def test_mean_interval_is_the_student_t_interval():
 
 def test_speedup_and_paired_differences_per_seed():
     axes = ["run.robots", "merger.strategy", "run.seed"]
-    t95 = {(1, "greedy", 0): 400, (1, "greedy", 1): 600, (2, "greedy", 0): 200,
-           (2, "greedy", 1): None, (1, "nearest", 0): 420, (1, "nearest", 1): 640,
-           (2, "nearest", 0): 250, (2, "nearest", 1): 500}
-    rows = [{"run.robots": n, "merger.strategy": s, "run.seed": seed, "t95_s": t,
-             "max_sim_time_s": 1000.0} for (n, s, seed), t in t95.items()]
+    t95 = {
+        (1, "greedy", 0): 400,
+        (1, "greedy", 1): 600,
+        (2, "greedy", 0): 200,
+        (2, "greedy", 1): None,
+        (1, "nearest", 0): 420,
+        (1, "nearest", 1): 640,
+        (2, "nearest", 0): 250,
+        (2, "nearest", 1): 500,
+    }
+    rows = [
+        {
+            "run.robots": n,
+            "merger.strategy": s,
+            "run.seed": seed,
+            "t95_s": t,
+            "max_sim_time_s": 1000.0,
+        }
+        for (n, s, seed), t in t95.items()
+    ]
     table = {(r["merger.strategy"], r["robots"]): r for r in speedup(rows, axes)}
     # greedy at 2 robots: 400/200 = 2.0 and 600/1000 (never reached: max sim time) = 0.6
     assert table[("greedy", 2)]["speedup_t95_mean"] == pytest.approx(1.3)
     assert table[("greedy", 2)]["per_seed"] == "0:2.000 1:0.600"
     assert table[("greedy", 1)]["speedup_t95_mean"] == 1.0
-    diffs = {(r["run.robots"], r["strategy"]): r for r in paired_differences(rows, axes,
-                                                                            "nearest")}
+    diffs = {(r["run.robots"], r["strategy"]): r for r in paired_differences(rows, axes, "nearest")}
     # 2 robots: greedy - nearest = 200 - 250 = -50 and 1000 - 500 = +500
     assert diffs[(2, "greedy")]["diff_t95_mean_s"] == pytest.approx(225.0)
     assert diffs[(2, "greedy")]["excludes_0"] is False
@@ -135,12 +155,26 @@ def test_speedup_and_paired_differences_per_seed():
 
 def test_paired_differences_on_other_metrics_and_in_one_long_table():
     axes = ["run.robots", "merger.strategy", "run.seed"]
-    runs = {("greedy", 0): (300.0, 410.0, 120.0), ("greedy", 1): (1000.0, 1000.0, 900.0),
-            ("nearest", 0): (350.0, 500.0, 150.0), ("nearest", 1): (800.0, 1000.0, 700.0)}
-    rows = [{"run.robots": 4, "merger.strategy": s, "run.seed": seed, "t90_s": t90,
-             "t95_s": None if end == 1000.0 else end - 10.0, "t99_s": None, "sim_time_s": end,
-             "distance_total_m": dist, "max_sim_time_s": 1000.0}
-            for (s, seed), (t90, end, dist) in runs.items()]
+    runs = {
+        ("greedy", 0): (300.0, 410.0, 120.0),
+        ("greedy", 1): (1000.0, 1000.0, 900.0),
+        ("nearest", 0): (350.0, 500.0, 150.0),
+        ("nearest", 1): (800.0, 1000.0, 700.0),
+    }
+    rows = [
+        {
+            "run.robots": 4,
+            "merger.strategy": s,
+            "run.seed": seed,
+            "t90_s": t90,
+            "t95_s": None if end == 1000.0 else end - 10.0,
+            "t99_s": None,
+            "sim_time_s": end,
+            "distance_total_m": dist,
+            "max_sim_time_s": 1000.0,
+        }
+        for (s, seed), (t90, end, dist) in runs.items()
+    ]
     end = paired_differences(rows, axes, "nearest", "end")[0]
     # greedy - nearest: 410 - 500 = -90 and 1000 - 1000 = 0
     assert end["diff_end_mean_s"] == pytest.approx(-45.0) and end["seeds"] == 2
@@ -192,7 +226,8 @@ def _metrics(folder: Path, rows: list[dict]) -> list[dict]:
 @pytest.mark.network
 @pytest.mark.sim
 def test_sweeps_are_bit_identical_across_jobs_node_starts_resume_and_collect(
-        tmp_path, monkeypatch, caplog, older_cpus):
+    tmp_path, monkeypatch, caplog, older_cpus
+):
     s = scenario(TINY, "tiny")
     one = run_sweep(s, tmp_path / "one", jobs=1, progress=False, plots=False)
     with monkeypatch.context() as m:  # nodes as their own interpreters, not forked
@@ -212,8 +247,9 @@ def test_sweeps_are_bit_identical_across_jobs_node_starts_resume_and_collect(
     stamp = (one.out_dir / "runs" / one.rows[0]["run_hash"] / "metrics.json").stat().st_mtime_ns
     again = run_sweep(s, one.out_dir, jobs=1, progress=False, plots=False)
     assert again.rows == one.rows
-    assert (one.out_dir / "runs" / one.rows[0]["run_hash"] / "metrics.json"
-            ).stat().st_mtime_ns == stamp
+    assert (
+        one.out_dir / "runs" / one.rows[0]["run_hash"] / "metrics.json"
+    ).stat().st_mtime_ns == stamp
     # Two shards on two machines, collected: the same table as the single sweep. The second
     # "machine" is this one computing as an older CPU (tests/test_machine_independence.py).
     a = run_sweep(s, tmp_path / "a", jobs=1, shard=(1, 2), progress=False, plots=False)
@@ -227,14 +263,17 @@ def test_sweeps_are_bit_identical_across_jobs_node_starts_resume_and_collect(
     merged = collect([a.out_dir, b.out_dir], tmp_path / "all", plots=False)
     mixed = [r.getMessage() for r in caplog.records if "environment" in r.getMessage()]
     assert len(mixed) == 1 and "cpu_settings.OPENBLAS_CORETYPE: None -> " in mixed[0]
-    assert {r["environment"] for r in read_results(merged.results_csv)} == \
-        {a.rows[0]["environment"], b.rows[0]["environment"]}
+    assert {r["environment"] for r in read_results(merged.results_csv)} == {
+        a.rows[0]["environment"],
+        b.rows[0]["environment"],
+    }
     assert [r["run_hash"] for r in merged.rows] == [r["run_hash"] for r in one.rows]
     assert _metrics(merged.out_dir, merged.rows) == _metrics(one.out_dir, one.rows)
     assert read_results(merged.results_csv)[0]["run_hash"] == one.rows[0]["run_hash"]
     with pytest.raises(ValueError, match="different scenario"):
-        run_sweep(scenario(TINY.replace("25.0", "26.0"), "tiny"), one.out_dir, jobs=1,
-                  progress=False)
+        run_sweep(
+            scenario(TINY.replace("25.0", "26.0"), "tiny"), one.out_dir, jobs=1, progress=False
+        )
     # Parts of the scenario (one strategy each) collected under it. A part's run has the
     # identity of the same run in the whole, so the shard folders serve as the parts' folders.
     parts = []
@@ -251,24 +290,32 @@ def test_sweeps_are_bit_identical_across_jobs_node_starts_resume_and_collect(
     assert _metrics(whole.out_dir, whole.rows) == _metrics(one.out_dir, one.rows)
     assert (whole.out_dir / "paired_vs_greedy.csv").exists()  # the tables without plots
     with pytest.raises(ValueError, match="not runs of scenario"):
-        collect(parts, tmp_path / "other", plots=False,
-                scenario=scenario(TINY.replace("[3]", "[4]"), "tiny"))
+        collect(
+            parts,
+            tmp_path / "other",
+            plots=False,
+            scenario=scenario(TINY.replace("[3]", "[4]"), "tiny"),
+        )
 
 
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.sim
 def test_the_shipped_smoke_scenario_runs(tmp_path):
-    result = run_sweep(load_scenario(SCENARIOS / "smoke.toml"), tmp_path, jobs=2,
-                       progress=False)
+    result = run_sweep(load_scenario(SCENARIOS / "smoke.toml"), tmp_path, jobs=2, progress=False)
     assert not result.failed and len(result.rows) == 4
     for r in result.rows:
         assert r["end_reason"] in ("explored", "coverage", "max_sim_time")
         assert r["coverage"] > 0.8 and r["occ_precision"] > 0.95 and r["collisions"] == 0
     summary = (tmp_path / "summary.csv").read_text().splitlines()
     assert len(summary) == 3 and summary[0].startswith("merger.strategy,n,explored")
-    for name in ("coverage_over_time", "time_to_coverage", "overlap", "distance_balance",
-                 "bytes_against_coverage"):
+    for name in (
+        "coverage_over_time",
+        "time_to_coverage",
+        "overlap",
+        "distance_balance",
+        "bytes_against_coverage",
+    ):
         assert (tmp_path / "plots" / f"{name}.png").stat().st_size > 10_000, name
 
 
@@ -299,9 +346,15 @@ def test_mixed_environments_are_named_with_what_differs(tmp_path, caplog):
 
 
 def test_plot_lines_follow_numeric_axis_values_not_their_text():
-    rows = [{"merger.utility_weight_m": w, "merger.strategy": s}
-            for w in (48.0, 12.0, 6.0, 24.0) for s in ("nearest", "greedy")]
+    rows = [
+        {"merger.utility_weight_m": w, "merger.strategy": s}
+        for w in (48.0, 12.0, 6.0, 24.0)
+        for s in ("nearest", "greedy")
+    ]
     assert _labels(rows, ["merger.utility_weight_m"]) == ["6.0", "12.0", "24.0", "48.0"]
     assert _labels(rows, ["merger.strategy", "merger.utility_weight_m"])[:3] == [
-        "greedy 6.0", "greedy 12.0", "greedy 24.0"]
+        "greedy 6.0",
+        "greedy 12.0",
+        "greedy 24.0",
+    ]
     assert _labels(rows, []) == ["all"]

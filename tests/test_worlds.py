@@ -50,7 +50,8 @@ def test_pgm_row_zero_is_the_top_of_the_map(tmp_path):
     Image.fromarray(img).save(tmp_path / "a.pgm")
     (tmp_path / "a.yaml").write_text(
         "# comment line\nimage: a.pgm\nresolution: 0.05\norigin: [1.0, -2.0, 0.0]\n"
-        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n")
+        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n"
+    )
     world = load_world(str(tmp_path / "a.yaml"))
     free_rc = np.argwhere(~world.truth.occupied)
     y = (free_rc[:, 0] + world.truth.j0 + 0.5) * 0.05
@@ -100,7 +101,7 @@ def test_depot_starts_have_room_and_spacing():
     for x, y, _ in starts:
         r, c = truth.cell_of(x, y)
         assert clear[r, c] >= 0.35
-    d = [np.hypot(a[0] - b[0], a[1] - b[1]) for i, a in enumerate(starts) for b in starts[i + 1:]]
+    d = [np.hypot(a[0] - b[0], a[1] - b[1]) for i, a in enumerate(starts) for b in starts[i + 1 :]]
     assert min(d) >= 0.8
 
 
@@ -108,8 +109,8 @@ def _two_sealed_rooms(res_m: float = 0.05) -> TruthRaster:
     """A 6 x 6 m room and a 12 x 8 m room side by side, no door between them (0.1 m walls)."""
     occupied = np.ones((round(8.2 / res_m), round(18.3 / res_m)), dtype=bool)
     wall = round(0.1 / res_m)
-    occupied[wall:round(6.1 / res_m), wall:round(6.1 / res_m)] = False
-    occupied[wall:round(8.1 / res_m), round(6.2 / res_m):round(18.2 / res_m)] = False
+    occupied[wall : round(6.1 / res_m), wall : round(6.1 / res_m)] = False
+    occupied[wall : round(8.1 / res_m), round(6.2 / res_m) : round(18.2 / res_m)] = False
     return TruthRaster(occupied, res_m, 0, 0)
 
 
@@ -152,8 +153,9 @@ def test_ros_map_round_trip_keeps_unknown_unknown(tmp_path):
     np.testing.assert_array_equal(m.classes, classes)
     assert m.origin == (-1.5, 2.0, 0.0)
     meta = yaml.safe_load((tmp_path / "m.yaml").read_text())
-    assert meta["free_thresh"] == 0.196 and (classes == UNKNOWN).any() and \
-        (classes == OCCUPIED).any()
+    assert (
+        meta["free_thresh"] == 0.196 and (classes == UNKNOWN).any() and (classes == OCCUPIED).any()
+    )
     assert Path(tmp_path / meta["image"]).exists()
 
 
@@ -163,14 +165,14 @@ def test_repeated_office_rooms_are_copies_of_each_other_and_all_drivable(seed):
     occ = truth.occupied
     h, w = occ.shape
     # The room walls of the upper side: columns walled over most of that side's height.
-    upper = occ[int(0.75 * h):h - 2]
-    walls = np.flatnonzero(upper[:, 2:w - 2].mean(axis=0) > 0.9) + 2
+    upper = occ[int(0.75 * h) : h - 2]
+    walls = np.flatnonzero(upper[:, 2 : w - 2].mean(axis=0) > 0.9) + 2
     starts = walls[np.r_[True, np.diff(walls) > 1]]
     pitches = np.diff(starts)
     assert len(pitches) >= 3 and (pitches == pitches[0]).all()  # one width throughout
     p = int(pitches[0])
     first, second = starts[0], starts[1]
-    np.testing.assert_array_equal(occ[:, first:first + p], occ[:, second:second + p])
+    np.testing.assert_array_equal(occ[:, first : first + p], occ[:, second : second + p])
     labels, sizes = drivable_regions(truth, 0.2)
     free = ~occ
     main = labels == np.argmax(sizes)

@@ -41,8 +41,10 @@ class ByteCounter:
 
     def by_channel(self) -> dict[str, dict[str, int]]:
         """{"<robot>/<channel>": {"bytes": B, "messages": M}} for every key counted."""
-        return {f"{r}/{c}": {"bytes": self.bytes[(r, c, d)], "messages": self.messages[(r, c, d)]}
-                for (r, c, d) in sorted(self.bytes)}
+        return {
+            f"{r}/{c}": {"bytes": self.bytes[(r, c, d)], "messages": self.messages[(r, c, d)]}
+            for (r, c, d) in sorted(self.bytes)
+        }
 
 
 def _per_robot(counts: Counter, direction: str) -> dict[str, int]:
@@ -73,11 +75,22 @@ class BadMessages:
         "handler_error", logged with its traceback once per 100, dropped; the node goes on."""
         self.by_reason["handler_error"] += 1
         if self.by_reason["handler_error"] % 100 == 1:
-            log.error("%s: handling a message on %s failed [%d so far]", self.node, key,
-                      self.by_reason["handler_error"], exc_info=error)
+            log.error(
+                "%s: handling a message on %s failed [%d so far]",
+                self.node,
+                key,
+                self.by_reason["handler_error"],
+                exc_info=error,
+            )
 
     def drop(self, key: str, reason: str, detail: str) -> None:
         self.by_reason[reason] += 1
         if self.by_reason[reason] % 100 == 1:
-            log.warning("%s dropped a bad message on %s (%s): %s [%d so far]", self.node, key,
-                        reason, detail, self.by_reason[reason])
+            log.warning(
+                "%s dropped a bad message on %s (%s): %s [%d so far]",
+                self.node,
+                key,
+                reason,
+                detail,
+                self.by_reason[reason],
+            )

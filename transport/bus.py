@@ -45,8 +45,10 @@ def free_tcp_port() -> int:
     port could be the very one chosen for the hub, taken before the sim binds it."""
     top = ephemeral_ports_from()
     if top <= HUB_PORTS_FROM:
-        raise RuntimeError(f"the ephemeral port range starts at {top}: no room below it for "
-                           f"hub ports (from {HUB_PORTS_FROM})")
+        raise RuntimeError(
+            f"the ephemeral port range starts at {top}: no room below it for "
+            f"hub ports (from {HUB_PORTS_FROM})"
+        )
     for _ in range(200):
         port = random.randrange(HUB_PORTS_FROM, top)
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -55,8 +57,9 @@ def free_tcp_port() -> int:
             except OSError:
                 continue  # in use
             return port
-    raise RuntimeError(f"no free TCP port on 127.0.0.1 in {HUB_PORTS_FROM}..{top - 1} "
-                       "after 200 tries")
+    raise RuntimeError(
+        f"no free TCP port on 127.0.0.1 in {HUB_PORTS_FROM}..{top - 1} after 200 tries"
+    )
 
 
 @dataclass(frozen=True)
@@ -83,13 +86,22 @@ class Bus:
     robots : the run's robots, for the router's access rules.
     """
 
-    def __init__(self, keys: Keys, node_id: str, hub: str, is_hub: bool = False,
-                 network: NetworkSettings = OPEN, robots: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        keys: Keys,
+        node_id: str,
+        hub: str,
+        is_hub: bool = False,
+        network: NetworkSettings = OPEN,
+        robots: tuple[str, ...] = (),
+    ):
         self.keys = keys
         self.node_id = node_id
-        conf = (router_config(network, [hub_endpoint(network, hub)], keys, robots,
-                              name=node_id) if is_hub
-                else client_config(network, node_id, hub))
+        conf = (
+            router_config(network, [hub_endpoint(network, hub)], keys, robots, name=node_id)
+            if is_hub
+            else client_config(network, node_id, hub)
+        )
         self.session = zenoh.open(conf)
         self.inbox: queue.SimpleQueue[Event] = queue.SimpleQueue()
         self.counter = ByteCounter()
@@ -99,33 +111,43 @@ class Bus:
 
     def subscribe(self, key_expr: str) -> None:
         """Deliver every sample on key_expr to the inbox."""
+
         def on_sample(sample: zenoh.Sample) -> None:
             self.inbox.put(Event("msg", str(sample.key_expr), sample.payload.to_bytes()))
+
         self._handles.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def watch_nodes(self) -> None:
         """Deliver liveliness joins and leaves of the run's nodes to the inbox."""
+
         def on_token(sample: zenoh.Sample) -> None:
             kind = "joined" if sample.kind == zenoh.SampleKind.PUT else "left"
             self.inbox.put(Event(kind, self.keys.node_of_alive(str(sample.key_expr))))
-        self._handles.append(self.session.liveliness().declare_subscriber(
-            self.keys.alive_all, on_token, history=True))
+
+        self._handles.append(
+            self.session.liveliness().declare_subscriber(
+                self.keys.alive_all, on_token, history=True
+            )
+        )
 
     def serve(self, key: str) -> None:
         """Deliver queries on key to the inbox (answered in the node's loop, where its state
         is consistent, not in Zenoh's thread)."""
+
         def on_query(query: zenoh.Query) -> None:
             self.inbox.put(Event("query", str(query.key_expr), query=query))
+
         self._handles.append(self.session.declare_queryable(key, on_query))
 
     def serve_constant(self, key: str, payload: bytes) -> None:
         """Answer every query on key with payload, from Zenoh's thread (it never changes)."""
+
         def on_query(query: zenoh.Query) -> None:
             query.reply(key, payload)
+
         self._handles.append(self.session.declare_queryable(key, on_query))
 
-    def reply(self, query: zenoh.Query, payloads: list[bytes], robot: str, channel: str
-              ) -> None:
+    def reply(self, query: zenoh.Query, payloads: list[bytes], robot: str, channel: str) -> None:
         """Answer a query with payloads (counted as robot's channel), then finish it."""
         key = str(query.key_expr)
         for payload in payloads:
@@ -135,8 +157,12 @@ class Bus:
 
     def query(self, key: str, timeout_s: float) -> list[bytes]:
         """Every reply to a query on key within timeout_s (none if nobody serves it)."""
-        replies = self.session.get(key, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
-                                   consolidation=zenoh.ConsolidationMode.NONE)
+        replies = self.session.get(
+            key,
+            timeout=timeout_s,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
         return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
 
     def alive_nodes(self, timeout_s: float = 2.0) -> set[str]:
@@ -152,8 +178,10 @@ class Bus:
         pub = self._publishers.get(key)
         if pub is None:
             pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE)
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
             self._publishers[key] = pub
         return pub
 
@@ -167,13 +195,15 @@ class Bus:
         while waiting:
             waiting = [k for k in waiting if not self._publisher(k).matching_status.matching]
             if waiting and time.monotonic() > deadline:
-                raise RuntimeError(f"{self.node_id}: no subscriber after {timeout_s:.0f} s on "
-                                   f"{', '.join(waiting)}")
+                raise RuntimeError(
+                    f"{self.node_id}: no subscriber after {timeout_s:.0f} s on {', '.join(waiting)}"
+                )
             if waiting:
                 time.sleep(0.005)
 
-    def publish(self, key: str, payload: bytes, robot: str | None = None,
-                channel: str | None = None) -> None:
+    def publish(
+        self, key: str, payload: bytes, robot: str | None = None, channel: str | None = None
+    ) -> None:
         """Put payload on key; when robot and channel are given the bytes are counted."""
         self._publisher(key).put(payload)
         if robot is not None and channel is not None:

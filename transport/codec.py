@@ -93,9 +93,15 @@ VALUE_DTYPES = {"i1": np.dtype("<i1"), "i2": np.dtype("<i2")}  # wire names of v
 LAYOUTS = ("sparse", "dense")
 
 
-def encode_cells(index: np.ndarray, value: np.ndarray, known: np.ndarray, value_type: str = "i1",
-                 misses: np.ndarray | None = None, layout: str = "sparse",
-                 compress: bool = True) -> bytes:
+def encode_cells(
+    index: np.ndarray,
+    value: np.ndarray,
+    known: np.ndarray,
+    value_type: str = "i1",
+    misses: np.ndarray | None = None,
+    layout: str = "sparse",
+    compress: bool = True,
+) -> bytes:
     """[zstd](indices || values || [int16 misses] || packed known bits).
 
     value_type: "i1" (int8, lossless for log-odds and HIMM) or "i2" (int16, counting models).
@@ -116,8 +122,7 @@ def encode_cells(index: np.ndarray, value: np.ndarray, known: np.ndarray, value_
     raw = b""
     if layout == "sparse":
         idx = np.asarray(index, dtype=np.int64)
-        raw = (encode_varints(np.diff(idx, prepend=0)) if compress
-               else idx.astype("<u4").tobytes())
+        raw = encode_varints(np.diff(idx, prepend=0)) if compress else idx.astype("<u4").tobytes()
     raw += v.astype(dtype).tobytes()
     if misses is not None:
         raw += np.asarray(misses).astype("<i2").tobytes()
@@ -125,9 +130,15 @@ def encode_cells(index: np.ndarray, value: np.ndarray, known: np.ndarray, value_
     return zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw) if compress else raw
 
 
-def decode_cells(blob: bytes, count: int, box_cells: int, value_type: str = "i1",
-                 with_misses: bool = False, layout: str = "sparse", compressed: bool = True
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+def decode_cells(
+    blob: bytes,
+    count: int,
+    box_cells: int,
+    value_type: str = "i1",
+    with_misses: bool = False,
+    layout: str = "sparse",
+    compressed: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Inverse of encode_cells, validating every length and bound.
 
     Returns (index int64, value, known bool, misses int16 or None), index strictly increasing
@@ -154,7 +165,7 @@ def decode_cells(blob: bytes, count: int, box_cells: int, value_type: str = "i1"
             raise DecodeError("length", f"{len(raw)} bytes for a dense box of {count} cells")
         index = np.arange(count, dtype=np.int64)
     elif compressed:
-        gaps = decode_varints(raw[:len(raw) - tail], count)
+        gaps = decode_varints(raw[: len(raw) - tail], count)
         # Every gap inside the box before they are summed: gaps that wrap int64 would sum to
         # indices that pass a check of the last one alone.
         if count and (int(gaps.max()) >= box_cells or np.any(gaps[1:] <= 0)):

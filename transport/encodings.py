@@ -28,14 +28,17 @@ class Encoding:
     compressed: bool
 
 
-ENCODINGS = {e.name: e for e in (
-    Encoding("full", "known_box", "dense", False),
-    Encoding("full-z", "known_box", "dense", True),
-    Encoding("patch", "changed_box", "dense", False),
-    Encoding("sparse", "changed", "sparse", False),
-    Encoding("sparse-z", "changed", "sparse", True),
-    Encoding("scan", "scans", "sparse", True),
-)}
+ENCODINGS = {
+    e.name: e
+    for e in (
+        Encoding("full", "known_box", "dense", False),
+        Encoding("full-z", "known_box", "dense", True),
+        Encoding("patch", "changed_box", "dense", False),
+        Encoding("sparse", "changed", "sparse", False),
+        Encoding("sparse-z", "changed", "sparse", True),
+        Encoding("scan", "scans", "sparse", True),
+    )
+}
 DEFAULT_ENCODING = "sparse-z"
 
 

@@ -53,10 +53,20 @@ def nested(depth: int) -> object:
 
 
 def sample_delta(encoding: str = "sparse-z", **fields) -> Delta:
-    base = dict(robot="r1", seq=4, tick=30, pose=(1.0, -2.0, 0.5), i_min=-10, j_min=5,
-                width=6, height=4, index=np.array([0, 3, 7, 23]),
-                value=np.array([-64, 27, 112, -13], np.int8),
-                known=np.array([True, True, False, True]), encoding=encoding)
+    base = dict(
+        robot="r1",
+        seq=4,
+        tick=30,
+        pose=(1.0, -2.0, 0.5),
+        i_min=-10,
+        j_min=5,
+        width=6,
+        height=4,
+        index=np.array([0, 3, 7, 23]),
+        value=np.array([-64, 27, 112, -13], np.int8),
+        known=np.array([True, True, False, True]),
+        encoding=encoding,
+    )
     base.update(fields)
     if ENCODINGS[base["encoding"]].layout == "dense":  # a dense delta holds its whole box
         n = base["width"] * base["height"]
@@ -73,8 +83,15 @@ def basic_messages() -> list:
     return [
         Clock(3, 0.3, {"r0": 2}, False, ""),
         Clock(9, 0.9, {}, True, "explored"),
-        Scan("r0", 2, np.linspace(0.2, 9.9, 360).astype(np.float32), -math.pi, 0.01745, 10.0,
-             (1.0, 2.0, -0.3)),
+        Scan(
+            "r0",
+            2,
+            np.linspace(0.2, 9.9, 360).astype(np.float32),
+            -math.pi,
+            0.01745,
+            10.0,
+            (1.0, 2.0, -0.3),
+        ),
         Command("r2", 5, 0.4, -1.2),
         PoseEstimate("r0", 7, (0.1, 0.2, 0.3)),
         Status("r0", 7, "blocked", 3),
@@ -90,13 +107,28 @@ def sample_messages() -> list:
     deltas = [sample_delta(e) for e in ("full", "full-z", "patch", "sparse", "sparse-z")]
     return [
         *basic_messages(),
-        ForwardedScan("r0", 2, (1.0, 2.0, -0.25), np.arange(100, 460, dtype=np.uint16) * 10,
-                      -math.pi, 0.01745, 10.0),
+        ForwardedScan(
+            "r0",
+            2,
+            (1.0, 2.0, -0.25),
+            np.arange(100, 460, dtype=np.uint16) * 10,
+            -math.pi,
+            0.01745,
+            10.0,
+        ),
         LinkState("r0", 4, True, 12.5),
-        MapUpdate(10, -3, -2, 5, 4, np.array([0, 4, 19]), np.array([-20, 0, 90], np.int8),
-                  np.array([True, False, True]), {"r0": [10, 20, "driving", 9]}),
-        SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4,
-                      deltas[-1]),
+        MapUpdate(
+            10,
+            -3,
+            -2,
+            5,
+            4,
+            np.array([0, 4, 19]),
+            np.array([-20, 0, 90], np.int8),
+            np.array([True, False, True]),
+            {"r0": [10, 20, "driving", 9]},
+        ),
+        SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4, deltas[-1]),
         *deltas,
     ]
 
@@ -109,10 +141,24 @@ class Mutator:
     def __init__(self, seed: int):
         self.rng = random.Random(seed)
         self.odd_values = [
-            None, True, -1, 2**63 - 1, -2**63, 1.5e308, float("nan"), "x" * 5, [1, 2],
-            {"a": 1}, b"\0" * 3, nested(1000), "y" * 100_000,
+            None,
+            True,
+            -1,
+            2**63 - 1,
+            -(2**63),
+            1.5e308,
+            float("nan"),
+            "x" * 5,
+            [1, 2],
+            {"a": 1},
+            b"\0" * 3,
+            nested(1000),
+            "y" * 100_000,
             zstandard.ZstdCompressor(write_content_size=True).compress(b"\0" * 100_000),
-            [2**21 - 1, 2**21 - 1, 2**21 - 1, 2**21 - 1], [0, 0, 8000, 8000], 2**62]
+            [2**21 - 1, 2**21 - 1, 2**21 - 1, 2**21 - 1],
+            [0, 0, 8000, 8000],
+            2**62,
+        ]
 
     def __call__(self, payload: bytes) -> bytes:
         rng = self.rng
@@ -122,10 +168,9 @@ class Mutator:
             for _ in range(rng.randint(1, 4)):
                 b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
         elif kind == 1:
-            b = b[:rng.randrange(len(b))]
+            b = b[: rng.randrange(len(b))]
         elif kind == 2:
-            b[rng.randrange(len(b))] = rng.choice([0xc0, 0xc1, 0xcf, 0xd3, 0xdc, 0xdd, 0xdf,
-                                                   0xff])
+            b[rng.randrange(len(b))] = rng.choice([0xC0, 0xC1, 0xCF, 0xD3, 0xDC, 0xDD, 0xDF, 0xFF])
         else:
             d = msgpack.unpackb(bytes(b), raw=False)
             d[rng.choice(list(d))] = rng.choice(self.odd_values)
@@ -133,8 +178,15 @@ class Mutator:
         return bytes(b)
 
 
-def _cells_broken(index: np.ndarray, value: np.ndarray, known: np.ndarray, width: int,
-                  height: int, i_min: int, j_min: int) -> str:
+def _cells_broken(
+    index: np.ndarray,
+    value: np.ndarray,
+    known: np.ndarray,
+    width: int,
+    height: int,
+    i_min: int,
+    j_min: int,
+) -> str:
     if width * height > MAX_BOX_CELLS or max(abs(i_min), abs(j_min)) > LATTICE_LIMIT:
         return "box beyond the bounds"
     n = index.shape[0]
@@ -154,8 +206,15 @@ def contract_broken(message: object) -> str:
             return "chunk outside its count"
         return contract_broken(message.delta)
     if isinstance(message, Delta | MapUpdate):
-        return _cells_broken(message.index, message.value, message.known, message.width,
-                             message.height, message.i_min, message.j_min)
+        return _cells_broken(
+            message.index,
+            message.value,
+            message.known,
+            message.width,
+            message.height,
+            message.i_min,
+            message.j_min,
+        )
     if isinstance(message, Scan | ForwardedScan):
         ranges = message.ranges_m if isinstance(message, Scan) else message.ranges_mm
         if ranges.shape[0] > MAX_BEAMS:
@@ -180,8 +239,9 @@ class DecoderFigures:
             self.examples.append(what[:200])
 
 
-def campaign(inputs_per_decoder: int, seed: int = 1,
-             decoders: dict | None = None) -> dict[str, DecoderFigures]:
+def campaign(
+    inputs_per_decoder: int, seed: int = 1, decoders: dict | None = None
+) -> dict[str, DecoderFigures]:
     """Run every decoder on inputs_per_decoder mutated valid messages."""
     decoders = ALL_DECODERS if decoders is None else decoders
     mutate = Mutator(seed)

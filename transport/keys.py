@@ -81,4 +81,4 @@ class Keys:
         prefix = f"{self.root}/alive/"
         if not key.startswith(prefix):
             raise ValueError(f"not a liveliness key of run {self.run}: {key!r}")
-        return key[len(prefix):]
+        return key[len(prefix) :]

@@ -52,8 +52,15 @@ class LinkConfig:
     hold_max_s: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("cap_bytes_per_s", "latency_s", "range_m", "overhead_bytes", "drain_s",
-                     "return_after_s", "hold_max_s"):
+        for name in (
+            "cap_bytes_per_s",
+            "latency_s",
+            "range_m",
+            "overhead_bytes",
+            "drain_s",
+            "return_after_s",
+            "hold_max_s",
+        ):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"link.{name} must be >= 0 and finite, got {v!r}")
@@ -114,8 +121,9 @@ class LinkSender:
     down_ticks: int = 0
 
     @classmethod
-    def for_robot(cls, config: LinkConfig, tick_s: float, seed: int, robot_index: int,
-                  direction: int) -> LinkSender:
+    def for_robot(
+        cls, config: LinkConfig, tick_s: float, seed: int, robot_index: int, direction: int
+    ) -> LinkSender:
         """A sender whose loss draws are seeded by (run seed, robot, direction)."""
         return cls(config, tick_s, np.random.default_rng([seed, robot_index, direction, 7]))
 
@@ -156,8 +164,10 @@ class LinkSender:
         unless the seeded loss draw drops it."""
         cost = self.cost(len(payload))
         if cost > self.room(tick):
-            raise ValueError(f"a {channel} message of {len(payload)} B does not fit the link "
-                             f"now ({self.room(tick):.0f} B of room)")
+            raise ValueError(
+                f"a {channel} message of {len(payload)} B does not fit the link "
+                f"now ({self.room(tick):.0f} B of room)"
+            )
         if self.config.cap() is not None:
             self._spent.append((tick, cost))
         second = int(tick * self.tick_s + 1e-9)
@@ -182,11 +192,16 @@ class LinkSender:
 
     def facts(self) -> dict:
         """Counts for the node's output file."""
-        return {"sent_messages": self.sent_messages, "lost_messages": self.lost_messages,
-                "lost_in_air": self.lost_in_air, "down_ticks": self.down_ticks,
-                "max_second_bytes": round(self.max_second_bytes(), 1),
-                "bytes_by_second": {str(s): round(b, 1)
-                                    for s, b in sorted(self.bytes_by_second.items())}}
+        return {
+            "sent_messages": self.sent_messages,
+            "lost_messages": self.lost_messages,
+            "lost_in_air": self.lost_in_air,
+            "down_ticks": self.down_ticks,
+            "max_second_bytes": round(self.max_second_bytes(), 1),
+            "bytes_by_second": {
+                str(s): round(b, 1) for s, b in sorted(self.bytes_by_second.items())
+            },
+        }
 
 
 @dataclass

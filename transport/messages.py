@@ -27,8 +27,7 @@ MAX_SNAPSHOT_CHUNKS = 2**16  # of at most 100,000 cells each
 # Values shown in errors are cut short: a field nested 1,000 deep would make repr() recurse
 # past Python's limit, and one of megabytes would fill the log.
 _SHOWN = reprlib.Repr()
-_SHOWN.maxlevel, _SHOWN.maxstring, _SHOWN.maxother, _SHOWN.maxlist, _SHOWN.maxdict = \
-    2, 40, 40, 4, 4
+_SHOWN.maxlevel, _SHOWN.maxstring, _SHOWN.maxother, _SHOWN.maxlist, _SHOWN.maxdict = 2, 40, 40, 4, 4
 MAX_VALUE_STEP = 64  # coarsest quantization of transmitted cell values
 STATES = ("idle", "driving", "blocked", "unreachable", "reached")
 
@@ -43,8 +42,7 @@ def _shown(v: object) -> str:
 def _unpack(payload: bytes, kind: str) -> dict:
     try:
         d = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
-            TypeError) as e:
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as e:
         raise DecodeError("msgpack", f"{kind}: {e}") from e
     if not isinstance(d, dict):
         raise DecodeError("not_a_map", f"{kind}: payload is {type(d).__name__}")
@@ -122,9 +120,17 @@ class Clock:
     drain: bool = False  # exploration is over: robots stop mapping, links flush what they hold
 
     def encode(self) -> bytes:
-        return _pack("clock", {"k": self.tick, "t": self.time_s, "sent": self.merger_sent,
-                               "end": self.end, "reason": self.end_reason,
-                               "drain": self.drain})
+        return _pack(
+            "clock",
+            {
+                "k": self.tick,
+                "t": self.time_s,
+                "sent": self.merger_sent,
+                "end": self.end,
+                "reason": self.end_reason,
+                "drain": self.drain,
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> Clock:
@@ -132,9 +138,14 @@ class Clock:
         sent = _get(d, "sent", dict, "clock")
         if not all(isinstance(k, str) and isinstance(v, int) and v >= 0 for k, v in sent.items()):
             raise DecodeError("field_type", "clock.sent must map robot ids to counts")
-        return Clock(_int(d, "k", "clock"), _float(d, "t", "clock"), sent,
-                     _get(d, "end", bool, "clock"), _get(d, "reason", str, "clock"),
-                     _get(d, "drain", bool, "clock"))
+        return Clock(
+            _int(d, "k", "clock"),
+            _float(d, "t", "clock"),
+            sent,
+            _get(d, "end", bool, "clock"),
+            _get(d, "reason", str, "clock"),
+            _get(d, "drain", bool, "clock"),
+        )
 
 
 @dataclass(frozen=True)
@@ -151,12 +162,20 @@ class Scan:
     no_return_m: float | None = None  # how far +inf (no-return) beams clear; None: rmax
 
     def encode(self) -> bytes:
-        return _pack("scan", {
-            "robot": self.robot, "k": self.tick, "n": int(self.ranges_m.size),
-            "ranges": np.asarray(self.ranges_m, dtype="<f4").tobytes(),
-            "amin": self.angle_min_rad, "ainc": self.angle_increment_rad,
-            "rmax": self.max_range_m, "odom": list(self.odom),
-            **({} if self.no_return_m is None else {"nr": self.no_return_m})})
+        return _pack(
+            "scan",
+            {
+                "robot": self.robot,
+                "k": self.tick,
+                "n": int(self.ranges_m.size),
+                "ranges": np.asarray(self.ranges_m, dtype="<f4").tobytes(),
+                "amin": self.angle_min_rad,
+                "ainc": self.angle_increment_rad,
+                "rmax": self.max_range_m,
+                "odom": list(self.odom),
+                **({} if self.no_return_m is None else {"nr": self.no_return_m}),
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> Scan:
@@ -168,10 +187,16 @@ class Scan:
         rmax = _float(d, "rmax", "scan")
         if rmax <= 0:
             raise DecodeError("out_of_range", f"scan.rmax = {rmax}")
-        return Scan(_robot(d, "scan"), _int(d, "k", "scan"),
-                    np.frombuffer(raw, dtype="<f4").astype(np.float32), _float(d, "amin", "scan"),
-                    _float(d, "ainc", "scan"), rmax, _pose(d, "odom", "scan"),
-                    _no_return(d, "scan"))
+        return Scan(
+            _robot(d, "scan"),
+            _int(d, "k", "scan"),
+            np.frombuffer(raw, dtype="<f4").astype(np.float32),
+            _float(d, "amin", "scan"),
+            _float(d, "ainc", "scan"),
+            rmax,
+            _pose(d, "odom", "scan"),
+            _no_return(d, "scan"),
+        )
 
     def angles_rad(self) -> np.ndarray:
         return self.angle_min_rad + self.angle_increment_rad * np.arange(self.ranges_m.size)
@@ -198,13 +223,20 @@ class ForwardedScan:
 
     def encode(self) -> bytes:
         raw = np.asarray(self.ranges_mm, dtype="<u2").tobytes()
-        return _pack("fscan", {
-            "robot": self.robot, "k": self.tick, "n": int(self.ranges_mm.size),
-            "pose": np.asarray(self.pose, dtype="<f4").tobytes(),
-            "ranges": zstandard.ZstdCompressor(level=3).compress(raw),
-            "amin": self.angle_min_rad, "ainc": self.angle_increment_rad,
-            "rmax": self.max_range_m,
-            **({} if self.no_return_m is None else {"nr": self.no_return_m})})
+        return _pack(
+            "fscan",
+            {
+                "robot": self.robot,
+                "k": self.tick,
+                "n": int(self.ranges_mm.size),
+                "pose": np.asarray(self.pose, dtype="<f4").tobytes(),
+                "ranges": zstandard.ZstdCompressor(level=3).compress(raw),
+                "amin": self.angle_min_rad,
+                "ainc": self.angle_increment_rad,
+                "rmax": self.max_range_m,
+                **({} if self.no_return_m is None else {"nr": self.no_return_m}),
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> ForwardedScan:
@@ -222,11 +254,16 @@ class ForwardedScan:
         rmax = _float(d, "rmax", "fscan")
         if rmax <= 0:
             raise DecodeError("out_of_range", f"fscan.rmax = {rmax}")
-        return ForwardedScan(_robot(d, "fscan"), _int(d, "k", "fscan"),
-                             tuple(float(v) for v in xyz),
-                             np.frombuffer(raw, dtype="<u2").astype(np.uint16),
-                             _float(d, "amin", "fscan"), _float(d, "ainc", "fscan"), rmax,
-                             _no_return(d, "fscan"))
+        return ForwardedScan(
+            _robot(d, "fscan"),
+            _int(d, "k", "fscan"),
+            tuple(float(v) for v in xyz),
+            np.frombuffer(raw, dtype="<u2").astype(np.uint16),
+            _float(d, "amin", "fscan"),
+            _float(d, "ainc", "fscan"),
+            rmax,
+            _no_return(d, "fscan"),
+        )
 
     @staticmethod
     def quantize(ranges_m: np.ndarray, pose: Pose) -> tuple[np.ndarray, Pose]:
@@ -261,14 +298,16 @@ class Command:
     w_radps: float
 
     def encode(self) -> bytes:
-        return _pack("cmd", {"robot": self.robot, "k": self.tick, "vx": self.v_mps,
-                             "wz": self.w_radps})
+        return _pack(
+            "cmd", {"robot": self.robot, "k": self.tick, "vx": self.v_mps, "wz": self.w_radps}
+        )
 
     @staticmethod
     def decode(p: bytes) -> Command:
         d = _unpack(p, "cmd")
-        return Command(_robot(d, "cmd"), _int(d, "k", "cmd"), _float(d, "vx", "cmd"),
-                       _float(d, "wz", "cmd"))
+        return Command(
+            _robot(d, "cmd"), _int(d, "k", "cmd"), _float(d, "vx", "cmd"), _float(d, "wz", "cmd")
+        )
 
 
 @dataclass(frozen=True)
@@ -293,12 +332,30 @@ class Delta:
 
     def encode(self) -> bytes:
         e = encoding(self.encoding)
-        return _pack("delta", {"qs": self.value_step,
-            "robot": self.robot, "seq": self.seq, "k": self.tick, "pose": list(self.pose),
-            "box": [self.i_min, self.j_min, self.width, self.height], "n": int(self.index.size),
-            "vt": self.value_type, "mi": self.misses is not None, "enc": e.name,
-            "cells": encode_cells(self.index, self.value, self.known, self.value_type,
-                                  self.misses, e.layout, e.compressed)})
+        return _pack(
+            "delta",
+            {
+                "qs": self.value_step,
+                "robot": self.robot,
+                "seq": self.seq,
+                "k": self.tick,
+                "pose": list(self.pose),
+                "box": [self.i_min, self.j_min, self.width, self.height],
+                "n": int(self.index.size),
+                "vt": self.value_type,
+                "mi": self.misses is not None,
+                "enc": e.name,
+                "cells": encode_cells(
+                    self.index,
+                    self.value,
+                    self.known,
+                    self.value_type,
+                    self.misses,
+                    e.layout,
+                    e.compressed,
+                ),
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> Delta:
@@ -312,12 +369,29 @@ class Delta:
             raise DecodeError("encoding", f"unknown encoding {_shown(name)}")
         e = ENCODINGS[name]
         step = _int(d, "qs", "delta", 1, MAX_VALUE_STEP)
-        index, value, known, misses = decode_cells(_get(d, "cells", bytes, "delta"), n,
-                                                   box[2] * box[3], vt, with_misses, e.layout,
-                                                   e.compressed)
-        return Delta(_robot(d, "delta"), _int(d, "seq", "delta"), _int(d, "k", "delta"),
-                     _pose(d, "pose", "delta"), *box, index, value, known, vt, misses, name,
-                     step)
+        index, value, known, misses = decode_cells(
+            _get(d, "cells", bytes, "delta"),
+            n,
+            box[2] * box[3],
+            vt,
+            with_misses,
+            e.layout,
+            e.compressed,
+        )
+        return Delta(
+            _robot(d, "delta"),
+            _int(d, "seq", "delta"),
+            _int(d, "k", "delta"),
+            _pose(d, "pose", "delta"),
+            *box,
+            index,
+            value,
+            known,
+            vt,
+            misses,
+            name,
+            step,
+        )
 
 
 def _box(d: dict, kind: str) -> tuple[int, int, int, int]:
@@ -326,10 +400,15 @@ def _box(d: dict, kind: str) -> tuple[int, int, int, int]:
         raise DecodeError("field_type", f"{kind}.box must be 4 integers")
     i, j, w, h = box
     if w <= 0 or h <= 0 or w * h > MAX_BOX_CELLS:
-        raise DecodeError("box_bounds", f"{kind}.box has size {w}x{h} (at most "
-                                        f"{MAX_BOX_CELLS} cells)")
-    if not (-LATTICE_LIMIT < i and i + w <= LATTICE_LIMIT and -LATTICE_LIMIT < j
-            and j + h <= LATTICE_LIMIT):
+        raise DecodeError(
+            "box_bounds", f"{kind}.box has size {w}x{h} (at most {MAX_BOX_CELLS} cells)"
+        )
+    if not (
+        -LATTICE_LIMIT < i
+        and i + w <= LATTICE_LIMIT
+        and -LATTICE_LIMIT < j
+        and j + h <= LATTICE_LIMIT
+    ):
         raise DecodeError("box_bounds", f"{kind}.box {box} exceeds |i|, |j| < 2^20")
     return i, j, w, h
 
@@ -361,8 +440,10 @@ class Status:
     goal_id: int
 
     def encode(self) -> bytes:
-        return _pack("status", {"robot": self.robot, "k": self.tick, "state": self.state,
-                                "goal": self.goal_id})
+        return _pack(
+            "status",
+            {"robot": self.robot, "k": self.tick, "state": self.state, "goal": self.goal_id},
+        )
 
     @staticmethod
     def decode(p: bytes) -> Status:
@@ -370,8 +451,9 @@ class Status:
         state = _get(d, "state", str, "status")
         if state not in STATES:
             raise DecodeError("out_of_range", f"status.state {_shown(state)} not in {STATES}")
-        return Status(_robot(d, "status"), _int(d, "k", "status"), state,
-                      _int(d, "goal", "status", -1))
+        return Status(
+            _robot(d, "status"), _int(d, "k", "status"), state, _int(d, "goal", "status", -1)
+        )
 
 
 @dataclass(frozen=True)
@@ -385,14 +467,20 @@ class TickMarker:
     pending: int = 0
 
     def encode(self) -> bytes:
-        return _pack("tick", {"robot": self.robot, "k": self.tick, "sent": self.sent,
-                              "pending": self.pending})
+        return _pack(
+            "tick",
+            {"robot": self.robot, "k": self.tick, "sent": self.sent, "pending": self.pending},
+        )
 
     @staticmethod
     def decode(p: bytes) -> TickMarker:
         d = _unpack(p, "tick")
-        return TickMarker(_robot(d, "tick"), _int(d, "k", "tick"), _int(d, "sent", "tick"),
-                          _int(d, "pending", "tick"))
+        return TickMarker(
+            _robot(d, "tick"),
+            _int(d, "k", "tick"),
+            _int(d, "sent", "tick"),
+            _int(d, "pending", "tick"),
+        )
 
 
 @dataclass(frozen=True)
@@ -415,10 +503,21 @@ class SnapshotChunk:
 
     def encode(self) -> bytes:
         m, s = self.marker, self.status
-        return _pack("snapshot", {"robot": m.robot, "k": m.tick, "sent": m.sent,
-                                  "pending": m.pending, "received": self.received,
-                                  "state": s.state, "goal": s.goal_id, "chunk": self.chunk,
-                                  "chunks": self.chunks, "delta": self.delta.encode()})
+        return _pack(
+            "snapshot",
+            {
+                "robot": m.robot,
+                "k": m.tick,
+                "sent": m.sent,
+                "pending": m.pending,
+                "received": self.received,
+                "state": s.state,
+                "goal": s.goal_id,
+                "chunk": self.chunk,
+                "chunks": self.chunks,
+                "delta": self.delta.encode(),
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> SnapshotChunk:
@@ -431,12 +530,15 @@ class SnapshotChunk:
             raise DecodeError("out_of_range", f"snapshot.state {_shown(state)} not in {STATES}")
         delta = Delta.decode(_get(d, "delta", bytes, "snapshot"))
         if delta.robot != robot:
-            raise DecodeError("wrong_robot", f"snapshot of {robot} holds a delta of "
-                                             f"{delta.robot}")
+            raise DecodeError("wrong_robot", f"snapshot of {robot} holds a delta of {delta.robot}")
         return SnapshotChunk(
             TickMarker(robot, k, _int(d, "sent", "snapshot"), _int(d, "pending", "snapshot")),
             _int(d, "received", "snapshot"),
-            Status(robot, k, state, _int(d, "goal", "snapshot", -1)), chunk, chunks, delta)
+            Status(robot, k, state, _int(d, "goal", "snapshot", -1)),
+            chunk,
+            chunks,
+            delta,
+        )
 
 
 @dataclass(frozen=True)
@@ -450,14 +552,20 @@ class LinkState:
     distance_m: float
 
     def encode(self) -> bytes:
-        return _pack("link", {"robot": self.robot, "k": self.tick, "up": self.reachable,
-                              "d": self.distance_m})
+        return _pack(
+            "link",
+            {"robot": self.robot, "k": self.tick, "up": self.reachable, "d": self.distance_m},
+        )
 
     @staticmethod
     def decode(p: bytes) -> LinkState:
         d = _unpack(p, "link")
-        return LinkState(_robot(d, "link"), _int(d, "k", "link"), _get(d, "up", bool, "link"),
-                         _float(d, "d", "link"))
+        return LinkState(
+            _robot(d, "link"),
+            _int(d, "k", "link"),
+            _get(d, "up", bool, "link"),
+            _float(d, "d", "link"),
+        )
 
 
 @dataclass(frozen=True)
@@ -471,14 +579,27 @@ class Goal:
     y_m: float
 
     def encode(self) -> bytes:
-        return _pack("goal", {"robot": self.robot, "k": self.tick, "goal": self.goal_id,
-                              "x": self.x_m, "y": self.y_m})
+        return _pack(
+            "goal",
+            {
+                "robot": self.robot,
+                "k": self.tick,
+                "goal": self.goal_id,
+                "x": self.x_m,
+                "y": self.y_m,
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> Goal:
         d = _unpack(p, "goal")
-        return Goal(_robot(d, "goal"), _int(d, "k", "goal"), _int(d, "goal", "goal", -1),
-                    _float(d, "x", "goal"), _float(d, "y", "goal"))
+        return Goal(
+            _robot(d, "goal"),
+            _int(d, "k", "goal"),
+            _int(d, "goal", "goal", -1),
+            _float(d, "x", "goal"),
+            _float(d, "y", "goal"),
+        )
 
 
 @dataclass(frozen=True)
@@ -490,8 +611,14 @@ class Ack:
     seqs: np.ndarray  # (M,) int64
 
     def encode(self) -> bytes:
-        return _pack("ack", {"robot": self.robot, "k": self.tick,
-                             "seqs": np.asarray(self.seqs, dtype="<u8").tobytes()})
+        return _pack(
+            "ack",
+            {
+                "robot": self.robot,
+                "k": self.tick,
+                "seqs": np.asarray(self.seqs, dtype="<u8").tobytes(),
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> Ack:
@@ -499,8 +626,9 @@ class Ack:
         raw = _get(d, "seqs", bytes, "ack")
         if len(raw) % 8:
             raise DecodeError("array_length", f"ack.seqs has {len(raw)} bytes")
-        return Ack(_robot(d, "ack"), _int(d, "k", "ack"),
-                   np.frombuffer(raw, dtype="<u8").astype(np.int64))
+        return Ack(
+            _robot(d, "ack"), _int(d, "k", "ack"), np.frombuffer(raw, dtype="<u8").astype(np.int64)
+        )
 
 
 @dataclass(frozen=True)
@@ -514,8 +642,10 @@ class Done:
     drained: bool = False
 
     def encode(self) -> bytes:
-        return _pack("done", {"k": self.tick, "sent": self.sent, "explored": self.explored,
-                              "drained": self.drained})
+        return _pack(
+            "done",
+            {"k": self.tick, "sent": self.sent, "explored": self.explored, "drained": self.drained},
+        )
 
     @staticmethod
     def decode(p: bytes) -> Done:
@@ -523,8 +653,12 @@ class Done:
         sent = _get(d, "sent", dict, "done")
         if not all(isinstance(k, str) and isinstance(v, int) and v >= 0 for k, v in sent.items()):
             raise DecodeError("field_type", "done.sent must map robot ids to counts")
-        return Done(_int(d, "k", "done"), sent, _get(d, "explored", bool, "done"),
-                    _get(d, "drained", bool, "done"))
+        return Done(
+            _int(d, "k", "done"),
+            sent,
+            _get(d, "explored", bool, "done"),
+            _get(d, "drained", bool, "done"),
+        )
 
 
 @dataclass(frozen=True)
@@ -542,8 +676,11 @@ class Verdict:
     @staticmethod
     def decode(p: bytes) -> Verdict:
         d = _unpack(p, "verdict")
-        return Verdict(_int(d, "k", "verdict"), _float(d, "coverage", "verdict"),
-                       _get(d, "stop", bool, "verdict"))
+        return Verdict(
+            _int(d, "k", "verdict"),
+            _float(d, "coverage", "verdict"),
+            _get(d, "stop", bool, "verdict"),
+        )
 
 
 @dataclass(frozen=True)
@@ -562,26 +699,43 @@ class MapUpdate:
     stats: dict[str, list] = field(default_factory=dict)
 
     def encode(self) -> bytes:
-        return _pack("map", {"k": self.tick, "box": [self.i_min, self.j_min, self.width,
-                                                       self.height], "n": int(self.index.size),
-                             "cells": encode_cells(self.index, self.value, self.known),
-                             "stats": self.stats})
+        return _pack(
+            "map",
+            {
+                "k": self.tick,
+                "box": [self.i_min, self.j_min, self.width, self.height],
+                "n": int(self.index.size),
+                "cells": encode_cells(self.index, self.value, self.known),
+                "stats": self.stats,
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> MapUpdate:
         d = _unpack(p, "map")
         box = _box(d, "map")
         n = _int(d, "n", "map", 0, box[2] * box[3])
-        index, value, known, _ = decode_cells(_get(d, "cells", bytes, "map"), n,
-                                              box[2] * box[3])
+        index, value, known, _ = decode_cells(_get(d, "cells", bytes, "map"), n, box[2] * box[3])
         stats = _get(d, "stats", dict, "map")
         if not all(isinstance(v, list) and len(v) == 4 for v in stats.values()):
-            raise DecodeError("field_type", "map.stats must map robots to [up, down, state, "
-                                            "tick of the newest map data]")
+            raise DecodeError(
+                "field_type",
+                "map.stats must map robots to [up, down, state, tick of the newest map data]",
+            )
         return MapUpdate(_int(d, "k", "map"), *box, index, value, known, stats)
 
 
-DECODERS = {"clock": Clock.decode, "scan": Scan.decode, "cmd": Command.decode,
-            "delta": Delta.decode, "pose": PoseEstimate.decode, "status": Status.decode,
-            "tick": TickMarker.decode, "goal": Goal.decode, "ack": Ack.decode,
-            "done": Done.decode, "map": MapUpdate.decode, "link": LinkState.decode}
+DECODERS = {
+    "clock": Clock.decode,
+    "scan": Scan.decode,
+    "cmd": Command.decode,
+    "delta": Delta.decode,
+    "pose": PoseEstimate.decode,
+    "status": Status.decode,
+    "tick": TickMarker.decode,
+    "goal": Goal.decode,
+    "ack": Ack.decode,
+    "done": Done.decode,
+    "map": MapUpdate.decode,
+    "link": LinkState.decode,
+}

@@ -54,15 +54,18 @@ class NetworkSettings:
 
     def __post_init__(self) -> None:
         if not 0 < self.join_limit_s <= 86_400:
-            raise ValueError(f"network.join_limit_s must be in (0, 86400], got "
-                             f"{self.join_limit_s}")
+            raise ValueError(f"network.join_limit_s must be in (0, 86400], got {self.join_limit_s}")
         if self.access_control and not (self.credentials or self.tls_dir):
-            raise ValueError("network.access_control needs network.credentials or "
-                             "network.tls_dir: the router cannot tell nodes apart without them")
+            raise ValueError(
+                "network.access_control needs network.credentials or "
+                "network.tls_dir: the router cannot tell nodes apart without them"
+            )
         if self.router and self.credentials == "auto":
-            raise ValueError("network.router: an existing router cannot know a per-run secret; "
-                             "set network.credentials to the file the router was given "
-                             "(fleetmap credentials makes one), or \"\" for none")
+            raise ValueError(
+                "network.router: an existing router cannot know a per-run secret; "
+                "set network.credentials to the file the router was given "
+                '(fleetmap credentials makes one), or "" for none'
+            )
         if self.router:
             _check_endpoint(self.router, "network.router", self.tls_dir)
 
@@ -73,11 +76,11 @@ OPEN = NetworkSettings(credentials="", access_control=False)  # tests and tools 
 def _check_endpoint(endpoint: str, field: str, tls_dir: str) -> None:
     proto, sep, rest = endpoint.partition("/")
     if not sep or proto not in ("tcp", "tls", "udp", "quic") or not rest:
-        raise ValueError(f"{field} must be an endpoint such as tcp/10.0.0.1:7447, got "
-                         f"{endpoint!r}")
+        raise ValueError(f"{field} must be an endpoint such as tcp/10.0.0.1:7447, got {endpoint!r}")
     if tls_dir and proto != "tls":
-        raise ValueError(f"{field}: network.tls_dir is set, so the endpoint must be tls/..., "
-                         f"got {endpoint!r}")
+        raise ValueError(
+            f"{field}: network.tls_dir is set, so the endpoint must be tls/..., got {endpoint!r}"
+        )
 
 
 def hub_endpoint(network: NetworkSettings, hub: str) -> str:
@@ -113,10 +116,16 @@ def _tls(network: NetworkSettings, node_id: str, side: str) -> dict:
     cert, key = folder / f"{node_id}.pem", folder / f"{node_id}.key"
     for path in (folder / "ca.pem", cert, key):
         if not path.is_file():
-            raise ValueError(f"network.tls_dir: no {path.name} in {folder} (fleetmap certs "
-                             "makes ca.pem and NODE.pem/NODE.key)")
-    return {"root_ca_certificate": str(folder / "ca.pem"), "enable_mtls": True,
-            f"{side}_private_key": str(key), f"{side}_certificate": str(cert)}
+            raise ValueError(
+                f"network.tls_dir: no {path.name} in {folder} (fleetmap certs "
+                "makes ca.pem and NODE.pem/NODE.key)"
+            )
+    return {
+        "root_ca_certificate": str(folder / "ca.pem"),
+        "enable_mtls": True,
+        f"{side}_private_key": str(key),
+        f"{side}_certificate": str(cert),
+    }
 
 
 def client_config(network: NetworkSettings, node_id: str, hub: str) -> zenoh.Config:
@@ -140,8 +149,13 @@ def _insert(conf: zenoh.Config, prefix: str, fields: dict) -> None:
         conf.insert_json5(f"{prefix}/{key}", json.dumps(value))
 
 
-def router_config(network: NetworkSettings, listen: list[str], keys: Keys | None,
-                  robots: tuple[str, ...], name: str = ROUTER) -> zenoh.Config:
+def router_config(
+    network: NetworkSettings,
+    listen: list[str],
+    keys: Keys | None,
+    robots: tuple[str, ...],
+    name: str = ROUTER,
+) -> zenoh.Config:
     """The run's router: listens on listen, admits only known nodes and enforces
     access_rules(keys, robots) (keys None: no rules, a router shared by any run)."""
     conf = _base_config(network, "router")
@@ -154,16 +168,19 @@ def router_config(network: NetworkSettings, listen: list[str], keys: Keys | None
     if network.tls_dir:
         _insert(conf, "transport/link/tls", _tls(network, name, "listen"))
     if network.access_control and keys is not None:
-        conf.insert_json5("access_control", json.dumps(
-            access_rules(keys, robots, bool(network.credentials), bool(network.tls_dir))))
+        conf.insert_json5(
+            "access_control",
+            json.dumps(
+                access_rules(keys, robots, bool(network.credentials), bool(network.tls_dir))
+            ),
+        )
     return conf
 
 
 MAX_CONFIG_BYTES = 1 << 20  # a run's configuration fetched from the wire
 
 
-def fetch_config(run_id: str, node_id: str, network: NetworkSettings,
-                 limit_s: float = 60.0) -> str:
+def fetch_config(run_id: str, node_id: str, network: NetworkSettings, limit_s: float = 60.0) -> str:
     """The run's configuration (TOML text) as its sim serves it through network.router,
     asked for as node_id until the sim answers or limit_s passes."""
     if not network.router:
@@ -177,41 +194,57 @@ def fetch_config(run_id: str, node_id: str, network: NetworkSettings,
                     continue
                 payload = reply.ok.payload.to_bytes()
                 if len(payload) > MAX_CONFIG_BYTES:
-                    raise ValueError(f"{keys.config}: a configuration of {len(payload)} "
-                                     f"bytes (at most {MAX_CONFIG_BYTES})")
+                    raise ValueError(
+                        f"{keys.config}: a configuration of {len(payload)} "
+                        f"bytes (at most {MAX_CONFIG_BYTES})"
+                    )
                 try:
                     return payload.decode()
                 except UnicodeDecodeError as e:
                     raise ValueError(f"{keys.config}: the configuration is not UTF-8") from e
             if time.monotonic() > deadline:
-                raise RuntimeError(f"no sim of run {run_id} answered on {network.router} "
-                                   f"within {limit_s:.0f} s")
+                raise RuntimeError(
+                    f"no sim of run {run_id} answered on {network.router} within {limit_s:.0f} s"
+                )
             time.sleep(0.5)
 
 
 # Access control ---------------------------------------------------------------------------
 
+
 def _rule(rule_id: str, messages: list[str], flow: str, key_exprs: list[str]) -> dict:
-    return {"id": rule_id, "messages": messages, "flows": [flow], "permission": "allow",
-            "key_exprs": key_exprs}
+    return {
+        "id": rule_id,
+        "messages": messages,
+        "flows": [flow],
+        "permission": "allow",
+        "key_exprs": key_exprs,
+    }
 
 
-def _role_rules(role: str, sends: list[str], hears: list[str], serves: list[str],
-                asks: list[str]) -> list[dict]:
+def _role_rules(
+    role: str, sends: list[str], hears: list[str], serves: list[str], asks: list[str]
+) -> list[dict]:
     """A role's rules: what it may put, subscribe to (and be sent), answer queries on, and
     ask."""
     rules = []
     if sends:
         rules.append(_rule(f"{role}-put", ["put"], "ingress", sends))
     if hears:
-        rules += [_rule(f"{role}-sub", ["declare_subscriber"], "ingress", hears),
-                  _rule(f"{role}-sub-data", ["put"], "egress", hears)]
+        rules += [
+            _rule(f"{role}-sub", ["declare_subscriber"], "ingress", hears),
+            _rule(f"{role}-sub-data", ["put"], "egress", hears),
+        ]
     if serves:
-        rules += [_rule(f"{role}-serve", ["declare_queryable", "reply"], "ingress", serves),
-                  _rule(f"{role}-serve-queries", ["query"], "egress", serves)]
+        rules += [
+            _rule(f"{role}-serve", ["declare_queryable", "reply"], "ingress", serves),
+            _rule(f"{role}-serve-queries", ["query"], "egress", serves),
+        ]
     if asks:
-        rules += [_rule(f"{role}-ask", ["query"], "ingress", asks),
-                  _rule(f"{role}-ask-replies", ["reply", "declare_queryable"], "egress", asks)]
+        rules += [
+            _rule(f"{role}-ask", ["query"], "ingress", asks),
+            _rule(f"{role}-ask-replies", ["reply", "declare_queryable"], "egress", asks),
+        ]
     return rules
 
 
@@ -220,14 +253,21 @@ def _node_rules(keys: Keys, node_id: str) -> list[dict]:
     configuration."""
     return [
         _rule(f"{node_id}-token", ["liveliness_token"], "ingress", [keys.alive(node_id)]),
-        _rule(f"{node_id}-watch", ["declare_liveliness_subscriber", "liveliness_query"],
-              "ingress", [keys.alive_all]),
-        _rule(f"{node_id}-watch-tokens", ["liveliness_token", "reply"], "egress",
-              [keys.alive_all]),
+        _rule(
+            f"{node_id}-watch",
+            ["declare_liveliness_subscriber", "liveliness_query"],
+            "ingress",
+            [keys.alive_all],
+        ),
+        _rule(f"{node_id}-watch-tokens", ["liveliness_token", "reply"], "egress", [keys.alive_all]),
         # Who listens where is no secret inside a run; a publisher waits until it knows its
         # subscribers (Bus.wait_for_subscribers), which may subscribe with wildcards.
-        _rule(f"{node_id}-interest", ["declare_subscriber", "declare_queryable"], "egress",
-              [f"{keys.root}/**"]),
+        _rule(
+            f"{node_id}-interest",
+            ["declare_subscriber", "declare_queryable"],
+            "egress",
+            [f"{keys.root}/**"],
+        ),
     ]
 
 
@@ -235,17 +275,28 @@ def role_keys(keys: Keys, node_id: str) -> tuple[list[str], list[str], list[str]
     """(sends, hears, serves, asks) key expressions of node_id."""
     everyone = keys.robots_all
     if node_id == SIM:
-        return ([everyone("scan"), everyone("link"), keys.clock],
-                [everyone("cmd"), keys.done, keys.verdict], [keys.config], [])
+        return (
+            [everyone("scan"), everyone("link"), keys.clock],
+            [everyone("cmd"), keys.done, keys.verdict],
+            [keys.config],
+            [],
+        )
     if node_id == MERGER:
-        return ([everyone("goal"), everyone("ack"), keys.map, keys.done],
-                [everyone(c) for c in MERGER_HEARS] + [keys.clock], [],
-                [everyone("snapshot"), keys.config])
+        return (
+            [everyone("goal"), everyone("ack"), keys.map, keys.done],
+            [everyone(c) for c in MERGER_HEARS] + [keys.clock],
+            [],
+            [everyone("snapshot"), keys.config],
+        )
     if node_id == MONITOR:
         return [keys.verdict], [keys.map, keys.clock], [], [keys.config]
     own = [keys.robot(node_id, c) for c in ROBOT_SENDS]
-    return (own, [keys.robot(node_id, c) for c in ROBOT_HEARS] + [keys.clock],
-            [keys.robot(node_id, "snapshot")], [keys.config])
+    return (
+        own,
+        [keys.robot(node_id, c) for c in ROBOT_HEARS] + [keys.clock],
+        [keys.robot(node_id, "snapshot")],
+        [keys.config],
+    )
 
 
 def access_rules(keys: Keys, robots: tuple[str, ...], by_user: bool, by_cert: bool) -> dict:
@@ -264,13 +315,24 @@ def access_rules(keys: Keys, robots: tuple[str, ...], by_user: bool, by_cert: bo
         if by_cert:
             subject["cert_common_names"] = [node_id]
         subjects.append(subject)
-        policies.append({"id": f"policy-{node_id}", "rules": [r["id"] for r in own],
-                         "subjects": [subject["id"]]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+        policies.append(
+            {
+                "id": f"policy-{node_id}",
+                "rules": [r["id"] for r in own],
+                "subjects": [subject["id"]],
+            }
+        )
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 # Credentials -------------------------------------------------------------------------------
+
 
 def write_credentials(path: Path, node_ids: list[str]) -> Path:
     """A new dictionary file of node_id:password lines (random passwords), readable by its
@@ -293,9 +355,11 @@ def write_private(path: Path, data: bytes) -> None:
 def read_credentials(path: Path) -> dict[str, str]:
     """{user: password} of a dictionary file; ValueError naming the file and line if bad."""
     if str(path) == "auto":
-        raise ValueError("network.credentials is \"auto\", which only fleetmap run resolves "
-                         "(it makes the run's secret): a node or router started on its own "
-                         "needs the file's path")
+        raise ValueError(
+            'network.credentials is "auto", which only fleetmap run resolves '
+            "(it makes the run's secret): a node or router started on its own "
+            "needs the file's path"
+        )
     try:
         text = path.read_text()
     except OSError as e:

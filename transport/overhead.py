@@ -19,13 +19,18 @@ from fleetmap.transport.network import OPEN, client_config, router_config
 
 
 def _acked_bytes(port: int) -> int:
-    out = subprocess.run(["ss", "-tinH", "state", "established", f"( dport = :{port} )"],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        ["ss", "-tinH", "state", "established", f"( dport = :{port} )"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     return sum(int(m) for m in re.findall(r"bytes_acked:(\d+)", out))
 
 
-def measure_overhead(n_messages: int = 1000, payload_bytes: int = 60, gap_s: float = 0.002
-                     ) -> float:
+def measure_overhead(
+    n_messages: int = 1000, payload_bytes: int = 60, gap_s: float = 0.002
+) -> float:
     """Bytes on the wire per message beyond its payload; gap_s apart (0 for a burst)."""
     if shutil.which("ss") is None:
         raise RuntimeError("measuring the overhead needs `ss` (iproute2)")
@@ -33,8 +38,10 @@ def measure_overhead(n_messages: int = 1000, payload_bytes: int = 60, gap_s: flo
     hub = f"tcp/127.0.0.1:{port}"
     key = "fleetmap/overhead/robot/r0/pose"
     received = [0]
-    with zenoh.open(router_config(OPEN, [hub], None, ())) as a, \
-            zenoh.open(client_config(OPEN, "r0", hub)) as b:
+    with (
+        zenoh.open(router_config(OPEN, [hub], None, ())) as a,
+        zenoh.open(client_config(OPEN, "r0", hub)) as b,
+    ):
         sub = a.declare_subscriber(key, lambda _s: received.__setitem__(0, received[0] + 1))
         pub = b.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + 10

@@ -23,7 +23,7 @@ MAX_ROBOTS = 1000
 
 
 def robot_names(count: int, where: str = "run.robots") -> list[str]:
-    """"r0".."r(count-1)": the robots of a run given by number."""
+    """ "r0".."r(count-1)": the robots of a run given by number."""
     if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_ROBOTS:
         raise ValueError(f"{where}: a number of robots must be 1..{MAX_ROBOTS}, got {count!r}")
     return [f"r{k}" for k in range(count)]
@@ -40,8 +40,8 @@ class RunSettings:
 
     # Keys a TOML table may give in another form: robots = 3 means three robots r0, r1, r2.
     TOML_FORMS: typing.ClassVar[dict[str, Any]] = {
-        "robots": lambda v: robot_names(v) if isinstance(v, int) and not isinstance(v, bool)
-        else v}
+        "robots": lambda v: robot_names(v) if isinstance(v, int) and not isinstance(v, bool) else v
+    }
 
     run_id: str = "run"  # the run's id in every key (robots on other hosts join by it)
     # Zenoh endpoint of the run's router (fleetmap run picks a free port)
@@ -75,12 +75,15 @@ class RunSettings:
         if not 0.0 <= self.stop_at_coverage <= 1.0:
             raise ValueError(f"run.stop_at_coverage must be in 0..1, got {self.stop_at_coverage}")
         if self.encoding not in ENCODINGS:
-            raise ValueError(f"run.encoding must be one of {', '.join(ENCODINGS)}, got "
-                             f"{self.encoding!r}")
+            raise ValueError(
+                f"run.encoding must be one of {', '.join(ENCODINGS)}, got {self.encoding!r}"
+            )
         self._fault_times()  # names a malformed fault
         if MERGER in self._fault_times() and ENCODINGS[self.encoding].cells == "scans":
-            raise ValueError("run.faults: a merger restart rebuilds layers from map "
-                             f"snapshots, and the {self.encoding!r} encoding sends no maps")
+            raise ValueError(
+                "run.faults: a merger restart rebuilds layers from map "
+                f"snapshots, and the {self.encoding!r} encoding sends no maps"
+            )
 
     def crash_times(self) -> dict[str, float]:
         """{robot: sim time [s] its agent crashes at} from run.faults."""
@@ -99,11 +102,14 @@ class RunSettings:
             except ValueError:
                 t = math.nan
             if not (math.isfinite(t) and t >= 0):
-                raise ValueError(f"run.faults: {fault!r} must be NODE@SECONDS, e.g. r1@60 or "
-                                 "merger@60")
+                raise ValueError(
+                    f"run.faults: {fault!r} must be NODE@SECONDS, e.g. r1@60 or merger@60"
+                )
             if node not in self.robots and node != MERGER:
-                raise ValueError(f"run.faults: {fault!r} names neither the merger nor a robot "
-                                 f"of the run ({', '.join(self.robots)})")
+                raise ValueError(
+                    f"run.faults: {fault!r} names neither the merger nor a robot "
+                    f"of the run ({', '.join(self.robots)})"
+                )
             if node in out:
                 raise ValueError(f"run.faults: {node} crashes twice")
             out[node] = t
@@ -160,8 +166,9 @@ def _convert(value: Any, hint: Any, name: str) -> Any:
             return tuple(_convert(v, args[0], f"{name}[{k}]") for k, v in enumerate(value))
         if len(args) != len(value):
             raise ValueError(f"{name} must have {len(args)} items, got {len(value)}")
-        return tuple(_convert(v, a, f"{name}[{k}]") for k, (v, a) in
-                     enumerate(zip(value, args, strict=True)))
+        return tuple(
+            _convert(v, a, f"{name}[{k}]") for k, (v, a) in enumerate(zip(value, args, strict=True))
+        )
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ValueError(f"{name} must be a number, got {value!r}")
@@ -185,15 +192,18 @@ def _convert(value: Any, hint: Any, name: str) -> Any:
 
 def to_table(obj: Any) -> dict[str, Any]:
     """A dataclass as a plain dict of TOML-able values (tuples become lists)."""
+
     def plain(v):
         if isinstance(v, tuple | list):
             return [plain(x) for x in v]
         return v
+
     return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
 
 
 def dump_toml(tables: dict[str, dict[str, Any]]) -> str:
     """Write tables of scalars and (nested) lists as TOML."""
+
     def value(v):
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -206,10 +216,10 @@ def dump_toml(tables: dict[str, dict[str, Any]]) -> str:
         if v is None:
             raise ValueError("TOML has no null")
         raise ValueError(f"cannot write {type(v).__name__} as TOML")
+
     lines = []
     for name, table in tables.items():
         lines.append(f"[{name}]")
         lines += [f"{k} = {value(v)}" for k, v in table.items() if v is not None]
         lines.append("")
     return "\n".join(lines)
-

@@ -41,8 +41,11 @@ from fleetmap.merger.config import MergerConfig
 from fleetmap.sim.carmen import read_carmen
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "align_vs_orb"
-LOGS = {"intel": "intel/intel-corrected.log.gz", "aces": "aces/aces-corrected.log.gz",
-        "freiburg-079": "freiburg-079/freiburg-079-corrected.log.gz"}
+LOGS = {
+    "intel": "intel/intel-corrected.log.gz",
+    "aces": "aces/aces-corrected.log.gz",
+    "freiburg-079": "freiburg-079/freiburg-079-corrected.log.gz",
+}
 OVERLAPS = (1.0, 0.8, 0.6, 0.45, 0.3)
 ROTATIONS_DEG = (0.0, 30.0, 90.0, 135.0, 180.0)
 PIECE_SHARE = 0.6
@@ -65,9 +68,13 @@ def pieces(ref: Grid, overlap: float, rotation_rad: float) -> tuple[Grid, Grid, 
 
 
 def _cut(ref: Grid, r0: int, r1: int, c0: int, c1: int) -> Grid:
-    return Grid.of_arrays(ref.spec, ref.i0 + c0, ref.j0 + r0,
-                          value=ref["value"][r0:r1, c0:c1].copy(),
-                          known=ref["known"][r0:r1, c0:c1].copy())
+    return Grid.of_arrays(
+        ref.spec,
+        ref.i0 + c0,
+        ref.j0 + r0,
+        value=ref["value"][r0:r1, c0:c1].copy(),
+        known=ref["known"][r0:r1, c0:c1].copy(),
+    )
 
 
 def _express(src: Grid, T_dst_src: Pose2) -> Grid:
@@ -104,8 +111,7 @@ def orb_match(target: Grid, source: Grid) -> tuple[Pose2 | None, dict]:
         return None, info
     src = np.float32([ks[m.queryIdx].pt for m in good])
     dst = np.float32([kt[m.trainIdx].pt for m in good])
-    M, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC,
-                                             ransacReprojThreshold=3.0)
+    M, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=3.0)
     if M is None:
         return None, info
     n_in = int(inliers.sum())
@@ -136,8 +142,9 @@ def error(T: Pose2, truth: Pose2) -> tuple[float, float]:
     return math.hypot(d[0], d[1]), abs(wrap_angle(d[2]))
 
 
-def run_pair(log: str, ref: Grid, overlap: float, rotation_deg: float,
-             config: MergerConfig) -> list[dict]:
+def run_pair(
+    log: str, ref: Grid, overlap: float, rotation_deg: float, config: MergerConfig
+) -> list[dict]:
     a, b, truth = pieces(ref, overlap, math.radians(rotation_deg))
     rows = []
     for method in ("fleetmap", "orb"):
@@ -152,12 +159,21 @@ def run_pair(log: str, ref: Grid, overlap: float, rotation_deg: float,
         cpu_s = time.process_time() - t0
         err_m, err_rad = error(T, truth) if T is not None else (None, None)
         correct = T is not None and err_m <= CORRECT_M and err_rad <= CORRECT_RAD
-        rows.append({"log": log, "overlap": overlap, "rotation_deg": rotation_deg,
-                     "method": method, "accepted": T is not None, "correct": correct,
-                     "wrong": T is not None and not correct,
-                     "error_m": None if err_m is None else round(err_m, 4),
-                     "error_deg": None if err_rad is None else round(math.degrees(err_rad), 3),
-                     "cpu_s": round(cpu_s, 3), "detail": json.dumps(detail)})
+        rows.append(
+            {
+                "log": log,
+                "overlap": overlap,
+                "rotation_deg": rotation_deg,
+                "method": method,
+                "accepted": T is not None,
+                "correct": correct,
+                "wrong": T is not None and not correct,
+                "error_m": None if err_m is None else round(err_m, 4),
+                "error_deg": None if err_rad is None else round(math.degrees(err_rad), 3),
+                "cpu_s": round(cpu_s, 3),
+                "detail": json.dumps(detail),
+            }
+        )
     return rows
 
 
@@ -168,11 +184,17 @@ def summarise(rows: list[dict]) -> list[dict]:
             sel = [r for r in rows if r["method"] == method and r["overlap"] == overlap]
             if not sel:
                 continue
-            out.append({"method": method, "overlap": overlap, "pairs": len(sel),
-                        "accepted": sum(r["accepted"] for r in sel),
-                        "correct": sum(r["correct"] for r in sel),
-                        "wrong": sum(r["wrong"] for r in sel),
-                        "cpu_s_median": round(float(np.median([r["cpu_s"] for r in sel])), 3)})
+            out.append(
+                {
+                    "method": method,
+                    "overlap": overlap,
+                    "pairs": len(sel),
+                    "accepted": sum(r["accepted"] for r in sel),
+                    "correct": sum(r["correct"] for r in sel),
+                    "wrong": sum(r["wrong"] for r in sel),
+                    "cpu_s_median": round(float(np.median([r["cpu_s"] for r in sel])), 3),
+                }
+            )
     return out
 
 
@@ -187,13 +209,16 @@ def main(argv: list[str] | None = None) -> int:
     for log in args.logs:
         # No-returns clear to the cap, as when the committed table was made (overlaps are
         # shares of the known extent, which that free space widens).
-        ref = reference_map(read_carmen(data_dir() / "laser" / LOGS[log]), LOG_CAP_M,
-                            (0.0, 0.0, 0.0), LOG_CAP_M)
+        ref = reference_map(
+            read_carmen(data_dir() / "laser" / LOGS[log]), LOG_CAP_M, (0.0, 0.0, 0.0), LOG_CAP_M
+        )
         for overlap in OVERLAPS:
             for rot in ROTATIONS_DEG:
                 rows += run_pair(log, ref, overlap, rot, config)
-                marks = {r["method"]: "ok" if r["correct"] else "WRONG" if r["wrong"] else "-"
-                         for r in rows[-2:]}
+                marks = {
+                    r["method"]: "ok" if r["correct"] else "WRONG" if r["wrong"] else "-"
+                    for r in rows[-2:]
+                }
                 print(log, overlap, rot, marks, flush=True)
     write_csv(args.out / "pairs.csv", rows)
     summary = summarise(rows)

@@ -40,4 +40,3 @@ def sweep_metrics(sweep: Path) -> list[tuple[int, dict]]:
             seed = tomllib.load(f)["run"]["seed"]
         out.append((seed, json.loads(metrics.read_text())))
     return sorted(out, key=lambda pair: pair[0])
-

@@ -41,21 +41,47 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     with open(args.out / "figures.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["decoder", "inputs", "decoded", "refused", "other_exceptions",
-                    "contract_broken", "max_decode_ms"])
+        w.writerow(
+            [
+                "decoder",
+                "inputs",
+                "decoded",
+                "refused",
+                "other_exceptions",
+                "contract_broken",
+                "max_decode_ms",
+            ]
+        )
         for name, fig in figures.items():
-            w.writerow([name, fig.inputs, fig.decoded, fig.refused, fig.other_exceptions,
-                        fig.contract_broken, round(fig.max_decode_ms, 2)])
+            w.writerow(
+                [
+                    name,
+                    fig.inputs,
+                    fig.decoded,
+                    fig.refused,
+                    fig.other_exceptions,
+                    fig.contract_broken,
+                    round(fig.max_decode_ms, 2),
+                ]
+            )
     worst_ms = max(f.max_decode_ms for f in figures.values())
     summary = {
-        "inputs_per_decoder": args.inputs, "seed": args.seed, "decoders": len(figures),
+        "inputs_per_decoder": args.inputs,
+        "seed": args.seed,
+        "decoders": len(figures),
         "other_exceptions": sum(f.other_exceptions for f in figures.values()),
         "contract_broken": sum(f.contract_broken for f in figures.values()),
-        "max_decode_ms": round(worst_ms, 2), "peak_memory_growth_mb": round(memory_mb, 1),
+        "max_decode_ms": round(worst_ms, 2),
+        "peak_memory_growth_mb": round(memory_mb, 1),
         "wall_s": round(wall_s, 1),
-        "examples": {n: asdict(f)["examples"] for n, f in figures.items() if f.examples}}
-    summary["passes"] = (summary["other_exceptions"] == 0 and summary["contract_broken"] == 0
-                         and worst_ms <= MAX_DECODE_MS and memory_mb <= MAX_MEMORY_MB)
+        "examples": {n: asdict(f)["examples"] for n, f in figures.items() if f.examples},
+    }
+    summary["passes"] = (
+        summary["other_exceptions"] == 0
+        and summary["contract_broken"] == 0
+        and worst_ms <= MAX_DECODE_MS
+        and memory_mb <= MAX_MEMORY_MB
+    )
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps(summary, indent=1))
     return 0 if summary["passes"] else 1

@@ -23,18 +23,22 @@ def load_row(n_robots: int, m: dict) -> dict:
     ticks = max(m["ticks"], 1)
     cpu = m["compute_s"]["cpu"]
     agents = [cpu[r] for r in m["robots"] if cpu[r] is not None]
-    fleet_bytes = (sum(v or 0 for v in m["bytes_sent"].values())
-                   + sum(m["bytes_received"].values()))
-    return {"robots": n_robots, "end_reason": m["end_reason"], "sim_time_s": m["sim_time_s"],
-            "coverage": round(m["coverage"], 4), "wall_time_s": m["wall_time_s"],
-            "realtime_factor": m["realtime_factor"],
-            "sim_cpu_ms_per_tick": round(1e3 * cpu["sim"] / ticks, 2),
-            "merger_cpu_ms_per_tick": round(1e3 * cpu["merger"] / ticks, 2),
-            "agent_cpu_ms_per_tick_mean": round(1e3 * sum(agents) / len(agents) / ticks, 2),
-            "fleet_bytes": fleet_bytes,
-            "fleet_bytes_per_s": round(fleet_bytes / max(m["sim_time_s"], 1e-9)),
-            "collisions": sum(m["collisions"].values()),
-            "robots_lost": len(m["robots_lost"])}
+    fleet_bytes = sum(v or 0 for v in m["bytes_sent"].values()) + sum(m["bytes_received"].values())
+    return {
+        "robots": n_robots,
+        "end_reason": m["end_reason"],
+        "sim_time_s": m["sim_time_s"],
+        "coverage": round(m["coverage"], 4),
+        "wall_time_s": m["wall_time_s"],
+        "realtime_factor": m["realtime_factor"],
+        "sim_cpu_ms_per_tick": round(1e3 * cpu["sim"] / ticks, 2),
+        "merger_cpu_ms_per_tick": round(1e3 * cpu["merger"] / ticks, 2),
+        "agent_cpu_ms_per_tick_mean": round(1e3 * sum(agents) / len(agents) / ticks, 2),
+        "fleet_bytes": fleet_bytes,
+        "fleet_bytes_per_s": round(fleet_bytes / max(m["sim_time_s"], 1e-9)),
+        "collisions": sum(m["collisions"].values()),
+        "robots_lost": len(m["robots_lost"]),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,8 +48,12 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     rows = []
     for n in args.robots:
-        m = run_or_load(args.out / f"robots{n}", RunConfig(),
-                        run={"robots": [f"r{k}" for k in range(n)], "seed": 0}, sim=WORLD)
+        m = run_or_load(
+            args.out / f"robots{n}",
+            RunConfig(),
+            run={"robots": [f"r{k}" for k in range(n)], "seed": 0},
+            sim=WORLD,
+        )
         rows.append(load_row(n, m))
         print(json.dumps(rows[-1]))
     write_csv(RESULTS / "runs.csv", rows)

@@ -20,16 +20,25 @@ PASS = {"ate_m": 0.05, "occ_precision": 0.97, "wall_recall": 0.95, "frontier_cel
 
 def run_row(seed: int, m: dict) -> dict:
     q, t = m["map_quality"], m["trajectory_errors"]["r0"]
-    row = {"seed": seed, "end_reason": m["end_reason"], "sim_time_s": m["sim_time_s"],
-           "coverage": round(q["coverage"], 4), "occ_precision": round(q["occ_precision"], 4),
-           "wall_recall": round(q["wall_recall"], 4), "false_free": round(q["false_free"], 5),
-           "ate_m": t["ate_rmse_m"], "rpe_1m_m": t["rpe_1m"]["translation_m"],
-           "rpe_10m_m": t["rpe_10m"]["translation_m"],
-           "frontier_cells_at_end": m["frontier_cells_at_end"]}
-    row["passes"] = (row["ate_m"] <= PASS["ate_m"]
-                     and row["occ_precision"] >= PASS["occ_precision"]
-                     and row["wall_recall"] >= PASS["wall_recall"]
-                     and row["frontier_cells_at_end"] <= PASS["frontier_cells"])
+    row = {
+        "seed": seed,
+        "end_reason": m["end_reason"],
+        "sim_time_s": m["sim_time_s"],
+        "coverage": round(q["coverage"], 4),
+        "occ_precision": round(q["occ_precision"], 4),
+        "wall_recall": round(q["wall_recall"], 4),
+        "false_free": round(q["false_free"], 5),
+        "ate_m": t["ate_rmse_m"],
+        "rpe_1m_m": t["rpe_1m"]["translation_m"],
+        "rpe_10m_m": t["rpe_10m"]["translation_m"],
+        "frontier_cells_at_end": m["frontier_cells_at_end"],
+    }
+    row["passes"] = (
+        row["ate_m"] <= PASS["ate_m"]
+        and row["occ_precision"] >= PASS["occ_precision"]
+        and row["wall_recall"] >= PASS["wall_recall"]
+        and row["frontier_cells_at_end"] <= PASS["frontier_cells"]
+    )
     return row
 
 
@@ -42,11 +51,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"no finished runs in {args.sweep}")
         return 1
     write_csv(RESULTS / "runs.csv", rows)
-    summary = {"runs": len(rows), "passing_every_mark": sum(r["passes"] for r in rows),
-               "max_ate_m": max(r["ate_m"] for r in rows),
-               "min_occ_precision": min(r["occ_precision"] for r in rows),
-               "min_wall_recall": min(r["wall_recall"] for r in rows),
-               "max_frontier_cells_at_end": max(r["frontier_cells_at_end"] for r in rows)}
+    summary = {
+        "runs": len(rows),
+        "passing_every_mark": sum(r["passes"] for r in rows),
+        "max_ate_m": max(r["ate_m"] for r in rows),
+        "min_occ_precision": min(r["occ_precision"] for r in rows),
+        "min_wall_recall": min(r["wall_recall"] for r in rows),
+        "max_frontier_cells_at_end": max(r["frontier_cells_at_end"] for r in rows),
+    }
     (RESULTS / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
     return 0

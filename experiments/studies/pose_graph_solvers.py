@@ -32,8 +32,11 @@ if TYPE_CHECKING:
     from scipy.sparse import csr_matrix
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "pose_graph"
-LOGS = {"intel": "intel/intel-corrected.log.gz", "aces": "aces/aces-corrected.log.gz",
-        "freiburg-079": "freiburg-079/freiburg-079-corrected.log.gz"}
+LOGS = {
+    "intel": "intel/intel-corrected.log.gz",
+    "aces": "aces/aces-corrected.log.gz",
+    "freiburg-079": "freiburg-079/freiburg-079-corrected.log.gz",
+}
 
 
 def build_graph(log_name: str) -> tuple[LoopCloser, np.ndarray]:
@@ -88,18 +91,22 @@ def isam2_incremental(lc: LoopCloser) -> tuple[list[Pose2], float]:
     at_node: dict[int, list] = {}
     for e, z in lc.loops:
         at_node.setdefault(e.node, []).append((e.anchor, z))
-    step = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.step_sigma_m, c.step_sigma_m,
-                                                      c.step_sigma_rad]))
+    step = gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([c.step_sigma_m, c.step_sigma_m, c.step_sigma_rad])
+    )
     loop = gtsam.noiseModel.Robust.Create(
         gtsam.noiseModel.mEstimator.Huber.Create(c.huber_sigmas),
-        gtsam.noiseModel.Diagonal.Sigmas(np.array([c.loop_sigma_m, c.loop_sigma_m,
-                                                   c.loop_sigma_rad])))
+        gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([c.loop_sigma_m, c.loop_sigma_m, c.loop_sigma_rad])
+        ),
+    )
     chain = lc._chain
     t0 = time.process_time()
     isam = gtsam.ISAM2(gtsam.ISAM2Params())
     graph, guess = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    graph.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*chain[0]),
-                                     gtsam.noiseModel.Constrained.All(3)))
+    graph.add(
+        gtsam.PriorFactorPose2(0, gtsam.Pose2(*chain[0]), gtsam.noiseModel.Constrained.All(3))
+    )
     guess.insert(0, gtsam.Pose2(*chain[0]))
     isam.update(graph, guess)
     last = isam.calculateEstimate().atPose2(0)
@@ -113,8 +120,7 @@ def isam2_incremental(lc: LoopCloser) -> tuple[list[Pose2], float]:
         last = isam.calculateEstimate().atPose2(k)
     fit = isam.calculateEstimate()
     cpu = time.process_time() - t0
-    return [(fit.atPose2(k).x(), fit.atPose2(k).y(), fit.atPose2(k).theta())
-            for k in range(n)], cpu
+    return [(fit.atPose2(k).x(), fit.atPose2(k).y(), fit.atPose2(k).theta()) for k in range(n)], cpu
 
 
 def rmse_m(poses: list[Pose2], truth: np.ndarray) -> float:
@@ -138,28 +144,46 @@ def main(argv: list[str] | None = None) -> int:
     lc, truth = build_graph(args.log)
     c, chain = lc.config, list(lc._chain)
     edges = edges_of(lc)
-    gtsam_fit, gtsam_s = median_cpu(lambda: optimise_pose_graph(
-        chain, *edges, c.huber_sigmas, c.max_iterations))
-    scipy_fit, scipy_s = median_cpu(lambda: scipy_least_squares(
-        chain, *edges, c.huber_sigmas, 200))
+    gtsam_fit, gtsam_s = median_cpu(
+        lambda: optimise_pose_graph(chain, *edges, c.huber_sigmas, c.max_iterations)
+    )
+    scipy_fit, scipy_s = median_cpu(lambda: scipy_least_squares(chain, *edges, c.huber_sigmas, 200))
     isam_fit, isam_s = isam2_incremental(lc)
-    row = {"log": args.log, "nodes": len(lc.poses), "loop_edges": len(lc.loops),
-           "loop_candidates": lc.candidates_found, "chain_rmse_m": round(rmse_m(chain, truth), 3),
-           "gtsam_lm": {"rmse_m": round(rmse_m(gtsam_fit, truth), 3),
-                        "cpu_ms_per_solve": round(gtsam_s * 1000, 1)},
-           "scipy_least_squares": {"rmse_m": round(rmse_m(scipy_fit, truth), 3),
-                                   "cpu_ms_per_solve": round(scipy_s * 1000, 1)},
-           "gtsam_isam2_incremental": {"rmse_m": round(rmse_m(isam_fit, truth), 3),
-                                       "cpu_ms_whole_log": round(isam_s * 1000, 1)}}
+    row = {
+        "log": args.log,
+        "nodes": len(lc.poses),
+        "loop_edges": len(lc.loops),
+        "loop_candidates": lc.candidates_found,
+        "chain_rmse_m": round(rmse_m(chain, truth), 3),
+        "gtsam_lm": {
+            "rmse_m": round(rmse_m(gtsam_fit, truth), 3),
+            "cpu_ms_per_solve": round(gtsam_s * 1000, 1),
+        },
+        "scipy_least_squares": {
+            "rmse_m": round(rmse_m(scipy_fit, truth), 3),
+            "cpu_ms_per_solve": round(scipy_s * 1000, 1),
+        },
+        "gtsam_isam2_incremental": {
+            "rmse_m": round(rmse_m(isam_fit, truth), 3),
+            "cpu_ms_whole_log": round(isam_s * 1000, 1),
+        },
+    }
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{args.log}.json").write_text(json.dumps(row, indent=2) + "\n")
     print(json.dumps(row, indent=2))
     return 0
 
 
-def scipy_least_squares(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: np.ndarray,
-                        w_xy: np.ndarray, w_th: np.ndarray, huber_sigmas: float,
-                        max_evaluations: int) -> list[Pose2]:
+def scipy_least_squares(
+    poses: list[Pose2],
+    ei: np.ndarray,
+    ej: np.ndarray,
+    z: np.ndarray,
+    w_xy: np.ndarray,
+    w_th: np.ndarray,
+    huber_sigmas: float,
+    max_evaluations: int,
+) -> list[Pose2]:
     """The baseline: scipy's least_squares (trust region, lsmr, sparse analytic Jacobian,
     Huber per residual), pose 0 held fixed.
 
@@ -183,14 +207,24 @@ def scipy_least_squares(poses: list[Pose2], ei: np.ndarray, ej: np.ndarray, z: n
         return _edge_jacobian(P[ei], P[ej], ei, ej, z, w_xy, w_th, n)
 
     x0 = np.array(poses[1:], dtype=np.float64).ravel()
-    fit = least_squares(residuals, x0, jac=jacobian, loss="huber", f_scale=huber_sigmas,
-                        max_nfev=max_evaluations, x_scale="jac", tr_solver="lsmr")
-    return [poses[0]] + [(float(p[0]), float(p[1]), wrap_angle(float(p[2])))
-                         for p in fit.x.reshape(-1, 3)]
+    fit = least_squares(
+        residuals,
+        x0,
+        jac=jacobian,
+        loss="huber",
+        f_scale=huber_sigmas,
+        max_nfev=max_evaluations,
+        x_scale="jac",
+        tr_solver="lsmr",
+    )
+    return [poses[0]] + [
+        (float(p[0]), float(p[1]), wrap_angle(float(p[2]))) for p in fit.x.reshape(-1, 3)
+    ]
 
 
-def _edge_residuals(pi: np.ndarray, pj: np.ndarray, z: np.ndarray, w_xy: np.ndarray,
-                    w_th: np.ndarray) -> np.ndarray:
+def _edge_residuals(
+    pi: np.ndarray, pj: np.ndarray, z: np.ndarray, w_xy: np.ndarray, w_th: np.ndarray
+) -> np.ndarray:
     """Weighted error of each edge's measured relative pose z against inv(pi) * pj, all x
     first, then all y, then all angles."""
     ci, si = np.cos(pi[:, 2]), np.sin(pi[:, 2])
@@ -201,9 +235,16 @@ def _edge_residuals(pi: np.ndarray, pj: np.ndarray, z: np.ndarray, w_xy: np.ndar
     return np.concatenate([w_xy * (cz * ex + sz * ey), w_xy * (-sz * ex + cz * ey), w_th * eth])
 
 
-def _edge_jacobian(pi: np.ndarray, pj: np.ndarray, ei: np.ndarray, ej: np.ndarray,
-                   z: np.ndarray, w_xy: np.ndarray, w_th: np.ndarray, n_nodes: int
-                   ) -> csr_matrix:
+def _edge_jacobian(
+    pi: np.ndarray,
+    pj: np.ndarray,
+    ei: np.ndarray,
+    ej: np.ndarray,
+    z: np.ndarray,
+    w_xy: np.ndarray,
+    w_th: np.ndarray,
+    n_nodes: int,
+) -> csr_matrix:
     """d _edge_residuals / d (poses of nodes 1..n-1), sparse: an edge's rows touch its two
     nodes. With a = th_i + z_th, the x, y error is rot(-a) (p_j - p_i)."""
     from scipy.sparse import csr_matrix
@@ -229,8 +270,10 @@ def _edge_jacobian(pi: np.ndarray, pj: np.ndarray, ei: np.ndarray, ej: np.ndarra
         put(e + 2 * m, node, 2, sign * w_th)
     put(e, ei, 2, w_xy * (-sa * dx + ca * dy))
     put(e + m, ei, 2, w_xy * (-ca * dx - sa * dy))
-    return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(3 * m, 3 * (n_nodes - 1)))
+    return csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(3 * m, 3 * (n_nodes - 1)),
+    )
 
 
 if __name__ == "__main__":

@@ -30,8 +30,11 @@ def coverage_plot(timeline: Path, out: Path) -> Path:
         rows = list(csv.DictReader(f))
     t_s = [float(r["t_s"]) for r in rows]
     fig, ax = plt.subplots(figsize=(6.4, 3.2), dpi=120)
-    for column, label in (("coverage", "coverage"), ("occ_precision", "occupied precision"),
-                          ("wall_recall", "wall recall")):
+    for column, label in (
+        ("coverage", "coverage"),
+        ("occ_precision", "occupied precision"),
+        ("wall_recall", "wall recall"),
+    ):
         ax.plot(t_s, [float(r[column]) for r in rows], label=label)
     ax.set_xlabel("sim time [s]")
     ax.set_ylim(0.0, 1.02)
@@ -49,8 +52,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/readme"))
     args = parser.parse_args()
-    result = run(None, progress=True, run={"robots": ["r0", "r1", "r2"],
-                                           "out_dir": str(args.out)})
+    result = run(None, progress=True, run={"robots": ["r0", "r1", "r2"], "out_dir": str(args.out)})
     IMAGES.mkdir(parents=True, exist_ok=True)
     shutil.copy(result.out_dir / "map.png", IMAGES / "merged_map.png")
     coverage_plot(result.out_dir / "timeline.csv", IMAGES / "coverage.png")

@@ -32,15 +32,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("runs/replay"))
     p.add_argument("--robots", type=int, default=3)
     p.add_argument("--logs", nargs="+", help="only these logs (folder names)")
-    p.add_argument("--modes", nargs="+", choices=("corrected", "odometry"),
-                   default=["corrected", "odometry"])
+    p.add_argument(
+        "--modes", nargs="+", choices=("corrected", "odometry"), default=["corrected", "odometry"]
+    )
     p.add_argument("--config", type=Path, help="run configuration TOML for every replay")
-    p.add_argument("--table", default="runs.csv",
-                   help="rows go to experiments/results/replay/TABLE")
+    p.add_argument(
+        "--table", default="runs.csv", help="rows go to experiments/results/replay/TABLE"
+    )
     args = p.parse_args(argv)
     logs = sorted((data_dir() / "laser").glob("*/*-corrected.log.gz"))
-    logs.sort(key=lambda q: (q.parent.name not in FIRST, FIRST.index(q.parent.name)
-                             if q.parent.name in FIRST else 0, q.parent.name))
+    logs.sort(
+        key=lambda q: (
+            q.parent.name not in FIRST,
+            FIRST.index(q.parent.name) if q.parent.name in FIRST else 0,
+            q.parent.name,
+        )
+    )
     if args.logs:
         unknown = set(args.logs) - {q.parent.name for q in logs}
         if unknown:
@@ -70,12 +77,22 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
     row = {"log": log.parent.name, "poses": poses}
     metrics = out / "metrics.json"
     if not metrics.exists():
-        cmd = fleetmap_command("replay", str(log), "--robots", str(args.robots), "--poses",
-                               poses, "--out", str(out), "--quiet",
-                               *(["--config", str(args.config)] if args.config else []))
+        cmd = fleetmap_command(
+            "replay",
+            str(log),
+            "--robots",
+            str(args.robots),
+            "--poses",
+            poses,
+            "--out",
+            str(out),
+            "--quiet",
+            *(["--config", str(args.config)] if args.config else []),
+        )
         try:
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout,
-                                  env=fleetmap_env())
+            done = subprocess.run(
+                cmd, capture_output=True, text=True, timeout=args.timeout, env=fleetmap_env()
+            )
         except subprocess.TimeoutExpired:
             return {**row, "status": f"timeout after {args.timeout:.0f} s"}
         if done.returncode != 0:
@@ -83,14 +100,20 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
     m = json.loads(metrics.read_text())
     segs = [s for r, s in m["segments"].items() if r != "r0"]
     merged = all(s["merged_at_s"] is not None for s in segs)
-    return {**row, "status": "ok", "scans": m["scans"], "all_merged": merged,
-            "max_error_m": max(s["error_m"] for s in segs) if merged else None,
-            "max_error_deg": max(s["error_deg"] for s in segs) if merged else None,
-            "occupied_agreement": round(m["occupied_agreement"], 4),
-            "free_agreement": round(m["free_agreement"], 4),
-            "reference_covered": round(m["reference_covered"], 4),
-            "merges_rejected": m["merges_rejected"], "wall_time_s": m["wall_time_s"],
-            **_trajectory_columns(m["segments"].values())}
+    return {
+        **row,
+        "status": "ok",
+        "scans": m["scans"],
+        "all_merged": merged,
+        "max_error_m": max(s["error_m"] for s in segs) if merged else None,
+        "max_error_deg": max(s["error_deg"] for s in segs) if merged else None,
+        "occupied_agreement": round(m["occupied_agreement"], 4),
+        "free_agreement": round(m["free_agreement"], 4),
+        "reference_covered": round(m["reference_covered"], 4),
+        "merges_rejected": m["merges_rejected"],
+        "wall_time_s": m["wall_time_s"],
+        **_trajectory_columns(m["segments"].values()),
+    }
 
 
 def _trajectory_columns(segments) -> dict:
@@ -104,8 +127,11 @@ def _trajectory_columns(segments) -> dict:
         values = [e[key]["translation_m"] for e in errors if e[key] is not None]
         return max(values) if values else None
 
-    return {"max_ate_m": max(e["ate_rmse_m"] for e in errors),
-            "max_rpe_1m_m": worst("rpe_1m"), "max_rpe_10m_m": worst("rpe_10m")}
+    return {
+        "max_ate_m": max(e["ate_rmse_m"] for e in errors),
+        "max_rpe_1m_m": worst("rpe_1m"),
+        "max_rpe_10m_m": worst("rpe_10m"),
+    }
 
 
 if __name__ == "__main__":

@@ -45,8 +45,9 @@ class OfflineRun:
     cpu_s: float  # of LocalSlam and the map's integration, not of casting the scans
 
 
-def run_local_slam(config: RunConfig, world: World, true_world: np.ndarray, start: Pose2,
-                   index: int) -> OfflineRun:
+def run_local_slam(
+    config: RunConfig, world: World, true_world: np.ndarray, start: Pose2, index: int
+) -> OfflineRun:
     """Cast robot index's true path (world frame, one pose per tick) again and run LocalSlam
     on it as the agent does, integrating each scan into its map at the estimate."""
     sim, agent = config.sim, config.agent
@@ -73,16 +74,23 @@ def run_local_slam(config: RunConfig, world: World, true_world: np.ndarray, star
             pose = tuple(true_world[k])
             scene.place([pose])
             true = scene.cast([pose], angles, sim.lidar_max_range_m, False)[0]
-            scan = Scan("r", k, noisy_ranges(true, sim.lidar_max_range_m, sim.lidar_noise_m,
-                                             lidar_rng), amin, inc, sim.lidar_max_range_m,
-                        odometer.pose)
+            scan = Scan(
+                "r",
+                k,
+                noisy_ranges(true, sim.lidar_max_range_m, sim.lidar_noise_m, lidar_rng),
+                amin,
+                inc,
+                sim.lidar_max_range_m,
+                odometer.pose,
+            )
             cast_s += time.process_time() - c0
         rebuilt = slam.update(scan, odometer.pose)
         if rebuilt is not None:
             grid = rebuilt
         if scan is not None:
-            integrator.integrate(grid, *slam.pose, scan.ranges_m, angles, scan.max_range_m,
-                                 scan.no_return_m)
+            integrator.integrate(
+                grid, *slam.pose, scan.ranges_m, angles, scan.max_range_m, scan.no_return_m
+            )
         online.append(slam.pose)
         truth_local.append(compose(T, tuple(true_world[k])))
     cpu_s = time.process_time() - t0 - cast_s
@@ -94,24 +102,29 @@ def summarise(config: RunConfig, world: World, run: OfflineRun, start: Pose2) ->
     """ATE of the online estimate and of the pose graph, loops, and the map's scores."""
     sim, agent, slam = config.sim, config.agent, run.slam
     online, truth_local, grid = run.online, run.truth_local, run.grid
-    out = {"ticks": len(online), "cpu_s": round(run.cpu_s, 1),
-           "ate_online_m": _rmse(online, truth_local),
-           "scans_matched": slam.scans_matched, "loops_closed": slam.loops_closed,
-           "map_rebuilds": slam.map_rebuilds}
+    out = {
+        "ticks": len(online),
+        "cpu_s": round(run.cpu_s, 1),
+        "ate_online_m": _rmse(online, truth_local),
+        "scans_matched": slam.scans_matched,
+        "loops_closed": slam.loops_closed,
+        "map_rebuilds": slam.map_rebuilds,
+    }
     lc = slam.loop_closer
     if lc is not None:
         node_ticks = [k * sim.scan_every_ticks for k in lc.node_scans]
         out["ate_graph_m"] = _rmse(np.asarray(lc.poses), truth_local[node_ticks])
         out["loop_candidates"] = lc.candidates_found
         out["loops_trusted"] = len(lc.loops)
-        out["loops_wrong"] = sum(_loop_error(e, z, truth_local, node_ticks) > 0.1
-                                 for e, z in lc.loops)
+        out["loops_wrong"] = sum(
+            _loop_error(e, z, truth_local, node_ticks) > 0.1 for e, z in lc.loops
+        )
     classes = LOGODDS_MODEL.classify_grid(grid)
     reach = reachable_area(world.truth, [start[:2]], sim.robot_radius_m)
-    on_truth = resample_to_truth(classes, agent.resolution_m, grid.i0, grid.j0, start,
-                                 world.truth)
-    out.update({k: round(v, 4) for k, v in Scorer(world.truth, reach).score_on_truth(
-        on_truth).items()})
+    on_truth = resample_to_truth(classes, agent.resolution_m, grid.i0, grid.j0, start, world.truth)
+    out.update(
+        {k: round(v, 4) for k, v in Scorer(world.truth, reach).score_on_truth(on_truth).items()}
+    )
     return out
 
 
@@ -138,8 +151,13 @@ def parse_value(text: str):
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path, help="a finished run's --out folder")
-    p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
-                   help="change a setting of the run's config (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="TABLE.KEY=VALUE",
+        help="change a setting of the run's config (repeatable)",
+    )
     args = p.parse_args(argv)
     data = tomllib.loads((args.run / "config.toml").read_text())
     for item in args.set:

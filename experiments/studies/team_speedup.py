@@ -28,20 +28,29 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for seed in range(args.seeds):
         for n in TEAMS:
-            m = run_or_load(args.work / f"n{n}_seed{seed}", RunConfig(),
-                            run={"seed": seed, "robots": [f"r{k}" for k in range(n)]},
-                            # Exact odometry, as the committed results were made.
-                            sim={"max_sim_time_s": args.max_sim_time,
-                                 "perfect_odometry": True}, agent={"scan_matching": False})
-            rows.append({"robots": n, "seed": seed, "end_reason": m["end_reason"],
-                         "sim_time_s": m["sim_time_s"],
-                         "t90_s": m["time_to_coverage_s"]["0.90"],
-                         "t95_s": m["time_to_coverage_s"]["0.95"],
-                         "coverage": round(m["coverage"], 4),
-                         "occ_precision": round(m["map_quality"]["occ_precision"], 4),
-                         "wall_recall": round(m["map_quality"]["wall_recall"], 4),
-                         "fleet_kB": round(sum(m["bytes_sent"].values()) / 1000, 1),
-                         "realtime_factor": m["realtime_factor"]})
+            m = run_or_load(
+                args.work / f"n{n}_seed{seed}",
+                RunConfig(),
+                run={"seed": seed, "robots": [f"r{k}" for k in range(n)]},
+                # Exact odometry, as the committed results were made.
+                sim={"max_sim_time_s": args.max_sim_time, "perfect_odometry": True},
+                agent={"scan_matching": False},
+            )
+            rows.append(
+                {
+                    "robots": n,
+                    "seed": seed,
+                    "end_reason": m["end_reason"],
+                    "sim_time_s": m["sim_time_s"],
+                    "t90_s": m["time_to_coverage_s"]["0.90"],
+                    "t95_s": m["time_to_coverage_s"]["0.95"],
+                    "coverage": round(m["coverage"], 4),
+                    "occ_precision": round(m["map_quality"]["occ_precision"], 4),
+                    "wall_recall": round(m["map_quality"]["wall_recall"], 4),
+                    "fleet_kB": round(sum(m["bytes_sent"].values()) / 1000, 1),
+                    "realtime_factor": m["realtime_factor"],
+                }
+            )
             print(json.dumps(rows[-1]))
     write_csv(RESULTS / "runs.csv", rows)
     summary = {}
@@ -49,11 +58,22 @@ def main(argv: list[str] | None = None) -> int:
         t95 = [r["t95_s"] for r in rows if r["robots"] == n]
         reached = [t for t in t95 if t is not None]
         mean, sd = mean_sd(reached) if reached else (None, None)
-        summary[f"{n}_robots"] = {"t95_mean_s": mean, "t95_sd_s": sd, "reached": len(reached),
-                                  "runs": len(t95), "t95_s": t95}
-    per_seed = [a["t95_s"] / b["t95_s"] for a, b in
-                zip([r for r in rows if r["robots"] == 1], [r for r in rows if r["robots"] == 3],
-                    strict=True) if a["t95_s"] and b["t95_s"]]
+        summary[f"{n}_robots"] = {
+            "t95_mean_s": mean,
+            "t95_sd_s": sd,
+            "reached": len(reached),
+            "runs": len(t95),
+            "t95_s": t95,
+        }
+    per_seed = [
+        a["t95_s"] / b["t95_s"]
+        for a, b in zip(
+            [r for r in rows if r["robots"] == 1],
+            [r for r in rows if r["robots"] == 3],
+            strict=True,
+        )
+        if a["t95_s"] and b["t95_s"]
+    ]
     summary["speedup_per_seed"] = per_seed
     if per_seed:
         summary["speedup_mean"], summary["speedup_sd"] = mean_sd(per_seed)
