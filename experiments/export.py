@@ -28,8 +28,8 @@ def export_map(
 
     frame "own": the map's frame (the merged map's global frame, a robot's start frame);
     "world": resampled into the world frame (nearest cell), so it overlays the truth and the
-    floor plan even when the robots' starts were unknown. mode "trinary" (DESIGN.md: Cells) or
-    "scale" (occupancy probabilities that reload as the same classes).
+    floor plan even when the robots' starts were unknown. mode "trinary" (docs/concepts.md:
+    Cells) or "scale" (occupancy probabilities that reload as the same classes).
     """
     run_dir, out_yaml = Path(run_dir), Path(out_yaml)
     if frame not in FRAMES:

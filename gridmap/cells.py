@@ -14,7 +14,7 @@ OCCUPIED = 2
 
 @dataclass(frozen=True)
 class LogOddsModel:
-    """Log-odds in int16 storage, 1 unit = 1/32 log-odds (DESIGN.md: Cells).
+    """Log-odds in int16 storage, 1 unit = 1/32 log-odds (docs/concepts.md: Cells).
 
     The clamps fit int8, so int8 on the wire is lossless.
     """
@@ -145,7 +145,7 @@ LOGODDS_MODEL = CellModel(
 # Occupied from one clean hit (3); free when passes outweigh hits (a cell passed stays at 0).
 HIMM = CellModel("himm", 3, -1, 0, 15, occupied_at=3, free_at=1)
 # Reflection maps: hits and misses counted; occupied at hits / (hits + misses) >= 0.5 with at
-# least 2 observations (DESIGN.md: Cells), free below 0.5.
+# least 2 observations (docs/concepts.md: Cells), free below 0.5.
 COUNTING = CellModel("counting", 1, 0, 0, 32767, hit_misses=0, pass_misses=1)
 CELL_MODELS = {m.name: m for m in (LOGODDS_MODEL, HIMM, COUNTING)}
 

@@ -21,7 +21,8 @@ from fleetmap.gridmap.transform import Pose2, apply
 
 # Scale-mode grey levels (map_server: p = (255 - grey) / 255; occupied when p > 0.65, free
 # when p < 0.40). Each class keeps its cells' probabilities inside these bounds, so the image
-# reloads as exactly the classes of DESIGN.md's rule when read by the thresholds.
+# reloads as exactly the classes of the classify rule (docs/concepts.md: Cells) when read by
+# the thresholds.
 SCALE_OCCUPIED_THRESH, SCALE_FREE_THRESH = 0.65, 0.40
 GREY_OCCUPIED_MAX = 89  # p = 0.651
 GREY_FREE_MIN = 154  # p = 0.396

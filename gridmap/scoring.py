@@ -1,4 +1,4 @@
-"""Scoring a map against a world's truth raster (DESIGN.md: Scoring)."""
+"""Scoring a map against a world's truth raster (docs/concepts.md: Scoring)."""
 
 from __future__ import annotations
 

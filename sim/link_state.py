@@ -1,4 +1,5 @@
-"""Reachability of each robot from the base station, from true positions (DESIGN.md: Bandwidth).
+"""Reachability of each robot from the base station, from true positions (docs/concepts.md:
+Fleet bandwidth).
 
 Only the sim knows where robots truly are, so it decides each tick whether a robot's link to
 the base station holds: within range, and optionally with no wall of the truth raster between.

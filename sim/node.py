@@ -1,6 +1,6 @@
 """The sim node: the clock of the run. It publishes the clock, waits for every agent's command
 for the tick, moves the bodies, casts and sends the next tick's scans, then waits for the
-merger's done for the tick before the next clock (DESIGN.md: Time)."""
+merger's done for the tick before the next clock (docs/concepts.md: Ticks)."""
 
 from __future__ import annotations
 

@@ -2,8 +2,9 @@
 floor plans
 (ROS map_server YAML + PGM, HouseExpo and Stage PNGs with their YAML sidecars).
 
-Import rules (DESIGN.md: Worlds): pixels neither free nor occupied are obstacles, the boundary is
-sealed, and a truth cell is occupied when any source pixel in it is, so walls are >= one cell.
+Import rules (docs/running.md: Worlds): pixels neither free nor occupied are obstacles, the
+boundary is sealed, and a truth cell is occupied when any source pixel in it is, so walls are
+>= one cell.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The wheel installs under one namespace: beside a package with a top-level `agents` module, in
 a fresh virtual environment, `import fleetmap` works and `fleetmap run` runs."""
 
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -21,12 +22,24 @@ def _sh(*argv, **kwargs) -> subprocess.CompletedProcess:
     return done
 
 
+def _not_source(folder: str, names: list[str]) -> set[str]:
+    """What a copy of the checkout leaves out: caches anywhere, venvs and outputs at its root."""
+    skip = {n for n in names if n == "__pycache__" or n.endswith(".egg-info")}
+    if Path(folder) == ROOT:
+        skip |= {".git", ".venv", "venv", "build", "site", "runs"} | {
+            n for n in names if n.startswith("out")
+        }
+    return skip
+
+
 @pytest.fixture(scope="module")
 def fresh_venv(tmp_path_factory) -> Path:
     """A new venv holding the fleetmap wheel and a package named `agents` of its own; the
     dependencies come from this interpreter's site-packages (a .pth line, which runs none of
     that folder's own .pth files, so this checkout's editable install stays out)."""
     work = tmp_path_factory.mktemp("install")
+    source = work / "source"  # a copy, so the build leaves nothing in the checkout
+    shutil.copytree(ROOT, source, ignore=_not_source)
     _sh(
         sys.executable,
         "-m",
@@ -37,7 +50,7 @@ def fresh_venv(tmp_path_factory) -> Path:
         "-q",
         "-w",
         str(work / "dist"),
-        str(ROOT),
+        str(source),
         timeout=300,
     )
     wheel = next((work / "dist").glob("fleetmap-*.whl"))

@@ -1,5 +1,5 @@
 """How a robot's map goes on the wire (--encoding): which cells each delta holds and how they
-are coded. All are counted the same way (DESIGN.md: Bandwidth) and all are lossless.
+are coded. All are counted the same way (docs/concepts.md: Fleet bandwidth) and all are lossless.
 
 | name     | cells every publish period                  | coding                          |
 |----------|---------------------------------------------|---------------------------------|

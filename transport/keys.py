@@ -1,4 +1,4 @@
-"""Every key expression of a run (DESIGN.md: Wire). No other module builds keys."""
+"""Every key expression of a run (docs/concepts.md: The wire). No other module builds keys."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import re
 
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
-# Robot keys whose payloads count as fleet bandwidth, by direction (DESIGN.md: Bandwidth).
+# Robot keys whose payloads count as fleet bandwidth, by direction (docs/concepts.md:
+# Fleet bandwidth).
 FLEET_UP = ("delta", "fscan", "pose", "status", "snapshot")  # agent -> merger
 FLEET_DOWN = ("goal", "ack", "snapshot_query")  # merger -> agent (a query has no payload)
 

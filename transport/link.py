@@ -1,4 +1,4 @@
-"""The link model: one robot <-> merger link in sim time (DESIGN.md: Bandwidth).
+"""The link model: one robot <-> merger link in sim time (docs/concepts.md: Fleet bandwidth).
 
 Each sender owns one `LinkSender` per link direction. It holds a byte budget (a token bucket
 at most one second deep), seeded message loss, a fixed latency and the reachability the sim
