@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-from fleetmap.gridmap.cells import OCCUPIED, UNKNOWN
+from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
 
 
 @njit(cache=True)
@@ -130,5 +130,98 @@ def view_coverage(
             np.ascontiguousarray(rows, dtype=np.int64),
             np.ascontiguousarray(cols, dtype=np.int64),
             float(radius_cells),
+        )
+    )
+
+
+@njit(cache=True)
+def _sees(classes, r0, c0, r1, c1):
+    """Whether every cell strictly between fine cells (r0, c0) and (r1, c1) is FREE; walked from
+    the target end, where what hides a frontier (the outline around it) usually is."""
+    dr = r0 - r1
+    dc = c0 - c1
+    n = int(math.ceil(max(abs(dr), abs(dc))))
+    for s in range(1, n):
+        r = int(math.floor(r1 + 0.5 + dr * s / n))
+        c = int(math.floor(c1 + 0.5 + dc * s / n))
+        if classes[r, c] != FREE:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _nearest_view(classes, dist, factor, rows, cols, radius_coarse):
+    h, w = dist.shape
+    r_lo = max(0, rows.min() // factor - radius_coarse)
+    r_hi = min(h - 1, rows.max() // factor + radius_coarse)
+    c_lo = max(0, cols.min() // factor - radius_coarse)
+    c_hi = min(w - 1, cols.max() // factor + radius_coarse)
+    n = (r_hi - r_lo + 1) * (c_hi - c_lo + 1)
+    keys = np.empty(n, dtype=np.float64)
+    cells = np.empty((n, 2), dtype=np.int64)
+    m = 0
+    for R in range(r_lo, r_hi + 1):
+        for C in range(c_lo, c_hi + 1):
+            if np.isfinite(dist[R, C]):
+                keys[m] = dist[R, C]
+                cells[m, 0] = R
+                cells[m, 1] = C
+                m += 1
+    order = np.argsort(keys[:m], kind="mergesort")  # ties in scan order: deterministic
+    reach = radius_coarse * factor
+    for k in range(m):
+        R = cells[order[k], 0]
+        C = cells[order[k], 1]
+        r0 = R * factor + factor // 2
+        c0 = C * factor + factor // 2
+        if r0 >= classes.shape[0] or c0 >= classes.shape[1] or classes[r0, c0] != FREE:
+            continue
+        for t in range(rows.size):
+            dr = rows[t] - r0
+            dc = cols[t] - c0
+            if dr * dr + dc * dc <= reach * reach and _sees(classes, r0, c0, rows[t], cols[t]):
+                return R, C
+    return -1, -1
+
+
+def nearest_view_cell(
+    classes: np.ndarray,
+    dist: np.ndarray,
+    factor: int,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    radius_m: float,
+    res_m: float,
+    max_targets: int = 32,
+) -> tuple[int, int] | None:
+    """The coarse cell of least path cost (dist: a robot's costs on cells of factor x factor
+    fine cells, inf where it cannot go) whose centre is free and sees, within radius_m over free
+    cells only, one of the frontier cells (rows, cols) of classes; None if there is none. For a
+    frontier no path reaches (behind a gap narrower than the robot): a place to look at it from.
+    At most max_targets cells of the frontier, evenly spread, are tried."""
+    if rows.size == 0 or radius_m <= 0:
+        return None
+    step = max(1, rows.size // max_targets)
+    R, C = _nearest_view(
+        np.ascontiguousarray(classes, dtype=np.uint8),
+        np.ascontiguousarray(dist, dtype=np.float64),
+        int(factor),
+        np.ascontiguousarray(rows[::step], dtype=np.int64),
+        np.ascontiguousarray(cols[::step], dtype=np.int64),
+        int(math.ceil(radius_m / (res_m * factor))),
+    )
+    return None if R < 0 else (int(R), int(C))
+
+
+def sees_over_free(classes: np.ndarray, view_rc: tuple[int, int], cell_rc: tuple[int, int]) -> bool:
+    """Whether every cell strictly between view_rc and cell_rc is free (the rule by which
+    nearest_view_cell judges that a place sees a frontier cell)."""
+    return bool(
+        _sees(
+            np.ascontiguousarray(classes, dtype=np.uint8),
+            int(view_rc[0]),
+            int(view_rc[1]),
+            int(cell_rc[0]),
+            int(cell_rc[1]),
         )
     )

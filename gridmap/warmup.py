@@ -10,7 +10,7 @@ import numpy as np
 from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
 from fleetmap.gridmap.delta import CellPatch, apply_patch, extract_dirty, layer_grid
 from fleetmap.gridmap.frontiers import extract_frontiers, frontier_mask
-from fleetmap.gridmap.gain import GainMap, view_coverage
+from fleetmap.gridmap.gain import GainMap, nearest_view_cell, view_coverage
 from fleetmap.gridmap.grid import GridSpec, robot_grid
 from fleetmap.gridmap.matching import (
     BLOCK_REACH,
@@ -126,4 +126,5 @@ def warm_kernels() -> None:
         np.ones((3, 3, 3), bool),
     )
     view_coverage(classes, (32, 32), np.array([33]), np.array([33]), 4.0)
+    nearest_view_cell(classes, np.ones((32, 32)), 2, np.array([33]), np.array([33]), 1.0, 0.05)
     GainMap(classes, 2).gain((32, 32))

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleetmap.gridmap.frontiers import extract_frontiers
+from fleetmap.gridmap.gain import nearest_view_cell
 from fleetmap.gridmap.paths import costs_to_targets, traversal_costs
 
 
@@ -33,11 +34,14 @@ _path_pool = ThreadPoolExecutor(max_workers=PATH_THREADS, thread_name_prefix="pa
 
 @dataclass(frozen=True)
 class Candidate:
-    """Robot r's best way to reach frontier f: target point (global frame) and path cost [m]."""
+    """Robot r's best way to reach frontier f: target point (global frame) and path cost [m].
+    seen_xy: for a frontier no path reaches, the frontier's centroid, which the target looks at
+    (None when the target is on the frontier itself)."""
 
     frontier: int
     target_xy: tuple[float, float]
     cost_m: float
+    seen_xy: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -87,11 +91,15 @@ def frontier_candidates(
     robot_radius_m: float,
     inflation_m: float,
     unknown_cost: float,
+    view_radius_m: float,
 ) -> tuple[list, dict[str, list[Candidate]]]:
     """Frontier clusters of the global class map and, per robot, the reachable ones.
 
     classes : (H, W) uint8 global classes; array cell (0, 0) is lattice (i0, j0).
     robots_xy : robot positions in the global frame [m].
+    view_radius_m : a frontier no path of the robot's reaches (furniture leaves pockets behind
+        gaps narrower than a robot) is offered at the cheapest reachable place that sees it over
+        free cells within this distance; 0: never.
     Returns (frontiers, {robot: [Candidate, ...]}).
     """
     frontiers = extract_frontiers(classes, min_cells)
@@ -122,10 +130,22 @@ def frontier_candidates(
             rr, cc = f.rows // factor, f.cols // factor
             d = dist[rr, cc]
             k = int(np.argmin(d))
-            if not np.isfinite(d[k]):
-                continue
-            tx = (i0 + (cc[k] + 0.5) * factor) * res_m
-            ty = (j0 + (rr[k] + 0.5) * factor) * res_m
-            cands.append(Candidate(f_id, (float(tx), float(ty)), float(d[k] * cell_m)))
+            seen = None
+            if np.isfinite(d[k]):
+                target = (int(rr[k]), int(cc[k]))
+            else:
+                target = nearest_view_cell(
+                    classes, dist, factor, f.rows, f.cols, view_radius_m, res_m
+                )
+                if target is None:
+                    continue
+                seen = (
+                    float((i0 + f.centroid_rc[1] + 0.5) * res_m),
+                    float((j0 + f.centroid_rc[0] + 0.5) * res_m),
+                )
+            tx = (i0 + (target[1] + 0.5) * factor) * res_m
+            ty = (j0 + (target[0] + 0.5) * factor) * res_m
+            cost_m = float(dist[target] * cell_m)
+            cands.append(Candidate(f_id, (float(tx), float(ty)), cost_m, seen))
         out[robot] = cands
     return frontiers, out

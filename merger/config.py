@@ -21,6 +21,10 @@ class MergerConfig:
     hysteresis_m: float = 2.0  # bonus of a robot's current target
     gain_radius_m: float = 4.0  # sensor disc of the "gain" strategy's information gain
     passage_width_m: float = 1.2  # "rooms": openings up to this wide (doors) separate rooms
+    # A frontier no path reaches (a pocket behind furniture, past a gap narrower than a robot)
+    # is offered to a robot with no other frontier left, at the cheapest place it can reach
+    # that sees the frontier within this distance (0: never).
+    view_radius_m: float = 4.0
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
     goal_flip_limit: int = 3  # moved off a target this often: not sent back till its goal ends
     min_explore_time_s: float = 3.0  # a run is not "explored" before this sim time
@@ -62,6 +66,8 @@ class MergerConfig:
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"merger.{name} must be positive, got {getattr(self, name)!r}")
+        if not self.view_radius_m >= 0:
+            raise ValueError(f"merger.view_radius_m must be >= 0, got {self.view_radius_m!r}")
         if (
             min(
                 self.frontier_min_cells,

@@ -7,6 +7,7 @@ goals go back in each robot's own frame.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -125,6 +126,8 @@ class Merger:
         self.set_aside: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.gave_up: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.sent_from_m: dict[str, float] = {r: math.inf for r in robots}
+        # The frontier a robot's goal looks at, when the goal is a place to see it from.
+        self.looking_at: dict[str, tuple[float, float] | None] = {r: None for r in robots}
         # Known cells of a cluster's map (by anchor) when its set-asides were last lifted; see
         # _lift_set_asides.
         self.lifted_at_known: dict[str, int] = {}
@@ -228,7 +231,10 @@ class Merger:
         target = self.targets[s.robot]
         if s.state in ("unreachable", "reached") and target is not None:
             self._log_goal(s.tick, s.robot, s.goal_id, s.state, target)
-            self.set_aside[s.robot].append(target)
+            # A place a frontier was looked at from: the frontier itself is set aside too, or
+            # the next place that sees it would be offered, and the next.
+            done = [target] + ([self.looking_at[s.robot]] if self.looking_at[s.robot] else [])
+            self.set_aside[s.robot].extend(done)
             if s.state == "unreachable":
                 self.gave_up[s.robot].append(target)
             team = self.graph.cluster_of(s.robot).members  # the robots of the target's frame
@@ -237,8 +243,9 @@ class Merger:
             if (s.state == "reached" and came) or len(failed) >= UNREACHABLE_FOR_ALL:
                 for r in team:
                     if r != s.robot:
-                        self.set_aside[r].append(target)
+                        self.set_aside[r].extend(done)
             self.targets[s.robot] = None
+            self.looking_at[s.robot] = None
             self.deferred[s.robot] = []
 
     def resume_robot(self, status: Status) -> None:
@@ -384,13 +391,21 @@ class Merger:
             c.robot_radius_m,
             c.inflation_m,
             c.unknown_cost,
+            c.view_radius_m,
         )
         self.n_frontiers += len(frontiers)
+        # Frontiers a path reaches come first; a place to look at a frontier no path reaches
+        # from is offered only to a robot that has nothing else left, so it finishes the
+        # pockets behind furniture rather than walking between them while rooms wait.
+        views = {r: [x for x in found if x.seen_xy is not None] for r, found in cands.items()}
+        cands = {r: [x for x in found if x.seen_xy is None] for r, found in cands.items()}
         reachable = {r: list(x) for r, x in cands.items()}
         self._drop_set_aside(cands)
         if any(reachable.values()) and not any(cands.values()) and self._lift_set_asides(cluster):
-            cands = reachable
+            cands = {r: list(x) for r, x in reachable.items()}
             self._drop_set_aside(cands)
+        self._drop_set_aside(views)
+        cands = {r: cands[r] or views[r] for r in cands}
         res = c.resolution_m
         frontier_xy = [
             ((i0 + f.centroid_rc[1] + 0.5) * res, (j0 + f.centroid_rc[0] + 0.5) * res)
@@ -422,6 +437,14 @@ class Merger:
                     out.append((r, "goal", Goal(r, k, -1, 0.0, 0.0)))
                 continue
             cur = self.targets[r]
+            looking = self.looking_at[r]
+            if (
+                cur is not None
+                and looking is not None
+                and cand.seen_xy is not None
+                and math.dist(looking, cand.seen_xy) < c.set_aside_radius_m
+            ):
+                cand = dataclasses.replace(cand, target_xy=cur)  # the place it goes to sees it
             if cur is not None and math.dist(cur, cand.target_xy) < 0.3:
                 if self.status_goal[r] != self.goal_ids[r]:  # lost on the link: send it again
                     local = apply(invert(cluster.members[r]), *cur)
@@ -430,6 +453,7 @@ class Merger:
             if self._flip_flop(r, cur, cand.target_xy):
                 continue  # it keeps its current goal, the other one deferred
             self.targets[r] = cand.target_xy
+            self.looking_at[r] = cand.seen_xy
             self.sent_from_m[r] = math.dist(robots_xy[r], cand.target_xy)
             self._goals_issued[r] += 1
             self.goal_ids[r] = self._goals_issued[r]
@@ -443,7 +467,12 @@ class Merger:
 
     def _drop_set_aside(self, cands: dict[str, list[Candidate]]) -> None:
         for r in cands:
-            kept = [x for x in cands[r] if self._clear_of(x.target_xy, self.set_aside[r])]
+            kept = [
+                x
+                for x in cands[r]
+                if self._clear_of(x.target_xy, self.set_aside[r])
+                and (x.seen_xy is None or self._clear_of(x.seen_xy, self.set_aside[r]))
+            ]
             undeferred = [x for x in kept if self._clear_of(x.target_xy, self.deferred[r])]
             cands[r] = undeferred or kept  # a deferral only defers: alone, they count again
 
@@ -547,8 +576,9 @@ class Merger:
             c.robot_radius_m,
             c.inflation_m,
             c.unknown_cost,
+            c.view_radius_m,
         )
-        reached = {x.frontier for found in cands.values() for x in found}
+        reached = {x.frontier for found in cands.values() for x in found if x.seen_xy is None}
         reachable = sum(f.size for k, f in enumerate(frontiers) if k in reached or not robots_xy)
         return {"reachable": reachable, "unreachable": sum(f.size for f in frontiers) - reachable}
 

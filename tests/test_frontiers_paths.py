@@ -268,5 +268,6 @@ def test_a_robot_in_a_slanted_door_gets_frontier_candidates():
         robot_radius_m=0.2,
         inflation_m=0.4,
         unknown_cost=2.0,
+        view_radius_m=4.0,
     )
     assert len(frontiers) >= 2 and len(cands["r0"]) >= 2  # both ends of the door

@@ -6,9 +6,12 @@ and 3), each giving it up only after 40 s or more. A target sent to a robot stan
 set aside for that robot only: robots started together on that plan (seed 4) reached such
 targets among each other's shadows, banned them for all and ended "explored" at 0.07 coverage."""
 
+import math
+
 import numpy as np
 from test_goal_flips import FREE_LO, J0, J1, WALL_LO, corridor_delta
 
+from fleetmap.merger.assignment import Candidate
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.merger import Merger
 from fleetmap.transport.messages import Delta, PoseEstimate, Status
@@ -187,3 +190,51 @@ def test_a_frontier_no_robot_can_reach_is_counted_apart():
     assert merger.frontier_cells() == {"reachable": 0, "unreachable": 32}
     merger.on_delta(corridor_delta(3, 0.0, b_open=False, a_open=True))
     assert merger.frontier_cells() == {"reachable": J1 - J0 + 2, "unreachable": 32}
+
+
+def pocket_delta(seq: int) -> Delta:
+    """test_strategies' pocket room (a gap of 0.3 m in a row of desks) as r0's whole map."""
+    from test_strategies import pocket_map
+
+    from fleetmap.gridmap.cells import OCCUPIED, UNKNOWN
+
+    classes = pocket_map(gap_cells=6)
+    h, w = classes.shape
+    value = np.where(classes == OCCUPIED, WALL_LO, FREE_LO).astype(np.int16)
+    known = classes != UNKNOWN
+    index = np.arange(h * w, dtype=np.int64)
+    return Delta(
+        "r0",
+        seq,
+        seq,
+        (0.5, 3.45, 0.0),
+        0,
+        0,
+        w,
+        h,
+        index,
+        value.ravel(),
+        known.ravel(),
+        value_type="i2",
+    )
+
+
+def test_a_place_a_pocket_was_looked_at_from_sets_the_pocket_aside():
+    """A frontier behind a gap too narrow is offered at a place that sees it; once the robot
+    got there, the frontier is set aside, not offered again from the next place that sees it
+    (in the idle-robot-office world that walk sent one robot 890 goals)."""
+    merger = Merger(["r0"], MergerConfig(strategy="nearest"), TICK_S, {"r0": (0.0, 0.0, 0.0)})
+    merger.on_delta(pocket_delta(1))
+    merger.on_pose(PoseEstimate("r0", EVERY, (0.5, 3.45, 0.0)))
+    goals = [g for _, ch, g in merger.tick(EVERY)[0] if ch == "goal" and g.goal_id >= 0]
+    assert len(goals) == 1 and goals[0].y_m > 3.05  # on the robot's side of the desks
+    merger.on_status(Status("r0", EVERY, "driving", goals[0].goal_id))
+    merger.on_pose(PoseEstimate("r0", 2 * EVERY, (goals[0].x_m, goals[0].y_m, 0.0)))
+    merger.on_status(Status("r0", 2 * EVERY, "reached", goals[0].goal_id))
+    target, pocket = merger.set_aside["r0"]  # the place, and the frontier it looked at
+    assert math.dist(target, (goals[0].x_m, goals[0].y_m)) < 1e-9 and pocket[1] < 2.9
+    # another place that sees the same pocket is not offered either
+    other = Candidate(0, (goals[0].x_m + 1.5, goals[0].y_m + 1.0), 2.0, pocket)
+    cands = {"r0": [other]}
+    merger._drop_set_aside(cands)
+    assert cands == {"r0": []}

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from fleetmap.gridmap.gain import GainMap, view_coverage
+from fleetmap.gridmap.gain import GainMap, sees_over_free, view_coverage
 from fleetmap.gridmap.rooms import RoomMap, frontier_rooms
 from fleetmap.merger.assignment import AssignmentProblem, Candidate, frontier_candidates
 from fleetmap.merger.config import MergerConfig
@@ -179,7 +179,7 @@ def test_gain_strategy_prefers_the_view_into_the_large_unknown_and_spreads_robot
     classes = room_map()
     res = 0.05
     robots_xy = {"a": (6.0, 4.0), "b": (6.2, 4.0)}  # in the room's middle
-    frontiers, cands = frontier_candidates(classes, 0, 0, res, robots_xy, 8, 2, 0.2, 0.4, 2.0)
+    frontiers, cands = frontier_candidates(classes, 0, 0, res, robots_xy, 8, 2, 0.2, 0.4, 2.0, 4.0)
     xy = [((f.centroid_rc[1] + 0.5) * res, (f.centroid_rc[0] + 0.5) * res) for f in frontiers]
     p = AssignmentProblem(
         cands,
@@ -315,7 +315,7 @@ def test_every_builtin_strategy_gives_each_robot_a_reachable_frontier_on_a_real_
     classes[seen] = np.where(truth.occupied[seen], OCCUPIED, FREE)
     robots_xy = {f"r{k}": s for k, s in enumerate(starts)}
     frontiers, cands = frontier_candidates(
-        classes, truth.i0, truth.j0, res, robots_xy, 8, 2, 0.2, 0.4, 2.0
+        classes, truth.i0, truth.j0, res, robots_xy, 8, 2, 0.2, 0.4, 2.0, 4.0
     )
     assert len(frontiers) >= 3 and all(cands.values())
     xy = [
@@ -341,3 +341,50 @@ def test_every_builtin_strategy_gives_each_robot_a_reachable_frontier_on_a_real_
         if name == "hungarian":
             assert len({c.frontier for c in chosen.values()}) == 3
         assert all(math.isfinite(c.cost_m) for c in chosen.values())
+
+
+def pocket_map(gap_cells: int) -> np.ndarray:
+    """A 4 x 6 m room (5 cm cells) cut by a row of desks at y = 3 m with one gap of gap_cells;
+    below it only a strip seen through the gap is known, the rest of the pocket is unknown."""
+    classes = np.full((120, 80), FREE, dtype=np.uint8)
+    classes[[0, -1], :] = OCCUPIED
+    classes[:, [0, -1]] = OCCUPIED
+    classes[58:62, :] = OCCUPIED
+    gap = slice(40 - gap_cells // 2, 40 - gap_cells // 2 + gap_cells)
+    classes[58:62, gap] = FREE
+    classes[1:58, 1:-1] = UNKNOWN
+    classes[35:58, 30:50] = FREE  # what rays through the gap showed
+    return classes
+
+
+def test_a_pocket_behind_a_gap_too_narrow_is_offered_where_it_can_be_seen_from():
+    """The idle-robot-office cause: a room's floor behind desks is reached only through a gap
+    narrower than the robot. Its frontier had no path, so it was never offered and the run
+    ended "explored" with it unknown. It is offered at the cheapest reachable place from which
+    it is seen through the gap."""
+    classes = pocket_map(gap_cells=6)  # 0.3 m: no path for a 0.4 m robot
+    robots_xy = {"r0": (0.5, 3.45)}  # beside the desks: they hide the pocket from here
+    args = (classes, 0, 0, 0.05, robots_xy, 8, 2, 0.2, 0.4, 2.0)
+    frontiers, cands = frontier_candidates(*args, 0.0)
+    assert len(frontiers) >= 1 and cands == {"r0": []}  # no path, no view: nothing
+    frontiers, cands = frontier_candidates(*args, 4.0)
+    assert len(cands["r0"]) == len(frontiers)
+    for cand in cands["r0"]:
+        r, c = int(cand.target_xy[1] / 0.05), int(cand.target_xy[0] / 0.05)
+        assert r >= 62 and classes[r, c] == FREE  # on the robot's side of the desks
+        f = frontiers[cand.frontier]
+        cells = list(zip(f.rows, f.cols, strict=True))
+        assert any(sees_over_free(classes, (r, c), t) for t in cells)  # it sees the pocket
+        assert not any(sees_over_free(classes, (69, 10), t) for t in cells)  # the start did not
+        assert 0.0 < cand.cost_m < 4.0
+
+
+def test_a_frontier_with_a_path_keeps_its_own_cell_as_target():
+    classes = pocket_map(gap_cells=16)  # 0.8 m: a robot drives through
+    frontiers, cands = frontier_candidates(
+        classes, 0, 0, 0.05, {"r0": (2.0, 5.0)}, 8, 2, 0.2, 0.4, 2.0, 4.0
+    )
+    assert len(cands["r0"]) == len(frontiers) >= 1
+    for cand in cands["r0"]:
+        r, c = int(cand.target_xy[1] / 0.05), int(cand.target_xy[0] / 0.05)
+        assert r < 58 and classes[r, c] == FREE  # past the desks: at the frontier itself
