@@ -23,8 +23,9 @@ class MergerConfig:
     passage_width_m: float = 1.2  # "rooms": openings up to this wide (doors) separate rooms
     # A frontier no path reaches (a pocket behind furniture, past a gap narrower than a robot)
     # is offered to a robot with no other frontier left, at the cheapest place it can reach
-    # that sees the frontier within this distance (0: never).
-    view_radius_m: float = 4.0
+    # that sees the frontier within this distance; 0 (the default): never. Off by default: on,
+    # the default 3-robot run ends explored at 534 s instead of 164 s for +0.001 coverage.
+    view_radius_m: float = 0.0
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
     goal_flip_limit: int = 3  # moved off a target this often: not sent back till its goal ends
     min_explore_time_s: float = 3.0  # a run is not "explored" before this sim time

@@ -128,6 +128,9 @@ class Merger:
         self.sent_from_m: dict[str, float] = {r: math.inf for r in robots}
         # The frontier a robot's goal looks at, when the goal is a place to see it from.
         self.looking_at: dict[str, tuple[float, float] | None] = {r: None for r in robots}
+        # Frontiers no path reaches that a robot went to look at: never offered again (a look
+        # reveals what it can; each further one a little more, at the cost of a drive).
+        self.looked_at: list[tuple[float, float]] = []
         # Known cells of a cluster's map (by anchor) when its set-asides were last lifted; see
         # _lift_set_asides.
         self.lifted_at_known: dict[str, int] = {}
@@ -235,6 +238,8 @@ class Merger:
             # the next place that sees it would be offered, and the next.
             done = [target] + ([self.looking_at[s.robot]] if self.looking_at[s.robot] else [])
             self.set_aside[s.robot].extend(done)
+            if self.looking_at[s.robot] is not None:  # looked at once, by any robot: enough
+                self.looked_at.append(self.looking_at[s.robot])
             if s.state == "unreachable":
                 self.gave_up[s.robot].append(target)
             team = self.graph.cluster_of(s.robot).members  # the robots of the target's frame
@@ -267,6 +272,7 @@ class Merger:
         if self.goal_ids[robot] >= 0 and self.targets[robot] is not None:
             self._log_goal(k, robot, self.goal_ids[robot], "lost", self.targets[robot])
         self.targets[robot] = None
+        self.looking_at[robot] = None
         self.goal_ids[robot] = -1
         self.pending_acks[robot] = []
 
@@ -321,6 +327,7 @@ class Merger:
         for r in self.robots:
             if self.graph.cluster_of(r).anchor != anchors_before[r]:
                 self.targets[r] = None
+                self.looking_at[r] = None
                 self.set_aside[r] = []
                 self.gave_up[r] = []
                 self.taken_off[r] = []
@@ -405,6 +412,13 @@ class Merger:
             cands = {r: list(x) for r, x in reachable.items()}
             self._drop_set_aside(cands)
         self._drop_set_aside(views)
+        for r in views:  # a pocket is looked at once, by one robot
+            others = [xy for o, xy in self.looking_at.items() if o != r and xy is not None]
+            views[r] = [
+                x
+                for x in views[r]
+                if self._clear_of(x.seen_xy, self.looked_at) and self._clear_of(x.seen_xy, others)
+            ]
         cands = {r: cands[r] or views[r] for r in cands}
         res = c.resolution_m
         frontier_xy = [
@@ -433,6 +447,7 @@ class Merger:
                 if self.goal_ids[r] >= 0:  # nothing left for it: stop
                     self._log_goal(k, r, self.goal_ids[r], "stop", self.targets[r])
                     self.targets[r] = None
+                    self.looking_at[r] = None
                     self.goal_ids[r] = -1
                     out.append((r, "goal", Goal(r, k, -1, 0.0, 0.0)))
                 continue

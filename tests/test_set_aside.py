@@ -223,7 +223,8 @@ def test_a_place_a_pocket_was_looked_at_from_sets_the_pocket_aside():
     """A frontier behind a gap too narrow is offered at a place that sees it; once the robot
     got there, the frontier is set aside, not offered again from the next place that sees it
     (in the idle-robot-office world that walk sent one robot 890 goals)."""
-    merger = Merger(["r0"], MergerConfig(strategy="nearest"), TICK_S, {"r0": (0.0, 0.0, 0.0)})
+    config = MergerConfig(strategy="nearest", view_radius_m=4.0)
+    merger = Merger(["r0"], config, TICK_S, {"r0": (0.0, 0.0, 0.0)})
     merger.on_delta(pocket_delta(1))
     merger.on_pose(PoseEstimate("r0", EVERY, (0.5, 3.45, 0.0)))
     goals = [g for _, ch, g in merger.tick(EVERY)[0] if ch == "goal" and g.goal_id >= 0]
