@@ -386,20 +386,7 @@ class Merger:
         # what was ever seen, and no frontier or useful path lies out there.
         i0, j0 = fusion.grid.i0 + box[2], fusion.grid.j0 + box[0]
         classes = fusion.classes(box)
-        self._clear_robot_bodies(classes, robots_xy, i0, j0)
-        frontiers, cands = frontier_candidates(
-            classes,
-            i0,
-            j0,
-            c.resolution_m,
-            robots_xy,
-            c.frontier_min_cells,
-            c.planning_factor,
-            c.robot_radius_m,
-            c.inflation_m,
-            c.unknown_cost,
-            c.view_radius_m,
-        )
+        frontiers, cands = self._candidates(classes, i0, j0, robots_xy)
         self.n_frontiers += len(frontiers)
         # Frontiers a path reaches come first; a place to look at a frontier no path reaches
         # from is offered only to a robot that has nothing else left, so it finishes the
@@ -479,6 +466,26 @@ class Merger:
             if reachable[r] and self.goal_ids[r] < 0:
                 self.idle_with_frontier_s[r] += self.assign_every * self.tick_s
         return out, any(cands.values())
+
+    def _candidates(
+        self, classes: np.ndarray, i0: int, j0: int, robots_xy: dict[str, tuple[float, float]]
+    ) -> tuple[list, dict[str, list[Candidate]]]:
+        """Frontiers of a class map (robot bodies cleared) and each robot's candidates."""
+        c = self.config
+        self._clear_robot_bodies(classes, robots_xy, i0, j0)
+        return frontier_candidates(
+            classes,
+            i0,
+            j0,
+            c.resolution_m,
+            robots_xy,
+            c.frontier_min_cells,
+            c.planning_factor,
+            c.robot_radius_m,
+            c.inflation_m,
+            c.unknown_cost,
+            c.view_radius_m,
+        )
 
     def _drop_set_aside(self, cands: dict[str, list[Candidate]]) -> None:
         for r in cands:
@@ -579,20 +586,7 @@ class Merger:
             for r in self.robots
             if r in main and r not in self.lost and (xy := self.global_xy(r)) is not None
         }
-        self._clear_robot_bodies(classes, robots_xy, i0, j0)
-        frontiers, cands = frontier_candidates(
-            classes,
-            i0,
-            j0,
-            c.resolution_m,
-            robots_xy,
-            c.frontier_min_cells,
-            c.planning_factor,
-            c.robot_radius_m,
-            c.inflation_m,
-            c.unknown_cost,
-            c.view_radius_m,
-        )
+        frontiers, cands = self._candidates(classes, i0, j0, robots_xy)
         reached = {x.frontier for found in cands.values() for x in found if x.seen_xy is None}
         reachable = sum(f.size for k, f in enumerate(frontiers) if k in reached or not robots_xy)
         return {"reachable": reachable, "unreachable": sum(f.size for f in frontiers) - reachable}
