@@ -234,11 +234,10 @@ class Merger:
         target = self.targets[s.robot]
         if s.state in ("unreachable", "reached") and target is not None:
             self._log_goal(s.tick, s.robot, s.goal_id, s.state, target)
-            # A place a frontier was looked at from: the frontier itself is set aside too, or
-            # the next place that sees it would be offered, and the next.
-            done = [target] + ([self.looking_at[s.robot]] if self.looking_at[s.robot] else [])
-            self.set_aside[s.robot].extend(done)
-            if self.looking_at[s.robot] is not None:  # looked at once, by any robot: enough
+            self.set_aside[s.robot].append(target)
+            # A frontier looked at from a place is not offered again from the next place that
+            # sees it: once, by any robot, is enough.
+            if self.looking_at[s.robot] is not None:
                 self.looked_at.append(self.looking_at[s.robot])
             if s.state == "unreachable":
                 self.gave_up[s.robot].append(target)
@@ -248,7 +247,7 @@ class Merger:
             if (s.state == "reached" and came) or len(failed) >= UNREACHABLE_FOR_ALL:
                 for r in team:
                     if r != s.robot:
-                        self.set_aside[r].extend(done)
+                        self.set_aside[r].append(target)
             self.targets[s.robot] = None
             self.looking_at[s.robot] = None
             self.deferred[s.robot] = []
@@ -489,12 +488,7 @@ class Merger:
 
     def _drop_set_aside(self, cands: dict[str, list[Candidate]]) -> None:
         for r in cands:
-            kept = [
-                x
-                for x in cands[r]
-                if self._clear_of(x.target_xy, self.set_aside[r])
-                and (x.seen_xy is None or self._clear_of(x.seen_xy, self.set_aside[r]))
-            ]
+            kept = [x for x in cands[r] if self._clear_of(x.target_xy, self.set_aside[r])]
             undeferred = [x for x in kept if self._clear_of(x.target_xy, self.deferred[r])]
             cands[r] = undeferred or kept  # a deferral only defers: alone, they count again
 

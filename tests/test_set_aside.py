@@ -6,12 +6,10 @@ and 3), each giving it up only after 40 s or more. A target sent to a robot stan
 set aside for that robot only: robots started together on that plan (seed 4) reached such
 targets among each other's shadows, banned them for all and ended "explored" at 0.07 coverage."""
 
-import math
-
 import numpy as np
+import pytest
 from test_goal_flips import FREE_LO, J0, J1, WALL_LO, corridor_delta
 
-from fleetmap.merger.assignment import Candidate
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.merger import Merger
 from fleetmap.transport.messages import Delta, PoseEstimate, Status
@@ -232,10 +230,12 @@ def test_a_place_a_pocket_was_looked_at_from_sets_the_pocket_aside():
     merger.on_status(Status("r0", EVERY, "driving", goals[0].goal_id))
     merger.on_pose(PoseEstimate("r0", 2 * EVERY, (goals[0].x_m, goals[0].y_m, 0.0)))
     merger.on_status(Status("r0", 2 * EVERY, "reached", goals[0].goal_id))
-    target, pocket = merger.set_aside["r0"]  # the place, and the frontier it looked at
-    assert math.dist(target, (goals[0].x_m, goals[0].y_m)) < 1e-9 and pocket[1] < 2.9
-    # another place that sees the same pocket is not offered either
-    other = Candidate(0, (goals[0].x_m + 1.5, goals[0].y_m + 1.0), 2.0, pocket)
-    cands = {"r0": [other]}
-    merger._drop_set_aside(cands)
-    assert cands == {"r0": []}
+    assert merger.set_aside["r0"] == [pytest.approx((goals[0].x_m, goals[0].y_m))]
+    (pocket,) = merger.looked_at  # the frontier it looked at, beyond the desks
+    assert pocket[1] < 2.9
+    # not offered again from another place, such as the one nearest the room's other side
+    # (the map did not change: the test's robot has no lidar)
+    for k in range(3, 8):
+        merger.on_pose(PoseEstimate("r0", k * EVERY, (3.5, 3.45, 0.0)))
+        out = merger.tick(k * EVERY)[0]
+        assert [g for _, ch, g in out if ch == "goal" and g.goal_id >= 0] == []
