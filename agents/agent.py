@@ -23,6 +23,7 @@ from fleetmap.agents.navigation import (
 )
 from fleetmap.agents.publishing import SNAPSHOT_CHUNK_CELLS, DeltaPublisher
 from fleetmap.gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
+from fleetmap.gridmap.delta import CellPatch, copy_cells, restore_cells
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.paths import obstacle_distance_m
 from fleetmap.gridmap.raycast import ScanIntegrator
@@ -131,6 +132,7 @@ class Agent:
         # Link awareness: where the link last held, and since when it is down.
         self.return_after = round(link.return_after_s / tick_s) if link.return_after_s else 0
         self.repeat_status = link.loss > 0  # a lost status is repaired by sending it again
+        self.drive_home_to_drain = link.constrained
         self.hold_pending_cells = link.hold_pending_cells
         self.hold_ticks = round(link.hold_max_s / tick_s)
         self._hold_since = 0
@@ -175,12 +177,18 @@ class Agent:
         self.link_up = state.reachable
 
     def start_drain(self) -> None:
-        """Exploration is over: stop mapping and drive home (the start, where the link held at
-        the outset), which also clears corridors for teammates still driving back into reach."""
+        """Exploration is over: stop mapping, and deliver what is pending. On a constrained
+        link drive home (the start, where the link held at the outset), which also clears
+        corridors for teammates still driving back into reach; on a perfect one stand (the
+        flush takes a publish period)."""
         self.draining = True
         self.returning = self.holding = False
-        self.goal = _GoalState(goal_id=-1, xy=self._home[:2])
-        self.state = "driving"
+        if self.drive_home_to_drain:
+            self.goal = _GoalState(goal_id=-1, xy=self._home[:2])
+            self.state = "driving"
+        else:
+            self.goal = _GoalState()
+            self.state = "idle"
 
     @property
     def pending_cells(self) -> int:
@@ -190,6 +198,39 @@ class Agent:
     @property
     def next_seq(self) -> int:
         return self.publisher.next_seq
+
+    def resume(
+        self, patches: list[CellPatch], pose: Pose2, odometry: Pose2 | None, next_seq: int
+    ) -> None:
+        """Take the robot up after its agent crashed: its map is the merger's copy (patches,
+        exact), its pose the last the merger had, at odometry reading odometry (None:
+        unknown); its deltas go on from next_seq. Nothing is pending: the merger holds it all.
+        It is idle, with no goal, until the merger assigns one."""
+        grid = robot_grid(
+            GridSpec(self.config.resolution_m),
+            misses=self.model.has_misses,
+            sent=self.config.value_step > 1,
+        )
+        restore_cells(grid, patches, self.config.value_step)
+        self.grid = grid
+        self.publisher.next_seq = next_seq
+        self.publisher.in_flight.clear()
+        self.slam.resume(pose, odometry, copy_cells(grid))
+        if odometry is not None:
+            self._last_odometry = odometry
+        self._link_trail.clear()
+        self._link_trail.append((0, pose))
+        self.reenter()
+
+    def reenter(self) -> None:
+        """The robot is in the run again (after a crash, or a freeze that outlasted its
+        lease): whatever it was sent may be lost, so it is idle, with no goal, and says so;
+        what it sent and was not acknowledged goes again."""
+        self.goal = _GoalState()
+        self.state = "idle"
+        self._last_status = None
+        self.returning = self.holding = False
+        self.publisher.resend_all(self.grid)
 
     def snapshot(self, tick: int, chunk_cells: int = SNAPSHOT_CHUNK_CELLS) -> list[Delta]:
         """The whole grid for a restarted merger (DeltaPublisher.snapshot)."""

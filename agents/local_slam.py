@@ -80,6 +80,26 @@ class LocalSlam:
         # pose from before it, which is the pose until that tick's update.
         self._ahead: tuple[int, bool, Grid | None] | None = None
         self._pose_before_ahead: Pose2 = IDENTITY
+        # A robot resumed from the merger's copy of its map: that map, fixed in the own frame
+        # under the submaps since (no scans of it are left to place again).
+        self.base: Grid | None = None
+        self._odometry_unknown = False  # resumed without the odometry of its pose
+
+    def resume(self, pose: Pose2, odometry: Pose2 | None, grid: Grid) -> None:
+        """Take the robot up at pose in its own frame over grid, the map it resumes from;
+        odometry: the reading at pose (None: unknown, the next one is taken as at pose)."""
+        self.local_pose, self.correction = pose, IDENTITY
+        self.last_odometry = odometry if odometry is not None else IDENTITY
+        self._odometry_unknown = odometry is None
+        self.base = grid
+        self.loop_closer = None
+        self.submaps, self.anchors = [], []
+        self._node_local, self._mapped_at = [], []
+        self._ahead = None
+        if isinstance(self.matcher, ScanMatcher):
+            self.matcher.seed(grid)
+        elif self.matcher is not None:
+            self.matcher.rebuild([], [], np.zeros(0), 1.0)
 
     @property
     def pose(self) -> Pose2:
@@ -118,6 +138,8 @@ class LocalSlam:
         return self._advance(scan, odom, add_to_graph)
 
     def _advance(self, scan: Scan | None, odom: Pose2, add_to_graph: bool) -> Grid | None:
+        if self._odometry_unknown:
+            self.last_odometry, self._odometry_unknown = odom, False
         if scan is not None and self.matcher is not None:
             predicted = compose(self.local_pose, compose(invert(self.last_odometry), odom))
             self.local_pose, matched = self.matcher.match(
@@ -215,10 +237,11 @@ class LocalSlam:
         return [self.loop_closer.poses[a] for a in self.anchors]
 
     def _rebuild_map(self) -> Grid:
-        """The map of every submap at its corrected pose."""
+        """The map of every submap at its corrected pose (over the map it resumed from)."""
+        base = [] if self.base is None else [self.base]
         return render(
-            self.submaps,
-            self.submap_poses(),
+            base + self.submaps,
+            [IDENTITY] * len(base) + self.submap_poses(),
             GridSpec(self.config.resolution_m),
             self.model,
             self.sent,

@@ -7,6 +7,7 @@ import logging
 import os
 import signal
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +15,10 @@ import numpy as np
 from fleetmap.agents.agent import Agent
 from fleetmap.agents.config import AgentConfig
 from fleetmap.gridmap.cells import cell_model
+from fleetmap.gridmap.delta import CellPatch
 from fleetmap.gridmap.mapio import save_cells, write_ros_map
 from fleetmap.gridmap.warmup import warm_kernels
-from fleetmap.transport.accounting import BadMessages
+from fleetmap.transport.accounting import BadMessages, add_facts
 from fleetmap.transport.bus import Bus
 from fleetmap.transport.codec import DecodeError
 from fleetmap.transport.encodings import encoding
@@ -25,8 +27,11 @@ from fleetmap.transport.link import PERFECT_LINK, UP, Budget, LinkConfig, LinkSe
 from fleetmap.transport.messages import (
     Ack,
     Clock,
+    Entry,
+    EntryAsk,
     Goal,
     LinkState,
+    ResumeChunk,
     Scan,
     SnapshotChunk,
     Status,
@@ -51,8 +56,12 @@ def run_agent(
     scan_every_ticks: int,
     link: LinkConfig = PERFECT_LINK,
     network: NetworkSettings = OPEN,
+    resume: bool = False,
 ) -> int:
-    """Run one robot until the sim ends the run (or disappears)."""
+    """Run one robot until the sim ends the run (or disappears). resume: its agent crashed
+    earlier in the run, and this one takes the robot up from the merger's copy of its map and
+    its last pose (as run.faults ROBOT@T+DOWN asks, or a robot restarted by hand); a robot that
+    run.joins plans enters at its time."""
     if robot_id not in run.robots:
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
     warm_kernels()  # before it reports ready, not in its first ticks
@@ -83,9 +92,15 @@ def run_agent(
         pending = [0]
         crash_at = run.crash_times().get(robot_id)
         crash_k = None if crash_at is None else crash_tick(crash_at, tick_s)
-        crashed = _loop(bus, keys, agent, uplink, scan_every_ticks, bad, record, pending, crash_k)
-        _write_outputs(Path(run.out_dir), agent, uplink, bus, bad, pending[0])
+        late = robot_id in run.join_times()
+        start = _enter(bus, keys, agent, adopt_map=True) if resume or late else _Place(0, 0, 0)
+        crashed = _loop(
+            bus, keys, agent, uplink, scan_every_ticks, bad, record, pending, crash_k, start
+        )
+        _write_outputs(Path(run.out_dir), agent, uplink, bus, bad, pending[0], resume)
         if crashed and crash_k is not None:
+            if robot_id in run.return_times():
+                _keep_as_crashed(Path(run.out_dir), robot_id)
             _crash(robot_id, crash_k)
     finally:
         bus.close()
@@ -111,25 +126,29 @@ def _loop(
     record: Path | None,
     pending: list[int],
     crash_k: int | None,
+    start: _Place,
 ) -> bool:
     """Step on the sim's clock until the run ends, or until tick crash_k is in hand (then
     True, before the tick is done: the sim and the merger wait for it until the robot's
     liveliness token goes, so every run drops the robot at that same tick); pending[0] is what
     the last tick marker reported (acks arriving after it, in any order, do not change the
-    outputs)."""
+    outputs). start: the tick it enters the run at, and the message counts there.
+
+    A clock ahead of the next tick means the run went on without this robot (it was dropped:
+    frozen longer than its lease): it enters again, keeping its own map and pose."""
     rid = agent.robot_id
     clocks: dict[int, Clock] = {}
     scans: dict[int, Scan] = {}
     links: dict[int, LinkState] | None = {} if uplink.config.has_reachability else None
     capped = uplink.config.constrained
-    received = 0  # merger -> this robot messages
-    sent = 0  # this robot -> merger fleet messages
+    received = start.received  # merger -> this robot messages
+    sent = start.sent  # this robot -> merger fleet messages
     odom = (0.0, 0.0, 0.0)
-    k = 0
+    k = start.tick
     while True:
         ev = bus.next_event()
         if ev is not None:
-            if ev.kind == "left" and ev.key == "sim":
+            if ev.kind == "left" and ev.key == "sim" and _sim_gone(bus):
                 return False
             if ev.kind == "query":
                 # Between ticks, so the grid, the counts and the marker agree: tick k - 1 done.
@@ -143,7 +162,17 @@ def _loop(
                     clock = Clock.decode(ev.payload)
                     if clock.end:
                         return False
-                    clocks[clock.tick] = clock
+                    # In lock step the sim ticks on only once this robot's command of tick k is
+                    # in: a later clock means the run went on without it.
+                    if clock.tick > k:
+                        log.warning("agent %s: the run is at tick %d, past %d", rid, clock.tick, k)
+                        place = _enter(bus, keys, agent, adopt_map=False)
+                        k, sent, received = place.tick, place.sent, place.received
+                        agent.reenter()
+                        _forget_before(k, clocks, scans, links)
+                        continue
+                    if clock.tick >= k:
+                        clocks[clock.tick] = clock
                 elif ev.key.endswith("/scan"):
                     scan = Scan.decode(ev.payload)
                     scans[scan.tick] = scan
@@ -194,6 +223,115 @@ def _loop(
             k += 1
 
 
+@dataclass(frozen=True)
+class _Place:
+    """Where a robot enters the run: the tick, and the fleet messages it has sent to the
+    merger and received from it, as the merger counts them."""
+
+    tick: int
+    sent: int
+    received: int
+
+
+ENTRY_TRIES = 5
+ENTRY_TIMEOUT_S = 30.0  # per query
+
+
+def _enter(bus: Bus, keys: Keys, agent: Agent, adopt_map: bool) -> _Place:
+    """Enter the run after tick 0: ask the merger for its copy of the robot's map and its
+    counts (adopt_map: the map and pose become the robot's), then the sim for the tick to
+    enter at (and the odometry reading of that pose). RuntimeError if either never answers."""
+    rid = agent.robot_id
+    chunks = _ask(bus, keys.robot(rid, "resume"), None, ResumeChunk.decode, _whole_resume)
+    head = chunks[0]
+    ask = EntryAsk(rid, head.pose_tick if adopt_map else -1)
+    (entry,) = _ask(bus, keys.robot(rid, "enter"), ask.encode(), Entry.decode, _one_entry)
+    if adopt_map:
+        patches = [
+            CellPatch(
+                c.delta.i_min,
+                c.delta.j_min,
+                c.delta.width,
+                c.delta.height,
+                c.delta.index,
+                c.delta.value.astype(np.int16),
+                c.delta.known,
+                c.delta.misses,
+            )
+            for c in chunks
+        ]
+        pose = head.pose if head.pose_tick >= 0 else agent.pose
+        agent.resume(patches, pose, entry.odom if head.pose_tick >= 0 else None, head.next_seq)
+    log.info(
+        "agent %s: enters at tick %d from %d cells of the merger's (pose of tick %d)",
+        rid,
+        entry.tick,
+        sum(c.delta.index.size for c in chunks),
+        head.pose_tick,
+    )
+    return _Place(entry.tick, head.received, head.sent)
+
+
+def _ask(bus: Bus, key: str, payload: bytes | None, decode, whole) -> list:
+    """The replies to a query on key, decoded, once whole(replies) says "" (else why not),
+    asked up to ENTRY_TRIES times."""
+    why = "no reply"
+    for _ in range(ENTRY_TRIES):
+        replies = []
+        for raw in bus.query(key, ENTRY_TIMEOUT_S, payload):
+            try:
+                replies.append(decode(raw))
+            except DecodeError as e:
+                log.warning("%s: a bad reply: %s", key, e)
+        why = whole(replies)
+        if not why:
+            return replies
+        log.warning("%s: %s; asking again", key, why)
+        time.sleep(1.0)
+    raise RuntimeError(f"{key}: {why} after {ENTRY_TRIES} tries")
+
+
+def _whole_resume(chunks: list[ResumeChunk]) -> str:
+    if not chunks:
+        return "no reply (is the merger running?)"
+    chunks.sort(key=lambda c: c.chunk)
+    head = chunks[0]
+    if [c.chunk for c in chunks] != list(range(head.chunks)):
+        return f"{len(chunks)} chunks of {head.chunks}"
+    if any(
+        (c.pose_tick, c.next_seq, c.sent) != (head.pose_tick, head.next_seq, head.sent)
+        for c in chunks
+    ):
+        return "chunks of different replies"
+    return ""
+
+
+def _one_entry(entries: list[Entry]) -> str:
+    return "" if len(entries) == 1 else f"{len(entries)} replies, not one (is the sim running?)"
+
+
+SIM_GONE_GRACE_S = 10.0  # wall time the sim's token may take to come back
+
+
+def _sim_gone(bus: Bus) -> bool:
+    """Whether the sim is gone for good. Its token also goes when this node's own session was
+    cut (a freeze longer than the lease): then it comes back once the session reconnects."""
+    deadline = time.monotonic() + SIM_GONE_GRACE_S
+    while time.monotonic() < deadline:
+        if "sim" in bus.alive_nodes(timeout_s=1.0):
+            return False
+        time.sleep(0.2)
+    return True
+
+
+def _forget_before(k: int, *held: dict | None) -> None:
+    """Drop what was held for ticks before k (a robot that entered again at k)."""
+    for d in held:
+        if d is not None:
+            for t in [t for t in d if t < k]:
+                del d[t]
+
+
 def _answer_snapshot(bus: Bus, query, agent: Agent, marker: TickMarker, received: int) -> None:
     """Reply to a snapshot query with the whole grid in chunks; the replies are fleet bytes
     on the snapshot channel (they bypass the link model: a restart is a recovery path)."""
@@ -229,8 +367,16 @@ def _tick_ready(
 
 
 def _write_outputs(
-    out: Path, agent: Agent, uplink: LinkSender, bus: Bus, bad: BadMessages, pending_cells: int
+    out: Path,
+    agent: Agent,
+    uplink: LinkSender,
+    bus: Bus,
+    bad: BadMessages,
+    pending_cells: int,
+    resumed: bool = False,
 ) -> None:
+    """The robot's map, cells, trajectory and facts. An agent that resumed after a crash adds
+    its crashed self's counts and trajectory (nodes/<id>_crashed.json, ..._crashed.npy)."""
     (out / "robots").mkdir(parents=True, exist_ok=True)
     (out / "nodes").mkdir(parents=True, exist_ok=True)
     g = agent.grid
@@ -257,5 +403,19 @@ def _write_outputs(
         "cpu_s": time.process_time(),
     }
     save_cells(out / "robots" / f"{agent.robot_id}_cells.npz", {agent.robot_id: g})
-    np.save(out / "nodes" / f"{agent.robot_id}_trajectory.npy", np.asarray(agent.trajectory))
-    (out / "nodes" / f"{agent.robot_id}.json").write_text(json.dumps(facts, indent=1))
+    nodes, rid = out / "nodes", agent.robot_id
+    trajectory = np.asarray(agent.trajectory).reshape(-1, 4)
+    if resumed and (nodes / f"{rid}_crashed.json").exists():
+        before = json.loads((nodes / f"{rid}_crashed.json").read_text())
+        facts = add_facts(before, facts, state_facts=("final_state", "pending_cells"))
+        earlier = np.load(nodes / f"{rid}_trajectory_crashed.npy").reshape(-1, 4)
+        trajectory = np.concatenate([earlier, trajectory])
+    np.save(nodes / f"{rid}_trajectory.npy", trajectory)
+    (nodes / f"{rid}.json").write_text(json.dumps(facts, indent=1))
+
+
+def _keep_as_crashed(out: Path, robot_id: str) -> None:
+    """A crashing agent's facts and trajectory, kept for the agent that resumes it."""
+    nodes = out / "nodes"
+    (nodes / f"{robot_id}.json").replace(nodes / f"{robot_id}_crashed.json")
+    (nodes / f"{robot_id}_trajectory.npy").replace(nodes / f"{robot_id}_trajectory_crashed.npy")

@@ -16,7 +16,7 @@ from fleetmap.gridmap.delta import (
     count_dirty,
     extract_dirty,
     mark_dirty,
-    patch_from_cells,
+    whole_grid_patches,
 )
 from fleetmap.gridmap.grid import NEVER_SENT, Grid, nonzero_box
 from fleetmap.gridmap.transform import Pose2
@@ -150,14 +150,10 @@ class DeltaPublisher:
         row, if a row holds more), all with one new seq, so every later delta overrides them.
         An empty grid gives one empty chunk. What is dirty or in flight stays so: the next
         deltas and resends carry it as before."""
-        g = grid
-        misses = g.arrays.get("misses")
-        rows, cols = np.nonzero((g["known"] > 0) | (g["value"] != 0))
         seq = self.next_seq
         self.next_seq += 1
-
-        def delta(p: CellPatch) -> Delta:
-            return Delta(
+        return [
+            Delta(
                 self.robot_id,
                 seq,
                 tick,
@@ -172,34 +168,8 @@ class DeltaPublisher:
                 self._wire_value_type,
                 p.misses,
             )
-
-        if rows.size == 0:
-            empty = np.zeros(0, np.int64)
-            return [
-                delta(
-                    CellPatch(
-                        g.i0,
-                        g.j0,
-                        1,
-                        1,
-                        empty,
-                        empty.astype(np.int16),
-                        empty.astype(bool),
-                        None if misses is None else empty.astype(np.int16),
-                    )
-                )
-            ]
-        # Chunk boundaries at row starts, so no row is split (rows come sorted).
-        starts = np.searchsorted(rows, np.arange(int(rows[-1]) + 2), side="left")
-        out, a = [], 0
-        while a < rows.size:
-            last_row = int(np.searchsorted(starts, a + chunk_cells, side="right")) - 1
-            b = max(int(starts[last_row]), int(starts[rows[a] + 1]))  # at least one row
-            out.append(
-                delta(patch_from_cells(g, rows[a:b], cols[a:b], g["value"], g["known"], misses))
-            )
-            a = b
-        return out
+            for p in whole_grid_patches(grid, chunk_cells)
+        ]
 
     @property
     def _wire_value_type(self) -> str:
@@ -239,6 +209,12 @@ class DeltaPublisher:
         if f is not None:
             self._redirty(grid, f.i, f.j)
         self.next_seq = delta.seq
+
+    def resend_all(self, grid: Grid) -> None:
+        """Every unacknowledged cell goes out again in the next delta."""
+        for f in self.in_flight.values():
+            self._redirty(grid, f.i, f.j)
+        self.in_flight.clear()
 
     def resend_expired(self, grid: Grid, tick: int) -> None:
         """Cells of deltas not acknowledged in time go out again in the next delta."""

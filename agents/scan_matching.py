@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.matching import (
     PointsField,
     correlative_search,
@@ -108,6 +108,25 @@ class ScanMatcher:
         for pose, r in zip(poses, ranges, strict=True):
             if self._moved_enough(pose):
                 self.insert(pose, r, angles_rad, max_range_m, no_return_m)
+
+    def seed(self, grid: Grid) -> None:
+        """Start the reference map over from a map without its scans (a robot resuming from
+        the merger's copy of its map): its cells, each occupied one a wall hit at its
+        centre."""
+        self._start_reference()
+        g = self.reference
+        h, w = grid.shape
+        if not (h and w):
+            return
+        g.ensure(grid.i0, grid.j0, grid.i0 + w - 1, grid.j0 + h - 1)
+        r, c = grid.j0 - g.j0, grid.i0 - g.i0
+        window = np.s_[r : r + h, c : c + w]
+        g["value"][window] = grid["value"]
+        g["known"][window] = grid["known"]
+        walls = (grid["known"] > 0) & (grid["value"] > 0)
+        g["hits"][window] = walls
+        g["sum_x"][window] = np.where(walls, 0.5, 0.0)
+        g["sum_y"][window] = np.where(walls, 0.5, 0.0)
 
     def match(
         self,

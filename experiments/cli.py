@@ -278,6 +278,12 @@ def _build_parser() -> argparse.ArgumentParser:
             )
         if role == "agent":
             node.add_argument("--id", required=True, help="robot id")
+            node.add_argument(
+                "--resume",
+                action="store_true",
+                help="its agent crashed earlier in the run: take the robot up "
+                "from the merger's copy of its map and its last pose",
+            )
         if role == "merger":
             node.add_argument(
                 "--restart",
@@ -669,7 +675,14 @@ def _cmd_agent(args) -> int:
 
     c = _node_config(args)
     return run_agent(
-        c.run, c.agent, args.id, c.sim.tick_s, c.sim.scan_every_ticks, c.link, c.network
+        c.run,
+        c.agent,
+        args.id,
+        c.sim.tick_s,
+        c.sim.scan_every_ticks,
+        c.link,
+        c.network,
+        resume=args.resume,
     )
 
 

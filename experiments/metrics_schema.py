@@ -88,6 +88,12 @@ METRICS_SCHEMA: dict[str, tuple[str, str, str]] = {
         "s",
         "robots whose agent went, with the sim time the merger dropped them",
     ),
+    "robots_entered": (
+        "object by robot: lists",
+        "s",
+        "robots that entered after the start (run.joins, an agent back after a crash "
+        "or after a freeze longer than its lease), with the sim times they entered at",
+    ),
     "robots_without_outputs": (
         "list of strings",
         "",

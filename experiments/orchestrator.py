@@ -186,23 +186,31 @@ def run_nodes(
             _wait_for_port(config.run.hub, procs["sim"])
         # Nodes whose SIGKILL is no failure: the merger's first process if run.faults crashes
         # it, and every agent (a robot lost, planned or not: the run goes on without it).
-        may_die = set(config.run.robots) | {CRASHED_MERGER}
-        restart = (
-            (
+        may_die = (
+            set(config.run.robots)
+            | {CRASHED_MERGER}
+            | {f"{r}-crashed" for r in config.run.return_times()}
+        )
+        # Nodes run.faults crashes and that are started again: (name of the crashed process,
+        # how to start it again).
+        restarts: dict[str, tuple[str, Callable[[], Node]]] = {}
+        if config.run.merger_crash_time() is not None:
+            restarts["merger"] = (
+                CRASHED_MERGER,
                 lambda: _spawn(
                     launcher,
                     "merger",
                     config_path,
                     out,
                     ["--restart", *watched],
-                    name="merger-restarted",
-                )
+                    "merger-restarted",
+                ),
             )
-            if config.run.merger_crash_time() is not None
-            else None
-        )
+        for r in config.run.return_times():
+            if r in procs:
+                restarts[r] = (f"{r}-crashed", _agent_restart(launcher, config_path, out, r))
         _monitor_until_sim_exits(
-            config, monitor, procs, progress, may_die, end_s, recorder, restart
+            config, monitor, procs, progress, may_die, end_s, recorder, restarts
         )
         _wait_all(procs, SHUTDOWN_GRACE_S, may_die)
     finally:
@@ -249,6 +257,13 @@ def _spawn(
     )
 
 
+def _agent_restart(launcher: Launcher, config_path: Path, out: Path, robot: str):
+    """How to start robot's agent again after its crash (it resumes from the merger)."""
+    return lambda: _spawn(
+        launcher, "agent", config_path, out, ["--id", robot, "--resume"], f"{robot}-restarted"
+    )
+
+
 def _follows_maps(monitor: Monitor | None, progress: bool, recorder: Recorder | None) -> bool:
     """Whether the orchestrator reads the merger's map stream: to score it against the truth,
     to show progress, or to record it."""
@@ -278,8 +293,10 @@ def _monitor_until_sim_exits(
     may_die: set[str],
     end_s: float | None = None,
     recorder: Recorder | None = None,
-    restart_merger: Callable[[], Node] | None = None,
+    restarts: dict[str, tuple[str, Callable[[], Node]]] | None = None,
 ) -> None:
+    """Follow the run until the sim exits and the map stream is read out; restarts: nodes
+    run.faults crashes that are started again, {name: (the crashed process's name, start)}."""
     keys = Keys(config.run.run_id)
     bus = Bus(keys, MONITOR, config.run.hub, network=config.network)
     tick_s = config.sim.tick_s
@@ -297,15 +314,11 @@ def _monitor_until_sim_exits(
         last_print = 0.0
         lost: set[str] = set()
         while procs["sim"].poll() is None or not stream.read_out(procs["merger"]):
-            merger = procs["merger"]
-            if (
-                restart_merger is not None
-                and CRASHED_MERGER not in procs
-                and merger.poll() == -signal.SIGKILL
-            ):  # the crash run.faults asked for
-                procs[CRASHED_MERGER] = merger
-                procs["merger"] = restart_merger()
-                log.info("the merger crashed as asked; started it again")
+            for name, (crashed, start_again) in (restarts or {}).items():
+                if crashed not in procs and procs[name].poll() == -signal.SIGKILL:
+                    procs[crashed] = procs[name]  # the crash run.faults asked for
+                    procs[name] = start_again()
+                    log.info("%s crashed as asked; started it again", name)
             for name, p in procs.items():
                 if p.poll() is None:
                     continue

@@ -120,6 +120,12 @@ def write_outputs(
         "robots_lost": {
             r: round(k * config.sim.tick_s, 3) for r, k in merger_facts["robots_lost"].items()
         },
+        # Robots that entered after the start (run.joins, a return after a crash or a freeze),
+        # with the sim times they entered at.
+        "robots_entered": {
+            r: [round(k * config.sim.tick_s, 3) for k in ticks]
+            for r, ticks in merger_facts.get("robots_entered", {}).items()
+        },
         # Robots whose agent ended without writing its facts (an unplanned crash).
         "robots_without_outputs": [r for r in robots if agent_facts[r] is None],
         # A merger that run.faults crashed, started again: when, and what it rebuilt its

@@ -137,6 +137,65 @@ def box_patch(grid: Grid, r0: int, r1: int, c0: int, c1: int) -> CellPatch:
     )
 
 
+def whole_grid_patches(grid: Grid, chunk_cells: int) -> list[CellPatch]:
+    """Every cell of grid ever set (known, or a value), exact, in patches of whole rows of the
+    grid's window, each at most chunk_cells cells (or one row, if a row holds more). An empty
+    grid gives one empty patch. A snapshot for a restarted merger, or the merger's copy of a
+    map for a restarted robot."""
+    misses = grid.arrays.get("misses")
+    rows, cols = np.nonzero((grid["known"] > 0) | (grid["value"] != 0))
+    if rows.size == 0:
+        empty = np.zeros(0, np.int64)
+        return [
+            CellPatch(
+                grid.i0,
+                grid.j0,
+                1,
+                1,
+                empty,
+                empty.astype(np.int16),
+                empty.astype(bool),
+                None if misses is None else empty.astype(np.int16),
+            )
+        ]
+    # Chunk boundaries at row starts, so no row is split (rows come sorted).
+    starts = np.searchsorted(rows, np.arange(int(rows[-1]) + 2), side="left")
+    out, a = [], 0
+    while a < rows.size:
+        last_row = int(np.searchsorted(starts, a + chunk_cells, side="right")) - 1
+        b = max(int(starts[last_row]), int(starts[rows[a] + 1]))  # at least one row
+        out.append(
+            patch_from_cells(grid, rows[a:b], cols[a:b], grid["value"], grid["known"], misses)
+        )
+        a = b
+    return out
+
+
+def restore_cells(grid: Grid, patches: list[CellPatch], value_step: int = 1) -> None:
+    """Write exact patches into a robot grid (gridmap.grid.robot_grid): their values, known
+    flags (and misses), none of them dirty; with a "sent" channel, each cell's value as it
+    went out in steps of value_step (they came from the merger, which holds them)."""
+    for p in patches:
+        box = p.cells_box()
+        if box is None:
+            continue
+        grid.ensure(box[0], box[1], box[2] - 1, box[3] - 1)
+        r, c = grid.to_index(*p.lattice_cells())
+        grid["value"][r, c] = p.value
+        grid["known"][r, c] = p.known
+        if p.misses is not None and "misses" in grid.arrays:
+            grid["misses"][r, c] = p.misses
+        if "sent" in grid.arrays:
+            grid["sent"][r, c] = np.round(p.value / value_step).astype(np.int16)
+
+
+def copy_cells(grid: Grid) -> Grid:
+    """A copy of grid with its own arrays."""
+    return Grid.of_arrays(
+        grid.spec, grid.i0, grid.j0, **{k: a.copy() for k, a in grid.arrays.items()}
+    )
+
+
 def mark_dirty(grid: Grid, i: np.ndarray, j: np.ndarray) -> None:
     """Mark lattice cells dirty again (their delta was not acknowledged)."""
     r, c = grid.to_index(i, j)

@@ -149,7 +149,11 @@ class Merger:
         self.strategy = make_strategy(config.strategy, config)
         self.assign_compute_s = 0.0  # wall time in assignment (a compute-time figure)
         self.rounds_without_frontier = 0
-        self.lost: dict[str, int] = {}  # robots gone, with the tick they went at
+        self.lost: dict[str, int] = {}  # robots that went, with the tick they first went at
+        self.entered: dict[str, list[int]] = {}  # robots that entered after tick 0: their ticks
+        # Robots out of the run now: gone (dropped), or yet to join (run.joins).
+        self.away: set[str] = set()
+        self.pose_ticks: dict[str, int] = {r: -1 for r in robots}  # tick of poses[r]
         self.cells_applied = 0
         self.n_frontiers = 0
         # An invariant of exploration, checked every round: seconds each robot held no goal
@@ -220,11 +224,17 @@ class Merger:
                     max(old[3], box[3]),
                 ]
             )
-        self.poses[robot] = pose
+        self._newest_pose(robot, tick, pose)
         self.newest_data_tick[robot] = max(self.newest_data_tick[robot], tick)
 
     def on_pose(self, p: PoseEstimate) -> None:
-        self.poses[p.robot] = p.pose
+        self._newest_pose(p.robot, p.tick, p.pose)
+
+    def _newest_pose(self, robot: str, tick: int, pose: Pose2) -> None:
+        """Keep the pose of the newest tick (a resent delta may arrive after a newer pose)."""
+        if tick >= self.pose_ticks[robot]:
+            self.poses[robot] = pose
+            self.pose_ticks[robot] = tick
 
     def on_status(self, s: Status) -> None:
         self.states[s.robot] = s.state
@@ -264,9 +274,10 @@ class Merger:
         """The robot is gone (its liveliness token went at tick k): it gets no more goals or
         acks and its goal is free for the others; its layer stays in the map, so nothing it
         mapped is lost, and its body stays where it stopped, an obstacle in everyone's map."""
-        if robot in self.lost:
+        if robot in self.away:
             return
-        self.lost[robot] = k
+        self.away.add(robot)
+        self.lost.setdefault(robot, k)
         self.states[robot] = "lost"
         if self.goal_ids[robot] >= 0 and self.targets[robot] is not None:
             self._log_goal(k, robot, self.goal_ids[robot], "lost", self.targets[robot])
@@ -274,6 +285,21 @@ class Merger:
         self.looking_at[robot] = None
         self.goal_ids[robot] = -1
         self.pending_acks[robot] = []
+
+    def await_robot(self, robot: str) -> None:
+        """The robot joins later (run.joins): out of the run, and of assignment, till then."""
+        self.away.add(robot)
+        self.states[robot] = "absent"
+
+    def enter_robot(self, robot: str, k: int) -> None:
+        """The robot is in the run again from tick k (it joined late, or its agent is back
+        after a crash or a freeze): idle, with no goal, so the next round assigns it."""
+        if robot not in self.away:
+            return
+        self.away.discard(robot)
+        self.entered.setdefault(robot, []).append(k)
+        self.states[robot] = "idle"
+        self.status_goal[robot] = -1
 
     # --- one tick ------------------------------------------------------------------------
     def tick(self, k: int) -> tuple[list[tuple[str, str, object]], bool, MapUpdate | None]:
@@ -374,7 +400,7 @@ class Merger:
         robots_xy = {
             r: xy
             for r in self.robots
-            if r in cluster.members and r not in self.lost and (xy := self.global_xy(r)) is not None
+            if r in cluster.members and r not in self.away and (xy := self.global_xy(r)) is not None
         }
         box = known_box(
             fusion.grid["nknown"], margin=2 * c.planning_factor, align=c.planning_factor
@@ -578,7 +604,7 @@ class Merger:
         robots_xy = {
             r: xy
             for r in self.robots
-            if r in main and r not in self.lost and (xy := self.global_xy(r)) is not None
+            if r in main and r not in self.away and (xy := self.global_xy(r)) is not None
         }
         frontiers, cands = self._candidates(classes, i0, j0, robots_xy)
         reached = {x.frontier for found in cands.values() for x in found if x.seen_xy is None}

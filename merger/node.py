@@ -8,16 +8,17 @@ import logging
 import os
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from fleetmap.gridmap.cells import cell_model
+from fleetmap.gridmap.delta import whole_grid_patches
 from fleetmap.gridmap.mapio import save_cells, save_npz
 from fleetmap.gridmap.transform import Pose2
 from fleetmap.gridmap.warmup import warm_kernels
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.merger import Merger, SeqAheadError
-from fleetmap.transport.accounting import BadMessages, ByteCounter
+from fleetmap.transport.accounting import BadMessages, ByteCounter, add_facts
 from fleetmap.transport.bus import Bus
 from fleetmap.transport.codec import DecodeError
 from fleetmap.transport.encodings import encoding
@@ -30,6 +31,7 @@ from fleetmap.transport.messages import (
     ForwardedScan,
     LinkState,
     PoseEstimate,
+    ResumeChunk,
     SnapshotChunk,
     Status,
     TickMarker,
@@ -40,6 +42,7 @@ from fleetmap.transport.settings import MERGER, RunSettings, crash_tick
 log = logging.getLogger(__name__)
 SNAPSHOT_TIMEOUT_S = 30.0  # per query (a snapshot of a large map is a few MB)
 SNAPSHOT_TRIES = 3
+SNAPSHOT_CHUNK_CELLS = 100_000  # cells per resume reply (a few hundred kB at most)
 _DECODE = {
     "delta": Delta.decode,
     "fscan": ForwardedScan.decode,
@@ -95,6 +98,7 @@ def run_merger(
         for channel in MERGER_HEARS:
             bus.subscribe(keys.robots_all(channel))
         bus.subscribe(keys.clock)
+        bus.serve(keys.robots_all("resume"))  # an agent entering asks for its map
         bus.watch_nodes()
         gone = _gone_before(run, crash_k, tick_s) if restart else set()
         bus.wait_for_subscribers(
@@ -250,7 +254,11 @@ def _loop(
     # Robots not seen yet are waited for: the sim starts tick 0 once every token has reached
     # it, and this session may learn of one later (seen under load: tick 0 merged without a
     # robot's first delta, and the run went another way).
-    unseen = set(robots) - set(gone_before)
+    late = run.join_times()
+    unseen = set(robots) - set(gone_before) - set(late)
+    for r in late:
+        merger.await_robot(r)
+    entries = _Entries(run.entry_ticks(merger.tick_s))
     received = {r: 0 for r in robots}  # fleet messages received per robot
     markers: dict[int, dict[str, TickMarker]] = {}
     link_states: dict[int, dict[str, LinkState]] | None = (
@@ -281,6 +289,9 @@ def _loop(
                 if ev.key in robots:
                     log.warning("merger: robot %s left at tick %d", ev.key, k)
                     gone.add(ev.key)
+                    entries.coming.discard(ev.key)
+            elif ev.kind == "query":
+                entries.answer(bus, ev, k, keys, merger, received, sent, bad)
             elif ev.key == keys.clock:
                 try:
                     clock = Clock.decode(ev.payload)
@@ -305,10 +316,17 @@ def _loop(
                     )
                 except Exception as e:  # one message must not end the map
                     bad.failed(ev.key, e)
-        while _tick_ready(k, robots, alive | unseen, markers, received, link_states):
+        while _tick_ready(
+            k,
+            entries.waited_for(k, robots, alive, unseen, merger, markers),
+            markers,
+            received,
+            link_states,
+        ):
             if k == crash_k:
                 return True
             _drop(merger, gone, k)
+            entries.enter(k, merger, markers)
             have = markers.pop(k, {})
             states = link_states.pop(k, {}) if link_states is not None else {}
             out, explored, update = merger.tick(k)
@@ -395,15 +413,116 @@ def _on_robot_message(
         merger.on_status(msg)
 
 
+@dataclass
+class _Entries:
+    """Robots entering the run after tick 0: a late joiner, or an agent back after a crash or
+    a freeze. Each asks for the merger's copy of its map first (a resume query), then for its
+    entry tick from the sim. The merger waits for its marker from a tick run.joins or
+    run.faults plan; another enters at the first tick whose marker from it is in when the
+    tick runs."""
+
+    planned: dict[str, list[int]]  # robot: entry ticks after tick 0 (run.entry_ticks)
+    coming: set[str] = field(default_factory=set)  # asked to resume, not entered yet
+
+    def waited_for(
+        self,
+        k: int,
+        robots: list[str],
+        alive: set[str],
+        unseen: set[str],
+        merger: Merger,
+        markers: dict,
+    ) -> list[str]:
+        """The robots whose markers tick k waits for."""
+        live = [r for r in robots if r not in merger.away and (r in alive or r in unseen)]
+        return live + [
+            r
+            for r in robots
+            if r in self.coming and (k in self.planned.get(r, ()) or r in markers.get(k, {}))
+        ]
+
+    def enter(self, k: int, merger: Merger, markers: dict) -> None:
+        """Tick k runs: robots coming whose marker of k is in enter at it."""
+        for r in sorted(self.coming):
+            if r in markers.get(k, {}):
+                self.coming.discard(r)
+                merger.enter_robot(r, k)
+                log.info("merger: robot %s enters at tick %d", r, k)
+
+    def answer(
+        self,
+        bus: Bus,
+        ev,
+        k: int,
+        keys: Keys,
+        merger: Merger,
+        received: dict[str, int],
+        sent: dict[str, int],
+        bad: BadMessages,
+    ) -> None:
+        """Answer a resume query, asked while tick k is next, with the merger's copy of the
+        robot's map, in chunks."""
+        try:
+            robot, channel = keys.split_robot_key(ev.key)
+            if robot not in received or channel != "resume":
+                raise ValueError(f"no robot of the run resumes on {ev.key}")
+        except ValueError as e:
+            bad.drop(ev.key, "bad_key", str(e))
+            ev.query.drop()
+            return
+        if robot not in merger.away:  # a robot in the run asks: it is dropped, and enters again
+            merger.drop_robot(robot, k)
+        self.coming.add(robot)
+        seq = merger.newest_seq[robot]
+        pose = merger.poses[robot] or (0.0, 0.0, 0.0)
+        patches = whole_grid_patches(merger.layers[robot], SNAPSHOT_CHUNK_CELLS)
+        payloads = [
+            ResumeChunk(
+                robot,
+                pose,
+                merger.pose_ticks[robot],
+                seq + 1,
+                received[robot],
+                sent[robot],
+                n,
+                len(patches),
+                Delta(
+                    robot,
+                    max(seq, 0),
+                    max(merger.pose_ticks[robot], 0),
+                    pose,
+                    p.i_min,
+                    p.j_min,
+                    p.width,
+                    p.height,
+                    p.index,
+                    p.value,
+                    p.known,
+                    "i1" if merger.model.wire_dtype.itemsize == 1 else "i2",
+                    p.misses,
+                ),
+            ).encode()
+            for n, p in enumerate(patches)
+        ]
+        bus.reply(ev.query, payloads, robot, "resume")
+        log.info(
+            "merger: robot %s resumes from %d cells (%d bytes)",
+            robot,
+            sum(p.index.size for p in patches),
+            sum(map(len, payloads)),
+        )
+
+
 def _tick_ready(
     k: int,
-    robots: list[str],
-    alive: set[str],
+    live: list[str],
     markers: dict,
     received: dict[str, int],
     link_states: dict | None,
 ) -> bool:
-    live = [r for r in robots if r in alive]
+    """Tick k can run: every robot in the run has sent its marker of k, and every message it
+    announced; with a range limit, the sim's link states of k are in."""
+    robots = list(received)
     if not live:
         return False
     have = markers.get(k, {})
@@ -438,7 +557,7 @@ def _write_outputs(
         before = json.loads((nodes / "merger_crashed.json").read_text())
         goal_log = [tuple(row) for row in before.pop("goal_log")] + goal_log
         del before["crashed_at_tick"]
-        facts = add_facts(before, facts)
+        facts = add_facts(before, facts, _STATE_FACTS)
         facts["restarts"] = [
             {
                 "time_s": round(resume.k * merger.tick_s, 6),
@@ -499,6 +618,7 @@ def _facts(
         "idle_with_frontier_s": merger.idle_with_frontier_s,
         **_frontier_facts(merger.frontier_cells()),
         "robots_lost": dict(merger.lost),
+        "robots_entered": dict(merger.entered),
         "downlink": {r: link.facts() for r, link in links.items()},
     }
 
@@ -517,26 +637,6 @@ _STATE_FACTS = (
     "frontier_cells_at_end",
     "frontier_cells_unreachable_at_end",
 )
-
-
-def add_facts(before: dict, after: dict) -> dict:
-    """The facts of a merger that crashed and of its restarted self as one merger's: counts
-    add (per robot, channel and second too), lists follow one another, a robot's loss and
-    first merge keep the earlier time, a state is the latest."""
-    out = dict(before)
-    for key, b in after.items():
-        a = before.get(key)
-        if a is None or key in _STATE_FACTS:
-            out[key] = b
-        elif key in ("robots_lost", "first_merge_s"):  # per robot, the earlier time
-            out[key] = {**b, **a}
-        elif key == "max_second_bytes":
-            out[key] = max(a, b)
-        elif isinstance(a, dict):
-            out[key] = add_facts(a, b)
-        else:  # a count, or a list
-            out[key] = a + b
-    return out
 
 
 def _write_goal_log(path: Path, rows: list[tuple]) -> None:

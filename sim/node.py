@@ -4,9 +4,11 @@ merger's done for the tick before the next clock (docs/concepts.md: Ticks)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +29,16 @@ from fleetmap.transport.bus import Bus
 from fleetmap.transport.codec import DecodeError
 from fleetmap.transport.keys import Keys
 from fleetmap.transport.link import PERFECT_LINK, LinkConfig
-from fleetmap.transport.messages import Clock, Command, Done, LinkState, Scan, Verdict
+from fleetmap.transport.messages import (
+    Clock,
+    Command,
+    Done,
+    Entry,
+    EntryAsk,
+    LinkState,
+    Scan,
+    Verdict,
+)
 from fleetmap.transport.network import OPEN, NetworkSettings
 from fleetmap.transport.settings import RunSettings
 
@@ -49,7 +60,9 @@ def run_sim(
         return run_log_player(run, config, network, config_text)
     warm_kernels()  # before it reports ready, not in its first ticks
     world = load_world(config.world, run.seed, config.world_size_m, config.resolution_m)
-    sim = Simulation(world, list(run.starts), config, run.seed)
+    late = run.join_times()
+    absent = frozenset(k for k, r in enumerate(run.robots) if r in late)
+    sim = Simulation(world, list(run.starts), config, run.seed, absent)
     base = tuple(link.base) if link.base else tuple(run.starts[0][:2])
 
     def link_states(_k: int) -> list[tuple[bool, float]]:
@@ -64,6 +77,7 @@ def run_sim(
         bus.subscribe(keys.robots_all("cmd"))
         bus.subscribe(keys.done)
         bus.subscribe(keys.verdict)
+        bus.serve(keys.robots_all("enter"))
         bus.watch_nodes()
         bus.announce_alive()
         end = _loop(
@@ -80,8 +94,9 @@ def run_sim(
             round(config.max_sim_time_s / config.tick_s),
             verdict_every=verdict_every,
             link_states=link_states if link.has_reachability else None,
-            drain_ticks=round(link.drain_s / config.tick_s) if link.constrained else 0,
+            drain_ticks=round(link.drain_s / config.tick_s),
             join_limit_s=network.join_limit_s,
+            enter_body=sim.enter,
         )
         _write_outputs(Path(run.out_dir), sim, run, end, bad)
     finally:
@@ -127,6 +142,7 @@ def run_log_player(
     try:
         bus.subscribe(keys.robots_all("cmd"))
         bus.subscribe(keys.done)
+        bus.serve(keys.robots_all("enter"))
         bus.watch_nodes()
         bus.announce_alive()
         angles = player.angles
@@ -197,6 +213,7 @@ def _loop(
     drain_ticks: int = 0,
     no_return_m: float | None = None,
     join_limit_s: float = 600.0,
+    enter_body: Callable[[int], None] | None = None,
 ) -> _End:
     """The tick protocol: clock and scans out, every command and the merger's done in, move.
 
@@ -207,12 +224,15 @@ def _loop(
     drain_ticks > 0: when exploration ends, go on ticking (robots stop mapping: they stand, or
     drive back into reach) until every robot reports nothing pending or drain_ticks passed.
     no_return_m: how far the +inf (no-return) beams of the scans clear (Scan.no_return_m).
-    join_limit_s: wall time every node has to report ready before tick 0.
+    join_limit_s: wall time every node has to report ready before tick 0, and a robot whose
+    entry run.joins or run.faults plan has to ask for it.
+    enter_body(index): a late joiner's body appears (Simulation.enter).
     """
     robots = list(run.robots)
     alive: set[str] = set()
     restart = _MergerRestart(run.merger_crash_time() is not None)
-    expected = set(robots) | {"merger"} | ({"monitor"} if verdict_every else set())
+    entries = _Entries(robots, run.entry_ticks(config.tick_s), set(run.join_times()))
+    expected = entries.active | {"merger"} | ({"monitor"} if verdict_every else set())
     deadline = time.monotonic() + join_limit_s
     while not expected <= alive:  # tick 0 starts when every node is ready
         if time.monotonic() > deadline:
@@ -223,6 +243,8 @@ def _loop(
         ev = bus.next_event()
         if ev is not None and ev.kind == "joined":
             alive.add(ev.key)
+        elif ev is not None and ev.kind == "query":
+            entries.answer(bus, ev, 0, bad, keys)
     log.info("sim: all %d nodes ready", len(expected))
     loop_start = time.monotonic()
     cmds: dict[int, dict[str, Command]] = {}
@@ -234,10 +256,19 @@ def _loop(
     end: _End | None = None  # set when exploration ended and the links drain
 
     def send_scans(at: int) -> None:
-        """Cast and send tick at's scans, if it is a scan tick."""
+        """Cast and send tick at's scans, if it is a scan tick, to the robots in the run then
+        (those entering at it too)."""
+        for r in entries.entering(at):
+            if r in entries.late and enter_body is not None:
+                enter_body(robots.index(r))
+            entries.active.add(r)
+            log.info("sim: robot %s enters at tick %d", r, at)
         if at % config.scan_every_ticks:
             return
         for r, (ranges, odom) in zip(robots, scans(at), strict=True):
+            if r not in entries.active:
+                continue
+            entries.odometry[r].append((at, odom))
             scan = Scan(r, at, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
             bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
 
@@ -263,12 +294,15 @@ def _loop(
         judged = (
             k - verdict_every if verdict_every and not draining and k % verdict_every == 0 else -1
         )
-        tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged, restart)
+        tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged, restart, entries)
         lost = _wait(bus, tick, tick.commands_in, by_tick, verdict_every, bad, keys)
         if lost:
             return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
         have = cmds.pop(k)
         move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
+        entries.wait_for_planned(
+            k + 1, join_limit_s, functools.partial(_wait_once, bus, tick, by_tick, bad, keys)
+        )
         send_scans(k + 1)
         lost = _wait(bus, tick, tick.done_in, by_tick, verdict_every, bad, keys)
         if lost:
@@ -337,11 +371,12 @@ class _TickInbox:
     verdicts: dict
     judged: int
     restart: _MergerRestart
+    entries: _Entries
 
     def commands_in(self) -> bool:
-        """Every live robot's command of tick k."""
+        """The command of tick k of every robot in the run now whose node is alive."""
         have = self.cmds.get(self.k, {})
-        return all(r in have for r in self.robots if r in self.alive)
+        return all(r in have for r in self.entries.active if r in self.alive)
 
     def done_in(self) -> bool:
         """The merger's done of tick k, and the verdict waited for."""
@@ -359,46 +394,128 @@ def _wait(
 ) -> str:
     """Take events until ready() holds; returns "" or why the run cannot go on (a node it
     needs is gone)."""
-    alive, robots = tick.alive, tick.robots
+    alive = tick.alive
     while True:
         if "merger" not in alive and not tick.restart.waited_for():
             return "merger_lost"
-        if not any(r in alive for r in robots):
+        if not any(r in alive for r in tick.entries.active) and not tick.entries.ahead(tick.k):
             return "robots_lost"
         if verdict_every and "monitor" not in alive:
             return "monitor_lost"
         if ready():
             return ""
-        ev = bus.next_event()
-        if ev is None:
-            continue
-        if ev.kind == "left":
-            alive.discard(ev.key)
-            log.warning("sim: node %s left at tick %d", ev.key, tick.k)
-            if ev.key == "merger":
-                tick.restart.went()
-        elif ev.kind == "joined":
-            alive.add(ev.key)
-            if ev.key == "merger" and tick.restart.deadline is not None:
-                tick.restart.back()
-                log.warning("sim: the merger is back at tick %d", tick.k)
-        elif ev.key in by_tick:  # the merger's done, the monitor's verdict
-            kind, held = by_tick[ev.key]
-            try:
-                msg = kind.decode(ev.payload)
-                held[msg.tick] = msg
-            except DecodeError as e:
-                bad.drop(ev.key, e.reason, str(e))
-        else:
-            try:
-                c = Command.decode(ev.payload)
-                if c.robot not in robots or keys.robot(c.robot, "cmd") != ev.key:
-                    raise DecodeError("wrong_robot", f"command of {c.robot} on {ev.key}")
-                tick.cmds.setdefault(c.tick, {})[c.robot] = c
-            except DecodeError as e:
-                bad.drop(ev.key, e.reason, str(e))
-            except Exception as e:  # one message must not end the run
-                bad.failed(ev.key, e)
+        _wait_once(bus, tick, by_tick, bad, keys)
+
+
+def _wait_once(bus: Bus, tick: _TickInbox, by_tick: dict, bad: BadMessages, keys: Keys) -> None:
+    """Take one event (or none within the bus's poll) into the tick's inbox."""
+    alive, robots = tick.alive, tick.robots
+    ev = bus.next_event()
+    if ev is None:
+        return
+    if ev.kind == "left":
+        alive.discard(ev.key)
+        tick.entries.active.discard(ev.key)
+        log.warning("sim: node %s left at tick %d", ev.key, tick.k)
+        if ev.key == "merger":
+            tick.restart.went()
+    elif ev.kind == "joined":
+        alive.add(ev.key)
+        if ev.key == "merger" and tick.restart.deadline is not None:
+            tick.restart.back()
+            log.warning("sim: the merger is back at tick %d", tick.k)
+    elif ev.kind == "query":
+        tick.entries.answer(bus, ev, tick.k, bad, keys)
+    elif ev.key in by_tick:  # the merger's done, the monitor's verdict
+        kind, held = by_tick[ev.key]
+        try:
+            msg = kind.decode(ev.payload)
+            held[msg.tick] = msg
+        except DecodeError as e:
+            bad.drop(ev.key, e.reason, str(e))
+    else:
+        try:
+            c = Command.decode(ev.payload)
+            if c.robot not in robots or keys.robot(c.robot, "cmd") != ev.key:
+                raise DecodeError("wrong_robot", f"command of {c.robot} on {ev.key}")
+            tick.cmds.setdefault(c.tick, {})[c.robot] = c
+        except DecodeError as e:
+            bad.drop(ev.key, e.reason, str(e))
+        except Exception as e:  # one message must not end the run
+            bad.failed(ev.key, e)
+
+
+ODOMETRY_HELD = 1200  # scans' odometry readings held per robot (a resumed agent asks for one)
+
+
+@dataclass
+class _Entries:
+    """Which robots are in the run at a tick, and how others enter it. A robot is in from
+    tick 0, or from the tick the sim gives it when its agent asks to enter: the tick run.joins
+    or run.faults plan (the sim waits for the ask then), else two ticks on (an agent that was
+    dropped while frozen, or one started by hand). A robot whose node leaves is out until it
+    enters again."""
+
+    robots: list[str]
+    planned: dict[str, list[int]]  # robot: entry ticks after tick 0 (run.entry_ticks)
+    late: set[str]  # robots whose bodies appear at their first entry (run.joins)
+    active: set[str] = field(default_factory=set)
+    asked: dict[str, int] = field(default_factory=dict)  # robot: the entry tick it was given
+    odometry: dict[str, deque] = field(default_factory=dict)  # robot: (tick, odometry)
+
+    def __post_init__(self) -> None:
+        self.active = set(self.robots) - self.late
+        self.odometry = {r: deque(maxlen=ODOMETRY_HELD) for r in self.robots}
+
+    def ahead(self, k: int) -> bool:
+        """Whether a robot is yet to enter after tick k."""
+        return any(t > k for ticks in self.planned.values() for t in ticks) or any(
+            t > k for t in self.asked.values()
+        )
+
+    def entering(self, k: int) -> list[str]:
+        """The robots that enter at tick k (they were given it)."""
+        out = [r for r, t in self.asked.items() if t == k]
+        for r in out:
+            del self.asked[r]
+        return out
+
+    def wait_for_planned(self, k: int, limit_s: float, take_event: Callable[[], None]) -> None:
+        """Before tick k's scans: wait until each robot planned to enter at k has asked (up
+        to limit_s of wall time; one that does not is left out, as a robot that never came)."""
+        due = [r for r, ticks in self.planned.items() if k in ticks]
+        deadline = time.monotonic() + limit_s
+        while any(self.asked.get(r) != k for r in due):
+            if time.monotonic() > deadline:
+                missing = [r for r in due if self.asked.get(r) != k]
+                log.warning("sim: %s did not ask to enter at tick %d", ", ".join(missing), k)
+                return
+            take_event()
+
+    def answer(self, bus: Bus, ev, k: int, bad: BadMessages, keys: Keys) -> None:
+        """Answer an entry query, asked while tick k is under way."""
+        try:
+            ask = EntryAsk.decode(ev.payload)
+            if ask.robot not in self.robots or keys.robot(ask.robot, "enter") != ev.key:
+                raise DecodeError("wrong_robot", f"entry of {ask.robot} asked on {ev.key}")
+        except DecodeError as e:
+            bad.drop(ev.key, e.reason, str(e))
+            ev.query.drop()
+            return
+        r = ask.robot
+        planned = [t for t in self.planned.get(r, []) if t > k]
+        at = min(planned) if planned else k + 2
+        self.active.discard(r)  # not waited for until it enters
+        self.asked[r] = at
+        if planned:
+            self.planned[r] = [t for t in self.planned[r] if t != at]
+            self.planned[r].append(at)  # waited for at that tick (wait_for_planned)
+        odom = None
+        if ask.pose_tick >= 0:
+            held = [o for t, o in self.odometry[r] if t <= ask.pose_tick]
+            odom = tuple(map(float, held[-1])) if held else None
+        bus.reply(ev.query, [Entry(r, at, odom).encode()], r, "entry")
+        log.info("sim: robot %s asked to enter at tick %d: it enters at tick %d", r, k, at)
 
 
 def _write_outputs(

@@ -20,6 +20,7 @@ from fleetmap.gridmap.scoring import TruthRaster
 WALL_HEIGHT_M = 1.0
 LIDAR_HEIGHT_M = 0.3
 ROBOT_HEIGHT_M = 0.5
+PARKED_XY_M = (1000.0, 1000.0)  # where bodies wait before they are placed (10 m apart)
 MAX_RAYS_PER_BATCH = 16000  # pybullet refuses batches of 16384 rays or more
 GROUP_WALLS, GROUP_ROBOTS = 1, 2
 MAX_BOX_BODIES = 600  # above this many rectangles the walls become one triangle mesh
@@ -95,7 +96,7 @@ class Scene:
             body = pb.createMultiBody(
                 baseMass=0,
                 baseCollisionShapeIndex=cyl,
-                basePosition=[1000.0 + 10 * k, 1000.0, ROBOT_HEIGHT_M / 2],
+                basePosition=[PARKED_XY_M[0] + 10 * k, PARKED_XY_M[1], ROBOT_HEIGHT_M / 2],
                 physicsClientId=self.client,
             )
             pb.setCollisionFilterGroupMask(
@@ -147,9 +148,14 @@ class Scene:
             baseMass=0, baseCollisionShapeIndex=shape, physicsClientId=self.client
         )
 
-    def place(self, poses: list[tuple[float, float, float]]) -> None:
-        """Move every robot body to its true pose (kinematic)."""
-        for body, (x, y, yaw) in zip(self.robots, poses, strict=True):
+    def place(
+        self, poses: list[tuple[float, float, float]], present: list[bool] | None = None
+    ) -> None:
+        """Move every robot body to its true pose (kinematic); a body not present (a robot
+        yet to join) waits far outside the world, where no ray reaches it."""
+        for k, (body, (x, y, yaw)) in enumerate(zip(self.robots, poses, strict=True)):
+            if present is not None and not present[k]:
+                x, y = PARKED_XY_M[0] + 10 * k, PARKED_XY_M[1]
             pb.resetBasePositionAndOrientation(
                 body,
                 [x, y, ROBOT_HEIGHT_M / 2],

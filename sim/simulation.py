@@ -22,18 +22,28 @@ class Simulation:
     starts : true start pose of each robot in the world frame.
     config : sim settings.
     seed : run seed; the lidar noise stream derives from it.
+    absent : robots (by index) whose bodies are not in the world until they enter (enter()):
+        late joiners. Until then they stand at their starts in no one's way and unseen.
     """
 
-    def __init__(self, world: World, starts: list[Pose2], config: SimConfig, seed: int):
+    def __init__(
+        self,
+        world: World,
+        starts: list[Pose2],
+        config: SimConfig,
+        seed: int,
+        absent: frozenset[int] = frozenset(),
+    ):
         self.config = config
         self.world = world
         self.starts = [tuple(map(float, s)) for s in starts]
         self.poses: list[Pose2] = list(self.starts)
+        self.present = [k not in absent for k in range(len(self.starts))]
         self.checker = check_starts(world.truth, self.starts, config.robot_radius_m)
         self.scene = Scene(
             world.truth, len(starts), config.robot_radius_m, config.robot_shape, config.ray_threads
         )
-        self.scene.place(self.poses)
+        self.scene.place(self.poses, self.present)
         self.rng = np.random.default_rng([seed, 0x5CA7])
         amin, inc = config.beam_angles()
         self.angle_min, self.angle_inc = amin, inc
@@ -63,14 +73,22 @@ class Simulation:
         """Apply one tick of velocity commands in robot order, each a checked swept disc."""
         limits = DriveLimits(self.config.v_max_mps, self.config.w_max_radps)
         for k, (v, w) in enumerate(commands):
+            if not self.present[k]:
+                self.trajectory[k].append(self.poses[k])
+                continue
             v, w = clamp_command(v, w, limits)
-            others = [(p[0], p[1]) for m, p in enumerate(self.poses) if m != k]
+            others = [(p[0], p[1]) for m, p in enumerate(self.poses) if m != k and self.present[m]]
             pose, collided = self.checker.move(self.poses[k], v, w, self.config.tick_s, others)
             self.odometers[k].update(self.poses[k], pose)
             self.poses[k] = pose
             self.collisions[k] += int(collided)
             self.trajectory[k].append(pose)
-        self.scene.place(self.poses)
+        self.scene.place(self.poses, self.present)
+
+    def enter(self, k: int) -> None:
+        """Robot k's body appears at its pose (a late joiner at its start)."""
+        self.present[k] = True
+        self.scene.place(self.poses, self.present)
 
     def close(self) -> None:
         self.scene.close()

@@ -9,9 +9,9 @@ from fleetmap.agents.agent import Agent
 from fleetmap.agents.config import AgentConfig
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.merger import Merger
-from fleetmap.merger.node import add_facts
 from fleetmap.sim.carmen import read_carmen
 from fleetmap.sim.log_player import LogPlayer
+from fleetmap.transport.accounting import add_facts
 from fleetmap.transport.codec import DecodeError
 from fleetmap.transport.messages import Ack, Delta, Scan, SnapshotChunk, Status, TickMarker
 
@@ -157,7 +157,7 @@ def test_the_facts_of_a_crashed_merger_add_to_its_restarted_self():
         "overlap_ratio": 0.3,
         "downlink": {"r0": {"max_second_bytes": 2.0, "bytes_by_second": {"1": 1.0, "2": 2.0}}},
     }
-    assert add_facts(before, after) == {
+    assert add_facts(before, after, ("overlap_ratio",)) == {
         "bytes_sent": {"r0": 11, "r1": 5},
         "cells_applied": 107,
         "merges": [1, 2],

@@ -94,3 +94,23 @@ class BadMessages:
                 detail,
                 self.by_reason[reason],
             )
+
+
+def add_facts(before: dict, after: dict, state_facts: tuple[str, ...] = ()) -> dict:
+    """The facts of a node that crashed and of its restarted self as one node's: counts add
+    (per robot, channel and second too), lists follow one another, a robot's loss and first
+    merge keep the earlier time, a state (state_facts) is the latest."""
+    out = dict(before)
+    for key, b in after.items():
+        a = before.get(key)
+        if a is None or key in state_facts:
+            out[key] = b
+        elif key in ("robots_lost", "first_merge_s"):  # per robot, the earlier time
+            out[key] = {**b, **a}
+        elif key == "max_second_bytes":
+            out[key] = max(a, b)
+        elif isinstance(a, dict):
+            out[key] = add_facts(a, b, state_facts)
+        else:  # a count, or a list
+            out[key] = a + b
+    return out

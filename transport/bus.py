@@ -69,7 +69,7 @@ class Event:
 
     kind: str  # "msg", "joined", "left", "query"
     key: str
-    payload: bytes = b""
+    payload: bytes = b""  # a message's, or a query's (b"": none)
     query: zenoh.Query | None = None
 
 
@@ -135,7 +135,8 @@ class Bus:
         is consistent, not in Zenoh's thread)."""
 
         def on_query(query: zenoh.Query) -> None:
-            self.inbox.put(Event("query", str(query.key_expr), query=query))
+            asked = query.payload.to_bytes() if query.payload is not None else b""
+            self.inbox.put(Event("query", str(query.key_expr), asked, query))
 
         self._handles.append(self.session.declare_queryable(key, on_query))
 
@@ -155,13 +156,15 @@ class Bus:
             self.counter.add(robot, channel, len(payload))
         query.drop()
 
-    def query(self, key: str, timeout_s: float) -> list[bytes]:
-        """Every reply to a query on key within timeout_s (none if nobody serves it)."""
+    def query(self, key: str, timeout_s: float, payload: bytes | None = None) -> list[bytes]:
+        """Every reply to a query on key (with payload) within timeout_s (none if nobody
+        serves it)."""
         replies = self.session.get(
             key,
             timeout=timeout_s,
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
+            payload=payload,
         )
         return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
 

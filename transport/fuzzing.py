@@ -30,18 +30,28 @@ from fleetmap.transport.messages import (
     Command,
     Delta,
     Done,
+    Entry,
+    EntryAsk,
     ForwardedScan,
     Goal,
     LinkState,
     MapUpdate,
     PoseEstimate,
+    ResumeChunk,
     Scan,
     SnapshotChunk,
     Status,
     TickMarker,
 )
 
-ALL_DECODERS = {**DECODERS, "snapshot": SnapshotChunk.decode, "fscan": ForwardedScan.decode}
+ALL_DECODERS = {
+    **DECODERS,
+    "snapshot": SnapshotChunk.decode,
+    "fscan": ForwardedScan.decode,
+    "enter_ask": EntryAsk.decode,
+    "entry": Entry.decode,
+    "resume": ResumeChunk.decode,
+}
 
 
 def nested(depth: int) -> object:
@@ -129,6 +139,10 @@ def sample_messages() -> list:
             {"r0": [10, 20, "driving", 9]},
         ),
         SnapshotChunk(TickMarker("r1", 7, 42), 3, Status("r1", 7, "idle", -1), 0, 4, deltas[-1]),
+        EntryAsk("r1", 120),
+        Entry("r1", 900, (0.5, -1.0, 0.25)),
+        Entry("r3", 1200),
+        ResumeChunk("r1", (2.0, 1.0, -0.5), 595, 61, 300, 120, 1, 3, deltas[-1]),
         *deltas,
     ]
 
@@ -201,7 +215,7 @@ def _cells_broken(
 
 def contract_broken(message: object) -> str:
     """Why a decoded message breaks its decoder's contract, or "" if it keeps it."""
-    if isinstance(message, SnapshotChunk):
+    if isinstance(message, SnapshotChunk | ResumeChunk):
         if not 0 <= message.chunk < message.chunks <= MAX_SNAPSHOT_CHUNKS:
             return "chunk outside its count"
         return contract_broken(message.delta)

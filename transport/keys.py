@@ -9,13 +9,18 @@ _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 # Robot keys whose payloads count as fleet bandwidth, by direction (docs/concepts.md:
 # Fleet bandwidth).
 FLEET_UP = ("delta", "fscan", "pose", "status", "snapshot")  # agent -> merger
-FLEET_DOWN = ("goal", "ack", "snapshot_query")  # merger -> agent (a query has no payload)
+# merger -> agent (a query has no payload); "resume": the merger's copy of a robot's map for
+# its restarted agent.
+FLEET_DOWN = ("goal", "ack", "snapshot_query", "resume")
 
 # The robot channels each role puts on and subscribes to; the router's access rules
 # (transport.network) are made from the same lists.
 ROBOT_SENDS = ("delta", "fscan", "pose", "status", "tick", "cmd")  # an agent, its own only
 ROBOT_HEARS = ("scan", "goal", "ack", "link")  # an agent, its own only
 MERGER_HEARS = ("delta", "fscan", "pose", "status", "tick", "link")  # every robot's
+# What an agent entering the run asks, of its own keys: the sim for its entry tick ("enter"),
+# the merger for its copy of the robot's map ("resume").
+ROBOT_ASKS = ("enter", "resume")
 
 
 def check_id(name: str, what: str = "id") -> str:
@@ -58,7 +63,7 @@ class Keys:
 
     def robot(self, robot_id: str, channel: str) -> str:
         """fleetmap/<run>/robot/<id>/<channel>; channel one of scan, cmd, delta, fscan, pose,
-        status, tick, link, goal, ack, snapshot."""
+        status, tick, link, goal, ack, snapshot, enter, resume."""
         return f"{self.root}/robot/{check_id(robot_id, 'robot id')}/{channel}"
 
     def robots_all(self, channel: str) -> str:

@@ -32,7 +32,8 @@ class LinkConfig:
     line_of_sight: the robot is reachable only if no wall of the truth raster is between.
     base: base station (x [m], y [m]) in the world frame; empty: the first robot's start.
     overhead_bytes: bytes per message counted against the cap beyond the payload.
-    drain_s: at the end of a constrained run, the sim time allowed for the links to flush.
+    drain_s: at the end of a run, the sim time allowed for the links to flush (robots stop
+        mapping; a perfect link flushes in a publish period).
     return_after_s: a robot out of reach with unsent cells drives back to where it last had
         the link when its goal is done, or after this long out of reach (0: never returns).
     hold_pending_cells, hold_max_s: back in reach it waits until at most this many cells are

@@ -542,6 +542,103 @@ class SnapshotChunk:
 
 
 @dataclass(frozen=True)
+class EntryAsk:
+    """Agent -> sim, the payload of an entry query: the robot enters the run (late, after a
+    crash, or after being dropped while frozen) and resumes from its pose of tick pose_tick
+    (-1: none), whose odometry reading it asks for."""
+
+    robot: str
+    pose_tick: int = -1
+
+    def encode(self) -> bytes:
+        return _pack("enter_ask", {"robot": self.robot, "pose_k": self.pose_tick})
+
+    @staticmethod
+    def decode(p: bytes) -> EntryAsk:
+        d = _unpack(p, "enter_ask")
+        return EntryAsk(_robot(d, "enter_ask"), _int(d, "pose_k", "enter_ask", -1))
+
+
+@dataclass(frozen=True)
+class Entry:
+    """Sim -> agent, the reply to an entry query: the tick the robot enters at (its first
+    clock and scan), and the odometry reading of the last scan at or before the pose tick it
+    asked about (None: none asked, or no longer held)."""
+
+    robot: str
+    tick: int
+    odom: Pose | None = None
+
+    def encode(self) -> bytes:
+        body = {"robot": self.robot, "k": self.tick}
+        if self.odom is not None:
+            body["odom"] = list(self.odom)
+        return _pack("entry", body)
+
+    @staticmethod
+    def decode(p: bytes) -> Entry:
+        d = _unpack(p, "entry")
+        odom = _pose(d, "odom", "entry") if "odom" in d else None
+        return Entry(_robot(d, "entry"), _int(d, "k", "entry"), odom)
+
+
+@dataclass(frozen=True)
+class ResumeChunk:
+    """Merger -> agent, one reply to a resume query: chunk `chunk` of `chunks` of the
+    merger's copy of the robot's map (exact, as a delta), and where the robot stood for the
+    merger: its newest pose and that pose's tick (-1: none yet), the robot's next delta seq,
+    and the fleet messages the merger received from it and sent to it so far (so both ends'
+    tick checks agree again)."""
+
+    robot: str
+    pose: Pose
+    pose_tick: int
+    next_seq: int
+    received: int
+    sent: int
+    chunk: int
+    chunks: int
+    delta: Delta
+
+    def encode(self) -> bytes:
+        return _pack(
+            "resume",
+            {
+                "robot": self.robot,
+                "pose": list(self.pose),
+                "pose_k": self.pose_tick,
+                "next_seq": self.next_seq,
+                "received": self.received,
+                "sent": self.sent,
+                "chunk": self.chunk,
+                "chunks": self.chunks,
+                "delta": self.delta.encode(),
+            },
+        )
+
+    @staticmethod
+    def decode(p: bytes) -> ResumeChunk:
+        d = _unpack(p, "resume")
+        robot = _robot(d, "resume")
+        chunks = _int(d, "chunks", "resume", 1, MAX_SNAPSHOT_CHUNKS)
+        chunk = _int(d, "chunk", "resume", 0, chunks - 1)
+        delta = Delta.decode(_get(d, "delta", bytes, "resume"))
+        if delta.robot != robot:
+            raise DecodeError("wrong_robot", f"resume of {robot} holds a delta of {delta.robot}")
+        return ResumeChunk(
+            robot,
+            _pose(d, "pose", "resume"),
+            _int(d, "pose_k", "resume", -1),
+            _int(d, "next_seq", "resume"),
+            _int(d, "received", "resume"),
+            _int(d, "sent", "resume"),
+            chunk,
+            chunks,
+            delta,
+        )
+
+
+@dataclass(frozen=True)
 class LinkState:
     """Sim -> agent and merger: whether the robot can reach the base station at tick k (from
     true positions: distance and, if configured, line of sight)."""

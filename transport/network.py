@@ -25,7 +25,14 @@ from pathlib import Path
 
 import zenoh
 
-from fleetmap.transport.keys import MERGER_HEARS, ROBOT_HEARS, ROBOT_SENDS, Keys, check_id
+from fleetmap.transport.keys import (
+    MERGER_HEARS,
+    ROBOT_ASKS,
+    ROBOT_HEARS,
+    ROBOT_SENDS,
+    Keys,
+    check_id,
+)
 from fleetmap.transport.settings import MERGER, MONITOR, SIM, fleet_nodes
 
 ROUTER = "router"  # the certificate name of a router that is not the sim
@@ -278,14 +285,14 @@ def role_keys(keys: Keys, node_id: str) -> tuple[list[str], list[str], list[str]
         return (
             [everyone("scan"), everyone("link"), keys.clock],
             [everyone("cmd"), keys.done, keys.verdict],
-            [keys.config],
+            [keys.config, everyone("enter")],
             [],
         )
     if node_id == MERGER:
         return (
             [everyone("goal"), everyone("ack"), keys.map, keys.done],
             [everyone(c) for c in MERGER_HEARS] + [keys.clock],
-            [],
+            [everyone("resume")],
             [everyone("snapshot"), keys.config],
         )
     if node_id == MONITOR:
@@ -295,7 +302,7 @@ def role_keys(keys: Keys, node_id: str) -> tuple[list[str], list[str], list[str]
         own,
         [keys.robot(node_id, c) for c in ROBOT_HEARS] + [keys.clock],
         [keys.robot(node_id, "snapshot")],
-        [keys.config],
+        [keys.config, *(keys.robot(node_id, c) for c in ROBOT_ASKS)],
     )
 
 

@@ -57,8 +57,12 @@ class RunSettings:
     encoding: str = DEFAULT_ENCODING  # how maps go on the wire (transport.encodings)
     # Injected faults, "NODE@SECONDS": that robot's agent, or the merger ("merger@60"), crashes
     # at that sim time. A crashed merger is started again and rebuilds every layer from the
-    # agents' snapshots.
+    # agents' snapshots. "ROBOT@SECONDS+DOWN": the agent is started again DOWN seconds later
+    # and resumes from the merger's copy of its map.
     faults: tuple[str, ...] = ()
+    # Robots that join late, "ROBOT@SECONDS": its body appears at its start and its agent
+    # enters at that sim time (the sim waits for it then, network.join_limit_s).
+    joins: tuple[str, ...] = ()
     out_dir: str = "out"  # folder the run's outputs go to
 
     def __post_init__(self) -> None:
@@ -78,8 +82,9 @@ class RunSettings:
             raise ValueError(
                 f"run.encoding must be one of {', '.join(ENCODINGS)}, got {self.encoding!r}"
             )
-        self._fault_times()  # names a malformed fault
-        if MERGER in self._fault_times() and ENCODINGS[self.encoding].cells == "scans":
+        self._faults()  # names a malformed fault
+        self.join_times()  # ... or join
+        if MERGER in self._faults() and ENCODINGS[self.encoding].cells == "scans":
             raise ValueError(
                 "run.faults: a merger restart rebuilds layers from map "
                 f"snapshots, and the {self.encoding!r} encoding sends no maps"
@@ -87,33 +92,83 @@ class RunSettings:
 
     def crash_times(self) -> dict[str, float]:
         """{robot: sim time [s] its agent crashes at} from run.faults."""
-        return {n: t for n, t in self._fault_times().items() if n != MERGER}
+        return {n: t for n, (t, _) in self._faults().items() if n != MERGER}
+
+    def return_times(self) -> dict[str, float]:
+        """{robot: sim time [s] its crashed agent is back at} from run.faults (ROBOT@T+DOWN)."""
+        return {n: t + down for n, (t, down) in self._faults().items() if down is not None}
 
     def merger_crash_time(self) -> float | None:
         """Sim time [s] the merger crashes at (then restarts), or None."""
-        return self._fault_times().get(MERGER)
+        fault = self._faults().get(MERGER)
+        return None if fault is None else fault[0]
 
-    def _fault_times(self) -> dict[str, float]:
+    def join_times(self) -> dict[str, float]:
+        """{robot: sim time [s] it joins the run at} from run.joins."""
         out: dict[str, float] = {}
-        for fault in self.faults:
-            node, at, seconds = fault.partition("@")
-            try:
-                t = float(seconds) if at else math.nan
-            except ValueError:
-                t = math.nan
-            if not (math.isfinite(t) and t >= 0):
+        for join in self.joins:
+            robot, at, seconds = join.partition("@")
+            t = _seconds(seconds) if at else math.nan
+            if not (math.isfinite(t) and t > 0):
+                raise ValueError(f"run.joins: {join!r} must be ROBOT@SECONDS, e.g. r3@120")
+            if robot not in self.robots:
                 raise ValueError(
-                    f"run.faults: {fault!r} must be NODE@SECONDS, e.g. r1@60 or merger@60"
+                    f"run.joins: {join!r} names no robot of the run ({', '.join(self.robots)})"
+                )
+            if robot in out:
+                raise ValueError(f"run.joins: {robot} joins twice")
+            crash = self.crash_times().get(robot)
+            if crash is not None and crash <= t:
+                raise ValueError(f"run.joins: {robot} joins at {t:g} s, after it crashes")
+            out[robot] = t
+        if len(out) == len(self.robots):
+            raise ValueError("run.joins: every robot joins late; one at least starts the run")
+        return out
+
+    def entry_ticks(self, tick_s: float) -> dict[str, list[int]]:
+        """{robot: ticks it enters the run at after tick 0}: a late join, a return after a
+        crash."""
+        out: dict[str, list[int]] = {}
+        for times in (self.join_times(), self.return_times()):
+            for robot, t in times.items():
+                out.setdefault(robot, []).append(crash_tick(t, tick_s))
+        return out
+
+    def _faults(self) -> dict[str, tuple[float, float | None]]:
+        """{node: (crash time [s], time down [s] before it is back, or None)}."""
+        out: dict[str, tuple[float, float | None]] = {}
+        for fault in self.faults:
+            node, at, when = fault.partition("@")
+            seconds, plus, down_s = when.partition("+")
+            t = _seconds(seconds) if at else math.nan
+            down = _seconds(down_s) if plus else None
+            if not (math.isfinite(t) and t >= 0) or (
+                down is not None and not (math.isfinite(down) and down > 0)
+            ):
+                raise ValueError(
+                    f"run.faults: {fault!r} must be NODE@SECONDS or ROBOT@SECONDS+DOWN, "
+                    "e.g. r1@60, merger@60 or r1@60+30"
                 )
             if node not in self.robots and node != MERGER:
                 raise ValueError(
                     f"run.faults: {fault!r} names neither the merger nor a robot "
                     f"of the run ({', '.join(self.robots)})"
                 )
+            if node == MERGER and down is not None:
+                raise ValueError(
+                    f"run.faults: {fault!r}: a crashed merger is started again at once"
+                )
             if node in out:
                 raise ValueError(f"run.faults: {node} crashes twice")
-            out[node] = t
+            out[node] = (t, down)
         return out
+
+
+def _seconds(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
 
 
 def crash_tick(seconds: float, tick_s: float) -> int:
