@@ -127,6 +127,7 @@ class Agent:
         self.replan_every = max(1, round(config.replan_period_s / tick_s))
         self.stall_after = max(1, round(config.stall_after_s / tick_s))
         self.cells_updated = 0
+        self.resumed_cells: list[int] = []  # known cells of each map it resumed from
         self.distance_m = 0.0
         self._last_status: tuple[str, int] | None = None
         # Link awareness: where the link last held, and since when it is down.
@@ -213,6 +214,7 @@ class Agent:
         )
         restore_cells(grid, patches, self.config.value_step)
         self.grid = grid
+        self.resumed_cells.append(int((grid["known"] > 0).sum()) if grid.shape[0] else 0)
         self.publisher.next_seq = next_seq
         self.publisher.in_flight.clear()
         self.slam.resume(pose, odometry, copy_cells(grid))

@@ -393,6 +393,7 @@ def _write_outputs(
         "by_channel": bus.counter.by_channel(),
         "distance_m": agent.distance_m,
         "cells_updated": agent.cells_updated,
+        "resumed_cells": agent.resumed_cells,
         "bad_messages": dict(bad.by_reason),
         "final_state": agent.state,
         "scans_matched": agent.scans_matched,

@@ -54,7 +54,7 @@ METRICS_SCHEMA: dict[str, tuple[str, str, str]] = {
     "bytes_received_with_overhead": (PER_ROBOT, "B", "bytes_received plus framing"),
     "distance_m": (PER_ROBOT, "m", "path length driven"),
     "distance_total_m": ("float", "m", "sum of distance_m"),
-    "idle_time_s": (PER_ROBOT, "s", "time each robot stood still"),
+    "idle_time_s": (PER_ROBOT, "s", "time each robot stood still while in the run"),
     "overlap_ratio": ("float", "", "share of mapped cells seen by more than one robot"),
     "goal_flips_deferred": (
         "int",

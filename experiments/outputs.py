@@ -103,7 +103,12 @@ def write_outputs(
         },
         "distance_m": {r: round(d, 3) for r, d in distances.items()},
         "distance_total_m": round(sum(distances.values()), 3),
-        "idle_time_s": {r: idle_time_s(trajectories[r], config.sim.tick_s) for r in robots},
+        "idle_time_s": {
+            r: idle_time_s(
+                trajectories[r], config.sim.tick_s, sim_facts.get("out_of_run_ticks", {}).get(r, 0)
+            )
+            for r in robots
+        },
         "overlap_ratio": merger_facts["overlap_ratio"],
         "goal_flips_deferred": merger_facts["flips_deferred"],
         "set_aside_lifts": merger_facts["set_aside_lifts"],
@@ -278,14 +283,16 @@ def write_link_timeline(
             )
 
 
-def idle_time_s(trajectory: np.ndarray, tick_s: float) -> float:
-    """Sim time [s] a robot stood still (moved < 1 mm and turned < 1 mrad in a tick)."""
+def idle_time_s(trajectory: np.ndarray, tick_s: float, out_of_run_ticks: int = 0) -> float:
+    """Sim time [s] a robot stood still (moved < 1 mm and turned < 1 mrad in a tick) while in
+    the run: out of it (yet to join, or dropped) its body stands, and those ticks do not
+    count."""
     if len(trajectory) < 2:
         return 0.0
     step = np.diff(trajectory, axis=0)
     turn = np.abs(wrap_angles(step[:, 2]))
     still = (np.hypot(step[:, 0], step[:, 1]) < 1e-3) & (turn < 1e-3)
-    return round(float(still.sum()) * tick_s, 3)
+    return round(max(0.0, float(still.sum()) - out_of_run_ticks) * tick_s, 3)
 
 
 def export_merged_map(out: Path) -> tuple[dict, tuple, tuple]:

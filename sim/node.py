@@ -193,6 +193,8 @@ class _End:
     drain_ticks: int = 0
     drained: bool = False
     unreachable_ticks: list[int] = field(default_factory=list)
+    # robot: ticks it was out of the run (yet to join, or dropped): its body stood still
+    out_of_run_ticks: dict[str, int] = field(default_factory=dict)
 
 
 def _loop(
@@ -297,8 +299,11 @@ def _loop(
         tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged, restart, entries)
         lost = _wait(bus, tick, tick.commands_in, by_tick, verdict_every, bad, keys)
         if lost:
-            return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
+            return _End(
+                lost, k, time.monotonic() - loop_start, unreachable, dict(entries.out_ticks)
+            )
         have = cmds.pop(k)
+        entries.count_out()
         move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
         entries.wait_for_planned(
             k + 1, join_limit_s, functools.partial(_wait_once, bus, tick, by_tick, bad, keys)
@@ -306,7 +311,9 @@ def _loop(
         send_scans(k + 1)
         lost = _wait(bus, tick, tick.done_in, by_tick, verdict_every, bad, keys)
         if lost:
-            return _End(lost, k, time.monotonic() - loop_start, unreachable_ticks=unreachable)
+            return _End(
+                lost, k, time.monotonic() - loop_start, unreachable, dict(entries.out_ticks)
+            )
         done = dones.pop(k)
         merger_sent.update({r: n for r, n in done.sent.items() if r in merger_sent})
         k += 1
@@ -336,6 +343,7 @@ def _loop(
     )
     end.loop_wall_s = time.monotonic() - loop_start
     end.unreachable_ticks = unreachable
+    end.out_of_run_ticks = dict(entries.out_ticks)
     return end
 
 
@@ -462,10 +470,17 @@ class _Entries:
     active: set[str] = field(default_factory=set)
     asked: dict[str, int] = field(default_factory=dict)  # robot: the entry tick it was given
     odometry: dict[str, deque] = field(default_factory=dict)  # robot: (tick, odometry)
+    out_ticks: dict[str, int] = field(default_factory=dict)  # robot: ticks out of the run
 
     def __post_init__(self) -> None:
         self.active = set(self.robots) - self.late
         self.odometry = {r: deque(maxlen=ODOMETRY_HELD) for r in self.robots}
+        self.out_ticks = {r: 0 for r in self.robots}
+
+    def count_out(self) -> None:
+        """A tick's move: count it for each robot out of the run."""
+        for r in self.robots:
+            self.out_ticks[r] += int(r not in self.active)
 
     def ahead(self, k: int) -> bool:
         """Whether a robot is yet to enter after tick k."""
@@ -544,6 +559,7 @@ def _write_outputs(
         "drain_time_s": round(end.drain_ticks * tick_s, 6),
         "drained": end.drained,
         "unreachable_ticks": dict(zip(run.robots, end.unreachable_ticks, strict=True)),
+        "out_of_run_ticks": end.out_of_run_ticks,
         "collisions": dict(zip(run.robots, sim.collisions, strict=True)),
         "bad_messages": dict(bad.by_reason),
         "wall_rectangles": sim.scene.n_rectangles,

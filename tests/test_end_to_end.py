@@ -94,8 +94,13 @@ def test_same_config_and_seed_give_identical_metrics(tmp_path):
     a, b = ({k: v for k, v in r.items() if k not in WALL_CLOCK_KEYS} for r in results)
     assert a == b
     assert a["ticks"] == 150
-    for k in ("a", "b"):  # the monitor read the merger's last map update, of tick 140
-        assert (tmp_path / k / "timeline.csv").read_text().splitlines()[-1].startswith("14.0,")
+    # The final flush takes a publish period; the monitor read the merger's last map update
+    # of it (one every 10 ticks).
+    done = 150 + round(a["link"]["drain_time_s"] / 0.1)
+    assert a["link"]["drained"] and 150 < done <= 160
+    for k in ("a", "b"):
+        last = (tmp_path / k / "timeline.csv").read_text().splitlines()[-1]
+        assert last.startswith(f"{(done - 1) // 10 * 1.0},")
 
 
 def test_nodes_import_fleetmap_from_where_the_run_did_not_the_working_directory(

@@ -1,7 +1,9 @@
-"""Injected faults (run.faults, fleetmap run --faults): an agent that crashes mid-run is dropped
-by the sim and the merger at the tick it went, its goal goes to no one, nothing it mapped is
-lost, the others carry on; a merger that crashes is started again and rebuilds the map from the
-agents' snapshots. Either run is as reproducible as any other."""
+"""Injected faults (run.faults, fleetmap run --faults) and robots that come and go: an agent
+that crashes mid-run is dropped by the sim and the merger at the tick it went, its goal goes to
+no one, nothing it mapped is lost, the others carry on; a crashed agent started again resumes
+from the merger's copy of its map; a robot joins late (run.joins); a frozen agent enters again
+when it wakes; a merger that crashes is started again and rebuilds the map from the agents'
+snapshots. Each planned run is as reproducible as any other."""
 
 import csv
 import json
@@ -21,6 +23,9 @@ from fleetmap.transport.settings import RunSettings, crash_tick
         ("r1@-2", "must be NODE@SECONDS"),
         ("r1@soon", "must be NODE@SECONDS"),
         ("r7@10", "names neither the merger nor a robot"),
+        ("r1@10+", "ROBOT@SECONDS\\+DOWN"),
+        ("r1@10+-5", "ROBOT@SECONDS\\+DOWN"),
+        ("merger@10+5", "started again at once"),
     ],
 )
 def test_malformed_faults_are_refused_naming_the_fault(fault, message):
@@ -29,15 +34,37 @@ def test_malformed_faults_are_refused_naming_the_fault(fault, message):
     with pytest.raises(ValueError, match="crashes twice"):
         RunSettings(robots=("r0", "r1"), faults=("r1@5", "r1@6"))
     assert RunSettings(robots=("r0", "r1"), faults=("r1@2.5",)).crash_times() == {"r1": 2.5}
+    back = RunSettings(robots=("r0", "r1"), faults=("r1@60+30",))
+    assert back.crash_times() == {"r1": 60.0} and back.return_times() == {"r1": 90.0}
+    assert back.entry_ticks(0.1) == {"r1": [900]}
+
+
+@pytest.mark.parametrize(
+    "joins, message",
+    [
+        (("r1",), "must be ROBOT@SECONDS"),
+        (("r1@0",), "must be ROBOT@SECONDS"),
+        (("r9@5",), "names no robot of the run"),
+        (("r1@5", "r1@6"), "joins twice"),
+        (("r0@5", "r1@5"), "one at least starts the run"),
+    ],
+)
+def test_malformed_joins_are_refused_naming_the_join(joins, message):
+    with pytest.raises(ValueError, match=f"run.joins: .*{message}"):
+        RunSettings(robots=("r0", "r1"), joins=joins)
+    with pytest.raises(ValueError, match="after it crashes"):
+        RunSettings(robots=("r0", "r1"), joins=("r1@50",), faults=("r1@20",))
+    late = RunSettings(robots=("r0", "r1"), joins=("r1@12.5",), faults=("r1@40+10",))
+    assert late.entry_ticks(0.1) == {"r1": [125, 500]}
 
 
 def test_a_crash_happens_as_the_first_tick_at_or_after_its_time_begins():
     assert [crash_tick(t, 0.1) for t in (0.0, 0.3, 0.31, 15.0, 60.0)] == [0, 3, 4, 150, 600]
 
 
-def _twin_runs(tmp_path, faults: list[str], **tables) -> list:
-    """The same 3-robot run with faults twice (40 s on a 14 x 10 m office); the second's
-    metrics must equal the first's apart from the wall-clock fields."""
+def _twin_runs(tmp_path, faults: list[str], joins: tuple[str, ...] = (), **tables) -> list:
+    """The same 3-robot run with faults (and late joins) twice (40 s on a 14 x 10 m office);
+    the second's metrics must equal the first's apart from the wall-clock fields."""
     runs = [
         run(
             None,
@@ -45,6 +72,7 @@ def _twin_runs(tmp_path, faults: list[str], **tables) -> list:
                 "robots": ["r0", "r1", "r2"],
                 "seed": 1,
                 "faults": faults,
+                "joins": list(joins),
                 "out_dir": str(tmp_path / k),
             },
             sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0},
@@ -185,3 +213,144 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
     assert m["layers_exact"]["r1"]["equal"] is None
     for name in ("map.yaml", "map.png", "timeline.csv", "link_timeline.csv"):
         assert (out / name).exists()
+
+
+def _fault_free(folder):
+    """The 3-robot run of _twin_runs without faults."""
+    return run(
+        None,
+        run={"robots": ["r0", "r1", "r2"], "seed": 1, "out_dir": str(folder / "free")},
+        sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 40.0},
+    )
+
+
+def map_agreement(out_dir, reference_dir) -> dict:
+    """replay.agreement of one run's merged map with another's, on a common window."""
+    from fleetmap.experiments.replay import agreement
+    from fleetmap.gridmap.cells import classify
+    from fleetmap.gridmap.mapio import load_npz
+
+    maps = [load_npz(d / "map.npz") for d in (out_dir, reference_dir)]
+    i0 = min(int(m["i0"]) for m in maps)
+    j0 = min(int(m["j0"]) for m in maps)
+    i1 = max(int(m["i0"]) + m["known"].shape[1] for m in maps)
+    j1 = max(int(m["j0"]) + m["known"].shape[0] for m in maps)
+    classes = []
+    for m in maps:
+        c = np.zeros((j1 - j0, i1 - i0), np.uint8)
+        r, k = int(m["j0"]) - j0, int(m["i0"]) - i0
+        h, w = m["known"].shape
+        c[r : r + h, k : k + w] = classify(m["logodds"], m["known"])
+        classes.append(c)
+    return agreement(*classes)
+
+
+def _robot_cells(out_dir, robot: str) -> int:
+    """Known cells of the robot's final grid."""
+    with np.load(out_dir / "robots" / f"{robot}_cells.npz") as z:
+        return int((z[f"{robot}/known"] > 0).sum())
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_a_crashed_agent_started_again_resumes_from_the_mergers_copy(tmp_path):
+    """r1@15+10: down at 15 s, back at 25 s from the merger's copy of its map and its last
+    pose; nothing that reached the merger is lost, the final layers equal the grids bit for
+    bit, and its map agrees with the fault-free run's."""
+    runs = _twin_runs(tmp_path, ["r1@15+10"])
+    out, m = runs[0].out_dir, runs[0].metrics
+    assert m["robots_lost"] == {"r1": 15.0} and m["robots_entered"] == {"r1": [25.0]}
+    assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
+    facts = json.loads((out / "nodes" / "r1.json").read_text())
+    (resumed,) = facts["resumed_cells"]
+    assert resumed > 5000  # what the merger held of r1 at the crash
+    assert _robot_cells(out, "r1") > resumed  # ... kept, and more mapped after it
+    with np.load(out / "nodes" / "trajectories.npz") as z:
+        r1 = z["r1"]
+    assert np.abs(np.diff(r1[150:250], axis=0)).max() == 0.0  # down: it stands
+    assert np.hypot(*np.diff(r1[250:, :2], axis=0).T).sum() > 2.0  # back: it drives
+    estimate = np.load(out / "nodes" / "r1_trajectory.npy")
+    assert estimate[0, 0] == 0 and estimate[-1, 0] >= 390  # both lives, one trajectory
+    assert m["trajectory_ate_rmse_m"]["r1"] < 0.1  # the resumed pose was right
+    goals = list(csv.DictReader(open(out / "nodes" / "goals.csv")))
+    assert [
+        g for g in goals if g["robot"] == "r1" and g["event"] == "sent" and float(g["t_s"]) >= 25
+    ]
+    free = _fault_free(tmp_path)
+    agree = map_agreement(out, free.out_dir)
+    assert agree["occupied_agreement"] >= 0.95 and agree["free_agreement"] >= 0.99, agree
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_a_robot_that_joins_late_is_placed_mapped_and_assigned(tmp_path):
+    runs = _twin_runs(tmp_path, [], joins=("r2@10",))
+    out, m = runs[0].out_dir, runs[0].metrics
+    assert m["robots_entered"] == {"r2": [10.0]} and m["robots_lost"] == {}
+    assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
+    with np.load(out / "nodes" / "trajectories.npz") as z:
+        r2 = z["r2"]
+    assert np.abs(np.diff(r2[:100], axis=0)).max() == 0.0  # not there before 10 s
+    assert np.hypot(*np.diff(r2[100:, :2], axis=0).T).sum() > 3.0
+    assert _robot_cells(out, "r2") > 5000
+    goals = list(csv.DictReader(open(out / "nodes" / "goals.csv")))
+    sent = [float(g["t_s"]) for g in goals if g["robot"] == "r2" and g["event"] == "sent"]
+    assert sent and min(sent) >= 10.0
+    timeline = list(csv.DictReader(open(out / "timeline.csv")))
+    assert "r2:absent" in timeline[5]["states"] and "r2:absent" not in timeline[12]["states"]
+    agree = map_agreement(out, _fault_free(tmp_path).out_dir)
+    assert agree["occupied_agreement"] >= 0.95 and agree["free_agreement"] >= 0.99, agree
+
+
+@pytest.mark.slow
+@pytest.mark.network
+@pytest.mark.sim
+def test_an_agent_frozen_past_its_lease_enters_again_when_it_wakes(tmp_path, fleetmap_cli):
+    """SIGSTOP of one agent for longer than its Zenoh lease (2 s here): the others drop it and
+    go on; woken, it sees the run went on without it and enters again, with its own map and
+    pose, and the run ends with its layer equal to its grid."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    (tmp_path / "lease.json5").write_text("{transport: {link: {tx: {lease: 2000}}}}\n")
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(
+        "[run]\nrobots = 2\nseed = 1\n"
+        "[sim]\nworld_size_m = [14.0, 10.0]\nmax_sim_time_s = 30.0\nrealtime = true\n"
+        f'[network]\nzenoh_config = "{tmp_path / "lease.json5"}"\n'
+    )
+    out = tmp_path / "run"
+    proc = fleetmap_cli(
+        "run", "--config", str(cfg), "--out", str(out), "--quiet", FLEETMAP_NODE_START="exec"
+    )
+    sim_log = out / "logs" / "sim.log"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (
+        sim_log.exists() and "nodes ready" in sim_log.read_text()
+    ):
+        time.sleep(0.2)
+    time.sleep(2.0)
+    pids = subprocess.run(
+        ["pgrep", "-f", f"agent --config {out}/config.toml --id r1"], capture_output=True, text=True
+    ).stdout.split()
+    assert len(pids) == 1
+    os.kill(int(pids[0]), signal.SIGSTOP)
+    time.sleep(5.0)  # past the lease: the others drop it
+    os.kill(int(pids[0]), signal.SIGCONT)
+    text = fleetmap_cli.finish(proc)
+    assert proc.returncode == 0, text[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert list(m["robots_lost"]) == ["r1"] and len(m["robots_entered"]["r1"]) == 1
+    lost, back = m["robots_lost"]["r1"], m["robots_entered"]["r1"][0]
+    assert 0 < lost < back < 30.0
+    assert m["robots_without_outputs"] == []
+    assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
+    with np.load(out / "nodes" / "trajectories.npz") as z:
+        r1 = z["r1"]
+    k = round(back / 0.1)
+    assert np.hypot(*np.diff(r1[k:, :2], axis=0).T).sum() > 1.0  # it drives again
+    assert m["map_quality"]["occ_precision"] > 0.9

@@ -75,7 +75,8 @@ def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path, rrd_colum
         for robot in ("r0", "r1"):
             poses = z[robot]
             positions = rec[f"/world/robots/{robot}"]["Points2D:positions"]
-            assert len(positions) == metrics["ticks"] + 1 == len(poses)
+            drained = round(metrics["link"]["drain_time_s"] / 0.1)  # the final flush's ticks
+            assert len(positions) == metrics["ticks"] + drained + 1 == len(poses)
             assert positions[-1][0] == pytest.approx(
                 world_to_pixels(_truth_of(recorded.out_dir), poses[-1, 0], poses[-1, 1]).tolist(),
                 abs=1e-4,
@@ -88,7 +89,7 @@ def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path, rrd_colum
             estimate = np.array(
                 [p[0] for p in rec[f"/world/robots/{robot}/estimate"]["Points2D:positions"]]
             )
-            assert len(estimate) == metrics["ticks"]
+            assert len(estimate) == metrics["ticks"] + drained
             assert np.abs(estimate - np.array([p[0] for p in positions[:-1]])).max() < 1e-3
     goals = list(csv.DictReader(open(recorded.out_dir / "nodes" / "goals.csv")))
     sent = [g for g in goals if g["robot"] == "r0" and g["event"] == "sent"]
