@@ -17,6 +17,7 @@ from fleetmap.agents.config import AgentConfig
 from fleetmap.gridmap.cells import cell_model
 from fleetmap.gridmap.delta import CellPatch
 from fleetmap.gridmap.mapio import save_cells, write_ros_map
+from fleetmap.gridmap.transform import Pose2
 from fleetmap.gridmap.warmup import warm_kernels
 from fleetmap.transport.accounting import BadMessages, add_facts
 from fleetmap.transport.bus import Bus
@@ -38,6 +39,7 @@ from fleetmap.transport.messages import (
     TickMarker,
 )
 from fleetmap.transport.network import OPEN, NetworkSettings
+from fleetmap.transport.runtime import NodeRuntime
 from fleetmap.transport.settings import RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
@@ -76,34 +78,24 @@ def run_agent(
         rank=run.robots.index(robot_id),
     )
     uplink = LinkSender.for_robot(link, tick_s, run.seed, run.robots.index(robot_id), UP)
-    bus = Bus(keys, robot_id, run.hub, network=network)
-    bad = BadMessages(robot_id)
+    node = NodeRuntime(Bus(keys, robot_id, run.hub, network=network), BadMessages(robot_id))
     try:
-        for channel in ROBOT_HEARS:
-            bus.subscribe(keys.robot(robot_id, channel))
-        bus.subscribe(keys.clock)
-        bus.serve(keys.robot(robot_id, "snapshot"))  # a restarted merger asks for the map
-        bus.watch_nodes()
-        bus.wait_for_subscribers([keys.robot(robot_id, c) for c in SENT_CHANNELS])
-        bus.announce_alive()
         record = Path(run.out_dir) / "deltas" if config.record_deltas else None
         if record is not None:
             record.mkdir(parents=True, exist_ok=True)
-        pending = [0]
         crash_at = run.crash_times().get(robot_id)
         crash_k = None if crash_at is None else crash_tick(crash_at, tick_s)
-        late = robot_id in run.join_times()
-        start = _enter(bus, keys, agent, adopt_map=True) if resume or late else _Place(0, 0, 0)
-        crashed = _loop(
-            bus, keys, agent, uplink, scan_every_ticks, bad, record, pending, crash_k, start
-        )
-        _write_outputs(Path(run.out_dir), agent, uplink, bus, bad, pending[0], resume)
+        loop = _AgentLoop(node, keys, agent, uplink, scan_every_ticks, record, crash_k)
+        if resume or robot_id in run.join_times():
+            loop.enter_at(_enter(node.bus, keys, agent, adopt_map=True))
+        crashed = loop.run()
+        _write_outputs(Path(run.out_dir), agent, uplink, node.bus, node.bad, loop.pending, resume)
         if crashed and crash_k is not None:
             if robot_id in run.return_times():
                 _keep_as_crashed(Path(run.out_dir), robot_id)
             _crash(robot_id, crash_k)
     finally:
-        bus.close()
+        node.close()
     return 0
 
 
@@ -116,111 +108,159 @@ def _crash(robot_id: str, k: int) -> None:
     os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _loop(
-    bus: Bus,
-    keys: Keys,
-    agent: Agent,
-    uplink: LinkSender,
-    scan_every: int,
-    bad: BadMessages,
-    record: Path | None,
-    pending: list[int],
-    crash_k: int | None,
-    start: _Place,
-) -> bool:
-    """Step on the sim's clock until the run ends, or until tick crash_k is in hand (then
-    True, before the tick is done: the sim and the merger wait for it until the robot's
-    liveliness token goes, so every run drops the robot at that same tick); pending[0] is what
-    the last tick marker reported (acks arriving after it, in any order, do not change the
-    outputs). start: the tick it enters the run at, and the message counts there.
+class _AgentLoop:
+    """One robot stepping on the sim's clock: its handlers hold the clocks, scans and link
+    states by tick, and count the merger's messages; run() steps each tick whose inputs are in.
 
-    A clock ahead of the next tick means the run went on without this robot (it was dropped:
-    frozen longer than its lease): it enters again, keeping its own map and pose."""
-    rid = agent.robot_id
-    clocks: dict[int, Clock] = {}
-    scans: dict[int, Scan] = {}
-    links: dict[int, LinkState] | None = {} if uplink.config.has_reachability else None
-    capped = uplink.config.constrained
-    received = start.received  # merger -> this robot messages
-    sent = start.sent  # this robot -> merger fleet messages
-    odom = (0.0, 0.0, 0.0)
-    k = start.tick
-    while True:
-        ev = bus.next_event()
-        if ev is not None:
-            if ev.kind == "left" and ev.key == "sim" and _sim_gone(bus):
-                return False
-            if ev.kind == "query":
-                # Between ticks, so the grid, the counts and the marker agree: tick k - 1 done.
-                marker = TickMarker(rid, k - 1, sent, pending[0])
-                _answer_snapshot(bus, ev.query, agent, marker, received)
-                continue
-            if ev.kind != "msg":
-                continue
-            try:
-                if ev.key == keys.clock:
-                    clock = Clock.decode(ev.payload)
-                    if clock.end:
-                        return False
-                    # In lock step the sim ticks on only once this robot's command of tick k is
-                    # in: a later clock means the run went on without it.
-                    if clock.tick > k:
-                        log.warning("agent %s: the run is at tick %d, past %d", rid, clock.tick, k)
-                        place = _enter(bus, keys, agent, adopt_map=False)
-                        k, sent, received = place.tick, place.sent, place.received
-                        agent.reenter()
-                        _forget_before(k, clocks, scans, links)
-                        continue
-                    if clock.tick >= k:
-                        clocks[clock.tick] = clock
-                elif ev.key.endswith("/scan"):
-                    scan = Scan.decode(ev.payload)
-                    scans[scan.tick] = scan
-                    if scan.tick == k and k != crash_k:
-                        agent.match_ahead(scan)  # while the merger handles the last tick
-                elif ev.key.endswith("/link"):
-                    state = LinkState.decode(ev.payload)
-                    if links is not None:
-                        links[state.tick] = state
-                else:
-                    received += 1  # counted even if malformed, so the tick never waits for it
-                    if ev.key.endswith("/goal"):
-                        agent.on_goal(Goal.decode(ev.payload))
-                    else:
-                        agent.on_ack(Ack.decode(ev.payload))
-            except DecodeError as e:
-                bad.drop(ev.key, e.reason, str(e))
-            except Exception as e:  # one message must not end the robot
-                bad.failed(ev.key, e)
-        while _tick_ready(k, clocks, scans, links, scan_every, received, rid):
-            if k == crash_k:
-                return True
-            clock = clocks.pop(k)
-            if clock.drain and not agent.draining:
-                agent.start_drain()
-            if links is not None:
-                state = links.pop(k)
-                uplink.set_reachable(k, state.reachable)
-                agent.on_link(state)
-            scan = scans.pop(k, None)
-            if scan is not None:
-                odom = scan.odom
-            budget = Budget.of(uplink, k) if capped else None
-            out, cmd = agent.step(k, scan, odom, budget)
-            for channel, msg in out:
-                payload = msg.encode()
-                uplink.send(k, channel, payload)
-                if record is not None and channel == "delta":
-                    (record / f"{rid}-{msg.seq:06d}.bin").write_bytes(payload)
-            for channel, payload in uplink.due(k):
-                bus.publish(keys.robot(rid, channel), payload, rid, channel)
-                sent += 1
-            bus.publish(keys.robot(rid, "cmd"), cmd.encode(), rid, "cmd")
-            pending[0] = agent.pending_cells
-            bus.publish(
-                keys.robot(rid, "tick"), TickMarker(rid, k, sent, pending[0]).encode(), rid, "tick"
+    Parameters
+    ----------
+    node : the robot's node runtime.
+    keys : the run's keys.
+    agent : the robot core.
+    uplink : its link to the merger.
+    scan_every : ticks between scans.
+    record : folder every delta payload is written to (agent.record_deltas), or None.
+    crash_k : the tick run.faults crashes it at, or None.
+    """
+
+    def __init__(
+        self,
+        node: NodeRuntime,
+        keys: Keys,
+        agent: Agent,
+        uplink: LinkSender,
+        scan_every: int,
+        record: Path | None,
+        crash_k: int | None,
+    ):
+        self.node, self.bus, self.keys, self.agent = node, node.bus, keys, agent
+        self.uplink, self.scan_every, self.record, self.crash_k = (
+            uplink,
+            scan_every,
+            record,
+            crash_k,
+        )
+        self.clocks: dict[int, Clock] = {}
+        self.scans: dict[int, Scan] = {}
+        self.links: dict[int, LinkState] | None = {} if uplink.config.has_reachability else None
+        self.received = 0  # merger -> this robot messages
+        self.sent = 0  # this robot -> merger fleet messages
+        # What the last tick marker reported (acks arriving after it, in any order, do not
+        # change the outputs).
+        self.pending = 0
+        self.odom: Pose2 = (0.0, 0.0, 0.0)
+        self.k = 0
+        self.ended = False
+        rid = agent.robot_id
+        node.on_message(keys.clock, Clock.decode, self.on_clock)
+        node.on_message(keys.robot(rid, "scan"), Scan.decode, self.on_scan)
+        node.on_message(keys.robot(rid, "link"), LinkState.decode, self.on_link)
+        # Counted before they are decoded, so a malformed one never holds the tick.
+        node.on_message(keys.robot(rid, "goal"), bytes, self.on_goal)
+        node.on_message(keys.robot(rid, "ack"), bytes, self.on_ack)
+        assert set(ROBOT_HEARS) == {"scan", "link", "goal", "ack"}
+        node.on_query(keys.robot(rid, "snapshot"), self.on_snapshot_query)
+        node.on_nodes(lambda _id: None, self.on_left)
+        node.ready([keys.robot(rid, c) for c in SENT_CHANNELS])
+
+    def enter_at(self, place: _Place) -> None:
+        """Take the run up at place (after tick 0), forgetting what was held before it."""
+        self.k, self.sent, self.received = place.tick, place.sent, place.received
+        _forget_before(self.k, self.clocks, self.scans, self.links)
+
+    # --- handlers ------------------------------------------------------------------------
+    def on_clock(self, clock: Clock, _key: str) -> None:
+        if clock.end:
+            self.ended = True
+        elif clock.tick > self.k:
+            # In lock step the sim ticks on only once this robot's command of tick k is in: a
+            # later clock means the run went on without it.
+            log.warning(
+                "agent %s: the run is at tick %d, past %d", self.agent.robot_id, clock.tick, self.k
             )
-            k += 1
+            self.enter_at(_enter(self.bus, self.keys, self.agent, adopt_map=False))
+            self.agent.reenter()
+        elif clock.tick == self.k:
+            self.clocks[clock.tick] = clock
+
+    def on_scan(self, scan: Scan, _key: str) -> None:
+        self.scans[scan.tick] = scan
+        if scan.tick == self.k and self.k != self.crash_k:
+            self.agent.match_ahead(scan)  # while the merger handles the last tick
+
+    def on_link(self, state: LinkState, _key: str) -> None:
+        if self.links is not None:
+            self.links[state.tick] = state
+
+    def on_goal(self, raw: bytes, _key: str) -> None:
+        self.received += 1
+        self.agent.on_goal(Goal.decode(raw))
+
+    def on_ack(self, raw: bytes, _key: str) -> None:
+        self.received += 1
+        self.agent.on_ack(Ack.decode(raw))
+
+    def on_snapshot_query(self, ev) -> None:
+        # Between ticks, so the grid, the counts and the marker agree: tick k - 1 done.
+        marker = TickMarker(self.agent.robot_id, self.k - 1, self.sent, self.pending)
+        _answer_snapshot(self.bus, ev.query, self.agent, marker, self.received)
+
+    def on_left(self, node_id: str) -> None:
+        if node_id == "sim" and _sim_gone(self.bus):
+            self.ended = True
+
+    # --- ticks ---------------------------------------------------------------------------
+    def run(self) -> bool:
+        """Step on the sim's clock until the run ends (False), or until tick crash_k is in
+        hand (then True, before the tick is done: the sim and the merger wait for it until
+        the robot's liveliness token goes, so every run drops the robot at that same tick)."""
+        while True:
+            self.node.step()
+            if self.ended:
+                return False
+            while self._tick_ready():
+                if self.k == self.crash_k:
+                    return True
+                self._step()
+
+    def _tick_ready(self) -> bool:
+        """Tick k can run: its clock, its scan, its link state (with a range limit) and every
+        message the merger announced are in hand."""
+        k = self.k
+        clock = self.clocks.get(k)
+        if clock is None or self.received < clock.merger_sent.get(self.agent.robot_id, 0):
+            return False
+        if k % self.scan_every == 0 and k not in self.scans:
+            return False
+        return self.links is None or k in self.links
+
+    def _step(self) -> None:
+        k, agent, uplink, rid = self.k, self.agent, self.uplink, self.agent.robot_id
+        clock = self.clocks.pop(k)
+        if clock.drain and not agent.draining:
+            agent.start_drain()
+        if self.links is not None:
+            state = self.links.pop(k)
+            uplink.set_reachable(k, state.reachable)
+            agent.on_link(state)
+        scan = self.scans.pop(k, None)
+        if scan is not None:
+            self.odom = scan.odom
+        budget = Budget.of(uplink, k) if uplink.config.constrained else None
+        out, cmd = agent.step(k, scan, self.odom, budget)
+        for channel, msg in out:
+            payload = msg.encode()
+            uplink.send(k, channel, payload)
+            if self.record is not None and channel == "delta":
+                (self.record / f"{rid}-{msg.seq:06d}.bin").write_bytes(payload)
+        for channel, payload in uplink.due(k):
+            self.bus.publish(self.keys.robot(rid, channel), payload, rid, channel)
+            self.sent += 1
+        self.bus.publish(self.keys.robot(rid, "cmd"), cmd.encode(), rid, "cmd")
+        self.pending = agent.pending_cells
+        marker = TickMarker(rid, k, self.sent, self.pending)
+        self.bus.publish(self.keys.robot(rid, "tick"), marker.encode(), rid, "tick")
+        self.k += 1
 
 
 @dataclass(frozen=True)
@@ -351,19 +391,6 @@ def _answer_snapshot(bus: Bus, query, agent: Agent, marker: TickMarker, received
         len(chunks),
         sum(map(len, payloads)),
     )
-
-
-def _tick_ready(
-    k: int, clocks: dict, scans: dict, links: dict | None, scan_every: int, received: int, rid: str
-) -> bool:
-    """Tick k can run: its clock, its scan, its link state (with a range limit) and every
-    message the merger announced are in hand."""
-    clock = clocks.get(k)
-    if clock is None or received < clock.merger_sent.get(rid, 0):
-        return False
-    if k % scan_every == 0 and k not in scans:
-        return False
-    return links is None or k in links
 
 
 def _write_outputs(

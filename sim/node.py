@@ -4,7 +4,6 @@ merger's done for the tick before the next clock (docs/concepts.md: Ticks)."""
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import time
@@ -40,6 +39,7 @@ from fleetmap.transport.messages import (
     Verdict,
 )
 from fleetmap.transport.network import OPEN, NetworkSettings
+from fleetmap.transport.runtime import NodeRuntime
 from fleetmap.transport.settings import RunSettings
 
 log = logging.getLogger(__name__)
@@ -71,21 +71,13 @@ def run_sim(
         ]
 
     keys = Keys(run.run_id)
-    bus = _open_bus(keys, run, network, config_text)
-    bad = BadMessages("sim")
+    node = _open_node(keys, run, network, config_text)
     try:
-        bus.subscribe(keys.robots_all("cmd"))
-        bus.subscribe(keys.done)
-        bus.subscribe(keys.verdict)
-        bus.serve(keys.robots_all("enter"))
-        bus.watch_nodes()
-        bus.announce_alive()
         end = _loop(
-            bus,
+            node,
             keys,
             run,
             config,
-            bad,
             lambda _k: [(r, sim.odometry(i)) for i, r in enumerate(sim.scans())],
             sim.move,
             sim.angle_min,
@@ -98,21 +90,23 @@ def run_sim(
             join_limit_s=network.join_limit_s,
             enter_body=sim.enter,
         )
-        _write_outputs(Path(run.out_dir), sim, run, end, bad)
+        _write_outputs(Path(run.out_dir), sim, run, end, node.bad)
     finally:
-        bus.close()
+        node.close()
         sim.close()
     return 0
 
 
-def _open_bus(keys: Keys, run: RunSettings, network: NetworkSettings, config_text: str) -> Bus:
+def _open_node(
+    keys: Keys, run: RunSettings, network: NetworkSettings, config_text: str
+) -> NodeRuntime:
     """The sim's session: the run's router on one host (no network.router), and the server of
     the run's configuration, so a node on another host needs only the router, the run id and
     its own id."""
     bus = Bus(keys, "sim", run.hub, is_hub=not network.router, network=network, robots=run.robots)
     if config_text:
         bus.serve_constant(keys.config, config_text.encode())
-    return bus
+    return NodeRuntime(bus, BadMessages("sim"))
 
 
 def run_log_player(
@@ -123,8 +117,7 @@ def run_log_player(
         read_carmen(config.log), len(run.robots), config.log_poses, config.log_max_range_m
     )
     keys = Keys(run.run_id)
-    bus = _open_bus(keys, run, network, config_text)
-    bad = BadMessages("sim")
+    node = _open_node(keys, run, network, config_text)
     drain = round(config.log_drain_s / config.tick_s)
     n_ticks = player.n_ticks + drain
     last: dict[int, tuple] = {}
@@ -140,18 +133,12 @@ def run_log_player(
         pass  # the log drives the robots
 
     try:
-        bus.subscribe(keys.robots_all("cmd"))
-        bus.subscribe(keys.done)
-        bus.serve(keys.robots_all("enter"))
-        bus.watch_nodes()
-        bus.announce_alive()
         angles = player.angles
         end = _loop(
-            bus,
+            node,
             keys,
             run,
             config,
-            bad,
             scans,
             move,
             float(angles[0]),
@@ -175,11 +162,11 @@ def run_log_player(
             "sim_time_s": ticks * config.tick_s,
             "loop_wall_s": loop_wall_s,
             "log_ticks": player.n_ticks,
-            "bad_messages": dict(bad.by_reason),
+            "bad_messages": dict(node.bad.by_reason),
         }
         (out / "sim.json").write_text(json.dumps(facts, indent=1))
     finally:
-        bus.close()
+        node.close()
     return 0
 
 
@@ -198,11 +185,10 @@ class _End:
 
 
 def _loop(
-    bus: Bus,
+    node: NodeRuntime,
     keys: Keys,
     run: RunSettings,
     config: SimConfig,
-    bad: BadMessages,
     scans,
     move,
     angle_min: float,
@@ -231,28 +217,29 @@ def _loop(
     enter_body(index): a late joiner's body appears (Simulation.enter).
     """
     robots = list(run.robots)
-    alive: set[str] = set()
-    restart = _MergerRestart(run.merger_crash_time() is not None)
-    entries = _Entries(robots, run.entry_ticks(config.tick_s), set(run.join_times()))
+    bus = node.bus
+    entries = _Entries(
+        robots, run.entry_ticks(config.tick_s), set(run.join_times()), node.bus.reply
+    )
+    inbox = _Inbox(
+        keys, robots, _MergerRestart(run.merger_crash_time() is not None), entries, node.bad
+    )
+    node.on_message(keys.robots_all("cmd"), Command.decode, inbox.on_command)
+    node.on_message(keys.done, Done.decode, inbox.on_done)
+    if verdict_every:
+        node.on_message(keys.verdict, Verdict.decode, inbox.on_verdict)
+    node.on_query(keys.robots_all("enter"), inbox.on_enter)
+    node.on_nodes(inbox.joined, inbox.left)
+    node.ready()
     expected = entries.active | {"merger"} | ({"monitor"} if verdict_every else set())
-    deadline = time.monotonic() + join_limit_s
-    while not expected <= alive:  # tick 0 starts when every node is ready
-        if time.monotonic() > deadline:
-            raise RuntimeError(
-                f"sim: {', '.join(sorted(expected - alive))} never joined "
-                f"within {join_limit_s:.0f} s (network.join_limit_s)"
-            )
-        ev = bus.next_event()
-        if ev is not None and ev.kind == "joined":
-            alive.add(ev.key)
-        elif ev is not None and ev.kind == "query":
-            entries.answer(bus, ev, 0, bad, keys)
+    if not node.wait_until(lambda: expected <= inbox.alive, join_limit_s):
+        raise RuntimeError(  # tick 0 starts when every node is ready
+            f"sim: {', '.join(sorted(expected - inbox.alive))} never joined "
+            f"within {join_limit_s:.0f} s (network.join_limit_s)"
+        )
     log.info("sim: all %d nodes ready", len(expected))
     loop_start = time.monotonic()
-    cmds: dict[int, dict[str, Command]] = {}
-    dones: dict[int, Done] = {}
-    verdicts: dict[int, Verdict] = {}
-    by_tick = {keys.done: (Done, dones), keys.verdict: (Verdict, verdicts)}
+    cmds, dones, verdicts = inbox.cmds, inbox.dones, inbox.verdicts
     merger_sent = {r: 0 for r in robots}
     unreachable = [0] * len(robots)
     end: _End | None = None  # set when exploration ended and the links drain
@@ -296,8 +283,8 @@ def _loop(
         judged = (
             k - verdict_every if verdict_every and not draining and k % verdict_every == 0 else -1
         )
-        tick = _TickInbox(k, robots, alive, cmds, dones, verdicts, judged, restart, entries)
-        lost = _wait(bus, tick, tick.commands_in, by_tick, verdict_every, bad, keys)
+        inbox.k, inbox.judged = k, judged
+        lost = _wait(node, inbox, inbox.commands_in, verdict_every)
         if lost:
             return _End(
                 lost, k, time.monotonic() - loop_start, unreachable, dict(entries.out_ticks)
@@ -305,11 +292,9 @@ def _loop(
         have = cmds.pop(k)
         entries.count_out()
         move([(have[r].v_mps, have[r].w_radps) if r in have else (0.0, 0.0) for r in robots])
-        entries.wait_for_planned(
-            k + 1, join_limit_s, functools.partial(_wait_once, bus, tick, by_tick, bad, keys)
-        )
+        entries.wait_for_planned(k + 1, join_limit_s, node.step)
         send_scans(k + 1)
-        lost = _wait(bus, tick, tick.done_in, by_tick, verdict_every, bad, keys)
+        lost = _wait(node, inbox, inbox.done_in, verdict_every)
         if lost:
             return _End(
                 lost, k, time.monotonic() - loop_start, unreachable, dict(entries.out_ticks)
@@ -367,19 +352,22 @@ class _MergerRestart:
 
 
 @dataclass
-class _TickInbox:
-    """What the sim holds of tick k: the commands by tick and robot, the merger's dones and
-    the monitor's verdicts by tick; judged is the tick whose verdict it waits for (-1: none)."""
+class _Inbox:
+    """What the sim holds as the ticks go: the nodes alive, the commands by tick and robot,
+    the merger's dones and the monitor's verdicts by tick; k is the tick under way and judged
+    the tick whose verdict it waits for (-1: none). Its handlers take the node's messages."""
 
-    k: int
+    keys: Keys
     robots: list[str]
-    alive: set[str]
-    cmds: dict
-    dones: dict
-    verdicts: dict
-    judged: int
     restart: _MergerRestart
     entries: _Entries
+    bad: BadMessages
+    k: int = 0
+    judged: int = -1
+    alive: set[str] = field(default_factory=set)
+    cmds: dict[int, dict[str, Command]] = field(default_factory=dict)
+    dones: dict[int, Done] = field(default_factory=dict)
+    verdicts: dict[int, Verdict] = field(default_factory=dict)
 
     def commands_in(self) -> bool:
         """The command of tick k of every robot in the run now whose node is alive."""
@@ -390,67 +378,48 @@ class _TickInbox:
         """The merger's done of tick k, and the verdict waited for."""
         return self.k in self.dones and (self.judged < 0 or self.judged in self.verdicts)
 
+    def on_command(self, c: Command, key: str) -> None:
+        if c.robot not in self.robots or self.keys.robot(c.robot, "cmd") != key:
+            raise DecodeError("wrong_robot", f"command of {c.robot} on {key}")
+        self.cmds.setdefault(c.tick, {})[c.robot] = c
 
-def _wait(
-    bus: Bus,
-    tick: _TickInbox,
-    ready: Callable[[], bool],
-    by_tick: dict,
-    verdict_every: int,
-    bad: BadMessages,
-    keys: Keys,
-) -> str:
+    def on_done(self, d: Done, _key: str) -> None:
+        self.dones[d.tick] = d
+
+    def on_verdict(self, v: Verdict, _key: str) -> None:
+        self.verdicts[v.tick] = v
+
+    def on_enter(self, ev) -> None:
+        self.entries.answer(ev, self.k, self.keys)
+
+    def joined(self, node_id: str) -> None:
+        self.alive.add(node_id)
+        if node_id == "merger" and self.restart.deadline is not None:
+            self.restart.back()
+            log.warning("sim: the merger is back at tick %d", self.k)
+
+    def left(self, node_id: str) -> None:
+        self.alive.discard(node_id)
+        self.entries.active.discard(node_id)
+        log.warning("sim: node %s left at tick %d", node_id, self.k)
+        if node_id == "merger":
+            self.restart.went()
+
+
+def _wait(node: NodeRuntime, inbox: _Inbox, ready: Callable[[], bool], verdict_every: int) -> str:
     """Take events until ready() holds; returns "" or why the run cannot go on (a node it
     needs is gone)."""
-    alive = tick.alive
+    alive = inbox.alive
     while True:
-        if "merger" not in alive and not tick.restart.waited_for():
+        if "merger" not in alive and not inbox.restart.waited_for():
             return "merger_lost"
-        if not any(r in alive for r in tick.entries.active) and not tick.entries.ahead(tick.k):
+        if not any(r in alive for r in inbox.entries.active) and not inbox.entries.ahead(inbox.k):
             return "robots_lost"
         if verdict_every and "monitor" not in alive:
             return "monitor_lost"
         if ready():
             return ""
-        _wait_once(bus, tick, by_tick, bad, keys)
-
-
-def _wait_once(bus: Bus, tick: _TickInbox, by_tick: dict, bad: BadMessages, keys: Keys) -> None:
-    """Take one event (or none within the bus's poll) into the tick's inbox."""
-    alive, robots = tick.alive, tick.robots
-    ev = bus.next_event()
-    if ev is None:
-        return
-    if ev.kind == "left":
-        alive.discard(ev.key)
-        tick.entries.active.discard(ev.key)
-        log.warning("sim: node %s left at tick %d", ev.key, tick.k)
-        if ev.key == "merger":
-            tick.restart.went()
-    elif ev.kind == "joined":
-        alive.add(ev.key)
-        if ev.key == "merger" and tick.restart.deadline is not None:
-            tick.restart.back()
-            log.warning("sim: the merger is back at tick %d", tick.k)
-    elif ev.kind == "query":
-        tick.entries.answer(bus, ev, tick.k, bad, keys)
-    elif ev.key in by_tick:  # the merger's done, the monitor's verdict
-        kind, held = by_tick[ev.key]
-        try:
-            msg = kind.decode(ev.payload)
-            held[msg.tick] = msg
-        except DecodeError as e:
-            bad.drop(ev.key, e.reason, str(e))
-    else:
-        try:
-            c = Command.decode(ev.payload)
-            if c.robot not in robots or keys.robot(c.robot, "cmd") != ev.key:
-                raise DecodeError("wrong_robot", f"command of {c.robot} on {ev.key}")
-            tick.cmds.setdefault(c.tick, {})[c.robot] = c
-        except DecodeError as e:
-            bad.drop(ev.key, e.reason, str(e))
-        except Exception as e:  # one message must not end the run
-            bad.failed(ev.key, e)
+        node.step()
 
 
 ODOMETRY_HELD = 1200  # scans' odometry readings held per robot (a resumed agent asks for one)
@@ -467,6 +436,7 @@ class _Entries:
     robots: list[str]
     planned: dict[str, list[int]]  # robot: entry ticks after tick 0 (run.entry_ticks)
     late: set[str]  # robots whose bodies appear at their first entry (run.joins)
+    reply: Callable | None = None  # Bus.reply
     active: set[str] = field(default_factory=set)
     asked: dict[str, int] = field(default_factory=dict)  # robot: the entry tick it was given
     odometry: dict[str, deque] = field(default_factory=dict)  # robot: (tick, odometry)
@@ -507,16 +477,11 @@ class _Entries:
                 return
             take_event()
 
-    def answer(self, bus: Bus, ev, k: int, bad: BadMessages, keys: Keys) -> None:
-        """Answer an entry query, asked while tick k is under way."""
-        try:
-            ask = EntryAsk.decode(ev.payload)
-            if ask.robot not in self.robots or keys.robot(ask.robot, "enter") != ev.key:
-                raise DecodeError("wrong_robot", f"entry of {ask.robot} asked on {ev.key}")
-        except DecodeError as e:
-            bad.drop(ev.key, e.reason, str(e))
-            ev.query.drop()
-            return
+    def answer(self, ev, k: int, keys: Keys) -> None:
+        """Answer an entry query, asked while tick k is under way (DecodeError: a bad one)."""
+        ask = EntryAsk.decode(ev.payload)
+        if ask.robot not in self.robots or keys.robot(ask.robot, "enter") != ev.key:
+            raise DecodeError("wrong_robot", f"entry of {ask.robot} asked on {ev.key}")
         r = ask.robot
         planned = [t for t in self.planned.get(r, []) if t > k]
         at = min(planned) if planned else k + 2
@@ -529,7 +494,7 @@ class _Entries:
         if ask.pose_tick >= 0:
             held = [o for t, o in self.odometry[r] if t <= ask.pose_tick]
             odom = tuple(map(float, held[-1])) if held else None
-        bus.reply(ev.query, [Entry(r, at, odom).encode()], r, "entry")
+        self.reply(ev.query, [Entry(r, at, odom).encode()], r, "entry")
         log.info("sim: robot %s asked to enter at tick %d: it enters at tick %d", r, k, at)
 
 
