@@ -26,11 +26,12 @@ from fleetmap.experiments.recorder import Recorder, check_mode
 from fleetmap.gridmap.scoring import reachable_area
 from fleetmap.sim.motion import check_starts
 from fleetmap.sim.worlds import World, depot_starts, load_world, spread_starts
+from fleetmap.transport.accounting import BadMessages
 from fleetmap.transport.bus import Bus, free_tcp_port
-from fleetmap.transport.codec import DecodeError
 from fleetmap.transport.keys import Keys
 from fleetmap.transport.messages import Clock, MapUpdate, Verdict
 from fleetmap.transport.network import write_credentials
+from fleetmap.transport.runtime import NodeRuntime
 from fleetmap.transport.settings import MERGER, MONITOR, SIM, fleet_nodes
 
 log = logging.getLogger(__name__)
@@ -298,22 +299,31 @@ def _monitor_until_sim_exits(
     """Follow the run until the sim exits and the map stream is read out; restarts: nodes
     run.faults crashes that are started again, {name: (the crashed process's name, start)}."""
     keys = Keys(config.run.run_id)
-    bus = Bus(keys, MONITOR, config.run.hub, network=config.network)
-    tick_s = config.sim.tick_s
+    node = NodeRuntime(
+        Bus(keys, MONITOR, config.run.hub, network=config.network), BadMessages(MONITOR)
+    )
     stop_at = config.run.stop_at_coverage
     if stop_at > 0 and monitor is None:
         raise ValueError("run.stop_at_coverage needs a monitor (a simulated world's truth)")
-    uses_maps = _follows_maps(monitor, progress, recorder)
-    stream = _MapStream(config.merger.map_every_ticks(tick_s))
+    follower = _MapFollower(
+        node,
+        keys,
+        monitor,
+        recorder,
+        _MapStream(config.merger.map_every_ticks(config.sim.tick_s)),
+        config.sim.tick_s,
+        stop_at,
+        progress,
+        end_s,
+    )
     try:
-        bus.subscribe(keys.map)
-        if uses_maps:
-            bus.subscribe(keys.clock)  # its end says which map update is the last
+        if _follows_maps(monitor, progress, recorder):
+            node.on_message(keys.map, MapUpdate.decode, follower.on_map)
+            node.on_message(keys.clock, Clock.decode, follower.on_clock)  # its end: the last map
         if stop_at > 0:  # the sim waits for the monitor's verdicts (and for it to be ready)
-            bus.announce_alive()
-        last_print = 0.0
+            node.ready()
         lost: set[str] = set()
-        while procs["sim"].poll() is None or not stream.read_out(procs["merger"]):
+        while procs["sim"].poll() is None or not follower.stream.read_out(procs["merger"]):
             for name, (crashed, start_again) in (restarts or {}).items():
                 if crashed not in procs and procs[name].poll() == -signal.SIGKILL:
                     procs[crashed] = procs[name]  # the crash run.faults asked for
@@ -334,54 +344,66 @@ def _monitor_until_sim_exits(
                         p.returncode,
                         p.log_path,
                     )
-            ev = bus.next_event(0.2)
-            if ev is None or ev.kind != "msg" or not uses_maps:
-                continue
-            try:
-                if ev.key == keys.clock:
-                    clock = Clock.decode(ev.payload)
-                    if clock.end:
-                        stream.ends_after(clock.tick)
-                    continue
-                update = MapUpdate.decode(ev.payload)
-            except DecodeError as e:
-                log.warning("monitor dropped a bad message on %s: %s", ev.key, e)
-                continue
-            stream.handled = max(stream.handled, update.tick)
-            if monitor is None:  # a replay: its recording, and its sim time as progress
-                if recorder is not None:
-                    recorder.on_map_update(update, tick_s)
-                if progress:
-                    of = f" of {end_s:.1f} s" if end_s else ""
-                    print(f"\rsim {update.tick * tick_s:7.1f} s{of}", end="", flush=True)
-                continue
-            monitor.apply(update)
-            row = monitor.record(update.tick * tick_s, tick_s)
-            if recorder is not None:
-                recorder.on_second(row["t_s"], monitor.last_classes, row)
-            if stop_at > 0:
-                bus.publish(
-                    keys.verdict,
-                    Verdict(update.tick, row["coverage"], row["coverage"] >= stop_at).encode(),
-                )
-            if progress and time.monotonic() - last_print > 1.0:
-                last_print = time.monotonic()
-                print(
-                    f"\rsim {row['t_s']:7.1f} s  coverage {row['coverage']:6.1%}  "
-                    f"fleet {(row['bytes_up'] + row['bytes_down']) / 1000:9.1f} kB  "
-                    f"{row['states']}",
-                    end="",
-                    flush=True,
-                )
+            node.step(poll_s=0.2)
         if progress:
             print()
-        _wait_for_remote_robots(bus, set(config.run.robots) - set(procs))
+        _wait_for_remote_robots(node.bus, set(config.run.robots) - set(procs))
         if procs["sim"].returncode != 0:
             raise RuntimeError(
                 f"the sim exited with code {procs['sim'].returncode}; see {procs['sim'].log_path}"
             )
     finally:
-        bus.close()
+        node.close()
+
+
+@dataclass
+class _MapFollower:
+    """The monitor's handlers: each map update of the merger scored against the truth (a
+    timeline row a second), recorded, shown as progress, and judged against
+    run.stop_at_coverage; a replay (no monitor) only records it and shows its sim time."""
+
+    node: NodeRuntime
+    keys: Keys
+    monitor: Monitor | None
+    recorder: Recorder | None
+    stream: _MapStream
+    tick_s: float
+    stop_at: float
+    progress: bool
+    end_s: float | None
+    last_print: float = 0.0
+
+    def on_clock(self, clock: Clock, _key: str) -> None:
+        if clock.end:
+            self.stream.ends_after(clock.tick)
+
+    def on_map(self, update: MapUpdate, _key: str) -> None:
+        self.stream.handled = max(self.stream.handled, update.tick)
+        if self.monitor is None:  # a replay: its recording, and its sim time as progress
+            if self.recorder is not None:
+                self.recorder.on_map_update(update, self.tick_s)
+            if self.progress:
+                of = f" of {self.end_s:.1f} s" if self.end_s else ""
+                print(f"\rsim {update.tick * self.tick_s:7.1f} s{of}", end="", flush=True)
+            return
+        self.monitor.apply(update)
+        row = self.monitor.record(update.tick * self.tick_s, self.tick_s)
+        if self.recorder is not None:
+            self.recorder.on_second(row["t_s"], self.monitor.last_classes, row)
+        if self.stop_at > 0:
+            self.node.bus.publish(
+                self.keys.verdict,
+                Verdict(update.tick, row["coverage"], row["coverage"] >= self.stop_at).encode(),
+            )
+        if self.progress and time.monotonic() - self.last_print > 1.0:
+            self.last_print = time.monotonic()
+            print(
+                f"\rsim {row['t_s']:7.1f} s  coverage {row['coverage']:6.1%}  "
+                f"fleet {(row['bytes_up'] + row['bytes_down']) / 1000:9.1f} kB  "
+                f"{row['states']}",
+                end="",
+                flush=True,
+            )
 
 
 @dataclass

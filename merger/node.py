@@ -37,6 +37,7 @@ from fleetmap.transport.messages import (
     TickMarker,
 )
 from fleetmap.transport.network import OPEN, NetworkSettings
+from fleetmap.transport.runtime import NodeRuntime
 from fleetmap.transport.settings import MERGER, RunSettings, crash_tick
 
 log = logging.getLogger(__name__)
@@ -91,37 +92,33 @@ def run_merger(
         cell_model(run.cell_model),
         scans=encoding(run.encoding).cells == "scans",
     )
-    bus = Bus(keys, MERGER, run.hub, network=network)
-    bad = BadMessages(MERGER)
+    node = NodeRuntime(Bus(keys, MERGER, run.hub, network=network), BadMessages(MERGER))
+    bus, bad = node.bus, node.bad
     out = Path(run.out_dir)
     try:
-        for channel in MERGER_HEARS:
-            bus.subscribe(keys.robots_all(channel))
-        bus.subscribe(keys.clock)
-        bus.serve(keys.robots_all("resume"))  # an agent entering asks for its map
-        bus.watch_nodes()
         gone = _gone_before(run, crash_k, tick_s) if restart else set()
+        links = {
+            r: LinkSender.for_robot(link, tick_s, run.seed, idx, DOWN)
+            for idx, r in enumerate(run.robots)
+        }
+        inbound = ByteCounter()
+        loop = _MergerLoop(node, keys, merger, run, inbound, links, gone)
         bus.wait_for_subscribers(
             [keys.robot(r, c) for r in run.robots if r not in gone for c in ("goal", "ack")]
             + [keys.done]
             + ([keys.map] if monitored else [])
         )
-        inbound = ByteCounter()
         resume = _rebuild(bus, keys, merger, run, crash_k, gone, bad, inbound) if restart else None
-        bus.announce_alive()
-        links = {
-            r: LinkSender.for_robot(link, tick_s, run.seed, idx, DOWN)
-            for idx, r in enumerate(run.robots)
-        }
-        crashed = _loop(
-            bus, keys, merger, run, bad, inbound, links, None if restart else crash_k, resume, gone
-        )
+        if resume is not None:
+            loop.resume_at(resume)
+        node.ready()
+        crashed = loop.run(None if restart else crash_k)
         if crashed:
             _write_outputs(out, merger, bus, bad, inbound, links, crash_k)
             _crash(crash_k)
         _write_outputs(out, merger, bus, bad, inbound, links, resume=resume)
     finally:
-        bus.close()
+        node.close()
     return 0
 
 
@@ -234,183 +231,193 @@ def _incomplete(chunks: list[SnapshotChunk], robot: str, k: int) -> str:
     return ""
 
 
-def _loop(
-    bus: Bus,
-    keys: Keys,
-    merger: Merger,
-    run: RunSettings,
-    bad: BadMessages,
-    inbound: ByteCounter,
-    links: dict[str, LinkSender],
-    crash_k: int | None = None,
-    resume: _Resume | None = None,
-    gone_before: frozenset[str] | set[str] = frozenset(),
-) -> bool:
-    """Handle ticks until the run ends (False), or until tick crash_k is ready (True: crash
-    then, before handling it). resume: a restarted merger's start, at its rebuilt tick;
-    gone_before: robots whose agents went before it."""
-    robots = list(run.robots)
-    alive: set[str] = set()
-    # Robots not seen yet are waited for: the sim starts tick 0 once every token has reached
-    # it, and this session may learn of one later (seen under load: tick 0 merged without a
-    # robot's first delta, and the run went another way).
-    late = run.join_times()
-    unseen = set(robots) - set(gone_before) - set(late)
-    for r in late:
-        merger.await_robot(r)
-    entries = _Entries(run.entry_ticks(merger.tick_s))
-    received = {r: 0 for r in robots}  # fleet messages received per robot
-    markers: dict[int, dict[str, TickMarker]] = {}
-    link_states: dict[int, dict[str, LinkState]] | None = (
-        {} if next(iter(links.values())).config.has_reachability else None
-    )
-    outboxes = {r: Outbox(r) for r in robots}
-    sent = {r: 0 for r in robots}
-    # Robots whose liveliness token went, dropped when the next tick runs without them: agents
-    # also leave once the run has ended, and those are not lost (nor, in any run, counted).
-    gone: set[str] = set()
-    k = 0
-    if resume is not None:
-        k = resume.k
-        markers[k] = dict(resume.markers)
-        received.update(resume.received)
-        sent.update(resume.sent)
-    while True:
-        ev = bus.next_event()
-        if ev is not None:
-            if ev.kind == "joined":
-                alive.add(ev.key)
-                unseen.discard(ev.key)
-            elif ev.kind == "left":
-                alive.discard(ev.key)
-                unseen.discard(ev.key)
-                if ev.key == "sim":
-                    return False
-                if ev.key in robots:
-                    log.warning("merger: robot %s left at tick %d", ev.key, k)
-                    gone.add(ev.key)
-                    entries.coming.discard(ev.key)
-            elif ev.kind == "query":
-                entries.answer(bus, ev, k, keys, merger, received, sent, bad)
-            elif ev.key == keys.clock:
-                try:
-                    clock = Clock.decode(ev.payload)
-                    if clock.end:
-                        if clock.end_reason == "robots_lost":  # the last ones went mid-run
-                            _drop(merger, gone, k)
-                        return False
-                except DecodeError as e:
-                    bad.drop(ev.key, e.reason, str(e))
-            else:
-                try:
-                    _on_robot_message(
-                        ev.key,
-                        ev.payload,
-                        keys,
-                        merger,
-                        received,
-                        markers,
-                        bad,
-                        inbound,
-                        link_states,
-                    )
-                except Exception as e:  # one message must not end the map
-                    bad.failed(ev.key, e)
-        while _tick_ready(
-            k,
-            entries.waited_for(k, robots, alive, unseen, merger, markers),
-            markers,
-            received,
-            link_states,
-        ):
-            if k == crash_k:
-                return True
-            _drop(merger, gone, k)
-            entries.enter(k, merger, markers)
-            have = markers.pop(k, {})
-            states = link_states.pop(k, {}) if link_states is not None else {}
-            out, explored, update = merger.tick(k)
-            for robot, channel, msg in out:
-                outboxes[robot].put(channel, msg)
-            for r in robots:
-                link = links[r]
-                if r in states:
-                    link.set_reachable(k, states[r].reachable)
-                for channel, payload in outboxes[r].take(k, Budget.of(link, k)):
-                    link.send(k, channel, payload)
-                for channel, payload in link.due(k):
-                    bus.publish(keys.robot(r, channel), payload, r, channel)
-                    sent[r] += 1
-            if update is not None:
-                up = inbound.fleet_bytes("up")
-                down = bus.counter.fleet_bytes("down")
-                stats = {
-                    r: [up.get(r, 0), down.get(r, 0), merger.states[r], merger.newest_data_tick[r]]
-                    for r in robots
-                }
-                update = type(update)(**{**update.__dict__, "stats": stats})
-                bus.publish(keys.map, update.encode())
-            drained = all(m.pending == 0 for m in have.values())
-            bus.publish(keys.done, Done(k, dict(sent), explored, drained).encode())
-            k += 1
+class _MergerLoop:
+    """The merger stepping on the robots' tick markers: its handlers hold the markers and link
+    states by tick, count what each robot sent, apply deltas, scans, poses and statuses as they
+    come, and answer resume queries; run() handles each tick whose markers are in.
 
+    Parameters
+    ----------
+    node : the merger's node runtime.
+    keys : the run's keys.
+    merger : the merger core.
+    run : the run's settings.
+    inbound : what came up from each robot (fleet bytes).
+    links : each robot's downlink.
+    gone_before : robots whose agents went before this merger started (a restarted one).
+    """
 
-def _drop(merger: Merger, gone: set[str], k: int) -> None:
-    for robot in sorted(gone):
-        merger.drop_robot(robot, k)
-    gone.clear()
+    def __init__(
+        self,
+        node: NodeRuntime,
+        keys: Keys,
+        merger: Merger,
+        run: RunSettings,
+        inbound: ByteCounter,
+        links: dict[str, LinkSender],
+        gone_before: set[str],
+    ):
+        self.node, self.bus, self.keys, self.merger = node, node.bus, keys, merger
+        self.inbound, self.links = inbound, links
+        self.robots = list(run.robots)
+        self.alive: set[str] = set()
+        # Robots not seen yet are waited for: the sim starts tick 0 once every token has
+        # reached it, and this session may learn of one later (seen under load: tick 0 merged
+        # without a robot's first delta, and the run went another way).
+        late = run.join_times()
+        self.unseen = set(self.robots) - set(gone_before) - set(late)
+        for r in late:
+            merger.await_robot(r)
+        self.entries = _Entries(run.entry_ticks(merger.tick_s))
+        self.received = {r: 0 for r in self.robots}  # fleet messages received per robot
+        self.sent = {r: 0 for r in self.robots}
+        self.markers: dict[int, dict[str, TickMarker]] = {}
+        has_range = next(iter(links.values())).config.has_reachability
+        self.link_states: dict[int, dict[str, LinkState]] | None = {} if has_range else None
+        self.outboxes = {r: Outbox(r) for r in self.robots}
+        # Robots whose liveliness token went, dropped when the next tick runs without them:
+        # agents also leave once the run has ended, and those are not lost (nor counted).
+        self.gone: set[str] = set()
+        self.k = 0
+        self.ended = False
+        for channel in MERGER_HEARS:  # counted before they are decoded (see on_robot)
+            node.on_message(keys.robots_all(channel), bytes, self.on_robot)
+        node.on_message(keys.clock, Clock.decode, self.on_clock)
+        node.on_query(keys.robots_all("resume"), self.on_resume)  # an agent entering
+        node.on_nodes(self.joined, self.left)
 
+    def resume_at(self, resume: _Resume) -> None:
+        """A restarted merger takes the tick protocol up at its rebuilt tick."""
+        self.k = resume.k
+        self.markers[self.k] = dict(resume.markers)
+        self.received.update(resume.received)
+        self.sent.update(resume.sent)
 
-def _on_robot_message(
-    key: str,
-    payload: bytes,
-    keys: Keys,
-    merger: Merger,
-    received: dict[str, int],
-    markers: dict,
-    bad: BadMessages,
-    inbound: ByteCounter,
-    link_states: dict | None,
-) -> None:
-    try:
-        robot, channel = keys.split_robot_key(key)
-    except ValueError as e:
-        bad.drop(key, "bad_key", str(e))
-        return
-    if robot not in received:
-        bad.drop(key, "unknown_robot", robot)
-        return
-    if channel in FLEET_UP:
-        received[robot] += 1  # counted even if malformed, so the tick never waits for it
-        inbound.add(robot, channel, len(payload))
-    try:
+    # --- handlers ------------------------------------------------------------------------
+    def joined(self, node_id: str) -> None:
+        self.alive.add(node_id)
+        self.unseen.discard(node_id)
+
+    def left(self, node_id: str) -> None:
+        self.alive.discard(node_id)
+        self.unseen.discard(node_id)
+        if node_id == "sim":
+            self.ended = True
+        elif node_id in self.received:
+            log.warning("merger: robot %s left at tick %d", node_id, self.k)
+            self.gone.add(node_id)
+            self.entries.coming.discard(node_id)
+
+    def on_clock(self, clock: Clock, _key: str) -> None:
+        if clock.end:
+            if clock.end_reason == "robots_lost":  # the last ones went mid-run
+                self._drop_gone()
+            self.ended = True
+
+    def on_resume(self, ev) -> None:
+        self.entries.answer(self.bus, ev, self.k, self.keys, self.merger, self.received, self.sent)
+
+    def on_robot(self, payload: bytes, key: str) -> None:
+        """A robot's message: counted (fleet channels) even if malformed, so the tick never
+        waits for it, then decoded and applied."""
+        try:
+            robot, channel = self.keys.split_robot_key(key)
+        except ValueError as e:
+            raise DecodeError("bad_key", str(e)) from e
+        if robot not in self.received:
+            raise DecodeError("unknown_robot", robot)
+        if channel in FLEET_UP:
+            self.received[robot] += 1
+            self.inbound.add(robot, channel, len(payload))
         msg = _DECODE[channel](payload)
         if msg.robot != robot:
             raise DecodeError("wrong_robot", f"message of {msg.robot} on {key}")
-    except DecodeError as e:
-        bad.drop(key, e.reason, str(e))
-        return
-    if channel == "tick":
-        markers.setdefault(msg.tick, {})[robot] = msg
-    elif channel == "link":
-        if link_states is not None:
-            link_states.setdefault(msg.tick, {})[robot] = msg
-    elif channel == "delta":
-        try:
-            merger.on_delta(msg)
-        except SeqAheadError as e:
-            bad.drop(key, "seq_ahead", str(e))
-        except ValueError as e:  # a delta of another cell model: dropped, nothing applied
-            bad.drop(key, "cell_model", str(e))
-    elif channel == "fscan":
-        try:
-            merger.on_fscan(msg)
-        except ValueError as e:  # the run does not forward scans
-            bad.drop(key, "encoding", str(e))
-    elif channel == "pose":
-        merger.on_pose(msg)
-    elif channel == "status":
-        merger.on_status(msg)
+        merger = self.merger
+        if channel == "tick":
+            self.markers.setdefault(msg.tick, {})[robot] = msg
+        elif channel == "link":
+            if self.link_states is not None:
+                self.link_states.setdefault(msg.tick, {})[robot] = msg
+        elif channel == "delta":
+            try:
+                merger.on_delta(msg)
+            except SeqAheadError as e:
+                raise DecodeError("seq_ahead", str(e)) from e
+            except ValueError as e:  # a delta of another cell model: dropped, nothing applied
+                raise DecodeError("cell_model", str(e)) from e
+        elif channel == "fscan":
+            try:
+                merger.on_fscan(msg)
+            except ValueError as e:  # the run does not forward scans
+                raise DecodeError("encoding", str(e)) from e
+        elif channel == "pose":
+            merger.on_pose(msg)
+        elif channel == "status":
+            merger.on_status(msg)
+
+    # --- ticks ---------------------------------------------------------------------------
+    def run(self, crash_k: int | None) -> bool:
+        """Handle ticks until the run ends (False), or until tick crash_k is ready (True:
+        crash then, before handling it)."""
+        while True:
+            self.node.step()
+            if self.ended:
+                return False
+            while self._tick_ready():
+                if self.k == crash_k:
+                    return True
+                self._tick()
+
+    def _tick_ready(self) -> bool:
+        """Tick k can run: every robot in the run has sent its marker of k, and every message
+        it announced; with a range limit, the sim's link states of k are in."""
+        k = self.k
+        live = self.entries.waited_for(
+            k, self.robots, self.alive, self.unseen, self.merger, self.markers
+        )
+        if not live:
+            return False
+        have = self.markers.get(k, {})
+        states = self.link_states
+        if states is not None and not all(r in states.get(k, {}) for r in self.robots):
+            return False  # the sim's link states of tick k decide what may go down
+        return all(r in have and self.received[r] >= have[r].sent for r in live)
+
+    def _drop_gone(self) -> None:
+        for robot in sorted(self.gone):
+            self.merger.drop_robot(robot, self.k)
+        self.gone.clear()
+
+    def _tick(self) -> None:
+        k, merger, bus, keys = self.k, self.merger, self.bus, self.keys
+        self._drop_gone()
+        self.entries.enter(k, merger, self.markers)
+        have = self.markers.pop(k, {})
+        states = self.link_states.pop(k, {}) if self.link_states is not None else {}
+        out, explored, update = merger.tick(k)
+        for robot, channel, msg in out:
+            self.outboxes[robot].put(channel, msg)
+        for r in self.robots:
+            link = self.links[r]
+            if r in states:
+                link.set_reachable(k, states[r].reachable)
+            for channel, payload in self.outboxes[r].take(k, Budget.of(link, k)):
+                link.send(k, channel, payload)
+            for channel, payload in link.due(k):
+                bus.publish(keys.robot(r, channel), payload, r, channel)
+                self.sent[r] += 1
+        if update is not None:
+            up = self.inbound.fleet_bytes("up")
+            down = bus.counter.fleet_bytes("down")
+            stats = {
+                r: [up.get(r, 0), down.get(r, 0), merger.states[r], merger.newest_data_tick[r]]
+                for r in self.robots
+            }
+            update = type(update)(**{**update.__dict__, "stats": stats})
+            bus.publish(keys.map, update.encode())
+        drained = all(m.pending == 0 for m in have.values())
+        bus.publish(keys.done, Done(k, dict(self.sent), explored, drained).encode())
+        self.k += 1
 
 
 @dataclass
@@ -458,18 +465,15 @@ class _Entries:
         merger: Merger,
         received: dict[str, int],
         sent: dict[str, int],
-        bad: BadMessages,
     ) -> None:
         """Answer a resume query, asked while tick k is next, with the merger's copy of the
-        robot's map, in chunks."""
+        robot's map, in chunks (DecodeError: a query on no robot's key)."""
         try:
             robot, channel = keys.split_robot_key(ev.key)
             if robot not in received or channel != "resume":
                 raise ValueError(f"no robot of the run resumes on {ev.key}")
         except ValueError as e:
-            bad.drop(ev.key, "bad_key", str(e))
-            ev.query.drop()
-            return
+            raise DecodeError("bad_key", str(e)) from e
         if robot not in merger.away:  # a robot in the run asks: it is dropped, and enters again
             merger.drop_robot(robot, k)
         self.coming.add(robot)
@@ -511,24 +515,6 @@ class _Entries:
             sum(p.index.size for p in patches),
             sum(map(len, payloads)),
         )
-
-
-def _tick_ready(
-    k: int,
-    live: list[str],
-    markers: dict,
-    received: dict[str, int],
-    link_states: dict | None,
-) -> bool:
-    """Tick k can run: every robot in the run has sent its marker of k, and every message it
-    announced; with a range limit, the sim's link states of k are in."""
-    robots = list(received)
-    if not live:
-        return False
-    have = markers.get(k, {})
-    if link_states is not None and not all(r in link_states.get(k, {}) for r in robots):
-        return False  # the sim's link states of tick k decide what may go down
-    return all(r in have and received[r] >= have[r].sent for r in live)
 
 
 def _write_outputs(

@@ -83,9 +83,9 @@ class NodeRuntime:
             self.bus.wait_for_subscribers(list(wait_for))
         self.bus.announce_alive()
 
-    def step(self) -> bool:
-        """Take one event (waiting up to the bus's poll) and handle it; False if none came."""
-        ev = self.bus.next_event()
+    def step(self, poll_s: float = 0.5) -> bool:
+        """Take one event (waiting up to poll_s) and handle it; False if none came."""
+        ev = self.bus.next_event(poll_s)
         if ev is None:
             return False
         self.dispatch(ev)
