@@ -225,7 +225,10 @@ def _fault_free(folder):
 
 
 def map_agreement(out_dir, reference_dir) -> dict:
-    """replay.agreement of one run's merged map with another's, on a common window."""
+    """replay.agreement of one run's merged map with another's, on a common window. A fault
+    must leave a map that agrees with the fault-free run's to 0.95 in occupied and free cells,
+    the mark a replayed map is held to (robots seen as obstacles where they stood differ
+    between any two runs)."""
     from fleetmap.experiments.replay import agreement
     from fleetmap.gridmap.cells import classify
     from fleetmap.gridmap.mapio import load_npz
@@ -279,7 +282,7 @@ def test_a_crashed_agent_started_again_resumes_from_the_mergers_copy(tmp_path):
     ]
     free = _fault_free(tmp_path)
     agree = map_agreement(out, free.out_dir)
-    assert agree["occupied_agreement"] >= 0.95 and agree["free_agreement"] >= 0.99, agree
+    assert agree["occupied_agreement"] >= 0.95 and agree["free_agreement"] >= 0.95, agree
 
 
 @pytest.mark.slow
@@ -301,7 +304,7 @@ def test_a_robot_that_joins_late_is_placed_mapped_and_assigned(tmp_path):
     timeline = list(csv.DictReader(open(out / "timeline.csv")))
     assert "r2:absent" in timeline[5]["states"] and "r2:absent" not in timeline[12]["states"]
     agree = map_agreement(out, _fault_free(tmp_path).out_dir)
-    assert agree["occupied_agreement"] >= 0.95 and agree["free_agreement"] >= 0.99, agree
+    assert agree["occupied_agreement"] >= 0.95 and agree["free_agreement"] >= 0.95, agree
 
 
 @pytest.mark.slow
@@ -353,4 +356,10 @@ def test_an_agent_frozen_past_its_lease_enters_again_when_it_wakes(tmp_path, fle
         r1 = z["r1"]
     k = round(back / 0.1)
     assert np.hypot(*np.diff(r1[k:, :2], axis=0).T).sum() > 1.0  # it drives again
-    assert m["map_quality"]["occ_precision"] > 0.9
+    free = run(
+        None,
+        run={"robots": ["r0", "r1"], "seed": 1, "out_dir": str(tmp_path / "free")},
+        sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 30.0},
+    )
+    agree = map_agreement(out, free.out_dir)
+    assert agree["occupied_agreement"] >= 0.95 and agree["free_agreement"] >= 0.95, agree
