@@ -201,6 +201,17 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     score.add_argument("--robot-radius", type=float, default=0.2, help="[m]")
 
+    figure = sub.add_parser(
+        "figure", help="the maps of finished runs side by side, with a legend, scale and captions"
+    )
+    figure.add_argument("runs", nargs="+", type=Path, metavar="RUN", help="run folders")
+    figure.add_argument(
+        "--out", type=Path, default=Path("figure.png"), help="the figure (PNG; an SVG beside it)"
+    )
+    figure.add_argument(
+        "--titles", help="comma-separated titles, one per run (default: the folders' names)"
+    )
+
     rp = sub.add_parser("replay", help="a real CARMEN log split into N robots")
     rp.add_argument(
         "log",
@@ -596,6 +607,18 @@ def _cmd_data(args) -> int:
     return 0
 
 
+def _cmd_figure(args) -> int:
+    from fleetmap.experiments.figures import run_picture, write_runs_figure
+
+    titles = [t.strip() for t in args.titles.split(",")] if args.titles else None
+    if titles is not None and len(titles) != len(args.runs):
+        raise ValueError(f"--titles: {len(titles)} titles for {len(args.runs)} runs")
+    pictures = [run_picture(r) for r in args.runs]
+    files = write_runs_figure(args.out, pictures, titles or [r.name for r in args.runs])
+    print("figure: " + ", ".join(map(str, files)))
+    return 0
+
+
 def _cmd_score(args) -> int:
     from fleetmap.experiments.scoring_cli import score_files
 
@@ -738,6 +761,7 @@ _COMMANDS = {
     "sweep": _cmd_sweep,
     "replay": _cmd_replay,
     "score": _cmd_score,
+    "figure": _cmd_figure,
     "data": _cmd_data,
     "export": _cmd_export,
     "bench": _cmd_bench,

@@ -8,11 +8,11 @@ import math
 from pathlib import Path
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.figures import MapPicture, caption_of, write_map_figure
 from fleetmap.experiments.monitor import Monitor
-from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
+from fleetmap.gridmap.cells import classify
 from fleetmap.gridmap.grid import nonzero_box
 from fleetmap.gridmap.mapio import load_npz, same_cells, write_ros_map
 from fleetmap.gridmap.scoring import resample_to_truth
@@ -52,7 +52,6 @@ def write_outputs(
         resample_to_truth(classes, res, i0, j0, T_world_global, world.truth)
     )
     _write_timeline(out / "timeline.csv", monitor.rows)
-    draw_map(out / "map.png", classes, res, i0, j0, trajectories, T_world_global)
 
     sim_time = float(sim_facts["sim_time_s"])
     distances = {r: path_length(trajectories[r]) for r in robots}
@@ -176,6 +175,8 @@ def write_outputs(
     }
     write_link_timeline(out / "link_timeline.csv", merger_facts, agent_facts, robots)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    picture = MapPicture(classes, res, i0, j0, trajectories, T_world_global, caption_of(metrics))
+    write_map_figure(out / "map.png", picture)
     return metrics
 
 
@@ -438,35 +439,3 @@ def _write_timeline(path: Path, rows: list[dict]) -> None:
             if last is None or math.floor(row["t_s"]) != math.floor(last["t_s"]):
                 w.writerow(row)
             last = row
-
-
-def draw_map(
-    path: Path,
-    classes: np.ndarray,
-    res: float,
-    i0: int,
-    j0: int,
-    trajectories: dict[str, np.ndarray],
-    T_world_global: Pose2,
-) -> None:
-    img = np.full(classes.shape, 0.75)
-    img[classes == FREE] = 1.0
-    img[classes == OCCUPIED] = 0.0
-    h, w = classes.shape
-    extent = (i0 * res, (i0 + w) * res, j0 * res, (j0 + h) * res)
-    fig = Figure(figsize=(10, 10 * h / max(w, 1) + 0.5), dpi=110)
-    ax = fig.add_subplot()
-    ax.imshow(
-        img, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent, interpolation="nearest"
-    )
-    T = invert(T_world_global)
-    for r, traj in trajectories.items():
-        pts = np.array([compose(T, tuple(p))[:2] for p in traj[::5]])
-        ax.plot(pts[:, 0], pts[:, 1], lw=1.2, label=r)
-        ax.plot(pts[0, 0], pts[0, 1], "o", ms=5, color=ax.lines[-1].get_color())
-    ax.set_xlabel("x [m] (global frame)")
-    ax.set_ylabel("y [m]")
-    ax.legend(loc="upper right", fontsize=8)
-    ax.set_aspect("equal")
-    fig.tight_layout()
-    fig.savefig(path)

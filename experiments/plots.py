@@ -346,7 +346,9 @@ def speedup_plot(folder: Path, rows: list[dict], axes: list[str], lines: list[st
 
 
 def _save(fig, path: Path) -> Path:
+    """Write the figure as PNG (path) and as SVG beside it, for papers."""
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    fig.savefig(path.with_suffix(".svg"))
     plt.close(fig)
     return path

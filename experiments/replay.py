@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from fleetmap.experiments.config import RunConfig, write_config
+from fleetmap.experiments.figures import MapPicture, write_map_figure
 from fleetmap.experiments.monitor import MapMirror
 from fleetmap.experiments.orchestrator import RunResult, run_nodes, with_run_secret
-from fleetmap.experiments.outputs import draw_map, export_merged_map, trajectory_errors
+from fleetmap.experiments.outputs import export_merged_map, trajectory_errors
 from fleetmap.experiments.recorder import Recorder, check_mode
 from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
 from fleetmap.gridmap.grid import GridSpec, robot_grid
@@ -165,7 +166,8 @@ def _write_outputs(
     T_global_log = invert(segments[0].start)  # the global frame is robot 0's start frame
     with np.load(nodes / "trajectories.npz") as z:
         paths = {r: np.array([compose(T_global_log, tuple(p)) for p in z[r]]) for r in robots}
-    draw_map(out / "map.png", merged, res, i0, j0, paths, (0.0, 0.0, 0.0))
+    caption = f"replay of {log_path.name} · {len(robots)} robots · {poses} poses"
+    write_map_figure(out / "map.png", MapPicture(merged, res, i0, j0, paths, caption=caption))
     # Reference in the global frame, sampled on the merged map's window.
     ref = reference_map(log, config.sim.log_max_range_m, T_global_log, config.sim.log_no_return_m)
     h, w = merged.shape

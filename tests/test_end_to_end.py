@@ -53,6 +53,7 @@ def test_all_outputs_are_written(small_run):
         "map.pgm",
         "map.npz",
         "map.png",
+        "map.svg",
         "truth.yaml",
         "truth.pgm",
         "metrics.json",
@@ -65,6 +66,43 @@ def test_all_outputs_are_written(small_run):
     assert rows[0].startswith("t_s,coverage")
     assert rows[1].startswith("0.0,")  # the merger waited for the monitor: it has tick 0
     assert len(rows) - 1 >= int(small_run.metrics["sim_time_s"]) - 1
+
+
+def test_the_map_figure_shows_the_runs_facts_and_fleetmap_figure_composes_runs(small_run, tmp_path):
+    import re
+
+    from fleetmap.experiments.cli import main
+
+    m = small_run.metrics
+    svg = (small_run.out_dir / "map.svg").read_text()
+    text = " ".join(re.findall(r">([^<>]+)</text>", svg))
+    coverage = f"coverage {m['map_quality']['coverage']:.3f}"
+    for label in (
+        "occupied",
+        "free",
+        "unknown",
+        "r0",
+        "r1",
+        f"{m['sim_time_s']:.1f} s sim",
+        coverage,
+    ):
+        assert label in text, label
+    assert (
+        main(
+            [
+                "figure",
+                str(small_run.out_dir),
+                str(small_run.out_dir),
+                "--titles",
+                "a,b",
+                "--out",
+                str(tmp_path / "both.png"),
+            ]
+        )
+        == 0
+    )
+    both = " ".join(re.findall(r">([^<>]+)</text>", (tmp_path / "both.svg").read_text()))
+    assert both.count(coverage) == 2 and (tmp_path / "both.png").stat().st_size > 10_000
 
 
 def test_fleetmap_score_on_the_exported_files_agrees_with_metrics(small_run):
