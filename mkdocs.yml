@@ -27,6 +27,7 @@ nav:
       - Sweeps and clusters: sweeps.md
       - Faults: faults.md
       - Recording and export: recording-export.md
+      - ROS 2 topics: ros2.md
       - Several machines: deployment.md
       - Data: data.md
   - Reproducibility: reproducibility.md

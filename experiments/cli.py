@@ -150,8 +150,20 @@ def _build_parser() -> argparse.ArgumentParser:
         "--faults",
         metavar="SPEC",
         help='nodes that crash: "r1@60" (r1\'s agent at 60 s of sim time), '
-        '"r1@60,r2@90"; "merger@60": the merger, started again, rebuilds '
-        "the map from the agents' snapshots",
+        '"r1@60,r2@90"; "r1@60+30": started again 30 s later, resumed from the '
+        'merger\'s copy of its map; "merger@60": the merger, started again, '
+        "rebuilds the map from the agents' snapshots",
+    )
+    run.add_argument(
+        "--joins",
+        metavar="SPEC",
+        help='robots that join late: "r2@120" (r2 enters at 120 s of sim time), "r2@60,r3@90"',
+    )
+    run.add_argument(
+        "--ros2",
+        metavar="ENDPOINT",
+        help="publish /map, /map_updates and /<robot>/pose as ROS 2 topics to the "
+        "rmw_zenohd at ENDPOINT, e.g. tcp/127.0.0.1:7447 (needs fleetmap[ros2])",
     )
     run.add_argument(
         "--realtime",
@@ -466,6 +478,10 @@ def _cmd_run(args) -> int:
         overrides["encoding"] = args.encoding
     if args.faults:
         overrides["faults"] = [f.strip() for f in args.faults.split(",") if f.strip()]
+    if args.joins:
+        overrides["joins"] = [f.strip() for f in args.joins.split(",") if f.strip()]
+    if args.ros2:
+        overrides["ros2_router"] = args.ros2
     if args.perfect_odometry:
         sim["perfect_odometry"] = True
         agent["scan_matching"] = False

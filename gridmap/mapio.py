@@ -167,6 +167,19 @@ def write_ros_map(
     yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))
 
 
+# nav_msgs/OccupancyGrid values of the classes: -1 unknown, 0 free, 100 occupied.
+ROS_UNKNOWN, ROS_FREE, ROS_OCCUPIED = -1, 0, 100
+
+
+def ros_occupancy(classes: np.ndarray) -> np.ndarray:
+    """The int8 OccupancyGrid values of a class map (rows from the lowest y, as a ROS grid's
+    rows are)."""
+    out = np.full(classes.shape, ROS_UNKNOWN, np.int8)
+    out[classes == FREE] = ROS_FREE
+    out[classes == OCCUPIED] = ROS_OCCUPIED
+    return out
+
+
 def save_npz(
     path: str | Path,
     logodds: np.ndarray,

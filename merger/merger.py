@@ -370,6 +370,15 @@ class Merger:
                 self.graph.update_layer(r, self.layers[r], tuple(box))
                 self.dirty_box[r] = None
 
+    def global_pose(self, robot: str) -> Pose2 | None:
+        """The robot's pose in the global frame, once its map is merged into the main
+        cluster's (None before, or with no pose yet)."""
+        pose = self.poses[robot]
+        members = self.graph.main.members
+        if pose is None or robot not in members:
+            return None
+        return compose(members[robot], pose)
+
     def global_xy(self, robot: str) -> tuple[float, float] | None:
         """The robot's position in its cluster's frame (the global frame for the main one)."""
         pose = self.poses[robot]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from fleetmap.gridmap.cells import cell_model
 from fleetmap.gridmap.delta import whole_grid_patches
-from fleetmap.gridmap.mapio import save_cells, save_npz
+from fleetmap.gridmap.mapio import ros_occupancy, save_cells, save_npz
 from fleetmap.gridmap.transform import Pose2
 from fleetmap.gridmap.warmup import warm_kernels
 from fleetmap.merger.config import MergerConfig
@@ -37,6 +37,7 @@ from fleetmap.transport.messages import (
     TickMarker,
 )
 from fleetmap.transport.network import OPEN, NetworkSettings
+from fleetmap.transport.ros2 import Ros2Bridge
 from fleetmap.transport.runtime import NodeRuntime
 from fleetmap.transport.settings import MERGER, RunSettings, crash_tick
 
@@ -95,6 +96,7 @@ def run_merger(
     node = NodeRuntime(Bus(keys, MERGER, run.hub, network=network), BadMessages(MERGER))
     bus, bad = node.bus, node.bad
     out = Path(run.out_dir)
+    loop = None
     try:
         gone = _gone_before(run, crash_k, tick_s) if restart else set()
         links = {
@@ -117,7 +119,10 @@ def run_merger(
             _write_outputs(out, merger, bus, bad, inbound, links, crash_k)
             _crash(crash_k)
         _write_outputs(out, merger, bus, bad, inbound, links, resume=resume)
+        loop.publish_final()
     finally:
+        if loop is not None:
+            loop.close()
         node.close()
     return 0
 
@@ -280,6 +285,11 @@ class _MergerLoop:
         self.gone: set[str] = set()
         self.k = 0
         self.ended = False
+        self.ros2 = (
+            Ros2Bridge(run.ros2_router, run.ros2_domain, run.ros2_distro, self.robots)
+            if run.ros2_router
+            else None
+        )
         for channel in MERGER_HEARS:  # counted before they are decoded (see on_robot)
             node.on_message(keys.robots_all(channel), bytes, self.on_robot)
         node.on_message(keys.clock, Clock.decode, self.on_clock)
@@ -383,6 +393,30 @@ class _MergerLoop:
             return False  # the sim's link states of tick k decide what may go down
         return all(r in have and self.received[r] >= have[r].sent for r in live)
 
+    def _to_ros2(self, k: int, last: bool = False) -> None:
+        """The merged map and the merged robots' poses as ROS 2 topics (last: the run's final
+        map, whole, as map.npz holds it)."""
+        merger = self.merger
+        t = k * merger.tick_s
+        g = merger.fusion.grid
+        if g.shape[0] and g.shape[1]:
+            values = ros_occupancy(merger.fusion.classes())
+            self.ros2.publish_map(values, g.i0, g.j0, g.spec.resolution_m, t, whole=last)
+        for r in self.robots:
+            pose = merger.global_pose(r)
+            if pose is not None and r not in merger.away:
+                self.ros2.publish_pose(r, pose, t)
+
+    def publish_final(self) -> None:
+        """After the outputs: the run's final map on the ROS 2 topics (it stays latched)."""
+        if self.ros2 is not None:
+            self.merger._fuse()
+            self._to_ros2(self.k, last=True)
+
+    def close(self) -> None:
+        if self.ros2 is not None:
+            self.ros2.close()
+
     def _drop_gone(self) -> None:
         for robot in sorted(self.gone):
             self.merger.drop_robot(robot, self.k)
@@ -415,6 +449,8 @@ class _MergerLoop:
             }
             update = type(update)(**{**update.__dict__, "stats": stats})
             bus.publish(keys.map, update.encode())
+            if self.ros2 is not None:
+                self._to_ros2(k)
         drained = all(m.pending == 0 for m in have.values())
         bus.publish(keys.done, Done(k, dict(self.sent), explored, drained).encode())
         self.k += 1

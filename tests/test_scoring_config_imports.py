@@ -79,7 +79,7 @@ def test_unknown_config_keys_are_named(tmp_path):
 
 ALLOWED = {
     "gridmap": {"gridmap", "numpy", "numba", "scipy", "gtsam", "yaml", "PIL"},
-    "transport": {"transport", "zenoh", "msgpack", "zstandard", "numpy", "cryptography"},
+    "transport": {"transport", "zenoh", "msgpack", "zstandard", "numpy", "cryptography", "rosbags"},
     "sim": {"sim", "gridmap", "transport", "pybullet", "numpy", "scipy"},
     "agents": {"agents", "gridmap", "transport", "numpy"},
     "merger": {"merger", "gridmap", "transport", "numpy", "scipy"},

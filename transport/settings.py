@@ -20,6 +20,11 @@ SIM, MERGER, MONITOR = "sim", "merger", "monitor"
 
 
 MAX_ROBOTS = 1000
+# ROS 2 distributions whose rmw_zenoh wire fleetmap speaks (transport.ros2): "jazzy" for Jazzy
+# 0.2.4 and later, Kilted and Rolling (33-byte attachment, type hashes); "humble" (label/value
+# attachment, no type hashes).
+ROS2_DISTROS = ("jazzy", "humble")
+MAX_ROS2_DOMAIN = 232
 
 
 def robot_names(count: int, where: str = "run.robots") -> list[str]:
@@ -64,6 +69,11 @@ class RunSettings:
     # enters at that sim time (the sim waits for it then, network.join_limit_s).
     joins: tuple[str, ...] = ()
     out_dir: str = "out"  # folder the run's outputs go to
+    # Zenoh endpoint of a ROS 2 system's router (rmw_zenohd) the merger publishes /map,
+    # /map_updates and /<robot>/pose to; "": no ROS 2 topics (docs/ros2.md)
+    ros2_router: str = ""
+    ros2_domain: int = 0  # ROS_DOMAIN_ID of those topics
+    ros2_distro: str = "jazzy"  # "jazzy" (Jazzy 0.2.4 and later) or "humble": the wire format
 
     def __post_init__(self) -> None:
         check_id(self.run_id, "run.run_id")
@@ -81,6 +91,20 @@ class RunSettings:
         if self.encoding not in ENCODINGS:
             raise ValueError(
                 f"run.encoding must be one of {', '.join(ENCODINGS)}, got {self.encoding!r}"
+            )
+        if self.ros2_distro not in ROS2_DISTROS:
+            raise ValueError(
+                f"run.ros2_distro must be one of {', '.join(ROS2_DISTROS)}, "
+                f"got {self.ros2_distro!r}"
+            )
+        if not 0 <= self.ros2_domain <= MAX_ROS2_DOMAIN:
+            raise ValueError(
+                f"run.ros2_domain must be 0..{MAX_ROS2_DOMAIN}, got {self.ros2_domain}"
+            )
+        if self.ros2_router and "/" not in self.ros2_router:
+            raise ValueError(
+                f"run.ros2_router must be a Zenoh endpoint like tcp/127.0.0.1:7447, "
+                f"got {self.ros2_router!r}"
             )
         self._faults()  # names a malformed fault
         self.join_times()  # ... or join
