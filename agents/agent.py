@@ -79,6 +79,7 @@ class Agent:
     encoding : how its deltas go on the wire (transport.encodings).
     link : its link to the merger (when to drive back into reach).
     rank : its index among the run's robots (how long it waits after backing away).
+    return_home : when exploration ends it drives back to its start (run.return_home).
     """
 
     def __init__(
@@ -90,6 +91,7 @@ class Agent:
         encoding: Encoding = ENCODINGS["sparse-z"],
         link: LinkConfig = PERFECT_LINK,
         rank: int = 0,
+        return_home: bool = False,
     ):
         if config.scan_matching and model is not LOGODDS_MODEL:
             raise ValueError(f"agent.scan_matching needs the logodds cell model, not {model.name}")
@@ -133,7 +135,8 @@ class Agent:
         # Link awareness: where the link last held, and since when it is down.
         self.return_after = round(link.return_after_s / tick_s) if link.return_after_s else 0
         self.repeat_status = link.loss > 0  # a lost status is repaired by sending it again
-        self.drive_home_to_drain = link.constrained
+        self.return_home = return_home
+        self.drive_home_to_drain = link.constrained or return_home
         self.hold_pending_cells = link.hold_pending_cells
         self.hold_ticks = round(link.hold_max_s / tick_s)
         self._hold_since = 0
@@ -190,6 +193,12 @@ class Agent:
         else:
             self.goal = _GoalState()
             self.state = "idle"
+
+    @property
+    def going_home(self) -> bool:
+        """Exploration is over and it is still driving home (run.return_home): not there, nor
+        given up on the way."""
+        return self.draining and self.return_home and self.state not in ("reached", "unreachable")
 
     @property
     def pending_cells(self) -> int:

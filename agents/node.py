@@ -76,6 +76,7 @@ def run_agent(
         encoding(run.encoding),
         link,
         rank=run.robots.index(robot_id),
+        return_home=run.return_home,
     )
     uplink = LinkSender.for_robot(link, tick_s, run.seed, run.robots.index(robot_id), UP)
     node = NodeRuntime(Bus(keys, robot_id, run.hub, network=network), BadMessages(robot_id))
@@ -258,7 +259,7 @@ class _AgentLoop:
             self.sent += 1
         self.bus.publish(self.keys.robot(rid, "cmd"), cmd.encode(), rid, "cmd")
         self.pending = agent.pending_cells
-        marker = TickMarker(rid, k, self.sent, self.pending)
+        marker = TickMarker(rid, k, self.sent, self.pending, agent.going_home)
         self.bus.publish(self.keys.robot(rid, "tick"), marker.encode(), rid, "tick")
         self.k += 1
 

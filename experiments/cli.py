@@ -213,6 +213,20 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     score.add_argument("--robot-radius", type=float, default=0.2, help="[m]")
 
+    for name, what in (("pause", "pause"), ("resume", "resume")):
+        control = sub.add_parser(
+            name,
+            help=f"{what} exploration of a running fleet (robots stop where they are)"
+            if name == "pause"
+            else f"{what} exploration of a paused fleet",
+        )
+        control.add_argument(
+            "run", type=Path, metavar="RUN", help="the run's folder (or its config.toml)"
+        )
+        control.add_argument(
+            "--wait", type=float, default=30.0, help="wall time [s] to wait for the merger"
+        )
+
     figure = sub.add_parser(
         "figure", help="the maps of finished runs side by side, with a legend, scale and captions"
     )
@@ -623,6 +637,19 @@ def _cmd_data(args) -> int:
     return 0
 
 
+def _cmd_control(args, paused: bool) -> int:
+    from fleetmap.experiments.config import load_config
+    from fleetmap.transport.bus import send_control
+
+    path = args.run / "config.toml" if args.run.is_dir() else args.run
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file (give a running run's folder)")
+    c = load_config(path)
+    send_control(c.run.run_id, c.run.hub, c.network, paused, args.wait)
+    print(f"run {c.run.run_id}: exploration {'paused' if paused else 'resumed'}")
+    return 0
+
+
 def _cmd_figure(args) -> int:
     from fleetmap.experiments.figures import run_picture, write_runs_figure
 
@@ -778,6 +805,8 @@ _COMMANDS = {
     "replay": _cmd_replay,
     "score": _cmd_score,
     "figure": _cmd_figure,
+    "pause": lambda args: _cmd_control(args, True),
+    "resume": lambda args: _cmd_control(args, False),
     "data": _cmd_data,
     "export": _cmd_export,
     "bench": _cmd_bench,

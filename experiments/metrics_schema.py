@@ -88,12 +88,19 @@ METRICS_SCHEMA: dict[str, tuple[str, str, str]] = {
         "s",
         "robots whose agent went, with the sim time the merger dropped them",
     ),
+    "distance_home_m": (
+        PER_ROBOT,
+        "m",
+        "how far each robot's true pose ended from its start (run.return_home: within the "
+        "goal tolerance, unless it could not get there)",
+    ),
     "robots_entered": (
         "object by robot: lists",
         "s",
         "robots that entered after the start (run.joins, an agent back after a crash "
         "or after a freeze longer than its lease), with the sim times they entered at",
     ),
+    "paused_s": ("float", "s", "sim time exploration was paused (fleetmap pause / resume)"),
     "robots_without_outputs": (
         "list of strings",
         "",

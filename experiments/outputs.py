@@ -124,12 +124,19 @@ def write_outputs(
         "robots_lost": {
             r: round(k * config.sim.tick_s, 3) for r, k in merger_facts["robots_lost"].items()
         },
+        # How far each robot ended from its start (run.return_home brings them back).
+        "distance_home_m": {
+            r: round(math.dist(trajectories[r][-1][:2], config.run.starts[k][:2]), 3)
+            for k, r in enumerate(robots)
+        },
         # Robots that entered after the start (run.joins, a return after a crash or a freeze),
         # with the sim times they entered at.
         "robots_entered": {
             r: [round(k * config.sim.tick_s, 3) for k in ticks]
             for r, ticks in merger_facts.get("robots_entered", {}).items()
         },
+        # Sim time exploration was paused (fleetmap pause / resume).
+        "paused_s": merger_facts.get("paused_s", 0.0),
         # Robots whose agent ended without writing its facts (an unplanned crash).
         "robots_without_outputs": [r for r in robots if agent_facts[r] is None],
         # A merger that run.faults crashed, started again: when, and what it rebuilt its

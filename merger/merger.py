@@ -113,6 +113,8 @@ class Merger:
         self.goal_ids: dict[str, int] = {r: -1 for r in robots}  # current goal, -1 none
         self.status_goal: dict[str, int] = {r: -1 for r in robots}  # goal its status names
         self.finished = False  # exploration declared over: no more assignment
+        self.paused = False  # an operator paused exploration: the robots stand, no goals
+        self.paused_ticks = 0
         self._goals_issued: dict[str, int] = {r: 0 for r in robots}
         self.targets: dict[str, tuple[float, float] | None] = {r: None for r in robots}
         # Frontiers near these targets are not offered to the robot. A target is set aside for
@@ -141,8 +143,8 @@ class Merger:
         self.deferred: dict[str, list[tuple[float, float]]] = {r: [] for r in robots}
         self.flips_deferred = 0
         # Every goal sent and every goal's end: (t_s, robot, goal_id, event, x_m, y_m), the
-        # target in the robot's cluster frame; event "sent", "stop", "reached", "unreachable"
-        # or "lost" (the robot went with it).
+        # target in the robot's cluster frame; event "sent", "stop", "reached", "unreachable",
+        # "lost" (the robot went with it) or "paused" (exploration was paused).
         self.goal_log: list[tuple[float, str, int, str, float, float]] = []
         self.assign_every = max(1, round(config.assign_period_s / tick_s))
         self.map_every = config.map_every_ticks(tick_s)
@@ -286,6 +288,24 @@ class Merger:
         self.goal_ids[robot] = -1
         self.pending_acks[robot] = []
 
+    def set_paused(self, paused: bool) -> None:
+        """Pause exploration (at the next tick every robot is stopped and gets no goal until
+        it resumes) or resume it (the next assignment round assigns them all)."""
+        self.paused = paused
+
+    def _stop_all(self, k: int) -> list:
+        """Stop every robot that holds a goal (exploration paused)."""
+        out = []
+        for r in self.robots:
+            if self.goal_ids[r] >= 0 and r not in self.away:
+                if self.targets[r] is not None:
+                    self._log_goal(k, r, self.goal_ids[r], "paused", self.targets[r])
+                self.targets[r] = None
+                self.looking_at[r] = None
+                self.goal_ids[r] = -1
+                out.append((r, "goal", Goal(r, k, -1, 0.0, 0.0)))
+        return out
+
     def await_robot(self, robot: str) -> None:
         """The robot joins later (run.joins): out of the run, and of assignment, till then."""
         self.away.add(robot)
@@ -331,6 +351,9 @@ class Merger:
             self.graph.refine_members(self.layers)
         if self.finished:
             explored = True
+        elif self.paused:
+            out += self._stop_all(k)
+            self.paused_ticks += 1
         elif k % self.assign_every == 0:
             self._fuse()
             t0 = time.perf_counter()

@@ -26,6 +26,7 @@ from fleetmap.transport.keys import FLEET_UP, MERGER_HEARS, Keys
 from fleetmap.transport.link import DOWN, PERFECT_LINK, Budget, LinkConfig, LinkSender, Outbox
 from fleetmap.transport.messages import (
     Clock,
+    Control,
     Delta,
     Done,
     ForwardedScan,
@@ -293,6 +294,7 @@ class _MergerLoop:
         for channel in MERGER_HEARS:  # counted before they are decoded (see on_robot)
             node.on_message(keys.robots_all(channel), bytes, self.on_robot)
         node.on_message(keys.clock, Clock.decode, self.on_clock)
+        node.on_message(keys.control, Control.decode, self.on_control)
         node.on_query(keys.robots_all("resume"), self.on_resume)  # an agent entering
         node.on_nodes(self.joined, self.left)
 
@@ -323,6 +325,12 @@ class _MergerLoop:
             if clock.end_reason == "robots_lost":  # the last ones went mid-run
                 self._drop_gone()
             self.ended = True
+
+    def on_control(self, control: Control, _key: str) -> None:
+        log.warning(
+            "merger: exploration %s at tick %d", "paused" if control.paused else "resumed", self.k
+        )
+        self.merger.set_paused(control.paused)
 
     def on_resume(self, ev) -> None:
         self.entries.answer(self.bus, ev, self.k, self.keys, self.merger, self.received, self.sent)
@@ -451,7 +459,7 @@ class _MergerLoop:
             bus.publish(keys.map, update.encode())
             if self.ros2 is not None:
                 self._to_ros2(k)
-        drained = all(m.pending == 0 for m in have.values())
+        drained = all(m.pending == 0 and not m.going_home for m in have.values())
         bus.publish(keys.done, Done(k, dict(self.sent), explored, drained).encode())
         self.k += 1
 
@@ -641,6 +649,7 @@ def _facts(
         **_frontier_facts(merger.frontier_cells()),
         "robots_lost": dict(merger.lost),
         "robots_entered": dict(merger.entered),
+        "paused_s": round(merger.paused_ticks * merger.tick_s, 6),
         "downlink": {r: link.facts() for r, link in links.items()},
     }
 

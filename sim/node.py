@@ -210,7 +210,8 @@ def _loop(
     update one period back, and end ("coverage") when it says stop.
     link_states(k) -> [(reachable, distance)] per robot, published on each robot's link key.
     drain_ticks > 0: when exploration ends, go on ticking (robots stop mapping: they stand, or
-    drive back into reach) until every robot reports nothing pending or drain_ticks passed.
+    drive home) until every robot reports nothing pending and is home if run.return_home asks
+    (the merger's done says drained), or drain_ticks passed.
     no_return_m: how far the +inf (no-return) beams of the scans clear (Scan.no_return_m).
     join_limit_s: wall time every node has to report ready before tick 0, and a robot whose
     entry run.joins or run.faults plan has to ask for it.
@@ -287,7 +288,11 @@ def _loop(
         lost = _wait(node, inbox, inbox.commands_in, verdict_every)
         if lost:
             return _End(
-                lost, k, time.monotonic() - loop_start, unreachable, dict(entries.out_ticks)
+                lost,
+                k,
+                time.monotonic() - loop_start,
+                unreachable_ticks=unreachable,
+                out_of_run_ticks=dict(entries.out_ticks),
             )
         have = cmds.pop(k)
         entries.count_out()
@@ -297,7 +302,11 @@ def _loop(
         lost = _wait(node, inbox, inbox.done_in, verdict_every)
         if lost:
             return _End(
-                lost, k, time.monotonic() - loop_start, unreachable, dict(entries.out_ticks)
+                lost,
+                k,
+                time.monotonic() - loop_start,
+                unreachable_ticks=unreachable,
+                out_of_run_ticks=dict(entries.out_ticks),
             )
         done = dones.pop(k)
         merger_sent.update({r: n for r, n in done.sent.items() if r in merger_sent})

@@ -105,6 +105,27 @@ def test_the_map_figure_shows_the_runs_facts_and_fleetmap_figure_composes_runs(s
     assert both.count(coverage) == 2 and (tmp_path / "both.png").stat().st_size > 10_000
 
 
+def test_robots_return_home_when_exploration_ends(small_run, tmp_path):
+    """run.return_home: the same run, and then the robots drive back to their starts; the run
+    ends once both are home and their cells are delivered."""
+    from fleetmap.agents.config import AgentConfig
+
+    home = run(
+        None,
+        run={"robots": ["r0", "r1"], "seed": 1, "return_home": True, "out_dir": str(tmp_path)},
+        sim={"world_size_m": [14.0, 10.0], "max_sim_time_s": 400.0},
+    ).metrics
+    away = small_run.metrics
+    assert home["end_reason"] == away["end_reason"] == "explored"
+    assert home["sim_time_s"] == away["sim_time_s"]  # the same exploration
+    tolerance = AgentConfig().goal_tolerance_m
+    # reached on its own pose estimate: within the tolerance and that estimate's error
+    assert all(d <= tolerance + 0.1 for d in home["distance_home_m"].values())
+    assert max(away["distance_home_m"].values()) > 2.0  # without it they stay where they end
+    assert home["link"]["drained"] and home["link"]["drain_time_s"] > 5.0
+    assert all(v["equal"] for v in home["layers_exact"].values())
+
+
 def test_fleetmap_score_on_the_exported_files_agrees_with_metrics(small_run):
     scored = score_files(small_run.map_yaml, small_run.out_dir, None, None, None, 0.2)
     for key, value in small_run.metrics["map_quality"].items():

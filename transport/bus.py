@@ -241,3 +241,42 @@ def run_router(conf: zenoh.Config, listen: list[str]) -> None:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
+
+
+def _listening(endpoint: str, timeout_s: float = 2.0) -> bool:
+    """Whether a TCP (or TLS) endpoint accepts connections now; other kinds count as yes."""
+    kind, _, address = endpoint.partition("/")
+    if kind not in ("tcp", "tls"):
+        return True
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+def send_control(
+    run_id: str, hub: str, network: NetworkSettings, paused: bool, limit_s: float = 30.0
+) -> None:
+    """Pause (paused) or resume exploration of a running fleet, as its operator: once the
+    run's merger listens (within limit_s of wall time, else RuntimeError), one Control."""
+    from fleetmap.transport.messages import Control
+    from fleetmap.transport.settings import OPERATOR
+
+    keys = Keys(run_id)
+    endpoint = network.router or hub
+    if not _listening(endpoint):
+        raise RuntimeError(f"nothing listens at {endpoint}: is run {run_id} still going?")
+    bus = Bus(keys, OPERATOR, hub, network=network)
+    try:
+        try:
+            bus.wait_for_subscribers([keys.control], timeout_s=limit_s)
+        except RuntimeError as e:
+            raise RuntimeError(
+                f"no merger of run {run_id} listens at {network.router or hub} "
+                f"(within {limit_s:.0f} s): is the run still going?"
+            ) from e
+        bus.publish(keys.control, Control(paused).encode())
+    finally:
+        bus.close()

@@ -28,6 +28,7 @@ from fleetmap.transport.messages import (
     Ack,
     Clock,
     Command,
+    Control,
     Delta,
     Done,
     Entry,
@@ -109,6 +110,7 @@ def basic_messages() -> list:
         Goal("r1", 8, 2, 3.5, -1.25),
         Ack("r1", 8, np.array([0, 1, 5])),
         Done(8, {"r0": 3, "r1": 0}, True),
+        Control(True),
     ]
 
 

@@ -58,6 +58,11 @@ class Keys:
         return f"{self.root}/merger/map"
 
     @property
+    def control(self) -> str:
+        """Pause and resume of exploration, from an operator (fleetmap pause / resume)."""
+        return f"{self.root}/control"
+
+    @property
     def verdict(self) -> str:
         return f"{self.root}/monitor/verdict"
 

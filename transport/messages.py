@@ -459,27 +459,32 @@ class Status:
 @dataclass(frozen=True)
 class TickMarker:
     """Agent -> merger: end of tick k; sent = fleet messages sent to the merger so far;
-    pending = cells not yet delivered and acknowledged (0: the merger holds the whole map)."""
+    pending = cells not yet delivered and acknowledged (0: the merger holds the whole map);
+    going_home: exploration is over and the robot is still on its way back to its start
+    (run.return_home)."""
 
     robot: str
     tick: int
     sent: int
     pending: int = 0
+    going_home: bool = False
 
     def encode(self) -> bytes:
-        return _pack(
-            "tick",
-            {"robot": self.robot, "k": self.tick, "sent": self.sent, "pending": self.pending},
-        )
+        body = {"robot": self.robot, "k": self.tick, "sent": self.sent, "pending": self.pending}
+        if self.going_home:
+            body["home"] = False
+        return _pack("tick", body)
 
     @staticmethod
     def decode(p: bytes) -> TickMarker:
         d = _unpack(p, "tick")
+        going_home = "home" in d and not _get(d, "home", bool, "tick")
         return TickMarker(
             _robot(d, "tick"),
             _int(d, "k", "tick"),
             _int(d, "sent", "tick"),
             _int(d, "pending", "tick"),
+            going_home,
         )
 
 
@@ -781,6 +786,22 @@ class Verdict:
 
 
 @dataclass(frozen=True)
+class Control:
+    """Operator -> merger: pause exploration (the robots stop where they are and get no goals)
+    or resume it (`fleetmap pause` / `fleetmap resume`)."""
+
+    paused: bool
+
+    def encode(self) -> bytes:
+        return _pack("control", {"paused": self.paused})
+
+    @staticmethod
+    def decode(p: bytes) -> Control:
+        d = _unpack(p, "control")
+        return Control(_get(d, "paused", bool, "control"))
+
+
+@dataclass(frozen=True)
 class MapUpdate:
     """Merger -> monitor: changed cells of the clamped global map (int8 values, known), and per
     robot [payload bytes received, payload bytes sent, state] for the timeline."""
@@ -835,4 +856,5 @@ DECODERS = {
     "done": Done.decode,
     "map": MapUpdate.decode,
     "link": LinkState.decode,
+    "control": Control.decode,
 }

@@ -33,7 +33,7 @@ from fleetmap.transport.keys import (
     Keys,
     check_id,
 )
-from fleetmap.transport.settings import MERGER, MONITOR, SIM, fleet_nodes
+from fleetmap.transport.settings import MERGER, MONITOR, OPERATOR, SIM, fleet_nodes
 
 ROUTER = "router"  # the certificate name of a router that is not the sim
 
@@ -291,12 +291,14 @@ def role_keys(keys: Keys, node_id: str) -> tuple[list[str], list[str], list[str]
     if node_id == MERGER:
         return (
             [everyone("goal"), everyone("ack"), keys.map, keys.done],
-            [everyone(c) for c in MERGER_HEARS] + [keys.clock],
+            [everyone(c) for c in MERGER_HEARS] + [keys.clock, keys.control],
             [everyone("resume")],
             [everyone("snapshot"), keys.config],
         )
     if node_id == MONITOR:
         return [keys.verdict], [keys.map, keys.clock], [], [keys.config]
+    if node_id == OPERATOR:
+        return [keys.control], [], [], [keys.config]
     own = [keys.robot(node_id, c) for c in ROBOT_SENDS]
     return (
         own,

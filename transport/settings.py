@@ -17,6 +17,7 @@ from fleetmap.transport.keys import check_id
 T = TypeVar("T")
 # Node ids besides the robots' (liveliness, user and certificate names, faults).
 SIM, MERGER, MONITOR = "sim", "merger", "monitor"
+OPERATOR = "operator"  # pauses and resumes exploration (fleetmap pause / resume)
 
 
 MAX_ROBOTS = 1000
@@ -35,8 +36,8 @@ def robot_names(count: int, where: str = "run.robots") -> list[str]:
 
 
 def fleet_nodes(robots: tuple[str, ...] | list[str]) -> list[str]:
-    """Every node id of a run: sim, merger, monitor, then its robots."""
-    return [SIM, MERGER, MONITOR, *robots]
+    """Every node id of a run: sim, merger, monitor, the operator, then its robots."""
+    return [SIM, MERGER, MONITOR, OPERATOR, *robots]
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,9 @@ class RunSettings:
     # enters at that sim time (the sim waits for it then, network.join_limit_s).
     joins: tuple[str, ...] = ()
     out_dir: str = "out"  # folder the run's outputs go to
+    # When exploration ends the robots drive back to their starts, and the run ends once every
+    # one is home (or cannot get there), within link.drain_s
+    return_home: bool = False
     # Zenoh endpoint of a ROS 2 system's router (rmw_zenohd) the merger publishes /map,
     # /map_updates and /<robot>/pose to; "": no ROS 2 topics (docs/ros2.md)
     ros2_router: str = ""
@@ -84,8 +88,10 @@ class RunSettings:
         if len(set(self.robots)) != len(self.robots):
             twice = sorted({r for r in self.robots if self.robots.count(r) > 1})
             raise ValueError(f"run.robots: {', '.join(twice)} named more than once")
-        if {SIM, MERGER, MONITOR} & set(self.robots):
-            raise ValueError("run.robots: sim, merger and monitor are node ids, not robots")
+        if {SIM, MERGER, MONITOR, OPERATOR} & set(self.robots):
+            raise ValueError(
+                "run.robots: sim, merger, monitor and operator are node ids, not robots"
+            )
         if not 0.0 <= self.stop_at_coverage <= 1.0:
             raise ValueError(f"run.stop_at_coverage must be in 0..1, got {self.stop_at_coverage}")
         if self.encoding not in ENCODINGS:
