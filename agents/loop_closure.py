@@ -131,10 +131,18 @@ class LoopConfig:
             raise ValueError("loop closure counts must be >= 1 (min_gap_scans >= 0)")
 
 
+# Submaps whose points fields a robot holds at once, the most recently tried: a field is about
+# 10 MB (the likelihood field and its maxima over the submap), and a loop search tries the
+# max_candidates nearest, so holding them all grew an agent by some 2 MB per second of
+# exploring (16 robots on 60 x 40 m ran out of 24 GiB at 750 s). One let go is built again
+# from its points when a search tries it again.
+FIELDS_HELD = 12
+
+
 class _Submap:
     """A frozen run of nodes' hits in the frame of its first node (the anchor). Its points
-    field is built when a loop search first tries it: most submaps of an exploring robot are
-    tried late or never."""
+    field is built when a loop search tries it (most submaps of an exploring robot are tried
+    late or never), and let go (release) when others were tried since."""
 
     def __init__(
         self,
@@ -158,8 +166,11 @@ class _Submap:
         """The likelihood field of its hits (and where in its cell each fell)."""
         if self._hits is None:
             self._hits = PointsField(*self._points, *self._field_args)
-            self._points = None
         return self._hits
+
+    def release(self) -> None:
+        """Let the field go (its points stay, to build it again)."""
+        self._hits = None
 
 
 @dataclass(frozen=True)
@@ -197,6 +208,7 @@ class LoopCloser:
         self.loops: list[tuple[LoopEdge, Pose2]] = []  # the agreeing candidates: graph edges
         self._chain: list[Pose2] = []  # node poses by matched steps alone, never optimised
         self.submaps: list[_Submap] = []
+        self._fields: list[_Submap] = []  # submaps whose fields are held, least recent first
 
     def add(self, pose: Pose2, ranges_m: np.ndarray, odometry: Pose2 | None = None) -> bool:
         """Add the scan taken at pose (the matcher's estimate; odometry: the raw odometry
@@ -313,6 +325,14 @@ class LoopCloser:
                 )
             )
 
+    def _hold(self, s: _Submap) -> None:
+        """s is tried now: its field is held, and the least recent beyond FIELDS_HELD go."""
+        if s in self._fields:
+            self._fields.remove(s)
+        self._fields.append(s)
+        while len(self._fields) > FIELDS_HELD:
+            self._fields.pop(0).release()
+
     def _find_loop(self, k: int) -> tuple[LoopEdge, Pose2] | None:
         """The best match of scan k against old submaps near it: (edge, pose of k in the
         anchor's frame), or None when none scores min_score."""
@@ -333,6 +353,7 @@ class LoopCloser:
                 tried.append((off, s, guess, window))
         best = None
         for _, s, guess, window in sorted(tried, key=lambda t: t[0])[: c.max_candidates]:
+            self._hold(s)
             pose, score, rival = s.hits.match(
                 px, py, guess, window, c.window_rad, c.step_rad, c.apart_m, c.apart_rad
             )
