@@ -24,12 +24,12 @@ from fleetmap.transport.network import (
     router_config,
     write_credentials,
 )
-from fleetmap.transport.settings import MERGER
+from fleetmap.transport.settings import MERGER, OPERATOR
 
 pytestmark = pytest.mark.network
 
 ROBOTS = ("r0", "r1")
-NODES = [SIM, MERGER, MONITOR, *ROBOTS]
+NODES = [SIM, MERGER, MONITOR, OPERATOR, *ROBOTS]
 WAIT_S = 1.0  # how long a sample that should not arrive is waited for
 
 
@@ -146,6 +146,7 @@ def test_access_rules_name_every_node_and_deny_by_default():
     assert [s["usernames"] for s in rules["subjects"]] == [[n] for n in NODES]
     assert [s["cert_common_names"] for s in rules["subjects"]] == [[n] for n in NODES]
     by_id = {r["id"]: r for r in rules["rules"]}
+    assert by_id["operator-put"]["key_exprs"] == ["fleetmap/x/control"]  # pause and resume only
     assert by_id["r0-put"]["key_exprs"] == [
         f"fleetmap/x/robot/r0/{c}" for c in ("delta", "fscan", "pose", "status", "tick", "cmd")
     ]
