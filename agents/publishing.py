@@ -124,22 +124,8 @@ class DeltaPublisher:
         if changed is not None:  # resends repair what changed; the rest was never news
             i, j = changed.lattice_cells()
             self.in_flight[seq] = _InFlight(tick, i, j)
-        return Delta(
-            self.robot_id,
-            seq,
-            tick,
-            pose,
-            patch.i_min,
-            patch.j_min,
-            patch.width,
-            patch.height,
-            patch.index,
-            patch.value,
-            patch.known,
-            self._wire_value_type,
-            patch.misses,
-            e.name,
-            step,
+        return Delta.of_cells(
+            self.robot_id, seq, tick, pose, patch, self.model.wire_value_type, e.name, step
         )
 
     def snapshot(
@@ -153,28 +139,9 @@ class DeltaPublisher:
         seq = self.next_seq
         self.next_seq += 1
         return [
-            Delta(
-                self.robot_id,
-                seq,
-                tick,
-                pose,
-                p.i_min,
-                p.j_min,
-                p.width,
-                p.height,
-                p.index,
-                p.value,
-                p.known,
-                self._wire_value_type,
-                p.misses,
-            )
+            Delta.of_cells(self.robot_id, seq, tick, pose, p, self.model.wire_value_type)
             for p in whole_grid_patches(grid, chunk_cells)
         ]
-
-    @property
-    def _wire_value_type(self) -> str:
-        """How a delta carries cell values: int8 when the cell model's wire dtype fits."""
-        return "i1" if self.model.wire_dtype.itemsize == 1 else "i2"
 
     def _quantized(self, grid: Grid, patch: CellPatch) -> CellPatch | None:
         """The patch's values in steps of value_step, without cells whose quantized value

@@ -79,6 +79,11 @@ class CellModel:
     def wire_dtype(self) -> np.dtype:
         return np.dtype(np.int8) if -128 <= self.lo and self.hi <= 127 else np.dtype(np.int16)
 
+    @property
+    def wire_value_type(self) -> str:
+        """How a delta carries the model's values: "i1" (int8) when they fit, else "i2"."""
+        return "i1" if self.wire_dtype.itemsize == 1 else "i2"
+
     def clamp(self, values: np.ndarray) -> np.ndarray:
         return np.clip(values, self.lo, self.hi).astype(np.int16)
 

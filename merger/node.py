@@ -534,20 +534,13 @@ class _Entries:
                 sent[robot],
                 n,
                 len(patches),
-                Delta(
+                Delta.of_cells(
                     robot,
                     max(seq, 0),
                     max(merger.pose_ticks[robot], 0),
                     pose,
-                    p.i_min,
-                    p.j_min,
-                    p.width,
-                    p.height,
-                    p.index,
-                    p.value,
-                    p.known,
-                    "i1" if merger.model.wire_dtype.itemsize == 1 else "i2",
-                    p.misses,
+                    p,
+                    merger.model.wire_value_type,
                 ),
             ).encode()
             for n, p in enumerate(patches)

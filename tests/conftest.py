@@ -173,7 +173,31 @@ def fleetmap_cli():
         text, _ = proc.communicate(timeout=timeout_s)
         return text.decode(errors="replace")
 
+    def wait_ready(out: Path, limit_s: float = 120.0) -> None:
+        """Until the run in out has every node ready (its sim's log says so)."""
+        import time
+
+        sim_log = out / "logs" / "sim.log"
+        deadline = time.monotonic() + limit_s
+        while not (sim_log.exists() and "nodes ready" in sim_log.read_text()):
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the run in {out} never started")
+            time.sleep(0.2)
+
+    def agent_pid(out: Path, robot: str) -> int:
+        """The pid of robot's agent in the run in out (started with FLEETMAP_NODE_START=exec,
+        so each node is its own process, found by its command line)."""
+        pids = subprocess.run(
+            ["pgrep", "-f", f"agent --config {out}/config.toml --id {robot}"],
+            capture_output=True,
+            text=True,
+        ).stdout.split()
+        assert len(pids) == 1, pids
+        return int(pids[0])
+
     start.finish = finish
+    start.wait_ready = wait_ready
+    start.agent_pid = agent_pid
     yield start
     for proc in started:
         if proc.poll() is None:

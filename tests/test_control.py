@@ -14,23 +14,13 @@ import pytest
 pytestmark = [pytest.mark.network, pytest.mark.slow, pytest.mark.sim]
 
 
-def _wait_ready(out, limit_s: float = 120.0) -> None:
-    sim_log = out / "logs" / "sim.log"
-    deadline = time.monotonic() + limit_s
-    while time.monotonic() < deadline:
-        if sim_log.exists() and "nodes ready" in sim_log.read_text():
-            return
-        time.sleep(0.2)
-    raise AssertionError("the run never started")
-
-
 def test_a_paused_fleet_stands_and_a_resumed_one_explores_on(tmp_path, fleetmap_cli):
     out = tmp_path / "run"
     # Paced to the wall clock, so the pause lands mid-run on any machine.
     proc = fleetmap_cli(
         "run", "--robots", "2", "--max-sim-time", "25", "--realtime", "--out", str(out), "--quiet"
     )
-    _wait_ready(out)
+    fleetmap_cli.wait_ready(out)
     time.sleep(4.0)
     paused = fleetmap_cli("pause", str(out))
     assert "exploration paused" in fleetmap_cli.finish(paused, 60)

@@ -170,7 +170,6 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
     writes every output; robots_lost names the robot, and its figures are None."""
     import os
     import signal
-    import subprocess
     import time
 
     out = tmp_path / "run"
@@ -188,20 +187,12 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
         "--quiet",
         FLEETMAP_NODE_START="exec",
     )
-    sim_log = out / "logs" / "sim.log"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (
-        sim_log.exists() and "nodes ready" in sim_log.read_text()
-    ):
-        time.sleep(0.2)
+    fleetmap_cli.wait_ready(out)
     # Soon after the start: on a fast machine the 40 s of sim time pass in about 3 s of wall
     # time, and a kill after the end would test nothing.
     time.sleep(0.3)
-    pids = subprocess.run(
-        ["pgrep", "-f", f"agent --config {out}/config.toml --id r1"], capture_output=True, text=True
-    ).stdout.split()
-    assert len(pids) == 1
-    os.kill(int(pids[0]), signal.SIGKILL)
+    pid = fleetmap_cli.agent_pid(out, "r1")
+    os.kill(pid, signal.SIGKILL)
     text = fleetmap_cli.finish(proc)
     assert proc.returncode == 0, text[-2000:]
     m = json.loads((out / "metrics.json").read_text())
@@ -316,7 +307,6 @@ def test_an_agent_frozen_past_its_lease_enters_again_when_it_wakes(tmp_path, fle
     pose, and the run ends with its layer equal to its grid."""
     import os
     import signal
-    import subprocess
     import time
 
     (tmp_path / "lease.json5").write_text("{transport: {link: {tx: {lease: 2000}}}}\n")
@@ -330,20 +320,12 @@ def test_an_agent_frozen_past_its_lease_enters_again_when_it_wakes(tmp_path, fle
     proc = fleetmap_cli(
         "run", "--config", str(cfg), "--out", str(out), "--quiet", FLEETMAP_NODE_START="exec"
     )
-    sim_log = out / "logs" / "sim.log"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (
-        sim_log.exists() and "nodes ready" in sim_log.read_text()
-    ):
-        time.sleep(0.2)
+    fleetmap_cli.wait_ready(out)
     time.sleep(2.0)
-    pids = subprocess.run(
-        ["pgrep", "-f", f"agent --config {out}/config.toml --id r1"], capture_output=True, text=True
-    ).stdout.split()
-    assert len(pids) == 1
-    os.kill(int(pids[0]), signal.SIGSTOP)
+    pid = fleetmap_cli.agent_pid(out, "r1")
+    os.kill(pid, signal.SIGSTOP)
     time.sleep(5.0)  # past the lease: the others drop it
-    os.kill(int(pids[0]), signal.SIGCONT)
+    os.kill(pid, signal.SIGCONT)
     text = fleetmap_cli.finish(proc)
     assert proc.returncode == 0, text[-2000:]
     m = json.loads((out / "metrics.json").read_text())

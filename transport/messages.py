@@ -330,6 +330,37 @@ class Delta:
     encoding: str = DEFAULT_ENCODING  # transport.encodings; dense ones hold the whole box
     value_step: int = 1  # quantization: a cell's value is value * value_step (1: exact)
 
+    @staticmethod
+    def of_cells(
+        robot: str,
+        seq: int,
+        tick: int,
+        pose: Pose,
+        cells,
+        value_type: str,
+        encoding: str = DEFAULT_ENCODING,
+        value_step: int = 1,
+    ) -> Delta:
+        """The delta of a patch of cells (gridmap.delta.CellPatch: its box, index, value,
+        known and misses)."""
+        return Delta(
+            robot,
+            seq,
+            tick,
+            pose,
+            cells.i_min,
+            cells.j_min,
+            cells.width,
+            cells.height,
+            cells.index,
+            cells.value,
+            cells.known,
+            value_type,
+            cells.misses,
+            encoding,
+            value_step,
+        )
+
     def encode(self) -> bytes:
         e = encoding(self.encoding)
         return _pack(
