@@ -158,6 +158,9 @@ class Merger:
         self.pose_ticks: dict[str, int] = {r: -1 for r in robots}  # tick of poses[r]
         self.cells_applied = 0
         self.n_frontiers = 0
+        # The main cluster's frontier cells at the last assignment, (N, 2) centres [m] in the
+        # global frame (the live views show them).
+        self.frontier_xy_m = np.zeros((0, 2))
         # An invariant of exploration, checked every round: seconds each robot held no goal
         # while a frontier was reachable for it on its cluster's map (set-asides aside).
         self.idle_with_frontier_s: dict[str, float] = {r: 0.0 for r in robots}
@@ -445,6 +448,8 @@ class Merger:
         classes = fusion.classes(box)
         frontiers, cands = self._candidates(classes, i0, j0, robots_xy)
         self.n_frontiers += len(frontiers)
+        if cluster is self.graph.main:
+            self.frontier_xy_m = _cell_centres(frontiers, i0, j0, c.resolution_m)
         # Frontiers a path reaches come first; a place to look at a frontier no path reaches
         # from is offered only to a robot that has nothing else left, so it finishes the
         # pockets behind furniture rather than walking between them while rooms wait.
@@ -655,3 +660,13 @@ class Merger:
         values, known = self.fusion.display()
         p = patch_from_cells(g, rows, cols, values, known)
         return MapUpdate(k, p.i_min, p.j_min, p.width, p.height, p.index, p.value, p.known)
+
+
+def _cell_centres(frontiers: list, i0: int, j0: int, resolution_m: float) -> np.ndarray:
+    """The centres [m] of every cell of the frontiers of a class map whose cell (0, 0) is
+    lattice (i0, j0)."""
+    if not frontiers:
+        return np.zeros((0, 2))
+    rows = np.concatenate([np.asarray(f.rows) for f in frontiers])
+    cols = np.concatenate([np.asarray(f.cols) for f in frontiers])
+    return np.stack([(i0 + cols + 0.5) * resolution_m, (j0 + rows + 0.5) * resolution_m], axis=1)

@@ -11,8 +11,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from fleetmap.gridmap.cells import cell_model
 from fleetmap.gridmap.delta import whole_grid_patches
+from fleetmap.gridmap.grid import nonzero_box
 from fleetmap.gridmap.mapio import ros_occupancy, save_cells, save_npz
 from fleetmap.gridmap.transform import Pose2
 from fleetmap.gridmap.warmup import warm_kernels
@@ -38,7 +41,7 @@ from fleetmap.transport.messages import (
     TickMarker,
 )
 from fleetmap.transport.network import OPEN, NetworkSettings
-from fleetmap.transport.ros2 import Ros2Bridge
+from fleetmap.transport.ros2 import RobotView, Ros2Bridge
 from fleetmap.transport.runtime import NodeRuntime
 from fleetmap.transport.settings import MERGER, RunSettings, crash_tick
 
@@ -402,18 +405,38 @@ class _MergerLoop:
         return all(r in have and self.received[r] >= have[r].sent for r in live)
 
     def _to_ros2(self, k: int, last: bool = False) -> None:
-        """The merged map and the merged robots' poses as ROS 2 topics (last: the run's final
-        map, whole, as map.npz holds it)."""
+        """The merged map, the frontiers, the goals and each robot's map and pose as ROS 2
+        topics (last: the run's final map, whole, as map.npz holds it)."""
         merger = self.merger
-        t = k * merger.tick_s
         g = merger.fusion.grid
-        if g.shape[0] and g.shape[1]:
-            values = ros_occupancy(merger.fusion.classes())
-            self.ros2.publish_map(values, g.i0, g.j0, g.spec.resolution_m, t, whole=last)
+        if not (g.shape[0] and g.shape[1]):
+            return
+        main = merger.graph.main.members
+        views = {}
         for r in self.robots:
-            pose = merger.global_pose(r)
-            if pose is not None and r not in merger.away:
-                self.ros2.publish_pose(r, pose, t)
+            layer = merger.layers[r]
+            box = nonzero_box(layer["known"]) if layer.shape[0] and layer.shape[1] else None
+            own = None
+            if box is not None:  # cropped to its known cells, as nodes/layers.npz holds it
+                r0, r1, c0, c1 = box
+                cells = merger.model.classify_grid(layer, np.s_[r0:r1, c0:c1])
+                own = (ros_occupancy(cells), layer.i0 + c0, layer.j0 + r0)
+            view = RobotView(own_map=own)
+            if r in main and r not in merger.away and merger.poses[r] is not None:
+                view.alignment, view.local_pose = main[r], merger.poses[r]
+                view.pose = merger.global_pose(r)
+                view.goal_xy = merger.targets[r]
+            views[r] = view
+        self.ros2.publish(
+            ros_occupancy(merger.fusion.classes()),
+            g.i0,
+            g.j0,
+            g.spec.resolution_m,
+            k * merger.tick_s,
+            views,
+            merger.frontier_xy_m,
+            last=last,
+        )
 
     def publish_final(self) -> None:
         """After the outputs: the run's final map on the ROS 2 topics (it stays latched)."""

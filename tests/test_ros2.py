@@ -24,7 +24,7 @@ rosbags = pytest.importorskip(
 )
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
 
-from fleetmap.transport.ros2 import UPDATE_MSG, UPDATE_TYPE  # noqa: E402
+from fleetmap.transport.ros2_messages import UPDATE_MSG, UPDATE_TYPE  # noqa: E402
 
 # rmw_zenoh's documented key parts (docs/ros2.md): type names and REP-2016 hashes.
 MAP_KEY_JAZZY = (
@@ -166,6 +166,52 @@ def test_the_merged_map_is_an_occupancy_grid_on_the_rmw_zenoh_map_topic(tmp_path
     assert "/NN/%/%/fleetmap_merger" in tokens
     assert "/MP/%/%/fleetmap_merger/%map/nav_msgs::msg::dds_::OccupancyGrid_/RIHS01_8d34" in tokens
     assert ":1:,1:,:,:,," in tokens  # latched: reliable, transient local, depth 1
+    _check_robot_topics(ros_side, ts, result.out_dir, len(poses))
+
+
+def _check_robot_topics(ros_side, ts, out_dir, n_poses: int) -> None:
+    """Each robot's own map, path and frames, the frontiers and the goals."""
+
+    def messages(topic: str, typename: str) -> list:
+        pkg, kind, name = typename.split("/")
+        key = f"0/{topic}/{pkg}::{kind}::dds_::{name}_/{ts.hash_rihs01(typename)}"
+        return [ts.deserialize_cdr(p, typename) for p, _ in ros_side.on(key)]
+
+    # r0's own map, in its own frame: its last one is the merger's layer of it, cell for cell.
+    own = messages("r0/map", "nav_msgs/msg/OccupancyGrid")
+    assert own and own[-1].header.frame_id == "r0/map"
+    with np.load(out_dir / "nodes" / "layers.npz") as z:
+        classes = classify(z["r0/value"], z["r0/known"])
+        i0, j0 = (int(v) for v in z["r0/origin"])
+    res = own[-1].info.resolution
+    assert (own[-1].info.height, own[-1].info.width) == classes.shape
+    assert (own[-1].info.origin.position.x, own[-1].info.origin.position.y) == pytest.approx(
+        (i0 * res, j0 * res)
+    )
+    data = np.asarray(own[-1].data, np.int8).reshape(classes.shape)
+    assert np.array_equal(data == 100, classes == OCCUPIED)
+    assert np.array_equal(data == 0, classes == FREE)
+    # The path holds every pose published, in order.
+    paths = messages("r0/path", "nav_msgs/msg/Path")
+    assert len(paths) == n_poses and len(paths[-1].poses) == n_poses
+    stamps = [p.header.stamp.sec * 10**9 + p.header.stamp.nanosec for p in paths[-1].poses]
+    assert stamps == sorted(stamps) and stamps[-1] > stamps[0]
+    # TF: map -> r1/map is r1's merge, as map.npz holds it at the end.
+    links = {
+        (t.header.frame_id, t.child_frame_id): t.transform
+        for msg in messages("tf", "tf2_msgs/msg/TFMessage")
+        for t in msg.transforms
+    }
+    assert ("r0/map", "r0/base_link") in links
+    merge = links[("map", "r1/map")]
+    x, y, _ = load_npz(out_dir / "map.npz")["alignments"]["r1"]
+    assert (merge.translation.x, merge.translation.y) == pytest.approx((x, y), abs=1e-6)
+    # Frontier cells while exploring, and arrows from robots to their goals.
+    fronts = messages("frontiers", "visualization_msgs/msg/MarkerArray")
+    assert max(len(m.markers[0].points) for m in fronts) >= 5
+    goals = messages("goals", "visualization_msgs/msg/MarkerArray")
+    arrows = [mk for m in goals for mk in m.markers if mk.type == 0 and mk.action == 0]
+    assert arrows and all(len(mk.points) == 2 for mk in arrows)
 
 
 def _jazzy_attachment(att: bytes) -> tuple[int, int, bytes]:
