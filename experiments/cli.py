@@ -12,6 +12,8 @@ import logging
 import sys
 from pathlib import Path
 
+from fleetmap.transport.settings import ROS2_DISTROS
+
 
 def parse_poses(text: str) -> list[tuple[float, float, float]]:
     """ "x,y,yaw;x,y,yaw" -> poses (metres, radians)."""
@@ -145,7 +147,9 @@ def _build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="with --link-range: walls between robot and base cut the link",
     )
-    run.add_argument("--out", type=Path, default=Path("out"), help="output folder")
+    run.add_argument(
+        "--out", type=Path, help="output folder (default: the config's run.out_dir, else out)"
+    )
     run.add_argument(
         "--faults",
         metavar="SPEC",
@@ -238,18 +242,26 @@ def _build_parser() -> argparse.ArgumentParser:
         "--titles", help="comma-separated titles, one per run (default: the folders' names)"
     )
 
-    rp = sub.add_parser("replay", help="a real CARMEN log split into N robots")
+    rp = sub.add_parser(
+        "replay", help="a real CARMEN log split into N robots, or a ROS 2 bag's robots"
+    )
     rp.add_argument(
         "log",
-        help="a CARMEN log (.log or .log.gz), or a log of the carmen "
-        "dataset by name: intel, aces, freiburg-079, ...",
+        help="a CARMEN log (.log or .log.gz), a log of the carmen dataset by name: intel, "
+        "aces, freiburg-079, ...; or a ROS 2 bag (.mcap or rosbag2 folder): each LaserScan "
+        "topic <ns>/scan a robot, with its Odometry <ns>/odom",
     )
-    rp.add_argument("--robots", type=int, default=3, help="consecutive segments, one robot each")
+    rp.add_argument(
+        "--robots",
+        type=int,
+        help="a CARMEN log's consecutive segments, one robot each (default 3); a bag has its own",
+    )
     rp.add_argument(
         "--poses",
         choices=("corrected", "odometry"),
         default="corrected",
-        help="the log's corrected poses, or raw odometry corrected by scan matching",
+        help="the log's corrected poses (a bag's <ns>/ground_truth), or raw odometry "
+        "corrected by scan matching",
     )
     rp.add_argument("--config", type=Path, help="run configuration TOML")
     rp.add_argument("--out", type=Path, default=Path("out-replay"), help="output folder")
@@ -265,10 +277,23 @@ def _build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser(
         "export",
         help="a run's map as a map_server map, in its frame or the "
-        "world's, trinary or with probabilities",
+        "world's, trinary or with probabilities; or the run as a ROS 2 bag (--mcap)",
     )
     ex.add_argument("run_dir", type=Path, help="a finished run folder")
-    ex.add_argument("--out", type=Path, required=True, help="map YAML to write (and its .pgm)")
+    target = ex.add_mutually_exclusive_group(required=True)
+    target.add_argument("--out", type=Path, help="map YAML to write (and its .pgm)")
+    target.add_argument(
+        "--mcap",
+        type=Path,
+        help="a ROS 2 bag (MCAP) to write: maps, scans, odometry, poses, TF, markers "
+        "(scans and maps over time need a run with run.record_mcap or sim.record_scans)",
+    )
+    ex.add_argument(
+        "--distro",
+        choices=ROS2_DISTROS,
+        default="jazzy",
+        help="the ROS 2 distribution of the bag's message definitions (--mcap)",
+    )
     ex.add_argument("--robot", help="that robot's own map instead of the merged one")
     ex.add_argument(
         "--frame",
@@ -469,7 +494,7 @@ def _cmd_run(args) -> int:
     from fleetmap.experiments.config import load_config
     from fleetmap.transport.settings import robot_names
 
-    overrides: dict = {"out_dir": str(args.out)}
+    overrides: dict = {} if args.out is None else {"out_dir": str(args.out)}
     sim: dict = {}
     if args.seed is not None:
         overrides["seed"] = args.seed
@@ -594,13 +619,17 @@ def _cmd_replay(args) -> int:
         scan_matching=matching,
         rerun=args.rerun,
     ).metrics
-    segs = "; ".join(
-        f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in m["segments"].items()
-    )
-    print(
-        f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "
-        f"{m['free_agreement']:.3f}, reference covered {m['reference_covered']:.3f}"
-    )
+    if m["has_reference"]:
+        segs = "; ".join(
+            f"{r}: {s['error_m']} m {s['error_deg']} deg" for r, s in m["segments"].items()
+        )
+        print(
+            f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "
+            f"{m['free_agreement']:.3f}, reference covered {m['reference_covered']:.3f}"
+        )
+    else:
+        merged = [r for r, s in m["segments"].items() if s["merged_at_s"] is not None]
+        print(f"merged: {', '.join(merged) or 'none'} (no ground truth: nothing scored)")
     print(f"map: {args.out / 'map.yaml'}  metrics: {args.out / 'metrics.json'}")
     return 0
 
@@ -675,6 +704,12 @@ def _cmd_score(args) -> int:
 
 
 def _cmd_export(args) -> int:
+    if args.mcap is not None:
+        from fleetmap.experiments.bag import write_bag
+
+        counts = write_bag(args.run_dir, args.mcap, args.distro)
+        print(json.dumps({"bag": str(args.mcap), "messages": counts}, indent=2))
+        return 0
     from fleetmap.experiments.export import export_map
 
     print(

@@ -15,19 +15,17 @@ from fleetmap.gridmap.transform import Pose2
 from fleetmap.transport.messages import MapUpdate
 
 
-class MapMirror:
-    """The merger's global map, mirrored from its map stream, and its classes on a raster in
-    another frame (the truth's; a replay's reference map)."""
+class StreamedMap:
+    """The merger's global map, mirrored from its map stream (the changed cells of each
+    update), in the global frame."""
 
-    def __init__(self, resolution_m: float, raster: TruthRaster, T_raster_global: Pose2):
+    def __init__(self, resolution_m: float):
         self.grid = Grid(GridSpec(resolution_m), {"value": (np.int16, 0), "known": (np.uint8, 0)})
         self.last_stats: dict[str, list] = {}
-        # Lattice cell (in the global frame) of every raster cell centre.
-        self._gi, self._gj = truth_cells_in_map(raster, T_raster_global, resolution_m)
-        # Which raster cells lie in the mirror and the mirror cell of each, for its window.
-        self._window: tuple[int, int, int, int] | None = None
-        self._raster_inside = np.zeros(0, dtype=np.int64)
-        self._grid_cell = np.zeros(0, dtype=np.int64)
+
+    def classes(self) -> np.ndarray:
+        """The mirrored map's classes over its window."""
+        return classify(self.grid["value"], self.grid["known"])
 
     def apply(self, update: MapUpdate) -> None:
         g = self.grid
@@ -51,6 +49,20 @@ class MapMirror:
             "bytes_down": sum(int(v[1]) for v in stats.values()),
             "states": " ".join(f"{r}:{v[2]}" for r, v in sorted(stats.items())),
         }
+
+
+class MapMirror(StreamedMap):
+    """The mirrored map's classes on a raster in another frame (the truth's; a replay's
+    reference map)."""
+
+    def __init__(self, resolution_m: float, raster: TruthRaster, T_raster_global: Pose2):
+        super().__init__(resolution_m)
+        # Lattice cell (in the global frame) of every raster cell centre.
+        self._gi, self._gj = truth_cells_in_map(raster, T_raster_global, resolution_m)
+        # Which raster cells lie in the mirror and the mirror cell of each, for its window.
+        self._window: tuple[int, int, int, int] | None = None
+        self._raster_inside = np.zeros(0, dtype=np.int64)
+        self._grid_cell = np.zeros(0, dtype=np.int64)
 
     def on_raster(self) -> np.ndarray:
         """The mirrored map's classes at every raster cell (UNKNOWN outside the map)."""

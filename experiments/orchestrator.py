@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import fleetmap
+from fleetmap.experiments.bag import BAG_FILE, MapStreamLog, write_bag
 from fleetmap.experiments.config import RunConfig, write_config
 from fleetmap.experiments.data import resolve_world
 from fleetmap.experiments.environment import environment_record
@@ -121,6 +122,8 @@ def run_experiment(
     check_mode(rerun)
     robots_here = local_robots(config, only)
     config = config.replace(sim={"world": resolve_world(config.sim.world)})
+    if config.run.record_mcap or rerun != "off":  # a bag and a recording show the scans
+        config = config.replace(sim={"record_scans": True})
     world = load_world(
         config.sim.world, config.run.seed, config.sim.world_size_m, config.sim.resolution_m
     )
@@ -141,19 +144,32 @@ def run_experiment(
         if rerun == "off"
         else Recorder(rerun, out, world.truth, config.run.run_id, config.sim.robot_radius_m)
     )
+    map_log = MapStreamLog(out / "nodes") if config.run.record_mcap else None
     try:
         t_start = time.monotonic()
         run_nodes(
-            config, config_path, out, monitor, progress, recorder=recorder, robots_here=robots_here
+            config,
+            config_path,
+            out,
+            monitor,
+            progress,
+            recorder=recorder,
+            robots_here=robots_here,
+            map_log=map_log,
         )
         wall_s = time.monotonic() - t_start
         metrics = write_outputs(out, config, world, monitor, T_world_global, wall_s)
+        if map_log is not None:
+            map_log.close()
+            write_bag(out, out / BAG_FILE, config.run.ros2_distro)
         if recorder is not None:
             recorder.finish(out, T_world_global, config.sim.tick_s, config.run.known_starts)
             recorder = None
     finally:
         if recorder is not None:  # the run failed: keep what was recorded
             recorder.close()
+        if map_log is not None:
+            map_log.close()
     return RunResult(out, metrics)
 
 
@@ -166,6 +182,7 @@ def run_nodes(
     end_s: float | None = None,
     recorder: Recorder | None = None,
     robots_here: tuple[str, ...] | None = None,
+    map_log: MapStreamLog | None = None,
 ) -> None:
     """Start sim, merger and agents (those of robots_here; None: all), follow the run until
     the sim ends, then stop them all. Without a monitor (no truth: a replayed log) the
@@ -211,7 +228,7 @@ def run_nodes(
             if r in procs:
                 restarts[r] = (f"{r}-crashed", _agent_restart(launcher, config_path, out, r))
         _monitor_until_sim_exits(
-            config, monitor, procs, progress, may_die, end_s, recorder, restarts
+            config, monitor, procs, progress, may_die, end_s, recorder, restarts, map_log
         )
         _wait_all(procs, SHUTDOWN_GRACE_S, may_die)
     finally:
@@ -295,9 +312,11 @@ def _monitor_until_sim_exits(
     end_s: float | None = None,
     recorder: Recorder | None = None,
     restarts: dict[str, tuple[str, Callable[[], Node]]] | None = None,
+    map_log: MapStreamLog | None = None,
 ) -> None:
     """Follow the run until the sim exits and the map stream is read out; restarts: nodes
-    run.faults crashes that are started again, {name: (the crashed process's name, start)}."""
+    run.faults crashes that are started again, {name: (the crashed process's name, start)};
+    map_log: keeps every map update (run.record_mcap)."""
     keys = Keys(config.run.run_id)
     node = NodeRuntime(
         Bus(keys, MONITOR, config.run.hub, network=config.network), BadMessages(MONITOR)
@@ -315,6 +334,7 @@ def _monitor_until_sim_exits(
         stop_at,
         progress,
         end_s,
+        map_log,
     )
     try:
         if _follows_maps(monitor, progress, recorder):
@@ -371,6 +391,7 @@ class _MapFollower:
     stop_at: float
     progress: bool
     end_s: float | None
+    map_log: MapStreamLog | None = None
     last_print: float = 0.0
 
     def on_clock(self, clock: Clock, _key: str) -> None:
@@ -379,6 +400,8 @@ class _MapFollower:
 
     def on_map(self, update: MapUpdate, _key: str) -> None:
         self.stream.handled = max(self.stream.handled, update.tick)
+        if self.map_log is not None:
+            self.map_log.add(update)
         if self.monitor is None:  # a replay: its recording, and its sim time as progress
             if self.recorder is not None:
                 self.recorder.on_map_update(update, self.tick_s)

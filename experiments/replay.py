@@ -1,6 +1,7 @@
-"""`fleetmap replay`: a real log split into N robots that map through the same agents,
-transport and merger (unknown starts), compared with the reference map built from the whole log
-with its corrected poses."""
+"""`fleetmap replay`: a real log split into N robots, or a ROS 2 bag's robots, that map through
+the same agents, transport and merger (unknown starts), compared with the reference map built
+from the whole log with its corrected poses (a bag's ground truth; a bag without one is
+replayed with its odometry and has no reference to score against)."""
 
 from __future__ import annotations
 
@@ -23,34 +24,29 @@ from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.scoring import TruthRaster
 from fleetmap.gridmap.transform import compose, invert
 from fleetmap.gridmap.warp import warp_box
-from fleetmap.sim.carmen import (
-    CarmenLog,
-    flaser_angles,
-    mapping_ranges,
-    no_return_code,
-    read_carmen,
-)
-from fleetmap.sim.log_player import split_log
+from fleetmap.sim.carmen import mapping_ranges
+from fleetmap.sim.log_player import LaserLog, load_laser_log
 from fleetmap.transport.bus import free_tcp_port
 
 
 def replay(
     config: RunConfig,
     log_path: Path,
-    n_robots: int,
+    n_robots: int | None,
     poses: str,
     progress: bool = False,
     scan_matching: bool | None = None,
     rerun: str = "off",
 ) -> RunResult:
-    """Replay log_path as n_robots with poses "corrected" or "odometry"; outputs in out_dir.
+    """Replay log_path (a CARMEN log split into n_robots, 3 when None; or a ROS 2 bag, a robot
+    per scan topic) with poses "corrected" or "odometry"; outputs in out_dir.
     progress: a line with the sim time, against the end (the longest segment and the drain).
     scan_matching: whether the agents match their scans; None: with odometry poses only.
     rerun: "save" records the replay to OUT/recording.rrd, "spawn" streams it to a viewer."""
     check_mode(rerun)
-    log = read_carmen(log_path)
-    segments = split_log(log, n_robots, poses)
-    robots = [f"r{k}" for k in range(n_robots)]
+    log = load_laser_log(log_path, n_robots, poses)
+    segments = log.segments
+    robots = [f"r{k}" for k in range(len(segments))]
     port = free_tcp_port()
     config = config.replace(
         run={
@@ -91,10 +87,11 @@ def replay(
 
 
 def _recorder(
-    mode: str, out: Path, config: RunConfig, log: CarmenLog, T_log_global: tuple
+    mode: str, out: Path, config: RunConfig, log: LaserLog, T_log_global: tuple
 ) -> Recorder:
     """A recording in the log's frame over the reference map (the whole log at its corrected
-    poses), with the merged map mirrored onto it every sim second."""
+    poses; at its odometry for a bag without ground truth), with the merged map mirrored onto
+    it every sim second."""
     ref = reference_map(
         log, config.sim.log_max_range_m, (0.0, 0.0, 0.0), config.sim.log_no_return_m
     )
@@ -112,22 +109,23 @@ def _recorder(
     )
 
 
-def reference_map(log: CarmenLog, cap_m: float, T_frame_log: tuple, no_return_m: float) -> tuple:
+def reference_map(log: LaserLog, cap_m: float, T_frame_log: tuple, no_return_m: float) -> tuple:
     """The whole log integrated with its corrected poses, in frame T_frame_log; beams treated
     as the robots' (mapping_ranges; no-returns clear no_return_m, sim.log_no_return_m in a
     replay)."""
     grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
-    code = no_return_code(log)
-    for s in log.scans:
-        integ.integrate(
-            grid,
-            *compose(T_frame_log, s.pose),
-            mapping_ranges(s.ranges_m, cap_m, code),
-            flaser_angles(s.ranges_m.size),
-            cap_m,
-            no_return_m,
-        )
+    cap_m = min(cap_m, log.max_range_m or cap_m)
+    for seg in log.segments:
+        for pose, ranges in zip(seg.corrected, seg.ranges, strict=True):
+            integ.integrate(
+                grid,
+                *compose(T_frame_log, pose),
+                mapping_ranges(ranges, cap_m, log.no_return_code_m),
+                log.angles_rad,
+                cap_m,
+                no_return_m,
+            )
     return grid
 
 
@@ -151,7 +149,7 @@ def agreement(merged_cls: np.ndarray, ref_cls: np.ndarray) -> dict:
 def _write_outputs(
     out: Path,
     config: RunConfig,
-    log: CarmenLog,
+    log: LaserLog,
     segments,
     poses: str,
     wall_s: float,
@@ -168,31 +166,25 @@ def _write_outputs(
         paths = {r: np.array([compose(T_global_log, tuple(p)) for p in z[r]]) for r in robots}
     caption = f"replay of {log_path.name} · {len(robots)} robots · {poses} poses"
     write_map_figure(out / "map.png", MapPicture(merged, res, i0, j0, paths, caption=caption))
-    # Reference in the global frame, sampled on the merged map's window.
-    ref = reference_map(log, config.sim.log_max_range_m, T_global_log, config.sim.log_no_return_m)
-    h, w = merged.shape
-    lo, kn = np.zeros((h, w), np.int16), np.zeros((h, w), np.uint8)
-    warp_box(ref, (0.0, 0.0, 0.0), lo, kn, i0, j0, (0, h), (0, w))
-    ref_cls = classify(lo, kn)
-    # Reference cells outside the merged window are known cells the merged map lacks.
-    ref_known_total = int((classify(ref["value"], ref["known"]) != 0).sum())
-    agree = agreement(merged, ref_cls)
-    agree["reference_covered"] = float(
-        ((merged != 0) & (ref_cls != 0)).sum() / max(1, ref_known_total)
-    )
+    if log.has_reference:
+        agree = _reference_scores(log, config, merged, i0, j0, T_global_log)
+        with np.load(nodes / "trajectories.npz") as z:  # the corrected poses, in the log frame
+            trajectory = {
+                r: trajectory_errors(nodes / f"{r}_trajectory.npy", z[r], list(segments[k].start))
+                for k, r in enumerate(robots)
+            }
+    else:  # odometry poses only: nothing to score against
+        agree = dict.fromkeys(("occupied_agreement", "free_agreement", "reference_covered"))
+        trajectory = dict.fromkeys(robots)
     segs = {}
     first = merger_facts.get("first_merge_s", {})
-    with np.load(nodes / "trajectories.npz") as z:  # the corrected poses, in the log frame
-        trajectory = {
-            r: trajectory_errors(nodes / f"{r}_trajectory.npy", z[r], list(segments[k].start))
-            for k, r in enumerate(robots)
-        }
     for k, r in enumerate(robots):
         T_est = m["alignments"].get(r)
         truth = compose(T_global_log, segments[k].start)
-        if T_est is None:
+        if T_est is None or not log.has_reference:
+            merged_at = None if T_est is None else (0.0 if k == 0 else first.get(r))
             segs[r] = {
-                "merged_at_s": None,
+                "merged_at_s": merged_at,
                 "error_m": None,
                 "error_deg": None,
                 "trajectory": trajectory[r],
@@ -210,7 +202,8 @@ def _write_outputs(
         "log": str(log_path),
         "poses": poses,
         "robots": robots,
-        "scans": len(log.scans),
+        "scans": sum(len(seg.ranges) for seg in segments),
+        "has_reference": log.has_reference,
         "sim_time_s": sim_facts["sim_time_s"],
         "wall_time_s": round(wall_s, 3),
         "end_reason": sim_facts["end_reason"],
@@ -225,3 +218,21 @@ def _write_outputs(
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def _reference_scores(
+    log: LaserLog, config: RunConfig, merged: np.ndarray, i0: int, j0: int, T_global_log: tuple
+) -> dict:
+    """The merged map's agreement with the reference map, sampled on its window."""
+    ref = reference_map(log, config.sim.log_max_range_m, T_global_log, config.sim.log_no_return_m)
+    h, w = merged.shape
+    lo, kn = np.zeros((h, w), np.int16), np.zeros((h, w), np.uint8)
+    warp_box(ref, (0.0, 0.0, 0.0), lo, kn, i0, j0, (0, h), (0, w))
+    ref_cls = classify(lo, kn)
+    # Reference cells outside the merged window are known cells the merged map lacks.
+    ref_known_total = int((classify(ref["value"], ref["known"]) != 0).sum())
+    agree = agreement(merged, ref_cls)
+    agree["reference_covered"] = float(
+        ((merged != 0) & (ref_cls != 0)).sum() / max(1, ref_known_total)
+    )
+    return agree

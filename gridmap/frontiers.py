@@ -116,3 +116,13 @@ def extract_frontiers(classes: np.ndarray, min_size: int) -> list[Frontier]:
         rows, cols = np.divmod(idx, w)
         out.append(Frontier(rows, cols, (float(rows.mean()), float(cols.mean()))))
     return out
+
+
+def cell_centres_m(frontiers: list[Frontier], i0: int, j0: int, resolution_m: float) -> np.ndarray:
+    """(N, 2) centres [m] of every cell of the frontiers of a class map whose cell (0, 0) is
+    lattice cell (i0, j0)."""
+    if not frontiers:
+        return np.zeros((0, 2))
+    rows = np.concatenate([f.rows for f in frontiers])
+    cols = np.concatenate([f.cols for f in frontiers])
+    return np.stack([(i0 + cols + 0.5) * resolution_m, (j0 + rows + 0.5) * resolution_m], axis=1)

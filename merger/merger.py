@@ -15,6 +15,7 @@ import numpy as np
 
 from fleetmap.gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
 from fleetmap.gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
+from fleetmap.gridmap.frontiers import cell_centres_m
 from fleetmap.gridmap.grid import GridSpec, nonzero_box, robot_grid
 from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.transform import Pose2, apply, compose, invert
@@ -449,7 +450,7 @@ class Merger:
         frontiers, cands = self._candidates(classes, i0, j0, robots_xy)
         self.n_frontiers += len(frontiers)
         if cluster is self.graph.main:
-            self.frontier_xy_m = _cell_centres(frontiers, i0, j0, c.resolution_m)
+            self.frontier_xy_m = cell_centres_m(frontiers, i0, j0, c.resolution_m)
         # Frontiers a path reaches come first; a place to look at a frontier no path reaches
         # from is offered only to a robot that has nothing else left, so it finishes the
         # pockets behind furniture rather than walking between them while rooms wait.
@@ -660,13 +661,3 @@ class Merger:
         values, known = self.fusion.display()
         p = patch_from_cells(g, rows, cols, values, known)
         return MapUpdate(k, p.i_min, p.j_min, p.width, p.height, p.index, p.value, p.known)
-
-
-def _cell_centres(frontiers: list, i0: int, j0: int, resolution_m: float) -> np.ndarray:
-    """The centres [m] of every cell of the frontiers of a class map whose cell (0, 0) is
-    lattice (i0, j0)."""
-    if not frontiers:
-        return np.zeros((0, 2))
-    rows = np.concatenate([np.asarray(f.rows) for f in frontiers])
-    cols = np.concatenate([np.asarray(f.cols) for f in frontiers])
-    return np.stack([(i0 + cols + 0.5) * resolution_m, (j0 + rows + 0.5) * resolution_m], axis=1)

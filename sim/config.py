@@ -40,6 +40,9 @@ class SimConfig:
     # exact odometry (then set agent.scan_matching = false: nothing to correct).
     perfect_odometry: bool = False
     max_sim_time_s: float = 1800.0  # the run ends here if nothing ended it before
+    # Keep every scan sent, with its odometry and true pose, in OUT/nodes/scans.npz (for a bag
+    # of the run and a recording's scans; run.record_mcap and --rerun turn it on)
+    record_scans: bool = False
     log: str = ""  # a CARMEN log to replay instead of simulating (fleetmap replay)
     log_poses: str = "corrected"  # "corrected" or "odometry" local poses in replay
     log_max_range_m: float = 30.0  # mapping cap of log beams; longer returns: free only

@@ -1,19 +1,27 @@
-"""Replaying a real laser log as N robots: the trajectory is split into N consecutive segments
-that start together, each robot in its own frame with poses relative to its own start.
+"""Replaying a laser log as robots: a CARMEN log's trajectory split into N consecutive segments
+that start together, or a ROS 2 bag's robots (sim.rosbag_log), each robot in its own frame with
+poses relative to its own start.
 
 Local poses come from the corrected poses (isolates alignment) or from raw odometry
-interpolated at each scan by line position (then the robots' own scan matching corrects them).
+interpolated at each scan (then the robots' own scan matching corrects them).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle
-from fleetmap.sim.carmen import CarmenLog, flaser_angles, mapping_ranges, no_return_code
+from fleetmap.sim.carmen import (
+    CarmenLog,
+    flaser_angles,
+    mapping_ranges,
+    no_return_code,
+    read_carmen,
+)
 
 
 @dataclass(frozen=True)
@@ -29,20 +37,54 @@ class Segment:
         return self.corrected[0]
 
 
-def odometry_at_scans(log: CarmenLog) -> list[Pose2]:
-    """Raw odometry interpolated at every scan's line between the ODOM lines around it."""
-    lines = np.array([n for n, _ in log.odometry])
-    poses = [p for _, p in log.odometry]
-    if len(lines) < 2:
-        raise ValueError("the log has fewer than 2 raw ODOM lines")
+@dataclass(frozen=True)
+class LaserLog:
+    """A laser log cut into robots' segments, with its beams' geometry."""
+
+    segments: list[Segment]
+    angles_rad: np.ndarray  # every scan's beam angles [rad]
+    no_return_code_m: float | None  # the range that codes "no return" (None: none does)
+    max_range_m: float | None = None  # the sensor's range (a bag's range_max; None: unknown)
+    # The segments' corrected poses are a reference (a log's SLAM poses, a sim's truth); else
+    # they are the odometry poses, and a replay has nothing to score against.
+    has_reference: bool = True
+
+
+def carmen_laser_log(log: CarmenLog, n_robots: int, poses: str) -> LaserLog:
+    """A CARMEN log split into n_robots consecutive segments (split_log)."""
+    n_beams = log.scans[0].ranges_m.size
+    if any(s.ranges_m.size != n_beams for s in log.scans):
+        raise ValueError("the log mixes scans of different beam counts")
+    return LaserLog(split_log(log, n_robots, poses), flaser_angles(n_beams), no_return_code(log))
+
+
+def is_bag(path: str | Path) -> bool:
+    """A ROS 2 bag: an .mcap file, or a rosbag2 folder (its metadata.yaml)."""
+    path = Path(path)
+    return path.suffix == ".mcap" or (path / "metadata.yaml").is_file()
+
+
+def load_laser_log(path: str | Path, n_robots: int | None, poses: str) -> LaserLog:
+    """A CARMEN log split into n_robots (3 when None), or a ROS 2 bag, a robot per scan topic
+    (n_robots, when given, must be their number)."""
+    if is_bag(path):
+        from fleetmap.sim.rosbag_log import read_bag
+
+        return read_bag(path, n_robots, poses)
+    return carmen_laser_log(read_carmen(path), 3 if n_robots is None else n_robots, poses)
+
+
+def interpolate_poses(at: np.ndarray, times: np.ndarray, poses: list[Pose2]) -> list[Pose2]:
+    """Poses at times `at`, linear between the two of `times` (increasing) around each, the
+    nearest end's outside them."""
     out = []
-    for scan in log.scans:
-        k = int(np.searchsorted(lines, scan.line))
-        a, b = max(k - 1, 0), min(k, len(lines) - 1)
-        if a == b:
-            out.append(poses[a])
+    for t in at:
+        k = int(np.searchsorted(times, t))
+        a, b = max(k - 1, 0), min(k, len(times) - 1)
+        if a == b or times[b] == times[a]:
+            out.append(tuple(poses[b]))
             continue
-        w = (scan.line - lines[a]) / (lines[b] - lines[a])
+        w = float(np.clip((t - times[a]) / (times[b] - times[a]), 0.0, 1.0))
         pa, pb = poses[a], poses[b]
         out.append(
             (
@@ -52,6 +94,16 @@ def odometry_at_scans(log: CarmenLog) -> list[Pose2]:
             )
         )
     return out
+
+
+def odometry_at_scans(log: CarmenLog) -> list[Pose2]:
+    """Raw odometry interpolated at every scan's line between the ODOM lines around it."""
+    lines = np.array([n for n, _ in log.odometry])
+    if len(lines) < 2:
+        raise ValueError("the log has fewer than 2 raw ODOM lines")
+    return interpolate_poses(
+        np.array([s.line for s in log.scans]), lines, [p for _, p in log.odometry]
+    )
 
 
 def split_log(log: CarmenLog, n_robots: int, poses: str) -> list[Segment]:
@@ -76,18 +128,18 @@ def split_log(log: CarmenLog, n_robots: int, poses: str) -> list[Segment]:
 
 
 class LogPlayer:
-    """Serves each robot's scan and odometry of tick k (None once its segment is over)."""
+    """Serves each robot's scan and odometry of tick k (None once its segment is over).
 
-    def __init__(self, log: CarmenLog, n_robots: int, poses: str, max_range_m: float):
+    max_range_m: the mapping cap of the beams (sim.log_max_range_m), at most the sensor's
+    range when the log knows it."""
+
+    def __init__(self, log: LaserLog, max_range_m: float):
         if not (max_range_m > 0 and math.isfinite(max_range_m)):
             raise ValueError(f"max_range_m must be positive, got {max_range_m}")
-        self.segments = split_log(log, n_robots, poses)
-        self.max_range_m = max_range_m
-        self.no_return_code_m = no_return_code(log)
-        n_beams = log.scans[0].ranges_m.size
-        if any(s.ranges_m.size != n_beams for s in log.scans):
-            raise ValueError("the log mixes scans of different beam counts")
-        self.angles = flaser_angles(n_beams)
+        self.segments = log.segments
+        self.max_range_m = min(max_range_m, log.max_range_m or max_range_m)
+        self.no_return_code_m = log.no_return_code_m
+        self.angles = log.angles_rad
         self.n_ticks = max(len(s.ranges) for s in self.segments)
 
     def at(self, robot: int, k: int) -> tuple[np.ndarray, Pose2] | None:

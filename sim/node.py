@@ -17,10 +17,10 @@ import numpy as np
 from fleetmap.gridmap.cells import FREE, OCCUPIED
 from fleetmap.gridmap.mapio import write_ros_map
 from fleetmap.gridmap.warmup import warm_kernels
-from fleetmap.sim.carmen import read_carmen
 from fleetmap.sim.config import SimConfig
 from fleetmap.sim.link_state import reachable
-from fleetmap.sim.log_player import LogPlayer
+from fleetmap.sim.log_player import LogPlayer, load_laser_log
+from fleetmap.sim.scan_log import ScanLog
 from fleetmap.sim.simulation import Simulation
 from fleetmap.sim.worlds import load_world
 from fleetmap.transport.accounting import BadMessages
@@ -72,6 +72,7 @@ def run_sim(
 
     keys = Keys(run.run_id)
     node = _open_node(keys, run, network, config_text)
+    scan_log = ScanLog(run.robots, lambda i: sim.poses[i]) if config.record_scans else None
     try:
         end = _loop(
             node,
@@ -89,8 +90,17 @@ def run_sim(
             drain_ticks=round(link.drain_s / config.tick_s),
             join_limit_s=network.join_limit_s,
             enter_body=sim.enter,
+            scan_log=scan_log,
         )
         _write_outputs(Path(run.out_dir), sim, run, end, node.bad)
+        if scan_log is not None:
+            scan_log.save(
+                Path(run.out_dir) / "nodes",
+                sim.angle_min,
+                sim.angle_inc,
+                config.lidar_max_range_m,
+                config.tick_s,
+            )
     finally:
         node.close()
         sim.close()
@@ -114,7 +124,7 @@ def run_log_player(
 ) -> int:
     """The sim node replaying a log: each robot's scans and odometry come from its segment."""
     player = LogPlayer(
-        read_carmen(config.log), len(run.robots), config.log_poses, config.log_max_range_m
+        load_laser_log(config.log, len(run.robots), config.log_poses), config.log_max_range_m
     )
     keys = Keys(run.run_id)
     node = _open_node(keys, run, network, config_text)
@@ -143,7 +153,7 @@ def run_log_player(
             move,
             float(angles[0]),
             float(angles[1] - angles[0]),
-            config.log_max_range_m,
+            player.max_range_m,
             n_ticks,
             stop_on_explored=False,
             no_return_m=config.log_no_return_m,
@@ -202,6 +212,7 @@ def _loop(
     no_return_m: float | None = None,
     join_limit_s: float = 600.0,
     enter_body: Callable[[int], None] | None = None,
+    scan_log: ScanLog | None = None,
 ) -> _End:
     """The tick protocol: clock and scans out, every command and the merger's done in, move.
 
@@ -216,6 +227,7 @@ def _loop(
     join_limit_s: wall time every node has to report ready before tick 0, and a robot whose
     entry run.joins or run.faults plan has to ask for it.
     enter_body(index): a late joiner's body appears (Simulation.enter).
+    scan_log: keeps every scan sent (sim.record_scans).
     """
     robots = list(run.robots)
     bus = node.bus
@@ -259,6 +271,8 @@ def _loop(
             if r not in entries.active:
                 continue
             entries.odometry[r].append((at, odom))
+            if scan_log is not None:
+                scan_log.add(r, at, ranges, odom)
             scan = Scan(r, at, ranges, angle_min, angle_inc, max_range_m, odom, no_return_m)
             bus.publish(keys.robot(r, "scan"), scan.encode(), r, "scan")
 

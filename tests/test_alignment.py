@@ -15,6 +15,7 @@ from fleetmap.merger.clusters import gated_match
 from fleetmap.merger.config import MergerConfig
 from fleetmap.sim.carmen import flaser_angles, read_carmen
 from fleetmap.sim.config import SimConfig
+from fleetmap.sim.log_player import carmen_laser_log
 
 CAP_M = 20.0
 
@@ -64,7 +65,9 @@ def test_pieces_whose_match_reaches_the_far_edges_are_found(data_dir, overlap):
     from fleetmap.experiments.studies.align_vs_orb import pieces
 
     ref = reference_map(
-        read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
+        carmen_laser_log(
+            read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"), 1, "corrected"
+        ),
         30.0,
         (0.0, 0.0, 0.0),
         30.0,
@@ -128,7 +131,9 @@ def test_the_merge_gate_rejects_pieces_of_one_building_that_do_not_overlap(data_
     from fleetmap.experiments.studies.align_vs_orb import pieces
 
     ref = reference_map(
-        read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"),
+        carmen_laser_log(
+            read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz"), 1, "corrected"
+        ),
         30.0,
         (0.0, 0.0, 0.0),
         SimConfig().log_no_return_m,

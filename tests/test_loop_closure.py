@@ -15,7 +15,7 @@ from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.submaps import render
 from fleetmap.gridmap.transform import compose, invert, wrap_angle
 from fleetmap.sim.carmen import read_carmen
-from fleetmap.sim.log_player import LogPlayer
+from fleetmap.sim.log_player import LogPlayer, carmen_laser_log
 from fleetmap.transport.messages import Scan
 
 
@@ -131,7 +131,7 @@ def test_on_the_intel_log_loop_closure_keeps_a_robot_near_the_corrected_poses(da
     recent scans (as replay does): without loop closure the estimate drifts about a metre off
     the corrected poses, with it it stays within decimetres, and few loop edges are wrong."""
     log = read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
-    player = LogPlayer(log, 3, "odometry", 30.0)
+    player = LogPlayer(carmen_laser_log(log, 3, "odometry"), 30.0)
     seg = player.segments[0]
     origin = invert(seg.corrected[0])
     truth = np.array([compose(origin, p) for p in seg.corrected])
@@ -160,7 +160,7 @@ def test_an_agent_closing_loops_places_its_submaps_at_the_corrected_poses(data_d
     at the graph's poses plus that tick's scan (no scan integrated twice), and its trajectory
     stays near the corrected poses."""
     log = read_carmen(data_dir / "laser" / "intel" / "intel-corrected.log.gz")
-    player = LogPlayer(log, 3, "odometry", 30.0)
+    player = LogPlayer(carmen_laser_log(log, 3, "odometry"), 30.0)
     seg = player.segments[0]
     config = AgentConfig(scan_matching=True, matcher="recent_scans", loop_closure=True)
     agent = Agent("r0", config, 0.1)

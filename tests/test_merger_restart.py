@@ -10,7 +10,7 @@ from fleetmap.agents.config import AgentConfig
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.merger import Merger
 from fleetmap.sim.carmen import read_carmen
-from fleetmap.sim.log_player import LogPlayer
+from fleetmap.sim.log_player import LogPlayer, carmen_laser_log
 from fleetmap.transport.accounting import add_facts
 from fleetmap.transport.codec import DecodeError
 from fleetmap.transport.messages import Ack, Delta, Scan, SnapshotChunk, Status, TickMarker
@@ -69,7 +69,7 @@ def _differing(agent: Agent, layer) -> np.ndarray:
 
 @pytest.mark.slow
 def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(intel):
-    player = LogPlayer(intel, 2, "corrected", CAP_M)
+    player = LogPlayer(carmen_laser_log(intel, 2, "corrected"), CAP_M)
     agents = {r: Agent(r, AgentConfig(), 0.1) for r in ROBOTS}
     first = _merger()  # the merger that crashes: it had every delta
     for k in range(120):

@@ -10,7 +10,7 @@ from fleetmap.experiments.config import RunConfig
 from fleetmap.experiments.replay import replay
 from fleetmap.gridmap.cells import FREE, UNKNOWN
 from fleetmap.sim.carmen import flaser_angles, no_return_code, read_carmen
-from fleetmap.sim.log_player import LogPlayer, split_log
+from fleetmap.sim.log_player import LogPlayer, carmen_laser_log, split_log
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +42,7 @@ def test_odometry_mode_poses_differ_from_the_corrected_poses(intel_path):
 def test_no_return_codes_become_no_return_beams(intel_path):
     log = read_carmen(intel_path)
     assert no_return_code(log) == pytest.approx(81.83)  # the Intel log's SICK code
-    player = LogPlayer(log, 3, "corrected", 30.0)
+    player = LogPlayer(carmen_laser_log(log, 3, "corrected"), 30.0)
     ranges, pose = player.at(0, 0)
     raw = player.segments[0].ranges[0]
     assert np.array_equal(np.isinf(ranges), raw >= 81.82)

@@ -11,7 +11,7 @@ from fleetmap.agents.scan_matching import RecentScansMatcher, ScanMatcher
 from fleetmap.gridmap.matching import solve3
 from fleetmap.gridmap.transform import compose, invert, wrap_angle
 from fleetmap.sim.carmen import flaser_angles, read_carmen
-from fleetmap.sim.log_player import LogPlayer
+from fleetmap.sim.log_player import LogPlayer, carmen_laser_log
 from fleetmap.transport.messages import Scan
 
 CAP_M = 20.0
@@ -105,7 +105,7 @@ def test_recent_scans_matching_corrects_the_headings_of_the_sparse_aces_log(data
     RMSE 0.30 m against 0.98 m; on the other two thirds it is the other way round, 1.40 and
     1.12 m against 0.68 and 0.11 m: see the README's Real logs)."""
     log = read_carmen(data_dir / "laser" / "aces" / "aces-corrected.log.gz")
-    player = LogPlayer(log, 3, "odometry", 30.0)
+    player = LogPlayer(carmen_laser_log(log, 3, "odometry"), 30.0)
     seg = player.segments[0]
     origin = invert(seg.corrected[0])
     matcher = RecentScansMatcher()
@@ -212,7 +212,7 @@ def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(in
 def test_matching_ahead_of_the_tick_changes_nothing(intel, matcher):
     """The agent node matches a scan when it arrives, before its clock; the agent must end
     where one matching inside step ends, bit for bit (poses, trajectory, map)."""
-    player = LogPlayer(intel, 2, "odometry", CAP_M)
+    player = LogPlayer(carmen_laser_log(intel, 2, "odometry"), CAP_M)
     config = AgentConfig(scan_matching=True, matcher=matcher)
     ahead, inside = Agent("r0", config, 0.1), Agent("r0", config, 0.1)
     angles = player.angles

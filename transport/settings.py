@@ -78,6 +78,9 @@ class RunSettings:
     ros2_router: str = ""
     ros2_domain: int = 0  # ROS_DOMAIN_ID of those topics
     ros2_distro: str = "jazzy"  # "jazzy" (Jazzy 0.2.4 and later) or "humble": the wire format
+    # Write OUT/run.mcap at the end: a ROS 2 bag of the run, of the distribution above (its
+    # maps, scans, odometry, poses, frames and markers; docs/ros2.md)
+    record_mcap: bool = False
 
     def __post_init__(self) -> None:
         check_id(self.run_id, "run.run_id")

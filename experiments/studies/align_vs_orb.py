@@ -39,6 +39,7 @@ from fleetmap.gridmap.warp import box_in_frame, warp_box
 from fleetmap.merger.clusters import gated_match
 from fleetmap.merger.config import MergerConfig
 from fleetmap.sim.carmen import read_carmen
+from fleetmap.sim.log_player import carmen_laser_log
 
 OUT = Path(__file__).resolve().parents[1] / "results" / "align_vs_orb"
 LOGS = {
@@ -210,7 +211,10 @@ def main(argv: list[str] | None = None) -> int:
         # No-returns clear to the cap, as when the committed table was made (overlaps are
         # shares of the known extent, which that free space widens).
         ref = reference_map(
-            read_carmen(data_dir() / "laser" / LOGS[log]), LOG_CAP_M, (0.0, 0.0, 0.0), LOG_CAP_M
+            carmen_laser_log(read_carmen(data_dir() / "laser" / LOGS[log]), 1, "corrected"),
+            LOG_CAP_M,
+            (0.0, 0.0, 0.0),
+            LOG_CAP_M,
         )
         for overlap in OVERLAPS:
             for rot in ROTATIONS_DEG:

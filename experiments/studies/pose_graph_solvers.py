@@ -26,7 +26,7 @@ from fleetmap.experiments.data import data_dir
 from fleetmap.gridmap.pose_graph import optimise_pose_graph
 from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle, wrap_angles
 from fleetmap.sim.carmen import read_carmen
-from fleetmap.sim.log_player import LogPlayer
+from fleetmap.sim.log_player import LogPlayer, carmen_laser_log
 
 if TYPE_CHECKING:
     from scipy.sparse import csr_matrix
@@ -42,7 +42,7 @@ LOGS = {
 def build_graph(log_name: str) -> tuple[LoopCloser, np.ndarray]:
     """The loop closer after the whole log, and the corrected poses of its nodes."""
     log = read_carmen(data_dir() / "laser" / LOGS[log_name])
-    player = LogPlayer(log, 1, "odometry", 30.0)
+    player = LogPlayer(carmen_laser_log(log, 1, "odometry"), 30.0)
     seg = player.segments[0]
     origin = invert(seg.corrected[0])
     truth = np.array([compose(origin, p) for p in seg.corrected])
