@@ -75,6 +75,7 @@ class LocalSlam:
         self._mapped_at: list[Pose2] = []  # own-frame pose each node's scan went into the map at
         self.scans_matched = 0
         self.loops_closed = 0  # optimisations after the trusted loops changed
+        self.loop_ticks: list[int] = []  # the tick of each of them
         self.map_rebuilds = 0  # ... that moved the poses enough to place the submaps again
         # A tick done ahead (update_ahead): (tick, add_to_graph, what update returns), and the
         # pose from before it, which is the pose until that tick's update.
@@ -174,6 +175,7 @@ class LocalSlam:
         if not closed:
             return False
         self.loops_closed += 1
+        self.loop_ticks.append(scan.tick)
         self.correction = compose(lc.poses[-1], invert(self.local_pose))
         self._mapped_at[-1] = self._estimate()  # this scan goes in at the corrected pose
         if not _moved(self._mapped_at, lc.poses, self.config.resolution_m / 2, REBUILD_SHIFT_RAD):

@@ -426,6 +426,7 @@ def _write_outputs(
         "final_state": agent.state,
         "scans_matched": agent.scans_matched,
         "loops_closed": agent.loops_closed,
+        "loop_closure_ticks": list(agent.slam.loop_ticks),
         "map_rebuilds": agent.slam.map_rebuilds,
         "pending_cells": pending_cells,
         "uplink": uplink.facts(),

@@ -28,7 +28,8 @@ def run(
 ) -> RunResult:
     """Run one experiment. config: a RunConfig, a TOML path or None for the defaults; tables:
     overrides per table, e.g. run={"seed": 3}, sim={"world": "maze"}; rerun: "save" records
-    the run to OUT/recording.rrd, "spawn" to a rerun viewer (needs fleetmap[rerun]); only:
+    the run to OUT/recording.rrd, "spawn" to a rerun viewer, "connect ADDRESS" to one elsewhere,
+    "serve" to the web viewer on this machine (experiments.recorder; needs fleetmap[rerun]); only:
     the nodes started here (sim, merger and some robots; the rest join through
     network.router), None for all."""
     base = config if isinstance(config, RunConfig) else load_config(config)

@@ -176,10 +176,14 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--rerun",
-        choices=("off", "save", "spawn"),
-        default="off",
-        help="record the run for the rerun viewer: save to OUT/recording.rrd, or "
-        "spawn a viewer (needs pip install 'fleetmap[rerun]')",
+        nargs="+",
+        metavar="MODE",
+        type=str,
+        default=["off"],
+        help="record it for the rerun viewer (needs pip install 'fleetmap[rerun]'): save to "
+        "OUT/recording.rrd; spawn a viewer; connect [ADDRESS] to a viewer elsewhere "
+        "(rerun+http://HOST:9876/proxy); serve the web viewer on this machine (port 9090, "
+        "the recording on 9876)",
     )
     run.add_argument("--quiet", action="store_true", help="no progress line")
     _network_arguments(run)
@@ -267,10 +271,14 @@ def _build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, default=Path("out-replay"), help="output folder")
     rp.add_argument(
         "--rerun",
-        choices=("off", "save", "spawn"),
-        default="off",
-        help="record the replay for the rerun viewer: save to OUT/recording.rrd, "
-        "or spawn a viewer (needs pip install 'fleetmap[rerun]')",
+        nargs="+",
+        metavar="MODE",
+        type=str,
+        default=["off"],
+        help="record it for the rerun viewer (needs pip install 'fleetmap[rerun]'): save to "
+        "OUT/recording.rrd; spawn a viewer; connect [ADDRESS] to a viewer elsewhere "
+        "(rerun+http://HOST:9876/proxy); serve the web viewer on this machine (port 9090, "
+        "the recording on 9876)",
     )
     rp.add_argument("--quiet", action="store_true", help="no progress line")
 
@@ -466,6 +474,15 @@ def _check_world(spec: str) -> None:
         raise ValueError(f"sim.world: {path} does not exist")
 
 
+def _rerun_mode(words: list[str]) -> str:
+    """--rerun MODE [ADDRESS] as the recorder's mode string ("connect ADDRESS")."""
+    from fleetmap.experiments.recorder import check_mode
+
+    if len(words) > 2 or (len(words) == 2 and words[0] != "connect"):
+        raise ValueError(f"--rerun {' '.join(words)}: only connect takes an address")
+    return check_mode(" ".join(words))
+
+
 def _ids(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
@@ -553,7 +570,7 @@ def _cmd_run(args) -> int:
     _check_world(config.sim.world)
     from fleetmap.experiments.api import run
 
-    result = run(config, progress=not args.quiet, rerun=args.rerun, only=only)
+    result = run(config, progress=not args.quiet, rerun=_rerun_mode(args.rerun), only=only)
     m = result.metrics
     q = m["map_quality"]
     print(
@@ -563,9 +580,24 @@ def _cmd_run(args) -> int:
         f"{q['false_free']:.4f}"
     )
     recording = result.out_dir / "recording.rrd"
-    also = f"  recording: {recording}" if args.rerun == "save" else ""
+    also = f"  recording: {recording}" if args.rerun == ["save"] else ""
     print(f"map: {result.map_yaml}  metrics: {result.metrics_json}{also}")
+    if args.rerun == ["serve"]:
+        _keep_serving()
     return 0
+
+
+def _keep_serving() -> None:
+    """A served recording lives as long as this process: keep it up for the browsers
+    watching until the user ends it."""
+    import time
+
+    print("the recording stays served (web viewer on port 9090 unless RERUN_WEB_PORT); Ctrl-C ends")
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
 
 
 def _cmd_sweep(args) -> int:
@@ -617,7 +649,7 @@ def _cmd_replay(args) -> int:
         args.poses,
         progress=not args.quiet,
         scan_matching=matching,
-        rerun=args.rerun,
+        rerun=_rerun_mode(args.rerun),
     ).metrics
     if m["has_reference"]:
         segs = "; ".join(

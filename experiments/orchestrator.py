@@ -117,7 +117,8 @@ def run_experiment(
     only: tuple[str, ...] | None = None,
 ) -> RunResult:
     """Run one experiment to its end and write its outputs into config.run.out_dir; rerun
-    "save" also records it to OUT/recording.rrd, "spawn" streams that to a rerun viewer;
+    "save" also records it to OUT/recording.rrd, "spawn", "connect [ADDRESS]" and "serve"
+    stream it to a viewer (experiments.recorder);
     only: the nodes this host starts (local_robots), None for all."""
     check_mode(rerun)
     robots_here = local_robots(config, only)

@@ -42,7 +42,8 @@ def replay(
     per scan topic) with poses "corrected" or "odometry"; outputs in out_dir.
     progress: a line with the sim time, against the end (the longest segment and the drain).
     scan_matching: whether the agents match their scans; None: with odometry poses only.
-    rerun: "save" records the replay to OUT/recording.rrd, "spawn" streams it to a viewer."""
+    rerun: "save" records the replay to OUT/recording.rrd; "spawn", "connect [ADDRESS]" and
+    "serve" stream it to a viewer (experiments.recorder)."""
     check_mode(rerun)
     log = load_laser_log(log_path, n_robots, poses)
     segments = log.segments

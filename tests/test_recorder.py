@@ -1,8 +1,13 @@
-"""The rerun recording of a run: read back from OUT/recording.rrd, it holds the monitor's map and
-scores every sim second and every robot's true and estimated pose every tick, and recording
-changes nothing of the run."""
+"""The rerun recording of a run: read back from OUT/recording.rrd, it holds the monitor's map,
+its frontiers and scores every sim second, every robot's true and estimated pose every tick, its
+scans, the assignment and its own map, the merges and loop closures; recording changes nothing
+of the run; a served recording answers on its ports."""
 
 import csv
+import json
+import socket
+import time
+import urllib.request
 
 import numpy as np
 import pytest
@@ -23,7 +28,7 @@ def test_world_points_land_on_their_truth_pixels():
 
 
 def test_a_bad_mode_is_refused_before_anything_runs(tmp_path):
-    with pytest.raises(ValueError, match="--rerun must be one of off, save, spawn"):
+    with pytest.raises(ValueError, match="--rerun must be one of off, save, spawn, connect, serve"):
         run(None, rerun="video", run={"out_dir": str(tmp_path / "x")})
     assert not (tmp_path / "x").exists()
 
@@ -94,6 +99,112 @@ def test_a_saved_recording_holds_the_run_and_changes_nothing(tmp_path, rrd_colum
     goals = list(csv.DictReader(open(recorded.out_dir / "nodes" / "goals.csv")))
     sent = [g for g in goals if g["robot"] == "r0" and g["event"] == "sent"]
     assert sent and len(rec["/world/robots/r0/goal"]["Points2D:positions"]) == len(sent)
+    _check_views(rec, recorded, truth, timeline, sent)
+
+
+def _check_views(rec, recorded, truth, timeline, sent) -> None:
+    """The frontiers, scans, assignment and own maps against the truth and the run's files."""
+    raster = _truth_of(recorded.out_dir)
+    occupied_near = np.zeros_like(truth, bool)  # within a pixel of a wall
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            occupied_near |= np.roll(np.roll(truth == OCCUPIED, dr, 0), dc, 1)
+    # Frontier cells every second, on the map's free cells (free in the truth).
+    fronts = rec["/world/frontiers"]["Points2D:positions"]
+    assert len(fronts) == len(timeline) and len(fronts[0]) > 20
+    u, v = np.floor(np.array(fronts[0])).astype(int).T
+    assert (truth[v, u] == FREE).mean() > 0.95
+    # Every scan a line strip whose points lie on the truth's walls.
+    drained = round(recorded.metrics["link"]["drain_time_s"] / 0.1)
+    strips = rec["/world/robots/r1/scan"]["LineStrips2D:strips"]
+    assert len(strips) == recorded.metrics["ticks"] + drained + 1
+    points = np.concatenate([np.array(s[0]) for s in strips[::10]])
+    pu, pv = np.floor(points).astype(int).T
+    assert occupied_near[pv, pu].mean() > 0.9
+    # The assignment: arrows ending at the goal sent, drawn while the robot drives to it.
+    arrows = rec["/world/robots/r0/assignment"]
+    ends = [
+        np.array(o[0]) + np.array(v[0])
+        for o, v in zip(arrows["Arrows2D:origins"], arrows["Arrows2D:vectors"], strict=True)
+    ]
+    first_goal = world_to_pixels(raster, float(sent[0]["x_m"]), float(sent[0]["y_m"]))
+    assert np.abs(ends[0] - first_goal).max() < 1e-3
+    # Each robot's own map, placed by its alignment: free where the truth is free.
+    fmt = rec["/world/robots/r1/own_map"]["SegmentationImage:format"][0][0]
+    own = np.array(rec["/world/robots/r1/own_map"]["SegmentationImage:buffer"][0][0], np.uint8)
+    own = own.reshape(fmt["height"], fmt["width"])
+    assert (own == FREE).sum() > 1000 and (truth[own == FREE] == FREE).mean() > 0.99
+
+
+def test_merges_undone_merges_and_loop_closures_are_events(tmp_path, rrd_columns):
+    """From the files a run leaves (merger.json, a robot's facts, its true path)."""
+    from fleetmap.experiments.recorder import Recorder
+
+    nodes = tmp_path / "nodes"
+    nodes.mkdir()
+    (nodes / "merger.json").write_text(
+        json.dumps(
+            {
+                "merges": [
+                    {"time_s": 12.0, "target": "r0", "source": "r1", "T": [0, 0, 0], "score": 0.8},
+                    {
+                        "time_s": 20.0,
+                        "target": "r0",
+                        "source": "r2",
+                        "T": [1, 0, 0],
+                        "score": 0.6,
+                        "undone_at_s": 31.5,
+                        "undone_conflicts": [0.2, 0.1],
+                    },
+                ]
+            }
+        )
+    )
+    (nodes / "r0.json").write_text(json.dumps({"loop_closure_ticks": [50, 120]}))
+    path = np.array([[1.0 + 0.01 * k, 1.0, 0.0] for k in range(200)])
+    np.savez(nodes / "trajectories.npz", r0=path)
+    truth = TruthRaster(np.zeros((40, 60), bool), 0.05, i0=0, j0=0)
+    recorder = Recorder("save", tmp_path, truth, "events-test", 0.2)
+    recorder._log_events(tmp_path, 0.1)
+    recorder.close()
+    rec = rrd_columns(tmp_path / "recording.rrd")
+    texts = [t[0] for t in rec["/events"]["TextLog:text"]]
+    assert rec["/events"]["sim_time"] == pytest.approx([5.0, 12.0, 12.0, 20.0, 31.5])
+    assert texts.count("loop closure: r0") == 2
+    assert "merge: r1 into r0 (score 0.80)" in texts and "merge undone: r2 from r0" in texts
+    times = dict(zip(texts, rec["/events"]["sim_time"], strict=True))
+    assert times["merge undone: r2 from r0"] == pytest.approx(31.5)
+    loops = rec["/world/robots/r0/loop_closures"]
+    assert loops["sim_time"] == pytest.approx([5.0, 12.0])
+    assert loops["Points2D:positions"][1][0] == pytest.approx(
+        world_to_pixels(truth, 1.0 + 0.01 * 120, 1.0).tolist()
+    )
+
+
+def test_a_served_recording_answers_on_its_ports(tmp_path, monkeypatch):
+    from fleetmap.experiments.recorder import Recorder
+    from fleetmap.transport.bus import free_tcp_port
+
+    grpc_port, web_port = free_tcp_port(), free_tcp_port()
+    monkeypatch.setenv("RERUN_GRPC_PORT", str(grpc_port))
+    monkeypatch.setenv("RERUN_WEB_PORT", str(web_port))
+    truth = TruthRaster(np.zeros((20, 30), bool), 0.05, i0=0, j0=0)
+    recorder = Recorder("serve", tmp_path, truth, "serve-test", 0.2)
+    assert recorder.served is not None and str(grpc_port) in recorder.served
+    status, page = None, b""
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=2.0) as r:
+                status, page = r.status, r.read()
+            break
+        except OSError:
+            time.sleep(0.2)
+    assert status == 200 and b"<html" in page.lower()
+    with socket.create_connection(("127.0.0.1", grpc_port), timeout=2.0):
+        pass  # the recording's gRPC server accepts viewers
+    recorder.close()
+    assert not (tmp_path / "recording.rrd").exists()
 
 
 def _truth_of(out):
