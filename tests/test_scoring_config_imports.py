@@ -80,7 +80,7 @@ def test_unknown_config_keys_are_named(tmp_path):
 ALLOWED = {
     "gridmap": {"gridmap", "numpy", "numba", "scipy", "gtsam", "yaml", "PIL"},
     "transport": {"transport", "zenoh", "msgpack", "zstandard", "numpy", "cryptography", "rosbags"},
-    "sim": {"sim", "gridmap", "transport", "pybullet", "numpy", "scipy"},
+    "sim": {"sim", "gridmap", "transport", "pybullet", "numpy", "scipy", "rosbags"},
     "agents": {"agents", "gridmap", "transport", "numpy"},
     "merger": {"merger", "gridmap", "transport", "numpy", "scipy"},
 }
