@@ -411,32 +411,34 @@ class _MergerLoop:
         g = merger.fusion.grid
         if not (g.shape[0] and g.shape[1]):
             return
-        main = merger.graph.main.members
-        views = {}
-        for r in self.robots:
-            layer = merger.layers[r]
-            box = nonzero_box(layer["known"]) if layer.shape[0] and layer.shape[1] else None
-            own = None
-            if box is not None:  # cropped to its known cells, as nodes/layers.npz holds it
-                r0, r1, c0, c1 = box
-                cells = merger.model.classify_grid(layer, np.s_[r0:r1, c0:c1])
-                own = (ros_occupancy(cells), layer.i0 + c0, layer.j0 + r0)
-            view = RobotView(own_map=own)
-            if r in main and r not in merger.away and merger.poses[r] is not None:
-                view.alignment, view.local_pose = main[r], merger.poses[r]
-                view.pose = merger.global_pose(r)
-                view.goal_xy = merger.targets[r]
-            views[r] = view
         self.ros2.publish(
             ros_occupancy(merger.fusion.classes()),
             g.i0,
             g.j0,
             g.spec.resolution_m,
             k * merger.tick_s,
-            views,
+            {r: self._robot_view(r) for r in self.robots},
             merger.frontier_xy_m,
             last=last,
         )
+
+    def _robot_view(self, robot: str) -> RobotView:
+        """A robot's own map (cropped to its known cells, as nodes/layers.npz holds it) and,
+        once it is in the main cluster, its pose, alignment and goal."""
+        merger = self.merger
+        layer = merger.layers[robot]
+        box = nonzero_box(layer["known"]) if layer.shape[0] and layer.shape[1] else None
+        view = RobotView()
+        if box is not None:
+            r0, r1, c0, c1 = box
+            cells = merger.model.classify_grid(layer, np.s_[r0:r1, c0:c1])
+            view.own_map = (ros_occupancy(cells), layer.i0 + c0, layer.j0 + r0)
+        main = merger.graph.main.members
+        if robot in main and robot not in merger.away and merger.poses[robot] is not None:
+            view.alignment, view.local_pose = main[robot], merger.poses[robot]
+            view.pose = merger.global_pose(robot)
+            view.goal_xy = merger.targets[robot]
+        return view
 
     def publish_final(self) -> None:
         """After the outputs: the run's final map on the ROS 2 topics (it stays latched)."""

@@ -1,7 +1,8 @@
 """Fleet load: 4, 8 and 16 robots on a 60 x 40 m office (seed 0, robots from a depot, default
 settings), each run to "explored" or 1800 s of sim time, one row per fleet size into
-experiments/results/fleet_load: how the run ended, the sim's and the merger's CPU per tick,
-the fleet's bytes and the real-time factor. Runs resume from their folders.
+experiments/results/fleet_load/runs.csv (the sizes not run keep their rows): how the run
+ended, the sim's and the merger's CPU per tick, the fleet's bytes and the real-time factor.
+Runs resume from their folders.
 
     python -m fleetmap.experiments.studies.fleet_load [--robots 4 8 16] [--out out/fleet_load]
 """
@@ -9,6 +10,7 @@ the fleet's bytes and the real-time factor. Runs resume from their folders.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 from pathlib import Path
 
@@ -56,8 +58,18 @@ def main(argv: list[str] | None = None) -> int:
         )
         rows.append(load_row(n, m))
         print(json.dumps(rows[-1]))
-    write_csv(RESULTS / "runs.csv", rows)
+    write_csv(RESULTS / "runs.csv", _with_other_sizes(RESULTS / "runs.csv", rows))
     return 0
+
+
+def _with_other_sizes(path: Path, rows: list[dict]) -> list[dict]:
+    """rows, and the rows of path for the fleet sizes not run now, by fleet size."""
+    ran = {row["robots"] for row in rows}
+    kept = []
+    if path.is_file():
+        with path.open(newline="") as f:
+            kept = [r for r in csv.DictReader(f) if int(r["robots"]) not in ran]
+    return sorted(kept + rows, key=lambda r: int(r["robots"]))
 
 
 if __name__ == "__main__":
