@@ -43,7 +43,7 @@ class SimConfig:
     # Keep every scan sent, with its odometry and true pose, in OUT/nodes/scans.npz (for a bag
     # of the run and a recording's scans; run.record_mcap and --rerun turn it on)
     record_scans: bool = False
-    log: str = ""  # a CARMEN log to replay instead of simulating (fleetmap replay)
+    log: str = ""  # a CARMEN log or ROS 2 bag to replay instead of simulating (fleetmap replay)
     log_poses: str = "corrected"  # "corrected" or "odometry" local poses in replay
     log_max_range_m: float = 30.0  # mapping cap of log beams; longer returns: free only
     log_no_return_m: float = 0.0  # how far a no-return beam clears [m]; 0: dropped

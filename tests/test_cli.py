@@ -38,7 +38,7 @@ def test_run_help_lists_every_registered_choice_and_the_defaults(capsys):
         assert name in text, name
     assert "number of robots (default: 3)" in text
     assert "(default: 1800.0)" in text and "(default: greedy)" in text
-    assert "output folder (default: out)" in text
+    assert "output folder (default: the config's run.out_dir, else out)" in text
 
 
 @pytest.mark.parametrize(

@@ -73,8 +73,8 @@ class RunSettings:
     # When exploration ends the robots drive back to their starts, and the run ends once every
     # one is home (or cannot get there), within link.drain_s
     return_home: bool = False
-    # Zenoh endpoint of a ROS 2 system's router (rmw_zenohd) the merger publishes /map,
-    # /map_updates and /<robot>/pose to; "": no ROS 2 topics (docs/ros2.md)
+    # Zenoh endpoint of a ROS 2 system's router (rmw_zenohd) the merger publishes its ROS 2
+    # topics to (the maps, poses, paths, frames and markers); "": none (docs/ros2.md)
     ros2_router: str = ""
     ros2_domain: int = 0  # ROS_DOMAIN_ID of those topics
     ros2_distro: str = "jazzy"  # "jazzy" (Jazzy 0.2.4 and later) or "humble": the wire format

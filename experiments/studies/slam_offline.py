@@ -4,6 +4,9 @@ so a change to the pose estimate is measured on the very path the robot drove, i
 of the run's time.
 
     python -m fleetmap.experiments.studies.slam_offline RUN [--set agent.loop_closure=true ...]
+        [--robot r0] [--ticks 1000]
+
+The lidar sees the teammates' bodies at their true poses, as the sim's did (sim.see_robots).
 
 Prints, per robot, the ATE of the online estimate (the pose the robot held at each tick, as
 a run's trajectory_errors), of the final pose graph's nodes (what the map is placed by) and
@@ -46,13 +49,24 @@ class OfflineRun:
 
 
 def run_local_slam(
-    config: RunConfig, world: World, true_world: np.ndarray, start: Pose2, index: int
+    config: RunConfig,
+    world: World,
+    true_world: np.ndarray,
+    start: Pose2,
+    index: int,
+    teammates: list[np.ndarray] | None = None,
+    ticks: int | None = None,
 ) -> OfflineRun:
     """Cast robot index's true path (world frame, one pose per tick) again and run LocalSlam
-    on it as the agent does, integrating each scan into its map at the estimate."""
+    on it as the agent does, integrating each scan into its map at the estimate. teammates:
+    the other robots' true paths, whose bodies the lidar sees as the sim's did
+    (sim.see_robots); ticks: only the first so many."""
     sim, agent = config.sim, config.agent
     seed = config.run.seed
-    scene = Scene(world.truth, 1, sim.robot_radius_m, sim.robot_shape, sim.ray_threads)
+    others = teammates if sim.see_robots and teammates else []
+    scene = Scene(
+        world.truth, 1 + len(others), sim.robot_radius_m, sim.robot_shape, sim.ray_threads
+    )
     alphas = (0.0,) * 4 if sim.perfect_odometry else sim.odometry_alphas
     odometer = Odometry(alphas, np.random.default_rng([seed, index, 0x0D0]))
     lidar_rng = np.random.default_rng([seed, 0x5CA7, index])
@@ -65,15 +79,15 @@ def run_local_slam(
     online, truth_local = [], []
     cast_s = 0.0
     t0 = time.process_time()
-    for k in range(len(true_world)):
+    for k in range(len(true_world) if ticks is None else min(ticks, len(true_world))):
         if k > 0:
             odometer.update(tuple(true_world[k - 1]), tuple(true_world[k]))
         scan = None
         if k % sim.scan_every_ticks == 0:
             c0 = time.process_time()
             pose = tuple(true_world[k])
-            scene.place([pose])
-            true = scene.cast([pose], angles, sim.lidar_max_range_m, False)[0]
+            scene.place([pose] + [tuple(o[min(k, len(o) - 1)]) for o in others])
+            true = scene.cast([pose], angles, sim.lidar_max_range_m, bool(others))[0]
             scan = Scan(
                 "r",
                 k,
@@ -158,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         metavar="TABLE.KEY=VALUE",
         help="change a setting of the run's config (repeatable)",
     )
+    p.add_argument("--robot", action="append", help="only these robots (repeatable)")
+    p.add_argument("--ticks", type=int, help="only the first so many ticks")
     args = p.parse_args(argv)
     data = tomllib.loads((args.run / "config.toml").read_text())
     for item in args.set:
@@ -170,8 +186,11 @@ def main(argv: list[str] | None = None) -> int:
     with np.load(args.run / "nodes" / "trajectories.npz") as z:
         paths = {r: z[r] for r in config.run.robots}
     for k, r in enumerate(config.run.robots):
+        if args.robot and r not in args.robot:
+            continue
         start = tuple(config.run.starts[k])
-        run = run_local_slam(config, world, paths[r], start, k)
+        teammates = [paths[o] for o in config.run.robots if o != r]
+        run = run_local_slam(config, world, paths[r], start, k, teammates, args.ticks)
         print(json.dumps({"robot": r, **summarise(config, world, run, start)}))
     return 0
 
