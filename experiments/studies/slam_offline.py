@@ -4,7 +4,7 @@ so a change to the pose estimate is measured on the very path the robot drove, i
 of the run's time.
 
     python -m fleetmap.experiments.studies.slam_offline RUN [--set agent.loop_closure=true ...]
-        [--robot r0] [--ticks 1000]
+        [--robot r0] [--ticks 1000] [--recorded]
 
 The lidar sees the teammates' bodies at their true poses, as the sim's did (sim.see_robots).
 
@@ -112,6 +112,38 @@ def run_local_slam(
     return OfflineRun(slam, grid, np.asarray(online), np.asarray(truth_local), cpu_s)
 
 
+def run_recorded(
+    config: RunConfig, scans: dict, robot: str, start: Pose2, ticks: int | None = None
+) -> OfflineRun:
+    """Robot's own scans and odometry as the run's sim sent them (nodes/scans.npz, kept with
+    sim.record_scans) through LocalSlam: the agent's input to the bit."""
+    agent = config.agent
+    amin, inc = float(scans["angle_min_rad"]), float(scans["angle_increment_rad"])
+    rmax = float(scans["max_range_m"])
+    ranges, odom = scans[f"{robot}/ranges"], scans[f"{robot}/odom"]
+    angles = amin + inc * np.arange(ranges.shape[1])
+    slam = LocalSlam(agent, LOGODDS_MODEL)
+    grid = robot_grid(GridSpec(agent.resolution_m))
+    integrator = ScanIntegrator()
+    T = invert(start)
+    online, truth_local = [], []
+    n = len(ranges) if ticks is None else min(ticks, len(ranges))
+    t0 = time.process_time()
+    for k in range(n):
+        scan = Scan(
+            robot, int(scans[f"{robot}/tick"][k]), ranges[k], amin, inc, rmax, tuple(odom[k])
+        )
+        rebuilt = slam.update(scan, scan.odom)
+        if rebuilt is not None:
+            grid = rebuilt
+        integrator.integrate(grid, *slam.pose, scan.ranges_m, angles, rmax, None)
+        online.append(slam.pose)
+        truth_local.append(compose(T, tuple(scans[f"{robot}/truth"][k])))
+    return OfflineRun(
+        slam, grid, np.asarray(online), np.asarray(truth_local), time.process_time() - t0
+    )
+
+
 def summarise(config: RunConfig, world: World, run: OfflineRun, start: Pose2) -> dict:
     """ATE of the online estimate and of the pose graph, loops, and the map's scores."""
     sim, agent, slam = config.sim, config.agent, run.slam
@@ -174,6 +206,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--robot", action="append", help="only these robots (repeatable)")
     p.add_argument("--ticks", type=int, help="only the first so many ticks")
+    p.add_argument(
+        "--recorded",
+        action="store_true",
+        help="the run's own scans (nodes/scans.npz, sim.record_scans) instead of casting again",
+    )
     args = p.parse_args(argv)
     data = tomllib.loads((args.run / "config.toml").read_text())
     for item in args.set:
@@ -189,8 +226,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.robot and r not in args.robot:
             continue
         start = tuple(config.run.starts[k])
-        teammates = [paths[o] for o in config.run.robots if o != r]
-        run = run_local_slam(config, world, paths[r], start, k, teammates, args.ticks)
+        if args.recorded:
+            with np.load(args.run / "nodes" / "scans.npz") as z:
+                run = run_recorded(config, {f: z[f] for f in z.files}, r, start, args.ticks)
+        else:
+            teammates = [paths[o] for o in config.run.robots if o != r]
+            run = run_local_slam(config, world, paths[r], start, k, teammates, args.ticks)
         print(json.dumps({"robot": r, **summarise(config, world, run, start)}))
     return 0
 
