@@ -41,6 +41,13 @@ class AgentConfig:
     match_window_deg: float = 4.0  # search half-width in heading
     match_translation_weight: float = 20.0  # pull towards the odometry prediction [1/m]
     match_rotation_weight: float = 0.0  # [1/rad]
+    # The map matcher's pose estimate (scan matching and loop closure) leaves out each run of
+    # returns at most this wide [m] that stands in front of the beams on both sides: a
+    # teammate's body (2 x robot_radius_m) or another thing that moves. A robot beside a
+    # teammate otherwise matches the teammate's body, which keeps its place relative to it
+    # while both drive, and its estimate stands still or slides with it. The map keeps every
+    # return (it shows the teammates to plan around). 0: every return is matched.
+    moving_width_m: float = 0.5
     # Close loops in the own map (agents.loop_closure): a pose graph over the scans (each 0.2 m
     # or 2 deg from the last), optimised when a scan matches an old submap; the map is then
     # placed again from its submaps at the corrected poses. It corrects the scan matcher's
@@ -100,6 +107,8 @@ class AgentConfig:
                 f">= 0, got {self.match_translation_weight!r}, "
                 f"{self.match_rotation_weight!r}"
             )
+        if not self.moving_width_m >= 0:
+            raise ValueError(f"agent.moving_width_m must be >= 0, got {self.moving_width_m!r}")
         if self.matcher not in ("map", "recent_scans"):
             raise ValueError(f"agent.matcher must be map or recent_scans, got {self.matcher!r}")
         if self.loop_odometry_edges and not self.closes_loops:

@@ -23,7 +23,12 @@ import numpy as np
 
 from fleetmap.agents.config import AgentConfig
 from fleetmap.agents.loop_closure import LoopCloser, LoopConfig
-from fleetmap.agents.scan_matching import MatcherConfig, RecentScansMatcher, ScanMatcher
+from fleetmap.agents.scan_matching import (
+    MatcherConfig,
+    RecentScansMatcher,
+    ScanMatcher,
+    small_foreground_returns,
+)
 from fleetmap.gridmap.cells import LOGODDS_MODEL, CellModel
 from fleetmap.gridmap.consistency import CycleNoise
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
@@ -33,6 +38,9 @@ from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angles
 from fleetmap.transport.messages import Scan
 
 REBUILD_SHIFT_RAD = math.radians(0.5)  # with half a cell [m]: a correction worth a rebuild
+# Neighbouring returns further apart than this [m] belong to different things (a thing that
+# moves stands in front of what is behind it by more than that).
+MOVING_JUMP_M = 0.15
 IDENTITY: Pose2 = (0.0, 0.0, 0.0)
 
 
@@ -141,10 +149,11 @@ class LocalSlam:
     def _advance(self, scan: Scan | None, odom: Pose2, add_to_graph: bool) -> Grid | None:
         if self._odometry_unknown:
             self.last_odometry, self._odometry_unknown = odom, False
+        ranges = None if scan is None else self._static_ranges(scan)
         if scan is not None and self.matcher is not None:
             predicted = compose(self.local_pose, compose(invert(self.last_odometry), odom))
             self.local_pose, matched = self.matcher.match(
-                predicted, scan.ranges_m, scan.angles_rad(), scan.max_range_m, scan.no_return_m
+                predicted, ranges, scan.angles_rad(), scan.max_range_m, scan.no_return_m
             )
             self.scans_matched += int(matched)
         elif self.matcher is not None:
@@ -154,18 +163,30 @@ class LocalSlam:
         self.last_odometry = odom
         if scan is None or not add_to_graph or not self.config.closes_loops:
             return None
-        rebuilt = self._rebuild_map() if self._add_to_graph(scan) else None
+        rebuilt = self._rebuild_map() if self._add_to_graph(scan, ranges) else None
         self._add_to_submap(scan)
         return rebuilt
 
-    def _add_to_graph(self, scan: Scan) -> bool:
+    def _static_ranges(self, scan: Scan) -> np.ndarray:
+        """The scan's ranges for the pose estimate: with the map matcher, the returns on
+        things that move (AgentConfig.moving_width_m) made NaN, neither hits nor rays."""
+        width = self.config.moving_width_m
+        if not (width > 0 and isinstance(self.matcher, ScanMatcher)):
+            return scan.ranges_m
+        r = scan.ranges_m
+        moving = small_foreground_returns(
+            r, scan.angles_rad(), scan.max_range_m, width, MOVING_JUMP_M
+        )
+        return np.where(moving, np.nan, r) if moving.any() else r
+
+    def _add_to_graph(self, scan: Scan, ranges: np.ndarray) -> bool:
         if self.loop_closer is None:
             self.loop_closer = LoopCloser(
                 scan.angles_rad(), self.config.resolution_m, self._loop_config()
             )
         lc = self.loop_closer
         nodes = len(lc.poses)
-        closed = lc.add(self._estimate(), scan.ranges_m, self.last_odometry)
+        closed = lc.add(self._estimate(), ranges, self.last_odometry)
         if len(lc.poses) == nodes:
             return False
         self._node_local.append(self.local_pose)
@@ -186,25 +207,28 @@ class LocalSlam:
 
     def _loop_config(self) -> LoopConfig:
         """The pose graph's settings for the matcher in use. The map matcher (a sensor at 10 Hz)
-        gets its steps right to a few mm and 0.1 deg per 0.2 m node, so a chain of its steps
-        is held stiffly and drifts little; the recent-scans matcher of the thinned real logs
-        needs the loose defaults."""
+        gets its steps right to a few mm per 0.2 m node, and its heading hardly drifts at all:
+        a chain of 300 nodes (22 m) turns less than 0.35 deg in 99 % of the spans measured in
+        sim runs, while a loop match that fits the walls well can still be 1-2 deg off. So
+        the chain holds headings stiffly and the loops loosely, and two loops agree only when
+        their cycle closes in heading as tightly as the chain does. The recent-scans matcher
+        of the thinned real logs needs the loose defaults."""
         c = self.config
         if c.matcher == "map":
             loop = LoopConfig(
                 step_sigma_m=0.01,
-                step_sigma_rad=math.radians(0.25),
+                step_sigma_rad=math.radians(0.05),
                 loop_sigma_m=0.03,
-                loop_sigma_rad=math.radians(0.5),
+                loop_sigma_rad=math.radians(1.0),
                 window_growth=0.01,
                 window_max_m=1.0,
                 try_every_scans=10,
                 window_rad=math.radians(5.0),
                 cycle_noise=CycleNoise(
                     match_m=0.03,
-                    match_rad=math.radians(0.5),
+                    match_rad=math.radians(0.25),
                     drift_m_per_m=0.02,
-                    drift_rad_per_m=math.radians(0.2),
+                    drift_rad_per_m=math.radians(0.05),
                 ),
             )
         else:

@@ -268,6 +268,53 @@ def _wall_returns(ranges_m: np.ndarray, max_range_m: float) -> np.ndarray:
     return np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
 
 
+def small_foreground_returns(
+    ranges_m: np.ndarray,
+    angles_rad: np.ndarray,
+    max_range_m: float,
+    max_width_m: float,
+    jump_m: float,
+) -> np.ndarray:
+    """The beams of every run of consecutive returns at most max_width_m [m] from its first
+    point to its last that is more than jump_m [m] nearer than the beam on either side of it
+    (a beam with no return counts as far). Runs break where neighbouring returns differ by
+    more than jump_m. A scan that spans the full circle wraps around; at the edge of a
+    narrower one the beam beyond is unknown and the run is kept."""
+    hit = _wall_returns(ranges_m, max_range_m)
+    n = ranges_m.size
+    out = np.zeros(n, bool)
+    if n < 2 or not hit.any():
+        return out
+    r = np.where(hit, ranges_m, np.inf)
+    step = (angles_rad[-1] - angles_rad[0]) / (n - 1)
+    wraps = n * abs(step) >= 2 * math.pi - 1e-6
+    shift = 0
+    if wraps:  # start at a break, so that no run crosses the array's end
+        after = np.roll(r, -1)
+        with np.errstate(invalid="ignore"):  # inf - inf: a break either way
+            breaks = ~(np.isfinite(r) & np.isfinite(after)) | (np.abs(r - after) > jump_m)
+        if not breaks.any():
+            return out
+        shift = int(np.argmax(breaks)) + 1
+        r, angles_rad = np.roll(r, -shift), np.roll(angles_rad, -shift)
+    edge = -np.inf  # the beam beyond a narrower scan's edge is unknown: never "far"
+    before = np.concatenate([[r[-1] if wraps else edge], r[:-1]])
+    after = np.concatenate([r[1:], [r[0] if wraps else edge]])
+    with np.errstate(invalid="ignore"):
+        ends = ~(np.isfinite(r) & np.isfinite(after)) | (np.abs(r - after) > jump_m)
+    ends[-1] = True
+    starts = np.concatenate([[True], ends[:-1]])
+    first, last = np.flatnonzero(starts), np.flatnonzero(ends)
+    with np.errstate(invalid="ignore"):
+        x, y = r * np.cos(angles_rad), r * np.sin(angles_rad)
+        width = np.hypot(x[first] - x[last], y[first] - y[last])
+        small = np.isfinite(r[first]) & (width <= max_width_m)
+        small &= (before[first] > r[first] + jump_m) & (after[last] > r[last] + jump_m)
+    run = np.cumsum(starts) - 1
+    out = small[run]
+    return np.roll(out, shift)
+
+
 def wall_hits(
     ranges_m: np.ndarray, angles_rad: np.ndarray, max_range_m: float
 ) -> tuple[np.ndarray, np.ndarray]:

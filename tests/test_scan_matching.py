@@ -7,7 +7,13 @@ import pytest
 
 from fleetmap.agents.agent import Agent
 from fleetmap.agents.config import AgentConfig
-from fleetmap.agents.scan_matching import RecentScansMatcher, ScanMatcher
+from fleetmap.agents.local_slam import LocalSlam
+from fleetmap.agents.scan_matching import (
+    RecentScansMatcher,
+    ScanMatcher,
+    small_foreground_returns,
+)
+from fleetmap.gridmap.cells import LOGODDS_MODEL
 from fleetmap.gridmap.matching import solve3
 from fleetmap.gridmap.transform import compose, invert, wrap_angle
 from fleetmap.sim.carmen import flaser_angles, read_carmen
@@ -229,3 +235,65 @@ def test_matching_ahead_of_the_tick_changes_nothing(intel, matcher):
     assert ahead.scans_matched == inside.scans_matched
     assert ahead.trajectory == inside.trajectory
     assert np.array_equal(ahead.grid["value"], inside.grid["value"])
+
+
+def _with_teammate(pose, angles, ranges, centre, radius_m=0.2):
+    """ranges with a teammate's round body at centre in the way, and which beams hit it."""
+    x, y, th = pose
+    dx, dy = np.cos(th + angles), np.sin(th + angles)
+    ox, oy = centre[0] - x, centre[1] - y
+    along = ox * dx + oy * dy
+    miss2 = ox**2 + oy**2 - along**2
+    t = along - np.sqrt(np.maximum(radius_m**2 - miss2, 0.0))
+    on_body = (miss2 < radius_m**2) & (t > 0) & (t < ranges)
+    return np.where(on_body, t, ranges), on_body
+
+
+def test_returns_on_a_teammate_are_told_apart_from_the_walls():
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    rng = np.random.default_rng(2)
+    pose = (3.0, 2.0, 0.3)
+    walls = _room_scan(pose, angles, rng)
+    for centre in [(3.8, 2.3), (1.0, 1.0), (5.5, 3.6)]:  # near, far, by a corner
+        ranges, on_body = _with_teammate(pose, angles, walls, centre)
+        moving = small_foreground_returns(ranges, angles, 10.0, 0.5, 0.15)
+        assert on_body.sum() >= 3
+        assert np.array_equal(moving, on_body)
+    # A narrower scan: a run at its edge has no known beam beyond, so it is kept.
+    ranges = np.full(180, 5.0)
+    ranges[:3] = ranges[90:93] = 1.0
+    moving = small_foreground_returns(ranges, np.linspace(-1.5, 1.5, 180), 10.0, 0.5, 0.15)
+    assert np.flatnonzero(moving).tolist() == [90, 91, 92]
+
+
+def _corridor_scan(pose, angles, rng, noise_m=0.01):
+    """Ranges [m] from pose to the walls of a long corridor along x (y = 0.037 and 2.037 m):
+    nothing in range ahead or behind, so only the walls' sides are seen."""
+    x, y, th = pose
+    s = np.sin(th + angles)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ty = np.where(s > 0, (2.037 - y) / s, (0.037 - y) / s)
+    ranges = np.where(ty > 0, ty, np.inf) + rng.normal(0.0, noise_m, angles.size)
+    return np.where(ranges < 10.0, ranges, np.inf)
+
+
+@pytest.mark.parametrize("moving_width_m", [0.5, 0.0])
+def test_a_teammate_driving_beside_the_robot_does_not_hold_its_estimate_back(moving_width_m):
+    rng = np.random.default_rng(3)
+    slam = LocalSlam(AgentConfig(moving_width_m=moving_width_m), LOGODDS_MODEL)
+    inc = 2 * np.pi / 360
+    angles = -np.pi + inc * np.arange(360)
+    # Down a corridor, a teammate 0.6 m to the side drives along at the same speed: its body
+    # stays where it was relative to the robot, as if neither moved. Along the corridor only
+    # the teammate, the odometry (here exact) and where the walls' ends at 10 m range fall
+    # tell where the robot is.
+    for k in range(40):
+        truth = (0.1 * k, 1.0, 0.0)
+        scan = _corridor_scan(truth, angles, rng)
+        ranges, _ = _with_teammate(truth, angles, scan, (truth[0], 1.6))
+        odom = (0.1 * k, 0.0, 0.0)  # in the start frame: the robot starts at (0, 1)
+        slam.update(Scan("r0", k, ranges, -np.pi, inc, 10.0, odom), odom)
+    if moving_width_m:
+        assert abs(slam.pose[0] - 3.9) < 0.3
+    else:  # matched to the teammate's body, the estimate stays at the start
+        assert abs(slam.pose[0]) < 0.5
