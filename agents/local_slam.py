@@ -123,14 +123,26 @@ class LocalSlam:
     def update_ahead(self, scan: Scan, add_to_graph: bool = True) -> None:
         """Do the update of the scan's tick now (see Agent.match_ahead); that tick's update()
         then returns what this found, and pose stays the last tick's until then."""
-        if self._ahead is not None:
-            if self._ahead[0] == scan.tick:
-                return
-            raise AssertionError(f"tick {self._ahead[0]} was done ahead and never updated")
+        if self._ahead is not None and self._ahead[0] == scan.tick:
+            return
+        stale = self._drop_stale_ahead(scan.tick)
         before = self.pose
         rebuilt = self._advance(scan, scan.odom, add_to_graph)
-        self._ahead = (scan.tick, add_to_graph, rebuilt)
+        self._ahead = (scan.tick, add_to_graph, rebuilt if rebuilt is not None else stale)
         self._pose_before_ahead = before
+
+    def _drop_stale_ahead(self, tick: int) -> Grid | None:
+        """Forget a tick done ahead whose update() never came, as when the agent froze past its
+        lease and the run went on without that tick: its scan is in the estimate already, so
+        the estimate goes on from there. Returns the map it rebuilt, if any, still to be
+        handed over."""
+        if self._ahead is None:
+            return None
+        if self._ahead[0] > tick:
+            raise AssertionError(f"tick {tick} comes after tick {self._ahead[0]} was done ahead")
+        rebuilt = self._ahead[2]
+        self._ahead = None
+        return rebuilt
 
     def update(self, scan: Scan | None, odom: Pose2, add_to_graph: bool = True) -> Grid | None:
         """Take the tick's odometry and scan; when a loop closure moved the poses enough that
@@ -144,7 +156,9 @@ class LocalSlam:
                 )
             self._ahead = None
             return rebuilt
-        return self._advance(scan, odom, add_to_graph)
+        stale = self._drop_stale_ahead(scan.tick) if scan is not None else None
+        rebuilt = self._advance(scan, odom, add_to_graph)
+        return rebuilt if rebuilt is not None else stale
 
     def _advance(self, scan: Scan | None, odom: Pose2, add_to_graph: bool) -> Grid | None:
         if self._odometry_unknown:

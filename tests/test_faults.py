@@ -7,6 +7,7 @@ snapshots. Each planned run is as reproducible as any other."""
 
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -114,9 +115,12 @@ def test_a_crashed_agent_is_dropped_at_its_tick_and_the_others_carry_on(tmp_path
     timeline = list(csv.DictReader(open(out / "timeline.csv")))
     after = [r for r in timeline if float(r["t_s"]) >= 16.0]
     assert after and all("r1:lost" in r["states"] for r in after)
-    # Nothing r1 mapped is lost: the map covers no less after it went than before.
+    # Nothing r1 mapped is lost: the map covers no less after it went than before, but for
+    # where r1's body stands from then on, which the others now see as an obstacle (its
+    # footprint over the 14 x 10 m world's area bounds what that can take).
     before = float(timeline[14]["coverage"])  # 14 s
-    assert min(float(r["coverage"]) for r in after) >= before
+    body = math.pi * 0.2**2 / (14.0 * 10.0)
+    assert min(float(r["coverage"]) for r in after) >= before - body
     assert float(timeline[-1]["coverage"]) > before + 0.05
 
 
@@ -170,7 +174,6 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
     writes every output; robots_lost names the robot, and its figures are None."""
     import os
     import signal
-    import time
 
     out = tmp_path / "run"
     # The default 30 x 20 m world: one robot (or two) cannot explore it in 40 s, however
@@ -188,9 +191,9 @@ def test_an_agent_killed_by_hand_is_a_lost_robot_not_a_failed_run(tmp_path, flee
         FLEETMAP_NODE_START="exec",
     )
     fleetmap_cli.wait_ready(out)
-    # Soon after the start: on a fast machine the 40 s of sim time pass in about 3 s of wall
-    # time, and a kill after the end would test nothing.
-    time.sleep(0.3)
+    # At once: on a fast machine the 40 s of sim time pass in about 3 s of wall time, and a
+    # kill after the end would test nothing. Later, r1 may be in the start room's door, where
+    # its body shuts r0 in and the run rightly ends "explored" with nothing reachable.
     pid = fleetmap_cli.agent_pid(out, "r1")
     os.kill(pid, signal.SIGKILL)
     text = fleetmap_cli.finish(proc)

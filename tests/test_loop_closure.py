@@ -320,3 +320,32 @@ def test_the_pose_graph_done_ahead_is_the_one_done_in_the_tick():
     assert inline.loops_closed > 0 and inline.map_rebuilds > 0
     assert (ahead.loops_closed, ahead.map_rebuilds) == (inline.loops_closed, inline.map_rebuilds)
     assert all(np.array_equal(a, b) for a, b in zip(rebuilt_ahead, rebuilt_inline, strict=True))
+
+
+def test_a_tick_done_ahead_whose_update_never_came_does_not_hold_the_pose():
+    """An agent frozen past its lease wakes with a tick done ahead that the run went past: the
+    estimate goes on from the next tick instead of staying at the pose from before it."""
+    from fleetmap.agents.local_slam import LocalSlam
+
+    slam = LocalSlam(AgentConfig(scan_matching=False))
+
+    def scan(tick):
+        return Scan(
+            "r0",
+            tick,
+            np.full(8, 3.0, np.float32),
+            -math.pi,
+            math.pi / 4,
+            10.0,
+            (0.1 * tick, 0.0, 0.0),
+        )
+
+    slam.update(scan(0), scan(0).odom)
+    slam.update_ahead(scan(1))
+    assert slam.pose == (0.0, 0.0, 0.0)  # tick 1's update() never comes
+    slam.update_ahead(scan(5))
+    slam.update(scan(5), scan(5).odom)
+    assert slam.pose == pytest.approx((0.5, 0.0, 0.0))
+    slam.update_ahead(scan(6))
+    with pytest.raises(AssertionError, match="after tick 6"):
+        slam.update_ahead(scan(4))  # older than the tick done ahead: out of order

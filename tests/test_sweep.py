@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import tomllib
 from pathlib import Path
 
@@ -262,7 +263,13 @@ def test_sweeps_are_bit_identical_across_jobs_node_starts_resume_and_collect(
     caplog.clear()
     merged = collect([a.out_dir, b.out_dir], tmp_path / "all", plots=False)
     mixed = [r.getMessage() for r in caplog.records if "environment" in r.getMessage()]
-    assert len(mixed) == 1 and "cpu_settings.OPENBLAS_CORETYPE: None -> " in mixed[0]
+    # Which of the two is "here" depends on the ids' order; this machine's own setting may be
+    # unset or name a core.
+    here, older = str(os.environ.get("OPENBLAS_CORETYPE")), older_cpus[0]["OPENBLAS_CORETYPE"]
+    assert len(mixed) == 1 and any(
+        f"cpu_settings.OPENBLAS_CORETYPE: {x} -> {y}" in mixed[0]
+        for x, y in ((here, older), (older, here))
+    ), mixed
     assert {r["environment"] for r in read_results(merged.results_csv)} == {
         a.rows[0]["environment"],
         b.rows[0]["environment"],
