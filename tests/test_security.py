@@ -178,12 +178,13 @@ def test_a_local_run_is_closed_to_strangers_and_forged_clocks(tmp_path, fleetmap
     import tomllib
 
     out = tmp_path / "run"
-    run = fleetmap_cli("run", "--robots", "2", "--max-sim-time", "30", "--out", str(out), "--quiet")
-    config_path = out / "config.toml"
-    deadline = time.monotonic() + 120
-    while not config_path.exists() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    config = tomllib.loads(config_path.read_text())
+    # In real time: run as fast as it can, 30 s of sim time can be over before the forger
+    # (after a stranger's 3 s of trying) connects, and it would forge nothing.
+    run = fleetmap_cli(
+        "run", "--robots", "2", "--max-sim-time", "30", "--realtime", "--out", str(out), "--quiet"
+    )
+    fleetmap_cli.wait_ready(out)
+    config = tomllib.loads((out / "config.toml").read_text())
     hub, keys = config["run"]["hub"], Keys(config["run"]["run_id"])
     network = NetworkSettings(credentials=config["network"]["credentials"])
     assert Path(network.credentials).stat().st_mode & 0o777 == 0o600
