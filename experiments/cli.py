@@ -174,17 +174,7 @@ def _build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="pace the ticks to the wall clock (a demo; the same results)",
     )
-    run.add_argument(
-        "--rerun",
-        nargs="+",
-        metavar="MODE",
-        type=str,
-        default=["off"],
-        help="record it for the rerun viewer (needs pip install 'fleetmap[rerun]'): save to "
-        "OUT/recording.rrd; spawn a viewer; connect [ADDRESS] to a viewer elsewhere "
-        "(rerun+http://HOST:9876/proxy); serve the web viewer on this machine (port 9090, "
-        "the recording on 9876)",
-    )
+    _rerun_argument(run)
     run.add_argument("--quiet", action="store_true", help="no progress line")
     _network_arguments(run)
     run.add_argument("--run-id", help="the run's id (robots on other hosts join by it)")
@@ -269,17 +259,7 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--config", type=Path, help="run configuration TOML")
     rp.add_argument("--out", type=Path, default=Path("out-replay"), help="output folder")
-    rp.add_argument(
-        "--rerun",
-        nargs="+",
-        metavar="MODE",
-        type=str,
-        default=["off"],
-        help="record it for the rerun viewer (needs pip install 'fleetmap[rerun]'): save to "
-        "OUT/recording.rrd; spawn a viewer; connect [ADDRESS] to a viewer elsewhere "
-        "(rerun+http://HOST:9876/proxy); serve the web viewer on this machine (port 9090, "
-        "the recording on 9876)",
-    )
+    _rerun_argument(rp)
     rp.add_argument("--quiet", action="store_true", help="no progress line")
 
     ex = sub.add_parser(
@@ -413,6 +393,20 @@ def _build_parser() -> argparse.ArgumentParser:
         help="names and addresses the router is reached at, comma separated",
     )
     return p
+
+
+def _rerun_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--rerun",
+        nargs="+",
+        metavar="MODE",
+        type=str,
+        default=["off"],
+        help="record it for the rerun viewer (needs pip install 'fleetmap[rerun]'): save to "
+        "OUT/recording.rrd; spawn a viewer; connect [ADDRESS] to a viewer elsewhere "
+        "(rerun+http://HOST:9876/proxy); serve the web viewer on this machine (port 9090, "
+        "the recording on 9876)",
+    )
 
 
 def _network_arguments(parser: argparse.ArgumentParser) -> None:

@@ -222,13 +222,16 @@ def main(argv: list[str] | None = None) -> int:
     world = load_world(sim.world, config.run.seed, sim.world_size_m, sim.resolution_m)
     with np.load(args.run / "nodes" / "trajectories.npz") as z:
         paths = {r: z[r] for r in config.run.robots}
+    scans = None
+    if args.recorded:
+        with np.load(args.run / "nodes" / "scans.npz") as z:
+            scans = {f: z[f] for f in z.files}
     for k, r in enumerate(config.run.robots):
         if args.robot and r not in args.robot:
             continue
         start = tuple(config.run.starts[k])
-        if args.recorded:
-            with np.load(args.run / "nodes" / "scans.npz") as z:
-                run = run_recorded(config, {f: z[f] for f in z.files}, r, start, args.ticks)
+        if scans is not None:
+            run = run_recorded(config, scans, r, start, args.ticks)
         else:
             teammates = [paths[o] for o in config.run.robots if o != r]
             run = run_local_slam(config, world, paths[r], start, k, teammates, args.ticks)
