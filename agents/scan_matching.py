@@ -3,22 +3,20 @@ odometry prediction, then Gauss-Newton refinement of the scan's points against t
 lines (point to line, on where in its cell each wall hit fell), held towards the prediction as
 Cartographer's scan matcher is, so each robot's own map stays crisp despite odometry drift.
 
+A point pairs only with walls seen from its side (each cell keeps the sum of its hits' views):
+the two faces of a 0.1 m wall lie within the pairing reach, and a robot going through a door,
+seeing the far face for the first time, would otherwise fit it to the near face and slide
+back by up to the wall's thickness at every door.
+
 Scans are matched against a reference map of their own, into which a scan goes only once the
 robot has moved insert_distance_m or turned insert_angle_rad since the last one went in (a
 motion filter, as Hector's map update thresholds and Cartographer's). Otherwise a robot standing
 still re-inserts the same view at its latest estimate, the next match follows what that shifted,
-and the estimate can walk off: with the earlier likelihood-field refinement, 3 -> 10 cm in 70 s
-standing still beside a teammate, with exact odometry (in an empty room the point-to-line fit
-barely walks either way: 6.1 against 5.5 mm after 600 scans).
+and the estimate can walk off.
 
 The likelihood field of the coarse search is rebuilt every refresh_scans scans, or sooner once
 the robot is refresh_m from where it was built (it covers the sensor's reach plus refresh_m);
-the walls' lines of the refinement are rebuilt for every scan (new walls count at once).
-
-Measured on scans cast again along the true trajectories of two default-world runs, exact
-odometry, 150 s: position RMSE 0.8 cm for a robot alone and 5.8 / 2.4 / 11.1 cm for three of a
-depot start, against 6.4 and 15.5 / 7.8 / 14.8 cm with a likelihood-field refinement matching
-every scan against the map it had just been added to."""
+the walls' lines of the refinement are rebuilt for every scan (new walls count at once)."""
 
 from __future__ import annotations
 
@@ -29,6 +27,7 @@ import numpy as np
 
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.matching import (
+    NO_VIEWS,
     PointsField,
     correlative_search,
     likelihood_field,
@@ -61,6 +60,9 @@ class MatcherConfig:
     insert_angle_rad: float = math.radians(2.0)
     refresh_scans: int = 10
     refresh_m: float = 1.0
+    # Pair a scan point only with walls seen from its side (gridmap.matching's views): the two
+    # faces of a 0.1 m wall are within max_gap_cells of each other.
+    sided_walls: bool = True
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,9 @@ class ScanMatcher:
 
     def _start_reference(self) -> None:
         self.reference = robot_grid(GridSpec(self.resolution_m))
-        for name in ("sum_x", "sum_y"):  # where in its cell each hit fell, summed
+        # Where in its cell each hit fell, and the unit vectors from it towards the sensor,
+        # summed (gridmap.matching: a point pairs only with cells seen from its side).
+        for name in ("sum_x", "sum_y", "view_x", "view_y"):
             self.reference.add_channel(name, np.float32, 0)
         self.reference.add_channel("hits", np.int32, 0)
         self._integrator = ScanIntegrator()
@@ -112,7 +116,7 @@ class ScanMatcher:
     def seed(self, grid: Grid) -> None:
         """Start the reference map over from a map without its scans (a robot resuming from
         the merger's copy of its map): its cells, each occupied one a wall hit at its
-        centre."""
+        centre, seen from an unknown side (it pairs with points from either)."""
         self._start_reference()
         g = self.reference
         h, w = grid.shape
@@ -166,14 +170,17 @@ class ScanMatcher:
         self._last_inserted = pose
         hit = _wall_returns(ranges_m, max_range_m)
         a = pose[2] + angles_rad[hit]
-        fx = (pose[0] + ranges_m[hit] * np.cos(a)) / g.spec.resolution_m
-        fy = (pose[1] + ranges_m[hit] * np.sin(a)) / g.spec.resolution_m
+        cos_a, sin_a = np.cos(a), np.sin(a)
+        fx = (pose[0] + ranges_m[hit] * cos_a) / g.spec.resolution_m
+        fy = (pose[1] + ranges_m[hit] * sin_a) / g.spec.resolution_m
         i, j = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
         rows, cols = j - g.j0, i - g.i0
         inside = (rows >= 0) & (rows < g.shape[0]) & (cols >= 0) & (cols < g.shape[1])
         at = (rows[inside], cols[inside])
         np.add.at(g["sum_x"], at, (fx - i)[inside].astype(np.float32))
         np.add.at(g["sum_y"], at, (fy - j)[inside].astype(np.float32))
+        np.add.at(g["view_x"], at, -cos_a[inside].astype(np.float32))
+        np.add.at(g["view_y"], at, -sin_a[inside].astype(np.float32))
         np.add.at(g["hits"], at, 1)
 
     def estimate(
@@ -256,11 +263,15 @@ class ScanMatcher:
     def _wall_cells_at(
         self, pose: Pose2, reach_m: float
     ) -> tuple[tuple[np.ndarray, ...], int, int]:
-        """What point_to_line fits to within reach_m of pose: the window's occupied cells and
-        its sums of hit positions and counts, with the lattice cell of its cell (0, 0)."""
+        """What point_to_line fits to within reach_m of pose: the window's occupied cells, its
+        sums of hit positions, counts and sums of views, with the lattice cell of its cell
+        (0, 0)."""
         g = self.reference
         occupied, i0, j0, window = occupied_window(g, pose[0], pose[1], reach_m)
-        return (occupied, g["sum_x"][window], g["sum_y"][window], g["hits"][window]), i0, j0
+        cells = (occupied, *(g[name][window] for name in ("sum_x", "sum_y", "hits")))
+        if self.config.sided_walls:
+            return (*cells, g["view_x"][window], g["view_y"][window]), i0, j0
+        return (*cells, NO_VIEWS, NO_VIEWS), i0, j0
 
 
 def _wall_returns(ranges_m: np.ndarray, max_range_m: float) -> np.ndarray:

@@ -441,6 +441,7 @@ class PointsField:
         np.add.at(self.sum_x, at, (xs_m / resolution_m - ci).astype(np.float32))
         np.add.at(self.sum_y, at, (ys_m / resolution_m - cj).astype(np.float32))
         np.add.at(self.hits, at, 1)
+        self.views = (NO_VIEWS, NO_VIEWS)  # a submap's hits come without their sensor poses
 
     def match(
         self,
@@ -512,6 +513,7 @@ class PointsField:
             self.sum_x,
             self.sum_y,
             self.hits,
+            *self.views,
             px_m / res,
             py_m / res,
             x0,
@@ -542,6 +544,7 @@ class PointsField:
             self.sum_x,
             self.sum_y,
             self.hits,
+            *self.views,
             px_m / res,
             py_m / res,
             pose[0] / res - self.i0,
@@ -567,6 +570,14 @@ def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
 # scan 2 cm off it (a scan matched against a one-scan map of a room: 1.0-1.4 cm and 0.2-0.4 deg
 # from the true pose). Keeping where in each cell its hits fell, and the line the neighbouring
 # cells' hits make, lets the refinement fit the scan to the walls themselves.
+#
+# A wall 0.1 m thick has its two faces two cells apart, within the pairing reach: a robot going
+# through a door sees the far face of the wall beside it for the first time, and the points on
+# it, paired with the near face it mapped from the corridor, pull its estimate back by the
+# wall's thickness. So each cell also keeps the sum of its hits' views (unit vectors from the
+# hit towards the sensor), and a point pairs only with cells seen from its side.
+VIEW_AGREEMENT = 0.3  # |mean view| below this: hits from both sides, no single surface
+NO_VIEWS = np.zeros((0, 0), np.float32)  # views not kept: every cell pairs with every point
 
 
 @njit(cache=True, inline="always")
@@ -576,16 +587,57 @@ def _mean_hit(sum_x, sum_y, hits, r, c):
     return c + (sum_x[r, c] / n if n > 0 else 0.5), r + (sum_y[r, c] / n if n > 0 else 0.5)
 
 
+@njit(cache=True, inline="always")
+def _views_agree(view_x, view_y, hits, r, c, tx, ty):
+    """Whether cell (r, c)'s hits were seen from about direction (tx, ty): its summed views
+    agree among themselves (a cell hit from both faces of a thin wall mixes two surfaces) and
+    lie within 90 deg of it. True where the views are not kept (empty arrays) or unknown (a
+    zero sum: a map taken over without its scans)."""
+    if view_x.shape[0] == 0:
+        return True
+    vx = view_x[r, c]
+    vy = view_y[r, c]
+    if vx == 0.0 and vy == 0.0:
+        return True
+    if vx * vx + vy * vy < (VIEW_AGREEMENT * hits[r, c]) ** 2:
+        return False
+    return vx * tx + vy * ty > 0.0
+
+
+@njit(cache=True, inline="always")
+def _faces(view_x, view_y, hits, r, c, nx, ny, tx, ty):
+    """Whether the surface of cell (r, c), with unit normal (nx, ny), faces a sensor in
+    direction (tx, ty) from it: its hits' views agree (a cell hit from both faces of a thin
+    wall mixes two surfaces) and lie on the sensor's side of the surface. A slanted view is
+    on the same side as the normal though it may be more than 90 deg from another slanted
+    view of the same face. A cell on no line (normal (0, 0)) is fitted to by no point: it
+    faces every one. So do cells whose views are not kept or unknown (empty arrays, a zero
+    sum: a map taken over without its scans)."""
+    if view_x.shape[0] == 0 or (nx == 0.0 and ny == 0.0):
+        return True
+    vx = view_x[r, c]
+    vy = view_y[r, c]
+    if vx == 0.0 and vy == 0.0:
+        return True
+    if vx * vx + vy * vy < (VIEW_AGREEMENT * hits[r, c]) ** 2:
+        return False
+    return (nx * vx + ny * vy) * (nx * tx + ny * ty) > 0.0
+
+
 @njit(cache=True)
-def _cell_normal(occupied, sum_x, sum_y, hits, r, c):
+def _cell_normal(occupied, sum_x, sum_y, hits, view_x, view_y, r, c):
     """The unit normal of the line through the mean hits of the occupied cells in the 3 x 3
-    around cell (r, c) (clipped to the window), or (0, 0) where they make none."""
+    around cell (r, c) (clipped to the window) that were seen from the same side as it, or
+    (0, 0) where they make none."""
     h, w = occupied.shape
+    sided = view_x.shape[0] > 0
+    tx = view_x[r, c] if sided else 0.0
+    ty = view_y[r, c] if sided else 0.0
     k = 0
     mx = my = 0.0
     for rr in range(max(r - 1, 0), min(r + 2, h)):
         for cc in range(max(c - 1, 0), min(c + 2, w)):
-            if occupied[rr, cc]:
+            if occupied[rr, cc] and _views_agree(view_x, view_y, hits, rr, cc, tx, ty):
                 px, py = _mean_hit(sum_x, sum_y, hits, rr, cc)
                 k += 1
                 mx += px
@@ -597,7 +649,7 @@ def _cell_normal(occupied, sum_x, sum_y, hits, r, c):
     cxx = cxy = cyy = 0.0
     for rr in range(max(r - 1, 0), min(r + 2, h)):
         for cc in range(max(c - 1, 0), min(c + 2, w)):
-            if occupied[rr, cc]:
+            if occupied[rr, cc] and _views_agree(view_x, view_y, hits, rr, cc, tx, ty):
                 px, py = _mean_hit(sum_x, sum_y, hits, rr, cc)
                 dx = px - mx
                 dy = py - my
@@ -613,12 +665,13 @@ def _cell_normal(occupied, sum_x, sum_y, hits, r, c):
 
 
 @njit(cache=True)
-def wall_lines(occupied, sum_x, sum_y, hits):
+def wall_lines(occupied, sum_x, sum_y, hits, view_x, view_y):
     """What point_to_line fits to, over a whole window of cells (array cell units); it works
     each cell out only where a scan point comes near it, from the same rule.
 
     occupied : (H, W) bool, the cells to fit to; sum_x, sum_y, hits : per cell the sums of the
-    hits' positions within the cell (0..1 from its corner) and their count.
+    hits' positions within the cell (0..1 from its corner) and their count; view_x, view_y :
+    per cell the sums of its hits' unit vectors towards the sensor ((0, 0) arrays: not kept).
     Returns (point_x, point_y: the mean hit of each occupied cell, normal_x, normal_y: the
     unit normal of the line through the occupied cells' points around it, 0 where they make
     none), 0 on free cells.
@@ -632,7 +685,9 @@ def wall_lines(occupied, sum_x, sum_y, hits):
         for c in range(w):
             if occupied[r, c]:
                 point_x[r, c], point_y[r, c] = _mean_hit(sum_x, sum_y, hits, r, c)
-                normal_x[r, c], normal_y[r, c] = _cell_normal(occupied, sum_x, sum_y, hits, r, c)
+                normal_x[r, c], normal_y[r, c] = _cell_normal(
+                    occupied, sum_x, sum_y, hits, view_x, view_y, r, c
+                )
     return point_x, point_y, normal_x, normal_y
 
 
@@ -643,13 +698,33 @@ def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: f
 
 
 @njit(cache=True, inline="always")
-def _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap):
-    """(row, col, x, y) of the occupied cell whose mean hit is nearest to (wx, wy) within
-    max_gap cells, row -1 when there is none."""
+def _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, r, c):
+    """_cell_normal of cell (r, c), worked out once per cache normals (normal_x, normal_y,
+    have_normal: (H, W) arrays): most of a window is never near a scan point."""
+    normal_x, normal_y, have_normal = normals
+    if not have_normal[r, c]:
+        normal_x[r, c], normal_y[r, c] = _cell_normal(
+            occupied, sum_x, sum_y, hits, view_x, view_y, r, c
+        )
+        have_normal[r, c] = 1
+    return normal_x[r, c], normal_y[r, c]
+
+
+@njit(cache=True)
+def _empty_normals(shape):
+    return np.empty(shape), np.empty(shape), np.zeros(shape, dtype=np.uint8)
+
+
+@njit(cache=True, inline="always")
+def _nearest_hit(occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap):
+    """(row, col, x, y) of the occupied cell facing the sensor at (sx, sy) whose mean hit is
+    nearest to point (wx, wy) within max_gap cells, row -1 when there is none."""
     h, w = occupied.shape
     reach = int(math.ceil(max_gap))
     cc0 = int(math.floor(wx))
     rr0 = int(math.floor(wy))
+    tx = sx - wx
+    ty = sy - wy
     best = max_gap * max_gap
     qr = -1
     qc = -1
@@ -660,7 +735,10 @@ def _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap):
                 continue
             mx, my = _mean_hit(sum_x, sum_y, hits, rr, cc)
             d2 = (wx - mx) ** 2 + (wy - my) ** 2
-            if d2 < best:
+            if d2 >= best:
+                continue
+            nx, ny = _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, rr, cc)
+            if _faces(view_x, view_y, hits, rr, cc, nx, ny, tx, ty):
                 best = d2
                 qr = rr
                 qc = cc
@@ -670,7 +748,7 @@ def _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap):
 
 
 @njit(cache=True)
-def line_information(occupied, sum_x, sum_y, hits, px, py, x, y, th, max_gap):
+def line_information(occupied, sum_x, sum_y, hits, view_x, view_y, px, py, x, y, th, max_gap):
     """The (3, 3) sum over the points paired at pose (x, y, th) of J J^T, J the gradient of
     the point's distance to its wall's line (point_to_line's Gauss-Newton matrix, unweighted,
     cell units and radians): how well the walls pin each direction of the pose. A corridor's
@@ -678,12 +756,15 @@ def line_information(occupied, sum_x, sum_y, hits, px, py, x, y, th, max_gap):
     H = np.zeros((3, 3))
     c = math.cos(th)
     s = math.sin(th)
+    normals = _empty_normals(occupied.shape)
     for k in range(px.shape[0]):
         wx, wy = _placed(px[k], py[k], x, y, c, s)
-        qr, qc, qx, qy = _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap)
+        qr, qc, qx, qy = _nearest_hit(
+            occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, x, y, max_gap
+        )
         if qr < 0:
             continue
-        nx, ny = _cell_normal(occupied, sum_x, sum_y, hits, qr, qc)
+        nx, ny = _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, qr, qc)
         if nx == 0.0 and ny == 0.0:
             continue
         J = _placement_gradient(nx, ny, px[k], py[k], c, s)
@@ -695,23 +776,36 @@ def line_information(occupied, sum_x, sum_y, hits, px, py, x, y, th, max_gap):
 
 @njit(cache=True)
 def point_to_line(
-    occupied, sum_x, sum_y, hits, px, py, x, y, th, iterations, max_gap, point_weight, prior
+    occupied,
+    sum_x,
+    sum_y,
+    hits,
+    view_x,
+    view_y,
+    px,
+    py,
+    x,
+    y,
+    th,
+    iterations,
+    max_gap,
+    point_weight,
+    prior,
 ):
     """Gauss-Newton on sum point_weight * (n . (T p - q))^2 + the prior's pull (pose_prior:
     prior[3] x squared cell offset + prior[4] x squared angle offset from its pose): each scan
     point p, placed at pose (x, y, th), is paired with the nearest mean hit q of an occupied
-    cell (wall_lines) within max_gap cells and measured along that cell's normal n; points
+    cell (wall_lines) within max_gap cells whose surface faces the sensor (_faces), and
+    measured along that cell's normal n; points
     with no such cell, or whose cell lies on no line (corners, clutter), are left out. Pairs
     are found again every iteration. A cell's normal is worked out when a point is first
     paired with it (most of the window is never near a point). Returns the pose and the
     number of points within max_gap of an occupied cell at the last iteration.
 
-    occupied, sum_x, sum_y, hits : the window of cells, as wall_lines takes them.
+    occupied, sum_x, sum_y, hits, view_x, view_y : the window of cells, as wall_lines takes
+    them; px, py : the scan's points in its own frame, the sensor at (0, 0).
     """
-    h, w = occupied.shape
-    normal_x = np.empty((h, w))
-    normal_y = np.empty((h, w))
-    have_normal = np.zeros((h, w), dtype=np.uint8)
+    normals = _empty_normals(occupied.shape)
     near = 0
     for _ in range(iterations):
         H = np.zeros((3, 3))
@@ -722,17 +816,13 @@ def point_to_line(
         near = 0
         for k in range(px.shape[0]):
             wx, wy = _placed(px[k], py[k], x, y, c, s)
-            qr, qc, qx, qy = _nearest_hit(occupied, sum_x, sum_y, hits, wx, wy, max_gap)
+            qr, qc, qx, qy = _nearest_hit(
+                occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, x, y, max_gap
+            )
             if qr < 0:
                 continue
             near += 1
-            if not have_normal[qr, qc]:
-                normal_x[qr, qc], normal_y[qr, qc] = _cell_normal(
-                    occupied, sum_x, sum_y, hits, qr, qc
-                )
-                have_normal[qr, qc] = 1
-            nx = normal_x[qr, qc]
-            ny = normal_y[qr, qc]
+            nx, ny = _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, qr, qc)
             if nx == 0.0 and ny == 0.0:
                 continue
             e = nx * (wx - qx) + ny * (wy - qy)

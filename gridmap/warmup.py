@@ -14,6 +14,7 @@ from fleetmap.gridmap.gain import GainMap, nearest_view_cell, view_coverage
 from fleetmap.gridmap.grid import GridSpec, robot_grid
 from fleetmap.gridmap.matching import (
     BLOCK_REACH,
+    NO_VIEWS,
     SUBBLOCK_REACH,
     correlative_search,
     gauss_newton,
@@ -81,6 +82,8 @@ def warm_kernels() -> None:
         sums[window],
         sums[window],
         hits[window],
+        sums[window],
+        sums[window],
         pts,
         pts,
         4.0,
@@ -97,6 +100,8 @@ def warm_kernels() -> None:
         sums,
         sums,
         hits,
+        NO_VIEWS,
+        NO_VIEWS,
         pts,
         pts,
         4.0,
@@ -107,7 +112,7 @@ def warm_kernels() -> None:
         1.0,
         pose_prior(4.0, 4.0, 0.0, 1.0, 0.0),
     )
-    line_information(occupied, sums, sums, hits, pts, pts, 4.0, 4.0, 0.0, 2.0)
+    line_information(occupied, sums, sums, hits, NO_VIEWS, NO_VIEWS, pts, pts, 4.0, 4.0, 0.0, 2.0)
     # Maxima of window_maxima's shape and type, not from it: it imports scipy.ndimage, which
     # costs a node that never matches wide windows 0.5 s of start-up.
     rotated, bounds = volume_bounds(

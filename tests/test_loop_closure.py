@@ -291,7 +291,10 @@ def test_the_pose_graph_done_ahead_is_the_one_done_in_the_tick():
     path = _ring_path(20.0, 1.5, 0.05, math.radians(5.0), 2)[:1800]  # back past the start
     odometer = Odometry((0.05, 0.01, 0.05, 0.01), np.random.default_rng(1))
     lidar = np.random.default_rng(2)
-    inline, ahead = LocalSlam(AgentConfig()), LocalSlam(AgentConfig())
+    # Scans held close to the odometry, which drifts: a loop closure then moves the poses
+    # enough to place the map again, the path this test is about.
+    config = AgentConfig(match_translation_weight=200.0)
+    inline, ahead = LocalSlam(config), LocalSlam(config)
     rebuilt_inline, rebuilt_ahead = [], []
     for k, pose in enumerate(path):
         if k:

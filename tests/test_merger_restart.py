@@ -70,7 +70,10 @@ def _differing(agent: Agent, layer) -> np.ndarray:
 @pytest.mark.slow
 def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(intel):
     player = LogPlayer(carmen_laser_log(intel, 2, "corrected"), CAP_M)
-    agents = {r: Agent(r, AgentConfig(), 0.1) for r in ROBOTS}
+    # No cap on a delta: a loop closure re-renders most of a map, and the check below wants
+    # everything out at one publish tick.
+    config = AgentConfig(max_delta_cells=10**6)
+    agents = {r: Agent(r, config, 0.1) for r in ROBOTS}
     first = _merger()  # the merger that crashes: it had every delta
     for k in range(120):
         _step(agents, player, k, [first])

@@ -9,12 +9,13 @@ from fleetmap.agents.agent import Agent
 from fleetmap.agents.config import AgentConfig
 from fleetmap.agents.local_slam import LocalSlam
 from fleetmap.agents.scan_matching import (
+    MatcherConfig,
     RecentScansMatcher,
     ScanMatcher,
     small_foreground_returns,
 )
 from fleetmap.gridmap.cells import LOGODDS_MODEL
-from fleetmap.gridmap.matching import solve3
+from fleetmap.gridmap.matching import VIEW_AGREEMENT, solve3
 from fleetmap.gridmap.transform import compose, invert, wrap_angle
 from fleetmap.sim.carmen import flaser_angles, read_carmen
 from fleetmap.sim.log_player import LogPlayer, carmen_laser_log
@@ -134,9 +135,25 @@ def test_recent_scans_matching_corrects_the_headings_of_the_sparse_aces_log(data
     assert rmse < 0.5 and rmse < 0.5 * np.sqrt(np.mean(odometry[:, 0] ** 2))
 
 
-def _point_to_line_twin(lines, occupied, px, py, x, y, th, iterations, max_gap, weight, prior):
-    """point_to_line on the whole window's lines (wall_lines), in plain Python."""
+def _faces_twin(cells, lines, r, c, toward):
+    """Whether cell (r, c) was seen from the side of direction toward: its views (the unit
+    vectors to the sensor of its hits, summed) agree, and lie on toward's side of its line
+    (a cell on no line, or with no views: any side)."""
+    _, _, _, hits, view_x, view_y = cells
+    view = np.array((view_x[r, c], view_y[r, c]), float)
+    normal = np.array((lines[2][r, c], lines[3][r, c]))
+    if not (view.any() and normal.any()):
+        return True
+    if np.sum(view**2) < (VIEW_AGREEMENT * hits[r, c]) ** 2:
+        return False
+    return (normal @ view) * (normal @ toward) > 0
+
+
+def _point_to_line_twin(lines, cells, px, py, x, y, th, iterations, max_gap, weight, prior):
+    """point_to_line on the whole window's lines (wall_lines), in plain Python; cells: its
+    window (occupied, sums of hit positions, counts, sums of views)."""
     point_x, point_y, normal_x, normal_y = lines
+    occupied, _, _, hits, view_x, view_y = cells
     h, w = occupied.shape
     reach = math.ceil(max_gap)
     near = 0
@@ -151,7 +168,8 @@ def _point_to_line_twin(lines, occupied, px, py, x, y, th, iterations, max_gap, 
             for rr in range(max(r0 - reach, 0), min(r0 + reach + 1, h)):
                 for cc in range(max(c0 - reach, 0), min(c0 + reach + 1, w)):
                     d2 = (wx - point_x[rr, cc]) ** 2 + (wy - point_y[rr, cc]) ** 2
-                    if occupied[rr, cc] and d2 < best:
+                    toward = np.array((x - wx, y - wy))
+                    if occupied[rr, cc] and d2 < best and _faces_twin(cells, lines, rr, cc, toward):
                         best, q = d2, (rr, cc)
             if q is None:
                 continue
@@ -205,9 +223,7 @@ def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(in
         th = truth[2] + rng.uniform(-0.03, 0.03)
         prior = pose_prior(x, y, th, 0.25, 0.0)
         lazy = point_to_line(*cells, px, py, x, y, th, 10, 2.0, 4.0, prior)
-        twin = _point_to_line_twin(
-            wall_lines(*cells), cells[0], px, py, x, y, th, 10, 2.0, 4.0, prior
-        )
+        twin = _point_to_line_twin(wall_lines(*cells), cells, px, py, x, y, th, 10, 2.0, 4.0, prior)
         assert lazy == twin
         checked += int(lazy[3] > 0.5 * px.size)  # most points paired: a real fit
     assert checked >= 5
@@ -297,3 +313,43 @@ def test_a_teammate_driving_beside_the_robot_does_not_hold_its_estimate_back(mov
         assert abs(slam.pose[0] - 3.9) < 0.3
     else:  # matched to the teammate's body, the estimate stays at the start
         assert abs(slam.pose[0]) < 0.5
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("sided", [True, False])
+def test_a_robot_going_through_a_door_is_not_pulled_back_by_the_wall_beside_it(sided):
+    """A 0.1 m wall with a door splits a 4 x 16 m hall; the robot drives through the door, its
+    scans matched from exact odometry. Past the door it sees the wall's far face for the
+    first time, two cells from the near face it mapped before: paired with the near face,
+    those points pull the estimate back, towards the wall's thickness; only the hall's ends,
+    8 m away, hold it."""
+    from fleetmap.gridmap.scoring import TruthRaster
+    from fleetmap.sim.scene import Scene
+
+    occ = np.zeros((320, 80), bool)  # 4 x 16 m at 0.05 m
+    occ[:2, :] = occ[-2:, :] = occ[:, :2] = occ[:, -2:] = True
+    occ[160:162, :] = True  # the wall: y = 8.0 .. 8.1 m
+    occ[160:162, 30:50] = False  # its door: x = 1.5 .. 2.5 m
+    scene = Scene(TruthRaster(occ, 0.05, 0, 0), 1, 0.2)
+    angles = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    rng = np.random.default_rng(4)
+    # Headed 25 deg off the walls, so the map (the robot's start frame) sees them slanted.
+    path = [(2.0, 6.0 + 0.05 * k, math.radians(115.0)) for k in range(70)]
+    start = invert(path[0])
+    matcher = ScanMatcher(MatcherConfig(sided_walls=sided))
+    estimate, errors = compose(start, path[0]), []
+    for k, world in enumerate(path):
+        truth = compose(start, world)
+        if k:
+            estimate = compose(estimate, compose(invert(compose(start, path[k - 1])), truth))
+        scene.place([world])
+        ranges = scene.cast([world], angles, 10.0, False)[0]
+        ranges = np.where(ranges < 10.0, ranges + rng.normal(0, 0.01, ranges.size), ranges)
+        estimate, _ = matcher.match(estimate, ranges, angles, 10.0)
+        errors.append(math.hypot(estimate[0] - truth[0], estimate[1] - truth[1]))
+    scene.close()
+    # Seeds 4-7: at most 0.6-1.0 cm sided, 2.6-3.2 cm without sides.
+    if sided:
+        assert max(errors) < 0.015
+    else:
+        assert max(errors) > 0.02
