@@ -140,7 +140,8 @@ FIELDS_HELD = 12
 
 
 class _Submap:
-    """A frozen run of nodes' hits in the frame of its first node (the anchor). Its points
+    """A frozen run of nodes' hits, with the views they were seen from (unit vectors to the
+    sensor), in the frame of its first node (the anchor). Its points
     field is built when a loop search tries it (most submaps of an exploring robot are tried
     late or never), and let go (release) when others were tried since."""
 
@@ -150,6 +151,7 @@ class _Submap:
         last: int,
         xs_m: np.ndarray,
         ys_m: np.ndarray,
+        views: tuple[np.ndarray, np.ndarray],
         resolution_m: float,
         sigma_cells: float,
         margin_m: float,
@@ -158,7 +160,7 @@ class _Submap:
         self.last = last  # its newest node
         self.centre = (float(xs_m.mean()), float(ys_m.mean()))
         self._points = (xs_m, ys_m)
-        self._field_args = (resolution_m, sigma_cells, margin_m)
+        self._field_args = (resolution_m, sigma_cells, margin_m, views)
         self._hits: PointsField | None = None
 
     @property
@@ -313,15 +315,29 @@ class LoopCloser:
 
     def _freeze_submap(self, first: int, last: int) -> None:
         anchor = invert(self.poses[first])
-        parts = [
-            apply(compose(anchor, self.poses[k]), *self._points(k)) for k in range(first, last + 1)
-        ]
-        x = np.concatenate([px for px, _ in parts])
-        y = np.concatenate([py for _, py in parts])
+        xs, ys, view_xs, view_ys = [], [], [], []
+        for k in range(first, last + 1):
+            sensor = compose(anchor, self.poses[k])
+            x, y = apply(sensor, *self._points(k))
+            dx, dy = sensor[0] - x, sensor[1] - y
+            reach = np.maximum(np.hypot(dx, dy), 1e-9)
+            xs.append(x)
+            ys.append(y)
+            view_xs.append(dx / reach)
+            view_ys.append(dy / reach)
+        x, y = np.concatenate(xs), np.concatenate(ys)
         if x.size >= self.config.min_points:
+            views = (np.concatenate(view_xs), np.concatenate(view_ys))
             self.submaps.append(
                 _Submap(
-                    first, last, x, y, self.res, self.config.sigma_cells, self.config.window_max_m
+                    first,
+                    last,
+                    x,
+                    y,
+                    views,
+                    self.res,
+                    self.config.sigma_cells,
+                    self.config.window_max_m,
                 )
             )
 

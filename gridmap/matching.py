@@ -406,6 +406,7 @@ class PointsField:
     wide window: a submap of a few scans rather than a whole map.
 
     margin_m : room around the hits, so a match may move a scan this far out of them.
+    views : each hit's unit vector towards the sensor that saw it (x, y), if known.
     """
 
     def __init__(
@@ -415,6 +416,7 @@ class PointsField:
         resolution_m: float,
         sigma_cells: float,
         margin_m: float,
+        views: tuple[np.ndarray, np.ndarray] | None = None,
     ):
         if xs_m.size == 0:
             raise ValueError("a points field needs at least one point")
@@ -441,7 +443,11 @@ class PointsField:
         np.add.at(self.sum_x, at, (xs_m / resolution_m - ci).astype(np.float32))
         np.add.at(self.sum_y, at, (ys_m / resolution_m - cj).astype(np.float32))
         np.add.at(self.hits, at, 1)
-        self.views = (NO_VIEWS, NO_VIEWS)  # a submap's hits come without their sensor poses
+        self.views = (NO_VIEWS, NO_VIEWS)
+        if views is not None:  # refine() then pairs points only with walls facing them
+            self.views = tuple(np.zeros(occupied.shape, np.float32) for _ in range(2))
+            for summed, v in zip(self.views, views, strict=True):
+                np.add.at(summed, at, v.astype(np.float32))
 
     def match(
         self,

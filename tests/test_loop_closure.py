@@ -231,6 +231,36 @@ def test_refining_a_loop_match_on_the_walls_lands_within_millimetres():
     assert fine_off < coarse_off / 2
 
 
+@pytest.mark.parametrize("sided", [True, False])
+def test_a_loop_match_is_not_fitted_to_the_far_face_of_a_thin_wall(sided):
+    """A submap saw a 0.1 m wall (y = 0 .. 0.1 m) from below and the end wall (x = 3 m); a
+    scan from above sees the wall's top face and the same end wall. With the views its hits
+    were seen from, the top face's points pair with nothing; without, they pair with the
+    bottom face two cells away and pull the match down."""
+    from fleetmap.gridmap.matching import PointsField
+
+    rng = np.random.default_rng(6)
+    along = np.arange(-3.0, 3.0, 0.02)
+    end = np.arange(-2.0, 2.0, 0.02)
+    x = np.concatenate([along, np.full(end.size, 3.0)]) + rng.normal(
+        0, 0.005, along.size + end.size
+    )
+    y = np.concatenate([np.zeros(along.size), end]) + rng.normal(0, 0.005, along.size + end.size)
+    sensor = (0.0, -1.5)  # where the submap's scans were taken
+    dx, dy = sensor[0] - x, sensor[1] - y
+    views = (dx / np.hypot(dx, dy), dy / np.hypot(dx, dy)) if sided else None
+    field = PointsField(x, y, 0.05, 1.5, 1.0, views)
+    truth = (0.0, 1.5, 0.0)  # the scan's pose in the submap's frame
+    px = np.concatenate([along, np.full(end.size, 3.0)])
+    py = np.concatenate([np.full(along.size, 0.1), end]) - truth[1]  # in the scan's frame
+    py = py + rng.normal(0, 0.005, py.size)
+    fine, _ = field.refine(px, py, truth, 0.05, 0.03)
+    if sided:
+        assert abs(fine[1] - truth[1]) < 0.01
+    else:
+        assert fine[1] - truth[1] < -0.05  # the faces are 0.1 m apart
+
+
 def test_a_corridor_pins_a_loop_across_it_and_barely_along_it():
     from fleetmap.agents.loop_closure import _scaled_information
     from fleetmap.gridmap.matching import PointsField
