@@ -302,7 +302,7 @@ class Agent:
             out.append(("status", message))
             self._last_status = status
         if tick % self.publish_every == 0:
-            pose = PoseEstimate(self.robot_id, tick, self.pose)
+            pose = PoseEstimate(self.robot_id, tick, self.pose, self.slam.sightings_at(tick))
             if _fits(budget, pose):
                 out.append(("pose", pose))
             if self.encoding.cells == "scans":

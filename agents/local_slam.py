@@ -35,12 +35,15 @@ from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.submaps import finished, render
 from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angles
-from fleetmap.transport.messages import Scan
+from fleetmap.transport.messages import MAX_SIGHTINGS, Scan
 
 REBUILD_SHIFT_RAD = math.radians(0.5)  # with half a cell [m]: a correction worth a rebuild
 # Neighbouring returns further apart than this [m] belong to different things (a thing that
 # moves stands in front of what is behind it by more than that).
 MOVING_JUMP_M = 0.15
+# A teammate's body seen as a run of returns: its centre lies about this far behind the
+# returns' mean, along the beams (for a 0.2 m disc, 0.2 x pi / 4).
+BODY_BEHIND_M = 0.15
 IDENTITY: Pose2 = (0.0, 0.0, 0.0)
 
 
@@ -93,6 +96,8 @@ class LocalSlam:
         # under the submaps since (no scans of it are left to place again).
         self.base: Grid | None = None
         self._odometry_unknown = False  # resumed without the odometry of its pose
+        # Where the last scans saw things the size of a teammate (own frame), by tick.
+        self._sightings: dict[int, tuple[tuple[float, float], ...]] = {}
 
     def resume(self, pose: Pose2, odometry: Pose2 | None, grid: Grid) -> None:
         """Take the robot up at pose in its own frame over grid, the map it resumes from;
@@ -176,10 +181,38 @@ class LocalSlam:
             self.local_pose = odom  # odometry alone: the estimate is the odometry
         self.last_odometry = odom
         if scan is None or not add_to_graph or not self.config.closes_loops:
-            return None
-        rebuilt = self._rebuild_map() if self._add_to_graph(scan, ranges) else None
-        self._add_to_submap(scan)
+            rebuilt = None
+        else:
+            rebuilt = self._rebuild_map() if self._add_to_graph(scan, ranges) else None
+            self._add_to_submap(scan)
+        if scan is not None:
+            self._keep_sightings(scan, ranges)
         return rebuilt
+
+    def sightings_at(self, tick: int) -> tuple[tuple[float, float], ...]:
+        """Where the scan of tick saw things the size of a teammate's body, in the own frame
+        at the estimate of that tick (none when it was not matched with the filter of
+        moving_width_m)."""
+        return self._sightings.get(tick, ())
+
+    def _keep_sightings(self, scan: Scan, ranges: np.ndarray) -> None:
+        """The body centres of the runs of returns _static_ranges left out, placed by the
+        estimate; the last two ticks' are kept (one may be done ahead)."""
+        out = np.isnan(ranges) & np.isfinite(scan.ranges_m)
+        found: list[tuple[float, float]] = []
+        if out.any():
+            x, y, th = self._estimate()
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], out.astype(np.int8), [0]])))
+            angles = scan.angles_rad()
+            for first, end in zip(edges[::2], edges[1::2], strict=True):
+                r, a = scan.ranges_m[first:end], angles[first:end] + th
+                px, py = float(np.mean(r * np.cos(a))), float(np.mean(r * np.sin(a)))
+                reach = math.hypot(px, py)
+                push = (reach + BODY_BEHIND_M) / reach if reach > 0 else 1.0
+                found.append((x + px * push, y + py * push))
+        self._sightings = {k: v for k, v in self._sightings.items() if k >= scan.tick - 1} | {
+            scan.tick: tuple(found[:MAX_SIGHTINGS])
+        }
 
     def _static_ranges(self, scan: Scan) -> np.ndarray:
         """The scan's ranges for the pose estimate: with the map matcher, the returns on

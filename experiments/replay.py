@@ -59,6 +59,9 @@ def replay(
         },
         sim={"log": str(log_path), "log_poses": poses},
         agent={"scan_matching": poses == "odometry" if scan_matching is None else scan_matching},
+        # Segments of one robot's log drive at other times: none can see another, and a
+        # merge must not be held against their sightings (merger.sightings).
+        merger={} if log.simultaneous else {"sighting_range_m": 0.0},
     )
     if poses == "corrected" and config.agent.closes_loops:
         raise ValueError(

@@ -3,7 +3,9 @@ the lowest robot in it); each cluster fuses its own map. Clusters are aligned pa
 maps grow, and a match is committed only through a gate and after consistent estimates. A
 merge whose maps come to disagree as they grow (repeated rooms fit one room off while the
 maps are small) is undone: its robots leave as the cluster they joined as, and that relative
-pose is never accepted again for them.
+pose is never accepted again for them. So is one the robots' sightings of each other refute
+(merger.sightings: a map placed some rooms along puts a robot where its teammates, looking
+there, saw nothing), and such a match is not accepted in the first place.
 
 With known starts there is one cluster from the start, in the world frame.
 """
@@ -23,6 +25,7 @@ from fleetmap.gridmap.transform import Pose2, compose, invert
 from fleetmap.gridmap.warp import warp_box
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.fusion import Fusion
+from fleetmap.merger.sightings import Evidence, SightingLog
 
 
 @dataclass
@@ -48,11 +51,13 @@ class MergeRecord:
 
 @dataclass(frozen=True)
 class UndoRecord:
-    """A merge undone at time_s, with the conflict shares that undid it."""
+    """A merge undone at time_s, with the conflict shares that undid it (None when the robots'
+    sightings did: they were not where the merge put them)."""
 
     time_s: float
     merge: MergeRecord
-    conflicts: tuple[float, float]
+    conflicts: tuple[float, float] | None
+    sightings: Evidence | None = None
 
 
 @dataclass
@@ -74,6 +79,8 @@ class MergeGraph:
         self.robots = list(robots)
         self.spec = spec
         self.config = config
+        self.model = model
+        self.sightings = SightingLog(robots)
         self.clusters: list[Cluster] = []
         if known is not None:
             self.clusters.append(Cluster(robots[0], dict(known), Fusion(spec, robots, model)))
@@ -138,9 +145,14 @@ class MergeGraph:
             state.estimates.clear()
             return
         T = match.T
-        if self._vetoed(a, b, T):
+        refused = "vetoed" if self._vetoed(a, b, T) else ""
+        if not refused and self._unseen(a.members, compose_all(T, b.members), layers).refutes(
+            c.sighting_refutations
+        ):
+            refused = "sightings"
+        if refused:
             self.rejected += 1
-            self.rejected_by["vetoed"] = self.rejected_by.get("vetoed", 0) + 1
+            self.rejected_by[refused] = self.rejected_by.get(refused, 0) + 1
             state.estimates.clear()
             return
         if state.estimates and not _close(
@@ -193,7 +205,7 @@ class MergeGraph:
         are still together); returns them. Newest first, and again after each undo: a
         later merge may have matched on a part that an earlier, wrong one placed."""
         undone: list[UndoRecord] = []
-        while (undo := self._first_disagreeing(time_s)) is not None:
+        while (undo := self._first_disagreeing(time_s, layers)) is not None:
             cl = self.cluster_of(undo.merge.source)
             self._split(
                 cl,
@@ -206,7 +218,7 @@ class MergeGraph:
             undone.append(undo)
         return undone
 
-    def _first_disagreeing(self, time_s: float) -> UndoRecord | None:
+    def _first_disagreeing(self, time_s: float, layers: dict[str, Grid]) -> UndoRecord | None:
         for rec in reversed(self.live_merges()):
             cl = self.cluster_of(rec.source)
             group = [r for r in rec.members if r in cl.members]
@@ -216,7 +228,31 @@ class MergeGraph:
             conflicts = group_conflicts(cl.fusion, group, side, self.config)
             if conflicts is not None and not _agrees(conflicts, self.config):
                 return UndoRecord(time_s, rec, conflicts)
+            members = cl.members
+            seen = self._unseen(
+                {r: members[r] for r in side}, {r: members[r] for r in group}, layers
+            )
+            if seen.refutes(self.config.sighting_refutations):
+                return UndoRecord(time_s, rec, None, seen)
         return None
+
+    def _unseen(
+        self, a: dict[str, Pose2], b: dict[str, Pose2], layers: dict[str, Grid]
+    ) -> Evidence:
+        """The robots' sightings of each other, each robot of a against each of b and back,
+        with their frames at a's and b's poses (T_frame_robot) in one frame."""
+        c = self.config
+        total = Evidence()
+        if not c.sighting_range_m:
+            return total
+        for x, T_x in a.items():
+            for y, T_y in b.items():
+                T_x_y = compose(invert(T_x), T_y)
+                for viewer, seen, T in ((x, y, T_x_y), (y, x, invert(T_x_y))):
+                    total += self.sightings.evidence(
+                        viewer, seen, T, layers[viewer], self.model, c.sighting_range_m
+                    )
+        return total
 
     def _split(
         self,
@@ -428,6 +464,11 @@ def _agrees(conflicts: tuple[float, float], c: MergerConfig) -> bool:
     return (
         conflicts[0] <= c.align_max_occupied_conflict and conflicts[1] <= c.align_max_free_conflict
     )
+
+
+def compose_all(T: Pose2, members: dict[str, Pose2]) -> dict[str, Pose2]:
+    """Each member's frame T_b_r carried into frame a by T = T_a_b."""
+    return {r: compose(T, T_b_r) for r, T_b_r in members.items()}
 
 
 def _close(a: Pose2, b: Pose2, tol_m: float, tol_rad: float) -> bool:

@@ -47,6 +47,12 @@ class MergerConfig:
     refine_period_s: float = 10.0
     refine_max_change_m: float = 0.3  # a refinement that moves a merge more than this is not taken
     refine_max_change_rad: float = 0.05  # the same in heading
+    # Merge hypotheses are held against the robots' sightings of each other (merger.sightings)
+    # where a clear line of sight is at most this long [m]; 0: not at all.
+    sighting_range_m: float = 6.0
+    # Ticks a hypothesis put a robot in a teammate's clear view unseen (and more than twice
+    # as many as seen) that refuse it, or undo its merge.
+    sighting_refutations: int = 3
     end_after_rounds: int = 3  # rounds in a row without a reachable frontier
 
     def __post_init__(self) -> None:
@@ -67,6 +73,12 @@ class MergerConfig:
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"merger.{name} must be positive, got {getattr(self, name)!r}")
+        if not self.sighting_range_m >= 0:
+            raise ValueError(f"merger.sighting_range_m must be >= 0, got {self.sighting_range_m!r}")
+        if self.sighting_refutations < 1:
+            raise ValueError(
+                f"merger.sighting_refutations must be >= 1, got {self.sighting_refutations}"
+            )
         if not self.view_radius_m >= 0:
             raise ValueError(f"merger.view_radius_m must be >= 0, got {self.view_radius_m!r}")
         if (

@@ -235,6 +235,7 @@ class Merger:
 
     def on_pose(self, p: PoseEstimate) -> None:
         self._newest_pose(p.robot, p.tick, p.pose)
+        self.graph.sightings.observe(p.robot, p.tick, p.pose, p.seen)
 
     def _newest_pose(self, robot: str, tick: int, pose: Pose2) -> None:
         """Keep the pose of the newest tick (a resent delta may arrive after a newer pose)."""

@@ -629,7 +629,13 @@ def _facts(
     """What the merger counted, for nodes/merger.json (the orchestrator's metrics read it)."""
     graph = merger.graph
     undone = {
-        id(u.merge): {"undone_at_s": u.time_s, "undone_conflicts": list(u.conflicts)}
+        id(u.merge): {
+            "undone_at_s": u.time_s,
+            "undone_conflicts": None if u.conflicts is None else list(u.conflicts),
+            "undone_sightings": None
+            if u.sightings is None
+            else [u.sightings.supports, u.sightings.contradictions],
+        }
         for u in graph.undone
     }
     nknown = merger.fusion.grid["nknown"]

@@ -48,6 +48,9 @@ class LaserLog:
     # The segments' corrected poses are a reference (a log's SLAM poses, a sim's truth); else
     # they are the odometry poses, and a replay has nothing to score against.
     has_reference: bool = True
+    # The segments were recorded at the same time (a bag's robots), so their scans may see
+    # each other; one robot's log cut into segments was not.
+    simultaneous: bool = False
 
 
 def carmen_laser_log(log: CarmenLog, n_robots: int, poses: str) -> LaserLog:

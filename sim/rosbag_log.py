@@ -65,7 +65,7 @@ def read_bag(path: str | Path, n_robots: int | None, poses: str) -> LaserLog:
     angle_min, angle_inc, range_max = geometry
     angles = angle_min + angle_inc * np.arange(streams[0].ranges[0].size)
     truth = all("ground_truth" in s.odom for s in streams)
-    return LaserLog(segments, angles, None, range_max, has_reference=truth)
+    return LaserLog(segments, angles, None, range_max, has_reference=truth, simultaneous=True)
 
 
 def _namespace(topic: str) -> str:

@@ -104,7 +104,7 @@ def basic_messages() -> list:
             (1.0, 2.0, -0.3),
         ),
         Command("r2", 5, 0.4, -1.2),
-        PoseEstimate("r0", 7, (0.1, 0.2, 0.3)),
+        PoseEstimate("r0", 7, (0.1, 0.2, 0.3), ((1.5, -2.0), (4.25, 0.5))),
         Status("r0", 7, "blocked", 3),
         TickMarker("r0", 7, 42),
         Goal("r1", 8, 2, 3.5, -1.25),

@@ -24,6 +24,7 @@ LATTICE_LIMIT = 2**20
 MAX_BOX_CELLS = 2**26
 MAX_BEAMS = 100_000
 MAX_SNAPSHOT_CHUNKS = 2**16  # of at most 100,000 cells each
+MAX_SIGHTINGS = 64  # teammates a pose estimate may say its scan saw
 # Values shown in errors are cut short: a field nested 1,000 deep would make repr() recurse
 # past Python's limit, and one of megabytes would fill the log.
 _SHOWN = reprlib.Repr()
@@ -446,19 +447,45 @@ def _box(d: dict, kind: str) -> tuple[int, int, int, int]:
 
 @dataclass(frozen=True)
 class PoseEstimate:
-    """Agent -> merger: the robot's pose estimate in its own frame."""
+    """Agent -> merger: the robot's pose estimate in its own frame, and where in that frame
+    its scan of the same tick saw things the size of a teammate's body (sightings: x, y [m]),
+    which the merger holds its merge hypotheses against."""
 
     robot: str
     tick: int
     pose: Pose
+    seen: tuple[tuple[float, float], ...] = ()
 
     def encode(self) -> bytes:
-        return _pack("pose", {"robot": self.robot, "k": self.tick, "pose": list(self.pose)})
+        return _pack(
+            "pose",
+            {
+                "robot": self.robot,
+                "k": self.tick,
+                "pose": list(self.pose),
+                "seen": [list(xy) for xy in self.seen],
+            },
+        )
 
     @staticmethod
     def decode(p: bytes) -> PoseEstimate:
         d = _unpack(p, "pose")
-        return PoseEstimate(_robot(d, "pose"), _int(d, "k", "pose"), _pose(d, "pose", "pose"))
+        seen = d.get("seen", [])
+        if not isinstance(seen, list):
+            raise DecodeError("field_type", f"pose.seen is {type(seen).__name__}")
+        if len(seen) > MAX_SIGHTINGS:
+            raise DecodeError("out_of_range", f"pose.seen has {len(seen)} > {MAX_SIGHTINGS}")
+        points = []
+        for xy in seen:
+            ok = isinstance(xy, list) and len(xy) == 2
+            if not (ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in xy)):
+                raise DecodeError("field_type", "pose.seen must hold pairs of numbers")
+            if not all(math.isfinite(v) for v in xy):
+                raise DecodeError("non_finite", f"pose.seen holds {_shown(xy)}")
+            points.append((float(xy[0]), float(xy[1])))
+        return PoseEstimate(
+            _robot(d, "pose"), _int(d, "k", "pose"), _pose(d, "pose", "pose"), tuple(points)
+        )
 
 
 @dataclass(frozen=True)
