@@ -633,17 +633,19 @@ def _faces(view_x, view_y, hits, r, c, nx, ny, tx, ty):
 @njit(cache=True)
 def _cell_normal(occupied, sum_x, sum_y, hits, view_x, view_y, r, c):
     """The unit normal of the line through the mean hits of the occupied cells in the 3 x 3
-    around cell (r, c) (clipped to the window) that were seen from the same side as it, or
-    (0, 0) where they make none."""
+    around cell (r, c) (clipped to the window) that were seen from the same side as it (all of
+    them when its side is unknown), or (0, 0) where they make none."""
     h, w = occupied.shape
-    sided = view_x.shape[0] > 0
-    tx = view_x[r, c] if sided else 0.0
-    ty = view_y[r, c] if sided else 0.0
+    tx = view_x[r, c] if view_x.shape[0] > 0 else 0.0
+    ty = view_y[r, c] if view_x.shape[0] > 0 else 0.0
+    sided = tx != 0.0 or ty != 0.0  # the cell's own views known: neighbours on its side only
     k = 0
     mx = my = 0.0
     for rr in range(max(r - 1, 0), min(r + 2, h)):
         for cc in range(max(c - 1, 0), min(c + 2, w)):
-            if occupied[rr, cc] and _views_agree(view_x, view_y, hits, rr, cc, tx, ty):
+            if occupied[rr, cc] and (
+                not sided or _views_agree(view_x, view_y, hits, rr, cc, tx, ty)
+            ):
                 px, py = _mean_hit(sum_x, sum_y, hits, rr, cc)
                 k += 1
                 mx += px
@@ -655,7 +657,9 @@ def _cell_normal(occupied, sum_x, sum_y, hits, view_x, view_y, r, c):
     cxx = cxy = cyy = 0.0
     for rr in range(max(r - 1, 0), min(r + 2, h)):
         for cc in range(max(c - 1, 0), min(c + 2, w)):
-            if occupied[rr, cc] and _views_agree(view_x, view_y, hits, rr, cc, tx, ty):
+            if occupied[rr, cc] and (
+                not sided or _views_agree(view_x, view_y, hits, rr, cc, tx, ty)
+            ):
                 px, py = _mean_hit(sum_x, sum_y, hits, rr, cc)
                 dx = px - mx
                 dy = py - my

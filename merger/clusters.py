@@ -3,7 +3,7 @@ the lowest robot in it); each cluster fuses its own map. Clusters are aligned pa
 maps grow, and a match is committed only through a gate and after consistent estimates. A
 merge whose maps come to disagree as they grow (repeated rooms fit one room off while the
 maps are small) is undone: its robots leave as the cluster they joined as, and that relative
-pose is never accepted again for them. So is one the robots' sightings of each other refute
+pose is never accepted again for them. So is one that the robots' sightings of each other refute
 (merger.sightings: a map placed some rooms along puts a robot where its teammates, looking
 there, saw nothing), and such a match is not accepted in the first place.
 
@@ -146,9 +146,9 @@ class MergeGraph:
             return
         T = match.T
         refused = "vetoed" if self._vetoed(a, b, T) else ""
-        if not refused and self._unseen(a.members, compose_all(T, b.members), layers).refutes(
-            c.sighting_refutations
-        ):
+        if not refused and self._sighting_evidence(
+            a.members, compose_all(T, b.members), layers
+        ).refutes(c.sighting_refutations):
             refused = "sightings"
         if refused:
             self.rejected += 1
@@ -229,14 +229,14 @@ class MergeGraph:
             if conflicts is not None and not _agrees(conflicts, self.config):
                 return UndoRecord(time_s, rec, conflicts)
             members = cl.members
-            seen = self._unseen(
+            seen = self._sighting_evidence(
                 {r: members[r] for r in side}, {r: members[r] for r in group}, layers
             )
             if seen.refutes(self.config.sighting_refutations):
                 return UndoRecord(time_s, rec, None, seen)
         return None
 
-    def _unseen(
+    def _sighting_evidence(
         self, a: dict[str, Pose2], b: dict[str, Pose2], layers: dict[str, Grid]
     ) -> Evidence:
         """The robots' sightings of each other, each robot of a against each of b and back,

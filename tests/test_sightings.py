@@ -73,7 +73,7 @@ def test_a_merge_the_sightings_refute_is_undone_and_the_clusters_restored():
     wrong_T = compose((3.0, 0.0, 0.0), true_T)
     _walk(graph.sightings, true_T, range(10))
     a, b = graph.cluster_of("r0"), graph.cluster_of("r1")
-    assert not graph._unseen(a.members, {"r1": true_T}, layers).refutes(3)
+    assert not graph._sighting_evidence(a.members, {"r1": true_T}, layers).refutes(3)
     graph._merge(10.0, a, b, wrong_T, 0.9, layers)
     assert len(graph.clusters) == 1
     undone = graph.check_merges(12.0, layers)
