@@ -96,8 +96,9 @@ class LocalSlam:
         # under the submaps since (no scans of it are left to place again).
         self.base: Grid | None = None
         self._odometry_unknown = False  # resumed without the odometry of its pose
-        # Where the last scans saw things the size of a teammate (own frame), by tick.
-        self._sightings: dict[int, tuple[tuple[float, float], ...]] = {}
+        # The last scans, their ranges for the pose estimate and the estimate they ended at, by
+        # tick: what sightings_at places teammates from (asked for at publish ticks only).
+        self._seen_from: dict[int, tuple[Scan, np.ndarray, Pose2]] = {}
 
     def resume(self, pose: Pose2, odometry: Pose2 | None, grid: Grid) -> None:
         """Take the robot up at pose in its own frame over grid, the map it resumes from;
@@ -191,28 +192,29 @@ class LocalSlam:
 
     def sightings_at(self, tick: int) -> tuple[tuple[float, float], ...]:
         """Where the scan of tick saw things the size of a teammate's body, in the own frame
-        at the estimate of that tick (none when it was not matched with the filter of
-        moving_width_m)."""
-        return self._sightings.get(tick, ())
-
-    def _keep_sightings(self, scan: Scan, ranges: np.ndarray) -> None:
-        """The body centres of the runs of returns _static_ranges left out, placed by the
-        estimate; the last two ticks' are kept (one may be done ahead)."""
+        at the estimate of that tick: the body centres of the runs of returns _static_ranges
+        left out (none when it did not filter them: moving_width_m 0, or the recent-scans
+        matcher)."""
+        if tick not in self._seen_from:
+            return ()
+        scan, ranges, (x, y, th) = self._seen_from[tick]
         out = np.isnan(ranges) & np.isfinite(scan.ranges_m)
         found: list[tuple[float, float]] = []
-        if out.any():
-            x, y, th = self._estimate()
-            edges = np.flatnonzero(np.diff(np.concatenate([[0], out.astype(np.int8), [0]])))
-            angles = scan.angles_rad()
-            for first, end in zip(edges[::2], edges[1::2], strict=True):
-                r, a = scan.ranges_m[first:end], angles[first:end] + th
-                px, py = float(np.mean(r * np.cos(a))), float(np.mean(r * np.sin(a)))
-                reach = math.hypot(px, py)
-                push = (reach + BODY_BEHIND_M) / reach if reach > 0 else 1.0
-                found.append((x + px * push, y + py * push))
-        self._sightings = {k: v for k, v in self._sightings.items() if k >= scan.tick - 1} | {
-            scan.tick: tuple(found[:MAX_SIGHTINGS])
-        }
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], out.astype(np.int8), [0]])))
+        angles = scan.angles_rad()
+        for first, end in zip(edges[::2], edges[1::2], strict=True):
+            r, a = scan.ranges_m[first:end], angles[first:end] + th
+            px, py = float(np.mean(r * np.cos(a))), float(np.mean(r * np.sin(a)))
+            reach = math.hypot(px, py)
+            push = (reach + BODY_BEHIND_M) / reach if reach > 0 else 1.0
+            found.append((x + px * push, y + py * push))
+        return tuple(found[:MAX_SIGHTINGS])
+
+    def _keep_sightings(self, scan: Scan, ranges: np.ndarray) -> None:
+        """Keep what sightings_at needs of the scan, for the last two ticks (one may be done
+        ahead)."""
+        kept = {k: v for k, v in self._seen_from.items() if k >= scan.tick - 1}
+        self._seen_from = kept | {scan.tick: (scan, ranges, self._estimate())}
 
     def _static_ranges(self, scan: Scan) -> np.ndarray:
         """The scan's ranges for the pose estimate: with the map matcher, the returns on

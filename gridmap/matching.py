@@ -613,21 +613,15 @@ def _views_agree(view_x, view_y, hits, r, c, tx, ty):
 @njit(cache=True, inline="always")
 def _faces(view_x, view_y, hits, r, c, nx, ny, tx, ty):
     """Whether the surface of cell (r, c), with unit normal (nx, ny), faces a sensor in
-    direction (tx, ty) from it: its hits' views agree (a cell hit from both faces of a thin
-    wall mixes two surfaces) and lie on the sensor's side of the surface. A slanted view is
+    direction (tx, ty) from it: its hits' views agree and lie on the sensor's side of the
+    surface, i.e. within 90 deg of that direction projected on the normal (a slanted view is
     on the same side as the normal though it may be more than 90 deg from another slanted
-    view of the same face. A cell on no line (normal (0, 0)) is fitted to by no point: it
-    faces every one. So do cells whose views are not kept or unknown (empty arrays, a zero
-    sum: a map taken over without its scans)."""
-    if view_x.shape[0] == 0 or (nx == 0.0 and ny == 0.0):
+    view of the same face). A cell on no line (normal (0, 0)) is fitted to by no point: it
+    faces every one."""
+    if nx == 0.0 and ny == 0.0:
         return True
-    vx = view_x[r, c]
-    vy = view_y[r, c]
-    if vx == 0.0 and vy == 0.0:
-        return True
-    if vx * vx + vy * vy < (VIEW_AGREEMENT * hits[r, c]) ** 2:
-        return False
-    return (nx * vx + ny * vy) * (nx * tx + ny * ty) > 0.0
+    across = nx * tx + ny * ty
+    return _views_agree(view_x, view_y, hits, r, c, across * nx, across * ny)
 
 
 @njit(cache=True)
