@@ -24,7 +24,7 @@ class MergerConfig:
     # A frontier no path reaches (a pocket behind furniture, past a gap narrower than a robot)
     # is offered to a robot with no other frontier left, at the cheapest place it can reach
     # that sees the frontier within this distance; 0 (the default): never. Off by default: on,
-    # the default 3-robot run ends explored at 387 s instead of 170 s, for the same coverage.
+    # runs end explored far later for about the same coverage (CHANGELOG.md has the figures).
     view_radius_m: float = 0.0
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
     goal_flip_limit: int = 3  # moved off a target this often: not sent back till its goal ends
