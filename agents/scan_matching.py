@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.matching import (
@@ -293,37 +294,61 @@ def small_foreground_returns(
     narrower one the beam beyond is unknown and the run is kept."""
     hit = _wall_returns(ranges_m, max_range_m)
     n = ranges_m.size
-    out = np.zeros(n, bool)
     if n < 2 or not hit.any():
-        return out
+        return np.zeros(n, bool)
     r = np.where(hit, ranges_m, np.inf)
     step = (angles_rad[-1] - angles_rad[0]) / (n - 1)
     wraps = n * abs(step) >= 2 * math.pi - 1e-6
+    return _small_foreground(r, np.asarray(angles_rad, np.float64), max_width_m, jump_m, wraps)
+
+
+def warm_matcher_kernels() -> None:
+    """Load this module's numba kernels (gridmap.warmup's rule: before a node reports ready)."""
+    angles = np.linspace(-math.pi, math.pi, 8, endpoint=False)
+    small_foreground_returns(np.full(8, 1.0), angles, 10.0, 0.5, 0.15)
+
+
+@njit(cache=True, inline="always")
+def _breaks(a: float, b: float, jump_m: float) -> bool:
+    """Whether neighbouring ranges a, b (inf: no return) belong to different runs."""
+    return not (math.isfinite(a) and math.isfinite(b)) or abs(a - b) > jump_m
+
+
+@njit(cache=True)
+def _small_foreground(r, angles_rad, max_width_m, jump_m, wraps):
+    """small_foreground_returns on ranges r with inf where a beam has no return. A wrapping
+    scan is walked from just after a break, so that no run crosses the array's end."""
+    n = r.size
+    out = np.zeros(n, np.bool_)
     shift = 0
-    if wraps:  # start at a break, so that no run crosses the array's end
-        after = np.roll(r, -1)
-        with np.errstate(invalid="ignore"):  # inf - inf: a break either way
-            breaks = ~(np.isfinite(r) & np.isfinite(after)) | (np.abs(r - after) > jump_m)
-        if not breaks.any():
+    if wraps:
+        shift = -1
+        for k in range(n):
+            if _breaks(r[k], r[(k + 1) % n], jump_m):
+                shift = k + 1
+                break
+        if shift < 0:
             return out
-        shift = int(np.argmax(breaks)) + 1
-        r, angles_rad = np.roll(r, -shift), np.roll(angles_rad, -shift)
-    edge = -np.inf  # the beam beyond a narrower scan's edge is unknown: never "far"
-    before = np.concatenate([[r[-1] if wraps else edge], r[:-1]])
-    after = np.concatenate([r[1:], [r[0] if wraps else edge]])
-    with np.errstate(invalid="ignore"):
-        ends = ~(np.isfinite(r) & np.isfinite(after)) | (np.abs(r - after) > jump_m)
-    ends[-1] = True
-    starts = np.concatenate([[True], ends[:-1]])
-    first, last = np.flatnonzero(starts), np.flatnonzero(ends)
-    with np.errstate(invalid="ignore"):
-        x, y = r * np.cos(angles_rad), r * np.sin(angles_rad)
-        width = np.hypot(x[first] - x[last], y[first] - y[last])
-        small = np.isfinite(r[first]) & (width <= max_width_m)
-        small &= (before[first] > r[first] + jump_m) & (after[last] > r[last] + jump_m)
-    run = np.cumsum(starts) - 1
-    out = small[run]
-    return np.roll(out, shift)
+    m = 0
+    while m < n:  # m: position in walking order, beam (m + shift) % n
+        first = m
+        while m < n - 1 and not _breaks(r[(m + shift) % n], r[(m + 1 + shift) % n], jump_m):
+            m += 1
+        last = m
+        m += 1
+        kf, kl = (first + shift) % n, (last + shift) % n
+        rf, rl = r[kf], r[kl]
+        if not math.isfinite(rf):
+            continue
+        edge = -np.inf  # the beam beyond a narrower scan's edge is unknown: never "far"
+        before = r[(first - 1 + shift) % n] if first > 0 or wraps else edge
+        after = r[(last + 1 + shift) % n] if last < n - 1 or wraps else edge
+        dx = rf * math.cos(angles_rad[kf]) - rl * math.cos(angles_rad[kl])
+        dy = rf * math.sin(angles_rad[kf]) - rl * math.sin(angles_rad[kl])
+        if math.hypot(dx, dy) <= max_width_m and before > rf + jump_m and after > rl + jump_m:
+            for q in range(first, last + 1):
+                out[(q + shift) % n] = True
+    return out
 
 
 def wall_hits(

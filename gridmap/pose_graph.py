@@ -13,6 +13,12 @@ import numpy as np
 from fleetmap.gridmap.transform import Pose2, wrap_angle
 
 
+def load_optimiser() -> None:
+    """Import gtsam now (a node that closes loops calls it before it reports ready: the import
+    takes a fraction of a second that would otherwise stall a tick of the run)."""
+    import gtsam  # noqa: F401
+
+
 def optimise_pose_graph(
     poses: list[Pose2],
     ei: np.ndarray,
@@ -31,7 +37,7 @@ def optimise_pose_graph(
     information names the (3, 3) information matrix of its error (x, y in z[e]'s frame, then
     the angle); an edge whose whitened error is beyond huber_sigmas counts linearly.
     """
-    import gtsam  # here: a node that never closes a loop does not load it
+    import gtsam  # here: a node that never closes a loop does not load it (load_optimiser)
 
     n = len(poses)
     if n < 2:

@@ -282,6 +282,56 @@ def test_returns_on_a_teammate_are_told_apart_from_the_walls():
     assert np.flatnonzero(moving).tolist() == [90, 91, 92]
 
 
+def _small_foreground_twin(ranges, angles, max_range_m, max_width_m, jump_m):
+    """small_foreground_returns in plain NumPy: rolled so that no run crosses the array's end,
+    runs cut where neighbours differ by more than jump_m, each judged by its ends."""
+    hit = np.isfinite(ranges) & (ranges > 0) & (ranges < max_range_m)
+    n = ranges.size
+    out = np.zeros(n, bool)
+    if n < 2 or not hit.any():
+        return out
+    r = np.where(hit, ranges, np.inf)
+    wraps = n * abs((angles[-1] - angles[0]) / (n - 1)) >= 2 * math.pi - 1e-6
+    shift = 0
+    with np.errstate(invalid="ignore"):
+        if wraps:
+            nxt = np.roll(r, -1)
+            breaks = ~(np.isfinite(r) & np.isfinite(nxt)) | (np.abs(r - nxt) > jump_m)
+            if not breaks.any():
+                return out
+            shift = int(np.argmax(breaks)) + 1
+            r, angles = np.roll(r, -shift), np.roll(angles, -shift)
+        before = np.concatenate([[r[-1] if wraps else -np.inf], r[:-1]])
+        after = np.concatenate([r[1:], [r[0] if wraps else -np.inf]])
+        ends = ~(np.isfinite(r) & np.isfinite(after)) | (np.abs(r - after) > jump_m)
+        ends[-1] = True
+        starts = np.concatenate([[True], ends[:-1]])
+        first, last = np.flatnonzero(starts), np.flatnonzero(ends)
+        x, y = r * np.cos(angles), r * np.sin(angles)
+        width = np.hypot(x[first] - x[last], y[first] - y[last])
+        small = np.isfinite(r[first]) & (width <= max_width_m)
+        small &= (before[first] > r[first] + jump_m) & (after[last] > r[last] + jump_m)
+    return np.roll(small[np.cumsum(starts) - 1], shift)
+
+
+def test_foreground_runs_kernel_agrees_with_its_numpy_twin():
+    rng = np.random.default_rng(5)
+    levels = np.array([0.0, 0.5, 0.55, 1.0, 2.0, 3.0, 10.0, np.inf, np.nan])
+    differing = with_runs = 0
+    for _ in range(2000):
+        n = int(rng.integers(1, 60))
+        wraps = rng.random() < 0.5
+        angles = (
+            np.linspace(-np.pi, np.pi, n, endpoint=False) if wraps else np.linspace(-1.5, 1.5, n)
+        )
+        ranges = rng.choice(levels, n) + rng.normal(0.0, 0.03, n) * (rng.random() < 0.5)
+        got = small_foreground_returns(ranges, angles, 10.0, 0.5, 0.15)
+        differing += not np.array_equal(
+            got, _small_foreground_twin(ranges, angles, 10.0, 0.5, 0.15)
+        )
+    assert differing == 0
+
+
 def _corridor_scan(pose, angles, rng, noise_m=0.01):
     """Ranges [m] from pose to the walls of a long corridor along x (y = 0.037 and 2.037 m):
     nothing in range ahead or behind, so only the walls' sides are seen."""
