@@ -27,12 +27,12 @@ from fleetmap.agents.scan_matching import (
     MatcherConfig,
     RecentScansMatcher,
     ScanMatcher,
-    small_foreground_returns,
 )
 from fleetmap.gridmap.cells import LOGODDS_MODEL, CellModel
 from fleetmap.gridmap.consistency import CycleNoise
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.scan_runs import small_foreground_returns
 from fleetmap.gridmap.submaps import finished, render
 from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angles
 from fleetmap.transport.messages import MAX_SIGHTINGS, Scan

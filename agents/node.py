@@ -14,7 +14,6 @@ import numpy as np
 
 from fleetmap.agents.agent import Agent
 from fleetmap.agents.config import AgentConfig
-from fleetmap.agents.scan_matching import warm_matcher_kernels
 from fleetmap.gridmap.cells import cell_model
 from fleetmap.gridmap.delta import CellPatch
 from fleetmap.gridmap.mapio import save_cells, write_ros_map
@@ -69,7 +68,6 @@ def run_agent(
     if robot_id not in run.robots:
         raise ValueError(f"robot {robot_id!r} is not one of the run's robots {run.robots}")
     warm_kernels()  # before it reports ready, not in its first ticks
-    warm_matcher_kernels()
     if config.closes_loops:
         load_optimiser()
     keys = Keys(run.run_id)

@@ -1,7 +1,10 @@
-"""Scan-to-map matching: a correlative search on a likelihood field in a small window around the
-odometry prediction, then Gauss-Newton refinement of the scan's points against the walls'
-lines (point to line, on where in its cell each wall hit fell), held towards the prediction as
-Cartographer's scan matcher is, so each robot's own map stays crisp despite odometry drift.
+"""Scan-to-map matching: Gauss-Newton from the odometry prediction on the scan's points against
+the walls' lines (point to line, on where in its cell each wall hit fell), held towards the
+prediction as Cartographer's scan matcher is, so each robot's own map stays crisp despite
+odometry drift. Odometry is off by millimetres per scan, well inside the fit's reach, so a
+correlative search on a likelihood field over a small window around the prediction runs only
+when that fit fails (leaves most points off the walls or ends outside the window); the fit
+then starts again from the best place it found.
 
 A point pairs only with walls seen from its side (each cell keeps the sum of its hits' views):
 the two faces of a 0.1 m wall lie within the pairing reach, and a robot going through a door,
@@ -14,9 +17,10 @@ motion filter, as Hector's map update thresholds and Cartographer's). Otherwise 
 still re-inserts the same view at its latest estimate, the next match follows what that shifted,
 and the estimate can walk off.
 
-The likelihood field of the coarse search is rebuilt every refresh_scans scans, or sooner once
-the robot is refresh_m from where it was built (it covers the sensor's reach plus refresh_m);
-the walls' lines of the refinement are rebuilt for every scan (new walls count at once)."""
+The likelihood field of the search, when it is needed, is rebuilt if it was built refresh_scans
+scans ago or refresh_m from where the robot is now (it covers the sensor's reach plus
+refresh_m); the walls' lines of the fit are taken fresh for every scan (new walls count at
+once)."""
 
 from __future__ import annotations
 
@@ -24,11 +28,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.matching import (
     NO_VIEWS,
+    NormalCache,
     PointsField,
     correlative_search,
     likelihood_field,
@@ -37,6 +41,7 @@ from fleetmap.gridmap.matching import (
     pose_prior,
 )
 from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.scan_runs import wall_returns
 from fleetmap.gridmap.transform import Pose2, apply, moved_apart, wrap_angle
 
 
@@ -86,6 +91,7 @@ class ScanMatcher:
         self.config = config
         self.resolution_m = resolution_m
         self.scans_seen = 0
+        self._normals = NormalCache()  # point_to_line's room, kept from scan to scan
         self._start_reference()
 
     def _start_reference(self) -> None:
@@ -169,7 +175,7 @@ class ScanMatcher:
         g = self.reference
         self._integrator.integrate(g, *pose, ranges_m, angles_rad, max_range_m, no_return_m)
         self._last_inserted = pose
-        hit = _wall_returns(ranges_m, max_range_m)
+        hit = wall_returns(ranges_m, max_range_m)
         a = pose[2] + angles_rad[hit]
         cos_a, sin_a = np.cos(a), np.sin(a)
         fx = (pose[0] + ranges_m[hit] * cos_a) / g.spec.resolution_m
@@ -188,54 +194,94 @@ class ScanMatcher:
         self, predicted: Pose2, ranges_m: np.ndarray, angles_rad: np.ndarray, max_range_m: float
     ) -> tuple[Pose2, bool]:
         """(pose, matched): the scan's pose matched against the reference map, or the
-        prediction when the map or the scan is too sparse to match against."""
+        prediction when the map or the scan is too sparse to match against or no fit holds.
+        The fit starts at the prediction; only when it fails is the window searched first
+        (correlative_search), and the fit started again from the best place found."""
         c = self.config
         self.scans_seen += 1
-        idx = np.flatnonzero(_wall_returns(ranges_m, max_range_m))[:: c.beam_stride]
+        idx = np.flatnonzero(wall_returns(ranges_m, max_range_m))[:: c.beam_stride]
         if idx.size < c.min_points:
             return predicted, False
-        surface = self._surface_at(predicted, max_range_m)
-        if surface is None:
+        walls = self._wall_cells_at(predicted, max_range_m + c.window_m)
+        if walls is None:
             return predicted, False
-        res = self.reference.spec.resolution_m
+        cells, i0, j0 = walls
+        res = self.resolution_m
         px = (ranges_m[idx] * np.cos(angles_rad[idx])) / res
         py = (ranges_m[idx] * np.sin(angles_rad[idx])) / res
-        x0 = predicted[0] / res - surface.i0
-        y0 = predicted[1] / res - surface.j0
-        half = max(1, int(round(c.window_m / res)))
-        n_th = max(0, int(round(c.window_rad / c.step_rad)))
-        x, y, th, _ = correlative_search(
-            surface.field, px, py, x0, y0, predicted[2], half, n_th, c.step_rad, surface.field_max
-        )
-        # Refine in the window of the walls' lines, then come back to the field's.
-        cells, li0, lj0 = self._wall_cells_at(predicted, max_range_m + c.window_m)
-        sx, sy = surface.i0 - li0, surface.j0 - lj0
-        prior = pose_prior(
-            x0 + sx, y0 + sy, predicted[2], (c.translation_weight * res) ** 2, c.rotation_weight**2
-        )
+        start = (predicted[0] / res - i0, predicted[1] / res - j0, predicted[2])
+        fitted = self._fit(cells, px, py, start, start)
+        if fitted is None:
+            searched = self._search(predicted, px, py, max_range_m, i0, j0)
+            if searched is not None:
+                fitted = self._fit(cells, px, py, searched, start)
+        if fitted is None:
+            return predicted, False
+        x, y, th = fitted
+        return ((x + i0) * res, (y + j0) * res, wrap_angle(th)), True
+
+    def _fit(
+        self,
+        cells: tuple[np.ndarray, ...],
+        px: np.ndarray,
+        py: np.ndarray,
+        start: Pose2,
+        predicted: Pose2,
+    ) -> Pose2 | None:
+        """point_to_line from start (cell units of the walls' window) held towards predicted;
+        None when it ends more than twice the search window from the prediction or leaves
+        most points off the walls (no evidence: the odometry is kept)."""
+        c = self.config
+        res = self.resolution_m
+        prior = pose_prior(*predicted, (c.translation_weight * res) ** 2, c.rotation_weight**2)
         x, y, th, paired = point_to_line(
             *cells,
             px,
             py,
-            x + sx,
-            y + sy,
-            th,
+            *start,
             c.refine_iterations,
             c.max_gap_cells,
             (res / c.point_sigma_m) ** 2,
             prior,
+            self._normals.take(cells[0].shape),
         )
-        x, y = x - sx, y - sy
+        half = self._half_window_cells()
         if (
-            abs(x - x0) > 2 * half
-            or abs(y - y0) > 2 * half
+            abs(x - predicted[0]) > 2 * half
+            or abs(y - predicted[1]) > 2 * half
             or abs(wrap_angle(th - predicted[2])) > 2 * c.window_rad
+            or paired < c.min_fit * px.size
         ):
-            return predicted, False
-        # A match that leaves most points off the walls is no evidence: keep the odometry.
-        if paired < c.min_fit * px.size:
-            return predicted, False
-        return ((x + surface.i0) * res, (y + surface.j0) * res, wrap_angle(th)), True
+            return None
+        return x, y, th
+
+    def _half_window_cells(self) -> int:
+        return max(1, int(round(self.config.window_m / self.resolution_m)))
+
+    def _search(
+        self, predicted: Pose2, px: np.ndarray, py: np.ndarray, max_range_m: float, i0: int, j0: int
+    ) -> Pose2 | None:
+        """The best pose of the scan's points on the likelihood field within the search window
+        around predicted, in cell units of the walls' window at lattice cell (i0, j0)."""
+        c = self.config
+        surface = self._surface_at(predicted, max_range_m)
+        if surface is None:
+            return None
+        res = self.resolution_m
+        n_th = max(0, int(round(c.window_rad / c.step_rad)))
+        x, y, th, _ = correlative_search(
+            surface.field,
+            px,
+            py,
+            predicted[0] / res - surface.i0,
+            predicted[1] / res - surface.j0,
+            predicted[2],
+            self._half_window_cells(),
+            n_th,
+            c.step_rad,
+            surface.field_max,
+        )
+        return x + surface.i0 - i0, y + surface.j0 - j0, th
 
     def _surface_at(self, pose: Pose2, max_range_m: float) -> _Surface | None:
         """The cached surface if it is fresh and covers the scan at pose, else a new one
@@ -263,92 +309,21 @@ class ScanMatcher:
 
     def _wall_cells_at(
         self, pose: Pose2, reach_m: float
-    ) -> tuple[tuple[np.ndarray, ...], int, int]:
+    ) -> tuple[tuple[np.ndarray, ...], int, int] | None:
         """What point_to_line fits to within reach_m of pose: the window's occupied cells, its
         sums of hit positions, counts and sums of views, with the lattice cell of its cell
-        (0, 0)."""
+        (0, 0); None while it holds fewer than min_occupied_cells walls to match against."""
         g = self.reference
-        occupied, i0, j0, window = occupied_window(g, pose[0], pose[1], reach_m)
+        found = occupied_window(g, pose[0], pose[1], reach_m)
+        if found is None:
+            return None
+        occupied, i0, j0, window = found
+        if np.count_nonzero(occupied) < self.config.min_occupied_cells:
+            return None
         cells = (occupied, *(g[name][window] for name in ("sum_x", "sum_y", "hits")))
         if self.config.sided_walls:
             return (*cells, g["view_x"][window], g["view_y"][window]), i0, j0
         return (*cells, NO_VIEWS, NO_VIEWS), i0, j0
-
-
-def _wall_returns(ranges_m: np.ndarray, max_range_m: float) -> np.ndarray:
-    """The beams that hit something: finite, positive and short of max_range_m."""
-    return np.isfinite(ranges_m) & (ranges_m > 0) & (ranges_m < max_range_m)
-
-
-def small_foreground_returns(
-    ranges_m: np.ndarray,
-    angles_rad: np.ndarray,
-    max_range_m: float,
-    max_width_m: float,
-    jump_m: float,
-) -> np.ndarray:
-    """The beams of every run of consecutive returns at most max_width_m [m] from its first
-    point to its last that is more than jump_m [m] nearer than the beam on either side of it
-    (a beam with no return counts as far). Runs break where neighbouring returns differ by
-    more than jump_m. A scan that spans the full circle wraps around; at the edge of a
-    narrower one the beam beyond is unknown and the run is kept."""
-    hit = _wall_returns(ranges_m, max_range_m)
-    n = ranges_m.size
-    if n < 2 or not hit.any():
-        return np.zeros(n, bool)
-    r = np.where(hit, ranges_m, np.inf)
-    step = (angles_rad[-1] - angles_rad[0]) / (n - 1)
-    wraps = n * abs(step) >= 2 * math.pi - 1e-6
-    return _small_foreground(r, np.asarray(angles_rad, np.float64), max_width_m, jump_m, wraps)
-
-
-def warm_matcher_kernels() -> None:
-    """Load this module's numba kernels (gridmap.warmup's rule: before a node reports ready)."""
-    angles = np.linspace(-math.pi, math.pi, 8, endpoint=False)
-    small_foreground_returns(np.full(8, 1.0), angles, 10.0, 0.5, 0.15)
-
-
-@njit(cache=True, inline="always")
-def _breaks(a: float, b: float, jump_m: float) -> bool:
-    """Whether neighbouring ranges a, b (inf: no return) belong to different runs."""
-    return not (math.isfinite(a) and math.isfinite(b)) or abs(a - b) > jump_m
-
-
-@njit(cache=True)
-def _small_foreground(r, angles_rad, max_width_m, jump_m, wraps):
-    """small_foreground_returns on ranges r with inf where a beam has no return. A wrapping
-    scan is walked from just after a break, so that no run crosses the array's end."""
-    n = r.size
-    out = np.zeros(n, np.bool_)
-    shift = 0
-    if wraps:
-        shift = -1
-        for k in range(n):
-            if _breaks(r[k], r[(k + 1) % n], jump_m):
-                shift = k + 1
-                break
-        if shift < 0:
-            return out
-    m = 0
-    while m < n:  # m: position in walking order, beam (m + shift) % n
-        first = m
-        while m < n - 1 and not _breaks(r[(m + shift) % n], r[(m + 1 + shift) % n], jump_m):
-            m += 1
-        last = m
-        m += 1
-        kf, kl = (first + shift) % n, (last + shift) % n
-        rf, rl = r[kf], r[kl]
-        if not math.isfinite(rf):
-            continue
-        edge = -np.inf  # the beam beyond a narrower scan's edge is unknown: never "far"
-        before = r[(first - 1 + shift) % n] if first > 0 or wraps else edge
-        after = r[(last + 1 + shift) % n] if last < n - 1 or wraps else edge
-        dx = rf * math.cos(angles_rad[kf]) - rl * math.cos(angles_rad[kl])
-        dy = rf * math.sin(angles_rad[kf]) - rl * math.sin(angles_rad[kl])
-        if math.hypot(dx, dy) <= max_width_m and before > rf + jump_m and after > rl + jump_m:
-            for q in range(first, last + 1):
-                out[(q + shift) % n] = True
-    return out
 
 
 def wall_hits(
@@ -356,7 +331,7 @@ def wall_hits(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Where the beams that hit something (short of max_range_m) hit, in the scan's frame
     (x, y [m])."""
-    ok = _wall_returns(ranges_m, max_range_m)
+    ok = wall_returns(ranges_m, max_range_m)
     return ranges_m[ok] * np.cos(angles_rad[ok]), ranges_m[ok] * np.sin(angles_rad[ok])
 
 

@@ -63,8 +63,10 @@ def _placed(px, py, x, y, c, s):
 @njit(cache=True, inline="always")
 def _placement_gradient(gx, gy, px, py, c, s):
     """The gradient over the pose (x, y, angle) of a function of point (px, py) placed at the
-    pose (angle with cosine c and sine s), given its gradient (gx, gy) at the placed point."""
-    return np.array((gx, gy, gx * (-s * px - c * py) + gy * (c * px - s * py)))
+    pose (angle with cosine c and sine s), given its gradient (gx, gy) at the placed point. A
+    tuple, not an array: it is taken for every point of every iteration, and numba would
+    allocate each array on the heap."""
+    return (gx, gy, gx * (-s * px - c * py) + gy * (c * px - s * py))
 
 
 @njit(cache=True, inline="always")
@@ -529,6 +531,7 @@ class PointsField:
             max_gap_cells,
             (res / point_sigma_m) ** 2,
             prior,
+            NormalCache().take(self.occupied.shape),
         )
         return (
             (x + self.i0) * res,
@@ -583,6 +586,10 @@ def smooth_occupancy(occupied: np.ndarray, sigma_cells: float) -> np.ndarray:
 # wall's thickness. So each cell also keeps the sum of its hits' views (unit vectors from the
 # hit towards the sensor), and a point pairs only with cells seen from its side.
 VIEW_AGREEMENT = 0.3  # |mean view| below this: hits from both sides, no single surface
+# point_to_line keeps each point's wall until the pose may have moved a point this far
+# [cells] since they were paired: the last iterations' steps are far below a cell, and pairing
+# (a search of the cells around every point) is most of an iteration's work.
+PAIRS_HELD_CELLS = 0.05
 NO_VIEWS = np.zeros((0, 0), np.float32)  # views not kept: every cell pairs with every point
 
 
@@ -703,20 +710,39 @@ def pose_prior(x: float, y: float, th: float, cells_weight: float, rad_weight: f
 
 @njit(cache=True, inline="always")
 def _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, r, c):
-    """_cell_normal of cell (r, c), worked out once per cache normals (normal_x, normal_y,
-    have_normal: (H, W) arrays): most of a window is never near a scan point."""
-    normal_x, normal_y, have_normal = normals
-    if not have_normal[r, c]:
+    """_cell_normal of cell (r, c), worked out once per call into normals (NormalCache.take):
+    most of a window is never near a scan point."""
+    normal_x, normal_y, stamp, call = normals
+    if stamp[r, c] != call:
         normal_x[r, c], normal_y[r, c] = _cell_normal(
             occupied, sum_x, sum_y, hits, view_x, view_y, r, c
         )
-        have_normal[r, c] = 1
+        stamp[r, c] = call
     return normal_x[r, c], normal_y[r, c]
 
 
-@njit(cache=True)
-def _empty_normals(shape):
-    return np.empty(shape), np.empty(shape), np.zeros(shape, dtype=np.uint8)
+class NormalCache:
+    """Room for the cell normals point_to_line works out, kept from call to call. A caller
+    that fits every scan keeps one: fresh window-sized arrays for each call cost more in page
+    faults (about 0.5 ms on a 414 x 414 window) than the whole fit after its first pairing."""
+
+    def __init__(self) -> None:
+        self._normal_x = np.zeros((0, 0))
+        self._normal_y = np.zeros((0, 0))
+        self._stamp = np.zeros((0, 0), np.int64)
+        self._call = 0
+
+    def take(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """Room for one call on a window of shape: (normal_x, normal_y, stamp, the call's
+        number); a cell's normal is worked out in this call where stamp holds the number."""
+        h, w = shape
+        if h > self._stamp.shape[0] or w > self._stamp.shape[1]:
+            size = (max(h, self._stamp.shape[0]), max(w, self._stamp.shape[1]))
+            self._normal_x, self._normal_y = np.empty(size), np.empty(size)
+            self._stamp = np.zeros(size, np.int64)
+            self._call = 0
+        self._call += 1
+        return self._normal_x[:h, :w], self._normal_y[:h, :w], self._stamp[:h, :w], self._call
 
 
 @njit(cache=True, inline="always")
@@ -751,6 +777,27 @@ def _nearest_hit(occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, 
     return qr, qc, qx, qy
 
 
+@njit(cache=True, inline="always")
+def _pair(occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap, out):
+    """Pair point (wx, wy), seen from (sx, sy), with its wall (_nearest_hit): out takes the
+    wall's mean hit (x, y) and unit normal (x, y). Returns 0 when no occupied cell faces it
+    within max_gap, 1 when the nearest lies on no line (corners, clutter: not fitted), 2 when
+    paired."""
+    qr, qc, qx, qy = _nearest_hit(
+        occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap
+    )
+    if qr < 0:
+        return 0
+    nx, ny = _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, qr, qc)
+    if nx == 0.0 and ny == 0.0:
+        return 1
+    out[0] = qx
+    out[1] = qy
+    out[2] = nx
+    out[3] = ny
+    return 2
+
+
 @njit(cache=True)
 def line_information(occupied, sum_x, sum_y, hits, view_x, view_y, px, py, x, y, th, max_gap):
     """The (3, 3) sum over the points paired at pose (x, y, th) of J J^T, J the gradient of
@@ -760,7 +807,12 @@ def line_information(occupied, sum_x, sum_y, hits, view_x, view_y, px, py, x, y,
     H = np.zeros((3, 3))
     c = math.cos(th)
     s = math.sin(th)
-    normals = _empty_normals(occupied.shape)
+    normals = (
+        np.empty(occupied.shape),
+        np.empty(occupied.shape),
+        np.zeros(occupied.shape, np.int64),
+        1,
+    )
     for k in range(px.shape[0]):
         wx, wy = _placed(px[k], py[k], x, y, c, s)
         qr, qc, qx, qy = _nearest_hit(
@@ -795,40 +847,65 @@ def point_to_line(
     max_gap,
     point_weight,
     prior,
+    normals,
 ):
     """Gauss-Newton on sum point_weight * (n . (T p - q))^2 + the prior's pull (pose_prior:
     prior[3] x squared cell offset + prior[4] x squared angle offset from its pose): each scan
     point p, placed at pose (x, y, th), is paired with the nearest mean hit q of an occupied
     cell (wall_lines) within max_gap cells whose surface faces the sensor (_faces), and
     measured along that cell's normal n; points
-    with no such cell, or whose cell lies on no line (corners, clutter), are left out. Pairs
-    are found again every iteration. A cell's normal is worked out when a point is first
-    paired with it (most of the window is never near a point). Returns the pose and the
-    number of points within max_gap of an occupied cell at the last iteration.
+    with no such cell, or whose cell lies on no line (corners, clutter), are left out. A
+    cell's normal is worked out when a point is first
+    paired with it (most of the window is never near a point), into normals
+    (NormalCache.take of the window's shape). Pairs are found again at each iteration
+    unless no point can have moved PAIRS_HELD_CELLS since the last pairing. Returns the pose
+    and the number of points within max_gap of an occupied cell at the last pairing.
 
     occupied, sum_x, sum_y, hits, view_x, view_y : the window of cells, as wall_lines takes
     them; px, py : the scan's points in its own frame, the sensor at (0, 0).
     """
-    normals = _empty_normals(occupied.shape)
+    n = px.shape[0]
+    pairs = np.zeros((n, 4))  # each point's wall: mean hit (x, y) and unit normal (x, y)
+    paired = np.zeros(n, np.bool_)
+    reach = 0.0  # the farthest point from the sensor [cells]
+    for k in range(n):
+        reach = max(reach, math.hypot(px[k], py[k]))
+    held_x = held_y = held_th = np.nan  # the pose the pairs were found at
     near = 0
     for _ in range(iterations):
         H = np.zeros((3, 3))
         b = np.zeros(3)
         c = math.cos(th)
         s = math.sin(th)
+        moved = abs(x - held_x) + abs(y - held_y) + abs(th - held_th) * reach
+        again = not (moved <= PAIRS_HELD_CELLS)
+        if again:
+            held_x, held_y, held_th = x, y, th
+            near = 0
         used = 0
-        near = 0
-        for k in range(px.shape[0]):
+        for k in range(n):
             wx, wy = _placed(px[k], py[k], x, y, c, s)
-            qr, qc, qx, qy = _nearest_hit(
-                occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, x, y, max_gap
-            )
-            if qr < 0:
+            if again:
+                found = _pair(
+                    occupied,
+                    sum_x,
+                    sum_y,
+                    hits,
+                    view_x,
+                    view_y,
+                    normals,
+                    wx,
+                    wy,
+                    x,
+                    y,
+                    max_gap,
+                    pairs[k],
+                )
+                near += int(found > 0)
+                paired[k] = found == 2
+            if not paired[k]:
                 continue
-            near += 1
-            nx, ny = _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, qr, qc)
-            if nx == 0.0 and ny == 0.0:
-                continue
+            qx, qy, nx, ny = pairs[k, 0], pairs[k, 1], pairs[k, 2], pairs[k, 3]
             e = nx * (wx - qx) + ny * (wy - qy)
             J = _placement_gradient(nx, ny, px[k], py[k], c, s)
             for i in range(3):

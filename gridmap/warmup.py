@@ -16,6 +16,7 @@ from fleetmap.gridmap.matching import (
     BLOCK_REACH,
     NO_VIEWS,
     SUBBLOCK_REACH,
+    NormalCache,
     correlative_search,
     gauss_newton,
     line_information,
@@ -32,6 +33,7 @@ from fleetmap.gridmap.paths import (
     traversal_costs,
 )
 from fleetmap.gridmap.raycast import ScanIntegrator, first_occupied_m
+from fleetmap.gridmap.scan_runs import small_foreground_returns
 from fleetmap.gridmap.warp import warp_box
 
 
@@ -41,6 +43,7 @@ def warm_kernels() -> None:
     angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
     ScanIntegrator().integrate(grid, 0.0, 0.0, 0.0, np.full(8, 0.5), angles, 1.0)
     first_occupied_m(np.zeros((4, 4), bool), 0, 0, 0.05, 0.1, 0.1, angles, 1.0)
+    small_foreground_returns(np.full(8, 0.5), angles, 1.0, 0.5, 0.15)
     patch = extract_dirty(grid, 1000)
     layer = layer_grid(spec)
     if patch is not None:
@@ -93,6 +96,7 @@ def warm_kernels() -> None:
         2.0,
         1.0,
         pose_prior(4.0, 4.0, 0.0, 1.0, 0.0),
+        NormalCache().take((6, 6)),
     )
     # ... and a loop closer's submaps (PointsField.refine and .information): whole arrays.
     point_to_line(
@@ -111,6 +115,7 @@ def warm_kernels() -> None:
         2.0,
         1.0,
         pose_prior(4.0, 4.0, 0.0, 1.0, 0.0),
+        NormalCache().take((8, 8)),
     )
     line_information(occupied, sums, sums, hits, NO_VIEWS, NO_VIEWS, pts, pts, 4.0, 4.0, 0.0, 2.0)
     # Maxima of window_maxima's shape and type, not from it: it imports scipy.ndimage, which

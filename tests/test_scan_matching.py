@@ -12,10 +12,10 @@ from fleetmap.agents.scan_matching import (
     MatcherConfig,
     RecentScansMatcher,
     ScanMatcher,
-    small_foreground_returns,
 )
 from fleetmap.gridmap.cells import LOGODDS_MODEL
-from fleetmap.gridmap.matching import VIEW_AGREEMENT, solve3
+from fleetmap.gridmap.matching import PAIRS_HELD_CELLS, VIEW_AGREEMENT, solve3
+from fleetmap.gridmap.scan_runs import small_foreground_returns
 from fleetmap.gridmap.transform import compose, invert, wrap_angle
 from fleetmap.sim.carmen import flaser_angles, read_carmen
 from fleetmap.sim.log_player import LogPlayer, carmen_laser_log
@@ -151,32 +151,45 @@ def _faces_twin(cells, lines, r, c, toward):
 
 def _point_to_line_twin(lines, cells, px, py, x, y, th, iterations, max_gap, weight, prior):
     """point_to_line on the whole window's lines (wall_lines), in plain Python; cells: its
-    window (occupied, sums of hit positions, counts, sums of views)."""
+    window (occupied, sums of hit positions, counts, sums of views). Pairs are kept while no
+    point can have moved PAIRS_HELD_CELLS since they were found."""
     point_x, point_y, normal_x, normal_y = lines
     occupied, _, _, hits, view_x, view_y = cells
     h, w = occupied.shape
     reach = math.ceil(max_gap)
-    near = 0
+    farthest = max(math.hypot(a, b) for a, b in zip(px, py, strict=True))
+    held, pairs, near = None, [None] * px.size, 0
     for _ in range(iterations):
         H, b = np.zeros((3, 3)), np.zeros(3)
         c, s = math.cos(th), math.sin(th)
-        used = near = 0
+        again = held is None or not (
+            abs(x - held[0]) + abs(y - held[1]) + abs(th - held[2]) * farthest <= PAIRS_HELD_CELLS
+        )
+        if again:
+            held, near = (x, y, th), 0
+        used = 0
         for k in range(px.size):
             wx, wy = x + c * px[k] - s * py[k], y + s * px[k] + c * py[k]
-            r0, c0 = math.floor(wy), math.floor(wx)
-            best, q = max_gap * max_gap, None
-            for rr in range(max(r0 - reach, 0), min(r0 + reach + 1, h)):
-                for cc in range(max(c0 - reach, 0), min(c0 + reach + 1, w)):
-                    d2 = (wx - point_x[rr, cc]) ** 2 + (wy - point_y[rr, cc]) ** 2
-                    toward = np.array((x - wx, y - wy))
-                    if occupied[rr, cc] and d2 < best and _faces_twin(cells, lines, rr, cc, toward):
-                        best, q = d2, (rr, cc)
+            if again:
+                r0, c0 = math.floor(wy), math.floor(wx)
+                best, q = max_gap * max_gap, None
+                for rr in range(max(r0 - reach, 0), min(r0 + reach + 1, h)):
+                    for cc in range(max(c0 - reach, 0), min(c0 + reach + 1, w)):
+                        d2 = (wx - point_x[rr, cc]) ** 2 + (wy - point_y[rr, cc]) ** 2
+                        toward = np.array((x - wx, y - wy))
+                        if (
+                            occupied[rr, cc]
+                            and d2 < best
+                            and _faces_twin(cells, lines, rr, cc, toward)
+                        ):
+                            best, q = d2, (rr, cc)
+                near += q is not None
+                on_line = q is not None and (normal_x[q] != 0.0 or normal_y[q] != 0.0)
+                pairs[k] = q if on_line else None
+            q = pairs[k]
             if q is None:
                 continue
-            near += 1
             nx, ny = normal_x[q], normal_y[q]
-            if nx == 0.0 and ny == 0.0:
-                continue
             e = nx * (wx - point_x[q]) + ny * (wy - point_y[q])
             J = np.array((nx, ny, nx * (-s * px[k] - c * py[k]) + ny * (c * px[k] - s * py[k])))
             for i in range(3):
@@ -201,9 +214,10 @@ def _point_to_line_twin(lines, cells, px, py, x, y, th, iterations, max_gap, wei
 
 
 def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(intel):
-    """The refinement computes a cell's line only when a scan point comes near it; on the Intel
-    map it gives the pose, to the bit, of the same fit to every line of the window."""
-    from fleetmap.gridmap.matching import point_to_line, pose_prior, wall_lines
+    """The refinement computes a cell's line only when a scan point comes near it, into room
+    kept from call to call; on the Intel map it gives the pose, to the bit, of the same fit to
+    every line of the window."""
+    from fleetmap.gridmap.matching import NormalCache, point_to_line, pose_prior, wall_lines
 
     matcher = ScanMatcher()
     origin = invert(intel.scans[0].pose)
@@ -212,6 +226,7 @@ def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(in
     rng = np.random.default_rng(1)
     res = matcher.resolution_m
     checked = 0
+    room = NormalCache()  # one for every call, as the scan matcher keeps: nothing carries over
     for s in intel.scans[40:50]:
         truth = compose(origin, s.pose)
         cells, i0, j0 = matcher._wall_cells_at(truth, CAP_M + 0.2)
@@ -222,7 +237,9 @@ def test_point_to_line_working_out_lines_where_needed_equals_the_whole_window(in
         y = truth[1] / res - j0 + rng.uniform(-2, 2)
         th = truth[2] + rng.uniform(-0.03, 0.03)
         prior = pose_prior(x, y, th, 0.25, 0.0)
-        lazy = point_to_line(*cells, px, py, x, y, th, 10, 2.0, 4.0, prior)
+        lazy = point_to_line(
+            *cells, px, py, x, y, th, 10, 2.0, 4.0, prior, room.take(cells[0].shape)
+        )
         twin = _point_to_line_twin(wall_lines(*cells), cells, px, py, x, y, th, 10, 2.0, 4.0, prior)
         assert lazy == twin
         checked += int(lazy[3] > 0.5 * px.size)  # most points paired: a real fit
@@ -329,7 +346,9 @@ def test_foreground_runs_kernel_agrees_with_its_numpy_twin():
         differing += not np.array_equal(
             got, _small_foreground_twin(ranges, angles, 10.0, 0.5, 0.15)
         )
+        with_runs += got.any()
     assert differing == 0
+    assert with_runs > 500  # the cases hold runs to find, not only empty answers
 
 
 def _corridor_scan(pose, angles, rng, noise_m=0.01):
