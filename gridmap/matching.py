@@ -746,45 +746,66 @@ class NormalCache:
 
 
 @njit(cache=True, inline="always")
-def _nearest_hit(occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap):
+def _nearest_hit(
+    occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap, room
+):
     """(row, col, x, y) of the occupied cell facing the sensor at (sx, sy) whose mean hit is
-    nearest to point (wx, wy) within max_gap cells, row -1 when there is none."""
+    nearest to point (wx, wy) within max_gap cells (of equally near ones the first in row
+    order), row -1 when there is none. room: (_candidate_room) scratch for the cells within
+    max_gap, tried nearest first, so only those tried need their normals."""
     h, w = occupied.shape
     reach = int(math.ceil(max_gap))
     cc0 = int(math.floor(wx))
     rr0 = int(math.floor(wy))
-    tx = sx - wx
-    ty = sy - wy
     best = max_gap * max_gap
-    qr = -1
-    qc = -1
-    qx = qy = 0.0
+    m = 0
     for rr in range(max(rr0 - reach, 0), min(rr0 + reach + 1, h)):
         for cc in range(max(cc0 - reach, 0), min(cc0 + reach + 1, w)):
             if not occupied[rr, cc]:
                 continue
             mx, my = _mean_hit(sum_x, sum_y, hits, rr, cc)
             d2 = (wx - mx) ** 2 + (wy - my) ** 2
-            if d2 >= best:
-                continue
-            nx, ny = _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, rr, cc)
-            if _faces(view_x, view_y, hits, rr, cc, nx, ny, tx, ty):
-                best = d2
-                qr = rr
-                qc = cc
-                qx = mx
-                qy = my
-    return qr, qc, qx, qy
+            if d2 < best:
+                room[m, 0] = d2
+                room[m, 1] = rr
+                room[m, 2] = cc
+                room[m, 3] = mx
+                room[m, 4] = my
+                m += 1
+    while m > 0:
+        k = 0
+        for j in range(1, m):
+            if room[j, 0] < room[k, 0]:
+                k = j
+        rr = int(room[k, 1])
+        cc = int(room[k, 2])
+        nx, ny = _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, rr, cc)
+        if _faces(view_x, view_y, hits, rr, cc, nx, ny, sx - wx, sy - wy):
+            return rr, cc, room[k, 3], room[k, 4]
+        for j in range(k, m - 1):  # keep the others in row order
+            for f in range(5):
+                room[j, f] = room[j + 1, f]
+        m -= 1
+    return -1, -1, 0.0, 0.0
 
 
 @njit(cache=True, inline="always")
-def _pair(occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap, out):
+def _candidate_room(max_gap):
+    """_nearest_hit's scratch: a row for each cell within max_gap of a point."""
+    side = 2 * int(math.ceil(max_gap)) + 1
+    return np.empty((side * side, 5))
+
+
+@njit(cache=True, inline="always")
+def _pair(
+    occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap, room, out
+):
     """Pair point (wx, wy), seen from (sx, sy), with its wall (_nearest_hit): out takes the
     wall's mean hit (x, y) and unit normal (x, y). Returns 0 when no occupied cell faces it
     within max_gap, 1 when the nearest lies on no line (corners, clutter: not fitted), 2 when
     paired."""
     qr, qc, qx, qy = _nearest_hit(
-        occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap
+        occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, sx, sy, max_gap, room
     )
     if qr < 0:
         return 0
@@ -813,10 +834,11 @@ def line_information(occupied, sum_x, sum_y, hits, view_x, view_y, px, py, x, y,
         np.zeros(occupied.shape, np.int64),
         1,
     )
+    room = _candidate_room(max_gap)
     for k in range(px.shape[0]):
         wx, wy = _placed(px[k], py[k], x, y, c, s)
         qr, qc, qx, qy = _nearest_hit(
-            occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, x, y, max_gap
+            occupied, sum_x, sum_y, hits, view_x, view_y, normals, wx, wy, x, y, max_gap, room
         )
         if qr < 0:
             continue
@@ -871,6 +893,7 @@ def point_to_line(
     for k in range(n):
         reach = max(reach, math.hypot(px[k], py[k]))
     held_x = held_y = held_th = np.nan  # the pose the pairs were found at
+    room = _candidate_room(max_gap)
     near = 0
     for _ in range(iterations):
         H = np.zeros((3, 3))
@@ -899,6 +922,7 @@ def point_to_line(
                     x,
                     y,
                     max_gap,
+                    room,
                     pairs[k],
                 )
                 near += int(found > 0)
