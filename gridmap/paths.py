@@ -53,33 +53,95 @@ def coarse_obstacle_distance_m(
     padded as coarsen_classes pads it) to the nearest occupied fine cell's centre, inf beyond
     max_m. Measured on the fine cells, so coarsening does not widen obstacles: a coarse cell
     holding one occupied corner is a whole cell wide, and a 0.6 m door between two walls
-    closed to a 0.4 m robot at 10 cm cells where it is open at 5 cm."""
+    closed to a 0.4 m robot at 10 cm cells where it is open at 5 cm.
+
+    Exact, as a distance transform separated by axes (Felzenszwalb & Huttenlocher): along
+    each fine column the squared distance from every coarse centre's row to the nearest
+    occupied cell, then along each coarse row the lower envelope of those parabolas at the
+    coarse centres' columns. Squared distances are sums of squared multiples of 1/2, exact in
+    floating point, so the result is the same float as a brute-force minimum."""
     H, W = -(-occupied.shape[0] // factor), -(-occupied.shape[1] // factor)
     out = np.full((H, W), np.inf)
-    rows, cols = np.nonzero(occupied)
-    if rows.size:
-        _stamp_coarse_distances(rows, cols, factor, res_m, max_m, out)
+    if occupied.any():
+        _coarse_distances(np.ascontiguousarray(occupied, np.bool_), factor, res_m, max_m, out)
     return out
 
 
 @njit(cache=True)
-def _stamp_coarse_distances(rows, cols, factor, res_m, max_m, out):
+def _coarse_distances(occupied, factor, res_m, max_m, out):
+    h, w = occupied.shape
     H, W = out.shape
-    reach = max_m / res_m  # in fine cells
     half = 0.5 * (factor - 1)  # a coarse centre's offset from its block's first fine centre
-    for k in range(rows.size):
-        r, c = rows[k], cols[k]
-        R0 = max(int(math.floor((r - reach - half) / factor)), 0)
-        R1 = min(int(math.floor((r + reach - half) / factor)) + 1, H - 1)
-        C0 = max(int(math.floor((c - reach - half) / factor)), 0)
-        C1 = min(int(math.floor((c + reach - half) / factor)) + 1, W - 1)
-        for R in range(R0, R1 + 1):
-            dr = R * factor + half - r
-            for C in range(C0, C1 + 1):
-                dc = C * factor + half - c
-                d = math.sqrt(dr * dr + dc * dc) * res_m
-                if d <= max_m and d < out[R, C]:
-                    out[R, C] = d
+    # Column distances that alone put a centre beyond max_m are left out (inf), with a margin
+    # of a cell for rounding: most columns lie far from any wall along most rows.
+    beyond = (max_m / res_m + 1.0) ** 2
+    # Pass 1: column[R, c] = squared distance from row R * factor + half to the nearest
+    # occupied cell of fine column c, inf if the column has none within reach.
+    column = np.full((H, w), np.inf)
+    last = np.full(w, -1, np.int64)  # the latest occupied row at or above, per column
+    r = 0
+    for R in range(H):
+        y = R * factor + half
+        while r < h and r <= y:
+            for c in range(w):
+                if occupied[r, c]:
+                    last[c] = r
+            r += 1
+        for c in range(w):
+            if last[c] >= 0 and (y - last[c]) ** 2 <= beyond:
+                column[R, c] = (y - last[c]) ** 2
+    last[:] = -1  # now the nearest occupied row at or below
+    r = h - 1
+    for R in range(H - 1, -1, -1):
+        y = R * factor + half
+        while r >= 0 and r >= y:
+            for c in range(w):
+                if occupied[r, c]:
+                    last[c] = r
+            r -= 1
+        for c in range(w):
+            if last[c] >= 0:
+                d = (last[c] - y) ** 2
+                if d < column[R, c] and d <= beyond:
+                    column[R, c] = d
+    # Pass 2, per coarse row: the lower envelope of the parabolas (x - c)^2 + column[R, c],
+    # taken at x = C * factor + half.
+    apex = np.empty(w, np.int64)
+    bound = np.empty(w + 1)
+    for R in range(H):
+        f = column[R]
+        k = -1
+        for q in range(w):
+            if f[q] == np.inf:
+                continue
+            if k < 0:
+                k = 0
+                apex[0] = q
+                bound[0] = -np.inf
+                bound[1] = np.inf
+                continue
+            while True:
+                p = apex[k]
+                s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+                if s <= bound[k]:
+                    k -= 1  # bound[0] is -inf, so k stays >= 0
+                else:
+                    break
+            k += 1
+            apex[k] = q
+            bound[k] = s
+            bound[k + 1] = np.inf
+        if k < 0:
+            continue
+        k = 0
+        for C in range(W):
+            x = C * factor + half
+            while bound[k + 1] < x:
+                k += 1
+            p = apex[k]
+            d = math.sqrt((x - p) ** 2 + f[p]) * res_m
+            if d <= max_m:
+                out[R, C] = d
 
 
 def traversal_costs(

@@ -202,13 +202,16 @@ def naive_coarse_distance(occupied, res_m, f):
 
 
 def test_coarse_obstacle_distance_matches_naive_twin():
-    occupied = np.random.default_rng(5).random((23, 30)) < 0.03
-    for f in (1, 2, 3):
-        got = coarse_obstacle_distance_m(occupied, 0.05, f, max_m=0.4)
-        want = naive_coarse_distance(occupied, 0.05, f)
-        want[want > 0.4] = np.inf
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-        assert np.isinf(got).sum() == np.isinf(want).sum()
+    rng = np.random.default_rng(5)
+    for density, max_m in ((0.03, 0.4), (0.01, 0.6), (0.3, 0.1), (0.002, 5.0)):
+        occupied = rng.random((23, 30)) < density
+        for f in (1, 2, 3):
+            got = coarse_obstacle_distance_m(occupied, 0.05, f, max_m=max_m)
+            want = naive_coarse_distance(occupied, 0.05, f)
+            want[want > max_m] = np.inf
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+            assert np.isinf(got).sum() == np.isinf(want).sum()
+            assert np.isfinite(got).any()
 
 
 def slanted_corridor(theta_rad, width_m, res_m=0.05, n=80):
