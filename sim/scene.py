@@ -211,14 +211,10 @@ class Scene:
         poses: list[tuple[float, float, float]], angles_rad: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Every robot's beams, robot by robot: (R*N, 2) centres [m] and unit directions."""
-        n = angles_rad.size
-        centre = np.concatenate([np.tile((x, y), (n, 1)) for x, y, _ in poses])
-        direction = np.concatenate(
-            [
-                np.stack([np.cos(yaw + angles_rad), np.sin(yaw + angles_rad)], axis=1)
-                for _, _, yaw in poses
-            ]
-        )
+        pose = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        centre = np.repeat(pose[:, :2], angles_rad.size, axis=0)
+        beam = (pose[:, 2:3] + angles_rad[None, :]).ravel()
+        direction = np.stack([np.cos(beam), np.sin(beam)], axis=1)
         return centre, direction
 
     def _fractions(
