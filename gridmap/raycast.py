@@ -213,6 +213,29 @@ class ScanIntegrator:
 
 
 @njit(cache=True)
+def disc_touches_occupied(occupied, i0, j0, resolution_m, x_m, y_m, radius_m):
+    """Whether a disc of radius_m [m] at (x, y) overlaps an occupied cell of a raster (array
+    cell (0, 0) = lattice cell (i0, j0)), each cell the square it covers; outside the raster
+    counts as occupied. Exact: a disc just touching a cell's edge is clear of it."""
+    h, w = occupied.shape
+    fx = x_m / resolution_m - i0
+    fy = y_m / resolution_m - j0
+    reach = radius_m / resolution_m
+    c0, c1 = int(math.floor(fx - reach)), int(math.floor(fx + reach))
+    r0, r1 = int(math.floor(fy - reach)), int(math.floor(fy + reach))
+    if r0 < 0 or c0 < 0 or r1 >= h or c1 >= w:
+        return True
+    for r in range(r0, r1 + 1):
+        dy = max(r - fy, fy - (r + 1), 0.0)
+        for c in range(c0, c1 + 1):
+            if occupied[r, c]:
+                dx = max(c - fx, fx - (c + 1), 0.0)
+                if dx * dx + dy * dy < reach * reach:
+                    return True
+    return False
+
+
+@njit(cache=True)
 def first_occupied_m(occupied, i0, j0, resolution_m, x_m, y_m, headings_rad, max_m):
     """Distance [m] from (x, y) along each world heading to where the ray enters its first
     occupied cell of a raster (array cell (0, 0) = lattice cell (i0, j0)), by exact cell

@@ -32,7 +32,7 @@ from fleetmap.gridmap.paths import (
     shortest_costs,
     traversal_costs,
 )
-from fleetmap.gridmap.raycast import ScanIntegrator, first_occupied_m
+from fleetmap.gridmap.raycast import ScanIntegrator, disc_touches_occupied, first_occupied_m
 from fleetmap.gridmap.scan_runs import small_foreground_returns
 from fleetmap.gridmap.warp import warp_box
 
@@ -43,6 +43,7 @@ def warm_kernels() -> None:
     angles = np.linspace(-np.pi, np.pi, 8, endpoint=False)
     ScanIntegrator().integrate(grid, 0.0, 0.0, 0.0, np.full(8, 0.5), angles, 1.0)
     first_occupied_m(np.zeros((4, 4), bool), 0, 0, 0.05, 0.1, 0.1, angles, 1.0)
+    disc_touches_occupied(np.zeros((4, 4), bool), 0, 0, 0.05, 0.1, 0.1, 0.05)
     small_foreground_returns(np.full(8, 0.5), angles, 1.0, 0.5, 0.15)
     patch = extract_dirty(grid, 1000)
     layer = layer_grid(spec)

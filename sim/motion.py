@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fleetmap.gridmap.raycast import disc_touches_occupied
 from fleetmap.gridmap.scoring import TruthRaster
 from fleetmap.gridmap.transform import Pose2, wrap_angle
 
@@ -48,15 +49,12 @@ class SweptDiscChecker:
         self.truth = truth
         self.radius = robot_radius_m
         self.step = step_m
-        self.clearance = truth.clearance_m()
 
     def disc_free(self, x: float, y: float, others: list[tuple[float, float]]) -> bool:
-        r, c = self.truth.cell_of(x, y)
-        h, w = self.clearance.shape
-        if not (0 <= r < h and 0 <= c < w):
-            return False
-        # The clearance is measured from the cell centre: allow for the offset inside the cell.
-        if self.clearance[r, c] - 0.71 * self.truth.resolution_m < self.radius:
+        """Whether the body at (x, y) overlaps no wall cell (each the square it covers: a
+        0.4 m body fits a 0.45 m gap) and no other robot's body."""
+        t = self.truth
+        if disc_touches_occupied(t.occupied, t.i0, t.j0, t.resolution_m, x, y, self.radius):
             return False
         return all(math.hypot(x - ox, y - oy) >= 2 * self.radius for ox, oy in others)
 

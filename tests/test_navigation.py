@@ -155,11 +155,11 @@ def _door_world(width_m: float) -> World:
 
 @pytest.mark.parametrize("offset_m", [0.13, 0.2])
 def test_a_robot_that_hits_a_tight_door_frame_backs_off_aligns_and_gets_through(offset_m):
-    """0.3 m before a 0.7 m door (0.3 m wider than the robot), offset_m off its axis: the robot
+    """0.3 m before a 0.6 m door (0.2 m wider than the robot), offset_m off its axis: the robot
     turns into the door and hits its frame. It used to back off 0.15 m and hit it again, till it
     gave up (the Stage hospital_section plan's 0.65 m doors held a 1-robot run for 200 s); it
     now backs off 0.4 m and turns in place until it faces the path, and gets through."""
-    sim = Simulation(_door_world(0.7), [(3.7, 2.0 + offset_m, 0.0)], EXACT_SIM, 0)
+    sim = Simulation(_door_world(0.6), [(3.7, 2.0 + offset_m, 0.0)], EXACT_SIM, 0)
     agent = Agent("r0", AgentConfig(scan_matching=False), TICK_S)
     _run([agent], sim, 10)
     agent.on_goal(_goal_in_own_frame(sim, 0, 1, (6.0, 2.0)))

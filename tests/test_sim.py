@@ -71,6 +71,41 @@ def test_a_fast_robot_never_passes_through_a_thin_wall():
     assert pose[0] > 2.5 - 0.2 - 0.08  # it got to the wall and stopped there
 
 
+def test_a_robot_fits_through_a_gap_wider_than_its_body_and_not_a_narrower_one():
+    """The body is checked against the wall cells' squares, not their centres' clearance: a
+    0.4 m robot drives through a 0.45 m gap (0.025 m each side) and stops at a 0.35 m one."""
+    for gap_cells, passes in ((9, True), (7, False)):
+        occ = np.zeros((60, 100), bool)
+        occ[:, 50] = True  # a wall at x = 2.5 m with a gap of gap_cells cells
+        occ[30 - gap_cells // 2 : 30 - gap_cells // 2 + gap_cells, 50] = False
+        occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+        checker = SweptDiscChecker(TruthRaster(occ, 0.05, 0, 0), 0.2)
+        centre_y = (30 - gap_cells // 2 + gap_cells / 2) * 0.05
+        pose = (1.5, centre_y, 0.0)
+        for _ in range(40):
+            pose, _ = checker.move(pose, 0.5, 0.0, 0.1, [])
+        assert (pose[0] > 3.0) == passes
+        if not passes:  # into the gap's mouth until the disc meets its corners
+            assert 2.5 - math.sqrt(0.2**2 - 0.175**2) - 0.03 < pose[0] < 2.404
+
+
+def test_the_body_check_is_the_disc_against_every_wall_square():
+    rng = np.random.default_rng(3)
+    occ = rng.random((40, 40)) < 0.01
+    truth = TruthRaster(occ, 0.05, 0, 0)
+    checker = SweptDiscChecker(truth, 0.2)
+    rows, cols = np.nonzero(occ)
+    differing = clear = 0
+    for x, y in rng.uniform(0.3, 1.7, (400, 2)):
+        dx = np.maximum(np.maximum(cols * 0.05 - x, x - (cols + 1) * 0.05), 0.0)
+        dy = np.maximum(np.maximum(rows * 0.05 - y, y - (rows + 1) * 0.05), 0.0)
+        want = bool((np.hypot(dx, dy) >= 0.2).all())
+        differing += checker.disc_free(x, y, []) != want
+        clear += want
+    assert differing == 0
+    assert 20 < clear < 380  # both answers were asked for
+
+
 def test_robots_block_each_other():
     occ = np.zeros((60, 100), bool)
     occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
