@@ -3,8 +3,8 @@ the walls' lines (point to line, on where in its cell each wall hit fell), held 
 prediction as Cartographer's scan matcher is, so each robot's own map stays crisp despite
 odometry drift. Odometry is off by millimetres per scan, well inside the fit's reach, so a
 correlative search on a likelihood field over a small window around the prediction runs only
-when that fit fails (leaves most points off the walls or ends outside the window); the fit
-then starts again from the best place it found.
+when that fit keeps less than fit_first_share of the points on walls or ends outside the
+window; the fit then starts again from the best place it found.
 
 A point pairs only with walls seen from its side (each cell keeps the sum of its hits' views):
 the two faces of a 0.1 m wall lie within the pairing reach, and a robot going through a door,
@@ -55,6 +55,10 @@ class MatcherConfig:
     min_points: int = 30
     min_occupied_cells: int = 60  # below this the map is too empty to match against
     min_fit: float = 0.5  # share of the points that must lie on mapped walls to accept
+    # A fit from the prediction is taken without a search only when it keeps this share of the
+    # points on walls: one that pairs only the walls along one direction may have been held
+    # off along the other (in sim runs the fit keeps 92 % or more in 99 % of scans).
+    fit_first_share: float = 0.8
     # The refinement minimises sum over the points of (distance to the wall [m] / point_sigma_m)^2
     # + (translation_weight x offset from the prediction [m])^2 + (rotation_weight x [rad])^2.
     refine_iterations: int = 10
@@ -195,8 +199,9 @@ class ScanMatcher:
     ) -> tuple[Pose2, bool]:
         """(pose, matched): the scan's pose matched against the reference map, or the
         prediction when the map or the scan is too sparse to match against or no fit holds.
-        The fit starts at the prediction; only when it fails is the window searched first
-        (correlative_search), and the fit started again from the best place found."""
+        The fit starts at the prediction; only when it fails, or keeps less than
+        fit_first_share of the points on walls, is the window searched (correlative_search)
+        and the fit started again from the best place found."""
         c = self.config
         self.scans_seen += 1
         idx = np.flatnonzero(wall_returns(ranges_m, max_range_m))[:: c.beam_stride]
@@ -210,11 +215,11 @@ class ScanMatcher:
         px = (ranges_m[idx] * np.cos(angles_rad[idx])) / res
         py = (ranges_m[idx] * np.sin(angles_rad[idx])) / res
         start = (predicted[0] / res - i0, predicted[1] / res - j0, predicted[2])
-        fitted = self._fit(cells, px, py, start, start)
+        fitted = self._fit(cells, px, py, start, start, c.fit_first_share)
         if fitted is None:
             searched = self._search(predicted, px, py, max_range_m, i0, j0)
             if searched is not None:
-                fitted = self._fit(cells, px, py, searched, start)
+                fitted = self._fit(cells, px, py, searched, start, c.min_fit)
         if fitted is None:
             return predicted, False
         x, y, th = fitted
@@ -227,10 +232,11 @@ class ScanMatcher:
         py: np.ndarray,
         start: Pose2,
         predicted: Pose2,
+        min_share: float,
     ) -> Pose2 | None:
         """point_to_line from start (cell units of the walls' window) held towards predicted;
-        None when it ends more than twice the search window from the prediction or leaves
-        most points off the walls (no evidence: the odometry is kept)."""
+        None when it ends more than twice the search window from the prediction or keeps
+        less than min_share of the points on walls."""
         c = self.config
         res = self.resolution_m
         prior = pose_prior(*predicted, (c.translation_weight * res) ** 2, c.rotation_weight**2)
@@ -250,7 +256,7 @@ class ScanMatcher:
             abs(x - predicted[0]) > 2 * half
             or abs(y - predicted[1]) > 2 * half
             or abs(wrap_angle(th - predicted[2])) > 2 * c.window_rad
-            or paired < c.min_fit * px.size
+            or paired < min_share * px.size
         ):
             return None
         return x, y, th

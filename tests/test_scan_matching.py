@@ -105,6 +105,25 @@ def test_matching_is_sub_cell_accurate_against_walls_inside_their_cells():
     assert np.max(e[:, 1]) < math.radians(0.2)
 
 
+def test_a_prediction_beyond_the_fits_reach_is_found_by_the_search():
+    """Guesses 0.12-0.14 m off along the room (past the fit's 0.1 m pairing reach, inside the
+    0.15 m search window): from the guess the fit pairs only the walls along the room, about
+    60 % of the points, and would keep the guess's offset; the matcher searches the window
+    then, and ends within a centimetre."""
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    rng = np.random.default_rng(4)
+    matcher = ScanMatcher()
+    first = (3.0, 2.0, 0.0)
+    matcher.insert(first, _room_scan(first, angles, rng), angles, 10.0)
+    for k in range(10):
+        truth = (3.0 + 0.01 * k, 2.0, 0.0)
+        off = rng.uniform(0.12, 0.14) * (1 if k % 2 else -1)
+        guess = (truth[0] + off, truth[1], truth[2])
+        est, matched = matcher.estimate(guess, _room_scan(truth, angles, rng), angles, 10.0)
+        assert matched
+        assert math.hypot(est[0] - truth[0], est[1] - truth[1]) < 0.01
+
+
 def test_recent_scans_matching_corrects_the_headings_of_the_sparse_aces_log(data_dir):
     """ACES (scans 0.73 m apart on average), its first third with raw odometry, whose heading
     is off by up to 8 deg there: matched against the last scans in a wide window the estimate
