@@ -260,10 +260,11 @@ class LocalSlam:
         a chain of 300 nodes (22 m) turns less than 0.35 deg in 99 % of the spans measured in
         sim runs, while a loop match that fits the walls well can still be 1-2 deg off. So
         the chain holds headings stiffly and the loops loosely, and two loops agree only when
-        their cycle closes in heading as tightly as the chain does. A chain that holds that well
-        needs a loop search only every 20 nodes (4 m of path): searching twice as often finds
-        twice the loops, at twice the cost, for no better estimate. The recent-scans matcher
-        of the thinned real logs needs the loose defaults."""
+        their cycle closes in heading as tightly as the chain does. A loop search every 10 nodes
+        (2 m of path): every 20 halves its cost, but with half the candidates fewer loops
+        agree, and a lone robot on the 40 x 30 m office (seed 3) ended 0.073 m ATE off instead
+        of 0.040 m. The recent-scans matcher of the thinned real logs needs the loose
+        defaults."""
         c = self.config
         if c.matcher == "map":
             loop = LoopConfig(
@@ -273,7 +274,7 @@ class LocalSlam:
                 loop_sigma_rad=math.radians(1.0),
                 window_growth=0.01,
                 window_max_m=1.0,
-                try_every_scans=20,
+                try_every_scans=10,
                 window_rad=math.radians(5.0),
                 cycle_noise=CycleNoise(
                     match_m=0.03,
