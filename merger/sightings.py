@@ -5,8 +5,10 @@ In a building of identical rooms a map placed some rooms along fits the other ma
 the truth, and nothing in the maps tells them apart. The robots can: each pose estimate comes
 with where that tick's scan saw things the size of a teammate's body (PoseEstimate.seen). Under
 a hypothesis T_x_y (robot y's frame in robot x's), at a tick both published, y stands at
-q = T_x_y * pose_y. Where x's own map shows a clear line from x to q within range_m, x's scan
-must have seen a body near q: a sighting there supports T, none contradicts it.
+q = T_x_y * pose_y. Where x's own map shows a clear line from x to q within range_m, a
+sighting by x near q supports T. Where the lines passing just beside the body are clear too,
+x's scan must have seen it, and none contradicts T: a body partly hidden behind a nearer thing
+makes no run of returns standing out on both sides, and the scan cannot pick it out.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ HISTORY_TICKS = 240  # pose estimates kept per robot (4 min at the 1 s publish p
 NEAR_M = 0.5  # a sighting this near the place a hypothesis puts a robot is of it
 BODY_M = 0.35  # the line of sight stops this short of that place (the body, mapped or not)
 MIN_RANGE_M = 0.6  # nearer than this, two bodies touch: the scan cannot tell
+SIDE_M = 0.4  # the lines beside a body pass this far from its centre (twice its radius)
 
 
 @dataclass(frozen=True)
@@ -79,17 +82,38 @@ class SightingLog:
             if not MIN_RANGE_M <= reach <= range_m or not _clear(layer, model, pose[:2], q):
                 continue
             near = sightings.size and np.hypot(*(sightings - q).T).min() <= NEAR_M
-            supports += int(bool(near))
-            contradictions += int(not near)
+            if near:
+                supports += 1
+            elif _in_plain_view(layer, model, pose[:2], q):
+                contradictions += 1
         return Evidence(supports, contradictions)
 
 
-def _clear(
-    layer: Grid, model: CellModel, start: tuple[float, float], end: tuple[float, float]
+def _in_plain_view(
+    layer: Grid, model: CellModel, viewer: tuple[float, float], body: tuple[float, float]
 ) -> bool:
-    """Whether every cell on the segment from start to end, but for its last BODY_M, is known
-    free in layer."""
-    length = math.dist(start, end) - BODY_M
+    """Whether the lines from viewer to the points SIDE_M either side of body (across the line
+    of sight) are clear all the way: nothing nearer stands beside the body, and what is
+    behind it lies farther, so its returns stand out on both sides."""
+    dx, dy = body[0] - viewer[0], body[1] - viewer[1]
+    reach = math.hypot(dx, dy)
+    across = (-dy / reach * SIDE_M, dx / reach * SIDE_M)
+    return all(
+        _clear(layer, model, viewer, (body[0] + k * across[0], body[1] + k * across[1]), 0.0)
+        for k in (-1, 1)
+    )
+
+
+def _clear(
+    layer: Grid,
+    model: CellModel,
+    start: tuple[float, float],
+    end: tuple[float, float],
+    stop_short_m: float = BODY_M,
+) -> bool:
+    """Whether every cell on the segment from start to end, but for its last stop_short_m, is
+    known free in layer."""
+    length = math.dist(start, end) - stop_short_m
     if length <= 0:
         return True
     res = layer.spec.resolution_m
