@@ -63,6 +63,26 @@ def test_a_robot_out_of_sight_says_nothing():
     assert (far.supports, far.contradictions) == (0, 0)  # beyond the range
 
 
+def test_a_robot_beside_a_nearer_thing_unseen_says_nothing_against_the_hypothesis():
+    """r1 drives along y = 2 at x = 3..3.45 beside a post (cells occupied at x = 2, y
+    2.1-2.3, a metre nearer r0 than r1): its returns do not stand out on that side, so r0's
+    scan cannot pick it out, and its not being seen is no contradiction. Seen, it still
+    counts for the hypothesis."""
+    true_T = (2.0, -1.0, 0.4)
+    layer = _room_layer()
+    layer["value"][42:46, 40] = 60  # the post, beside the line of sight, not across it
+    unseen = SightingLog(["r0", "r1"])
+    _walk(unseen, true_T, range(10), seen_by_r0=False)
+    out = unseen.evidence("r0", "r1", true_T, layer, LOGODDS_MODEL, 6.0)
+    assert (out.supports, out.contradictions) == (0, 0)
+    seen = SightingLog(["r0", "r1"])
+    _walk(seen, true_T, range(10))
+    assert seen.evidence("r0", "r1", true_T, layer, LOGODDS_MODEL, 6.0).supports == 10
+    # Without the post, the same unseen ticks count against it.
+    plain = unseen.evidence("r0", "r1", true_T, _room_layer(), LOGODDS_MODEL, 6.0)
+    assert plain.contradictions == 10
+
+
 def test_a_merge_the_sightings_refute_is_undone_and_the_clusters_restored():
     config = MergerConfig()
     graph = MergeGraph(["r0", "r1"], SPEC, config, None)
