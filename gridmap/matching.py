@@ -721,6 +721,12 @@ def _normal_at(occupied, sum_x, sum_y, hits, view_x, view_y, normals, r, c):
     return normal_x[r, c], normal_y[r, c]
 
 
+@njit(cache=True)
+def _fresh_normals(shape):
+    """NormalCache.take's room for one call, made for it (a caller that fits once)."""
+    return np.empty(shape), np.empty(shape), np.zeros(shape, np.int64), 1
+
+
 class NormalCache:
     """Room for the cell normals point_to_line works out, kept from call to call. A caller
     that fits every scan keeps one: fresh window-sized arrays for each call cost more in page
@@ -828,12 +834,7 @@ def line_information(occupied, sum_x, sum_y, hits, view_x, view_y, px, py, x, y,
     H = np.zeros((3, 3))
     c = math.cos(th)
     s = math.sin(th)
-    normals = (
-        np.empty(occupied.shape),
-        np.empty(occupied.shape),
-        np.zeros(occupied.shape, np.int64),
-        1,
-    )
+    normals = _fresh_normals(occupied.shape)
     room = _candidate_room(max_gap)
     for k in range(px.shape[0]):
         wx, wy = _placed(px[k], py[k], x, y, c, s)
@@ -877,11 +878,11 @@ def point_to_line(
     cell (wall_lines) within max_gap cells whose surface faces the sensor (_faces), and
     measured along that cell's normal n; points
     with no such cell, or whose cell lies on no line (corners, clutter), are left out. A
-    cell's normal is worked out when a point is first
-    paired with it (most of the window is never near a point), into normals
-    (NormalCache.take of the window's shape). Pairs are found again at each iteration
-    unless no point can have moved PAIRS_HELD_CELLS since the last pairing. Returns the pose
-    and the number of points within max_gap of an occupied cell at the last pairing.
+    cell's normal is worked out when a point is first paired with it (most of the window is
+    never near a point), into normals (NormalCache.take of the window's shape). Pairs are
+    found again at each iteration unless no point can have moved PAIRS_HELD_CELLS since the
+    last pairing. Returns the pose and the number of points within max_gap of an occupied
+    cell at the last pairing.
 
     occupied, sum_x, sum_y, hits, view_x, view_y : the window of cells, as wall_lines takes
     them; px, py : the scan's points in its own frame, the sensor at (0, 0).
