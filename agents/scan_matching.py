@@ -108,6 +108,11 @@ class ScanMatcher:
         self._integrator = ScanIntegrator()
         self._last_inserted: Pose2 | None = None
         self._surface: _Surface | None = None
+        # A map taken over without its scans (seed) has its walls at cell centres, seen from
+        # no known side, and often two cells thick: a fit from the prediction finds walls near
+        # most points even off the true pose. Matching against it searches first, as long as
+        # the matcher lives.
+        self._search_first = False
 
     def rebuild(
         self,
@@ -129,6 +134,7 @@ class ScanMatcher:
         the merger's copy of its map): its cells, each occupied one a wall hit at its
         centre, seen from an unknown side (it pairs with points from either)."""
         self._start_reference()
+        self._search_first = True
         g = self.reference
         h, w = grid.shape
         if not (h and w):
@@ -201,7 +207,8 @@ class ScanMatcher:
         prediction when the map or the scan is too sparse to match against or no fit holds.
         The fit starts at the prediction; only when it fails, or keeps less than
         fit_first_share of the points on walls, is the window searched (correlative_search)
-        and the fit started again from the best place found."""
+        and the fit started again from the best place found. Against a seeded map the search
+        always comes first."""
         c = self.config
         self.scans_seen += 1
         idx = np.flatnonzero(wall_returns(ranges_m, max_range_m))[:: c.beam_stride]
@@ -215,7 +222,9 @@ class ScanMatcher:
         px = (ranges_m[idx] * np.cos(angles_rad[idx])) / res
         py = (ranges_m[idx] * np.sin(angles_rad[idx])) / res
         start = (predicted[0] / res - i0, predicted[1] / res - j0, predicted[2])
-        fitted = self._fit(cells, px, py, start, start, c.fit_first_share)
+        fitted = None
+        if not self._search_first:
+            fitted = self._fit(cells, px, py, start, start, c.fit_first_share)
         if fitted is None:
             searched = self._search(predicted, px, py, max_range_m, i0, j0)
             if searched is not None:
