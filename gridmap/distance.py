@@ -30,6 +30,35 @@ def distance_cells(occupied: np.ndarray) -> np.ndarray:
     return np.sqrt(out, out=out)
 
 
+@njit(cache=True, inline="always")
+def lower_envelope(f, apex, bound):
+    """The lower envelope of the parabolas (x - q)^2 + f[q] over q with f[q] >= 0 (negative:
+    none at q): apex[0..k] their q in order, parabola m lowest for bound[m] <= x <= bound[m + 1]
+    (bound[0] = -inf, bound[k + 1] = inf). Returns k, -1 when f has no parabola."""
+    k = -1
+    for q in range(f.shape[0]):
+        if f[q] < 0:
+            continue
+        if k < 0:
+            k = 0
+            apex[0] = q
+            bound[0] = -np.inf
+            bound[1] = np.inf
+            continue
+        while True:
+            p = apex[k]
+            s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+            if s <= bound[k]:
+                k -= 1  # bound[0] is -inf, so k stays >= 0
+            else:
+                break
+        k += 1
+        apex[k] = q
+        bound[k] = s
+        bound[k + 1] = np.inf
+    return k
+
+
 @njit(cache=True)
 def _squared_distances(occupied, out):
     """out[r, c] = squared distance [cells^2] to the nearest True cell, or -1 when there is none.
@@ -58,27 +87,7 @@ def _squared_distances(occupied, out):
     bound = np.empty(w + 1, dtype=np.float64)  # where each envelope parabola takes over
     for r in range(h):
         f = column[r]
-        k = -1
-        for q in range(w):
-            if f[q] < 0:
-                continue
-            if k < 0:
-                k = 0
-                apex[0] = q
-                bound[0] = -np.inf
-                bound[1] = np.inf
-                continue
-            while True:
-                p = apex[k]
-                s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
-                if s <= bound[k]:
-                    k -= 1  # bound[0] is -inf, so k stays >= 0
-                else:
-                    break
-            k += 1
-            apex[k] = q
-            bound[k] = s
-            bound[k + 1] = np.inf
+        k = lower_envelope(f, apex, bound)
         if k < 0:
             for q in range(w):
                 out[r, q] = -1

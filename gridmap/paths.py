@@ -8,7 +8,7 @@ import numpy as np
 from numba import njit
 
 from fleetmap.gridmap.cells import FREE, OCCUPIED, UNKNOWN
-from fleetmap.gridmap.distance import distance_cells
+from fleetmap.gridmap.distance import distance_cells, lower_envelope
 
 LETHAL = np.inf
 
@@ -76,8 +76,8 @@ def _coarse_distances(occupied, factor, res_m, max_m, out):
     # of a cell for rounding: most columns lie far from any wall along most rows.
     beyond = (max_m / res_m + 1.0) ** 2
     # Pass 1: column[R, c] = squared distance from row R * factor + half to the nearest
-    # occupied cell of fine column c, inf if the column has none within reach.
-    column = np.full((H, w), np.inf)
+    # occupied cell of fine column c, -1 if the column has none within reach.
+    column = np.full((H, w), -1.0)
     last = np.full(w, -1, np.int64)  # the latest occupied row at or above, per column
     r = 0
     for R in range(H):
@@ -102,7 +102,7 @@ def _coarse_distances(occupied, factor, res_m, max_m, out):
         for c in range(w):
             if last[c] >= 0:
                 d = (last[c] - y) ** 2
-                if d < column[R, c] and d <= beyond:
+                if d <= beyond and (column[R, c] < 0 or d < column[R, c]):
                     column[R, c] = d
     # Pass 2, per coarse row: the lower envelope of the parabolas (x - c)^2 + column[R, c],
     # taken at x = C * factor + half.
@@ -110,27 +110,7 @@ def _coarse_distances(occupied, factor, res_m, max_m, out):
     bound = np.empty(w + 1)
     for R in range(H):
         f = column[R]
-        k = -1
-        for q in range(w):
-            if f[q] == np.inf:
-                continue
-            if k < 0:
-                k = 0
-                apex[0] = q
-                bound[0] = -np.inf
-                bound[1] = np.inf
-                continue
-            while True:
-                p = apex[k]
-                s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
-                if s <= bound[k]:
-                    k -= 1  # bound[0] is -inf, so k stays >= 0
-                else:
-                    break
-            k += 1
-            apex[k] = q
-            bound[k] = s
-            bound[k + 1] = np.inf
+        k = lower_envelope(f, apex, bound)
         if k < 0:
             continue
         k = 0
