@@ -261,10 +261,9 @@ class LocalSlam:
         sim runs, while a loop match that fits the walls well can still be 1-2 deg off. So
         the chain holds headings stiffly and the loops loosely, and two loops agree only when
         their cycle closes in heading as tightly as the chain does. A loop search every 10 nodes
-        (2 m of path): every 20 halves its cost, but with half the candidates fewer loops
-        agree, and a lone robot on the 40 x 30 m office (seed 3) ended 0.073 m ATE off instead
-        of 0.040 m. The recent-scans matcher of the thinned real logs needs the loose
-        defaults."""
+        (2 m of path) is a fifth of an agent's work, but a sparser one leaves too few
+        candidates agreeing pairwise to correct a lone robot's long paths. The recent-scans
+        matcher of the thinned real logs needs the loose defaults."""
         c = self.config
         if c.matcher == "map":
             loop = LoopConfig(
