@@ -105,7 +105,11 @@ class ScanMatcher:
         for name in ("sum_x", "sum_y", "view_x", "view_y"):
             self.reference.add_channel(name, np.float32, 0)
         self.reference.add_channel("hits", np.int32, 0)
-        self._integrator = ScanIntegrator()
+        # Passes right up to each hit, where the maps stop a cell short (PASS_STOP_CELLS): the
+        # cells a beam clips just before its hit stay cleared, so the walls the fit and the
+        # field match against stay thin. With the maps' rule here, the online estimate on the
+        # one-robot office's five paths ended up to 0.02 m further off.
+        self._integrator = ScanIntegrator(pass_stop_cells=0.0)
         self._last_inserted: Pose2 | None = None
         self._surface: _Surface | None = None
         # A map taken over without its scans (seed) has its walls at cell centres, seen from

@@ -10,6 +10,14 @@ from numba import njit
 from fleetmap.gridmap.cells import LOGODDS_MODEL, CellModel
 from fleetmap.gridmap.grid import Grid
 
+# A beam that hits passes no cell it enters less than a cell before its endpoint: a cell it
+# only clips at a corner next to the cell of the hit. Along a wall or a piece of furniture that
+# cell is the hit's neighbour on the surface, and beams that meet a surface at a slant clip
+# such cells more often than they end in them: counted as passes, they erode the surface into
+# free cells beside its never-seen inside, which the merger then offers as frontiers no robot
+# can close.
+PASS_STOP_CELLS = 1.0
+
 
 @njit(cache=True, inline="always")
 def _clamped(v, lo, hi):
@@ -47,6 +55,7 @@ def _integrate_scan(
     angles,
     max_range_cells,
     no_return_cells,
+    pass_stop_cells,
     hit_value,
     pass_value,
     hit_misses,
@@ -57,6 +66,7 @@ def _integrate_scan(
     """Apply one scan; each cell at most once, hits win over passes. Returns cells updated.
 
     fx, fy: sensor position in array cell units (column, row as floats); ranges in cells.
+    A hit beam passes no cell it enters within pass_stop_cells of its endpoint.
     """
     rows, cols = value.shape
     hit_mark = 2 * scan_id + 1
@@ -113,9 +123,11 @@ def _integrate_scan(
             t_max_r = np.inf
             t_delta_r = np.inf
         n_steps = abs(c_end - c) + abs(r_end - r)
+        t_stop = 1.0 - pass_stop_cells / rng if is_hit else 2.0  # in units of the beam
+        t_enter = 0.0  # where the beam entered the current cell
         for _ in range(n_steps + 1):
             at_end = c == c_end and r == r_end
-            if at_end and is_hit:
+            if (at_end and is_hit) or t_enter > t_stop:
                 break
             if r < 0 or r >= rows or c < 0 or c >= cols:
                 break
@@ -126,9 +138,11 @@ def _integrate_scan(
             if at_end:
                 break
             if t_max_c < t_max_r:
+                t_enter = t_max_c
                 c += step_c
                 t_max_c += t_delta_c
             else:
+                t_enter = t_max_r
                 r += step_r
                 t_max_r += t_delta_r
     return n_updates
@@ -137,8 +151,11 @@ def _integrate_scan(
 class ScanIntegrator:
     """Integrates scans into a local grid of a cell model (model_grid), growing it to fit."""
 
-    def __init__(self, model: CellModel = LOGODDS_MODEL):
+    def __init__(self, model: CellModel = LOGODDS_MODEL, pass_stop_cells: float = PASS_STOP_CELLS):
+        if not pass_stop_cells >= 0:
+            raise ValueError(f"pass_stop_cells must be >= 0, got {pass_stop_cells}")
         self.model = model
+        self.pass_stop_cells = float(pass_stop_cells)
         self._no_misses = np.zeros((1, 1), dtype=np.int16)
         self.scan_id = 0
 
@@ -202,6 +219,7 @@ class ScanIntegrator:
                 angles_rad,
                 max_range_m * inv,
                 no_return_m * inv,
+                self.pass_stop_cells,
                 m.hit_value,
                 m.pass_value,
                 m.hit_misses,

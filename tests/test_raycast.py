@@ -7,27 +7,29 @@ import pytest
 
 from fleetmap.gridmap.cells import COUNTING, HIMM, LOGODDS_MODEL
 from fleetmap.gridmap.grid import GridSpec, robot_grid
-from fleetmap.gridmap.raycast import ScanIntegrator
+from fleetmap.gridmap.raycast import PASS_STOP_CELLS, ScanIntegrator
 
 
-def _segment_hits_cell(x0, y0, x1, y1, cx, cy):
-    """Does the segment cross the open unit square [cx, cx+1) x [cy, cy+1)? (slab test)"""
+def _segment_enters_cell(x0, y0, x1, y1, cx, cy):
+    """Where (0..1 along it) the segment enters the open unit square [cx, cx+1) x [cy, cy+1),
+    None if it does not cross it (slab test)."""
     t0, t1 = 0.0, 1.0
     for p, d, lo in ((x0, x1 - x0, cx), (y0, y1 - y0, cy)):
         if d == 0:
             if not lo <= p < lo + 1:
-                return False
+                return None
             continue
         a, b = (lo - p) / d, (lo + 1 - p) / d
         a, b = min(a, b), max(a, b)
         t0, t1 = max(t0, a), min(t1, b)
-    return t0 < t1
+    return t0 if t0 < t1 else None
 
 
 def naive_integrate(
     lo, known, fx, fy, yaw, ranges, angles, max_range, model=LOGODDS_MODEL, misses=None
 ):
-    """Cells in array units; hits first, then passes; each cell once; clamp as the model."""
+    """Cells in array units; hits first, then passes (a hit beam none it enters within
+    PASS_STOP_CELLS of its end); each cell once; clamp as the model."""
     m = model
     h, w = lo.shape
     hits, passes = set(), set()
@@ -42,7 +44,8 @@ def naive_integrate(
             hits.add(end)
         for cy in range(min(math.floor(fy), end[0]), max(math.floor(fy), end[0]) + 1):
             for cx in range(min(math.floor(fx), end[1]), max(math.floor(fx), end[1]) + 1):
-                if (is_hit and (cy, cx) == end) or not _segment_hits_cell(fx, fy, ex, ey, cx, cy):
+                t = _segment_enters_cell(fx, fy, ex, ey, cx, cy)
+                if t is None or (is_hit and ((cy, cx) == end or t * r > r - PASS_STOP_CELLS)):
                     continue
                 passes.add((cy, cx))
     updated = 0
@@ -116,6 +119,23 @@ def test_hit_wins_over_pass_and_max_range_marks_free_only():
     values = grid["value"][r, c].tolist()
     assert values == [-13, -13, -13, 27, -13, -13, 0]  # the max-range end (x = 5.5) is free
     assert n == 6  # cells 0..5 each updated once, cell 3 as a hit only
+
+
+@pytest.mark.parametrize(("pass_stop_cells", "clipped"), [(0.0, -13), (1.0, 0)])
+def test_a_beam_does_not_pass_the_cell_it_clips_just_before_its_hit(pass_stop_cells, clipped):
+    """A beam rising at 35 deg ends in cell (row 2, col 3); on the way it clips the corner of
+    cell (2, 2), 0.52 cells before its end. Along a wall in row 2 that cell is the hit's
+    neighbour on the wall, and beams grazing a surface clip such cells far more often than
+    they end in them: passed, they erode it. Cell (1, 2), entered 1.29 cells before the end,
+    is passed either way."""
+    grid = robot_grid(GridSpec(1.0))
+    end_x, end_y = 3.05, 2.3
+    rng, angle = math.hypot(end_x - 0.5, end_y - 0.5), math.atan2(end_y - 0.5, end_x - 0.5)
+    ScanIntegrator(pass_stop_cells=pass_stop_cells).integrate(
+        grid, 0.5, 0.5, 0.0, np.array([rng]), np.array([angle]), 5.0
+    )
+    value = {rc: int(grid["value"][grid.to_index(rc[1], rc[0])]) for rc in ((2, 3), (2, 2), (1, 2))}
+    assert value == {(2, 3): 27, (2, 2): clipped, (1, 2): -13}
 
 
 @pytest.mark.parametrize(("no_return_m", "free_cells"), [(None, 6), (2.0, 3), (0.0, 0)])
