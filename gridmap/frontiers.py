@@ -1,4 +1,4 @@
-"""Frontiers: free cells next to unknown ones, grouped into 8-connected clusters."""
+"""Frontiers: free cells next to open unknown space, grouped into 8-connected clusters."""
 
 from __future__ import annotations
 
@@ -10,28 +10,55 @@ from numba import njit
 from fleetmap.gridmap.cells import FREE, UNKNOWN
 
 
+@njit(cache=True, inline="always")
+def _block_unknown(classes, r, c):
+    """Is the 3 x 3 block centred on (r, c) inside the array and all UNKNOWN?"""
+    h, w = classes.shape
+    if r < 1 or r > h - 2 or c < 1 or c > w - 2:
+        return False
+    for rr in range(r - 1, r + 2):
+        for cc in range(c - 1, c + 2):
+            if classes[rr, cc] != UNKNOWN:
+                return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _open_unknown(classes, r, c):
+    """Is UNKNOWN cell (r, c) within a 3 x 3 block of UNKNOWN cells (in the unknown's
+    morphological opening by that block)? Cells beyond the array edge are not unknown."""
+    for dr in range(-1, 2):
+        for dc in range(-1, 2):
+            if _block_unknown(classes, r + dr, c + dc):
+                return True
+    return False
+
+
 @njit(cache=True)
 def _frontier_mask(classes, out):
     h, w = classes.shape
     for r in range(h):
         for c in range(w):
+            out[r, c] = 0
             if classes[r, c] != FREE:
-                out[r, c] = 0
                 continue
-            f = 0
-            if r > 0 and classes[r - 1, c] == UNKNOWN:
-                f = 1
-            elif r < h - 1 and classes[r + 1, c] == UNKNOWN:
-                f = 1
-            elif c > 0 and classes[r, c - 1] == UNKNOWN:
-                f = 1
-            elif c < w - 1 and classes[r, c + 1] == UNKNOWN:
-                f = 1
-            out[r, c] = f
+            if r > 0 and classes[r - 1, c] == UNKNOWN and _open_unknown(classes, r - 1, c):
+                out[r, c] = 1
+            elif r < h - 1 and classes[r + 1, c] == UNKNOWN and _open_unknown(classes, r + 1, c):
+                out[r, c] = 1
+            elif c > 0 and classes[r, c - 1] == UNKNOWN and _open_unknown(classes, r, c - 1):
+                out[r, c] = 1
+            elif c < w - 1 and classes[r, c + 1] == UNKNOWN and _open_unknown(classes, r, c + 1):
+                out[r, c] = 1
 
 
 def frontier_mask(classes: np.ndarray) -> np.ndarray:
-    """(H, W) bool: FREE cells with a 4-neighbour classified UNKNOWN.
+    """(H, W) bool: FREE cells with a 4-neighbour in open unknown space.
+
+    Open unknown is every UNKNOWN cell within a 3 x 3 block of UNKNOWN cells. Thinner unknown
+    is the inside of a wall (a 0.1 m wall is 2 cells) or a crack in a surface, between cells
+    seen on both sides: no beam can enter it, so a free cell beside it is no place to explore
+    from, and counting it would keep a finished map from ever reading as explored.
 
     classes : (H, W) uint8 from gridmap.cells.classify. Cells beyond the array edge are not
     counted as unknown, so a frontier never sits on the window border by construction.

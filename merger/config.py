@@ -21,11 +21,12 @@ class MergerConfig:
     hysteresis_m: float = 2.0  # bonus of a robot's current target
     gain_radius_m: float = 4.0  # sensor disc of the "gain" strategy's information gain
     passage_width_m: float = 1.2  # "rooms": openings up to this wide (doors) separate rooms
-    # A frontier no path reaches (a pocket behind furniture, past a gap narrower than a robot)
-    # is offered to a robot with no other frontier left, at the cheapest place it can reach
-    # that sees the frontier within this distance; 0 (the default): never. Off by default: on,
-    # runs end explored far later for about the same coverage (CHANGELOG.md has the figures).
-    view_radius_m: float = 0.0
+    # A frontier no path reaches (the short face of a desk, within a robot's radius of its
+    # corners; a pocket past a gap narrower than a robot) is offered to a robot with no other
+    # frontier left, at the cheapest place it can reach that sees the frontier within this
+    # distance; 0: never. Within 1 m the robot looks at faces from beside them; far wider
+    # (4 m) it walks to pockets all over a building and runs end explored far later.
+    view_radius_m: float = 1.0
     set_aside_radius_m: float = 0.7  # frontiers this near a failed or reached goal: set aside
     goal_flip_limit: int = 3  # moved off a target this often: not sent back till its goal ends
     min_explore_time_s: float = 3.0  # a run is not "explored" before this sim time

@@ -470,7 +470,7 @@ class Merger:
                 for x in views[r]
                 if self._clear_of(x.seen_xy, self.looked_at) and self._clear_of(x.seen_xy, others)
             ]
-        cands = {r: cands[r] or views[r] for r in cands}
+        cands = {r: self._undeferred(r, cands[r]) or views[r] or cands[r] for r in cands}
         res = c.resolution_m
         frontier_xy = [
             ((i0 + f.centroid_rc[1] + 0.5) * res, (j0 + f.centroid_rc[0] + 0.5) * res)
@@ -554,8 +554,14 @@ class Merger:
     def _drop_set_aside(self, cands: dict[str, list[Candidate]]) -> None:
         for r in cands:
             kept = [x for x in cands[r] if self._clear_of(x.target_xy, self.set_aside[r])]
-            undeferred = [x for x in kept if self._clear_of(x.target_xy, self.deferred[r])]
-            cands[r] = undeferred or kept  # a deferral only defers: alone, they count again
+            # A deferral only defers: alone, they count again.
+            cands[r] = self._undeferred(r, kept) or kept
+
+    def _undeferred(self, robot: str, found: list[Candidate]) -> list[Candidate]:
+        """found less the targets deferred for robot. A robot moved off a frontier that comes
+        and goes goal_flip_limit times looks at a pocket rather than go back to it: offered
+        alone, it would send the robot back and forth between the two for good."""
+        return [x for x in found if self._clear_of(x.target_xy, self.deferred[robot])]
 
     def _lift_set_asides(self, cluster: Cluster) -> bool:
         """Every reachable frontier of the cluster is set aside: lift its robots' set-asides

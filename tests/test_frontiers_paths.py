@@ -18,7 +18,9 @@ from fleetmap.gridmap.paths import (
 
 
 def naive_frontier_mask(classes):
-    unknown = classes == UNKNOWN
+    from scipy import ndimage
+
+    unknown = ndimage.binary_opening(classes == UNKNOWN, structure=np.ones((3, 3), bool))
     nb = np.zeros_like(unknown)
     nb[1:, :] |= unknown[:-1, :]
     nb[:-1, :] |= unknown[1:, :]
@@ -29,14 +31,32 @@ def naive_frontier_mask(classes):
 
 @pytest.mark.parametrize("seed", range(4))
 def test_frontier_mask_matches_naive_twin(seed):
-    classes = np.random.default_rng(seed).integers(0, 3, (37, 53)).astype(np.uint8)
-    np.testing.assert_array_equal(frontier_mask(classes), naive_frontier_mask(classes))
+    rng = np.random.default_rng(seed)
+    p_unknown = (0.6, 0.7, 0.8, 0.9)[seed]  # from a few open unknown cells to most
+    p = [p_unknown, (1 - p_unknown) / 2, (1 - p_unknown) / 2]
+    classes = rng.choice([UNKNOWN, FREE, OCCUPIED], p=p, size=(37, 53)).astype(np.uint8)
+    mask = frontier_mask(classes)
+    assert mask.any()
+    np.testing.assert_array_equal(mask, naive_frontier_mask(classes))
+
+
+def test_unknown_thinner_than_three_cells_is_no_frontier():
+    """A wall's never-seen inside, 2 cells thick between free cells on both sides, and a crack
+    1 cell wide in a surface: no frontier beside them. 3 cells of unknown are one."""
+    U, F, W = UNKNOWN, FREE, OCCUPIED
+    for width, frontier_cells in ((1, 0), (2, 0), (3, 2 * 5)):
+        classes = np.full((7, 6 + width), F, dtype=np.uint8)
+        classes[0, :] = classes[-1, :] = W
+        classes[1:-1, 3 : 3 + width] = U  # 5 rows of unknown, width cells across
+        assert int(frontier_mask(classes).sum()) == frontier_cells, width
 
 
 def test_frontier_clusters_on_a_tiny_map():
     U, F, W = UNKNOWN, FREE, OCCUPIED
     classes = np.array(
         [
+            [U, U, U, U, U, U],
+            [U, U, U, U, U, U],
             [U, U, U, U, U, U],
             [F, F, F, W, F, F],
             [F, F, F, W, F, F],
@@ -54,12 +74,12 @@ def test_frontier_clusters_are_scipys_8_connected_components_in_label_order(seed
     from scipy import ndimage
 
     rng = np.random.default_rng(seed)
-    classes = rng.choice([UNKNOWN, FREE, OCCUPIED], p=[0.5, 0.3, 0.2], size=(61, 83)).astype(
+    classes = rng.choice([UNKNOWN, FREE, OCCUPIED], p=[0.75, 0.15, 0.1], size=(61, 83)).astype(
         np.uint8
     )
     labels, n = ndimage.label(naive_frontier_mask(classes), structure=np.ones((3, 3), bool))
     clusters = extract_frontiers(classes, min_size=1)
-    assert n > 200 and len(clusters) == n  # hundreds of clusters, some of dozens of cells
+    assert n > 200 and len(clusters) == n  # hundreds of clusters, of 1 to 6 cells
     for lab, cluster in enumerate(clusters, start=1):
         rows, cols = np.nonzero(labels == lab)  # row-major order, as the clusters keep it
         np.testing.assert_array_equal(cluster.rows, rows)

@@ -192,15 +192,21 @@ def test_a_frontier_no_robot_can_reach_is_counted_apart():
 
 def pocket_delta(seq: int) -> Delta:
     """test_strategies' pocket room (a gap of 0.3 m in a row of desks) as r0's whole map."""
+    return delta_of_classes(pocket_classes(), seq)
+
+
+def pocket_classes() -> np.ndarray:
     from test_strategies import pocket_map
 
+    return pocket_map(gap_cells=6)
+
+
+def delta_of_classes(classes: np.ndarray, seq: int) -> Delta:
+    """r0's whole map of a class map, each known cell at a wall's or free space's log-odds."""
     from fleetmap.gridmap.cells import OCCUPIED, UNKNOWN
 
-    classes = pocket_map(gap_cells=6)
     h, w = classes.shape
     value = np.where(classes == OCCUPIED, WALL_LO, FREE_LO).astype(np.int16)
-    known = classes != UNKNOWN
-    index = np.arange(h * w, dtype=np.int64)
     return Delta(
         "r0",
         seq,
@@ -210,9 +216,9 @@ def pocket_delta(seq: int) -> Delta:
         0,
         w,
         h,
-        index,
+        np.arange(h * w, dtype=np.int64),
         value.ravel(),
-        known.ravel(),
+        (classes != UNKNOWN).ravel(),
         value_type="i2",
     )
 
@@ -239,3 +245,27 @@ def test_a_place_a_pocket_was_looked_at_from_sets_the_pocket_aside():
         merger.on_pose(PoseEstimate("r0", k * EVERY, (3.5, 3.45, 0.0)))
         out = merger.tick(k * EVERY)[0]
         assert [g for _, ch, g in out if ch == "goal" and g.goal_id >= 0] == []
+
+
+def test_a_robot_moved_off_a_frontier_too_often_looks_at_a_pocket_instead():
+    """A frontier that comes and goes (B), deferred for the robot after it was moved off it
+    goal_flip_limit times, is not offered alone while a pocket behind desks waits to be looked
+    at: alone, it sent one robot of the one-robot office (seed 4) back and forth between the
+    two for 400 s."""
+    from fleetmap.gridmap.cells import FREE, UNKNOWN
+
+    classes = pocket_classes()
+    classes[95:110, 55:70] = UNKNOWN  # B: an unknown patch in the robot's half of the room
+    merger = Merger(
+        ["r0"], MergerConfig(strategy="nearest", view_radius_m=4.0), TICK_S, {"r0": (0.0,) * 3}
+    )
+    merger.on_delta(delta_of_classes(classes, 1))
+    merger.on_pose(PoseEstimate("r0", EVERY, (0.5, 3.45, 0.0)))
+    (b,) = [g for _, ch, g in merger.tick(EVERY)[0] if ch == "goal" and g.goal_id >= 0]
+    assert b.y_m > 4.6 and merger.looking_at["r0"] is None  # B first: a path reaches it
+    merger.on_status(Status("r0", EVERY, "driving", b.goal_id))
+    merger.deferred["r0"].append((b.x_m, b.y_m))
+    goals = [g for _, ch, g in merger.tick(2 * EVERY)[0] if ch == "goal" and g.goal_id >= 0]
+    assert len(goals) == 1 and 3.05 < goals[0].y_m < 4.6  # a place beside the desks
+    assert merger.looking_at["r0"][1] < 2.9  # looking at the pocket beyond them
+    assert classes[int(goals[0].y_m / 0.05), int(goals[0].x_m / 0.05)] == FREE
