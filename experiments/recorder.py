@@ -12,7 +12,7 @@ and the robots line up in the viewer:
     world              class colours (unknown, free, occupied)
     world/truth        the world's truth raster, or a replay's reference map (static)
     world/map          the merged map resampled onto the truth raster, every sim second
-    world/frontiers    its frontier cells (free beside unknown), every sim second
+    world/frontiers    its frontier cells (free beside open unknown), every sim second
     world/robots/<id>  true position every tick; /path the whole path; /goal the current goal;
                        /assignment an arrow from the robot to its goal, every sim second;
                        /scan the scan's returns as a line strip at the true pose, every scan;
