@@ -453,8 +453,9 @@ class Merger:
         if cluster is self.graph.main:
             self.frontier_xy_m = cell_centres_m(frontiers, i0, j0, c.resolution_m)
         # Frontiers a path reaches come first; a place to look at a frontier no path reaches
-        # from is offered only to a robot that has nothing else left, so it finishes the
-        # pockets behind furniture rather than walking between them while rooms wait.
+        # from is offered only to a robot that has nothing else left (or only frontiers
+        # deferred for it), so it finishes the faces and pockets of furniture rather than
+        # walking between them while rooms wait.
         views = {r: [x for x in found if x.seen_xy is not None] for r, found in cands.items()}
         cands = {r: [x for x in found if x.seen_xy is None] for r, found in cands.items()}
         reachable = {r: list(x) for r, x in cands.items()}
@@ -632,9 +633,9 @@ class Merger:
     def frontier_cells(self) -> dict[str, int]:
         """Cells of the frontiers (clusters of at least frontier_min_cells) on the global map:
         "reachable", those a robot of its cluster has a path to (0 when it is truly explored),
-        and "unreachable", those none has (free cells that rays left inside the outline of a
-        piece of furniture, beside its unknown inside). With no robot position known, every
-        frontier counts as reachable."""
+        and "unreachable", those none has (a desk face within a robot's radius of the desk's
+        corners, a pocket past a gap narrower than a robot), looked at from a view place or
+        not. With no robot position known, every frontier counts as reachable."""
         self._fuse()
         c = self.config
         fusion = self.fusion
