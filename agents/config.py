@@ -4,6 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+MATCHERS = ("auto", "map", "recent_scans")
+# A log whose scans are further apart than this along the odometry [m], at the median, is
+# matched against its recent scans: odometry over such steps is off by more than the map
+# matcher's window (the real logs: 5 cm and 1.5 deg at the median over 0.7 m, 13 cm and 8 deg
+# at the 90th percentile), and its fit from the prediction then fails for most scans.
+SPARSE_STEP_M = 0.15
+
 
 @dataclass(frozen=True)
 class AgentConfig:
@@ -34,9 +41,11 @@ class AgentConfig:
     max_yields: int = 1  # see yield_m
     scan_matching: bool = True  # correct odometry by matching each scan to the own map
     # What a scan is matched against: "map", the own map in a small window (0.15 m, 4 deg;
-    # for a sensor at 10 Hz), or "recent_scans", the last 10 scans in a wide one (0.4 m,
-    # 12 deg; for the thinned scans of real logs, 0.5-0.9 m apart).
-    matcher: str = "map"
+    # for scans at a sensor's rate, centimetres apart), "recent_scans", the last 10 scans in a
+    # wide one (0.4 m, 12 deg; for thinned scans, as the real logs' 0.2-1 m apart), or "auto":
+    # "map" in sim runs, and in a replay by its log's median step between scans
+    # (matcher_for_step).
+    matcher: str = "auto"
     match_window_m: float = 0.15  # search half-width around the odometry prediction
     match_window_deg: float = 4.0  # search half-width in heading
     match_translation_weight: float = 20.0  # pull towards the odometry prediction [1/m]
@@ -68,6 +77,12 @@ class AgentConfig:
     def closes_loops(self) -> bool:
         """Whether the robot closes loops: loop_closure over scan matching."""
         return self.loop_closure and self.scan_matching
+
+    @property
+    def scan_matcher(self) -> str:
+        """The matcher in use: "auto" is "map", for a sim's scans at the sensor's rate (a replay
+        names one for its log before it starts: matcher_for_step)."""
+        return matcher_for_step(self.matcher, 0.0)
 
     def check_sent_as(self, cells: str) -> None:
         """Refuse closing loops when the map goes out as scans (an encoding's cells "scans"):
@@ -109,8 +124,10 @@ class AgentConfig:
             )
         if not self.moving_width_m >= 0:
             raise ValueError(f"agent.moving_width_m must be >= 0, got {self.moving_width_m!r}")
-        if self.matcher not in ("map", "recent_scans"):
-            raise ValueError(f"agent.matcher must be map or recent_scans, got {self.matcher!r}")
+        if self.matcher not in MATCHERS:
+            raise ValueError(
+                f"agent.matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}"
+            )
         if self.loop_odometry_edges and not self.closes_loops:
             raise ValueError(
                 "agent.loop_odometry_edges needs agent.loop_closure and agent.scan_matching"
@@ -121,3 +138,11 @@ class AgentConfig:
             raise ValueError("agent.max_delta_cells, planning_factor and unknown_cost must be >= 1")
         if self.submap_nodes < 1:
             raise ValueError(f"agent.submap_nodes must be >= 1, got {self.submap_nodes}")
+
+
+def matcher_for_step(matcher: str, median_step_m: float) -> str:
+    """The matcher agent.matcher names for scans median_step_m apart: itself, or for "auto"
+    "recent_scans" past SPARSE_STEP_M and "map" within it."""
+    if matcher != "auto":
+        return matcher
+    return "recent_scans" if median_step_m > SPARSE_STEP_M else "map"

@@ -65,7 +65,7 @@ class LocalSlam:
         self.correction: Pose2 = IDENTITY  # the own frame's pose of the local frame
         self.last_odometry: Pose2 = IDENTITY
         self.matcher: ScanMatcher | RecentScansMatcher | None = None
-        if config.scan_matching and config.matcher == "recent_scans":
+        if config.scan_matching and config.scan_matcher == "recent_scans":
             self.matcher = RecentScansMatcher(resolution_m=config.resolution_m)
         elif config.scan_matching:
             self.matcher = ScanMatcher(
@@ -265,7 +265,7 @@ class LocalSlam:
         candidates agreeing pairwise to correct a lone robot's long paths. The recent-scans
         matcher of the thinned real logs needs the loose defaults."""
         c = self.config
-        if c.matcher == "map":
+        if c.scan_matcher == "map":
             loop = LoopConfig(
                 step_sigma_m=0.01,
                 step_sigma_rad=math.radians(0.05),

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fleetmap.agents.config import matcher_for_step
 from fleetmap.experiments.config import RunConfig, write_config
 from fleetmap.experiments.figures import MapPicture, write_map_figure
 from fleetmap.experiments.monitor import MapMirror
@@ -42,6 +43,7 @@ def replay(
     per scan topic) with poses "corrected" or "odometry"; outputs in out_dir.
     progress: a line with the sim time, against the end (the longest segment and the drain).
     scan_matching: whether the agents match their scans; None: with odometry poses only.
+    agent.matcher "auto" becomes the matcher for the log's median step between scans.
     rerun: "save" records the replay to OUT/recording.rrd; "spawn", "connect [ADDRESS]" and
     "serve" stream it to a viewer (experiments.recorder)."""
     check_mode(rerun)
@@ -58,7 +60,10 @@ def replay(
             "starts": [list(s.start) for s in segments],
         },
         sim={"log": str(log_path), "log_poses": poses},
-        agent={"scan_matching": poses == "odometry" if scan_matching is None else scan_matching},
+        agent={
+            "scan_matching": poses == "odometry" if scan_matching is None else scan_matching,
+            "matcher": matcher_for_step(config.agent.matcher, log.median_step_m()),
+        },
         # Segments of one robot's log drive at other times: none can see another, and a
         # merge must not be held against their sightings (merger.sightings).
         merger={} if log.simultaneous else {"sighting_range_m": 0.0},

@@ -52,6 +52,16 @@ class LaserLog:
     # each other; one robot's log cut into segments was not.
     simultaneous: bool = False
 
+    def median_step_m(self) -> float:
+        """The median distance between consecutive scans of a segment along its odometry
+        (local poses) [m]; 0 for segments of one scan."""
+        steps = [
+            np.hypot(*np.diff(np.asarray(s.local)[:, :2], axis=0).T)
+            for s in self.segments
+            if len(s.local) > 1
+        ]
+        return float(np.median(np.concatenate(steps))) if steps else 0.0
+
 
 def carmen_laser_log(log: CarmenLog, n_robots: int, poses: str) -> LaserLog:
     """A CARMEN log split into n_robots consecutive segments (split_log)."""

@@ -6,11 +6,14 @@ import re
 import numpy as np
 import pytest
 
+from fleetmap.agents.config import AgentConfig, matcher_for_step
+from fleetmap.agents.local_slam import LocalSlam
 from fleetmap.experiments.config import RunConfig
 from fleetmap.experiments.replay import replay
 from fleetmap.gridmap.cells import FREE, UNKNOWN
 from fleetmap.sim.carmen import flaser_angles, no_return_code, read_carmen
-from fleetmap.sim.log_player import LogPlayer, carmen_laser_log, split_log
+from fleetmap.sim.log_player import LogPlayer, carmen_laser_log, load_laser_log, split_log
+from fleetmap.transport.messages import Scan
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +40,38 @@ def test_odometry_mode_poses_differ_from_the_corrected_poses(intel_path):
     ]
     assert max(gaps) > 0.5  # raw odometry drifts from the SLAM-corrected trajectory
     assert gaps[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_auto_matcher_names_the_map_matcher_for_dense_scans_only(intel_path):
+    assert matcher_for_step("auto", 0.05) == "map"  # a sim's scans: 0.05 m at most per tick
+    assert matcher_for_step("auto", 0.7) == "recent_scans"
+    assert matcher_for_step("map", 0.7) == "map"  # a matcher named is kept
+    assert AgentConfig().scan_matcher == "map"
+    step_m = load_laser_log(intel_path, 3, "odometry").median_step_m()
+    assert step_m == pytest.approx(0.68, abs=0.02)
+
+
+def _matched_share(log, config: AgentConfig, n_scans: int) -> float:
+    player = LogPlayer(log, 30.0)
+    a = log.angles_rad
+    slam = LocalSlam(config)
+    for k in range(n_scans):
+        ranges, odom = player.at(0, k)
+        scan = Scan("r0", k, ranges, float(a[0]), float(a[1] - a[0]), 30.0, odom, None)
+        slam.update(scan, odom)
+    return slam.scans_matched / (n_scans - 1)
+
+
+def test_the_thinned_intel_scans_need_the_recent_scans_matcher(intel_path):
+    """Scans 0.7 m apart: the map matcher's small window misses most of them; the matcher
+    "auto" names for them finds nearly all."""
+    log = load_laser_log(intel_path, 1, "odometry")
+    chosen = matcher_for_step("auto", log.median_step_m())
+    assert chosen == "recent_scans"
+    map_share = _matched_share(log, AgentConfig(matcher="map", loop_closure=False), 150)
+    chosen_share = _matched_share(log, AgentConfig(matcher=chosen, loop_closure=False), 150)
+    assert map_share < 0.6
+    assert chosen_share > 0.95
 
 
 def test_no_return_codes_become_no_return_beams(intel_path):
