@@ -105,8 +105,9 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
         "status": "ok",
         "scans": m["scans"],
         "all_merged": merged,
-        "max_error_m": max(s["error_m"] for s in segs) if merged else None,
-        "max_error_deg": max(s["error_deg"] for s in segs) if merged else None,
+        # One robot: no segment to merge, nothing to be off.
+        "max_error_m": max((s["error_m"] for s in segs), default=None) if merged else None,
+        "max_error_deg": max((s["error_deg"] for s in segs), default=None) if merged else None,
         "occupied_agreement": round(m["occupied_agreement"], 4),
         "free_agreement": round(m["free_agreement"], 4),
         "reference_covered": round(m["reference_covered"], 4),
