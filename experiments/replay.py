@@ -138,6 +138,39 @@ def reference_map(log: LaserLog, cap_m: float, T_frame_log: tuple, no_return_m: 
     return grid
 
 
+def segment_overlaps(log: LaserLog, cap_m: float, no_return_m: float) -> list[float]:
+    """Each segment's overlap with the others: the largest share of its map's known cells
+    that another segment's map also knows, both built with the corrected poses (what a merge
+    of the two has to go on)."""
+    cap_m = min(cap_m, log.max_range_m or cap_m)
+    grids = []
+    for seg in log.segments:
+        grid, integ = robot_grid(GridSpec(0.05)), ScanIntegrator()
+        for pose, ranges in zip(seg.corrected, seg.ranges, strict=True):
+            r = mapping_ranges(ranges, cap_m, log.no_return_code_m)
+            integ.integrate(grid, *pose, r, log.angles_rad, cap_m, no_return_m)
+        grids.append(grid)
+    i0, j0 = min(g.i0 for g in grids), min(g.j0 for g in grids)
+    i1 = max(g.i0 + g.shape[1] for g in grids)
+    j1 = max(g.j0 + g.shape[0] for g in grids)
+    known = []
+    for g in grids:  # on one window of the log frame's lattice
+        mask = np.zeros((j1 - j0, i1 - i0), bool)
+        h, w = g.shape
+        mask[g.j0 - j0 : g.j0 - j0 + h, g.i0 - i0 : g.i0 - i0 + w] = (
+            classify(g["value"], g["known"]) != 0
+        )
+        known.append(mask)
+    counts = [int(k.sum()) for k in known]
+    return [
+        max(
+            (float((a & b).sum()) / max(1, n) for m, b in enumerate(known) if m != k),
+            default=0.0,
+        )
+        for k, (a, n) in enumerate(zip(known, counts, strict=True))
+    ]
+
+
 def agreement(merged_cls: np.ndarray, ref_cls: np.ndarray) -> dict:
     """Occupied agreement (merged occupied with a reference occupied cell within 1 cell), free
     agreement (merged free where the reference is free, of merged free the reference knows) and
@@ -182,9 +215,12 @@ def _write_outputs(
                 r: trajectory_errors(nodes / f"{r}_trajectory.npy", z[r], list(segments[k].start))
                 for k, r in enumerate(robots)
             }
+        cap_m, no_return_m = config.sim.log_max_range_m, config.sim.log_no_return_m
+        overlaps = [round(v, 4) for v in segment_overlaps(log, cap_m, no_return_m)]
     else:  # odometry poses only: nothing to score against
         agree = dict.fromkeys(("occupied_agreement", "free_agreement", "reference_covered"))
         trajectory = dict.fromkeys(robots)
+        overlaps = [None] * len(robots)
     segs = {}
     first = merger_facts.get("first_merge_s", {})
     for k, r in enumerate(robots):
@@ -196,6 +232,7 @@ def _write_outputs(
                 "merged_at_s": merged_at,
                 "error_m": None,
                 "error_deg": None,
+                "overlap": overlaps[k],
                 "trajectory": trajectory[r],
             }
             continue
@@ -204,6 +241,7 @@ def _write_outputs(
             "merged_at_s": 0.0 if k == 0 else first.get(r),
             "error_m": round(math.hypot(err[0], err[1]), 4),
             "error_deg": round(math.degrees(abs(err[2])), 4),
+            "overlap": overlaps[k],
             "trajectory": trajectory[r],
         }
     metrics = {

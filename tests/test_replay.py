@@ -9,10 +9,17 @@ import pytest
 from fleetmap.agents.config import AgentConfig, matcher_for_step
 from fleetmap.agents.local_slam import LocalSlam
 from fleetmap.experiments.config import RunConfig
-from fleetmap.experiments.replay import replay
+from fleetmap.experiments.replay import replay, segment_overlaps
 from fleetmap.gridmap.cells import FREE, UNKNOWN
 from fleetmap.sim.carmen import flaser_angles, no_return_code, read_carmen
-from fleetmap.sim.log_player import LogPlayer, carmen_laser_log, load_laser_log, split_log
+from fleetmap.sim.log_player import (
+    LaserLog,
+    LogPlayer,
+    Segment,
+    carmen_laser_log,
+    load_laser_log,
+    split_log,
+)
 from fleetmap.transport.messages import Scan
 
 
@@ -49,6 +56,21 @@ def test_auto_matcher_names_the_map_matcher_for_dense_scans_only(intel_path):
     assert AgentConfig().scan_matcher == "map"
     step_m = load_laser_log(intel_path, 3, "odometry").median_step_m()
     assert step_m == pytest.approx(0.68, abs=0.02)
+
+
+def test_segment_overlap_is_the_share_of_its_known_cells_another_knows():
+    angles = np.linspace(-math.pi / 2, math.pi / 2, 181)
+    ranges = np.full(181, 4.0)  # a half disc of 4 m, a wall at its rim
+
+    def seg(*poses):
+        return Segment([ranges] * len(poses), list(poses), list(poses))
+
+    here, half_on, far = (0.0, 0.0, 0.0), (4.0, 0.0, 0.0), (50.0, 0.0, 0.0)
+    log = LaserLog([seg(here), seg(here, half_on), seg(far)], angles, None)
+    first, second, third = segment_overlaps(log, 30.0, 0.0)
+    assert first == pytest.approx(1.0, abs=1e-3)  # the second saw all of it
+    assert 0.4 < second < 0.6  # the first saw about the half of the second's at its own pose
+    assert third == 0.0
 
 
 def _matched_share(log, config: AgentConfig, n_scans: int) -> float:

@@ -23,7 +23,10 @@ def run_or_load(out: Path, config: RunConfig, **tables: dict) -> dict:
 def write_csv(path: Path, rows: list[dict]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        # Every row's columns, in order of first appearance: a failed run's row has fewer, and
+        # rows of an older table may lack newer columns.
+        fields = list(dict.fromkeys(k for row in rows for k in row))
+        w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         w.writerows(rows)
 

@@ -114,6 +114,31 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
         "merges_rejected": m["merges_rejected"],
         "wall_time_s": m["wall_time_s"],
         **_trajectory_columns(m["segments"].values()),
+        **_overlap_columns(segs),
+    }
+
+
+# A segment whose map shares at least this much of its known cells with another's must merge.
+MUST_MERGE_OVERLAP = 0.3
+
+
+def _overlap_columns(segments: list[dict]) -> dict:
+    """Of the segments after the first: the smallest overlap with another's map, how many of
+    those overlapping by MUST_MERGE_OVERLAP are unmerged, and the largest error of the merged
+    ones (None where a replay predates overlaps or has no reference)."""
+    overlaps = [s.get("overlap") for s in segments]
+    merged = [s for s in segments if s["merged_at_s"] is not None and s["error_m"] is not None]
+    if not segments or any(o is None for o in overlaps):
+        return dict.fromkeys(
+            ("min_overlap", "unmerged_overlapping", "merged_max_error_m", "merged_max_error_deg")
+        )
+    return {
+        "min_overlap": min(overlaps),
+        "unmerged_overlapping": sum(
+            s["merged_at_s"] is None and s["overlap"] >= MUST_MERGE_OVERLAP for s in segments
+        ),
+        "merged_max_error_m": max((s["error_m"] for s in merged), default=None),
+        "merged_max_error_deg": max((s["error_deg"] for s in merged), default=None),
     }
 
 
