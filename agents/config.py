@@ -65,7 +65,7 @@ class AgentConfig:
     submap_nodes: int = 50  # pose graph nodes (0.2 m or 2 deg apart) per submap of the map
     # With loop closure: raw odometry between nodes as edges beside the matched steps, whose
     # translation is then trusted to 0.2 m instead of 0.05 m (a matcher slides along corridors,
-    # odometry drifts in heading).
+    # odometry drifts in heading). Always on with the recent-scans matcher.
     loop_odometry_edges: bool = False
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
     # Quantization of transmitted values, in cell-value units (1/32 log-odds): 1 is exact (int8

@@ -83,6 +83,7 @@ class LocalSlam:
         self._anchor_local: Pose2 = IDENTITY  # local pose of the growing submap's anchor
         self._integrator = ScanIntegrator()
         self._node_local: list[Pose2] = []  # local pose of each node
+        self.node_ticks: list[int] = []  # the tick of each node's scan
         self._mapped_at: list[Pose2] = []  # own-frame pose each node's scan went into the map at
         self.scans_matched = 0
         self.loops_closed = 0  # optimisations after the trusted loops changed
@@ -109,7 +110,7 @@ class LocalSlam:
         self.base = grid
         self.loop_closer = None
         self.submaps, self.anchors = [], []
-        self._node_local, self._mapped_at = [], []
+        self._node_local, self._mapped_at, self.node_ticks = [], [], []
         self._ahead = None
         if isinstance(self.matcher, ScanMatcher):
             self.matcher.seed(grid)
@@ -239,6 +240,7 @@ class LocalSlam:
         if len(lc.poses) == nodes:
             return False
         self._node_local.append(self.local_pose)
+        self.node_ticks.append(scan.tick)
         self._mapped_at.append(self._estimate())
         if not self.anchors or nodes - self.anchors[-1] >= self.config.submap_nodes:
             self._start_submap(nodes)
@@ -263,7 +265,11 @@ class LocalSlam:
         their cycle closes in heading as tightly as the chain does. A loop search every 10 nodes
         (2 m of path) is a fifth of an agent's work, but a sparser one leaves too few
         candidates agreeing pairwise to correct a lone robot's long paths. The recent-scans
-        matcher of the thinned real logs needs the loose defaults."""
+        matcher of the thinned real logs needs the loose defaults, and raw odometry edges
+        beside its steps: across a corridor's width its scans pin the pose, along it they fit
+        anywhere in its 0.4 m window, and odometry holds what they lose (whole logs, one robot:
+        the final graph 0.18 m off the corrected poses on Intel with them, 0.37 m without;
+        ACES 0.29 m against 0.93 m)."""
         c = self.config
         if c.scan_matcher == "map":
             loop = LoopConfig(
@@ -284,7 +290,7 @@ class LocalSlam:
             )
         else:
             loop = LoopConfig()
-        if c.loop_odometry_edges:
+        if c.loop_odometry_edges or c.scan_matcher == "recent_scans":
             loop = replace(loop, odometry_edges=True, step_sigma_m=0.2)
         return loop
 
@@ -308,6 +314,13 @@ class LocalSlam:
             scan.max_range_m,
             scan.no_return_m,
         )
+
+    def graph_trajectory(self) -> np.ndarray:
+        """The pose graph's nodes as it ends, (n, 4): tick, x [m], y [m], yaw [rad] in the own
+        frame (what the map is placed by; empty without loop closure)."""
+        if self.loop_closer is None or not self.node_ticks:
+            return np.zeros((0, 4))
+        return np.column_stack([self.node_ticks, np.asarray(self.loop_closer.poses)])
 
     def submap_poses(self) -> list[Pose2]:
         """Each submap's frame in the own frame: its anchor node's corrected pose."""

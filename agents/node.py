@@ -444,6 +444,7 @@ def _write_outputs(
         earlier = np.load(nodes / f"{rid}_trajectory_crashed.npy").reshape(-1, 4)
         trajectory = np.concatenate([earlier, trajectory])
     np.save(nodes / f"{rid}_trajectory.npy", trajectory)
+    np.save(nodes / f"{rid}_graph.npy", agent.slam.graph_trajectory())
     (nodes / f"{rid}.json").write_text(json.dumps(facts, indent=1))
 
 

@@ -384,12 +384,12 @@ class RecentScansMatcher:
     """Scan-to-submap matching for sparse scans: each scan is matched against the hits of the
     last recent_scans scans by the best of every pose's score over a wide window (0.4 m, 12 deg)
     around the odometry prediction (found by branch and bound), then Gauss-Newton, as
-    Cartographer's online correlative matcher for poor odometry. Real logs hold only the scans
-    their filter kept (0.5-0.9 m apart, raw odometry off by up to 13 deg per step), past the
-    reach of ScanMatcher's small window: on the ACES log's first third it ends 12.7 m off the
-    corrected poses (RMSE 7.2 m), this one 0.34 m (0.30 m).
-    It is no cure: on the other thirds of ACES and Intel it drifts further than raw odometry
-    (README, Real logs)."""
+    Cartographer's online correlative matcher for poor odometry. Most real logs hold only the
+    scans their filter kept (0.2-1 m apart at the median, raw odometry off by up to 13 deg per
+    step), past the reach of ScanMatcher's small window, whose fit then fails for most scans
+    (AgentConfig.matcher "auto" picks this one for them). Whole logs, one robot, with loop
+    closure: Intel ends 0.24 m off the corrected poses (RMSE; the map matcher 2.33 m, raw
+    odometry 1.33 m), ACES 1.00 m (4.67 m, raw odometry 0.88 m)."""
 
     def __init__(self, config: RecentScansConfig = RecentScansConfig(), resolution_m: float = 0.05):
         self.config = config

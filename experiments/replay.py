@@ -211,15 +211,18 @@ def _write_outputs(
     if log.has_reference:
         agree = _reference_scores(log, config, merged, i0, j0, T_global_log)
         with np.load(nodes / "trajectories.npz") as z:  # the corrected poses, in the log frame
-            trajectory = {
-                r: trajectory_errors(nodes / f"{r}_trajectory.npy", z[r], list(segments[k].start))
-                for k, r in enumerate(robots)
-            }
+            trajectory, graph = (
+                {
+                    r: trajectory_errors(nodes / f"{r}_{name}.npy", z[r], list(segments[k].start))
+                    for k, r in enumerate(robots)
+                }
+                for name in ("trajectory", "graph")
+            )
         cap_m, no_return_m = config.sim.log_max_range_m, config.sim.log_no_return_m
         overlaps = [round(v, 4) for v in segment_overlaps(log, cap_m, no_return_m)]
     else:  # odometry poses only: nothing to score against
         agree = dict.fromkeys(("occupied_agreement", "free_agreement", "reference_covered"))
-        trajectory = dict.fromkeys(robots)
+        trajectory = graph = dict.fromkeys(robots)
         overlaps = [None] * len(robots)
     segs = {}
     first = merger_facts.get("first_merge_s", {})
@@ -234,6 +237,7 @@ def _write_outputs(
                 "error_deg": None,
                 "overlap": overlaps[k],
                 "trajectory": trajectory[r],
+                "graph_trajectory": graph[r],
             }
             continue
         err = compose(invert(truth), T_est)
@@ -243,6 +247,7 @@ def _write_outputs(
             "error_deg": round(math.degrees(abs(err[2])), 4),
             "overlap": overlaps[k],
             "trajectory": trajectory[r],
+            "graph_trajectory": graph[r],
         }
     metrics = {
         "schema": 1,

@@ -73,7 +73,7 @@ def test_segment_overlap_is_the_share_of_its_known_cells_another_knows():
     assert third == 0.0
 
 
-def _matched_share(log, config: AgentConfig, n_scans: int) -> float:
+def _slam_along(log, config: AgentConfig, n_scans: int) -> LocalSlam:
     player = LogPlayer(log, 30.0)
     a = log.angles_rad
     slam = LocalSlam(config)
@@ -81,7 +81,21 @@ def _matched_share(log, config: AgentConfig, n_scans: int) -> float:
         ranges, odom = player.at(0, k)
         scan = Scan("r0", k, ranges, float(a[0]), float(a[1] - a[0]), 30.0, odom, None)
         slam.update(scan, odom)
-    return slam.scans_matched / (n_scans - 1)
+    return slam
+
+
+def _matched_share(log, config: AgentConfig, n_scans: int) -> float:
+    return _slam_along(log, config, n_scans).scans_matched / (n_scans - 1)
+
+
+def test_the_graph_trajectory_is_the_final_nodes_by_tick(intel_path):
+    log = load_laser_log(intel_path, 1, "odometry")
+    slam = _slam_along(log, AgentConfig(matcher="recent_scans"), 120)
+    graph = slam.graph_trajectory()
+    assert graph.shape == (len(slam.loop_closer.poses), 4)
+    assert 100 <= len(graph) <= 120  # a node per scan that moved 0.2 m or turned 2 deg
+    assert np.all(np.diff(graph[:, 0]) > 0)  # ticks, increasing
+    np.testing.assert_allclose(graph[:, 1:], np.asarray(slam.loop_closer.poses))
 
 
 def test_the_thinned_intel_scans_need_the_recent_scans_matcher(intel_path):
