@@ -653,11 +653,27 @@ def _cmd_replay(args) -> int:
             f"segments {segs}; occupied agreement {m['occupied_agreement']:.3f}, free agreement "
             f"{m['free_agreement']:.3f}, reference covered {m['reference_covered']:.3f}"
         )
+        if m["matcher"] is not None:
+            print(f"pose estimates ({m['matcher']} matcher): {_trajectory_line(m['segments'])}")
     else:
         merged = [r for r, s in m["segments"].items() if s["merged_at_s"] is not None]
         print(f"merged: {', '.join(merged) or 'none'} (no ground truth: nothing scored)")
     print(f"map: {args.out / 'map.yaml'}  metrics: {args.out / 'metrics.json'}")
     return 0
+
+
+def _trajectory_line(segments: dict) -> str:
+    """Each segment's ATE, of the pose it held at each scan and of its final pose graph."""
+    parts = []
+    for r, s in segments.items():
+        online, graph = s["trajectory"], s.get("graph_trajectory")
+        if online is None:
+            continue
+        text = f"{r}: ATE {online['ate_rmse_m']:.3f} m"
+        if graph is not None:
+            text += f" (final graph {graph['ate_rmse_m']:.3f} m)"
+        parts.append(text)
+    return "; ".join(parts) or "none scored"
 
 
 def _cmd_data(args) -> int:

@@ -253,6 +253,8 @@ def _write_outputs(
         "schema": 1,
         "log": str(log_path),
         "poses": poses,
+        # The scan matcher the agents used (None: they did not match their scans).
+        "matcher": config.agent.scan_matcher if config.agent.scan_matching else None,
         "robots": robots,
         "scans": sum(len(seg.ranges) for seg in segments),
         "has_reference": log.has_reference,

@@ -156,6 +156,9 @@ def test_intel_replay_with_corrected_poses_merges_every_segment(
         t = s["trajectory"]
         assert t["ate_rmse_m"] < 1e-6 and t["rpe_1m"]["translation_m"] < 1e-6, r
         assert t["rpe_10m"]["pairs"] > 100, r
+        assert s["graph_trajectory"] is None, r  # no scan matching: no pose graph
+        assert s["overlap"] > 0.5, r  # the thirds of the Intel log map the same building
+    assert m["matcher"] is None
     assert m["occupied_agreement"] >= 0.90 and m["free_agreement"] >= 0.95
     assert m["reference_covered"] >= 0.80
     assert (tmp_path / "map.yaml").exists() and (tmp_path / "robots" / "r2.yaml").exists()
