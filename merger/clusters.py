@@ -361,39 +361,45 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
     if occ_t.sum() < c.align_min_occupied or occ_s.sum() < c.align_min_occupied:
         return None
     res = target.spec.resolution_m
+    maps = (occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
     found = align(
-        occ_s,
-        source.i0,
-        source.j0,
-        occ_t,
-        target.i0,
-        target.j0,
-        res,
-        min_score=c.align_min_score,
-        min_margin=c.align_min_margin,
-        budget=c.align_budget,
+        *maps, min_score=c.align_min_score, min_margin=c.align_min_margin, budget=c.align_budget
     )
+    work, floor = found.work, c.align_min_score
+    coarse = not found.exhausted and found.score < floor and c.align_coarse_factor > 0
+    if coarse:  # a partial overlap, maybe: see align_coarse_factor
+        floor = c.align_coarse_min_score
+        found = align(
+            *maps,
+            coarse_factor=c.align_coarse_factor,
+            min_score=floor,
+            min_margin=c.align_min_margin,
+            budget=c.align_budget,
+        )
+        work += found.work
     reason = (
         "budget"
         if found.exhausted
         else "score"
-        if found.score < c.align_min_score
+        if found.score < floor
         else "margin"
         if found.second_score is not None
         else ""
     )
     T, conflicts = found.T, None
     if not reason:
-        T = refine(found.T, occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
+        T = refine(found.T, *maps)
         agrees, conflicts = _agreement(target, source, T, c)
         reason = "" if agrees else "agreement"
     if not reason:
         amb = overlap_ambiguity(
             T, occ_s, source.i0, source.j0, occ_t, target["known"], target.i0, target.j0, res
         )
-        if amb.rival_score is not None and amb.rival_score >= amb.score - c.align_min_margin:
+        if coarse and amb.score < c.align_min_score:  # a coarse find must fit its overlap
+            reason = "score"
+        elif amb.rival_score is not None and amb.rival_score >= amb.score - c.align_min_margin:
             reason = "ambiguous"
-    return Match(T, reason, found, found.work, conflicts)
+    return Match(T, reason, found, work, conflicts)
 
 
 def _agreement(

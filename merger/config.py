@@ -34,6 +34,14 @@ class MergerConfig:
     align_period_s: float = 5.0
     align_min_occupied: int = 1000  # occupied cells each map needs before an attempt
     align_min_score: float = 0.35  # mean field value of the source's points (0..1)
+    # A search that finds no pose scoring align_min_score is run again on cells this many
+    # times coarser, bounded at align_coarse_min_score: a map of which only half overlaps the
+    # other's scores about half over all its points (0.23-0.28 on the acapulco log's thirds
+    # at their true poses), too low to find at the fine level within the budget. Its pose
+    # must then score align_min_score over the points that land on the target's known cells,
+    # and pass every other gate. 0: no second search.
+    align_coarse_factor: int = 8
+    align_coarse_min_score: float = 0.25
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
     align_min_overlap_cells: int = 4000  # 10 m^2 at 5 cm
     align_max_occupied_conflict: float = 0.3  # source occupied far inside target free space
@@ -79,6 +87,11 @@ class MergerConfig:
         if self.sighting_refutations < 1:
             raise ValueError(
                 f"merger.sighting_refutations must be >= 1, got {self.sighting_refutations}"
+            )
+        if self.align_coarse_factor < 0 or not 0 < self.align_coarse_min_score <= 1:
+            raise ValueError(
+                "merger.align_coarse_factor must be >= 0 and align_coarse_min_score in (0, 1], "
+                f"got {self.align_coarse_factor!r}, {self.align_coarse_min_score!r}"
             )
         if not self.view_radius_m >= 0:
             raise ValueError(f"merger.view_radius_m must be >= 0, got {self.view_radius_m!r}")

@@ -214,3 +214,32 @@ def test_one_room_along_in_identical_rooms_is_ambiguous_not_on_varied_rooms(seed
             assert abs(amb.rival_pose[0]) > 3.0
         else:
             assert amb.rival_score < amb.score - 0.03
+
+
+def _segment_map(log, k):
+    """Segment k of a split log mapped at its corrected poses, in its own start frame."""
+    from fleetmap.sim.carmen import mapping_ranges
+
+    g, integ = robot_grid(GridSpec(0.05)), ScanIntegrator()
+    for pose, ranges in zip(log.segments[k].local, log.segments[k].ranges, strict=True):
+        r = mapping_ranges(ranges, 30.0, log.no_return_code_m)
+        integ.integrate(g, *pose, r, log.angles_rad, 30.0, 0.0)
+    return g
+
+
+@pytest.mark.slow
+def test_a_map_half_outside_the_other_is_found_by_the_coarse_search(data_dir):
+    """The acapulco log's first and last thirds: 63 % of the last's known cells lie in the
+    first's map, so over all its points the true pose scores 0.28, below align_min_score, and
+    the search finds nothing; the coarse search finds it, and it passes the gate."""
+    log = carmen_laser_log(
+        read_carmen(data_dir / "laser" / "acapulco" / "acapulco-corrected.log.gz"), 3, "corrected"
+    )
+    target, source = _segment_map(log, 0), _segment_map(log, 2)
+    truth = compose(invert(log.segments[0].start), log.segments[2].start)
+    without = gated_match(target, source, MergerConfig(align_coarse_factor=0))
+    assert without is not None and without.reason == "score"
+    match = gated_match(target, source, MergerConfig())
+    err = compose(invert(truth), match.T)
+    assert match.reason == ""
+    assert math.hypot(err[0], err[1]) < 0.10 and abs(err[2]) < math.radians(1.0)
