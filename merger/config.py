@@ -41,7 +41,7 @@ class MergerConfig:
     # must then score align_min_score over the points that land on the target's known cells,
     # and pass every other gate. 0: no second search.
     align_coarse_factor: int = 8
-    align_coarse_min_score: float = 0.25
+    align_coarse_min_score: float = 0.25  # the second search's bound (see align_coarse_factor)
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
     align_min_overlap_cells: int = 4000  # 10 m^2 at 5 cm
     align_max_occupied_conflict: float = 0.3  # source occupied far inside target free space
