@@ -388,8 +388,8 @@ class RecentScansMatcher:
     scans their filter kept (0.2-1 m apart at the median, raw odometry off by up to 13 deg per
     step), past the reach of ScanMatcher's small window, whose fit then fails for most scans
     (AgentConfig.matcher "auto" picks this one for them). Whole logs, one robot, with loop
-    closure: Intel ends 0.24 m off the corrected poses (RMSE; the map matcher 2.33 m, raw
-    odometry 1.33 m), ACES 1.00 m (4.67 m, raw odometry 0.88 m)."""
+    closure: the online estimate on Intel is 0.24 m off the corrected poses (RMSE; the map
+    matcher 2.33 m, raw odometry 1.33 m), on ACES 0.95 m (4.67 m, raw odometry 0.88 m)."""
 
     def __init__(self, config: RecentScansConfig = RecentScansConfig(), resolution_m: float = 0.05):
         self.config = config
