@@ -348,8 +348,9 @@ class Match:
 
 
 def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
-    """Global search of T_target_source (branch and bound, then refinement) through the gate:
-    score, margin over the best hypothesis outside 1 m and 10 deg, overlap, agreement of
+    """Global search of T_target_source (branch and bound, run again on coarser cells when
+    nothing scores the gate: MergerConfig.align_coarse_factor; then refinement) through the
+    gate: score, margin over the best hypothesis outside 1 m and 10 deg, overlap, agreement of
     occupied and free cells, and the margin again with every pose scored over its overlap
     only (gridmap.alignment.overlap_ambiguity: a map one room along in a row of identical
     rooms). None when either map has too few occupied cells to try.
