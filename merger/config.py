@@ -34,12 +34,12 @@ class MergerConfig:
     align_period_s: float = 5.0
     align_min_occupied: int = 1000  # occupied cells each map needs before an attempt
     align_min_score: float = 0.35  # mean field value of the source's points (0..1)
-    # A search that finds no pose scoring align_min_score is run again on cells this many
-    # times coarser, bounded at align_coarse_min_score: a map of which only half overlaps the
-    # other's scores about half over all its points (0.23-0.28 on the acapulco log's thirds
-    # at their true poses), too low to find at the fine level within the budget. Its pose
-    # must then score align_min_score over the points that land on the target's known cells,
-    # and pass every other gate. 0: no second search.
+    # A search that finds no pose scoring align_min_score is run again on cells this many map
+    # cells wide (8: 0.4 m), bounded at align_coarse_min_score: a map of which only half
+    # overlaps the other's scores about half over all its points (0.23-0.28 on the acapulco
+    # log's thirds at their true poses), too low to find at the fine level within the budget.
+    # Its pose must then score align_min_score over the points that land on the target's
+    # known cells, and pass every other gate. 0: no second search.
     align_coarse_factor: int = 8
     align_coarse_min_score: float = 0.25  # the second search's bound (see align_coarse_factor)
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
