@@ -20,7 +20,7 @@ from fleetmap.experiments.orchestrator import RunResult, run_nodes, with_run_sec
 from fleetmap.experiments.outputs import export_merged_map, trajectory_errors
 from fleetmap.experiments.recorder import Recorder, check_mode
 from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
-from fleetmap.gridmap.grid import GridSpec, robot_grid
+from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.scoring import TruthRaster
 from fleetmap.gridmap.transform import compose, invert
@@ -124,31 +124,37 @@ def reference_map(log: LaserLog, cap_m: float, T_frame_log: tuple, no_return_m: 
     replay)."""
     grid = robot_grid(GridSpec(0.05))
     integ = ScanIntegrator()
-    cap_m = min(cap_m, log.max_range_m or cap_m)
     for seg in log.segments:
-        for pose, ranges in zip(seg.corrected, seg.ranges, strict=True):
-            integ.integrate(
-                grid,
-                *compose(T_frame_log, pose),
-                mapping_ranges(ranges, cap_m, log.no_return_code_m),
-                log.angles_rad,
-                cap_m,
-                no_return_m,
-            )
+        poses = [compose(T_frame_log, pose) for pose in seg.corrected]
+        integrate_scans(grid, integ, log, poses, seg.ranges, cap_m, no_return_m)
     return grid
+
+
+def integrate_scans(
+    grid: Grid,
+    integ: ScanIntegrator,
+    log: LaserLog,
+    poses: list,
+    ranges: list[np.ndarray],
+    cap_m: float,
+    no_return_m: float,
+) -> None:
+    """The log's scans (ranges, beams treated as the robots': mapping_ranges) at poses in
+    grid's frame, capped at cap_m and the sensor's range."""
+    cap_m = min(cap_m, log.max_range_m or cap_m)
+    for pose, r in zip(poses, ranges, strict=True):
+        r = mapping_ranges(r, cap_m, log.no_return_code_m)
+        integ.integrate(grid, *pose, r, log.angles_rad, cap_m, no_return_m)
 
 
 def segment_overlaps(log: LaserLog, cap_m: float, no_return_m: float) -> list[float]:
     """Each segment's overlap with the others: the largest share of its map's known cells
     that another segment's map also knows, both built with the corrected poses (what a merge
     of the two has to go on)."""
-    cap_m = min(cap_m, log.max_range_m or cap_m)
     grids = []
     for seg in log.segments:
-        grid, integ = robot_grid(GridSpec(0.05)), ScanIntegrator()
-        for pose, ranges in zip(seg.corrected, seg.ranges, strict=True):
-            r = mapping_ranges(ranges, cap_m, log.no_return_code_m)
-            integ.integrate(grid, *pose, r, log.angles_rad, cap_m, no_return_m)
+        grid = robot_grid(GridSpec(0.05))
+        integrate_scans(grid, ScanIntegrator(), log, seg.corrected, seg.ranges, cap_m, no_return_m)
         grids.append(grid)
     i0, j0 = min(g.i0 for g in grids), min(g.j0 for g in grids)
     i1 = max(g.i0 + g.shape[1] for g in grids)

@@ -218,12 +218,10 @@ def test_one_room_along_in_identical_rooms_is_ambiguous_not_on_varied_rooms(seed
 
 def _segment_map(log, k):
     """Segment k of a split log mapped at its corrected poses, in its own start frame."""
-    from fleetmap.sim.carmen import mapping_ranges
+    from fleetmap.experiments.replay import integrate_scans
 
-    g, integ = robot_grid(GridSpec(0.05)), ScanIntegrator()
-    for pose, ranges in zip(log.segments[k].local, log.segments[k].ranges, strict=True):
-        r = mapping_ranges(ranges, 30.0, log.no_return_code_m)
-        integ.integrate(g, *pose, r, log.angles_rad, 30.0, 0.0)
+    g, seg = robot_grid(GridSpec(0.05)), log.segments[k]
+    integrate_scans(g, ScanIntegrator(), log, seg.local, seg.ranges, 30.0, 0.0)
     return g
 
 
