@@ -370,8 +370,10 @@ class LoopCloser:
         best = None
         for _, s, guess, window in sorted(tried, key=lambda t: t[0])[: c.max_candidates]:
             self._hold(s)
+            # The rival's search is needed only for a match that would be kept.
+            floor = c.min_score if best is None else max(c.min_score, best[0].score)
             pose, score, rival = s.hits.match(
-                px, py, guess, window, c.window_rad, c.step_rad, c.apart_m, c.apart_rad
+                px, py, guess, window, c.window_rad, c.step_rad, c.apart_m, c.apart_rad, floor
             )
             if (
                 score >= c.min_score

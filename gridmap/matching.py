@@ -461,12 +461,17 @@ class PointsField:
         step_rad: float,
         apart_m: float | None = None,
         apart_rad: float = 0.0,
+        rival_from: float = -math.inf,
     ) -> tuple[tuple[float, float, float], float, float]:
         """Best pose of the points (x, y [m] in their own frame) within window_m and window_rad
         of guess (the best of every pose's score, then Gauss-Newton), its score: the mean field
         value at the points (0..1; 1 when every point lies on a hit), and, with apart_m, the best
         score of the window's poses more than apart_m or apart_rad from the best one (0 without):
-        a corridor, whose scans fit anywhere along it, scores nearly as well there."""
+        a corridor, whose scans fit anywhere along it, scores nearly as well there.
+
+        That second search costs about as much as the first, so it runs only when the match
+        scores rival_from or more; below it the match's own score stands in for the rival (no
+        margin at all), for callers that reject such a match anyway."""
         px, py = px_m / self.res, py_m / self.res
         x0, y0 = guess[0] / self.res - self.i0, guess[1] / self.res - self.j0
         half = max(1, int(round(window_m / self.res)))
@@ -476,17 +481,19 @@ class PointsField:
         rotated, bounds = volume_bounds(self.maxima, px, py, x0, y0, guess[2], half, n_th, step_rad)
         search = (self.field, self.fine_maxima, rotated, bounds, x0, y0, half, n_th, self.field_max)
         a, j, i, _ = volume_search(*search, np.ones(shape, bool))
+        x, y, th = gauss_newton(
+            self.field, px, py, x0 + i - half, y0 + j - half, guess[2] + (a - n_th) * step_rad, 10
+        )
+        score = float(score_points(self.field, px, py, x, y, th)) / max(px.size, 1)
         rival = 0.0
-        if apart_m is not None:
+        if apart_m is not None and score < rival_from:
+            rival = score
+        elif apart_m is not None:
             aa, jj, ii = np.ogrid[: shape[0], : shape[1], : shape[2]]
             far = (np.hypot(ii - i, jj - j) * self.res > apart_m) | (
                 np.abs(aa - a) * step_rad > apart_rad
             )
             rival = max(volume_search(*search, far)[3], 0.0) / max(px.size, 1)
-        x, y, th = gauss_newton(
-            self.field, px, py, x0 + i - half, y0 + j - half, guess[2] + (a - n_th) * step_rad, 10
-        )
-        score = float(score_points(self.field, px, py, x, y, th)) / max(px.size, 1)
         return (
             (
                 (x + self.i0) * self.res,

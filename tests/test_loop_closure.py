@@ -382,3 +382,28 @@ def test_a_tick_done_ahead_whose_update_never_came_does_not_hold_the_pose():
     slam.update_ahead(scan(6))
     with pytest.raises(AssertionError, match="after tick 6"):
         slam.update_ahead(scan(4))  # older than the tick done ahead: out of order
+
+
+def test_the_rival_search_runs_only_for_a_match_scoring_rival_from():
+    """In a corridor the scan fits along it: the rival of a searched match scores nearly as
+    well as the match (before its Gauss-Newton step, which the rival does not get). Asked for
+    a rival only from a score above the match's, the match is the same and its own score
+    stands in for the rival (no margin), so a caller's margin gate rejects it as it would
+    have."""
+    from fleetmap.gridmap.matching import PointsField
+
+    rng = np.random.default_rng(3)
+    xs = np.arange(-4.0, 4.0, 0.01)
+    x = np.concatenate([xs, xs])
+    y = np.concatenate([np.full_like(xs, -0.8), np.full_like(xs, 0.8)])
+    field = PointsField(x, y, 0.05, 1.5, 1.0)
+    true = (0.3, 0.05, 0.02)
+    near = np.abs(x - 0.3) < 2.5
+    px, py = _seen_from(true, x[near], y[near], 4, rng)
+    args = (px, py, (0.0, 0.0, 0.0), 0.6, math.radians(3.0), math.radians(0.5), 0.3)
+    pose, score, rival = field.match(*args, math.radians(3.0))
+    assert score > 0.9 and rival > 0.8  # searched: along a corridor the scan fits as well
+    lazy_pose, lazy_score, lazy_rival = field.match(*args, math.radians(3.0), score + 0.01)
+    assert lazy_pose == pose and lazy_score == score and lazy_rival == score
+    _, _, again = field.match(*args, math.radians(3.0), score - 0.01)
+    assert again == rival
