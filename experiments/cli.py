@@ -663,17 +663,24 @@ def _cmd_replay(args) -> int:
 
 
 def _trajectory_line(segments: dict) -> str:
-    """Each segment's ATE, of the pose it held at each scan and of its final pose graph."""
+    """Each segment's ATE, of the pose it held at each scan and of its final pose graph, in its
+    start frame and aligned."""
     parts = []
     for r, s in segments.items():
         online, graph = s["trajectory"], s.get("graph_trajectory")
         if online is None:
             continue
-        text = f"{r}: ATE {online['ate_rmse_m']:.3f} m"
+        text = f"{r}: ATE {_ate_text(online)}"
         if graph is not None:
-            text += f" (final graph {graph['ate_rmse_m']:.3f} m)"
+            text += f" (final graph {_ate_text(graph)})"
         parts.append(text)
     return "; ".join(parts) or "none scored"
+
+
+def _ate_text(errors: dict) -> str:
+    aligned = errors.get("ate_aligned_rmse_m")
+    text = f"{errors['ate_rmse_m']:.3f} m"
+    return text if aligned is None else f"{text}, aligned {aligned:.3f} m"
 
 
 def _cmd_data(args) -> int:

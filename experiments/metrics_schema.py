@@ -128,7 +128,8 @@ METRICS_SCHEMA: dict[str, tuple[str, str, str]] = {
     "trajectory_errors": (
         PER_ROBOT,
         "m, deg",
-        "ATE and relative pose errors over 1 m and 10 m of path (translation and rotation)",
+        "ATE in the start frame and after the best rigid alignment (ate_aligned_rmse_m), "
+        "and relative pose errors over 1 m and 10 m of path (translation and rotation)",
     ),
     "collisions": (PER_ROBOT, "ticks", "ticks each robot's body touched a wall or a robot"),
     "global_frame_in_world": ("[x, y, yaw]", "m, rad", "the merged map's frame in the world"),

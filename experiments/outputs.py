@@ -386,6 +386,11 @@ def _estimate_and_truth(
 def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) -> dict | None:
     """ATE (RMSE [m]) and relative pose errors of a robot's estimates against the truth.
 
+    ATE twice: in the robot's start frame, where the estimate and the truth start at the same
+    pose, and after the rigid motion that fits the estimate best onto the truth
+    (aligned_rmse_m), the ATE of the TUM benchmark and of evo's --align. A heading error in the
+    first metres turns the whole start-frame trajectory and counts there at every pose.
+
     RPE over d metres of path: for every pose i and the first pose j at least d further along
     the true path, the error of the estimated motion i -> j against the true one; the mean of
     its translation [m] and of its rotation [deg] over all i (the segment-based relative error
@@ -395,7 +400,10 @@ def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) 
         return None
     est, true = pair
     d = est[:, :2] - true[:, :2]
-    out: dict = {"ate_rmse_m": round(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), 6)}
+    out: dict = {
+        "ate_rmse_m": round(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), 6),
+        "ate_aligned_rmse_m": round(aligned_rmse_m(est[:, :2], true[:, :2]), 6),
+    }
     travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(true[:, :2], axis=0).T))])
     for length in RPE_PATH_M:
         j = np.searchsorted(travelled, travelled + length - 1e-9)  # sums of steps round
@@ -414,6 +422,21 @@ def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) 
             "pairs": int(i.size),
         }
     return out
+
+
+def aligned_rmse_m(est_xy: np.ndarray, true_xy: np.ndarray) -> float:
+    """RMSE [m] of est_xy (n, 2) against true_xy after the rotation and translation that
+    minimise it (Horn's closed form: the SVD of the centred points' cross-covariance)."""
+    if est_xy.shape != true_xy.shape or est_xy.ndim != 2 or est_xy.shape[1] != 2:
+        raise ValueError(f"aligned RMSE of {est_xy.shape} against {true_xy.shape} positions")
+    if len(est_xy) == 0:
+        raise ValueError("aligned RMSE of no positions")
+    a = est_xy - est_xy.mean(axis=0)
+    b = true_xy - true_xy.mean(axis=0)
+    u, _, vt = np.linalg.svd(b.T @ a)
+    flip = np.diag([1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])  # a rotation, not a mirror
+    d = a @ (u @ flip @ vt).T - b
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
 def _relative(poses: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -187,7 +187,7 @@ def test_trajectory_errors_separate_absolute_from_relative_error(tmp_path):
     path, truth = _trajectory_files(tmp_path, rigid, true)
     e = trajectory_errors(path, truth, [0.0, 0.0, 0.0])
     assert e["rpe_1m"]["translation_m"] < 1e-9 and e["rpe_10m"]["rotation_deg"] < 1e-9
-    assert e["ate_rmse_m"] > 0.2
+    assert e["ate_rmse_m"] > 0.2 and e["ate_aligned_rmse_m"] < 1e-9
     # 10 % too long: 0.1 m wrong per metre, 1 m per 10 m.
     scaled = true * np.array([1.1, 1.0, 1.0])
     path, truth = _trajectory_files(tmp_path, scaled, true)
@@ -195,3 +195,5 @@ def test_trajectory_errors_separate_absolute_from_relative_error(tmp_path):
     assert e["rpe_1m"]["translation_m"] == pytest.approx(0.1, rel=1e-6)
     assert e["rpe_10m"]["translation_m"] == pytest.approx(1.0, rel=1e-6)
     assert e["rpe_10m"]["pairs"] == n - 100
+    # No rigid motion undoes a stretch: aligned, 0.1 m off per metre from the middle.
+    assert e["ate_aligned_rmse_m"] == pytest.approx(0.1 * np.std(true[:, 0]), rel=1e-6)

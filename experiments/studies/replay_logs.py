@@ -147,19 +147,34 @@ def _trajectory_columns(segments) -> dict:
     them or a segment has no estimates)."""
     errors = [s.get("trajectory") for s in segments]
     if not errors or any(e is None for e in errors):
-        return dict.fromkeys(("max_ate_m", "max_rpe_1m_m", "max_rpe_10m_m", "max_graph_ate_m"))
+        return dict.fromkeys(
+            (
+                "max_ate_m",
+                "max_aligned_ate_m",
+                "max_rpe_1m_m",
+                "max_rpe_10m_m",
+                "max_graph_ate_m",
+                "max_graph_aligned_ate_m",
+            )
+        )
 
     def worst(key: str) -> float | None:
         values = [e[key]["translation_m"] for e in errors if e[key] is not None]
         return max(values) if values else None
 
+    def largest(of: list, key: str) -> float | None:
+        values = [e[key] for e in of if e and e.get(key) is not None]
+        return max(values) if values else None
+
     graphs = [s.get("graph_trajectory") for s in segments]
     return {
-        "max_ate_m": max(e["ate_rmse_m"] for e in errors),
+        "max_ate_m": largest(errors, "ate_rmse_m"),
+        "max_aligned_ate_m": largest(errors, "ate_aligned_rmse_m"),
         "max_rpe_1m_m": worst("rpe_1m"),
         "max_rpe_10m_m": worst("rpe_10m"),
         # The final pose graph's nodes (what the map is placed by), where there is one.
-        "max_graph_ate_m": max((g["ate_rmse_m"] for g in graphs if g), default=None),
+        "max_graph_ate_m": largest(graphs, "ate_rmse_m"),
+        "max_graph_aligned_ate_m": largest(graphs, "ate_aligned_rmse_m"),
     }
 
 
