@@ -399,9 +399,8 @@ def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) 
     if pair is None:
         return None
     est, true = pair
-    d = est[:, :2] - true[:, :2]
     out: dict = {
-        "ate_rmse_m": round(float(np.sqrt(np.mean(np.sum(d * d, axis=1)))), 6),
+        "ate_rmse_m": round(_rmse_m(est[:, :2] - true[:, :2]), 6),
         "ate_aligned_rmse_m": round(aligned_rmse_m(est[:, :2], true[:, :2]), 6),
     }
     travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(true[:, :2], axis=0).T))])
@@ -435,8 +434,12 @@ def aligned_rmse_m(est_xy: np.ndarray, true_xy: np.ndarray) -> float:
     b = true_xy - true_xy.mean(axis=0)
     u, _, vt = np.linalg.svd(b.T @ a)
     flip = np.diag([1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])  # a rotation, not a mirror
-    d = a @ (u @ flip @ vt).T - b
-    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
+    return _rmse_m(a @ (u @ flip @ vt).T - b)
+
+
+def _rmse_m(offsets_xy: np.ndarray) -> float:
+    """Root mean square length [m] of (n, 2) position offsets."""
+    return float(np.sqrt(np.mean(np.sum(offsets_xy * offsets_xy, axis=1))))
 
 
 def _relative(poses: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

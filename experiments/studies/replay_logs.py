@@ -146,17 +146,9 @@ def _trajectory_columns(segments) -> dict:
     """The largest ATE and relative errors over the segments (None where a replay predates
     them or a segment has no estimates)."""
     errors = [s.get("trajectory") for s in segments]
-    if not errors or any(e is None for e in errors):
-        return dict.fromkeys(
-            (
-                "max_ate_m",
-                "max_aligned_ate_m",
-                "max_rpe_1m_m",
-                "max_rpe_10m_m",
-                "max_graph_ate_m",
-                "max_graph_aligned_ate_m",
-            )
-        )
+    graphs = [s.get("graph_trajectory") for s in segments]
+    if any(e is None for e in errors):
+        errors, graphs = [], []  # every column None
 
     def worst(key: str) -> float | None:
         values = [e[key]["translation_m"] for e in errors if e[key] is not None]
@@ -166,7 +158,6 @@ def _trajectory_columns(segments) -> dict:
         values = [e[key] for e in of if e and e.get(key) is not None]
         return max(values) if values else None
 
-    graphs = [s.get("graph_trajectory") for s in segments]
     return {
         "max_ate_m": largest(errors, "ate_rmse_m"),
         "max_aligned_ate_m": largest(errors, "ate_aligned_rmse_m"),
