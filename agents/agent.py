@@ -23,7 +23,7 @@ from fleetmap.agents.navigation import (
 )
 from fleetmap.agents.publishing import SNAPSHOT_CHUNK_CELLS, DeltaPublisher
 from fleetmap.gridmap.cells import LOGODDS_MODEL, OCCUPIED, CellModel
-from fleetmap.gridmap.delta import CellPatch, copy_cells, restore_cells
+from fleetmap.gridmap.delta import CellPatch, copy_cells, patch_from_cells, restore_cells
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.paths import obstacle_distance_m
 from fleetmap.gridmap.raycast import ScanIntegrator
@@ -110,7 +110,15 @@ class Agent:
             GridSpec(config.resolution_m), misses=model.has_misses, sent=config.value_step > 1
         )
         self.integrator = ScanIntegrator(model)
-        self.slam = LocalSlam(config, model, sent=config.value_step > 1)
+        self.sends_submaps = config.sends_submaps(encoding.cells)
+        self.slam = LocalSlam(
+            config, model, sent=config.value_step > 1, published=self.sends_submaps
+        )
+        # Each loop closure that moved the map: the cells it changed in the map and the bytes
+        # they take on the wire in the run's encoding (what sending the map costs), and the
+        # bytes of the submap poses that went in their stead.
+        self.rebuild_cells: list[int] = []
+        self.rebuild_bytes: list[int] = []
         self._last_odometry: Pose2 = (0.0, 0.0, 0.0)
         self._graph_closed = False  # draining began a tick ago: no more nodes
         self.publisher = DeltaPublisher(
@@ -203,7 +211,7 @@ class Agent:
     @property
     def pending_cells(self) -> int:
         """Cells the merger may not hold yet: changed and unsent, or sent and unacknowledged."""
-        return self.publisher.pending_cells(self.grid)
+        return self.publisher.pending_cells(self._published())
 
     @property
     def next_seq(self) -> int:
@@ -224,8 +232,7 @@ class Agent:
         restore_cells(grid, patches, self.config.value_step)
         self.grid = grid
         self.resumed_cells.append(int((grid["known"] > 0).sum()) if grid.shape[0] else 0)
-        self.publisher.next_seq = next_seq
-        self.publisher.in_flight.clear()
+        self.publisher.restart(next_seq)
         self.slam.resume(pose, odometry, copy_cells(grid))
         if odometry is not None:
             self._last_odometry = odometry
@@ -241,11 +248,27 @@ class Agent:
         self.state = "idle"
         self._last_status = None
         self.returning = self.holding = False
-        self.publisher.resend_all(self.grid)
+        self.publisher.resend_all(self._published())
 
     def snapshot(self, tick: int, chunk_cells: int = SNAPSHOT_CHUNK_CELLS) -> list[Delta]:
-        """The whole grid for a restarted merger (DeltaPublisher.snapshot)."""
-        return self.publisher.snapshot(self.grid, tick, self.pose, chunk_cells)
+        """Whatever it sends, whole, for a restarted merger (DeltaPublisher.snapshot): its map,
+        or its submaps with their poses and the map it resumed from."""
+        grids, poses = self._published(), None
+        if self.sends_submaps:
+            poses = self.slam.placed_poses()
+            if self.slam.base is not None:
+                grids = {-1: self.slam.base, **grids}
+        return self.publisher.snapshot(grids, tick, self.pose, poses, chunk_cells)
+
+    def published_map(self) -> Grid:
+        """The map as what the robot sends makes it: the merger's copy, once all arrived."""
+        return self.slam.published_map() if self.sends_submaps else self.grid
+
+    def _published(self) -> dict[int, Grid]:
+        """The grids whose cells go on the wire, by submap id (-1: the map)."""
+        if self.sends_submaps:
+            return dict(enumerate(self.slam.submaps))
+        return {-1: self.grid}
 
     # --- one tick ------------------------------------------------------------------------
     @property
@@ -283,7 +306,8 @@ class Agent:
         # The scans after the tick draining starts on stay out of the pose graph (the map must
         # stop changing to be delivered whole); that tick's own may have gone in ahead.
         self._graph_closed = self.draining
-        if rebuilt is not None:  # a loop closure moved the submaps: cells that changed go again
+        if rebuilt is not None:  # a loop closure moved the submaps: the map is placed again
+            self._count_rebuild(rebuilt)
             self.grid = adopt_rebuilt(self.grid, rebuilt)
             # The goal's path stays: the robot's frame did not move, and it is replanned on the
             # rebuilt map within replan_period_s (a retreat's path is its escape point).
@@ -308,11 +332,38 @@ class Agent:
             if self.encoding.cells == "scans":
                 self.grid["dirty"][:] = 0  # the scans went out already
             else:
-                self.publisher.resend_expired(self.grid, tick)
-                delta = self.publisher.make_delta(self.grid, tick, self.pose, budget)
-                if delta is not None:
-                    out.append(("delta", delta))
+                out += [("delta", d) for d in self._deltas(tick, budget)]
         return out, Command(self.robot_id, tick, v, w)
+
+    def _deltas(self, tick: int, budget: Budget | None) -> list[Delta]:
+        grids = self._published()
+        self.publisher.resend_expired(grids, tick)
+        if self.sends_submaps:
+            poses = self.slam.placed_poses()
+            return self.publisher.make_deltas(grids, tick, self.pose, budget, poses)
+        delta = self.publisher.make_delta(self.grid, tick, self.pose, budget)
+        return [] if delta is None else [delta]
+
+    def _count_rebuild(self, rebuilt: Grid) -> None:
+        """What the cells a rebuild changes in the map take on the wire, as a delta of the map
+        carries them (sending submaps, they do not go: the poses do)."""
+        changed = rebuild_changes(self.grid, rebuilt)
+        self.rebuild_cells.append(0 if changed is None else int(changed.index.size))
+        self.rebuild_bytes.append(
+            0
+            if changed is None
+            else len(
+                Delta.of_cells(
+                    self.robot_id,
+                    0,
+                    0,
+                    self.pose,
+                    changed,
+                    self.model.wire_value_type,
+                    self.encoding.name,
+                ).encode()
+            )
+        )
 
     def _maybe_return(self, tick: int) -> None:
         """Out of reach with cells to deliver and its goal done (reached, unreachable or none)
@@ -563,6 +614,24 @@ def adopt_rebuilt(old: Grid, fresh: Grid) -> Grid:
     """fresh, a map rebuilt from scratch, over the union of both windows, with every cell
     whose value or known flag differs from old marked dirty (and old's dirty cells kept so),
     and old's record of what was last sent, so deltas bring the merger's mirror to it."""
+    changed = _changed(old, fresh)  # grows both windows first
+    fresh["dirty"][:] = old["dirty"] | changed
+    if "sent" in old.arrays:
+        fresh["sent"][:] = old["sent"]
+    return fresh
+
+
+def rebuild_changes(old: Grid, fresh: Grid) -> CellPatch | None:
+    """The cells whose value or known flag differ in fresh, a rebuilt map, at fresh's values:
+    what a delta of the map must carry after the rebuild (None: none)."""
+    rows, cols = np.nonzero(_changed(old, fresh))
+    if rows.size == 0:
+        return None
+    return patch_from_cells(fresh, rows, cols, fresh["value"], fresh["known"], None)
+
+
+def _changed(old: Grid, fresh: Grid) -> np.ndarray:
+    """Cells that differ between old and fresh, both grown to the union of their windows."""
     for a, b in ((old, fresh), (fresh, old)):
         i0, j0, i1, j1 = b.bounds
         if i1 > i0 and j1 > j0:
@@ -572,10 +641,7 @@ def adopt_rebuilt(old: Grid, fresh: Grid) -> Grid:
     changed = (fresh["value"] != old["value"]) | (fresh["known"] != old["known"])
     if "misses" in old.arrays:
         changed |= fresh["misses"] != old["misses"]
-    fresh["dirty"][:] = old["dirty"] | changed
-    if "sent" in old.arrays:
-        fresh["sent"][:] = old["sent"]
-    return fresh
+    return changed
 
 
 def _fits(budget: Budget | None, msg) -> bool:

@@ -67,6 +67,13 @@ class AgentConfig:
     # translation is then trusted to 0.2 m instead of 0.05 m (a matcher slides along corridors,
     # odometry drifts in heading). Always on with the recent-scans matcher.
     loop_odometry_edges: bool = False
+    # With loop closure and a delta encoding (sparse, sparse-z, patch): send the submaps and
+    # their poses instead of the map, so a loop closure costs the poses that moved, not the
+    # cells. Off by default: submaps overlap, and each carries its own copy of what they share,
+    # so between loop closures they cost more bytes than the map (experiments/results/
+    # submaps_on_wire/). The full encodings republish the whole map every period
+    # (nav_msgs/OccupancyGrid's way) and always send the map itself.
+    send_submaps: bool = False
     record_deltas: bool = False  # write every delta payload to OUT/deltas/ (benchmarks)
     # Quantization of transmitted values, in cell-value units (1/32 log-odds): 1 is exact (int8
     # holds the clamps); k > 1 sends round(value / k), the merger holds that times k (within
@@ -77,6 +84,10 @@ class AgentConfig:
     def closes_loops(self) -> bool:
         """Whether the robot closes loops: loop_closure over scan matching."""
         return self.loop_closure and self.scan_matching
+
+    def sends_submaps(self, cells: str) -> bool:
+        """Whether the robot sends submaps for an encoding's cells (send_submaps)."""
+        return self.send_submaps and self.closes_loops and cells in ("changed", "changed_box")
 
     @property
     def scan_matcher(self) -> str:

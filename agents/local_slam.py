@@ -57,10 +57,17 @@ class LocalSlam:
     sent : whether that map keeps the quantized values last sent (agent.value_step > 1).
     """
 
-    def __init__(self, config: AgentConfig, model: CellModel = LOGODDS_MODEL, sent: bool = False):
+    def __init__(
+        self,
+        config: AgentConfig,
+        model: CellModel = LOGODDS_MODEL,
+        sent: bool = False,
+        published: bool = False,
+    ):
         self.config = config
         self.model = model
         self.sent = sent
+        self.published = published  # its submaps go on the wire: they keep what is unsent
         self.local_pose: Pose2 = IDENTITY  # in the local frame: odometry and matching
         self.correction: Pose2 = IDENTITY  # the own frame's pose of the local frame
         self.last_odometry: Pose2 = IDENTITY
@@ -296,8 +303,9 @@ class LocalSlam:
 
     def _start_submap(self, node: int) -> None:
         if self.submaps:
-            self.submaps[-1] = finished(self.submaps[-1])
-        self.submaps.append(robot_grid(GridSpec(self.config.resolution_m)))
+            self.submaps[-1] = finished(self.submaps[-1], self.published)
+        spec = GridSpec(self.config.resolution_m)
+        self.submaps.append(robot_grid(spec, sent=self.sent and self.published))
         self.anchors.append(node)
         self._anchor_local = self.local_pose
 
@@ -325,6 +333,21 @@ class LocalSlam:
     def submap_poses(self) -> list[Pose2]:
         """Each submap's frame in the own frame: its anchor node's corrected pose."""
         return [self.loop_closer.poses[a] for a in self.anchors]
+
+    def placed_poses(self) -> np.ndarray:
+        """Each submap's pose as the own map placed it, (n, 3) x [m], y [m], yaw [rad]: at the
+        last rebuild the corrected poses, and for a submap started since, where its first scan
+        went into the map. What the robot sends: the poses move when its map moves."""
+        return np.asarray([self._mapped_at[a] for a in self.anchors], np.float64).reshape(-1, 3)
+
+    def published_map(self) -> Grid:
+        """The submaps placed at placed_poses over the map resumed from: the map a merger
+        holding them holds (the own map differs where scans since the last rebuild were
+        integrated into it directly, clamped one by one)."""
+        base = [] if self.base is None else [self.base]
+        poses = [tuple(p) for p in self.placed_poses()]
+        spec = GridSpec(self.config.resolution_m)
+        return render(base + self.submaps, [IDENTITY] * len(base) + poses, spec, self.model)
 
     def _rebuild_map(self) -> Grid:
         """The map of every submap at its corrected pose (over the map it resumed from)."""

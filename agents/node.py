@@ -418,6 +418,7 @@ def _write_outputs(
         res,
         (g.i0 * res, g.j0 * res),
     )
+    published = agent.published_map()  # what the merger's copy must equal
     facts = {
         "bytes_sent": bus.counter.fleet_bytes("up").get(agent.robot_id, 0),
         "messages_sent": bus.counter.fleet_messages("up").get(agent.robot_id, 0),
@@ -431,11 +432,15 @@ def _write_outputs(
         "loops_closed": agent.loops_closed,
         "loop_closure_ticks": list(agent.slam.loop_ticks),
         "map_rebuilds": agent.slam.map_rebuilds,
+        "sends_submaps": agent.sends_submaps,
+        "rebuild_cells": agent.rebuild_cells,
+        "rebuild_bytes": agent.rebuild_bytes,
+        "submap_pose_bytes": agent.publisher.pose_bytes,
         "pending_cells": pending_cells,
         "uplink": uplink.facts(),
         "cpu_s": time.process_time(),
     }
-    save_cells(out / "robots" / f"{agent.robot_id}_cells.npz", {agent.robot_id: g})
+    save_cells(out / "robots" / f"{agent.robot_id}_cells.npz", {agent.robot_id: published})
     nodes, rid = out / "nodes", agent.robot_id
     trajectory = np.asarray(agent.trajectory).reshape(-1, 4)
     if resumed and (nodes / f"{rid}_crashed.json").exists():

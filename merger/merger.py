@@ -1,6 +1,7 @@
 """The merger core: messages in, messages out, no I/O.
 
-Per robot a layer mirrors its grid (rebuilt from deltas by sequence number); the global map is
+Per robot a layer mirrors its map (rebuilt from deltas by sequence number: of the map itself, or
+of its submaps placed at the poses it sends, merger.robot_maps); the global map is
 the clamped sum of the warped layers; every assignment period frontiers are found and assigned;
 goals go back in each robot's own frame.
 """
@@ -14,15 +15,16 @@ import time
 import numpy as np
 
 from fleetmap.gridmap.cells import FREE, LOGODDS_MODEL, OCCUPIED, CellModel
-from fleetmap.gridmap.delta import CellPatch, apply_patch, layer_grid, patch_from_cells
+from fleetmap.gridmap.delta import CellPatch, patch_from_cells
 from fleetmap.gridmap.frontiers import cell_centres_m
-from fleetmap.gridmap.grid import GridSpec, nonzero_box, robot_grid
+from fleetmap.gridmap.grid import Grid, GridSpec, nonzero_box
 from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.transform import Pose2, apply, compose, invert
 from fleetmap.merger.assignment import AssignmentProblem, Candidate, frontier_candidates
 from fleetmap.merger.clusters import Cluster, MergeGraph
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.fusion import Fusion
+from fleetmap.merger.robot_maps import RobotMap
 from fleetmap.merger.strategies import make_strategy
 from fleetmap.transport.messages import (
     Ack,
@@ -96,10 +98,7 @@ class Merger:
         self.tick_s = tick_s
         self.model = model
         spec = GridSpec(config.resolution_m)
-        self.layers = {
-            r: (robot_grid(spec, model.has_misses) if scans else layer_grid(spec, model.has_misses))
-            for r in robots
-        }
+        self.maps = {r: RobotMap(spec, model, scans) for r in robots}
         self.integrators = {r: ScanIntegrator(model) for r in robots} if scans else {}
         self.graph = MergeGraph(self.robots, spec, config, T_global_r, model)
         self.known_starts = T_global_r is not None  # known alignments are never re-estimated
@@ -183,20 +182,20 @@ class Merger:
                 f"delta seq {d.seq} of {d.robot} is more than {MAX_SEQ_AHEAD} "
                 f"ahead of its newest, {self.newest_seq[d.robot]}"
             )
-        self.newest_seq[d.robot] = max(self.newest_seq[d.robot], d.seq)
         value = d.value if d.value_step == 1 else d.value.astype(np.int16) * d.value_step
         patch = CellPatch(d.i_min, d.j_min, d.width, d.height, d.index, value, d.known, d.misses)
-        self.cells_applied += apply_patch(self.layers[d.robot], patch, d.seq)
+        applied, box = self.maps[d.robot].apply(patch, d.seq, d.submap, d.submap_poses)
+        self.newest_seq[d.robot] = max(self.newest_seq[d.robot], d.seq)
+        self.cells_applied += applied
         if ack:
             self.pending_acks[d.robot].append(d.seq)
-        box = patch.cells_box()  # of the cells it holds, not the box it claims
         self._touched(d.robot, None if box is None else list(box), d.tick, d.pose)
 
     def on_fscan(self, s: ForwardedScan) -> None:
         """Integrate a robot's forwarded scan into its layer, as the robot did."""
         if s.robot not in self.integrators:
             raise ValueError(f"a forwarded scan of {s.robot}, but the run sends map deltas")
-        layer = self.layers[s.robot]
+        layer = self.maps[s.robot].base
         x, y, _ = s.pose
         self.cells_applied += self.integrators[s.robot].integrate(
             layer, *s.pose, s.ranges_m(), s.angles_rad(), s.max_range_m, s.no_return_m
@@ -232,6 +231,11 @@ class Merger:
             )
         self._newest_pose(robot, tick, pose)
         self.newest_data_tick[robot] = max(self.newest_data_tick[robot], tick)
+
+    @property
+    def layers(self) -> dict[str, Grid]:
+        """Each robot's map in its own frame, as its deltas made it (merger.robot_maps)."""
+        return {r: m.layer for r, m in self.maps.items()}
 
     def on_pose(self, p: PoseEstimate) -> None:
         self._newest_pose(p.robot, p.tick, p.pose)

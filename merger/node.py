@@ -21,6 +21,7 @@ from fleetmap.gridmap.transform import Pose2
 from fleetmap.gridmap.warmup import warm_kernels
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.merger import Merger, SeqAheadError
+from fleetmap.merger.robot_maps import SubmapError
 from fleetmap.transport.accounting import BadMessages, ByteCounter, add_facts
 from fleetmap.transport.bus import Bus
 from fleetmap.transport.codec import DecodeError
@@ -364,6 +365,8 @@ class _MergerLoop:
                 merger.on_delta(msg)
             except SeqAheadError as e:
                 raise DecodeError("seq_ahead", str(e)) from e
+            except SubmapError as e:
+                raise DecodeError("submap", str(e)) from e
             except ValueError as e:  # a delta of another cell model: dropped, nothing applied
                 raise DecodeError("cell_model", str(e)) from e
         elif channel == "fscan":
@@ -549,6 +552,9 @@ class _Entries:
         seq = merger.newest_seq[robot]
         pose = merger.poses[robot] or (0.0, 0.0, 0.0)
         patches = whole_grid_patches(merger.layers[robot], SNAPSHOT_CHUNK_CELLS)
+        # The robot takes these cells up as the map it resumes from, and starts its submaps
+        # anew: the layer keeps them as they are, and its old submaps go.
+        merger.maps[robot].resume_from(seq + 1)
         payloads = [
             ResumeChunk(
                 robot,

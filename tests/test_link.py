@@ -126,11 +126,11 @@ def intel_scans(data_dir, n):
         yield Scan("r0", k, ranges, -np.pi / 2, np.pi / (ranges.size - 1), 8.0, s.pose), s.pose
 
 
-def run_through_links(data_dir, n_scans, link_config, blackout=range(0)):
+def run_through_links(data_dir, n_scans, link_config, blackout=range(0), send_submaps=False):
     """An agent and the merger core joined by an uplink and a downlink in sim time, one scan
     per tick, the link down during the blackout ticks; after the scans, ticks go on until the
     agent has nothing pending (at most 3000). Returns (agent, merger, uplink, every delta)."""
-    agent = Agent("r0", AgentConfig(), TICK_S, link=link_config)
+    agent = Agent("r0", AgentConfig(send_submaps=send_submaps), TICK_S, link=link_config)
     merger = Merger(["r0"], MergerConfig(), TICK_S, {"r0": (0.0, 0.0, 0.0)})
     up = LinkSender.for_robot(link_config, TICK_S, 5, 0, UP)
     down = LinkSender.for_robot(link_config, TICK_S, 5, 0, DOWN)
@@ -164,7 +164,8 @@ def run_through_links(data_dir, n_scans, link_config, blackout=range(0)):
 
 
 def layer_equals_grid(agent, merger):
-    g, layer = agent.grid, merger.layers["r0"]
+    """Whether the merger's layer equals the map as the robot's sent cells make it."""
+    g, layer = agent.published_map(), merger.layers["r0"]
     i0, j0, i1, j1 = g.bounds
     layer.ensure(i0, j0, i1 - 1, j1 - 1)
     r, c = j0 - layer.j0, i0 - layer.i0
@@ -176,9 +177,10 @@ def layer_equals_grid(agent, merger):
 
 
 @pytest.mark.slow
-def test_loss_and_repair_through_the_cap_converge_to_the_lossless_layer(data_dir):
+@pytest.mark.parametrize("send_submaps", [False, True], ids=["map", "submaps"])
+def test_loss_and_repair_through_the_cap_converge_to_the_lossless_layer(data_dir, send_submaps):
     link = LinkConfig(cap_bytes_per_s=2000.0, loss=0.3)
-    agent, merger, up, deltas = run_through_links(data_dir, 300, link)
+    agent, merger, up, deltas = run_through_links(data_dir, 300, link, send_submaps=send_submaps)
     assert agent.pending_cells == 0
     assert up.lost_messages > 10  # losses happened and were repaired
     assert layer_equals_grid(agent, merger)
@@ -187,19 +189,25 @@ def test_loss_and_repair_through_the_cap_converge_to_the_lossless_layer(data_dir
 
 
 @pytest.mark.slow
-def test_cells_buffered_while_the_link_was_down_are_sent_once(data_dir):
+@pytest.mark.parametrize("send_submaps", [False, True], ids=["map", "submaps"])
+def test_cells_buffered_while_the_link_was_down_are_sent_once(data_dir, send_submaps):
     link = LinkConfig(range_m=10.0)  # reachability only: no cap, no loss
-    agent, merger, _, deltas = run_through_links(data_dir, 200, link, blackout=range(5, 200))
+    agent, merger, _, deltas = run_through_links(
+        data_dir, 200, link, blackout=range(5, 200), send_submaps=send_submaps
+    )
     assert layer_equals_grid(agent, merger)
     assert [d for d in deltas if 5 <= d.tick < 200] == []
     after = [d for d in deltas if d.tick >= 200]
     cells = np.concatenate(
         [
-            (d.j_min + d.index // d.width + 2**20) * 2**21 + d.i_min + d.index % d.width + 2**20
+            ((d.submap + 1) * 2**21 + d.j_min + d.index // d.width + 2**20) * 2**21
+            + d.i_min
+            + d.index % d.width
+            + 2**20
             for d in after
         ]
     )
-    assert np.unique(cells).size == cells.size  # each buffered cell went out once
+    assert np.unique(cells).size == cells.size  # each buffered cell of a submap went out once
     assert cells.size * 3 < agent.cells_updated  # though cells changed many times while away
 
 
@@ -231,9 +239,13 @@ def test_link_settings_are_checked_with_the_key_named():
 
 
 @pytest.mark.slow
-def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(data_dir):
+@pytest.mark.parametrize("send_submaps", [False, True], ids=["map", "submaps"])
+def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(
+    data_dir, send_submaps
+):
     def run(step):
-        agent = Agent("r0", AgentConfig(value_step=step), TICK_S)
+        config = AgentConfig(value_step=step, send_submaps=send_submaps)
+        agent = Agent("r0", config, TICK_S)
         merger = Merger(["r0"], MergerConfig(), TICK_S, {"r0": (0.0, 0.0, 0.0)})
         cells = n_bytes = 0
         scans = list(intel_scans(data_dir, 200))
@@ -250,14 +262,22 @@ def test_quantized_deltas_decode_to_the_quantized_grid_and_skip_unchanged_steps(
     exact_agent, exact_merger, exact_cells, exact_bytes = run(1)
     agent, merger, cells, n_bytes = run(8)
     assert layer_equals_grid(exact_agent, exact_merger)
-    g, layer = agent.grid, merger.layers["r0"]
-    i0, j0, i1, j1 = g.bounds
-    layer.ensure(i0, j0, i1 - 1, j1 - 1)
-    r, c = j0 - layer.j0, i0 - layer.i0
-    known = g["known"] > 0
-    mirrored = layer["value"][r : r + g.shape[0], c : c + g.shape[1]][known]
-    np.testing.assert_array_equal(mirrored, np.round(g["value"][known] / 8) * 8)
-    assert np.abs(mirrored - g["value"][known]).max() <= 4
+    # The merger holds each grid the robot sends (its map, or each submap) as quantized,
+    # within half a step of the robot's.
+    if send_submaps:
+        held = merger.maps["r0"].submaps
+        assert sorted(held) == list(range(len(agent.slam.submaps))) and len(held) >= 2
+        pairs = [(g, held[k]) for k, g in enumerate(agent.slam.submaps)]
+    else:
+        pairs = [(agent.grid, merger.layers["r0"])]
+    for g, layer in pairs:
+        i0, j0, i1, j1 = g.bounds
+        layer.ensure(i0, j0, i1 - 1, j1 - 1)
+        r, c = j0 - layer.j0, i0 - layer.i0
+        known = g["known"] > 0
+        mirrored = layer["value"][r : r + g.shape[0], c : c + g.shape[1]][known]
+        np.testing.assert_array_equal(mirrored, np.round(g["value"][known] / 8) * 8)
+        assert np.abs(mirrored - g["value"][known]).max() <= 4
     assert cells < exact_cells and n_bytes < exact_bytes  # steps that did not change: not sent
 
 

@@ -56,8 +56,9 @@ def _snapshot_through_the_wire(agent: Agent, k: int, chunk_cells: int) -> list[S
 
 
 def _differing(agent: Agent, layer) -> np.ndarray:
-    """(H, W) mask of the agent's window where the layer's value or known flag differs."""
-    g = agent.grid
+    """(H, W) mask of the window of the agent's map, as what it sends makes it, where the
+    layer's value or known flag differs."""
+    g = agent.published_map()
     i0, j0, i1, j1 = g.bounds
     layer.ensure(i0, j0, i1 - 1, j1 - 1)
     r, c = j0 - layer.j0, i0 - layer.i0
@@ -68,11 +69,11 @@ def _differing(agent: Agent, layer) -> np.ndarray:
 
 
 @pytest.mark.slow
-def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(intel):
+@pytest.mark.parametrize("send_submaps", [False, True], ids=["map", "submaps"])
+def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(intel, send_submaps):
     player = LogPlayer(carmen_laser_log(intel, 2, "corrected"), CAP_M)
-    # No cap on a delta: a loop closure re-renders most of a map, and the check below wants
-    # everything out at one publish tick.
-    config = AgentConfig(max_delta_cells=10**6)
+    # No cap on a delta: the check below wants everything out at one publish tick.
+    config = AgentConfig(max_delta_cells=10**6, send_submaps=send_submaps)
     agents = {r: Agent(r, config, 0.1) for r in ROBOTS}
     first = _merger()  # the merger that crashes: it had every delta
     for k in range(120):
@@ -83,8 +84,21 @@ def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(in
         chunks = _snapshot_through_the_wire(agent, 119, chunk_cells=5000)
         assert len(chunks) >= 3  # chunked, whole rows each, one new seq for all
         assert {c.delta.seq for c in chunks} == {seq_before} and agent.next_seq == seq_before + 1
-        rows = [set(np.divmod(c.delta.index, c.delta.width)[0] + c.delta.j_min) for c in chunks]
-        assert all(not (a & b) for n, a in enumerate(rows) for b in rows[n + 1 :])
+        # Every submap the robot has (or its map: -1), each in whole rows, and the submaps'
+        # poses with the first.
+        submaps = sorted({c.delta.submap for c in chunks})
+        if send_submaps:
+            assert submaps == list(range(len(agent.slam.submaps))) and len(submaps) >= 2
+            assert chunks[0].delta.submap_poses.shape == (len(submaps), 3)
+        else:
+            assert submaps == [-1] and chunks[0].delta.submap_poses is None
+        for k in submaps:
+            rows = [
+                set(np.divmod(c.delta.index, c.delta.width)[0] + c.delta.j_min)
+                for c in chunks
+                if c.delta.submap == k
+            ]
+            assert all(not (a & b) for n, a in enumerate(rows) for b in rows[n + 1 :])
         assert all(c.delta.index.size <= 5000 for c in chunks)
         for c in chunks:
             rebuilt.on_delta(c.delta, ack=False)
@@ -92,14 +106,14 @@ def test_layers_rebuilt_from_snapshots_equal_the_grids_and_later_deltas_apply(in
         assert not rebuilt.pending_acks[r]  # no robot waits for a snapshot's ack
         assert (
             int(np.count_nonzero(rebuilt.layers[r]["known"]))
-            == int(np.count_nonzero(agent.grid["known"]))
+            == int(np.count_nonzero(agent.published_map()["known"]))
             > 20000
         )
         assert not _differing(agent, rebuilt.layers[r]).any()  # bit for bit
     for k in range(120, 181):  # the crashed one's deltas no longer arrive; both get the new
         _step(agents, player, k, [rebuilt, first])
     for agent in agents.values():  # 180 is a publish tick: everything went out
-        assert not agent.grid["dirty"].any()
+        assert agent.pending_cells == 0
         assert not _differing(agent, rebuilt.layers[agent.robot_id]).any()
         assert not _differing(agent, first.layers[agent.robot_id]).any()
 

@@ -86,6 +86,14 @@ def _pack(d) -> bytes:
         (lambda d: d.update(n=5), "varint_length"),
         (lambda d: d.update(cells=d["cells"][:-3]), "zstd"),
         (lambda d: d.update(cells=b"not zstd at all"), "zstd"),
+        (lambda d: d.update(sm=4096), "out_of_range"),  # submap ids end at MAX_SUBMAPS
+        (lambda d: d.update(sm=-2), "out_of_range"),
+        (lambda d: d.update(sm="1"), "field_type"),
+        (lambda d: d.update(sp=bytes(25)), "array_length"),  # 24 bytes a pose
+        (lambda d: d.update(sp=bytes(24 * 4097)), "array_length"),
+        (lambda d: d.update(sp=np.array([0.0, np.nan, 0.0]).tobytes()), "non_finite"),
+        (lambda d: d.update(sp=np.array([2e4, 0.0, 0.0]).tobytes()), "out_of_range"),
+        (lambda d: d.update(sp=[0.0, 0.0, 0.0]), "field_type"),
     ],
     ids=lambda x: x if isinstance(x, str) else "",
 )

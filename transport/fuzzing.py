@@ -117,6 +117,8 @@ def basic_messages() -> list:
 def sample_messages() -> list:
     """Valid messages of every kind the wire carries, deltas in every map encoding."""
     deltas = [sample_delta(e) for e in ("full", "full-z", "patch", "sparse", "sparse-z")]
+    poses = np.array([[0.0, 0.0, 0.0], [3.5, -1.25, 0.75]])
+    deltas.append(sample_delta(submap=1, submap_poses=poses))  # a submap, with the poses
     return [
         *basic_messages(),
         ForwardedScan(

@@ -25,6 +25,9 @@ MAX_BOX_CELLS = 2**26
 MAX_BEAMS = 100_000
 MAX_SNAPSHOT_CHUNKS = 2**16  # of at most 100,000 cells each
 MAX_SIGHTINGS = 64  # teammates a pose estimate may say its scan saw
+# Submaps a robot may send (ids 0..MAX_SUBMAPS-1): 40 km of path at 10 m per submap.
+MAX_SUBMAPS = 4096
+MAX_POSE_M = 1e4  # a submap pose further than this from the robot's start is refused
 # Values shown in errors are cut short: a field nested 1,000 deep would make repr() recurse
 # past Python's limit, and one of megabytes would fill the log.
 _SHOWN = reprlib.Repr()
@@ -313,7 +316,12 @@ class Command:
 
 @dataclass(frozen=True)
 class Delta:
-    """Agent -> merger: changed cells of the robot's grid in a lattice box, with its pose."""
+    """Agent -> merger: changed cells of the robot's grid in a lattice box, with its pose.
+
+    A robot that closes loops sends its submaps instead of its map (submap >= 0: the cells are
+    in that submap's frame), and with them, when they changed, every submap's pose in its own
+    frame (submap_poses row k: submap k), so a loop closure moves the merger's copy of its
+    map by poses alone. submap -1: the robot's map itself, in its own frame."""
 
     robot: str
     seq: int
@@ -330,6 +338,8 @@ class Delta:
     misses: np.ndarray | None = None  # (N,) int16, counting cell models only
     encoding: str = DEFAULT_ENCODING  # transport.encodings; dense ones hold the whole box
     value_step: int = 1  # quantization: a cell's value is value * value_step (1: exact)
+    submap: int = -1
+    submap_poses: np.ndarray | None = None  # (n, 3) x [m], y [m], yaw [rad] of submaps 0..n-1
 
     @staticmethod
     def of_cells(
@@ -341,9 +351,11 @@ class Delta:
         value_type: str,
         encoding: str = DEFAULT_ENCODING,
         value_step: int = 1,
+        submap: int = -1,
+        submap_poses: np.ndarray | None = None,
     ) -> Delta:
         """The delta of a patch of cells (gridmap.delta.CellPatch: its box, index, value,
-        known and misses)."""
+        known and misses), of the robot's map or of one of its submaps."""
         return Delta(
             robot,
             seq,
@@ -360,13 +372,19 @@ class Delta:
             cells.misses,
             encoding,
             value_step,
+            submap,
+            submap_poses,
         )
 
     def encode(self) -> bytes:
         e = encoding(self.encoding)
+        submaps = {"sm": self.submap} if self.submap >= 0 else {}  # a map's delta: as before
+        if self.submap_poses is not None:
+            submaps["sp"] = np.ascontiguousarray(self.submap_poses, "<f8").tobytes()
         return _pack(
             "delta",
             {
+                **submaps,
                 "qs": self.value_step,
                 "robot": self.robot,
                 "seq": self.seq,
@@ -423,7 +441,23 @@ class Delta:
             misses,
             name,
             step,
+            _int(d, "sm", "delta", -1, MAX_SUBMAPS - 1) if "sm" in d else -1,
+            _submap_poses(d) if "sp" in d else None,
         )
+
+
+def _submap_poses(d: dict) -> np.ndarray:
+    raw = _get(d, "sp", bytes, "delta")
+    if len(raw) % 24 or len(raw) > 24 * MAX_SUBMAPS:
+        raise DecodeError(
+            "array_length", f"delta.sp has {len(raw)} bytes, not 24 per submap (<= {MAX_SUBMAPS})"
+        )
+    poses = np.frombuffer(raw, "<f8").reshape(-1, 3).astype(np.float64)
+    if not np.isfinite(poses).all():
+        raise DecodeError("non_finite", "delta.sp holds a non-finite pose")
+    if np.abs(poses[:, :2]).max(initial=0.0) > MAX_POSE_M:
+        raise DecodeError("out_of_range", f"delta.sp holds a pose beyond {MAX_POSE_M:g} m")
+    return poses
 
 
 def _box(d: dict, kind: str) -> tuple[int, int, int, int]:
