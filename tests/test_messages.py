@@ -257,3 +257,6 @@ def test_the_contract_check_sees_an_index_outside_its_box():
     assert contract_broken(outside) == "index outside its box"
     unsorted = sample_delta(index=np.array([0, 7, 3, 23]))
     assert contract_broken(unsorted) == "indices not strictly increasing"
+    assert contract_broken(sample_delta(submap=4096)) == "submap id outside the bound"
+    far = sample_delta(submap_poses=np.array([[0.0, 2e4, 0.0]]))
+    assert contract_broken(far) == "a submap pose non-finite or beyond the bound"

@@ -24,7 +24,9 @@ from fleetmap.transport.messages import (
     LATTICE_LIMIT,
     MAX_BEAMS,
     MAX_BOX_CELLS,
+    MAX_POSE_M,
     MAX_SNAPSHOT_CHUNKS,
+    MAX_SUBMAPS,
     Ack,
     Clock,
     Command,
@@ -223,6 +225,8 @@ def contract_broken(message: object) -> str:
         if not 0 <= message.chunk < message.chunks <= MAX_SNAPSHOT_CHUNKS:
             return "chunk outside its count"
         return contract_broken(message.delta)
+    if isinstance(message, Delta) and (broken := _submaps_broken(message)):
+        return broken
     if isinstance(message, Delta | MapUpdate):
         return _cells_broken(
             message.index,
@@ -237,6 +241,20 @@ def contract_broken(message: object) -> str:
         ranges = message.ranges_m if isinstance(message, Scan) else message.ranges_mm
         if ranges.shape[0] > MAX_BEAMS:
             return "more beams than the bound"
+    return ""
+
+
+def _submaps_broken(d: Delta) -> str:
+    """Why a delta's submap id or poses break the bounds, or ""."""
+    if not -1 <= d.submap < MAX_SUBMAPS:
+        return "submap id outside the bound"
+    poses = d.submap_poses
+    if poses is None:
+        return ""
+    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] > MAX_SUBMAPS:
+        return "submap poses not (n <= MAX_SUBMAPS, 3)"
+    if not np.isfinite(poses).all() or np.abs(poses[:, :2]).max(initial=0.0) > MAX_POSE_M:
+        return "a submap pose non-finite or beyond the bound"
     return ""
 
 
