@@ -445,7 +445,8 @@ def _write_outputs(
     trajectory = np.asarray(agent.trajectory).reshape(-1, 4)
     if resumed and (nodes / f"{rid}_crashed.json").exists():
         before = json.loads((nodes / f"{rid}_crashed.json").read_text())
-        facts = add_facts(before, facts, state_facts=("final_state", "pending_cells"))
+        states = ("final_state", "pending_cells", "sends_submaps")
+        facts = add_facts(before, facts, state_facts=states)
         earlier = np.load(nodes / f"{rid}_trajectory_crashed.npy").reshape(-1, 4)
         trajectory = np.concatenate([earlier, trajectory])
     np.save(nodes / f"{rid}_trajectory.npy", trajectory)
