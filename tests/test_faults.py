@@ -142,9 +142,15 @@ def test_merger_faults_are_checked():
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.sim
-def test_a_crashed_merger_restarts_from_snapshots_and_loses_nothing(tmp_path):
+@pytest.mark.parametrize("send_submaps", [False, True], ids=["map", "submaps"])
+def test_a_crashed_merger_restarts_from_snapshots_and_loses_nothing(tmp_path, send_submaps):
     # A capped link (generous) drains at the end, so the final layers must equal the grids.
-    runs = _twin_runs(tmp_path, ["merger@15"], link={"cap_bytes_per_s": 50000.0})
+    runs = _twin_runs(
+        tmp_path,
+        ["merger@15"],
+        link={"cap_bytes_per_s": 50000.0},
+        agent={"send_submaps": send_submaps},
+    )
     out, m = runs[0].out_dir, runs[0].metrics
     (restart,) = m["merger_restarts"]
     assert restart["time_s"] == 15.0 and min(restart["cells"].values()) > 5000
@@ -251,11 +257,13 @@ def _robot_cells(out_dir, robot: str) -> int:
 @pytest.mark.slow
 @pytest.mark.network
 @pytest.mark.sim
-def test_a_crashed_agent_started_again_resumes_from_the_mergers_copy(tmp_path):
+@pytest.mark.parametrize("send_submaps", [False, True], ids=["map", "submaps"])
+def test_a_crashed_agent_started_again_resumes_from_the_mergers_copy(tmp_path, send_submaps):
     """r1@15+10: down at 15 s, back at 25 s from the merger's copy of its map and its last
     pose; nothing that reached the merger is lost, the final layers equal the grids bit for
-    bit, and its map agrees with the fault-free run's."""
-    runs = _twin_runs(tmp_path, ["r1@15+10"])
+    bit (sending submaps: the merger's copy as the map it resumed from, under its new
+    submaps), and its map agrees with the fault-free run's."""
+    runs = _twin_runs(tmp_path, ["r1@15+10"], agent={"send_submaps": send_submaps})
     out, m = runs[0].out_dir, runs[0].metrics
     assert m["robots_lost"] == {"r1": 15.0} and m["robots_entered"] == {"r1": [25.0]}
     assert all(v["equal"] for v in m["layers_exact"].values()), m["layers_exact"]
