@@ -59,9 +59,12 @@ class RobotMap:
 
     @property
     def sends_submaps(self) -> bool:
+        """Whether the layer is placed from submaps (the robot sent one or their poses)."""
         return self._placed is not None
 
-    def apply(self, patch: CellPatch, seq: int, submap: int, poses: np.ndarray | None):
+    def apply(
+        self, patch: CellPatch, seq: int, submap: int, poses: np.ndarray | None
+    ) -> tuple[int, Box | None]:
         """Apply a delta's poses, then its cells, each only where newer (seq); returns the
         number of cells applied and the lattice box of the layer that changed (None: none)."""
         if not -1 <= submap < MAX_SUBMAPS:
