@@ -307,8 +307,9 @@ class Agent:
         # stop changing to be delivered whole); that tick's own may have gone in ahead.
         self._graph_closed = self.draining
         if rebuilt is not None:  # a loop closure moved the submaps: the map is placed again
-            self._count_rebuild(rebuilt)
-            self.grid = adopt_rebuilt(self.grid, rebuilt)
+            changed = changed_cells(self.grid, rebuilt)
+            self._count_rebuild(rebuilt, changed)
+            self.grid = adopt_rebuilt(self.grid, rebuilt, changed)
             # The goal's path stays: the robot's frame did not move, and it is replanned on the
             # rebuilt map within replan_period_s (a retreat's path is its escape point).
         self.trajectory.append((tick, *self.pose))
@@ -344,11 +345,17 @@ class Agent:
         delta = self.publisher.make_delta(self.grid, tick, self.pose, budget)
         return [] if delta is None else [delta]
 
-    def _count_rebuild(self, rebuilt: Grid) -> None:
-        """What the cells a rebuild changes in the map take on the wire, as a delta of the map
-        carries them (sending submaps, they do not go: the poses do)."""
-        changed = rebuild_changes(self.grid, rebuilt)
-        self.rebuild_cells.append(0 if changed is None else int(changed.index.size))
+    def _count_rebuild(self, rebuilt: Grid, changed_mask: np.ndarray) -> None:
+        """What the cells a rebuild changes in the map (changed_mask over rebuilt's window)
+        take on the wire, as a delta of the map carries them (sending submaps, they do not go:
+        the poses do)."""
+        rows, cols = np.nonzero(changed_mask)
+        changed = None
+        if rows.size:
+            changed = patch_from_cells(
+                rebuilt, rows, cols, rebuilt["value"], rebuilt["known"], None
+            )
+        self.rebuild_cells.append(int(rows.size))
         self.rebuild_bytes.append(
             0
             if changed is None
@@ -610,28 +617,22 @@ class Agent:
         )
 
 
-def adopt_rebuilt(old: Grid, fresh: Grid) -> Grid:
+def adopt_rebuilt(old: Grid, fresh: Grid, changed: np.ndarray | None = None) -> Grid:
     """fresh, a map rebuilt from scratch, over the union of both windows, with every cell
     whose value or known flag differs from old marked dirty (and old's dirty cells kept so),
-    and old's record of what was last sent, so deltas bring the merger's mirror to it."""
-    changed = _changed(old, fresh)  # grows both windows first
+    and old's record of what was last sent, so deltas bring the merger's mirror to it.
+    changed: changed_cells(old, fresh), when the caller has it already."""
+    if changed is None:
+        changed = changed_cells(old, fresh)  # grows both windows first
     fresh["dirty"][:] = old["dirty"] | changed
     if "sent" in old.arrays:
         fresh["sent"][:] = old["sent"]
     return fresh
 
 
-def rebuild_changes(old: Grid, fresh: Grid) -> CellPatch | None:
-    """The cells whose value or known flag differ in fresh, a rebuilt map, at fresh's values:
-    what a delta of the map must carry after the rebuild (None: none)."""
-    rows, cols = np.nonzero(_changed(old, fresh))
-    if rows.size == 0:
-        return None
-    return patch_from_cells(fresh, rows, cols, fresh["value"], fresh["known"], None)
-
-
-def _changed(old: Grid, fresh: Grid) -> np.ndarray:
-    """Cells that differ between old and fresh, both grown to the union of their windows."""
+def changed_cells(old: Grid, fresh: Grid) -> np.ndarray:
+    """(H, W) mask of the cells whose value or known flag differ between old and fresh, both
+    grown to the union of their windows first."""
     for a, b in ((old, fresh), (fresh, old)):
         i0, j0, i1, j1 = b.bounds
         if i1 > i0 and j1 > j0:

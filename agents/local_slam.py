@@ -34,7 +34,7 @@ from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.scan_runs import small_foreground_returns
 from fleetmap.gridmap.submaps import finished, render
-from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angles
+from fleetmap.gridmap.transform import IDENTITY, Pose2, compose, invert, wrap_angles
 from fleetmap.transport.messages import MAX_SIGHTINGS, Scan
 
 REBUILD_SHIFT_RAD = math.radians(0.5)  # with half a cell [m]: a correction worth a rebuild
@@ -44,7 +44,6 @@ MOVING_JUMP_M = 0.15
 # A teammate's body seen as a run of returns: its centre lies about this far behind the
 # returns' mean, along the beams (for a 0.2 m disc, 0.2 x pi / 4).
 BODY_BEHIND_M = 0.15
-IDENTITY: Pose2 = (0.0, 0.0, 0.0)
 
 
 class LocalSlam:
@@ -344,21 +343,17 @@ class LocalSlam:
         """The submaps placed at placed_poses over the map resumed from: the map a merger
         holding them holds (the own map differs where scans since the last rebuild were
         integrated into it directly, clamped one by one)."""
-        base = [] if self.base is None else [self.base]
-        poses = [tuple(p) for p in self.placed_poses()]
-        spec = GridSpec(self.config.resolution_m)
-        return render(base + self.submaps, [IDENTITY] * len(base) + poses, spec, self.model)
+        return self._placed([tuple(p) for p in self.placed_poses()], sent=False)
 
     def _rebuild_map(self) -> Grid:
         """The map of every submap at its corrected pose (over the map it resumed from)."""
+        return self._placed(self.submap_poses(), self.sent)
+
+    def _placed(self, poses: list[Pose2], sent: bool) -> Grid:
+        """The submaps placed at poses over the map resumed from, if any (at its own frame)."""
         base = [] if self.base is None else [self.base]
-        return render(
-            base + self.submaps,
-            [IDENTITY] * len(base) + self.submap_poses(),
-            GridSpec(self.config.resolution_m),
-            self.model,
-            self.sent,
-        )
+        spec = GridSpec(self.config.resolution_m)
+        return render(base + self.submaps, [IDENTITY] * len(base) + poses, spec, self.model, sent)
 
 
 def _moved(before: list[Pose2], after: list[Pose2], shift_m: float, shift_rad: float) -> bool:

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 Pose2 = tuple[float, float, float]
+IDENTITY: Pose2 = (0.0, 0.0, 0.0)
 
 
 def compose(T_a_b: Pose2, T_b_c: Pose2) -> Pose2:

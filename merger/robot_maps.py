@@ -16,11 +16,10 @@ from fleetmap.gridmap.cells import CellModel
 from fleetmap.gridmap.delta import CellPatch, apply_patch, layer_grid
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.submaps import place, place_changes, placed_grid, settle
-from fleetmap.gridmap.transform import Pose2
+from fleetmap.gridmap.transform import IDENTITY, Pose2
 from fleetmap.gridmap.warp import box_in_frame
 from fleetmap.transport.messages import MAX_SUBMAPS
 
-IDENTITY: Pose2 = (0.0, 0.0, 0.0)
 Box = tuple[int, int, int, int]  # lattice (i_min, j_min, i_end, j_end), end exclusive
 
 
