@@ -57,6 +57,13 @@ class RunConfig:
         if model is not LOGODDS_MODEL and self.agent.scan_matching:
             raise ValueError("run.cell_model: agent.scan_matching needs logodds")
         self.agent.check_sent_as(encoding(self.run.encoding).cells)
+        if self.merger.joint_graph and not self.agent.sends_submaps(
+            encoding(self.run.encoding).cells
+        ):
+            raise ValueError(
+                "merger.joint_graph places the robots' submaps: it needs agent.send_submaps "
+                "with loop closure and a delta encoding (sparse, sparse-z or patch)"
+            )
         self._check_link()
 
     def _check_link(self) -> None:

@@ -145,6 +145,12 @@ METRICS_SCHEMA: dict[str, tuple[str, str, str]] = {
     "merges_wrong": ("int", "", "accepted merges more than 0.5 m or 5 deg off, undone ones too"),
     "merges_undone": ("int", "", "merges taken back because the maps came to disagree"),
     "merges_wrong_kept": ("int", "", "wrong merges still in force at the end"),
+    "joint_graph": (
+        "object or null",
+        "ms",
+        "with merger.joint_graph: submap pairs matched, candidates found, optimisations, "
+        "matches trusted in the last one, and the CPU per match (median, max); else null",
+    ),
     "bad_messages": (
         "object by node",
         "",

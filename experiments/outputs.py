@@ -170,6 +170,7 @@ def write_outputs(
         "merges_wrong_kept": _wrong_merges(
             [m for m in merger_facts["merges"] if "undone_at_s" not in m], config
         ),
+        "joint_graph": merger_facts.get("joint_graph"),
         "bad_messages": {
             "sim": sim_facts["bad_messages"],
             "merger": merger_facts["bad_messages"],
@@ -331,9 +332,12 @@ def crop_to_known(
 def _alignment_errors(
     alignments: dict, config: RunConfig, T_world_global: Pose2, merger_facts: dict
 ) -> dict:
-    """Error of each T_global_r against ground truth at the robot's start pose."""
+    """Error of each T_global_r against ground truth at the robot's start pose (the merger's
+    start alignment: with the joint graph, its frame as its first submap is placed)."""
     out = {}
     first = merger_facts.get("first_merge_s", {})
+    starts = merger_facts.get("start_alignments", {})
+    alignments = {r: tuple(starts.get(r, T)) for r, T in alignments.items()}
     for k, (r, start) in enumerate(zip(config.run.robots, config.run.starts, strict=True)):
         if r not in alignments:
             out[r] = {"merged_at_s": None, "error_m": None, "error_rad": None}

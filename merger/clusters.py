@@ -25,6 +25,7 @@ from fleetmap.gridmap.transform import Pose2, compose, invert
 from fleetmap.gridmap.warp import warp_box
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.fusion import Fusion
+from fleetmap.merger.robot_maps import Box
 from fleetmap.merger.sightings import Evidence, SightingLog
 
 
@@ -296,19 +297,29 @@ class MergeGraph:
                     return True
         return False
 
-    def refine_members(self, layers: dict[str, Grid]) -> None:
+    def place_member(self, robot: str, T: Pose2, layer: Grid, box: Box | None) -> None:
+        """Place a merged robot's frame at T in its cluster (the joint graph's placement);
+        box: the part of its layer that changed since it was fused."""
+        cl = self.cluster_of(robot)
+        cl.members[robot] = T
+        if cl.fusion.alignments.get(robot) != T:
+            cl.fusion.set_alignment(robot, T, layer)
+        elif box is not None:
+            cl.fusion.update(robot, layer, box)
+
+    def refine_members(self, layers: dict[str, Grid], skip: set[str] = frozenset()) -> None:
         """Re-estimate every merged robot's alignment against the rest of its cluster's map
         as that grows; a change re-warps that layer only.
 
         A refinement stays within the consistency tolerances of the merged (gated) estimate:
         estimates within them were one alignment, and a fit further away follows drift in the
         maps grown since (in a noisy held-out run 0.10 m at the merge became 0.44 m at the
-        end)."""
+        end). Robots in skip are placed by the joint graph instead."""
         c = self.config
         res = self.spec.resolution_m
         for cl in self.clusters:
             for r in sorted(cl.members):
-                if r == cl.anchor or not layers[r].shape[0]:
+                if r == cl.anchor or r in skip or not layers[r].shape[0]:
                     continue
                 g = cl.fusion.grid
                 rest = g["sum"] - g[f"lo:{r}"]

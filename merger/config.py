@@ -63,6 +63,10 @@ class MergerConfig:
     # as many as seen) that refuse it, or undo its merge.
     sighting_refutations: int = 3
     end_after_rounds: int = 3  # rounds in a row without a reachable frontier
+    # Robots that send submaps (agent.send_submaps) and share a cluster: match their submaps
+    # to each other's and place each submap where one pose graph over all of them puts it
+    # (merger.joint_graph), every refine_period_s.
+    joint_graph: bool = False
 
     def __post_init__(self) -> None:
         from fleetmap.merger.strategies import available_strategies, is_known_strategy

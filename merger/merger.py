@@ -24,6 +24,7 @@ from fleetmap.merger.assignment import AssignmentProblem, Candidate, frontier_ca
 from fleetmap.merger.clusters import Cluster, MergeGraph
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.fusion import Fusion
+from fleetmap.merger.joint_graph import JointGraph, RobotSubmaps, placement
 from fleetmap.merger.robot_maps import RobotMap
 from fleetmap.merger.strategies import make_strategy
 from fleetmap.transport.messages import (
@@ -101,6 +102,7 @@ class Merger:
         self.maps = {r: RobotMap(spec, model, scans) for r in robots}
         self.integrators = {r: ScanIntegrator(model) for r in robots} if scans else {}
         self.graph = MergeGraph(self.robots, spec, config, T_global_r, model)
+        self.joint = JointGraph() if config.joint_graph else None
         self.known_starts = T_global_r is not None  # known alignments are never re-estimated
         self.align_every = max(1, round(config.align_period_s / tick_s))
         self.refine_every = max(1, round(config.refine_period_s / tick_s))
@@ -348,16 +350,16 @@ class Merger:
             self.graph.try_merges(k * self.tick_s, self.layers)
             self._forget_old_frames(before)
         if (
-            not self.known_starts
+            (not self.known_starts or self.joint is not None)
             and k % self.refine_every == 0
             and k > 0
             and any(len(c.members) > 1 for c in self.graph.clusters)
         ):
             self._fuse()
-            before = self._anchors()
-            self.graph.check_merges(k * self.tick_s, self.layers)
-            self._forget_old_frames(before)
-            self.graph.refine_members(self.layers)
+            if not self.known_starts:  # known alignments are never re-estimated
+                self._check_merges(k)
+            if self.joint is not None:
+                self._optimise_jointly()
         if self.finished:
             explored = True
         elif self.paused:
@@ -375,6 +377,49 @@ class Merger:
             self._fuse()
             update = self._map_update(k)
         return out, explored, update
+
+    def _check_merges(self, k: int) -> None:
+        """Undo merges whose maps came to disagree, then refine the merged robots' frames."""
+        before = self._anchors()
+        for undo in self.graph.check_merges(k * self.tick_s, self.layers):
+            if self.joint is not None:
+                self.joint.forget(set(undo.merge.members), set(undo.merge.target_members))
+        self._forget_old_frames(before)
+        self.graph.refine_members(self.layers, skip=self._jointly_placed())
+
+    def _jointly_placed(self) -> set[str]:
+        """Robots whose submaps the joint graph places."""
+        return {r for r, m in self.maps.items() if m.corrections}
+
+    def _optimise_jointly(self) -> None:
+        """Match submaps across each cluster's robots, optimise its joint graph, and place
+        every submap where it puts it (merger.joint_graph)."""
+        for cl in list(self.graph.clusters):
+            robots = {
+                r: RobotSubmaps(m.submaps, m.poses, T, m.corrections)
+                for r, T in cl.members.items()
+                if (m := self.maps[r]).sends_submaps
+            }
+            if len(robots) < 2:
+                continue
+            order = [cl.anchor] + [r for r in self.robots if r in robots and r != cl.anchor]
+            self.joint.search(robots, order)
+            for r, fitted in (self.joint.optimise(robots, order) or {}).items():
+                T, corrections = placement(robots[r], fitted)
+                box = self.maps[r].correct(corrections)
+                self.graph.place_member(r, T, self.layers[r], box)
+
+    def start_alignments(self) -> dict[str, Pose2]:
+        """T_global_r at each merged robot's start: its frame in the main cluster, with the
+        joint graph's correction of its first submap (its frame alone, without one)."""
+        return {
+            r: compose(T, self.maps[r].start_correction())
+            for r, T in self.graph.main.members.items()
+        }
+
+    def sent_layers(self) -> dict[str, Grid]:
+        """Each robot's map as it sent it (the layers, but for the joint graph's corrections)."""
+        return {r: m.sent_layer() for r, m in self.maps.items()}
 
     def _anchors(self) -> dict[str, str]:
         return {r: self.graph.cluster_of(r).anchor for r in self.robots}

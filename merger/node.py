@@ -551,7 +551,7 @@ class _Entries:
         self.coming.add(robot)
         seq = merger.newest_seq[robot]
         pose = merger.poses[robot] or (0.0, 0.0, 0.0)
-        patches = whole_grid_patches(merger.layers[robot], SNAPSHOT_CHUNK_CELLS)
+        patches = whole_grid_patches(merger.maps[robot].sent_layer(), SNAPSHOT_CHUNK_CELLS)
         # The robot takes these cells up as the map it resumes from, and starts its submaps
         # anew: the layer keeps them as they are, and its old submaps go.
         merger.maps[robot].resume_from(seq + 1)
@@ -624,7 +624,7 @@ def _write_outputs(
     save_npz(
         out / "map.npz", values, known, g.spec.resolution_m, g.i0, g.j0, merger.fusion.alignments
     )
-    save_cells(nodes / "layers.npz", merger.layers)
+    save_cells(nodes / "layers.npz", merger.sent_layers())
     (nodes / "merger.json").write_text(json.dumps(facts, indent=1))
     _write_goal_log(nodes / "goals.csv", goal_log)
 
@@ -662,6 +662,7 @@ def _facts(
         "merges_rejected": graph.rejected,
         "merges_rejected_by": graph.rejected_by,
         "first_merge_s": graph.first_merge_s,
+        "start_alignments": {r: list(T) for r, T in merger.start_alignments().items()},
         "clusters": [sorted(c.members) for c in graph.clusters],
         "alignment_work": graph.alignment_work,
         "bytes_received": inbound.fleet_bytes("up"),
@@ -681,6 +682,7 @@ def _facts(
         "robots_entered": dict(merger.entered),
         "paused_s": round(merger.paused_ticks * merger.tick_s, 6),
         "downlink": {r: link.facts() for r, link in links.items()},
+        "joint_graph": None if merger.joint is None else merger.joint.facts(),
     }
 
 

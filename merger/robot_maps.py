@@ -6,6 +6,11 @@ of them in its own frame whenever they change (transport.messages.Delta). The la
 its submaps placed at their poses, summed as the robot sums them (gridmap.submaps), over the
 map it resumed from if it did: a loop closure on the robot moves poses, and the layer is placed
 again here, with no cell resent.
+
+A merger that optimises its clusters' submaps as one graph (merger.joint_graph) places a
+robot's submaps where that graph puts them: each submap's pose then takes a correction on the
+left (in the robot's frame) until the graph is optimised again. The layer is then the robot's
+map as the other robots' maps bend it; sent_layer is still the map as the robot sent it.
 """
 
 from __future__ import annotations
@@ -15,8 +20,8 @@ import numpy as np
 from fleetmap.gridmap.cells import CellModel
 from fleetmap.gridmap.delta import CellPatch, apply_patch, layer_grid
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
-from fleetmap.gridmap.submaps import place, place_changes, placed_grid, settle
-from fleetmap.gridmap.transform import IDENTITY, Pose2
+from fleetmap.gridmap.submaps import place, place_changes, placed_grid, render, settle
+from fleetmap.gridmap.transform import IDENTITY, Pose2, compose
 from fleetmap.gridmap.warp import box_in_frame
 from fleetmap.transport.messages import MAX_SUBMAPS
 
@@ -45,6 +50,8 @@ class RobotMap:
         self.base = robot_grid(spec, misses) if scans else layer_grid(spec, misses)
         self.submaps: dict[int, Grid] = {}
         self.poses = np.zeros((0, 3))  # row k: submap k's pose in the robot's frame
+        # Submap k is placed at corrections[k] o poses[k] (merger.joint_graph); none: as sent.
+        self.corrections: dict[int, Pose2] = {}
         self._poses_seq = -1  # the seq of the delta the poses came with
         # Submap deltas with an older seq are from before the robot resumed: their ids are
         # those of submaps the robot no longer has (resume_from).
@@ -104,16 +111,48 @@ class RobotMap:
         from): the layer is now the map itself, and its submaps, which the robot no longer
         has, are gone with their poses; submap deltas before seq are from before."""
         if self._placed is not None:
-            self.base = _as_layer(self._placed, self.spec)
+            self.base = _as_layer(self.sent_layer(), self.spec)
         self.submaps, self.poses, self._placed = {}, np.zeros((0, 3)), None
+        self.corrections = {}
         self._poses_seq = seq - 1
         self._from_seq = seq
+
+    def correct(self, corrections: dict[int, Pose2]) -> Box | None:
+        """Place submaps at corrections[k] o their sent pose from now on (the others as sent);
+        each submap whose placement changes is taken out and put in again. Returns the box
+        of the layer that changed."""
+        before = {k: self._placement(self.poses, k) for k in self.submaps}
+        self.corrections = dict(corrections)
+        return None if self._placed is None else self._replace(before)
+
+    def sent_layer(self) -> Grid:
+        """The robot's map as it sent it: the layer, or with corrections its submaps placed
+        at the poses it sent, over the map it resumed from (what it holds itself)."""
+        if not self.corrections or self._placed is None:
+            return self.layer
+        ids = sorted(k for k in self.submaps if k < len(self.poses))
+        grids = [self.base] + [self.submaps[k] for k in ids]
+        poses = [IDENTITY] + [tuple(self.poses[k]) for k in ids]
+        return render(grids, poses, self.spec, self.model)
+
+    def start_correction(self) -> Pose2:
+        """The correction of the robot's first submap: where, within the robot's frame, the
+        joint graph puts the place it started from."""
+        if not self.corrections:
+            return IDENTITY
+        return self.corrections.get(min(self.submaps), IDENTITY)
+
+    def _placement(self, poses: np.ndarray, submap: int) -> Pose2 | None:
+        """Where submap lies in the robot frame by poses and its correction (None: no pose)."""
+        if submap >= len(poses):
+            return None
+        return compose(self.corrections.get(submap, IDENTITY), tuple(poses[submap]))
 
     def _pose_of(self, submap: int) -> Pose2 | None:
         """Where a grid lies in the robot frame (None: a submap whose pose has not come)."""
         if submap < 0:
             return IDENTITY
-        return tuple(self.poses[submap]) if submap < len(self.poses) else None
+        return self._placement(self.poses, submap)
 
     def _ensure_placed(self) -> None:
         """The first submap: the layer becomes a sum of placed grids, the map's first."""
@@ -127,15 +166,18 @@ class RobotMap:
         """New poses: each submap whose pose changed is taken out where it was and put in
         where it now is (a new submap's row alone changes nothing placed yet)."""
         self._ensure_placed()
-        old, new = self.poses, np.array(poses, np.float64).reshape(-1, 3)
+        before = {k: self._placement(self.poses, k) for k in self.submaps}
+        self.poses = np.array(poses, np.float64).reshape(-1, 3)
+        return self._replace(before)
+
+    def _replace(self, before: dict[int, Pose2 | None]) -> Box | None:
+        """Each submap placed at before[k] that now lies elsewhere is moved there; the box."""
         box = None
         for k, g in self.submaps.items():
-            was = tuple(old[k]) if k < len(old) else None
-            now = tuple(new[k]) if k < len(new) else None
+            was, now = before.get(k), self._placement(self.poses, k)
             if was != now:
                 box = _union(box, self._put(g, was, -1))
                 box = _union(box, self._put(g, now, 1))
-        self.poses = new
         if box is not None:
             settle(self._placed, box, self.model)
         return box
