@@ -232,8 +232,10 @@ def _write_outputs(
         overlaps = [None] * len(robots)
     segs = {}
     first = merger_facts.get("first_merge_s", {})
+    # Each segment's start as the merger places it (with the joint graph: its first submap's).
+    starts = merger_facts.get("start_alignments", {})
     for k, r in enumerate(robots):
-        T_est = m["alignments"].get(r)
+        T_est = tuple(starts[r]) if r in starts else m["alignments"].get(r)
         truth = compose(T_global_log, segments[k].start)
         if T_est is None or not log.has_reference:
             merged_at = None if T_est is None else (0.0 if k == 0 else first.get(r))

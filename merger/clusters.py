@@ -84,7 +84,8 @@ class MergeGraph:
         self.sightings = SightingLog(robots)
         self.clusters: list[Cluster] = []
         if known is not None:
-            self.clusters.append(Cluster(robots[0], dict(known), Fusion(spec, robots, model)))
+            fusion = Fusion(spec, robots, model)
+            self.clusters.append(Cluster(robots[0], dict(known), fusion, dict(known)))
         else:
             for r in robots:
                 self.clusters.append(Cluster(r, {r: (0.0, 0.0, 0.0)}, Fusion(spec, robots, model)))

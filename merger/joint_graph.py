@@ -76,13 +76,20 @@ class JointGraphConfig:
 class RobotSubmaps:
     """What the joint graph needs of one robot: its submaps (id -> grid in the submap's frame),
     their poses in its own frame as it sent them (row k: submap k), where its cluster now
-    places its frame, and the corrections its submaps are placed with in that frame (submap k
-    at corrections[k] o poses[k]; none: as sent)."""
+    places its frame, the corrections its submaps are placed with in that frame (submap k
+    at corrections[k] o poses[k]; none: as sent), and where the merge put its frame (the
+    whole-map alignment the graph's merge edge measures; None: where it is now)."""
 
     submaps: dict[int, Grid]
     poses: np.ndarray
     T_cluster_robot: Pose2
     corrections: dict[int, Pose2] = field(default_factory=dict)
+    T_merged: Pose2 | None = None
+
+    def merged_pose(self, submap: int) -> Pose2:
+        """Where the merge placed a submap: the merged frame and the pose as sent."""
+        frame = self.T_cluster_robot if self.T_merged is None else self.T_merged
+        return compose(frame, tuple(self.poses[submap]))
 
     def finished(self) -> list[int]:
         """Submaps the robot no longer adds to (all but its newest) that have a pose."""
@@ -306,12 +313,12 @@ class JointGraph:
                     c.chain_sigma_m + c.chain_drift_m_per_m * d,
                     c.chain_sigma_rad + c.chain_drift_rad_per_m * d,
                 )
-            if r != first:  # the merge: r's first submap where the cluster placed it
-                i, j = index[(first, robots[first].finished()[0])], index[(r, done[0])]
+            if r != first:  # the merge: r's first submap against first's, as the merge put them
+                s0 = robots[first].finished()[0]
                 edge(
-                    i,
-                    j,
-                    compose(invert(guess[i]), guess[j]),
+                    index[(first, s0)],
+                    index[(r, done[0])],
+                    compose(invert(robots[first].merged_pose(s0)), robots[r].merged_pose(done[0])),
                     c.merge_sigma_m,
                     c.merge_sigma_rad,
                 )

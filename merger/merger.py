@@ -19,7 +19,7 @@ from fleetmap.gridmap.delta import CellPatch, patch_from_cells
 from fleetmap.gridmap.frontiers import cell_centres_m
 from fleetmap.gridmap.grid import Grid, GridSpec, nonzero_box
 from fleetmap.gridmap.raycast import ScanIntegrator
-from fleetmap.gridmap.transform import Pose2, apply, compose, invert
+from fleetmap.gridmap.transform import IDENTITY, Pose2, apply, compose, invert
 from fleetmap.merger.assignment import AssignmentProblem, Candidate, frontier_candidates
 from fleetmap.merger.clusters import Cluster, MergeGraph
 from fleetmap.merger.config import MergerConfig
@@ -395,8 +395,9 @@ class Merger:
         """Match submaps across each cluster's robots, optimise its joint graph, and place
         every submap where it puts it (merger.joint_graph)."""
         for cl in list(self.graph.clusters):
+            merged = {cl.anchor: IDENTITY, **cl.committed}  # the frames as merged
             robots = {
-                r: RobotSubmaps(m.submaps, m.poses, T, m.corrections)
+                r: RobotSubmaps(m.submaps, m.poses, T, m.corrections, merged.get(r))
                 for r, T in cl.members.items()
                 if (m := self.maps[r]).sends_submaps
             }
