@@ -16,7 +16,9 @@ of window_m and window_rad): tens of milliseconds per pair, not the seconds of a
 A match is a candidate when it scores min_score and beats anything apart from it by
 min_margin; between two robots the candidates kept are the largest set agreeing pairwise (each
 pair's cycle through the two robots' chains of submaps closes within their drift), once it holds
-min_agreeing.
+min_agreeing. As in the robots' own loop closure (agents.loop_closure), only the latest
+pcm_window candidates of a pair are tested against each other: an older one stays trusted if it
+was when it left, so the test's cost stays bounded however long a run.
 """
 
 from __future__ import annotations
@@ -53,6 +55,10 @@ class JointGraphConfig:
     refine_sigma_m: float = 0.03
     min_overlap: float = 0.4  # share of the source's points on the target's known cells
     min_agreeing: int = 2  # matches of a robot pair that must agree before any is trusted
+    # The latest candidates of a robot pair tested against each other; an older one leaves
+    # trusted for good if it was, else dropped (the test costs the window's square).
+    pcm_window: int = 100
+    fields_held: int = 64  # submaps' likelihood fields kept for matching onto (least recent go)
     max_points: int = 600  # a source submap's occupied cells, evenly thinned
     min_points: int = 150  # submaps with fewer occupied cells are not matched
     max_tries: int = 24  # submap pairs matched per round (the rest wait for the next)
@@ -128,17 +134,53 @@ class _Points:
 
 
 @dataclass
+class _PairMatches:
+    """One robot pair's candidates: the latest (window) with which of them agree pairwise,
+    and those trusted before they left it (settled)."""
+
+    window: list[SubmapMatch] = field(default_factory=list)
+    agree: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
+    settled: list[SubmapMatch] = field(default_factory=list)
+    clique: list[int] = field(default_factory=list)
+
+    def add(self, match: SubmapMatch, agrees_with: np.ndarray, min_agreeing: int) -> None:
+        """A new candidate, agreeing with the window's members where agrees_with is True."""
+        n = len(self.window)
+        agree = np.zeros((n + 1, n + 1), dtype=bool)
+        agree[:n, :n] = self.agree
+        agree[n, :n] = agree[:n, n] = agrees_with
+        self.window.append(match)
+        self.agree = agree
+        self.clique = maximum_clique(agree)
+        if len(self.clique) < min_agreeing:
+            self.clique = []
+
+    def drop_oldest(self) -> None:
+        """The oldest candidate leaves the window: settled if it is trusted now."""
+        if 0 in self.clique:
+            self.settled.append(self.window[0])
+        self.window.pop(0)
+        self.agree = self.agree[1:, 1:]
+        self.clique = [i - 1 for i in self.clique if i > 0]
+
+    def trusted(self) -> list[SubmapMatch]:
+        return self.settled + [self.window[i] for i in sorted(self.clique)]
+
+
+@dataclass
 class JointGraph:
     """The submap matches between robots, and the optimised submap poses of a cluster."""
 
     config: JointGraphConfig = field(default_factory=JointGraphConfig)
-    candidates: dict[tuple[str, str], list[SubmapMatch]] = field(default_factory=dict)
+    pairs: dict[tuple[str, str], _PairMatches] = field(default_factory=dict)
     tried: set[tuple[str, int, str, int]] = field(default_factory=set)
     matches_tried: int = 0
+    candidates_found: int = 0
     optimisations: int = 0
     trusted_at_last: int = 0  # trusted matches in the last optimisation
     match_cpu_s: list[float] = field(default_factory=list)
     _points: dict[tuple[str, int], _Points | None] = field(default_factory=dict)
+    _fields: list[tuple[str, int]] = field(default_factory=list)  # held, least recent first
 
     # --- matches -------------------------------------------------------------------------
     def search(self, robots: dict[str, RobotSubmaps], order: list[str]) -> int:
@@ -171,9 +213,20 @@ class JointGraph:
             self.tried.add((a, sa, b, sb))
             match = self._match(a, sa, b, sb, guess)
             if match is not None:
-                self.candidates.setdefault((a, b), []).append(match)
+                self.add_candidate(match, robots)
                 found += 1
         return found
+
+    def add_candidate(self, match: SubmapMatch, robots: dict[str, RobotSubmaps]) -> None:
+        """A match found (or given): tested against its pair's window, with the robots'
+        chains of submaps as they are now."""
+        c = self.config
+        pair = self.pairs.setdefault((match.a, match.b), _PairMatches())
+        if len(pair.window) == c.pcm_window:
+            pair.drop_oldest()
+        row = np.array([self._agreeing(match, m, robots) for m in pair.window], dtype=bool)
+        pair.add(match, row, c.min_agreeing)
+        self.candidates_found += 1
 
     def _submap_points(self, robot: str, submap: int, grid: Grid) -> _Points | None:
         key = (robot, submap)
@@ -185,10 +238,7 @@ class JointGraph:
         c = self.config
         target, source = self._points[(a, sa)], self._points[(b, sb)]
         t0 = time.process_time()
-        if target.field is None:
-            target.field = PointsField(
-                target.xs, target.ys, target.resolution_m, c.sigma_cells, c.window_m + c.reach_m
-            )
+        self._hold((a, sa))
         pose, score, rival = target.field.match(
             source.source_xs,
             source.source_ys,
@@ -218,12 +268,26 @@ class JointGraph:
                 pose = fitted
         return SubmapMatch(a, sa, b, sb, pose, score, rival)
 
+    def _hold(self, key: tuple[str, int]) -> None:
+        """Build (or keep) a submap's field to match onto; the least recent beyond
+        fields_held are let go (their points stay, to build them again)."""
+        c, target = self.config, self._points[key]
+        if target.field is None:
+            target.field = PointsField(
+                target.xs, target.ys, target.resolution_m, c.sigma_cells, c.window_m + c.reach_m
+            )
+        if key in self._fields:
+            self._fields.remove(key)
+        self._fields.append(key)
+        while len(self._fields) > c.fields_held:
+            self._points[self._fields.pop(0)].field = None
+
     def facts(self) -> dict:
         """Counts for nodes/merger.json."""
         cpu = self.match_cpu_s
         return {
             "matches_tried": self.matches_tried,
-            "candidates": sum(len(v) for v in self.candidates.values()),
+            "candidates": self.candidates_found,
             "optimisations": self.optimisations,
             "trusted_at_last": self.trusted_at_last,
             "match_cpu_ms_median": round(1000 * float(np.median(cpu)), 3) if cpu else None,
@@ -237,25 +301,18 @@ class JointGraph:
         def across(x: str, y: str) -> bool:
             return (x in group and y in others) or (x in others and y in group)
 
-        self.candidates = {k: v for k, v in self.candidates.items() if not across(*k)}
+        self.pairs = {k: v for k, v in self.pairs.items() if not across(*k)}
         self.tried = {t for t in self.tried if not across(t[0], t[2])}
 
     # --- pairwise consistency ------------------------------------------------------------
     def trusted(self, robots: dict[str, RobotSubmaps]) -> list[SubmapMatch]:
-        """Per pair of robots, the largest set of their candidates agreeing pairwise (when it
-        holds min_agreeing), with each robot's chain of submaps as it now sends them."""
+        """Per pair of the robots, the largest set of its latest candidates agreeing pairwise
+        (when it holds min_agreeing; each pair tested with the robots' chains as they were
+        when the newer came), and those trusted before they left the window."""
         out: list[SubmapMatch] = []
-        for (a, b), cands in sorted(self.candidates.items()):
-            if a not in robots or b not in robots or len(cands) < self.config.min_agreeing:
-                continue
-            n = len(cands)
-            agree = np.zeros((n, n), dtype=bool)
-            for i in range(n):
-                for j in range(i + 1, n):
-                    agree[i, j] = agree[j, i] = self._agreeing(cands[i], cands[j], robots)
-            clique = maximum_clique(agree)
-            if len(clique) >= self.config.min_agreeing:
-                out += [cands[i] for i in sorted(clique)]
+        for (a, b), pair in sorted(self.pairs.items()):
+            if a in robots and b in robots:
+                out += pair.trusted()
         return out
 
     def _agreeing(self, m1: SubmapMatch, m2: SubmapMatch, robots: dict[str, RobotSubmaps]) -> bool:

@@ -3,6 +3,7 @@ places them, the matches kept only when pairwise consistent, and each submap pla
 joint graph puts it."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,7 +16,13 @@ from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.submaps import finished, render
 from fleetmap.gridmap.transform import IDENTITY, compose, invert
 from fleetmap.merger.config import MergerConfig
-from fleetmap.merger.joint_graph import JointGraph, RobotSubmaps, SubmapMatch, placement
+from fleetmap.merger.joint_graph import (
+    JointGraph,
+    JointGraphConfig,
+    RobotSubmaps,
+    SubmapMatch,
+    placement,
+)
 from fleetmap.merger.merger import Merger
 from fleetmap.merger.robot_maps import RobotMap
 
@@ -86,7 +93,7 @@ def test_submaps_are_matched_near_their_placement_to_within_a_few_centimetres():
     found = jg.search({"a": a, "b": b}, ["a", "b"])
     assert jg.matches_tried == 4  # every pair of finished submaps lies within reach
     assert found >= 3
-    for m in jg.candidates[("a", "b")]:
+    for m in jg.pairs[("a", "b")].window:
         truth = compose(invert(A_SUBMAPS[m.sa]), B_SUBMAPS[m.sb])
         off_m, off_rad = _off(truth, m.z)
         assert off_m < 0.03 and off_rad < math.radians(0.5), (m, off_m, math.degrees(off_rad))
@@ -120,17 +127,31 @@ def test_pairwise_consistency_rejects_a_planted_wrong_submap_match():
     ]
     planted = _true_match(a, b, 2, 5, (1.5, -0.4, 0.1))  # fits well, but a room off
     jg = JointGraph()
-    jg.candidates[("a", "b")] = true[:3] + [planted] + true[3:]
+    for m in true[:3] + [planted] + true[3:]:
+        jg.add_candidate(m, robots)
     kept = jg.trusted(robots)
     assert len(kept) == 5
     assert planted not in kept
     assert all(m in kept for m in true)
 
 
+def test_candidates_that_leave_the_window_stay_trusted_if_they_were():
+    a, b, robots = _line_robots(6)
+    jg = JointGraph(replace(JointGraphConfig(), pcm_window=3))
+    planted = _true_match(a, b, 0, 4, (1.5, -0.4, 0.1))
+    for m in [_true_match(a, b, 0, 0), planted] + [_true_match(a, b, k, k) for k in range(1, 6)]:
+        jg.add_candidate(m, robots)
+    pair = jg.pairs[("a", "b")]
+    assert len(pair.window) == 3  # the latest three, tested against each other
+    kept = jg.trusted(robots)
+    assert planted not in kept  # it left the window untrusted: dropped
+    assert len(kept) == 6  # the true ones, settled or in the window
+
+
 def test_a_lone_match_is_not_trusted():
     a, b, robots = _line_robots(3)
     jg = JointGraph()
-    jg.candidates[("a", "b")] = [_true_match(a, b, 1, 1)]
+    jg.add_candidate(_true_match(a, b, 1, 1), robots)
     assert jg.trusted(robots) == []
     assert jg.optimise(robots, ["a", "b"]) is None
 
@@ -148,9 +169,10 @@ def test_the_joint_graph_takes_a_drifting_robots_submaps_back_to_where_another_s
     sent = np.array(sent + [sent[-1]])
     robots["b"] = RobotSubmaps(robots["b"].submaps, sent, IDENTITY)
     jg = JointGraph()
-    jg.candidates[("a", "b")] = [_true_match(a, b, k, k) for k in range(6)] + [
-        _true_match(a, b, k + 1, k) for k in range(5)
-    ]
+    for m in [_true_match(a, b, k, k) for k in range(6)]:
+        jg.add_candidate(m, robots)
+    for m in [_true_match(a, b, k + 1, k) for k in range(5)]:
+        jg.add_candidate(m, robots)
     fitted = jg.optimise(robots, ["a", "b"])
 
     # Where each of b's submaps lies seen from a's beside it: what the merged map draws.

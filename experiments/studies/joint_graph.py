@@ -7,10 +7,10 @@ folders.
 
     python -m fleetmap.experiments.studies.joint_graph [--out out/joint_graph]
 
-The cases need the shared data (FLEETMAP_DATA): two laser logs as 3 robots on raw odometry (with
-corrected poses a replay's robots match no scans, so they close no loops and send no
-submaps), and the
-wrong-merge-office regression world with its starts and unknown starts.
+The cases need the shared data (FLEETMAP_DATA): freiburg-079 as 3 robots on raw odometry, the
+one log whose segments all merge so (with corrected poses a replay's robots match no scans,
+close no loops and send no submaps), and the wrong-merge-office regression world with its
+starts and unknown starts.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ RESULTS = Path(__file__).resolve().parent.parent / "results" / "joint_graph"
 MODES = {"merge": False, "joint graph": True}
 REPLAYS = {  # case: (log, poses)
     "freiburg-079, 3 robots, odometry": ("freiburg-079", "odometry"),
-    "seattle, 3 robots, odometry": ("seattle", "odometry"),
 }
 REGRESSION_WORLD = "wrong-merge-office"
 
