@@ -74,6 +74,10 @@ class JointGraphConfig:
     merge_sigma_m: float = 0.3  # a robot's first submap against the anchor's, by the merge
     merge_sigma_rad: float = math.radians(3.0)
     cycle_noise: CycleNoise = CycleNoise()
+    # A robot's submaps are placed again only when the graph moves one of them this far: each
+    # placement moves the frontiers the assignment sees, and a few millimetres say nothing.
+    min_move_m: float = 0.03
+    min_move_rad: float = math.radians(0.3)
     huber_sigmas: float = 3.0
     max_iterations: int = 50
 
@@ -399,6 +403,16 @@ class JointGraph:
         for (r, s), k in index.items():
             out[r][s] = fitted[k]
         return out
+
+
+def moves(robot: RobotSubmaps, fitted: dict[int, Pose2], c: JointGraphConfig) -> bool:
+    """Whether the graph moves any of the robot's submaps min_move_m or min_move_rad from
+    where they are placed now."""
+    for s, G in fitted.items():
+        d = compose(invert(_placed_pose(robot, s)), G)
+        if math.hypot(d[0], d[1]) >= c.min_move_m or abs(d[2]) >= c.min_move_rad:
+            return True
+    return False
 
 
 def placement(robot: RobotSubmaps, fitted: dict[int, Pose2]) -> tuple[Pose2, dict[int, Pose2]]:

@@ -24,7 +24,7 @@ from fleetmap.merger.assignment import AssignmentProblem, Candidate, frontier_ca
 from fleetmap.merger.clusters import Cluster, MergeGraph
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.fusion import Fusion
-from fleetmap.merger.joint_graph import JointGraph, RobotSubmaps, placement
+from fleetmap.merger.joint_graph import JointGraph, RobotSubmaps, moves, placement
 from fleetmap.merger.robot_maps import RobotMap
 from fleetmap.merger.strategies import make_strategy
 from fleetmap.transport.messages import (
@@ -406,6 +406,8 @@ class Merger:
             order = [cl.anchor] + [r for r in self.robots if r in robots and r != cl.anchor]
             self.joint.search(robots, order)
             for r, fitted in (self.joint.optimise(robots, order) or {}).items():
+                if not moves(robots[r], fitted, self.joint.config):
+                    continue
                 T, corrections = placement(robots[r], fitted)
                 box = self.maps[r].correct(corrections)
                 self.graph.place_member(r, T, self.layers[r], box)
