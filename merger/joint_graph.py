@@ -6,9 +6,10 @@ every submap's pose in the cluster frame comes from optimising one graph over al
 A whole-map merge places a robot's map by one rigid pose, so the drift inside each robot's map
 stays: a wall seen by two robots is drawn twice where their maps bend apart. Here each submap
 is a node; consecutive submaps of a robot are tied by the relative pose its own estimate gives
-them (trusted less the longer the path between them: drift), each robot's first submap to the
-anchor's by the merge's alignment (loosely: it was fitted to whole maps), and submaps of two
-robots by their matches. The optimum moves each submap by what the other robots' maps say,
+them (trusted less the longer the path between them: drift; the anchor's are held as sent, its
+map being the frame the others were merged onto), each robot's first submap to the anchor's by
+the merge's alignment (loosely: it was fitted to whole maps), and submaps of two robots by
+their matches. The optimum moves each submap by what the other robots' maps say,
 and the merger places each robot's submaps there (merger.robot_maps: placement corrections).
 
 Matches are searched near where the cluster's alignment already puts the two submaps (a window
@@ -71,6 +72,11 @@ class JointGraphConfig:
     chain_sigma_rad: float = math.radians(1.0)
     chain_drift_m_per_m: float = 0.02
     chain_drift_rad_per_m: float = math.radians(0.25)
+    # The first robot's (the anchor's) submaps are held as it sent them: its map is the
+    # cluster's frame and what the others were merged onto (bending it too moved the
+    # reference: on freiburg-079 the others then merged against a bent map).
+    anchor_sigma_m: float = 0.001
+    anchor_sigma_rad: float = math.radians(0.01)
     merge_sigma_m: float = 0.3  # a robot's first submap against the anchor's, by the merge
     merge_sigma_rad: float = math.radians(3.0)
     cycle_noise: CycleNoise = CycleNoise()
@@ -367,13 +373,15 @@ class JointGraph:
             poses = robots[r].poses
             for s, t in itertools.pairwise(done):
                 d = _path_m(poses, s, t)
-                edge(
-                    index[(r, s)],
-                    index[(r, t)],
-                    _between(poses, s, t),
-                    c.chain_sigma_m + c.chain_drift_m_per_m * d,
-                    c.chain_sigma_rad + c.chain_drift_rad_per_m * d,
+                sigmas = (
+                    (c.anchor_sigma_m, c.anchor_sigma_rad)
+                    if r == first
+                    else (
+                        c.chain_sigma_m + c.chain_drift_m_per_m * d,
+                        c.chain_sigma_rad + c.chain_drift_rad_per_m * d,
+                    )
                 )
+                edge(index[(r, s)], index[(r, t)], _between(poses, s, t), *sigmas)
             if r != first:  # the merge: r's first submap against first's, as the merge put them
                 s0 = robots[first].finished()[0]
                 edge(
