@@ -41,7 +41,7 @@ from fleetmap.gridmap.transform import IDENTITY, Pose2, compose, invert
 
 @dataclass(frozen=True)
 class JointGraphConfig:
-    """Settings of the joint graph (MergerConfig.joint_graph_config() makes them)."""
+    """Settings of the joint graph (the merger's are these defaults)."""
 
     reach_m: float = 4.0  # submaps whose centres lie this near in the cluster frame are tried
     window_m: float = 1.0  # search half-width around the cluster's placement [m]
@@ -139,7 +139,7 @@ class _Points:
     source_ys: np.ndarray
     centre: tuple[float, float]
     resolution_m: float
-    known: Grid
+    grid: Grid  # the submap itself (its known cells score the overlap)
     field: PointsField | None = None
 
 
@@ -264,7 +264,7 @@ class JointGraph:
         self.match_cpu_s.append(time.process_time() - t0)
         # Scored over the overlap: the source's points off the target's known cells have no
         # wall to land on, however right the pose.
-        inside = _share_inside(source, pose, target.known)
+        inside = _share_inside(source, pose, target.grid)
         if inside < c.min_overlap:
             return None
         score, rival = score / inside, rival / inside
