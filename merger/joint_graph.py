@@ -36,7 +36,7 @@ from fleetmap.gridmap.consistency import CycleNoise, cycle_agrees, cycle_misclos
 from fleetmap.gridmap.grid import Grid
 from fleetmap.gridmap.matching import PointsField
 from fleetmap.gridmap.pose_graph import optimise_pose_graph
-from fleetmap.gridmap.transform import IDENTITY, Pose2, compose, invert
+from fleetmap.gridmap.transform import IDENTITY, Pose2, apply, compose, invert
 
 
 @dataclass(frozen=True)
@@ -207,7 +207,7 @@ class JointGraph:
                     if pa is None:
                         continue
                     Ga = _placed_pose(robots[a], sa)
-                    ca = _apply(Ga, pa.centre)
+                    ca = apply(Ga, *pa.centre)
                     for sb in robots[b].finished():
                         if (a, sa, b, sb) in self.tried:
                             continue
@@ -215,7 +215,7 @@ class JointGraph:
                         if pb is None:
                             continue
                         Gb = _placed_pose(robots[b], sb)
-                        d = math.dist(ca, _apply(Gb, pb.centre))
+                        d = math.dist(ca, apply(Gb, *pb.centre))
                         if d <= c.reach_m:
                             pairs.append((d, a, sa, b, sb, compose(invert(Ga), Gb)))
         found = 0
@@ -457,9 +457,7 @@ def _occupied_points(grid: Grid, c: JointGraphConfig) -> _Points | None:
 def _share_inside(source: _Points, pose: Pose2, target: Grid) -> float:
     """The share of the source's thinned points that land on a known cell of the target
     grid when placed at pose (in the target's frame)."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    x = pose[0] + c * source.source_xs - s * source.source_ys
-    y = pose[1] + s * source.source_xs + c * source.source_ys
+    x, y = apply(pose, source.source_xs, source.source_ys)
     res = target.spec.resolution_m
     r, col = target.to_index(np.floor(x / res).astype(np.int64), np.floor(y / res).astype(np.int64))
     h, w = target.shape
@@ -485,8 +483,3 @@ def _path_m(poses: np.ndarray, s: int, t: int) -> float:
     lo, hi = min(s, t), max(s, t)
     steps = np.diff(poses[lo : hi + 1, :2], axis=0)
     return float(np.hypot(steps[:, 0], steps[:, 1]).sum())
-
-
-def _apply(T: Pose2, xy: tuple[float, float]) -> tuple[float, float]:
-    c, s = math.cos(T[2]), math.sin(T[2])
-    return T[0] + c * xy[0] - s * xy[1], T[1] + s * xy[0] + c * xy[1]
