@@ -73,8 +73,8 @@ class JointGraphConfig:
     chain_drift_m_per_m: float = 0.02
     chain_drift_rad_per_m: float = math.radians(0.25)
     # The first robot's (the anchor's) submaps are held as it sent them: its map is the
-    # cluster's frame and what the others were merged onto (bending it too moved the
-    # reference: on freiburg-079 the others then merged against a bent map).
+    # cluster's frame and what the others were merged onto; bending it would move the
+    # reference that later merges are measured against.
     anchor_sigma_m: float = 0.001
     anchor_sigma_rad: float = math.radians(0.01)
     merge_sigma_m: float = 0.3  # a robot's first submap against the anchor's, by the merge
