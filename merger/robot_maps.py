@@ -57,11 +57,19 @@ class RobotMap:
         # those of submaps the robot no longer has (resume_from).
         self._from_seq = 0
         self._placed: Grid | None = None  # the layer, once there are submaps
+        # The map resumed from as the joint graph had placed it, where that differs from base
+        # (the map as the robot holds it): its old submaps stay where the graph put them.
+        self._base_placed: Grid | None = None
+        # Where the joint graph put the start when the robot resumed over its submaps (the
+        # start is in the map resumed from since); None: not resumed so.
+        self._resumed_start: Pose2 | None = None
 
     @property
     def layer(self) -> Grid:
         """The robot's map in its own frame: value and known channels."""
-        return self.base if self._placed is None else self._placed
+        if self._placed is not None:
+            return self._placed
+        return self.base if self._base_placed is None else self._base_placed
 
     @property
     def sends_submaps(self) -> bool:
@@ -109,8 +117,13 @@ class RobotMap:
     def resume_from(self, seq: int) -> None:
         """The robot resumes from the layer as it is (its copy of it becomes the map it resumed
         from): the layer is now the map itself, and its submaps, which the robot no longer
-        has, are gone with their poses; submap deltas before seq are from before."""
+        has, are gone with their poses; submap deltas before seq are from before. Submaps the
+        joint graph placed stay placed as it did (the robot's frame in its cluster follows its
+        newest submap: the map as sent, placed by that frame, would bend back)."""
         if self._placed is not None:
+            bent = self.corrections or self._base_placed is not None
+            self._resumed_start = self.start_correction()
+            self._base_placed = _as_layer(self._placed, self.spec) if bent else None
             self.base = _as_layer(self.sent_layer(), self.spec)
         self.submaps, self.poses, self._placed = {}, np.zeros((0, 3)), None
         self.corrections = {}
@@ -128,7 +141,9 @@ class RobotMap:
     def sent_layer(self) -> Grid:
         """The robot's map as it sent it: the layer, or with corrections its submaps placed
         at the poses it sent, over the map it resumed from (what it holds itself)."""
-        if not self.corrections or self._placed is None:
+        if self._placed is None:
+            return self.base
+        if not self.corrections and self._base_placed is None:
             return self.layer
         ids = sorted(k for k in self.submaps if k < len(self.poses))
         grids = [self.base] + [self.submaps[k] for k in ids]
@@ -137,8 +152,11 @@ class RobotMap:
 
     def start_correction(self) -> Pose2:
         """The correction of the robot's first submap: where, within the robot's frame, the
-        joint graph puts the place it started from."""
-        if not self.corrections:
+        joint graph puts the place it started from (after a resume: where it put it then, the
+        start being in the map resumed from)."""
+        if self._resumed_start is not None:
+            return self._resumed_start
+        if not self.submaps:
             return IDENTITY
         return self.corrections.get(min(self.submaps), IDENTITY)
 
@@ -158,7 +176,8 @@ class RobotMap:
         """The first submap: the layer becomes a sum of placed grids, the map's first."""
         if self._placed is None:
             self._placed = placed_grid(self.spec)
-            box = self._put(self.base, IDENTITY, 1)
+            base = self.base if self._base_placed is None else self._base_placed
+            box = self._put(base, IDENTITY, 1)
             if box is not None:
                 settle(self._placed, box, self.model)
 

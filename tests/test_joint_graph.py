@@ -222,6 +222,46 @@ def test_a_corrected_robot_map_places_its_submaps_and_keeps_what_was_sent(window
     assert np.array_equal(m.layer["value"][w], expected["value"])
 
 
+def _cells(grid):
+    """A copy of a grid's value and known channels, with its window."""
+    out = robot_grid(SPEC)
+    i0, j0, i1, j1 = grid.bounds
+    out.ensure(i0, j0, i1 - 1, j1 - 1)
+    out["value"][:], out["known"][:] = grid["value"], grid["known"]
+    return out
+
+
+def test_a_robot_resumed_after_corrections_keeps_its_old_submaps_where_the_graph_put_them(
+    window_in,
+):
+    grids = [_submap(w, [w]) for w in A_SUBMAPS]
+    sent = np.array([[0.0, 0.0, 0.0], [3.0, -0.5, 0.5]])
+    m = RobotMap(SPEC, LOGODDS_MODEL)
+    for k, g in enumerate(grids):
+        _send(m, g, k, k + 1, sent)
+    m.correct({0: (0.15, 0.1, -0.04)})  # the graph bends the older submap only
+    placed, held, start = _cells(m.layer), _cells(m.sent_layer()), m.start_correction()
+    m.resume_from(10)
+
+    def same(grid, expected):
+        w = window_in(grid, expected)
+        return np.array_equal(grid["value"][w], expected["value"]) and np.array_equal(
+            grid["known"][w] > 0, expected["known"] > 0
+        )
+
+    # The robot resumes from the map as it sent it; the merger places it as the graph did.
+    assert same(m.sent_layer(), held)
+    assert same(m.layer, placed)
+    assert m.start_correction() == start
+    # A submap the robot starts after resuming lands over both, at its pose as sent.
+    new = _submap((1.0, 0.5, 0.3), [(1.0, 0.5, 0.3)])
+    pose = (1.0, 0.5, 0.3)
+    _send(m, new, 0, 11, np.array([pose]))
+    assert same(m.layer, render([placed, new], [IDENTITY, pose], SPEC, LOGODDS_MODEL))
+    assert same(m.sent_layer(), render([held, new], [IDENTITY, pose], SPEC, LOGODDS_MODEL))
+    assert m.start_correction() == start
+
+
 def test_the_merger_moves_a_bent_submap_to_where_the_other_robot_saw_it():
     """Known starts, two robots in one room; b sends its second submap 0.12 m and 1.5 deg off
     where it was. At the next refine period the merger's joint graph places it back."""
