@@ -3,7 +3,8 @@ precomputed max grids (Cartographer's fast correlative matcher, applied map to m
 pyramid level, with a work budget counted in point lookups so results are deterministic.
 
 Points of the source map's occupied cells are placed into the target's smoothed occupancy field;
-the score of a pose is the mean field value at the points (0..1).
+the score of a pose is the mean field value at the points (0..1), less a penalty for each point
+on the target's open floor when one is given.
 """
 
 from __future__ import annotations
@@ -274,11 +275,17 @@ def align(
     exclusion_m: float = 1.0,
     exclusion_rad: float = math.radians(10.0),
     sigma_cells: float = 1.0,
+    target_free: np.ndarray | None = None,
+    free_penalty: float = 0.0,
 ) -> Alignment:
     """Search T_target_source over every rotation and every translation that overlaps.
 
     source_occ, target_occ : (H, W) bool occupied cells of each map, row 0 at the lowest y;
     array cell (0, 0) of each is lattice cell (i0, j0) of its own frame, at res_m.
+    target_free, free_penalty : the target's cells firmly free (as target_occ); a source point
+    on a coarse cell all of whose cells are, and beside no occupied coarse cell, scores
+    -free_penalty instead of 0 (a wall drawn across the other map's open floor is evidence
+    against the pose, not merely none for it).
     Returns the best pose at the coarse level's precision (one coarse cell, one rotation step).
     """
     if source_occ.sum() < 10 or target_occ.sum() < 10:
@@ -287,6 +294,12 @@ def align(
     src = max_pool(source_occ, coarse_factor)
     tgt = max_pool(target_occ, coarse_factor)
     field = smooth_occupancy(tgt, sigma_cells)
+    if target_free is not None and free_penalty > 0:
+        if target_free.shape != target_occ.shape:
+            raise ValueError(
+                f"target_free of shape {target_free.shape}, not target_occ's {target_occ.shape}"
+            )
+        field = field - free_penalty * open_floor(target_free, tgt, coarse_factor)
     # Source points: coarse occupied cell centres in the source frame [m], evenly thinned.
     rr, cc = np.nonzero(src)
     keep = np.linspace(0, rr.size - 1, min(max_points, rr.size)).astype(np.int64)
@@ -356,6 +369,20 @@ def align(
     return Alignment(
         T, float(best), float(second) if t2 >= 0 else None, int(work + work2), not done2
     )
+
+
+def open_floor(free: np.ndarray, coarse_occupied: np.ndarray, factor: int) -> np.ndarray:
+    """1.0 on coarse cells whose every cell is free and that touch no occupied coarse cell,
+    else 0.0 (on the coarse lattice of max_pool(., factor))."""
+    from scipy import ndimage  # here: see window_maxima
+
+    h, w = free.shape
+    H, W = -(-h // factor), -(-w // factor)
+    pad = np.zeros((H * factor, W * factor), dtype=bool)
+    pad[:h, :w] = free
+    all_free = pad.reshape(H, factor, W, factor).all(axis=(1, 3))
+    near_wall = ndimage.binary_dilation(coarse_occupied, np.ones((3, 3), dtype=bool))
+    return (all_free & ~near_wall).astype(np.float64)
 
 
 def _source_pose(

@@ -361,11 +361,13 @@ class Match:
 
 def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
     """Global search of T_target_source (branch and bound, run again on coarser cells when
-    nothing scores the gate: MergerConfig.align_coarse_factor; then refinement) through the
-    gate: score, margin over the best hypothesis outside 1 m and 10 deg, overlap, agreement of
-    occupied and free cells, and the margin again with every pose scored over its overlap
-    only (gridmap.alignment.overlap_ambiguity: a map one room along in a row of identical
-    rooms). None when either map has too few occupied cells to try.
+    nothing scores the gate: MergerConfig.align_coarse_factor; when nothing that finds is clear
+    of its rivals, once more with walls on the target's open floor counted against a pose:
+    align_free_penalty; then refinement) through the gate: score, margin over the best
+    hypothesis outside 1 m and 10 deg, overlap, agreement of occupied and free cells, and the
+    margin again with every pose scored over its overlap only
+    (gridmap.alignment.overlap_ambiguity: a map one room along in a row of identical rooms).
+    None when either map has too few occupied cells to try.
 
     target, source : grids with "value" (log-odds units) and "known" channels.
     """
@@ -379,8 +381,8 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
         *maps, min_score=c.align_min_score, min_margin=c.align_min_margin, budget=c.align_budget
     )
     work, floor = found.work, c.align_min_score
-    coarse = not found.exhausted and found.score < floor and c.align_coarse_factor > 0
-    if coarse:  # a partial overlap, maybe: see align_coarse_factor
+    partial = not found.exhausted and found.score < floor and c.align_coarse_factor > 0
+    if partial:  # a partial overlap, maybe: see align_coarse_factor
         floor = c.align_coarse_min_score
         found = align(
             *maps,
@@ -388,6 +390,22 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
             min_score=floor,
             min_margin=c.align_min_margin,
             budget=c.align_budget,
+        )
+        work += found.work
+    unclear = found.score < floor or found.second_score is not None
+    if partial and not found.exhausted and unclear and c.align_free_penalty > 0:
+        # A small overlap, maybe, in a building of look-alike parts: see align_free_penalty.
+        partial, floor = True, c.align_open_floor_min_score
+        free = (classify(target["value"], target["known"]) == FREE) & (
+            target["value"] <= c.align_conflict_free_at
+        )
+        found = align(
+            *maps,
+            min_score=floor,
+            min_margin=c.align_min_margin,
+            budget=c.align_budget,
+            target_free=free,
+            free_penalty=c.align_free_penalty,
         )
         work += found.work
     reason = (
@@ -408,7 +426,7 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
         amb = overlap_ambiguity(
             T, occ_s, source.i0, source.j0, occ_t, target["known"], target.i0, target.j0, res
         )
-        if coarse and amb.score < c.align_min_score:  # a coarse find must fit its overlap
+        if partial and amb.score < c.align_min_score:  # a partial find must fit its overlap
             reason = "score"
         elif amb.rival_score is not None and amb.rival_score >= amb.score - c.align_min_margin:
             reason = "ambiguous"

@@ -42,6 +42,16 @@ class MergerConfig:
     # known cells, and pass every other gate. 0: no second search.
     align_coarse_factor: int = 8
     align_coarse_min_score: float = 0.25  # the second search's bound (see align_coarse_factor)
+    # When the second search finds no pose clear of its rivals, a third runs at the fine level,
+    # with a source point on the target's open floor (cells seen free twice, beside no wall)
+    # scoring -align_free_penalty instead of 0, bounded at align_open_floor_min_score: in a
+    # building of look-alike parts a pose that overlaps more of the other map fits more walls,
+    # but also draws walls across its floor, which the true pose of a small overlap does not
+    # (the orebro log's thirds, corrected poses: a rival 17 m off at 90 deg scored above the
+    # truth on both coarser searches). Its pose must pass the same gates as the second's. 0:
+    # no third search.
+    align_free_penalty: float = 1.0
+    align_open_floor_min_score: float = 0.2  # the third search's bound
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
     align_min_overlap_cells: int = 4000  # 10 m^2 at 5 cm
     align_max_occupied_conflict: float = 0.3  # source occupied far inside target free space
@@ -51,7 +61,9 @@ class MergerConfig:
     align_consistent_needed: int = 3
     align_consistent_m: float = 0.2  # how near two estimates must be to agree
     align_consistent_rad: float = 0.035  # 2 deg; also how far refinements may move a merge
-    align_budget: int = 3_000_000_000  # point lookups per attempt (deterministic)
+    # Point lookups per search of an attempt (deterministic): the third search on the orebro
+    # log's thirds runs out of 3e9.
+    align_budget: int = 10_000_000_000
     # each merge is refined and tested again this often (undone if it fails)
     refine_period_s: float = 10.0
     refine_max_change_m: float = 0.3  # a refinement that moves a merge more than this is not taken
@@ -96,6 +108,11 @@ class MergerConfig:
             raise ValueError(
                 "merger.align_coarse_factor must be >= 0 and align_coarse_min_score in (0, 1], "
                 f"got {self.align_coarse_factor!r}, {self.align_coarse_min_score!r}"
+            )
+        if not self.align_free_penalty >= 0 or not 0 < self.align_open_floor_min_score <= 1:
+            raise ValueError(
+                "merger.align_free_penalty must be >= 0 and align_open_floor_min_score in "
+                f"(0, 1], got {self.align_free_penalty!r}, {self.align_open_floor_min_score!r}"
             )
         if not self.view_radius_m >= 0:
             raise ValueError(f"merger.view_radius_m must be >= 0, got {self.view_radius_m!r}")

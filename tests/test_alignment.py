@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from fleetmap.gridmap import alignment
 from fleetmap.gridmap.alignment import align, precompute_max_grids, refine, rotation_groups
@@ -237,6 +238,67 @@ def test_a_map_half_outside_the_other_is_found_by_the_coarse_search(data_dir):
     truth = compose(invert(log.segments[0].start), log.segments[2].start)
     without = gated_match(target, source, MergerConfig(align_coarse_factor=0))
     assert without is not None and without.reason == "score"
+    match = gated_match(target, source, MergerConfig())
+    err = compose(invert(truth), match.T)
+    assert match.reason == ""
+    assert math.hypot(err[0], err[1]) < 0.10 and abs(err[2]) < math.radians(1.0)
+
+
+def _drawn(cells: np.ndarray, i0: int, j0: int, segments: list, res: float = 0.05) -> None:
+    """Mark the cells under straight segments ((x0, y0), (x1, y1)) [m] of a raster whose
+    cell (0, 0) is lattice cell (i0, j0)."""
+    for (x0, y0), (x1, y1) in segments:
+        n = int(math.hypot(x1 - x0, y1 - y0) / (res / 4)) + 1
+        x, y = np.linspace(x0, x1, n), np.linspace(y0, y1, n)
+        cells[np.floor(y / res).astype(int) - j0, np.floor(x / res).astype(int) - i0] = True
+
+
+def _box(cx: float, cy: float, w: float, h: float) -> list:
+    a, b, c, d = (
+        (cx - w / 2, cy - h / 2),
+        (cx + w / 2, cy - h / 2),
+        (cx + w / 2, cy + h / 2),
+        (cx - w / 2, cy + h / 2),
+    )
+    return [(a, b), (b, c), (c, d), (d, a)]
+
+
+def test_walls_drawn_across_open_floor_count_against_a_pose():
+    """The source map holds a box that the target holds too, and a 16 m wall that lies where
+    the target knows nothing. Shifted 10 m, that wall fits the target's own long wall, which
+    holds more points than the box: counted by walls alone, that shift wins. It also puts
+    the box on floor the target saw open, and with that counted against it the true pose
+    wins. (Walls run along the centres of the search's 0.2 m cells; the search places the
+    source's centroid over the target's raster, which reaches where it knows nothing.)"""
+    box = _box(10.1, 5.1, 4.0, 2.0)
+    target = np.zeros((620, 440), dtype=bool)  # x -1..21 m, y -5..26 m
+    _drawn(target, -20, -100, [((1.1, 0.1), (19.1, 0.1))] + box)
+    free = np.zeros_like(target)
+    free[110:600, 10:430] = True  # the floor the target saw, y 0.5..25 m
+    free &= ~ndimage.binary_dilation(target, iterations=6)
+    source = np.zeros((400, 440), dtype=bool)  # x -1..21 m, y -12..8 m
+    _drawn(source, -20, -240, [((2.1, -9.9), (18.1, -9.9))] + box)
+    maps = (source, -20, -240, target, -20, -100, 0.05)
+    walls_only = align(*maps, min_score=0.15, min_margin=0.03)
+    assert abs(walls_only.T[1] - 10.0) < 0.3  # the shift
+    found = align(*maps, min_score=0.15, min_margin=0.03, target_free=free, free_penalty=1.0)
+    assert math.hypot(found.T[0], found.T[1]) < 0.3 and abs(found.T[2]) < math.radians(2.0)
+    assert found.score > 0.3 and found.second_score is None
+
+
+@pytest.mark.slow
+def test_a_small_overlap_in_a_building_of_look_alike_parts_is_found_and_passes(data_dir):
+    """The orebro log's first and second thirds (corrected poses): over all its points the
+    true pose scores below the first search's bound, and on coarse cells a pose 17 m off at
+    90 deg scores as well as anything, so without the third search the attempt fails its
+    margin; with it, the true pose passes every gate."""
+    log = carmen_laser_log(
+        read_carmen(data_dir / "laser" / "orebro" / "orebro-corrected.log.gz"), 3, "corrected"
+    )
+    target, source = _segment_map(log, 0), _segment_map(log, 1)
+    truth = compose(invert(log.segments[0].start), log.segments[1].start)
+    without = gated_match(target, source, MergerConfig(align_free_penalty=0.0))
+    assert without is not None and without.reason == "margin"
     match = gated_match(target, source, MergerConfig())
     err = compose(invert(truth), match.T)
     assert match.reason == ""
