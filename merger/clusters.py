@@ -64,6 +64,9 @@ class UndoRecord:
 @dataclass
 class _PairState:
     estimates: list[Pose2] = field(default_factory=list)
+    # Occupied cells the two maps must hold before the third search runs again (it found
+    # nothing last time: see MergerConfig.align_open_floor_growth).
+    open_floor_from: int = 0
 
 
 class MergeGraph:
@@ -130,17 +133,21 @@ class MergeGraph:
         va, ka = a.fusion.values()
         vb, kb = b.fusion.values()
         ga, gb = a.fusion.grid, b.fusion.grid
+        state = self.pairs.setdefault((a.anchor, b.anchor), _PairState())
         match = gated_match(
             Grid.of_arrays(self.spec, ga.i0, ga.j0, value=va, known=ka.astype(np.uint8)),
             Grid.of_arrays(self.spec, gb.i0, gb.j0, value=vb, known=kb.astype(np.uint8)),
             c,
+            state.open_floor_from,
         )
         if match is None:
             return  # too little mapped yet: no attempt
         self.alignment_work += match.work
         self.last_attempt = (a.anchor, b.anchor, match.found, match.T, match.reason)
         self.last_conflicts = match.conflicts
-        state = self.pairs.setdefault((a.anchor, b.anchor), _PairState())
+        if match.open_floor:
+            failed = bool(match.reason)
+            state.open_floor_from = int(c.align_open_floor_growth * match.occupied) if failed else 0
         if match.reason:
             self.rejected += 1
             self.rejected_by[match.reason] = self.rejected_by.get(match.reason, 0) + 1
@@ -357,9 +364,13 @@ class Match:
     found: Alignment
     work: int
     conflicts: tuple[float, float] | None  # occupied / free conflict shares, when measured
+    open_floor: bool = False  # whether the third search ran
+    occupied: int = 0  # occupied cells of both maps
 
 
-def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
+def gated_match(
+    target: Grid, source: Grid, c: MergerConfig, open_floor_from: int = 0
+) -> Match | None:
     """Global search of T_target_source (branch and bound, run again on coarser cells when
     nothing scores the gate: MergerConfig.align_coarse_factor; when nothing that finds is clear
     of its rivals, once more with walls on the target's open floor counted against a pose:
@@ -370,11 +381,13 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
     None when either map has too few occupied cells to try.
 
     target, source : grids with "value" (log-odds units) and "known" channels.
+    open_floor_from : the third search runs only once both maps hold this many occupied cells.
     """
     occ_t = classify(target["value"], target["known"]) == OCCUPIED
     occ_s = classify(source["value"], source["known"]) == OCCUPIED
     if occ_t.sum() < c.align_min_occupied or occ_s.sum() < c.align_min_occupied:
         return None
+    occupied = int(occ_t.sum() + occ_s.sum())
     res = target.spec.resolution_m
     maps = (occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
     found = align(
@@ -393,9 +406,16 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
         )
         work += found.work
     unclear = found.score < floor or found.second_score is not None
-    if partial and not found.exhausted and unclear and c.align_free_penalty > 0:
+    open_floor = (
+        partial
+        and not found.exhausted
+        and unclear
+        and c.align_free_penalty > 0
+        and occupied >= open_floor_from
+    )
+    if open_floor:
         # A small overlap, maybe, in a building of look-alike parts: see align_free_penalty.
-        partial, floor = True, c.align_open_floor_min_score
+        floor = c.align_open_floor_min_score
         free = (classify(target["value"], target["known"]) == FREE) & (
             target["value"] <= c.align_conflict_free_at
         )
@@ -430,7 +450,7 @@ def gated_match(target: Grid, source: Grid, c: MergerConfig) -> Match | None:
             reason = "score"
         elif amb.rival_score is not None and amb.rival_score >= amb.score - c.align_min_margin:
             reason = "ambiguous"
-    return Match(T, reason, found, work, conflicts)
+    return Match(T, reason, found, work, conflicts, open_floor, occupied)
 
 
 def _agreement(

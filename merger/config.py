@@ -52,6 +52,11 @@ class MergerConfig:
     # no third search.
     align_free_penalty: float = 1.0
     align_open_floor_min_score: float = 0.2  # the third search's bound
+    # After a third search that passed nothing, the pair's next waits until its two maps hold
+    # this many times as many occupied cells: it costs seconds to a minute on large maps, and
+    # on maps that barely changed it finds what it found (a replay of the infinite-corridor
+    # log, where no pair passes it, ran it on every attempt).
+    align_open_floor_growth: float = 1.5
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
     align_min_overlap_cells: int = 4000  # 10 m^2 at 5 cm
     align_max_occupied_conflict: float = 0.3  # source occupied far inside target free space
@@ -108,6 +113,10 @@ class MergerConfig:
             raise ValueError(
                 "merger.align_coarse_factor must be >= 0 and align_coarse_min_score in (0, 1], "
                 f"got {self.align_coarse_factor!r}, {self.align_coarse_min_score!r}"
+            )
+        if not self.align_open_floor_growth >= 1:
+            raise ValueError(
+                f"merger.align_open_floor_growth must be >= 1, got {self.align_open_floor_growth!r}"
             )
         if not self.align_free_penalty >= 0 or not 0 < self.align_open_floor_min_score <= 1:
             raise ValueError(

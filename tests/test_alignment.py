@@ -291,15 +291,17 @@ def test_a_small_overlap_in_a_building_of_look_alike_parts_is_found_and_passes(d
     """The orebro log's first and second thirds (corrected poses): over all its points the
     true pose scores below the first search's bound, and on coarse cells a pose 17 m off at
     90 deg scores as well as anything, so without the third search the attempt fails its
-    margin; with it, the true pose passes every gate."""
+    margin (as when the maps have not grown since that search last failed); with it, the true
+    pose passes every gate."""
     log = carmen_laser_log(
         read_carmen(data_dir / "laser" / "orebro" / "orebro-corrected.log.gz"), 3, "corrected"
     )
     target, source = _segment_map(log, 0), _segment_map(log, 1)
     truth = compose(invert(log.segments[0].start), log.segments[1].start)
-    without = gated_match(target, source, MergerConfig(align_free_penalty=0.0))
-    assert without is not None and without.reason == "margin"
+    occupied = 10**9  # more than both maps hold: the third search waits for them to grow
+    without = gated_match(target, source, MergerConfig(), open_floor_from=occupied)
+    assert without is not None and without.reason == "margin" and not without.open_floor
     match = gated_match(target, source, MergerConfig())
     err = compose(invert(truth), match.T)
-    assert match.reason == ""
+    assert match.open_floor and match.reason == ""
     assert math.hypot(err[0], err[1]) < 0.10 and abs(err[2]) < math.radians(1.0)

@@ -76,9 +76,15 @@ def test_robots_in_different_buildings_never_merge(intel, data_dir):
     aces = read_carmen(data_dir / "laser" / "aces" / "aces-corrected.log.gz").scans
     layers = {"a": _layer(intel[:400], (0.0, 0.0, 0.0)), "b": _layer(aces[:250], (0, 0, 0))}
     graph = _graph(layers)
+    work = []
     for attempt in range(4):
+        before = graph.alignment_work
         graph.try_merges(5.0 * attempt, layers)
+        work.append(graph.alignment_work - before)
     assert len(graph.clusters) == 2 and graph.rejected == 4 and not graph.merges
+    # The first attempt's third search found nothing; on maps that did not grow it waits.
+    assert graph.pairs[("a", "b")].open_floor_from > 0
+    assert work[1] == work[2] == work[3] < work[0] / 2
 
 
 @pytest.mark.slow
