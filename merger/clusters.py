@@ -201,9 +201,6 @@ class MergeGraph:
             )
         )
         self.pairs = {k: v for k, v in self.pairs.items() if b.anchor not in k}
-        for key, state in self.pairs.items():  # a's map gained b's: its third searches may run
-            if a.anchor in key:
-                state.open_floor_from = 0
 
     # --- undoing merges ----------------------------------------------------------------
     def live_merges(self) -> list[MergeRecord]:

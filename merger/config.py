@@ -53,10 +53,9 @@ class MergerConfig:
     align_free_penalty: float = 1.0
     align_open_floor_min_score: float = 0.2  # the third search's bound
     # After a third search that passed nothing, the pair's next waits until its two maps hold
-    # this many times as many occupied cells, or a cluster of the pair gains a robot: it costs
-    # seconds to a minute on large maps, and on maps that barely changed it finds what it
-    # found (a replay of the infinite-corridor log, where no pair passes it, ran it on every
-    # attempt).
+    # this many times as many occupied cells: it costs seconds to a minute on large maps, and
+    # on maps that barely changed it finds what it found (a replay of the infinite-corridor
+    # log, where no pair passes it, ran it on every attempt).
     align_open_floor_growth: float = 1.5
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
     align_min_overlap_cells: int = 4000  # 10 m^2 at 5 cm
