@@ -383,11 +383,13 @@ def gated_match(
     target, source : grids with "value" (log-odds units) and "known" channels.
     open_floor_from : the third search runs only once both maps hold this many occupied cells.
     """
-    occ_t = classify(target["value"], target["known"]) == OCCUPIED
+    classes_t = classify(target["value"], target["known"])
+    occ_t = classes_t == OCCUPIED
     occ_s = classify(source["value"], source["known"]) == OCCUPIED
-    if occ_t.sum() < c.align_min_occupied or occ_s.sum() < c.align_min_occupied:
+    n_t, n_s = int(occ_t.sum()), int(occ_s.sum())
+    if n_t < c.align_min_occupied or n_s < c.align_min_occupied:
         return None
-    occupied = int(occ_t.sum() + occ_s.sum())
+    occupied = n_t + n_s
     res = target.spec.resolution_m
     maps = (occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
     found = align(
@@ -416,15 +418,12 @@ def gated_match(
     if open_floor:
         # A small overlap, maybe, in a building of look-alike parts: see align_free_penalty.
         floor = c.align_open_floor_min_score
-        free = (classify(target["value"], target["known"]) == FREE) & (
-            target["value"] <= c.align_conflict_free_at
-        )
         found = align(
             *maps,
             min_score=floor,
             min_margin=c.align_min_margin,
             budget=c.align_budget,
-            target_free=free,
+            target_free=_firmly_free(classes_t, target["value"], c),
             free_penalty=c.align_free_penalty,
         )
         work += found.work
@@ -508,13 +507,18 @@ def map_conflicts(
     b_occ = both & (cls_b == OCCUPIED)
     b_free = both & (cls_b == FREE)
     near = np.ones((3, 3), dtype=bool)
-    firmly_free = (cls_a == FREE) & (target_value <= c.align_conflict_free_at)
-    a_free_far = firmly_free & ~ndimage.binary_dilation(cls_a == OCCUPIED, near)
+    near_occupied = ndimage.binary_dilation(cls_a == OCCUPIED, near)
+    a_free_far = _firmly_free(cls_a, target_value, c) & ~near_occupied
     a_occ_far = (cls_a == OCCUPIED) & ~ndimage.binary_dilation(cls_a == FREE, near)
     return (
         float((b_occ & a_free_far).sum() / max(1, int(b_occ.sum()))),
         float((b_free & a_occ_far).sum() / max(1, int(b_free.sum()))),
     )
+
+
+def _firmly_free(classes: np.ndarray, value: np.ndarray, c: MergerConfig) -> np.ndarray:
+    """Cells classified free and seen free twice (value at most align_conflict_free_at)."""
+    return (classes == FREE) & (value <= c.align_conflict_free_at)
 
 
 def _agrees(conflicts: tuple[float, float], c: MergerConfig) -> bool:
