@@ -55,8 +55,9 @@ class MergerConfig:
     # After a third search that passed nothing, the pair's next waits until its two maps hold
     # this many times as many occupied cells: it costs seconds to a minute on large maps, and
     # on maps that barely changed it finds what it found (a replay of the infinite-corridor
-    # log, where no pair passes it, ran it on every attempt).
-    align_open_floor_growth: float = 1.5
+    # log, where no pair passes it, ran it on every attempt). Not more: the orebro replay's
+    # r1 fails it on its first maps, and they never grow 1.5 times after.
+    align_open_floor_growth: float = 1.2
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
     align_min_overlap_cells: int = 4000  # 10 m^2 at 5 cm
     align_max_occupied_conflict: float = 0.3  # source occupied far inside target free space
