@@ -24,6 +24,14 @@ from fleetmap.gridmap.matching import gauss_newton, smooth_occupancy
 # (intel, aces, freiburg-079) did 0.3-1.9x the lookups grouped, so they keep a tree each.
 GROUPED_ROTATIONS = 2048
 
+# The refinement's fields, coarse to fine [cells]. On one cell's blur alone Gauss-Newton
+# stops short when it starts a coarse cell and a rotation step off (the search's precision):
+# on the freiburg-campus log's thirds (corrected poses), from starts 0.2 m and 0.5 deg off,
+# up to 1.0 m from the truth; the wider field first brings every start within 0.05 m. Every
+# source cell counts: a large map's rotation is pinned by its far walls, and 3000 of 16,000
+# cells left that pair 0.09 m off at its start.
+REFINE_SIGMAS_CELLS = (2.0, 1.0)
+
 
 @dataclass(frozen=True)
 class Alignment:
@@ -407,21 +415,20 @@ def refine(
     target_i0: int,
     target_j0: int,
     res_m: float,
-    max_points: int = 3000,
-    sigma_cells: float = 1.0,
+    sigmas_cells: tuple[float, ...] = REFINE_SIGMAS_CELLS,
     iterations: int = 30,
 ) -> tuple[float, float, float]:
-    """Levenberg-Marquardt refinement of T_target_source at full resolution."""
-    field = smooth_occupancy(target_occ, sigma_cells)
+    """Levenberg-Marquardt refinement of T_target_source at full resolution, over every
+    occupied source cell, on the target's field blurred by each of sigmas_cells in turn."""
     rr, cc = np.nonzero(source_occ)
-    keep = np.linspace(0, rr.size - 1, min(max_points, rr.size)).astype(np.int64)
-    px = cc[keep] + 0.5 + source_i0  # source frame, in cells
-    py = rr[keep] + 0.5 + source_j0
+    px = (cc + 0.5 + source_i0).astype(np.float64)  # source frame, in cells
+    py = (rr + 0.5 + source_j0).astype(np.float64)
     x = T[0] / res_m - target_i0
     y = T[1] / res_m - target_j0
-    x, y, th = gauss_newton(
-        field, px.astype(np.float64), py.astype(np.float64), x, y, T[2], iterations
-    )
+    th = T[2]
+    for sigma in sigmas_cells:
+        field = smooth_occupancy(target_occ, sigma)
+        x, y, th = gauss_newton(field, px, py, x, y, th, iterations)
     return (
         (x + target_i0) * res_m,
         (y + target_j0) * res_m,

@@ -11,7 +11,7 @@ from fleetmap.gridmap.alignment import align, precompute_max_grids, refine, rota
 from fleetmap.gridmap.cells import OCCUPIED, classify
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.raycast import ScanIntegrator
-from fleetmap.gridmap.transform import compose, invert
+from fleetmap.gridmap.transform import apply, compose, invert
 from fleetmap.merger.clusters import gated_match
 from fleetmap.merger.config import MergerConfig
 from fleetmap.sim.carmen import flaser_angles, read_carmen
@@ -305,3 +305,36 @@ def test_a_small_overlap_in_a_building_of_look_alike_parts_is_found_and_passes(d
     err = compose(invert(truth), match.T)
     assert match.open_floor and match.reason == ""
     assert math.hypot(err[0], err[1]) < 0.10 and abs(err[2]) < math.radians(1.0)
+
+
+def test_refinement_converges_from_a_coarse_cell_off_among_small_obstacles():
+    """A field of posts (trees, poles: one-cell obstacles), the source in a frame of its own,
+    refined from starts a coarse cell (0.2 m) and a rotation step off, as the search leaves
+    them: on one cell's blur alone a post a few cells from its twin pulls nothing, and some
+    starts stop on a wrong post; the wider field first brings every one to the truth."""
+    rng = np.random.default_rng(0)
+    res = 0.05
+    posts = rng.uniform(0.0, 40.0, size=(800, 2))
+
+    def raster(x, y):
+        i0, j0 = int(np.floor(x.min() / res)), int(np.floor(y.min() / res))
+        c, r = np.floor(x / res).astype(int) - i0, np.floor(y / res).astype(int) - j0
+        occ = np.zeros((r.max() + 1, c.max() + 1), bool)
+        occ[r, c] = True
+        return occ, i0, j0
+
+    T_true = (5.0, 3.0, 0.4)
+    occ_t, ti0, tj0 = raster(posts[:, 0], posts[:, 1])
+    occ_s, si0, sj0 = raster(*apply(invert(T_true), posts[:, 0], posts[:, 1]))
+    stuck = 0
+    for _ in range(20):
+        start = compose(
+            T_true,
+            (rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), math.radians(rng.uniform(-0.5, 0.5))),
+        )
+        args = (start, occ_s, si0, sj0, occ_t, ti0, tj0, res)
+        err = compose(invert(T_true), refine(*args))
+        assert math.hypot(err[0], err[1]) < 0.01 and abs(err[2]) < math.radians(0.02)
+        one = compose(invert(T_true), refine(*args, sigmas_cells=(1.0,)))
+        stuck += math.hypot(one[0], one[1]) > 0.05
+    assert stuck > 0  # the single fine field leaves some (2 of these 20)
