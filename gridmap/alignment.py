@@ -26,10 +26,10 @@ GROUPED_ROTATIONS = 2048
 
 # The refinement's fields, coarse to fine [cells]. On one cell's blur alone Gauss-Newton
 # stops short when it starts a coarse cell and a rotation step off (the search's precision):
-# on the freiburg-campus log's thirds (corrected poses), from starts 0.2 m and 0.5 deg off,
-# up to 1.0 m from the truth; the wider field first brings every start within 0.05 m. Every
-# source cell counts: a large map's rotation is pinned by its far walls, and 3000 of 16,000
-# cells left that pair 0.09 m off at its start.
+# on the freiburg-campus replay's maps (corrected poses), from starts 0.2 m and 0.5 deg off,
+# up to 1.0 m from the truth; the wider field first brings every start to one pose, 0.05 m
+# from it. Every source cell counts: a large map's rotation is pinned by its far walls, and
+# 3000 of its 16,000 cells left that pair 0.085 m off from the true pose itself.
 REFINE_SIGMAS_CELLS = (2.0, 1.0)
 
 
