@@ -64,7 +64,7 @@ class UndoRecord:
 @dataclass
 class _PairState:
     estimates: list[Pose2] = field(default_factory=list)
-    # Occupied cells the two maps must hold before the third search runs again (it found
+    # Occupied cells the two maps must hold together before the third search runs again (it found
     # nothing last time: see MergerConfig.align_open_floor_growth).
     open_floor_from: int = 0
 
@@ -381,7 +381,8 @@ def gated_match(
     None when either map has too few occupied cells to try.
 
     target, source : grids with "value" (log-odds units) and "known" channels.
-    open_floor_from : the third search runs only once both maps hold this many occupied cells.
+    open_floor_from : the third search runs only once the two maps together hold this many
+        occupied cells.
     """
     classes_t = classify(target["value"], target["known"])
     occ_t = classes_t == OCCUPIED
