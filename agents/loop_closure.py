@@ -212,6 +212,11 @@ class LoopCloser:
         self.submaps: list[_Submap] = []
         self._fields: list[_Submap] = []  # submaps whose fields are held, least recent first
 
+    @property
+    def steps(self) -> list[Pose2]:
+        """The matched step from each node to the next (node k's pose of node k + 1)."""
+        return list(self._steps)
+
     def add(self, pose: Pose2, ranges_m: np.ndarray, odometry: Pose2 | None = None) -> bool:
         """Add the scan taken at pose (the matcher's estimate; odometry: the raw odometry
         pose then, for odometry_edges) unless the robot barely moved since the last node; True

@@ -388,10 +388,20 @@ def _estimate_and_truth(
 
 
 def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) -> dict | None:
-    """ATE (RMSE [m]) and relative pose errors of a robot's estimates against the truth.
+    """ATE and relative pose errors (pose_errors) of a robot's estimates against the truth,
+    in its start frame; None without estimates."""
+    pair = _estimate_and_truth(estimate_file, true_world, start)
+    if pair is None:
+        return None
+    return pose_errors(*pair)
 
-    ATE twice: in the robot's start frame, where the estimate and the truth start at the same
-    pose, and after the rigid motion that fits the estimate best onto the truth
+
+def pose_errors(est: np.ndarray, true: np.ndarray) -> dict:
+    """ATE (RMSE [m]) and relative pose errors of estimated poses (n, 3: x, y [m], yaw [rad])
+    against the true ones, row by row, both in one frame.
+
+    ATE twice: as given (in a robot's start frame, where the estimate and the truth start at
+    the same pose), and after the rigid motion that fits the estimate best onto the truth
     (aligned_rmse_m), the ATE of the TUM benchmark and of evo's --align. A heading error in the
     first metres turns the whole start-frame trajectory and counts there at every pose.
 
@@ -399,10 +409,6 @@ def trajectory_errors(estimate_file: Path, true_world: np.ndarray, start: list) 
     the true path, the error of the estimated motion i -> j against the true one; the mean of
     its translation [m] and of its rotation [deg] over all i (the segment-based relative error
     of odometry benchmarks, which Kummerle et al. 2009 average over pose pairs too)."""
-    pair = _estimate_and_truth(estimate_file, true_world, start)
-    if pair is None:
-        return None
-    est, true = pair
     out: dict = {
         "ate_rmse_m": round(_rmse_m(est[:, :2] - true[:, :2]), 6),
         "ate_aligned_rmse_m": round(aligned_rmse_m(est[:, :2], true[:, :2]), 6),

@@ -1,0 +1,42 @@
+"""The offline local-SLAM study on the real laser logs (experiments.studies.slam_logs)."""
+
+import numpy as np
+import pytest
+
+from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.outputs import pose_errors
+from fleetmap.experiments.studies.slam_logs import config_with, log_path, run_log, summarise
+from fleetmap.sim.log_player import load_laser_log
+
+SCANS = 200  # Intel's first 200 scans: about 110 m of path, its first loops
+
+
+def test_the_oracle_front_end_holds_each_scan_at_its_corrected_pose_until_a_loop_closes(
+    data_dir,
+):
+    run = run_log(RunConfig(), "intel", "corrected", SCANS)
+    first_loop = run.slam.loop_ticks[0]
+    assert first_loop > 30  # loops are searched against submaps 30 nodes old and older
+    assert np.abs(run.online[:first_loop] - run.truth[:first_loop]).max() < 1e-9
+    row = summarise("intel", run)
+    assert row["step_error_m_p50"] < 1e-9 and row["step_error_deg_p50"] < 1e-6
+    assert row["loops_trusted"] >= 10 and row["loops_wrong"] == 0
+
+
+def test_matching_keeps_intel_far_nearer_the_corrected_poses_than_raw_odometry(data_dir):
+    run = run_log(RunConfig(), "intel", "matched", SCANS)
+    odometry = np.asarray(load_laser_log(log_path("intel"), 1, "odometry").segments[0].local)
+    raw = pose_errors(odometry[:SCANS], run.truth)["ate_rmse_m"]
+    row = summarise("intel", run)
+    assert row["scans"] == SCANS and row["matcher"] == "recent_scans"
+    assert row["ate_online_m"] < 0.5 * raw  # raw odometry drifts over a metre by then
+    assert row["ate_graph_aligned_m"] < row["ate_online_m"]
+    assert row["loops_trusted"] >= 10 and row["loops_wrong"] == 0
+
+
+def test_settings_are_table_dot_key_and_checked():
+    assert config_with(["agent.submap_nodes=20"]).agent.submap_nodes == 20
+    with pytest.raises(ValueError, match="TABLE.KEY=VALUE"):
+        config_with(["submap_nodes=20"])
+    with pytest.raises(ValueError, match="unknown key 'agent.nope'"):
+        config_with(["agent.nope=1"])
