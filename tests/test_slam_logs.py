@@ -5,7 +5,13 @@ import pytest
 
 from fleetmap.experiments.config import RunConfig
 from fleetmap.experiments.outputs import pose_errors
-from fleetmap.experiments.studies.slam_logs import config_with, log_path, run_log, summarise
+from fleetmap.experiments.studies.slam_logs import (
+    config_with,
+    log_path,
+    run_log,
+    summarise,
+    summary,
+)
 from fleetmap.sim.log_player import load_laser_log
 
 SCANS = 200  # Intel's first 200 scans: about 110 m of path, its first loops
@@ -40,3 +46,15 @@ def test_settings_are_table_dot_key_and_checked():
         config_with(["submap_nodes=20"])
     with pytest.raises(ValueError, match="unknown key 'agent.nope'"):
         config_with(["agent.nope=1"])
+
+
+def test_the_summary_counts_the_logs_within_the_mark():
+    rows = [
+        {"log": "a", "ate_graph_m": 0.05, "ate_graph_aligned_m": 0.04},
+        {"log": "b", "ate_graph_m": 0.30, "ate_graph_aligned_m": 0.09},
+        {"log": "c"},  # no graph: not counted
+    ]
+    line = summary(rows)
+    assert line.startswith("3 logs")
+    assert "ate_graph_m median 0.175, 1 within 0.1 m" in line
+    assert "ate_graph_aligned_m median 0.065, 2 within 0.1 m" in line

@@ -47,6 +47,7 @@ RESULTS = Path(__file__).resolve().parent.parent / "results" / "slam_logs"
 WRONG_LOOP_M = 0.3  # a trusted loop edge further than this off the corrected poses is wrong
 WRONG_LOOP_DEG = 3.0
 FRONT_ENDS = ("matched", "corrected")
+MARK_M = 0.10  # issue 33's ATE mark for a whole log as one robot
 
 
 @dataclass(frozen=True)
@@ -154,6 +155,18 @@ def _edge_error(truth: np.ndarray, a: int, b: int, z: Pose2) -> tuple[float, flo
     return math.hypot(d[0], d[1]), abs(math.degrees(wrap_angle(d[2])))
 
 
+def summary(rows: list[dict]) -> str:
+    """One line over the logs: the median graph ATE, start frame and aligned, and how many
+    logs end within MARK_M (a change's effect over all the logs, not one)."""
+    parts = [f"{len(rows)} logs"]
+    for key in ("ate_graph_m", "ate_graph_aligned_m"):
+        values = [row[key] for row in rows if key in row]
+        if values:
+            within = sum(v <= MARK_M for v in values)
+            parts.append(f"{key} median {np.median(values):.3f}, {within} within {MARK_M} m")
+    return "; ".join(parts)
+
+
 def _row(args: tuple[RunConfig, str, str, int | None]) -> dict:
     config, name, front_end, scans = args
     return summarise(name, run_log(config, name, front_end, scans))
@@ -193,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = list(pool.map(_row, [(config, n, args.front_end, args.scans) for n in names]))
     for row in rows:
         print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    print(summary(rows))
     if args.table:
         write_csv(RESULTS / args.table, rows)
     return 0
