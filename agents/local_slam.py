@@ -271,11 +271,13 @@ class LocalSlam:
         their cycle closes in heading as tightly as the chain does. A loop search every 10 nodes
         (2 m of path) is a fifth of an agent's work, but a sparser one leaves too few
         candidates agreeing pairwise to correct a lone robot's long paths. The recent-scans
-        matcher of the thinned real logs needs the loose defaults, and raw odometry edges
-        beside its steps: across a corridor's width its scans pin the pose, along it they fit
+        matcher of the thinned real logs needs the loose defaults, and odometry edges beside
+        its steps: across a corridor's width its scans pin the pose, along it they fit
         anywhere in its 0.4 m window, and odometry holds what they lose (whole logs, one robot:
         the final graph 0.18 m off the corrected poses on Intel with them, 0.37 m without;
-        ACES 0.29 m against 0.93 m)."""
+        ACES 0.29 m against 0.93 m). Those logs' odometry is itself within a few centimetres
+        of the corrected poses once aligned (experiments/results/slam_logs), so the figures
+        say less of what the edges do for wheel odometry that drifts."""
         c = self.config
         if c.scan_matcher == "map":
             loop = LoopConfig(

@@ -35,6 +35,7 @@ def test_matching_keeps_intel_far_nearer_the_corrected_poses_than_raw_odometry(d
     raw = pose_errors(odometry[:SCANS], run.truth)["ate_rmse_m"]
     row = summarise("intel", run)
     assert row["scans"] == SCANS and row["matcher"] == "recent_scans"
+    assert row["ate_odometry_m"] == round(raw, 3)  # the baseline the row starts from
     assert row["ate_online_m"] < 0.5 * raw  # raw odometry drifts over a metre by then
     assert row["ate_graph_aligned_m"] < row["ate_online_m"]
     assert row["loops_trusted"] >= 10 and row["loops_wrong"] == 0
@@ -58,3 +59,8 @@ def test_the_summary_counts_the_logs_within_the_mark():
     assert line.startswith("3 logs")
     assert "ate_graph_m median 0.175, 1 within 0.1 m" in line
     assert "ate_graph_aligned_m median 0.065, 2 within 0.1 m" in line
+
+
+def test_scans_are_matched_unless_the_settings_say_otherwise():
+    assert config_with([]).agent.scan_matching
+    assert not config_with(["agent.scan_matching=false"]).agent.scan_matching

@@ -10,14 +10,15 @@ The agents are set up as `fleetmap replay LOG --robots 1 --poses odometry` sets 
 matcher for the log's median step between scans), and each scan goes in as the replay's
 agent takes it, so the online ATE is the replay's.
 
-Per log: the ATE of the pose held at each scan (online) and of the final pose graph's nodes
-(what the map is placed by), each in the start frame and aligned (pose_errors), the graph's
-RPE over 1 m and 10 m of path, how far the matched steps between nodes are off the corrected
-ones, and how many trusted loop edges are more than WRONG_LOOP_M or WRONG_LOOP_DEG off.
+Per log: the ATE of the log's odometry (what the estimate starts from), of the pose held at each
+scan (online) and of the final pose graph's nodes (what the map is placed by), each in the
+start frame and aligned (pose_errors), the graph's RPE over 1 m and 10 m of path, how far the
+matched steps between nodes are off the corrected ones, and how many trusted loop edges are
+more than WRONG_LOOP_M or WRONG_LOOP_DEG off.
 
 --front-end corrected puts every scan at its corrected pose instead of matching it (an oracle
 front end): what is left of the error is the back end's, from its loop search, its consistency
-test and its optimisation against the raw odometry edges.
+test and its optimisation against the odometry edges.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ class LogRun:
     slam: LocalSlam
     online: np.ndarray  # (scans, 3) the estimate held at each scan, start frame
     truth: np.ndarray  # (scans, 3) the corrected poses, start frame
+    odometry: np.ndarray  # (scans, 3) the log's odometry, its start frame
     cpu_s: float
 
 
@@ -77,9 +79,10 @@ def log_path(name: str) -> Path:
 
 
 def agent_config(config: RunConfig, log: LaserLog) -> RunConfig:
-    """The agents as an odometry replay of log sets them up."""
+    """The agents as an odometry replay of log sets them up: the matcher for the log's step
+    between scans (agent.matcher "auto")."""
     matcher = matcher_for_step(config.agent.matcher, log.median_step_m())
-    return config.replace(agent={"scan_matching": True, "matcher": matcher})
+    return config.replace(agent={"matcher": matcher})
 
 
 def run_log(
@@ -110,7 +113,9 @@ def run_log(
         scan = Scan(name, tick, beams, first, step, cap_m, pose, sim.log_no_return_m)
         slam.update(scan, pose)
         online.append(slam.pose)
-    return LogRun(slam, np.asarray(online), truth, time.process_time() - t0)
+    cpu_s = time.process_time() - t0
+    odometry = np.asarray(seg.local[: len(truth)], np.float64)
+    return LogRun(slam, np.asarray(online), truth, odometry, cpu_s)
 
 
 def summarise(name: str, run: LogRun) -> dict:
@@ -118,6 +123,9 @@ def summarise(name: str, run: LogRun) -> dict:
     slam, truth = run.slam, run.truth
     row: dict = {"log": name, "scans": len(truth), "matcher": slam.config.scan_matcher}
     row["cpu_s"] = round(run.cpu_s, 1)
+    odometry = pose_errors(run.odometry, truth)  # what the estimate starts from
+    row["ate_odometry_m"] = round(odometry["ate_rmse_m"], 3)
+    row["ate_odometry_aligned_m"] = round(odometry["ate_aligned_rmse_m"], 3)
     online = pose_errors(run.online, truth)
     row["ate_online_m"] = round(online["ate_rmse_m"], 3)
     row["ate_online_aligned_m"] = round(online["ate_aligned_rmse_m"], 3)
@@ -173,8 +181,9 @@ def _row(args: tuple[RunConfig, str, str, int | None]) -> dict:
 
 
 def config_with(settings: list[str]) -> RunConfig:
-    """The default run configuration with --set TABLE.KEY=VALUE changes."""
-    tables: dict[str, dict] = {}
+    """The default run configuration with --set TABLE.KEY=VALUE changes; the agents match
+    their scans unless agent.scan_matching says otherwise (as on a replay's raw odometry)."""
+    tables: dict[str, dict] = {"agent": {"scan_matching": True}}
     for item in settings:
         key, eq, value = item.partition("=")
         table, dot, name = key.partition(".")
