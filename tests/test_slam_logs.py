@@ -61,6 +61,13 @@ def test_the_summary_counts_the_logs_within_the_mark():
     assert "ate_graph_aligned_m median 0.065, 2 within 0.1 m" in line
 
 
+def test_a_run_needs_two_scans_and_a_known_front_end():
+    with pytest.raises(ValueError, match="at least 2"):
+        run_log(RunConfig(), "intel", "matched", 1)
+    with pytest.raises(ValueError, match="front end must be one of"):
+        run_log(RunConfig(), "intel", "exact")
+
+
 def test_scans_are_matched_unless_the_settings_say_otherwise():
     assert config_with([]).agent.scan_matching
     assert not config_with(["agent.scan_matching=false"]).agent.scan_matching

@@ -1,7 +1,8 @@
-"""Local SLAM on the shared laser logs, offline: each whole log as one robot, on its raw
+"""Local SLAM on the shared laser logs, offline: each whole log as one robot, on the log's
 odometry, through the agents' LocalSlam alone (no bus, no merger), scored against the log's
-corrected poses. All 13 logs take a few minutes, where replays take an hour, so a change to the
-pose estimate is measured on every log rather than tuned on one.
+corrected poses. All 13 logs take about a minute, where replays take an hour, so a change to
+the pose estimate is measured on every log rather than tuned on one. (The shared logs' odometry
+is itself near the corrected poses: experiments/results/slam_logs/README.md.)
 
     python -m fleetmap.experiments.studies.slam_logs [--logs intel aces] [--jobs 2]
         [--set agent.KEY=VALUE ...] [--front-end corrected] [--table NAME.csv]
@@ -88,10 +89,12 @@ def agent_config(config: RunConfig, log: LaserLog) -> RunConfig:
 def run_log(
     config: RunConfig, name: str, front_end: str = "matched", scans: int | None = None
 ) -> LogRun:
-    """The whole log name (one robot; scans: only its first so many) through LocalSlam on its
-    raw odometry."""
+    """The whole log name (one robot; scans: only its first so many, at least 2) through
+    LocalSlam on its odometry."""
     if front_end not in FRONT_ENDS:
         raise ValueError(f"front end must be one of {', '.join(FRONT_ENDS)}, got {front_end!r}")
+    if scans is not None and scans < 2:
+        raise ValueError(f"scans must be at least 2, got {scans}")
     path = log_path(name)
     log = load_laser_log(path, 1, "odometry")
     seg = log.segments[0]
@@ -182,7 +185,7 @@ def _row(args: tuple[RunConfig, str, str, int | None]) -> dict:
 
 def config_with(settings: list[str]) -> RunConfig:
     """The default run configuration with --set TABLE.KEY=VALUE changes; the agents match
-    their scans unless agent.scan_matching says otherwise (as on a replay's raw odometry)."""
+    their scans unless agent.scan_matching says otherwise (as a replay with --poses odometry)."""
     tables: dict[str, dict] = {"agent": {"scan_matching": True}}
     for item in settings:
         key, eq, value = item.partition("=")
@@ -207,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(names) - set(found))
     if unknown:
         raise SystemExit(f"no such logs: {', '.join(unknown)}")
+    if args.jobs < 1 or (args.scans is not None and args.scans < 2):
+        raise SystemExit("--jobs must be at least 1 and --scans at least 2")
     try:
         config = config_with(args.set)
     except ValueError as e:
