@@ -20,6 +20,12 @@ more than WRONG_LOOP_M or WRONG_LOOP_DEG off.
 --front-end corrected puts every scan at its corrected pose instead of matching it (an oracle
 front end): what is left of the error is the back end's, from its loop search, its consistency
 test and its optimisation against the odometry edges.
+
+--odometry drifting replaces the log's odometry by odometry that drifts: the corrected motion
+between scans, cut into steps a sim tick long (at most SUBSTEP_M or SUBSTEP_RAD), each given
+noise of the sim's odometry variances (sim.odometry_alphas) from a stream seeded by run.seed
+(drifting_odometry). The shared logs' own odometry stays near the corrected poses, so only
+this tests the pose estimate on real scans against odometry that drifts.
 """
 
 from __future__ import annotations
@@ -49,6 +55,11 @@ RESULTS = Path(__file__).resolve().parent.parent / "results" / "slam_logs"
 WRONG_LOOP_M = 0.3  # a trusted loop edge further than this off the corrected poses is wrong
 WRONG_LOOP_DEG = 3.0
 FRONT_ENDS = ("matched", "corrected")
+ODOMETRIES = ("log", "drifting")
+# A sim robot's motion per tick at its top speed (0.5 m/s, 0.1 s) and turn: the steps the sim's
+# odometry noise is drawn for.
+SUBSTEP_M = 0.05
+SUBSTEP_RAD = 0.1
 MARK_M = 0.10  # issue 33's ATE mark for a whole log as one robot
 
 
@@ -57,7 +68,7 @@ class LogRun:
     slam: LocalSlam
     online: np.ndarray  # (scans, 3) the estimate held at each scan, start frame
     truth: np.ndarray  # (scans, 3) the corrected poses, start frame
-    odometry: np.ndarray  # (scans, 3) the log's odometry, its start frame
+    odometry: np.ndarray  # (scans, 3) the odometry it ran on, start frame
     cpu_s: float
 
 
@@ -86,13 +97,70 @@ def agent_config(config: RunConfig, log: LaserLog) -> RunConfig:
     return config.replace(agent={"matcher": matcher})
 
 
+def drifting_odometry(
+    truth: np.ndarray, alphas: tuple[float, float, float, float], seed: int
+) -> np.ndarray:
+    """Odometry that drifts along truth (n, 3: the corrected poses in the start frame),
+    starting at truth[0]: each motion between scans, in the robot's frame, cut into equal steps
+    of at most SUBSTEP_M and SUBSTEP_RAD, each step's x, y and yaw given Gaussian noise of the
+    sim's odometry variances (alphas: a1, a2 rotation from rotation and from translation; a3,
+    a4 translation from translation and from rotation). Noise on the step itself, not on the
+    first-rotation, translation, second-rotation split of sim.odometry.Odometry: a laser's
+    corrected poses move sideways (the laser is off the axis the robot turns about, and the
+    poses jitter), and that split turns a small sideways step into a quarter turn."""
+    a1, a2, a3, a4 = alphas
+    rng = np.random.default_rng([seed, 0x0D0])
+    pose = tuple(float(v) for v in truth[0])
+    out = [pose]
+    for before, after in zip(truth[:-1], truth[1:], strict=True):
+        delta = compose(invert(tuple(before)), tuple(after))
+        steps = max(
+            1,
+            math.ceil(math.hypot(delta[0], delta[1]) / SUBSTEP_M),
+            math.ceil(abs(delta[2]) / SUBSTEP_RAD),
+        )
+        x, y, th = _root(delta, steps)  # steps of these compose to delta exactly
+        t2, r2 = x * x + y * y, th * th
+        for _ in range(steps):
+            sigma_xy = math.sqrt(a3 * t2 + a4 * r2)
+            sigma_th = math.sqrt(a1 * r2 + a2 * t2)
+            noisy = (
+                x + rng.normal(0.0, sigma_xy),
+                y + rng.normal(0.0, sigma_xy),
+                th + rng.normal(0.0, sigma_th),
+            )
+            pose = compose(pose, noisy)
+        out.append(pose)
+    return np.asarray(out)
+
+
+def _root(delta: Pose2, n: int) -> Pose2:
+    """The motion that, done n times, is delta: a constant turn rate along the arc through it
+    (delta's exponential coordinates over n)."""
+    x, y, th = delta
+    if abs(th) < 1e-9:
+        return x / n, y / n, th / n
+    a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th  # delta's translation is V (rho)
+    det = a * a + b * b
+    rho_x, rho_y = (a * x + b * y) / det, (a * y - b * x) / det
+    t = th / n
+    a_n, b_n = math.sin(t) / t, (1.0 - math.cos(t)) / t
+    return (a_n * rho_x - b_n * rho_y) / n, (b_n * rho_x + a_n * rho_y) / n, t
+
+
 def run_log(
-    config: RunConfig, name: str, front_end: str = "matched", scans: int | None = None
+    config: RunConfig,
+    name: str,
+    front_end: str = "matched",
+    scans: int | None = None,
+    odometry: str = "log",
 ) -> LogRun:
     """The whole log name (one robot; scans: only its first so many, at least 2) through
-    LocalSlam on its odometry."""
+    LocalSlam on its odometry ("log") or on odometry that drifts ("drifting")."""
     if front_end not in FRONT_ENDS:
         raise ValueError(f"front end must be one of {', '.join(FRONT_ENDS)}, got {front_end!r}")
+    if odometry not in ODOMETRIES:
+        raise ValueError(f"odometry must be one of {', '.join(ODOMETRIES)}, got {odometry!r}")
     if scans is not None and scans < 2:
         raise ValueError(f"scans must be at least 2, got {scans}")
     path = log_path(name)
@@ -103,6 +171,9 @@ def run_log(
     truth = np.array([compose(to_start, tuple(p)) for p in corrected[:scans]])
     config = agent_config(config, log)
     sim = config.sim
+    local = np.asarray(seg.local[: len(truth)], np.float64)
+    if odometry == "drifting":
+        local = drifting_odometry(truth, sim.odometry_alphas, config.run.seed)
     cap_m = min(sim.log_max_range_m, log.max_range_m or sim.log_max_range_m)
     first, step = float(log.angles_rad[0]), float(log.angles_rad[1] - log.angles_rad[0])
     slam = LocalSlam(config.agent)
@@ -110,15 +181,14 @@ def run_log(
         slam.matcher = CorrectedFrontEnd(truth)
     online = []
     t0 = time.process_time()
-    for tick, (ranges, odom) in enumerate(zip(seg.ranges[: len(truth)], seg.local, strict=False)):
+    for tick, (ranges, odom) in enumerate(zip(seg.ranges, local, strict=False)):
         beams = mapping_ranges(ranges, cap_m, log.no_return_code_m).astype(np.float32)
         pose = tuple(float(v) for v in odom)
         scan = Scan(name, tick, beams, first, step, cap_m, pose, sim.log_no_return_m)
         slam.update(scan, pose)
         online.append(slam.pose)
     cpu_s = time.process_time() - t0
-    odometry = np.asarray(seg.local[: len(truth)], np.float64)
-    return LogRun(slam, np.asarray(online), truth, odometry, cpu_s)
+    return LogRun(slam, np.asarray(online), truth, local, cpu_s)
 
 
 def summarise(name: str, run: LogRun) -> dict:
@@ -178,9 +248,9 @@ def summary(rows: list[dict]) -> str:
     return "; ".join(parts)
 
 
-def _row(args: tuple[RunConfig, str, str, int | None]) -> dict:
-    config, name, front_end, scans = args
-    return summarise(name, run_log(config, name, front_end, scans))
+def _row(args: tuple[RunConfig, str, str, int | None, str]) -> dict:
+    config, name, front_end, scans, odometry = args
+    return summarise(name, run_log(config, name, front_end, scans, odometry))
 
 
 def config_with(settings: list[str]) -> RunConfig:
@@ -203,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE")
     p.add_argument("--front-end", choices=FRONT_ENDS, default="matched")
     p.add_argument("--scans", type=int, help="only each log's first so many scans")
+    p.add_argument("--odometry", choices=ODOMETRIES, default="log")
     p.add_argument("--table", help="write the rows to experiments/results/slam_logs/TABLE")
     args = p.parse_args(argv)
     found = sorted(q.parent.name for q in (data_dir() / "laser").glob("*/*-corrected.log.gz"))
@@ -217,7 +288,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         raise SystemExit(str(e)) from e
     with ProcessPoolExecutor(max(1, args.jobs)) as pool:
-        rows = list(pool.map(_row, [(config, n, args.front_end, args.scans) for n in names]))
+        rows = list(
+            pool.map(_row, [(config, n, args.front_end, args.scans, args.odometry) for n in names])
+        )
     for row in rows:
         print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
     print(summary(rows))
