@@ -56,8 +56,8 @@ WRONG_LOOP_M = 0.3  # a trusted loop edge further than this off the corrected po
 WRONG_LOOP_DEG = 3.0
 FRONT_ENDS = ("matched", "corrected")
 ODOMETRIES = ("log", "drifting")
-# A sim robot's motion per tick at its top speed (0.5 m/s, 0.1 s) and turn: the steps the sim's
-# odometry noise is drawn for.
+# The steps the noise is drawn for: a sim robot moves 5 cm a tick at its top speed (0.5 m/s,
+# 0.1 s).
 SUBSTEP_M = 0.05
 SUBSTEP_RAD = 0.1
 MARK_M = 0.10  # issue 33's ATE mark for a whole log as one robot
