@@ -31,14 +31,14 @@ def test_the_oracle_front_end_holds_each_scan_at_its_corrected_pose_until_a_loop
     assert row["loops_trusted"] >= 10 and row["loops_wrong"] == 0
 
 
-def test_matching_keeps_intel_far_nearer_the_corrected_poses_than_raw_odometry(data_dir):
+def test_matching_keeps_intel_far_nearer_the_corrected_poses_than_its_odometry(data_dir):
     run = run_log(RunConfig(), "intel", "matched", SCANS)
     odometry = np.asarray(load_laser_log(log_path("intel"), 1, "odometry").segments[0].local)
-    raw = pose_errors(odometry[:SCANS], run.truth)["ate_rmse_m"]
+    own = pose_errors(odometry[:SCANS], run.truth)["ate_rmse_m"]
     row = summarise("intel", run)
     assert row["scans"] == SCANS and row["matcher"] == "recent_scans"
-    assert row["ate_odometry_m"] == round(raw, 3)  # the baseline the row starts from
-    assert row["ate_online_m"] < 0.5 * raw  # raw odometry drifts over a metre by then
+    assert row["ate_odometry_m"] == round(own, 3)  # the baseline the row starts from
+    assert row["ate_online_m"] < 0.5 * own  # in its start frame it is 1.2 m off by then
     assert row["ate_graph_aligned_m"] < row["ate_online_m"]
     assert row["loops_trusted"] >= 10 and row["loops_wrong"] == 0
 
