@@ -41,11 +41,11 @@ import numpy as np
 
 from fleetmap.agents.config import matcher_for_step
 from fleetmap.agents.local_slam import LocalSlam
-from fleetmap.experiments.config import RunConfig
+from fleetmap.experiments.config import RunConfig, config_from_dict
 from fleetmap.experiments.data import data_dir
 from fleetmap.experiments.outputs import pose_errors
 from fleetmap.experiments.studies.common import write_csv
-from fleetmap.experiments.studies.slam_offline import parse_value
+from fleetmap.experiments.studies.slam_offline import with_settings
 from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle
 from fleetmap.sim.carmen import mapping_ranges
 from fleetmap.sim.log_player import LaserLog, load_laser_log
@@ -163,12 +163,10 @@ def run_log(
         raise ValueError(f"odometry must be one of {', '.join(ODOMETRIES)}, got {odometry!r}")
     if scans is not None and scans < 2:
         raise ValueError(f"scans must be at least 2, got {scans}")
-    path = log_path(name)
-    log = load_laser_log(path, 1, "odometry")
-    seg = log.segments[0]
-    corrected = load_laser_log(path, 1, "corrected").segments[0].corrected
-    to_start = invert(tuple(corrected[0]))
-    truth = np.array([compose(to_start, tuple(p)) for p in corrected[:scans]])
+    log = load_laser_log(log_path(name), 1, "odometry")
+    seg = log.segments[0]  # its corrected poses are the log's, whatever poses it plays
+    to_start = invert(tuple(seg.corrected[0]))
+    truth = np.array([compose(to_start, tuple(p)) for p in seg.corrected[:scans]])
     config = agent_config(config, log)
     sim = config.sim
     local = np.asarray(seg.local[: len(truth)], np.float64)
@@ -256,14 +254,7 @@ def _row(args: tuple[RunConfig, str, str, int | None, str]) -> dict:
 def config_with(settings: list[str]) -> RunConfig:
     """The default run configuration with --set TABLE.KEY=VALUE changes; the agents match
     their scans unless agent.scan_matching says otherwise (as a replay with --poses odometry)."""
-    tables: dict[str, dict] = {"agent": {"scan_matching": True}}
-    for item in settings:
-        key, eq, value = item.partition("=")
-        table, dot, name = key.partition(".")
-        if not (eq and dot and table and name):
-            raise ValueError(f"--set {item!r}: expected TABLE.KEY=VALUE")
-        tables.setdefault(table, {})[name] = parse_value(value)
-    return RunConfig().replace(**tables)
+    return config_from_dict(with_settings({"agent": {"scan_matching": True}}, settings), "--set")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -194,6 +194,18 @@ def parse_value(text: str):
         return text
 
 
+def with_settings(data: dict, settings: list[str]) -> dict:
+    """data (a run configuration's tables, as TOML reads them) with --set TABLE.KEY=VALUE
+    changes made; ValueError naming a setting not of that form."""
+    for item in settings:
+        key, eq, value = item.partition("=")
+        table, dot, name = key.partition(".")
+        if not (eq and dot and table and name):
+            raise ValueError(f"--set {item!r}: expected TABLE.KEY=VALUE")
+        data.setdefault(table, {})[name] = parse_value(value)
+    return data
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run", type=Path, help="a finished run's --out folder")
@@ -212,11 +224,10 @@ def main(argv: list[str] | None = None) -> int:
         help="the run's own scans (nodes/scans.npz, sim.record_scans) instead of casting again",
     )
     args = p.parse_args(argv)
-    data = tomllib.loads((args.run / "config.toml").read_text())
-    for item in args.set:
-        key, _, value = item.partition("=")
-        table, _, name = key.partition(".")
-        data.setdefault(table, {})[name] = parse_value(value)
+    try:
+        data = with_settings(tomllib.loads((args.run / "config.toml").read_text()), args.set)
+    except ValueError as e:
+        raise SystemExit(str(e)) from e
     config = config_from_dict(data, str(args.run / "config.toml"))
     sim = config.sim
     world = load_world(sim.world, config.run.seed, sim.world_size_m, sim.resolution_m)
