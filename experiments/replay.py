@@ -23,7 +23,7 @@ from fleetmap.gridmap.cells import FREE, OCCUPIED, classify
 from fleetmap.gridmap.grid import Grid, GridSpec, robot_grid
 from fleetmap.gridmap.raycast import ScanIntegrator
 from fleetmap.gridmap.scoring import TruthRaster
-from fleetmap.gridmap.transform import compose, invert
+from fleetmap.gridmap.transform import Pose2, compose, invert
 from fleetmap.gridmap.warp import warp_box
 from fleetmap.sim.carmen import mapping_ranges
 from fleetmap.sim.log_player import LaserLog, load_laser_log
@@ -147,10 +147,10 @@ def integrate_scans(
         integ.integrate(grid, *pose, r, log.angles_rad, cap_m, no_return_m)
 
 
-def segment_overlaps(log: LaserLog, cap_m: float, no_return_m: float) -> list[float]:
-    """Each segment's overlap with the others: the largest share of its map's known cells
-    that another segment's map also knows, both built with the corrected poses (what a merge
-    of the two has to go on)."""
+def segment_overlaps(log: LaserLog, cap_m: float, no_return_m: float) -> list[list[float]]:
+    """overlaps[k][m]: the share of segment k's map's known cells that segment m's map also
+    knows, both built with the corrected poses (what a merge of the two has to go on); 0 on
+    the diagonal."""
     grids = []
     for seg in log.segments:
         grid = robot_grid(GridSpec(0.05))
@@ -167,13 +167,10 @@ def segment_overlaps(log: LaserLog, cap_m: float, no_return_m: float) -> list[fl
             classify(g["value"], g["known"]) != 0
         )
         known.append(mask)
-    counts = [int(k.sum()) for k in known]
+    counts = [max(1, int(a.sum())) for a in known]
     return [
-        max(
-            (float((a & b).sum()) / max(1, n) for m, b in enumerate(known) if m != k),
-            default=0.0,
-        )
-        for k, (a, n) in enumerate(zip(known, counts, strict=True))
+        [0.0 if m == k else float((a & b).sum()) / counts[k] for m, b in enumerate(known)]
+        for k, a in enumerate(known)
     ]
 
 
@@ -225,35 +222,27 @@ def _write_outputs(
                 for name in ("trajectory", "graph")
             )
         cap_m, no_return_m = config.sim.log_max_range_m, config.sim.log_no_return_m
-        overlaps = [round(v, 4) for v in segment_overlaps(log, cap_m, no_return_m)]
+        overlaps = segment_overlaps(log, cap_m, no_return_m)
     else:  # odometry poses only: nothing to score against
         agree = dict.fromkeys(("occupied_agreement", "free_agreement", "reference_covered"))
         trajectory = graph = dict.fromkeys(robots)
-        overlaps = [None] * len(robots)
+        overlaps = None
     segs = {}
     first = merger_facts.get("first_merge_s", {})
     # Each segment's start as the merger places it (with the joint graph: its first submap's).
     starts = merger_facts.get("start_alignments", {})
+    placed = _placements(merger_facts, robots, starts)
     for k, r in enumerate(robots):
         T_est = tuple(starts[r]) if r in starts else m["alignments"].get(r)
-        truth = compose(T_global_log, segments[k].start)
-        if T_est is None or not log.has_reference:
-            merged_at = None if T_est is None else (0.0 if k == 0 else first.get(r))
-            segs[r] = {
-                "merged_at_s": merged_at,
-                "error_m": None,
-                "error_deg": None,
-                "overlap": overlaps[k],
-                "trajectory": trajectory[r],
-                "graph_trajectory": graph[r],
-            }
-            continue
-        err = compose(invert(truth), T_est)
+        error = None
+        if T_est is not None and log.has_reference:
+            error = _pose_error(compose(T_global_log, segments[k].start), T_est)
         segs[r] = {
-            "merged_at_s": 0.0 if k == 0 else first.get(r),
-            "error_m": round(math.hypot(err[0], err[1]), 4),
-            "error_deg": round(math.degrees(abs(err[2])), 4),
-            "overlap": overlaps[k],
+            "merged_at_s": None if T_est is None else (0.0 if k == 0 else first.get(r)),
+            "error_m": None if error is None else error[0],
+            "error_deg": None if error is None else error[1],
+            "overlap": None if overlaps is None else round(max(overlaps[k]), 4),
+            "pairs": _segment_pairs(k, robots, segments, placed, overlaps),
             "trajectory": trajectory[r],
             "graph_trajectory": graph[r],
         }
@@ -280,6 +269,53 @@ def _write_outputs(
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def _placements(
+    merger_facts: dict, robots: list[str], starts: dict
+) -> dict[str, tuple[str, Pose2]]:
+    """Each robot's cluster (by its anchor) and its start in the anchor's frame; from a merger
+    that reports only its main cluster, robots outside it are alone."""
+    clusters = merger_facts.get("cluster_start_alignments") or {robots[0]: starts}
+    placed = {r: (r, (0.0, 0.0, 0.0)) for r in robots}
+    for anchor, members in clusters.items():
+        placed.update({r: (anchor, tuple(T)) for r, T in members.items()})
+    return placed
+
+
+def _pose_error(truth: Pose2, estimate: Pose2) -> tuple[float, float]:
+    """(translation [m], |rotation| [deg]) of estimate off truth, rounded."""
+    err = compose(invert(truth), estimate)
+    return round(math.hypot(err[0], err[1]), 4), round(math.degrees(abs(err[2])), 4)
+
+
+def _segment_pairs(
+    k: int,
+    robots: list[str],
+    segments,
+    placed: dict[str, tuple[str, Pose2]],
+    overlaps: list[list[float]] | None,
+) -> dict[str, dict]:
+    """Segment k against each other segment: how much of k's map the other's knows, whether
+    the merger holds the two in one cluster, and then how far their relative start pose is off
+    the corrected poses' (None without a reference)."""
+    pairs = {}
+    for m, other in enumerate(robots):
+        if m == k:
+            continue
+        (anchor_a, T_a), (anchor_b, T_b) = placed[robots[k]], placed[other]
+        together = anchor_a == anchor_b
+        error = None
+        if together and overlaps is not None:
+            truth = compose(invert(segments[k].start), segments[m].start)
+            error = _pose_error(truth, compose(invert(T_a), T_b))
+        pairs[other] = {
+            "overlap": None if overlaps is None else round(overlaps[k][m], 4),
+            "merged": together,
+            "error_m": None if error is None else error[0],
+            "error_deg": None if error is None else error[1],
+        }
+    return pairs
 
 
 def _reference_scores(

@@ -415,9 +415,17 @@ class Merger:
     def start_alignments(self) -> dict[str, Pose2]:
         """T_global_r at each merged robot's start: its frame in the main cluster, with the
         joint graph's correction of its first submap (its frame alone, without one)."""
+        return self.cluster_start_alignments()[self.graph.main.anchor]
+
+    def cluster_start_alignments(self) -> dict[str, dict[str, Pose2]]:
+        """For each cluster, by its anchor: T_anchor_r at each member's start (as
+        start_alignments, in the anchor's frame). Robots merged with each other but not into
+        the main cluster are here too."""
         return {
-            r: compose(T, self.maps[r].start_correction())
-            for r, T in self.graph.main.members.items()
+            cl.anchor: {
+                r: compose(T, self.maps[r].start_correction()) for r, T in cl.members.items()
+            }
+            for cl in self.graph.clusters
         }
 
     def sent_layers(self) -> dict[str, Grid]:

@@ -664,6 +664,10 @@ def _facts(
         "first_merge_s": graph.first_merge_s,
         "start_alignments": {r: list(T) for r, T in merger.start_alignments().items()},
         "clusters": [sorted(c.members) for c in graph.clusters],
+        "cluster_start_alignments": {
+            anchor: {r: list(T) for r, T in members.items()}
+            for anchor, members in merger.cluster_start_alignments().items()
+        },
         "alignment_work": graph.alignment_work,
         "bytes_received": inbound.fleet_bytes("up"),
         "messages_received": inbound.fleet_messages("up"),
@@ -697,6 +701,8 @@ def _frontier_facts(cells: dict[str, int]) -> dict[str, int]:
 _STATE_FACTS = (
     "overlap_ratio",
     "clusters",
+    "start_alignments",
+    "cluster_start_alignments",
     "frontier_cells_at_end",
     "frontier_cells_unreachable_at_end",
 )

@@ -9,7 +9,8 @@ import pytest
 from fleetmap.agents.config import AgentConfig, matcher_for_step
 from fleetmap.agents.local_slam import LocalSlam
 from fleetmap.experiments.config import RunConfig
-from fleetmap.experiments.replay import replay, segment_overlaps
+from fleetmap.experiments.replay import _placements, _segment_pairs, replay, segment_overlaps
+from fleetmap.experiments.studies.replay_logs import _overlap_columns
 from fleetmap.gridmap.cells import FREE, UNKNOWN
 from fleetmap.sim.carmen import flaser_angles, no_return_code, read_carmen
 from fleetmap.sim.log_player import (
@@ -68,9 +69,44 @@ def test_segment_overlap_is_the_share_of_its_known_cells_another_knows():
     here, half_on, far = (0.0, 0.0, 0.0), (4.0, 0.0, 0.0), (50.0, 0.0, 0.0)
     log = LaserLog([seg(here), seg(here, half_on), seg(far)], angles, None)
     first, second, third = segment_overlaps(log, 30.0, 0.0)
-    assert first == pytest.approx(1.0, abs=1e-3)  # the second saw all of it
-    assert 0.4 < second < 0.6  # the first saw about the half of the second's at its own pose
-    assert third == 0.0
+    assert first[0] == 0.0 and first[2] == 0.0
+    assert first[1] == pytest.approx(1.0, abs=1e-3)  # the second saw all of it
+    assert 0.4 < second[0] < 0.6  # the first saw about the half of the second's at its own pose
+    assert third == [0.0, 0.0, 0.0]
+
+
+def test_segments_merged_with_each_other_but_not_the_first_are_scored_as_a_pair():
+    """r1 and r2 overlap each other and merged with each other, not with r0, which overlaps
+    neither by 30 %: each pair is scored in its own cluster, and none is left unmerged."""
+    starts = [(0.0, 0.0, 0.0), (10.0, 0.0, 0.0), (10.0, 5.0, math.pi / 2)]
+    segments = [Segment([], [s], [s]) for s in starts]
+    robots = ["r0", "r1", "r2"]
+    # r2's start in r1's frame, 0.05 m and 0.5 deg off the truth (0, 5, pi / 2).
+    facts = {
+        "cluster_start_alignments": {
+            "r0": {"r0": [0.0, 0.0, 0.0]},
+            "r1": {"r1": [0.0, 0.0, 0.0], "r2": [0.0, 5.05, math.pi / 2 + math.radians(0.5)]},
+        }
+    }
+    overlaps = [[0.0, 0.2, 0.0], [0.25, 0.0, 0.4], [0.0, 0.5, 0.0]]
+    placed = _placements(facts, robots, {})
+    pairs = {r: _segment_pairs(k, robots, segments, placed, overlaps) for k, r in enumerate(robots)}
+    assert not pairs["r0"]["r1"]["merged"] and pairs["r0"]["r1"]["error_m"] is None
+    r1_r2, r2_r1 = pairs["r1"]["r2"], pairs["r2"]["r1"]
+    assert r1_r2["merged"] and r1_r2["overlap"] == 0.4
+    assert r1_r2["error_m"] == pytest.approx(0.05, abs=1e-4)
+    assert r1_r2["error_deg"] == pytest.approx(0.5, abs=1e-4)
+    # Seen from r2, r1's start is off by the 0.5 deg turn's lever of 5 m too (0.044 m).
+    assert r2_r1["error_m"] == pytest.approx(math.hypot(0.05, 5 * math.radians(0.5)), abs=2e-3)
+    segs = {r: {"overlap": max(overlaps[k]), "pairs": pairs[r]} for k, r in enumerate(robots)}
+    columns = _overlap_columns(segs)
+    assert columns["unmerged_overlapping"] == 0
+    assert columns["merged_max_error_m"] == pytest.approx(0.05, abs=1e-3)
+    # Had r0 overlapped r1 by 30 %, r0 and r1 would be unmerged segments that must merge.
+    overlaps[0][1] = overlaps[1][0] = 0.3
+    pairs = {r: _segment_pairs(k, robots, segments, placed, overlaps) for k, r in enumerate(robots)}
+    segs = {r: {"overlap": max(overlaps[k]), "pairs": pairs[r]} for k, r in enumerate(robots)}
+    assert _overlap_columns(segs)["unmerged_overlapping"] == 2
 
 
 def _slam_along(log, config: AgentConfig, n_scans: int) -> LocalSlam:
@@ -158,6 +194,8 @@ def test_intel_replay_with_corrected_poses_merges_every_segment(
         assert t["rpe_10m"]["pairs"] > 100, r
         assert s["graph_trajectory"] is None, r  # no scan matching: no pose graph
         assert s["overlap"] > 0.5, r  # the thirds of the Intel log map the same building
+        for other, pair in s["pairs"].items():  # every pair in the one cluster, each within
+            assert pair["merged"] and pair["error_m"] < 0.10 and pair["error_deg"] < 1.0, other
     assert m["matcher"] is None
     assert m["occupied_agreement"] >= 0.90 and m["free_agreement"] >= 0.95
     assert m["reference_covered"] >= 0.80

@@ -114,31 +114,43 @@ def _row(log: Path, poses: str, out: Path, args) -> dict:
         "merges_rejected": m["merges_rejected"],
         "wall_time_s": m["wall_time_s"],
         **_trajectory_columns(m["segments"].values()),
-        **_overlap_columns(segs),
+        **_overlap_columns(m["segments"]),
     }
 
 
-# A segment whose map shares at least this much of its known cells with another's must merge.
+# A segment whose map shares at least this much of its known cells with another's must merge
+# with it.
 MUST_MERGE_OVERLAP = 0.3
 
 
-def _overlap_columns(segments: list[dict]) -> dict:
-    """Of the segments after the first: the smallest overlap with another's map, how many of
-    those overlapping by MUST_MERGE_OVERLAP are unmerged, and the largest error of the merged
-    ones (None where a replay predates overlaps or has no reference)."""
-    overlaps = [s.get("overlap") for s in segments]
-    merged = [s for s in segments if s["merged_at_s"] is not None and s["error_m"] is not None]
-    if not segments or any(o is None for o in overlaps):
+def _overlap_columns(segments: dict[str, dict]) -> dict:
+    """The smallest overlap of a segment after the first with another's map; how many
+    segments overlap another by MUST_MERGE_OVERLAP yet are not merged with it (in one cluster,
+    whether or not the first segment's); and the largest error of the later segment's start
+    in the earlier one's frame over the pairs merged with each other (None where a replay
+    predates these or has no reference)."""
+    later = list(segments.values())[1:]
+    pairs = [s.get("pairs") for s in segments.values()]
+    if not later or any(s.get("overlap") is None for s in later) or any(p is None for p in pairs):
         return dict.fromkeys(
             ("min_overlap", "unmerged_overlapping", "merged_max_error_m", "merged_max_error_deg")
         )
+    # Each pair once, as the later segment's start in the earlier one's frame (as T_r0_rk).
+    names = list(segments)
+    together = [
+        q
+        for k, p in enumerate(pairs)
+        for other, q in p.items()
+        if q["merged"] and names.index(other) > k
+    ]
     return {
-        "min_overlap": min(overlaps),
+        "min_overlap": min(s["overlap"] for s in later),
         "unmerged_overlapping": sum(
-            s["merged_at_s"] is None and s["overlap"] >= MUST_MERGE_OVERLAP for s in segments
+            any(q["overlap"] >= MUST_MERGE_OVERLAP and not q["merged"] for q in p.values())
+            for p in pairs
         ),
-        "merged_max_error_m": max((s["error_m"] for s in merged), default=None),
-        "merged_max_error_deg": max((s["error_deg"] for s in merged), default=None),
+        "merged_max_error_m": max((q["error_m"] for q in together), default=None),
+        "merged_max_error_deg": max((q["error_deg"] for q in together), default=None),
     }
 
 
