@@ -9,6 +9,7 @@ from fleetmap.agents.agent import Agent
 from fleetmap.agents.config import AgentConfig
 from fleetmap.merger.config import MergerConfig
 from fleetmap.merger.merger import Merger
+from fleetmap.merger.node import _STATE_FACTS
 from fleetmap.sim.carmen import read_carmen
 from fleetmap.sim.log_player import LogPlayer, carmen_laser_log
 from fleetmap.transport.accounting import add_facts
@@ -183,3 +184,21 @@ def test_the_facts_of_a_crashed_merger_add_to_its_restarted_self():
         "overlap_ratio": 0.3,
         "downlink": {"r0": {"max_second_bytes": 9.0, "bytes_by_second": {"1": 5.0, "2": 2.0}}},
     }
+
+
+def test_a_restarted_mergers_alignments_are_its_own():
+    """Poses are state, not counts: the restarted merger's replace the crashed one's."""
+    before = {
+        "start_alignments": {"r0": [0.0, 0.0, 0.0], "r1": [1.0, 2.0, 0.1]},
+        "cluster_start_alignments": {"r0": {"r0": [0.0, 0.0, 0.0], "r1": [1.0, 2.0, 0.1]}},
+        "clusters": [["r0", "r1"]],
+    }
+    after = {
+        "start_alignments": {"r0": [0.0, 0.0, 0.0], "r1": [1.1, 2.0, 0.1]},
+        "cluster_start_alignments": {
+            "r0": {"r0": [0.0, 0.0, 0.0], "r1": [1.1, 2.0, 0.1]},
+            "r2": {"r2": [0.0, 0.0, 0.0]},
+        },
+        "clusters": [["r0", "r1"], ["r2"]],
+    }
+    assert add_facts(before, after, _STATE_FACTS) == after
