@@ -12,6 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
+from fleetmap.sim.config import LOG_POSES
 from fleetmap.transport.settings import ROS2_DISTROS
 
 
@@ -252,10 +253,11 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument(
         "--poses",
-        choices=("corrected", "odometry"),
+        choices=LOG_POSES,
         default="corrected",
-        help="the log's corrected poses (a bag's <ns>/ground_truth), or raw odometry "
-        "corrected by scan matching",
+        help="the log's corrected poses (a bag's <ns>/ground_truth); its odometry, corrected "
+        "by scan matching; or odometry that drifts along the corrected poses with the sim's "
+        "odometry noise (sim.odometry_alphas, seeded by run.seed), corrected by scan matching",
     )
     rp.add_argument("--config", type=Path, help="run configuration TOML")
     rp.add_argument("--out", type=Path, default=Path("out-replay"), help="output folder")

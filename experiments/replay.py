@@ -40,14 +40,17 @@ def replay(
     rerun: str = "off",
 ) -> RunResult:
     """Replay log_path (a CARMEN log split into n_robots, 3 when None; or a ROS 2 bag, a robot
-    per scan topic) with poses "corrected" or "odometry"; outputs in out_dir.
+    per scan topic) with poses "corrected", "odometry" or "drifting" (odometry that drifts along
+    the corrected poses: sim.log_player.load_laser_log, with sim.odometry_alphas and
+    run.seed); outputs in out_dir.
     progress: a line with the sim time, against the end (the longest segment and the drain).
-    scan_matching: whether the agents match their scans; None: with odometry poses only.
+    scan_matching: whether the agents match their scans; None: with odometry poses only (the
+    log's or drifting).
     agent.matcher "auto" becomes the matcher for the log's median step between scans.
     rerun: "save" records the replay to OUT/recording.rrd; "spawn", "connect [ADDRESS]" and
     "serve" stream it to a viewer (experiments.recorder)."""
     check_mode(rerun)
-    log = load_laser_log(log_path, n_robots, poses)
+    log = load_laser_log(log_path, n_robots, poses, config.sim.odometry_alphas, config.run.seed)
     segments = log.segments
     robots = [f"r{k}" for k in range(len(segments))]
     port = free_tcp_port()
@@ -61,7 +64,7 @@ def replay(
         },
         sim={"log": str(log_path), "log_poses": poses},
         agent={
-            "scan_matching": poses == "odometry" if scan_matching is None else scan_matching,
+            "scan_matching": poses != "corrected" if scan_matching is None else scan_matching,
             "matcher": matcher_for_step(config.agent.matcher, log.median_step_m()),
         },
         # Segments of one robot's log drive at other times: none can see another, and a
@@ -72,7 +75,7 @@ def replay(
         raise ValueError(
             "agent.loop_closure corrects odometry, and --poses corrected has "
             "none to correct: set agent.loop_closure = false or use --poses "
-            "odometry"
+            "odometry or drifting"
         )
     out = Path(config.run.out_dir)
     (out / "logs").mkdir(parents=True, exist_ok=True)

@@ -2,14 +2,15 @@
 that start together, or a ROS 2 bag's robots (sim.rosbag_log), each robot in its own frame with
 poses relative to its own start.
 
-Local poses come from the corrected poses (isolates alignment) or from raw odometry
-interpolated at each scan (then the robots' own scan matching corrects them).
+Local poses come from the corrected poses (isolates alignment), from the log's odometry
+interpolated at each scan, or from odometry that drifts along the corrected poses (then the
+robots' own scan matching corrects them).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,8 @@ from fleetmap.sim.carmen import (
     no_return_code,
     read_carmen,
 )
+from fleetmap.sim.config import LOG_POSES
+from fleetmap.sim.odometry import drifting_odometry
 
 
 @dataclass(frozen=True)
@@ -77,14 +80,46 @@ def is_bag(path: str | Path) -> bool:
     return path.suffix == ".mcap" or (path / "metadata.yaml").is_file()
 
 
-def load_laser_log(path: str | Path, n_robots: int | None, poses: str) -> LaserLog:
+def load_laser_log(
+    path: str | Path,
+    n_robots: int | None,
+    poses: str,
+    odometry_alphas: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
+    seed: int = 0,
+) -> LaserLog:
     """A CARMEN log split into n_robots (3 when None), or a ROS 2 bag, a robot per scan topic
-    (n_robots, when given, must be their number)."""
+    (n_robots, when given, must be their number); local poses as LOG_POSES name them: the
+    corrected poses, the log's odometry, or odometry that drifts along the corrected poses
+    with the variances odometry_alphas, from seed (with_drifting_odometry)."""
+    if poses not in LOG_POSES:
+        raise ValueError(f"poses must be one of {', '.join(LOG_POSES)}, got {poses!r}")
+    played = "corrected" if poses == "drifting" else poses
     if is_bag(path):
         from fleetmap.sim.rosbag_log import read_bag
 
-        return read_bag(path, n_robots, poses)
-    return carmen_laser_log(read_carmen(path), 3 if n_robots is None else n_robots, poses)
+        log = read_bag(path, n_robots, played)
+    else:
+        log = carmen_laser_log(read_carmen(path), 3 if n_robots is None else n_robots, played)
+    if poses == "drifting":
+        if not log.has_reference:
+            raise ValueError(f"{path}: poses drifting need the bag's ground truth, it has none")
+        log = with_drifting_odometry(log, odometry_alphas, seed)
+    return log
+
+
+def with_drifting_odometry(
+    log: LaserLog, alphas: tuple[float, float, float, float], seed: int
+) -> LaserLog:
+    """log with each segment's local poses replaced by odometry that drifts along its
+    corrected poses (sim.odometry.drifting_odometry, segment k on stream k of seed): real
+    scans against odometry that drifts as a sim robot's does."""
+    segments = []
+    for k, seg in enumerate(log.segments):
+        origin = invert(seg.start)
+        truth = np.array([compose(origin, p) for p in seg.corrected])
+        local = drifting_odometry(truth, alphas, seed, stream=k)
+        segments.append(Segment(seg.ranges, seg.corrected, [tuple(p) for p in local.tolist()]))
+    return replace(log, segments=segments)
 
 
 def interpolate_poses(at: np.ndarray, times: np.ndarray, poses: list[Pose2]) -> list[Pose2]:

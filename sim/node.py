@@ -123,9 +123,10 @@ def run_log_player(
     run: RunSettings, config: SimConfig, network: NetworkSettings = OPEN, config_text: str = ""
 ) -> int:
     """The sim node replaying a log: each robot's scans and odometry come from its segment."""
-    player = LogPlayer(
-        load_laser_log(config.log, len(run.robots), config.log_poses), config.log_max_range_m
+    log = load_laser_log(
+        config.log, len(run.robots), config.log_poses, config.odometry_alphas, run.seed
     )
+    player = LogPlayer(log, config.log_max_range_m)
     keys = Keys(run.run_id)
     node = _open_node(keys, run, network, config_text)
     drain = round(config.log_drain_s / config.tick_s)

@@ -7,14 +7,12 @@ from fleetmap.experiments.config import RunConfig
 from fleetmap.experiments.outputs import pose_errors
 from fleetmap.experiments.studies.slam_logs import (
     config_with,
-    drifting_odometry,
     log_path,
     run_log,
     summarise,
     summary,
 )
 from fleetmap.sim.log_player import load_laser_log
-from fleetmap.sim.odometry import Odometry
 
 SCANS = 200  # Intel's first 200 scans: about 110 m of path, its first loops
 
@@ -73,40 +71,3 @@ def test_a_run_needs_two_scans_and_a_known_front_end():
 def test_scans_are_matched_unless_the_settings_say_otherwise():
     assert config_with([]).agent.scan_matching
     assert not config_with(["agent.scan_matching=false"]).agent.scan_matching
-
-
-ALPHAS = RunConfig().sim.odometry_alphas
-
-
-def _straight(steps: int, step_m: float) -> np.ndarray:
-    return np.array([(k * step_m, 0.0, 0.0) for k in range(steps + 1)])
-
-
-def test_drifting_odometry_without_noise_is_the_path_itself():
-    path = np.array([(0, 0, 0), (0.5, 0.1, 0.3), (0.9, 0.6, 1.2), (0.9, 0.6, -2.9)], float)
-    assert np.abs(drifting_odometry(path, (0.0, 0.0, 0.0, 0.0), 7) - path).max() < 1e-12
-
-
-def test_drifting_odometry_is_seeded_and_its_heading_drifts_like_a_random_walk():
-    path = _straight(100, 0.5)  # 50 m
-    assert np.array_equal(drifting_odometry(path, ALPHAS, 3), drifting_odometry(path, ALPHAS, 3))
-    runs = np.array([drifting_odometry(path, ALPHAS, seed)[:, 2] for seed in range(40)])
-    # Independent noise per 5 cm step: the spread grows as the square root of the path.
-    ratio = runs[:, 100].std() / runs[:, 10].std()
-    assert 2.0 < ratio < 4.5  # sqrt(10) = 3.2
-
-
-def test_a_sideways_step_does_not_turn_the_drifting_odometry():
-    # A laser's corrected poses jitter sideways. Drawn on the first-rotation, translation,
-    # second-rotation split (sim.odometry.Odometry), a 1 cm sideways step is a quarter turn
-    # with its rotation noise; here the noise scales with the step alone.
-    path = np.array([(0.0, 0.01 * (k % 2), 0.0) for k in range(200)])
-    ours = np.array([drifting_odometry(path, ALPHAS, seed)[-1, 2] for seed in range(10)])
-    split = []
-    for seed in range(10):
-        odometer = Odometry(ALPHAS, np.random.default_rng(seed))
-        for before, after in zip(path[:-1], path[1:], strict=True):
-            odometer.update(tuple(before), tuple(after))
-        split.append(odometer.pose[2])
-    assert ours.std() < 0.1 * np.std(split)
-    assert np.abs(ours).max() < np.radians(5.0)

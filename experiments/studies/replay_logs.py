@@ -21,6 +21,7 @@ from pathlib import Path
 from fleetmap.experiments.data import data_dir
 from fleetmap.experiments.orchestrator import fleetmap_command, fleetmap_env
 from fleetmap.experiments.studies.common import write_csv
+from fleetmap.sim.config import LOG_POSES
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "replay"
 FIRST = ("intel", "aces", "freiburg-079")  # the logs the acceptance names, then the rest
@@ -33,7 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=3)
     p.add_argument("--logs", nargs="+", help="only these logs (folder names)")
     p.add_argument(
-        "--modes", nargs="+", choices=("corrected", "odometry"), default=["corrected", "odometry"]
+        "--modes",
+        nargs="+",
+        choices=LOG_POSES,
+        default=["corrected", "odometry"],
+        help="the replays' --poses (drifting: odometry that drifts along the corrected poses)",
     )
     p.add_argument("--config", type=Path, help="run configuration TOML for every replay")
     p.add_argument(

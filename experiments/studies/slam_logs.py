@@ -22,10 +22,11 @@ front end): what is left of the error is the back end's, from its loop search, i
 test and its optimisation against the odometry edges.
 
 --odometry drifting replaces the log's odometry by odometry that drifts: the corrected motion
-between scans, cut into steps a sim tick long (at most SUBSTEP_M or SUBSTEP_RAD), each given
-noise of the sim's odometry variances (sim.odometry_alphas) from a stream seeded by run.seed
-(drifting_odometry). The shared logs' own odometry stays near the corrected poses, so only
-this tests the pose estimate on real scans against odometry that drifts.
+between scans, cut into steps a sim tick long, each given noise of the sim's odometry variances
+(sim.odometry_alphas) from a stream seeded by run.seed (sim.odometry.drifting_odometry, what
+`fleetmap replay --poses drifting` plays). The shared logs' own odometry stays near the
+corrected poses, so only this tests the pose estimate on real scans against odometry that
+drifts.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from fleetmap.experiments.studies.slam_offline import with_settings
 from fleetmap.gridmap.transform import Pose2, compose, invert, wrap_angle
 from fleetmap.sim.carmen import mapping_ranges
 from fleetmap.sim.log_player import LaserLog, load_laser_log
+from fleetmap.sim.odometry import drifting_odometry
 from fleetmap.transport.messages import Scan
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "slam_logs"
@@ -56,10 +58,6 @@ WRONG_LOOP_M = 0.3  # a trusted loop edge further than this off the corrected po
 WRONG_LOOP_DEG = 3.0
 FRONT_ENDS = ("matched", "corrected")
 ODOMETRIES = ("log", "drifting")
-# The steps the noise is drawn for: a sim robot moves 5 cm a tick at its top speed (0.5 m/s,
-# 0.1 s).
-SUBSTEP_M = 0.05
-SUBSTEP_RAD = 0.1
 MARK_M = 0.10  # issue 33's ATE mark for a whole log as one robot
 
 
@@ -95,57 +93,6 @@ def agent_config(config: RunConfig, log: LaserLog) -> RunConfig:
     between scans (agent.matcher "auto")."""
     matcher = matcher_for_step(config.agent.matcher, log.median_step_m())
     return config.replace(agent={"matcher": matcher})
-
-
-def drifting_odometry(
-    truth: np.ndarray, alphas: tuple[float, float, float, float], seed: int
-) -> np.ndarray:
-    """Odometry that drifts along truth (n, 3: the corrected poses in the start frame),
-    starting at truth[0]: each motion between scans, in the robot's frame, cut into equal steps
-    of at most SUBSTEP_M and SUBSTEP_RAD, each step's x, y and yaw given Gaussian noise of the
-    sim's odometry variances (alphas: a1, a2 rotation from rotation and from translation; a3,
-    a4 translation from translation and from rotation). Noise on the step itself, not on the
-    first-rotation, translation, second-rotation split of sim.odometry.Odometry: a laser's
-    corrected poses move sideways (the laser is off the axis the robot turns about, and the
-    poses jitter), and that split turns a small sideways step into a quarter turn."""
-    a1, a2, a3, a4 = alphas
-    rng = np.random.default_rng([seed, 0x0D0])
-    pose = tuple(float(v) for v in truth[0])
-    out = [pose]
-    for before, after in zip(truth[:-1], truth[1:], strict=True):
-        delta = compose(invert(tuple(before)), tuple(after))
-        steps = max(
-            1,
-            math.ceil(math.hypot(delta[0], delta[1]) / SUBSTEP_M),
-            math.ceil(abs(delta[2]) / SUBSTEP_RAD),
-        )
-        x, y, th = _root(delta, steps)  # steps of these compose to delta exactly
-        t2, r2 = x * x + y * y, th * th
-        for _ in range(steps):
-            sigma_xy = math.sqrt(a3 * t2 + a4 * r2)
-            sigma_th = math.sqrt(a1 * r2 + a2 * t2)
-            noisy = (
-                x + rng.normal(0.0, sigma_xy),
-                y + rng.normal(0.0, sigma_xy),
-                th + rng.normal(0.0, sigma_th),
-            )
-            pose = compose(pose, noisy)
-        out.append(pose)
-    return np.asarray(out)
-
-
-def _root(delta: Pose2, n: int) -> Pose2:
-    """The motion that, done n times, is delta: a constant turn rate along the arc through it
-    (delta's exponential coordinates over n)."""
-    x, y, th = delta
-    if abs(th) < 1e-9:
-        return x / n, y / n, th / n
-    a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th  # delta's translation is V (rho)
-    det = a * a + b * b
-    rho_x, rho_y = (a * x + b * y) / det, (a * y - b * x) / det
-    t = th / n
-    a_n, b_n = math.sin(t) / t, (1.0 - math.cos(t)) / t
-    return (a_n * rho_x - b_n * rho_y) / n, (b_n * rho_x + a_n * rho_y) / n, t
 
 
 def run_log(
