@@ -471,6 +471,7 @@ def overlap_ambiguity(
     exclusion_rad: float = math.radians(10.0),
     min_overlap_share: float = 0.5,
     sigma_cells: float = 1.0,
+    dismissed: tuple[tuple[float, float, float], ...] = (),
 ) -> Ambiguity:
     """Score T and its rivals by the mean field over the source points that land on known
     target cells, not over all of them. The search's score (align) counts a point that falls
@@ -481,7 +482,8 @@ def overlap_ambiguity(
 
     Rivals: every translation (by FFT correlation, on the coarse level) at rotations of T's
     and of its three quarter turns (buildings repeat along their axes), each within
-    rotation_steps steps of the search's rotation step.
+    rotation_steps steps of the search's rotation step; none within the exclusion zone of T
+    or of a dismissed pose (a rival the caller has already ruled out).
     """
     from scipy.signal import correlate  # here: only the merger's gate needs it
 
@@ -525,7 +527,7 @@ def overlap_ambiguity(
                 ty0,
                 mx,
                 my,
-                T,
+                (T, *dismissed),
                 exclusion_m,
                 exclusion_rad,
                 max(1, math.ceil(min_overlap_share * overlap)),
@@ -547,14 +549,15 @@ def _best_translation(
     ty0,
     mx,
     my,
-    T,
+    excluded,
     exclusion_m,
     exclusion_rad,
     min_overlap,
     correlate,
 ):
     """(score, overlap, pose) of the best overlap-normalised translation at rotation th, outside
-    the exclusion zone around T; None when no translation overlaps min_overlap points."""
+    the exclusion zones around the excluded poses; None when no translation overlaps
+    min_overlap points."""
     c, s = math.cos(th), math.sin(th)
     pc = np.floor((c * rel_x - s * rel_y) / cres).astype(np.int64)
     pr = np.floor((s * rel_x + c * rel_y) / cres).astype(np.int64)
@@ -571,9 +574,10 @@ def _best_translation(
     x = dx * cres + tx0 - (c * mx - s * my)
     y = dy * cres + ty0 - (s * mx + c * my)
     ok = den >= min_overlap
-    dth = abs((th - T[2] + math.pi) % (2 * math.pi) - math.pi)
-    if dth <= exclusion_rad:
-        ok &= np.hypot(x - T[0], y - T[1]) > exclusion_m
+    for T in excluded:
+        dth = abs((th - T[2] + math.pi) % (2 * math.pi) - math.pi)
+        if dth <= exclusion_rad:
+            ok &= np.hypot(x - T[0], y - T[1]) > exclusion_m
     if not ok.any():
         return None
     norm = np.where(ok, num / np.maximum(den, 1.0), -1.0)

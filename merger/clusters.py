@@ -28,6 +28,11 @@ from fleetmap.merger.fusion import Fusion
 from fleetmap.merger.robot_maps import Box
 from fleetmap.merger.sightings import Evidence, SightingLog
 
+# Below this share of source walls on the target's firm free floor, a wall's jitter decides
+# between two poses, not the building (_ambiguity).
+RIVAL_CONFLICT_FLOOR = 0.01
+MAX_DISMISSED_RIVALS = 8  # rivals ruled out in turn (a row of rooms: one, two, ... along)
+
 
 @dataclass
 class Cluster:
@@ -443,14 +448,51 @@ def gated_match(
         agrees, conflicts = _agreement(target, source, T, c)
         reason = "" if agrees else "agreement"
     if not reason:
+        reason = _ambiguity(target, source, T, conflicts, occ_s, occ_t, partial, c)
+    return Match(T, reason, found, work, conflicts, open_floor, occupied)
+
+
+def _ambiguity(
+    target: Grid,
+    source: Grid,
+    T: Pose2,
+    conflicts: tuple[float, float],
+    occ_s: np.ndarray,
+    occ_t: np.ndarray,
+    partial: bool,
+    c: MergerConfig,
+) -> str:
+    """ "score" when a partial find does not fit its overlap, "ambiguous" when a rival fits
+    as well over its own overlap and does not conflict with the target clearly more than T
+    (align_rival_conflict_ratio; up to MAX_DISMISSED_RIVALS such rivals are set aside in
+    turn), else ""."""
+    res = target.spec.resolution_m
+    maps = (occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
+    bar = c.align_rival_conflict_ratio * max(conflicts[0], RIVAL_CONFLICT_FLOOR)
+    dismissed: list[Pose2] = []
+    for _ in range(MAX_DISMISSED_RIVALS + 1):
         amb = overlap_ambiguity(
-            T, occ_s, source.i0, source.j0, occ_t, target["known"], target.i0, target.j0, res
+            T,
+            occ_s,
+            source.i0,
+            source.j0,
+            occ_t,
+            target["known"],
+            target.i0,
+            target.j0,
+            res,
+            dismissed=tuple(dismissed),
         )
         if partial and amb.score < c.align_min_score:  # a partial find must fit its overlap
-            reason = "score"
-        elif amb.rival_score is not None and amb.rival_score >= amb.score - c.align_min_margin:
-            reason = "ambiguous"
-    return Match(T, reason, found, work, conflicts, open_floor, occupied)
+            return "score"
+        if amb.rival_score is None or amb.rival_score < amb.score - c.align_min_margin:
+            return ""
+        rival = refine(amb.rival_pose, *maps)
+        _, rival_conflicts = _agreement(target, source, rival, c)
+        if rival_conflicts is None or rival_conflicts[0] < bar:
+            return "ambiguous"
+        dismissed.append(amb.rival_pose)
+    return "ambiguous"
 
 
 def _agreement(

@@ -338,3 +338,36 @@ def test_refinement_converges_from_a_coarse_cell_off_among_small_obstacles():
         one = compose(invert(T_true), refine(*args, sigmas_cells=(1.0,)))
         stuck += math.hypot(one[0], one[1]) > 0.05
     assert stuck > 0  # the single fine field leaves some (2 of these 20)
+
+
+def _layer_of_truth(truth, x0_m, x1_m):
+    """A robot's layer of a truth raster seen between x0_m and x1_m: walls and floor known,
+    both firmly (as seen many times)."""
+    occ, known = _crop_known(truth, x0_m, x1_m)
+    value = np.where(occ, 60, -60).astype(np.int16) * known
+    return Grid.of_arrays(
+        GridSpec(truth.resolution_m), truth.i0, truth.j0, value=value, known=known.astype(np.uint8)
+    )
+
+
+def test_a_rival_whose_walls_cross_open_floor_leaves_the_match_unambiguous():
+    """Target: the rooms from x = 6 m to the building's east end; source: the whole building
+    (a robot that explored it all), true T the identity. Over their overlaps a pose some rooms
+    along fits as well as the truth, but there the source's end walls cross the target's open
+    floor: that rival is ruled out and the match passes at the truth; weighed blind to
+    conflicts (an unreachable ratio) it is ambiguous. Maps of a few rooms each, whose found
+    pose is two rooms off, stay ambiguous: the truth, their rival, crosses no floor either."""
+    from fleetmap.sim.worlds import make_repeated_office
+
+    truth = make_repeated_office((30.0, 20.0), 2)
+    target, source = _layer_of_truth(truth, 6.0, 30.0), _layer_of_truth(truth, 0.0, 30.0)
+    match = gated_match(target, source, MergerConfig())
+    assert match is not None and match.reason == ""
+    assert math.hypot(match.T[0], match.T[1]) < 0.10 and abs(match.T[2]) < math.radians(0.5)
+    blind = gated_match(target, source, MergerConfig(align_rival_conflict_ratio=1e9))
+    assert blind is not None and blind.reason == "ambiguous"
+    parts = gated_match(
+        _layer_of_truth(truth, 0.0, 24.0), _layer_of_truth(truth, 6.0, 30.0), MergerConfig()
+    )
+    assert parts is not None and parts.reason == "ambiguous"
+    assert abs(parts.T[0]) > 3.0  # the search's pose is rooms along: the gate must refuse it
