@@ -3,7 +3,10 @@ one row per run of a sweep of experiments/scenarios/one_robot_office.toml, into
 experiments/results/one_robot_office.
 
     fleetmap sweep experiments/scenarios/one_robot_office.toml --out SWEEP
-    python -m fleetmap.experiments.studies.one_robot SWEEP
+    python -m fleetmap.experiments.studies.one_robot SWEEP [--name runs]
+
+--name heldout for a sweep of one_robot_office_heldout.toml: the rows go to heldout.csv and
+heldout_summary.json (runs: runs.csv and summary.json).
 """
 
 from __future__ import annotations
@@ -45,12 +48,13 @@ def run_row(seed: int, m: dict) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("sweep", type=Path, help="the sweep's --out folder")
+    p.add_argument("--name", default="runs", help="results file stem")
     args = p.parse_args(argv)
     rows = [run_row(seed, m) for seed, m in sweep_metrics(args.sweep)]
     if not rows:
         print(f"no finished runs in {args.sweep}")
         return 1
-    write_csv(RESULTS / "runs.csv", rows)
+    write_csv(RESULTS / f"{args.name}.csv", rows)
     summary = {
         "runs": len(rows),
         "passing_every_mark": sum(r["passes"] for r in rows),
@@ -59,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         "min_wall_recall": min(r["wall_recall"] for r in rows),
         "max_frontier_cells_at_end": max(r["frontier_cells_at_end"] for r in rows),
     }
-    (RESULTS / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    summary_name = "summary.json" if args.name == "runs" else f"{args.name}_summary.json"
+    (RESULTS / summary_name).write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary, indent=2))
     return 0
 
