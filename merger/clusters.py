@@ -462,10 +462,10 @@ def _ambiguity(
     partial: bool,
     c: MergerConfig,
 ) -> str:
-    """ "score" when a partial find does not fit its overlap, "ambiguous" when a rival fits
-    as well over its own overlap and does not conflict with the target clearly more than T
-    (align_rival_conflict_ratio; up to MAX_DISMISSED_RIVALS such rivals are set aside in
-    turn), else ""."""
+    """The gate's last verdict on T: "score" when a partial find does not fit its overlap,
+    "ambiguous" when a rival fits as well over its own overlap and does not conflict with the
+    target clearly more than T (align_rival_conflict_ratio; up to MAX_DISMISSED_RIVALS such
+    rivals are set aside in turn), else ""."""
     res = target.spec.resolution_m
     maps = (occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
     bar = c.align_rival_conflict_ratio * max(conflicts[0], RIVAL_CONFLICT_FLOOR)

@@ -61,13 +61,13 @@ class MergerConfig:
     align_min_margin: float = 0.03  # over the best hypothesis outside 1 m and 10 deg
     align_min_overlap_cells: int = 4000  # 10 m^2 at 5 cm
     align_max_occupied_conflict: float = 0.3  # source occupied far inside target free space
+    align_max_free_conflict: float = 0.05  # source free far inside target obstacles
+    align_conflict_free_at: int = -26  # log-odds units: target free seen free twice
     # A rival of the overlap-normalised margin test (a map one room along) is ruled out when,
     # refined, its walls fall on the target's firm free floor this many times as often as T's
     # (or as 1 %, if more): two maps of a whole building of identical rooms fit one room
     # along as well as at the truth, but there the corridor's end walls cross open floor.
     align_rival_conflict_ratio: float = 3.0
-    align_max_free_conflict: float = 0.05  # source free far inside target obstacles
-    align_conflict_free_at: int = -26  # log-odds units: target free seen free twice
     # estimates in a row that must agree before a merge is committed
     align_consistent_needed: int = 3
     align_consistent_m: float = 0.2  # how near two estimates must be to agree
