@@ -30,7 +30,7 @@ from fleetmap.merger.sightings import Evidence, SightingLog
 
 # Below this share of source walls on the target's firm free floor, a wall's jitter decides
 # between two poses, not the building (_ambiguity).
-RIVAL_CONFLICT_FLOOR = 0.01
+RIVAL_CONFLICT_FLOOR = 0.005
 MAX_DISMISSED_RIVALS = 8  # rivals ruled out in turn (a row of rooms: one, two, ... along)
 
 

@@ -65,7 +65,7 @@ class MergerConfig:
     align_conflict_free_at: int = -26  # log-odds units: target free seen free twice
     # A rival of the overlap-normalised margin test (a map one room along) is ruled out when,
     # refined, its walls fall on the target's firm free floor this many times as often as T's
-    # (or as 1 %, if more): two maps of a whole building of identical rooms fit one room
+    # (or as 0.5 %, if more): two maps of a whole building of identical rooms fit one room
     # along as well as at the truth, but there the corridor's end walls cross open floor.
     align_rival_conflict_ratio: float = 3.0
     # estimates in a row that must agree before a merge is committed
