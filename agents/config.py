@@ -48,6 +48,10 @@ class AgentConfig:
     matcher: str = "auto"
     match_window_m: float = 0.15  # search half-width around the odometry prediction
     match_window_deg: float = 4.0  # search half-width in heading
+    # The map matcher's one wider search when nothing fits in the window (odometry off by
+    # more in one scan: a slip, a push while turning on the spot).
+    match_recovery_window_m: float = 0.3  # its half-width around the prediction
+    match_recovery_window_deg: float = 20.0  # its half-width in heading; 0: no wider search
     match_translation_weight: float = 20.0  # pull towards the odometry prediction [1/m]
     match_rotation_weight: float = 0.0  # [1/rad]
     # The map matcher's pose estimate (scan matching and loop closure) leaves out each run of
@@ -132,6 +136,12 @@ class AgentConfig:
                 "agent.match_translation_weight and match_rotation_weight must be "
                 f">= 0, got {self.match_translation_weight!r}, "
                 f"{self.match_rotation_weight!r}"
+            )
+        if not (0 <= self.match_recovery_window_deg < 180 and self.match_recovery_window_m >= 0):
+            raise ValueError(
+                "agent.match_recovery_window_deg must be in [0, 180) and "
+                "match_recovery_window_m >= 0, got "
+                f"{self.match_recovery_window_deg!r}, {self.match_recovery_window_m!r}"
             )
         if not self.moving_width_m >= 0:
             raise ValueError(f"agent.moving_width_m must be >= 0, got {self.moving_width_m!r}")

@@ -78,6 +78,8 @@ class LocalSlam:
                 MatcherConfig(
                     window_m=config.match_window_m,
                     window_rad=math.radians(config.match_window_deg),
+                    recovery_window_m=config.match_recovery_window_m,
+                    recovery_window_rad=math.radians(config.match_recovery_window_deg),
                     translation_weight=config.match_translation_weight,
                     rotation_weight=config.match_rotation_weight,
                 ),
@@ -122,6 +124,11 @@ class LocalSlam:
             self.matcher.seed(grid)
         elif self.matcher is not None:
             self.matcher.rebuild([], [], np.zeros(0), 1.0)
+
+    @property
+    def scans_recovered(self) -> int:
+        """Scans the map matcher placed only by its wider recovery search."""
+        return getattr(self.matcher, "scans_recovered", 0)
 
     @property
     def pose(self) -> Pose2:

@@ -429,6 +429,7 @@ def _write_outputs(
         "bad_messages": dict(bad.by_reason),
         "final_state": agent.state,
         "scans_matched": agent.scans_matched,
+        "scans_recovered": agent.slam.scans_recovered,
         "loops_closed": agent.loops_closed,
         "loop_closure_ticks": list(agent.slam.loop_ticks),
         "map_rebuilds": agent.slam.map_rebuilds,

@@ -73,6 +73,13 @@ class MatcherConfig:
     # Pair a scan point only with walls seen from its side (gridmap.matching's views): the two
     # faces of a 0.1 m wall are within max_gap_cells of each other.
     sided_walls: bool = True
+    # When nothing fits within the window, one wider search: wheel odometry can be off by
+    # more than the window in one scan (a slip, a push while turning on the spot), and every
+    # later scan is predicted from the estimate that missed it. Taken only if the fit keeps
+    # recovery_min_fit of the points on walls; 0: no wider search.
+    recovery_window_m: float = 0.3
+    recovery_window_rad: float = math.radians(20.0)
+    recovery_min_fit: float = 0.8
 
 
 @dataclass(frozen=True)
@@ -95,6 +102,7 @@ class ScanMatcher:
         self.config = config
         self.resolution_m = resolution_m
         self.scans_seen = 0
+        self.scans_recovered = 0  # matched only by the wider recovery search
         self._normals = NormalCache()  # point_to_line's room, kept from scan to scan
         self._start_reference()
 
@@ -226,17 +234,44 @@ class ScanMatcher:
         px = (ranges_m[idx] * np.cos(angles_rad[idx])) / res
         py = (ranges_m[idx] * np.sin(angles_rad[idx])) / res
         start = (predicted[0] / res - i0, predicted[1] / res - j0, predicted[2])
+        window = (self._half_window_cells(c.window_m), c.window_rad)
         fitted = None
         if not self._search_first:
-            fitted = self._fit(cells, px, py, start, start, c.fit_first_share)
+            fitted = self._fit(cells, px, py, start, start, c.fit_first_share, window)
         if fitted is None:
-            searched = self._search(predicted, px, py, max_range_m, i0, j0)
-            if searched is not None:
-                fitted = self._fit(cells, px, py, searched, start, c.min_fit)
+            fitted = self._searched_fit(
+                cells, px, py, predicted, start, max_range_m, (i0, j0), window, c.min_fit
+            )
+        if fitted is None and c.recovery_window_rad > c.window_rad:
+            wide = (self._half_window_cells(c.recovery_window_m), c.recovery_window_rad)
+            fitted = self._searched_fit(
+                cells, px, py, predicted, start, max_range_m, (i0, j0), wide, c.recovery_min_fit
+            )
+            self.scans_recovered += int(fitted is not None)
         if fitted is None:
             return predicted, False
         x, y, th = fitted
         return ((x + i0) * res, (y + j0) * res, wrap_angle(th)), True
+
+    def _searched_fit(
+        self,
+        cells: tuple[np.ndarray, ...],
+        px: np.ndarray,
+        py: np.ndarray,
+        predicted: Pose2,
+        start: Pose2,
+        max_range_m: float,
+        origin: tuple[int, int],
+        window: tuple[int, float],
+        min_share: float,
+    ) -> Pose2 | None:
+        """The fit started from the best place of the search over window (half-width
+        [cells], [rad]) around predicted; start: predicted in the walls' window's cell units,
+        whose lattice cell (0, 0) is origin."""
+        searched = self._search(predicted, px, py, max_range_m, *origin, window)
+        if searched is None:
+            return None
+        return self._fit(cells, px, py, searched, start, min_share, window)
 
     def _fit(
         self,
@@ -246,10 +281,11 @@ class ScanMatcher:
         start: Pose2,
         predicted: Pose2,
         min_share: float,
+        window: tuple[int, float],
     ) -> Pose2 | None:
         """point_to_line from start (cell units of the walls' window) held towards predicted;
-        None when it ends more than twice the search window from the prediction or keeps
-        less than min_share of the points on walls."""
+        None when it ends more than twice the search window (half-width [cells], [rad]) from
+        the prediction or keeps less than min_share of the points on walls."""
         c = self.config
         res = self.resolution_m
         prior = pose_prior(*predicted, (c.translation_weight * res) ** 2, c.rotation_weight**2)
@@ -264,30 +300,39 @@ class ScanMatcher:
             prior,
             self._normals.take(cells[0].shape),
         )
-        half = self._half_window_cells()
+        half, half_rad = window
         if (
             abs(x - predicted[0]) > 2 * half
             or abs(y - predicted[1]) > 2 * half
-            or abs(wrap_angle(th - predicted[2])) > 2 * c.window_rad
+            or abs(wrap_angle(th - predicted[2])) > 2 * half_rad
             or paired < min_share * px.size
         ):
             return None
         return x, y, th
 
-    def _half_window_cells(self) -> int:
-        return max(1, int(round(self.config.window_m / self.resolution_m)))
+    def _half_window_cells(self, window_m: float) -> int:
+        return max(1, int(round(window_m / self.resolution_m)))
 
     def _search(
-        self, predicted: Pose2, px: np.ndarray, py: np.ndarray, max_range_m: float, i0: int, j0: int
+        self,
+        predicted: Pose2,
+        px: np.ndarray,
+        py: np.ndarray,
+        max_range_m: float,
+        i0: int,
+        j0: int,
+        window: tuple[int, float],
     ) -> Pose2 | None:
-        """The best pose of the scan's points on the likelihood field within the search window
-        around predicted, in cell units of the walls' window at lattice cell (i0, j0)."""
+        """The best pose of the scan's points on the likelihood field within window
+        (half-width [cells], [rad]) around predicted, in cell units of the walls' window at
+        lattice cell (i0, j0)."""
         c = self.config
         surface = self._surface_at(predicted, max_range_m)
         if surface is None:
             return None
         res = self.resolution_m
-        n_th = max(0, int(round(c.window_rad / c.step_rad)))
+        half, half_rad = window
+        n_th = max(0, int(round(half_rad / c.step_rad)))
         x, y, th, _ = correlative_search(
             surface.field,
             px,
@@ -295,7 +340,7 @@ class ScanMatcher:
             predicted[0] / res - surface.i0,
             predicted[1] / res - surface.j0,
             predicted[2],
-            self._half_window_cells(),
+            half,
             n_th,
             c.step_rad,
             surface.field_max,

@@ -1,6 +1,7 @@
 """Scan-to-map matching on a real log: perturbed poses come back to the corrected pose."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -122,6 +123,32 @@ def test_a_prediction_beyond_the_fits_reach_is_found_by_the_search():
         est, matched = matcher.estimate(guess, _room_scan(truth, angles, rng), angles, 10.0)
         assert matched
         assert math.hypot(est[0] - truth[0], est[1] - truth[1]) < 0.01
+
+
+@pytest.mark.parametrize("recovery_deg", [0.0, 20.0])
+def test_a_heading_off_past_the_window_is_found_by_the_wider_search(recovery_deg):
+    """Guesses 8-15 deg and up to 0.2 m off (odometry pushed while turning on the spot), past
+    the 4 deg, 0.15 m window: without the recovery search no scan matches and each keeps its
+    guess; with it every scan ends within a centimetre and 0.2 deg."""
+    angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    rng = np.random.default_rng(7)
+    matcher = ScanMatcher(replace(MatcherConfig(), recovery_window_rad=math.radians(recovery_deg)))
+    first = (3.0, 2.0, 0.0)
+    matcher.insert(first, _room_scan(first, angles, rng), angles, 10.0)
+    for k in range(10):
+        truth = (3.0 + 0.01 * k, 2.0, math.radians(2.0 * k))
+        sign = 1 if k % 2 else -1
+        off_rad = math.radians(rng.uniform(8.0, 15.0)) * sign
+        off_m = rng.uniform(0.0, 0.2) * sign
+        guess = (truth[0] + off_m, truth[1] - off_m / 2, truth[2] + off_rad)
+        est, matched = matcher.estimate(guess, _room_scan(truth, angles, rng), angles, 10.0)
+        if recovery_deg == 0.0:
+            assert not matched and est == guess
+        else:
+            assert matched
+            assert math.hypot(est[0] - truth[0], est[1] - truth[1]) < 0.01
+            assert abs(wrap_angle(est[2] - truth[2])) < math.radians(0.2)
+    assert matcher.scans_recovered == (0 if recovery_deg == 0.0 else 10)
 
 
 def test_recent_scans_matching_corrects_the_headings_of_the_sparse_aces_log(data_dir):

@@ -153,6 +153,7 @@ def summarise(config: RunConfig, world: World, run: OfflineRun, start: Pose2) ->
         "cpu_s": round(run.cpu_s, 1),
         "ate_online_m": _rmse(online, truth_local),
         "scans_matched": slam.scans_matched,
+        "scans_recovered": slam.scans_recovered,
         "loops_closed": slam.loops_closed,
         "map_rebuilds": slam.map_rebuilds,
     }
