@@ -49,7 +49,7 @@ class AgentConfig:
     match_window_m: float = 0.15  # search half-width around the odometry prediction
     match_window_deg: float = 4.0  # search half-width in heading
     # The map matcher's one wider search when nothing fits in the window (odometry off by
-    # more in one scan: a slip, a push while turning on the spot).
+    # more in one scan: a slip, or a rare draw of the noise while turning fast).
     match_recovery_window_m: float = 0.3  # its half-width around the prediction
     match_recovery_window_deg: float = 20.0  # its half-width in heading; 0: no wider search
     match_translation_weight: float = 20.0  # pull towards the odometry prediction [1/m]

@@ -74,7 +74,7 @@ class MatcherConfig:
     # faces of a 0.1 m wall are within max_gap_cells of each other.
     sided_walls: bool = True
     # When nothing fits within the window, one wider search: wheel odometry can be off by
-    # more than the window in one scan (a slip, a push while turning on the spot), and every
+    # more than the window in one scan (a slip, a rare draw while turning fast), and every
     # later scan is predicted from the estimate that missed it. Taken only if the fit keeps
     # recovery_min_fit of the points on walls; 0: no wider search.
     recovery_window_m: float = 0.3
