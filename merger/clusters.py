@@ -448,7 +448,7 @@ def gated_match(
         agrees, conflicts = _agreement(target, source, T, c)
         reason = "" if agrees else "agreement"
     if not reason:
-        reason = _ambiguity(target, source, T, conflicts, occ_s, occ_t, partial, c)
+        reason = _ambiguity(target, source, T, conflicts, maps, partial, c)
     return Match(T, reason, found, work, conflicts, open_floor, occupied)
 
 
@@ -457,29 +457,28 @@ def _ambiguity(
     source: Grid,
     T: Pose2,
     conflicts: tuple[float, float],
-    occ_s: np.ndarray,
-    occ_t: np.ndarray,
+    maps: tuple,
     partial: bool,
     c: MergerConfig,
 ) -> str:
     """The gate's last verdict on T: "score" when a partial find does not fit its overlap,
     "ambiguous" when a rival fits as well over its own overlap and does not conflict with the
     target clearly more than T (align_rival_conflict_ratio; up to MAX_DISMISSED_RIVALS such
-    rivals are set aside in turn), else ""."""
-    res = target.spec.resolution_m
-    maps = (occ_s, source.i0, source.j0, occ_t, target.i0, target.j0, res)
+    rivals are set aside in turn), else "". maps: gated_match's (occ_s, i0_s, j0_s, occ_t,
+    i0_t, j0_t, resolution_m)."""
+    occ_s, i0_s, j0_s, occ_t, i0_t, j0_t, res = maps
     bar = c.align_rival_conflict_ratio * max(conflicts[0], RIVAL_CONFLICT_FLOOR)
     dismissed: list[Pose2] = []
     for _ in range(MAX_DISMISSED_RIVALS + 1):
         amb = overlap_ambiguity(
             T,
             occ_s,
-            source.i0,
-            source.j0,
+            i0_s,
+            j0_s,
             occ_t,
             target["known"],
-            target.i0,
-            target.j0,
+            i0_t,
+            j0_t,
             res,
             dismissed=tuple(dismissed),
         )

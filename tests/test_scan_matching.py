@@ -127,7 +127,7 @@ def test_a_prediction_beyond_the_fits_reach_is_found_by_the_search():
 
 @pytest.mark.parametrize("recovery_deg", [0.0, 20.0])
 def test_a_heading_off_past_the_window_is_found_by_the_wider_search(recovery_deg):
-    """Guesses 8-15 deg and up to 0.2 m off (odometry pushed while turning on the spot), past
+    """Guesses 8-15 deg and up to 0.2 m off (a slip, or a rare draw while turning fast), past
     the 4 deg, 0.15 m window: without the recovery search no scan matches and each keeps its
     guess; with it every scan ends within a centimetre and 0.2 deg."""
     angles = np.linspace(-np.pi, np.pi, 360, endpoint=False)
